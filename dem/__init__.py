@@ -1,0 +1,1 @@
+"""Numba 2D discrete element engine for granular sandbox experiments (see DESIGN.md)."""

@@ -1,0 +1,14 @@
+"""Exceptions of the strain library.
+
+``InputError`` is a ``ValueError`` so that callers who only know the standard
+library still catch it; ``ReadError`` adds the file (and line) that could not
+be read.
+"""
+
+
+class InputError(ValueError):
+    """Bad data or bad options passed to the library."""
+
+
+class ReadError(InputError):
+    """A file could not be read; the message names the file, line and expectation."""

@@ -1,0 +1,1 @@
+"""FastAPI service: upload particle dumps, get strain fields back."""
