@@ -1,0 +1,38 @@
+"""fem_strain: finite strain of 2D particle (DEM) simulations.
+
+Deformation gradient, Green-Lagrange strain, area ratio, distortion and more,
+from particle displacements between a reference and a current snapshot, by P1
+finite elements on the reference Delaunay mesh (scikit-fem), a finite
+difference grid, or local least squares.
+
+>>> import fem_strain
+>>> ref = fem_strain.read_snapshot("reference.dump")
+>>> cur = fem_strain.read_snapshot("snapshot_0005.dump")
+>>> res = fem_strain.compute_strain(ref, cur, fields=("E12", "J", "distortion"))
+>>> res["J"].shape, res.flags["no_element"].sum()
+"""
+from .errors import InputError, ReadError
+from .io import formats, read_snapshot, register_format, write_snapshot
+from .measures import DEFAULT_FIELDS
+from .methods import describe_methods
+from .result import StrainResult
+from .snapshot import Snapshot, pair_snapshots
+from .strain import StrainWarning, compute_strain
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Snapshot",
+    "pair_snapshots",
+    "read_snapshot",
+    "write_snapshot",
+    "formats",
+    "register_format",
+    "compute_strain",
+    "StrainResult",
+    "StrainWarning",
+    "InputError",
+    "ReadError",
+    "DEFAULT_FIELDS",
+    "describe_methods",
+]

@@ -1,0 +1,310 @@
+"""Reference mesh: Delaunay of the reference positions, filtered to the material.
+
+A plain Delaunay triangulation of particle centres fills the whole convex hull:
+across a concave free surface (the top of a sandbox, a gap, a fault scarp) it
+makes long sliver triangles whose gradients are meaningless (DESIGN.md 6: RMS
+error of J up to 40 at 1e6 particles). We keep a triangle only when its
+circumradius is at most ``alpha`` times the local particle spacing (an alpha
+shape scaled to the local spacing, so dense and loose regions are treated
+alike):
+
+* local spacing of a particle ``h_i``: ``2 r_i`` when radii are known (the
+  centre distance of touching disks), otherwise the mean length of its three
+  shortest Delaunay edges (the Delaunay graph contains the nearest-neighbour
+  graph, so these are essentially its three nearest neighbours);
+* spacing of a triangle: the mean of its vertices' ``h_i``;
+* keep if ``R <= alpha * h`` (default ``alpha = 1.5``; an equilateral triangle
+  of touching disks has ``R = 0.58 h``, a square pore split in two ``0.71 h``),
+  and optionally if its longest edge is at most ``max_edge * h``.
+
+Zero-area and sliver triangles have an infinite or huge circumradius and are
+dropped by the same test, so no division by a vanishing area reaches the
+gradient. Particles left in no triangle are reported by the caller.
+
+Everything is kept in a spatially sorted order (Morton / Z-order of the
+reference positions): DEM output in id order is spatially random, and the
+gradient and recovery kernels run several times faster on sorted data.
+"""
+from __future__ import annotations
+
+import hashlib
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+
+import numba
+import numpy as np
+
+from .errors import InputError
+
+__all__ = ["ReferenceMesh", "build_mesh", "morton_order", "cached_mesh"]
+
+_NB = dict(cache=True, nogil=True)
+
+
+def morton_order(points: np.ndarray, bits: int = 16) -> np.ndarray:
+    """Permutation (N,) sorting ``points`` (N, 2) along a Z-order curve."""
+    lo = points.min(axis=0)
+    span = float(np.max(points.max(axis=0) - lo)) or 1.0
+    q = ((points - lo) / span * ((1 << bits) - 1)).astype(np.uint64)
+    return np.argsort(_interleave(q[:, 0], q[:, 1]), kind="stable")
+
+
+@numba.njit(**_NB)
+def _interleave(a, b):
+    out = np.empty(a.shape[0], dtype=np.uint64)
+    for i in range(a.shape[0]):
+        x = a[i]
+        y = b[i]
+        x = (x | (x << np.uint64(8))) & np.uint64(0x00FF00FF)
+        x = (x | (x << np.uint64(4))) & np.uint64(0x0F0F0F0F)
+        x = (x | (x << np.uint64(2))) & np.uint64(0x33333333)
+        x = (x | (x << np.uint64(1))) & np.uint64(0x55555555)
+        y = (y | (y << np.uint64(8))) & np.uint64(0x00FF00FF)
+        y = (y | (y << np.uint64(4))) & np.uint64(0x0F0F0F0F)
+        y = (y | (y << np.uint64(2))) & np.uint64(0x33333333)
+        y = (y | (y << np.uint64(1))) & np.uint64(0x55555555)
+        out[i] = x | (y << np.uint64(1))
+    return out
+
+
+@numba.njit(**_NB)
+def node_triangles(tri, n_nodes):
+    """CSR of the triangles around each node: (indptr (N+1,), indices (3M,))."""
+    counts = np.zeros(n_nodes + 1, dtype=np.int64)
+    for t in range(tri.shape[0]):
+        for k in range(3):
+            counts[tri[t, k] + 1] += 1
+    for i in range(n_nodes):
+        counts[i + 1] += counts[i]
+    fill = counts[:-1].copy()
+    idx = np.empty(counts[n_nodes], dtype=np.int64)
+    for t in range(tri.shape[0]):
+        for k in range(3):
+            v = tri[t, k]
+            idx[fill[v]] = t
+            fill[v] += 1
+    return counts, idx
+
+
+@numba.njit(parallel=True, **_NB)
+def _triangle_geometry(X, tri):
+    """Circumradius, longest edge and signed area of each triangle (M,)."""
+    m = tri.shape[0]
+    R = np.empty(m)
+    L = np.empty(m)
+    A = np.empty(m)
+    for t in numba.prange(m):
+        a, b, c = tri[t, 0], tri[t, 1], tri[t, 2]
+        e1x = X[b, 0] - X[a, 0]
+        e1y = X[b, 1] - X[a, 1]
+        e2x = X[c, 0] - X[a, 0]
+        e2y = X[c, 1] - X[a, 1]
+        e3x = X[c, 0] - X[b, 0]
+        e3y = X[c, 1] - X[b, 1]
+        la = np.sqrt(e1x * e1x + e1y * e1y)
+        lb = np.sqrt(e2x * e2x + e2y * e2y)
+        lc = np.sqrt(e3x * e3x + e3y * e3y)
+        area = 0.5 * (e1x * e2y - e1y * e2x)
+        A[t] = area
+        L[t] = max(la, max(lb, lc))
+        if area > 0.0:
+            R[t] = la * lb * lc / (4.0 * area)
+        else:
+            R[t] = np.inf
+    return R, L, A
+
+
+@numba.njit(parallel=True, **_NB)
+def _edge_spacing(X, tri, indptr, indices):
+    """Per node: mean length of its three shortest incident Delaunay edges."""
+    n = indptr.shape[0] - 1
+    h = np.full(n, np.nan)
+    for i in numba.prange(n):
+        b0 = np.inf
+        b1 = np.inf
+        b2 = np.inf
+        for p in range(indptr[i], indptr[i + 1]):
+            t = indices[p]
+            for k in range(3):
+                j = tri[t, k]
+                if j == i:
+                    continue
+                dx = X[j, 0] - X[i, 0]
+                dy = X[j, 1] - X[i, 1]
+                d = np.sqrt(dx * dx + dy * dy)
+                # each edge is seen twice (two triangles); keep distinct values only
+                if d == b0 or d == b1 or d == b2:
+                    continue
+                if d < b0:
+                    b2 = b1
+                    b1 = b0
+                    b0 = d
+                elif d < b1:
+                    b2 = b1
+                    b1 = d
+                elif d < b2:
+                    b2 = d
+        if b0 < np.inf:
+            if b1 == np.inf:
+                h[i] = b0
+            elif b2 == np.inf:
+                h[i] = 0.5 * (b0 + b1)
+            else:
+                h[i] = (b0 + b1 + b2) / 3.0
+    return h
+
+
+@dataclass
+class ReferenceMesh:
+    """The filtered triangulation of one reference configuration.
+
+    All arrays are in the *sorted* order: ``points[k] = X[order[k]]`` where X
+    is the positions array the mesh was built from.
+
+    points: (N, 2) float64 sorted reference positions.
+    order: (N,) int64, sorted -> original index.
+    triangles: (M, 3) int64 kept triangles (sorted indices, CCW).
+    area: (M,) triangle areas in the reference configuration.
+    spacing: (N,) local particle spacing used by the filter.
+    node_indptr, node_tris: CSR of the kept triangles around each node.
+    has_element: (N,) bool.
+    n_delaunay: number of Delaunay triangles before filtering.
+    """
+
+    points: np.ndarray
+    order: np.ndarray
+    triangles: np.ndarray
+    area: np.ndarray
+    spacing: np.ndarray
+    node_indptr: np.ndarray
+    node_tris: np.ndarray
+    has_element: np.ndarray
+    n_delaunay: int
+    alpha: float
+    max_edge: float | None
+    timings: dict = field(default_factory=dict)
+
+    @property
+    def n_points(self) -> int:
+        return self.points.shape[0]
+
+    def triangles_original(self) -> np.ndarray:
+        """(M, 3) triangles indexed in the original (unsorted) order."""
+        return self.order[self.triangles]
+
+    def to_skfem(self):
+        """``skfem.MeshTri`` on the sorted points (vertices without a triangle included)."""
+        from skfem import MeshTri
+
+        return MeshTri(np.ascontiguousarray(self.points.T), np.ascontiguousarray(self.triangles.T))
+
+
+def _delaunay(points: np.ndarray, backend: str) -> np.ndarray:
+    try:
+        from .delaunay import delaunay
+    except ImportError:  # pragma: no cover - module always ships; kept as a fallback path
+        delaunay = None
+    if delaunay is not None:
+        return delaunay(points, backend=backend)
+    from scipy.spatial import Delaunay, QhullError
+
+    try:
+        return Delaunay(points).simplices.astype(np.int64)
+    except QhullError:
+        return np.empty((0, 3), dtype=np.int64)
+
+
+def build_mesh(
+    points,
+    radius=None,
+    *,
+    alpha: float = 1.5,
+    max_edge: float | None = None,
+    delaunay_backend: str = "auto",
+) -> ReferenceMesh:
+    """Triangulate and filter reference positions.
+
+    points: (N, 2) float64 reference positions (validated, finite).
+    radius: (N,) particle radii or None (spacing then from Delaunay edges).
+    alpha: keep triangles with circumradius <= alpha * local spacing.
+    max_edge: also drop triangles whose longest edge exceeds max_edge * spacing.
+    Raises InputError if nothing triangulable remains (collinear or < 3 distinct points).
+    """
+    timings = {}
+    t0 = time.perf_counter()
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    n = points.shape[0]
+    if n < 3:
+        raise InputError(f"at least 3 particles are needed for a triangulation, got {n}")
+    order = morton_order(points)
+    P = np.ascontiguousarray(points[order])
+    timings["sort"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    tri = _delaunay(P, delaunay_backend)
+    timings["triangulation"] = time.perf_counter() - t0
+    if tri.shape[0] == 0:
+        raise InputError(
+            f"the {n} reference positions do not span an area (all collinear or coincident): no triangle can be formed"
+        )
+
+    t0 = time.perf_counter()
+    tri = np.ascontiguousarray(tri, dtype=np.int64)
+    R, L, A = _triangle_geometry(P, tri)
+    if radius is not None:
+        h_node = 2.0 * np.asarray(radius, dtype=np.float64)[order]
+    else:
+        ip, ix = node_triangles(tri, n)
+        h_node = _edge_spacing(P, tri, ip, ix)
+    h_tri = h_node[tri].mean(axis=1)
+    keep = (A > 0) & (R <= alpha * h_tri)
+    if max_edge is not None:
+        keep &= L <= max_edge * h_tri
+    kept = np.ascontiguousarray(tri[keep])
+    area = A[keep]
+    indptr, node_tris = node_triangles(kept, n)
+    has_element = np.diff(indptr) > 0
+    timings["filter"] = time.perf_counter() - t0
+    if kept.shape[0] == 0:
+        raise InputError(
+            f"no triangle passed the mesh filter (alpha={alpha}, max_edge={max_edge}) out of "
+            f"{tri.shape[0]} Delaunay triangles; the particles are too sparse for the spacing, increase alpha"
+        )
+    return ReferenceMesh(
+        points=P,
+        order=order,
+        triangles=kept,
+        area=area,
+        spacing=h_node,
+        node_indptr=indptr,
+        node_tris=node_tris,
+        has_element=has_element,
+        n_delaunay=int(tri.shape[0]),
+        alpha=alpha,
+        max_edge=max_edge,
+        timings=timings,
+    )
+
+
+# A series of snapshots is usually analysed against one reference: triangulate it once.
+_CACHE: "OrderedDict[tuple, ReferenceMesh]" = OrderedDict()
+_CACHE_SIZE = 4
+
+
+def cached_mesh(points, radius=None, **options) -> tuple[ReferenceMesh, bool]:
+    """:func:`build_mesh` with a small LRU keyed by the bytes of the reference
+    positions (and radii and options). Returns (mesh, was_cached)."""
+    h = hashlib.blake2b(np.ascontiguousarray(points).view(np.uint8), digest_size=16)
+    if radius is not None:
+        h.update(np.ascontiguousarray(radius).view(np.uint8))
+    key = (h.hexdigest(), points.shape, radius is not None, tuple(sorted(options.items())))
+    mesh = _CACHE.get(key)
+    if mesh is not None:
+        _CACHE.move_to_end(key)
+        return mesh, True
+    mesh = build_mesh(points, radius, **options)
+    _CACHE[key] = mesh
+    while len(_CACHE) > _CACHE_SIZE:
+        _CACHE.popitem(last=False)
+    return mesh, False

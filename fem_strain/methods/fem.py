@@ -1,0 +1,167 @@
+"""FEM path: P1 triangles on the filtered Delaunay mesh of the reference positions.
+
+The displacement field is interpolated with linear (P1) shape functions on
+each triangle, so ``H = du/dX`` is constant per element (the paper's section
+2.3). Element gradients are then recovered at the particles
+(:mod:`fem_strain.recovery`).
+
+scikit-fem is the FEM framework: ``gradient="skfem"`` evaluates the element
+gradients with ``skfem.CellBasis(MeshTri, ElementTriP1())`` and
+``basis.interpolate(u).grad``; the default ``gradient="kernel"`` is a fused
+numba evaluation of the very same P1 gradient formula (one pass over the
+triangles, no temporaries), tested against scikit-fem to round-off in the test
+suite and several times faster (DESIGN.md 6: CellBasis + interpolate take ~4 s
+at 2e6 triangles). The ``"l2"`` recovery assembles scikit-fem's mass matrix.
+"""
+from __future__ import annotations
+
+import time
+
+import numba
+import numpy as np
+
+from ..mesh import cached_mesh
+from ..recovery import RECOVERIES, recover
+from . import MethodOutput, Option, positive
+
+NAME = "fem"
+DESCRIPTION = "P1 finite elements (scikit-fem) on the filtered Delaunay mesh of the reference particles, with gradient recovery"
+
+OPTIONS = (
+    Option("recovery", "ppr", str, "element -> particle recovery of H: ppr (quadratic patch fit, 2nd order), average (area-weighted), l2 (scikit-fem L2 projection)", choices=RECOVERIES),
+    Option("alpha", 1.5, float, "keep triangles with circumradius <= alpha * local particle spacing", check=positive),
+    Option("max_edge", None, float, "also drop triangles whose longest edge exceeds max_edge * local spacing", check=positive, allow_none=True),
+    Option("use_radius", True, bool, "take the local spacing from particle radii (2r) when the reference has them"),
+    Option("gradient", "kernel", str, "element gradient evaluation: kernel (fused numba P1) or skfem (CellBasis.interpolate)", choices=("kernel", "skfem")),
+    Option("delaunay", "auto", str, "triangulation backend: auto (numba delaunator, qhull fallback), numba, scipy", choices=("auto", "numba", "scipy")),
+)
+
+
+@numba.njit(parallel=True, cache=True, nogil=True)
+def p1_gradients(X, x, tri):
+    """P1 displacement gradient per triangle.
+
+    X, x: (N, 2) reference / current positions; tri: (M, 3) CCW triangles.
+    Returns H (M, 2, 2) with H[t, i, j] = du_i/dX_j, and J_e = det(I + H) (M,).
+    """
+    m = tri.shape[0]
+    H = np.empty((m, 2, 2))
+    Je = np.empty(m)
+    for t in numba.prange(m):
+        a, b, c = tri[t, 0], tri[t, 1], tri[t, 2]
+        # edge vectors in the reference (columns of D) and their displacements;
+        # differences of neighbouring positions keep all digits for large offsets
+        X1 = X[b, 0] - X[a, 0]
+        Y1 = X[b, 1] - X[a, 1]
+        X2 = X[c, 0] - X[a, 0]
+        Y2 = X[c, 1] - X[a, 1]
+        u1 = (x[b, 0] - x[a, 0]) - X1
+        v1 = (x[b, 1] - x[a, 1]) - Y1
+        u2 = (x[c, 0] - x[a, 0]) - X2
+        v2 = (x[c, 1] - x[a, 1]) - Y2
+        det = X1 * Y2 - X2 * Y1
+        inv = 1.0 / det
+        # D^-1 = [[Y2, -X2], [-Y1, X1]] / det;  H = dU D^-1
+        h00 = (u1 * Y2 - u2 * Y1) * inv
+        h01 = (-u1 * X2 + u2 * X1) * inv
+        h10 = (v1 * Y2 - v2 * Y1) * inv
+        h11 = (-v1 * X2 + v2 * X1) * inv
+        H[t, 0, 0] = h00
+        H[t, 0, 1] = h01
+        H[t, 1, 0] = h10
+        H[t, 1, 1] = h11
+        Je[t] = 1.0 + h00 + h11 + h00 * h11 - h01 * h10
+    return H, Je
+
+
+def skfem_gradients(mesh, U):
+    """The same element gradients through scikit-fem (CellBasis + interpolate)."""
+    from skfem import CellBasis, ElementTriP1
+    from skfem.quadrature import get_quadrature
+
+    m = mesh.to_skfem()
+    basis = CellBasis(m, ElementTriP1(), quadrature=get_quadrature(m.elem(), 0))
+    H = np.empty((m.t.shape[1], 2, 2))
+    for i in range(2):
+        g = basis.interpolate(U[:, i]).grad  # (2, M, n_qp)
+        H[:, i, 0] = g[0, :, 0]
+        H[:, i, 1] = g[1, :, 0]
+    Je = 1.0 + H[:, 0, 0] + H[:, 1, 1] + H[:, 0, 0] * H[:, 1, 1] - H[:, 0, 1] * H[:, 1, 0]
+    return H, Je
+
+
+@numba.njit(parallel=True, cache=True, nogil=True)
+def _node_any(flag_e, indptr, node_tris):
+    n = indptr.shape[0] - 1
+    out = np.zeros(n, dtype=np.bool_)
+    for i in numba.prange(n):
+        for p in range(indptr[i], indptr[i + 1]):
+            if flag_e[node_tris[p]]:
+                out[i] = True
+                break
+    return out
+
+
+def compute(X, x, *, radius=None, fields=(), recovery="ppr", alpha=1.5, max_edge=None,
+            use_radius=True, gradient="kernel", delaunay="auto") -> MethodOutput:
+    """X, x: (N, 2) paired reference/current positions. Returns H per particle (N, 2, 2)."""
+    timings = {}
+    mesh, cached = cached_mesh(
+        X, radius if use_radius else None, alpha=alpha, max_edge=max_edge, delaunay_backend=delaunay
+    )
+    if cached:
+        timings["mesh_cached"] = 0.0
+    else:
+        timings.update(mesh.timings)
+
+    t0 = time.perf_counter()
+    xs = np.ascontiguousarray(x[mesh.order])
+    if gradient == "kernel":
+        He, Je = p1_gradients(mesh.points, xs, mesh.triangles)
+    else:
+        He, Je = skfem_gradients(mesh, xs - mesh.points)
+    timings["gradient"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    Hs, info = recover(recovery, mesh, xs - mesh.points, He)
+    timings["recovery"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    inverted_e = Je <= 0.0
+    n = X.shape[0]
+    H = np.empty((n, 2, 2))
+    H[mesh.order] = Hs
+    no_element = np.empty(n, dtype=bool)
+    no_element[mesh.order] = ~mesh.has_element
+    inverted = np.zeros(n, dtype=bool)
+    warnings = []
+    if inverted_e.any():
+        inverted[mesh.order] = _node_any(inverted_e, mesh.node_indptr, mesh.node_tris)
+        warnings.append(
+            f"{int(inverted_e.sum())} inverted element(s) (J <= 0) touching {int(inverted.sum())} particle(s); "
+            "see flags['inverted'] and element_flags['inverted']"
+        )
+    if no_element.any():
+        warnings.append(
+            f"{int(no_element.sum())} particle(s) belong to no triangle after mesh filtering "
+            "(isolated, duplicate or beyond the free surface); their fields are NaN, see flags['no_element']"
+        )
+    timings["unsort"] = time.perf_counter() - t0
+    info.update(
+        {
+            "n_triangles": int(mesh.triangles.shape[0]),
+            "n_delaunay_triangles": int(mesh.n_delaunay),
+            "n_dropped_triangles": int(mesh.n_delaunay - mesh.triangles.shape[0]),
+            "mesh_cached": bool(cached),
+        }
+    )
+    return MethodOutput(
+        H=H,
+        flags={"no_element": no_element, "inverted": inverted},
+        invalid_flags=("no_element",),
+        element={"H": He, "J": Je, "area": mesh.area, "flags": {"inverted": inverted_e}},
+        triangles=mesh.triangles_original(),
+        timings=timings,
+        warnings=warnings,
+        info=info,
+    )

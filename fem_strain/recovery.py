@@ -1,0 +1,254 @@
+"""Element -> particle recovery of the displacement gradient H.
+
+P1 gradients are constant per triangle; the particles sit at the nodes, where
+the gradient jumps. We recover *H* (a linear quantity) at the nodes and only
+then evaluate the nonlinear measures from the recovered ``F = I + H``.
+Averaging ``E`` (or ``J``) itself would be wrong: ``E`` is quadratic in ``F``,
+so the mean of the element ``E`` differs from ``E`` of the mean ``F`` by the
+spread of the element gradients (for a rigid rotation plus noise, averaged E
+is biased positive while E of averaged F is not), and ``J`` of an average is
+not the average of ``J``.
+
+Recoveries (all take the sorted :class:`~fem_strain.mesh.ReferenceMesh`):
+
+``"ppr"`` (default)
+    Polynomial-preserving recovery (Zhang & Naga 2005): a least-squares
+    quadratic fit of the particle displacements over each node's patch (its
+    1-ring, grown to the 2-ring where the 1-ring has fewer than 9 nodes, e.g.
+    on the boundary), differentiated at the node. Exact for quadratic
+    displacement fields, so the gradient error is O(h^2) on smooth fields
+    where P1 averaging and OVITO's local linear fit are O(h). Falls back to a
+    linear fit, then to the area average, where a patch is too degenerate
+    for a quadratic (counted in ``info["recovery_fallbacks"]``).
+``"average"``
+    Area-weighted average of the element gradients around each node; equals
+    the lumped-mass L2 projection. First order.
+``"l2"``
+    Consistent L2 projection through scikit-fem: the P1 mass matrix assembled
+    by ``skfem.asm`` on the mesh, solved with Jacobi-preconditioned CG
+    (scikit-fem's direct ``project`` is ~25 s at 1e6 triangles). First order
+    at nodes, smoother than ``average``; the slowest option.
+"""
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+__all__ = ["RECOVERIES", "recover", "area_average", "l2_projection", "patch_recovery"]
+
+RECOVERIES = ("ppr", "average", "l2")
+
+_NB = dict(cache=True, nogil=True)
+_MAX_PATCH = 96
+
+
+@numba.njit(parallel=True, **_NB)
+def _area_average(He, area, indptr, node_tris):
+    n = indptr.shape[0] - 1
+    out = np.full((n, 2, 2), np.nan)
+    for i in numba.prange(n):
+        w = 0.0
+        s00 = 0.0
+        s01 = 0.0
+        s10 = 0.0
+        s11 = 0.0
+        for p in range(indptr[i], indptr[i + 1]):
+            t = node_tris[p]
+            a = area[t]
+            w += a
+            s00 += a * He[t, 0, 0]
+            s01 += a * He[t, 0, 1]
+            s10 += a * He[t, 1, 0]
+            s11 += a * He[t, 1, 1]
+        if w > 0.0:
+            out[i, 0, 0] = s00 / w
+            out[i, 0, 1] = s01 / w
+            out[i, 1, 0] = s10 / w
+            out[i, 1, 1] = s11 / w
+    return out
+
+
+def area_average(mesh, He):
+    """(N, 2, 2) area-weighted node average of element gradients He (M, 2, 2)."""
+    return _area_average(He, mesh.area, mesh.node_indptr, mesh.node_tris)
+
+
+def l2_projection(mesh, He, *, rtol: float = 1e-10):
+    """(N, 2, 2) consistent L2 projection of He onto P1 via scikit-fem's mass matrix."""
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import cg
+    from skfem import Basis, BilinearForm, ElementTriP1, asm
+    from skfem.quadrature import get_quadrature
+
+    n = mesh.n_points
+    m = mesh.to_skfem()
+    # a degree-2 rule integrates the P1 x P1 mass matrix exactly
+    basis = Basis(m, ElementTriP1(), quadrature=get_quadrature(m.elem(), 2))
+
+    @BilinearForm
+    def mass(u, v, w):
+        return u * v
+
+    M = asm(mass, basis).tocsr()
+    # int(H_e phi_i) = H_e * area / 3 for each vertex of a P1 triangle
+    rhs = np.zeros((n, 4))
+    contrib = (He.reshape(-1, 4) * (mesh.area / 3.0)[:, None])
+    for k in range(3):
+        np.add.at(rhs, mesh.triangles[:, k], contrib)
+    # nodes in no triangle have an empty row: pin them to 0 and mark NaN afterwards
+    isolated = ~mesh.has_element
+    if isolated.any():
+        M = M + sp.diags(isolated.astype(float))
+    d = M.diagonal()
+    P = sp.diags(1.0 / d)
+    out = np.empty((n, 4))
+    for c in range(4):
+        x0 = rhs[:, c] / d
+        sol, info = cg(M, rhs[:, c], x0=x0, rtol=rtol, atol=0.0, M=P, maxiter=500)
+        out[:, c] = sol
+    out[isolated] = np.nan
+    return out.reshape(n, 2, 2)
+
+
+@numba.njit(**_NB)
+def _cholesky_solve(G, r, k):
+    """Solve G a = r for the leading k x k block in place (r is (6, 2)); False if not SPD enough."""
+    L = np.zeros((6, 6))
+    scale = 0.0
+    for i in range(k):
+        scale = max(scale, G[i, i])
+    for j in range(k):
+        s = G[j, j]
+        for p in range(j):
+            s -= L[j, p] * L[j, p]
+        if s <= 1e-10 * scale:
+            return False
+        L[j, j] = np.sqrt(s)
+        for i in range(j + 1, k):
+            s = G[i, j]
+            for p in range(j):
+                s -= L[i, p] * L[j, p]
+            L[i, j] = s / L[j, j]
+    for c in range(2):
+        y = np.zeros(6)
+        for i in range(k):
+            s = r[i, c]
+            for p in range(i):
+                s -= L[i, p] * y[p]
+            y[i] = s / L[i, i]
+        for i in range(k - 1, -1, -1):
+            s = y[i]
+            for p in range(i + 1, k):
+                s -= L[p, i] * r[p, c]
+            r[i, c] = s / L[i, i]
+    return True
+
+
+@numba.njit(**_NB)
+def _add_ring(i, tri, indptr, node_tris, patch, n_patch):
+    """Append the vertices of the triangles around node i to patch (dedup)."""
+    for p in range(indptr[i], indptr[i + 1]):
+        t = node_tris[p]
+        for k in range(3):
+            v = tri[t, k]
+            seen = False
+            for q in range(n_patch):
+                if patch[q] == v:
+                    seen = True
+                    break
+            if not seen and n_patch < patch.shape[0]:
+                patch[n_patch] = v
+                n_patch += 1
+    return n_patch
+
+
+@numba.njit(parallel=True, **_NB)
+def _ppr(X, U, tri, indptr, node_tris, He, area, min_patch):
+    n = X.shape[0]
+    out = np.full((n, 2, 2), np.nan)
+    fallback = np.zeros(n, dtype=np.int8)
+    for i in numba.prange(n):
+        if indptr[i + 1] == indptr[i]:
+            continue
+        patch = np.empty(_MAX_PATCH, dtype=np.int64)
+        patch[0] = i
+        n_patch = _add_ring(i, tri, indptr, node_tris, patch, 1)
+        if n_patch < min_patch:
+            n1 = n_patch
+            for q in range(1, n1):
+                n_patch = _add_ring(patch[q], tri, indptr, node_tris, patch, n_patch)
+        # local coordinates scaled to the patch size: keeps G well scaled for any units
+        h = 0.0
+        for q in range(n_patch):
+            j = patch[q]
+            dx = X[j, 0] - X[i, 0]
+            dy = X[j, 1] - X[i, 1]
+            h = max(h, np.sqrt(dx * dx + dy * dy))
+        G = np.zeros((6, 6))
+        r = np.zeros((6, 2))
+        phi = np.empty(6)
+        for q in range(n_patch):
+            j = patch[q]
+            dx = (X[j, 0] - X[i, 0]) / h
+            dy = (X[j, 1] - X[i, 1]) / h
+            phi[0] = 1.0
+            phi[1] = dx
+            phi[2] = dy
+            phi[3] = dx * dx
+            phi[4] = dx * dy
+            phi[5] = dy * dy
+            u0 = U[j, 0] - U[i, 0]
+            u1 = U[j, 1] - U[i, 1]
+            for a in range(6):
+                r[a, 0] += phi[a] * u0
+                r[a, 1] += phi[a] * u1
+                for b in range(6):
+                    G[a, b] += phi[a] * phi[b]
+        ok = False
+        if n_patch >= 7:
+            r6 = r.copy()
+            ok = _cholesky_solve(G, r6, 6)
+            if ok:
+                r = r6
+        if not ok and n_patch >= 4:
+            ok = _cholesky_solve(G, r, 3)
+            fallback[i] = 1
+        if ok:
+            out[i, 0, 0] = r[1, 0] / h
+            out[i, 0, 1] = r[2, 0] / h
+            out[i, 1, 0] = r[1, 1] / h
+            out[i, 1, 1] = r[2, 1] / h
+        else:
+            fallback[i] = 2
+            w = 0.0
+            s = np.zeros((2, 2))
+            for p in range(indptr[i], indptr[i + 1]):
+                t = node_tris[p]
+                w += area[t]
+                for a in range(2):
+                    for b in range(2):
+                        s[a, b] += area[t] * He[t, a, b]
+            for a in range(2):
+                for b in range(2):
+                    out[i, a, b] = s[a, b] / w
+    return out, fallback
+
+
+def patch_recovery(mesh, U, He, *, min_patch: int = 9):
+    """(N, 2, 2) PPR gradient at the nodes from sorted displacements U (N, 2).
+
+    Returns (H, fallback) with fallback (N,) int8: 0 quadratic, 1 linear, 2 area average.
+    """
+    return _ppr(mesh.points, U, mesh.triangles, mesh.node_indptr, mesh.node_tris, He, mesh.area, min_patch)
+
+
+def recover(name: str, mesh, U, He):
+    """Dispatch; returns (H_nodes (N, 2, 2), info dict)."""
+    if name == "ppr":
+        H, fb = patch_recovery(mesh, U, He)
+        return H, {"recovery_fallbacks": {"linear": int((fb == 1).sum()), "average": int((fb == 2).sum())}}
+    if name == "average":
+        return area_average(mesh, He), {}
+    if name == "l2":
+        return l2_projection(mesh, He), {}
+    raise ValueError(name)

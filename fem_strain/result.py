@@ -1,0 +1,342 @@
+"""StrainResult: per-particle (and per-element / per-grid-node) strain fields and their writers.
+
+Arrays are in the order of :attr:`StrainResult.ids` (ascending particle id).
+Scalars are ``(N,)``, tensors ``(N, 2, 2)``. Particles flagged invalid
+(see :attr:`StrainResult.flags`) carry NaN, never a made-up zero.
+
+Writers (:meth:`to_vtu`, :meth:`to_npz`, :meth:`to_csv`) all go through
+:meth:`StrainResult.point_arrays` / :meth:`cell_arrays`, so every output holds
+the same content; every write is atomic.
+"""
+from __future__ import annotations
+
+import io
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ._atomic import atomic_open, atomic_path
+from .errors import InputError
+from .measures import FIELDS, METHOD_FIELDS, evaluate
+
+__all__ = ["StrainResult", "TriMesh", "LazyFields"]
+
+
+@dataclass(frozen=True)
+class TriMesh:
+    """The filtered reference triangulation: ``points`` (N, 2) reference positions,
+    ``triangles`` (M, 3) int64 indices into the result's particle order (CCW)."""
+
+    points: np.ndarray
+    triangles: np.ndarray
+
+    def to_skfem(self):
+        """The same mesh as a ``skfem.MeshTri`` (only the particles that are vertices are unaffected)."""
+        from skfem import MeshTri
+
+        return MeshTri(np.ascontiguousarray(self.points.T), np.ascontiguousarray(self.triangles.T))
+
+
+class LazyFields(Mapping):
+    """Fields evaluated from a displacement gradient on first access, then cached.
+
+    Used for per-element FEM values: nobody pays for element measures unless
+    they read them (or write a VTU with cell data).
+    """
+
+    def __init__(self, H: np.ndarray, names: tuple[str, ...], extra: dict | None = None, invalid=None):
+        self._H = H
+        self._names = tuple(names)
+        self._extra = dict(extra or {})
+        self._cache: dict[str, np.ndarray] = {}
+        self._invalid = invalid
+
+    def __getitem__(self, name):
+        if name not in self._cache:
+            if name in self._extra:
+                self._cache[name] = self._extra[name]
+            elif name in FIELDS and not name.startswith("_"):
+                val = evaluate(self._H, (name,))[name]
+                if self._invalid is not None and self._invalid.any():
+                    val = val.copy()
+                    val[self._invalid] = np.nan
+                self._cache[name] = val
+            else:
+                raise KeyError(name)
+        return self._cache[name]
+
+    def __iter__(self):
+        return iter(self._names + tuple(k for k in self._extra if k not in self._names))
+
+    def __len__(self):
+        return len(tuple(iter(self)))
+
+
+def _tensor_components(name, arr):
+    """(N, 2, 2) -> {name_11, name_12, name_21, name_22}."""
+    return {f"{name}_{i + 1}{j + 1}": arr[:, i, j] for i in range(2) for j in range(2)}
+
+
+class StrainResult(Mapping):
+    """Strain fields of one reference/current pair.
+
+    Attributes
+    ----------
+    ids : (N,) int64, ascending.
+    method : str; options : dict (complete, with defaults).
+    fields : tuple of the per-particle field names present.
+    flags : {name: (N,) bool}: ``no_element``, ``inverted``, ``too_few_neighbours``,
+        ``collinear``, ``outside_grid``, ... depending on the method.
+    valid : (N,) bool, no invalidating flag set.
+    reference_positions, current_positions : (N, 2) float64.
+    element : per-triangle fields (FEM), lazily evaluated; ``mesh`` : :class:`TriMesh`.
+    grid : dict of FD grid arrays (FD only).
+    timings : {stage: seconds}; warnings : list of str.
+    """
+
+    def __init__(
+        self,
+        *,
+        ids,
+        method,
+        options,
+        values: dict[str, np.ndarray],
+        flags: dict[str, np.ndarray],
+        valid: np.ndarray,
+        reference_positions,
+        current_positions,
+        element: LazyFields | None = None,
+        element_flags: dict | None = None,
+        mesh: TriMesh | None = None,
+        grid: dict | None = None,
+        timings: dict | None = None,
+        warnings: list | None = None,
+        info: dict | None = None,
+    ):
+        self.ids = ids
+        self.method = method
+        self.options = dict(options)
+        self._values = dict(values)
+        self.fields = tuple(values)
+        self.flags = dict(flags)
+        self.valid = valid
+        self.reference_positions = reference_positions
+        self.current_positions = current_positions
+        self.element = element
+        self.element_flags = dict(element_flags or {})
+        self.mesh = mesh
+        self.grid = grid
+        self.timings = dict(timings or {})
+        self.warnings = list(warnings or [])
+        self.info = dict(info or {})
+
+    # Mapping protocol over the per-particle fields
+    def __getitem__(self, name):
+        try:
+            return self._values[name]
+        except KeyError:
+            raise KeyError(f"field {name!r} was not computed; present: {', '.join(self.fields)}") from None
+
+    def __iter__(self):
+        return iter(self.fields)
+
+    def __len__(self):
+        return len(self.fields)
+
+    @property
+    def n_particles(self) -> int:
+        return int(self.ids.shape[0])
+
+    def __repr__(self):
+        bad = int((~self.valid).sum())
+        return (
+            f"StrainResult(method={self.method!r}, n_particles={self.n_particles}, "
+            f"fields={list(self.fields)}, invalid={bad})"
+        )
+
+    # ---- flat views shared by all writers -------------------------------------------
+    def point_arrays(self, tensors: str = "components") -> dict[str, np.ndarray]:
+        """Flat per-particle arrays: ``id``, positions, displacement, fields, flags.
+
+        tensors: ``"components"`` splits (N,2,2) into ``name_11``... columns;
+        ``"full"`` keeps them as (N, 2, 2).
+        """
+        out: dict[str, np.ndarray] = {"id": self.ids}
+        out["X"] = self.reference_positions[:, 0]
+        out["Y"] = self.reference_positions[:, 1]
+        out["x"] = self.current_positions[:, 0]
+        out["y"] = self.current_positions[:, 1]
+        for name in self.fields:
+            arr = self._values[name]
+            if arr.ndim == 3 and tensors == "components":
+                out.update(_tensor_components(name, arr))
+            else:
+                out[name] = arr
+        for name, f in self.flags.items():
+            out[f"flag_{name}"] = f.astype(np.int8)
+        out["valid"] = self.valid.astype(np.int8)
+        return out
+
+    def cell_arrays(self) -> dict[str, np.ndarray]:
+        """Per-triangle arrays (FEM): the same field names as the particles."""
+        if self.element is None:
+            return {}
+        out = {}
+        for name in self.fields:
+            if name in FIELDS or name in METHOD_FIELDS:
+                try:
+                    out[name] = self.element[name]
+                except KeyError:
+                    continue
+        for name, f in self.element_flags.items():
+            out[f"flag_{name}"] = f.astype(np.int8)
+        return out
+
+    def summary(self) -> dict[str, dict[str, float]]:
+        """min / max / mean / median / std of each scalar field over valid particles."""
+        out = {}
+        for name in self.fields:
+            arr = self._values[name]
+            if arr.ndim != 1:
+                continue
+            v = arr[self.valid & np.isfinite(arr)]
+            if v.size == 0:
+                out[name] = {"count": 0}
+                continue
+            out[name] = {
+                "count": int(v.size),
+                "min": float(v.min()),
+                "max": float(v.max()),
+                "mean": float(v.mean()),
+                "median": float(np.median(v)),
+                "std": float(v.std()),
+            }
+        return out
+
+    # ---- writers --------------------------------------------------------------------
+    def to_vtu(self, path, *, configuration: str = "current"):
+        """Write a VTU (ParaView/OVITO): particles as points, triangles as cells.
+
+        configuration: ``"current"`` (deformed, the default, as in the paper's
+        maps) or ``"reference"`` positions for the points; the other one and the
+        displacement are written as point data, so ParaView's *Warp By Vector*
+        switches between them. Tensors are written as 9-component (3x3) arrays,
+        which ParaView recognises as tensors, plus their components.
+        """
+        import meshio
+
+        if configuration not in ("current", "reference"):
+            raise InputError(f"configuration must be 'current' or 'reference', got {configuration!r}")
+        base = self.current_positions if configuration == "current" else self.reference_positions
+        n = self.n_particles
+        points = np.zeros((n, 3))
+        points[:, :2] = base
+        point_data = {}
+        for name, arr in self.point_arrays().items():
+            point_data[name] = np.ascontiguousarray(arr)
+        for name in self.fields:
+            arr = self._values[name]
+            if arr.ndim == 3:
+                t = np.zeros((n, 3, 3))
+                t[:, :2, :2] = arr
+                point_data[name] = t.reshape(n, 9)
+        disp = np.zeros((n, 3))
+        disp[:, :2] = self.current_positions - self.reference_positions
+        point_data["displacement"] = disp if configuration == "reference" else -disp
+        if self.mesh is not None and len(self.mesh.triangles):
+            cells = [("triangle", self.mesh.triangles.astype(np.int64))]
+            cell_data = {}
+            for name, arr in self.cell_arrays().items():
+                if arr.ndim == 3:
+                    t = np.zeros((arr.shape[0], 3, 3))
+                    t[:, :2, :2] = arr
+                    cell_data[name] = [t.reshape(-1, 9)]
+                else:
+                    cell_data[name] = [np.ascontiguousarray(arr)]
+        else:
+            cells = [("vertex", np.arange(n, dtype=np.int64).reshape(-1, 1))]
+            cell_data = {}
+        mesh = meshio.Mesh(points, cells, point_data=point_data, cell_data=cell_data)
+        with atomic_path(path, suffix=".vtu") as tmp:
+            meshio.write(str(tmp), mesh, file_format="vtu")
+        return path
+
+    def _npz_arrays(self) -> dict[str, np.ndarray]:
+        arrays = {"ids": self.ids, "reference_positions": self.reference_positions,
+                  "current_positions": self.current_positions, "valid": self.valid}
+        for name in self.fields:
+            arrays[name] = self._values[name]
+        for name, f in self.flags.items():
+            arrays[f"flag_{name}"] = f
+        if self.mesh is not None:
+            arrays["triangles"] = self.mesh.triangles
+            for name, arr in self.cell_arrays().items():
+                arrays[f"element_{name}"] = arr
+        if self.grid is not None:
+            for name, arr in self.grid.items():
+                if isinstance(arr, np.ndarray):
+                    arrays[f"grid_{name}"] = arr
+        arrays["method"] = np.array(self.method)
+        return arrays
+
+    def to_npz(self, path):
+        """Write an NPZ with full tensors, flags, mesh/grid; loadable with ``allow_pickle=False``."""
+        if hasattr(path, "write"):
+            np.savez(path, **self._npz_arrays())
+            return path
+        with atomic_path(path, suffix=".npz") as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, **self._npz_arrays())
+        return path
+
+    def to_csv(self, path):
+        """Write one row per particle: id, X, Y, x, y, fields (tensor components), flags."""
+        arrays = self.point_arrays()
+        names = list(arrays)
+        if hasattr(path, "write"):
+            _write_csv(path, names, arrays)
+            return path
+        with atomic_open(path, "w", newline="") as fh:
+            _write_csv(fh, names, arrays)
+        return path
+
+    def to_bytes(self, fmt: str) -> bytes:
+        """The bytes of :meth:`to_npz` / :meth:`to_vtu` / :meth:`to_csv` (for HTTP responses)."""
+        if fmt == "npz":
+            buf = io.BytesIO()
+            self.to_npz(buf)
+            return buf.getvalue()
+        if fmt == "csv":
+            buf = io.StringIO()
+            self.to_csv(buf)
+            return buf.getvalue().encode()
+        if fmt == "vtu":
+            import tempfile
+            from pathlib import Path
+
+            with tempfile.TemporaryDirectory() as d:
+                p = Path(d) / "result.vtu"
+                self.to_vtu(p)
+                return p.read_bytes()
+        raise InputError(f"unknown output format {fmt!r}; valid: npz, vtu, csv")
+
+
+def _write_csv(fh, names, arrays):
+    fh.write(",".join(names) + "\n")
+    cols = []
+    fmts = []
+    for n in names:
+        a = arrays[n]
+        if np.issubdtype(a.dtype, np.integer):
+            cols.append(a.astype(np.int64))
+            fmts.append("%d")
+        else:
+            cols.append(a.astype(np.float64))
+            fmts.append("%.17g")
+    if not cols or cols[0].shape[0] == 0:
+        return
+    # np.savetxt with per-column formats handles mixed int/float (ids < 2**53 are exact)
+    stacked = np.column_stack([c.astype(np.float64) for c in cols])
+    np.savetxt(fh, stacked, fmt=fmts, delimiter=",")

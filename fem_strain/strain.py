@@ -1,0 +1,135 @@
+"""``compute_strain``: pair two snapshots by id, run a method, evaluate the measures.
+
+The orchestration is the same for every method: validate, pair by id, hand
+the paired positions to the method (which returns the displacement gradient
+``H`` per particle), evaluate the requested measures once in
+:mod:`fem_strain.measures`, mark flagged particles, and wrap everything in a
+:class:`~fem_strain.result.StrainResult`.
+
+Reference frame: the strain is total (cumulative) relative to the given
+reference. Incremental strain between two snapshots of a series is obtained
+by passing the earlier snapshot as the reference; a series API will build on
+this function without changing it.
+"""
+from __future__ import annotations
+
+import logging
+import time
+import warnings as _warnings
+
+import numpy as np
+
+from .errors import InputError
+from .measures import FIELDS, METHOD_FIELDS, evaluate, resolve_fields
+from .methods import get_method, validate_options
+from .result import LazyFields, StrainResult, TriMesh
+
+__all__ = ["compute_strain", "StrainWarning"]
+
+log = logging.getLogger(__name__)
+
+
+class StrainWarning(UserWarning):
+    """Something in the result deserves attention (inverted elements, particles without a value)."""
+
+
+def _as_snapshot(obj, role):
+    from .snapshot import Snapshot
+
+    if isinstance(obj, Snapshot):
+        return obj
+    if isinstance(obj, (np.ndarray, list, tuple)):
+        try:
+            return Snapshot(obj)
+        except InputError as e:
+            raise InputError(f"{role}: {e}") from None
+    raise InputError(f"{role} must be a fem_strain.Snapshot or an (N, 2) array of positions, got {type(obj).__name__}")
+
+
+def compute_strain(reference, current, method: str = "fem", fields=None, *, common_only: bool = False,
+                   warn: bool = True, **options) -> StrainResult:
+    """Finite strain of ``current`` relative to ``reference``.
+
+    reference, current: :class:`~fem_strain.Snapshot` (paired by id, any order)
+        or (N, 2) position arrays (paired by row).
+    method: ``"fem"`` (default), ``"fd"`` or ``"lsq"``; see ``fem_strain.methods.describe_methods()``.
+    fields: names to compute (tuple or comma-separated string); ``None`` gives
+        ``measures.DEFAULT_FIELDS``. Only these, and what they need, are computed.
+    common_only: analyse the particles present in both snapshots instead of
+        refusing snapshots whose ids differ.
+    warn: also emit :class:`StrainWarning` for the messages in ``result.warnings``.
+    options: method options (e.g. ``recovery="ppr"``, ``alpha=1.5`` for FEM).
+    Returns a :class:`~fem_strain.result.StrainResult` in ascending id order.
+    """
+    t_start = time.perf_counter()
+    timings = {}
+    mod = get_method(method)
+    fields = resolve_fields(fields, method)
+    opts = validate_options(method, options)
+
+    t0 = time.perf_counter()
+    ref = _as_snapshot(reference, "reference")
+    cur = _as_snapshot(current, "current")
+    from .snapshot import pair_snapshots
+
+    ids, ri, ci = pair_snapshots(ref, cur, common_only=common_only)
+    n = ids.shape[0]
+    if n < 3:
+        raise InputError(f"at least 3 paired particles are needed to compute strain, got {n}")
+    X = np.ascontiguousarray(ref.positions[ri])
+    x = np.ascontiguousarray(cur.positions[ci])
+    radius = None if ref.radius is None else np.ascontiguousarray(ref.radius[ri])
+    timings["pairing"] = time.perf_counter() - t0
+
+    out = mod.compute(X, x, radius=radius, fields=fields, **opts)
+    timings.update(out.timings)
+
+    t0 = time.perf_counter()
+    invalid = np.zeros(n, dtype=bool)
+    for name in out.invalid_flags:
+        invalid |= out.flags[name]
+    h_fields = tuple(f for f in fields if f in FIELDS)
+    values = evaluate(out.H, h_fields)
+    for f in fields:
+        if f in METHOD_FIELDS:
+            values[f] = out.extra[f]
+    if invalid.any():
+        for name, arr in values.items():
+            if arr is out.H or name == "H":
+                arr = arr.copy()
+            arr = np.array(arr, copy=False)
+            arr[invalid] = np.nan
+            values[name] = arr
+    # keep the requested order
+    values = {f: values[f] for f in fields}
+    timings["measures"] = time.perf_counter() - t0
+
+    element = mesh = None
+    element_flags = None
+    if out.element is not None:
+        element = LazyFields(out.element["H"], fields, extra={"area": out.element["area"]})
+        element_flags = out.element.get("flags")
+        mesh = TriMesh(points=X, triangles=out.triangles)
+    timings["total"] = time.perf_counter() - t_start
+    result = StrainResult(
+        ids=ids,
+        method=method,
+        options=opts,
+        values=values,
+        flags=out.flags,
+        valid=~invalid,
+        reference_positions=X,
+        current_positions=x,
+        element=element,
+        element_flags=element_flags,
+        mesh=mesh,
+        grid=out.grid,
+        timings=timings,
+        warnings=out.warnings,
+        info=out.info,
+    )
+    for msg in out.warnings:
+        log.warning(msg)
+        if warn:
+            _warnings.warn(msg, StrainWarning, stacklevel=2)
+    return result
