@@ -1,0 +1,243 @@
+"""File-format registry for particle snapshots (meshio style).
+
+Built-in formats (name: extensions):
+
+* ``lammps-dump``: ``.dump .lammpstrj .atom .liggghts`` (+ ``.gz`` of each) — LAMMPS/LIGGGHTS text dumps;
+* ``csv``: ``.csv .csv.gz`` — header row ``id,x,y[,radius,...]``;
+* ``npz``: ``.npz`` — NumPy archive, never unpickled;
+* ``vtu``: ``.vtu .vtk`` — VTK via meshio.
+
+``read_snapshot`` dispatches on the (case-insensitive, longest matching) extension
+or on an explicit ``format=``; gzip-compressed input is detected from its magic
+bytes and decompressed transparently for every format. ``register_format`` adds
+formats at run time. Readers receive a binary stream and a display name for error
+messages; writers receive the temporary path of an atomic write.
+
+Reader signature: ``reader(stream: BinaryIO, source: str, frame: int) -> Snapshot``.
+Writer signature: ``writer(snapshot: Snapshot, path: pathlib.Path) -> None`` (the
+path keeps the target's suffixes, e.g. ``.dump.gz``; text writers gzip when it
+ends in ``.gz``).
+"""
+from __future__ import annotations
+
+import gzip
+import io as _io
+import os
+import zlib
+from pathlib import Path
+
+from .._atomic import atomic_path
+from ..errors import InputError, ReadError
+from ..snapshot import Snapshot
+
+__all__ = ["register_format", "formats", "read_snapshot", "write_snapshot", "format_for"]
+
+_FORMATS: dict[str, dict] = {}
+
+
+def register_format(name, extensions, reader, writer, description: str = "") -> None:
+    """Register (or replace) a format.
+
+    Parameters
+    ----------
+    name : str
+        Format name used with ``format=``.
+    extensions : iterable of str
+        File-name endings, e.g. ``[".dump", ".dump.gz"]`` (case-insensitive).
+    reader, writer : callable or None
+        See the module docstring for their signatures; ``None`` if unsupported.
+    description : str
+        One line for ``formats()`` listings.
+    """
+    if not isinstance(name, str) or not name:
+        raise InputError(f"format name must be a non-empty string, got {name!r}")
+    if isinstance(extensions, str):
+        extensions = [extensions]
+    exts = []
+    for ext in extensions:
+        ext = str(ext).lower()
+        if not ext.startswith("."):
+            ext = "." + ext
+        exts.append(ext)
+    for other, spec in _FORMATS.items():
+        clash = set(exts) & set(spec["extensions"])
+        if other != name and clash:
+            raise InputError(f"extension(s) {sorted(clash)} already belong to format {other!r}")
+    _FORMATS[name] = {
+        "name": name,
+        "extensions": exts,
+        "reader": reader,
+        "writer": writer,
+        "description": description,
+    }
+
+
+def formats() -> list[dict]:
+    """Known formats as dicts ``{name, extensions, can_read, can_write, description}``."""
+    return [
+        {
+            "name": s["name"],
+            "extensions": list(s["extensions"]),
+            "can_read": s["reader"] is not None,
+            "can_write": s["writer"] is not None,
+            "description": s["description"],
+        }
+        for s in _FORMATS.values()
+    ]
+
+
+def _known() -> str:
+    return "; ".join(f"{s['name']} ({' '.join(s['extensions'])})" for s in _FORMATS.values())
+
+
+def format_for(name_or_path=None, format: str | None = None) -> str:
+    """The registered format name for an explicit ``format`` or a file name's extension."""
+    if format is not None:
+        if format not in _FORMATS:
+            raise InputError(f"unknown format {format!r}; known formats: {_known()}")
+        return format
+    if name_or_path is None:
+        raise InputError(f"cannot tell the file format without a file name: pass format=; known formats: {_known()}")
+    fname = os.path.basename(os.fspath(name_or_path)).lower()
+    best, best_len = None, 0
+    for spec in _FORMATS.values():
+        for ext in spec["extensions"]:
+            if fname.endswith(ext) and len(ext) > best_len:
+                best, best_len = spec["name"], len(ext)
+    if best is None:
+        raise InputError(f"unknown file extension in {os.fspath(name_or_path)!r}; known formats: {_known()}")
+    return best
+
+
+def _maybe_gunzip(stream, source: str):
+    """Wrap ``stream`` in a gzip decompressor when it starts with the gzip magic bytes."""
+    if not stream.seekable():
+        stream = _io.BytesIO(stream.read())
+    start = stream.tell()
+    magic = stream.read(2)
+    stream.seek(start)
+    if magic == b"\x1f\x8b":
+        return _GzipStream(stream, source)
+    return stream
+
+
+class _GzipStream(_io.RawIOBase):
+    """Read-only gzip stream whose decompression errors become ReadError naming the file."""
+
+    def __init__(self, raw, source):
+        super().__init__()
+        self._gz = gzip.GzipFile(fileobj=raw, mode="rb")
+        self._source = source
+
+    def readable(self):
+        return True
+
+    def readinto(self, b):
+        try:
+            data = self._gz.read(len(b))
+        except (OSError, EOFError, zlib.error) as e:
+            raise ReadError(f"{self._source}: corrupt gzip data ({e})") from e
+        b[: len(data)] = data
+        return len(data)
+
+    def close(self):
+        self._gz.close()
+        super().close()
+
+
+def read_snapshot(path_or_file, format: str | None = None, frame: int = 0) -> Snapshot:
+    """Read one snapshot from a file path or a binary file-like object.
+
+    Parameters
+    ----------
+    path_or_file : str, os.PathLike or binary file-like
+        For file objects, ``format=`` is required unless the object has a
+        ``name`` attribute with a known extension.
+    format : str, optional
+        A name from :func:`formats`; default from the extension.
+    frame : int
+        Frame of a multi-frame file (0-based; negative counts from the end).
+
+    Raises
+    ------
+    InputError
+        Unknown format or extension.
+    ReadError
+        The file cannot be read; the message names the file, line and expectation.
+    """
+    if isinstance(frame, bool) or not isinstance(frame, int):
+        try:
+            frame = int(frame.__index__())
+        except AttributeError:
+            raise InputError(f"frame must be an integer, got {frame!r}") from None
+    if isinstance(path_or_file, (str, os.PathLike)):
+        source = os.fspath(path_or_file)
+        name = format_for(source, format)
+        spec = _FORMATS[name]
+        if spec["reader"] is None:
+            raise InputError(f"format {name!r} cannot be read")
+        try:
+            fh = open(source, "rb")
+        except OSError as e:
+            raise ReadError(f"{source}: cannot open ({e.strerror or e})") from e
+        with fh:
+            return _read_stream(spec, fh, source, frame)
+    if not hasattr(path_or_file, "read"):
+        raise InputError(f"expected a path or a binary file object, got {type(path_or_file).__name__}")
+    fname = getattr(path_or_file, "name", None)
+    fname = fname if isinstance(fname, (str, os.PathLike)) else None
+    source = os.fspath(fname) if fname is not None else "<stream>"
+    if format is None and fname is None:
+        raise InputError(f"reading from a stream needs format=; known formats: {_known()}")
+    name = format_for(fname, format)
+    spec = _FORMATS[name]
+    if spec["reader"] is None:
+        raise InputError(f"format {name!r} cannot be read")
+    return _read_stream(spec, path_or_file, source, frame)
+
+
+def _read_stream(spec, stream, source, frame) -> Snapshot:
+    try:
+        probe = stream.read(0)
+    except Exception as e:  # closed file and friends
+        raise ReadError(f"{source}: cannot read ({e})") from e
+    if isinstance(probe, str):
+        raise InputError(f"{source}: expected a binary file object (open it with 'rb'), got a text stream")
+    stream = _maybe_gunzip(stream, source)
+    try:
+        return spec["reader"](stream, source, frame)
+    except ReadError:
+        raise
+    except InputError as e:  # a Snapshot validation error on file data: say which file
+        raise ReadError(f"{source}: {e}") from e
+    except MemoryError as e:
+        raise ReadError(f"{source}: not enough memory to read (corrupt sizes?)") from e
+    except Exception as e:  # never let a raw parser error escape for malformed input
+        raise ReadError(f"{source}: cannot read as {spec['name']} ({type(e).__name__}: {e})") from e
+
+
+def write_snapshot(snapshot: Snapshot, path, format: str | None = None) -> None:
+    """Write ``snapshot`` to ``path`` atomically (temporary file, then rename).
+
+    The format comes from ``format=`` or from the extension; a ``.gz`` ending
+    gzips the text formats.
+    """
+    if not isinstance(snapshot, Snapshot):
+        raise InputError(f"write_snapshot expects a Snapshot, got {type(snapshot).__name__}")
+    path = Path(path)
+    name = format_for(path, format)
+    spec = _FORMATS[name]
+    if spec["writer"] is None:
+        raise InputError(f"format {name!r} cannot be written")
+    with atomic_path(path) as tmp:
+        spec["writer"](snapshot, tmp)
+
+
+def _register_builtins() -> None:
+    from . import csv_format, lammps_dump, npz, vtu
+
+    for mod in (lammps_dump, csv_format, npz, vtu):
+        register_format(mod.NAME, mod.EXTENSIONS, mod.read, mod.write, mod.DESCRIPTION)
+
+
+_register_builtins()

@@ -1,0 +1,242 @@
+"""Shared helpers of the text readers/writers: buffered line reading, block parsing
+with line-accurate errors, column-name sanitising, dtype rules, number formatting."""
+from __future__ import annotations
+
+import gzip
+import io
+import re
+import warnings
+
+import numpy as np
+
+from ..errors import ReadError
+
+# Columns that LAMMPS (and our writers) hold as integers. A column with one of these
+# names whose values are all integral is read as int64; every other column is float64.
+# (LAMMPS writes integral floats such as a zero velocity as "0", so the text alone
+# cannot tell an integer column from a float one.)
+INT_COLUMNS = frozenset({"id", "type", "mol", "proc", "procp1", "ix", "iy", "iz", "layer"})
+
+# Names a per-particle attribute may not take because they mean something else.
+RESERVED = frozenset({"id", "ids", "x", "y", "radius", "positions", "step", "time", "box"})
+
+MAX_HEADER_LINE = 1 << 20  # a header line longer than this is not a header line
+
+
+def sanitise(name: str) -> str:
+    """Column name -> identifier: ``c_foo[1]`` -> ``c_foo_1``, ``2x`` -> ``_2x``."""
+    s = re.sub(r"[^0-9A-Za-z_]+", "_", name).strip("_")
+    if not s:
+        s = "col"
+    if s[0].isdigit():
+        s = "_" + s
+    return s
+
+
+def unique_attr_name(raw: str, taken: set) -> str:
+    """Sanitised attribute name, suffixed ``_2``, ``_3``... if reserved or already used."""
+    base = sanitise(raw)
+    name, k = base, 1
+    while name in taken or name in RESERVED:
+        k += 1
+        name = f"{base}_{k}"
+    taken.add(name)
+    return name
+
+
+def column_values(name: str, values: np.ndarray) -> np.ndarray:
+    """Apply the dtype rule: int64 for known integer columns with integral values."""
+    if name in INT_COLUMNS and values.size and np.isfinite(values).all():
+        if np.all(values == np.round(values)) and np.abs(values).max() < 2.0**53:
+            return values.astype(np.int64)
+    if name in INT_COLUMNS and values.size == 0:
+        return values.astype(np.int64)
+    return values
+
+
+def show(line: bytes, n: int = 60) -> str:
+    """Printable excerpt of a raw line for an error message."""
+    text = line.decode("utf-8", "replace").rstrip("\r\n")
+    return repr(text if len(text) <= n else text[:n] + "...")
+
+
+class LineReader:
+    """Line-numbered reading of a binary stream in large chunks.
+
+    ``readline`` is for header lines; ``read_lines(n)`` returns the raw bytes of
+    the next ``n`` lines in one piece (fast: newline counting in C), which the
+    caller parses with numpy.
+    """
+
+    CHUNK = 1 << 23
+
+    def __init__(self, stream, source: str):
+        self._stream = stream
+        self.source = source
+        self._buf = b""
+        self._pos = 0
+        self._eof = False
+        self.lineno = 0  # number of lines consumed so far (= number of the last line read)
+        self._pushed = None
+
+    def _read_chunk(self) -> bytes:
+        if self._eof:
+            return b""
+        try:
+            data = self._stream.read(self.CHUNK)
+        except ReadError:
+            raise
+        except (OSError, EOFError) as e:
+            raise ReadError(f"{self.source}, line {self.lineno + 1}: cannot read ({e})") from e
+        if not data:
+            self._eof = True
+        return data
+
+    def error(self, message: str, lineno: int | None = None) -> ReadError:
+        return ReadError(f"{self.source}, line {self.lineno if lineno is None else lineno}: {message}")
+
+    def readline(self) -> bytes | None:
+        """Next line without its newline, or None at end of file."""
+        if self._pushed is not None:
+            line, self._pushed = self._pushed, None
+            self.lineno += 1
+            return line
+        while True:
+            i = self._buf.find(b"\n", self._pos)
+            if i >= 0:
+                line = self._buf[self._pos:i]
+                self._pos = i + 1
+                break
+            if len(self._buf) - self._pos > MAX_HEADER_LINE:
+                raise self.error("line too long for a header line (binary data?)", self.lineno + 1)
+            data = self._read_chunk()
+            if not data:
+                line = self._buf[self._pos:]
+                self._buf, self._pos = b"", 0
+                if not line:
+                    return None
+                break
+            self._buf = self._buf[self._pos:] + data
+            self._pos = 0
+        self.lineno += 1
+        return line.rstrip(b"\r")
+
+    def pushback(self, line: bytes) -> None:
+        """Give back the line just read (one line of look-ahead)."""
+        self._pushed = line
+        self.lineno -= 1
+
+    def read_lines(self, n: int) -> tuple[bytes, int]:
+        """Raw bytes of the next ``n`` lines and how many lines there were (< n at EOF)."""
+        pieces = []
+        need = n
+        if self._pushed is not None and need > 0:
+            pieces.append(self._pushed + b"\n")
+            self._pushed = None
+            need -= 1
+        while need > 0:
+            if self._pos >= len(self._buf):
+                data = self._read_chunk()
+                if not data:
+                    break
+                self._buf, self._pos = data, 0
+            buf, pos = self._buf, self._pos
+            c = buf.count(b"\n", pos)
+            if c >= need:
+                end = _nth_newline(buf, pos, need) + 1
+                pieces.append(buf[pos:end])
+                self._pos = end
+                need = 0
+            else:
+                pieces.append(buf[pos:] if pos else buf)
+                need -= c
+                self._pos = len(buf)
+        block = b"".join(pieces)
+        if need > 0 and block and not block.endswith(b"\n"):
+            need -= 1  # a last line without a newline
+        got = n - need
+        self.lineno += got
+        return block, got
+
+
+def _nth_newline(buf: bytes, pos: int, k: int) -> int:
+    """Index of the k-th (1-based) newline in ``buf`` at or after ``pos``."""
+    if k <= 32:
+        i = pos - 1
+        for _ in range(k):
+            i = buf.find(b"\n", i + 1)
+        return i
+    arr = np.frombuffer(buf, dtype=np.uint8, offset=pos)
+    return pos + int(np.flatnonzero(arr == 10)[k - 1])
+
+
+def parse_block(block: bytes, nrows: int, ncols: int, reader: LineReader, first_line: int,
+                delimiter: str | None, what: str, line_numbers=None) -> np.ndarray:
+    """Parse ``nrows`` lines of ``ncols`` numbers each into ``(nrows, ncols)`` float64.
+
+    Fast path: ``np.loadtxt`` on the whole block (C parser). On any failure the
+    block is re-scanned line by line to report the first bad line by its number
+    in the file (``first_line`` is the number of the block's first line, or
+    ``line_numbers[k]`` gives the file line of the block's k-th line).
+    """
+    if nrows == 0:
+        return np.empty((0, ncols))
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            arr = np.loadtxt(io.BytesIO(block), dtype=np.float64, delimiter=delimiter,
+                             comments=None, ndmin=2, quotechar=None)
+        if arr.shape == (nrows, ncols):
+            return arr
+    except (ValueError, IndexError, TypeError, UnicodeDecodeError):
+        pass
+    raise diagnose(block, ncols, reader, first_line, delimiter, what, line_numbers)
+
+
+def diagnose(block: bytes, ncols: int, reader: LineReader, first_line: int,
+             delimiter: str | None, what: str, line_numbers=None) -> ReadError:
+    """The ReadError for the first malformed line of ``block`` (slow path, errors only)."""
+    sep = None if delimiter is None else delimiter.encode()
+    lines = block.split(b"\n")
+    if lines and lines[-1] == b"":
+        lines.pop()
+    for k, raw in enumerate(lines):
+        lineno = first_line + k if line_numbers is None else line_numbers[k]
+        line = raw.rstrip(b"\r")
+        if line.startswith(b"ITEM:"):
+            return reader.error(
+                f"found {show(line)} inside the atom block: NUMBER OF ATOMS is larger than the "
+                f"{k} atom line(s) present", lineno)
+        tokens = line.split(sep)
+        if len(tokens) != ncols:
+            return reader.error(f"expected {ncols} columns ({what}), got {len(tokens)}", lineno)
+        for j, tok in enumerate(tokens):
+            try:
+                float(tok)
+            except ValueError:
+                return reader.error(
+                    f"column {j + 1}: expected a number, got {show(tok, 30)}", lineno)
+    return reader.error(f"could not parse the {len(lines)} data line(s) as numbers ({what})", first_line)
+
+
+def open_write(path):
+    """Binary handle for a text writer: gzip when the path ends in ``.gz``."""
+    if str(path).lower().endswith(".gz"):
+        return gzip.open(path, "wb", compresslevel=5)
+    return open(path, "wb")
+
+
+def format_column(values: np.ndarray) -> list[str]:
+    """Strings of one column: integers as integers, floats as the shortest repr that
+    round-trips exactly (bit-exact, like ``%.17g`` but shorter)."""
+    if values.dtype.kind in "biu":
+        return list(map(str, values.astype(np.int64).tolist()))
+    return list(map(repr, values.astype(np.float64).tolist()))
+
+
+def format_rows(columns: list[np.ndarray], sep: str) -> bytes:
+    """Rows of text, one per particle, columns joined by ``sep``, each line ending in a newline."""
+    if not columns or len(columns[0]) == 0:
+        return b""
+    cols = [format_column(c) for c in columns]
+    return ("\n".join(map(sep.join, zip(*cols))) + "\n").encode("ascii")

@@ -1,0 +1,132 @@
+"""Comma-separated particle tables (``.csv``, ``.csv.gz``).
+
+Layout: optional comment lines starting with ``#`` (anywhere), then a header row
+naming the columns, then one row per particle. Column names are case-insensitive
+(and may be quoted); ``x`` and ``y`` are required, ``id`` (default ``arange(N)``)
+and ``radius`` are optional, every other column becomes a numeric attribute
+(names sanitised to identifiers). Values must be numbers; blank lines are ignored.
+
+Our writer also stores step, time and box in one comment line
+``# fem_strain: step=... time=... box=xlo xhi ylo yhi``, read back when present.
+"""
+from __future__ import annotations
+
+import re
+
+import numpy as np
+
+from ..snapshot import Snapshot
+from ._text import LineReader, column_values, format_rows, open_write, parse_block, show, unique_attr_name
+
+NAME = "csv"
+EXTENSIONS = [".csv", ".csv.gz"]
+DESCRIPTION = "CSV table with header row: id,x,y[,radius,...] in any order; other numeric columns as attributes"
+
+_META = re.compile(rb"^#\s*fem_strain:(.*)$")
+
+
+def read(stream, source: str, frame: int = 0) -> Snapshot:
+    """Read a snapshot from an open binary CSV stream (``source`` names it in errors)."""
+    lr = LineReader(stream, source)
+    if frame not in (0, -1):
+        raise lr.error(f"frame {frame} requested, but a CSV file holds 1 frame", 0)
+    meta = {}
+    header = None
+    while True:
+        line = lr.readline()
+        if line is None:
+            raise lr.error("expected a header row naming the columns (e.g. id,x,y,radius), found end of file",
+                           lr.lineno + 1)
+        if line.startswith(b"#"):
+            _parse_meta(line, meta, lr)
+            continue
+        if line.strip():
+            header = line
+            break
+    header_line = lr.lineno
+    try:
+        names = [t.strip().strip("\"'").strip().lower() for t in header.decode("utf-8").lstrip("\ufeff").split(",")]
+    except UnicodeDecodeError as e:
+        raise lr.error("header row is not UTF-8 text", header_line) from e
+    if any(not n for n in names):
+        raise lr.error(f"header row has an empty column name: {show(header)}", header_line)
+    for req in ("x", "y"):
+        if req not in names:
+            raise lr.error(f"header row must name columns 'x' and 'y', got {names}", header_line)
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise lr.error(f"header row names column(s) {dup} more than once", header_line)
+
+    block, _ = lr.read_lines(1 << 62)  # the rest of the file
+    first = header_line + 1
+    line_numbers = None
+    if b"#" in block or b"\n\n" in block or b"\n\r\n" in block or block.startswith((b"\n", b"\r\n")):
+        # Slow path only when comment or blank lines are interleaved: keep the real line numbers.
+        keep, line_numbers = [], []
+        for k, raw in enumerate(block.split(b"\n")):
+            s = raw.strip()
+            if not s:
+                continue
+            if s.startswith(b"#"):
+                _parse_meta(raw.rstrip(b"\r"), meta, lr)
+                continue
+            keep.append(raw)
+            line_numbers.append(first + k)
+        block = b"\n".join(keep) + (b"\n" if keep else b"")
+    nrows = block.count(b"\n") + (0 if block.endswith(b"\n") or not block else 1)
+    what = ",".join(names)
+    table = parse_block(block, nrows, len(names), lr, first, ",", what, line_numbers)
+
+    cols = {n: table[:, j] for j, n in enumerate(names)}
+    pos = np.column_stack([cols["x"], cols["y"]]) if nrows else np.empty((0, 2))
+    ids = cols.get("id")
+    radius = cols.get("radius")
+    attrs, taken = {}, set()
+    for n in names:
+        if n in ("id", "x", "y", "radius"):
+            continue
+        attrs[unique_attr_name(n, taken)] = column_values(n, cols[n])
+    return Snapshot(pos, ids=ids, radius=radius, attrs=attrs, **meta)
+
+
+def _parse_meta(line: bytes, meta: dict, lr: LineReader) -> None:
+    m = _META.match(line)
+    if not m:
+        return
+    try:
+        text = m.group(1).decode("ascii")
+        for key in ("step", "time"):
+            mm = re.search(key + r"=(\S+)", text)
+            if mm:
+                meta[key] = int(mm.group(1)) if key == "step" else float(mm.group(1))
+        mm = re.search(r"box=(\S+) (\S+) (\S+) (\S+)", text)
+        if mm:
+            v = [float(t) for t in mm.groups()]
+            meta["box"] = [[v[0], v[1]], [v[2], v[3]]]
+    except (UnicodeDecodeError, ValueError) as e:
+        raise lr.error(f"malformed fem_strain metadata comment {show(line)}") from e
+
+
+def write(snapshot: Snapshot, path) -> None:
+    """Write ``id,x,y[,radius],attrs...``; floats exact (shortest round-trip repr)."""
+    names = ["id", "x", "y"]
+    cols = [snapshot.ids, snapshot.positions[:, 0], snapshot.positions[:, 1]]
+    if snapshot.radius is not None:
+        names.append("radius")
+        cols.append(snapshot.radius)
+    for k, v in snapshot.attrs.items():
+        names.append(k)
+        cols.append(v)
+    meta = []
+    if snapshot.step is not None:
+        meta.append(f"step={snapshot.step}")
+    if snapshot.time is not None:
+        meta.append(f"time={snapshot.time!r}")
+    if snapshot.box is not None:
+        b = snapshot.box.tolist()
+        meta.append(f"box={b[0][0]!r} {b[0][1]!r} {b[1][0]!r} {b[1][1]!r}")
+    with open_write(path) as fh:
+        if meta:
+            fh.write(("# fem_strain: " + " ".join(meta) + "\n").encode("ascii"))
+        fh.write((",".join(names) + "\n").encode("ascii"))
+        fh.write(format_rows(cols, ","))

@@ -1,0 +1,396 @@
+"""LAMMPS / LIGGGHTS text dumps (``dump custom``, ``dump atom``), plain or gzipped.
+
+Reading
+-------
+A frame is::
+
+    ITEM: TIMESTEP            (optional; -> step)
+    100
+    ITEM: TIME                (optional, dump_modify time yes; -> time)
+    0.25
+    ITEM: NUMBER OF ATOMS
+    4
+    ITEM: BOX BOUNDS [xy xz yz] pp pp pp     (optional; 3 lines; -> box)
+    xlo_bound xhi_bound [xy]
+    ylo_bound yhi_bound [xz]
+    zlo_bound zhi_bound [yz]
+    ITEM: ATOMS id type x y z ...
+    <NUMBER OF ATOMS lines>
+
+Other ``ITEM:`` sections before ``ITEM: ATOMS`` (``UNITS``...) are skipped.
+Columns may come in any order:
+
+* positions from ``x y``, else ``xu yu``, else scaled ``xs ys`` / ``xsu ysu``
+  (unscaled with the box, tilt included); ``z``-type columns are dropped (2D);
+* ``id`` -> ids (default ``arange(N)``); ``radius`` -> radius, else ``diameter / 2``;
+* every other column -> a numeric attribute; names are sanitised to identifiers
+  (``c_foo[1]`` -> ``c_foo_1``); known integer columns (``type``, ``ix``,
+  ``mol``, ``layer``...) with integral values become int64, the rest float64.
+
+Triclinic boxes: the tilt factors are accepted; ``box`` holds the orthogonal
+extents ``xlo xhi ylo yhi`` (the bounding-box expansion LAMMPS writes is removed),
+and the tilt is only used to unscale ``xs ys``. The 2023 "general triclinic"
+``abc origin`` box is refused.
+
+Duplicated column names (LIGGGHTS examples write ``id type type x y z ...``): the
+duplicates are accepted and merged when they hold identical values in that frame;
+if they differ, which one is meant is ambiguous and the reader raises ReadError.
+
+``frame=k`` selects the k-th frame (0-based; negative counts from the end). Frames
+before it are skipped without parsing their numbers.
+
+Writing
+-------
+One frame: ``ITEM: TIMESTEP`` (step or 0), ``ITEM: TIME`` if set, the number of
+atoms, ``ITEM: BOX BOUNDS pp pp pp`` (the box, or the particles' bounding box
+padded by the largest radius; z from -0.5 to 0.5), and
+``ITEM: ATOMS id type x y z [radius] <attrs...>`` with type from ``attrs["type"]``
+or 1 and z = 0. Integers are written as integers, floats as the shortest text that
+round-trips exactly, so a write/read cycle is bit-exact. :func:`write_frames` and
+:func:`append_frame` write multi-frame files.
+"""
+from __future__ import annotations
+
+import logging
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+
+from .._atomic import atomic_path
+from ..errors import InputError, ReadError
+from ..snapshot import Snapshot
+from ._text import LineReader, column_values, format_rows, open_write, parse_block, show, unique_attr_name
+
+NAME = "lammps-dump"
+_BASE = [".dump", ".lammpstrj", ".atom", ".liggghts"]
+EXTENSIONS = _BASE + [e + ".gz" for e in _BASE]
+DESCRIPTION = "LAMMPS/LIGGGHTS text dump (dump custom/atom), multi-frame, gzip"
+
+log = logging.getLogger(__name__)
+
+_POSITION_FAMILIES = [("x", "y"), ("xu", "yu"), ("xs", "ys"), ("xsu", "ysu")]
+_DROP = {"z", "zu", "zs", "zsu"}
+# Old LAMMPS dumps wrote "ITEM: ATOMS" with no names: id type xs ys zs [ix iy iz].
+_OLD_COLUMNS = {5: ["id", "type", "xs", "ys", "zs"], 8: ["id", "type", "xs", "ys", "zs", "ix", "iy", "iz"]}
+
+
+class _Frame:
+    """Header of one frame plus the raw bytes of its atom block (parsed on demand)."""
+
+    __slots__ = ("step", "time", "natoms", "natoms_line", "bounds", "tilt", "columns", "atoms_line", "block")
+
+
+def _parse_int(text: bytes, lr: LineReader, what: str) -> int:
+    t = text.strip()
+    try:
+        return int(t)
+    except ValueError:
+        try:
+            v = float(t)  # some writers print "1e+06"
+        except ValueError:
+            v = None
+        if v is not None and np.isfinite(v) and v == int(v):
+            return int(v)
+        raise lr.error(f"expected an integer ({what}), got {show(text)}") from None
+
+
+def _read_header(lr: LineReader) -> _Frame | None:
+    """Parse one frame header up to and including ``ITEM: ATOMS``; None at end of file."""
+    line = lr.readline()
+    while line is not None and not line.strip():
+        line = lr.readline()
+    if line is None:
+        return None
+    f = _Frame()
+    f.step = f.time = f.natoms = f.bounds = f.tilt = None
+    f.natoms_line = None
+    while True:
+        if line is None:
+            raise lr.error("unexpected end of file: expected 'ITEM: ATOMS ...' and the atom lines", lr.lineno + 1)
+        s = line.strip()
+        if not s.startswith(b"ITEM:"):
+            hint = ""
+            if f.natoms is None and lr.lineno > 1:
+                hint = " (more atom lines than NUMBER OF ATOMS in the previous frame?)"
+            raise lr.error(f"expected an 'ITEM: ...' line (e.g. 'ITEM: TIMESTEP'), got {show(line)}{hint}")
+        try:
+            item = s[5:].decode("ascii").strip()
+        except UnicodeDecodeError:
+            raise lr.error(f"expected an 'ITEM: ...' line, got {show(line)}") from None
+        key = item.upper()
+        if key == "TIMESTEP":
+            f.step = _parse_int(_value_line(lr, "the timestep"), lr, "timestep")
+        elif key == "TIME":
+            t = _value_line(lr, "the time")
+            try:
+                f.time = float(t)
+            except ValueError:
+                raise lr.error(f"expected a number (time), got {show(t)}") from None
+        elif key == "NUMBER OF ATOMS":
+            f.natoms = _parse_int(_value_line(lr, "the number of atoms"), lr, "number of atoms")
+            f.natoms_line = lr.lineno
+            if f.natoms < 0:
+                raise lr.error(f"number of atoms must be >= 0, got {f.natoms}")
+        elif key.startswith("BOX BOUNDS"):
+            _read_box(item, lr, f)
+        elif key.startswith("ATOMS"):
+            f.columns = item[5:].split()
+            f.atoms_line = lr.lineno
+            if f.natoms is None:
+                raise lr.error("'ITEM: ATOMS' before 'ITEM: NUMBER OF ATOMS'")
+            return f
+        else:
+            # Unknown section (UNITS, ...): skip its lines up to the next ITEM.
+            while True:
+                nxt = lr.readline()
+                if nxt is None or nxt.lstrip().startswith(b"ITEM:"):
+                    break
+            line = nxt
+            continue
+        line = lr.readline()
+
+
+def _value_line(lr: LineReader, what: str) -> bytes:
+    line = lr.readline()
+    if line is None:
+        raise lr.error(f"unexpected end of file: expected {what}", lr.lineno + 1)
+    return line
+
+
+def _read_box(item: str, lr: LineReader, f: _Frame) -> None:
+    tags = item.split()[2:]
+    if "abc" in tags or "origin" in tags:
+        raise lr.error("general triclinic boxes ('BOX BOUNDS abc origin') are not supported")
+    triclinic = "xy" in tags
+    rows = []
+    for axis in "xyz":
+        line = _value_line(lr, f"the {axis} box bounds")
+        try:
+            vals = [float(t) for t in line.split()]
+        except ValueError:
+            vals = None
+        want = 3 if triclinic else 2
+        if vals is None or len(vals) != want:
+            raise lr.error(f"expected {want} numbers ({axis}lo {axis}hi{' tilt' if triclinic else ''}), got {show(line)}")
+        rows.append(vals)
+    if triclinic:
+        xy, xz, yz = rows[0][2], rows[1][2], rows[2][2]
+        # LAMMPS writes the bounding box of the tilted cell; recover the cell extents.
+        xlo = rows[0][0] - min(0.0, xy, xz, xy + xz)
+        xhi = rows[0][1] - max(0.0, xy, xz, xy + xz)
+        ylo = rows[1][0] - min(0.0, yz)
+        yhi = rows[1][1] - max(0.0, yz)
+        f.bounds = np.array([[xlo, xhi], [ylo, yhi], rows[2][:2]])
+        f.tilt = (xy, xz, yz)
+    else:
+        f.bounds = np.array([r[:2] for r in rows])
+        f.tilt = (0.0, 0.0, 0.0)
+
+
+def _read_frame(lr: LineReader, keep: bool) -> _Frame | None:
+    """Header and atom block of the next frame (block bytes kept only if ``keep``)."""
+    f = _read_header(lr)
+    if f is None:
+        return None
+    block, got = lr.read_lines(f.natoms)
+    if got < f.natoms:
+        raise lr.error(
+            f"file ends after {got} of the {f.natoms} atom lines announced by NUMBER OF ATOMS "
+            f"(line {f.natoms_line}); truncated file?", lr.lineno + 1)
+    if b"ITEM:" in block:
+        k = block[: block.index(b"ITEM:")].count(b"\n")
+        raise lr.error(
+            f"found an 'ITEM:' line inside the atom block: NUMBER OF ATOMS ({f.natoms}, line "
+            f"{f.natoms_line}) is larger than the {k} atom line(s) present", f.atoms_line + 1 + k)
+    f.block = block if keep else None
+    return f
+
+
+def _snapshot(f: _Frame, lr: LineReader) -> Snapshot:
+    """Parse the atom block of ``f`` into a Snapshot."""
+    names = list(f.columns)
+    n = f.natoms
+    if not names:
+        first = f.block.split(b"\n", 1)[0].split()
+        names = _OLD_COLUMNS.get(len(first))
+        if names is None:
+            raise lr.error("'ITEM: ATOMS' names no columns and the layout is not the old "
+                           "'id type xs ys zs [ix iy iz]'", f.atoms_line)
+    what = " ".join(names)
+    table = parse_block(f.block, n, len(names), lr, f.atoms_line + 1, None, what)
+
+    cols: dict[str, np.ndarray] = {}
+    for j, name in enumerate(names):
+        col = table[:, j]
+        if name in cols:
+            if not np.array_equal(cols[name], col, equal_nan=True):
+                raise lr.error(f"column {name!r} appears more than once with different values; "
+                               "cannot tell which one is meant", f.atoms_line)
+            continue
+        cols[name] = col
+
+    fam = next((p for p in _POSITION_FAMILIES if p[0] in cols and p[1] in cols), None)
+    if fam is None:
+        raise lr.error(f"no position columns (need x y, xu yu, xs ys or xsu ysu); columns are: {what}",
+                       f.atoms_line)
+    if fam[0].startswith("xs"):
+        if f.bounds is None:
+            raise lr.error("scaled coordinates (xs ys) need an 'ITEM: BOX BOUNDS' section", f.atoms_line)
+        zs = cols.get("zs" if fam[0] == "xs" else "zsu", 0.0)
+        (xlo, xhi), (ylo, yhi), _ = f.bounds
+        xy, xz, yz = f.tilt
+        sx, sy = cols[fam[0]], cols[fam[1]]
+        x = xlo + sx * (xhi - xlo) + sy * xy + zs * xz
+        y = ylo + sy * (yhi - ylo) + zs * yz
+        pos = np.column_stack([x, y])
+    else:
+        pos = np.column_stack([cols[fam[0]], cols[fam[1]]])
+    used = set(fam)
+
+    ids = cols.get("id")
+    used.add("id")
+    if "radius" in cols:
+        radius = cols["radius"]
+    elif "diameter" in cols:
+        radius = cols["diameter"] / 2.0
+        used.add("diameter")
+    else:
+        radius = None
+    used.add("radius")
+
+    attrs, taken = {}, set()
+    for name, col in cols.items():
+        if name in used or name in _DROP or name in ("x", "y"):
+            continue
+        attrs[unique_attr_name(name, taken)] = column_values(name, col)
+    box = None if f.bounds is None else f.bounds[:2]
+    try:
+        return Snapshot(pos, ids=ids, radius=radius, attrs=attrs, step=f.step, time=f.time, box=box)
+    except InputError as e:
+        raise ReadError(f"{lr.source}, frame at line {f.atoms_line}: {e}") from e
+
+
+def read(stream, source: str, frame: int = 0) -> Snapshot:
+    """Read frame ``frame`` of a dump from an open binary stream (``source`` names it in errors)."""
+    lr = LineReader(stream, source)
+    if frame >= 0:
+        k = 0
+        while True:
+            f = _read_frame(lr, keep=(k == frame))
+            if f is None:
+                raise ReadError(_count_message(source, frame, k))
+            if k == frame:
+                return _snapshot(f, lr)
+            k += 1
+    # Negative frame: keep the last |frame| frames' raw blocks while scanning.
+    last = deque(maxlen=-frame)
+    k = 0
+    while True:
+        mark = lr.lineno
+        f = _read_frame(lr, keep=True)
+        if f is None:
+            break
+        last.append((f, mark))
+        k += 1
+    if len(last) < -frame:
+        raise ReadError(_count_message(source, frame, k))
+    return _snapshot(last[0][0], lr)
+
+
+def _count_message(source, frame, k):
+    if k == 0:
+        return f"{source}, line 1: no frame found (expected 'ITEM: TIMESTEP' / 'ITEM: NUMBER OF ATOMS' / 'ITEM: ATOMS')"
+    return f"{source}: frame {frame} requested, but the file holds {k} frame(s) (valid: 0..{k - 1} or -{k}..-1)"
+
+
+def iter_frames(path_or_file):
+    """Yield every frame of a dump as a Snapshot (one frame in memory at a time)."""
+    from . import _maybe_gunzip
+
+    own = isinstance(path_or_file, (str, Path))
+    fh = open(path_or_file, "rb") if own else path_or_file
+    source = str(path_or_file) if own else (getattr(fh, "name", None) or "<stream>")
+    try:
+        lr = LineReader(_maybe_gunzip(fh, source), source)
+        while True:
+            f = _read_frame(lr, keep=True)
+            if f is None:
+                return
+            yield _snapshot(f, lr)
+    finally:
+        if own:
+            fh.close()
+
+
+def count_frames(path_or_file) -> int:
+    """Number of frames in a dump (headers are parsed, atom blocks only counted)."""
+    from . import _maybe_gunzip
+
+    own = isinstance(path_or_file, (str, Path))
+    fh = open(path_or_file, "rb") if own else path_or_file
+    source = str(path_or_file) if own else (getattr(fh, "name", None) or "<stream>")
+    try:
+        lr = LineReader(_maybe_gunzip(fh, source), source)
+        k = 0
+        while _read_frame(lr, keep=False) is not None:
+            k += 1
+        return k
+    finally:
+        if own:
+            fh.close()
+
+
+# ---------------------------------------------------------------- writing
+def _frame_bytes(s: Snapshot) -> bytes:
+    n = s.n_particles
+    if s.box is not None:
+        box = s.box
+    elif n:
+        pad = float(s.radius.max()) if s.radius is not None else 0.0
+        lo, hi = s.positions.min(axis=0), s.positions.max(axis=0)
+        pad = max(pad, 1e-6 * float((hi - lo).max()), 1e-12 * float(np.abs(s.positions).max()), 1e-300)
+        box = np.column_stack([lo - pad, hi + pad])
+    else:
+        box = np.array([[-0.5, 0.5], [-0.5, 0.5]])
+    typ = s.attrs.get("type")
+    if typ is None:
+        typ = np.ones(n, dtype=np.int64)
+    names = ["id", "type", "x", "y", "z"]
+    cols = [s.ids, typ, s.positions[:, 0], s.positions[:, 1], np.zeros(n, dtype=np.int64)]
+    if s.radius is not None:
+        names.append("radius")
+        cols.append(s.radius)
+    for k, v in s.attrs.items():
+        if k != "type":
+            names.append(k)
+            cols.append(v)
+    head = [b"ITEM: TIMESTEP", str(0 if s.step is None else s.step).encode()]
+    if s.time is not None:
+        head += [b"ITEM: TIME", repr(float(s.time)).encode()]
+    head += [b"ITEM: NUMBER OF ATOMS", str(n).encode(), b"ITEM: BOX BOUNDS pp pp pp"]
+    head += [f"{lo!r} {hi!r}".encode() for lo, hi in box.tolist()]
+    head += [b"-0.5 0.5", ("ITEM: ATOMS " + " ".join(names)).encode()]
+    return b"\n".join(head) + b"\n" + format_rows(cols, " ")
+
+
+def append_frame(snapshot: Snapshot, fh) -> None:
+    """Write one frame of ``snapshot`` to an open binary handle (for streaming multi-frame dumps)."""
+    fh.write(_frame_bytes(snapshot))
+
+
+def write(snapshot: Snapshot, path) -> None:
+    """Write a one-frame dump to ``path`` (the registry's atomic temp path; ``.gz`` gzips)."""
+    with open_write(path) as fh:
+        append_frame(snapshot, fh)
+
+
+def write_frames(snapshots, path) -> None:
+    """Write several snapshots as consecutive frames of one dump, atomically (``.gz`` gzips)."""
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        with open_write(tmp) as fh:
+            for s in snapshots:
+                if not isinstance(s, Snapshot):
+                    raise InputError(f"write_frames expects Snapshots, got {type(s).__name__}")
+                append_frame(s, fh)

@@ -1,0 +1,309 @@
+"""One particle configuration (a DEM snapshot) and pairing of two snapshots by id.
+
+A :class:`Snapshot` holds, for N particles in 2D:
+
+* ``positions`` ``(N, 2)`` float64, metres, C-contiguous;
+* ``ids`` ``(N,)`` int64, unique (default ``arange(N)``);
+* ``radius`` ``(N,)`` float64 metres, finite and > 0, or ``None``;
+* ``attrs`` ``dict[str, (N,) ndarray]`` of numeric per-particle attributes
+  (``type``, ``layer``, ``vx``...); names are Python identifiers so that they are
+  valid column / point-data names in every file format;
+* ``step`` (int or None), ``time`` (float seconds or None);
+* ``box`` ``(2, 2)`` float64 ``[[xlo, xhi], [ylo, yhi]]`` or None.
+
+Every array is copied on construction (the caller's arrays are never shared) and
+validated; bad input raises :class:`fem_strain.errors.InputError` naming what was
+wrong and, where it makes sense, the first offending particle ids.
+"""
+from __future__ import annotations
+
+import numbers
+import operator
+
+import numpy as np
+
+from .errors import InputError
+
+__all__ = ["Snapshot", "pair_snapshots"]
+
+_SHOW = 5  # how many offending ids an error message lists
+
+
+def _first(values, n=_SHOW) -> str:
+    """Comma-separated first ``n`` items of ``values`` (with an ellipsis if more)."""
+    values = np.asarray(values).ravel()
+    text = ", ".join(str(v) for v in values[:n].tolist())
+    return text + (", ..." if values.size > n else "")
+
+
+def _as_float_array(value, name: str) -> np.ndarray:
+    """Copy ``value`` into a new C-contiguous float64 array; InputError if not numeric."""
+    try:
+        arr = np.array(value, dtype=np.float64, order="C", copy=True)
+    except (TypeError, ValueError) as e:
+        raise InputError(f"{name}: expected numbers, got {type(value).__name__} ({e})") from e
+    return arr
+
+
+def _as_ids(ids, n: int) -> np.ndarray:
+    """Validate and copy particle ids into ``(n,)`` int64."""
+    if ids is None:
+        return np.arange(n, dtype=np.int64)
+    raw = np.asarray(ids)
+    if raw.dtype == object:
+        try:
+            raw = np.asarray(raw.tolist())
+        except (TypeError, ValueError) as e:
+            raise InputError(f"ids: expected integers ({e})") from e
+    if raw.shape != (n,):
+        raise InputError(f"ids: expected shape ({n},) (one per particle), got {raw.shape}")
+    kind = raw.dtype.kind
+    if kind in "iu":
+        if kind == "u" and raw.size and raw.max() > np.iinfo(np.int64).max:
+            raise InputError("ids: values exceed the int64 range")
+        return np.array(raw, dtype=np.int64, order="C", copy=True)
+    if kind == "f":
+        finite = np.isfinite(raw)
+        ok = finite.copy()
+        ok[finite] = (raw[finite] == np.round(raw[finite])) & (np.abs(raw[finite]) < 2.0**63)
+        if not ok.all():
+            bad = np.flatnonzero(~ok)
+            raise InputError(
+                f"ids: {bad.size} non-integral or non-finite value(s), "
+                f"at positions {_first(bad)} (values {_first(raw[bad])})"
+            )
+        return raw.astype(np.int64)
+    raise InputError(f"ids: expected integers, got dtype {raw.dtype}")
+
+
+def _check_unique(ids: np.ndarray) -> None:
+    """InputError if ``ids`` holds duplicates (vectorised: sort and compare neighbours)."""
+    if ids.size < 2:
+        return
+    if np.all(ids[1:] > ids[:-1]):  # already strictly increasing: the common case
+        return
+    s = np.sort(ids)
+    dup = s[1:] == s[:-1]
+    if dup.any():
+        values = np.unique(s[1:][dup])
+        raise InputError(f"ids: {values.size} duplicated id(s): {_first(values)}")
+
+
+class Snapshot:
+    """Particle positions (and optional ids, radii, attributes) at one instant.
+
+    Parameters
+    ----------
+    positions : array_like, shape (N, 2)
+        Particle centres in metres; converted to a C-contiguous float64 copy.
+    ids : array_like of int, shape (N,), optional
+        Unique particle identifiers (default ``arange(N)``). Integral floats are
+        accepted; other floats are rejected.
+    radius : array_like, shape (N,), optional
+        Radii in metres, finite and > 0.
+    attrs : dict[str, array_like (N,)], optional
+        Numeric per-particle attributes. Names must be identifiers; they must not
+        clash with ``id``/``ids``/``x``/``y``/``radius``/``positions``/``step``/``time``/``box``.
+    step : int, optional
+        Simulation step number.
+    time : float, optional
+        Simulation time in seconds.
+    box : array_like, shape (2, 2), optional
+        ``[[xlo, xhi], [ylo, yhi]]`` in metres, finite, with lo <= hi.
+
+    N = 0 is allowed (strain methods refuse too few particles themselves).
+    """
+
+    __slots__ = ("positions", "ids", "radius", "attrs", "step", "time", "box")
+
+    _RESERVED = frozenset({"id", "ids", "x", "y", "radius", "positions", "step", "time", "box"})
+
+    def __init__(self, positions, ids=None, radius=None, attrs=None, step=None, time=None, box=None):
+        pos = _as_float_array(positions, "positions")
+        if pos.ndim == 1 and pos.size == 0:
+            pos = pos.reshape(0, 2)
+        if pos.ndim != 2 or pos.shape[1] != 2:
+            raise InputError(f"positions: expected shape (N, 2), got {pos.shape}")
+        n = pos.shape[0]
+        self.ids = _as_ids(ids, n)
+        _check_unique(self.ids)
+        bad = ~np.isfinite(pos).all(axis=1)
+        if bad.any():
+            raise InputError(
+                f"positions: {int(bad.sum())} particle(s) with NaN/Inf coordinates, ids {_first(self.ids[bad])}"
+            )
+        self.positions = pos
+
+        if radius is not None:
+            r = _as_float_array(radius, "radius")
+            if r.shape != (n,):
+                raise InputError(f"radius: expected shape ({n},) (one per particle), got {r.shape}")
+            bad = ~(np.isfinite(r) & (r > 0))
+            if bad.any():
+                raise InputError(
+                    f"radius: {int(bad.sum())} value(s) not finite and > 0, ids {_first(self.ids[bad])} "
+                    f"(values {_first(r[bad])})"
+                )
+            radius = r
+        self.radius = radius
+
+        self.attrs = {}
+        if attrs is not None:
+            if not hasattr(attrs, "items"):
+                raise InputError(f"attrs: expected a dict of name -> (N,) array, got {type(attrs).__name__}")
+            for name, value in attrs.items():
+                self.attrs[name] = self._check_attr(name, value, n)
+
+        if step is not None:
+            step = self._check_step(step)
+        self.step = step
+        if time is not None:
+            try:
+                time = float(time)
+            except (TypeError, ValueError) as e:
+                raise InputError(f"time: expected a number, got {time!r}") from e
+            if not np.isfinite(time):
+                raise InputError(f"time: expected a finite number, got {time!r}")
+        self.time = time
+
+        if box is not None:
+            b = _as_float_array(box, "box")
+            if b.shape != (2, 2):
+                raise InputError(f"box: expected shape (2, 2) [[xlo, xhi], [ylo, yhi]], got {b.shape}")
+            if not np.isfinite(b).all() or (b[:, 0] > b[:, 1]).any():
+                raise InputError(f"box: expected finite bounds with lo <= hi, got {b.tolist()}")
+            box = b
+        self.box = box
+
+    @classmethod
+    def _check_attr(cls, name, value, n: int) -> np.ndarray:
+        if not isinstance(name, str) or not name.isidentifier():
+            raise InputError(f"attrs: attribute name {name!r} is not a valid identifier")
+        if name in cls._RESERVED:
+            raise InputError(f"attrs: attribute name {name!r} is reserved (use the Snapshot argument instead)")
+        try:
+            arr = np.array(value, order="C", copy=True)
+        except (TypeError, ValueError) as e:
+            raise InputError(f"attrs[{name!r}]: expected a numeric array ({e})") from e
+        if arr.dtype.kind not in "biuf":
+            raise InputError(f"attrs[{name!r}]: expected a numeric array, got dtype {arr.dtype}")
+        if arr.shape != (n,):
+            raise InputError(f"attrs[{name!r}]: expected shape ({n},) (one per particle), got {arr.shape}")
+        if not arr.dtype.isnative:  # e.g. big-endian arrays from legacy VTK files
+            arr = arr.astype(arr.dtype.newbyteorder("="))
+        return arr
+
+    @staticmethod
+    def _check_step(step) -> int:
+        if isinstance(step, (bool, np.bool_)):
+            raise InputError(f"step: expected an integer, got {step!r}")
+        try:
+            return operator.index(step)
+        except TypeError:
+            pass
+        if isinstance(step, numbers.Real) and float(step).is_integer():
+            return int(step)
+        raise InputError(f"step: expected an integer, got {step!r}")
+
+    # ------------------------------------------------------------------ views
+    def __len__(self) -> int:
+        return self.positions.shape[0]
+
+    @property
+    def n_particles(self) -> int:
+        """Number of particles N."""
+        return self.positions.shape[0]
+
+    def __repr__(self) -> str:
+        extra = []
+        if self.radius is not None:
+            extra.append("radius")
+        if self.attrs:
+            extra.append("attrs=[" + ", ".join(self.attrs) + "]")
+        if self.step is not None:
+            extra.append(f"step={self.step}")
+        if self.time is not None:
+            extra.append(f"time={self.time:g}")
+        if self.box is not None:
+            extra.append("box")
+        return f"Snapshot(n={self.n_particles}" + "".join(", " + e for e in extra) + ")"
+
+    def take(self, index) -> "Snapshot":
+        """New snapshot with the particles ``index`` selects (int array, boolean mask or slice).
+
+        All per-particle arrays (positions, ids, radius, attrs) are subset/reordered
+        together; ``step``, ``time`` and ``box`` are kept. Repeated indices would
+        duplicate ids and raise InputError.
+        """
+        if not isinstance(index, slice):
+            index = np.asarray(index)
+            if index.dtype == bool:
+                if index.shape != (self.n_particles,):
+                    raise InputError(f"take: boolean mask of shape {index.shape}, expected ({self.n_particles},)")
+            elif index.dtype.kind not in "iu" and index.size:
+                raise InputError(f"take: expected integer indices or a boolean mask, got dtype {index.dtype}")
+            else:
+                index = index.astype(np.intp, copy=False)
+                n = self.n_particles
+                if index.size and (index.min() < -n or index.max() >= n):
+                    raise InputError(f"take: index out of range for {n} particles")
+        return Snapshot(
+            self.positions[index],
+            ids=self.ids[index],
+            radius=None if self.radius is None else self.radius[index],
+            attrs={k: v[index] for k, v in self.attrs.items()},
+            step=self.step,
+            time=self.time,
+            box=self.box,
+        )
+
+
+def _sorted_order(ids: np.ndarray) -> np.ndarray:
+    """Indices that sort ``ids`` (identity when already increasing, saving the sort)."""
+    if ids.size < 2 or np.all(ids[1:] > ids[:-1]):
+        return np.arange(ids.size, dtype=np.intp)
+    return np.argsort(ids, kind="stable")
+
+
+def pair_snapshots(reference: Snapshot, current: Snapshot, *, common_only: bool = False):
+    """Match particles of two snapshots by id (any order in either).
+
+    Returns
+    -------
+    ids : (M,) int64
+        The paired ids, sorted ascending.
+    ref_index, cur_index : (M,) intp
+        ``reference.positions[ref_index]`` pairs with ``current.positions[cur_index]``
+        (and both with ``ids``).
+
+    Ids present in only one snapshot raise InputError (with both counts and the
+    first few missing ids of each side) unless ``common_only=True``, which pairs
+    the intersection (InputError if it is empty).
+    """
+    rid, cid = reference.ids, current.ids
+    if rid.shape == cid.shape and np.array_equal(rid, cid):
+        # Same particles in the same order: the usual case for consecutive dumps.
+        order = _sorted_order(rid)
+        return rid[order], order, order.copy()
+    ro = _sorted_order(rid)
+    co = _sorted_order(cid)
+    rs, cs = rid[ro], cid[co]
+    common, ri, ci = np.intersect1d(rs, cs, assume_unique=True, return_indices=True)
+    if common.size != rs.size or common.size != cs.size:
+        if not common_only:
+            only_ref = np.setdiff1d(rs, common, assume_unique=True)
+            only_cur = np.setdiff1d(cs, common, assume_unique=True)
+            parts = []
+            if only_ref.size:
+                parts.append(f"{only_ref.size} id(s) only in the reference (e.g. {_first(only_ref)})")
+            if only_cur.size:
+                parts.append(f"{only_cur.size} id(s) only in the current snapshot (e.g. {_first(only_cur)})")
+            raise InputError(
+                "snapshots do not hold the same particles: " + "; ".join(parts)
+                + f"; {common.size} id(s) are common. Pass common_only=True to analyse the common subset."
+            )
+        if common.size < 1:
+            raise InputError(
+                f"snapshots have no particle id in common (reference {rid.size}, current {cid.size} particles)"
+            )
+    return common, ro[ri], co[ci]
