@@ -1,0 +1,977 @@
+"""2D Delaunay triangulation: a numba port of mapbox *delaunator* with exact predicates.
+
+Public entry point: :func:`delaunay` ``(N, 2) float64 -> (M, 3) int64`` counter-clockwise
+vertex indices into the input.
+
+Algorithm (sweep-hull, Sinclair 2010, as implemented by delaunator): a seed triangle is
+grown from the point nearest the bounding-box centre; the other points are inserted in
+order of distance from the seed circumcentre, so every new point lies outside the
+current convex hull. Each point is joined to the hull edges it sees (found through a
+hash of the hull keyed by pseudo-angle around the seed circumcentre) and the new
+triangles are made Delaunay by edge flips (``_legalize``, an explicit edge stack
+instead of recursion). The mesh is kept as half-edge arrays: ``tri[e]`` is the start
+vertex of half-edge ``e``, ``half[e]`` the opposite half-edge or -1 on the hull.
+
+Credit and licence of the algorithm's reference implementation (this is a port of its
+structure to numba, not a copy of its code):
+
+    delaunator, https://github.com/mapbox/delaunator -- ISC License, Copyright (c) Mapbox
+
+    Permission to use, copy, modify, and/or distribute this software for any purpose
+    with or without fee is hereby granted, provided that the above copyright notice
+    and this permission notice appear in all copies.
+
+    THE SOFTWARE IS PROVIDED "AS IS" AND THE AUTHOR DISCLAIMS ALL WARRANTIES WITH
+    REGARD TO THIS SOFTWARE INCLUDING ALL IMPLIED WARRANTIES OF MERCHANTABILITY AND
+    FITNESS. IN NO EVENT SHALL THE AUTHOR BE LIABLE FOR ANY SPECIAL, DIRECT,
+    INDIRECT, OR CONSEQUENTIAL DAMAGES OR ANY DAMAGES WHATSOEVER RESULTING FROM LOSS
+    OF USE, DATA OR PROFITS, WHETHER IN AN ACTION OF CONTRACT, NEGLIGENCE OR OTHER
+    TORTIOUS ACTION, ARISING OUT OF OR IN CONNECTION WITH THE USE OR PERFORMANCE OF
+    THIS SOFTWARE.
+
+Differences from delaunator, all for robustness:
+
+* coordinates are normalised first (bounding-box centre subtracted, multiplied by a
+  power of two so the extent is <= 1): a power-of-two scale is exact, so the result is
+  independent of units and only the translation rounds;
+* both predicates (``orient2d`` and ``incircle``) are exact: Shewchuk's floating-point
+  error-bound filter ("Adaptive precision floating-point arithmetic and fast robust
+  geometric predicates", 1997, public domain), and when the filter cannot decide, an
+  exact evaluation with floating-point expansions. Delaunator v5 makes only orient2d
+  robust; an inexact incircle on cocircular lattices can give non-Delaunay edges;
+* exact duplicates are made adjacent in the insertion order (ties of the sort key are
+  broken by x, then y) so they are always skipped; the edge stack cannot overflow.
+
+Points that are skipped (duplicates, see :func:`delaunay`) appear in no triangle.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+from numba import njit
+
+from .errors import InputError
+
+log = logging.getLogger(__name__)
+
+__all__ = ["delaunay"]
+
+# --------------------------------------------------------------------------------------
+# Exact arithmetic (Shewchuk). All kernels need IEEE round-to-nearest and no fastmath /
+# FMA contraction, which is numba's default.
+# --------------------------------------------------------------------------------------
+
+_EPS = 2.0**-53  # Shewchuk's "epsilon": half an ulp of 1.0
+_SPLITTER = 134217729.0  # 2**27 + 1, splits a double into two 26-bit halves
+_CCW_ERRBOUND_A = (3.0 + 16.0 * _EPS) * _EPS
+_ICC_ERRBOUND_A = (10.0 + 96.0 * _EPS) * _EPS
+_WORK_SIZE = 5120  # scratch doubles for the exact incircle (largest expansion: 1536)
+
+# Near-duplicate tolerance on normalised coordinates (extent <= 1), as delaunator's
+# EPSILON = 2**-52 but relative to the bounding box instead of absolute.
+_DUP_EPS = 2.0**-52
+
+# Kernel status codes.
+_OK = 0
+_TOO_FEW = 1  # fewer than 3 distinct points
+_COLLINEAR = 2  # all distinct points exactly collinear
+_NEAR_COLLINEAR = 3  # not exactly collinear, but no triangle of finite float circumradius
+
+
+@njit(cache=True)
+def _two_sum(a, b):
+    x = a + b
+    bv = x - a
+    av = x - bv
+    return x, (a - av) + (b - bv)
+
+
+@njit(cache=True)
+def _two_diff(a, b):
+    x = a - b
+    bv = a - x
+    av = x + bv
+    return x, (a - av) + (bv - b)
+
+
+@njit(cache=True)
+def _two_product(a, b):
+    x = a * b
+    c = _SPLITTER * a
+    ahi = c - (c - a)
+    alo = a - ahi
+    c = _SPLITTER * b
+    bhi = c - (c - b)
+    blo = b - bhi
+    err = x - ahi * bhi
+    err = err - alo * bhi
+    err = err - ahi * blo
+    return x, alo * blo - err
+
+
+@njit(cache=True)
+def _diff_expansion(a, b, h):
+    """Exact a - b as a zero-eliminated expansion in h; returns its length (1 or 2)."""
+    x, y = _two_diff(a, b)
+    if y != 0.0:
+        h[0] = y
+        h[1] = x
+        return 2
+    h[0] = x
+    return 1
+
+
+@njit(cache=True)
+def _sum_expansion(elen, e, flen, f, h):
+    """Shewchuk's fast_expansion_sum_zeroelim: h = e + f; returns len(h)."""
+    enow = e[0]
+    fnow = f[0]
+    ei = 0
+    fi = 0
+    if (fnow > enow) == (fnow > -enow):
+        q = enow
+        ei += 1
+        enow = e[ei] if ei < elen else 0.0
+    else:
+        q = fnow
+        fi += 1
+        fnow = f[fi] if fi < flen else 0.0
+    hi = 0
+    if ei < elen and fi < flen:
+        if (fnow > enow) == (fnow > -enow):
+            qn = enow + q
+            hh = q - (qn - enow)
+            ei += 1
+            enow = e[ei] if ei < elen else 0.0
+        else:
+            qn = fnow + q
+            hh = q - (qn - fnow)
+            fi += 1
+            fnow = f[fi] if fi < flen else 0.0
+        q = qn
+        if hh != 0.0:
+            h[hi] = hh
+            hi += 1
+        while ei < elen and fi < flen:
+            if (fnow > enow) == (fnow > -enow):
+                q, hh = _two_sum(q, enow)
+                ei += 1
+                enow = e[ei] if ei < elen else 0.0
+            else:
+                q, hh = _two_sum(q, fnow)
+                fi += 1
+                fnow = f[fi] if fi < flen else 0.0
+            if hh != 0.0:
+                h[hi] = hh
+                hi += 1
+    while ei < elen:
+        q, hh = _two_sum(q, enow)
+        ei += 1
+        enow = e[ei] if ei < elen else 0.0
+        if hh != 0.0:
+            h[hi] = hh
+            hi += 1
+    while fi < flen:
+        q, hh = _two_sum(q, fnow)
+        fi += 1
+        fnow = f[fi] if fi < flen else 0.0
+        if hh != 0.0:
+            h[hi] = hh
+            hi += 1
+    if q != 0.0 or hi == 0:
+        h[hi] = q
+        hi += 1
+    return hi
+
+
+@njit(cache=True)
+def _scale_expansion(elen, e, b, h):
+    """Shewchuk's scale_expansion_zeroelim: h = e * b; returns len(h)."""
+    q, hh = _two_product(e[0], b)
+    hi = 0
+    if hh != 0.0:
+        h[hi] = hh
+        hi += 1
+    for ei in range(1, elen):
+        p1, p0 = _two_product(e[ei], b)
+        s, hh = _two_sum(q, p0)
+        if hh != 0.0:
+            h[hi] = hh
+            hi += 1
+        q = p1 + s
+        hh = s - (q - p1)
+        if hh != 0.0:
+            h[hi] = hh
+            hi += 1
+    if q != 0.0 or hi == 0:
+        h[hi] = q
+        hi += 1
+    return hi
+
+
+@njit(cache=True)
+def _mul_expansion(elen, e, flen, f, h, t1, t2):
+    """h = e * f (len(h) <= 2 len(e) len(f)); t1, t2 are scratch of that size."""
+    hlen = _scale_expansion(elen, e, f[0], h)
+    for j in range(1, flen):
+        tlen = _scale_expansion(elen, e, f[j], t1)
+        nlen = _sum_expansion(hlen, h, tlen, t1, t2)
+        for i in range(nlen):
+            h[i] = t2[i]
+        hlen = nlen
+    return hlen
+
+
+@njit(cache=True)
+def _negate(elen, e):
+    for i in range(elen):
+        e[i] = -e[i]
+
+
+@njit(cache=True)
+def _cross_expansion(ax_, alen, ay_, aylen, bx_, bxlen, by_, bylen, h, t1, t2, t3, t4):
+    """h = a_x * b_y - a_y * b_x for 2-term expansions; len(h) <= 16."""
+    l1 = _mul_expansion(alen, ax_, bylen, by_, t1, t3, t4)
+    l2 = _mul_expansion(aylen, ay_, bxlen, bx_, t2, t3, t4)
+    _negate(l2, t2)
+    return _sum_expansion(l1, t1, l2, t2, h)
+
+
+@njit(cache=True)
+def _orient2d_exact(ax, ay, bx, by, cx, cy, w):
+    """Exact sign-carrying value of orient2d (see _orient2d) via expansions."""
+    la = _diff_expansion(ax, cx, w[0:2])
+    lb = _diff_expansion(by, cy, w[2:4])
+    lc = _diff_expansion(ay, cy, w[4:6])
+    ld = _diff_expansion(bx, cx, w[6:8])
+    n = _cross_expansion(w[0:2], la, w[4:6], lc, w[6:8], ld, w[2:4], lb,
+                         w[16:48], w[48:64], w[64:80], w[80:112], w[112:144])
+    return w[16 + n - 1]
+
+
+@njit(cache=True)
+def _orient2d(ax, ay, bx, by, cx, cy, w):
+    """Positive if a, b, c are counter-clockwise, negative if clockwise, 0 if collinear.
+
+    Exact sign (Shewchuk's orient2d: error-bound filter, exact fallback); w is scratch.
+    """
+    detleft = (ax - cx) * (by - cy)
+    detright = (ay - cy) * (bx - cx)
+    det = detleft - detright
+    if detleft > 0.0:
+        if detright <= 0.0:
+            return det
+        detsum = detleft + detright
+    elif detleft < 0.0:
+        if detright >= 0.0:
+            return det
+        detsum = -detleft - detright
+    else:
+        return det
+    errbound = _CCW_ERRBOUND_A * detsum
+    if det >= errbound or -det >= errbound:
+        return det
+    return _orient2d_exact(ax, ay, bx, by, cx, cy, w)
+
+
+@njit(cache=True)
+def _incircle_exact(ax, ay, bx, by, cx, cy, dx, dy, w):
+    """Exact sign-carrying value of incircle (see _incircle) via expansions."""
+    # differences, 2 slots each
+    l_adx = _diff_expansion(ax, dx, w[0:2])
+    l_ady = _diff_expansion(ay, dy, w[2:4])
+    l_bdx = _diff_expansion(bx, dx, w[4:6])
+    l_bdy = _diff_expansion(by, dy, w[6:8])
+    l_cdx = _diff_expansion(cx, dx, w[8:10])
+    l_cdy = _diff_expansion(cy, dy, w[10:12])
+    adx = w[0:2]
+    ady = w[2:4]
+    bdx = w[4:6]
+    bdy = w[6:8]
+    cdx = w[8:10]
+    cdy = w[10:12]
+    t1 = w[16:24]
+    t2 = w[24:32]
+    s1 = w[144:176]
+    s2 = w[176:688]
+    # lifts |p - d|^2, <= 16 terms each
+    alift = w[48:64]
+    blift = w[64:80]
+    clift = w[80:96]
+    n1 = _mul_expansion(l_adx, adx, l_adx, adx, t1, s1, s2)
+    n2 = _mul_expansion(l_ady, ady, l_ady, ady, t2, s1, s2)
+    l_al = _sum_expansion(n1, t1, n2, t2, alift)
+    n1 = _mul_expansion(l_bdx, bdx, l_bdx, bdx, t1, s1, s2)
+    n2 = _mul_expansion(l_bdy, bdy, l_bdy, bdy, t2, s1, s2)
+    l_bl = _sum_expansion(n1, t1, n2, t2, blift)
+    n1 = _mul_expansion(l_cdx, cdx, l_cdx, cdx, t1, s1, s2)
+    n2 = _mul_expansion(l_cdy, cdy, l_cdy, cdy, t2, s1, s2)
+    l_cl = _sum_expansion(n1, t1, n2, t2, clift)
+    # 2x2 minors, <= 16 terms each
+    bc = w[96:112]
+    ca = w[112:128]
+    ab = w[128:144]
+    l_bc = _cross_expansion(bdx, l_bdx, bdy, l_bdy, cdx, l_cdx, cdy, l_cdy, bc, t1, t2, s1, s2)
+    l_ca = _cross_expansion(cdx, l_cdx, cdy, l_cdy, adx, l_adx, ady, l_ady, ca, t1, t2, s1, s2)
+    l_ab = _cross_expansion(adx, l_adx, ady, l_ady, bdx, l_bdx, bdy, l_bdy, ab, t1, t2, s1, s2)
+    # det = alift*bc + blift*ca + clift*ab, <= 512 terms each, 1536 in all
+    ta = w[688:1200]
+    tb = w[1200:1712]
+    tc = w[1712:2224]
+    s = w[2224:3248]
+    d = w[3248:4784]
+    la = _mul_expansion(l_al, alift, l_bc, bc, ta, s1, s2)
+    lb = _mul_expansion(l_bl, blift, l_ca, ca, tb, s1, s2)
+    lc = _mul_expansion(l_cl, clift, l_ab, ab, tc, s1, s2)
+    ls = _sum_expansion(la, ta, lb, tb, s)
+    ld = _sum_expansion(ls, s, lc, tc, d)
+    return d[ld - 1]
+
+
+@njit(cache=True)
+def _incircle(ax, ay, bx, by, cx, cy, dx, dy, w):
+    """Positive if d is inside the circle through a, b, c when a, b, c are
+    counter-clockwise (negative if they are clockwise), 0 if cocircular.
+
+    Exact sign (Shewchuk's incircle: error-bound filter, exact fallback); w is scratch.
+    """
+    adx = ax - dx
+    bdx = bx - dx
+    cdx = cx - dx
+    ady = ay - dy
+    bdy = by - dy
+    cdy = cy - dy
+    bdxcdy = bdx * cdy
+    cdxbdy = cdx * bdy
+    alift = adx * adx + ady * ady
+    cdxady = cdx * ady
+    adxcdy = adx * cdy
+    blift = bdx * bdx + bdy * bdy
+    adxbdy = adx * bdy
+    bdxady = bdx * ady
+    clift = cdx * cdx + cdy * cdy
+    det = alift * (bdxcdy - cdxbdy) + blift * (cdxady - adxcdy) + clift * (adxbdy - bdxady)
+    permanent = (
+        (abs(bdxcdy) + abs(cdxbdy)) * alift
+        + (abs(cdxady) + abs(adxcdy)) * blift
+        + (abs(adxbdy) + abs(bdxady)) * clift
+    )
+    errbound = _ICC_ERRBOUND_A * permanent
+    if det > errbound or -det > errbound:
+        return det
+    return _incircle_exact(ax, ay, bx, by, cx, cy, dx, dy, w)
+
+
+# --------------------------------------------------------------------------------------
+# Sweep-hull kernels (delaunator)
+# --------------------------------------------------------------------------------------
+
+
+@njit(cache=True)
+def _normalise(pts):
+    """(N, 2) points -> x, y with the bbox centre at 0 and extent <= 1 (power-of-two
+    scale, exact). Returns (x, y, extent) with extent 0.0 if all points coincide."""
+    n = pts.shape[0]
+    minx = np.inf
+    miny = np.inf
+    maxx = -np.inf
+    maxy = -np.inf
+    for i in range(n):
+        px = pts[i, 0]
+        py = pts[i, 1]
+        if px < minx:
+            minx = px
+        if px > maxx:
+            maxx = px
+        if py < miny:
+            miny = py
+        if py > maxy:
+            maxy = py
+    cx = 0.5 * minx + 0.5 * maxx  # halves first: no overflow near the float limit
+    cy = 0.5 * miny + 0.5 * maxy
+    ext = max(maxx - minx, maxy - miny)
+    x = np.empty(n, np.float64)
+    y = np.empty(n, np.float64)
+    if ext == 0.0:  # all points coincide
+        for i in range(n):
+            x[i] = pts[i, 0] - cx
+            y[i] = pts[i, 1] - cy
+    elif math.isfinite(ext):
+        m, e = math.frexp(ext)  # ext = m * 2**e, 0.5 <= m < 1
+        scale = math.ldexp(1.0, -e)
+        for i in range(n):
+            x[i] = (pts[i, 0] - cx) * scale
+            y[i] = (pts[i, 1] - cy) * scale
+    else:  # the extent overflows (coordinates near the float limit): work on halves
+        ext = max(0.5 * maxx - 0.5 * minx, 0.5 * maxy - 0.5 * miny)
+        m, e = math.frexp(ext)
+        scale = math.ldexp(1.0, -e)
+        for i in range(n):
+            x[i] = (0.5 * pts[i, 0] - 0.5 * cx) * scale
+            y[i] = (0.5 * pts[i, 1] - 0.5 * cy) * scale
+    return x, y, ext
+
+
+@njit(cache=True)
+def _circumradius2(ax, ay, bx, by, cx, cy):
+    dx = bx - ax
+    dy = by - ay
+    ex = cx - ax
+    ey = cy - ay
+    bl = dx * dx + dy * dy
+    cl = ex * ex + ey * ey
+    d = dx * ey - dy * ex
+    if bl == 0.0 or cl == 0.0 or d == 0.0:
+        return np.inf
+    x = (ey * bl - dy * cl) * 0.5 / d
+    y = (dx * cl - ex * bl) * 0.5 / d
+    r = x * x + y * y
+    if not math.isfinite(r):
+        return np.inf
+    return r
+
+
+@njit(cache=True)
+def _circumcenter(ax, ay, bx, by, cx, cy):
+    dx = bx - ax
+    dy = by - ay
+    ex = cx - ax
+    ey = cy - ay
+    bl = dx * dx + dy * dy
+    cl = ex * ex + ey * ey
+    d = dx * ey - dy * ex
+    x = ax + (ey * bl - dy * cl) * 0.5 / d
+    y = ay + (dx * cl - ex * bl) * 0.5 / d
+    return x, y
+
+
+@njit(cache=True)
+def _pseudo_angle(dx, dy):
+    """Monotone in the angle of (dx, dy), in [0, 1]; no trigonometry."""
+    s = abs(dx) + abs(dy)
+    if s == 0.0:
+        return 0.0
+    p = dx / s
+    if dy > 0.0:
+        return (3.0 - p) * 0.25
+    return (1.0 + p) * 0.25
+
+
+@njit(cache=True)
+def _hash_key(x, y, cx, cy, hash_size):
+    k = int(_pseudo_angle(x - cx, y - cy) * hash_size)
+    if k >= hash_size:
+        k -= hash_size
+    return k
+
+
+@njit(cache=True)
+def _seed(x, y, w):
+    """Seed triangle (i0, i1, i2) as delaunator picks it: i0 nearest the bbox centre
+    (the origin after normalisation), i1 nearest i0, i2 the point of smallest
+    circumcircle with them whose exact orientation is non-zero. Returns (i0, i1, i2, code)."""
+    n = x.shape[0]
+    i0 = -1
+    best = np.inf
+    for i in range(n):
+        d = x[i] * x[i] + y[i] * y[i]
+        if d < best:
+            best = d
+            i0 = i
+    i1 = -1
+    best = np.inf
+    for i in range(n):
+        dx = x[i] - x[i0]
+        dy = y[i] - y[i0]
+        d = dx * dx + dy * dy
+        if d < best and d > 0.0:
+            best = d
+            i1 = i
+    if i1 < 0:
+        return i0, i1, -1, _TOO_FEW
+    i2 = -1
+    best = np.inf
+    for i in range(n):
+        r = _circumradius2(x[i0], y[i0], x[i1], y[i1], x[i], y[i])
+        if r < best:
+            if _orient2d(x[i0], y[i0], x[i1], y[i1], x[i], y[i], w) != 0.0:
+                best = r
+                i2 = i
+    if i2 < 0:
+        # Either exactly collinear, or so nearly that every float circumradius overflows.
+        for i in range(n):
+            if _orient2d(x[i0], y[i0], x[i1], y[i1], x[i], y[i], w) != 0.0:
+                return i0, i1, -1, _NEAR_COLLINEAR
+        return i0, i1, -1, _COLLINEAR
+    return i0, i1, i2, _OK
+
+
+@njit(cache=True)
+def _sort_order(x, y, cx, cy):
+    """Insertion order: by squared distance from (cx, cy), ties by x then y, so exact
+    duplicates are adjacent. Returns int32 permutation."""
+    n = x.shape[0]
+    dist = np.empty(n, np.float64)
+    for i in range(n):
+        dx = x[i] - cx
+        dy = y[i] - cy
+        dist[i] = dx * dx + dy * dy
+    ids = np.argsort(dist).astype(np.int32)
+    # break ties (rare except on lattices): sort each run of equal keys by (x, y)
+    k = 0
+    while k < n:
+        j = k + 1
+        dk = dist[ids[k]]
+        while j < n and dist[ids[j]] == dk:
+            j += 1
+        m = j - k
+        if m > 1:
+            run = np.sort(ids[k:j])  # input order first: copies then keep it
+            ry = np.empty(m, np.float64)
+            for i in range(m):
+                ry[i] = y[run[i]]
+            o1 = np.argsort(ry, kind="mergesort")
+            rx = np.empty(m, np.float64)
+            for i in range(m):
+                rx[i] = x[run[o1[i]]]
+            o2 = np.argsort(rx, kind="mergesort")
+            for i in range(m):
+                ids[k + i] = run[o1[o2[i]]]
+        k = j
+    return ids
+
+
+@njit(cache=True)
+def _link(half, a, b):
+    half[a] = b
+    if b != -1:
+        half[b] = a
+
+
+@njit(cache=True)
+def _add_triangle(tri, half, t, i0, i1, i2, a, b, c):
+    tri[t] = i0
+    tri[t + 1] = i1
+    tri[t + 2] = i2
+    _link(half, t, a)
+    _link(half, t + 1, b)
+    _link(half, t + 2, c)
+
+
+@njit(cache=True)
+def _legalize(a, tri, half, x, y, hull_tri, hull_prev, hull_start, stack, w):
+    """Flip half-edge a (and, through the stack, the edges it exposes) until the
+    triangles around it are Delaunay. Returns the half-edge on the hull side of the last
+    triangle examined (delaunator's ``ar``)."""
+    i = 0
+    ar = 0
+    while True:
+        b = half[a]
+        a0 = a - a % 3
+        ar = a0 + (a + 2) % 3
+        if b == -1:  # convex hull edge
+            if i == 0:
+                break
+            i -= 1
+            a = stack[i]
+            continue
+        b0 = b - b % 3
+        al = a0 + (a + 1) % 3
+        bl = b0 + (b + 2) % 3
+        p0 = tri[ar]
+        pr = tri[a]
+        pl = tri[al]
+        p1 = tri[bl]
+        # triangles are clockwise here: p1 strictly inside circle(p0, pr, pl) <=> < 0
+        if _incircle(x[p0], y[p0], x[pr], y[pr], x[pl], y[pl], x[p1], y[p1], w) < 0.0:
+            tri[a] = p1
+            tri[b] = p0
+            hbl = half[bl]
+            if hbl == -1:
+                # edge swapped on the other side of the hull (rare): fix hull_tri
+                e = hull_start
+                while True:
+                    if hull_tri[e] == bl:
+                        hull_tri[e] = a
+                        break
+                    e = hull_prev[e]
+                    if e == hull_start:
+                        break
+            _link(half, a, hbl)
+            _link(half, b, half[ar])
+            _link(half, ar, bl)
+            br = b0 + (b + 1) % 3
+            # every flip adds an edge at the new point, so depth <= n < len(stack)
+            if i < stack.shape[0]:
+                stack[i] = br
+                i += 1
+        else:
+            if i == 0:
+                break
+            i -= 1
+            a = stack[i]
+    return ar
+
+
+@njit(cache=True)
+def _sweep(x, y, s0, s1, s2, ccx, ccy, w):
+    """Sweep-hull triangulation of x, y (already in insertion order; s0, s1, s2 the seed,
+    clockwise). Returns (tri, half, hull, status): tri/half int32 of length 3 T
+    (clockwise triangles), hull int32 vertex ring, status int8 per point
+    (0 inserted, 1 skipped as a near-duplicate of the previous point, 2 skipped because it
+    saw no hull edge, i.e. it lies inside/on the hull: only near-duplicates do)."""
+    n = x.shape[0]
+    max_tri = max(2 * n - 5, 1)
+    tri = np.empty(3 * max_tri, np.int32)
+    half = np.empty(3 * max_tri, np.int32)
+    hull_prev = np.empty(n, np.int32)
+    hull_next = np.empty(n, np.int32)
+    hull_tri = np.empty(n, np.int32)
+    hash_size = max(int(math.ceil(math.sqrt(n))), 1)
+    hull_hash = np.full(hash_size, -1, np.int32)
+    stack = np.empty(n + 16, np.int32)
+    status = np.zeros(n, np.int8)
+
+    hull_start = s0
+    hull_size = 3
+    hull_next[s0] = s1
+    hull_prev[s2] = s1
+    hull_next[s1] = s2
+    hull_prev[s0] = s2
+    hull_next[s2] = s0
+    hull_prev[s1] = s0
+    hull_tri[s0] = 0
+    hull_tri[s1] = 1
+    hull_tri[s2] = 2
+    hull_hash[_hash_key(x[s0], y[s0], ccx, ccy, hash_size)] = s0
+    hull_hash[_hash_key(x[s1], y[s1], ccx, ccy, hash_size)] = s1
+    hull_hash[_hash_key(x[s2], y[s2], ccx, ccy, hash_size)] = s2
+
+    _add_triangle(tri, half, 0, s0, s1, s2, -1, -1, -1)
+    nt = 3
+
+    xp = x[s0]
+    yp = y[s0]
+    for k in range(n):
+        px = x[k]
+        py = y[k]
+        if k == s0 or k == s1 or k == s2:
+            xp = px
+            yp = py
+            continue
+        # (near-)duplicate of the last inserted point: exact duplicates are adjacent in
+        # the insertion order, and the seed points come first among their copies
+        if abs(px - xp) <= _DUP_EPS and abs(py - yp) <= _DUP_EPS:
+            status[k] = 1
+            continue
+
+        # a visible hull edge, starting from the hash bucket of the point's angle
+        key = _hash_key(px, py, ccx, ccy, hash_size)
+        start = 0
+        for j in range(hash_size):
+            kk = key + j
+            if kk >= hash_size:
+                kk -= hash_size
+            start = hull_hash[kk]
+            if start != -1 and start != hull_next[start]:
+                break
+        start = hull_prev[start]
+        e = start
+        while True:
+            q = hull_next[e]
+            # visible <=> the point is left of e -> q (the hull is clockwise)
+            if _orient2d(px, py, x[e], y[e], x[q], y[q], w) > 0.0:
+                break
+            e = q
+            if e == start:
+                e = -1
+                break
+        if e == -1:
+            status[k] = 2
+            continue
+
+        # first triangle from the point, then flip to Delaunay
+        t = nt
+        _add_triangle(tri, half, t, e, k, hull_next[e], -1, -1, hull_tri[e])
+        nt += 3
+        hull_tri[k] = _legalize(t + 2, tri, half, x, y, hull_tri, hull_prev, hull_start, stack, w)
+        hull_tri[e] = t
+        hull_size += 1
+
+        # walk forward through the hull
+        nn = hull_next[e]
+        while True:
+            q = hull_next[nn]
+            if not (_orient2d(px, py, x[nn], y[nn], x[q], y[q], w) > 0.0):
+                break
+            t = nt
+            _add_triangle(tri, half, t, nn, k, q, hull_tri[k], -1, hull_tri[nn])
+            nt += 3
+            hull_tri[k] = _legalize(t + 2, tri, half, x, y, hull_tri, hull_prev, hull_start, stack, w)
+            hull_next[nn] = nn  # mark as removed
+            hull_size -= 1
+            nn = q
+
+        # walk backward from the other side
+        if e == start:
+            while True:
+                q = hull_prev[e]
+                if not (_orient2d(px, py, x[q], y[q], x[e], y[e], w) > 0.0):
+                    break
+                t = nt
+                _add_triangle(tri, half, t, q, k, e, -1, hull_tri[e], hull_tri[q])
+                nt += 3
+                _legalize(t + 2, tri, half, x, y, hull_tri, hull_prev, hull_start, stack, w)
+                hull_tri[q] = t
+                hull_next[e] = e
+                hull_size -= 1
+                e = q
+
+        xp = px
+        yp = py
+        hull_start = e
+        hull_prev[k] = e
+        hull_next[e] = k
+        hull_prev[nn] = k
+        hull_next[k] = nn
+        hull_hash[_hash_key(px, py, ccx, ccy, hash_size)] = k
+        hull_hash[_hash_key(x[e], y[e], ccx, ccy, hash_size)] = e
+
+    hull = np.empty(hull_size, np.int32)
+    e = hull_start
+    for i in range(hull_size):
+        hull[i] = e
+        e = hull_next[e]
+    return tri[:nt], half[:nt], hull, status
+
+
+@njit(cache=True)
+def _triangulate(pts):
+    """Whole numba path. pts: (N, 2) float64, finite.
+
+    Returns (out, code, tri, half, hull, status, x, y):
+    out (M, 3) int64 counter-clockwise triangles in input indices; code (see _OK...);
+    the rest are internal (insertion order) arrays for the sanity check, status indexed by
+    input point.
+    """
+    n = pts.shape[0]
+    w = np.empty(_WORK_SIZE, np.float64)
+    x0, y0, ext = _normalise(pts)
+    e32 = np.empty(0, np.int32)
+    st = np.zeros(n, np.int8)
+    if n < 3 or not ext > 0.0:
+        return np.empty((0, 3), np.int64), _TOO_FEW, e32, e32, e32, st, x0, y0
+    i0, i1, i2, code = _seed(x0, y0, w)
+    if code != _OK:
+        return np.empty((0, 3), np.int64), code, e32, e32, e32, st, x0, y0
+    # clockwise seed, as delaunator
+    if _orient2d(x0[i0], y0[i0], x0[i1], y0[i1], x0[i2], y0[i2], w) > 0.0:
+        i1, i2 = i2, i1
+    ccx, ccy = _circumcenter(x0[i0], y0[i0], x0[i1], y0[i1], x0[i2], y0[i2])
+    ids = _sort_order(x0, y0, ccx, ccy)
+    # reorder coordinates into insertion order: the sweep then reads memory mostly in
+    # sequence instead of at random
+    x = np.empty(n, np.float64)
+    y = np.empty(n, np.float64)
+    s0 = -1
+    s1 = -1
+    s2 = -1
+    for k in range(n):
+        j = ids[k]
+        x[k] = x0[j]
+        y[k] = y0[j]
+        if j == i0:
+            s0 = k
+        elif j == i1:
+            s1 = k
+        elif j == i2:
+            s2 = k
+    tri, half, hull, status_k = _sweep(x, y, s0, s1, s2, ccx, ccy, w)
+    nt = tri.shape[0] // 3
+    out = np.empty((nt, 3), np.int64)
+    for t in range(nt):
+        # internal triangles are clockwise: swap two vertices
+        out[t, 0] = ids[tri[3 * t]]
+        out[t, 1] = ids[tri[3 * t + 2]]
+        out[t, 2] = ids[tri[3 * t + 1]]
+    for k in range(n):
+        st[ids[k]] = status_k[k]
+    return out, _OK, tri, half, hull, st, x, y
+
+
+@njit(cache=True)
+def _check(tri, half, hull, x, y, n_inserted):
+    """Sanity check of a sweep result (internal arrays). Returns 0 if valid, else a code
+    naming the first failed test. Valid means: every triangle clockwise with an exact
+    non-zero orientation; half-edges paired consistently; the unpaired half-edges are the
+    hull ring, which is convex; every inserted point is a vertex; Euler's count
+    T = 2 V - 2 - h holds; the triangle areas add up to the hull area."""
+    w = np.empty(_WORK_SIZE, np.float64)
+    m = tri.shape[0]
+    nt = m // 3
+    if nt == 0:
+        return 1
+    npts = x.shape[0]
+    used = np.zeros(npts, np.bool_)
+    area = 0.0
+    for t in range(nt):
+        a = tri[3 * t]
+        b = tri[3 * t + 1]
+        c = tri[3 * t + 2]
+        if _orient2d(x[a], y[a], x[b], y[b], x[c], y[c], w) >= 0.0:
+            return 2
+        area += (x[b] - x[a]) * (y[c] - y[a]) - (y[b] - y[a]) * (x[c] - x[a])
+        used[a] = True
+        used[b] = True
+        used[c] = True
+    n_boundary = 0
+    for e in range(m):
+        h = half[e]
+        if h == -1:
+            n_boundary += 1
+            continue
+        if h < 0 or h >= m or half[h] != e:
+            return 3
+        en = e - e % 3 + (e + 1) % 3
+        hn = h - h % 3 + (h + 1) % 3
+        if tri[e] != tri[hn] or tri[en] != tri[h]:
+            return 4
+    nh = hull.shape[0]
+    if n_boundary != nh:
+        return 5
+    hull_area = 0.0
+    for i in range(nh):
+        a = hull[i]
+        b = hull[(i + 1) % nh]
+        c = hull[(i + 2) % nh]
+        if _orient2d(x[a], y[a], x[b], y[b], x[c], y[c], w) > 0.0:
+            return 6  # not convex (the ring is clockwise)
+        hull_area += x[a] * y[b] - x[b] * y[a]
+    nv = 0
+    for i in range(npts):
+        if used[i]:
+            nv += 1
+    if nv != n_inserted:
+        return 7
+    if nt != 2 * nv - 2 - nh:
+        return 8
+    # both clockwise: negative; relative agreement to round-off of the sums
+    if abs(area - hull_area) > 1e-9 * abs(hull_area):
+        return 9
+    return 0
+
+
+# --------------------------------------------------------------------------------------
+# Python wrapper
+# --------------------------------------------------------------------------------------
+
+_MAX_POINTS_NUMBA = 300_000_000  # int32 half-edge indices: 3 (2N - 5) < 2**31
+
+
+def _validate(points) -> np.ndarray:
+    try:
+        pts = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"points must be an (N, 2) array of numbers: {exc}") from None
+    if pts.ndim != 2 or pts.shape[1] != 2:
+        raise InputError(f"points must have shape (N, 2), got {pts.shape}")
+    finite = np.isfinite(pts).all(axis=1)
+    if not finite.all():
+        bad = np.flatnonzero(~finite)
+        raise InputError(
+            f"points contain NaN or Inf in {bad.size} row(s), first at index {int(bad[0])}: {pts[bad[0]].tolist()}"
+        )
+    return np.ascontiguousarray(pts)
+
+
+def _delaunay_scipy(pts: np.ndarray) -> np.ndarray:
+    from scipy.spatial import Delaunay, QhullError
+
+    if pts.shape[0] < 3:
+        return np.empty((0, 3), np.int64)
+    try:
+        s = Delaunay(pts).simplices.astype(np.int64)
+    except QhullError:
+        return np.empty((0, 3), np.int64)
+    a, b, c = pts[s[:, 0]], pts[s[:, 1]], pts[s[:, 2]]
+    cross = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    neg = cross < 0
+    s[neg, 1], s[neg, 2] = s[neg, 2], s[neg, 1].copy()
+    return np.ascontiguousarray(s[cross != 0])
+
+
+def _near_duplicates_ok(x, y, status_internal_mask, used_mask, tol=1e-6) -> bool:
+    """Every point skipped for 'no visible hull edge' must lie within tol (normalised
+    units, extent 1) of an inserted point; otherwise the sweep lost a real point."""
+    from scipy.spatial import cKDTree
+
+    q = np.column_stack([x[status_internal_mask], y[status_internal_mask]])
+    tree = cKDTree(np.column_stack([x[used_mask], y[used_mask]]))
+    d, _ = tree.query(q, k=1)
+    return bool(np.all(d <= tol))
+
+
+def _delaunay_numba(pts: np.ndarray, check: bool):
+    """Numba path. Returns (triangles, ok) where ok is False if check was asked and
+    failed (or the kernel gave up on near-collinear input)."""
+    if pts.shape[0] > _MAX_POINTS_NUMBA:
+        if check:
+            return None, False
+        raise InputError(f"the numba backend handles at most {_MAX_POINTS_NUMBA} points, got {pts.shape[0]}")
+    out, code, tri, half, hull, status, x, y = _triangulate(pts)
+    if code == _NEAR_COLLINEAR:
+        log.warning("delaunay: nearly collinear input, numba backend returns no triangle")
+        return out, False
+    if code != _OK or not check:
+        return out, True
+    # x, y and tri are in insertion order; status is by input index
+    n_inserted = int(np.count_nonzero(status == 0))
+    res = _check(tri, half, hull, x, y, n_inserted)
+    if res != 0:
+        log.warning("delaunay: numba result failed sanity check %d", res)
+        return out, False
+    inside = status == 2
+    if inside.any():
+        xs, ys, _ = _normalise(pts)
+        if not _near_duplicates_ok(xs, ys, inside, status == 0):
+            log.warning("delaunay: numba sweep skipped points that are not near-duplicates")
+            return out, False
+    return out, True
+
+
+def delaunay(points, *, backend="auto") -> np.ndarray:
+    """Delaunay triangulation of (N, 2) float64 points -> (M, 3) int64 vertex indices, counter-clockwise.
+
+    backend: "auto" (numba delaunator, falling back to scipy if it fails an internal sanity check),
+    "numba", or "scipy" (scipy.spatial.Delaunay / qhull).
+
+    points: (N, 2) coordinates in any unit (the result does not depend on the unit: the
+    numba path normalises them with an exact power-of-two scale).
+    Returns int64 indices into ``points``; every triangle has strictly positive signed
+    area (exact predicates). Among cocircular points (lattices) one of the valid Delaunay
+    triangulations is returned.
+
+    Points that appear in no triangle:
+      * exact duplicates (all but one copy), and points within 2**-52 of the bounding-box
+        extent (per coordinate) of the point inserted just before them;
+      * rarely, a point within about 1e-8 extent of another one (float rounding of the
+        insertion-order key); "auto" checks that such points are within 1e-6 extent of an
+        inserted point and falls back to scipy otherwise.
+    Fewer than 3 distinct points, or all collinear: an empty (0, 3) array.
+    Raises ``InputError`` (a ``ValueError``) for a wrong shape, NaN or Inf.
+    """
+    if backend not in ("auto", "numba", "scipy"):
+        raise InputError(f"backend must be 'auto', 'numba' or 'scipy', got {backend!r}")
+    pts = _validate(points)
+    if backend == "scipy":
+        return _delaunay_scipy(pts)
+    out, ok = _delaunay_numba(pts, check=(backend == "auto"))
+    if ok:
+        return out
+    if backend == "numba":
+        return out
+    log.warning("delaunay: falling back to scipy.spatial.Delaunay for %d points", pts.shape[0])
+    return _delaunay_scipy(pts)
