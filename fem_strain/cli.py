@@ -1,0 +1,234 @@
+"""The ``fem-strain`` command.
+
+    fem-strain demo                       embedded example: strain of a known deformation, VTU + PNG
+    fem-strain analyze REF CUR            strain between two particle files
+    fem-strain bench [--quick]            error against run time of every method
+    fem-strain serve [--host] [--port]    the HTTP service
+    fem-strain formats | methods          what can be read and computed
+
+Exit codes: 0 success, 2 bad input or usage (message on stderr, no traceback).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from .errors import InputError
+
+OUTPUT_SUFFIXES = (".vtu", ".npz", ".csv")
+
+
+def _parse_options(pairs):
+    opts = {}
+    for p in pairs or ():
+        if "=" not in p:
+            raise InputError(f"--option expects KEY=VALUE, got {p!r}")
+        k, v = p.split("=", 1)
+        k = k.strip().replace("-", "_")
+        opts[k] = None if v.strip().lower() == "none" else v.strip()
+    return opts
+
+
+def _write_result(result, out: Path):
+    suffix = out.suffix.lower()
+    if suffix == ".vtu":
+        result.to_vtu(out)
+    elif suffix == ".npz":
+        result.to_npz(out)
+    elif suffix == ".csv":
+        result.to_csv(out)
+    else:
+        raise InputError(f"--out must end in one of {', '.join(OUTPUT_SUFFIXES)}, got {out.name!r}")
+
+
+def _print_summary(result, file=sys.stdout):
+    summ = result.summary()
+    print(f"{'field':<12}{'min':>13}{'median':>13}{'max':>13}{'mean':>13}", file=file)
+    for name, s in summ.items():
+        if s.get("count", 0) == 0:
+            print(f"{name:<12}{'(no valid values)':>52}", file=file)
+            continue
+        print(f"{name:<12}{s['min']:>13.5g}{s['median']:>13.5g}{s['max']:>13.5g}{s['mean']:>13.5g}", file=file)
+
+
+def cmd_demo(args) -> int:
+    from . import compute_strain
+    from .benchmark import exact_fields, field_errors, get_deformation, make_layout
+    from .plot import plot_fields
+    from .snapshot import Snapshot
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    layout = make_layout(args.layout, args.n, seed=args.seed)
+    deformation = get_deformation(args.deformation)
+    ref = Snapshot(layout.positions, radius=layout.radius)
+    cur = Snapshot(deformation(layout.positions), radius=layout.radius)
+    t_build = time.perf_counter() - t0
+    fields = ("F", "E", "E11", "E22", "E12", "J", "distortion", "shear_max", "rotation")
+    result = compute_strain(ref, cur, method=args.method, fields=fields, warn=False)
+    vtu = out / "demo.vtu"
+    png = out / "demo.png"
+    result.to_vtu(vtu)
+    plot_fields(result, ("E11", "E22", "E12", "J"), png)
+    exact = exact_fields(deformation, result.reference_positions, ("E11", "E22", "E12", "J", "distortion"))
+    bd = layout.boundary_distance(result.reference_positions)
+    print(f"fem-strain demo: {result.n_particles} particles ({args.layout} layout), "
+          f"'{deformation.name}' deformation ({deformation.description}), method {args.method}")
+    print(f"built the example in {t_build:.2f} s; strain computed in {result.timings['total']:.3f} s "
+          f"({', '.join(f'{k} {v:.3f}' for k, v in result.timings.items() if k != 'total')})")
+    print(f"{'field':<12}{'RMS error':>12}{'interior':>12}{'boundary':>12}{'max error':>12}{'exact range':>24}")
+    for name, ex in exact.items():
+        e = field_errors(result[name], ex, result.valid, bd, 2.0 * layout.spacing)
+        rng = f"[{ex.min():.3g}, {ex.max():.3g}]"
+        print(f"{name:<12}{e['rms']:>12.3e}{e['rms_interior']:>12.3e}{e['rms_boundary']:>12.3e}{e['max_error']:>12.3e}{rng:>24}")
+    flagged = int((~result.valid).sum())
+    print(f"flagged particles: {flagged}")
+    for w in result.warnings:
+        print(f"warning: {w}")
+    print(f"wrote {vtu.resolve()}  (open in ParaView; point and cell data: {', '.join(result.fields)})")
+    print(f"wrote {png.resolve()}  (E11, E22, E12, J on the deformed configuration)")
+    return 0
+
+
+def cmd_analyze(args) -> int:
+    from . import compute_strain, read_snapshot
+
+    ref = read_snapshot(args.reference, format=args.format, frame=args.ref_frame)
+    cur = read_snapshot(args.current, format=args.format, frame=args.frame)
+    opts = _parse_options(args.option)
+    result = compute_strain(ref, cur, method=args.method, fields=args.fields, common_only=args.common_only,
+                            warn=False, **opts)
+    print(f"{result.n_particles} particles, method {result.method}, {result.timings['total']:.3f} s; "
+          f"flagged: {int((~result.valid).sum())}")
+    _print_summary(result)
+    for w in result.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    if args.out:
+        out = Path(args.out)
+        _write_result(result, out)
+        print(f"wrote {out.resolve()}")
+    if args.plot:
+        from .plot import plot_field
+
+        field = args.plot_field or next((f for f in ("E12", "J", "E11") if f in result.fields),
+                                        next(f for f in result.fields if result[f].ndim == 1))
+        plot_field(result, field, args.plot)
+        print(f"wrote {Path(args.plot).resolve()} ({field})")
+    return 0
+
+
+def cmd_formats(args) -> int:
+    from . import formats
+
+    print(f"{'format':<14}{'read':<6}{'write':<7}extensions")
+    for f in formats():
+        print(f"{f['name']:<14}{'yes' if f['can_read'] else 'no':<6}{'yes' if f['can_write'] else 'no':<7}"
+              f"{' '.join(f['extensions'])}")
+    return 0
+
+
+def cmd_methods(args) -> int:
+    from .measures import DEFAULT_FIELDS
+    from .methods import describe_methods
+
+    for m in describe_methods():
+        print(f"{m['name']}: {m['description']}")
+        for o in m["options"]:
+            extra = f" (one of {', '.join(o['choices'])})" if "choices" in o else ""
+            print(f"    {o['name']}={o['default']!r}: {o['description']}{extra}")
+        print(f"    fields: {', '.join(m['fields'])}")
+    print(f"default fields: {', '.join(DEFAULT_FIELDS)}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="fem-strain",
+        description="Finite strain of 2D particle (DEM) simulations: deformation gradient F, Green-Lagrange E, "
+        "J = det F, distortion and more, by FEM (scikit-fem), finite differences or local least squares.",
+    )
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    d = sub.add_parser("demo", help="strain of an embedded example with a known deformation; writes VTU and PNG",
+                       description="Build a particle cloud, deform it by a map with a closed-form deformation "
+                       "gradient, compute the strain and print the error against the exact solution.")
+    d.add_argument("--out", default="fem_strain_demo", help="output folder (default: %(default)s)")
+    d.add_argument("--n", type=int, default=20000, help="number of particles (default: %(default)s)")
+    d.add_argument("--layout", default="packing", choices=("packing", "jittered", "sandbox"),
+                   help="particle layout (default: %(default)s, an irregular polydisperse disk packing)")
+    d.add_argument("--deformation", default="nonlinear",
+                   choices=("nonlinear", "shear_band", "affine", "rotation30", "rotation90", "rotation180"),
+                   help="manufactured deformation (default: %(default)s)")
+    d.add_argument("--method", default="fem", choices=("fem", "fd", "lsq"), help="strain method (default: %(default)s)")
+    d.add_argument("--seed", type=int, default=0, help="random seed of the layout (default: %(default)s)")
+    d.set_defaults(func=cmd_demo)
+
+    a = sub.add_parser("analyze", help="strain between a reference and a current particle file",
+                       description="Read two snapshots (LAMMPS/LIGGGHTS dump, CSV, NPZ, VTU; see 'fem-strain "
+                       "formats'), pair particles by id and compute the strain of CUR relative to REF.")
+    a.add_argument("reference", metavar="REF", help="reference snapshot file")
+    a.add_argument("current", metavar="CUR", help="current (deformed) snapshot file")
+    a.add_argument("--method", default="fem", help="fem (default), fd or lsq")
+    a.add_argument("--fields", default=None,
+                   help="comma-separated fields (default: F,E,E11,E22,E12,J,distortion,shear_max,rotation); "
+                   "see 'fem-strain methods'")
+    a.add_argument("--out", default=None, help="write the result: FILE.vtu (ParaView), FILE.npz or FILE.csv")
+    a.add_argument("--plot", default=None, metavar="FILE.png", help="write a strain map PNG")
+    a.add_argument("--plot-field", default=None, help="field for --plot (default E12, else the first scalar)")
+    a.add_argument("--format", default=None, help="input format if the extension does not tell (see 'formats')")
+    a.add_argument("--frame", type=int, default=0, help="frame of CUR in a multi-frame dump (default 0; -1 = last)")
+    a.add_argument("--ref-frame", type=int, default=0, help="frame of REF in a multi-frame dump (default 0)")
+    a.add_argument("--common-only", action="store_true",
+                   help="analyse the particles present in both files instead of refusing differing ids")
+    a.add_argument("-o", "--option", action="append", metavar="KEY=VALUE",
+                   help="method option, repeatable, e.g. -o recovery=average -o alpha=2 (see 'fem-strain methods')")
+    a.set_defaults(func=cmd_analyze)
+
+    b = sub.add_parser("bench", help="error against run time of every method (see 'fem-strain bench --help')",
+                       add_help=False)
+    b.set_defaults(func=None, passthrough="bench")
+    s = sub.add_parser("serve", help="start the HTTP service (see 'fem-strain serve --help')", add_help=False)
+    s.set_defaults(func=None, passthrough="serve")
+
+    f = sub.add_parser("formats", help="list the particle file formats")
+    f.set_defaults(func=cmd_formats)
+    m = sub.add_parser("methods", help="list the methods, their options and fields")
+    m.set_defaults(func=cmd_methods)
+    return p
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    # bench and serve own their flags: hand them everything after the subcommand
+    if argv and argv[0] in ("bench", "serve"):
+        try:
+            if argv[0] == "bench":
+                from .benchmark.runner import bench_main
+
+                return int(bench_main(argv[1:]) or 0)
+            from service.server import serve_main
+
+            return int(serve_main(argv[1:]) or 0)
+        except InputError as e:
+            print(f"fem-strain {argv[0]}: error: {e}", file=sys.stderr)
+            return 2
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except InputError as e:
+        print(f"fem-strain {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:
+        print(f"fem-strain {args.command}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
