@@ -27,10 +27,12 @@ Columns may come in any order:
   (``c_foo[1]`` -> ``c_foo_1``); known integer columns (``type``, ``ix``,
   ``mol``, ``layer``...) with integral values become int64, the rest float64.
 
-Triclinic boxes: the tilt factors are accepted; ``box`` holds the orthogonal
-extents ``xlo xhi ylo yhi`` (the bounding-box expansion LAMMPS writes is removed),
-and the tilt is only used to unscale ``xs ys``. The 2023 "general triclinic"
-``abc origin`` box is refused.
+Triclinic boxes: the tilt factors ``xy xz yz`` are accepted and otherwise ignored:
+``box`` holds the cell's extents ``xlo xhi ylo yhi`` (the bounding-box expansion
+LAMMPS writes for tilted cells is removed) and the tilt is only used to unscale
+``xs ys``. The "general triclinic" ``BOX BOUNDS abc origin`` layout (LAMMPS >= 2023,
+and what OVITO's exporter writes) is read too; for a cell not aligned with x/y,
+``box`` is the bounding box of the in-plane parallelogram.
 
 Duplicated column names (LIGGGHTS examples write ``id type type x y z ...``): the
 duplicates are accepted and merged when they hold identical values in that frame;
@@ -78,7 +80,7 @@ _OLD_COLUMNS = {5: ["id", "type", "xs", "ys", "zs"], 8: ["id", "type", "xs", "ys
 class _Frame:
     """Header of one frame plus the raw bytes of its atom block (parsed on demand)."""
 
-    __slots__ = ("step", "time", "natoms", "natoms_line", "bounds", "tilt", "columns", "atoms_line", "block")
+    __slots__ = ("step", "time", "natoms", "natoms_line", "bounds", "cell", "columns", "atoms_line", "block")
 
 
 def _parse_int(text: bytes, lr: LineReader, what: str) -> int:
@@ -103,7 +105,7 @@ def _read_header(lr: LineReader) -> _Frame | None:
     if line is None:
         return None
     f = _Frame()
-    f.step = f.time = f.natoms = f.bounds = f.tilt = None
+    f.step = f.time = f.natoms = f.bounds = f.cell = None
     f.natoms_line = None
     while True:
         if line is None:
@@ -159,33 +161,46 @@ def _value_line(lr: LineReader, what: str) -> bytes:
 
 
 def _read_box(item: str, lr: LineReader, f: _Frame) -> None:
+    """Parse the 3 box lines into the cell origin and edge vectors ``f.cell = (o, a, b, c)``."""
     tags = item.split()[2:]
-    if "abc" in tags or "origin" in tags:
-        raise lr.error("general triclinic boxes ('BOX BOUNDS abc origin') are not supported")
+    general = "abc" in tags or "origin" in tags
     triclinic = "xy" in tags
+    want = 4 if general else (3 if triclinic else 2)
+    expect = ("{0}x {0}y {0}z origin{1}" if general else
+              ("{1}lo {1}hi tilt" if triclinic else "{1}lo {1}hi"))
     rows = []
-    for axis in "xyz":
+    for vec, axis in zip("abc", "xyz"):
         line = _value_line(lr, f"the {axis} box bounds")
         try:
             vals = [float(t) for t in line.split()]
         except ValueError:
             vals = None
-        want = 3 if triclinic else 2
-        if vals is None or len(vals) != want:
-            raise lr.error(f"expected {want} numbers ({axis}lo {axis}hi{' tilt' if triclinic else ''}), got {show(line)}")
+        if vals is None or len(vals) != want or not np.isfinite(vals).all():
+            raise lr.error(f"expected {want} numbers ({expect.format(vec, axis)}), got {show(line)}")
         rows.append(vals)
-    if triclinic:
-        xy, xz, yz = rows[0][2], rows[1][2], rows[2][2]
-        # LAMMPS writes the bounding box of the tilted cell; recover the cell extents.
+    if general:
+        # LAMMPS >= 2023 "general triclinic" (also what OVITO writes): edge vectors + origin.
+        o = np.array([r[3] for r in rows])
+        a, b, c = (np.array(r[:3]) for r in rows)
+    else:
+        xy, xz, yz = (rows[0][2], rows[1][2], rows[2][2]) if triclinic else (0.0, 0.0, 0.0)
+        # Restricted triclinic: LAMMPS writes the bounding box of the tilted cell; undo that.
         xlo = rows[0][0] - min(0.0, xy, xz, xy + xz)
         xhi = rows[0][1] - max(0.0, xy, xz, xy + xz)
         ylo = rows[1][0] - min(0.0, yz)
         yhi = rows[1][1] - max(0.0, yz)
-        f.bounds = np.array([[xlo, xhi], [ylo, yhi], rows[2][:2]])
-        f.tilt = (xy, xz, yz)
+        zlo, zhi = rows[2][:2]
+        o = np.array([xlo, ylo, zlo])
+        a, b, c = np.array([xhi - xlo, 0, 0]), np.array([xy, yhi - ylo, 0]), np.array([xz, yz, zhi - zlo])
+    f.cell = (o, a, b, c)
+    if a[1] == 0 and a[2] == 0 and b[2] == 0:
+        # Cell edges a along x, b in the xy plane: the box is the cell's extent in x and y.
+        f.bounds = np.array([[o[0], o[0] + a[0]], [o[1], o[1] + b[1]]])
     else:
-        f.bounds = np.array([r[:2] for r in rows])
-        f.tilt = (0.0, 0.0, 0.0)
+        corners = o[:2] + np.array([[0, 0], a[:2], b[:2], a[:2] + b[:2]])
+        f.bounds = np.column_stack([corners.min(axis=0), corners.max(axis=0)])
+    if (f.bounds[:, 0] > f.bounds[:, 1]).any():
+        raise lr.error(f"box bounds have lo > hi: {f.bounds.tolist()}")
 
 
 def _read_frame(lr: LineReader, keep: bool) -> _Frame | None:
@@ -237,12 +252,12 @@ def _snapshot(f: _Frame, lr: LineReader) -> Snapshot:
     if fam[0].startswith("xs"):
         if f.bounds is None:
             raise lr.error("scaled coordinates (xs ys) need an 'ITEM: BOX BOUNDS' section", f.atoms_line)
-        zs = cols.get("zs" if fam[0] == "xs" else "zsu", 0.0)
-        (xlo, xhi), (ylo, yhi), _ = f.bounds
-        xy, xz, yz = f.tilt
+        sz = cols.get("zs" if fam[0] == "xs" else "zsu", 0.0)
+        o, a, b, c = f.cell
         sx, sy = cols[fam[0]], cols[fam[1]]
-        x = xlo + sx * (xhi - xlo) + sy * xy + zs * xz
-        y = ylo + sy * (yhi - ylo) + zs * yz
+        # r = origin + xs a + ys b + zs c (orthogonal, tilted and general cells alike)
+        x = o[0] + sx * a[0] + sy * b[0] + sz * c[0]
+        y = o[1] + sx * a[1] + sy * b[1] + sz * c[1]
         pos = np.column_stack([x, y])
     else:
         pos = np.column_stack([cols[fam[0]], cols[fam[1]]])
@@ -264,7 +279,7 @@ def _snapshot(f: _Frame, lr: LineReader) -> Snapshot:
         if name in used or name in _DROP or name in ("x", "y"):
             continue
         attrs[unique_attr_name(name, taken)] = column_values(name, col)
-    box = None if f.bounds is None else f.bounds[:2]
+    box = f.bounds
     try:
         return Snapshot(pos, ids=ids, radius=radius, attrs=attrs, step=f.step, time=f.time, box=box)
     except InputError as e:
@@ -287,15 +302,14 @@ def read(stream, source: str, frame: int = 0) -> Snapshot:
     last = deque(maxlen=-frame)
     k = 0
     while True:
-        mark = lr.lineno
         f = _read_frame(lr, keep=True)
         if f is None:
             break
-        last.append((f, mark))
+        last.append(f)
         k += 1
     if len(last) < -frame:
         raise ReadError(_count_message(source, frame, k))
-    return _snapshot(last[0][0], lr)
+    return _snapshot(last[0], lr)
 
 
 def _count_message(source, frame, k):
