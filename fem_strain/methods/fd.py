@@ -1,0 +1,334 @@
+"""FD path: the paper's finite-difference grid (An & So 2021, section 2.3), done properly.
+
+1. A regular grid over the bounding box of the **reference** positions:
+   ``nx = round(Lx / h) + 1`` nodes along x (at least 2), spacing
+   ``hx = Lx / (nx - 1)`` (so the grid covers the box exactly), the same
+   along y; ``h = grid_spacing`` (metres) or, by default, the mean particle
+   spacing (:func:`mean_spacing`); or ``grid_shape = (nx, ny)``. An extent
+   smaller than ``h`` (a strip) is widened symmetrically to ``h``.
+2. The displacement at each node is the inverse-distance-weighted mean
+   (weights ``d^-power``) of the ``k`` nearest particles (``scipy.spatial.cKDTree``).
+   A node closer than ``1e-12 h`` to a particle takes that particle's
+   displacement (no division by zero). A node farther than
+   ``mask_distance`` (default 1.5 mean spacings) from its nearest particle is
+   outside the material and **masked**.
+3. ``H = du/dX`` at each valid node, per direction (x, then y independently):
+   second-order central difference ``(f[+1] - f[-1]) / 2h`` when both
+   neighbours are valid; otherwise second-order one-sided
+   ``(-3 f0 + 4 f1 - f2) / 2h`` (or its mirror) when the two nodes on one
+   side are valid (grid edges, next to masked nodes); otherwise first-order
+   ``(f1 - f0) / h`` with the single valid neighbour; a node with no valid
+   neighbour in a direction gets no gradient (``grid["valid"]`` False).
+4. ``H`` is mapped back to the particles by bilinear interpolation on the
+   reference grid, using only valid nodes of the particle's cell with the
+   weights renormalised; a particle whose four cell nodes are all invalid is
+   flagged ``outside_grid`` and gets NaN.
+
+Grid arrays are returned in ``result.grid`` (row-major ``(ny, nx)``, x fastest):
+``x`` (nx,), ``y`` (ny,) node coordinates (m); ``mask`` (ny, nx) True where
+the node is outside the material (IDW masking); ``valid`` (ny, nx) True where
+the node has a gradient; ``u`` (ny, nx, 2) node displacement (m); ``H``
+(ny, nx, 2, 2); and each requested field (``E11`` ... ) on the grid, NaN at
+invalid nodes, evaluated by :mod:`fem_strain.measures`.
+"""
+from __future__ import annotations
+
+import time
+
+import numba
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..errors import InputError
+from . import MethodOutput, Option, at_least, positive
+
+NAME = "fd"
+DESCRIPTION = "finite differences on a regular reference grid (IDW of particle displacements to the nodes, 2nd-order differences, bilinear back to the particles)"
+
+
+def _shape_check(v):
+    if len(v) != 2 or min(v) < 2:
+        return "must be two integers (nx, ny), each >= 2"
+    return None
+
+
+OPTIONS = (
+    Option("grid_spacing", None, float, "grid spacing h in metres (default: the mean particle spacing sqrt(area / N))", check=positive, allow_none=True),
+    Option("grid_shape", None, tuple, "number of grid nodes (nx, ny) instead of grid_spacing", check=_shape_check, allow_none=True),
+    Option("k", 8, int, "number of nearest particles in the inverse-distance weighting", check=at_least(3)),
+    Option("power", 2.0, float, "inverse-distance weighting exponent (weights d^-power)", check=positive),
+    Option("mask_distance", 1.5, float, "mask grid nodes farther than mask_distance x mean spacing from the nearest particle", check=positive),
+    Option("grid_fields", True, bool, "also evaluate the requested fields on the grid nodes (result.grid)"),
+)
+
+
+def mean_spacing(X: np.ndarray) -> float:
+    """Mean particle spacing ``sqrt(A / N)`` (m) of the cloud ``X`` (N, 2).
+
+    ``A`` is the bounding-box area, with the smaller extent floored at
+    ``Lmax / N`` so that a (nearly) collinear cloud gets its 1D spacing
+    ``Lmax / N`` instead of zero.
+    """
+    n = X.shape[0]
+    ext = X.max(axis=0) - X.min(axis=0)
+    lmax = float(ext.max())
+    if not lmax > 0.0:
+        raise InputError("all reference positions coincide; the particle spacing is zero")
+    lmin = max(float(ext.min()), lmax / n)
+    return float(np.sqrt(lmax * lmin / n))
+
+
+def make_grid(X, h=None, shape=None):
+    """Grid geometry over the bounding box of X: (x0, y0, hx, hy, nx, ny)."""
+    lo = X.min(axis=0)
+    hi = X.max(axis=0)
+    ext = hi - lo
+    if shape is not None:
+        nx, ny = int(shape[0]), int(shape[1])
+        # a degenerate extent still needs a positive spacing: use the other one
+        base = float(ext.max()) / (max(nx, ny) - 1)
+        for d, n in ((0, nx), (1, ny)):
+            if ext[d] < base * 1e-9:
+                lo[d] -= 0.5 * base * (n - 1)
+                ext[d] = base * (n - 1)
+    else:
+        n_pts = []
+        for d in (0, 1):
+            if ext[d] < h:  # a strip thinner than one cell: widen it to one cell
+                lo[d] -= 0.5 * (h - ext[d])
+                ext[d] = h
+            n_pts.append(max(2, int(round(ext[d] / h)) + 1))
+        nx, ny = n_pts
+        if nx * ny > 50_000_000:
+            raise InputError(
+                f"grid_spacing {h!r} gives a {nx} x {ny} grid over the reference box {ext.tolist()} m; "
+                "use a larger spacing (same units as the positions)"
+            )
+    return float(lo[0]), float(lo[1]), float(ext[0]) / (nx - 1), float(ext[1]) / (ny - 1), nx, ny
+
+
+@numba.njit(parallel=True, cache=True, nogil=True)
+def idw(u, dist, idx, power, hit_tol, mask_dist):
+    """Inverse-distance weighting of particle values to nodes.
+
+    u: (N, 2) particle displacements; dist, idx: (M, k) nearest-particle
+    distances (ascending) and indices per node. Returns U (M, 2) and
+    masked (M,) bool (nearest particle farther than mask_dist).
+    """
+    m, k = dist.shape
+    U = np.empty((m, 2))
+    masked = np.zeros(m, dtype=np.bool_)
+    for a in numba.prange(m):
+        d0 = dist[a, 0]
+        if d0 > mask_dist:
+            masked[a] = True
+            U[a, 0] = np.nan
+            U[a, 1] = np.nan
+            continue
+        if d0 <= hit_tol:  # exact hit: that particle's value
+            U[a, 0] = u[idx[a, 0], 0]
+            U[a, 1] = u[idx[a, 0], 1]
+            continue
+        s = 0.0
+        s0 = 0.0
+        s1 = 0.0
+        for b in range(k):
+            j = idx[a, b]
+            if j >= u.shape[0]:  # fewer than k particles (cKDTree pads with N)
+                break
+            w = (d0 / dist[a, b]) ** power  # scaled by d0^power: no overflow for tiny distances
+            s += w
+            s0 += w * u[j, 0]
+            s1 += w * u[j, 1]
+        U[a, 0] = s0 / s
+        U[a, 1] = s1 / s
+    return U, masked
+
+
+@numba.njit(cache=True, inline="always")
+def _diff(f, ok, n, i, c, stride, h):
+    """d f / d s at node index c (position i of n along this direction, neighbours at c +- stride).
+
+    Returns (derivative, order) with order 0 if no valid neighbour.
+    """
+    lm = i >= 1 and ok[c - stride]
+    lp = i + 1 < n and ok[c + stride]
+    if lm and lp:
+        return (f[c + stride] - f[c - stride]) / (2.0 * h), 2
+    if lp and i + 2 < n and ok[c + 2 * stride]:
+        return (-3.0 * f[c] + 4.0 * f[c + stride] - f[c + 2 * stride]) / (2.0 * h), 2
+    if lm and i >= 2 and ok[c - 2 * stride]:
+        return (3.0 * f[c] - 4.0 * f[c - stride] + f[c - 2 * stride]) / (2.0 * h), 2
+    if lp:
+        return (f[c + stride] - f[c]) / h, 1
+    if lm:
+        return (f[c] - f[c - stride]) / h, 1
+    return np.nan, 0
+
+
+@numba.njit(parallel=True, cache=True, nogil=True)
+def grid_gradient(U0, U1, ok, nx, ny, hx, hy):
+    """Displacement gradient at the nodes of an (ny, nx) grid (flattened, x fastest).
+
+    U0, U1: (M,) node displacement components; ok: (M,) node has a value.
+    Returns H (M, 2, 2) (NaN where no gradient), valid (M,) bool and
+    order (M,) int8: the lowest difference order used at the node (0, 1, 2).
+    """
+    m = nx * ny
+    H = np.full((m, 2, 2), np.nan)
+    valid = np.zeros(m, dtype=np.bool_)
+    order = np.zeros(m, dtype=np.int8)
+    for j in numba.prange(ny):
+        for i in range(nx):
+            c = j * nx + i
+            if not ok[c]:
+                continue
+            gx0, ox = _diff(U0, ok, nx, i, c, 1, hx)
+            if ox == 0:
+                continue
+            gy0, oy = _diff(U0, ok, ny, j, c, nx, hy)
+            if oy == 0:
+                continue
+            gx1, _ = _diff(U1, ok, nx, i, c, 1, hx)
+            gy1, _ = _diff(U1, ok, ny, j, c, nx, hy)
+            H[c, 0, 0] = gx0
+            H[c, 0, 1] = gy0
+            H[c, 1, 0] = gx1
+            H[c, 1, 1] = gy1
+            valid[c] = True
+            order[c] = min(ox, oy)
+    return H, valid, order
+
+
+@numba.njit(parallel=True, cache=True, nogil=True)
+def grid_to_particles(X, Hn, valid, x0, y0, hx, hy, nx, ny):
+    """Bilinear interpolation of node H (M, 2, 2) to the points X (N, 2) of the reference grid.
+
+    Only valid nodes of each point's cell contribute (weights renormalised).
+    Returns H (N, 2, 2) and outside (N,) bool (no valid node in the cell; H NaN).
+    """
+    n = X.shape[0]
+    H = np.empty((n, 2, 2))
+    outside = np.zeros(n, dtype=np.bool_)
+    for p in numba.prange(n):
+        sx = (X[p, 0] - x0) / hx
+        sy = (X[p, 1] - y0) / hy
+        i = min(max(int(np.floor(sx)), 0), nx - 2)
+        j = min(max(int(np.floor(sy)), 0), ny - 2)
+        fx = min(max(sx - i, 0.0), 1.0)
+        fy = min(max(sy - j, 0.0), 1.0)
+        a00 = 0.0
+        a01 = 0.0
+        a10 = 0.0
+        a11 = 0.0
+        ws = 0.0
+        for dj in range(2):
+            wy = fy if dj == 1 else 1.0 - fy
+            for di in range(2):
+                c = (j + dj) * nx + (i + di)
+                if not valid[c]:
+                    continue
+                w = wy * (fx if di == 1 else 1.0 - fx)
+                ws += w
+                a00 += w * Hn[c, 0, 0]
+                a01 += w * Hn[c, 0, 1]
+                a10 += w * Hn[c, 1, 0]
+                a11 += w * Hn[c, 1, 1]
+        if ws <= 0.0:
+            # all cell nodes invalid (or the point sits exactly on invalid ones)
+            outside[p] = True
+            H[p, :, :] = np.nan
+            continue
+        H[p, 0, 0] = a00 / ws
+        H[p, 0, 1] = a01 / ws
+        H[p, 1, 0] = a10 / ws
+        H[p, 1, 1] = a11 / ws
+    return H, outside
+
+
+def compute(X, x, *, radius=None, fields=(), grid_spacing=None, grid_shape=None, k=8, power=2.0,
+            mask_distance=1.5, grid_fields=True) -> MethodOutput:
+    """X, x: (N, 2) paired reference/current positions (m). Returns H per particle (N, 2, 2)."""
+    if grid_spacing is not None and grid_shape is not None:
+        raise InputError("give either grid_spacing or grid_shape for method 'fd', not both")
+    timings = {}
+    t0 = time.perf_counter()
+    n = X.shape[0]
+    s = mean_spacing(X)
+    h = s if grid_spacing is None else grid_spacing
+    x0, y0, hx, hy, nx, ny = make_grid(X, h, grid_shape)
+    # coordinates relative to the grid origin keep their digits for large offsets
+    Xr = np.ascontiguousarray(X - np.array([x0, y0]))
+    u = x - X
+    gx = np.arange(nx) * hx
+    gy = np.arange(ny) * hy
+    nodes = np.empty((nx * ny, 2))
+    nodes[:, 0] = np.tile(gx, ny)
+    nodes[:, 1] = np.repeat(gy, nx)
+    timings["grid"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    kk = min(k, n)
+    tree = cKDTree(Xr, balanced_tree=False, compact_nodes=False)
+    dist, idx = tree.query(nodes, k=kk, workers=-1)
+    if kk == 1:
+        dist, idx = dist[:, None], idx[:, None]
+    timings["idw_query"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    Un, masked = idw(u, dist, idx.astype(np.int64, copy=False), float(power), 1e-12 * min(hx, hy), mask_distance * s)
+    timings["idw"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    Hn, valid, order = grid_gradient(
+        np.ascontiguousarray(Un[:, 0]), np.ascontiguousarray(Un[:, 1]), ~masked, nx, ny, hx, hy
+    )
+    timings["differences"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    H, outside = grid_to_particles(Xr, Hn, valid, 0.0, 0.0, hx, hy, nx, ny)
+    timings["to_particles"] = time.perf_counter() - t0
+
+    grid = {
+        "x": gx + x0,
+        "y": gy + y0,
+        "mask": masked.reshape(ny, nx),
+        "valid": valid.reshape(ny, nx),
+        "order": order.reshape(ny, nx),
+        "u": Un.reshape(ny, nx, 2),
+        "H": Hn.reshape(ny, nx, 2, 2),
+    }
+    if grid_fields:
+        t0 = time.perf_counter()
+        from ..measures import FIELDS, evaluate
+
+        names = tuple(f for f in fields if f in FIELDS and f != "H")
+        with np.errstate(invalid="ignore"):
+            vals = evaluate(Hn, names)
+        for name, arr in vals.items():
+            grid[name] = arr.reshape((ny, nx) + arr.shape[1:])
+        timings["grid_fields"] = time.perf_counter() - t0
+
+    warnings = []
+    if outside.any():
+        warnings.append(
+            f"{int(outside.sum())} particle(s) lie in grid cells with no valid node (isolated or beyond "
+            "the masked region); their fields are NaN, see flags['outside_grid']"
+        )
+    info = {
+        "grid_shape": (nx, ny),
+        "grid_spacing": (hx, hy),
+        "mean_spacing": s,
+        "n_nodes_masked": int(masked.sum()),
+        "n_nodes_valid": int(valid.sum()),
+        "n_nodes_first_order": int((order == 1).sum()),
+    }
+    return MethodOutput(
+        H=H,
+        flags={"outside_grid": outside},
+        invalid_flags=("outside_grid",),
+        grid=grid,
+        timings=timings,
+        warnings=warnings,
+        info=info,
+    )
