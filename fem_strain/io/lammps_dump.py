@@ -296,6 +296,7 @@ def read(stream, source: str, frame: int = 0) -> Snapshot:
             if f is None:
                 raise ReadError(_count_message(source, frame, k))
             if k == frame:
+                _check_next(lr, f)
                 return _snapshot(f, lr)
             k += 1
     # Negative frame: keep the last |frame| frames' raw blocks while scanning.
@@ -310,6 +311,16 @@ def read(stream, source: str, frame: int = 0) -> Snapshot:
     if len(last) < -frame:
         raise ReadError(_count_message(source, frame, k))
     return _snapshot(last[0], lr)
+
+
+def _check_next(lr: LineReader, f: _Frame) -> None:
+    """After a frame's atom block only a new frame or the end of the file may follow."""
+    line = lr.readline()
+    while line is not None and not line.strip():
+        line = lr.readline()
+    if line is not None and not line.lstrip().startswith(b"ITEM:"):
+        raise lr.error(f"expected an 'ITEM: ...' line or the end of the file after {f.natoms} atom lines, "
+                       f"got {show(line)} (more atom lines than NUMBER OF ATOMS, line {f.natoms_line}?)")
 
 
 def _count_message(source, frame, k):

@@ -13,6 +13,7 @@ always removed.
 Writing: points with z = 0, one ``vertex`` cell per particle (so ParaView draws
 them), point data ``id`` (int64), ``radius`` and the attributes, field data
 ``step``/``time``. ``.vtu`` is written binary with zlib compression (exact).
+An empty snapshot (N = 0) is refused with InputError: meshio cannot read it back.
 """
 from __future__ import annotations
 
@@ -25,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import ReadError
+from ..errors import InputError, ReadError
 from ..snapshot import Snapshot
 from ._text import unique_attr_name
 
@@ -63,9 +64,12 @@ def read(stream, source: str, frame: int = 0) -> Snapshot:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
         del data
+        # The format modules' readers directly: meshio.read() prints and calls
+        # sys.exit(1) when a reader fails, which must never happen inside a service.
+        reader = meshio.vtk.read if fmt == "vtk" else meshio.vtu.read
         try:
-            mesh = meshio.read(tmp, file_format=fmt)
-        except Exception as e:  # meshio raises many types on malformed input
+            mesh = reader(tmp)
+        except (Exception, SystemExit) as e:  # meshio raises many types on malformed input
             raise ReadError(f"{source}: cannot read as {fmt.upper()} ({type(e).__name__}: {e})") from e
     finally:
         with contextlib.suppress(OSError):
@@ -111,6 +115,9 @@ def write(snapshot: Snapshot, path) -> None:
     import meshio
 
     n = snapshot.n_particles
+    if n == 0:
+        # meshio writes such a file but cannot read it back; refuse rather than write garbage.
+        raise InputError("VTK output needs at least one particle (meshio cannot read empty meshes)")
     points = np.zeros((n, 3))
     points[:, :2] = snapshot.positions
     point_data = {"id": snapshot.ids}
