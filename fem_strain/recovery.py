@@ -111,9 +111,12 @@ def l2_projection(mesh, He, *, rtol: float = 1e-10):
 
 
 @numba.njit(**_NB)
-def _cholesky_solve(G, r, k):
-    """Solve G a = r for the leading k x k block in place (r is (6, 2)); False if not SPD enough."""
-    L = np.zeros((6, 6))
+def _cholesky_solve(G, r, k, L, y):
+    """Solve G a = r (r is (6, 2)) for the leading k x k block in place; False if not SPD enough.
+
+    The pivot test (relative to the largest diagonal entry) rejects patches
+    too flat or too small for the fit instead of returning noise.
+    """
     scale = 0.0
     for i in range(k):
         scale = max(scale, G[i, i])
@@ -130,7 +133,6 @@ def _cholesky_solve(G, r, k):
                 s -= L[i, p] * L[j, p]
             L[i, j] = s / L[j, j]
     for c in range(2):
-        y = np.zeros(6)
         for i in range(k):
             s = r[i, c]
             for p in range(i):
@@ -144,102 +146,177 @@ def _cholesky_solve(G, r, k):
     return True
 
 
+@numba.njit(parallel=True, **_NB)
+def node_neighbours(tri, indptr, node_tris):
+    """CSR of the distinct mesh neighbours of each node: (nb_ptr (N+1,), nb_idx)."""
+    n = indptr.shape[0] - 1
+    counts = np.zeros(n + 1, dtype=np.int64)
+    for i in numba.prange(n):
+        buf = np.empty(64, dtype=np.int64)
+        c = 0
+        for p in range(indptr[i], indptr[i + 1]):
+            t = node_tris[p]
+            for k in range(3):
+                v = tri[t, k]
+                if v == i:
+                    continue
+                seen = False
+                for q in range(c):
+                    if buf[q] == v:
+                        seen = True
+                        break
+                if not seen and c < 64:
+                    buf[c] = v
+                    c += 1
+        counts[i + 1] = c
+    ptr = np.cumsum(counts)
+    idx = np.empty(ptr[n], dtype=np.int64)
+    for i in numba.prange(n):
+        c = ptr[i]
+        for p in range(indptr[i], indptr[i + 1]):
+            t = node_tris[p]
+            for k in range(3):
+                v = tri[t, k]
+                if v == i:
+                    continue
+                seen = False
+                for q in range(ptr[i], c):
+                    if idx[q] == v:
+                        seen = True
+                        break
+                if not seen and c < ptr[i + 1]:
+                    idx[c] = v
+                    c += 1
+    return ptr, idx
+
+
 @numba.njit(**_NB)
-def _add_ring(i, tri, indptr, node_tris, patch, n_patch):
-    """Append the vertices of the triangles around node i to patch (dedup)."""
-    for p in range(indptr[i], indptr[i + 1]):
-        t = node_tris[p]
-        for k in range(3):
-            v = tri[t, k]
-            seen = False
-            for q in range(n_patch):
-                if patch[q] == v:
-                    seen = True
-                    break
-            if not seen and n_patch < patch.shape[0]:
-                patch[n_patch] = v
-                n_patch += 1
-    return n_patch
+def _fit_node(i, X, U, nb_ptr, nb_idx, min_patch, patch, G, r, r6, L, y):
+    """Quadratic (else linear) LS fit of U over node i's patch; returns (h00, h01, h10, h11, level)."""
+    n_patch = 1
+    patch[0] = i
+    for p in range(nb_ptr[i], nb_ptr[i + 1]):
+        if n_patch < patch.shape[0]:
+            patch[n_patch] = nb_idx[p]
+            n_patch += 1
+    if n_patch < min_patch:
+        n1 = n_patch
+        for q in range(1, n1):
+            jq = patch[q]
+            for p in range(nb_ptr[jq], nb_ptr[jq + 1]):
+                j = nb_idx[p]
+                # the patch stays small (~20 nodes): a linear scan beats any set
+                seen = False
+                for k in range(n_patch):
+                    if patch[k] == j:
+                        seen = True
+                        break
+                if not seen and n_patch < patch.shape[0]:
+                    patch[n_patch] = j
+                    n_patch += 1
+    # local coordinates scaled to the patch size keep G well scaled for any units
+    h = 0.0
+    for q in range(1, n_patch):
+        j = patch[q]
+        dx = X[j, 0] - X[i, 0]
+        dy = X[j, 1] - X[i, 1]
+        h = max(h, dx * dx + dy * dy)
+    h = np.sqrt(h)
+    G[:, :] = 0.0
+    r[:, :] = 0.0
+    for q in range(n_patch):
+        j = patch[q]
+        dx = (X[j, 0] - X[i, 0]) / h
+        dy = (X[j, 1] - X[i, 1]) / h
+        u0 = U[j, 0] - U[i, 0]
+        u1 = U[j, 1] - U[i, 1]
+        p0 = 1.0
+        p1 = dx
+        p2 = dy
+        p3 = dx * dx
+        p4 = dx * dy
+        p5 = dy * dy
+        ph = (p0, p1, p2, p3, p4, p5)
+        for a in range(6):
+            r[a, 0] += ph[a] * u0
+            r[a, 1] += ph[a] * u1
+            for b in range(a, 6):
+                G[a, b] += ph[a] * ph[b]
+    for a in range(6):
+        for b in range(a):
+            G[a, b] = G[b, a]
+    if n_patch >= 7:
+        r6[:, :] = r
+        if _cholesky_solve(G, r6, 6, L, y):
+            return r6[1, 0] / h, r6[2, 0] / h, r6[1, 1] / h, r6[2, 1] / h, 0
+    if n_patch >= 3 and _cholesky_solve(G, r, 3, L, y):
+        return r[1, 0] / h, r[2, 0] / h, r[1, 1] / h, r[2, 1] / h, 1
+    return 0.0, 0.0, 0.0, 0.0, 2
 
 
 @numba.njit(parallel=True, **_NB)
-def _ppr(X, U, tri, indptr, node_tris, He, area, min_patch):
+def _ppr(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, min_patch):
     n = X.shape[0]
     out = np.full((n, 2, 2), np.nan)
-    fallback = np.zeros(n, dtype=np.int8)
-    for i in numba.prange(n):
-        if indptr[i + 1] == indptr[i]:
-            continue
+    level = np.zeros(n, dtype=np.int8)
+    # chunks give each worker one set of small work arrays instead of one per node
+    n_chunks = max(1, min(n, 256))
+    for c in numba.prange(n_chunks):
         patch = np.empty(_MAX_PATCH, dtype=np.int64)
-        patch[0] = i
-        n_patch = _add_ring(i, tri, indptr, node_tris, patch, 1)
-        if n_patch < min_patch:
-            n1 = n_patch
-            for q in range(1, n1):
-                n_patch = _add_ring(patch[q], tri, indptr, node_tris, patch, n_patch)
-        # local coordinates scaled to the patch size: keeps G well scaled for any units
-        h = 0.0
-        for q in range(n_patch):
-            j = patch[q]
-            dx = X[j, 0] - X[i, 0]
-            dy = X[j, 1] - X[i, 1]
-            h = max(h, np.sqrt(dx * dx + dy * dy))
-        G = np.zeros((6, 6))
-        r = np.zeros((6, 2))
-        phi = np.empty(6)
-        for q in range(n_patch):
-            j = patch[q]
-            dx = (X[j, 0] - X[i, 0]) / h
-            dy = (X[j, 1] - X[i, 1]) / h
-            phi[0] = 1.0
-            phi[1] = dx
-            phi[2] = dy
-            phi[3] = dx * dx
-            phi[4] = dx * dy
-            phi[5] = dy * dy
-            u0 = U[j, 0] - U[i, 0]
-            u1 = U[j, 1] - U[i, 1]
-            for a in range(6):
-                r[a, 0] += phi[a] * u0
-                r[a, 1] += phi[a] * u1
-                for b in range(6):
-                    G[a, b] += phi[a] * phi[b]
-        ok = False
-        if n_patch >= 7:
-            r6 = r.copy()
-            ok = _cholesky_solve(G, r6, 6)
-            if ok:
-                r = r6
-        if not ok and n_patch >= 4:
-            ok = _cholesky_solve(G, r, 3)
-            fallback[i] = 1
-        if ok:
-            out[i, 0, 0] = r[1, 0] / h
-            out[i, 0, 1] = r[2, 0] / h
-            out[i, 1, 0] = r[1, 1] / h
-            out[i, 1, 1] = r[2, 1] / h
-        else:
-            fallback[i] = 2
-            w = 0.0
-            s = np.zeros((2, 2))
-            for p in range(indptr[i], indptr[i + 1]):
-                t = node_tris[p]
-                w += area[t]
-                for a in range(2):
-                    for b in range(2):
-                        s[a, b] += area[t] * He[t, a, b]
-            for a in range(2):
-                for b in range(2):
-                    out[i, a, b] = s[a, b] / w
-    return out, fallback
+        G = np.empty((6, 6))
+        r = np.empty((6, 2))
+        r6 = np.empty((6, 2))
+        L = np.empty((6, 6))
+        y = np.empty(6)
+        lo = c * n // n_chunks
+        hi = (c + 1) * n // n_chunks
+        for i in range(lo, hi):
+            if indptr[i + 1] == indptr[i]:
+                continue
+            h00, h01, h10, h11, lev = _fit_node(i, X, U, nb_ptr, nb_idx, min_patch, patch, G, r, r6, L, y)
+            level[i] = lev
+            if lev == 2:
+                # degenerate patch: fall back to the area average of the element gradients
+                w = 0.0
+                h00 = h01 = h10 = h11 = 0.0
+                for p in range(indptr[i], indptr[i + 1]):
+                    t = node_tris[p]
+                    a = area[t]
+                    w += a
+                    h00 += a * He[t, 0, 0]
+                    h01 += a * He[t, 0, 1]
+                    h10 += a * He[t, 1, 0]
+                    h11 += a * He[t, 1, 1]
+                h00 /= w
+                h01 /= w
+                h10 /= w
+                h11 /= w
+            out[i, 0, 0] = h00
+            out[i, 0, 1] = h01
+            out[i, 1, 0] = h10
+            out[i, 1, 1] = h11
+    return out, level
+
+
+def mesh_neighbours(mesh):
+    """Distinct-neighbour CSR of the mesh nodes, built once and kept on the (cached) mesh."""
+    nb = getattr(mesh, "_neighbours", None)
+    if nb is None:
+        nb = node_neighbours(mesh.triangles, mesh.node_indptr, mesh.node_tris)
+        mesh._neighbours = nb
+    return nb
 
 
 def patch_recovery(mesh, U, He, *, min_patch: int = 9):
     """(N, 2, 2) PPR gradient at the nodes from sorted displacements U (N, 2).
 
-    Returns (H, fallback) with fallback (N,) int8: 0 quadratic, 1 linear, 2 area average.
+    The patch is the node and its mesh neighbours, grown by the neighbours'
+    neighbours while it has fewer than ``min_patch`` nodes (so, in practice,
+    the 2-ring: ~19 nodes inside, fewer on the boundary).
+    Returns (H, level) with level (N,) int8: 0 quadratic, 1 linear, 2 area average.
     """
-    return _ppr(mesh.points, U, mesh.triangles, mesh.node_indptr, mesh.node_tris, He, mesh.area, min_patch)
+    nb_ptr, nb_idx = mesh_neighbours(mesh)
+    return _ppr(mesh.points, U, nb_ptr, nb_idx, mesh.node_indptr, mesh.node_tris, He, mesh.area, min_patch)
 
 
 def recover(name: str, mesh, U, He):
