@@ -1,0 +1,102 @@
+"""Contact laws for ONE contact, as small inline numba functions.
+
+Conventions for a contact between i and j (or i and a wall, with j the wall):
+``n`` is the unit vector from i to j, ``t = (-n_y, n_x)`` the tangent,
+overlap ``delta = r_i + r_j - |x_j - x_i|`` (> 0 in contact).  Relative
+velocities are those of j's contact point with respect to i's:
+
+    vn = (v_j - v_i) . n                       (< 0 approaching)
+    vt = (v_j - v_i) . t - (omega_i r_i + omega_j r_j)
+
+Forces returned are scalars along n and t, acting on i as ``-Fn n + Ft t`` and
+on j as the opposite; the tangential force gives torques ``r_i Ft`` on i and
+``r_j Ft`` on j (both the same sign).
+
+* Normal: linear spring-dashpot ``Fn = kn delta - cn vn``.  The spring never
+  pulls (no contact force when delta <= 0).  While delta > 0 the dashpot may
+  make Fn slightly negative at the very end of unloading; this is PFC's
+  default dashpot mode (full normal) and LAMMPS gran/hooke, and it is what makes
+  the restitution exactly ``e`` for ``beta = -ln e / sqrt(pi^2 + ln^2 e)``.
+  Friction and rolling caps use ``max(Fn, 0)``.
+* Tangential: incremental spring with history ``xi`` (m, scalar along t).  In
+  2D the tangent plane is one-dimensional, so keeping xi as a scalar in the
+  contact frame *is* the rotation of the history into the current frame (it
+  turns with the contact).  ``Ft = ks xi + cs vt``, capped at ``mu max(Fn, 0)``
+  (Coulomb); on sliding the spring is reset to ``xi = Ft / ks`` (no elastic
+  energy beyond the cap) -- as PFC's slip.
+* Rolling resistance (optional): spring-slider on the relative rotation
+  ``theta`` (rad) of i with respect to j, ``M = -kr theta`` on i and ``+kr theta``
+  on j, with ``kr = ks r_eff^2`` and cap ``mu_r r_eff max(Fn, 0)``,
+  ``r_eff = r_i r_j / (r_i + r_j)`` (r_i for a wall); the type-A model of
+  Ai et al. (2011) without the viscous part.
+* Contact bond (cohesion) acting in parallel with the contact: normal and shear
+  springs ``kbn``, ``kbs`` at rest when the bond is made (rest distance d0),
+  carrying tension and shear; it breaks irreversibly when its tensile force
+  exceeds the normal strength (mode 1, 'tension') or its shear force the shear
+  strength (mode 2, 'shear'); strengths in N per metre of thickness.  No bond
+  moment (PFC's contact bond).
+"""
+from __future__ import annotations
+
+import math
+
+from numba import njit
+
+from .config import NUMBA_OPTS
+
+INLINE = dict(NUMBA_OPTS, inline="always")
+
+
+@njit(**INLINE)
+def dashpot(beta, m_eff, k):
+    """Dashpot coefficient c = 2 beta sqrt(m_eff k) (kg/s)."""
+    return 2.0 * beta * math.sqrt(m_eff * k)
+
+
+@njit(**INLINE)
+def normal_force(kn, cn, delta, vn):
+    """Normal force magnitude (N, > 0 repulsive) of the spring-dashpot."""
+    return kn * delta - cn * vn
+
+
+@njit(**INLINE)
+def tangential_force(xi, vt, dt, ks, cs, fmax):
+    """Incremental tangential spring + dashpot with a Coulomb cap.
+
+    Returns (Ft, xi_new).  fmax = mu * max(Fn, 0) >= 0.
+    """
+    xi = xi + vt * dt
+    ft = ks * xi + cs * vt
+    if abs(ft) > fmax:
+        ft = math.copysign(fmax, ft)
+        xi = ft / ks if ks > 0.0 else 0.0
+    return ft, xi
+
+
+@njit(**INLINE)
+def rolling_torque(theta, wrel, dt, kr, mmax):
+    """Rolling resistance: returns (M, theta_new); torque -M on i, +M on j."""
+    theta = theta + wrel * dt
+    m = kr * theta
+    if abs(m) > mmax:
+        m = math.copysign(mmax, m)
+        theta = m / kr if kr > 0.0 else 0.0
+    return m, theta
+
+
+@njit(**INLINE)
+def bond_force(d0, dist, xi, vn, vt, dt, kbn, kbs, cbn, cbs, sn, ss):
+    """Contact bond in parallel with the contact.
+
+    Returns (Fn, Ft, xi_new, mode): Fn > 0 compressive, Ft along t (as for the
+    contact), mode 0 intact, 1 broken in tension, 2 broken in shear.  The
+    elastic (spring) parts are compared with the strengths.
+    """
+    xi = xi + vt * dt
+    fn_el = kbn * (d0 - dist)
+    ft_el = kbs * xi
+    if -fn_el > sn:
+        return 0.0, 0.0, 0.0, 1
+    if abs(ft_el) > ss:
+        return 0.0, 0.0, 0.0, 2
+    return fn_el - cbn * vn, ft_el + cbs * vt, xi, 0

@@ -1,0 +1,336 @@
+"""Pair loop, bond loop and wall contacts -> per-contact forces, gathered per particle.
+
+Thread safety and determinism: every parallel loop writes only to its own
+slots.  The pair (and bond) kernels run over the half list (each contact once)
+and store the contact force and the two torques per contact (``fx, fy, ti,
+tj``, arrays of the list's length); ``gather`` then sums, for each particle, the
+contacts where it is the i side (contiguous in the CSR list) and those where
+it is the j side (``rev_k``), always in the same order.  No atomics, no
+per-thread buffers, and the result does not depend on the number of threads
+(bit for bit), which the checkpoint/resume guarantee relies on.  The cost is
+one extra pass over the per-contact arrays, cheaper than computing every
+contact twice with a full list.
+
+Rolling resistance is a separate kernel (``pair_forces_rolling``) sharing the
+inline body with a compile-time constant, so the plain kernel contains no
+rolling code.  Without bonds the bond kernel is never called.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from .config import NUMBA_OPTS, NUMBA_PAR_OPTS
+from .contact import bond_force, dashpot, rolling_torque, tangential_force
+
+INLINE = dict(NUMBA_OPTS, inline="always")
+
+
+@njit(**INLINE)
+def _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
+              kn_t, ks_t, mu_t, beta_t, mur_t, dt, xi, theta, fx, fy, ti, tj, rolling):
+    xi_ = pos[i, 0]
+    yi_ = pos[i, 1]
+    ri = radius[i]
+    mi = mass[i]
+    wi = omega[i]
+    mat_i = material[i] * nmat
+    for k in range(start[i], start[i + 1]):
+        j = pj[k]
+        dx = pos[j, 0] - xi_
+        dy = pos[j, 1] - yi_
+        rj = radius[j]
+        rs = ri + rj
+        d2 = dx * dx + dy * dy
+        if d2 >= rs * rs:
+            xi[k] = 0.0
+            if rolling:
+                theta[k] = 0.0
+            fx[k] = 0.0
+            fy[k] = 0.0
+            ti[k] = 0.0
+            tj[k] = 0.0
+            continue
+        d = math.sqrt(d2)
+        if d > 0.0:
+            nx = dx / d
+            ny = dy / d
+        else:  # coincident centres: any direction will do, pick x
+            nx = 1.0
+            ny = 0.0
+        delta = rs - d
+        dvx = vel[j, 0] - vel[i, 0]
+        dvy = vel[j, 1] - vel[i, 1]
+        vn = dvx * nx + dvy * ny
+        vt = dvy * nx - dvx * ny - (wi * ri + omega[j] * rj)
+        p = mat_i + material[j]
+        kn = kn_t[p]
+        ks = ks_t[p]
+        beta = beta_t[p]
+        mj = mass[j]
+        meff = mi * mj / (mi + mj)
+        if beta > 0.0:
+            cn = dashpot(beta, meff, kn)
+            cs = dashpot(beta, meff, ks)
+        else:
+            cn = 0.0
+            cs = 0.0
+        fn = kn * delta - cn * vn
+        fnp = max(fn, 0.0)
+        ft, xk = tangential_force(xi[k], vt, dt, ks, cs, mu_t[p] * fnp)
+        xi[k] = xk
+        fx[k] = -fn * nx - ft * ny
+        fy[k] = -fn * ny + ft * nx
+        tqi = ri * ft
+        tqj = rj * ft
+        if rolling:
+            reff = ri * rj / rs
+            m, th = rolling_torque(theta[k], wi - omega[j], dt, ks * reff * reff,
+                                   mur_t[p] * reff * fnp)
+            theta[k] = th
+            tqi -= m
+            tqj += m
+        ti[k] = tqi
+        tj[k] = tqj
+
+
+@njit(**NUMBA_PAR_OPTS)
+def pair_forces(pos, vel, omega, radius, mass, material, nmat, start, pj,
+                kn_t, ks_t, mu_t, beta_t, dt, xi, fx, fy, ti, tj):
+    """Contact forces of all listed pairs (no rolling resistance), parallel.
+
+    pos, vel (N, 2); omega, radius, mass (N,); material (N,) int32; start (N+1,),
+    pj (P,) half list; *_t flattened (M*M,) pair tables; xi (P,) tangential
+    history, updated in place.  Outputs (P,): fx, fy force on i (N), ti, tj
+    torques on i and j (N m).
+    """
+    n = start.shape[0] - 1
+    dummy = xi[:0]
+    for i in prange(n):
+        _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
+                  kn_t, ks_t, mu_t, beta_t, beta_t, dt, xi, dummy, fx, fy, ti, tj, False)
+
+
+@njit(**NUMBA_OPTS)
+def pair_forces_serial(pos, vel, omega, radius, mass, material, nmat, start, pj,
+                       kn_t, ks_t, mu_t, beta_t, dt, xi, fx, fy, ti, tj):
+    """Serial twin of ``pair_forces`` (small systems: no thread launch cost)."""
+    n = start.shape[0] - 1
+    dummy = xi[:0]
+    for i in range(n):
+        _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
+                  kn_t, ks_t, mu_t, beta_t, beta_t, dt, xi, dummy, fx, fy, ti, tj, False)
+
+
+@njit(**NUMBA_PAR_OPTS)
+def pair_forces_rolling(pos, vel, omega, radius, mass, material, nmat, start, pj,
+                        kn_t, ks_t, mu_t, beta_t, mur_t, dt, xi, theta, fx, fy, ti, tj):
+    """As ``pair_forces`` plus rolling resistance (theta (P,) rolling history)."""
+    n = start.shape[0] - 1
+    for i in prange(n):
+        _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
+                  kn_t, ks_t, mu_t, beta_t, mur_t, dt, xi, theta, fx, fy, ti, tj, True)
+
+
+@njit(**NUMBA_OPTS)
+def pair_forces_rolling_serial(pos, vel, omega, radius, mass, material, nmat, start, pj,
+                               kn_t, ks_t, mu_t, beta_t, mur_t, dt, xi, theta, fx, fy, ti, tj):
+    """Serial twin of ``pair_forces_rolling``."""
+    n = start.shape[0] - 1
+    for i in range(n):
+        _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
+                  kn_t, ks_t, mu_t, beta_t, mur_t, dt, xi, theta, fx, fy, ti, tj, True)
+
+
+@njit(**INLINE)
+def _bond_row(i, pos, vel, omega, radius, mass, material, nmat, bstart, bj,
+              d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, beta_t, dt, step,
+              fx, fy, ti, tj, break_step, break_mode, break_x, break_y):
+    nbroken = 0
+    for k in range(bstart[i], bstart[i + 1]):
+        if not intact[k]:
+            fx[k] = 0.0
+            fy[k] = 0.0
+            ti[k] = 0.0
+            tj[k] = 0.0
+            continue
+        j = bj[k]
+        dx = pos[j, 0] - pos[i, 0]
+        dy = pos[j, 1] - pos[i, 1]
+        d = math.sqrt(dx * dx + dy * dy)
+        if d > 0.0:
+            nx = dx / d
+            ny = dy / d
+        else:
+            nx = 1.0
+            ny = 0.0
+        ri = radius[i]
+        rj = radius[j]
+        dvx = vel[j, 0] - vel[i, 0]
+        dvy = vel[j, 1] - vel[i, 1]
+        vn = dvx * nx + dvy * ny
+        vt = dvy * nx - dvx * ny - (omega[i] * ri + omega[j] * rj)
+        p = material[i] * nmat + material[j]
+        kbn = kbn_t[p]
+        kbs = kbs_t[p]
+        beta = beta_t[p]
+        meff = mass[i] * mass[j] / (mass[i] + mass[j])
+        cbn = dashpot(beta, meff, kbn) if beta > 0.0 else 0.0
+        cbs = dashpot(beta, meff, kbs) if beta > 0.0 else 0.0
+        fn, ft, xk, mode = bond_force(d0[k], d, xi_b[k], vn, vt, dt, kbn, kbs, cbn, cbs,
+                                      sn_t[p], ss_t[p])
+        xi_b[k] = xk
+        if mode != 0:
+            intact[k] = False
+            break_step[k] = step
+            break_mode[k] = mode
+            s = 0.5 * (d + ri - rj)
+            break_x[k] = pos[i, 0] + s * nx
+            break_y[k] = pos[i, 1] + s * ny
+            nbroken += 1
+        fx[k] = -fn * nx - ft * ny
+        fy[k] = -fn * ny + ft * nx
+        ti[k] = ri * ft
+        tj[k] = rj * ft
+    return nbroken
+
+
+@njit(**NUMBA_PAR_OPTS)
+def bond_forces(pos, vel, omega, radius, mass, material, nmat, bstart, bj,
+                d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, beta_t, dt, step,
+                fx, fy, ti, tj, break_step, break_mode, break_x, break_y):
+    """Forces of the contact bonds (B bonds, CSR by their i particle like the pairs).
+
+    bstart (N+1,), bj (B,); d0 (B,) rest distance (m); xi_b (B,) bond shear
+    displacement; intact (B,) bool.  A bond that breaks this step gets
+    intact False, break_step = step, break_mode 1 (tension) / 2 (shear) and
+    break_x/y the contact point.  Bond tables are the flattened (M*M,) pair
+    tables.  Returns the number of bonds broken this step.
+    """
+    n = bstart.shape[0] - 1
+    nbroken = 0
+    for i in prange(n):
+        nbroken += _bond_row(i, pos, vel, omega, radius, mass, material, nmat, bstart, bj,
+                             d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, beta_t, dt, step,
+                             fx, fy, ti, tj, break_step, break_mode, break_x, break_y)
+    return nbroken
+
+
+@njit(**NUMBA_OPTS)
+def bond_forces_serial(pos, vel, omega, radius, mass, material, nmat, bstart, bj,
+                       d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, beta_t, dt, step,
+                       fx, fy, ti, tj, break_step, break_mode, break_x, break_y):
+    """Serial twin of ``bond_forces``."""
+    n = bstart.shape[0] - 1
+    nbroken = 0
+    for i in range(n):
+        nbroken += _bond_row(i, pos, vel, omega, radius, mass, material, nmat, bstart, bj,
+                             d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, beta_t, dt, step,
+                             fx, fy, ti, tj, break_step, break_mode, break_x, break_y)
+    return nbroken
+
+
+@njit(**INLINE)
+def gather(i, start, rev_start, rev_k, fx, fy, ti, tj):
+    """Sum of the per-contact forces on particle i (fixed order). Returns (Fx, Fy, T)."""
+    sx = 0.0
+    sy = 0.0
+    st = 0.0
+    for k in range(start[i], start[i + 1]):
+        sx += fx[k]
+        sy += fy[k]
+        st += ti[k]
+    for q in range(rev_start[i], rev_start[i + 1]):
+        k = rev_k[q]
+        sx -= fx[k]
+        sy -= fy[k]
+        st += tj[k]
+    return sx, sy, st
+
+
+@njit(**INLINE)
+def wall_contacts(i, pos, vel, omega, radius, mass, mat_i, nmat, wp0, wp1, wvel,
+                  wkn_t, wks_t, wmu_t, wbeta_t, wmur_t, dt, xi_w, theta_w, rolling):
+    """Forces of all walls on particle i; history xi_w/theta_w (N, W) row i updated.
+
+    Wall tables are flattened (W*M,) with entry ``w * nmat + material``.
+    Returns (Fx, Fy, T).
+    """
+    sx = 0.0
+    sy = 0.0
+    st = 0.0
+    px = pos[i, 0]
+    py = pos[i, 1]
+    ri = radius[i]
+    for w in range(wp0.shape[0]):
+        ex = wp1[w, 0] - wp0[w, 0]
+        ey = wp1[w, 1] - wp0[w, 1]
+        s = ((px - wp0[w, 0]) * ex + (py - wp0[w, 1]) * ey) / (ex * ex + ey * ey)
+        s = min(max(s, 0.0), 1.0)
+        dx = wp0[w, 0] + s * ex - px
+        dy = wp0[w, 1] + s * ey - py
+        d2 = dx * dx + dy * dy
+        if d2 >= ri * ri:
+            xi_w[i, w] = 0.0
+            if rolling:
+                theta_w[i, w] = 0.0
+            continue
+        d = math.sqrt(d2)
+        if d > 0.0:
+            nx = dx / d
+            ny = dy / d
+        else:  # centre exactly on the wall: push along the segment's left normal
+            el = math.sqrt(ex * ex + ey * ey)
+            nx = ey / el
+            ny = -ex / el
+        delta = ri - d
+        dvx = wvel[w, 0] - vel[i, 0]
+        dvy = wvel[w, 1] - vel[i, 1]
+        vn = dvx * nx + dvy * ny
+        vt = dvy * nx - dvx * ny - omega[i] * ri
+        p = w * nmat + mat_i
+        kn = wkn_t[p]
+        ks = wks_t[p]
+        beta = wbeta_t[p]
+        m = mass[i]
+        cn = dashpot(beta, m, kn) if beta > 0.0 else 0.0
+        cs = dashpot(beta, m, ks) if beta > 0.0 else 0.0
+        fn = kn * delta - cn * vn
+        fnp = max(fn, 0.0)
+        ft, xk = tangential_force(xi_w[i, w], vt, dt, ks, cs, wmu_t[p] * fnp)
+        xi_w[i, w] = xk
+        sx += -fn * nx - ft * ny
+        sy += -fn * ny + ft * nx
+        st += ri * ft
+        if rolling:
+            mr, th = rolling_torque(theta_w[i, w], omega[i], dt, ks * ri * ri, wmur_t[p] * ri * fnp)
+            theta_w[i, w] = th
+            st -= mr
+    return sx, sy, st
+
+
+@njit(**NUMBA_PAR_OPTS)
+def overlap_count(pos, radius, start, pj):
+    """Number of listed pairs in contact (overlap > 0) per particle (N,) int64 (both sides)."""
+    n = start.shape[0] - 1
+    cnt = np.zeros(n, np.int64)
+    for i in prange(n):
+        for k in range(start[i], start[i + 1]):
+            j = pj[k]
+            dx = pos[j, 0] - pos[i, 0]
+            dy = pos[j, 1] - pos[i, 1]
+            rs = radius[i] + radius[j]
+            if dx * dx + dy * dy < rs * rs:
+                cnt[i] += 1
+    # j sides serially (few operations; keeps the parallel loop race free)
+    for i in range(n):
+        for k in range(start[i], start[i + 1]):
+            j = pj[k]
+            dx = pos[j, 0] - pos[i, 0]
+            dy = pos[j, 1] - pos[i, 1]
+            rs = radius[i] + radius[j]
+            if dx * dx + dy * dy < rs * rs:
+                cnt[j] += 1
+    return cnt

@@ -1,0 +1,607 @@
+"""``Simulation``: orchestration only -- holds state, materials, walls and options,
+runs the step loop and the rebuild policy; all computing is in the kernels.
+
+Step (``_step``):
+
+1. rebuild the neighbour list if flagged (sorts the particles by cell, remaps
+   contact history by pair identity, refreshes the near-wall flags);
+2. pair kernel (plain, or the rolling-resistance variant when rolling is on);
+3. bond kernel, only if bonds exist;
+4. update kernel: gather forces + walls + gravity, local damping, leapfrog, and
+   deterministic reductions of the maximum displacement and of the first
+   particle with a non-finite or runaway velocity;
+5. move the walls; raise ``SimulationError`` before anyone (callback, output)
+   sees a bad state; record broken bonds; flag a rebuild when a particle or a
+   wall has moved more than skin / 2 since the last one.
+
+Particle rows are reordered at rebuilds: identify particles by ``state.ids``.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from fem_strain.errors import InputError
+
+from . import neighbors as nbl
+import numba
+
+from . import config
+from .config import (BOND_GAP_TOLERANCE, DT_SAFETY, LOCAL_DAMPING, NEIGHBOR_CAPACITY,
+                     REDUCE_CHUNK, RUNAWAY_FRACTION, SKIN_FRACTION)
+from . import forces as fk
+from .forces import overlap_count
+from .integrate import check_time_step, critical_time_step, update, update_serial
+from .materials import MaterialTable
+from .state import ParticleState
+from .walls import WallSet
+
+log = logging.getLogger(__name__)
+
+STATE_FORMAT = "dem-simulation-1"
+BREAK_MODES = {1: "tension", 2: "shear"}
+
+
+class SimulationError(RuntimeError):
+    """The run became unphysical (NaN/Inf or runaway velocity).
+
+    Attributes: step (the step that produced the bad state), particle_id,
+    reason.
+    """
+
+    def __init__(self, message, step=None, particle_id=None, reason=None):
+        super().__init__(message)
+        self.step = step
+        self.particle_id = particle_id
+        self.reason = reason
+
+
+@dataclass
+class BrokenBond:
+    step: int
+    x: float
+    y: float
+    i_id: int
+    j_id: int
+    mode: str
+
+
+class Bonds:
+    """Contact bonds as arrays (B,), sorted by their first particle row ``bi``.
+
+    bi, bj rows (bi < bj); d0 rest distance (m); xi shear displacement (m);
+    intact bool; break_step (-1 while intact), break_mode (0, 1 tension,
+    2 shear), break_x, break_y (m).  Broken bonds stay in the arrays.
+    """
+
+    FIELDS = ("bi", "bj", "d0", "xi", "intact", "break_step", "break_mode", "break_x", "break_y")
+
+    def __init__(self, bi, bj, d0):
+        b = len(bi)
+        self.bi = np.asarray(bi, np.int64)
+        self.bj = np.asarray(bj, np.int64)
+        self.d0 = np.asarray(d0, np.float64)
+        self.xi = np.zeros(b)
+        self.intact = np.ones(b, np.bool_)
+        self.break_step = np.full(b, -1, np.int64)
+        self.break_mode = np.zeros(b, np.int8)
+        self.break_x = np.full(b, np.nan)
+        self.break_y = np.full(b, np.nan)
+
+    def __len__(self):
+        return int(self.bi.shape[0])
+
+    @property
+    def n_intact(self) -> int:
+        return int(self.intact.sum())
+
+    def take(self, idx) -> None:
+        for f in self.FIELDS:
+            setattr(self, f, np.ascontiguousarray(getattr(self, f)[idx]))
+
+    def to_dict(self) -> dict:
+        return {f: getattr(self, f).copy() for f in self.FIELDS}
+
+    @classmethod
+    def from_dict(cls, d) -> "Bonds":
+        b = cls(d["bi"], d["bj"], d["d0"])
+        for f in cls.FIELDS:
+            setattr(b, f, np.array(d[f], dtype=getattr(b, f).dtype))
+        return b
+
+
+class Simulation:
+    """A 2D DEM run.
+
+    Parameters
+    ----------
+    state : ParticleState
+    materials : MaterialTable (particles and walls index into it)
+    walls : WallSet, list of Wall, or None
+    dt : time step (s); default ``dt_safety * sqrt(m_min / k_max)``; a value
+        above the stable limit ``2 sqrt(m_min / k_max)`` raises InputError
+        (a ValueError) stating the limit.  k_max is the stiffest normal or shear
+        stiffness of any pair of materials present (particle-particle and
+        particle-wall), plus the bond stiffness for cohesive pairs.
+    gravity : (gx, gy) m/s^2, default (0, 0)
+    local_damping : Cundall alpha, default 0.7 (PFC); 0 for dynamics
+    rolling : rolling resistance on/off; default: on iff a material present has
+        rolling_friction > 0
+    skin : Verlet skin (m), default SKIN_FRACTION * mean radius
+    max_speed : runaway threshold (m/s); default RUNAWAY_FRACTION * r_min / dt
+    parallel : use the parallel kernels; default (None): when N >=
+        config.PARALLEL_MIN_PARTICLES and numba has more than one thread
+        (re-decided at every neighbour-list rebuild).  Results are identical
+        either way.
+    """
+
+    def __init__(self, state: ParticleState, materials: MaterialTable, walls=None, *, dt=None,
+                 dt_safety=DT_SAFETY, gravity=(0.0, 0.0), local_damping=LOCAL_DAMPING,
+                 rolling=None, skin=None, max_speed=None, neighbor_capacity=NEIGHBOR_CAPACITY,
+                 parallel=None):
+        if not isinstance(state, ParticleState):
+            raise InputError("state must be a ParticleState")
+        if not isinstance(materials, MaterialTable):
+            raise InputError("materials must be a MaterialTable")
+        state.validate()
+        if walls is None:
+            walls = WallSet()
+        elif not isinstance(walls, WallSet):
+            walls = WallSet(walls)
+        nmat = len(materials)
+        if state.n and (state.material.min() < 0 or state.material.max() >= nmat):
+            raise InputError(f"state.material out of range 0..{nmat - 1}")
+        if len(walls) and (walls.material.min() < 0 or walls.material.max() >= nmat):
+            raise InputError(f"wall material out of range 0..{nmat - 1}")
+        if not np.all(np.isfinite(materials.kn[np.ix_(np.unique(state.material), np.unique(state.material))])):
+            raise InputError("particle materials need finite kn (only walls may be rigid)")
+        self.state = state
+        self.materials = materials
+        self.walls = walls
+        self.gravity = np.array(gravity, dtype=np.float64).reshape(2)
+        self.local_damping = float(local_damping)
+        if not 0.0 <= self.local_damping < 1.0:
+            raise InputError(f"local_damping must be in [0, 1), got {local_damping}")
+        used = np.unique(state.material)
+        wused = np.unique(walls.material)
+        if rolling is None:
+            rolling = bool(np.any(materials.mur[np.ix_(used, used)] > 0)
+                           or (len(walls) and np.any(materials.mur[np.ix_(wused, used)] > 0)))
+        self.rolling = bool(rolling)
+        rmean = float(state.radius.mean()) if state.n else 1.0
+        self.skin = float(skin) if skin is not None else SKIN_FRACTION * rmean
+        if not self.skin > 0:
+            raise InputError(f"skin must be > 0, got {skin}")
+        self._cap = int(neighbor_capacity)
+        self.parallel = parallel
+        self.k_max = self._k_max()
+        if dt is None:
+            dt = dt_safety * critical_time_step(state.mass, self.k_max)
+        self.dt = check_time_step(float(dt), state.mass, self.k_max)
+        self.max_speed = (float(max_speed) if max_speed is not None
+                          else RUNAWAY_FRACTION * float(state.radius.min()) / self.dt)
+        self.step = 0
+        self.time = 0.0
+        self.bonds = None
+        self.broken_bonds: list[BrokenBond] = []
+        self.kernel_calls = {"rebuild": 0, "pair": 0, "bond": 0, "update": 0}
+        w = len(walls)
+        n = state.n
+        self._xi_w = np.zeros((n, w))
+        self._theta_w = np.zeros((n if self.rolling else 0, w))
+        self._wall_tables()
+        self._nl = None
+        self._list_row_of = None   # list row of each current row (None: identity)
+        self._need_rebuild = True
+        self._wall_travel = 0.0
+        self._args = None
+        self._refresh_inverse()
+
+    # ------------------------------------------------------------------ setup
+    def _k_max(self) -> float:
+        m = self.materials
+        used = np.unique(self.state.material)
+        ix = np.ix_(used, used)
+        k = max(float(m.kn[ix].max()), float(m.ks[ix].max()))
+        kb = m.kn[ix] + m.bond_kn[ix]
+        k = max(k, float(kb.max()), float((m.ks[ix] + m.bond_ks[ix]).max()))
+        if len(self.walls):
+            wix = np.ix_(np.unique(self.walls.material), used)
+            k = max(k, float(m.kn[wix].max()), float(m.ks[wix].max()))
+        return k
+
+    def _wall_tables(self):
+        m = self.materials
+        wm = self.walls.material
+        self._wkn = np.ascontiguousarray(m.kn[wm].ravel())
+        self._wks = np.ascontiguousarray(m.ks[wm].ravel())
+        self._wmu = np.ascontiguousarray(m.mu[wm].ravel())
+        self._wbeta = np.ascontiguousarray(m.beta[wm].ravel())
+        self._wmur = np.ascontiguousarray(m.mur[wm].ravel())
+        self._wall_speed = float(np.max(np.hypot(*self.walls.velocity.T))) if len(self.walls) else 0.0
+
+    def _refresh_inverse(self):
+        st = self.state
+        self._inv_mass = 1.0 / st.mass
+        with np.errstate(divide="ignore"):
+            self._inv_inertia = np.where(np.isinf(st.inertia), 0.0, 1.0 / st.inertia)
+        self._args = None
+
+    # ------------------------------------------------------------ neighbours
+    def _rebuild(self):
+        st = self.state
+        nl = nbl.build(st.pos, st.radius, self.skin, self._cap)
+        self._cap = nl["cap"]
+        order = nl["order"]
+        old = self._nl
+        st.permute(order)
+        self._xi_w = np.ascontiguousarray(self._xi_w[order])
+        if self.rolling:
+            self._theta_w = np.ascontiguousarray(self._theta_w[order])
+        if old is not None:
+            old_of_new = order if self._list_row_of is None else self._list_row_of[order]
+            xi, theta = nbl.remap_history(nl["start"], nl["pj"], old_of_new, old["start"], old["pj"],
+                                          old["xi"], old["theta"], self.rolling)
+        else:
+            p = nl["pj"].shape[0]
+            xi, theta = np.zeros(p), np.zeros(p if self.rolling else 0)
+        nl["xi"], nl["theta"] = xi, theta
+        if self.bonds is not None:
+            new_of_old = np.empty_like(order)
+            new_of_old[order] = np.arange(order.shape[0])
+            self._reindex_bonds(new_of_old)
+        nl["pos_ref"] = st.pos.copy()
+        if len(self.walls):
+            nl["near"] = nbl.near_walls(st.pos, st.radius, self.walls.p0, self.walls.p1, self.skin)
+        else:
+            nl["near"] = np.zeros(st.n, np.bool_)
+        self._nl = nl
+        self._list_row_of = None
+        self._need_rebuild = False
+        self._wall_travel = 0.0
+        self._refresh_inverse()
+        self._alloc_scratch()
+        self.kernel_calls["rebuild"] += 1
+
+    def _alloc_scratch(self):
+        p = self._nl["pj"].shape[0]
+        self._f = [np.empty(p) for _ in range(4)]
+        nch = max(1, -(-self.state.n // REDUCE_CHUNK))
+        self._maxd2 = np.empty(nch)
+        self._bad = np.empty(nch, np.int64)
+        if self.bonds is not None:
+            b = len(self.bonds)
+            self._bf = [np.zeros(b) for _ in range(4)]
+        self._args = None
+
+    def _reindex_bonds(self, new_of_old):
+        """Bond rows after a particle reordering (new_of_old maps old -> new rows)."""
+        b = self.bonds
+        bi = new_of_old[b.bi]
+        bj = new_of_old[b.bj]
+        b.bi = np.minimum(bi, bj)   # d0 and xi are invariant under swapping i and j
+        b.bj = np.maximum(bi, bj)
+        idx = np.lexsort((b.bj, b.bi))
+        b.take(idx)
+        self._bond_index()
+
+    def _bond_index(self):
+        n = self.state.n
+        b = self.bonds
+        self._bstart = np.zeros(n + 1, np.int64)
+        np.cumsum(np.bincount(b.bi, minlength=n), out=self._bstart[1:])
+        self._brev_start, self._brev_k = nbl.reverse_index(b.bj, n)
+
+    # ----------------------------------------------------------------- steps
+    def _use_parallel(self) -> bool:
+        if self.parallel is not None:
+            return bool(self.parallel) and config.PARALLEL
+        return (config.PARALLEL and self.state.n >= config.PARALLEL_MIN_PARTICLES
+                and numba.get_num_threads() > 1)
+
+    def _build_args(self):
+        st, m, nl, w = self.state, self.materials, self._nl, self.walls
+        par = self._use_parallel()
+        if self.rolling:
+            self._pair_kernel = fk.pair_forces_rolling if par else fk.pair_forces_rolling_serial
+        else:
+            self._pair_kernel = fk.pair_forces if par else fk.pair_forces_serial
+        self._bond_kernel = fk.bond_forces if par else fk.bond_forces_serial
+        self._update_kernel = update if par else update_serial
+        nmat = len(m)
+        fx, fy, ti, tj = self._f
+        common = (st.pos, st.vel, st.omega, st.radius, st.mass, st.material, nmat, nl["start"], nl["pj"],
+                  m.kn_flat, m.ks_flat, m.mu_flat, m.beta_flat)
+        if self.rolling:
+            self._pair_args = common + (m.mur_flat, self.dt, nl["xi"], nl["theta"], fx, fy, ti, tj)
+        else:
+            self._pair_args = common + (self.dt, nl["xi"], fx, fy, ti, tj)
+        has_bonds = self.bonds is not None
+        if has_bonds:
+            b = self.bonds
+            bfx, bfy, bti, btj = self._bf
+            self._bond_args = (st.pos, st.vel, st.omega, st.radius, st.mass, st.material, nmat,
+                               self._bstart, b.bj, b.d0, b.xi, b.intact, m.bond_kn_flat, m.bond_ks_flat,
+                               m.bond_sn_flat, m.bond_ss_flat, m.beta_flat, self.dt)
+            self._bond_out = (bfx, bfy, bti, btj, b.break_step, b.break_mode, b.break_x, b.break_y)
+            bargs = (True, self._bstart, self._brev_start, self._brev_k, bfx, bfy, bti, btj)
+        else:
+            z = np.zeros(0)
+            zi = np.zeros(1, np.int64)
+            bargs = (False, zi, zi, zi[:0], z, z, z, z)
+        self._update_args = ((st.pos, st.vel, st.omega, st.radius, st.mass, self._inv_mass,
+                              self._inv_inertia, st.material, nmat, nl["start"], nl["rev_start"],
+                              nl["rev_k"], fx, fy, ti, tj) + bargs
+                             + (len(w) > 0, nl["near"], w.p0, w.p1, w.velocity, self._wkn, self._wks,
+                                self._wmu, self._wbeta, self._wmur, self._xi_w, self._theta_w,
+                                self.rolling, float(self.gravity[0]), float(self.gravity[1]),
+                                self.local_damping, self.dt, nl["pos_ref"], self.max_speed**2,
+                                REDUCE_CHUNK, self._maxd2, self._bad))
+        self._args = True
+
+    def _step(self):
+        if self._need_rebuild:
+            self._rebuild()
+        if self._args is None:
+            self._build_args()
+        self._pair_kernel(*self._pair_args)
+        self.kernel_calls["pair"] += 1
+        nbroken = 0
+        if self.bonds is not None:
+            nbroken = self._bond_kernel(*self._bond_args, self.step + 1, *self._bond_out)
+            self.kernel_calls["bond"] += 1
+        md2, bad = self._update_kernel(*self._update_args)
+        self.kernel_calls["update"] += 1
+        if self._wall_speed > 0.0:
+            dx = self.walls.velocity * self.dt
+            self.walls.p0 += dx
+            self.walls.p1 += dx
+            self._wall_travel += self._wall_speed * self.dt
+        self.step += 1
+        self.time += self.dt
+        if bad >= 0:
+            self._raise_bad(int(bad))
+        if nbroken:
+            self._record_breaks()
+        half = 0.5 * self.skin
+        if md2 > half * half or self._wall_travel > half:
+            self._need_rebuild = True
+
+    def _raise_bad(self, row):
+        st = self.state
+        v = st.vel[row]
+        w = st.omega[row]
+        finite = bool(np.all(np.isfinite(v)) and np.isfinite(w) and np.all(np.isfinite(st.pos[row])))
+        reason = "nan" if not finite else "runaway"
+        what = ("non-finite velocity or position" if not finite else
+                f"runaway speed |v| = {math.hypot(*v):.4g} m/s, |omega r| = {abs(w) * st.radius[row]:.4g} m/s "
+                f"above the limit {self.max_speed:.4g} m/s")
+        raise SimulationError(f"step {self.step}: particle id {int(st.ids[row])}: {what}",
+                              step=self.step, particle_id=int(st.ids[row]), reason=reason)
+
+    def _record_breaks(self):
+        b = self.bonds
+        new = np.flatnonzero(b.break_step == self.step)
+        ids = self.state.ids
+        for k in new:
+            self.broken_bonds.append(BrokenBond(int(self.step), float(b.break_x[k]), float(b.break_y[k]),
+                                                int(ids[b.bi[k]]), int(ids[b.bj[k]]),
+                                                BREAK_MODES[int(b.break_mode[k])]))
+
+    def run(self, n_steps: int, callback=None, callback_every: int = 1) -> None:
+        """Advance ``n_steps`` steps.
+
+        ``callback(sim)`` is called after every step whose global step number is
+        a multiple of ``callback_every`` (so resumed runs call it at the same
+        steps).  A callback returning ``False`` stops the run early.  Raises
+        SimulationError (the state is then the bad one and must not be written).
+        """
+        n_steps = int(n_steps)
+        if n_steps < 0:
+            raise InputError(f"n_steps must be >= 0, got {n_steps}")
+        every = int(callback_every)
+        if callback is not None and every < 1:
+            raise InputError(f"callback_every must be >= 1, got {callback_every}")
+        for _ in range(n_steps):
+            self._step()
+            if callback is not None and self.step % every == 0:
+                if callback(self) is False:
+                    break
+
+    # ------------------------------------------------------------ diagnostics
+    def kinetic_energy(self) -> float:
+        """Translational + rotational kinetic energy (J per m of thickness).
+
+        Uses the stored (half-step) velocities.  Particles with infinite inertia
+        (rotation suppressed) contribute no rotational energy.
+        """
+        st = self.state
+        ek = 0.5 * float(np.sum(st.mass * np.einsum("ij,ij->i", st.vel, st.vel)))
+        fin = np.isfinite(st.inertia)
+        return ek + 0.5 * float(np.sum(st.inertia[fin] * st.omega[fin] ** 2))
+
+    def contact_counts(self) -> np.ndarray:
+        """Particle-particle contacts (overlap > 0) of each particle, current rows (N,)."""
+        if self._nl is None or self._list_row_of is not None:
+            self._rebuild()
+        st = self.state
+        return overlap_count(st.pos, st.radius, self._nl["start"], self._nl["pj"])
+
+    def contacts_per_particle(self) -> float:
+        """Mean number of particle-particle contacts per particle (walls excluded)."""
+        return float(self.contact_counts().mean()) if self.state.n else 0.0
+
+    # ---------------------------------------------------------------- control
+    def set_wall_velocity(self, key, velocity) -> None:
+        """Prescribed velocity (m/s) of a wall given by name or index."""
+        self.walls.set_velocity(key, velocity)
+        self._wall_tables()
+        self._args = None
+
+    def wall_velocity(self, key) -> np.ndarray:
+        return self.walls.velocity[self.walls.index(key)].copy()
+
+    def set_gravity(self, gravity) -> None:
+        self.gravity = np.array(gravity, dtype=np.float64).reshape(2)
+        self._args = None
+
+    def set_local_damping(self, alpha) -> None:
+        if not 0.0 <= alpha < 1.0:
+            raise InputError(f"local_damping must be in [0, 1), got {alpha}")
+        self.local_damping = float(alpha)
+        self._args = None
+
+    def make_bonds(self, mask_or_pairs=None, tolerance: float = BOND_GAP_TOLERANCE) -> int:
+        """Bond touching pairs of cohesive particles; returns the number of new bonds.
+
+        mask_or_pairs: None (all particles), a (N,) bool mask over the current
+        rows (both particles must be in it), or a (K, 2) array of particle ids
+        (those pairs only, if cohesive and touching).  Touching: centre distance
+        below ``r_i + r_j + tolerance * min(r_i, r_j)``.  The rest distance of a
+        bond is the distance at bonding, so making bonds exerts no force.
+        Both materials must be cohesive (bond strengths > 0).
+        """
+        if self._nl is None or self._list_row_of is not None or self._need_rebuild:
+            self._rebuild()
+        st = self.state
+        nl = self._nl
+        if tolerance * float(st.radius.max()) > self.skin:
+            raise InputError(f"bond tolerance {tolerance} x r_max exceeds the Verlet skin {self.skin:.4g} m")
+        n = st.n
+        pi = np.repeat(np.arange(n), np.diff(nl["start"]))
+        pj = nl["pj"]
+        d = np.hypot(*(st.pos[pj] - st.pos[pi]).T)
+        ok = d < st.radius[pi] + st.radius[pj] + tolerance * np.minimum(st.radius[pi], st.radius[pj])
+        ok &= self.materials.cohesive[st.material[pi], st.material[pj]]
+        if mask_or_pairs is not None:
+            a = np.asarray(mask_or_pairs)
+            if a.dtype == np.bool_ and a.shape == (n,):
+                ok &= a[pi] & a[pj]
+            elif a.ndim == 2 and a.shape[1] == 2:
+                row = {int(v): k for k, v in enumerate(st.ids)}
+                try:
+                    r = np.array([[row[int(x)] for x in p] for p in a], dtype=np.int64).reshape(-1, 2)
+                except KeyError as e:
+                    raise InputError(f"make_bonds: unknown particle id {e.args[0]}") from None
+                key = np.minimum(r[:, 0], r[:, 1]) * n + np.maximum(r[:, 0], r[:, 1])
+                ok &= np.isin(pi * n + pj, key)
+            else:
+                raise InputError("make_bonds expects None, a (N,) bool mask or (K, 2) ids")
+        bi, bj, d0 = pi[ok], pj[ok], d[ok]
+        if self.bonds is not None:
+            b = self.bonds
+            fresh = ~np.isin(bi * n + bj, b.bi * n + b.bj)
+            bi, bj, d0 = bi[fresh], bj[fresh], d0[fresh]
+            merged = Bonds(np.concatenate([b.bi, bi]), np.concatenate([b.bj, bj]), np.concatenate([b.d0, d0]))
+            for f in Bonds.FIELDS[3:]:
+                old = getattr(b, f)
+                setattr(merged, f, np.concatenate([old, getattr(merged, f)[len(b):]]))
+            self.bonds = merged
+        else:
+            if bi.size == 0:
+                return 0
+            self.bonds = Bonds(bi, bj, d0)
+        idx = np.lexsort((self.bonds.bj, self.bonds.bi))
+        self.bonds.take(idx)
+        self._bond_index()
+        self._alloc_scratch()
+        log.info("made %d bonds (%d in all)", bi.size, len(self.bonds))
+        return int(bi.size)
+
+    def remove_particles(self, mask) -> int:
+        """Remove the particles of a (N,) bool mask over the current rows (and their bonds)."""
+        st = self.state
+        mask = np.asarray(mask, dtype=np.bool_)
+        if mask.shape != (st.n,):
+            raise InputError(f"remove_particles: mask must have shape ({st.n},), got {mask.shape}")
+        keep = np.flatnonzero(~mask)
+        if keep.size == st.n:
+            return 0
+        st.permute(keep)
+        self._xi_w = np.ascontiguousarray(self._xi_w[keep])
+        if self.rolling:
+            self._theta_w = np.ascontiguousarray(self._theta_w[keep])
+        if self._nl is not None:
+            prev = np.arange(mask.shape[0]) if self._list_row_of is None else self._list_row_of
+            self._list_row_of = prev[keep]
+        if self.bonds is not None:
+            new_of_old = np.full(mask.shape[0], -1, np.int64)
+            new_of_old[keep] = np.arange(keep.size)
+            b = self.bonds
+            alive = (new_of_old[b.bi] >= 0) & (new_of_old[b.bj] >= 0)
+            b.take(np.flatnonzero(alive))
+            self._reindex_bonds(new_of_old)
+        self._need_rebuild = True
+        self._refresh_inverse()
+        self.max_speed = min(self.max_speed, RUNAWAY_FRACTION * float(st.radius.min()) / self.dt) \
+            if st.n else self.max_speed
+        return int(mask.sum())
+
+    # ------------------------------------------------------------ checkpoints
+    def state_dict(self) -> dict:
+        """Everything needed to continue the run bit for bit: plain numpy arrays
+        and scalars (save with ``np.savez``; restore with ``from_state_dict``)."""
+        d = {"format": STATE_FORMAT, "step": self.step, "time": self.time, "dt": self.dt,
+             "gravity": self.gravity.copy(), "local_damping": self.local_damping,
+             "rolling": self.rolling, "skin": self.skin, "max_speed": self.max_speed,
+             "cap": self._cap, "need_rebuild": self._need_rebuild, "wall_travel": self._wall_travel,
+             "materials": json.dumps(self.materials.to_list())}
+        d.update({f"state/{k}": v for k, v in self.state.to_dict().items()})
+        d.update({f"walls/{k}": v for k, v in self.walls.to_dict().items()})
+        d["xi_w"] = self._xi_w.copy()
+        d["theta_w"] = self._theta_w.copy()
+        if self._nl is not None:
+            for k in ("start", "pj", "rev_start", "rev_k", "xi", "theta", "pos_ref", "near"):
+                d[f"nl/{k}"] = self._nl[k].copy()
+        if self._list_row_of is not None:
+            d["list_row_of"] = self._list_row_of.copy()
+        if self.bonds is not None:
+            d.update({f"bonds/{k}": v for k, v in self.bonds.to_dict().items()})
+        bb = self.broken_bonds
+        d["broken/step"] = np.array([b.step for b in bb], np.int64)
+        d["broken/x"] = np.array([b.x for b in bb], np.float64)
+        d["broken/y"] = np.array([b.y for b in bb], np.float64)
+        d["broken/i_id"] = np.array([b.i_id for b in bb], np.int64)
+        d["broken/j_id"] = np.array([b.j_id for b in bb], np.int64)
+        d["broken/mode"] = np.array([1 if b.mode == "tension" else 2 for b in bb], np.int8)
+        return d
+
+    @classmethod
+    def from_state_dict(cls, d) -> "Simulation":
+        """Rebuild a Simulation from ``state_dict()`` (or an npz loaded from it)."""
+        d = dict(d)
+        fmt = str(np.asarray(d.get("format", "")))
+        if fmt != STATE_FORMAT:
+            raise InputError(f"not a {STATE_FORMAT} state (format {fmt!r})")
+        mats = MaterialTable.from_list(json.loads(str(np.asarray(d["materials"]))))
+        state = ParticleState.from_dict({k[6:]: v for k, v in d.items() if k.startswith("state/")})
+        walls = WallSet.from_dict({k[6:]: v for k, v in d.items() if k.startswith("walls/")})
+        sim = cls(state, mats, walls, dt=float(d["dt"]), gravity=np.asarray(d["gravity"]),
+                  local_damping=float(d["local_damping"]), rolling=bool(d["rolling"]),
+                  skin=float(d["skin"]), max_speed=float(d["max_speed"]), neighbor_capacity=int(d["cap"]))
+        sim.step = int(d["step"])
+        sim.time = float(d["time"])
+        sim._need_rebuild = bool(d["need_rebuild"])
+        sim._wall_travel = float(d["wall_travel"])
+        sim._xi_w = np.array(d["xi_w"], np.float64)
+        sim._theta_w = np.array(d["theta_w"], np.float64)
+        if "nl/start" in d:
+            sim._nl = {k: np.array(d[f"nl/{k}"]) for k in
+                       ("start", "pj", "rev_start", "rev_k", "xi", "theta", "pos_ref", "near")}
+            sim._nl["cap"] = sim._cap
+            if "list_row_of" in d:
+                sim._list_row_of = np.array(d["list_row_of"], np.int64)
+        if "bonds/bi" in d:
+            sim.bonds = Bonds.from_dict({k[6:]: v for k, v in d.items() if k.startswith("bonds/")})
+            sim._bond_index()
+        modes = np.asarray(d["broken/mode"])
+        sim.broken_bonds = [BrokenBond(int(s), float(x), float(y), int(i), int(j), BREAK_MODES[int(m)])
+                            for s, x, y, i, j, m in zip(d["broken/step"], d["broken/x"], d["broken/y"],
+                                                        d["broken/i_id"], d["broken/j_id"], modes)]
+        if sim._nl is not None:
+            sim._alloc_scratch()
+        return sim
