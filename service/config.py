@@ -1,0 +1,67 @@
+"""Service settings, read from environment variables (plain dataclass, no extra dependency).
+
+=============================  =========  =================================================
+variable                       default    meaning
+=============================  =========  =================================================
+``FEM_STRAIN_MAX_UPLOAD_MB``   ``256``    largest request body in MiB (both files together);
+                                          larger bodies get ``413`` before they are read
+``FEM_STRAIN_MAX_PARTICLES``   ``2000000`` most particles per file; more gets ``413``
+``FEM_STRAIN_MAX_JOBS``        ``2``      strain jobs run at once (threads); beyond it ``503``
+``FEM_STRAIN_RETRY_AFTER_S``   ``5``      the ``Retry-After`` header of a ``503``
+=============================  =========  =================================================
+
+Memory bound: a job holds its two uploads and its result, so peak memory is about
+``MAX_JOBS * (2 * upload + result)``; lower ``MAX_JOBS`` or ``MAX_UPLOAD_MB`` on a
+small server rather than letting it swap.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, fields
+
+__all__ = ["Settings", "ENV"]
+
+MIB = 1024 * 1024
+
+#: environment variable -> (settings attribute, parser, default as text)
+ENV = {
+    "FEM_STRAIN_MAX_UPLOAD_MB": ("max_upload_bytes", lambda s: int(float(s) * MIB), "256"),
+    "FEM_STRAIN_MAX_PARTICLES": ("max_particles", int, "2000000"),
+    "FEM_STRAIN_MAX_JOBS": ("max_jobs", int, "2"),
+    "FEM_STRAIN_RETRY_AFTER_S": ("retry_after_s", int, "5"),
+}
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Limits of one service instance (see the module docstring for the environment variables)."""
+
+    max_upload_bytes: int = 256 * MIB
+    max_particles: int = 2_000_000
+    max_jobs: int = 2
+    retry_after_s: int = 5
+
+    def __post_init__(self):
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"setting {f.name} must be a positive integer, got {v!r}")
+
+    @classmethod
+    def from_env(cls, environ=None) -> "Settings":
+        """Settings from ``environ`` (default ``os.environ``); ValueError names a bad variable."""
+        environ = os.environ if environ is None else environ
+        kwargs = {}
+        for var, (attr, parse, default) in ENV.items():
+            raw = environ.get(var, default)
+            try:
+                kwargs[attr] = parse(str(raw).strip())
+            except ValueError:
+                raise ValueError(f"environment variable {var}={raw!r} is not a number") from None
+            if kwargs[attr] < 1:
+                raise ValueError(f"environment variable {var}={raw!r} must be positive")
+        return cls(**kwargs)
+
+    @property
+    def max_upload_mb(self) -> float:
+        return self.max_upload_bytes / MIB

@@ -1,0 +1,1 @@
+"""HTTP routes: strain computation, metadata (formats, methods, health) and the web page."""

@@ -1,0 +1,41 @@
+"""GET /healthz, /v1/formats, /v1/methods: generated from the library at request time."""
+from __future__ import annotations
+
+from fastapi import APIRouter, Request
+
+import fem_strain
+from fem_strain.measures import FIELDS, METHOD_FIELDS, public_fields
+
+from ..schemas import HealthResponse, FormatsResponse, MethodsResponse
+
+router = APIRouter()
+
+
+@router.get("/healthz", response_model=HealthResponse, tags=["meta"])
+async def healthz(request: Request):
+    """Liveness: answers on the event loop even while strain jobs run in worker threads."""
+    slots = request.app.state.slots
+    return {"status": "ok", "version": fem_strain.__version__,
+            "jobs": {"running": slots.running, "max": slots.n, "rejected": slots.rejected}}
+
+
+@router.get("/v1/formats", response_model=FormatsResponse, tags=["meta"])
+async def formats():
+    """Particle file formats the service reads (from the library's registry)."""
+    return {"formats": [f for f in fem_strain.formats() if f["can_read"]]}
+
+
+def methods_document() -> dict:
+    """Methods with options (defaults, types, choices) and fields, from ``describe_methods``."""
+    fields = {}
+    for name in public_fields():
+        f = FIELDS.get(name) or METHOD_FIELDS[name]
+        fields[name] = {"kind": f.kind, "description": f.description, "methods": list(f.methods)}
+    return {"methods": fem_strain.describe_methods(), "fields": fields,
+            "default_fields": list(fem_strain.DEFAULT_FIELDS)}
+
+
+@router.get("/v1/methods", response_model=MethodsResponse, tags=["meta"])
+async def methods():
+    """Strain methods, their options with defaults, and the fields each can compute."""
+    return methods_document()

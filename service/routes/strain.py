@@ -1,0 +1,227 @@
+"""POST /v1/strain and POST /v1/strain/plot: multipart uploads in, strain fields out.
+
+The body is parsed here (not by FastAPI's ``File``/``Form`` parameters) so
+that a job slot is taken *before* the upload is read (a full server answers
+503 at once instead of buffering more uploads), and so that every form field
+that is not one of ours is handed to the library as a method option (an
+unknown option is the library's 422, with the list of valid ones).
+"""
+from __future__ import annotations
+
+import time
+
+import anyio
+from fastapi import APIRouter, Request, Response
+from starlette.datastructures import UploadFile
+
+import fem_strain
+from fem_strain import InputError
+from fem_strain.io import format_for
+
+from ..errors import ServiceError
+from ..jobs import OUTPUT_TYPES, PLOT_TYPES, StrainJob, Upload, run_plot, run_strain
+from ..schemas import ErrorResponse, PlotResponse, StrainResponse
+
+__all__ = ["build_router"]
+
+COMMON_FIELDS = ("reference", "current", "method", "fields", "format", "reference_format", "current_format",
+                 "output", "common_only")
+PLOT_FIELDS = ("field", "configuration")
+_NONE = ("", "none", "null")
+_MAX_FORM_FIELDS = 64
+_MAX_TEXT_FIELD = 64 * 1024
+
+
+def _known_formats() -> str:
+    return ", ".join(f"{f['name']} ({' '.join(f['extensions'])})" for f in fem_strain.formats() if f["can_read"])
+
+
+def _one(form, name, default=None):
+    values = form.getlist(name)
+    if not values:
+        return default
+    if len(values) > 1:
+        raise ServiceError(422, "invalid_input", f"form field {name!r} given {len(values)} times; give it once")
+    v = values[0]
+    if isinstance(v, UploadFile) and name not in ("reference", "current"):
+        raise ServiceError(422, "invalid_input", f"form field {name!r} must be a text value, not a file")
+    return v
+
+
+def _parse_bool(name, value) -> bool:
+    low = str(value).strip().lower()
+    if low in ("1", "true", "yes", "on"):
+        return True
+    if low in ("0", "false", "no", "off", ""):
+        return False
+    raise ServiceError(422, "invalid_input", f"form field {name!r} must be true or false, got {value!r}")
+
+
+def _negotiate(request: Request, output, choices: dict, default: str) -> str:
+    """The output format from the ``output`` field, else the Accept header (q-values honoured)."""
+    if output is not None:
+        out = str(output).strip().lower()
+        if out not in choices:
+            raise ServiceError(422, "invalid_input", f"output must be one of {', '.join(choices)}; got {output!r}")
+        return out
+    accept = request.headers.get("accept", "")
+    if not accept.strip():
+        return default
+    by_type = {media: name for name, (media, _) in choices.items()}
+    ranked = []
+    for k, item in enumerate(accept.split(",")):
+        parts = [p.strip() for p in item.split(";")]
+        media, q = parts[0].lower(), 1.0
+        for p in parts[1:]:
+            if p.startswith("q="):
+                try:
+                    q = float(p[2:])
+                except ValueError:
+                    q = 0.0
+        if q > 0:
+            ranked.append((-q, k, media))
+    for _, _, media in sorted(ranked):
+        if media in by_type:
+            return by_type[media]
+        if media in ("*/*", "application/*"):
+            return default
+    raise ServiceError(406, "not_acceptable",
+                       f"cannot produce any of Accept: {accept!r}; available: "
+                       + ", ".join(m for m, _ in choices.values()) + " (or use the output form field)")
+
+
+async def _upload(form, name: str, explicit_format) -> Upload:
+    v = _one(form, name)
+    if v is None:
+        raise ServiceError(422, "missing_field",
+                           f"missing file {name!r}: POST multipart/form-data with files 'reference' and 'current'",
+                           {"file": name})
+    if not isinstance(v, UploadFile):
+        raise ServiceError(422, "missing_field", f"form field {name!r} must be a file upload, not a text value",
+                           {"file": name})
+    filename = v.filename or None
+    try:
+        fmt = format_for(filename, explicit_format)
+    except InputError as e:
+        raise ServiceError(415, "unsupported_format",
+                           f"{name} file {filename!r}: cannot tell its format ({e}); name the file with a known "
+                           f"extension or send the 'format' form field",
+                           {"file": name, "filename": filename, "known_formats": _known_formats()}) from None
+    data = await v.read()
+    return Upload(field=name, filename=filename, data=data, format=fmt)
+
+
+async def _parse(request: Request, reserved: tuple[str, ...], output_choices: dict, default_output: str):
+    started = time.perf_counter()
+    form = await request.form(max_files=2, max_fields=_MAX_FORM_FIELDS, max_part_size=_MAX_TEXT_FIELD)
+    try:
+        fmt = _one(form, "format")
+        fmt = None if fmt is None or str(fmt).strip().lower() in _NONE else str(fmt).strip()
+        ref_fmt = _one(form, "reference_format") or fmt
+        cur_fmt = _one(form, "current_format") or fmt
+        method = str(_one(form, "method", "fem")).strip() or "fem"
+        fields = _one(form, "fields")
+        fields = None if fields is None or str(fields).strip() == "" else str(fields)
+        output = _negotiate(request, _one(form, "output"), output_choices, default_output)
+        common_only = _parse_bool("common_only", _one(form, "common_only", "false"))
+        options = {}
+        for key in form.keys():
+            if key in reserved or key in options:
+                continue
+            v = _one(form, key)
+            options[key] = None if str(v).strip().lower() in _NONE else str(v).strip()
+        extra = {k: _one(form, k) for k in reserved if k not in COMMON_FIELDS}
+        reference = await _upload(form, "reference", ref_fmt)
+        current = await _upload(form, "current", cur_fmt)
+    finally:
+        await form.close()  # spooled upload buffers are released even when parsing fails
+    job = StrainJob(reference, current, method, fields, options, common_only, output, started)
+    return job, extra
+
+
+def _response(body: bytes, media: str, filename: str, n: int, started: float) -> Response:
+    headers = {"X-Particles": str(n), "X-Elapsed-Seconds": f"{time.perf_counter() - started:.6f}"}
+    if not media.startswith("application/json"):
+        headers["Content-Disposition"] = f'attachment; filename="{filename}"'
+    return Response(content=body, media_type=media, headers=headers)
+
+
+def _form_schema(plot: bool) -> dict:
+    """OpenAPI multipart schema, with method options generated from the library."""
+    opts = {}
+    for m in fem_strain.describe_methods():
+        for o in m["options"]:
+            opts.setdefault(o["name"], f"{m['name']}: {o['description']} (default {o['default']!r})")
+    props = {
+        "reference": {"type": "string", "format": "binary", "description": "reference (undeformed) particle file"},
+        "current": {"type": "string", "format": "binary", "description": "current (deformed) particle file"},
+        "method": {"type": "string", "default": "fem", "enum": [m["name"] for m in fem_strain.describe_methods()]},
+        "fields": {"type": "string", "description": "comma list of fields; default "
+                   + ",".join(fem_strain.DEFAULT_FIELDS) + " (see GET /v1/methods)"},
+        "format": {"type": "string", "description": "input format of both files (default: from the file names)"},
+        "reference_format": {"type": "string"},
+        "current_format": {"type": "string"},
+        "common_only": {"type": "boolean", "default": False,
+                        "description": "analyse the particles present in both files instead of refusing different ids"},
+    }
+    if plot:
+        props["field"] = {"type": "string", "default": "E12", "description": "scalar field to draw"}
+        props["configuration"] = {"type": "string", "enum": ["current", "reference"], "default": "current"}
+        props["output"] = {"type": "string", "enum": list(PLOT_TYPES), "description": "default: from Accept, else png"}
+    else:
+        props["output"] = {"type": "string", "enum": list(OUTPUT_TYPES), "description": "default: from Accept, else json"}
+    for name, desc in opts.items():
+        props.setdefault(name, {"type": "string", "description": "method option, " + desc})
+    return {"requestBody": {"required": True, "content": {"multipart/form-data": {
+        "schema": {"type": "object", "required": ["reference", "current"], "properties": props}}}}}
+
+
+_ERRORS = {s: {"model": ErrorResponse} for s in (406, 413, 415, 422, 503)}
+
+
+def build_router() -> APIRouter:
+    router = APIRouter(tags=["strain"])
+
+    @router.post(
+        "/v1/strain",
+        openapi_extra=_form_schema(False),
+        responses={200: {"model": StrainResponse, "content": {m: {} for m, _ in OUTPUT_TYPES.values()}},
+                   **_ERRORS},
+        response_class=Response,
+    )
+    async def strain(request: Request):
+        """Strain of `current` relative to `reference` (multipart upload).
+
+        Response by the `output` field or the Accept header: JSON (default;
+        NaN as null, tensors as [T11, T12, T21, T22] per particle), NPZ, VTU
+        or CSV (the library's writers). Every other form field is a method
+        option (see GET /v1/methods)."""
+        state = request.app.state
+        with state.slots.slot():
+            job, _ = await _parse(request, COMMON_FIELDS, OUTPUT_TYPES, "json")
+            body, media, fname, n = await anyio.to_thread.run_sync(run_strain, job, state.settings,
+                                                                   limiter=state.limiter)
+        return _response(body, media, fname, n, job.started)
+
+    @router.post(
+        "/v1/strain/plot",
+        openapi_extra=_form_schema(True),
+        responses={200: {"model": PlotResponse, "content": {"image/png": {}}}, **_ERRORS},
+        response_class=Response,
+    )
+    async def strain_plot(request: Request):
+        """A PNG strain map of one scalar field on the deformed configuration (matplotlib), or with
+        `output=json` that PNG base64-encoded plus summary statistics (used by the web page)."""
+        state = request.app.state
+        with state.slots.slot():
+            job, extra = await _parse(request, COMMON_FIELDS + PLOT_FIELDS, PLOT_TYPES, "png")
+            field = str(extra.get("field") or "E12").strip()
+            configuration = str(extra.get("configuration") or "current").strip()
+            if configuration not in ("current", "reference"):
+                raise ServiceError(422, "invalid_input",
+                                   f"configuration must be 'current' or 'reference', got {configuration!r}")
+            body, media, fname, n = await anyio.to_thread.run_sync(run_plot, job, state.settings, field,
+                                                                   configuration, limiter=state.limiter)
+        return _response(body, media, fname, n, job.started)
+
+    return router
