@@ -7,7 +7,8 @@
    spacing (:func:`mean_spacing`); or ``grid_shape = (nx, ny)``. An extent
    smaller than ``h`` (a strip) is widened symmetrically to ``h``.
 2. The displacement at each node is the inverse-distance-weighted mean
-   (weights ``d^-power``) of the ``k`` nearest particles (``scipy.spatial.cKDTree``).
+   (weights ``d^-power``) of the ``k`` nearest particles (a fused numba
+   cell-list search, or ``scipy.spatial.cKDTree.query`` with ``knn="kdtree"``).
    A node closer than ``1e-12 h`` to a particle takes that particle's
    displacement (no division by zero). A node farther than
    ``mask_distance`` (default 1.5 mean spacings) from its nearest particle is
@@ -41,6 +42,7 @@ from scipy.spatial import cKDTree
 
 from ..errors import InputError
 from . import MethodOutput, Option, at_least, positive
+from .lsq import cell_sort, mean_spacing, take_rows
 
 NAME = "fd"
 DESCRIPTION = "finite differences on a regular reference grid (IDW of particle displacements to the nodes, 2nd-order differences, bilinear back to the particles)"
@@ -58,24 +60,9 @@ OPTIONS = (
     Option("k", 8, int, "number of nearest particles in the inverse-distance weighting", check=at_least(3)),
     Option("power", 2.0, float, "inverse-distance weighting exponent (weights d^-power)", check=positive),
     Option("mask_distance", 1.5, float, "mask grid nodes farther than mask_distance x mean spacing from the nearest particle", check=positive),
+    Option("knn", "cells", str, "nearest-particle search: cells (fused numba cell-list kernel) or kdtree (scipy cKDTree.query)", choices=("cells", "kdtree")),
     Option("grid_fields", True, bool, "also evaluate the requested fields on the grid nodes (result.grid)"),
 )
-
-
-def mean_spacing(X: np.ndarray) -> float:
-    """Mean particle spacing ``sqrt(A / N)`` (m) of the cloud ``X`` (N, 2).
-
-    ``A`` is the bounding-box area, with the smaller extent floored at
-    ``Lmax / N`` so that a (nearly) collinear cloud gets its 1D spacing
-    ``Lmax / N`` instead of zero.
-    """
-    n = X.shape[0]
-    ext = X.max(axis=0) - X.min(axis=0)
-    lmax = float(ext.max())
-    if not lmax > 0.0:
-        raise InputError("all reference positions coincide; the particle spacing is zero")
-    lmin = max(float(ext.min()), lmax / n)
-    return float(np.sqrt(lmax * lmin / n))
 
 
 def make_grid(X, h=None, shape=None):
@@ -142,6 +129,95 @@ def idw(u, dist, idx, power, hit_tol, mask_dist):
             s1 += w * u[j, 1]
         U[a, 0] = s0 / s
         U[a, 1] = s1 / s
+    return U, masked
+
+
+@numba.njit(parallel=True, cache=True, nogil=True)
+def idw_cells(P, u, start, ncx, ncy, cell, nx, ny, hx, hy, k, power, hit_tol, mask_dist):
+    """Fused k-nearest search + inverse-distance weighting at the nodes of an (ny, nx) grid.
+
+    P, u: (N, 2) cell-sorted particle positions (relative to the grid origin,
+    >= 0) and displacements; start: (ncx * ncy + 1,) cell starts for square
+    cells of size ``cell``. Node (i, j) sits at (i hx, j hy). The search grows
+    Chebyshev rings of cells around the node's cell and stops once the k-th
+    distance is within the ring's guaranteed clearance (``r * cell``), or once
+    that clearance exceeds ``mask_dist`` with nothing found (masked node).
+    Returns U (M, 2) (NaN at masked nodes) and masked (M,), M = nx * ny,
+    identical to :func:`idw` on ``cKDTree.query`` neighbours (up to ties).
+    """
+    m = nx * ny
+    U = np.empty((m, 2))
+    masked = np.zeros(m, dtype=np.bool_)
+    rmax = max(ncx, ncy)
+    for j in numba.prange(ny):
+        bd = np.empty(k)
+        bi = np.empty(k, dtype=np.int64)
+        gy = j * hy
+        cy = min(int(gy / cell), ncy - 1)
+        for i in range(nx):
+            gx = i * hx
+            cx = min(int(gx / cell), ncx - 1)
+            cnt = 0
+            r = 0
+            while True:
+                for yy in range(cy - r, cy + r + 1):
+                    if yy < 0 or yy >= ncy:
+                        continue
+                    edge_y = yy == cy - r or yy == cy + r
+                    xstep = 1 if edge_y else 2 * r
+                    for xx in range(cx - r, cx + r + 1, max(xstep, 1)):
+                        if xx < 0 or xx >= ncx:
+                            continue
+                        c = yy * ncx + xx
+                        for q in range(start[c], start[c + 1]):
+                            dx = P[q, 0] - gx
+                            dy = P[q, 1] - gy
+                            d2 = dx * dx + dy * dy
+                            if cnt < k:
+                                t = cnt
+                                cnt += 1
+                            elif d2 < bd[k - 1]:
+                                t = k - 1
+                            else:
+                                continue
+                            # insertion into the sorted top-k
+                            while t > 0 and bd[t - 1] > d2:
+                                bd[t] = bd[t - 1]
+                                bi[t] = bi[t - 1]
+                                t -= 1
+                            bd[t] = d2
+                            bi[t] = q
+                clear = r * cell
+                if cnt == k and bd[k - 1] <= clear * clear:
+                    break
+                if cnt > 0 and bd[0] > mask_dist * mask_dist and clear * clear >= bd[0]:
+                    break  # the nearest is known exactly and too far: masked
+                if cnt == 0 and clear > mask_dist:
+                    break
+                if r > rmax:
+                    break
+                r += 1
+            a = j * nx + i
+            if cnt == 0 or bd[0] > mask_dist * mask_dist:
+                masked[a] = True
+                U[a, 0] = np.nan
+                U[a, 1] = np.nan
+                continue
+            d0 = np.sqrt(bd[0])
+            if d0 <= hit_tol:
+                U[a, 0] = u[bi[0], 0]
+                U[a, 1] = u[bi[0], 1]
+                continue
+            s = 0.0
+            s0 = 0.0
+            s1 = 0.0
+            for b in range(cnt):
+                w = (d0 / np.sqrt(bd[b])) ** power
+                s += w
+                s0 += w * u[bi[b], 0]
+                s1 += w * u[bi[b], 1]
+            U[a, 0] = s0 / s
+            U[a, 1] = s1 / s
     return U, masked
 
 
@@ -247,7 +323,7 @@ def grid_to_particles(X, Hn, valid, x0, y0, hx, hy, nx, ny):
 
 
 def compute(X, x, *, radius=None, fields=(), grid_spacing=None, grid_shape=None, k=8, power=2.0,
-            mask_distance=1.5, grid_fields=True) -> MethodOutput:
+            mask_distance=1.5, knn="cells", grid_fields=True) -> MethodOutput:
     """X, x: (N, 2) paired reference/current positions (m). Returns H per particle (N, 2, 2)."""
     if grid_spacing is not None and grid_shape is not None:
         raise InputError("give either grid_spacing or grid_shape for method 'fd', not both")
@@ -262,22 +338,38 @@ def compute(X, x, *, radius=None, fields=(), grid_spacing=None, grid_shape=None,
     u = x - X
     gx = np.arange(nx) * hx
     gy = np.arange(ny) * hy
-    nodes = np.empty((nx * ny, 2))
-    nodes[:, 0] = np.tile(gx, ny)
-    nodes[:, 1] = np.repeat(gy, nx)
     timings["grid"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     kk = min(k, n)
-    tree = cKDTree(Xr, balanced_tree=False, compact_nodes=False)
-    dist, idx = tree.query(nodes, k=kk, workers=-1)
-    if kk == 1:
-        dist, idx = dist[:, None], idx[:, None]
-    timings["idw_query"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    Un, masked = idw(u, dist, idx.astype(np.int64, copy=False), float(power), 1e-12 * min(hx, hy), mask_distance * s)
-    timings["idw"] = time.perf_counter() - t0
+    hit_tol = 1e-12 * min(hx, hy)
+    if knn == "cells":
+        # cell list: about one particle per cell, in a spatially coherent order
+        # the cells cover every node, so a ring's clearance r * cell holds for all of them
+        ext = np.maximum(Xr.max(axis=0), [(nx - 1) * hx, (ny - 1) * hy])
+        cell = s
+        ncx = int(ext[0] / cell) + 1
+        ncy = int(ext[1] / cell) + 1
+        perm, start = cell_sort(Xr, cell, ncx, ncy)
+        Ps = take_rows(Xr, perm)
+        us = take_rows(u, perm)
+        timings["idw_sort"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        Un, masked = idw_cells(Ps, us, start, ncx, ncy, cell, nx, ny, hx, hy, kk, float(power), hit_tol,
+                               mask_distance * s)
+        timings["idw"] = time.perf_counter() - t0
+    else:
+        nodes = np.empty((nx * ny, 2))
+        nodes[:, 0] = np.tile(gx, ny)
+        nodes[:, 1] = np.repeat(gy, nx)
+        tree = cKDTree(Xr, balanced_tree=False, compact_nodes=False)
+        dist, idx = tree.query(nodes, k=kk, workers=-1)
+        if kk == 1:
+            dist, idx = dist[:, None], idx[:, None]
+        timings["idw_query"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        Un, masked = idw(u, dist, idx.astype(np.int64, copy=False), float(power), hit_tol, mask_distance * s)
+        timings["idw"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     Hn, valid, order = grid_gradient(

@@ -40,7 +40,6 @@ from scipy.spatial import cKDTree
 
 from ..errors import InputError
 from . import MethodOutput, Option, at_least, positive
-from .fd import mean_spacing
 
 NAME = "lsq"
 DESCRIPTION = "local least-squares fit of F to the neighbours' relative motion (Falk & Langer / OVITO atomic strain), with D2min"
@@ -52,6 +51,33 @@ OPTIONS = (
     Option("min_neighbours", 3, int, "flag particles with fewer neighbours than this", check=at_least(2)),
     Option("rcond", 1e-6, float, "flag a neighbourhood as collinear when lambda_min(V) < rcond * lambda_max(V)", check=lambda v: None if 0 < v < 1 else "must be in (0, 1)"),
 )
+
+
+def mean_spacing(X: np.ndarray) -> float:
+    """Mean particle spacing ``sqrt(A / N)`` (m) of the cloud ``X`` (N, 2).
+
+    ``A`` is the bounding-box area, with the smaller extent floored at
+    ``Lmax / N`` so that a (nearly) collinear cloud gets its 1D spacing
+    ``Lmax / N`` instead of zero. Shared by the FD and LSQ defaults.
+    """
+    n = X.shape[0]
+    ext = X.max(axis=0) - X.min(axis=0)
+    lmax = float(ext.max())
+    if not lmax > 0.0:
+        raise InputError("all reference positions coincide; the particle spacing is zero")
+    lmin = max(float(ext.min()), lmax / n)
+    return float(np.sqrt(lmax * lmin / n))
+
+
+@numba.njit(parallel=True, cache=True, nogil=True)
+def take_rows(A, order):
+    """A[order] for A (N, 2) float64, as a parallel gather."""
+    out = np.empty((order.shape[0], 2))
+    for p in numba.prange(order.shape[0]):
+        q = order[p]
+        out[p, 0] = A[q, 0]
+        out[p, 1] = A[q, 1]
+    return out
 
 
 @numba.njit(cache=True, nogil=True)
