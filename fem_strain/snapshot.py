@@ -191,6 +191,8 @@ class Snapshot:
             raise InputError(f"attrs[{name!r}]: expected shape ({n},) (one per particle), got {arr.shape}")
         if not arr.dtype.isnative:  # e.g. big-endian arrays from legacy VTK files
             arr = arr.astype(arr.dtype.newbyteorder("="))
+        if arr.dtype.kind == "f" and arr.dtype not in (np.float32, np.float64):
+            arr = arr.astype(np.float64)  # float16 / longdouble: no file format stores them
         return arr
 
     @staticmethod

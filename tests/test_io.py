@@ -489,3 +489,23 @@ def test_fuzz_mutated_valid_files(ext, data):
         else:
             del raw[i:]
     _read_or_read_error(bytes(raw), _FORMAT_OF[ext])
+
+
+@pytest.mark.parametrize("ext", EXTS)
+def test_attr_dtypes_survive_as_values(tmp_path, ext):
+    n = 5
+    attrs = {"flag": np.array([True, False, True, True, False]), "f32": np.linspace(0, 1, n, dtype=np.float32),
+             "u8": np.arange(n, dtype=np.uint8), "half": np.ones(n, dtype=np.float16)}
+    s = Snapshot(np.random.default_rng(0).random((n, 2)), attrs=attrs)
+    assert s.attrs["half"].dtype == np.float64
+    p = tmp_path / ("d" + ext)
+    write_snapshot(s, p)
+    r = read_snapshot(p)
+    for k, v in s.attrs.items():
+        np.testing.assert_array_equal(r.attrs[k].astype(np.float64), v.astype(np.float64))
+
+
+def test_csv_whitespace_only_lines_are_blank(tmp_path):
+    p = tmp_path / "w.csv"
+    p.write_text("x,y\n1,2\n   \n3,4\n")
+    assert read_snapshot(p).positions.tolist() == [[1, 2], [3, 4]]

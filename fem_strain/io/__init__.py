@@ -224,6 +224,8 @@ def write_snapshot(snapshot: Snapshot, path, format: str | None = None) -> None:
     """
     if not isinstance(snapshot, Snapshot):
         raise InputError(f"write_snapshot expects a Snapshot, got {type(snapshot).__name__}")
+    if not isinstance(path, (str, os.PathLike)):
+        raise InputError(f"write_snapshot needs a file path, got {type(path).__name__}")
     path = Path(path)
     name = format_for(path, format)
     spec = _FORMATS[name]

@@ -15,6 +15,7 @@ import re
 
 import numpy as np
 
+from ..errors import ReadError
 from ..snapshot import Snapshot
 from ._text import LineReader, column_values, format_rows, open_write, parse_block, show, unique_attr_name
 
@@ -59,9 +60,16 @@ def read(stream, source: str, frame: int = 0) -> Snapshot:
 
     block, _ = lr.read_lines(1 << 62)  # the rest of the file
     first = header_line + 1
-    line_numbers = None
-    if b"#" in block or b"\n\n" in block or b"\n\r\n" in block or block.startswith((b"\n", b"\r\n")):
-        # Slow path only when comment or blank lines are interleaved: keep the real line numbers.
+    what = ",".join(names)
+    table = None
+    if b"#" not in block:
+        nrows = block.count(b"\n") + (0 if block.endswith(b"\n") or not block else 1)
+        try:
+            table = parse_block(block, nrows, len(names), lr, first, ",", what)
+        except ReadError:
+            table = None  # maybe blank lines: retry below, which also names the bad line
+    if table is None:
+        # Comment or blank lines interleaved: drop them, keeping the real line numbers.
         keep, line_numbers = [], []
         for k, raw in enumerate(block.split(b"\n")):
             s = raw.strip()
@@ -73,12 +81,10 @@ def read(stream, source: str, frame: int = 0) -> Snapshot:
             keep.append(raw)
             line_numbers.append(first + k)
         block = b"\n".join(keep) + (b"\n" if keep else b"")
-    nrows = block.count(b"\n") + (0 if block.endswith(b"\n") or not block else 1)
-    what = ",".join(names)
-    table = parse_block(block, nrows, len(names), lr, first, ",", what, line_numbers)
+        table = parse_block(block, len(keep), len(names), lr, first, ",", what, line_numbers)
 
     cols = {n: table[:, j] for j, n in enumerate(names)}
-    pos = np.column_stack([cols["x"], cols["y"]]) if nrows else np.empty((0, 2))
+    pos = np.column_stack([cols["x"], cols["y"]]) if len(table) else np.empty((0, 2))
     ids = cols.get("id")
     radius = cols.get("radius")
     attrs, taken = {}, set()

@@ -57,7 +57,7 @@ def read(stream, source: str, frame: int = 0) -> Snapshot:
         raise ReadError(f"{source}: frame {frame} requested, but a VTK file holds 1 frame")
     data = stream.read()
     fmt = _sniff(data, source)
-    if _UNSAFE_XML.search(data):
+    if fmt == "vtu" and _UNSAFE_XML.search(data):
         raise ReadError(f"{source}: XML with a DOCTYPE/ENTITY declaration is refused (entity expansion risk)")
     fd, tmp = tempfile.mkstemp(suffix="." + fmt)
     try:
@@ -123,7 +123,8 @@ def write(snapshot: Snapshot, path) -> None:
     point_data = {"id": snapshot.ids}
     if snapshot.radius is not None:
         point_data["radius"] = snapshot.radius
-    point_data.update(snapshot.attrs)
+    for k, v in snapshot.attrs.items():
+        point_data[k] = v.astype(np.uint8) if v.dtype == bool else v  # VTK has no bool arrays
     field_data = {}
     if snapshot.step is not None:
         field_data["step"] = np.array([snapshot.step], dtype=np.int64)
