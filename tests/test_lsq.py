@@ -1,0 +1,138 @@
+"""method="lsq": least-squares F against a slow twin, closed forms, flags, and OVITO's AtomicStrainModifier."""
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from fem_strain.methods import lsq
+from fem_strain.strain import compute_strain
+
+
+def _cloud(n=400, seed=0):
+    rng = np.random.default_rng(seed)
+    return rng.uniform(0.0, 1.0, (n, 2))
+
+
+def _deform(X, seed=1):
+    rng = np.random.default_rng(seed)
+    x = X + 0.1 * np.column_stack([X[:, 0] ** 2, np.sin(3.0 * X[:, 1])])
+    return x + 0.003 * rng.normal(size=X.shape)
+
+
+def _twin(X, x, cutoff=None, k=None):
+    """Obviously-correct per-particle least squares with numpy (lstsq), slow."""
+    tree = cKDTree(X)
+    H = np.full((len(X), 2, 2), np.nan)
+    d2 = np.full(len(X), np.nan)
+    for i in range(len(X)):
+        if k is None:
+            nb = [j for j in tree.query_ball_point(X[i], cutoff) if j != i and np.sum((X[j] - X[i]) ** 2) < cutoff ** 2]
+        else:
+            nb = [j for j in tree.query(X[i], k + 1)[1] if j != i][:k]
+        if len(nb) < 3:
+            continue
+        D = X[nb] - X[i]
+        d = x[nb] - x[i]
+        Ft, *_ = np.linalg.lstsq(D, d, rcond=None)  # d ~ D F^T
+        H[i] = Ft.T - np.eye(2)
+        d2[i] = np.sum((d - D @ Ft) ** 2)
+    return H, d2
+
+
+def test_matches_slow_twin_cutoff_and_knn():
+    X = _cloud()
+    x = _deform(X)
+    H0, d0 = _twin(X, x, cutoff=0.12)
+    out = lsq.compute(X, x, fields=("d2min",), cutoff=0.12)
+    ok = np.isfinite(d0)
+    assert ok.sum() > 390
+    np.testing.assert_array_equal(ok, ~(out.flags["too_few_neighbours"] | out.flags["collinear"]))
+    np.testing.assert_allclose(out.H[ok], H0[ok], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(out.extra["d2min"][ok], d0[ok], rtol=1e-9, atol=1e-18)
+    H1, d1 = _twin(X, x, k=7)
+    outk = lsq.compute(X, x, fields=("d2min",), k=7)
+    np.testing.assert_allclose(outk.H, H1, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(outk.extra["d2min"], d1, rtol=1e-9, atol=1e-18)
+
+
+def test_affine_is_exact_and_d2min_zero():
+    X = _cloud(2000, seed=3)
+    A = np.array([[1.3, 0.4], [-0.2, 0.8]])
+    r = compute_strain(X, X @ A.T + [5.0, -2.0], method="lsq", fields=("F", "E11", "d2min"), warn=False)
+    ok = r.valid
+    assert ok.sum() >= 1990  # a uniform random cloud has a few isolated points
+    np.testing.assert_allclose(r["F"][ok], np.broadcast_to(A, (ok.sum(), 2, 2)), atol=1e-12)
+    assert np.max(r["d2min"][ok]) < 1e-24
+    # non-affine noise shows up in D2min, of the order of (neighbours) x noise^2
+    rng = np.random.default_rng(0)
+    r2 = compute_strain(X, X @ A.T + 1e-3 * rng.normal(size=X.shape), method="lsq", fields=("d2min",), warn=False)
+    assert 1e-7 < np.nanmedian(r2["d2min"]) < 1e-4
+
+
+def test_flags_too_few_and_collinear():
+    X = _cloud(500, seed=4)
+    X = np.vstack([X, [[5.0, 5.0]], [[5.0 + 1e-3 * t, 8.0] for t in range(6)]])  # isolated, and a collinear row
+    x = X * 1.1
+    r = compute_strain(X, x, method="lsq", fields=("E11",), cutoff=0.15, warn=False)
+    assert r.flags["too_few_neighbours"][500]
+    assert r.flags["collinear"][501:].all()
+    assert np.isnan(r["E11"][500:]).all()
+    assert r.valid[:500].sum() >= 495
+    np.testing.assert_allclose(r["E11"][r.valid], 0.5 * (1.1 ** 2 - 1.0), atol=1e-12)
+
+
+def test_spatial_order_does_not_matter():
+    X = _cloud(3000, seed=5)
+    x = _deform(X)
+    p = np.random.default_rng(1).permutation(3000)
+    a = lsq.compute(X, x, fields=(), cutoff_factor=2.5).H
+    b = lsq.compute(X[p], x[p], fields=(), cutoff_factor=2.5).H
+    np.testing.assert_allclose(a[p], b, atol=1e-13)
+
+
+def _ovito_strain(X, x, cutoff):
+    from ovito.data import DataCollection, Particles, SimulationCell
+    from ovito.modifiers import AtomicStrainModifier
+    from ovito.pipeline import Pipeline, StaticSource
+
+    lo = np.minimum(X.min(axis=0), x.min(axis=0)) - 1.0
+    ext = np.maximum(X.max(axis=0), x.max(axis=0)) - lo + 1.0
+
+    def dc(P):
+        d = DataCollection()
+        cell = SimulationCell(pbc=(False, False, False))
+        cell[...] = [[ext[0], 0, 0, lo[0]], [0, ext[1], 0, lo[1]], [0, 0, 1, -0.5]]
+        cell.is2D = True
+        d.objects.append(cell)
+        parts = Particles(count=P.shape[0])
+        pos = np.zeros((P.shape[0], 3))
+        pos[:, :2] = P
+        parts.create_property("Position", data=pos)
+        parts.create_property("Particle Identifier", data=np.arange(P.shape[0]))
+        d.objects.append(parts)
+        return d
+
+    mod = AtomicStrainModifier(cutoff=cutoff, output_deformation_gradients=True,
+                               output_nonaffine_squared_displacements=True)
+    mod.reference = StaticSource(data=dc(X))
+    pipe = Pipeline(source=StaticSource(data=dc(x)))
+    pipe.modifiers.append(mod)
+    out = pipe.compute()
+    # OVITO stores the 3x3 tensor column-major: XX, YX, ZX, XY, YY, ZY, ...
+    F9 = np.asarray(out.particles["Deformation Gradient"])
+    F = np.empty((X.shape[0], 2, 2))
+    F[:, 0, 0], F[:, 1, 0], F[:, 0, 1], F[:, 1, 1] = F9[:, 0], F9[:, 1], F9[:, 3], F9[:, 4]
+    return F, np.asarray(out.particles["Nonaffine Squared Displacement"])
+
+
+def test_matches_ovito_atomic_strain():
+    pytest.importorskip("ovito")
+    X = _cloud(5000, seed=7)
+    x = _deform(X, seed=8)
+    cutoff = 0.03
+    F_ov, d2_ov = _ovito_strain(X, x, cutoff)
+    r = compute_strain(X, x, method="lsq", fields=("F", "d2min"), cutoff=cutoff, warn=False)
+    ok = r.valid
+    assert ok.sum() > 4900
+    np.testing.assert_allclose(r["F"][ok], F_ov[ok], rtol=0, atol=1e-10)
+    # D2min: the plain sum over neighbours (not divided by their number), as OVITO outputs it
+    np.testing.assert_allclose(r["d2min"][ok], d2_ov[ok], rtol=1e-8, atol=1e-20)
