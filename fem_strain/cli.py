@@ -43,7 +43,8 @@ def _write_result(result, out: Path):
         raise InputError(f"--out must end in one of {', '.join(OUTPUT_SUFFIXES)}, got {out.name!r}")
 
 
-def _print_summary(result, file=sys.stdout):
+def _print_summary(result, file=None):
+    file = file or sys.stdout
     summ = result.summary()
     print(f"{'field':<12}{'min':>13}{'median':>13}{'max':>13}{'mean':>13}", file=file)
     for name, s in summ.items():
