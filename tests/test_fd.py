@@ -1,0 +1,104 @@
+"""method="fd": differences exact for quadratics (interior, edges, next to holes), IDW twin, masks, flags."""
+import numpy as np
+import pytest
+
+from fem_strain.methods import fd
+from fem_strain.strain import compute_strain
+
+
+def _lattice(nx=21, ny=16, h=0.05):
+    gx, gy = np.meshgrid(np.arange(nx) * h, np.arange(ny) * h)
+    return np.column_stack([gx.ravel(), gy.ravel()])
+
+
+def _quad(X):
+    """A quadratic displacement field and its exact gradient."""
+    a, b = X[:, 0], X[:, 1]
+    u = np.column_stack([0.3 * a * a - 0.2 * a * b + 0.1 * b, 0.25 * b * b + 0.15 * a * b - 0.05 * a])
+    H = np.empty((len(X), 2, 2))
+    H[:, 0, 0] = 0.6 * a - 0.2 * b
+    H[:, 0, 1] = -0.2 * a + 0.1
+    H[:, 1, 0] = 0.15 * b - 0.05
+    H[:, 1, 1] = 0.5 * b + 0.15 * a
+    return u, H
+
+
+def test_second_order_differences_exact_for_quadratics_including_edges():
+    # particles on the grid nodes: IDW hits them exactly, and central and
+    # one-sided 2nd-order differences are both exact for a quadratic field
+    X = _lattice()
+    u, H = _quad(X)
+    out = fd.compute(X, X + u, fields=("E11",), grid_shape=(21, 16))
+    assert not out.flags["outside_grid"].any()
+    np.testing.assert_allclose(out.H, H, atol=1e-12)
+    g = out.grid
+    assert g["H"].shape == (16, 21, 2, 2) and g["valid"].all() and (g["order"] == 2).all()
+    np.testing.assert_allclose(g["x"], np.arange(21) * 0.05, atol=1e-15)
+
+
+def test_one_sided_next_to_a_masked_hole():
+    X = _lattice(41, 41, 0.025)
+    hole = np.hypot(X[:, 0] - 0.5, X[:, 1] - 0.5) < 0.2
+    X = X[~hole]
+    u, H = _quad(X)
+    out = fd.compute(X, X + u, fields=(), grid_shape=(41, 41), mask_distance=0.9)
+    assert out.grid["mask"].sum() > 100  # the hole is masked, not filled
+    assert not out.flags["outside_grid"].any()
+    np.testing.assert_allclose(out.H, H, atol=1e-11)
+
+
+def test_first_order_when_only_two_nodes_in_a_direction():
+    # a 2-row strip: the y derivative is first order, exact for u linear in y
+    X = _lattice(11, 2, 0.1)
+    u = np.column_stack([0.2 * X[:, 0] ** 2 + 0.3 * X[:, 1], -0.4 * X[:, 1]])
+    out = fd.compute(X, X + u, fields=(), grid_shape=(11, 2))
+    assert (out.grid["order"] == 1).all()
+    np.testing.assert_allclose(out.H[:, 0, 0], 0.4 * X[:, 0], atol=1e-12)
+    np.testing.assert_allclose(out.H[:, 0, 1], 0.3, atol=1e-12)
+    np.testing.assert_allclose(out.H[:, 1, 1], -0.4, atol=1e-12)
+
+
+def _idw_twin(X, u, nodes, k, power):
+    d = np.hypot(nodes[:, None, 0] - X[None, :, 0], nodes[:, None, 1] - X[None, :, 1])
+    idx = np.argsort(d, axis=1)[:, :k]
+    dk = np.take_along_axis(d, idx, axis=1)
+    w = 1.0 / dk ** power
+    return np.einsum("mk,mkc->mc", w, u[idx]) / w.sum(axis=1)[:, None], dk[:, 0]
+
+
+@pytest.mark.parametrize("knn", ["cells", "kdtree"])
+def test_idw_and_mask_against_brute_force(knn):
+    rng = np.random.default_rng(2)
+    X = rng.uniform(0, 1, (600, 2))
+    X = X[X[:, 1] < 0.6 + 0.2 * np.sin(6 * X[:, 0])]  # an irregular free surface
+    u = np.column_stack([np.sin(X[:, 0]), X[:, 0] * X[:, 1]])
+    out = fd.compute(X, X + u, fields=(), k=5, power=1.5, knn=knn)
+    g = out.grid
+    gx, gy = np.meshgrid(g["x"], g["y"])
+    nodes = np.column_stack([gx.ravel(), gy.ravel()])
+    U, d0 = _idw_twin(X, u, nodes, 5, 1.5)
+    masked = d0 > 1.5 * out.info["mean_spacing"]
+    np.testing.assert_array_equal(g["mask"].ravel(), masked)
+    assert masked.sum() > 50
+    np.testing.assert_allclose(g["u"].reshape(-1, 2)[~masked], U[~masked], atol=1e-13)
+    assert np.isnan(g["u"].reshape(-1, 2)[masked]).all()
+
+
+def test_particle_in_a_cell_of_masked_nodes_is_flagged():
+    # two blocks and one lone particle in the middle of a grid cell of the gap between them
+    L = _lattice(11, 11, 0.1)
+    X = np.vstack([L, L + [2.0, 0.0], [[1.55, 0.55]]])
+    out = fd.compute(X, X * 1.01, fields=("E11",), grid_spacing=0.1, mask_distance=0.5)
+    assert out.flags["outside_grid"][-1] and out.flags["outside_grid"].sum() == 1
+    r = compute_strain(X, X * 1.01, method="fd", fields=("E11",), grid_spacing=0.1, mask_distance=0.5, warn=False)
+    assert np.isnan(r["E11"][-1]) and np.isfinite(r["E11"][:-1]).all()
+    assert r.grid["E11"].shape == r.grid["mask"].shape
+
+
+def test_exact_hits_and_grid_fields():
+    X = _lattice(5, 5, 0.25)
+    x = X * [1.2, 0.9]
+    r = compute_strain(X, x, method="fd", fields=("E11", "E22", "J"), grid_shape=(5, 5))
+    np.testing.assert_allclose(r["E11"], 0.5 * (1.44 - 1), atol=1e-13)
+    np.testing.assert_allclose(r.grid["J"], 1.08, atol=1e-13)
+    np.testing.assert_allclose(r.grid["u"][..., 0], np.broadcast_to(0.2 * r.grid["x"], (5, 5)), atol=1e-15)
