@@ -35,7 +35,7 @@ def methods_document() -> dict:
             "default_fields": list(fem_strain.DEFAULT_FIELDS)}
 
 
-@router.get("/v1/methods", response_model=MethodsResponse, tags=["meta"])
+@router.get("/v1/methods", response_model=MethodsResponse, response_model_exclude_unset=True, tags=["meta"])
 async def methods():
     """Strain methods, their options with defaults, and the fields each can compute."""
     return methods_document()
