@@ -517,16 +517,17 @@ def forward_thrusts(positions, radius, layer, wall_x: float, layer_thickness: fl
 
 # --------------------------------------------------------------------------- quasi-static check
 def inertial_number(wall_speed: float, height: float, d_mean: float, rho: float,
-                    g: float = 9.81) -> float:
+                    g: float = 9.81, solid_fraction: float = 1.0) -> float:
     """Inertial number ``I = gamma_dot * d * sqrt(rho / P)`` of the wedge.
 
     Estimates: shear rate ``gamma_dot = wall_speed / height`` (the wall's speed
-    spread over the wedge height at the wall), pressure ``P = rho g height/2``
-    (lithostatic at mid-height; ``rho`` is the bulk density of the packing).
+    spread over the wedge height at the wall), pressure
+    ``P = solid_fraction * rho * g * height / 2`` (lithostatic at mid-height;
+    ``rho`` the grain density, ``solid_fraction * rho`` the bulk density).
     ``I < 1e-3`` is quasi-static (GDR MiDi 2004).
     """
-    if height <= 0 or d_mean <= 0 or rho <= 0:
-        raise ValueError("height, d_mean and rho must be > 0")
+    if height <= 0 or d_mean <= 0 or rho <= 0 or solid_fraction <= 0:
+        raise ValueError("height, d_mean, rho and solid_fraction must be > 0")
     gamma_dot = abs(wall_speed) / height
-    pressure = rho * g * height / 2
+    pressure = solid_fraction * rho * g * height / 2
     return float(gamma_dot * d_mean * np.sqrt(rho / pressure))

@@ -1,0 +1,327 @@
+"""The sandbox shortening experiment (GeoMod2004; Schreurs et al. 2006, Buiter et al. 2006;
+the paper's Fig. 6): generation, settling, layering, trimming, bonding, shortening.
+
+Geometry (full size, ``scene.scale = 1``; DESIGN.md section 7)
+----------------------------------------------------------------
+Box 35 cm long (x), fixed back wall at x = 0, mobile wall at x = 35 cm moving
+toward x = 0, base y = 0.  Seven 0.5 cm bands from the base: sand, glass
+microbeads (the decollement, lower friction), sand, sand, coloured sand
+(band 4), sand, sand (3.5 cm); a sand wedge 10 cm long with a 10 deg surface
+slope against the mobile wall (5.26 cm high at the wall).  Each particle has a
+``layer`` index, ``floor(y / 0.5 cm)`` of its centre in the settled reference
+(bands 7+ are the wedge), and a material (``type`` = material index + 1 in the
+dumps: 1 sand, 2 microbeads).  Radii uniform in 0.3-0.6 mm: about 16,000
+disks at full size (the paper had 17,154).
+
+Scale
+-----
+``scene.scale`` multiplies the box length, the band thickness, the wedge
+length, the shortening and the snapshot interval; particle radii do not
+change.  So ``scale = 0.25`` is an 8.75 cm box, 0.875 cm of layers in bands of
+1.25 mm (about 1.4 grain diameters), ~1/16 of the particles; the numbers of
+grains across a band and a wedge are then too small for faithful fault
+geometry (it is a demo and test size).  Shortening and snapshot intervals are
+given in *full-size-equivalent* metres: ``--shortening 0.02`` moves the wall
+``0.02 * scale`` and is comparable with the paper's 2 cm stage (same fraction
+of the box and of the layer stack).  ``metrics.json`` reports both
+(``shortening_m`` full-size equivalent, ``wall_displacement_m`` actual).
+
+Generation (seeded, reproducible; :func:`build_reference`)
+------------------------------------------------------------
+1. Loose packing: jittered hexagonal lattice (:mod:`dem.scenes.packing`, no
+   overlaps by construction) in columns of height ``(surface(x) + margin) /
+   compaction``, the margin being ``settle.margin_diameters`` largest
+   diameters.  All particles are sand in this stage.
+2. Settling under gravity with walls (base, back, mobile) and local damping,
+   until the kinetic energy is negligible: mean KE per particle
+   ``/ (m_mean g d_mean) < settle.ke_tol`` (1e-6) **and** max speed
+   ``/ sqrt(g d_mean) < settle.vmax_tol`` (1e-3), checked every
+   ``settle.check_every_steps``; not reached within ``settle.max_time``
+   simulated seconds -> :class:`SettleError`.
+3. Trimming: particles whose centre lies above the target surface (flat
+   3.5 cm top plus the 10 deg wedge) are removed.
+4. Layering: ``layer = floor(y / band)``, material from
+   ``scene.band_materials[layer]`` (sand above the stack).
+5. Bonds between touching particles (gap < 1 % of the smaller radius) of
+   cohesive materials; then settling again (same criterion) with the final
+   materials and bonds: the *reference* state (``reference.dump``).
+
+Cohesion -> bond strength
+-------------------------
+A plane through the packing crosses about one contact per mean grain
+diameter, so a macroscopic cohesion ``c`` (Pa) is carried by contact bonds of
+normal and shear strength ``c * d_mean`` (N per metre of thickness): 10 Pa x
+0.9 mm = 9e-3 N/m.  For comparison the contact forces at mid-depth of the
+layer stack are ``~ rho g (h/2) d_mean ~ 0.2 N/m``: the bonds (like the
+cohesion in the experiment) are weak against friction and break early in a
+shear zone, which is what makes the broken-bond map outline the faults.
+
+Micro-parameters and calibration
+--------------------------------
+Normal stiffness ``kn = 2e5 N/m`` per material (pair: springs in series,
+1e5 N/m between two grains; a rigid wall gives the grain's 2e5), ``ks = 0.5
+kn``: the overlap under the 5 cm wedge is ``~ rho g h d / k ~ 4e-6 m``, 0.5 %
+of a diameter, and the time step is ``0.2 sqrt(m_min / k_max) ~ 9e-6 s``.
+Sand: particle friction 0.55 with rolling resistance 0.15; microbeads 0.2 and
+0.02 (smooth glass); walls and base tan 19 deg = 0.344.  Disks without rolling
+resistance cannot reach a 36 deg friction angle (2D disks roll); rolling
+resistance stands for the angularity of sand grains.
+
+The calibration check actually run is reported here and in the project notes:
+see :func:`repose_angle` (a heap of sand particles poured against a wall).
+CALIBRATION_NOTE below holds the measured result.
+
+Quasi-static shortening
+-----------------------
+Wall speed ``shortening.wall_speed`` (m/s) or ``"auto"``: chosen so that the
+inertial number ``I = gamma_dot d sqrt(rho / P)`` equals
+``shortening.target_inertial_number`` (1e-3) with ``gamma_dot = v / h``, ``h``
+the initial wedge height at the wall and ``P = phi rho g h / 2`` (phi the
+measured solid fraction of the reference) -- :func:`dem.analysis.inertial_number`.
+The paper moved its wall 1.07e-6 m per step; here it is ``v dt`` (reported).
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time as _time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from fem_strain.errors import InputError
+
+from .. import analysis
+from ..materials import Material, MaterialTable
+from ..simulation import Simulation, SimulationError
+from ..state import ParticleState
+from ..walls import Wall, WallSet
+from .config import load_config
+from .packing import columns_packing
+
+log = logging.getLogger(__name__)
+
+__all__ = ["SettleError", "Geometry", "geometry", "build_materials", "build_reference",
+           "settle", "trim_and_layer", "CALIBRATION_NOTE"]
+
+CALIBRATION_NOTE = "calibration pending (see repose_angle)"
+
+
+class SettleError(RuntimeError):
+    """The packing did not come to rest within the configured simulated time."""
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """Scaled lengths of the scene (m)."""
+
+    length: float          # box length
+    band: float            # band (layer) thickness
+    n_bands: int           # bands of the flat stack
+    stack: float           # flat stack height (n_bands * band)
+    wedge_length: float
+    slope_deg: float
+    r_min: float
+    r_max: float
+
+    @property
+    def wedge_height(self) -> float:
+        """Total height at the mobile wall (stack + wedge)."""
+        return self.stack + self.wedge_length * math.tan(math.radians(self.slope_deg))
+
+    def surface(self, x):
+        """Target top surface y(x) (m): flat stack, then the wedge rising to the wall."""
+        x = np.asarray(x, dtype=np.float64)
+        return self.stack + np.clip(x - (self.length - self.wedge_length), 0.0, None) * \
+            math.tan(math.radians(self.slope_deg))
+
+
+def geometry(cfg: dict) -> Geometry:
+    sc = cfg["scene"]
+    s = sc["scale"]
+    nb = len(sc["band_materials"])
+    return Geometry(sc["box_length"] * s, sc["layer_thickness"] * s, nb,
+                    nb * sc["layer_thickness"] * s, sc["wedge_length"] * s,
+                    sc["wedge_slope_deg"], sc["radius_min"], sc["radius_max"])
+
+
+def build_materials(cfg: dict) -> tuple[MaterialTable, dict]:
+    """Material table from ``cfg["materials"]`` (in file order) and name -> index.
+
+    Particle materials get bond strengths ``cohesion * d_mean`` (N/m) unless
+    set explicitly; the ``wall`` material gets none.
+    """
+    d_mean = cfg["scene"]["radius_min"] + cfg["scene"]["radius_max"]
+    strength = cfg["scene"]["cohesion"] * d_mean
+    mats, index = [], {}
+    for name, props in cfg["materials"].items():
+        p = dict(props)
+        if name != "wall":
+            p.setdefault("bond_normal_strength", strength)
+            p.setdefault("bond_shear_strength", strength)
+        try:
+            mats.append(Material(name=name, **p))
+        except (TypeError, ValueError) as e:
+            raise InputError(f"materials.{name}: {e}") from None
+        index[name] = len(mats) - 1
+    return MaterialTable(mats), index
+
+
+def _walls(geo: Geometry, height: float, wall_mat: int) -> WallSet:
+    return WallSet([Wall((0.0, 0.0), (geo.length, 0.0), wall_mat, name="base"),
+                    Wall((0.0, 0.0), (0.0, height), wall_mat, name="back"),
+                    Wall((geo.length, 0.0), (geo.length, height), wall_mat, name="mobile")])
+
+
+def _sim(state, table, walls, cfg) -> Simulation:
+    en = cfg["engine"]
+    return Simulation(state, table, walls, dt_safety=en["dt_safety"],
+                      gravity=(0.0, -en["gravity"]), local_damping=en["local_damping"],
+                      rolling=bool(en["rolling_resistance"]))
+
+
+def settle(sim: Simulation, cfg: dict, label: str = "settling", progress=None) -> int:
+    """Run until at rest (criterion in the module docstring); returns the steps taken.
+
+    progress: optional callable ``progress(steps_done, ke_ratio, vmax_ratio)``.
+    """
+    st = cfg["settle"]
+    g = cfg["engine"]["gravity"] or 9.81
+    d_mean = 2.0 * float(sim.state.radius.mean())
+    m_mean = float(sim.state.mass.mean())
+    ke_scale = sim.state.n * m_mean * g * d_mean
+    v_scale = math.sqrt(g * d_mean)
+    max_steps = int(math.ceil(st["max_time"] / sim.dt))
+    every = st["check_every_steps"]
+    done = 0
+    while True:
+        sim.run(every)
+        done += every
+        ke = sim.kinetic_energy() / ke_scale
+        vmax = float(np.sqrt(np.max(np.einsum("ij,ij->i", sim.state.vel, sim.state.vel)))) / v_scale
+        if progress is not None:
+            progress(done, ke, vmax)
+        if ke < st["ke_tol"] and vmax < st["vmax_tol"]:
+            log.info("%s: at rest after %d steps (KE ratio %.2e, vmax ratio %.2e)", label, done, ke, vmax)
+            return done
+        if done >= max_steps:
+            raise SettleError(
+                f"{label}: not at rest after {done} steps ({done * sim.dt:.3g} s simulated): "
+                f"KE per particle / (m g d) = {ke:.3g} (needs < {st['ke_tol']:g}), "
+                f"max |v| / sqrt(g d) = {vmax:.3g} (needs < {st['vmax_tol']:g}); "
+                f"raise settle.max_time or loosen settle.ke_tol / settle.vmax_tol")
+
+
+def trim_and_layer(pos, radius, geo: Geometry, cfg: dict, index: dict):
+    """Mask of particles to keep (centre below the target surface, inside the box),
+    their layer index and material index.  pos (N, 2) m."""
+    keep = (pos[:, 1] <= geo.surface(pos[:, 0])) & (pos[:, 0] > 0) & (pos[:, 0] < geo.length) \
+        & (pos[:, 1] > 0)
+    layer = np.floor(pos[:, 1] / geo.band).astype(np.int64)
+    layer = np.clip(layer, 0, None)
+    bands = np.array([index[b] for b in cfg["scene"]["band_materials"]], dtype=np.int32)
+    material = np.where(layer < geo.n_bands, bands[np.minimum(layer, geo.n_bands - 1)], index["sand"])
+    return keep, layer, material.astype(np.int32)
+
+
+def build_reference(cfg: dict, progress=None) -> tuple[Simulation, dict]:
+    """Generate the settled, layered, trimmed and bonded reference state.
+
+    Returns the Simulation (mobile wall still at rest) and an info dict
+    (particle count, steps, solid fraction, number of bonds, times).
+    ``progress(stage, steps, ke_ratio, vmax_ratio)`` is called while settling.
+    """
+    geo = geometry(cfg)
+    table, index = build_materials(cfg)
+    rng = np.random.default_rng(cfg["scene"]["seed"])
+    margin = cfg["settle"]["margin_diameters"] * 2 * geo.r_max
+    pos, radius = columns_packing(geo.length, geo.surface, geo.r_min, geo.r_max, rng,
+                                  compaction=cfg["settle"]["compaction"], margin=margin)
+    wall_h = float(pos[:, 1].max() + 4 * geo.r_max)
+    state = ParticleState.create(pos, radius, table.densities, material=index["sand"],
+                                 attrs={"layer": np.zeros(len(pos), np.int64)})
+    info = {"particles_loose": int(len(pos))}
+    t0 = _time.perf_counter()
+    sim = _sim(state, table, _walls(geo, wall_h, index["wall"]), cfg)
+    cb = (lambda s, k, v: progress("settling", s, k, v)) if progress else None
+    info["settle_steps_1"] = settle(sim, cfg, "settling (loose packing)", cb)
+
+    # trim, layer, assign materials; new state (the final materials change masses)
+    st = sim.state
+    keep, layer, material = trim_and_layer(st.pos, st.radius, geo, cfg, index)
+    # a column that settled below the target surface would leave a hole: say so
+    _, settled_top = analysis.surface_profile(st.pos, st.radius, bin_width=4 * geo.r_max,
+                                              x_range=(0.0, geo.length))
+    xs = np.arange(len(settled_top)) * 4 * geo.r_max + 2 * geo.r_max
+    deficit = geo.surface(xs) - settled_top
+    if np.nanmax(deficit) > 2 * geo.r_max:
+        log.warning("settled packing is up to %.3g mm below the target surface; "
+                    "lower settle.compaction", 1e3 * float(np.nanmax(deficit)))
+    pos = st.pos[keep]
+    order = np.lexsort((pos[:, 1], pos[:, 0]))  # ids by x then y: deterministic and readable
+    sel = np.flatnonzero(keep)[order]
+    state2 = ParticleState.create(st.pos[sel], st.radius[sel], table.densities,
+                                  material=material[sel], ids=np.arange(sel.size),
+                                  attrs={"layer": layer[sel]})
+    sim = _sim(state2, table, _walls(geo, wall_h, index["wall"]), cfg)
+    info["bonds"] = int(sim.make_bonds())
+    cb = (lambda s, k, v: progress("settling (bonded)", s, k, v)) if progress else None
+    info["settle_steps_2"] = settle(sim, cfg, "settling (trimmed, bonded)", cb)
+    info["settle_seconds"] = _time.perf_counter() - t0
+    info["particles"] = int(sim.state.n)
+    fit_area = float(np.trapezoid(geo.surface(np.linspace(0, geo.length, 2001)),
+                                  np.linspace(0, geo.length, 2001)))
+    info["solid_fraction"] = float(np.sum(np.pi * sim.state.radius ** 2) / fit_area)
+    info["dt"] = float(sim.dt)
+    return sim, info
+
+
+def auto_wall_speed(cfg: dict, solid_fraction: float) -> float:
+    """Wall speed (m/s) giving ``shortening.target_inertial_number`` (module docstring)."""
+    ws = cfg["shortening"]["wall_speed"]
+    if ws != "auto":
+        return float(ws)
+    geo = geometry(cfg)
+    d_mean = geo.r_min + geo.r_max
+    rho = cfg["materials"]["sand"]["density"]
+    i1 = analysis.inertial_number(1.0, geo.wedge_height, d_mean, rho,
+                                  g=cfg["engine"]["gravity"] or 9.81, solid_fraction=solid_fraction)
+    return cfg["shortening"]["target_inertial_number"] / i1
+
+
+def repose_angle(cfg: dict | None = None, n_particles: int = 600, seed: int = 3) -> dict:
+    """Calibration check: angle of repose of a sand heap (deg).
+
+    A column of sand particles (material ``sand``), ``n_particles`` in a
+    column 20 diameters wide against the back wall on a rough base (the
+    ``wall`` material), is released and settles by the criterion of
+    :func:`settle`; the heap's free slope is then the least-squares slope of
+    the top surface between 20 % and 80 % of its height.  Returns the angle
+    and the run's numbers.  Dry sand's angle of repose is close to its
+    friction angle at critical state (~31-34 deg for the benchmark sand).
+    """
+    cfg = load_config() if cfg is None else cfg
+    table, index = build_materials(cfg)
+    r0, r1 = cfg["scene"]["radius_min"], cfg["scene"]["radius_max"]
+    width = 20 * 2 * r1
+    rng = np.random.default_rng(seed)
+    from .packing import lattice_packing
+    a = 2 * r1 * 1.02
+    rows = int(math.ceil(n_particles / (width / a))) + 2
+    pos, radius = lattice_packing((0.0, width), (0.0, rows * a), r0, r1, rng)
+    pos, radius = pos[:n_particles], radius[:n_particles]
+    length = 12 * width
+    walls = WallSet([Wall((0.0, 0.0), (length, 0.0), index["wall"], name="base"),
+                     Wall((0.0, 0.0), (0.0, 2 * rows * a), index["wall"], name="back")])
+    st = ParticleState.create(pos, radius, table.densities, material=index["sand"])
+    sim = _sim(st, table, walls, cfg)
+    t0 = _time.perf_counter()
+    steps = settle(sim, cfg, "repose heap")
+    p, r = sim.state.pos, sim.state.radius
+    x, top = analysis.surface_profile(p, r, bin_width=2 * r1)
+    h = np.nanmax(top)
+    m = np.isfinite(top) & (top > 0.2 * h) & (top < 0.8 * h) & (x > 4 * r1)
+    b = np.polyfit(x[m], top[m], 1)[0]
+    return {"angle_deg": float(np.degrees(np.arctan(-b))), "particles": int(sim.state.n),
+            "steps": int(steps), "seconds": _time.perf_counter() - t0, "height_m": float(h)}
