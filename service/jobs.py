@@ -47,6 +47,7 @@ class Upload:
     filename: str | None
     data: bytes
     format: str
+    frame: int = 0
 
     @property
     def source(self) -> str:
@@ -75,7 +76,7 @@ class _NamedBytes(io.BytesIO):
 
 def _read(up: Upload, settings: Settings):
     try:
-        snap = fem_strain.read_snapshot(_NamedBytes(up.data, up.source), format=up.format)
+        snap = fem_strain.read_snapshot(_NamedBytes(up.data, up.source), format=up.format, frame=up.frame)
     except ReadError as e:
         raise ServiceError(422, "unreadable_file", str(e), {"file": up.field, "filename": up.filename}) from None
     except InputError as e:

@@ -25,7 +25,7 @@ from ..schemas import ErrorResponse, PlotResponse, StrainResponse
 __all__ = ["build_router"]
 
 COMMON_FIELDS = ("reference", "current", "method", "fields", "format", "reference_format", "current_format",
-                 "output", "common_only")
+                 "reference_frame", "current_frame", "output", "common_only")
 PLOT_FIELDS = ("field", "configuration")
 _NONE = ("", "none", "null")
 _MAX_FORM_FIELDS = 64
@@ -90,6 +90,15 @@ def _negotiate(request: Request, output, choices: dict, default: str) -> str:
                        + ", ".join(m for m, _ in choices.values()) + " (or use the output form field)")
 
 
+def _parse_frame(form, name) -> int:
+    v = _one(form, name, "0")
+    try:
+        return int(str(v).strip())
+    except ValueError:
+        raise ServiceError(422, "invalid_input",
+                           f"form field {name!r} must be an integer frame index (0 = first, -1 = last), got {v!r}") from None
+
+
 async def _upload(form, name: str, explicit_format) -> Upload:
     v = _one(form, name)
     if v is None:
@@ -107,8 +116,9 @@ async def _upload(form, name: str, explicit_format) -> Upload:
                            f"{name} file {filename!r}: cannot tell its format ({e}); name the file with a known "
                            f"extension or send the 'format' form field",
                            {"file": name, "filename": filename, "known_formats": _known_formats()}) from None
+    frame = _parse_frame(form, f"{name}_frame")
     data = await v.read()
-    return Upload(field=name, filename=filename, data=data, format=fmt)
+    return Upload(field=name, filename=filename, data=data, format=fmt, frame=frame)
 
 
 async def _parse(request: Request, reserved: tuple[str, ...], output_choices: dict, default_output: str):
@@ -161,6 +171,8 @@ def _form_schema(plot: bool) -> dict:
         "format": {"type": "string", "description": "input format of both files (default: from the file names)"},
         "reference_format": {"type": "string"},
         "current_format": {"type": "string"},
+        "reference_frame": {"type": "integer", "default": 0, "description": "frame of a multi-frame reference file (-1: last)"},
+        "current_frame": {"type": "integer", "default": 0, "description": "frame of a multi-frame current file (-1: last)"},
         "common_only": {"type": "boolean", "default": False,
                         "description": "analyse the particles present in both files instead of refusing different ids"},
     }
