@@ -264,7 +264,7 @@ def _sorted_order(ids: np.ndarray) -> np.ndarray:
     """Indices that sort ``ids`` (identity when already increasing, saving the sort)."""
     if ids.size < 2 or np.all(ids[1:] > ids[:-1]):
         return np.arange(ids.size, dtype=np.intp)
-    return np.argsort(ids, kind="stable")
+    return np.argsort(ids)  # ids are unique, so stability is irrelevant
 
 
 def pair_snapshots(reference: Snapshot, current: Snapshot, *, common_only: bool = False):
@@ -290,6 +290,8 @@ def pair_snapshots(reference: Snapshot, current: Snapshot, *, common_only: bool 
     ro = _sorted_order(rid)
     co = _sorted_order(cid)
     rs, cs = rid[ro], cid[co]
+    if rs.shape == cs.shape and np.array_equal(rs, cs):
+        return rs, ro, co  # same particles, different order: no set intersection needed
     common, ri, ci = np.intersect1d(rs, cs, assume_unique=True, return_indices=True)
     if common.size != rs.size or common.size != cs.size:
         if not common_only:

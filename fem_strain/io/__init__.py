@@ -121,28 +121,26 @@ def _maybe_gunzip(stream, source: str):
     return stream
 
 
-class _GzipStream(_io.RawIOBase):
-    """Read-only gzip stream whose decompression errors become ReadError naming the file."""
+class _GzipStream:
+    """Minimal read-only gzip stream (``read(n)``) whose decompression errors become
+    ReadError naming the file. Not seekable: formats that need seeking (npz) fail cleanly."""
 
     def __init__(self, raw, source):
-        super().__init__()
         self._gz = gzip.GzipFile(fileobj=raw, mode="rb")
         self._source = source
+        self.name = source
 
-    def readable(self):
-        return True
-
-    def readinto(self, b):
+    def read(self, n=-1):
         try:
-            data = self._gz.read(len(b))
+            return self._gz.read(n)
         except (OSError, EOFError, zlib.error) as e:
             raise ReadError(f"{self._source}: corrupt gzip data ({e})") from e
-        b[: len(data)] = data
-        return len(data)
+
+    def seekable(self):
+        return False
 
     def close(self):
         self._gz.close()
-        super().close()
 
 
 def read_snapshot(path_or_file, format: str | None = None, frame: int = 0) -> Snapshot:
