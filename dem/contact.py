@@ -6,11 +6,14 @@ overlap ``delta = r_i + r_j - |x_j - x_i|`` (> 0 in contact).  Relative
 velocities are those of j's contact point with respect to i's:
 
     vn = (v_j - v_i) . n                       (< 0 approaching)
-    vt = (v_j - v_i) . t - (omega_i r_i + omega_j r_j)
+    vt = (v_j - v_i) . t - (omega_i l_i + omega_j l_j)
 
-Forces returned are scalars along n and t, acting on i as ``-Fn n + Ft t`` and
-on j as the opposite; the tangential force gives torques ``r_i Ft`` on i and
-``r_j Ft`` on j (both the same sign).
+with lever arms ``l_i = r_i - delta/2``, ``l_j = r_j - delta/2`` to the contact
+point in the middle of the overlap (``l_i + l_j = |x_j - x_i|``; for a wall
+``l_i`` is the distance to the wall).  Forces returned are scalars along n and t,
+acting on i as ``-Fn n + Ft t`` and on j as the opposite; the tangential force
+gives torques ``l_i Ft`` on i and ``l_j Ft`` on j (both the same sign), so the
+total angular momentum is conserved exactly.
 
 * Normal: linear spring-dashpot ``Fn = kn delta - cn vn``.  The spring never
   pulls (no contact force when delta <= 0).  While delta > 0 the dashpot may

@@ -61,10 +61,14 @@ def _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
             nx = 1.0
             ny = 0.0
         delta = rs - d
+        # lever arms to the contact point (middle of the overlap): li + lj = d,
+        # so the contact torques balance x_i x F_i + x_j x F_j exactly
+        li = ri - 0.5 * delta
+        lj = rj - 0.5 * delta
         dvx = vel[j, 0] - vel[i, 0]
         dvy = vel[j, 1] - vel[i, 1]
         vn = dvx * nx + dvy * ny
-        vt = dvy * nx - dvx * ny - (wi * ri + omega[j] * rj)
+        vt = dvy * nx - dvx * ny - (wi * li + omega[j] * lj)
         p = mat_i + material[j]
         kn = kn_t[p]
         ks = ks_t[p]
@@ -83,8 +87,8 @@ def _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
         xi[k] = xk
         fx[k] = -fn * nx - ft * ny
         fy[k] = -fn * ny + ft * nx
-        tqi = ri * ft
-        tqj = rj * ft
+        tqi = li * ft
+        tqj = lj * ft
         if rolling:
             reff = ri * rj / rs
             m, th = rolling_torque(theta[k], wi - omega[j], dt, ks * reff * reff,
@@ -144,7 +148,7 @@ def pair_forces_rolling_serial(pos, vel, omega, radius, mass, material, nmat, st
                   kn_t, ks_t, mu_t, beta_t, mur_t, dt, xi, theta, fx, fy, ti, tj, True)
 
 
-@njit(**INLINE)
+@njit(**NUMBA_OPTS)
 def _bond_row(i, pos, vel, omega, radius, mass, material, nmat, bstart, bj,
               d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, beta_t, dt, step,
               fx, fy, ti, tj, break_step, break_mode, break_x, break_y):
@@ -168,10 +172,12 @@ def _bond_row(i, pos, vel, omega, radius, mass, material, nmat, bstart, bj,
             ny = 0.0
         ri = radius[i]
         rj = radius[j]
+        li = 0.5 * (d + ri - rj)   # lever arms to the bond's contact point, li + lj = d
+        lj = d - li
         dvx = vel[j, 0] - vel[i, 0]
         dvy = vel[j, 1] - vel[i, 1]
         vn = dvx * nx + dvy * ny
-        vt = dvy * nx - dvx * ny - (omega[i] * ri + omega[j] * rj)
+        vt = dvy * nx - dvx * ny - (omega[i] * li + omega[j] * lj)
         p = material[i] * nmat + material[j]
         kbn = kbn_t[p]
         kbs = kbs_t[p]
@@ -186,14 +192,13 @@ def _bond_row(i, pos, vel, omega, radius, mass, material, nmat, bstart, bj,
             intact[k] = False
             break_step[k] = step
             break_mode[k] = mode
-            s = 0.5 * (d + ri - rj)
-            break_x[k] = pos[i, 0] + s * nx
-            break_y[k] = pos[i, 1] + s * ny
+            break_x[k] = pos[i, 0] + li * nx
+            break_y[k] = pos[i, 1] + li * ny
             nbroken += 1
         fx[k] = -fn * nx - ft * ny
         fy[k] = -fn * ny + ft * nx
-        ti[k] = ri * ft
-        tj[k] = rj * ft
+        ti[k] = li * ft
+        tj[k] = lj * ft
     return nbroken
 
 
@@ -289,7 +294,7 @@ def wall_contacts(i, pos, vel, omega, radius, mass, mat_i, nmat, wp0, wp1, wvel,
         dvx = wvel[w, 0] - vel[i, 0]
         dvy = wvel[w, 1] - vel[i, 1]
         vn = dvx * nx + dvy * ny
-        vt = dvy * nx - dvx * ny - omega[i] * ri
+        vt = dvy * nx - dvx * ny - omega[i] * d   # lever arm: centre to the wall contact point
         p = w * nmat + mat_i
         kn = wkn_t[p]
         ks = wks_t[p]
@@ -303,7 +308,7 @@ def wall_contacts(i, pos, vel, omega, radius, mass, mat_i, nmat, wp0, wp1, wvel,
         xi_w[i, w] = xk
         sx += -fn * nx - ft * ny
         sy += -fn * ny + ft * nx
-        st += ri * ft
+        st += d * ft
         if rolling:
             mr, th = rolling_torque(theta_w[i, w], omega[i], dt, ks * ri * ri, wmur_t[p] * ri * fnp)
             theta_w[i, w] = th

@@ -268,8 +268,9 @@ class Simulation:
         self.kernel_calls["rebuild"] += 1
 
     def _alloc_scratch(self):
-        p = self._nl["pj"].shape[0]
-        self._f = [np.empty(p) for _ in range(4)]
+        if self._nl is not None:
+            p = self._nl["pj"].shape[0]
+            self._f = [np.empty(p) for _ in range(4)]
         nch = max(1, -(-self.state.n // REDUCE_CHUNK))
         self._maxd2 = np.empty(nch)
         self._bad = np.empty(nch, np.int64)
@@ -465,16 +466,18 @@ class Simulation:
         bond is the distance at bonding, so making bonds exerts no force.
         Both materials must be cohesive (bond strengths > 0).
         """
-        if self._nl is None or self._list_row_of is not None or self._need_rebuild:
-            self._rebuild()
         st = self.state
-        nl = self._nl
-        if tolerance * float(st.radius.max()) > self.skin:
-            raise InputError(f"bond tolerance {tolerance} x r_max exceeds the Verlet skin {self.skin:.4g} m")
         n = st.n
-        pi = np.repeat(np.arange(n), np.diff(nl["start"]))
-        pj = nl["pj"]
-        d = np.hypot(*(st.pos[pj] - st.pos[pi]).T)
+        if not tolerance >= 0:
+            raise InputError(f"make_bonds: tolerance must be >= 0, got {tolerance}")
+        # candidate pairs from a list with skin = the tolerance (current rows)
+        cand = nbl.build(st.pos, st.radius, max(tolerance * float(st.radius.max()), 1e-300), 8)
+        o = cand["order"]
+        a_, b_ = o[np.repeat(np.arange(n), np.diff(cand["start"]))], o[cand["pj"]]
+        pi, pj = np.minimum(a_, b_), np.maximum(a_, b_)
+        dx = st.pos[pj, 0] - st.pos[pi, 0]
+        dy = st.pos[pj, 1] - st.pos[pi, 1]
+        d = np.sqrt(dx * dx + dy * dy)   # the kernel's arithmetic: zero bond force at formation
         ok = d < st.radius[pi] + st.radius[pj] + tolerance * np.minimum(st.radius[pi], st.radius[pj])
         ok &= self.materials.cohesive[st.material[pi], st.material[pj]]
         if mask_or_pairs is not None:

@@ -1,0 +1,250 @@
+"""DEM engine: kernels against slow twins, neighbour lists, determinism, checkpoints,
+and the "leave out what the scene does not need" guarantees."""
+from __future__ import annotations
+
+import io
+import math
+
+import numpy as np
+import pytest
+
+from dem import neighbors as nbl
+from dem.materials import Material, MaterialTable
+from dem.simulation import Simulation
+from dem.state import ParticleState
+from dem.walls import Wall, WallSet, box_walls
+from tests.dem_twin import Twin
+
+
+def random_packing(n, seed, spacing=1.0e-3, rmin=3e-4, rmax=6e-4):
+    """Disks on a jittered square lattice of the given spacing (m); about half of
+    the lattice neighbours overlap."""
+    rng = np.random.default_rng(seed)
+    r = rng.uniform(rmin, rmax, n)
+    a = spacing
+    nx = int(math.ceil(math.sqrt(n)))
+    k = np.arange(n)
+    pos = np.c_[(k % nx) * a + rmax, (k // nx) * a + rmax]
+    pos += rng.uniform(-0.15, 0.15, (n, 2)) * rmax
+    return pos, r, rng
+
+
+def make_sim(n=60, seed=1, walls=True, bonds=False, rolling=False, gravity=(0.0, -9.81),
+             alpha=0.0, skin=None, vel_scale=0.02, parallel=None, e=0.6):
+    pos, r, rng = random_packing(n, seed)
+    mats = [Material("a", 2500.0, kn=1e6, ks_ratio=0.7, friction=0.4, restitution=e,
+                     rolling_friction=0.1 if rolling else 0.0,
+                     bond_normal_strength=0.5 if bonds else 0.0, bond_shear_strength=0.4 if bonds else 0.0),
+            Material("b", 1500.0, kn=5e5, ks_ratio=1.0, friction=0.2, restitution=0.8,
+                     rolling_friction=0.05 if rolling else 0.0,
+                     bond_normal_strength=0.3 if bonds else 0.0, bond_shear_strength=0.3 if bonds else 0.0),
+            Material("wall", 0.0, kn=np.inf, friction=0.3, restitution=0.5,
+                     rolling_friction=0.1 if rolling else 0.0)]
+    table = MaterialTable(mats)
+    material = rng.integers(0, 2, n)
+    st = ParticleState.create(pos, r, table.densities, material=material,
+                              ids=rng.permutation(10 * n)[:n] + 5,
+                              vel=rng.normal(0, vel_scale, (n, 2)), omega=rng.normal(0, 20.0, n),
+                              attrs={"layer": rng.integers(0, 5, n)})
+    ws = None
+    if walls:
+        lo = pos.min(axis=0) - r.max()
+        hi = pos.max(axis=0) + r.max()
+        ws = WallSet([Wall((lo[0] - 1e-4, lo[1] + 0.3e-3), (hi[0], lo[1] + 0.3e-3), 2, name="base"),
+                      Wall((lo[0] + 0.2e-3, lo[1]), (lo[0] + 0.2e-3, hi[1]), 2, name="left"),
+                      Wall((hi[0] - 0.2e-3, lo[1]), (hi[0] - 0.2e-3, hi[1]), 2, (-0.01, 0.0), name="right")])
+    sim = Simulation(st, table, ws, gravity=gravity, local_damping=alpha, skin=skin, parallel=parallel)
+    if bonds:
+        sim.make_bonds(tolerance=0.05)
+    return sim
+
+
+def by_id(sim):
+    o = np.argsort(sim.state.ids)
+    st = sim.state
+    return st.pos[o], st.vel[o], st.omega[o]
+
+
+# --------------------------------------------------------------- neighbour list
+@pytest.mark.parametrize("cap", [1, 8])
+def test_verlet_list_equals_brute_force(cap):
+    pos, r, rng = random_packing(300, 3)
+    pos = pos[rng.permutation(300)]
+    skin = 1e-4
+    nl = nbl.build(pos, r, skin, cap)
+    o = nl["order"]
+    assert sorted(o.tolist()) == list(range(300))
+    sp = pos[o]
+    got = set()
+    for i in range(300):
+        for k in range(nl["start"][i], nl["start"][i + 1]):
+            j = nl["pj"][k]
+            assert j > i
+            got.add((min(o[i], o[j]), max(o[i], o[j])))
+    d = np.hypot(*(pos[:, None, :] - pos[None, :, :]).transpose(2, 0, 1))
+    cut = r[:, None] + r[None, :] + skin
+    ii, jj = np.nonzero(np.triu(d < cut, 1))
+    assert got == set(zip(ii.tolist(), jj.tolist()))
+    assert nl["cap"] >= max(1, cap)
+    # reverse index: every pair once, on its j side
+    rev = {}
+    for j in range(300):
+        for q in range(nl["rev_start"][j], nl["rev_start"][j + 1]):
+            rev[nl["rev_k"][q]] = j
+    assert len(rev) == len(nl["pj"]) and all(nl["pj"][k] == j for k, j in rev.items())
+    assert np.allclose(sp, pos[o])
+
+
+# --------------------------------------------------------------------- twins
+@pytest.mark.parametrize("bonds,rolling,alpha", [(False, False, 0.0), (True, True, 0.7), (False, True, 0.0)])
+def test_steps_match_python_twin(bonds, rolling, alpha):
+    """Full steps (neighbours, history across rebuilds and reorderings, walls,
+    bonds, rolling, damping, leapfrog) against the brute-force Python twin."""
+    sim = make_sim(n=50, seed=7, bonds=bonds, rolling=rolling, alpha=alpha, skin=2e-6, vel_scale=0.05)
+    twin = Twin(sim)
+    rebuilds0 = sim.kernel_calls["rebuild"]
+    for _ in range(40):
+        sim.run(1)
+        twin.step_once()
+    assert sim.kernel_calls["rebuild"] - rebuilds0 > 5   # the tiny skin forces many rebuilds
+    pos, vel, om = by_id(sim)
+    dx = np.abs(pos - twin.pos).max() / np.abs(twin.pos).max()
+    dv = np.abs(vel - twin.vel).max() / np.abs(twin.vel).max()
+    dw = np.abs(om - twin.omega).max() / np.abs(twin.omega).max()
+    assert dx < 1e-12 and dv < 1e-10 and dw < 1e-10, (dx, dv, dw)
+    assert len(twin.hist) > 20    # there were contacts with history
+    if bonds:
+        assert len(sim.broken_bonds) == len(twin.broken)
+        assert {(b.step, min(b.i_id, b.j_id), max(b.i_id, b.j_id), b.mode) for b in sim.broken_bonds} == \
+            set(twin.broken)
+
+
+def test_first_step_forces_match_twin_to_round_off():
+    """One step from rest: dv * m / dt is the force; compare with the twin to 1e-12."""
+    sim = make_sim(n=80, seed=11, vel_scale=0.0, gravity=(0.0, 0.0))
+    sim.state.omega[:] = 0.0
+    twin = Twin(sim)
+    F, T = twin.forces()
+    sim.run(1)
+    _, vel, om = by_id(sim)
+    f_kernel = vel * twin.mass[:, None] / sim.dt
+    t_kernel = om * twin.inertia / sim.dt
+    scale = np.abs(F).max()
+    assert scale > 1e-3
+    assert np.abs(f_kernel - F).max() / scale < 1e-12
+    assert np.abs(t_kernel - T).max() / max(np.abs(T).max(), 1e-30) < 1e-12 or np.abs(T).max() == 0
+
+
+# ----------------------------------------------------------- conservation laws
+def test_free_cloud_conserves_momentum():
+    """No walls, gravity or local damping (contact dashpots and friction on):
+    linear and angular momentum constant to round-off."""
+    sim = make_sim(n=120, seed=5, walls=False, gravity=(0, 0), alpha=0.0, vel_scale=0.05)
+
+    def moments():
+        st = sim.state
+        p = (st.mass[:, None] * st.vel).sum(axis=0)
+        L = (st.mass * (st.pos[:, 0] * st.vel[:, 1] - st.pos[:, 1] * st.vel[:, 0])).sum() + \
+            (st.inertia * st.omega).sum()
+        scale_p = (st.mass * np.hypot(*st.vel.T)).sum()
+        return p, L, scale_p
+
+    p0, L0, sp = moments()
+    v0 = sim.state.vel[np.argsort(sim.state.ids)].copy()
+    assert sim.contacts_per_particle() > 0.5
+    sim.run(3000)
+    p1, L1, _ = moments()
+    # the contacts did change the individual momenta a lot
+    assert np.abs(sim.state.vel[np.argsort(sim.state.ids)] - v0).max() > 0.05
+    assert np.abs(p1 - p0).max() < 1e-13 * sp
+    # angular momentum in the form sum m x_n x v_{n+1/2} is exactly conserved by
+    # the leapfrog when contact torques balance (lever arms to the contact point)
+    st = sim.state
+    Lscale = (st.mass * np.hypot(*st.pos.T) * np.hypot(*st.vel.T)).sum() + np.abs(st.inertia * st.omega).sum()
+    assert abs(L1 - L0) < 1e-11 * Lscale, (L1 - L0, Lscale)
+
+
+# ------------------------------------------------------------------ determinism
+def test_same_config_same_result_and_threads_do_not_matter():
+    runs = []
+    for par in (False, True, True):
+        sim = make_sim(n=200, seed=3, bonds=True, rolling=True, alpha=0.7, parallel=par)
+        sim.run(300)
+        runs.append(sim)
+    for s in runs[1:]:
+        for k, v in runs[0].state.arrays().items():
+            assert np.array_equal(v, s.state.arrays()[k]), k
+        assert np.array_equal(runs[0].bonds.intact, s.bonds.intact)
+
+
+@pytest.mark.parametrize("rolling,bonds", [(True, True), (False, False)])
+def test_checkpoint_round_trip_is_bit_for_bit(rolling, bonds):
+    n_steps = 150
+    a = make_sim(n=150, seed=9, bonds=bonds, rolling=rolling, alpha=0.3, skin=5e-5)
+    a.run(2 * n_steps)
+    b = make_sim(n=150, seed=9, bonds=bonds, rolling=rolling, alpha=0.3, skin=5e-5)
+    b.run(n_steps)
+    buf = io.BytesIO()
+    np.savez(buf, **b.state_dict())
+    buf.seek(0)
+    with np.load(buf) as z:
+        c = Simulation.from_state_dict(dict(z))
+    del b
+    c.run(n_steps)
+    assert c.step == a.step and c.time == a.time
+    for k, v in a.state.arrays().items():
+        assert np.array_equal(v, c.state.arrays()[k]), k
+    assert np.array_equal(a.walls.p0, c.walls.p0)
+    sa, sc = a.state_dict(), c.state_dict()
+    for k in sa:
+        if isinstance(sa[k], np.ndarray):
+            assert np.array_equal(sa[k], sc[k]), k
+    if bonds:
+        assert a.broken_bonds == c.broken_bonds and len(a.broken_bonds) > 0
+
+
+# ------------------------------------------------- leave out what is not needed
+def test_bond_free_simulation_has_no_bond_arrays_and_runs_no_bond_kernel():
+    sim = make_sim(n=100, seed=2, bonds=False)
+    sim.run(50)
+    assert sim.bonds is None
+    assert sim.kernel_calls["bond"] == 0 and sim.kernel_calls["pair"] == 50
+    assert not hasattr(sim, "_bf")
+    assert sim.rolling is False and sim._theta_w.size == 0 and sim._nl["theta"].size == 0
+    assert sim._pair_kernel.__name__ if hasattr(sim._pair_kernel, "__name__") else True
+    assert "rolling" not in sim._pair_kernel.py_func.__name__
+    bonded = make_sim(n=100, seed=2, bonds=True)
+    bonded.run(50)
+    assert len(bonded.bonds) > 50 and bonded.kernel_calls["bond"] == 50
+
+
+def test_make_bonds_only_touching_cohesive_pairs():
+    sim = make_sim(n=100, seed=4, bonds=False)
+    assert sim.make_bonds() == 0 and sim.bonds is None   # materials not cohesive
+    sim = make_sim(n=100, seed=4, bonds=True)
+    st = sim.state
+    b = sim.bonds
+    dx = st.pos[b.bj] - st.pos[b.bi]
+    d = np.sqrt(dx[:, 0] * dx[:, 0] + dx[:, 1] * dx[:, 1])
+    assert np.all(d < st.radius[b.bi] + st.radius[b.bj] + 0.05 * np.minimum(st.radius[b.bi], st.radius[b.bj]))
+    assert np.array_equal(b.d0, d)
+    # all touching pairs were bonded (brute force)
+    dd = np.hypot(*(st.pos[:, None] - st.pos[None]).transpose(2, 0, 1))
+    rr = st.radius[:, None] + st.radius[None] + 0.05 * np.minimum(st.radius[:, None], st.radius[None])
+    assert np.triu(dd < rr, 1).sum() == len(b)
+
+
+def test_remove_particles_keeps_ids_attrs_and_bonds_consistent():
+    sim = make_sim(n=100, seed=6, bonds=True)
+    sim.run(10)
+    ids_before = set(sim.state.ids.tolist())
+    layer = dict(zip(sim.state.ids.tolist(), sim.state.attrs["layer"].tolist()))
+    mask = sim.state.pos[:, 1] > np.median(sim.state.pos[:, 1])
+    gone = set(sim.state.ids[mask].tolist())
+    nb = len(sim.bonds)
+    sim.remove_particles(mask)
+    assert set(sim.state.ids.tolist()) == ids_before - gone
+    assert all(layer[i] == l for i, l in zip(sim.state.ids.tolist(), sim.state.attrs["layer"].tolist()))
+    assert len(sim.bonds) < nb and sim.bonds.bj.max() < sim.state.n
+    sim.run(20)
+    assert np.all(np.isfinite(sim.state.pos))
