@@ -112,8 +112,11 @@ def _read_header(lr: LineReader) -> _Frame | None:
             raise lr.error("unexpected end of file: expected 'ITEM: ATOMS ...' and the atom lines", lr.lineno + 1)
         s = line.strip()
         if not s.startswith(b"ITEM:"):
+            if f.natoms is not None:
+                raise lr.error(f"expected an 'ITEM: ...' line; the 'ITEM: ATOMS <columns>' header must "
+                               f"precede the atom lines, got {show(line)}")
             hint = ""
-            if f.natoms is None and lr.lineno > 1:
+            if lr.lineno > 1:
                 hint = " (more atom lines than NUMBER OF ATOMS in the previous frame?)"
             raise lr.error(f"expected an 'ITEM: ...' line (e.g. 'ITEM: TIMESTEP'), got {show(line)}{hint}")
         try:
