@@ -28,9 +28,9 @@ _META = re.compile(rb"^#\s*fem_strain:(.*)$")
 
 def read(stream, source: str, frame: int = 0) -> Snapshot:
     """Read a snapshot from an open binary CSV stream (``source`` names it in errors)."""
-    lr = LineReader(stream, source)
     if frame not in (0, -1):
-        raise lr.error(f"frame {frame} requested, but a CSV file holds 1 frame", 0)
+        raise ReadError(f"{source}: frame {frame} requested, but a CSV file holds 1 frame")
+    lr = LineReader(stream, source)
     meta = {}
     header = None
     while True:
