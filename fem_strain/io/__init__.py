@@ -13,6 +13,13 @@ bytes and decompressed transparently for every format. ``register_format`` adds
 formats at run time. Readers receive a binary stream and a display name for error
 messages; writers receive the temporary path of an atomic write.
 
+Multi-frame dumps: ``fem_strain.io.lammps_dump.write_frames(snapshots, path)``,
+``append_frame(snapshot, fh)``, ``iter_frames(path)`` and ``count_frames(path)``.
+
+Every error while reading is a ``ReadError`` (an ``InputError``) naming the file
+(or ``<stream>``) and, for text formats, the line; raw numpy/meshio/zlib errors
+are wrapped with the cause kept (``raise ... from``).
+
 Reader signature: ``reader(stream: BinaryIO, source: str, frame: int) -> Snapshot``.
 Writer signature: ``writer(snapshot: Snapshot, path: pathlib.Path) -> None`` (the
 path keeps the target's suffixes, e.g. ``.dump.gz``; text writers gzip when it
