@@ -191,13 +191,17 @@ def node_neighbours(tri, indptr, node_tris):
 
 
 @numba.njit(**_NB)
-def _fit_node(i, X, U, nb_ptr, nb_idx, min_patch, patch, G, r, r6, L, y):
+def _fit_node(i, X, U, nb_ptr, nb_idx, min_patch, stamp, patch, G, r, r6, L, y):
     """Quadratic (else linear) LS fit of U over node i's patch; returns (h00, h01, h10, h11, level)."""
+    # stamp[j] == i marks j as already in node i's patch (no clearing between nodes)
     n_patch = 1
     patch[0] = i
+    stamp[i] = i
     for p in range(nb_ptr[i], nb_ptr[i + 1]):
+        j = nb_idx[p]
         if n_patch < patch.shape[0]:
-            patch[n_patch] = nb_idx[p]
+            stamp[j] = i
+            patch[n_patch] = j
             n_patch += 1
     if n_patch < min_patch:
         n1 = n_patch
@@ -205,13 +209,8 @@ def _fit_node(i, X, U, nb_ptr, nb_idx, min_patch, patch, G, r, r6, L, y):
             jq = patch[q]
             for p in range(nb_ptr[jq], nb_ptr[jq + 1]):
                 j = nb_idx[p]
-                # the patch stays small (~20 nodes): a linear scan beats any set
-                seen = False
-                for k in range(n_patch):
-                    if patch[k] == j:
-                        seen = True
-                        break
-                if not seen and n_patch < patch.shape[0]:
+                if stamp[j] != i and n_patch < patch.shape[0]:
+                    stamp[j] = i
                     patch[n_patch] = j
                     n_patch += 1
     # local coordinates scaled to the patch size keep G well scaled for any units
@@ -222,29 +221,75 @@ def _fit_node(i, X, U, nb_ptr, nb_idx, min_patch, patch, G, r, r6, L, y):
         dy = X[j, 1] - X[i, 1]
         h = max(h, dx * dx + dy * dy)
     h = np.sqrt(h)
-    G[:, :] = 0.0
-    r[:, :] = 0.0
+    # normal equations of the basis (1, dx, dy, dx^2, dx dy, dy^2), accumulated in
+    # scalars (registers) rather than arrays: this loop is the recovery's hot spot
+    g00 = g01 = g02 = g03 = g04 = g05 = 0.0
+    g11 = g12 = g13 = g14 = g15 = 0.0
+    g22 = g23 = g24 = g25 = 0.0
+    g33 = g34 = g35 = 0.0
+    g44 = g45 = 0.0
+    g55 = 0.0
+    a0 = a1 = a2 = a3 = a4 = a5 = 0.0
+    b0 = b1 = b2 = b3 = b4 = b5 = 0.0
+    xi = X[i, 0]
+    yi = X[i, 1]
+    ui = U[i, 0]
+    vi = U[i, 1]
+    inv_h = 1.0 / h
     for q in range(n_patch):
         j = patch[q]
-        dx = (X[j, 0] - X[i, 0]) / h
-        dy = (X[j, 1] - X[i, 1]) / h
-        u0 = U[j, 0] - U[i, 0]
-        u1 = U[j, 1] - U[i, 1]
-        p0 = 1.0
-        p1 = dx
-        p2 = dy
-        p3 = dx * dx
-        p4 = dx * dy
-        p5 = dy * dy
-        ph = (p0, p1, p2, p3, p4, p5)
-        for a in range(6):
-            r[a, 0] += ph[a] * u0
-            r[a, 1] += ph[a] * u1
-            for b in range(a, 6):
-                G[a, b] += ph[a] * ph[b]
+        dx = (X[j, 0] - xi) * inv_h
+        dy = (X[j, 1] - yi) * inv_h
+        u0 = U[j, 0] - ui
+        u1 = U[j, 1] - vi
+        xx = dx * dx
+        xy = dx * dy
+        yy = dy * dy
+        g00 += 1.0
+        g01 += dx
+        g02 += dy
+        g03 += xx
+        g04 += xy
+        g05 += yy
+        g13 += xx * dx
+        g14 += xx * dy
+        g15 += xy * dy
+        g25 += yy * dy
+        g33 += xx * xx
+        g34 += xx * xy
+        g35 += xx * yy
+        g45 += xy * yy
+        g55 += yy * yy
+        a0 += u0
+        a1 += dx * u0
+        a2 += dy * u0
+        a3 += xx * u0
+        a4 += xy * u0
+        a5 += yy * u0
+        b0 += u1
+        b1 += dx * u1
+        b2 += dy * u1
+        b3 += xx * u1
+        b4 += xy * u1
+        b5 += yy * u1
+    # the moment matrix has repeated entries (e.g. <dx dx> = G[1,1] = G[0,3])
+    g11 = g03
+    g12 = g04
+    g22 = g05
+    g23 = g14
+    g24 = g15
+    g44 = g35
+    G[0, 0], G[0, 1], G[0, 2], G[0, 3], G[0, 4], G[0, 5] = g00, g01, g02, g03, g04, g05
+    G[1, 1], G[1, 2], G[1, 3], G[1, 4], G[1, 5] = g11, g12, g13, g14, g15
+    G[2, 2], G[2, 3], G[2, 4], G[2, 5] = g22, g23, g24, g25
+    G[3, 3], G[3, 4], G[3, 5] = g33, g34, g35
+    G[4, 4], G[4, 5] = g44, g45
+    G[5, 5] = g55
     for a in range(6):
         for b in range(a):
             G[a, b] = G[b, a]
+    r[0, 0], r[1, 0], r[2, 0], r[3, 0], r[4, 0], r[5, 0] = a0, a1, a2, a3, a4, a5
+    r[0, 1], r[1, 1], r[2, 1], r[3, 1], r[4, 1], r[5, 1] = b0, b1, b2, b3, b4, b5
     if n_patch >= 7:
         r6[:, :] = r
         if _cholesky_solve(G, r6, 6, L, y):
@@ -255,13 +300,14 @@ def _fit_node(i, X, U, nb_ptr, nb_idx, min_patch, patch, G, r, r6, L, y):
 
 
 @numba.njit(parallel=True, **_NB)
-def _ppr(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, min_patch):
+def _ppr(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, min_patch, n_chunks):
     n = X.shape[0]
     out = np.full((n, 2, 2), np.nan)
     level = np.zeros(n, dtype=np.int8)
-    # chunks give each worker one set of small work arrays instead of one per node
-    n_chunks = max(1, min(n, 256))
+    # one contiguous chunk per thread, each with its own work arrays and stamp array
+    stamps = np.full((n_chunks, n), -1, dtype=np.int64)
     for c in numba.prange(n_chunks):
+        stamp = stamps[c]
         patch = np.empty(_MAX_PATCH, dtype=np.int64)
         G = np.empty((6, 6))
         r = np.empty((6, 2))
@@ -273,7 +319,7 @@ def _ppr(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, min_patch):
         for i in range(lo, hi):
             if indptr[i + 1] == indptr[i]:
                 continue
-            h00, h01, h10, h11, lev = _fit_node(i, X, U, nb_ptr, nb_idx, min_patch, patch, G, r, r6, L, y)
+            h00, h01, h10, h11, lev = _fit_node(i, X, U, nb_ptr, nb_idx, min_patch, stamp, patch, G, r, r6, L, y)
             level[i] = lev
             if lev == 2:
                 # degenerate patch: fall back to the area average of the element gradients
@@ -316,7 +362,8 @@ def patch_recovery(mesh, U, He, *, min_patch: int = 9):
     Returns (H, level) with level (N,) int8: 0 quadratic, 1 linear, 2 area average.
     """
     nb_ptr, nb_idx = mesh_neighbours(mesh)
-    return _ppr(mesh.points, U, nb_ptr, nb_idx, mesh.node_indptr, mesh.node_tris, He, mesh.area, min_patch)
+    n_chunks = max(1, min(numba.get_num_threads(), mesh.n_points))
+    return _ppr(mesh.points, U, nb_ptr, nb_idx, mesh.node_indptr, mesh.node_tris, He, mesh.area, min_patch, n_chunks)
 
 
 def recover(name: str, mesh, U, He):

@@ -1,0 +1,70 @@
+"""OVITO's AtomicStrainModifier as an independent reference (optional; ``pip install ovito``).
+
+OVITO (Stukowski 2010) computes a per-particle deformation gradient by a
+least-squares fit over the neighbours within a cutoff (Shimizu et al. 2007),
+the anchor that ``fem_strain`` benchmarks are measured against. This module
+only adapts arrays to OVITO's data model; it is used by benchmarks and tests,
+never by the library.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+__all__ = ["available", "ovito_atomic_strain"]
+
+
+def available() -> bool:
+    try:
+        import ovito  # noqa: F401
+    except Exception:  # ImportError, or a broken Qt/OpenGL stack
+        return False
+    return True
+
+
+def _collection(P, ids, lo, ext):
+    from ovito.data import DataCollection, Particles, SimulationCell
+
+    d = DataCollection()
+    cell = SimulationCell(pbc=(False, False, False))
+    cell[...] = [[ext[0], 0, 0, lo[0]], [0, ext[1], 0, lo[1]], [0, 0, 1, -0.5]]
+    cell.is2D = True
+    d.objects.append(cell)
+    parts = Particles(count=P.shape[0])
+    pos = np.zeros((P.shape[0], 3))
+    pos[:, :2] = P
+    parts.create_property("Position", data=pos)
+    parts.create_property("Particle Identifier", data=ids)
+    d.objects.append(parts)
+    return d
+
+
+def ovito_atomic_strain(X, x, cutoff, *, d2min=False):
+    """F (N, 2, 2), d2min (N,) or None, invalid (N,) bool, seconds of OVITO's compute.
+
+    X, x: (N, 2) reference and current positions (paired by row); 2D cell, no pbc.
+    OVITO returns zeros for particles with too few neighbours: they come back flagged in ``invalid``.
+    """
+    from ovito.modifiers import AtomicStrainModifier
+    from ovito.pipeline import Pipeline, StaticSource
+
+    X = np.asarray(X, dtype=float)
+    x = np.asarray(x, dtype=float)
+    ids = np.arange(X.shape[0], dtype=np.int64)
+    lo = np.minimum(X.min(axis=0), x.min(axis=0)) - 1.0 * cutoff
+    ext = np.maximum(X.max(axis=0), x.max(axis=0)) - lo + 1.0 * cutoff
+    mod = AtomicStrainModifier(cutoff=float(cutoff), output_deformation_gradients=True,
+                               output_nonaffine_squared_displacements=bool(d2min), select_invalid_particles=True)
+    mod.reference = StaticSource(data=_collection(X, ids, lo, ext))
+    pipe = Pipeline(source=StaticSource(data=_collection(x, ids, lo, ext)))
+    pipe.modifiers.append(mod)
+    t0 = time.perf_counter()
+    out = pipe.compute()
+    seconds = time.perf_counter() - t0
+    F9 = np.asarray(out.particles["Deformation Gradient"])  # column-major XX, YX, ZX, XY, YY, ...
+    F = np.empty((X.shape[0], 2, 2))
+    F[:, 0, 0], F[:, 1, 0], F[:, 0, 1], F[:, 1, 1] = F9[:, 0], F9[:, 1], F9[:, 3], F9[:, 4]
+    invalid = np.asarray(out.particles["Selection"]).astype(bool)
+    d2 = np.asarray(out.particles["Nonaffine Squared Displacement"]) if d2min else None
+    return F, d2, invalid, seconds
