@@ -53,7 +53,7 @@ OPTIONS = (
 )
 
 
-def mean_spacing(X: np.ndarray) -> float:
+def mean_spacing(X: np.ndarray, lo=None, hi=None) -> float:
     """Mean particle spacing ``sqrt(A / N)`` (m) of the cloud ``X`` (N, 2).
 
     ``A`` is the bounding-box area, with the smaller extent floored at
@@ -61,7 +61,7 @@ def mean_spacing(X: np.ndarray) -> float:
     ``Lmax / N`` instead of zero. Shared by the FD and LSQ defaults.
     """
     n = X.shape[0]
-    ext = X.max(axis=0) - X.min(axis=0)
+    ext = (X.max(axis=0) if hi is None else hi) - (X.min(axis=0) if lo is None else lo)
     lmax = float(ext.max())
     if not lmax > 0.0:
         raise InputError("all reference positions coincide; the particle spacing is zero")
@@ -107,6 +107,27 @@ def cell_sort(P, cell, ncx, ncy):
     return order, count
 
 
+@numba.njit(parallel=True, cache=True, nogil=True)
+def _gather_relative(X, x, lo, order):
+    n = order.shape[0]
+    P = np.empty((n, 2))
+    U = np.empty((n, 2))
+    for p in numba.prange(n):
+        q = order[p]
+        P[p, 0] = X[q, 0] - lo[0]
+        P[p, 1] = X[q, 1] - lo[1]
+        U[p, 0] = x[q, 0] - X[q, 0]
+        U[p, 1] = x[q, 1] - X[q, 1]
+    return P, U
+
+
+def sorted_relative(X, x, lo, cell, ncx, ncy):
+    """Cell-sort the reference points: (order, cell starts, P = X - lo, U = x - X), P and U in sorted order."""
+    order, start = cell_sort(X - lo, cell, ncx, ncy)
+    P, U = _gather_relative(X, x, np.asarray(lo, dtype=np.float64), order)
+    return order, start, P, U
+
+
 @numba.njit(cache=True, inline="always")
 def _solve(v00, v01, v11, w00, w01, w10, w11, cnt, min_nb, rcond):
     """H = W V^-1 for symmetric V; status 0 ok, 1 too few, 2 collinear."""
@@ -129,13 +150,15 @@ def _solve(v00, v01, v11, w00, w01, w10, w11, cnt, min_nb, rcond):
 
 
 @numba.njit(parallel=True, cache=True, nogil=True)
-def lsq_cells(P, U, start, ncx, ncy, cell, reach, cutoff, min_nb, rcond, want_d2):
+def lsq_cells(P, U, order, start, ncx, ncy, cell, reach, cutoff, min_nb, rcond, want_d2):
     """Least-squares H per point over neighbours within ``cutoff``, via a cell list.
 
     P: (N, 2) reference positions (>= 0, cell-sorted); U: (N, 2) displacements
-    in the same order; start: (ncx * ncy + 1,) cell starts; reach: cells to
-    search on each side. Returns H (N, 2, 2), count (N,), status (N,) int8
-    (0 ok, 1 too few neighbours, 2 collinear), d2min (N,) (zeros unless want_d2).
+    in the same order; order: (N,) sorted -> original index (outputs are
+    written in the original order); start: (ncx * ncy + 1,) cell starts;
+    reach: cells to search on each side. Returns H (N, 2, 2), count (N,),
+    status (N,) int8 (0 ok, 1 too few neighbours, 2 collinear), d2min (N,)
+    (zeros unless want_d2, NaN where status != 0), all in the original order.
     """
     n = P.shape[0]
     H = np.empty((n, 2, 2))
@@ -178,12 +201,13 @@ def lsq_cells(P, U, start, ncx, ncy, cell, reach, cutoff, min_nb, rcond, want_d2
                     w11 += dv * dy
                     cnt += 1
         h00, h01, h10, h11, st = _solve(v00, v01, v11, w00, w01, w10, w11, cnt, min_nb, rcond)
-        H[p, 0, 0] = h00
-        H[p, 0, 1] = h01
-        H[p, 1, 0] = h10
-        H[p, 1, 1] = h11
-        count[p] = cnt
-        status[p] = st
+        o = order[p]
+        H[o, 0, 0] = h00
+        H[o, 0, 1] = h01
+        H[o, 1, 0] = h10
+        H[o, 1, 1] = h11
+        count[o] = cnt
+        status[o] = st
         if want_d2 and st == 0:
             # residual d - F D = (du - H D) with du the relative displacement
             s = 0.0
@@ -198,9 +222,9 @@ def lsq_cells(P, U, start, ncx, ncy, cell, reach, cutoff, min_nb, rcond, want_d2
                         ex = (U[q, 0] - ux) - (h00 * dx + h01 * dy)
                         ey = (U[q, 1] - uy) - (h10 * dx + h11 * dy)
                         s += ex * ex + ey * ey
-            d2[p] = s
+            d2[o] = s
         elif st != 0:
-            d2[p] = np.nan
+            d2[o] = np.nan
     return H, count, status, d2
 
 
@@ -273,39 +297,30 @@ def compute(X, x, *, radius=None, fields=(), cutoff=None, cutoff_factor=2.0, k=N
     n = X.shape[0]
     want_d2 = "d2min" in fields
     lo = X.min(axis=0)
-    P = X - lo  # >= 0, and relative coordinates keep their digits for large offsets
-    U = x - X
-    s = mean_spacing(X)
+    hi = X.max(axis=0)
+    s = mean_spacing(X, lo, hi)
     info = {"mean_spacing": s}
     if k is None:
         rc = cutoff if cutoff is not None else cutoff_factor * s
-        ext = P.max(axis=0)
+        ext = hi - lo
         # cells of size rc, but never (many) more cells than particles
         cell = max(rc, float(np.sqrt(max(ext[0], rc) * max(ext[1], rc) / max(n, 1))))
         ncx = int(ext[0] / cell) + 1
         ncy = int(ext[1] / cell) + 1
         reach = int(np.ceil(rc / cell))
-        order, start = cell_sort(P, cell, ncx, ncy)
-        Ps = np.ascontiguousarray(P[order])
-        Us = np.ascontiguousarray(U[order])
+        # P >= 0 relative to the box corner (relative coordinates keep their digits for large offsets)
+        order, start, Ps, Us = sorted_relative(X, x, lo, cell, ncx, ncy)
         timings["sort"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        Hs, cnt, st, d2 = lsq_cells(Ps, Us, start, ncx, ncy, cell, reach, rc, min_neighbours, rcond, want_d2)
+        H, count, status, d2min = lsq_cells(Ps, Us, order, start, ncx, ncy, cell, reach, rc, min_neighbours,
+                                            rcond, want_d2)
         timings["fit"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        H = np.empty_like(Hs)
-        H[order] = Hs
-        count = np.empty_like(cnt)
-        count[order] = cnt
-        status = np.empty_like(st)
-        status[order] = st
-        d2min = np.empty_like(d2)
-        d2min[order] = d2
-        timings["unsort"] = time.perf_counter() - t0
         info["cutoff"] = rc
     else:
         if k >= n:
             raise InputError(f"option 'k' of method 'lsq' must be smaller than the number of particles ({n}); got {k}")
+        P = X - lo
+        U = x - X
         tree = cKDTree(P, balanced_tree=False, compact_nodes=False)
         _, nbr = tree.query(P, k=k + 1, workers=-1)
         timings["neighbours"] = time.perf_counter() - t0

@@ -1,0 +1,383 @@
+"""The error-against-run-time report: every method, on manufactured deformations, at several resolutions.
+
+``fem-strain bench [flags]`` calls :func:`bench_main`. For each combination of
+layout, particle count, deformation, method and method option set, it runs
+``compute_strain`` ``--repeats`` times and records, per field (``E11``,
+``E22``, ``E12``, ``J``, ``distortion``):
+
+* ``rms``, ``rms_interior``, ``rms_boundary``, ``max_error``: error against the
+  closed-form field (:mod:`fem_strain.benchmark.deformations`), over the valid
+  particles; the **boundary band** is the set of particles within
+  ``BAND_SPACINGS = 2`` mean particle spacings of the reference domain's
+  boundary (``Layout.boundary_distance``), the interior is the rest;
+* ``time_s``: median wall time of the ``compute_strain`` call over the repeats
+  (pairing, method and measures; the FEM mesh cache ``fem_strain.mesh._CACHE``
+  is cleared before every repeat, so the triangulation is counted);
+* ``peak_mem_mb``: peak increase of the process resident set size (RSS) over
+  its value before the call, sampled every 2 ms during the first repeat; it
+  includes numba, qhull and numpy allocations (but not memory the allocator
+  reuses from earlier frees), see ``mem_method``;
+* ``n_flagged``: particles with an invalidating flag (NaN fields).
+
+Method option sets: FEM recovery ``ppr`` / ``average`` / ``l2``; FD grid
+spacing 0.5, 1, 2 x the mean spacing; LSQ cutoff 1.5, 2, 3 x the mean
+spacing. Particle counts are approximate (a jittered lattice rounds to a
+square). The JSON (``--json``) is a list of records, one per run and field::
+
+    {"method", "options" (dict), "options_label", "deformation", "layout",
+     "n_particles", "field", "rms", "rms_interior", "rms_boundary",
+     "max_error", "time_s", "times_s" (all repeats), "peak_mem_mb",
+     "mem_method", "n_flagged", "n_valid", "n_boundary", "band_m",
+     "spacing_m", "repeats", "pareto" (on the error/time Pareto front of its
+     deformation, layout and field)}
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import statistics
+import sys
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .._atomic import atomic_open
+from ..errors import InputError
+from .deformations import DEFORMATIONS, exact_fields, get_deformation
+from .errors import field_errors
+from .layouts import LAYOUTS, make_layout
+
+__all__ = ["bench_main", "run_bench", "FIELDS", "OPTION_SETS", "BAND_SPACINGS", "pareto_front"]
+
+log = logging.getLogger(__name__)
+
+FIELDS = ("E11", "E22", "E12", "J", "distortion")
+BAND_SPACINGS = 2.0
+#: method -> list of (label, options); spacings are multiples of the layout's mean spacing
+OPTION_SETS = {
+    "fem": [("ppr", {"recovery": "ppr"}), ("average", {"recovery": "average"}), ("l2", {"recovery": "l2"})],
+    "fd": [("h=0.5s", {"grid_factor": 0.5}), ("h=1s", {"grid_factor": 1.0}), ("h=2s", {"grid_factor": 2.0})],
+    "lsq": [("rc=1.5s", {"cutoff_factor": 1.5}), ("rc=2s", {"cutoff_factor": 2.0}), ("rc=3s", {"cutoff_factor": 3.0})],
+}
+#: the option set drawn as the method's line in the plot (others are markers)
+DEFAULT_LABEL = {"fem": "ppr", "fd": "h=1s", "lsq": "rc=2s"}
+
+QUICK = dict(sizes=(1000, 10000), deformations=("nonlinear",), layouts=("jittered", "packing"), repeats=1)
+FULL = dict(sizes=(1000, 10000, 100000, 1000000), deformations=("nonlinear", "shear_band"),
+            layouts=("packing", "jittered"), repeats=3)
+
+
+class _RSSSampler:
+    """Peak RSS increase (MB) of this process while the block runs, sampled from /proc/self/statm."""
+
+    def __init__(self, interval=0.002):
+        self.interval = interval
+        self.peak = 0
+        self._stop = threading.Event()
+        self.ok = os.path.exists("/proc/self/statm")
+        self._page = os.sysconf("SC_PAGE_SIZE") if self.ok else 1
+
+    def _rss(self):
+        with open("/proc/self/statm") as fh:
+            return int(fh.read().split()[1]) * self._page
+
+    def _run(self):
+        while not self._stop.is_set():
+            self.peak = max(self.peak, self._rss())
+            self._stop.wait(self.interval)
+
+    def __enter__(self):
+        if self.ok:
+            self.base = self._rss()
+            self.peak = self.base
+            self._t = threading.Thread(target=self._run, daemon=True)
+            self._t.start()
+        else:
+            import tracemalloc
+
+            tracemalloc.start()
+        return self
+
+    def __exit__(self, *exc):
+        if self.ok:
+            self._stop.set()
+            self._t.join()
+            self.peak = max(self.peak, self._rss())
+            self.mb = (self.peak - self.base) / 2**20
+        else:
+            import tracemalloc
+
+            self.mb = tracemalloc.get_traced_memory()[1] / 2**20
+            tracemalloc.stop()
+        return False
+
+    @property
+    def method(self):
+        return "rss_delta" if self.ok else "tracemalloc"
+
+
+def _method_options(method, opts, spacing):
+    o = dict(opts)
+    if method == "fd" and "grid_factor" in o:
+        o["grid_spacing"] = o.pop("grid_factor") * spacing
+    return o
+
+
+def _clear_mesh_cache():
+    try:
+        from .. import mesh
+
+        mesh._CACHE.clear()
+    except (ImportError, AttributeError):  # pragma: no cover - a mesh module without a cache
+        pass
+
+
+def pareto_front(times, errors):
+    """Boolean mask of the points not dominated in (time, error) (both smaller is better)."""
+    t = np.asarray(times, dtype=float)
+    e = np.asarray(errors, dtype=float)
+    ok = np.isfinite(t) & np.isfinite(e)
+    front = np.zeros(t.shape, dtype=bool)
+    idx = np.where(ok)[0]
+    order = idx[np.lexsort((e[idx], t[idx]))]
+    best = np.inf
+    for i in order:  # a few hundred points at most
+        if e[i] < best:
+            front[i] = True
+            best = e[i]
+    return front
+
+
+@dataclass
+class _Case:
+    layout: str
+    n: int
+
+
+def run_bench(sizes, methods, deformations, layouts, repeats, seed=0, progress=True, fields=FIELDS):
+    """Run the grid of cases; returns the list of records (see the module docstring)."""
+    from ..strain import compute_strain
+
+    for m in methods:
+        if m not in OPTION_SETS:
+            raise InputError(f"unknown method {m!r}; valid methods: {', '.join(OPTION_SETS)}")
+    for d in deformations:
+        if d not in DEFORMATIONS:
+            raise InputError(f"unknown deformation {d!r}; valid: {', '.join(DEFORMATIONS)}")
+    for lay in layouts:
+        if lay not in LAYOUTS:
+            raise InputError(f"unknown layout {lay!r}; valid: {', '.join(LAYOUTS)}")
+    runs = [(lay, n, d, m, label, opts)
+            for lay in layouts for n in sizes for d in deformations
+            for m in methods for label, opts in OPTION_SETS[m]]
+    bar = None
+    if progress:
+        try:
+            from tqdm import tqdm
+
+            # delay: no bar for a run that is over in a couple of seconds
+            bar = tqdm(total=len(runs), file=sys.stderr, unit="run", delay=2.0, dynamic_ncols=True)
+        except ImportError:  # pragma: no cover
+            bar = None
+    # warm-up: load/compile every method's numba kernels once, so the first timed run is not penalised
+    W = make_layout("jittered", 400, seed=seed)
+    for m in methods:
+        for _, opts in OPTION_SETS[m]:
+            compute_strain(W.positions, W.positions * 1.01, method=m, fields=fields, warn=False,
+                           **_method_options(m, opts, W.spacing))
+    records = []
+    layout_cache = {}
+    exact_cache = {}
+    try:
+        for lay, n, dname, method, label, opts in runs:
+            if bar is not None:
+                bar.set_description(f"{lay} {n:.0e} {dname} {method} {label}")
+            if (lay, n) not in layout_cache:
+                layout_cache.clear()  # keep one layout in memory (1e6 packings are large)
+                exact_cache.clear()
+                layout_cache[(lay, n)] = make_layout(lay, n, seed=seed)
+            L = layout_cache[(lay, n)]
+            X = L.positions
+            deform = get_deformation(dname)
+            key = (lay, n, dname)
+            if key not in exact_cache:
+                exact_cache[key] = (deform(X), exact_fields(deform, X, fields), L.boundary_distance(X))
+            x, exact, bdist = exact_cache[key]
+            from ..snapshot import Snapshot
+
+            ref = Snapshot(X, radius=L.radius) if L.radius is not None else Snapshot(X)
+            cur = Snapshot(x)
+            mopts = _method_options(method, opts, L.spacing)
+            times = []
+            mem = None
+            result = None
+            for rep in range(repeats):
+                _clear_mesh_cache()
+                result = None
+                if rep == 0:
+                    with _RSSSampler() as sampler:
+                        t0 = time.perf_counter()
+                        result = compute_strain(ref, cur, method=method, fields=fields, warn=False, **mopts)
+                        times.append(time.perf_counter() - t0)
+                    mem = sampler
+                else:
+                    t0 = time.perf_counter()
+                    result = compute_strain(ref, cur, method=method, fields=fields, warn=False, **mopts)
+                    times.append(time.perf_counter() - t0)
+            n_flagged = int((~result.valid).sum())
+            band = BAND_SPACINGS * L.spacing
+            for f in fields:
+                err = field_errors(result[f], exact[f], result.valid, bdist, band)
+                records.append({
+                    "method": method,
+                    "options": opts,
+                    "options_label": label,
+                    "deformation": dname,
+                    "layout": lay,
+                    "n_particles": int(X.shape[0]),
+                    "field": f,
+                    "rms": err["rms"],
+                    "rms_interior": err["rms_interior"],
+                    "rms_boundary": err["rms_boundary"],
+                    "max_error": err["max_error"],
+                    "time_s": statistics.median(times),
+                    "times_s": times,
+                    "peak_mem_mb": mem.mb,
+                    "mem_method": mem.method,
+                    "n_flagged": n_flagged,
+                    "n_valid": err["n_valid"],
+                    "n_boundary": err["n_boundary"],
+                    "band_m": band,
+                    "spacing_m": L.spacing,
+                    "repeats": repeats,
+                })
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    _mark_pareto(records)
+    return records
+
+
+def _mark_pareto(records):
+    groups = {}
+    for i, r in enumerate(records):
+        groups.setdefault((r["deformation"], r["layout"], r["field"]), []).append(i)
+    for idx in groups.values():
+        front = pareto_front([records[i]["time_s"] for i in idx], [records[i]["rms"] for i in idx])
+        for i, f in zip(idx, front):
+            records[i]["pareto"] = bool(f)
+
+
+def _runs(records):
+    """Records grouped per run (all fields), in order."""
+    out = {}
+    for r in records:
+        key = (r["layout"], r["n_particles"], r["deformation"], r["method"], r["options_label"])
+        out.setdefault(key, {})[r["field"]] = r
+    return out
+
+
+def format_table(records, fields=FIELDS) -> str:
+    """One line per run: time, memory, flagged, RMS per field, mean interior / boundary RMS over the fields."""
+    head = (f"{'layout':9s} {'N':>8s} {'deform':10s} {'method':6s} {'options':8s} {'time_s':>8s} {'MB':>7s} "
+            f"{'flag':>5s} " + " ".join(f"{f[:6]:>9s}" for f in fields) + f" {'int':>9s} {'bnd':>9s}")
+    lines = [head, "-" * len(head)]
+    for (lay, n, d, m, label), fr in _runs(records).items():
+        r0 = next(iter(fr.values()))
+        rms = " ".join(f"{fr[f]['rms']:9.2e}" if f in fr else f"{'-':>9s}" for f in fields)
+        ri = np.nanmean([fr[f]["rms_interior"] for f in fr])
+        rb = np.nanmean([fr[f]["rms_boundary"] for f in fr])
+        lines.append(f"{lay:9s} {n:8d} {d:10s} {m:6s} {label:8s} {r0['time_s']:8.3f} {r0['peak_mem_mb']:7.1f} "
+                     f"{r0['n_flagged']:5d} {rms} {ri:9.2e} {rb:9.2e}")
+    return "\n".join(lines)
+
+
+def pareto_summary(records) -> str:
+    """Per deformation/layout: how many of each method's runs lie on the Pareto front, per field."""
+    lines = []
+    groups = {}
+    for r in records:
+        groups.setdefault((r["deformation"], r["layout"]), []).append(r)
+    for (d, lay), recs in groups.items():
+        parts = []
+        for m in dict.fromkeys(r["method"] for r in recs):
+            counts = [sum(1 for r in recs if r["method"] == m and r["field"] == f and r.get("pareto")) for f in FIELDS]
+            parts.append(f"{m} " + "/".join(map(str, counts)))
+        lines.append(f"Pareto-front runs ({d}, {lay}; per field {'/'.join(FIELDS)}): " + ", ".join(parts))
+    return "\n".join(lines)
+
+
+def _parse_list(s, conv=str):
+    return tuple(conv(v.strip()) for v in s.split(",") if v.strip())
+
+
+def _parse_sizes(s):
+    try:
+        return _parse_list(s, lambda v: int(float(v)))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--sizes takes comma-separated numbers like 1e3,1e4; got {s!r}") from None
+
+
+def build_parser():
+    p = argparse.ArgumentParser(
+        prog="fem-strain bench",
+        description="Error against run time of every strain method on manufactured deformations.",
+    )
+    p.add_argument("--quick", action="store_true",
+                   help=f"small run for CI and the README (< 1 minute): sizes {QUICK['sizes']}, "
+                        f"{','.join(QUICK['deformations'])}, {','.join(QUICK['layouts'])}, 1 repeat")
+    p.add_argument("--json", metavar="PATH", help="write the records (one per run and field) as JSON")
+    p.add_argument("--plot", metavar="PATH.png", help="write the log-log error-vs-time plot")
+    p.add_argument("--sizes", type=_parse_sizes, help="particle counts, e.g. 1e3,1e4,1e5,1e6")
+    p.add_argument("--methods", type=_parse_list, help=f"methods, default {','.join(OPTION_SETS)}")
+    p.add_argument("--deformations", type=_parse_list, help=f"deformations ({', '.join(DEFORMATIONS)})")
+    p.add_argument("--layouts", type=_parse_list, help=f"layouts ({', '.join(LAYOUTS)})")
+    p.add_argument("--repeats", type=int, help="timed repeats per run (median reported)")
+    p.add_argument("--seed", type=int, default=0, help="layout seed")
+    p.add_argument("--plot-deformation", help="deformation shown in the plot (default: the first)")
+    p.add_argument("--plot-layout", help="layout shown in the plot (default: the first)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    return p
+
+
+def bench_main(argv: list[str] | None = None) -> int:
+    """Entry point of ``fem-strain bench``; returns the exit status."""
+    p = build_parser()
+    a = p.parse_args(argv)
+    base = QUICK if a.quick else FULL
+    sizes = a.sizes or base["sizes"]
+    methods = a.methods or tuple(OPTION_SETS)
+    deformations = a.deformations or base["deformations"]
+    layouts = a.layouts or base["layouts"]
+    repeats = a.repeats if a.repeats is not None else base["repeats"]
+    if repeats < 1:
+        p.error("--repeats must be >= 1")
+    try:
+        records = run_bench(sizes, methods, deformations, layouts, repeats, seed=a.seed, progress=not a.no_progress)
+    except InputError as e:
+        p.error(str(e))
+    print(f"fem-strain bench: RMS error of each field against the exact solution; time_s = median of {repeats} "
+          f"compute_strain call(s); MB = peak RSS increase; int/bnd = mean over fields of the interior / "
+          f"boundary-band ({BAND_SPACINGS:g} spacings) RMS")
+    print(format_table(records))
+    print(pareto_summary(records))
+    if a.json:
+        with atomic_open(a.json, "w") as fh:
+            json.dump(records, fh, indent=1)
+        print(f"wrote {a.json}")
+    if a.plot:
+        from .plot_report import plot_report
+
+        plot_report(records, a.plot, deformation=a.plot_deformation, layout=a.plot_layout)
+        print(f"wrote {a.plot}")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(bench_main())
