@@ -42,9 +42,10 @@ Generation (seeded, reproducible; :func:`build_reference`)
    3.5 cm top plus the 10 deg wedge) are removed.
 4. Layering: ``layer = floor(y / band)``, material from
    ``scene.band_materials[layer]`` (sand above the stack).
-5. Bonds between touching particles (gap < 1 % of the smaller radius) of
-   cohesive materials; then settling again (same criterion) with the final
-   materials and bonds: the *reference* state (``reference.dump``).
+5. Settling again (same criterion) with the final materials, then bonds
+   between touching particles (gap < 1 % of the smaller radius) of cohesive
+   materials, at their rest length (no force): the *reference* state
+   (``reference.dump``).
 
 Cohesion -> bond strength
 -------------------------
@@ -265,9 +266,12 @@ def build_reference(cfg: dict, progress=None) -> tuple[Simulation, dict]:
                                   material=material[sel], ids=np.arange(sel.size),
                                   attrs={"layer": layer[sel]})
     sim = _sim(state2, table, _walls(geo, wall_h, index["wall"]), cfg)
+    cb = (lambda s, k, v: progress("settling (trimmed)", s, k, v)) if progress else None
+    info["settle_steps_2"] = settle(sim, cfg, "settling (trimmed, final materials)", cb)
+    # bonds last: made at rest length in a packing at rest, they carry no force,
+    # so none breaks before the wall moves (bonding before this settling broke
+    # ~90 % of them while the trimmed packing relaxed)
     info["bonds"] = int(sim.make_bonds())
-    cb = (lambda s, k, v: progress("settling (bonded)", s, k, v)) if progress else None
-    info["settle_steps_2"] = settle(sim, cfg, "settling (trimmed, bonded)", cb)
     info["settle_seconds"] = _time.perf_counter() - t0
     info["particles"] = int(sim.state.n)
     fit_area = float(np.trapezoid(geo.surface(np.linspace(0, geo.length, 2001)),

@@ -1,0 +1,333 @@
+"""Driver of ``dem run sandbox``: reference, shortening, snapshots, metrics, checkpoints, resume.
+
+Output folder (every file written atomically; see :mod:`dem.output`):
+
+``config.toml``        the exact configuration (defaults + ``--config`` + flags)
+``reference.dump``     the settled, bonded state before shortening
+``snapshot_NNNN.dump`` NNNN = 1, 2, ... every ``snapshot_every`` of shortening
+``metrics.json``       ``{"run": {...}, "snapshots": [one record per dump]}``
+``broken_bonds.csv``   ``step,x,y,id_i,id_j,mode`` (if the scene has bonds)
+``checkpoint.npz``     engine state + progress; every ``checkpoint_every_s``
+                       of wall-clock time and at each snapshot
+
+Snapshots fall on exact steps: snapshot k is written after
+``round(min(k * interval, total) / (v dt))`` shortening steps, and the loop
+advances in chunks that never cross a snapshot, so an interrupted run resumed
+from its checkpoint takes exactly the same steps as an uninterrupted one.
+
+Metrics of each snapshot (lengths in m):
+
+* ``shortening_m`` full-size-equivalent shortening (``wall_displacement_m / scale``)
+  and ``wall_displacement_m`` (actual);
+* ``step`` (engine step, settling included), ``time_s`` (simulated time since
+  shortening started);
+* ``surface_slope_deg``, ``toe_x_m``: :func:`dem.analysis.fit_surface_slope`
+  with the flat stack top as the undeformed layer top;
+* ``n_forward_thrusts``, ``thrust_spacing_m``, ``thrust_x_m``:
+  :func:`dem.analysis.forward_thrusts` from layer offsets; the same from the
+  broken-bond map (``n_forward_thrusts_bonds``) and, when ``fem_strain``'s
+  strain is available, from ``shear_max`` ridges (``n_forward_thrusts_strain``);
+* ``n_broken_bonds``, ``n_bonds``; ``kinetic_energy_J`` (per metre of
+  thickness); ``contacts_per_particle``;
+* ``inertial_number``: ``I = (v / h) d_mean sqrt(rho / P)`` with ``h`` the
+  current height of the wedge at the wall (highest surface bin within two bands
+  of it) and ``P = phi rho g h / 2`` (:func:`dem.analysis.inertial_number`).
+"""
+from __future__ import annotations
+
+import logging
+import math
+import sys
+import time as _time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from fem_strain.errors import InputError
+
+from .. import analysis
+from ..checkpoint import load_checkpoint, save_checkpoint
+from ..output import snapshot_name, write_broken_bonds, write_json, write_snapshot_file, write_toml
+from ..simulation import Simulation
+from .config import load_config
+from .sandbox import auto_wall_speed, build_reference, geometry
+
+log = logging.getLogger(__name__)
+
+__all__ = ["run_sandbox", "snapshot_steps", "measure"]
+
+CONFIG_HEADER = ("Exact configuration of this run (dem run sandbox). Re-run with\n"
+                 "  dem run sandbox --config config.toml --out NEWDIR")
+
+
+def snapshot_steps(total: float, interval: float, step_disp: float) -> list[int]:
+    """Shortening steps after which each snapshot is written (last one at ``total``).
+
+    total, interval: actual wall displacements (m); step_disp = v dt (m/step).
+    """
+    if total <= 0:
+        return []
+    k = int(math.ceil(total / interval - 1e-9))
+    steps = [int(round(min(i * interval, total) / step_disp)) for i in range(1, k + 1)]
+    out = []
+    for s in steps:
+        s = max(s, (out[-1] + 1) if out else 1)
+        out.append(s)
+    return out
+
+
+def _mobile_x(sim: Simulation) -> float:
+    w = sim.walls.index("mobile")
+    return float(sim.walls.p0[w, 0])
+
+
+def _broken_xy(sim: Simulation) -> np.ndarray:
+    bb = sim.broken_bonds
+    return np.array([(b.x, b.y) for b in bb], dtype=np.float64).reshape(-1, 2)
+
+
+def _snapshot(sim: Simulation, time0: float):
+    from fem_strain.snapshot import Snapshot
+    st = sim.state
+    order = np.argsort(st.ids, kind="stable")
+    return Snapshot(st.pos[order], ids=st.ids[order], radius=st.radius[order],
+                    attrs={"layer": st.attrs["layer"][order]}, step=int(sim.step),
+                    time=float(sim.time - time0))
+
+
+def _strain_thrusts(sim, reference, wall_x, band):
+    """Forward thrusts from fem_strain shear_max ridges, or None if unavailable."""
+    if reference is None:
+        return None
+    try:
+        import fem_strain
+        cur = _snapshot(sim, 0.0)
+        res = fem_strain.compute_strain(reference, cur, method="fem", fields=("shear_max",))
+        shear = np.asarray(res["shear_max"], dtype=np.float64)
+        ids = np.asarray(res.ids)
+        # align with the current rows by id
+        pos = {int(i): k for k, i in enumerate(cur.ids)}
+        rows = np.array([pos[int(i)] for i in ids], dtype=np.int64)
+        th = analysis.forward_thrusts(cur.positions[rows], cur.radius[rows], cur.attrs["layer"][rows],
+                                      wall_x, band, shear_max=shear, method="strain")
+        return th
+    except Exception as e:  # strain is a cross-check only: never lose a snapshot over it
+        log.warning("strain-based thrust detection skipped: %s", e)
+        return None
+
+
+def measure(sim: Simulation, cfg: dict, run: dict, reference=None) -> dict:
+    """Geometry and state metrics of the current state (module docstring)."""
+    geo = geometry(cfg)
+    st = sim.state
+    scale = cfg["scene"]["scale"]
+    wall_x = _mobile_x(sim)
+    disp = geo.length - wall_x
+    fit = analysis.fit_surface_slope(st.pos, st.radius, wall_x, geo.stack)
+    th = analysis.forward_thrusts(st.pos, st.radius, st.attrs["layer"], wall_x, geo.band)
+    broken = _broken_xy(sim)
+    thb = analysis.forward_thrusts(st.pos, st.radius, st.attrs["layer"], wall_x, geo.band,
+                                   broken_xy=broken, method="bonds")
+    ths = _strain_thrusts(sim, reference, wall_x, geo.band)
+    x, top = analysis.surface_profile(st.pos, st.radius, x_range=(0.0, wall_x))
+    near = (x > wall_x - 2 * geo.band) & np.isfinite(top)
+    h = float(np.max(top[near])) if near.any() else geo.wedge_height
+    d_mean = 2.0 * float(st.radius.mean())
+    inertial = analysis.inertial_number(run["wall_speed"], h, d_mean,
+                                        cfg["materials"]["sand"]["density"],
+                                        g=cfg["engine"]["gravity"] or 9.81,
+                                        solid_fraction=run["info"]["solid_fraction"]) \
+        if run["wall_speed"] > 0 else 0.0
+    rec = {
+        "shortening_m": disp / scale,
+        "wall_displacement_m": disp,
+        "step": int(sim.step),
+        "time_s": float(sim.time - run["time0"]),
+        "surface_slope_deg": fit.slope_deg,
+        "toe_x_m": fit.toe_x,
+        "n_forward_thrusts": th.count,
+        "thrust_spacing_m": th.spacing_m,
+        "thrust_x_m": [float(v) for v in th.x],
+        "n_forward_thrusts_bonds": thb.count,
+        "n_forward_thrusts_strain": None if ths is None else ths.count,
+        "n_broken_bonds": len(sim.broken_bonds),
+        "n_bonds": 0 if sim.bonds is None else len(sim.bonds),
+        "kinetic_energy_J": float(sim.kinetic_energy()),
+        "contacts_per_particle": float(sim.contacts_per_particle()),
+        "wedge_height_m": h,
+        "inertial_number": inertial,
+    }
+    return rec
+
+
+def _write_state(out: Path, name: str, sim: Simulation, cfg: dict, time0: float) -> None:
+    geo = geometry(cfg)
+    st = sim.state
+    box = [[0.0, geo.length], [0.0, float(sim.walls.p1[sim.walls.index("back"), 1])]]
+    write_snapshot_file(out / name, st.ids, st.pos, st.radius, st.vel, st.omega, st.material,
+                        st.attrs["layer"], sim.step, sim.time - time0, box)
+
+
+def _write_metrics(out: Path, run: dict) -> None:
+    write_json(out / "metrics.json", {"run": run["summary"], "snapshots": run["metrics"]})
+
+
+def _write_bonds(out: Path, sim: Simulation) -> None:
+    if sim.bonds is None:
+        return
+    bb = sim.broken_bonds
+    write_broken_bonds(out / "broken_bonds.csv", {
+        "step": [b.step for b in bb], "x": [b.x for b in bb], "y": [b.y for b in bb],
+        "id_i": [b.i_id for b in bb], "id_j": [b.j_id for b in bb], "mode": [b.mode for b in bb]})
+
+
+def _checkpoint(out: Path, sim: Simulation, run: dict) -> float:
+    """Save; returns the monotonic clock at saving (for the wall-time schedule)."""
+    save_checkpoint(out / "checkpoint.npz", sim.state_dict(), run)
+    return _time.monotonic()
+
+
+def _bars(progress: bool):
+    if not progress:
+        return None
+    from tqdm import tqdm
+    return tqdm
+
+
+def run_sandbox(out, cfg: dict | None = None, *, resume: bool = False, progress: bool = True,
+                stop_after_snapshot: int | None = None, checkpoint_every_s: float | None = None) -> dict:
+    """Run (or resume) the sandbox experiment into folder ``out``; returns metrics.json's content.
+
+    cfg: a validated configuration (``load_config``); ignored on resume, where
+    ``out/config.toml`` is the configuration.  ``stop_after_snapshot=k`` stops
+    right after snapshot k and its checkpoint (simulates a killed run; tests).
+    """
+    out = Path(out)
+    tqdm = _bars(progress)
+    ckpt = out / "checkpoint.npz"
+    run = None
+    if resume:
+        if not (out / "config.toml").is_file():
+            raise InputError(f"{out}: nothing to resume (no config.toml)")
+        cfg = load_config(out / "config.toml")
+        if ckpt.is_file():
+            sim_state, run = load_checkpoint(ckpt)
+            sim = Simulation.from_state_dict(sim_state)
+            log.info("resumed %s at step %d (snapshot %d done)", out, sim.step, run["next_index"] - 1)
+        else:
+            log.warning("%s: no checkpoint yet; starting the run again from its config", out)
+    else:
+        if cfg is None:
+            cfg = load_config()
+        if ckpt.exists() or (out / "metrics.json").exists():
+            raise InputError(f"{out} already holds a run; use --resume {out} or another --out")
+        out.mkdir(parents=True, exist_ok=True)
+        write_toml(out / "config.toml", cfg, CONFIG_HEADER)
+    if checkpoint_every_s is None:
+        checkpoint_every_s = cfg["shortening"]["checkpoint_every_s"]
+    geo = geometry(cfg)
+    scale = cfg["scene"]["scale"]
+    reference = None
+
+    if run is None:
+        bar = tqdm(desc="settling", unit="step", file=sys.stderr, leave=False) if tqdm else None
+
+        last = {"stage": None, "steps": 0}
+
+        def settle_progress(stage, steps, ke, vmax):
+            if bar is not None:
+                if stage != last["stage"]:
+                    bar.set_description(stage, refresh=False)
+                    last.update(stage=stage, steps=0)
+                bar.set_postfix_str(f"KE/(m g d) {ke:.1e}, vmax/sqrt(g d) {vmax:.1e}", refresh=False)
+                bar.update(steps - last["steps"])
+                last["steps"] = steps
+
+        sim, info = build_reference(cfg, settle_progress)
+        if bar is not None:
+            bar.close()
+        v = auto_wall_speed(cfg, info["solid_fraction"])
+        total = cfg["shortening"]["shortening"] * scale
+        plan = snapshot_steps(total, cfg["shortening"]["snapshot_every"] * scale, v * sim.dt)
+        sim.set_wall_velocity("mobile", (-v, 0.0))
+        summary = {"scene": "sandbox", "scale": scale, "seed": cfg["scene"]["seed"],
+                   "particles": info["particles"], "bonds_made": info["bonds"],
+                   "solid_fraction": info["solid_fraction"], "dt_s": sim.dt,
+                   "wall_speed_m_per_s": v, "wall_step_m": v * sim.dt,
+                   "box_length_m": geo.length, "stack_height_m": geo.stack,
+                   "band_m": geo.band, "wedge_height_m": geo.wedge_height,
+                   "settle_steps": info["settle_steps_1"] + info["settle_steps_2"],
+                   "settle_wall_seconds": info["settle_seconds"],
+                   "shortening_total_m": cfg["shortening"]["shortening"],
+                   "snapshot_steps": plan}
+        run = {"phase": "shortening", "wall_speed": v, "dt": sim.dt, "step0": int(sim.step),
+               "time0": float(sim.time), "plan": plan, "next_index": 1, "metrics": [],
+               "info": info, "summary": summary, "geometry": asdict(geo),
+               "shorten_wall_seconds": 0.0}
+        _write_state(out, "reference.dump", sim, cfg, run["time0"])
+        reference = _snapshot(sim, run["time0"])
+        rec = measure(sim, cfg, run, reference)
+        rec["file"] = "reference.dump"
+        run["metrics"].append(rec)
+        _write_metrics(out, run)
+        _write_bonds(out, sim)
+        _checkpoint(out, sim, run)
+    else:
+        try:
+            import fem_strain
+            reference = fem_strain.read_snapshot(out / "reference.dump")
+        except Exception as e:
+            log.warning("could not read %s for strain cross-checks: %s", out / "reference.dump", e)
+
+    plan = run["plan"]
+    chunk = cfg["shortening"]["chunk_steps"]
+    step_disp = run["wall_speed"] * run["dt"]
+    total_cm = (plan[-1] * step_disp / scale * 100) if plan else 0.0
+    done_steps = sim.step - run["step0"]
+    bar = tqdm(total=round(total_cm, 4), unit="cm", desc="shortening (full-size cm)", file=sys.stderr,
+               initial=round(done_steps * step_disp / scale * 100, 4),
+               bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.3f}/{total:.3f} cm "
+                          "[{elapsed}<{remaining}, {postfix}]", postfix="") if tqdm else None
+    last_ckpt = _time.monotonic()
+    t_start = _time.perf_counter()
+    rate_t, rate_s = _time.perf_counter(), done_steps
+    try:
+        while run["next_index"] <= len(plan):
+            k = run["next_index"]
+            target = plan[k - 1]
+            done_steps = sim.step - run["step0"]
+            n = min(chunk, target - done_steps)
+            if n > 0:
+                sim.run(n)
+                done_steps += n
+                if bar is not None:
+                    now = _time.perf_counter()
+                    if now - rate_t > 2.0:
+                        bar.set_postfix_str(f"{(done_steps - rate_s) / (now - rate_t):.0f} steps/s",
+                                            refresh=False)
+                        rate_t, rate_s = now, done_steps
+                    bar.update(n * step_disp / scale * 100)  # tqdm redraws at most every 0.1 s
+            if done_steps >= target:
+                rec = measure(sim, cfg, run, reference)
+                name = snapshot_name(k)
+                rec["file"] = name
+                _write_state(out, name, sim, cfg, run["time0"])
+                run["metrics"].append(rec)
+                run["next_index"] = k + 1
+                run["shorten_wall_seconds"] += _time.perf_counter() - t_start
+                t_start = _time.perf_counter()
+                run["summary"]["shorten_wall_seconds"] = run["shorten_wall_seconds"]
+                _write_metrics(out, run)
+                _write_bonds(out, sim)
+                last_ckpt = _checkpoint(out, sim, run)
+                if stop_after_snapshot is not None and k >= stop_after_snapshot:
+                    break
+            elif _time.monotonic() - last_ckpt > checkpoint_every_s:
+                run["shorten_wall_seconds"] += _time.perf_counter() - t_start
+                t_start = _time.perf_counter()
+                last_ckpt = _checkpoint(out, sim, run)
+    finally:
+        if bar is not None:
+            bar.close()
+    return {"run": run["summary"], "snapshots": run["metrics"]}

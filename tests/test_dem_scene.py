@@ -1,0 +1,140 @@
+"""Sandbox scene: packing, configuration, generation (reproducible, layered, trimmed, bonded)."""
+import math
+import tomllib
+
+import numpy as np
+import pytest
+
+from dem import analysis as A
+from dem.output import dumps_toml
+from dem.scenes import sandbox
+from dem.scenes.config import default_config, load_config
+from dem.scenes.packing import lattice_packing
+from fem_strain.errors import InputError
+
+# a small, soft version of the scene: same layering, 3.5 cm box, a 3 cm wedge;
+# kn 10x softer only to allow a 3x larger time step in the tests
+TINY = {"scene": {"scale": 0.25, "box_length": 0.14, "wedge_length": 0.12},
+        "materials": {"sand": {"kn": 2e4}, "microbeads": {"kn": 2e4}},
+        "settle": {"ke_tol": 1e-5, "vmax_tol": 1e-2}}
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    cfg = load_config(overrides=TINY)
+    sim, info = sandbox.build_reference(cfg)
+    return cfg, sim, info
+
+
+def test_lattice_packing_never_overlaps_and_is_seeded():
+    p, r = lattice_packing((0, 0.05), (0, 0.02), 3e-4, 6e-4, np.random.default_rng(5))
+    q, s = lattice_packing((0, 0.05), (0, 0.02), 3e-4, 6e-4, np.random.default_rng(5))
+    np.testing.assert_array_equal(p, q)
+    np.testing.assert_array_equal(r, s)
+    from scipy.spatial import cKDTree
+    pairs = cKDTree(p).query_pairs(2 * 6e-4, output_type="ndarray")
+    d = np.hypot(*(p[pairs[:, 0]] - p[pairs[:, 1]]).T)
+    assert np.all(d >= r[pairs[:, 0]] + r[pairs[:, 1]] - 1e-15)
+    assert np.all((r >= 3e-4) & (r <= 6e-4))
+    assert p[:, 0].min() - r[np.argmin(p[:, 0])] >= 0 and np.all(p[:, 0] + r <= 0.05)
+
+
+def test_defaults_round_trip_through_toml_writer():
+    cfg = default_config()
+    assert tomllib.loads(dumps_toml(cfg)) == cfg
+
+
+@pytest.mark.parametrize("override, words", [
+    ({"scene": {"scale": "big"}}, "scene.scale"),
+    ({"scene": {"sclae": 1.0}}, "sclae"),
+    ({"scene": {"scale": -1.0}}, "scene.scale"),
+    ({"shortening": {"wall_speed": "fast"}}, "wall_speed"),
+    ({"scene": {"band_materials": ["sand", "mud"]}}, "mud"),
+    ({"engine": {"dt_safety": 3.0}}, "dt_safety"),
+    ({"scene": {"scale": 0.01}}, "thinner"),
+])
+def test_bad_configuration_is_refused_with_the_key(override, words):
+    with pytest.raises(InputError, match=words):
+        load_config(overrides=override)
+
+
+def test_cohesion_maps_to_bond_strength():
+    cfg = load_config()
+    table, index = sandbox.build_materials(cfg)
+    d_mean = cfg["scene"]["radius_min"] + cfg["scene"]["radius_max"]
+    s, b, w = index["sand"], index["microbeads"], index["wall"]
+    assert table.bond_sn[s, s] == pytest.approx(10.0 * d_mean)
+    assert table.cohesive[s, b] and not table.cohesive[s, w]
+    assert table.mu[s, w] == pytest.approx(math.tan(math.radians(19)), abs=1e-3)
+
+
+def test_generation_is_reproducible(tiny):
+    cfg, sim, info = tiny
+    sim2, info2 = sandbox.build_reference(cfg)
+    o1, o2 = np.argsort(sim.state.ids), np.argsort(sim2.state.ids)
+    np.testing.assert_array_equal(sim.state.pos[o1], sim2.state.pos[o2])
+    np.testing.assert_array_equal(sim.state.attrs["layer"][o1], sim2.state.attrs["layer"][o2])
+    assert info["bonds"] == info2["bonds"]
+
+
+def test_another_seed_gives_another_packing():
+    cfg = load_config(overrides={**TINY, "scene": {**TINY["scene"], "seed": 2}})
+    from dem.scenes.packing import columns_packing
+    geo = sandbox.geometry(cfg)
+    p1, _ = columns_packing(geo.length, geo.surface, geo.r_min, geo.r_max, np.random.default_rng(1))
+    p2, _ = columns_packing(geo.length, geo.surface, geo.r_min, geo.r_max, np.random.default_rng(2))
+    assert p1.shape != p2.shape or not np.array_equal(p1, p2)
+
+
+def test_layers_and_microbeads_at_their_heights(tiny):
+    cfg, sim, info = tiny
+    geo = sandbox.geometry(cfg)
+    st = sim.state
+    d = 2 * geo.r_max
+    lay, y = st.attrs["layer"], st.pos[:, 1]
+    for k in range(geo.n_bands):  # each band's centres stay within a diameter of [k t, (k+1) t]
+        m = lay == k
+        assert m.any()
+        assert y[m].min() > k * geo.band - d and y[m].max() < (k + 1) * geo.band + d
+    _, index = sandbox.build_materials(cfg)
+    beads = st.material == index["microbeads"]
+    assert np.all(lay[beads] == 1) and np.all(st.material[lay == 1] == index["microbeads"])
+    assert abs(np.median(y[beads]) - 1.5 * geo.band) < d
+    # flat top of the stack (foreland half): surface at the 3.5 cm x scale mark, within a diameter
+    x, top = A.surface_profile(st.pos, st.radius, x_range=(0, geo.length - geo.wedge_length))
+    assert abs(np.nanmedian(top) - geo.stack) < d
+    # bonds only where both are cohesive and touching: every sand/bead pair, none to walls
+    assert info["bonds"] > st.n  # a bonded packing: more than one bond per particle
+    assert len(sim.broken_bonds) == 0  # bonds were made at rest, nothing broke yet
+
+
+def test_wedge_slope_after_trimming(tiny):
+    cfg, sim, info = tiny
+    geo = sandbox.geometry(cfg)
+    fit = A.fit_surface_slope(sim.state.pos, sim.state.radius, geo.length, geo.stack)
+    assert abs(fit.slope_deg - 10.0) < 2.0
+    # the toe sits where the wedge starts, threshold / tan(10 deg) inside it (a grain's tolerance)
+    toe = geo.length - geo.wedge_length + fit.threshold / math.tan(math.radians(10))
+    assert abs(fit.toe_x - toe) < 2 * geo.r_max / math.tan(math.radians(10)) * 2
+
+
+def test_settled_reference_is_at_rest(tiny):
+    cfg, sim, info = tiny
+    g, d = cfg["engine"]["gravity"], 2 * float(sim.state.radius.mean())
+    ke_ratio = sim.kinetic_energy() / (sim.state.n * sim.state.mass.mean() * g * d)
+    assert ke_ratio < cfg["settle"]["ke_tol"]
+    assert 0.7 < info["solid_fraction"] < 0.9  # dense random 2D polydisperse packing
+
+
+def test_settle_raises_when_not_at_rest():
+    cfg = load_config(overrides={**TINY, "settle": {"max_time": 1e-3, "check_every_steps": 10}})
+    with pytest.raises(sandbox.SettleError, match="not at rest"):
+        sandbox.build_reference(cfg)
+
+
+def test_auto_wall_speed_hits_the_target_inertial_number():
+    cfg = load_config(overrides=TINY)
+    v = sandbox.auto_wall_speed(cfg, 0.8)
+    geo = sandbox.geometry(cfg)
+    i = A.inertial_number(v, geo.wedge_height, geo.r_min + geo.r_max, 1560.0, solid_fraction=0.8)
+    assert i == pytest.approx(1e-3)
