@@ -23,7 +23,9 @@
 4. ``H`` is mapped back to the particles by bilinear interpolation on the
    reference grid, using only valid nodes of the particle's cell with the
    weights renormalised; a particle whose four cell nodes are all invalid is
-   flagged ``outside_grid`` and gets NaN.
+   flagged ``outside_grid`` and gets NaN. A (nearly) collinear cloud, thinner
+   than half a mean spacing in one direction, has no gradient across it: every
+   particle is flagged ``degenerate`` (NaN).
 
 Grid arrays are returned in ``result.grid`` (row-major ``(ny, nx)``, x fastest):
 ``x`` (nx,), ``y`` (ny,) node coordinates (m); ``mask`` (ny, nx) True where
@@ -402,6 +404,18 @@ def compute(X, x, *, radius=None, fields=(), grid_spacing=None, grid_shape=None,
         timings["grid_fields"] = time.perf_counter() - t0
 
     warnings = []
+    # a cloud thinner than half a particle spacing in one direction (a line of
+    # particles) carries no information on the derivative across it: the
+    # widened grid would return IDW artefacts, so every particle is flagged
+    thin = np.ptp(X, axis=0) < 0.5 * s
+    degenerate = np.full(n, bool(thin.any()))
+    if thin.any():
+        H[:] = np.nan
+        warnings.append(
+            f"the reference cloud is (nearly) one-dimensional: its extent {np.ptp(X, axis=0).tolist()} m is below half "
+            f"the mean spacing {s:.3g} m in {'x' if thin[0] else 'y'}; FD cannot estimate the gradient across it, "
+            "all fields are NaN, see flags['degenerate']"
+        )
     if outside.any():
         warnings.append(
             f"{int(outside.sum())} particle(s) lie in grid cells with no valid node (isolated or beyond "
@@ -417,8 +431,8 @@ def compute(X, x, *, radius=None, fields=(), grid_spacing=None, grid_shape=None,
     }
     return MethodOutput(
         H=H,
-        flags={"outside_grid": outside},
-        invalid_flags=("outside_grid",),
+        flags={"outside_grid": outside, "degenerate": degenerate},
+        invalid_flags=("outside_grid", "degenerate"),
         grid=grid,
         timings=timings,
         warnings=warnings,
