@@ -513,3 +513,18 @@ def test_csv_whitespace_only_lines_are_blank(tmp_path):
     p = tmp_path / "w.csv"
     p.write_text("x,y\n1,2\n   \n3,4\n")
     assert read_snapshot(p).positions.tolist() == [[1, 2], [3, 4]]
+
+
+def test_clashing_sanitised_names_get_suffixes_in_linear_time(tmp_path):
+    p = tmp_path / "c.dump"
+    p.write_text("ITEM: NUMBER OF ATOMS\n1\nITEM: ATOMS x y c_a[1] c_a_1 step radius_\n1 2 3 4 5 6\n")
+    s = read_snapshot(p)
+    assert {k: float(v[0]) for k, v in s.attrs.items()} == {"c_a_1": 3.0, "c_a_1_2": 4.0, "step_2": 5.0,
+                                                           "radius_2": 6.0}
+    # A hostile header with many clashing names and no atoms must not take quadratic time.
+    import itertools
+
+    raw = ["c" + "".join(t) + "0" for t in itertools.product("[({", repeat=10)]  # 59049 names -> all "c_0"
+    p.write_text(f"ITEM: NUMBER OF ATOMS\n0\nITEM: ATOMS x y {' '.join(raw)}\n")
+    s = read_snapshot(p)
+    assert len(s) == 0 and len(s.attrs) == len(raw) and f"c_0_{len(raw)}" in s.attrs

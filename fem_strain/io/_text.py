@@ -33,15 +33,24 @@ def sanitise(name: str) -> str:
     return s
 
 
-def unique_attr_name(raw: str, taken: set) -> str:
-    """Sanitised attribute name, suffixed ``_2``, ``_3``... if reserved or already used."""
-    base = sanitise(raw)
-    name, k = base, 1
-    while name in taken or name in RESERVED:
-        k += 1
-        name = f"{base}_{k}"
-    taken.add(name)
-    return name
+class AttrNames:
+    """Allocates attribute names: sanitised, and suffixed ``_2``, ``_3``... when reserved
+    or already used. Linear time even for hostile headers with many clashing names."""
+
+    def __init__(self):
+        self._taken = set()
+        self._next = {}
+
+    def __call__(self, raw: str) -> str:
+        base = sanitise(raw)
+        name = base
+        k = self._next.get(base, 1)
+        while name in self._taken or name in RESERVED:
+            k += 1
+            name = f"{base}_{k}"
+        self._next[base] = k
+        self._taken.add(name)
+        return name
 
 
 def column_values(name: str, values: np.ndarray) -> np.ndarray:

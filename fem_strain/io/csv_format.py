@@ -12,12 +12,13 @@ Our writer also stores step, time and box in one comment line
 from __future__ import annotations
 
 import re
+from collections import Counter
 
 import numpy as np
 
 from ..errors import ReadError
 from ..snapshot import Snapshot
-from ._text import LineReader, column_values, format_rows, open_write, parse_block, show, unique_attr_name
+from ._text import LineReader, column_values, format_rows, open_write, parse_block, show, AttrNames
 
 NAME = "csv"
 EXTENSIONS = [".csv", ".csv.gz"]
@@ -54,7 +55,7 @@ def read(stream, source: str, frame: int = 0) -> Snapshot:
     for req in ("x", "y"):
         if req not in names:
             raise lr.error(f"header row must name columns 'x' and 'y', got {names}", header_line)
-    dup = sorted({n for n in names if names.count(n) > 1})
+    dup = sorted(n for n, c in Counter(names).items() if c > 1)
     if dup:
         raise lr.error(f"header row names column(s) {dup} more than once", header_line)
 
@@ -87,11 +88,11 @@ def read(stream, source: str, frame: int = 0) -> Snapshot:
     pos = np.column_stack([cols["x"], cols["y"]]) if len(table) else np.empty((0, 2))
     ids = cols.get("id")
     radius = cols.get("radius")
-    attrs, taken = {}, set()
+    attrs, name_of = {}, AttrNames()
     for n in names:
         if n in ("id", "x", "y", "radius"):
             continue
-        attrs[unique_attr_name(n, taken)] = column_values(n, cols[n])
+        attrs[name_of(n)] = column_values(n, cols[n])
     return Snapshot(pos, ids=ids, radius=radius, attrs=attrs, **meta)
 
 

@@ -62,7 +62,7 @@ import numpy as np
 from .._atomic import atomic_path
 from ..errors import InputError, ReadError
 from ..snapshot import Snapshot
-from ._text import LineReader, column_values, format_rows, open_write, parse_block, show, unique_attr_name
+from ._text import LineReader, column_values, format_rows, open_write, parse_block, show, AttrNames
 
 NAME = "lammps-dump"
 _BASE = [".dump", ".lammpstrj", ".atom", ".liggghts"]
@@ -277,11 +277,11 @@ def _snapshot(f: _Frame, lr: LineReader) -> Snapshot:
         radius = None
     used.add("radius")
 
-    attrs, taken = {}, set()
+    attrs, name_of = {}, AttrNames()
     for name, col in cols.items():
         if name in used or name in _DROP or name in ("x", "y"):
             continue
-        attrs[unique_attr_name(name, taken)] = column_values(name, col)
+        attrs[name_of(name)] = column_values(name, col)
     box = f.bounds
     try:
         return Snapshot(pos, ids=ids, radius=radius, attrs=attrs, step=f.step, time=f.time, box=box)

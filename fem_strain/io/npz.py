@@ -14,7 +14,7 @@ import numpy as np
 
 from ..errors import ReadError
 from ..snapshot import Snapshot
-from ._text import unique_attr_name
+from ._text import AttrNames
 
 NAME = "npz"
 EXTENSIONS = [".npz"]
@@ -69,12 +69,12 @@ def _snapshot(a: dict, source: str) -> Snapshot:
     box = a.get("box")
     if box is not None:
         _numeric(box, "box", source)
-    attrs, taken = {}, set()
+    attrs, name_of = {}, AttrNames()
     for key, arr in a.items():
         if key in _KNOWN:
             continue
         if arr.shape == (n,) and arr.dtype.kind in "biuf":
-            attrs[unique_attr_name(key, taken)] = arr
+            attrs[name_of(key)] = arr
         else:
             log.debug("%s: skipping array %r of shape %s dtype %s", source, key, arr.shape, arr.dtype)
     return Snapshot(pos, ids=ids, radius=radius, attrs=attrs, step=step, time=time, box=box)

@@ -28,7 +28,7 @@ import numpy as np
 
 from ..errors import InputError, ReadError
 from ..snapshot import Snapshot
-from ._text import unique_attr_name
+from ._text import AttrNames
 
 NAME = "vtu"
 EXTENSIONS = [".vtu", ".vtk"]
@@ -85,7 +85,7 @@ def _snapshot(mesh, source: str) -> Snapshot:
         raise ReadError(f"{source}: points must be numeric, got dtype {pts.dtype}")
     n = pts.shape[0]
     ids = radius = None
-    attrs, taken = {}, set()
+    attrs, name_of = {}, AttrNames()
     for key, arr in mesh.point_data.items():
         arr = np.asarray(arr)
         if arr.ndim == 2 and arr.shape[1] == 1:
@@ -99,7 +99,7 @@ def _snapshot(mesh, source: str) -> Snapshot:
         elif low == "radius" and radius is None:
             radius = arr
         else:
-            attrs[unique_attr_name(key, taken)] = arr
+            attrs[name_of(key)] = arr
     meta = {}
     for key in ("step", "time"):
         v = mesh.field_data.get(key)
