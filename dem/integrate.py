@@ -24,7 +24,8 @@ from numba import njit, prange
 from fem_strain.errors import InputError
 
 from .config import DT_LIMIT_FACTOR, DT_SAFETY, NUMBA_OPTS, NUMBA_PAR_OPTS
-from .forces import gather, wall_contacts
+from .forces import (bond_forces, bond_forces_serial, gather, pair_forces, pair_forces_rolling,
+                     pair_forces_rolling_serial, pair_forces_serial, wall_contacts)
 
 INLINE = dict(NUMBA_OPTS, inline="always")
 
@@ -172,3 +173,83 @@ def update_serial(pos, vel, omega, radius, mass, inv_mass, inv_inertia, material
                       has_walls, near, wp0, wp1, wvel, wkn_t, wks_t, wmu_t, wbeta_t, wmur_t,
                       xi_w, theta_w, rolling, gx, gy, alpha, dt, pos_ref, vlim2, chunk, maxd2, bad)
     return _reduce(maxd2, bad)
+
+
+@njit(**NUMBA_OPTS)
+def advance(n_steps, step0, parallel, rolling, has_bonds,
+            pos, vel, omega, radius, mass, inv_mass, inv_inertia, material, nmat,
+            start, pj, rev_start, rev_k, xi, theta,
+            kn_t, ks_t, mu_t, beta_t, mur_t, fx, fy, ti, tj,
+            bstart, bj, brev_start, brev_k, d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t,
+            bfx, bfy, bti, btj, break_step, break_mode, break_x, break_y,
+            has_walls, near, wp0, wp1, wvel, wkn_t, wks_t, wmu_t, wbeta_t, wmur_t, xi_w, theta_w,
+            gx, gy, alpha, dt, time, pos_ref, vlim2, chunk, maxd2, bad,
+            wall_speed, wall_travel, half_skin):
+    """Run up to ``n_steps`` steps without returning to Python.
+
+    The loop stops early after a step that (a) produced a bad particle, (b)
+    broke bonds (so the caller records them), or (c) invalidated the neighbour
+    list (a particle moved more than half the skin, or the walls did).  The
+    specialised kernels are chosen by the flags once per step (``rolling``,
+    ``has_bonds``, ``parallel``): the bond kernel is not called without bonds
+    and the plain pair kernel contains no rolling code.
+
+    Returns (steps done, time, wall_travel, bad row or -1, bonds broken in the
+    last step, rebuild needed, number of bond-kernel calls).
+    """
+    half2 = half_skin * half_skin
+    nw = wp0.shape[0]
+    bond_calls = 0
+    for s in range(n_steps):
+        if rolling:
+            if parallel:
+                pair_forces_rolling(pos, vel, omega, radius, mass, material, nmat, start, pj,
+                                    kn_t, ks_t, mu_t, beta_t, mur_t, dt, xi, theta, fx, fy, ti, tj)
+            else:
+                pair_forces_rolling_serial(pos, vel, omega, radius, mass, material, nmat, start, pj,
+                                           kn_t, ks_t, mu_t, beta_t, mur_t, dt, xi, theta, fx, fy, ti, tj)
+        else:
+            if parallel:
+                pair_forces(pos, vel, omega, radius, mass, material, nmat, start, pj,
+                            kn_t, ks_t, mu_t, beta_t, dt, xi, fx, fy, ti, tj)
+            else:
+                pair_forces_serial(pos, vel, omega, radius, mass, material, nmat, start, pj,
+                                   kn_t, ks_t, mu_t, beta_t, dt, xi, fx, fy, ti, tj)
+        nbroken = 0
+        if has_bonds:
+            bond_calls += 1
+            if parallel:
+                nbroken = bond_forces(pos, vel, omega, radius, mass, material, nmat, bstart, bj,
+                                      d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, beta_t, dt, step0 + s + 1,
+                                      bfx, bfy, bti, btj, break_step, break_mode, break_x, break_y)
+            else:
+                nbroken = bond_forces_serial(pos, vel, omega, radius, mass, material, nmat, bstart, bj,
+                                             d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, beta_t, dt,
+                                             step0 + s + 1, bfx, bfy, bti, btj, break_step, break_mode,
+                                             break_x, break_y)
+        if parallel:
+            md2, b = update(pos, vel, omega, radius, mass, inv_mass, inv_inertia, material, nmat,
+                            start, rev_start, rev_k, fx, fy, ti, tj,
+                            has_bonds, bstart, brev_start, brev_k, bfx, bfy, bti, btj,
+                            has_walls, near, wp0, wp1, wvel, wkn_t, wks_t, wmu_t, wbeta_t, wmur_t,
+                            xi_w, theta_w, rolling, gx, gy, alpha, dt, pos_ref, vlim2, chunk, maxd2, bad)
+        else:
+            md2, b = update_serial(pos, vel, omega, radius, mass, inv_mass, inv_inertia, material, nmat,
+                                   start, rev_start, rev_k, fx, fy, ti, tj,
+                                   has_bonds, bstart, brev_start, brev_k, bfx, bfy, bti, btj,
+                                   has_walls, near, wp0, wp1, wvel, wkn_t, wks_t, wmu_t, wbeta_t, wmur_t,
+                                   xi_w, theta_w, rolling, gx, gy, alpha, dt, pos_ref, vlim2, chunk,
+                                   maxd2, bad)
+        if wall_speed > 0.0:
+            for w in range(nw):
+                for c in range(2):
+                    dx = wvel[w, c] * dt
+                    wp0[w, c] += dx
+                    wp1[w, c] += dx
+            wall_travel += wall_speed * dt
+        time += dt
+        if b >= 0 or nbroken > 0:
+            return s + 1, time, wall_travel, b, nbroken, md2 > half2 or wall_travel > half_skin, bond_calls
+        if md2 > half2 or wall_travel > half_skin:
+            return s + 1, time, wall_travel, -1, 0, True, bond_calls
+    return n_steps, time, wall_travel, -1, 0, False, bond_calls

@@ -33,9 +33,8 @@ import numba
 from . import config
 from .config import (BOND_GAP_TOLERANCE, DT_SAFETY, LOCAL_DAMPING, NEIGHBOR_CAPACITY,
                      REDUCE_CHUNK, RUNAWAY_FRACTION, SKIN_FRACTION)
-from . import forces as fk
 from .forces import overlap_count
-from .integrate import check_time_step, critical_time_step, update, update_serial
+from .integrate import advance, check_time_step, critical_time_step
 from .materials import MaterialTable
 from .state import ParticleState
 from .walls import WallSet
@@ -305,72 +304,53 @@ class Simulation:
                 and numba.get_num_threads() > 1)
 
     def _build_args(self):
+        """Argument tuple of ``advance``; arrays change only at rebuilds / setters."""
         st, m, nl, w = self.state, self.materials, self._nl, self.walls
-        par = self._use_parallel()
-        if self.rolling:
-            self._pair_kernel = fk.pair_forces_rolling if par else fk.pair_forces_rolling_serial
-        else:
-            self._pair_kernel = fk.pair_forces if par else fk.pair_forces_serial
-        self._bond_kernel = fk.bond_forces if par else fk.bond_forces_serial
-        self._update_kernel = update if par else update_serial
         nmat = len(m)
         fx, fy, ti, tj = self._f
-        common = (st.pos, st.vel, st.omega, st.radius, st.mass, st.material, nmat, nl["start"], nl["pj"],
-                  m.kn_flat, m.ks_flat, m.mu_flat, m.beta_flat)
-        if self.rolling:
-            self._pair_args = common + (m.mur_flat, self.dt, nl["xi"], nl["theta"], fx, fy, ti, tj)
-        else:
-            self._pair_args = common + (self.dt, nl["xi"], fx, fy, ti, tj)
-        has_bonds = self.bonds is not None
-        if has_bonds:
+        theta = nl["theta"]
+        if self.bonds is not None:
             b = self.bonds
             bfx, bfy, bti, btj = self._bf
-            self._bond_args = (st.pos, st.vel, st.omega, st.radius, st.mass, st.material, nmat,
-                               self._bstart, b.bj, b.d0, b.xi, b.intact, m.bond_kn_flat, m.bond_ks_flat,
-                               m.bond_sn_flat, m.bond_ss_flat, m.beta_flat, self.dt)
-            self._bond_out = (bfx, bfy, bti, btj, b.break_step, b.break_mode, b.break_x, b.break_y)
-            bargs = (True, self._bstart, self._brev_start, self._brev_k, bfx, bfy, bti, btj)
-        else:
+            bonds = (self._bstart, b.bj, self._brev_start, self._brev_k, b.d0, b.xi, b.intact,
+                     m.bond_kn_flat, m.bond_ks_flat, m.bond_sn_flat, m.bond_ss_flat,
+                     bfx, bfy, bti, btj, b.break_step, b.break_mode, b.break_x, b.break_y)
+        else:   # nothing allocated: empty placeholders of the right types
             z = np.zeros(0)
             zi = np.zeros(1, np.int64)
-            bargs = (False, zi, zi, zi[:0], z, z, z, z)
-        self._update_args = ((st.pos, st.vel, st.omega, st.radius, st.mass, self._inv_mass,
-                              self._inv_inertia, st.material, nmat, nl["start"], nl["rev_start"],
-                              nl["rev_k"], fx, fy, ti, tj) + bargs
-                             + (len(w) > 0, nl["near"], w.p0, w.p1, w.velocity, self._wkn, self._wks,
-                                self._wmu, self._wbeta, self._wmur, self._xi_w, self._theta_w,
-                                self.rolling, float(self.gravity[0]), float(self.gravity[1]),
-                                self.local_damping, self.dt, nl["pos_ref"], self.max_speed**2,
-                                REDUCE_CHUNK, self._maxd2, self._bad))
+            bonds = (zi, zi[:0], zi, zi[:0], z, z, np.zeros(0, np.bool_), z, z, z, z, z, z, z, z,
+                     zi[:0], np.zeros(0, np.int8), z, z)
+        self._args_a = (self._use_parallel(), self.rolling, self.bonds is not None,
+                        st.pos, st.vel, st.omega, st.radius, st.mass, self._inv_mass, self._inv_inertia,
+                        st.material, nmat, nl["start"], nl["pj"], nl["rev_start"], nl["rev_k"],
+                        nl["xi"], theta, m.kn_flat, m.ks_flat, m.mu_flat, m.beta_flat, m.mur_flat,
+                        fx, fy, ti, tj) + bonds + (
+                        len(w) > 0, nl["near"], w.p0, w.p1, w.velocity, self._wkn, self._wks,
+                        self._wmu, self._wbeta, self._wmur, self._xi_w, self._theta_w,
+                        float(self.gravity[0]), float(self.gravity[1]), self.local_damping, self.dt)
+        self._args_b = (nl["pos_ref"], self.max_speed**2, REDUCE_CHUNK, self._maxd2, self._bad,
+                        self._wall_speed)
         self._args = True
 
-    def _step(self):
+    def _advance(self, n):
+        """Up to n steps in the compiled loop; returns the number done."""
         if self._need_rebuild:
             self._rebuild()
         if self._args is None:
             self._build_args()
-        self._pair_kernel(*self._pair_args)
-        self.kernel_calls["pair"] += 1
-        nbroken = 0
-        if self.bonds is not None:
-            nbroken = self._bond_kernel(*self._bond_args, self.step + 1, *self._bond_out)
-            self.kernel_calls["bond"] += 1
-        md2, bad = self._update_kernel(*self._update_args)
-        self.kernel_calls["update"] += 1
-        if self._wall_speed > 0.0:
-            dx = self.walls.velocity * self.dt
-            self.walls.p0 += dx
-            self.walls.p1 += dx
-            self._wall_travel += self._wall_speed * self.dt
-        self.step += 1
-        self.time += self.dt
+        done, self.time, self._wall_travel, bad, nbroken, rebuild, bond_calls = advance(
+            n, self.step, *self._args_a, self.time, *self._args_b, self._wall_travel, 0.5 * self.skin)
+        self.step += done
+        self.kernel_calls["pair"] += done
+        self.kernel_calls["update"] += done
+        self.kernel_calls["bond"] += bond_calls   # counted inside the compiled loop
         if bad >= 0:
             self._raise_bad(int(bad))
         if nbroken:
             self._record_breaks()
-        half = 0.5 * self.skin
-        if md2 > half * half or self._wall_travel > half:
+        if rebuild:
             self._need_rebuild = True
+        return done
 
     def _raise_bad(self, row):
         st = self.state
@@ -407,8 +387,12 @@ class Simulation:
         every = int(callback_every)
         if callback is not None and every < 1:
             raise InputError(f"callback_every must be >= 1, got {callback_every}")
-        for _ in range(n_steps):
-            self._step()
+        end = self.step + n_steps
+        while self.step < end:
+            n = end - self.step
+            if callback is not None:
+                n = min(n, every - self.step % every)
+            self._advance(n)
             if callback is not None and self.step % every == 0:
                 if callback(self) is False:
                     break

@@ -391,8 +391,6 @@ def test_bond_free_simulation_has_no_bond_arrays_and_runs_no_bond_kernel():
     assert sim.kernel_calls["bond"] == 0 and sim.kernel_calls["pair"] == 50
     assert not hasattr(sim, "_bf")
     assert sim.rolling is False and sim._theta_w.size == 0 and sim._nl["theta"].size == 0
-    assert sim._pair_kernel.__name__ if hasattr(sim._pair_kernel, "__name__") else True
-    assert "rolling" not in sim._pair_kernel.py_func.__name__
     bonded = make_sim(n=100, seed=2, bonds=True)
     bonded.run(50)
     assert len(bonded.bonds) > 50 and bonded.kernel_calls["bond"] == 50
