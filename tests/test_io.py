@@ -528,3 +528,14 @@ def test_clashing_sanitised_names_get_suffixes_in_linear_time(tmp_path):
     p.write_text(f"ITEM: NUMBER OF ATOMS\n0\nITEM: ATOMS x y {' '.join(raw)}\n")
     s = read_snapshot(p)
     assert len(s) == 0 and len(s.attrs) == len(raw) and f"c_0_{len(raw)}" in s.attrs
+
+
+def test_gunzip_limit(tmp_path, monkeypatch):
+    import fem_strain.io as fio
+
+    p = tmp_path / "big.dump.gz"
+    p.write_bytes(gzip.compress(_GOOD.encode() + b"\n" * 100000))
+    assert len(read_snapshot(p)) == 3
+    monkeypatch.setattr(fio, "MAX_GUNZIP_BYTES", 50000)
+    with pytest.raises(ReadError, match="decompresses to more than 50000 bytes"):
+        read_snapshot(p)

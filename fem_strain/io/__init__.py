@@ -41,6 +41,10 @@ __all__ = ["register_format", "formats", "read_snapshot", "write_snapshot", "for
 
 _FORMATS: dict[str, dict] = {}
 
+#: Largest decompressed size accepted from gzip input, in bytes. A small upload can
+#: expand enormously (a "gzip bomb"); services should lower this to their memory budget.
+MAX_GUNZIP_BYTES = 1 << 36
+
 
 def register_format(name, extensions, reader, writer, description: str = "") -> None:
     """Register (or replace) a format.
@@ -135,13 +139,19 @@ class _GzipStream:
     def __init__(self, raw, source):
         self._gz = gzip.GzipFile(fileobj=raw, mode="rb")
         self._source = source
+        self._total = 0
         self.name = source
 
     def read(self, n=-1):
         try:
-            return self._gz.read(n)
+            data = self._gz.read(n)
         except (OSError, EOFError, zlib.error) as e:
             raise ReadError(f"{self._source}: corrupt gzip data ({e})") from e
+        self._total += len(data)
+        if self._total > MAX_GUNZIP_BYTES:
+            raise ReadError(f"{self._source}: decompresses to more than {MAX_GUNZIP_BYTES} bytes "
+                            "(fem_strain.io.MAX_GUNZIP_BYTES)")
+        return data
 
     def seekable(self):
         return False
