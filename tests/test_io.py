@@ -539,3 +539,13 @@ def test_gunzip_limit(tmp_path, monkeypatch):
     monkeypatch.setattr(fio, "MAX_GUNZIP_BYTES", 50000)
     with pytest.raises(ReadError, match="decompresses to more than 50000 bytes"):
         read_snapshot(p)
+
+
+def test_huge_text_ids_refused(tmp_path):
+    p = tmp_path / "h.csv"
+    p.write_text("id,x,y\n9007199254740993,0,0\n")
+    with pytest.raises(ReadError, match=r"line 1: ids of 2\*\*53"):
+        read_snapshot(p)
+    s = Snapshot([[0.0, 0.0]], ids=[2**62])
+    write_snapshot(s, tmp_path / "h.npz")  # binary formats keep int64 ids exactly
+    assert read_snapshot(tmp_path / "h.npz").ids.tolist() == [2**62]

@@ -63,6 +63,14 @@ def column_values(name: str, values: np.ndarray) -> np.ndarray:
     return values
 
 
+def check_ids(ids, reader: "LineReader", lineno: int):
+    """Ids are parsed as float64 with the other columns: refuse those beyond 2**53,
+    which would not come back exactly."""
+    if ids is not None and ids.size and np.isfinite(ids).all() and np.abs(ids).max() >= 2.0**53:
+        raise reader.error("ids of 2**53 or more cannot be read exactly from text; renumber the particles", lineno)
+    return ids
+
+
 def show(line: bytes, n: int = 60) -> str:
     """Printable excerpt of a raw line for an error message."""
     text = line.decode("utf-8", "replace").rstrip("\r\n")

@@ -18,7 +18,7 @@ import numpy as np
 
 from ..errors import ReadError
 from ..snapshot import Snapshot
-from ._text import LineReader, column_values, format_rows, open_write, parse_block, show, AttrNames
+from ._text import LineReader, check_ids, column_values, format_rows, open_write, parse_block, show, AttrNames
 
 NAME = "csv"
 EXTENSIONS = [".csv", ".csv.gz"]
@@ -86,7 +86,7 @@ def read(stream, source: str, frame: int = 0) -> Snapshot:
 
     cols = {n: table[:, j] for j, n in enumerate(names)}
     pos = np.column_stack([cols["x"], cols["y"]]) if len(table) else np.empty((0, 2))
-    ids = cols.get("id")
+    ids = check_ids(cols.get("id"), lr, header_line)
     radius = cols.get("radius")
     attrs, name_of = {}, AttrNames()
     for n in names:

@@ -22,7 +22,8 @@ Columns may come in any order:
 
 * positions from ``x y``, else ``xu yu``, else scaled ``xs ys`` / ``xsu ysu``
   (unscaled with the box, tilt included); ``z``-type columns are dropped (2D);
-* ``id`` -> ids (default ``arange(N)``); ``radius`` -> radius, else ``diameter / 2``;
+* ``id`` -> ids (default ``arange(N)``; parsed as float64 like every column, so ids
+  of 2**53 or more are refused); ``radius`` -> radius, else ``diameter / 2``;
 * every other column -> a numeric attribute; names are sanitised to identifiers
   (``c_foo[1]`` -> ``c_foo_1``); known integer columns (``type``, ``ix``,
   ``mol``, ``layer``...) with integral values become int64, the rest float64.
@@ -62,7 +63,7 @@ import numpy as np
 from .._atomic import atomic_path
 from ..errors import InputError, ReadError
 from ..snapshot import Snapshot
-from ._text import LineReader, column_values, format_rows, open_write, parse_block, show, AttrNames
+from ._text import LineReader, check_ids, column_values, format_rows, open_write, parse_block, show, AttrNames
 
 NAME = "lammps-dump"
 _BASE = [".dump", ".lammpstrj", ".atom", ".liggghts"]
@@ -266,7 +267,7 @@ def _snapshot(f: _Frame, lr: LineReader) -> Snapshot:
         pos = np.column_stack([cols[fam[0]], cols[fam[1]]])
     used = set(fam)
 
-    ids = cols.get("id")
+    ids = check_ids(cols.get("id"), lr, f.atoms_line)
     used.add("id")
     if "radius" in cols:
         radius = cols["radius"]
