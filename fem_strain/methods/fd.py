@@ -279,11 +279,13 @@ def grid_gradient(U0, U1, ok, nx, ny, hx, hy):
 
 
 @numba.njit(parallel=True, cache=True, nogil=True)
-def grid_to_particles(X, Hn, valid, x0, y0, hx, hy, nx, ny):
+def grid_to_particles(X, order, Hn, valid, x0, y0, hx, hy, nx, ny):
     """Bilinear interpolation of node H (M, 2, 2) to the points X (N, 2) of the reference grid.
 
     Only valid nodes of each point's cell contribute (weights renormalised).
-    Returns H (N, 2, 2) and outside (N,) bool (no valid node in the cell; H NaN).
+    Point p's result is written to row order[p] (X may be in a spatially
+    sorted order for locality). Returns H (N, 2, 2) and outside (N,) bool
+    (no valid node in the cell; H NaN).
     """
     n = X.shape[0]
     H = np.empty((n, 2, 2))
@@ -312,15 +314,16 @@ def grid_to_particles(X, Hn, valid, x0, y0, hx, hy, nx, ny):
                 a01 += w * Hn[c, 0, 1]
                 a10 += w * Hn[c, 1, 0]
                 a11 += w * Hn[c, 1, 1]
+        o = order[p]
         if ws <= 0.0:
             # all cell nodes invalid (or the point sits exactly on invalid ones)
-            outside[p] = True
-            H[p, :, :] = np.nan
+            outside[o] = True
+            H[o, :, :] = np.nan
             continue
-        H[p, 0, 0] = a00 / ws
-        H[p, 0, 1] = a01 / ws
-        H[p, 1, 0] = a10 / ws
-        H[p, 1, 1] = a11 / ws
+        H[o, 0, 0] = a00 / ws
+        H[o, 0, 1] = a01 / ws
+        H[o, 1, 0] = a10 / ws
+        H[o, 1, 1] = a11 / ws
     return H, outside
 
 
@@ -380,7 +383,10 @@ def compute(X, x, *, radius=None, fields=(), grid_spacing=None, grid_shape=None,
     timings["differences"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    H, outside = grid_to_particles(Xr, Hn, valid, 0.0, 0.0, hx, hy, nx, ny)
+    if knn == "cells":  # the sorted copy: coherent memory access
+        H, outside = grid_to_particles(Ps, perm, Hn, valid, 0.0, 0.0, hx, hy, nx, ny)
+    else:
+        H, outside = grid_to_particles(Xr, np.arange(n), Hn, valid, 0.0, 0.0, hx, hy, nx, ny)
     timings["to_particles"] = time.perf_counter() - t0
 
     grid = {
