@@ -1,0 +1,145 @@
+"""The `dem` command end to end at a tiny scale: files, columns, metrics, resume, info, errors."""
+import json
+import subprocess
+import sys
+import tomllib
+
+import numpy as np
+import pytest
+
+import fem_strain
+from dem.cli import main
+from dem.output import dumps_toml
+from dem.scenes.config import load_config
+
+TINY = {"scene": {"scale": 0.25, "box_length": 0.14, "wedge_length": 0.08},
+        "materials": {"sand": {"kn": 2e4}, "microbeads": {"kn": 2e4}},
+        "settle": {"ke_tol": 1e-5, "vmax_tol": 1e-2},
+        "shortening": {"chunk_steps": 50}}
+# 0.004 m full-size equivalent = 1 mm of wall travel at scale 0.25, in two snapshots;
+# a fast wall (the default "auto" would take ~10x more steps) keeps the test short
+RUN = ["--shortening", "0.004", "--snapshot-every", "0.002", "--wall-speed", "0.01", "--no-progress"]
+
+
+@pytest.fixture(scope="module")
+def cfg_file(tmp_path_factory):
+    p = tmp_path_factory.mktemp("cfg") / "tiny.toml"
+    p.write_text(dumps_toml(TINY))
+    return p
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory, cfg_file):
+    out = tmp_path_factory.mktemp("runs") / "full"
+    assert main(["run", "sandbox", "--out", str(out), "--config", str(cfg_file), *RUN]) == 0
+    return out
+
+
+def test_run_writes_every_file(full_run):
+    names = sorted(p.name for p in full_run.iterdir())
+    assert names == ["broken_bonds.csv", "checkpoint.npz", "config.toml", "metrics.json",
+                     "reference.dump", "snapshot_0001.dump", "snapshot_0002.dump"]
+
+
+def test_dumps_have_the_columns_and_load_with_fem_strain(full_run):
+    head = (full_run / "snapshot_0002.dump").read_text().splitlines()
+    cols = next(line for line in head if line.startswith("ITEM: ATOMS")).split()[2:]
+    for c in ("id", "type", "x", "y", "radius", "vx", "vy", "omega", "layer"):
+        assert c in cols
+    ref = fem_strain.read_snapshot(full_run / "reference.dump")
+    cur = fem_strain.read_snapshot(full_run / "snapshot_0002.dump")
+    np.testing.assert_array_equal(ref.ids, cur.ids)
+    assert set(np.unique(ref.attrs["type"])) == {1, 2}  # sand and microbeads
+    # the mobile wall moved 1 mm: nothing lies beyond it
+    # (an elastic wall overlap of a few % of a grain allowed: kn is soft in this test)
+    assert (cur.positions[:, 0] + cur.radius).max() <= 0.035 - 1e-3 + 0.1 * 6e-4
+    res = fem_strain.compute_strain(ref, cur, fields=("E12", "J"))
+    assert np.isfinite(res["J"]).mean() > 0.9
+
+
+def test_metrics_and_config(full_run):
+    met = json.loads((full_run / "metrics.json").read_text())
+    snaps = met["snapshots"]
+    assert [s["file"] for s in snaps] == ["reference.dump", "snapshot_0001.dump", "snapshot_0002.dump"]
+    for key in ("shortening_m", "step", "time_s", "surface_slope_deg", "n_forward_thrusts",
+                "thrust_spacing_m", "n_broken_bonds", "kinetic_energy_J", "inertial_number"):
+        assert key in snaps[-1]
+    # snapshots fall on whole steps: within one wall step (v dt = 0.01 m/s x 2.9e-5 s,
+    # i.e. 1.2e-6 m full-size equivalent) of the requested shortening
+    step_fs = met["run"]["wall_step_m"] / 0.25
+    np.testing.assert_allclose([s["shortening_m"] for s in snaps], [0, 0.002, 0.004], atol=step_fs)
+    np.testing.assert_allclose(snaps[-1]["wall_displacement_m"], 0.001, atol=step_fs * 0.25)
+    # the wall moved at 0.01 m/s for exactly the time elapsed
+    assert snaps[-1]["time_s"] * 0.01 == pytest.approx(snaps[-1]["wall_displacement_m"], rel=1e-9)
+    assert met["run"]["wall_speed_m_per_s"] == 0.01
+    # config.toml is the exact configuration: reloading it gives the same dict
+    used = load_config(full_run / "config.toml")
+    assert used["scene"]["box_length"] == 0.14 and used["shortening"]["shortening"] == 0.004
+    assert tomllib.loads((full_run / "config.toml").read_text()) == used
+    csv = (full_run / "broken_bonds.csv").read_text().splitlines()
+    assert csv[0] == "step,x,y,id_i,id_j,mode"
+    assert len(csv) - 1 == snaps[-1]["n_broken_bonds"]
+
+
+def test_resume_equals_uninterrupted_run(tmp_path, cfg_file, full_run):
+    out = tmp_path / "killed"
+    # stop right after snapshot 1 and its checkpoint: what a kill leaves behind
+    assert main(["run", "sandbox", "--out", str(out), "--config", str(cfg_file), *RUN,
+                 "--stop-after-snapshot", "1"]) == 0
+    assert not (out / "snapshot_0002.dump").exists()
+    assert main(["run", "--resume", str(out), "--no-progress"]) == 0
+    # bit for bit: same steps, same reductions (fixed chunking), same state restored
+    for name in ("reference.dump", "snapshot_0001.dump", "snapshot_0002.dump", "broken_bonds.csv"):
+        assert (out / name).read_bytes() == (full_run / name).read_bytes(), name
+    a = json.loads((out / "metrics.json").read_text())["snapshots"]
+    b = json.loads((full_run / "metrics.json").read_text())["snapshots"]
+    assert a == b
+
+
+def test_info_prints_summary_and_table(full_run, capsys):
+    assert main(["info", str(full_run)]) == 0
+    text = capsys.readouterr().out
+    assert "status       complete" in text
+    assert "snapshot_0002.dump" in text and "slope deg" in text
+    assert "scale 0.25" in text
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["run", "sandbox", "--out", "X", "--scale", "-1"], "--scale"),
+    (["run", "sandbox", "--out", "X", "--seed", "one"], "--seed"),
+    (["run", "sandbox", "--out", "X", "--bogus"], "unrecognized"),
+    (["run", "moon", "--out", "X"], "invalid choice"),
+])
+def test_bad_flags_exit_2(argv, words, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert words in err and "Traceback" not in err
+
+
+def test_bad_inputs_exit_2_with_a_message(tmp_path, capsys, full_run):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[scene]\nscale = "big"\n')
+    assert main(["run", "sandbox", "--out", str(tmp_path / "o"), "--config", str(bad)]) == 2
+    assert "scene.scale" in capsys.readouterr().err
+    bad.write_text("[scene\n")
+    assert main(["run", "sandbox", "--out", str(tmp_path / "o"), "--config", str(bad)]) == 2
+    assert "not valid TOML" in capsys.readouterr().err
+    assert main(["run", "sandbox", "--config", str(bad)]) == 2  # no --out
+    assert main(["run", "--resume", str(tmp_path / "nothing")]) == 2
+    assert "nothing to resume" in capsys.readouterr().err
+    assert main(["run", "sandbox", "--out", str(full_run)]) == 2  # a run is already there
+    assert "already holds a run" in capsys.readouterr().err
+    assert main(["run", "--resume", str(full_run), "--scale", "2"]) == 2
+    assert main(["info", str(tmp_path / "nothing")]) == 2
+
+
+def test_cli_process_reports_without_traceback(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "dem.cli", "run", "sandbox", "--out", str(tmp_path),
+                        "--snapshot-every", "0"], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2
+    assert "--snapshot-every" in p.stderr and "Traceback" not in p.stderr
+    h = subprocess.run([sys.executable, "-m", "dem.cli", "run", "--help"], capture_output=True,
+                       text=True, timeout=120)
+    assert h.returncode == 0 and "--shortening" in h.stdout and "metres" in h.stdout
