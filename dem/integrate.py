@@ -189,13 +189,15 @@ def advance(n_steps, step0, parallel, rolling, has_bonds,
 
     The loop stops early after a step that (a) produced a bad particle, (b)
     broke bonds (so the caller records them), or (c) invalidated the neighbour
-    list (a particle moved more than half the skin, or the walls did).  The
+    list (a particle moved more than half the skin) or the near-wall flags (the
+    walls moved more than half the skin).  The
     specialised kernels are chosen by the flags once per step (``rolling``,
     ``has_bonds``, ``parallel``): the bond kernel is not called without bonds
     and the plain pair kernel contains no rolling code.
 
     Returns (steps done, time, wall_travel, bad row or -1, bonds broken in the
-    last step, rebuild needed, number of bond-kernel calls).
+    last step, rebuild needed, number of bond-kernel calls); the caller
+    refreshes the near-wall flags when wall_travel > half_skin.
     """
     half2 = half_skin * half_skin
     nw = wp0.shape[0]
@@ -248,8 +250,6 @@ def advance(n_steps, step0, parallel, rolling, has_bonds,
                     wp1[w, c] += dx
             wall_travel += wall_speed * dt
         time += dt
-        if b >= 0 or nbroken > 0:
-            return s + 1, time, wall_travel, b, nbroken, md2 > half2 or wall_travel > half_skin, bond_calls
-        if md2 > half2 or wall_travel > half_skin:
-            return s + 1, time, wall_travel, -1, 0, True, bond_calls
+        if b >= 0 or nbroken > 0 or md2 > half2 or wall_travel > half_skin:
+            return s + 1, time, wall_travel, b, nbroken, md2 > half2, bond_calls
     return n_steps, time, wall_travel, -1, 0, False, bond_calls

@@ -11,8 +11,13 @@ Step (``_step``):
    deterministic reductions of the maximum displacement and of the first
    particle with a non-finite or runaway velocity;
 5. move the walls; raise ``SimulationError`` before anyone (callback, output)
-   sees a bad state; record broken bonds; flag a rebuild when a particle or a
-   wall has moved more than skin / 2 since the last one.
+   sees a bad state; record broken bonds; flag a rebuild when a particle has
+   moved more than skin / 2 since the last one, and refresh only the near-wall
+   flags (cheap) when the walls have moved more than skin / 2.
+
+Steps 2-5 run inside one compiled loop (``integrate.advance``), which returns
+to Python only for rebuilds, wall-flag refreshes, bond breaks, callbacks and
+errors.
 
 Particle rows are reordered at rebuilds: identify particles by ``state.ids``.
 """
@@ -255,7 +260,7 @@ class Simulation:
             self._reindex_bonds(new_of_old)
         nl["pos_ref"] = st.pos.copy()
         if len(self.walls):
-            nl["near"] = nbl.near_walls(st.pos, st.radius, self.walls.p0, self.walls.p1, self.skin)
+            nl["near"] = nbl.near_walls(st.pos, st.radius, self.walls.p0, self.walls.p1, 1.5 * self.skin)
         else:
             nl["near"] = np.zeros(st.n, np.bool_)
         self._nl = nl
@@ -350,7 +355,19 @@ class Simulation:
             self._record_breaks()
         if rebuild:
             self._need_rebuild = True
+        elif self._wall_travel > 0.5 * self.skin:
+            self._refresh_near_walls()
         return done
+
+    def _refresh_near_walls(self):
+        """Near-wall flags for the current wall positions, in place (the kernel
+        argument tuple keeps the same array).  The margin 1.5 skin covers a
+        particle displacement up to one skin since the refresh (skin/2 since the
+        last rebuild, on both sides) plus wall travel up to skin/2."""
+        nl = self._nl
+        nl["near"][:] = nbl.near_walls(self.state.pos, self.state.radius, self.walls.p0, self.walls.p1,
+                                       1.5 * self.skin)
+        self._wall_travel = 0.0
 
     def _raise_bad(self, row):
         st = self.state

@@ -348,8 +348,9 @@ def test_free_cloud_conserves_momentum():
 def test_same_config_same_result_and_threads_do_not_matter():
     runs = []
     for par in (False, True, True):
-        sim = make_sim(n=200, seed=3, bonds=True, rolling=True, alpha=0.7, parallel=par)
-        sim.run(300)
+        sim = make_sim(n=200, seed=3, bonds=True, rolling=True, alpha=0.7, parallel=par, skin=2e-5)
+        sim.run(80)
+        assert sim.kernel_calls["rebuild"] > 2
         runs.append(sim)
     for s in runs[1:]:
         for k, v in runs[0].state.arrays().items():
