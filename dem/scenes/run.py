@@ -103,7 +103,12 @@ def _strain_thrusts(sim, reference, wall_x, band):
     try:
         import fem_strain
         cur = _snapshot(sim, 0.0)
-        res = fem_strain.compute_strain(reference, cur, method="fem", fields=("shear_max",))
+        import warnings
+        with warnings.catch_warnings():
+            # inverted elements are expected where grains roll past each other; the
+            # flagged particles get NaN/garbage shear that the threshold ignores
+            warnings.simplefilter("ignore", fem_strain.StrainWarning)
+            res = fem_strain.compute_strain(reference, cur, method="fem", fields=("shear_max",))
         shear = np.asarray(res["shear_max"], dtype=np.float64)
         ids = np.asarray(res.ids)
         # align with the current rows by id
