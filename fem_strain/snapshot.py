@@ -63,6 +63,10 @@ def _as_ids(ids, n: int) -> np.ndarray:
             raise InputError("ids: values exceed the int64 range")
         return np.array(raw, dtype=np.int64, order="C", copy=True)
     if kind == "f":
+        with np.errstate(invalid="ignore"):
+            ints = raw.astype(np.int64)
+        if np.array_equal(ints, raw) and not (raw == 2.0**63).any():
+            return ints  # fast path: one cast, one comparison (NaN/Inf never compare equal)
         finite = np.isfinite(raw)
         ok = finite.copy()
         ok[finite] = (raw[finite] == np.round(raw[finite])) & (np.abs(raw[finite]) < 2.0**63)

@@ -55,12 +55,25 @@ class AttrNames:
 
 def column_values(name: str, values: np.ndarray) -> np.ndarray:
     """Apply the dtype rule: int64 for known integer columns with integral values."""
-    if name in INT_COLUMNS and values.size and np.isfinite(values).all():
-        if np.all(values == np.round(values)) and np.abs(values).max() < 2.0**53:
-            return values.astype(np.int64)
-    if name in INT_COLUMNS and values.size == 0:
-        return values.astype(np.int64)
+    if name in INT_COLUMNS:
+        ints = integral(values)
+        if ints is not None:
+            return ints
     return values
+
+
+def integral(values: np.ndarray):
+    """``values`` as int64 if every value is an integer of magnitude < 2**53, else None.
+
+    One cast and one comparison: NaN and Inf never compare equal to their cast.
+    """
+    with np.errstate(invalid="ignore"):
+        ints = values.astype(np.int64)
+    if not np.array_equal(ints, values):
+        return None
+    if ints.size and max(-int(ints.min()), int(ints.max())) >= 2**53:
+        return None
+    return ints
 
 
 def check_ids(ids, reader: "LineReader", lineno: int):

@@ -207,8 +207,12 @@ def _read_box(item: str, lr: LineReader, f: _Frame) -> None:
         raise lr.error(f"box bounds have lo > hi: {f.bounds.tolist()}")
 
 
-def _read_frame(lr: LineReader, keep: bool) -> _Frame | None:
-    """Header and atom block of the next frame (block bytes kept only if ``keep``)."""
+def _read_frame(lr: LineReader, keep: bool, scan: bool = True) -> _Frame | None:
+    """Header and atom block of the next frame (block bytes kept only if ``keep``).
+
+    ``scan`` looks for an ``ITEM:`` line inside the block (NUMBER OF ATOMS too large);
+    a frame that is parsed anyway can skip it, the parser's diagnosis finds it.
+    """
     f = _read_header(lr)
     if f is None:
         return None
@@ -217,7 +221,7 @@ def _read_frame(lr: LineReader, keep: bool) -> _Frame | None:
         raise lr.error(
             f"file ends after {got} of the {f.natoms} atom lines announced by NUMBER OF ATOMS "
             f"(line {f.natoms_line}); truncated file?", lr.lineno + 1)
-    if b"ITEM:" in block:
+    if scan and b"ITEM:" in block:
         k = block[: block.index(b"ITEM:")].count(b"\n")
         raise lr.error(
             f"found an 'ITEM:' line inside the atom block: NUMBER OF ATOMS ({f.natoms}, line "
@@ -296,12 +300,13 @@ def read(stream, source: str, frame: int = 0) -> Snapshot:
     if frame >= 0:
         k = 0
         while True:
-            f = _read_frame(lr, keep=(k == frame))
+            f = _read_frame(lr, keep=(k == frame), scan=(k != frame))
             if f is None:
                 raise ReadError(_count_message(source, frame, k))
             if k == frame:
+                snap = _snapshot(f, lr)  # first, so that a bad block is reported at its own line
                 _check_next(lr, f)
-                return _snapshot(f, lr)
+                return snap
             k += 1
     # Negative frame: keep the last |frame| frames' raw blocks while scanning.
     last = deque(maxlen=-frame)
