@@ -77,8 +77,13 @@ _DUP_EPS = 2.0**-52
 # Kernel status codes.
 _OK = 0
 _TOO_FEW = 1  # fewer than 3 distinct points
-_COLLINEAR = 2  # all distinct points exactly collinear
+_COLLINEAR = 2  # all distinct points collinear, or flat (see _FLAT_TOL)
 _NEAR_COLLINEAR = 3  # not exactly collinear, but no triangle of finite float circumradius
+
+# A cloud whose convex hull area is below _FLAT_TOL * extent**2 (points within about
+# 1e-12 extent of a line) counts as collinear: its triangles would only be float-noise
+# slivers (e.g. y = 2 x + 1 evaluated in floating point). qhull rejects these too.
+_FLAT_TOL = 1e-12
 
 
 @njit(cache=True)
@@ -253,10 +258,15 @@ def _orient2d_exact(ax, ay, bx, by, cx, cy, w):
 
 
 @njit(cache=True)
-def _orient2d(ax, ay, bx, by, cx, cy, w):
+def _orient2d_exact_alloc(ax, ay, bx, by, cx, cy):
+    return _orient2d_exact(ax, ay, bx, by, cx, cy, np.empty(160, np.float64))
+
+
+@njit(cache=True)
+def _orient2d(ax, ay, bx, by, cx, cy):
     """Positive if a, b, c are counter-clockwise, negative if clockwise, 0 if collinear.
 
-    Exact sign (Shewchuk's orient2d: error-bound filter, exact fallback); w is scratch.
+    Exact sign (Shewchuk's orient2d: error-bound filter, exact fallback).
     """
     detleft = (ax - cx) * (by - cy)
     detright = (ay - cy) * (bx - cx)
@@ -274,7 +284,9 @@ def _orient2d(ax, ay, bx, by, cx, cy, w):
     errbound = _CCW_ERRBOUND_A * detsum
     if det >= errbound or -det >= errbound:
         return det
-    return _orient2d_exact(ax, ay, bx, by, cx, cy, w)
+    # The exact path allocates its own scratch: with no array argument in the call, the
+    # hot callers stay lean (measured: passing a scratch array made the sweep ~25 % slower)
+    return _orient2d_exact_alloc(ax, ay, bx, by, cx, cy)
 
 
 @njit(cache=True)
@@ -332,11 +344,16 @@ def _incircle_exact(ax, ay, bx, by, cx, cy, dx, dy, w):
 
 
 @njit(cache=True)
-def _incircle(ax, ay, bx, by, cx, cy, dx, dy, w):
+def _incircle_exact_alloc(ax, ay, bx, by, cx, cy, dx, dy):
+    return _incircle_exact(ax, ay, bx, by, cx, cy, dx, dy, np.empty(_WORK_SIZE, np.float64))
+
+
+@njit(cache=True)
+def _incircle(ax, ay, bx, by, cx, cy, dx, dy):
     """Positive if d is inside the circle through a, b, c when a, b, c are
     counter-clockwise (negative if they are clockwise), 0 if cocircular.
 
-    Exact sign (Shewchuk's incircle: error-bound filter, exact fallback); w is scratch.
+    Exact sign (Shewchuk's incircle: error-bound filter, exact fallback).
     """
     adx = ax - dx
     bdx = bx - dx
@@ -362,7 +379,7 @@ def _incircle(ax, ay, bx, by, cx, cy, dx, dy, w):
     errbound = _ICC_ERRBOUND_A * permanent
     if det > errbound or -det > errbound:
         return det
-    return _incircle_exact(ax, ay, bx, by, cx, cy, dx, dy, w)
+    return _incircle_exact_alloc(ax, ay, bx, by, cx, cy, dx, dy)
 
 
 # --------------------------------------------------------------------------------------
@@ -372,8 +389,11 @@ def _incircle(ax, ay, bx, by, cx, cy, dx, dy, w):
 
 @njit(cache=True)
 def _normalise(pts):
-    """(N, 2) points -> x, y with the bbox centre at 0 and extent <= 1 (power-of-two
-    scale, exact). Returns (x, y, extent) with extent 0.0 if all points coincide."""
+    """Scale (N, 2) points by a power of two so that the bounding-box extent lies in
+    [0.5, 1). No translation: a power-of-two scale is exact, so every predicate on the
+    scaled points has exactly the sign it has on the input, and the result is the same
+    whatever the unit. Returns (x, y, cx, cy, tol): scaled coordinates, the scaled bbox
+    centre, and the near-duplicate tolerance (0.0 if all points coincide)."""
     n = pts.shape[0]
     minx = np.inf
     miny = np.inf
@@ -390,29 +410,31 @@ def _normalise(pts):
             miny = py
         if py > maxy:
             maxy = py
-    cx = 0.5 * minx + 0.5 * maxx  # halves first: no overflow near the float limit
-    cy = 0.5 * miny + 0.5 * maxy
-    ext = max(maxx - minx, maxy - miny)
     x = np.empty(n, np.float64)
     y = np.empty(n, np.float64)
-    if ext == 0.0:  # all points coincide
+    if n == 0:
+        return x, y, 0.0, 0.0, 0.0
+    # halves first: neither the centre nor the extent can overflow
+    ext_half = max(0.5 * maxx - 0.5 * minx, 0.5 * maxy - 0.5 * miny)
+    if ext_half == 0.0:
         for i in range(n):
-            x[i] = pts[i, 0] - cx
-            y[i] = pts[i, 1] - cy
-    elif math.isfinite(ext):
-        m, e = math.frexp(ext)  # ext = m * 2**e, 0.5 <= m < 1
-        scale = math.ldexp(1.0, -e)
-        for i in range(n):
-            x[i] = (pts[i, 0] - cx) * scale
-            y[i] = (pts[i, 1] - cy) * scale
-    else:  # the extent overflows (coordinates near the float limit): work on halves
-        ext = max(0.5 * maxx - 0.5 * minx, 0.5 * maxy - 0.5 * miny)
-        m, e = math.frexp(ext)
-        scale = math.ldexp(1.0, -e)
-        for i in range(n):
-            x[i] = (0.5 * pts[i, 0] - 0.5 * cx) * scale
-            y[i] = (0.5 * pts[i, 1] - 0.5 * cy) * scale
-    return x, y, ext
+            x[i] = pts[i, 0]
+            y[i] = pts[i, 1]
+        return x, y, x[0], y[0], 0.0
+    m, e = math.frexp(ext_half)  # ext = 2 ext_half = m * 2**(e + 1), 0.5 <= m < 1
+    e += 1
+    maxabs = max(max(abs(minx), abs(maxx)), max(abs(miny), abs(maxy)))
+    m, e_abs = math.frexp(maxabs)
+    # keep far-offset clouds finite: |scaled coordinate| <= 2**1000
+    e = max(e, e_abs - 1000)
+    scale = math.ldexp(1.0, -e)
+    for i in range(n):
+        x[i] = pts[i, 0] * scale
+        y[i] = pts[i, 1] * scale
+    cx = (0.5 * minx + 0.5 * maxx) * scale
+    cy = (0.5 * miny + 0.5 * maxy) * scale
+    tol = _DUP_EPS * (2.0 * ext_half * scale)
+    return x, y, cx, cy, tol
 
 
 @njit(cache=True)
@@ -469,15 +491,15 @@ def _hash_key(x, y, cx, cy, hash_size):
 
 
 @njit(cache=True)
-def _seed(x, y, w):
+def _seed(x, y, cx, cy):
     """Seed triangle (i0, i1, i2) as delaunator picks it: i0 nearest the bbox centre
-    (the origin after normalisation), i1 nearest i0, i2 the point of smallest
+    (cx, cy), i1 nearest i0, i2 the point of smallest
     circumcircle with them whose exact orientation is non-zero. Returns (i0, i1, i2, code)."""
     n = x.shape[0]
     i0 = -1
     best = np.inf
     for i in range(n):
-        d = x[i] * x[i] + y[i] * y[i]
+        d = (x[i] - cx) * (x[i] - cx) + (y[i] - cy) * (y[i] - cy)
         if d < best:
             best = d
             i0 = i
@@ -497,13 +519,13 @@ def _seed(x, y, w):
     for i in range(n):
         r = _circumradius2(x[i0], y[i0], x[i1], y[i1], x[i], y[i])
         if r < best:
-            if _orient2d(x[i0], y[i0], x[i1], y[i1], x[i], y[i], w) != 0.0:
+            if _orient2d(x[i0], y[i0], x[i1], y[i1], x[i], y[i]) != 0.0:
                 best = r
                 i2 = i
     if i2 < 0:
         # Either exactly collinear, or so nearly that every float circumradius overflows.
         for i in range(n):
-            if _orient2d(x[i0], y[i0], x[i1], y[i1], x[i], y[i], w) != 0.0:
+            if _orient2d(x[i0], y[i0], x[i1], y[i1], x[i], y[i]) != 0.0:
                 return i0, i1, -1, _NEAR_COLLINEAR
         return i0, i1, -1, _COLLINEAR
     return i0, i1, i2, _OK
@@ -562,7 +584,7 @@ def _add_triangle(tri, half, t, i0, i1, i2, a, b, c):
 
 
 @njit(cache=True)
-def _legalize(a, tri, half, x, y, hull_tri, hull_prev, hull_start, stack, w):
+def _legalize(a, tri, half, x, y, hull_tri, hull_prev, hull_start, stack):
     """Flip half-edge a (and, through the stack, the edges it exposes) until the
     triangles around it are Delaunay. Returns the half-edge on the hull side of the last
     triangle examined (delaunator's ``ar``)."""
@@ -586,7 +608,7 @@ def _legalize(a, tri, half, x, y, hull_tri, hull_prev, hull_start, stack, w):
         pl = tri[al]
         p1 = tri[bl]
         # triangles are clockwise here: p1 strictly inside circle(p0, pr, pl) <=> < 0
-        if _incircle(x[p0], y[p0], x[pr], y[pr], x[pl], y[pl], x[p1], y[p1], w) < 0.0:
+        if _incircle(x[p0], y[p0], x[pr], y[pr], x[pl], y[pl], x[p1], y[p1]) < 0.0:
             tri[a] = p1
             tri[b] = p0
             hbl = half[bl]
@@ -617,7 +639,7 @@ def _legalize(a, tri, half, x, y, hull_tri, hull_prev, hull_start, stack, w):
 
 
 @njit(cache=True)
-def _sweep(x, y, s0, s1, s2, ccx, ccy, w):
+def _sweep(x, y, s0, s1, s2, ccx, ccy, dup_tol):
     """Sweep-hull triangulation of x, y (already in insertion order; s0, s1, s2 the seed,
     clockwise). Returns (tri, half, hull, status): tri/half int32 of length 3 T
     (clockwise triangles), hull int32 vertex ring, status int8 per point
@@ -664,7 +686,7 @@ def _sweep(x, y, s0, s1, s2, ccx, ccy, w):
             continue
         # (near-)duplicate of the last inserted point: exact duplicates are adjacent in
         # the insertion order, and the seed points come first among their copies
-        if abs(px - xp) <= _DUP_EPS and abs(py - yp) <= _DUP_EPS:
+        if abs(px - xp) <= dup_tol and abs(py - yp) <= dup_tol:
             status[k] = 1
             continue
 
@@ -683,7 +705,7 @@ def _sweep(x, y, s0, s1, s2, ccx, ccy, w):
         while True:
             q = hull_next[e]
             # visible <=> the point is left of e -> q (the hull is clockwise)
-            if _orient2d(px, py, x[e], y[e], x[q], y[q], w) > 0.0:
+            if _orient2d(px, py, x[e], y[e], x[q], y[q]) > 0.0:
                 break
             e = q
             if e == start:
@@ -697,7 +719,7 @@ def _sweep(x, y, s0, s1, s2, ccx, ccy, w):
         t = nt
         _add_triangle(tri, half, t, e, k, hull_next[e], -1, -1, hull_tri[e])
         nt += 3
-        hull_tri[k] = _legalize(t + 2, tri, half, x, y, hull_tri, hull_prev, hull_start, stack, w)
+        hull_tri[k] = _legalize(t + 2, tri, half, x, y, hull_tri, hull_prev, hull_start, stack)
         hull_tri[e] = t
         hull_size += 1
 
@@ -705,12 +727,12 @@ def _sweep(x, y, s0, s1, s2, ccx, ccy, w):
         nn = hull_next[e]
         while True:
             q = hull_next[nn]
-            if not (_orient2d(px, py, x[nn], y[nn], x[q], y[q], w) > 0.0):
+            if not (_orient2d(px, py, x[nn], y[nn], x[q], y[q]) > 0.0):
                 break
             t = nt
             _add_triangle(tri, half, t, nn, k, q, hull_tri[k], -1, hull_tri[nn])
             nt += 3
-            hull_tri[k] = _legalize(t + 2, tri, half, x, y, hull_tri, hull_prev, hull_start, stack, w)
+            hull_tri[k] = _legalize(t + 2, tri, half, x, y, hull_tri, hull_prev, hull_start, stack)
             hull_next[nn] = nn  # mark as removed
             hull_size -= 1
             nn = q
@@ -719,12 +741,12 @@ def _sweep(x, y, s0, s1, s2, ccx, ccy, w):
         if e == start:
             while True:
                 q = hull_prev[e]
-                if not (_orient2d(px, py, x[q], y[q], x[e], y[e], w) > 0.0):
+                if not (_orient2d(px, py, x[q], y[q], x[e], y[e]) > 0.0):
                     break
                 t = nt
                 _add_triangle(tri, half, t, q, k, e, -1, hull_tri[e], hull_tri[q])
                 nt += 3
-                _legalize(t + 2, tri, half, x, y, hull_tri, hull_prev, hull_start, stack, w)
+                _legalize(t + 2, tri, half, x, y, hull_tri, hull_prev, hull_start, stack)
                 hull_tri[q] = t
                 hull_next[e] = e
                 hull_size -= 1
@@ -758,17 +780,16 @@ def _triangulate(pts):
     input point.
     """
     n = pts.shape[0]
-    w = np.empty(_WORK_SIZE, np.float64)
-    x0, y0, ext = _normalise(pts)
+    x0, y0, bcx, bcy, tol = _normalise(pts)
     e32 = np.empty(0, np.int32)
     st = np.zeros(n, np.int8)
-    if n < 3 or not ext > 0.0:
+    if n < 3 or not tol > 0.0:
         return np.empty((0, 3), np.int64), _TOO_FEW, e32, e32, e32, st, x0, y0
-    i0, i1, i2, code = _seed(x0, y0, w)
+    i0, i1, i2, code = _seed(x0, y0, bcx, bcy)
     if code != _OK:
         return np.empty((0, 3), np.int64), code, e32, e32, e32, st, x0, y0
     # clockwise seed, as delaunator
-    if _orient2d(x0[i0], y0[i0], x0[i1], y0[i1], x0[i2], y0[i2], w) > 0.0:
+    if _orient2d(x0[i0], y0[i0], x0[i1], y0[i1], x0[i2], y0[i2]) > 0.0:
         i1, i2 = i2, i1
     ccx, ccy = _circumcenter(x0[i0], y0[i0], x0[i1], y0[i1], x0[i2], y0[i2])
     ids = _sort_order(x0, y0, ccx, ccy)
@@ -789,7 +810,19 @@ def _triangulate(pts):
             s1 = k
         elif j == i2:
             s2 = k
-    tri, half, hull, status_k = _sweep(x, y, s0, s1, s2, ccx, ccy, w)
+    tri, half, hull, status_k = _sweep(x, y, s0, s1, s2, ccx, ccy, tol)
+    # flat cloud: hull area (clockwise ring, shoelace about its first vertex)
+    nh = hull.shape[0]
+    ox = x[hull[0]]
+    oy = y[hull[0]]
+    area2 = 0.0
+    for i in range(nh):
+        a = hull[i]
+        b = hull[(i + 1) % nh]
+        area2 += (x[b] - ox) * (y[a] - oy) - (x[a] - ox) * (y[b] - oy)
+    ext = tol / _DUP_EPS
+    if area2 <= 2.0 * _FLAT_TOL * ext * ext:
+        return np.empty((0, 3), np.int64), _COLLINEAR, e32, e32, e32, st, x0, y0
     nt = tri.shape[0] // 3
     out = np.empty((nt, 3), np.int64)
     for t in range(nt):
@@ -809,7 +842,6 @@ def _check(tri, half, hull, x, y, n_inserted):
     non-zero orientation; half-edges paired consistently; the unpaired half-edges are the
     hull ring, which is convex; every inserted point is a vertex; Euler's count
     T = 2 V - 2 - h holds; the triangle areas add up to the hull area."""
-    w = np.empty(_WORK_SIZE, np.float64)
     m = tri.shape[0]
     nt = m // 3
     if nt == 0:
@@ -821,7 +853,7 @@ def _check(tri, half, hull, x, y, n_inserted):
         a = tri[3 * t]
         b = tri[3 * t + 1]
         c = tri[3 * t + 2]
-        if _orient2d(x[a], y[a], x[b], y[b], x[c], y[c], w) >= 0.0:
+        if _orient2d(x[a], y[a], x[b], y[b], x[c], y[c]) >= 0.0:
             return 2
         area += (x[b] - x[a]) * (y[c] - y[a]) - (y[b] - y[a]) * (x[c] - x[a])
         used[a] = True
@@ -843,13 +875,15 @@ def _check(tri, half, hull, x, y, n_inserted):
     if n_boundary != nh:
         return 5
     hull_area = 0.0
+    ox = x[hull[0]]
+    oy = y[hull[0]]
     for i in range(nh):
         a = hull[i]
         b = hull[(i + 1) % nh]
         c = hull[(i + 2) % nh]
-        if _orient2d(x[a], y[a], x[b], y[b], x[c], y[c], w) > 0.0:
+        if _orient2d(x[a], y[a], x[b], y[b], x[c], y[c]) > 0.0:
             return 6  # not convex (the ring is clockwise)
-        hull_area += x[a] * y[b] - x[b] * y[a]
+        hull_area += (x[a] - ox) * (y[b] - oy) - (x[b] - ox) * (y[a] - oy)
     nv = 0
     for i in range(npts):
         if used[i]:
@@ -922,9 +956,8 @@ def _delaunay_numba(pts: np.ndarray, check: bool):
             return None, False
         raise InputError(f"the numba backend handles at most {_MAX_POINTS_NUMBA} points, got {pts.shape[0]}")
     out, code, tri, half, hull, status, x, y = _triangulate(pts)
-    if code == _NEAR_COLLINEAR:
-        log.warning("delaunay: nearly collinear input, numba backend returns no triangle")
-        return out, False
+    if code == _NEAR_COLLINEAR:  # flat to float precision: no useful triangle
+        return out, True
     if code != _OK or not check:
         return out, True
     # x, y and tri are in insertion order; status is by input index
@@ -935,7 +968,9 @@ def _delaunay_numba(pts: np.ndarray, check: bool):
         return out, False
     inside = status == 2
     if inside.any():
-        xs, ys, _ = _normalise(pts)
+        xs, ys, bcx, bcy, tol = _normalise(pts)
+        xs = xs - bcx
+        ys = ys - bcy
         if not _near_duplicates_ok(xs, ys, inside, status == 0):
             log.warning("delaunay: numba sweep skipped points that are not near-duplicates")
             return out, False

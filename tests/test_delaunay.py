@@ -1,0 +1,433 @@
+"""Tests of fem_strain.delaunay: the numba delaunator port against scipy (qhull), exact
+rational arithmetic, and the defining properties of a Delaunay triangulation."""
+
+from fractions import Fraction
+
+import numpy as np
+import pytest
+from scipy.spatial import ConvexHull
+from scipy.spatial import Delaunay as QhullDelaunay
+
+from fem_strain import delaunay as D
+from fem_strain.delaunay import delaunay
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def canon(tri):
+    """Triangle set in canonical form: rows sorted, then rows sorted."""
+    t = np.sort(np.asarray(tri), axis=1)
+    return t[np.lexsort(t.T[::-1])]
+
+
+def signed_area2(p, tri):
+    a, b, c = p[tri[:, 0]], p[tri[:, 1]], p[tri[:, 2]]
+    return (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+
+
+def edges_of(tri):
+    """Undirected edges (E, 2) with multiplicity, and for each the opposite vertex."""
+    e = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
+    opp = np.concatenate([tri[:, 2], tri[:, 0], tri[:, 1]])
+    return np.sort(e, axis=1), opp
+
+
+def boundary_vertex_count(p):
+    """Number of input points on the convex hull boundary, collinear ones included,
+    independent of any triangulation: Andrew's monotone chain in exact rational
+    arithmetic (keeping collinear points), run on the points near qhull's hull."""
+    h = ConvexHull(p)
+    scale = np.ptp(p, axis=0).max()
+    near = np.zeros(len(p), bool)
+    near[h.vertices] = True
+    for i, j in h.simplices:
+        a, b = p[i], p[j]
+        ab = b - a
+        ap = p - a
+        dist = np.abs(ab[0] * ap[:, 1] - ab[1] * ap[:, 0]) / np.hypot(*ab)
+        near |= dist <= 1e-6 * scale
+    q = sorted({(Fraction(x), Fraction(y)) for x, y in p[near]})
+
+    def cross(o, a, b):
+        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+
+    def chain(pts):
+        out = []
+        for r in pts:
+            while len(out) >= 2 and cross(out[-2], out[-1], r) < 0:
+                out.pop()
+            out.append(r)
+        return out
+
+    return len(chain(q)) + len(chain(q[::-1])) - 2
+
+
+def assert_valid_triangulation(p, tri, *, distinct=True, delaunay_tol=None):
+    """All the properties a Delaunay triangulation of the convex hull must have."""
+    assert tri.dtype == np.int64 and tri.ndim == 2 and tri.shape[1] == 3
+    assert tri.size and tri.min() >= 0 and tri.max() < len(p)
+    # counter-clockwise, positive area; slivers whose float area is within round-off
+    # are decided in exact rational arithmetic
+    a2 = signed_area2(p, tri)
+    s = np.ptp(p, axis=0).max()
+    small = np.flatnonzero(np.abs(a2) <= 1e-9 * s * s)
+    assert np.all(a2[np.setdiff1d(np.arange(len(tri)), small)] > 0), "triangles not CCW"
+    for t in small:
+        assert _orient_ref(*p[tri[t]]) > 0, f"triangle {t} {tri[t]} not CCW (exact)"
+    # total area equals the convex hull area
+    used = np.unique(tri)
+    hull = ConvexHull(p[used])
+    assert abs(a2.sum() / 2 - hull.volume) <= 1e-12 * hull.volume * 10 + 1e-300
+    # every edge in at most two triangles, interior edges locally Delaunay
+    e, opp = edges_of(tri)
+    key = e[:, 0].astype(np.int64) * len(p) + e[:, 1]
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    uniq, counts = np.unique(ks, return_counts=True)
+    assert counts.max() <= 2, "an edge is shared by more than two triangles"
+    # pairs of half-edges on the same edge: the two opposite vertices
+    first = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
+    pair = first[counts == 2]
+    i, j = e[order[pair], 0], e[order[pair], 1]
+    c, d = opp[order[pair]], opp[order[pair + 1]]
+    # incircle of (i, j, c) oriented CCW, tested against d: must not be inside. Float
+    # first with Shewchuk's permanent as the scale; near-cocircular cases (lattices)
+    # are decided in exact rational arithmetic on the input coordinates.
+    A, B, C, P = p[i], p[j], p[c], p[d]
+    orient = (B[:, 0] - A[:, 0]) * (C[:, 1] - A[:, 1]) - (B[:, 1] - A[:, 1]) * (C[:, 0] - A[:, 0])
+    sign = np.sign(orient)
+    ad, bd, cd = A - P, B - P, C - P
+    al, bl, cl = (ad**2).sum(1), (bd**2).sum(1), (cd**2).sum(1)
+    m1, m2 = bd[:, 0] * cd[:, 1], cd[:, 0] * bd[:, 1]
+    m3, m4 = cd[:, 0] * ad[:, 1], ad[:, 0] * cd[:, 1]
+    m5, m6 = ad[:, 0] * bd[:, 1], bd[:, 0] * ad[:, 1]
+    det = (al * (m1 - m2) + bl * (m3 - m4) + cl * (m5 - m6)) * sign
+    perm = al * (np.abs(m1) + np.abs(m2)) + bl * (np.abs(m3) + np.abs(m4)) + cl * (np.abs(m5) + np.abs(m6))
+    clear = det < -1e-6 * perm
+    unclear = np.flatnonzero(~clear)
+    assert len(unclear) <= max(50, len(det) // 3) or delaunay_tol is None
+    bad = 0
+    for k in unclear:
+        o = _orient_ref(A[k], B[k], C[k])
+        if o * _incircle_ref(A[k], B[k], C[k], P[k]) > 0:
+            bad += 1
+    assert bad == 0, f"{bad} interior edges not locally Delaunay (exact check)"
+    if distinct:
+        # Euler: T = 2 V - 2 - h, h the vertices on the hull boundary
+        h = boundary_vertex_count(p[used])
+        assert len(tri) == 2 * len(used) - 2 - h
+        # and every boundary edge count equals h
+        assert int(np.sum(counts == 1)) == h
+
+
+def square_lattice(nx, ny):
+    g = np.stack(np.meshgrid(np.arange(nx, dtype=float), np.arange(ny, dtype=float)), -1)
+    return g.reshape(-1, 2)
+
+
+def triangular_lattice(nx, ny):
+    j, i = np.meshgrid(np.arange(ny), np.arange(nx), indexing="ij")
+    x = i + 0.5 * (j % 2)
+    y = j * (np.sqrt(3) / 2)
+    return np.column_stack([x.ravel(), y.ravel()]).astype(float)
+
+
+def honeycomb(nx, ny):
+    """Vertices of a hexagonal (honeycomb) tiling: 6 cocircular points per hexagon."""
+    pts = []
+    for a in range(nx):
+        for b in range(ny):
+            cx = 1.5 * a
+            cy = np.sqrt(3) * (b + 0.5 * (a % 2))
+            for k in range(6):
+                ang = np.pi / 3 * k
+                pts.append((cx + np.cos(ang), cy + np.sin(ang)))
+    pts = np.round(np.array(pts), 12)
+    return np.unique(pts, axis=0)
+
+
+# ----------------------------------------------------------------------- predicates
+
+
+def _orient_ref(a, b, c):
+    ax, ay, bx, by, cx, cy = (Fraction(v) for v in (*a, *b, *c))
+    v = (ax - cx) * (by - cy) - (ay - cy) * (bx - cx)
+    return (v > 0) - (v < 0)
+
+
+def _incircle_ref(a, b, c, d):
+    F = [tuple(Fraction(v) for v in q) for q in (a, b, c, d)]
+    (ax, ay), (bx, by), (cx, cy), (dx, dy) = F
+    adx, ady, bdx, bdy, cdx, cdy = ax - dx, ay - dy, bx - dx, by - dy, cx - dx, cy - dy
+    v = (
+        (adx * adx + ady * ady) * (bdx * cdy - cdx * bdy)
+        + (bdx * bdx + bdy * bdy) * (cdx * ady - adx * cdy)
+        + (cdx * cdx + cdy * cdy) * (adx * bdy - bdx * ady)
+    )
+    return (v > 0) - (v < 0)
+
+
+def test_orient2d_exact_sign_near_collinear():
+    # Shewchuk's classic: points on a tiny grid of ulps around the line y = x
+    rng = np.random.default_rng(1)
+    b, c = (12.0, 12.0), (24.0, 24.0)
+    n_uncertain = 0
+    for i in range(64):
+        for j in range(64):
+            a = (0.5 + i * 2.0**-53, 0.5 + j * 2.0**-53)
+            got = np.sign(D._orient2d(*a, *b, *c))
+            assert got == _orient_ref(a, b, c), (i, j)
+            naive = (a[0] - c[0]) * (b[1] - c[1]) - (a[1] - c[1]) * (b[0] - c[0])
+            n_uncertain += np.sign(naive) != got
+    assert n_uncertain > 0  # the naive formula does get some wrong: the test has teeth
+    # and random general-position triples
+    for _ in range(200):
+        q = rng.random((3, 2))
+        assert np.sign(D._orient2d(*q[0], *q[1], *q[2])) == _orient_ref(*q)
+
+
+def test_incircle_exact_sign_near_cocircular():
+    rng = np.random.default_rng(2)
+    n_wrong_naive = 0
+    for _ in range(300):
+        # four points on the unit circle (rounded to floats), then nudged by a few ulps
+        ang = rng.random(4) * 2 * np.pi
+        q = np.column_stack([np.cos(ang), np.sin(ang)]) * 3.0 + 0.1
+        q[3] += rng.integers(-4, 5, 2) * 2.0**-52
+        a, b, c, d = (tuple(r) for r in q)
+        ref = _incircle_ref(a, b, c, d)
+        got = np.sign(D._incircle(*a, *b, *c, *d))
+        assert got == ref
+        naive = np.sign(D._incircle_exact(*a, *b, *c, *d, np.empty(D._WORK_SIZE)))
+        assert naive == ref  # the exact path alone agrees too
+    # exact zero on an integer lattice circle: (0,0),(2,0),(0,2),(2,2)
+    assert D._incircle(0.0, 0.0, 2.0, 0.0, 2.0, 2.0, 0.0, 2.0) == 0.0
+    # a filter-only answer would be wrong somewhere on these: count how often the
+    # plain float formula disagrees with exact arithmetic (documents the need)
+    for _ in range(300):
+        ang = rng.random(4) * 2 * np.pi
+        q = np.column_stack([np.cos(ang), np.sin(ang)])
+        a, b, c, d = (tuple(r) for r in q)
+        ax, ay, bx, by, cx, cy, dx, dy = *a, *b, *c, *d
+        adx, ady, bdx, bdy, cdx, cdy = ax - dx, ay - dy, bx - dx, by - dy, cx - dx, cy - dy
+        naive = (
+            (adx * adx + ady * ady) * (bdx * cdy - cdx * bdy)
+            + (bdx * bdx + bdy * bdy) * (cdx * ady - adx * cdy)
+            + (cdx * cdx + cdy * cdy) * (adx * bdy - bdx * ady)
+        )
+        ref = _incircle_ref(a, b, c, d)
+        n_wrong_naive += np.sign(naive) != ref
+        assert np.sign(D._incircle(*a, *b, *c, *d)) == ref
+    assert n_wrong_naive > 0
+
+
+# ---------------------------------------------------------------- against scipy/qhull
+
+
+@pytest.mark.parametrize("n,seed", [(50, 0), (2000, 1), (20000, 2)])
+def test_random_points_equal_scipy(n, seed):
+    p = np.random.default_rng(seed).random((n, 2))
+    tri = delaunay(p, backend="numba")
+    ref = QhullDelaunay(p).simplices
+    assert np.array_equal(canon(tri), canon(ref))
+    assert np.all(signed_area2(p, tri) > 0)
+
+
+def test_clustered_and_anisotropic_equal_scipy():
+    rng = np.random.default_rng(3)
+    centres = rng.random((8, 2)) * 100
+    clusters = np.concatenate([c + rng.normal(scale=0.05 + i, size=(800, 2)) for i, c in enumerate(centres)])
+    strip = np.column_stack([rng.random(5000) * 1000.0, rng.random(5000)])  # 1000:1
+    for p in (clusters, strip):
+        tri = delaunay(p, backend="numba")
+        assert np.array_equal(canon(tri), canon(QhullDelaunay(p).simplices))
+        assert_valid_triangulation(p, tri)
+
+
+def test_scipy_backend_and_auto():
+    p = np.random.default_rng(4).random((3000, 2))
+    ts = delaunay(p, backend="scipy")
+    assert ts.dtype == np.int64 and np.all(signed_area2(p, ts) > 0)
+    assert np.array_equal(canon(ts), canon(delaunay(p)))
+    assert np.array_equal(canon(ts), canon(delaunay(p, backend="numba")))
+
+
+def test_auto_falls_back_to_scipy_when_sanity_check_fails(monkeypatch):
+    p = np.random.default_rng(5).random((500, 2))
+    calls = []
+
+    def fake_scipy(pts):
+        calls.append(len(pts))
+        return np.zeros((1, 3), np.int64)  # recognisable
+
+    monkeypatch.setattr(D, "_delaunay_scipy", fake_scipy)
+    assert delaunay(p).shape == (len(QhullDelaunay(p).simplices), 3) and not calls
+    monkeypatch.setattr(D, "_check", lambda *a: 9)
+    out = delaunay(p)
+    assert calls == [500] and out.shape == (1, 3)
+    # the numba backend itself never falls back
+    assert delaunay(p, backend="numba").shape[0] > 1
+
+
+def test_sanity_check_detects_corruption():
+    p = np.random.default_rng(6).random((400, 2))
+    out, code, tri, half, hull, st, x, y = D._triangulate(p)
+    n_ins = int(np.sum(st == 0))
+    assert code == D._OK and D._check(tri, half, hull, x, y, n_ins) == 0
+    bad = tri.copy()
+    bad[[3, 4]] = bad[[4, 3]]  # reverse one triangle
+    assert D._check(bad, half, hull, x, y, n_ins) != 0
+    badh = half.copy()
+    k = int(np.flatnonzero(badh >= 0)[0])
+    badh[k] = -1
+    assert D._check(tri, badh, hull, x, y, n_ins) != 0
+    assert D._check(tri, half, hull, x, y, n_ins + 1) != 0
+
+
+# --------------------------------------------------------------- degenerate lattices
+
+
+@pytest.mark.parametrize("offset", [0.0, 1e6])
+def test_square_lattice_valid(offset):
+    p = square_lattice(60, 45) + offset
+    tri = delaunay(p, backend="numba")
+    assert_valid_triangulation(p, tri)
+    assert len(tri) == 2 * 59 * 44  # closed form for an nx x ny grid
+    assert np.array_equal(canon(delaunay(p)), canon(tri))  # auto accepted it
+
+
+def test_triangular_and_honeycomb_lattices_valid():
+    for p in (triangular_lattice(70, 60), honeycomb(20, 15)):
+        tri = delaunay(p, backend="numba")
+        assert_valid_triangulation(p, tri)
+        assert np.array_equal(canon(delaunay(p)), canon(tri))
+
+
+def test_jittered_lattices_valid():
+    rng = np.random.default_rng(7)
+    for jit in (1e-14, 1e-10, 1e-6):
+        for base in (square_lattice(80, 80), triangular_lattice(80, 70)):
+            p = base + rng.uniform(-jit, jit, base.shape)
+            tri = delaunay(p, backend="numba")
+            assert_valid_triangulation(p, tri)
+
+
+def test_lattice_scale_invariance_exact_cases():
+    p = square_lattice(40, 30)
+    ref = canon(delaunay(p, backend="numba"))
+    for q in (p * 1e6, p + 1e6, p * 2.0**-40, p * 2.0**40 - 3.0 * 2.0**40):
+        assert np.array_equal(canon(delaunay(q, backend="numba")), ref)
+    # x 1e-6 rounds the coordinates: still a valid (cocircular choices may differ)
+    q = p * 1e-6
+    assert_valid_triangulation(q, delaunay(q, backend="numba"))
+
+
+def test_random_scale_invariance():
+    p = np.random.default_rng(8).random((3000, 2))
+    ref = canon(delaunay(p, backend="numba"))
+    for q in (p * 1e-6, p * 1e6, p + 1e6):
+        assert np.array_equal(canon(delaunay(q, backend="numba")), ref)
+
+
+# ------------------------------------------------------------------- special inputs
+
+
+def test_three_and_four_points():
+    t = delaunay(np.array([[0.0, 0.0], [0.0, 1.0], [1.0, 0.0]]))  # given clockwise
+    assert canon(t).tolist() == [[0, 1, 2]] and signed_area2(np.array([[0.0, 0.0], [0.0, 1.0], [1.0, 0.0]]), t)[0] > 0
+    sq = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])  # cocircular
+    t = delaunay(sq)
+    assert len(t) == 2 and np.all(signed_area2(sq, t) > 0)
+    assert abs(signed_area2(sq, t).sum() / 2 - 1.0) < 1e-15
+    inner = np.array([[0.0, 0.0], [4.0, 0.0], [0.0, 4.0], [1.0, 1.0]])
+    t = delaunay(inner)
+    assert canon(t).tolist() == [[0, 1, 3], [0, 2, 3], [1, 2, 3]]
+    for backend in ("numba", "scipy"):
+        assert len(delaunay(sq, backend=backend)) == 2
+
+
+def test_duplicates_in_no_triangle():
+    rng = np.random.default_rng(9)
+    u = rng.random((1500, 2))
+    dup_of = rng.integers(0, len(u), 300)
+    p = np.concatenate([u, u[dup_of], u[dup_of[:50]]])  # doubles and triples
+    perm = rng.permutation(len(p))
+    p = p[perm]
+    # representative: the first occurrence of each distinct coordinate pair
+    _, first, inv = np.unique(p, axis=0, return_index=True, return_inverse=True)
+    inv = inv.ravel()
+    tri = delaunay(p, backend="numba")
+    used = np.unique(tri)
+    assert len(used) == len(u)  # one copy of every point, no more
+    assert len(np.unique(inv[used])) == len(u)
+    ref = canon(delaunay(u, backend="numba"))
+    # mapped to the distinct points, the triangulation is that of the distinct points
+    uniq = p[first]
+    order_u = np.lexsort(u.T[::-1])
+    order_q = np.lexsort(uniq.T[::-1])
+    to_u = np.empty(len(u), np.int64)
+    to_u[order_q] = order_u
+    assert np.array_equal(canon(to_u[inv[tri]]), ref)
+    assert_valid_triangulation(p, tri)
+    # a lattice with every point doubled, and copies of a seed-region point
+    g = square_lattice(20, 20)
+    gg = np.concatenate([g, g, g[:5]])
+    tri = delaunay(gg)
+    assert len(np.unique(tri)) == len(g)
+    assert_valid_triangulation(gg, tri)
+
+
+def test_near_duplicate_below_tolerance_skipped():
+    p = np.random.default_rng(10).random((500, 2))
+    q = np.concatenate([p, p[:1] + [2.0**-56, 0.0]])
+    tri = delaunay(q, backend="numba")
+    assert 500 not in tri or 0 not in tri
+    assert len(np.unique(tri)) == 500
+    assert_valid_triangulation(q, tri)
+
+
+def test_collinear_and_too_few_points_give_empty():
+    rng = np.random.default_rng(11)
+    t = rng.random(200)
+    cases = [
+        np.column_stack([t, 2 * t + 1]),
+        np.column_stack([t, np.zeros_like(t)]),
+        np.column_stack([np.full_like(t, 3.0), t]),
+        np.column_stack([t * 1e6, t * 1e6]),
+        np.zeros((5, 2)),
+        np.array([[1.0, 2.0], [3.0, 4.0]]),
+        np.empty((0, 2)),
+        np.array([[0.0, 0.0], [1.0, 1.0], [0.0, 0.0], [1.0, 1.0]]),
+    ]
+    for p in cases:
+        for backend in ("auto", "numba", "scipy"):
+            out = delaunay(p, backend=backend)
+            assert out.shape == (0, 3) and out.dtype == np.int64, (p[:3], backend)
+
+
+def test_bad_input_raises():
+    from fem_strain.errors import InputError
+
+    p = np.random.default_rng(12).random((10, 2))
+    for bad_value in (np.nan, np.inf, -np.inf):
+        q = p.copy()
+        q[4, 1] = bad_value
+        with pytest.raises(ValueError, match="index 4"):
+            delaunay(q)
+    with pytest.raises(InputError):
+        delaunay(np.zeros((5, 3)))
+    with pytest.raises(ValueError):
+        delaunay(p, backend="qhull")
+    with pytest.raises(ValueError):
+        delaunay([["a", "b"]] * 3)
+
+
+def test_input_not_modified_and_list_input():
+    p = np.random.default_rng(13).random((100, 2))
+    q = p.copy()
+    t1 = delaunay(p)
+    assert np.array_equal(p, q)
+    t2 = delaunay(p.tolist())
+    assert np.array_equal(t1, t2)
+    # a Fortran-ordered and a float32 array give the same result
+    assert np.array_equal(canon(delaunay(np.asfortranarray(p))), canon(t1))
