@@ -334,7 +334,8 @@ def forward_thrusts_from_layers(positions, layer, wall_x: float, layer_thickness
                                 min_offset: float | None = None,
                                 min_separation: float | None = None,
                                 gap: float | None = None,
-                                x_min: float = 0.0) -> ThrustResult:
+                                x_min: float = 0.0,
+                                grain_diameter: float = 0.0) -> ThrustResult:
     """Forward thrusts from the offsets of marker layers.
 
     Procedure:
@@ -342,10 +343,11 @@ def forward_thrusts_from_layers(positions, layer, wall_x: float, layer_thickness
     1. For each marker band ``k`` in ``interfaces`` (default: the top two bands
        of the undeformed stack found in the foreland, i.e. the bands a thrust
        crosses just before reaching the surface) take the median centre height
-       ``z_k(x)`` on x-bins of ``bin_width`` (default ``layer_thickness / 4``)
-       between ``x_min`` and ``wall_x``.
+       ``z_k(x)`` on x-bins of ``bin_width`` (default ``layer_thickness / 4``,
+       at least one ``grain_diameter``) between ``x_min`` and ``wall_x``.
     2. Step of each band at bin ``x``: ``z_k`` over a ``window`` (default one
-       ``layer_thickness``) on the wall side and over another on the foreland
+       ``layer_thickness``, at least 3 ``grain_diameter``) on the wall side and
+       over another on the foreland
        side, both beyond a ``gap``
        (default ``layer_thickness / tan 30deg``, the width over which a 30deg
        fault crosses a band; the band's median ramps up over that width plus
@@ -358,7 +360,8 @@ def forward_thrusts_from_layers(positions, layer, wall_x: float, layer_thickness
        as a *positive* step; a back thrust as a negative one.  A uniformly
        tilted band (a wedge limb) gives no step at all.
     3. The steps of the chosen bands are averaged (NaN-aware) and the maxima
-       of ``|step|`` above ``min_offset`` (default 0.4 ``layer_thickness``)
+       of ``|step|`` above ``min_offset`` (default 0.4 ``layer_thickness``,
+       at least one ``grain_diameter``: a smaller step is grain-scale noise)
        are kept, at
        least ``min_separation`` apart (default ``2 gap + window``, 2.2 cm at
        full size; the
@@ -372,9 +375,10 @@ def forward_thrusts_from_layers(positions, layer, wall_x: float, layer_thickness
     layer = np.asarray(layer)
     if not layer_thickness > 0:
         raise ValueError(f"layer_thickness must be > 0, got {layer_thickness!r}")
-    bin_width = layer_thickness / 4 if bin_width is None else bin_width
-    window = layer_thickness if window is None else window
-    min_offset = 0.4 * layer_thickness if min_offset is None else min_offset
+    # a bin narrower than a grain holds 0 or 1 grain of a band: its median is noise
+    bin_width = max(layer_thickness / 4, grain_diameter) if bin_width is None else bin_width
+    window = max(layer_thickness, 3 * grain_diameter) if window is None else window
+    min_offset = max(0.4 * layer_thickness, grain_diameter) if min_offset is None else min_offset
     gap = layer_thickness / np.tan(np.radians(30.0)) if gap is None else gap
     min_separation = 2 * gap + window if min_separation is None else min_separation
     if interfaces is None:
@@ -482,7 +486,8 @@ def forward_thrusts(positions, radius, layer, wall_x: float, layer_thickness: fl
     ``method``:
 
     * ``"layers"``: :func:`forward_thrusts_from_layers` (marker-band offsets;
-      needs only positions and the ``layer`` index, so it always works);
+      needs only positions and the ``layer`` index, so it always works), with
+      ``grain_diameter`` the mean particle diameter;
     * ``"bonds"``: :func:`forward_thrusts_from_points` on the broken-bond
       positions ``broken_xy`` (M, 2), weight 1 each, shallow band one layer
       thickness deep, bins of ``layer_thickness / 4``, at least 8 breaks in a
@@ -497,6 +502,7 @@ def forward_thrusts(positions, radius, layer, wall_x: float, layer_thickness: fl
     p = _as_xy(positions)
     r = _as_radius(radius, len(p))
     if method in ("auto", "layers"):
+        kw.setdefault("grain_diameter", 2.0 * float(r.mean()))
         return forward_thrusts_from_layers(p, layer, wall_x, layer_thickness, **kw)
     sx, stop = surface_profile(p, r, x_range=(0.0, wall_x))
     common = dict(depth=layer_thickness, bin_width=layer_thickness / 4,

@@ -118,6 +118,14 @@ def test_wedge_slope_after_trimming(tiny):
     assert abs(fit.toe_x - toe) < 2 * geo.r_max / math.tan(math.radians(10)) * 2
 
 
+def test_undeformed_reference_has_no_forward_thrusts(tiny):
+    cfg, sim, info = tiny
+    geo = sandbox.geometry(cfg)
+    st = sim.state
+    th = A.forward_thrusts(st.pos, st.radius, st.attrs["layer"], geo.length, geo.band)
+    assert th.count == 0
+
+
 def test_settled_reference_is_at_rest(tiny):
     cfg, sim, info = tiny
     g, d = cfg["engine"]["gravity"], 2 * float(sim.state.radius.mean())

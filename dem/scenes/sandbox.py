@@ -61,16 +61,33 @@ Micro-parameters and calibration
 --------------------------------
 Normal stiffness ``kn = 2e5 N/m`` per material (pair: springs in series,
 1e5 N/m between two grains; a rigid wall gives the grain's 2e5), ``ks = 0.5
-kn``: the overlap under the 5 cm wedge is ``~ rho g h d / k ~ 4e-6 m``, 0.5 %
-of a diameter, and the time step is ``0.2 sqrt(m_min / k_max) ~ 9e-6 s``.
-Sand: particle friction 0.55 with rolling resistance 0.15; microbeads 0.2 and
-0.02 (smooth glass); walls and base tan 19 deg = 0.344.  Disks without rolling
-resistance cannot reach a 36 deg friction angle (2D disks roll); rolling
-resistance stands for the angularity of sand grains.
+kn``: the overlap under the 5 cm wedge is ``~ rho g h d / k ~ 7e-6 m``, 0.8 %
+of a diameter, and the time step is ``0.2 sqrt(m_min / k_max) ~ 9.2e-6 s``.
+Disks without rolling resistance cannot reach a 36 deg friction angle (2D
+disks roll); the rolling resistance stands for the angularity of sand grains.
+Walls and base: friction tan 19 deg = 0.344 and rolling resistance 0.15
+(without it a disk can roll along the base for ever and the packing never
+comes to rest).
 
-The calibration check actually run is reported here and in the project notes:
-see :func:`repose_angle` (a heap of sand particles poured against a wall).
-CALIBRATION_NOTE below holds the measured result.
+Calibration check actually run (:func:`repose_angle`: 600 particles of one
+material poured as a column 20 diameters wide against the back wall onto the
+rough base, settled by the criterion above; slope = least-squares fit of the
+heap surface between 20 % and 80 % of its height):
+
+=============  ========  =======  ===========  ================================
+material       friction  rolling  repose angle target (Schreurs et al. 2006)
+=============  ========  =======  ===========  ================================
+sand           0.55      0.15     33.0 deg     36 deg peak, 31 deg stable
+microbeads     0.20      0.02     16.6 deg     (first try: too low)
+microbeads     0.30      0.05     21.2 deg     22 deg peak, 21 deg stable
+=============  ========  =======  ===========  ================================
+
+(``python -c "from dem.scenes import sandbox; print(sandbox.repose_angle())"``;
+~40 s.)  A heap's repose angle is close to the friction angle at critical
+state, so the sand sits between the benchmark's stable and peak angles and
+the beads at their stable angle.  Not calibrated: the peak-to-stable
+softening (a biaxial test would be needed) and the stiffness, which only has
+to keep overlaps small.
 
 Quasi-static shortening
 -----------------------
@@ -106,7 +123,8 @@ log = logging.getLogger(__name__)
 __all__ = ["SettleError", "Geometry", "geometry", "build_materials", "build_reference",
            "settle", "trim_and_layer", "CALIBRATION_NOTE"]
 
-CALIBRATION_NOTE = "calibration pending (see repose_angle)"
+CALIBRATION_NOTE = ("repose angle (repose_angle, 600 particles): sand 33.0 deg "
+                    "(target 31-36), microbeads 21.2 deg (target 21-22)")
 
 
 class SettleError(RuntimeError):
