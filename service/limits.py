@@ -27,7 +27,8 @@ def _too_large(limit: int) -> tuple[str, dict]:
 class BodyTooLarge(ServiceError):
     def __init__(self, limit: int):
         msg, detail = _too_large(limit)
-        super().__init__(413, "payload_too_large", msg, detail)
+        # close the connection: the rest of the oversized body is not worth receiving
+        super().__init__(413, "payload_too_large", msg, detail, headers={"Connection": "close"})
 
 
 class BodyLimitMiddleware:
@@ -76,7 +77,7 @@ class BodyLimitMiddleware:
         except BodyTooLarge as e:  # raised while a route was still reading the body
             if started:
                 raise
-            await send_error(send, e.status, e.code, e.message, e.detail)
+            await send_error(send, e.status, e.code, e.message, e.detail)  # (send_error closes too)
 
 
 class JobSlots:
