@@ -300,10 +300,12 @@ def _window_offsets(x: np.ndarray, z: np.ndarray, gap: int, w: int, tilt_half: i
     step(i) = mean(z over the ``w`` bins on the wall side beyond ``gap`` bins)
     - mean(z over the ``w`` bins on the foreland side beyond ``gap`` bins)
     - tilt(i) * (distance between the two windows' mean x), where tilt(i) is
-    the median of the bin-to-bin gradient dz/dx within ``tilt_half`` bins of
-    i (a median, so a fault ramp, a minority of the bins, does not bias it).
+    the median, within ``tilt_half`` bins of i, of the gradient dz/dx taken
+    over ``w`` bins (a median, so a fault ramp, a minority of the bins, does
+    not bias it).
     Positive = the profile steps up toward the wall; a uniformly tilted
-    profile gives 0; NaN where a side has no bin.  The gap skips the bins
+    profile gives 0; NaN where a side has fewer than half its bins (next to
+    the wall or the box end, or over empty bins).  The gap skips the bins
     where a dipping fault mixes footwall and hanging-wall grains of a band.
     """
     nb = len(z)
@@ -319,13 +321,18 @@ def _window_offsets(x: np.ndarray, z: np.ndarray, gap: int, w: int, tilt_half: i
 
     nf, sxf, szf = sums(i - gap - w, i - gap)
     nw, sxw, szw = sums(i + 1 + gap, i + 1 + gap + w)
+    # gradients over a lag of w bins: grain-scale noise of single bins would
+    # otherwise dominate the tilt, and the tilt is multiplied by the window distance
+    lag = max(1, min(w, nb - 1))
     grad = np.full(nb, np.nan)
-    grad[:-1] = np.diff(z) / np.diff(x)
+    grad[:nb - lag] = (z[lag:] - z[:-lag]) / (x[lag:] - x[:-lag])
     tilt = _rolling_nanmedian(grad, tilt_half)
     tilt = np.where(np.isfinite(tilt), tilt, 0.0)
     with np.errstate(all="ignore"):
         step = (szw / nw - szf / nf) - tilt * (sxw / nw - sxf / nf)
-    return np.where((nf > 0) & (nw > 0), step, np.nan)
+    # a window cut short by the wall, the box end or empty bins is noise: need half of it
+    need = max(1, (w + 1) // 2)
+    return np.where((nf >= need) & (nw >= need), step, np.nan)
 
 
 def forward_thrusts_from_layers(positions, layer, wall_x: float, layer_thickness: float,
@@ -354,8 +361,9 @@ def forward_thrusts_from_layers(positions, layer, wall_x: float, layer_thickness
        the horizontal slip) from ``x``; the step is the mean of ``z_k`` in
        the wall-side window minus that in the foreland-side window, minus the
        local tilt times the distance between the windows.  The tilt is the
-       median bin-to-bin gradient of ``z_k`` within ``3 (gap + window)`` of
-       ``x`` (a median, so the fault ramp itself does not bias it).  A forward
+       median gradient of ``z_k`` (taken over one ``window``) within
+       ``3 (gap + window)`` of ``x`` (a median, so the fault ramp itself does
+       not bias it).  A forward
        thrust lifts its hanging wall, which lies on the wall side, so it shows
        as a *positive* step; a back thrust as a negative one.  A uniformly
        tilted band (a wedge limb) gives no step at all.
