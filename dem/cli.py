@@ -18,7 +18,10 @@ import json
 import logging
 import math
 import sys
-import tomllib
+try:  # Python >= 3.11
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover - Python 3.10 with the tomli backport
+    import tomli as tomllib
 from pathlib import Path
 
 from fem_strain.errors import InputError

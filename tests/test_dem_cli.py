@@ -133,6 +133,8 @@ def test_bad_inputs_exit_2_with_a_message(tmp_path, capsys, full_run):
     assert "already holds a run" in capsys.readouterr().err
     assert main(["run", "--resume", str(full_run), "--scale", "2"]) == 2
     assert main(["info", str(tmp_path / "nothing")]) == 2
+    assert main(["run", "sandbox", "--out", str(tmp_path / "o"), "--threads", "999"]) == 2
+    assert "--threads 999" in capsys.readouterr().err
 
 
 def test_cli_process_reports_without_traceback(tmp_path):

@@ -11,7 +11,10 @@ from __future__ import annotations
 
 import copy
 import math
-import tomllib
+try:  # Python >= 3.11
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover - Python 3.10 with the tomli backport
+    import tomli as tomllib
 from importlib import resources
 from pathlib import Path
 
