@@ -14,9 +14,11 @@ layout, particle count, deformation, method and method option set, it runs
   (pairing, method and measures; the FEM mesh cache ``fem_strain.mesh._CACHE``
   is cleared before every repeat, so the triangulation is counted);
 * ``peak_mem_mb``: peak increase of the process resident set size (RSS) over
-  its value before the call, sampled every 2 ms during the first repeat; it
-  includes numba, qhull and numpy allocations (but not memory the allocator
-  reuses from earlier frees), see ``mem_method``;
+  its value before the call, sampled every 2 ms during the first repeat, after
+  ``gc.collect()`` and glibc ``malloc_trim(0)`` so that memory freed by earlier
+  runs is not silently reused; it includes numba, qhull and numpy
+  allocations, and counts the inputs' pages touched for the first time
+  (``mem_method = "rss_delta"``; ``"tracemalloc"`` where /proc is missing);
 * ``n_flagged``: particles with an invalidating flag (NaN fields).
 
 Method option sets: FEM recovery ``ppr`` / ``average`` / ``l2``; FD grid
@@ -90,8 +92,22 @@ class _RSSSampler:
             self.peak = max(self.peak, self._rss())
             self._stop.wait(self.interval)
 
+    @staticmethod
+    def _trim():
+        """Hand freed heap memory back to the OS (glibc), so the next run's growth shows in RSS."""
+        import gc
+
+        gc.collect()
+        try:
+            import ctypes
+
+            ctypes.CDLL("libc.so.6").malloc_trim(0)
+        except (OSError, AttributeError):  # not glibc
+            pass
+
     def __enter__(self):
         if self.ok:
+            self._trim()
             self.base = self._rss()
             self.peak = self.base
             self._t = threading.Thread(target=self._run, daemon=True)
