@@ -6,6 +6,7 @@ benchmark's nonlinear map. Timed (median of --repeats, after one warm-up run
 that compiles/loads the numba kernels):
 
 * ``fd``: ``compute_strain(method="fd", fields=("F",))`` (k = 8, grid spacing = mean spacing),
+  with the fused numba cell-list k-nearest search (default) and with ``knn="kdtree"`` (scipy cKDTree),
 * ``lsq``: ``compute_strain(method="lsq", fields=("F",))`` at the cutoff (default 2 spacings),
 * ``lsq+d2min``: the same with D2min,
 * ``ovito``: ``Pipeline.compute()`` with AtomicStrainModifier (2D cell, no pbc,
@@ -111,6 +112,7 @@ def main(argv=None) -> int:
         return r
 
     ours("fd", method="fd", fields=("F",), k=8)
+    ours("fd kdtree", method="fd", fields=("F",), k=8, knn="kdtree")
     r_lsq = ours("lsq", method="lsq", fields=("F",), cutoff=cutoff)
     ours("lsq+d2min", method="lsq", fields=("F", "d2min"), cutoff=cutoff)
 
