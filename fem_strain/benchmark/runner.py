@@ -53,7 +53,7 @@ from .deformations import DEFORMATIONS, exact_fields, get_deformation
 from .errors import field_errors
 from .layouts import LAYOUTS, make_layout
 
-__all__ = ["bench_main", "run_bench", "FIELDS", "OPTION_SETS", "BAND_SPACINGS", "pareto_front"]
+__all__ = ["bench_main", "run_bench", "markdown_table", "FIELDS", "OPTION_SETS", "BAND_SPACINGS", "pareto_front"]
 
 log = logging.getLogger(__name__)
 
@@ -314,6 +314,33 @@ def format_table(records, fields=FIELDS) -> str:
     return "\n".join(lines)
 
 
+def markdown_table(records, *, deformation="nonlinear", layout=None, n_particles=None, fields=FIELDS) -> str:
+    """A README table (markdown) for one deformation, layout and particle count (default: the largest <= 1e5)."""
+    recs = [r for r in records if r["deformation"] == deformation and (layout is None or r["layout"] == layout)]
+    if not recs:
+        return ""
+    layout = layout or recs[0]["layout"]
+    recs = [r for r in recs if r["layout"] == layout]
+    sizes = sorted({r["n_particles"] for r in recs})
+    if n_particles is None:
+        n_particles = max([n for n in sizes if n <= 100_000] or sizes[:1])
+    recs = [r for r in recs if r["n_particles"] == n_particles]
+    lines = [f"{deformation} deformation, {layout} layout, N = {n_particles}; RMS error per field; "
+             f"interior / boundary = mean over the fields of the RMS inside / within {BAND_SPACINGS:g} spacings of the boundary",
+             "",
+             "| method | options | time (s) | " + " | ".join(fields) + " | interior | boundary | flagged | peak MB |",
+             "|---|---|---:|" + "---:|" * len(fields) + "---:|---:|---:|---:|"]
+    for (lay, n, d, m, label), fr in _runs(recs).items():
+        r0 = next(iter(fr.values()))
+        ri = np.nanmean([fr[f]["rms_interior"] for f in fr])
+        rb = np.nanmean([fr[f]["rms_boundary"] for f in fr])
+        cells = " | ".join(f"{fr[f]['rms']:.2e}" + (" *" if fr[f].get("pareto") else "") for f in fields)
+        lines.append(f"| {m} | {label} | {r0['time_s']:.3f} | {cells} | {ri:.2e} | {rb:.2e} | {r0['n_flagged']} | {r0['peak_mem_mb']:.0f} |")
+    lines.append("")
+    lines.append("`*`: on the error/time Pareto front of that field over all sizes and options.")
+    return "\n".join(lines)
+
+
 def pareto_summary(records) -> str:
     """Per deformation/layout: how many of each method's runs lie on the Pareto front, per field."""
     lines = []
@@ -358,6 +385,7 @@ def build_parser():
     p.add_argument("--seed", type=int, default=0, help="layout seed")
     p.add_argument("--plot-deformation", help="deformation shown in the plot (default: the first)")
     p.add_argument("--plot-layout", help="layout shown in the plot (default: the first)")
+    p.add_argument("--markdown", metavar="PATH", help="write the README table (N <= 1e5, nonlinear, first layout) as markdown")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     return p
 
@@ -387,6 +415,12 @@ def bench_main(argv: list[str] | None = None) -> int:
         with atomic_open(a.json, "w") as fh:
             json.dump(records, fh, indent=1)
         print(f"wrote {a.json}")
+    if a.markdown:
+        md = markdown_table(records, deformation="nonlinear" if "nonlinear" in deformations else deformations[0],
+                            layout=layouts[0])
+        with atomic_open(a.markdown, "w") as fh:
+            fh.write(md + "\n")
+        print(f"wrote {a.markdown}")
     if a.plot:
         from .plot_report import plot_report
 
