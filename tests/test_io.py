@@ -81,10 +81,10 @@ def test_round_trip_bit_exact(tmp_path, ext):
     p = tmp_path / ("snap" + ext)
     write_snapshot(s, p)
     r = read_snapshot(p)
-    # VTK files keep step/time (field data) but not the box.
+    # VTK files (meshio writes no field data) keep neither step, time nor box.
     _assert_same(r, s, meta=ext not in (".vtu", ".vtk"))
     if ext in (".vtu", ".vtk"):
-        assert r.box is None
+        assert r.box is None and r.step is None and r.time is None
     assert [q.name for q in tmp_path.iterdir()] == [p.name]  # atomic write left no temporary
 
 

@@ -3,7 +3,9 @@
 Reading: points ``(N, 3)`` or ``(N, 2)`` -> positions (z dropped); point data
 ``id``/``ids`` -> ids, ``radius`` -> radius, every other ``(N,)`` (or ``(N, 1)``)
 numeric array -> an attribute; ``(N, k)`` arrays (vectors, tensors) are skipped
-silently. Field data ``step``/``time`` are read back when present.
+silently. Field data ``step``/``time`` are read back when present (files from
+other tools); meshio 5.3 writes no field data, so our VTK files keep neither
+step, time nor box.
 
 Safety: meshio parses XML with ElementTree, so documents with a ``<!DOCTYPE`` or
 ``<!ENTITY`` declaration are refused before meshio sees them (no entity expansion).
@@ -11,8 +13,7 @@ meshio needs a file name: stream contents go through a temporary file that is
 always removed.
 
 Writing: points with z = 0, one ``vertex`` cell per particle (so ParaView draws
-them), point data ``id`` (int64), ``radius`` and the attributes, field data
-``step``/``time``. ``.vtu`` is written binary with zlib compression (exact).
+them), point data ``id`` (int64), ``radius`` and the attributes (bool as uint8). ``.vtu`` is written binary with zlib compression (exact).
 An empty snapshot (N = 0) is refused with InputError: meshio cannot read it back.
 """
 from __future__ import annotations
@@ -125,12 +126,7 @@ def write(snapshot: Snapshot, path) -> None:
         point_data["radius"] = snapshot.radius
     for k, v in snapshot.attrs.items():
         point_data[k] = v.astype(np.uint8) if v.dtype == bool else v  # VTK has no bool arrays
-    field_data = {}
-    if snapshot.step is not None:
-        field_data["step"] = np.array([snapshot.step], dtype=np.int64)
-    if snapshot.time is not None:
-        field_data["time"] = np.array([snapshot.time], dtype=np.float64)
     cells = [("vertex", np.arange(n, dtype=np.int64).reshape(-1, 1))]
-    mesh = meshio.Mesh(points, cells, point_data=point_data, field_data=field_data)
+    mesh = meshio.Mesh(points, cells, point_data=point_data)
     fmt = "vtk" if Path(path).name.lower().endswith(".vtk") else "vtu"
     mesh.write(path, file_format=fmt)
