@@ -68,7 +68,7 @@ _EPS = 2.0**-53  # Shewchuk's "epsilon": half an ulp of 1.0
 _SPLITTER = 134217729.0  # 2**27 + 1, splits a double into two 26-bit halves
 _CCW_ERRBOUND_A = (3.0 + 16.0 * _EPS) * _EPS
 _ICC_ERRBOUND_A = (10.0 + 96.0 * _EPS) * _EPS
-_WORK_SIZE = 5120  # scratch doubles for the exact incircle (largest expansion: 1536)
+_WORK_SIZE = 4864  # scratch doubles for the exact incircle (largest expansion: 1536)
 
 # Near-duplicate tolerance on normalised coordinates (extent <= 1), as delaunator's
 # EPSILON = 2**-52 but relative to the bounding box instead of absolute.
@@ -117,149 +117,148 @@ def _two_product(a, b):
     return x, alo * blo - err
 
 
+# Expansions live in one scratch array w and are passed as (offset, length): slicing
+# would create array views whose reference counting dominated the exact path's cost.
+
+
 @njit(cache=True)
-def _diff_expansion(a, b, h):
-    """Exact a - b as a zero-eliminated expansion in h; returns its length (1 or 2)."""
+def _diff_expansion(a, b, w, h):
+    """Exact a - b as a zero-eliminated expansion at w[h:]; returns its length (1, 2)."""
     x, y = _two_diff(a, b)
     if y != 0.0:
-        h[0] = y
-        h[1] = x
+        w[h] = y
+        w[h + 1] = x
         return 2
-    h[0] = x
+    w[h] = x
     return 1
 
 
 @njit(cache=True)
-def _sum_expansion(elen, e, flen, f, h):
-    """Shewchuk's fast_expansion_sum_zeroelim: h = e + f; returns len(h)."""
-    enow = e[0]
-    fnow = f[0]
+def _sum_expansion(w, e, elen, f, flen, h):
+    """Shewchuk's fast_expansion_sum_zeroelim: w[h:] = w[e:e+elen] + w[f:f+flen]."""
+    enow = w[e]
+    fnow = w[f]
     ei = 0
     fi = 0
     if (fnow > enow) == (fnow > -enow):
         q = enow
         ei += 1
-        enow = e[ei] if ei < elen else 0.0
+        enow = w[e + ei] if ei < elen else 0.0
     else:
         q = fnow
         fi += 1
-        fnow = f[fi] if fi < flen else 0.0
+        fnow = w[f + fi] if fi < flen else 0.0
     hi = 0
     if ei < elen and fi < flen:
         if (fnow > enow) == (fnow > -enow):
             qn = enow + q
             hh = q - (qn - enow)
             ei += 1
-            enow = e[ei] if ei < elen else 0.0
+            enow = w[e + ei] if ei < elen else 0.0
         else:
             qn = fnow + q
             hh = q - (qn - fnow)
             fi += 1
-            fnow = f[fi] if fi < flen else 0.0
+            fnow = w[f + fi] if fi < flen else 0.0
         q = qn
         if hh != 0.0:
-            h[hi] = hh
+            w[h + hi] = hh
             hi += 1
         while ei < elen and fi < flen:
             if (fnow > enow) == (fnow > -enow):
                 q, hh = _two_sum(q, enow)
                 ei += 1
-                enow = e[ei] if ei < elen else 0.0
+                enow = w[e + ei] if ei < elen else 0.0
             else:
                 q, hh = _two_sum(q, fnow)
                 fi += 1
-                fnow = f[fi] if fi < flen else 0.0
+                fnow = w[f + fi] if fi < flen else 0.0
             if hh != 0.0:
-                h[hi] = hh
+                w[h + hi] = hh
                 hi += 1
     while ei < elen:
         q, hh = _two_sum(q, enow)
         ei += 1
-        enow = e[ei] if ei < elen else 0.0
+        enow = w[e + ei] if ei < elen else 0.0
         if hh != 0.0:
-            h[hi] = hh
+            w[h + hi] = hh
             hi += 1
     while fi < flen:
         q, hh = _two_sum(q, fnow)
         fi += 1
-        fnow = f[fi] if fi < flen else 0.0
+        fnow = w[f + fi] if fi < flen else 0.0
         if hh != 0.0:
-            h[hi] = hh
+            w[h + hi] = hh
             hi += 1
     if q != 0.0 or hi == 0:
-        h[hi] = q
+        w[h + hi] = q
         hi += 1
     return hi
 
 
 @njit(cache=True)
-def _scale_expansion(elen, e, b, h):
-    """Shewchuk's scale_expansion_zeroelim: h = e * b; returns len(h)."""
-    q, hh = _two_product(e[0], b)
+def _scale_expansion(w, e, elen, b, h):
+    """Shewchuk's scale_expansion_zeroelim: w[h:] = w[e:e+elen] * b."""
+    q, hh = _two_product(w[e], b)
     hi = 0
     if hh != 0.0:
-        h[hi] = hh
+        w[h + hi] = hh
         hi += 1
     for ei in range(1, elen):
-        p1, p0 = _two_product(e[ei], b)
+        p1, p0 = _two_product(w[e + ei], b)
         s, hh = _two_sum(q, p0)
         if hh != 0.0:
-            h[hi] = hh
+            w[h + hi] = hh
             hi += 1
         q = p1 + s
         hh = s - (q - p1)
         if hh != 0.0:
-            h[hi] = hh
+            w[h + hi] = hh
             hi += 1
     if q != 0.0 or hi == 0:
-        h[hi] = q
+        w[h + hi] = q
         hi += 1
     return hi
 
 
 @njit(cache=True)
-def _mul_expansion(elen, e, flen, f, h, t1, t2):
-    """h = e * f (len(h) <= 2 len(e) len(f)); t1, t2 are scratch of that size."""
-    hlen = _scale_expansion(elen, e, f[0], h)
+def _mul_expansion(w, e, elen, f, flen, h, t1, t2):
+    """w[h:] = e * f (length <= 2 elen flen); t1, t2: scratch offsets of that size."""
+    hlen = _scale_expansion(w, e, elen, w[f], h)
     for j in range(1, flen):
-        tlen = _scale_expansion(elen, e, f[j], t1)
-        nlen = _sum_expansion(hlen, h, tlen, t1, t2)
+        tlen = _scale_expansion(w, e, elen, w[f + j], t1)
+        nlen = _sum_expansion(w, h, hlen, t1, tlen, t2)
         for i in range(nlen):
-            h[i] = t2[i]
+            w[h + i] = w[t2 + i]
         hlen = nlen
     return hlen
 
 
 @njit(cache=True)
-def _negate(elen, e):
-    for i in range(elen):
-        e[i] = -e[i]
-
-
-@njit(cache=True)
-def _cross_expansion(ax_, alen, ay_, aylen, bx_, bxlen, by_, bylen, h, t1, t2, t3, t4):
-    """h = a_x * b_y - a_y * b_x for 2-term expansions; len(h) <= 16."""
-    l1 = _mul_expansion(alen, ax_, bylen, by_, t1, t3, t4)
-    l2 = _mul_expansion(aylen, ay_, bxlen, bx_, t2, t3, t4)
-    _negate(l2, t2)
-    return _sum_expansion(l1, t1, l2, t2, h)
+def _cross_expansion(w, ax_, axlen, ay_, aylen, bx_, bxlen, by_, bylen, h, t):
+    """w[h:] = a_x * b_y - a_y * b_x for expansions of length <= 2 (result <= 16);
+    t: scratch offset of 48 doubles."""
+    l1 = _mul_expansion(w, ax_, axlen, by_, bylen, t, t + 16, t + 24)
+    l2 = _mul_expansion(w, ay_, aylen, bx_, bxlen, t + 8, t + 16, t + 24)
+    for i in range(l2):
+        w[t + 8 + i] = -w[t + 8 + i]
+    return _sum_expansion(w, t, l1, t + 8, l2, h)
 
 
 @njit(cache=True)
 def _orient2d_exact(ax, ay, bx, by, cx, cy, w):
     """Exact sign-carrying value of orient2d (see _orient2d) via expansions."""
-    la = _diff_expansion(ax, cx, w[0:2])
-    lb = _diff_expansion(by, cy, w[2:4])
-    lc = _diff_expansion(ay, cy, w[4:6])
-    ld = _diff_expansion(bx, cx, w[6:8])
-    n = _cross_expansion(w[0:2], la, w[4:6], lc, w[6:8], ld, w[2:4], lb,
-                         w[16:48], w[48:64], w[64:80], w[80:112], w[112:144])
+    la = _diff_expansion(ax, cx, w, 0)
+    lb = _diff_expansion(by, cy, w, 2)
+    lc = _diff_expansion(ay, cy, w, 4)
+    ld = _diff_expansion(bx, cx, w, 6)
+    n = _cross_expansion(w, 0, la, 4, lc, 6, ld, 2, lb, 16, 40)
     return w[16 + n - 1]
 
 
 @njit(cache=True)
 def _orient2d_exact_alloc(ax, ay, bx, by, cx, cy):
-    return _orient2d_exact(ax, ay, bx, by, cx, cy, np.empty(160, np.float64))
+    return _orient2d_exact(ax, ay, bx, by, cx, cy, np.empty(96, np.float64))
 
 
 @njit(cache=True)
@@ -292,55 +291,38 @@ def _orient2d(ax, ay, bx, by, cx, cy):
 @njit(cache=True)
 def _incircle_exact(ax, ay, bx, by, cx, cy, dx, dy, w):
     """Exact sign-carrying value of incircle (see _incircle) via expansions."""
-    # differences, 2 slots each
-    l_adx = _diff_expansion(ax, dx, w[0:2])
-    l_ady = _diff_expansion(ay, dy, w[2:4])
-    l_bdx = _diff_expansion(bx, dx, w[4:6])
-    l_bdy = _diff_expansion(by, dy, w[6:8])
-    l_cdx = _diff_expansion(cx, dx, w[8:10])
-    l_cdy = _diff_expansion(cy, dy, w[10:12])
-    adx = w[0:2]
-    ady = w[2:4]
-    bdx = w[4:6]
-    bdy = w[6:8]
-    cdx = w[8:10]
-    cdy = w[10:12]
-    t1 = w[16:24]
-    t2 = w[24:32]
-    s1 = w[144:176]
-    s2 = w[176:688]
-    # lifts |p - d|^2, <= 16 terms each
-    alift = w[48:64]
-    blift = w[64:80]
-    clift = w[80:96]
-    n1 = _mul_expansion(l_adx, adx, l_adx, adx, t1, s1, s2)
-    n2 = _mul_expansion(l_ady, ady, l_ady, ady, t2, s1, s2)
-    l_al = _sum_expansion(n1, t1, n2, t2, alift)
-    n1 = _mul_expansion(l_bdx, bdx, l_bdx, bdx, t1, s1, s2)
-    n2 = _mul_expansion(l_bdy, bdy, l_bdy, bdy, t2, s1, s2)
-    l_bl = _sum_expansion(n1, t1, n2, t2, blift)
-    n1 = _mul_expansion(l_cdx, cdx, l_cdx, cdx, t1, s1, s2)
-    n2 = _mul_expansion(l_cdy, cdy, l_cdy, cdy, t2, s1, s2)
-    l_cl = _sum_expansion(n1, t1, n2, t2, clift)
-    # 2x2 minors, <= 16 terms each
-    bc = w[96:112]
-    ca = w[112:128]
-    ab = w[128:144]
-    l_bc = _cross_expansion(bdx, l_bdx, bdy, l_bdy, cdx, l_cdx, cdy, l_cdy, bc, t1, t2, s1, s2)
-    l_ca = _cross_expansion(cdx, l_cdx, cdy, l_cdy, adx, l_adx, ady, l_ady, ca, t1, t2, s1, s2)
-    l_ab = _cross_expansion(adx, l_adx, ady, l_ady, bdx, l_bdx, bdy, l_bdy, ab, t1, t2, s1, s2)
-    # det = alift*bc + blift*ca + clift*ab, <= 512 terms each, 1536 in all
-    ta = w[688:1200]
-    tb = w[1200:1712]
-    tc = w[1712:2224]
-    s = w[2224:3248]
-    d = w[3248:4784]
-    la = _mul_expansion(l_al, alift, l_bc, bc, ta, s1, s2)
-    lb = _mul_expansion(l_bl, blift, l_ca, ca, tb, s1, s2)
-    lc = _mul_expansion(l_cl, clift, l_ab, ab, tc, s1, s2)
-    ls = _sum_expansion(la, ta, lb, tb, s)
-    ld = _sum_expansion(ls, s, lc, tc, d)
-    return d[ld - 1]
+    # differences at 0..11 (2 slots each)
+    l_adx = _diff_expansion(ax, dx, w, 0)
+    l_ady = _diff_expansion(ay, dy, w, 2)
+    l_bdx = _diff_expansion(bx, dx, w, 4)
+    l_bdy = _diff_expansion(by, dy, w, 6)
+    l_cdx = _diff_expansion(cx, dx, w, 8)
+    l_cdy = _diff_expansion(cy, dy, w, 10)
+    T1 = 16  # 8
+    T2 = 24  # 8
+    S1 = 144  # 32
+    S2 = 176  # 512
+    # lifts |p - d|^2 at 48, 64, 80 (<= 16 terms each)
+    n1 = _mul_expansion(w, 0, l_adx, 0, l_adx, T1, S1, S2)
+    n2 = _mul_expansion(w, 2, l_ady, 2, l_ady, T2, S1, S2)
+    l_al = _sum_expansion(w, T1, n1, T2, n2, 48)
+    n1 = _mul_expansion(w, 4, l_bdx, 4, l_bdx, T1, S1, S2)
+    n2 = _mul_expansion(w, 6, l_bdy, 6, l_bdy, T2, S1, S2)
+    l_bl = _sum_expansion(w, T1, n1, T2, n2, 64)
+    n1 = _mul_expansion(w, 8, l_cdx, 8, l_cdx, T1, S1, S2)
+    n2 = _mul_expansion(w, 10, l_cdy, 10, l_cdy, T2, S1, S2)
+    l_cl = _sum_expansion(w, T1, n1, T2, n2, 80)
+    # 2x2 minors at 96, 112, 128 (<= 16 terms each); scratch 2224.. (48)
+    l_bc = _cross_expansion(w, 4, l_bdx, 6, l_bdy, 8, l_cdx, 10, l_cdy, 96, 2224)
+    l_ca = _cross_expansion(w, 8, l_cdx, 10, l_cdy, 0, l_adx, 2, l_ady, 112, 2224)
+    l_ab = _cross_expansion(w, 0, l_adx, 2, l_ady, 4, l_bdx, 6, l_bdy, 128, 2224)
+    # det = alift*bc + blift*ca + clift*ab: <= 512 terms each (688, 1200, 1712), 1536 in all
+    la = _mul_expansion(w, 48, l_al, 96, l_bc, 688, S1, S2)
+    lb = _mul_expansion(w, 64, l_bl, 112, l_ca, 1200, S1, S2)
+    lc = _mul_expansion(w, 80, l_cl, 128, l_ab, 1712, S1, S2)
+    ls = _sum_expansion(w, 688, la, 1200, lb, 2272)  # <= 1024
+    ld = _sum_expansion(w, 2272, ls, 1712, lc, 3296)  # <= 1536, ends at 4832
+    return w[3296 + ld - 1]
 
 
 @njit(cache=True)
