@@ -19,8 +19,9 @@ Metrics of each snapshot (lengths in m):
 
 * ``shortening_m`` full-size-equivalent shortening (``wall_displacement_m / scale``)
   and ``wall_displacement_m`` (actual);
-* ``step`` (engine step, settling included), ``time_s`` (simulated time since
-  shortening started);
+* ``step`` (the engine's step counter, which starts with the last settling
+  stage, so the reference's step is that stage's length), ``time_s``
+  (simulated time since shortening started);
 * ``surface_slope_deg``, ``toe_x_m``: :func:`dem.analysis.fit_surface_slope`
   with the flat stack top as the undeformed layer top;
 * ``n_forward_thrusts``, ``thrust_spacing_m``, ``thrust_x_m``:
@@ -293,7 +294,7 @@ def run_sandbox(out, cfg: dict | None = None, *, resume: bool = False, progress:
     bar = tqdm(total=round(total_cm, 4), unit="cm", desc="shortening (full-size cm)", file=sys.stderr,
                initial=round(done_steps * step_disp / scale * 100, 4),
                bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.3f}/{total:.3f} cm "
-                          "[{elapsed}<{remaining}, {postfix}]", postfix="") if tqdm else None
+                          "[{elapsed}<{remaining}{postfix}]") if tqdm else None  # tqdm prefixes ", " 
     last_ckpt = _time.monotonic()
     t_start = _time.perf_counter()
     rate_t, rate_s = _time.perf_counter(), done_steps
