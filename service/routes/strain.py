@@ -12,7 +12,8 @@ import time
 
 import anyio
 from fastapi import APIRouter, Request, Response
-from starlette.datastructures import UploadFile
+from starlette.datastructures import FormData, UploadFile
+from starlette.formparsers import MultiPartException, MultiPartParser
 
 import fem_strain
 from fem_strain import InputError
@@ -121,9 +122,28 @@ async def _upload(form, name: str, explicit_format) -> Upload:
     return Upload(field=name, filename=filename, data=data, format=fmt, frame=frame)
 
 
+async def _read_form(request: Request) -> FormData:
+    """Parse the multipart body with the uploads kept in memory.
+
+    Starlette's default spools file parts over 1 MiB to temporary files; the
+    body is already bounded by the size limit, so keeping it in memory costs
+    no more than that limit and saves a disk round trip per upload (and leaves
+    no temporary file to clean up)."""
+    ctype = request.headers.get("content-type", "")
+    if not ctype.lower().startswith("multipart/form-data"):
+        return await request.form(max_files=2, max_fields=_MAX_FORM_FIELDS, max_part_size=_MAX_TEXT_FIELD)
+    parser = MultiPartParser(request.headers, request.stream(), max_files=2, max_fields=_MAX_FORM_FIELDS,
+                             max_part_size=_MAX_TEXT_FIELD)
+    parser.spool_max_size = request.app.state.settings.max_upload_bytes + 1
+    try:
+        return await parser.parse()
+    except MultiPartException as e:
+        raise ServiceError(400, "bad_request", f"malformed multipart body: {e.message}") from None
+
+
 async def _parse(request: Request, reserved: tuple[str, ...], output_choices: dict, default_output: str):
     started = time.perf_counter()
-    form = await request.form(max_files=2, max_fields=_MAX_FORM_FIELDS, max_part_size=_MAX_TEXT_FIELD)
+    form = await _read_form(request)
     try:
         fmt = _one(form, "format")
         fmt = None if fmt is None or str(fmt).strip().lower() in _NONE else str(fmt).strip()

@@ -1,0 +1,196 @@
+"""Load benchmark of the strain service on loopback.
+
+Starts the real server (``fem-strain serve``) on a free loopback port and, for
+1e4 and 1e5 particles (a jittered layout under the ``shear_band``
+deformation, LAMMPS text dumps by default):
+
+1. **overhead**: median latency of sequential requests against the library doing
+   the same work in this process on the same bytes (read both files,
+   ``compute_strain``, write the same output with the library's writer), and
+   against ``compute_strain`` alone;
+2. **load**: N requests from a bounded async httpx client at concurrency
+   ``MAX_JOBS``: requests/s, p50/p99 latency;
+3. **overload**: the same at 4x the job limit without retrying: the excess must be
+   ``503`` with ``Retry-After``, never a crash (health is checked afterwards);
+
+and reports the server's peak RSS (VmHWM). Prints a table; ``--json PATH`` writes
+the numbers.
+
+    python benchmarks/service_load.py [--quick] [--json out.json]
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import io
+import json
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import fem_strain  # noqa: E402
+from fem_strain.benchmark import get_deformation, make_layout  # noqa: E402
+from service.launch import running_server  # noqa: E402
+
+SUFFIX = {"lammps-dump": ".dump", "npz": ".npz", "csv": ".csv"}
+
+
+def make_inputs(n: int, fmt: str, folder: Path):
+    L = make_layout("jittered", n, seed=0)
+    x = get_deformation("shear_band")(L.positions)
+    paths = []
+    for name, pos in (("ref", L.positions), ("cur", x)):
+        p = folder / f"{name}_{n}{SUFFIX[fmt]}"
+        fem_strain.write_snapshot(fem_strain.Snapshot(pos), p)
+        paths.append(p)
+    return len(L.positions), paths[0].read_bytes(), paths[1].read_bytes()
+
+
+def library_times(ref: bytes, cur: bytes, fmt: str, fields: str, output: str, repeats: int):
+    """Median seconds of (read + compute + write output) and of compute_strain alone, in-process."""
+    from service.encode import result_json
+
+    total, compute = [], []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        a = fem_strain.read_snapshot(io.BytesIO(ref), format=fmt)
+        b = fem_strain.read_snapshot(io.BytesIO(cur), format=fmt)
+        t1 = time.perf_counter()
+        res = fem_strain.compute_strain(a, b, fields=fields, warn=False)
+        t2 = time.perf_counter()
+        if output == "json":
+            result_json(res, elapsed_s_fn=lambda: 0.0)
+        else:
+            res.to_bytes(output)
+        t3 = time.perf_counter()
+        total.append(t3 - t0)
+        compute.append(t2 - t1)
+    return statistics.median(total), statistics.median(compute)
+
+
+async def fire(url, ref, cur, fmt, fields, output, n_requests, concurrency):
+    """n_requests POSTs with at most `concurrency` in flight. Returns (wall s, latencies of 200s, statuses)."""
+    sem = asyncio.Semaphore(concurrency)
+    lat, statuses = [], []
+    suffix = SUFFIX[fmt]
+    limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
+    async with httpx.AsyncClient(timeout=600, limits=limits) as client:
+        async def one():
+            async with sem:
+                t0 = time.perf_counter()
+                try:
+                    r = await client.post(url + "/v1/strain", files={"reference": ("ref" + suffix, ref),
+                                                                    "current": ("cur" + suffix, cur)},
+                                          data={"fields": fields, "output": output})
+                    await r.aread()
+                    status = r.status_code
+                    if status == 503:
+                        assert r.headers.get("retry-after"), "503 without Retry-After"
+                except httpx.TransportError as e:  # a crash or a dropped connection
+                    status = f"transport error: {type(e).__name__}"
+                dt = time.perf_counter() - t0
+                statuses.append(status)
+                if status == 200:
+                    lat.append(dt)
+
+        t0 = time.perf_counter()
+        await asyncio.gather(*(one() for _ in range(n_requests)))
+        wall = time.perf_counter() - t0
+    return wall, lat, statuses
+
+
+def pct(values, q):
+    return float(np.percentile(values, q)) if values else float("nan")
+
+
+def peak_rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--sizes", default="10000,100000", help="particle counts (comma list)")
+    p.add_argument("--format", default="lammps-dump", choices=list(SUFFIX), help="input file format")
+    p.add_argument("--fields", default="E12,J,distortion", help="fields requested")
+    p.add_argument("--outputs", default="npz,json", help="outputs for the overhead measurement")
+    p.add_argument("--max-jobs", type=int, default=2)
+    p.add_argument("--requests", type=int, default=0, help="requests per load phase (default by size)")
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--quick", action="store_true", help="1e4 only, fewer repeats")
+    p.add_argument("--json", dest="json_path")
+    args = p.parse_args(argv)
+    sizes = [10_000] if args.quick else [int(float(s)) for s in args.sizes.split(",")]
+    repeats = 3 if args.quick else args.repeats
+    outputs = args.outputs.split(",")
+    report = {"format": args.format, "fields": args.fields, "max_jobs": args.max_jobs, "sizes": []}
+
+    with tempfile.TemporaryDirectory() as tmp, running_server(
+            env={"FEM_STRAIN_MAX_JOBS": str(args.max_jobs), "FEM_STRAIN_MAX_UPLOAD_MB": "1024",
+                 "FEM_STRAIN_RETRY_AFTER_S": "1"}, log_path=Path(tmp) / "server.log") as srv:
+        folder = Path(tmp)
+        for n_req in sizes:
+            n, ref, cur = make_inputs(n_req, args.format, folder)
+            row = {"n_particles": n, "upload_mb": (len(ref) + len(cur)) / 2**20, "overhead": {}}
+            # warm both sides (numba caches, first-call imports)
+            asyncio.run(fire(srv.url, ref, cur, args.format, args.fields, outputs[0], 1, 1))
+            library_times(ref, cur, args.format, args.fields, outputs[0], 1)
+            for out in outputs:
+                lib_total, lib_compute = library_times(ref, cur, args.format, args.fields, out, repeats)
+                _, lat, st = asyncio.run(fire(srv.url, ref, cur, args.format, args.fields, out, repeats, 1))
+                assert all(s == 200 for s in st), st
+                svc = statistics.median(lat)
+                row["overhead"][out] = {"library_s": lib_total, "compute_strain_s": lib_compute, "service_s": svc,
+                                        "overhead_vs_library": svc / lib_total - 1.0,
+                                        "service_over_compute": svc / lib_compute}
+            n_load = args.requests or (24 if n < 50_000 else 8)
+            wall, lat, st = asyncio.run(fire(srv.url, ref, cur, args.format, args.fields, "npz", n_load,
+                                             args.max_jobs))
+            row["load"] = {"requests": n_load, "concurrency": args.max_jobs, "ok": st.count(200),
+                           "requests_per_s": len(lat) / wall, "p50_s": pct(lat, 50), "p99_s": pct(lat, 99)}
+            conc = 4 * args.max_jobs
+            wall, lat, st = asyncio.run(fire(srv.url, ref, cur, args.format, args.fields, "npz", 2 * conc, conc))
+            other = [s for s in st if s not in (200, 503)]
+            health = httpx.get(srv.url + "/healthz", timeout=30)
+            row["overload"] = {"requests": 2 * conc, "concurrency": conc, "ok": st.count(200),
+                               "busy_503": st.count(503), "other": [str(s) for s in other],
+                               "healthy_after": health.status_code == 200 and srv.process.poll() is None}
+            report["sizes"].append(row)
+        report["server_peak_rss_mb"] = peak_rss_mb(srv.process.pid)
+
+    print(f"fem-strain service load benchmark: {args.format} input, fields {args.fields}, "
+          f"MAX_JOBS={args.max_jobs}, loopback; medians of {repeats}")
+    print(f"{'particles':>10} {'output':>6} {'library s':>10} {'compute s':>10} {'service s':>10} "
+          f"{'overhead':>9} {'svc/compute':>11}")
+    for row in report["sizes"]:
+        for out, o in row["overhead"].items():
+            print(f"{row['n_particles']:>10} {out:>6} {o['library_s']:>10.3f} {o['compute_strain_s']:>10.3f} "
+                  f"{o['service_s']:>10.3f} {100 * o['overhead_vs_library']:>8.1f}% {o['service_over_compute']:>11.2f}")
+    print(f"\n{'particles':>10} {'upload MB':>9} {'req':>4} {'conc':>4} {'req/s':>7} {'p50 s':>7} {'p99 s':>7}   "
+          f"overload: {'req':>3} {'conc':>4} {'200':>4} {'503':>4} {'other':>5} healthy")
+    for row in report["sizes"]:
+        ld, ov = row["load"], row["overload"]
+        print(f"{row['n_particles']:>10} {row['upload_mb']:>9.1f} {ld['requests']:>4} {ld['concurrency']:>4} "
+              f"{ld['requests_per_s']:>7.2f} {ld['p50_s']:>7.3f} {ld['p99_s']:>7.3f}   "
+              f"          {ov['requests']:>3} {ov['concurrency']:>4} {ov['ok']:>4} {ov['busy_503']:>4} "
+              f"{len(ov['other']):>5} {ov['healthy_after']}")
+    print(f"\nserver peak RSS (VmHWM): {report['server_peak_rss_mb']:.0f} MB")
+    print("overhead = service median latency / library (read + compute_strain + same writer) - 1; "
+          "svc/compute = service latency / compute_strain alone")
+    if args.json_path:
+        Path(args.json_path).write_text(json.dumps(report, indent=2))
+    bad = [r for r in report["sizes"] if r["overload"]["other"] or not r["overload"]["healthy_after"]]
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
