@@ -145,3 +145,41 @@ def test_cli_process_reports_without_traceback(tmp_path):
     h = subprocess.run([sys.executable, "-m", "dem.cli", "run", "--help"], capture_output=True,
                        text=True, timeout=120)
     assert h.returncode == 0 and "--shortening" in h.stdout and "metres" in h.stdout
+
+
+def test_killed_run_resumes_bit_for_bit(tmp_path, cfg_file, full_run):
+    """A real SIGKILL between snapshots (checkpoints after every chunk): every file left is
+    complete, and the resumed run equals the uninterrupted one."""
+    import os
+    import signal
+    import time
+
+    from dem.checkpoint import load_checkpoint
+
+    out = tmp_path / "kill"
+    cmd = [sys.executable, "-m", "dem.cli", "run", "sandbox", "--out", str(out), "--config",
+           str(cfg_file), *RUN, "--checkpoint-every-s", "1e-9"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    killed = False
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.05)
+            try:
+                sim, run = load_checkpoint(out / "checkpoint.npz")
+            except Exception:
+                continue
+            if run["next_index"] == 1 and int(sim["step"]) > run["step0"]:
+                os.kill(proc.pid, signal.SIGKILL)  # mid-interval: after a time checkpoint
+                killed = True
+                break
+    finally:
+        proc.wait(timeout=60)
+    if not killed:
+        pytest.skip("the run finished before it could be killed")
+    for dump in out.glob("*.dump"):
+        fem_strain.read_snapshot(dump)  # complete, parseable
+    json.loads((out / "metrics.json").read_text())
+    assert main(["run", "--resume", str(out), "--no-progress"]) == 0
+    for name in ("snapshot_0001.dump", "snapshot_0002.dump", "broken_bonds.csv"):
+        assert (out / name).read_bytes() == (full_run / name).read_bytes(), name
