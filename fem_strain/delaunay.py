@@ -31,9 +31,12 @@ structure to numba, not a copy of its code):
 
 Differences from delaunator, all for robustness:
 
-* coordinates are normalised first (bounding-box centre subtracted, multiplied by a
-  power of two so the extent is <= 1): a power-of-two scale is exact, so the result is
-  independent of units and only the translation rounds;
+* coordinates are scaled by a power of two so that the bounding-box extent is in
+  [0.5, 1). That is exact, so every predicate has exactly the sign it has on the input
+  and the result does not depend on the unit (for non-power-of-two unit changes, up
+  to the rounding of the input itself). The centre is not subtracted: that would round,
+  and a triangle could then be counter-clockwise internally but flat or clockwise in
+  the caller's coordinates; with exact predicates, conditioning is not needed;
 * both predicates (``orient2d`` and ``incircle``) are exact: Shewchuk's floating-point
   error-bound filter ("Adaptive precision floating-point arithmetic and fast robust
   geometric predicates", 1997, public domain), and when the filter cannot decide, an
@@ -1008,12 +1011,16 @@ def delaunay(points, *, backend="auto") -> np.ndarray:
     triangulations is returned.
 
     Points that appear in no triangle:
-      * exact duplicates (all but one copy), and points within 2**-52 of the bounding-box
-        extent (per coordinate) of the point inserted just before them;
+      * exact duplicates (all but the first copy);
+      * near-duplicates: a point within 2**-52 times the bounding-box extent (in both x
+        and y) of the point inserted just before it in the sweep order;
       * rarely, a point within about 1e-8 extent of another one (float rounding of the
-        insertion-order key); "auto" checks that such points are within 1e-6 extent of an
-        inserted point and falls back to scipy otherwise.
-    Fewer than 3 distinct points, or all collinear: an empty (0, 3) array.
+        insertion-order key can put it inside the hull already built); "auto" checks
+        that every such point is within 1e-6 extent of an inserted point and falls back
+        to scipy otherwise.
+    Fewer than 3 distinct points, all collinear, or a cloud so flat that its convex hull
+    area is below 1e-12 times the extent squared (collinear up to float round-off, e.g.
+    y = 2 x + 1 evaluated in floats): an empty (0, 3) array (qhull rejects these too).
     Raises ``InputError`` (a ``ValueError``) for a wrong shape, NaN or Inf.
     """
     if backend not in ("auto", "numba", "scipy"):

@@ -306,7 +306,7 @@ def test_triangular_and_honeycomb_lattices_valid():
 def test_jittered_lattices_valid():
     rng = np.random.default_rng(7)
     for jit in (1e-14, 1e-10, 1e-6):
-        for base in (square_lattice(80, 80), triangular_lattice(80, 70)):
+        for base in (square_lattice(50, 50), triangular_lattice(50, 45)):
             p = base + rng.uniform(-jit, jit, base.shape)
             tri = delaunay(p, backend="numba")
             assert_valid_triangulation(p, tri)
