@@ -3,7 +3,7 @@
 ``{"error": {"code": str, "message": str, "detail": object | null}}``
 
 ``code`` is a stable machine-readable word (``payload_too_large``,
-``too_many_particles``, ``unsupported_format``, ``unreadable_file``,
+``too_many_particles``, ``job_too_large``, ``unsupported_format``, ``unreadable_file``,
 ``invalid_input``, ``missing_field``, ``validation_error``, ``busy``,
 ``not_found``, ``method_not_allowed``, ``not_acceptable``, ``bad_request``,
 ``internal_error``); ``message`` is meant for a person and says what to change;

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import base64
 import io
+import logging
 import threading
 import time
 from dataclasses import dataclass
@@ -37,6 +38,7 @@ OUTPUT_TYPES = {
 PLOT_TYPES = {"png": ("image/png", ".png"), "json": ("application/json", ".json")}
 
 _numba_lock = threading.Lock()
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -111,16 +113,41 @@ def _compute(job: StrainJob, settings: Settings, fields):
                                              warn=False, **job.options)
     except InputError as e:
         raise from_library(e) from None
+    except MemoryError as e:  # options that ask for a huge grid/neighbourhood, or a file too big for this server
+        raise _out_of_memory(e) from None
+    except (ValueError, OverflowError, ZeroDivisionError, FloatingPointError) as e:
+        # (InputError, a ValueError, is handled above.) Arithmetic or array sizes blown up by extreme
+        # input values or options (fd grid_spacing=1e308 -> OverflowError, =1e9 -> numpy "array is too
+        # big"): the request's fault, so 422, but logged with the traceback, because the library should
+        # have refused the value itself with an InputError
+        log.warning("numeric failure in compute_strain (method %s, options %s)", job.method, job.options,
+                    exc_info=True)
+        raise ServiceError(
+            422, "invalid_input",
+            f"the computation failed numerically with these inputs ({type(e).__name__}: {e}); "
+            f"check the magnitudes of the method options {sorted(job.options) or '(none given)'} and the coordinates",
+        ) from None
+
+
+def _out_of_memory(e) -> ServiceError:
+    return ServiceError(
+        413, "job_too_large",
+        f"the computation needs more memory than this server can give ({e or 'MemoryError'}); "
+        "use fewer particles or smaller method options (e.g. a coarser grid_spacing / smaller grid_shape)",
+    )
 
 
 def run_strain(job: StrainJob, settings: Settings) -> tuple[bytes, str, str, int]:
     """-> (body, media type, download file name, n_particles)."""
     result = _compute(job, settings, job.fields)
     media, suffix = OUTPUT_TYPES[job.output]
-    if job.output == "json":
-        body = result_json(result, elapsed_s_fn=lambda: time.perf_counter() - job.started)
-    else:
-        body = result.to_bytes(job.output)
+    try:
+        if job.output == "json":
+            body = result_json(result, elapsed_s_fn=lambda: time.perf_counter() - job.started)
+        else:
+            body = result.to_bytes(job.output)
+    except MemoryError as e:
+        raise _out_of_memory(e) from None
     return body, media, f"strain{suffix}", result.n_particles
 
 

@@ -110,3 +110,30 @@ def test_mutated_files_never_500(client, valid, suf, ops, which):
 def test_numeric_garbage_csv_never_500(client, valid, text):
     data = b"id,x,y\n" + text.encode()
     _check(_post(client, ".csv", data, valid[".csv"], "current"))
+
+
+OPTION_VALUES = st.one_of(
+    st.sampled_from(["0", "-1", "1", "3", "2.5", "1e308", "-1e308", "1e-308", "nan", "inf", "-inf", "1e9",
+                     "true", "no", "", "none", "x", "1,2", "0x0", "2x2", "3x3", "100000x100000", "ppr", "l2"]),
+    st.text(max_size=12),
+)
+OPTIONS = [(m["name"], o["name"]) for m in fem_strain.describe_methods() for o in m["options"]]
+
+
+@pytest.mark.parametrize("method,option", OPTIONS)
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture],
+          derandomize=True)
+@given(value=OPTION_VALUES)
+def test_option_values_never_500(client, valid, method, option, value):
+    ref, cur = valid[".csv"]
+    r = client.post("/v1/strain", files={"reference": ("r.csv", ref), "current": ("c.csv", cur)},
+                    data={"method": method, "fields": "J", option: value})
+    _check(r)
+
+
+def test_a_grid_too_large_for_memory_is_413_not_500(client, valid):
+    ref, cur = valid[".csv"]
+    r = client.post("/v1/strain", files={"reference": ("r.csv", ref), "current": ("c.csv", cur)},
+                    data={"method": "fd", "fields": "J", "grid_shape": "100000x100000"})
+    assert r.status_code in (413, 422), r.text
+    assert r.json()["error"]["code"] in ("job_too_large", "invalid_input")
