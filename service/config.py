@@ -8,6 +8,8 @@ variable                       default    meaning
 ``FEM_STRAIN_MAX_PARTICLES``   ``2000000`` most particles per file; more gets ``413``
 ``FEM_STRAIN_MAX_JOBS``        ``2``      strain jobs run at once (threads); beyond it ``503``
 ``FEM_STRAIN_RETRY_AFTER_S``   ``5``      the ``Retry-After`` header of a ``503``
+``FEM_STRAIN_UPLOAD_TIMEOUT_S`` ``300``   seconds to receive a whole upload; slower gets ``408``
+                                          (a trickling client must not hold a job slot forever)
 =============================  =========  =================================================
 
 Memory bound: a job holds its two uploads and its result, so peak memory is about
@@ -29,6 +31,7 @@ ENV = {
     "FEM_STRAIN_MAX_PARTICLES": ("max_particles", int, "2000000"),
     "FEM_STRAIN_MAX_JOBS": ("max_jobs", int, "2"),
     "FEM_STRAIN_RETRY_AFTER_S": ("retry_after_s", int, "5"),
+    "FEM_STRAIN_UPLOAD_TIMEOUT_S": ("upload_timeout_s", float, "300"),
 }
 
 
@@ -40,12 +43,14 @@ class Settings:
     max_particles: int = 2_000_000
     max_jobs: int = 2
     retry_after_s: int = 5
+    upload_timeout_s: float = 300.0
 
     def __post_init__(self):
         for f in fields(self):
             v = getattr(self, f.name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"setting {f.name} must be a positive integer, got {v!r}")
+            kinds = (int, float) if f.name == "upload_timeout_s" else (int,)
+            if isinstance(v, bool) or not isinstance(v, kinds) or not v > 0:
+                raise ValueError(f"setting {f.name} must be a positive number, got {v!r}")
 
     @classmethod
     def from_env(cls, environ=None) -> "Settings":
@@ -58,7 +63,7 @@ class Settings:
                 kwargs[attr] = parse(str(raw).strip())
             except ValueError:
                 raise ValueError(f"environment variable {var}={raw!r} is not a number") from None
-            if kwargs[attr] < 1:
+            if not kwargs[attr] > 0:
                 raise ValueError(f"environment variable {var}={raw!r} must be positive")
         return cls(**kwargs)
 

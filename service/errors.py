@@ -4,7 +4,7 @@
 
 ``code`` is a stable machine-readable word (``payload_too_large``,
 ``too_many_particles``, ``job_too_large``, ``unsupported_format``, ``unreadable_file``,
-``invalid_input``, ``missing_field``, ``validation_error``, ``busy``,
+``invalid_input``, ``missing_field``, ``validation_error``, ``busy``, ``upload_timeout``,
 ``not_found``, ``method_not_allowed``, ``not_acceptable``, ``bad_request``,
 ``internal_error``); ``message`` is meant for a person and says what to change;
 ``detail`` carries structured context (which upload, the limit, FastAPI's
@@ -38,6 +38,7 @@ _STATUS_CODES = {
     404: "not_found",
     405: "method_not_allowed",
     406: "not_acceptable",
+    408: "upload_timeout",
     413: "payload_too_large",
     415: "unsupported_format",
     422: "invalid_input",

@@ -166,6 +166,34 @@ def test_slot_is_released_after_failures():
         assert c.get("/healthz").json()["jobs"]["running"] == 0
 
 
+def test_a_trickling_upload_times_out_and_frees_its_slot():
+    app = create_app(Settings(max_jobs=1, upload_timeout_s=0.5))
+    pulled = 0
+    sent = []
+
+    async def receive():  # one chunk, then nothing more for a long time
+        nonlocal pulled
+        pulled += 1
+        if pulled == 1:
+            return {"type": "http.request", "body": PART_HEAD, "more_body": True}
+        await asyncio.sleep(30)
+        return {"type": "http.disconnect"}
+
+    async def send(message):
+        sent.append(message)
+
+    async def run():
+        t0 = time.monotonic()
+        await app(_scope([_ctype()]), receive, send)
+        return time.monotonic() - t0
+
+    took = asyncio.run(run())
+    assert took < 20  # the request was abandoned, not waited for (generous bound: no timing claim)
+    start = next(m for m in sent if m["type"] == "http.response.start")
+    assert start["status"] == 408
+    assert app.state.slots.running == 0
+
+
 def test_settings_from_environment():
     s = Settings.from_env({"FEM_STRAIN_MAX_UPLOAD_MB": "0.5", "FEM_STRAIN_MAX_PARTICLES": "1000",
                            "FEM_STRAIN_MAX_JOBS": "3", "FEM_STRAIN_RETRY_AFTER_S": "2"})
@@ -174,5 +202,6 @@ def test_settings_from_environment():
     assert (d.max_upload_bytes, d.max_particles, d.max_jobs) == (256 * 1024 * 1024, 2_000_000, 2)
     with pytest.raises(ValueError, match="FEM_STRAIN_MAX_JOBS"):
         Settings.from_env({"FEM_STRAIN_MAX_JOBS": "many"})
+    assert Settings.from_env({"FEM_STRAIN_UPLOAD_TIMEOUT_S": "2.5"}).upload_timeout_s == 2.5
     with pytest.raises(ValueError, match="FEM_STRAIN_MAX_PARTICLES"):
         Settings.from_env({"FEM_STRAIN_MAX_PARTICLES": "0"})

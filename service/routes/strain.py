@@ -143,7 +143,14 @@ async def _read_form(request: Request) -> FormData:
 
 async def _parse(request: Request, reserved: tuple[str, ...], output_choices: dict, default_output: str):
     started = time.perf_counter()
-    form = await _read_form(request)
+    timeout = request.app.state.settings.upload_timeout_s
+    try:
+        with anyio.fail_after(timeout):
+            form = await _read_form(request)
+    except TimeoutError:
+        raise ServiceError(408, "upload_timeout",
+                           f"the upload was not received within {timeout:g} s (FEM_STRAIN_UPLOAD_TIMEOUT_S)",
+                           {"timeout_s": timeout}, headers={"Connection": "close"}) from None
     try:
         fmt = _one(form, "format")
         fmt = None if fmt is None or str(fmt).strip().lower() in _NONE else str(fmt).strip()
@@ -208,7 +215,7 @@ def _form_schema(plot: bool) -> dict:
         "schema": {"type": "object", "required": ["reference", "current"], "properties": props}}}}}
 
 
-_ERRORS = {s: {"model": ErrorResponse} for s in (406, 413, 415, 422, 503)}
+_ERRORS = {s: {"model": ErrorResponse} for s in (400, 406, 408, 413, 415, 422, 503)}
 
 
 def build_router() -> APIRouter:
