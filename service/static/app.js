@@ -146,7 +146,7 @@ async function submit(ev) {
   }
 }
 
-// ?demo=1: make two small CSV snapshots (a jittered grid and the same grid in simple shear),
+// ?demo=1: make two small CSV snapshots (a jittered grid and the same grid cut by a dipping shear band),
 // put them in the file inputs and submit through the same path as a user would.
 function demoFiles() {
   const nx = 24, ny = 12;
@@ -157,7 +157,8 @@ function demoFiles() {
     for (let i = 0; i < nx; i++) {
       const X = (i + rnd()) * 0.01, Y = (j + rnd()) * 0.01;
       ref += `${id},${X},${Y}\n`;
-      cur += `${id},${X + 0.2 * Y},${Y}\n`;
+      const slip = 0.012 * (1 + Math.tanh((Y - 0.055 + 0.4 * (X - 0.12)) / 0.012));
+      cur += `${id},${X + slip},${Y + 0.4 * slip}\n`;
       id++;
     }
   }
