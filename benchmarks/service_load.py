@@ -78,7 +78,7 @@ def library_times(ref: bytes, cur: bytes, fmt: str, fields: str, output: str, re
 async def fire(url, ref, cur, fmt, fields, output, n_requests, concurrency):
     """n_requests POSTs with at most `concurrency` in flight. Returns (wall s, latencies of 200s, statuses)."""
     sem = asyncio.Semaphore(concurrency)
-    lat, statuses = [], []
+    lat, statuses, server_s = [], [], []
     suffix = SUFFIX[fmt]
     limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
     async with httpx.AsyncClient(timeout=600, limits=limits) as client:
@@ -99,10 +99,12 @@ async def fire(url, ref, cur, fmt, fields, output, n_requests, concurrency):
                 statuses.append(status)
                 if status == 200:
                     lat.append(dt)
+                    server_s.append(float(r.headers["x-elapsed-seconds"]))
 
         t0 = time.perf_counter()
         await asyncio.gather(*(one() for _ in range(n_requests)))
         wall = time.perf_counter() - t0
+    fire.server_s = server_s  # server-side time of the 200s (handler start -> response ready)
     return wall, lat, statuses
 
 
@@ -150,6 +152,7 @@ def main(argv=None) -> int:
                 assert all(s == 200 for s in st), st
                 svc = statistics.median(lat)
                 row["overhead"][out] = {"library_s": lib_total, "compute_strain_s": lib_compute, "service_s": svc,
+                                        "server_side_s": statistics.median(fire.server_s),
                                         "overhead_vs_library": svc / lib_total - 1.0,
                                         "service_over_compute": svc / lib_compute}
             n_load = args.requests or (24 if n < 50_000 else 8)
@@ -170,11 +173,12 @@ def main(argv=None) -> int:
     print(f"fem-strain service load benchmark: {args.format} input, fields {args.fields}, "
           f"MAX_JOBS={args.max_jobs}, loopback; medians of {repeats}")
     print(f"{'particles':>10} {'output':>6} {'library s':>10} {'compute s':>10} {'service s':>10} "
-          f"{'overhead':>9} {'svc/compute':>11}")
+          f"{'(server)':>9} {'overhead':>9} {'svc/compute':>11}")
     for row in report["sizes"]:
         for out, o in row["overhead"].items():
             print(f"{row['n_particles']:>10} {out:>6} {o['library_s']:>10.3f} {o['compute_strain_s']:>10.3f} "
-                  f"{o['service_s']:>10.3f} {100 * o['overhead_vs_library']:>8.1f}% {o['service_over_compute']:>11.2f}")
+                  f"{o['service_s']:>10.3f} {o['server_side_s']:>9.3f} {100 * o['overhead_vs_library']:>8.1f}% "
+                  f"{o['service_over_compute']:>11.2f}")
     print(f"\n{'particles':>10} {'upload MB':>9} {'req':>4} {'conc':>4} {'req/s':>7} {'p50 s':>7} {'p99 s':>7}   "
           f"overload: {'req':>3} {'conc':>4} {'200':>4} {'503':>4} {'other':>5} healthy")
     for row in report["sizes"]:
@@ -185,7 +189,7 @@ def main(argv=None) -> int:
               f"{len(ov['other']):>5} {ov['healthy_after']}")
     print(f"\nserver peak RSS (VmHWM): {report['server_peak_rss_mb']:.0f} MB")
     print("overhead = service median latency / library (read + compute_strain + same writer) - 1; "
-          "svc/compute = service latency / compute_strain alone")
+          "(server) = server-side part of it; svc/compute = service latency / compute_strain alone")
     if args.json_path:
         Path(args.json_path).write_text(json.dumps(report, indent=2))
     bad = [r for r in report["sizes"] if r["overload"]["other"] or not r["overload"]["healthy_after"]]

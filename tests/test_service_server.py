@@ -157,20 +157,29 @@ def test_healthz_answers_while_a_large_job_runs_and_overload_is_503(server, big,
     assert httpx.get(server.url + "/healthz").json()["status"] == "ok"
 
 
+README_MAKE_FILES = ("import fem_strain as fs; from fem_strain.benchmark import make_layout, get_deformation; "
+                     "L = make_layout('packing', 5000); "
+                     "fs.write_snapshot(fs.Snapshot(L.positions, radius=L.radius), 'reference.dump'); "
+                     "fs.write_snapshot(fs.Snapshot(get_deformation('shear_band')(L.positions), radius=L.radius), "
+                     "'snapshot_0001.dump')")
 README_CURL = ("curl -sS -F reference=@reference.dump -F current=@snapshot_0001.dump -F fields=E12,J "
                "-F output=csv -o strain.csv {url}/v1/strain")
 README_CURL_PLOT = "curl -sS -F reference=@reference.dump -F current=@snapshot_0001.dump -F field=E12 -o e12.png {url}/v1/strain/plot"
 
 
 @pytest.mark.skipif(shutil.which("curl") is None, reason="curl not installed")
-def test_readme_curl_examples_work_as_written(server, dumps):
+def test_readme_curl_examples_work_as_written(server, tmp_path):
+    import sys
+
+    dumps = tmp_path
+    subprocess.run([sys.executable, "-c", README_MAKE_FILES], cwd=dumps, check=True, timeout=120)
     for cmd, out in ((README_CURL, "strain.csv"), (README_CURL_PLOT, "e12.png")):
         subprocess.run(cmd.format(url=server.url), shell=True, cwd=dumps, check=True, timeout=120)
         data = (dumps / out).read_bytes()
         if out.endswith(".csv"):
             header = data.split(b"\n", 1)[0].decode().split(",")
             assert header[:5] == ["id", "X", "Y", "x", "y"] and "E12" in header and "J" in header
-            assert data.count(b"\n") == 2001
+            assert data.count(b"\n") == 1 + fem_strain.read_snapshot(dumps / "reference.dump").n_particles
         else:
             assert data.startswith(b"\x89PNG")
     r = subprocess.run(f"curl -sS -F reference=@reference.dump -F current=@reference.dump -F method=nope "
