@@ -148,7 +148,7 @@ def pair_forces_rolling_serial(pos, vel, omega, radius, mass, material, nmat, st
                   kn_t, ks_t, mu_t, beta_t, mur_t, dt, xi, theta, fx, fy, ti, tj, True)
 
 
-@njit(**NUMBA_OPTS)
+@njit(**INLINE)
 def _bond_row(i, pos, vel, omega, radius, mass, material, nmat, bstart, bj,
               d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, beta_t, dt, step,
               fx, fy, ti, tj, break_step, break_mode, break_x, break_y):
@@ -215,12 +215,14 @@ def bond_forces(pos, vel, omega, radius, mass, material, nmat, bstart, bj,
     tables.  Returns the number of bonds broken this step.
     """
     n = bstart.shape[0] - 1
-    nbroken = 0
+    # per-row counts, summed afterwards (a scalar reduction through the inlined
+    # row function trips numba's parfor pass; this is also deterministic)
+    cnt = np.zeros(n, np.int64)
     for i in prange(n):
-        nbroken += _bond_row(i, pos, vel, omega, radius, mass, material, nmat, bstart, bj,
-                             d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, beta_t, dt, step,
-                             fx, fy, ti, tj, break_step, break_mode, break_x, break_y)
-    return nbroken
+        cnt[i] = _bond_row(i, pos, vel, omega, radius, mass, material, nmat, bstart, bj,
+                           d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, beta_t, dt, step,
+                           fx, fy, ti, tj, break_step, break_mode, break_x, break_y)
+    return cnt.sum()
 
 
 @njit(**NUMBA_OPTS)
