@@ -634,9 +634,17 @@ def _legalize(a, tri, half, x, y, hull_tri, hull_prev, hull_start, stack):
             tri[b] = p0
             hbl = half[bl]
             if hbl == -1:
-                # edge swapped on the other side of the hull (rare): fix hull_tri
-                e = hull_start
-                while True:
+                # edge swapped on the other side of the hull (rare): fix hull_tri. The
+                # hull half-edge bl starts at its hull vertex tri[bl] (invariant
+                # tri[hull_tri[v]] == v), so look there first; delaunator walks the
+                # whole hull, which is quadratic on all-hull inputs (points on a circle)
+                e = tri[bl]
+                if hull_tri[e] == bl:
+                    hull_tri[e] = a
+                    e = -1
+                else:
+                    e = hull_start
+                while e != -1:
                     if hull_tri[e] == bl:
                         hull_tri[e] = a
                         break
@@ -672,7 +680,7 @@ def _sweep(x, y, s0, s1, s2, ccx, ccy, dup_tol):
     half = np.empty(3 * max_tri, np.int32)
     hull_prev = np.empty(n, np.int32)
     hull_next = np.empty(n, np.int32)
-    hull_tri = np.empty(n, np.int32)
+    hull_tri = np.full(n, -1, np.int32)
     hash_size = max(int(math.ceil(math.sqrt(n))), 1)
     hull_hash = np.full(hash_size, -1, np.int32)
     stack = np.empty(n + 16, np.int32)
