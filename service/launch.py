@@ -18,7 +18,7 @@ import sys
 import time
 from dataclasses import dataclass
 
-__all__ = ["free_port", "running_server", "Server"]
+__all__ = ["free_port", "running_server", "Server", "warm_up"]
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -73,3 +73,21 @@ def running_server(*, env: dict | None = None, args=(), host: str = "127.0.0.1",
                 proc.wait()
         if log_path:
             log.close()
+
+
+def warm_up(url: str, methods=("fem",), plot: bool = True, timeout: float = 900.0) -> None:
+    """One small request per method (and a plot) so that numba's first compilation, which can take a
+    minute on a cold cache (a fresh clone), happens here and not inside a test's own timeout."""
+    import httpx
+    import numpy as np
+
+    g = np.stack(np.meshgrid(np.arange(12.0), np.arange(10.0)), -1).reshape(-1, 2)
+    g += np.random.default_rng(0).uniform(-0.2, 0.2, g.shape)
+    text = ("id,x,y\n" + "".join(f"{i},{x!r},{y!r}\n" for i, (x, y) in enumerate(g.tolist()))).encode()
+    sheared = ("id,x,y\n" + "".join(f"{i},{x + 0.1 * y!r},{y!r}\n" for i, (x, y) in enumerate(g.tolist()))).encode()
+    files = {"reference": ("r.csv", text), "current": ("c.csv", sheared)}
+    for m in methods:
+        r = httpx.post(url + "/v1/strain", files=files, data={"method": m, "fields": "J"}, timeout=timeout)
+        r.raise_for_status()
+    if plot:
+        httpx.post(url + "/v1/strain/plot", files=files, data={"field": "E12"}, timeout=timeout).raise_for_status()

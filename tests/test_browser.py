@@ -21,7 +21,7 @@ import pytest
 
 import fem_strain
 from fem_strain.benchmark import get_deformation, make_layout
-from service.launch import running_server
+from service.launch import running_server, warm_up
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="chromium not installed (.ci/install-browser.sh)")
@@ -124,6 +124,7 @@ class Browser:
 @pytest.fixture(scope="module")
 def server():
     with running_server() as srv:
+        warm_up(srv.url)  # numba's first compile (cold cache) happens here, not under the page's timeout
         yield srv
 
 

@@ -16,7 +16,7 @@ import pytest
 
 import fem_strain
 from fem_strain.benchmark import get_deformation, make_layout
-from service.launch import running_server
+from service.launch import running_server, warm_up
 
 A = np.array([[1.1, 0.25], [0.0, 0.9]])
 
@@ -26,6 +26,7 @@ def server(tmp_path_factory):
     log = tmp_path_factory.mktemp("srv") / "server.log"
     with running_server(env={"FEM_STRAIN_MAX_JOBS": "1", "FEM_STRAIN_MAX_UPLOAD_MB": "24",
                              "FEM_STRAIN_RETRY_AFTER_S": "3"}, log_path=log) as srv:
+        warm_up(srv.url)  # numba's first compile (cold cache) happens here, not under the tests' timeouts
         yield srv
     assert srv.process.returncode == 0, log.read_text()[-2000:]  # SIGINT: a clean uvicorn shutdown
 
