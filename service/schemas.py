@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 
 class ErrorInfo(BaseModel):
@@ -68,6 +68,8 @@ class FormatsResponse(BaseModel):
 
 
 class OptionInfo(BaseModel):
+    model_config = ConfigDict(extra="allow")  # whatever describe_methods() adds is passed through
+
     name: str
     default: Any
     type: str
@@ -76,6 +78,8 @@ class OptionInfo(BaseModel):
 
 
 class MethodInfo(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
     name: str
     description: str
     options: list[OptionInfo]
@@ -84,6 +88,8 @@ class MethodInfo(BaseModel):
 
 
 class FieldInfo(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
     kind: str
     description: str
     methods: list[str]
