@@ -191,6 +191,7 @@ fix 5 all wall/gran hooke/history {kwall} {ktwall} {gn} {gt} 0.35 1 xplane 0.0 N
 variable dxw equal -{vwall}*time
 region rw plane {length} 0 0 -1 0 0 move v_dxw NULL NULL units box
 fix 6 all wall/gran/region hooke/history {kwall} {ktwall} {gn} {gt} 0.35 1 region rw
+fix 7 all viscous {gamma}
 compute c all contact/atom
 compute cm all reduce ave c_c
 thermo_style custom step atoms c_cm
@@ -203,9 +204,11 @@ run {steps}
 def run_lammps(pack, python, ranks, steps, dt, skin, workdir):
     """The same packing in LAMMPS (GRANULAR gran/hooke/history), timed by
     LAMMPS's own 'Loop time'.  Linear spring-dashpot with tangential history and
-    Coulomb friction, like ours; masses set to rho pi r^2 (density/disc); no
-    Cundall local damping (LAMMPS has none).  The moving wall is a moving
-    region wall.  Returns a record or None."""
+    Coulomb friction, like ours; masses set to rho pi r^2 (density/disc).
+    LAMMPS has no Cundall local damping: ``fix viscous`` (relaxation time 100
+    steps) keeps the packing quasi-static instead, so that the contact count
+    stays comparable (without it the wall kicks the packing loose).  The moving
+    wall is a moving region wall.  Returns a record or None."""
     import re
     import shutil
     import subprocess
@@ -222,7 +225,9 @@ def run_lammps(pack, python, ranks, steps, dt, skin, workdir):
     kn = KN / 2                                     # our series pair stiffness
     gn = 2 * 0.215 * math.sqrt(kn / m_eff)           # e = 0.5 at the mean effective mass
     inp = workdir / "in.dem"
+    gamma = RHO * math.pi * float(np.mean(rad**2)) / (100 * dt)
     inp.write_text(LAMMPS_INPUT.format(data=data.name, rho=RHO, kn=kn, kt=kn, gn=gn, gt=gn, skin=skin, dt=dt,
+                                       gamma=gamma,
                                        kwall=KN, ktwall=KN, length=length, vwall=1.07e-6 / dt, steps=steps))
     mpiexec = shutil.which("mpiexec")
     lmp = str(Path(python).with_name("lmp"))

@@ -35,10 +35,23 @@ Numeric defaults (all dimensionless unless stated):
     particles per chunk of the deterministic chunked reductions (the partition
     is fixed, independent of the thread count, so results are bit-identical on
     1 or 2 threads).
+
+Numba's cache only watches the file of each jitted function: after editing the
+inline laws in ``contact.py`` or ``forces.py``, delete ``dem/__pycache__/*.nbi``
+and ``*.nbc`` (kernels in ``integrate.py`` inline them and would keep the old
+code).
 """
 from __future__ import annotations
 
 import os
+
+# GNU OpenMP (numba's "omp" threading layer) spins waiting threads at every
+# barrier by default.  On a shared 2-core machine that made 2 threads up to 7x
+# slower than 1 (measured under load ~9: the spinning thread steals the core of
+# the working one); passive waiting costs a few microseconds per parallel
+# region instead and never loses.  Must be set before the OpenMP runtime
+# starts; a value set by the user wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 #: flags for serial kernels and inline contact laws
 NUMBA_OPTS = dict(cache=True, fastmath=False, nogil=True, error_model="numpy", boundscheck=False)
