@@ -25,7 +25,7 @@ def _twin(X, x, cutoff=None, k=None):
     d2 = np.full(len(X), np.nan)
     for i in range(len(X)):
         if k is None:
-            nb = [j for j in tree.query_ball_point(X[i], cutoff) if j != i and np.sum((X[j] - X[i]) ** 2) < cutoff ** 2]
+            nb = [j for j in tree.query_ball_point(X[i], cutoff) if j != i and np.sum((X[j] - X[i]) ** 2) <= cutoff ** 2]
         else:
             nb = [j for j in tree.query(X[i], k + 1)[1] if j != i][:k]
         if len(nb) < 3:
@@ -136,3 +136,15 @@ def test_matches_ovito_atomic_strain():
     np.testing.assert_allclose(r["F"][ok], F_ov[ok], rtol=0, atol=1e-10)
     # D2min: the plain sum over neighbours (not divided by their number), as OVITO outputs it
     np.testing.assert_allclose(r["d2min"][ok], d2_ov[ok], rtol=1e-8, atol=1e-20)
+
+
+def test_neighbours_at_exactly_the_cutoff_count_as_in_ovito():
+    # a perfect lattice has neighbours at exactly 2 spacings: OVITO includes them (distance <= cutoff)
+    pytest.importorskip("ovito")
+    g = np.arange(20.0)
+    X = np.column_stack([np.tile(g, 20), np.repeat(g, 20)])
+    x = X + 0.05 * np.random.default_rng(0).normal(size=X.shape)
+    F_ov, d2_ov = _ovito_strain(X, x, 2.0)
+    out = lsq.compute(X, x, fields=("d2min",), cutoff=2.0)
+    np.testing.assert_allclose(out.H + np.eye(2), F_ov, atol=1e-12)
+    np.testing.assert_allclose(out.extra["d2min"], d2_ov, rtol=1e-10, atol=1e-15)

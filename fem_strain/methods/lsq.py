@@ -1,7 +1,8 @@
 """LSQ path: local least-squares deformation gradient per particle (Falk & Langer 1998).
 
-For particle ``i`` with reference neighbours ``j`` (within ``cutoff`` of ``X_i``
-in the reference configuration, or its ``k`` nearest), with reference and
+For particle ``i`` with reference neighbours ``j`` (at distance <= ``cutoff``
+from ``X_i`` in the reference configuration, as OVITO counts them, or its
+``k`` nearest), with reference and
 current relative vectors ``D_ij = X_j - X_i`` and ``d_ij = x_j - x_i``::
 
     V = sum_j D_ij D_ij^T,   W = sum_j d_ij D_ij^T,   F = W V^-1
@@ -188,7 +189,7 @@ def lsq_cells(P, U, order, start, ncx, ncy, cell, reach, cutoff, min_nb, rcond, 
                     dx = P[q, 0] - px
                     dy = P[q, 1] - py
                     r2 = dx * dx + dy * dy
-                    if r2 >= rc2 or q == p:
+                    if r2 > rc2 or q == p:  # distance <= cutoff counts, as in OVITO
                         continue
                     du = U[q, 0] - ux
                     dv = U[q, 1] - uy
@@ -217,7 +218,7 @@ def lsq_cells(P, U, order, start, ncx, ncy, cell, reach, cutoff, min_nb, rcond, 
                     for q in range(start[c], start[c + 1]):
                         dx = P[q, 0] - px
                         dy = P[q, 1] - py
-                        if dx * dx + dy * dy >= rc2 or q == p:
+                        if dx * dx + dy * dy > rc2 or q == p:
                             continue
                         ex = (U[q, 0] - ux) - (h00 * dx + h01 * dy)
                         ey = (U[q, 1] - uy) - (h10 * dx + h11 * dy)
