@@ -392,6 +392,11 @@ def build_parser():
 
 def bench_main(argv: list[str] | None = None) -> int:
     """Entry point of ``fem-strain bench``; returns the exit status."""
+    # numba's OpenMP layer spins its idle threads by default: on a shared or
+    # loaded machine that made 1e3-particle runs ~100x slower (120 ms instead
+    # of 1.4 ms for FD). Passive waiting must be set before the first parallel
+    # kernel runs; it does not slow the 1e6 runs measurably.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     p = build_parser()
     a = p.parse_args(argv)
     base = QUICK if a.quick else FULL
