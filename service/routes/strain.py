@@ -176,11 +176,29 @@ async def _parse(request: Request, reserved: tuple[str, ...], output_choices: di
     return job, extra
 
 
+_SEND_CHUNK = 1 << 20
+
+
+class _ChunkedBody(Response):
+    """A complete body sent in 1 MiB slices (with Content-Length).
+
+    Handing the server one 15 MB ``bytes`` makes asyncio's transport buffer it
+    whole and shift the remainder after every partial socket send (quadratic
+    memmoves); slices let the server's flow control pace the writes instead."""
+
+    async def __call__(self, scope, receive, send):
+        await send({"type": "http.response.start", "status": self.status_code, "headers": self.raw_headers})
+        view = memoryview(self.body)
+        for start in range(0, max(len(view), 1), _SEND_CHUNK):
+            end = start + _SEND_CHUNK
+            await send({"type": "http.response.body", "body": bytes(view[start:end]), "more_body": end < len(view)})
+
+
 def _response(body: bytes, media: str, filename: str, n: int, started: float) -> Response:
     headers = {"X-Particles": str(n), "X-Elapsed-Seconds": f"{time.perf_counter() - started:.6f}"}
     if not media.startswith("application/json"):
         headers["Content-Disposition"] = f'attachment; filename="{filename}"'
-    return Response(content=body, media_type=media, headers=headers)
+    return _ChunkedBody(content=body, media_type=media, headers=headers)
 
 
 def _form_schema(plot: bool) -> dict:
