@@ -43,7 +43,6 @@ import statistics
 import sys
 import threading
 import time
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -168,12 +167,6 @@ def pareto_front(times, errors):
     return front
 
 
-@dataclass
-class _Case:
-    layout: str
-    n: int
-
-
 def run_bench(sizes, methods, deformations, layouts, repeats, seed=0, progress=True, fields=FIELDS):
     """Run the grid of cases; returns the list of records (see the module docstring)."""
     from ..strain import compute_strain
@@ -200,11 +193,14 @@ def run_bench(sizes, methods, deformations, layouts, repeats, seed=0, progress=T
         except ImportError:  # pragma: no cover
             bar = None
     # warm-up: load/compile every method's numba kernels once, so the first timed run is not penalised
-    W = make_layout("jittered", 400, seed=seed)
-    for m in methods:
-        for _, opts in OPTION_SETS[m]:
-            compute_strain(W.positions, W.positions * 1.01, method=m, fields=fields, warn=False,
-                           **_method_options(m, opts, W.spacing))
+    from ..snapshot import Snapshot
+
+    for W in (make_layout("jittered", 400, seed=seed), make_layout("packing", 400, seed=seed)):
+        ref = Snapshot(W.positions, radius=W.radius)
+        for m in methods:
+            for _, opts in OPTION_SETS[m]:
+                compute_strain(ref, W.positions * 1.01, method=m, fields=fields, warn=False,
+                               **_method_options(m, opts, W.spacing))
     records = []
     layout_cache = {}
     exact_cache = {}
@@ -223,8 +219,6 @@ def run_bench(sizes, methods, deformations, layouts, repeats, seed=0, progress=T
             if key not in exact_cache:
                 exact_cache[key] = (deform(X), exact_fields(deform, X, fields), L.boundary_distance(X))
             x, exact, bdist = exact_cache[key]
-            from ..snapshot import Snapshot
-
             ref = Snapshot(X, radius=L.radius) if L.radius is not None else Snapshot(X)
             cur = Snapshot(x)
             mopts = _method_options(method, opts, L.spacing)
