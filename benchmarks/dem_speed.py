@@ -121,6 +121,8 @@ def relaxed_packing(scale, log=print):
     sim = Simulation(st, mats, box_walls(0.0, length, 0.0, 1.0, 1), gravity=(0, -9.81), local_damping=0.7,
                      parallel=False)
     ref = st.mass.sum() * 9.81 * 1e-3
+    # the stiffer contacts push the soft-settled grains apart a little: give the
+    # packing up to 20,000 steps to come back to rest
     for _ in range(20):
         sim.run(1000)
         if sim.kinetic_energy() < 1e-7 * ref:
