@@ -5,16 +5,18 @@ variable                       default    meaning
 =============================  =========  =================================================
 ``FEM_STRAIN_MAX_UPLOAD_MB``   ``256``    largest request body in MiB (both files together);
                                           larger bodies get ``413`` before they are read
-``FEM_STRAIN_MAX_PARTICLES``   ``2000000`` most particles per file; more gets ``413``
+``FEM_STRAIN_MAX_PARTICLES``   ``1000000`` most particles per file; more gets ``413``
 ``FEM_STRAIN_MAX_JOBS``        ``2``      strain jobs run at once (threads); beyond it ``503``
 ``FEM_STRAIN_RETRY_AFTER_S``   ``5``      the ``Retry-After`` header of a ``503``
 ``FEM_STRAIN_UPLOAD_TIMEOUT_S`` ``300``   seconds to receive a whole upload; slower gets ``408``
                                           (a trickling client must not hold a job slot forever)
 =============================  =========  =================================================
 
-Memory bound: a job holds its two uploads and its result, so peak memory is about
-``MAX_JOBS * (2 * upload + result)``; lower ``MAX_JOBS`` or ``MAX_UPLOAD_MB`` on a
-small server rather than letting it swap.
+Memory bound: a job holds its two uploads, the parsed snapshots, the mesh and its
+result, so peak memory grows with ``MAX_JOBS * MAX_PARTICLES``. Measured: about
+1 GB peak RSS for the server running two 1e5-particle FEM jobs at once (of which
+~250 MB is the idle process: numba, LLVM, matplotlib). Lower ``MAX_JOBS`` or
+``MAX_PARTICLES`` on a small server rather than letting it swap.
 """
 from __future__ import annotations
 
@@ -28,7 +30,7 @@ MIB = 1024 * 1024
 #: environment variable -> (settings attribute, parser, default as text)
 ENV = {
     "FEM_STRAIN_MAX_UPLOAD_MB": ("max_upload_bytes", lambda s: int(float(s) * MIB), "256"),
-    "FEM_STRAIN_MAX_PARTICLES": ("max_particles", int, "2000000"),
+    "FEM_STRAIN_MAX_PARTICLES": ("max_particles", int, "1000000"),
     "FEM_STRAIN_MAX_JOBS": ("max_jobs", int, "2"),
     "FEM_STRAIN_RETRY_AFTER_S": ("retry_after_s", int, "5"),
     "FEM_STRAIN_UPLOAD_TIMEOUT_S": ("upload_timeout_s", float, "300"),
@@ -40,7 +42,7 @@ class Settings:
     """Limits of one service instance (see the module docstring for the environment variables)."""
 
     max_upload_bytes: int = 256 * MIB
-    max_particles: int = 2_000_000
+    max_particles: int = 1_000_000
     max_jobs: int = 2
     retry_after_s: int = 5
     upload_timeout_s: float = 300.0

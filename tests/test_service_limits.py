@@ -199,7 +199,7 @@ def test_settings_from_environment():
                            "FEM_STRAIN_MAX_JOBS": "3", "FEM_STRAIN_RETRY_AFTER_S": "2"})
     assert (s.max_upload_bytes, s.max_particles, s.max_jobs, s.retry_after_s) == (512 * 1024, 1000, 3, 2)
     d = Settings.from_env({})
-    assert (d.max_upload_bytes, d.max_particles, d.max_jobs) == (256 * 1024 * 1024, 2_000_000, 2)
+    assert (d.max_upload_bytes, d.max_particles, d.max_jobs) == (256 * 1024 * 1024, 1_000_000, 2)
     with pytest.raises(ValueError, match="FEM_STRAIN_MAX_JOBS"):
         Settings.from_env({"FEM_STRAIN_MAX_JOBS": "many"})
     assert Settings.from_env({"FEM_STRAIN_UPLOAD_TIMEOUT_S": "2.5"}).upload_timeout_s == 2.5
