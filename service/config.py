@@ -1,16 +1,12 @@
 """Service settings, read from environment variables (plain dataclass, no extra dependency).
 
-=============================  =========  =================================================
-variable                       default    meaning
-=============================  =========  =================================================
-``FEM_STRAIN_MAX_UPLOAD_MB``   ``256``    largest request body in MiB (both files together);
-                                          larger bodies get ``413`` before they are read
-``FEM_STRAIN_MAX_PARTICLES``   ``1000000`` most particles per file; more gets ``413``
-``FEM_STRAIN_MAX_JOBS``        ``2``      strain jobs run at once (threads); beyond it ``503``
-``FEM_STRAIN_RETRY_AFTER_S``   ``5``      the ``Retry-After`` header of a ``503``
-``FEM_STRAIN_UPLOAD_TIMEOUT_S`` ``300``   seconds to receive a whole upload; slower gets ``408``
-                                          (a trickling client must not hold a job slot forever)
-=============================  =========  =================================================
+* ``FEM_STRAIN_MAX_UPLOAD_MB`` (256): largest request body in MiB (both files
+  together); a larger body gets ``413`` before it is read.
+* ``FEM_STRAIN_MAX_PARTICLES`` (1000000): most particles per file; more gets ``413``.
+* ``FEM_STRAIN_MAX_JOBS`` (2): strain jobs run at once (worker threads); beyond it ``503``.
+* ``FEM_STRAIN_RETRY_AFTER_S`` (5): the ``Retry-After`` header of a ``503``.
+* ``FEM_STRAIN_UPLOAD_TIMEOUT_S`` (300): seconds to receive a whole upload; slower
+  gets ``408`` (a trickling client must not hold a job slot forever).
 
 Memory bound: a job holds its two uploads, the parsed snapshots, the mesh and its
 result, so peak memory grows with ``MAX_JOBS * MAX_PARTICLES``. Measured: about
