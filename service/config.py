@@ -11,7 +11,7 @@
 Memory bound: a job holds its two uploads, the parsed snapshots, the mesh and its
 result, so peak memory grows with ``MAX_JOBS * MAX_PARTICLES``. Measured: about
 1 GB peak RSS for the server running two 1e5-particle FEM jobs at once (of which
-~250 MB is the idle process: numba, LLVM, matplotlib). Lower ``MAX_JOBS`` or
+~240 MB is the process after one small job: numba kernels, LLVM, matplotlib). Lower ``MAX_JOBS`` or
 ``MAX_PARTICLES`` on a small server rather than letting it swap.
 """
 from __future__ import annotations
