@@ -12,19 +12,24 @@ from __future__ import annotations
 import base64
 import io
 import logging
+import os
 import threading
 import time
 from dataclasses import dataclass
 
-import numba
+# OpenMP threads that spin after each parallel kernel steal the CPU from the other job and the
+# event loop on a small shared server; must be set before numba's first parallel launch.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-import fem_strain
-from fem_strain import InputError, ReadError
-from fem_strain.measures import DEFAULT_FIELDS, FIELDS, field_info
+import numba  # noqa: E402
 
-from .config import Settings
-from .encode import finite_or_null, result_json
-from .errors import ServiceError, from_library
+import fem_strain  # noqa: E402
+from fem_strain import InputError, ReadError  # noqa: E402
+from fem_strain.measures import DEFAULT_FIELDS, FIELDS, field_info  # noqa: E402
+
+from .config import Settings  # noqa: E402
+from .encode import finite_or_null, result_json  # noqa: E402
+from .errors import ServiceError, from_library  # noqa: E402
 
 __all__ = ["Upload", "StrainJob", "run_strain", "run_plot", "OUTPUT_TYPES"]
 
