@@ -25,7 +25,9 @@ Metrics of each snapshot (lengths in m):
 * ``surface_slope_deg``, ``toe_x_m``: :func:`dem.analysis.fit_surface_slope`
   with the flat stack top as the undeformed layer top;
 * ``n_forward_thrusts``, ``thrust_spacing_m``, ``thrust_x_m``:
-  :func:`dem.analysis.forward_thrusts` from layer offsets; the same from the
+  :func:`dem.analysis.forward_thrusts` from layer offsets (and, divided by the
+  scale, ``thrust_spacing_fullsize_m`` and ``thrust_from_wall_fullsize_m``,
+  the distances of the thrusts from the mobile wall, nearest first); the same from the
   broken-bond map (``n_forward_thrusts_bonds``) and, when ``fem_strain``'s
   strain is available, from ``shear_max`` ridges (``n_forward_thrusts_strain``);
 * ``n_broken_bonds``, ``n_bonds``; ``kinetic_energy_J`` (per metre of
@@ -155,6 +157,9 @@ def measure(sim: Simulation, cfg: dict, run: dict, reference=None) -> dict:
         "n_forward_thrusts": th.count,
         "thrust_spacing_m": th.spacing_m,
         "thrust_x_m": [float(v) for v in th.x],
+        # full-size equivalents (divided by the scale), as the paper reports them
+        "thrust_spacing_fullsize_m": th.spacing_m / scale,
+        "thrust_from_wall_fullsize_m": [float(wall_x - v) / scale for v in th.x[::-1]],
         "n_forward_thrusts_bonds": thb.count,
         "n_forward_thrusts_strain": None if ths is None else ths.count,
         "n_broken_bonds": len(sim.broken_bonds),
