@@ -21,16 +21,17 @@ Build, at each rebuild (policy in ``simulation.py``):
 
 The list is valid while no particle has moved more than skin / 2.
 
-The kernels are serial: a rebuild happens every few tens of steps and costs
-about as much as one or two force steps, so thread launches would not pay
-(and hurt badly when the two cores are shared).
+A rebuild happens every few tens of steps and costs about as much as two or
+three force steps: serial kernels for small systems, parallel twins of the two
+costly ones (half list, history remap) for large ones (``parallel=True`` in
+``build``), so that the rebuild is not the serial part that caps the speed-up.
 """
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
-from .config import NUMBA_OPTS
+from .config import NUMBA_OPTS, NUMBA_PAR_OPTS
 
 
 @njit(**NUMBA_OPTS)
@@ -78,6 +79,56 @@ def build_half_list(pos, radius, cell, cell_start, ncx, ncy, skin, cap):
     nbr = np.empty((n, cap), np.int64)
     count = np.zeros(n, np.int64)
     for i in range(n):
+        c = cell[i]
+        cx = c % ncx
+        cy = c // ncx
+        xi = pos[i, 0]
+        yi = pos[i, 1]
+        ri = radius[i] + skin
+        cnt = 0
+        for s in range(5):
+            if s == 0:
+                nx, ny = cx, cy
+            elif s == 1:
+                nx, ny = cx + 1, cy
+            elif s == 2:
+                nx, ny = cx - 1, cy + 1
+            elif s == 3:
+                nx, ny = cx, cy + 1
+            else:
+                nx, ny = cx + 1, cy + 1
+            if nx < 0 or nx >= ncx or ny >= ncy:
+                continue
+            cc = ny * ncx + nx
+            j0 = cell_start[cc]
+            if s == 0:
+                j0 = i + 1
+            for j in range(j0, cell_start[cc + 1]):
+                dx = pos[j, 0] - xi
+                dy = pos[j, 1] - yi
+                cut = ri + radius[j]
+                if dx * dx + dy * dy < cut * cut:
+                    if cnt < cap:
+                        nbr[i, cnt] = j
+                    cnt += 1
+        count[i] = cnt
+    return nbr, count
+
+
+@njit(**NUMBA_PAR_OPTS)
+def build_half_list_parallel(pos, radius, cell, cell_start, ncx, ncy, skin, cap):
+    """Parallel twin of ``build_half_list`` (each particle writes its own row).
+
+    Half Verlet list of cell-sorted particles.
+
+    pos (N, 2), radius (N,), cell (N,) cell of each (sorted) particle,
+    cell_start (ncell+1,).  Returns nbr (N, cap) int64 and count (N,) int64
+    (count may exceed cap: overflow).
+    """
+    n = pos.shape[0]
+    nbr = np.empty((n, cap), np.int64)
+    count = np.zeros(n, np.int64)
+    for i in prange(n):
         c = cell[i]
         cx = c % ncx
         cy = c // ncx
@@ -175,6 +226,37 @@ def remap_history(start, pj, old_of_new, old_start, old_pj, old_xi, old_theta, w
     return xi, theta
 
 
+@njit(**NUMBA_PAR_OPTS)
+def remap_history_parallel(start, pj, old_of_new, old_start, old_pj, old_xi, old_theta, with_theta):
+    """Parallel twin of ``remap_history`` (each particle writes its own rows).
+
+    History of the new pairs from the old list, matched by pair identity.
+
+    old_of_new (N,): old row of each new row (identity without reordering).
+    old_start/old_pj: the previous list in old rows, whose pairs are (a, b),
+    a < b.  The tangential displacement ``xi`` is invariant under swapping i and
+    j (both the tangent and the relative velocity flip); the rolling rotation
+    ``theta`` flips sign.  Pairs not found start from zero.
+    """
+    n = start.shape[0] - 1
+    p = pj.shape[0]
+    xi = np.zeros(p)
+    theta = np.zeros(p if with_theta else 0)
+    for i in prange(n):
+        oi = old_of_new[i]
+        for k in range(start[i], start[i + 1]):
+            oj = old_of_new[pj[k]]
+            a = min(oi, oj)
+            b = max(oi, oj)
+            for kk in range(old_start[a], old_start[a + 1]):
+                if old_pj[kk] == b:
+                    xi[k] = old_xi[kk]
+                    if with_theta:
+                        theta[k] = old_theta[kk] if oi < oj else -old_theta[kk]
+                    break
+    return xi, theta
+
+
 @njit(**NUMBA_OPTS)
 def near_walls(pos, radius, p0, p1, margin):
     """(N,) bool: particle centre within radius + margin of any wall segment."""
@@ -195,7 +277,7 @@ def near_walls(pos, radius, p0, p1, margin):
     return near
 
 
-def build(pos, radius, skin, cap):
+def build(pos, radius, skin, cap, parallel=False):
     """Python driver: sort + half list + CSR, growing the capacity on overflow.
 
     Returns dict(order, start, pj, rev_start, rev_k, cap).  ``order`` must be
@@ -219,7 +301,8 @@ def build(pos, radius, skin, cap):
     spos = np.ascontiguousarray(pos[order])
     srad = np.ascontiguousarray(radius[order])
     while True:
-        nbr, count = build_half_list(spos, srad, cell, cell_start, ncx, ncy, skin, cap)
+        kernel = build_half_list_parallel if parallel else build_half_list
+        nbr, count = kernel(spos, srad, cell, cell_start, ncx, ncy, skin, cap)
         mx = int(count.max())
         if mx <= cap:
             break

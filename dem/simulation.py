@@ -238,7 +238,8 @@ class Simulation:
     # ------------------------------------------------------------ neighbours
     def _rebuild(self):
         st = self.state
-        nl = nbl.build(st.pos, st.radius, self.skin, self._cap)
+        par = self._use_parallel()
+        nl = nbl.build(st.pos, st.radius, self.skin, self._cap, parallel=par)
         self._cap = nl["cap"]
         order = nl["order"]
         old = self._nl
@@ -248,8 +249,9 @@ class Simulation:
             self._theta_w = np.ascontiguousarray(self._theta_w[order])
         if old is not None:
             old_of_new = order if self._list_row_of is None else self._list_row_of[order]
-            xi, theta = nbl.remap_history(nl["start"], nl["pj"], old_of_new, old["start"], old["pj"],
-                                          old["xi"], old["theta"], self.rolling)
+            remap = nbl.remap_history_parallel if par else nbl.remap_history
+            xi, theta = remap(nl["start"], nl["pj"], old_of_new, old["start"], old["pj"],
+                              old["xi"], old["theta"], self.rolling)
         else:
             p = nl["pj"].shape[0]
             xi, theta = np.zeros(p), np.zeros(p if self.rolling else 0)

@@ -246,12 +246,12 @@ def by_id(sim):
 
 
 # --------------------------------------------------------------- neighbour list
-@pytest.mark.parametrize("cap", [1, 8])
-def test_verlet_list_equals_brute_force(cap):
+@pytest.mark.parametrize("cap,parallel", [(1, False), (8, False), (2, True)])
+def test_verlet_list_equals_brute_force(cap, parallel):
     pos, r, rng = random_packing(300, 3)
     pos = pos[rng.permutation(300)]
     skin = 1e-4
-    nl = nbl.build(pos, r, skin, cap)
+    nl = nbl.build(pos, r, skin, cap, parallel=parallel)
     o = nl["order"]
     assert sorted(o.tolist()) == list(range(300))
     sp = pos[o]
