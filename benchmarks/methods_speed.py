@@ -30,7 +30,6 @@ import time
 import numpy as np
 
 # before any numba parallel kernel runs: idle OpenMP threads sleep instead of spinning (shared machine)
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from fem_strain._atomic import atomic_open
 from fem_strain.benchmark import get_deformation, make_layout

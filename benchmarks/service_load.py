@@ -24,7 +24,6 @@ import argparse
 import asyncio
 import io
 import json
-import os
 import statistics
 import sys
 import tempfile
@@ -36,7 +35,6 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 # same OpenMP policy as the server (service.jobs) for the in-process library baseline
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import fem_strain  # noqa: E402
 from fem_strain.benchmark import get_deformation, make_layout  # noqa: E402

@@ -11,7 +11,14 @@ difference grid, or local least squares.
 >>> res = fem_strain.compute_strain(ref, cur, fields=("E12", "J", "distortion"))
 >>> res["J"].shape, res.flags["no_element"].sum()
 """
-from .errors import InputError, ReadError
+import os as _os
+
+# numba's OpenMP workers spin while idle by default; on a shared 2-core machine
+# that made a 1e3-particle FD call 100x slower (124 ms vs 1.4 ms). Set before
+# any parallel kernel starts the thread pool; a user's own setting wins.
+_os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+from .errors import InputError, ReadError  # noqa: E402
 from .io import formats, read_snapshot, register_format, write_snapshot
 from .measures import DEFAULT_FIELDS
 from .methods import describe_methods

@@ -12,18 +12,14 @@ from __future__ import annotations
 import base64
 import io
 import logging
-import os
 import threading
 import time
 from dataclasses import dataclass
 
-# OpenMP threads that spin after each parallel kernel steal the CPU from the other job and the
-# event loop on a small shared server; must be set before numba's first parallel launch.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-
-import numba  # noqa: E402
-
+# fem_strain sets OMP_WAIT_POLICY=PASSIVE before numba's first parallel launch: spinning OpenMP
+# threads would steal the CPU from the other job and the event loop on a small shared server.
 import fem_strain  # noqa: E402
+import numba  # noqa: E402
 from fem_strain import InputError, ReadError  # noqa: E402
 from fem_strain.measures import DEFAULT_FIELDS, FIELDS, field_info  # noqa: E402
 

@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 
 from fem_strain.methods import fd
+from fem_strain import InputError
 from fem_strain.strain import compute_strain
 
 
@@ -102,3 +103,12 @@ def test_exact_hits_and_grid_fields():
     np.testing.assert_allclose(r["E11"], 0.5 * (1.44 - 1), atol=1e-13)
     np.testing.assert_allclose(r.grid["J"], 1.08, atol=1e-13)
     np.testing.assert_allclose(r.grid["u"][..., 0], np.broadcast_to(0.2 * r.grid["x"], (5, 5)), atol=1e-15)
+
+
+@pytest.mark.parametrize("opts", [{"grid_shape": "100000x100000"}, {"grid_spacing": 1e308}, {"grid_spacing": 1e9},
+                                  {"grid_spacing": 1e-9}])
+def test_absurd_grids_are_refused_cleanly(opts):
+    """Found by the service's option fuzz: these used to raise MemoryError/OverflowError."""
+    X = np.random.default_rng(0).random((300, 2))
+    with pytest.raises(InputError, match="grid"):
+        compute_strain(X, X * 1.1, method="fd", **opts)

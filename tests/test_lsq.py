@@ -90,38 +90,10 @@ def test_spatial_order_does_not_matter():
 
 
 def _ovito_strain(X, x, cutoff):
-    from ovito.data import DataCollection, Particles, SimulationCell
-    from ovito.modifiers import AtomicStrainModifier
-    from ovito.pipeline import Pipeline, StaticSource
+    from fem_strain.benchmark.ovito_reference import ovito_atomic_strain
 
-    lo = np.minimum(X.min(axis=0), x.min(axis=0)) - 1.0
-    ext = np.maximum(X.max(axis=0), x.max(axis=0)) - lo + 1.0
-
-    def dc(P):
-        d = DataCollection()
-        cell = SimulationCell(pbc=(False, False, False))
-        cell[...] = [[ext[0], 0, 0, lo[0]], [0, ext[1], 0, lo[1]], [0, 0, 1, -0.5]]
-        cell.is2D = True
-        d.objects.append(cell)
-        parts = Particles(count=P.shape[0])
-        pos = np.zeros((P.shape[0], 3))
-        pos[:, :2] = P
-        parts.create_property("Position", data=pos)
-        parts.create_property("Particle Identifier", data=np.arange(P.shape[0]))
-        d.objects.append(parts)
-        return d
-
-    mod = AtomicStrainModifier(cutoff=cutoff, output_deformation_gradients=True,
-                               output_nonaffine_squared_displacements=True)
-    mod.reference = StaticSource(data=dc(X))
-    pipe = Pipeline(source=StaticSource(data=dc(x)))
-    pipe.modifiers.append(mod)
-    out = pipe.compute()
-    # OVITO stores the 3x3 tensor column-major: XX, YX, ZX, XY, YY, ZY, ...
-    F9 = np.asarray(out.particles["Deformation Gradient"])
-    F = np.empty((X.shape[0], 2, 2))
-    F[:, 0, 0], F[:, 1, 0], F[:, 0, 1], F[:, 1, 1] = F9[:, 0], F9[:, 1], F9[:, 3], F9[:, 4]
-    return F, np.asarray(out.particles["Nonaffine Squared Displacement"])
+    F, d2, _, _ = ovito_atomic_strain(X, x, cutoff, d2min=True)
+    return F, d2
 
 
 def test_matches_ovito_atomic_strain():

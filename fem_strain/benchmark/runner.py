@@ -390,7 +390,6 @@ def bench_main(argv: list[str] | None = None) -> int:
     # loaded machine that made 1e3-particle runs ~100x slower (120 ms instead
     # of 1.4 ms for FD). Passive waiting must be set before the first parallel
     # kernel runs; it does not slow the 1e6 runs measurably.
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     p = build_parser()
     a = p.parse_args(argv)
     base = QUICK if a.quick else FULL

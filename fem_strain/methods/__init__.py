@@ -7,7 +7,8 @@ Each method is a module with
 * ``OPTIONS``: a tuple of :class:`Option` (name, default, type, description),
 * ``compute(X, x, *, radius, fields, **options) -> MethodOutput``, where ``X``
   and ``x`` are the paired reference and current positions ``(N, 2)`` float64
-  (already validated, spatially sorted), and ``options`` are validated and
+  (validated, in ascending id order; methods sort spatially themselves where it
+  pays), and ``options`` are validated and
   complete (defaults filled in).
 
 The method returns the displacement gradient per particle; the strain

@@ -67,6 +67,9 @@ OPTIONS = (
 )
 
 
+_MAX_NODES = 50_000_000
+
+
 def make_grid(X, h=None, shape=None):
     """Grid geometry over the bounding box of X: (x0, y0, hx, hy, nx, ny)."""
     lo = X.min(axis=0)
@@ -74,6 +77,8 @@ def make_grid(X, h=None, shape=None):
     ext = hi - lo
     if shape is not None:
         nx, ny = int(shape[0]), int(shape[1])
+        if nx * ny > _MAX_NODES:
+            raise InputError(f"grid_shape {nx} x {ny} has more than {_MAX_NODES:,} nodes; use a coarser grid")
         # a degenerate extent still needs a positive spacing: use the other one
         base = float(ext.max()) / (max(nx, ny) - 1)
         for d, n in ((0, nx), (1, ny)):
@@ -81,6 +86,13 @@ def make_grid(X, h=None, shape=None):
                 lo[d] -= 0.5 * base * (n - 1)
                 ext[d] = base * (n - 1)
     else:
+        span = float(ext.max())
+        if not h <= 1e3 * span:
+            # also keeps lo - h/2 and the node coordinates finite for absurd spacings (1e308)
+            raise InputError(
+                f"grid_spacing {h!r} is more than 1000 times the reference box size {span:.6g} m; "
+                "use a spacing of the order of the particle spacing (same units as the positions)"
+            )
         n_pts = []
         for d in (0, 1):
             if ext[d] < h:  # a strip thinner than one cell: widen it to one cell
@@ -88,7 +100,7 @@ def make_grid(X, h=None, shape=None):
                 ext[d] = h
             n_pts.append(max(2, int(round(ext[d] / h)) + 1))
         nx, ny = n_pts
-        if nx * ny > 50_000_000:
+        if nx * ny > _MAX_NODES:
             raise InputError(
                 f"grid_spacing {h!r} gives a {nx} x {ny} grid over the reference box {ext.tolist()} m; "
                 "use a larger spacing (same units as the positions)"
