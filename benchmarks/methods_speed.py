@@ -33,50 +33,9 @@ import numpy as np
 
 from fem_strain._atomic import atomic_open
 from fem_strain.benchmark import get_deformation, make_layout
+from fem_strain.benchmark.ovito_reference import deformation_gradient, pipeline_factory
 from fem_strain.methods.lsq import cell_sort
 from fem_strain.strain import compute_strain
-
-
-def _ovito_pipeline(X, x, cutoff):
-    from ovito.data import DataCollection, Particles, SimulationCell
-    from ovito.modifiers import AtomicStrainModifier
-    from ovito.pipeline import Pipeline, StaticSource
-
-    lo = np.minimum(X.min(axis=0), x.min(axis=0)) - 1.0
-    ext = np.maximum(X.max(axis=0), x.max(axis=0)) - lo + 1.0
-
-    def dc(P):
-        d = DataCollection()
-        cell = SimulationCell(pbc=(False, False, False))
-        cell[...] = [[ext[0], 0, 0, lo[0]], [0, ext[1], 0, lo[1]], [0, 0, 1, -0.5]]
-        cell.is2D = True
-        d.objects.append(cell)
-        parts = Particles(count=P.shape[0])
-        pos = np.zeros((P.shape[0], 3))
-        pos[:, :2] = P
-        parts.create_property("Position", data=pos)
-        parts.create_property("Particle Identifier", data=np.arange(P.shape[0]))
-        d.objects.append(parts)
-        return d
-
-    ref, cur = dc(X), dc(x)
-
-    def make():
-        mod = AtomicStrainModifier(cutoff=cutoff, output_deformation_gradients=True,
-                                   output_nonaffine_squared_displacements=True)
-        mod.reference = StaticSource(data=ref)
-        pipe = Pipeline(source=StaticSource(data=cur))
-        pipe.modifiers.append(mod)
-        return pipe
-
-    return make
-
-
-def _ovito_F(data):
-    F9 = np.asarray(data.particles["Deformation Gradient"])
-    F = np.empty((F9.shape[0], 2, 2))
-    F[:, 0, 0], F[:, 1, 0], F[:, 0, 1], F[:, 1, 1] = F9[:, 0], F9[:, 1], F9[:, 3], F9[:, 4]
-    return F
 
 
 def _median_time(fn, repeats):
@@ -137,7 +96,7 @@ def main(argv=None) -> int:
                 ext = X.max(axis=0) - lo
                 order, _ = cell_sort(X - lo, cutoff, int(ext[0] / cutoff) + 1, int(ext[1] / cutoff) + 1)
                 Xo, xo = X[order], x[order]
-            make = _ovito_pipeline(Xo, xo, cutoff)
+            make = pipeline_factory(Xo, xo, cutoff, d2min=True)
             make().compute()  # warm-up
             t, data = _median_time(lambda: make().compute(), a.repeats)
             row = {"name": label, "time_s": t, "n_particles": n,
@@ -145,7 +104,7 @@ def main(argv=None) -> int:
                    "ovito_version": ".".join(map(str, ovito.version))}
             if perm is None:
                 ok = r_lsq.valid
-                row["max_abs_dF_vs_lsq"] = float(np.max(np.abs(_ovito_F(data)[ok] - r_lsq["F"][ok])))
+                row["max_abs_dF_vs_lsq"] = float(np.max(np.abs(deformation_gradient(data)[ok] - r_lsq["F"][ok])))
             rows.append(row)
         base = {r["name"]: r["time_s"] for r in rows}
         for r in rows:

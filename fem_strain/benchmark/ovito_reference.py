@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-__all__ = ["available", "ovito_atomic_strain"]
+__all__ = ["available", "ovito_atomic_strain", "pipeline_factory", "deformation_gradient"]
 
 
 def available() -> bool:
@@ -40,11 +40,11 @@ def _collection(P, ids, lo, ext):
     return d
 
 
-def ovito_atomic_strain(X, x, cutoff, *, d2min=False):
-    """F (N, 2, 2), d2min (N,) or None, invalid (N,) bool, seconds of OVITO's compute.
+def pipeline_factory(X, x, cutoff, *, d2min=False):
+    """A function that builds a fresh OVITO pipeline (AtomicStrainModifier, 2D cell, no pbc) on X -> x.
 
-    X, x: (N, 2) reference and current positions (paired by row); 2D cell, no pbc.
-    OVITO returns zeros for particles with too few neighbours: they come back flagged in ``invalid``.
+    Building the input collections once and the pipeline per call lets a
+    benchmark time ``pipeline.compute()`` alone, with no caching across repeats.
     """
     from ovito.modifiers import AtomicStrainModifier
     from ovito.pipeline import Pipeline, StaticSource
@@ -54,17 +54,39 @@ def ovito_atomic_strain(X, x, cutoff, *, d2min=False):
     ids = np.arange(X.shape[0], dtype=np.int64)
     lo = np.minimum(X.min(axis=0), x.min(axis=0)) - 1.0 * cutoff
     ext = np.maximum(X.max(axis=0), x.max(axis=0)) - lo + 1.0 * cutoff
-    mod = AtomicStrainModifier(cutoff=float(cutoff), output_deformation_gradients=True,
-                               output_nonaffine_squared_displacements=bool(d2min), select_invalid_particles=True)
-    mod.reference = StaticSource(data=_collection(X, ids, lo, ext))
-    pipe = Pipeline(source=StaticSource(data=_collection(x, ids, lo, ext)))
-    pipe.modifiers.append(mod)
+    ref = _collection(X, ids, lo, ext)
+    cur = _collection(x, ids, lo, ext)
+
+    def make():
+        mod = AtomicStrainModifier(cutoff=float(cutoff), output_deformation_gradients=True,
+                                   output_nonaffine_squared_displacements=bool(d2min),
+                                   select_invalid_particles=True)
+        mod.reference = StaticSource(data=ref)
+        pipe = Pipeline(source=StaticSource(data=cur))
+        pipe.modifiers.append(mod)
+        return pipe
+
+    return make
+
+
+def deformation_gradient(data) -> np.ndarray:
+    """(N, 2, 2) F from OVITO's output (stored column-major: XX, YX, ZX, XY, YY, ...)."""
+    F9 = np.asarray(data.particles["Deformation Gradient"])
+    F = np.empty((F9.shape[0], 2, 2))
+    F[:, 0, 0], F[:, 1, 0], F[:, 0, 1], F[:, 1, 1] = F9[:, 0], F9[:, 1], F9[:, 3], F9[:, 4]
+    return F
+
+
+def ovito_atomic_strain(X, x, cutoff, *, d2min=False):
+    """F (N, 2, 2), d2min (N,) or None, invalid (N,) bool, seconds of OVITO's compute.
+
+    X, x: (N, 2) reference and current positions (paired by row); 2D cell, no pbc.
+    OVITO returns zeros for particles with too few neighbours: they come back flagged in ``invalid``.
+    """
+    pipe = pipeline_factory(X, x, cutoff, d2min=d2min)()
     t0 = time.perf_counter()
     out = pipe.compute()
     seconds = time.perf_counter() - t0
-    F9 = np.asarray(out.particles["Deformation Gradient"])  # column-major XX, YX, ZX, XY, YY, ...
-    F = np.empty((X.shape[0], 2, 2))
-    F[:, 0, 0], F[:, 1, 0], F[:, 0, 1], F[:, 1, 1] = F9[:, 0], F9[:, 1], F9[:, 3], F9[:, 4]
     invalid = np.asarray(out.particles["Selection"]).astype(bool)
     d2 = np.asarray(out.particles["Nonaffine Squared Displacement"]) if d2min else None
-    return F, d2, invalid, seconds
+    return deformation_gradient(out), d2, invalid, seconds
