@@ -107,11 +107,18 @@ def _strain_thrusts(sim, reference, wall_x, band):
         import fem_strain
         cur = _snapshot(sim, 0.0)
         import warnings
-        with warnings.catch_warnings():
+        lib_log = logging.getLogger("fem_strain")
+        level = lib_log.level
+        try:
             # inverted elements are expected where grains roll past each other; the
-            # flagged particles get NaN/garbage shear that the threshold ignores
-            warnings.simplefilter("ignore", fem_strain.StrainWarning)
-            res = fem_strain.compute_strain(reference, cur, method="fem", fields=("shear_max",))
+            # flagged particles get shear values the threshold ignores, so the
+            # library's warning (and its log record) would only be noise here
+            lib_log.setLevel(logging.ERROR)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", fem_strain.StrainWarning)
+                res = fem_strain.compute_strain(reference, cur, method="fem", fields=("shear_max",))
+        finally:
+            lib_log.setLevel(level)
         shear = np.asarray(res["shear_max"], dtype=np.float64)
         ids = np.asarray(res.ids)
         # align with the current rows by id
