@@ -89,6 +89,25 @@ the beads at their stable angle.  Not calibrated: the peak-to-stable
 softening (a biaxial test would be needed) and the stiffness, which only has
 to keep overlaps small.
 
+Measured (defaults, seed 1, full size: 15,478 disks, 25,858 bonds, solid
+fraction 0.775; ``dem run sandbox --out DIR``)
+-------------------------------------------------------------------------
+=============  =========  ==========  ==================  ===================
+shortening     slope      wedge       forward thrusts     paper (PFC2D)
+=============  =========  ==========  ==================  ===================
+0 (reference)  9.9 deg    9.5 cm      0
+2 cm           10.8 deg   11.3 cm     0 (a fold, no step)  15 deg, pop-up 8 cm
+6 cm           10.2 deg   17.0 cm     1                    21 deg
+10 cm          12.0 deg   19.4 cm     3, 3.6 cm apart      18 deg, 4, ~3 cm
+=============  =========  ==========  ==================  ===================
+
+(wedge = mobile wall minus toe.)  At 10 cm the slope is in the continuum
+codes' range of Buiter et al. (2006, 12-14 deg), below the PFC2D ones
+(20-22 deg), and above the critical taper minimum (5.4 deg); the wedge length
+matches the mass balance (19.5 cm for 13 deg).  Early on the wedge grows by
+folding over a long forelimb rather than by the paper's sharp pop-up.
+Inertial number 1.0e-3 at the start, 0.7e-3 at 10 cm (the wedge thickens).
+
 Quasi-static shortening
 -----------------------
 Wall speed ``shortening.wall_speed`` (m/s) or ``"auto"``: chosen so that the
