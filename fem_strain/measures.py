@@ -21,9 +21,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable, Iterable
 
+import numba
 import numpy as np
 
 from .errors import InputError
+
+_NB = dict(parallel=True, cache=True, nogil=True)
 
 __all__ = [
     "FIELDS",
@@ -49,30 +52,58 @@ def _c(H, i, j):
     return H[:, i, j]
 
 
-def _F(v):
-    H = v["H"]
-    F = H.copy()
-    F[:, 0, 0] += 1.0
-    F[:, 1, 1] += 1.0
+# The three measures every default request needs are single fused passes
+# (numpy would make a temporary per operator: ~5x slower at 1e6 particles).
+@numba.njit(**_NB)
+def _F_kernel(H):
+    F = np.empty_like(H)
+    for n in numba.prange(H.shape[0]):
+        F[n, 0, 0] = H[n, 0, 0] + 1.0
+        F[n, 0, 1] = H[n, 0, 1]
+        F[n, 1, 0] = H[n, 1, 0]
+        F[n, 1, 1] = H[n, 1, 1] + 1.0
     return F
 
 
-def _E(v):
-    H = v["H"]
-    h11, h12, h21, h22 = _c(H, 0, 0), _c(H, 0, 1), _c(H, 1, 0), _c(H, 1, 1)
+@numba.njit(**_NB)
+def _E_kernel(H):
     E = np.empty_like(H)
-    E[:, 0, 0] = h11 + 0.5 * (h11 * h11 + h21 * h21)
-    E[:, 1, 1] = h22 + 0.5 * (h12 * h12 + h22 * h22)
-    E[:, 0, 1] = 0.5 * (h12 + h21 + h11 * h12 + h21 * h22)
-    E[:, 1, 0] = E[:, 0, 1]
+    for n in numba.prange(H.shape[0]):
+        h11 = H[n, 0, 0]
+        h12 = H[n, 0, 1]
+        h21 = H[n, 1, 0]
+        h22 = H[n, 1, 1]
+        E[n, 0, 0] = h11 + 0.5 * (h11 * h11 + h21 * h21)
+        E[n, 1, 1] = h22 + 0.5 * (h12 * h12 + h22 * h22)
+        e12 = 0.5 * (h12 + h21 + h11 * h12 + h21 * h22)
+        E[n, 0, 1] = e12
+        E[n, 1, 0] = e12
     return E
 
 
+@numba.njit(**_NB)
+def _J_kernel(H):
+    J = np.empty(H.shape[0])
+    for n in numba.prange(H.shape[0]):
+        h11 = H[n, 0, 0]
+        h12 = H[n, 0, 1]
+        h21 = H[n, 1, 0]
+        h22 = H[n, 1, 1]
+        # 1 + tr H + det H: keeps the digits of a tiny volume change
+        J[n] = 1.0 + (h11 + h22) + (h11 * h22 - h12 * h21)
+    return J
+
+
+def _F(v):
+    return _F_kernel(np.ascontiguousarray(v["H"]))
+
+
+def _E(v):
+    return _E_kernel(np.ascontiguousarray(v["H"]))
+
+
 def _J(v):
-    H = v["H"]
-    h11, h12, h21, h22 = _c(H, 0, 0), _c(H, 0, 1), _c(H, 1, 0), _c(H, 1, 1)
-    # 1 + tr H + det H: keeps the digits of a tiny volume change
-    return 1.0 + (h11 + h22) + (h11 * h22 - h12 * h21)
+    return _J_kernel(np.ascontiguousarray(v["H"]))
 
 
 def _half_diff(v):

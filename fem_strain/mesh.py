@@ -43,19 +43,22 @@ _NB = dict(cache=True, nogil=True)
 
 
 def morton_order(points: np.ndarray, bits: int = 16) -> np.ndarray:
-    """Permutation (N,) sorting ``points`` (N, 2) along a Z-order curve."""
+    """Permutation (N,) int64 sorting ``points`` (N, 2) along a Z-order curve."""
+    from .delaunay import _argsort_nonneg  # the package's one radix sort
+
     lo = points.min(axis=0)
     span = float(np.max(points.max(axis=0) - lo)) or 1.0
-    q = ((points - lo) / span * ((1 << bits) - 1)).astype(np.uint64)
-    return np.argsort(_interleave(q[:, 0], q[:, 1]), kind="stable")
+    # codes < 2**32 are exact as float64, which the radix sort takes
+    codes = _morton_codes(points, lo[0], lo[1], ((1 << bits) - 1) / span)
+    return _argsort_nonneg(codes).astype(np.int64)
 
 
-@numba.njit(**_NB)
-def _interleave(a, b):
-    out = np.empty(a.shape[0], dtype=np.uint64)
-    for i in range(a.shape[0]):
-        x = a[i]
-        y = b[i]
+@numba.njit(parallel=True, **_NB)
+def _morton_codes(P, x0, y0, scale):
+    out = np.empty(P.shape[0], dtype=np.float64)
+    for i in numba.prange(P.shape[0]):
+        x = np.uint64((P[i, 0] - x0) * scale)
+        y = np.uint64((P[i, 1] - y0) * scale)
         x = (x | (x << np.uint64(8))) & np.uint64(0x00FF00FF)
         x = (x | (x << np.uint64(4))) & np.uint64(0x0F0F0F0F)
         x = (x | (x << np.uint64(2))) & np.uint64(0x33333333)
@@ -64,7 +67,16 @@ def _interleave(a, b):
         y = (y | (y << np.uint64(4))) & np.uint64(0x0F0F0F0F)
         y = (y | (y << np.uint64(2))) & np.uint64(0x33333333)
         y = (y | (y << np.uint64(1))) & np.uint64(0x55555555)
-        out[i] = x | (y << np.uint64(1))
+        out[i] = np.float64(x | (y << np.uint64(1)))
+    return out
+
+
+@numba.njit(parallel=True, **_NB)
+def _gather_rows(order, tri):
+    out = np.empty_like(tri)
+    for t in numba.prange(tri.shape[0]):
+        for k in range(3):
+            out[t, k] = order[tri[t, k]]
     return out
 
 
@@ -85,6 +97,47 @@ def node_triangles(tri, n_nodes):
             idx[fill[v]] = t
             fill[v] += 1
     return counts, idx
+
+
+@numba.njit(**_NB)
+def _order_by_first_vertex(tri, keep, n_nodes):
+    """Kept triangles, reordered by their smallest vertex index (counting sort, O(M)).
+
+    The vertices are in Z-order, so this puts neighbouring triangles next to each
+    other in memory; the sweep of the Delaunay leaves them in insertion order,
+    which made every node-by-node kernel wait on cache misses.
+    """
+    counts = np.zeros(n_nodes + 1, dtype=np.int64)
+    m = 0
+    for t in range(tri.shape[0]):
+        if keep[t]:
+            counts[min(tri[t, 0], min(tri[t, 1], tri[t, 2])) + 1] += 1
+            m += 1
+    for i in range(n_nodes):
+        counts[i + 1] += counts[i]
+    out = np.empty((m, 3), dtype=np.int64)
+    src = np.empty(m, dtype=np.int64)
+    for t in range(tri.shape[0]):
+        if keep[t]:
+            v = min(tri[t, 0], min(tri[t, 1], tri[t, 2]))
+            k = counts[v]
+            counts[v] += 1
+            out[k, 0] = tri[t, 0]
+            out[k, 1] = tri[t, 1]
+            out[k, 2] = tri[t, 2]
+            src[k] = t
+    return out, src
+
+
+@numba.njit(parallel=True, **_NB)
+def _keep_triangles(X, tri, h_node, alpha, max_edge):
+    """The filter in one pass: (keep (M,) bool, signed area (M,))."""
+    R, L, A = _triangle_geometry(X, tri)
+    keep = np.empty(tri.shape[0], dtype=np.bool_)
+    for t in numba.prange(tri.shape[0]):
+        h = (h_node[tri[t, 0]] + h_node[tri[t, 1]] + h_node[tri[t, 2]]) / 3.0
+        keep[t] = A[t] > 0.0 and R[t] <= alpha * h and L[t] <= max_edge * h
+    return keep, A
 
 
 @numba.njit(parallel=True, **_NB)
@@ -191,7 +244,7 @@ class ReferenceMesh:
 
     def triangles_original(self) -> np.ndarray:
         """(M, 3) triangles indexed in the original (unsorted) order."""
-        return self.order[self.triangles]
+        return _gather_rows(self.order, self.triangles)
 
     def to_skfem(self):
         """``skfem.MeshTri`` on the sorted points (vertices without a triangle included)."""
@@ -251,18 +304,14 @@ def build_mesh(
 
     t0 = time.perf_counter()
     tri = np.ascontiguousarray(tri, dtype=np.int64)
-    R, L, A = _triangle_geometry(P, tri)
     if radius is not None:
         h_node = 2.0 * np.asarray(radius, dtype=np.float64)[order]
     else:
         ip, ix = node_triangles(tri, n)
         h_node = _edge_spacing(P, tri, ip, ix)
-    h_tri = h_node[tri].mean(axis=1)
-    keep = (A > 0) & (R <= alpha * h_tri)
-    if max_edge is not None:
-        keep &= L <= max_edge * h_tri
-    kept = np.ascontiguousarray(tri[keep])
-    area = A[keep]
+    keep, A = _keep_triangles(P, tri, h_node, alpha, np.inf if max_edge is None else max_edge)
+    kept, src = _order_by_first_vertex(tri, keep, n)
+    area = A[src]
     indptr, node_tris = node_triangles(kept, n)
     has_element = np.diff(indptr) > 0
     timings["filter"] = time.perf_counter() - t0

@@ -147,46 +147,72 @@ def _cholesky_solve(G, r, k, L, y):
 
 
 @numba.njit(parallel=True, **_NB)
-def node_neighbours(tri, indptr, node_tris):
-    """CSR of the distinct mesh neighbours of each node: (nb_ptr (N+1,), nb_idx)."""
+def _fans(tri, indptr, node_tris):
+    """For each (node, incident triangle) of the CSR: the next and previous vertex (CCW)."""
     n = indptr.shape[0] - 1
-    counts = np.zeros(n + 1, dtype=np.int64)
+    nxt = np.empty(node_tris.shape[0], dtype=np.int64)
+    prv = np.empty(node_tris.shape[0], dtype=np.int64)
     for i in numba.prange(n):
-        buf = np.empty(64, dtype=np.int64)
-        c = 0
         for p in range(indptr[i], indptr[i + 1]):
             t = node_tris[p]
-            for k in range(3):
-                v = tri[t, k]
-                if v == i:
-                    continue
-                seen = False
-                for q in range(c):
-                    if buf[q] == v:
-                        seen = True
-                        break
-                if not seen and c < 64:
-                    buf[c] = v
-                    c += 1
+            a = tri[t, 0]
+            b = tri[t, 1]
+            c = tri[t, 2]
+            if a == i:
+                nxt[p] = b
+                prv[p] = c
+            elif b == i:
+                nxt[p] = c
+                prv[p] = a
+            else:
+                nxt[p] = a
+                prv[p] = b
+    return nxt, prv
+
+
+@numba.njit(**_NB)
+def _extra_prev(p, lo, hi, nxt, prv):
+    """True if prv[p] is not among nxt[lo:hi] (a boundary neighbour)."""
+    v = prv[p]
+    for q in range(lo, hi):
+        if nxt[q] == v:
+            return False
+    return True
+
+
+@numba.njit(parallel=True, **_NB)
+def node_neighbours(tri, indptr, node_tris):
+    """CSR of the distinct mesh neighbours of each node: (nb_ptr (N+1,), nb_idx).
+
+    In a planar triangulation with consistently oriented (CCW) triangles each
+    directed edge i -> j belongs to at most one triangle, so the "next"
+    vertices of i's triangles are already distinct; a "previous" vertex adds a
+    neighbour only on the boundary of the fan. No allocation, no set.
+    """
+    n = indptr.shape[0] - 1
+    nxt, prv = _fans(tri, indptr, node_tris)
+    counts = np.zeros(n + 1, dtype=np.int64)
+    for i in numba.prange(n):
+        lo = indptr[i]
+        hi = indptr[i + 1]
+        c = hi - lo
+        for p in range(lo, hi):
+            if _extra_prev(p, lo, hi, nxt, prv):
+                c += 1
         counts[i + 1] = c
     ptr = np.cumsum(counts)
     idx = np.empty(ptr[n], dtype=np.int64)
     for i in numba.prange(n):
+        lo = indptr[i]
+        hi = indptr[i + 1]
         c = ptr[i]
-        for p in range(indptr[i], indptr[i + 1]):
-            t = node_tris[p]
-            for k in range(3):
-                v = tri[t, k]
-                if v == i:
-                    continue
-                seen = False
-                for q in range(ptr[i], c):
-                    if idx[q] == v:
-                        seen = True
-                        break
-                if not seen and c < ptr[i + 1]:
-                    idx[c] = v
-                    c += 1
+        for p in range(lo, hi):
+            idx[c] = nxt[p]
+            c += 1
+        for p in range(lo, hi):
+            if _extra_prev(p, lo, hi, nxt, prv):
+                idx[c] = prv[p]
+                c += 1
     return ptr, idx
 
 
