@@ -11,7 +11,11 @@ difference grid, or local least squares.
 >>> res = fem_strain.compute_strain(ref, cur, fields=("E12", "J", "distortion"))
 >>> res["J"].shape, res.flags["no_element"].sum()
 """
+import logging as _logging
 import os as _os
+
+# a library logs, the application decides where it goes (no "last resort" stderr output)
+_logging.getLogger(__name__).addHandler(_logging.NullHandler())
 
 # numba's OpenMP workers spin while idle by default; on a shared 2-core machine
 # that made a 1e3-particle FD call 100x slower (124 ms vs 1.4 ms). Set before

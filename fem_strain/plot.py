@@ -67,8 +67,11 @@ def _draw(ax, result, name, configuration, fig, cmap=None, title=None):
 
 
 def plot_field(result, name: str, path_or_file, *, configuration: str = "current", title=None,
-               cmap=None, figsize=(8.0, 4.0), dpi: int = 130):
-    """Write a PNG map of scalar field ``name`` of a StrainResult to a path or binary file."""
+               cmap=None, figsize=None, dpi: int = 130):
+    """Write a PNG map of scalar field ``name`` of a StrainResult to a path or binary file.
+
+    figsize: inches; by default sized to the aspect ratio of the particle cloud.
+    """
     return plot_fields(result, (name,), path_or_file, configuration=configuration, title=title,
                        cmap=cmap, figsize=figsize, dpi=dpi)
 
@@ -92,7 +95,8 @@ def plot_fields(result, names, path_or_file, *, configuration: str = "current", 
     span = np.ptp(pos, axis=0) + 1e-300
     aspect = float(np.clip(span[1] / span[0], 0.15, 2.0))
     if figsize is None:
-        figsize = (5.5 * ncols, (4.6 * aspect + 0.9) * nrows)
+        width = 9.0 if ncols == 1 else 5.5 * ncols
+        figsize = (width, (0.85 * width / ncols * aspect + 0.9) * nrows)
     fig = Figure(figsize=figsize, dpi=dpi, layout="constrained")
     for k, name in enumerate(names):
         ax = fig.add_subplot(nrows, ncols, k + 1)
