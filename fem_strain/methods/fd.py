@@ -98,7 +98,8 @@ def make_grid(X, h=None, shape=None):
             if ext[d] < h:  # a strip thinner than one cell: widen it to one cell
                 lo[d] -= 0.5 * (h - ext[d])
                 ext[d] = h
-            n_pts.append(max(2, int(round(ext[d] / h)) + 1))
+            # capped before int(): a spacing of 1e-308 would overflow to inf
+            n_pts.append(max(2, int(min(round(ext[d] / max(h, 1e-300)), 1e12)) + 1))
         nx, ny = n_pts
         if nx * ny > _MAX_NODES:
             raise InputError(
