@@ -54,6 +54,21 @@ def _print_summary(result, file=None):
         print(f"{name:<12}{s['min']:>13.5g}{s['median']:>13.5g}{s['max']:>13.5g}{s['mean']:>13.5g}", file=file)
 
 
+def _warm_up(method):
+    """Run the kernels once on a tiny cloud so reported timings exclude numba's one-time compilation."""
+    from . import compute_strain
+    from .benchmark import make_layout
+
+    print("loading the numba kernels (compiled on first use, about a minute once; cached afterwards)...",
+          file=sys.stderr, flush=True)
+    t0 = time.perf_counter()
+    small = make_layout("packing", 200, seed=0)
+    compute_strain(small.positions, small.positions * 1.01, method=method, warn=False)
+    dt = time.perf_counter() - t0
+    if dt > 2.0:
+        print(f"kernels compiled in {dt:.0f} s (cached for later runs)", file=sys.stderr)
+
+
 def cmd_demo(args) -> int:
     from . import compute_strain
     from .benchmark import exact_fields, field_errors, get_deformation, make_layout
@@ -62,6 +77,7 @@ def cmd_demo(args) -> int:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    _warm_up(args.method)
     t0 = time.perf_counter()
     layout = make_layout(args.layout, args.n, seed=args.seed)
     deformation = get_deformation(args.deformation)
