@@ -59,6 +59,8 @@ NUMBA_OPTS = dict(cache=True, fastmath=False, nogil=True, error_model="numpy", b
 #: parallel kernels (prange); DEM_PARALLEL=0 gives a serial build
 PARALLEL = os.environ.get("DEM_PARALLEL", "1") != "0"
 NUMBA_PAR_OPTS = dict(NUMBA_OPTS, parallel=PARALLEL)
+# small per-contact / per-row helpers shared by serial and parallel twins
+INLINE = dict(NUMBA_OPTS, inline="always")
 
 DT_SAFETY = 0.2
 DT_LIMIT_FACTOR = 2.0

@@ -45,9 +45,8 @@ import math
 
 from numba import njit
 
-from .config import NUMBA_OPTS
+from .config import INLINE, NUMBA_OPTS
 
-INLINE = dict(NUMBA_OPTS, inline="always")
 
 
 @njit(**INLINE)

@@ -22,10 +22,9 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from .config import NUMBA_OPTS, NUMBA_PAR_OPTS
+from .config import INLINE, NUMBA_OPTS, NUMBA_PAR_OPTS
 from .contact import bond_force, dashpot, rolling_torque, tangential_force
 
-INLINE = dict(NUMBA_OPTS, inline="always")
 
 
 @njit(**INLINE)

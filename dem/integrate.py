@@ -23,11 +23,10 @@ from numba import njit, prange
 
 from fem_strain.errors import InputError
 
-from .config import DT_LIMIT_FACTOR, DT_SAFETY, NUMBA_OPTS, NUMBA_PAR_OPTS
+from .config import DT_LIMIT_FACTOR, DT_SAFETY, INLINE, NUMBA_OPTS, NUMBA_PAR_OPTS
 from .forces import (bond_forces, bond_forces_serial, gather, pair_forces, pair_forces_rolling,
                      pair_forces_rolling_serial, pair_forces_serial, wall_contacts)
 
-INLINE = dict(NUMBA_OPTS, inline="always")
 
 
 def critical_time_step(mass, kn) -> float:

@@ -31,7 +31,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from .config import NUMBA_OPTS, NUMBA_PAR_OPTS
+from .config import INLINE, NUMBA_OPTS, NUMBA_PAR_OPTS
 
 
 @njit(**NUMBA_OPTS)
@@ -67,6 +67,44 @@ def cell_sort(pos, xmin, ymin, inv_cell, ncx, ncy):
     return order, counts, sorted_cell
 
 
+@njit(**INLINE)
+def _half_row(i, pos, radius, cell, cell_start, ncx, ncy, skin, cap, nbr, count):
+    """Neighbours j > i of particle i in its own and the 4 forward cells; writes row i."""
+    c = cell[i]
+    cx = c % ncx
+    cy = c // ncx
+    xi = pos[i, 0]
+    yi = pos[i, 1]
+    ri = radius[i] + skin
+    cnt = 0
+    for s in range(5):
+        if s == 0:
+            nx, ny = cx, cy
+        elif s == 1:
+            nx, ny = cx + 1, cy
+        elif s == 2:
+            nx, ny = cx - 1, cy + 1
+        elif s == 3:
+            nx, ny = cx, cy + 1
+        else:
+            nx, ny = cx + 1, cy + 1
+        if nx < 0 or nx >= ncx or ny >= ncy:
+            continue
+        cc = ny * ncx + nx
+        j0 = cell_start[cc]
+        if s == 0:
+            j0 = i + 1
+        for j in range(j0, cell_start[cc + 1]):
+            dx = pos[j, 0] - xi
+            dy = pos[j, 1] - yi
+            cut = ri + radius[j]
+            if dx * dx + dy * dy < cut * cut:
+                if cnt < cap:
+                    nbr[i, cnt] = j
+                cnt += 1
+    count[i] = cnt
+
+
 @njit(**NUMBA_OPTS)
 def build_half_list(pos, radius, cell, cell_start, ncx, ncy, skin, cap):
     """Half Verlet list of cell-sorted particles.
@@ -79,89 +117,18 @@ def build_half_list(pos, radius, cell, cell_start, ncx, ncy, skin, cap):
     nbr = np.empty((n, cap), np.int64)
     count = np.zeros(n, np.int64)
     for i in range(n):
-        c = cell[i]
-        cx = c % ncx
-        cy = c // ncx
-        xi = pos[i, 0]
-        yi = pos[i, 1]
-        ri = radius[i] + skin
-        cnt = 0
-        for s in range(5):
-            if s == 0:
-                nx, ny = cx, cy
-            elif s == 1:
-                nx, ny = cx + 1, cy
-            elif s == 2:
-                nx, ny = cx - 1, cy + 1
-            elif s == 3:
-                nx, ny = cx, cy + 1
-            else:
-                nx, ny = cx + 1, cy + 1
-            if nx < 0 or nx >= ncx or ny >= ncy:
-                continue
-            cc = ny * ncx + nx
-            j0 = cell_start[cc]
-            if s == 0:
-                j0 = i + 1
-            for j in range(j0, cell_start[cc + 1]):
-                dx = pos[j, 0] - xi
-                dy = pos[j, 1] - yi
-                cut = ri + radius[j]
-                if dx * dx + dy * dy < cut * cut:
-                    if cnt < cap:
-                        nbr[i, cnt] = j
-                    cnt += 1
-        count[i] = cnt
+        _half_row(i, pos, radius, cell, cell_start, ncx, ncy, skin, cap, nbr, count)
     return nbr, count
 
 
 @njit(**NUMBA_PAR_OPTS)
 def build_half_list_parallel(pos, radius, cell, cell_start, ncx, ncy, skin, cap):
-    """Parallel twin of ``build_half_list`` (each particle writes its own row).
-
-    Half Verlet list of cell-sorted particles.
-
-    pos (N, 2), radius (N,), cell (N,) cell of each (sorted) particle,
-    cell_start (ncell+1,).  Returns nbr (N, cap) int64 and count (N,) int64
-    (count may exceed cap: overflow).
-    """
+    """Parallel twin of ``build_half_list`` (each particle writes its own row)."""
     n = pos.shape[0]
     nbr = np.empty((n, cap), np.int64)
     count = np.zeros(n, np.int64)
     for i in prange(n):
-        c = cell[i]
-        cx = c % ncx
-        cy = c // ncx
-        xi = pos[i, 0]
-        yi = pos[i, 1]
-        ri = radius[i] + skin
-        cnt = 0
-        for s in range(5):
-            if s == 0:
-                nx, ny = cx, cy
-            elif s == 1:
-                nx, ny = cx + 1, cy
-            elif s == 2:
-                nx, ny = cx - 1, cy + 1
-            elif s == 3:
-                nx, ny = cx, cy + 1
-            else:
-                nx, ny = cx + 1, cy + 1
-            if nx < 0 or nx >= ncx or ny >= ncy:
-                continue
-            cc = ny * ncx + nx
-            j0 = cell_start[cc]
-            if s == 0:
-                j0 = i + 1
-            for j in range(j0, cell_start[cc + 1]):
-                dx = pos[j, 0] - xi
-                dy = pos[j, 1] - yi
-                cut = ri + radius[j]
-                if dx * dx + dy * dy < cut * cut:
-                    if cnt < cap:
-                        nbr[i, cnt] = j
-                    cnt += 1
-        count[i] = cnt
+        _half_row(i, pos, radius, cell, cell_start, ncx, ncy, skin, cap, nbr, count)
     return nbr, count
 
 
