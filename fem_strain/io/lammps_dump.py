@@ -63,7 +63,8 @@ import numpy as np
 from .._atomic import atomic_path
 from ..errors import InputError, ReadError
 from ..snapshot import Snapshot
-from ._text import LineReader, check_ids, column_values, format_rows, open_write, parse_block, show, AttrNames
+from ._fastdump import parse_table
+from ._text import LineReader, check_ids, column_values, format_rows, open_write, show, AttrNames
 
 NAME = "lammps-dump"
 _BASE = [".dump", ".lammpstrj", ".atom", ".liggghts"]
@@ -241,7 +242,7 @@ def _snapshot(f: _Frame, lr: LineReader) -> Snapshot:
             raise lr.error("'ITEM: ATOMS' names no columns and the layout is not the old "
                            "'id type xs ys zs [ix iy iz]'", f.atoms_line)
     what = " ".join(names)
-    table = parse_block(f.block, n, len(names), lr, f.atoms_line + 1, None, what)
+    table = parse_table(f.block, n, len(names), lr, f.atoms_line + 1, what)
 
     cols: dict[str, np.ndarray] = {}
     for j, name in enumerate(names):
