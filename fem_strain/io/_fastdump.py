@@ -238,8 +238,8 @@ def _parse_token(buf, i, end, pow10, exact10):
 @numba.njit(**_NB)
 def _parse_rows(buf, start, end, row0, out, status, pow10, exact10):
     """Parse the lines in ``buf[start:end]`` into ``out[row0:]``; returns the rows seen."""
-    ncols = out.shape[1]
-    nrows = out.shape[0]
+    ncols = out.shape[0]
+    nrows = out.shape[1]
     row = row0
     i = start
     while i < end:
@@ -259,7 +259,7 @@ def _parse_rows(buf, start, end, row0, out, status, pow10, exact10):
             if not ok:
                 st = _ODD
                 break
-            out[row, col] = v
+            out[col, row] = v
             col += 1
         if st == _OK and col != ncols:
             st = _BAD  # too few numbers (an empty line too: np.loadtxt would skip it)
@@ -285,7 +285,7 @@ def _count_lines(buf, start, end):
 
 @numba.njit(parallel=True, **_NB)
 def parse_table_kernel(buf, nrows, ncols, nchunks, pow10, exact10):
-    """Parse ``nrows`` lines of ``ncols`` numbers; (table, row status, total line count)."""
+    """Parse ``nrows`` lines of ``ncols`` numbers; (table (ncols, nrows), row status, line count)."""
     size = buf.shape[0]
     bounds = np.empty(nchunks + 1, dtype=np.int64)
     bounds[0] = 0
@@ -301,7 +301,7 @@ def parse_table_kernel(buf, nrows, ncols, nchunks, pow10, exact10):
     first = np.zeros(nchunks + 1, dtype=np.int64)
     for k in range(nchunks):
         first[k + 1] = first[k] + counts[k]
-    out = np.empty((nrows, ncols), dtype=np.float64)
+    out = np.empty((ncols, nrows), dtype=np.float64)  # column-major: each column contiguous
     status = np.zeros(nrows, dtype=np.uint8)
     if first[nchunks] != nrows:
         return out, status, first[nchunks]
@@ -326,7 +326,8 @@ def parse_table(block: bytes, nrows: int, ncols: int, reader, first_line: int, w
     if nrows == 0 or ncols == 0:
         return parse_block(block, nrows, ncols, reader, first_line, None, what)
     buf = np.frombuffer(block, dtype=np.uint8)
-    table, status, nlines = parse_table_kernel(buf, nrows, ncols, _nchunks(len(block)), _POW10, _EXACT10)
+    columns, status, nlines = parse_table_kernel(buf, nrows, ncols, _nchunks(len(block)), _POW10, _EXACT10)
+    table = columns.T  # (nrows, ncols) view whose columns are contiguous (cheap to take apart)
     if nlines != nrows or (status == _BAD).any():
         return parse_block(block, nrows, ncols, reader, first_line, None, what)
     odd = np.flatnonzero(status == _ODD)
