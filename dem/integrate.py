@@ -24,9 +24,16 @@ from numba import njit, prange
 from fem_strain.errors import InputError
 
 from .config import DT_LIMIT_FACTOR, DT_SAFETY, INLINE, NUMBA_OPTS, NUMBA_PAR_OPTS
-from .forces import (bond_forces, bond_forces_serial, gather, pair_forces, pair_forces_rolling,
-                     pair_forces_rolling_serial, pair_forces_serial, wall_contacts)
-
+from .forces import (
+    bond_forces,
+    bond_forces_serial,
+    gather,
+    pair_forces,
+    pair_forces_rolling,
+    pair_forces_rolling_serial,
+    pair_forces_serial,
+    wall_contacts,
+)
 
 
 def critical_time_step(mass, kn) -> float:
@@ -175,16 +182,13 @@ def update_serial(pos, vel, omega, radius, mass, inv_mass, inv_inertia, material
 
 
 @njit(**NUMBA_OPTS)
-def advance(n_steps, step0, parallel, rolling, has_bonds,
-            pos, vel, omega, radius, mass, inv_mass, inv_inertia, material, nmat,
-            start, pj, rev_start, rev_k, xi, theta,
-            kn_t, ks_t, mu_t, beta_t, mur_t, fx, fy, ti, tj,
-            bstart, bj, brev_start, brev_k, d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t,
-            bfx, bfy, bti, btj, break_step, break_mode, break_x, break_y,
-            has_walls, near, wp0, wp1, wvel, wkn_t, wks_t, wmu_t, wbeta_t, wmur_t, xi_w, theta_w,
-            gx, gy, alpha, dt, time, pos_ref, vlim2, chunk, maxd2, bad,
-            wall_speed, wall_travel, half_skin):
+def advance(n_steps, step0, time, wall_travel, particles, contacts, tables, bonds, walls, params):
     """Run up to ``n_steps`` steps without returning to Python.
+
+    The groups are the named structures of ``dem.kernel_args`` (check them with
+    ``check_groups`` first: a wrong type would compile a new specialisation);
+    particle arrays, contact/bond/wall history and the walls' positions are
+    updated in place.
 
     The loop stops early after a step that (a) produced a bad particle, (b)
     broke bonds (so the caller records them), or (c) invalidated the neighbour
@@ -198,57 +202,63 @@ def advance(n_steps, step0, parallel, rolling, has_bonds,
     last step, rebuild needed, number of bond-kernel calls); the caller
     refreshes the near-wall flags when wall_travel > half_skin.
     """
+    p, c, t, b, w, s = particles, contacts, tables, bonds, walls, params
+    pos, vel, omega, radius, mass, material = p.pos, p.vel, p.omega, p.radius, p.mass, p.material
+    nmat, dt, rolling, parallel, has_bonds = t.nmat, s.dt, s.rolling, s.parallel, s.has_bonds
+    half_skin = s.half_skin
     half2 = half_skin * half_skin
-    nw = wp0.shape[0]
+    nw = w.p0.shape[0]
     bond_calls = 0
-    for s in range(n_steps):
+    for k in range(n_steps):
         if rolling:
             if parallel:
-                pair_forces_rolling(pos, vel, omega, radius, mass, material, nmat, start, pj,
-                                    kn_t, ks_t, mu_t, beta_t, mur_t, dt, xi, theta, fx, fy, ti, tj)
+                pair_forces_rolling(pos, vel, omega, radius, mass, material, nmat, c.start, c.pj,
+                                    t.kn, t.ks, t.mu, t.beta, t.mur, dt, c.xi, c.theta, c.fx, c.fy, c.ti, c.tj)
             else:
-                pair_forces_rolling_serial(pos, vel, omega, radius, mass, material, nmat, start, pj,
-                                           kn_t, ks_t, mu_t, beta_t, mur_t, dt, xi, theta, fx, fy, ti, tj)
+                pair_forces_rolling_serial(pos, vel, omega, radius, mass, material, nmat, c.start, c.pj,
+                                           t.kn, t.ks, t.mu, t.beta, t.mur, dt, c.xi, c.theta,
+                                           c.fx, c.fy, c.ti, c.tj)
         else:
             if parallel:
-                pair_forces(pos, vel, omega, radius, mass, material, nmat, start, pj,
-                            kn_t, ks_t, mu_t, beta_t, dt, xi, fx, fy, ti, tj)
+                pair_forces(pos, vel, omega, radius, mass, material, nmat, c.start, c.pj,
+                            t.kn, t.ks, t.mu, t.beta, dt, c.xi, c.fx, c.fy, c.ti, c.tj)
             else:
-                pair_forces_serial(pos, vel, omega, radius, mass, material, nmat, start, pj,
-                                   kn_t, ks_t, mu_t, beta_t, dt, xi, fx, fy, ti, tj)
+                pair_forces_serial(pos, vel, omega, radius, mass, material, nmat, c.start, c.pj,
+                                   t.kn, t.ks, t.mu, t.beta, dt, c.xi, c.fx, c.fy, c.ti, c.tj)
         nbroken = 0
         if has_bonds:
             bond_calls += 1
             if parallel:
-                nbroken = bond_forces(pos, vel, omega, radius, mass, material, nmat, bstart, bj,
-                                      d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, beta_t, dt, step0 + s + 1,
-                                      bfx, bfy, bti, btj, break_step, break_mode, break_x, break_y)
+                nbroken = bond_forces(pos, vel, omega, radius, mass, material, nmat, b.start, b.bj,
+                                      b.d0, b.xi, b.intact, b.kn, b.ks, b.sn, b.ss, t.beta, dt, step0 + k + 1,
+                                      b.fx, b.fy, b.ti, b.tj, b.break_step, b.break_mode, b.break_x, b.break_y)
             else:
-                nbroken = bond_forces_serial(pos, vel, omega, radius, mass, material, nmat, bstart, bj,
-                                             d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, beta_t, dt,
-                                             step0 + s + 1, bfx, bfy, bti, btj, break_step, break_mode,
-                                             break_x, break_y)
+                nbroken = bond_forces_serial(pos, vel, omega, radius, mass, material, nmat, b.start, b.bj,
+                                             b.d0, b.xi, b.intact, b.kn, b.ks, b.sn, b.ss, t.beta, dt,
+                                             step0 + k + 1, b.fx, b.fy, b.ti, b.tj, b.break_step,
+                                             b.break_mode, b.break_x, b.break_y)
         if parallel:
-            md2, b = update(pos, vel, omega, radius, mass, inv_mass, inv_inertia, material, nmat,
-                            start, rev_start, rev_k, fx, fy, ti, tj,
-                            has_bonds, bstart, brev_start, brev_k, bfx, bfy, bti, btj,
-                            has_walls, near, wp0, wp1, wvel, wkn_t, wks_t, wmu_t, wbeta_t, wmur_t,
-                            xi_w, theta_w, rolling, gx, gy, alpha, dt, pos_ref, vlim2, chunk, maxd2, bad)
+            md2, bad = update(pos, vel, omega, radius, mass, p.inv_mass, p.inv_inertia, material, nmat,
+                              c.start, c.rev_start, c.rev_k, c.fx, c.fy, c.ti, c.tj,
+                              has_bonds, b.start, b.rev_start, b.rev_k, b.fx, b.fy, b.ti, b.tj,
+                              s.has_walls, c.near, w.p0, w.p1, w.vel, w.kn, w.ks, w.mu, w.beta, w.mur,
+                              w.xi, w.theta, rolling, s.gx, s.gy, s.alpha, dt, c.pos_ref, s.vlim2, s.chunk,
+                              c.maxd2, c.bad)
         else:
-            md2, b = update_serial(pos, vel, omega, radius, mass, inv_mass, inv_inertia, material, nmat,
-                                   start, rev_start, rev_k, fx, fy, ti, tj,
-                                   has_bonds, bstart, brev_start, brev_k, bfx, bfy, bti, btj,
-                                   has_walls, near, wp0, wp1, wvel, wkn_t, wks_t, wmu_t, wbeta_t, wmur_t,
-                                   xi_w, theta_w, rolling, gx, gy, alpha, dt, pos_ref, vlim2, chunk,
-                                   maxd2, bad)
-        if wall_speed > 0.0:
-            for w in range(nw):
-                for c in range(2):
-                    dx = wvel[w, c] * dt
-                    wp0[w, c] += dx
-                    wp1[w, c] += dx
-            wall_travel += wall_speed * dt
+            md2, bad = update_serial(pos, vel, omega, radius, mass, p.inv_mass, p.inv_inertia, material, nmat,
+                                     c.start, c.rev_start, c.rev_k, c.fx, c.fy, c.ti, c.tj,
+                                     has_bonds, b.start, b.rev_start, b.rev_k, b.fx, b.fy, b.ti, b.tj,
+                                     s.has_walls, c.near, w.p0, w.p1, w.vel, w.kn, w.ks, w.mu, w.beta, w.mur,
+                                     w.xi, w.theta, rolling, s.gx, s.gy, s.alpha, dt, c.pos_ref, s.vlim2,
+                                     s.chunk, c.maxd2, c.bad)
+        if s.wall_speed > 0.0:
+            for q in range(nw):
+                for e in range(2):
+                    dx = w.vel[q, e] * dt
+                    w.p0[q, e] += dx
+                    w.p1[q, e] += dx
+            wall_travel += s.wall_speed * dt
         time += dt
-        if b >= 0 or nbroken > 0 or md2 > half2 or wall_travel > half_skin:
-            return s + 1, time, wall_travel, b, nbroken, md2 > half2, bond_calls
+        if bad >= 0 or nbroken > 0 or md2 > half2 or wall_travel > half_skin:
+            return k + 1, time, wall_travel, bad, nbroken, md2 > half2, bond_calls
     return n_steps, time, wall_travel, -1, 0, False, bond_calls

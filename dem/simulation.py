@@ -28,16 +28,23 @@ import logging
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from fem_strain.errors import InputError
 
-from . import neighbors as nbl
-import numba
-
 from . import config
-from .config import (BOND_GAP_TOLERANCE, DT_SAFETY, LOCAL_DAMPING, NEIGHBOR_CAPACITY,
-                     REDUCE_CHUNK, RUNAWAY_FRACTION, SKIN_FRACTION)
+from . import kernel_args as ka
+from . import neighbors as nbl
+from .config import (
+    BOND_GAP_TOLERANCE,
+    DT_SAFETY,
+    LOCAL_DAMPING,
+    NEIGHBOR_CAPACITY,
+    REDUCE_CHUNK,
+    RUNAWAY_FRACTION,
+    SKIN_FRACTION,
+)
 from .forces import overlap_count
 from .integrate import advance, check_time_step, critical_time_step
 from .materials import MaterialTable
@@ -116,6 +123,17 @@ class Bonds:
         for f in cls.FIELDS:
             setattr(b, f, np.array(d[f], dtype=getattr(b, f).dtype))
         return b
+
+
+def _empty_bonds(n, materials):
+    """Bond group of a run without bonds: empty arrays of the kernel's types
+    (the bond kernel is not called; the update kernel does not read them)."""
+    z = np.zeros(0)
+    zi = np.zeros(0, np.int64)
+    off = np.zeros(n + 1, np.int64)
+    m = materials
+    return ka.BondArrays(off, zi, off, zi, z, z, np.zeros(0, np.bool_), m.bond_kn_flat, m.bond_ks_flat,
+                         m.bond_sn_flat, m.bond_ss_flat, z, z, z, z, zi, np.zeros(0, np.int8), z, z)
 
 
 class Simulation:
@@ -202,7 +220,8 @@ class Simulation:
         self._list_row_of = None   # list row of each current row (None: identity)
         self._need_rebuild = True
         self._wall_travel = 0.0
-        self._args = None
+        self._no_bonds = None        # placeholder bond group of a run without bonds
+        self._checked_groups = None  # the last kernel groups that passed check_groups
         self._refresh_inverse()
 
     # ------------------------------------------------------------------ setup
@@ -233,7 +252,6 @@ class Simulation:
         self._inv_mass = 1.0 / st.mass
         with np.errstate(divide="ignore"):
             self._inv_inertia = np.where(np.isinf(st.inertia), 0.0, 1.0 / st.inertia)
-        self._args = None
 
     # ------------------------------------------------------------ neighbours
     def _rebuild(self):
@@ -283,7 +301,6 @@ class Simulation:
         if self.bonds is not None:
             b = len(self.bonds)
             self._bf = [np.zeros(b) for _ in range(4)]
-        self._args = None
 
     def _reindex_bonds(self, new_of_old):
         """Bond rows after a particle reordering (new_of_old maps old -> new rows)."""
@@ -310,43 +327,47 @@ class Simulation:
         return (config.PARALLEL and self.state.n >= config.PARALLEL_MIN_PARTICLES
                 and numba.get_num_threads() > 1)
 
-    def _build_args(self):
-        """Argument tuple of ``advance``; arrays change only at rebuilds / setters."""
+    def _kernel_groups(self):
+        """The argument groups of ``advance`` (dem/kernel_args.py), built here and
+        only here, from the current arrays and settings at every entry into the
+        compiled loop (nothing to reset when a setting or an array changes), and
+        checked whenever they differ from the last checked ones."""
         st, m, nl, w = self.state, self.materials, self._nl, self.walls
-        nmat = len(m)
+        n = st.n
         fx, fy, ti, tj = self._f
-        theta = nl["theta"]
+        particles = ka.ParticleArrays(st.pos, st.vel, st.omega, st.radius, st.mass, self._inv_mass,
+                                      self._inv_inertia, st.material)
+        contacts = ka.ContactArrays(nl["start"], nl["pj"], nl["rev_start"], nl["rev_k"], nl["xi"],
+                                    nl["theta"], fx, fy, ti, tj, nl["pos_ref"], nl["near"],
+                                    self._maxd2, self._bad)
+        tables = ka.PairTables(len(m), m.kn_flat, m.ks_flat, m.mu_flat, m.beta_flat, m.mur_flat)
         if self.bonds is not None:
             b = self.bonds
-            bfx, bfy, bti, btj = self._bf
-            bonds = (self._bstart, b.bj, self._brev_start, self._brev_k, b.d0, b.xi, b.intact,
-                     m.bond_kn_flat, m.bond_ks_flat, m.bond_sn_flat, m.bond_ss_flat,
-                     bfx, bfy, bti, btj, b.break_step, b.break_mode, b.break_x, b.break_y)
-        else:   # nothing allocated: empty placeholders of the right types
-            z = np.zeros(0)
-            zi = np.zeros(1, np.int64)
-            bonds = (zi, zi[:0], zi, zi[:0], z, z, np.zeros(0, np.bool_), z, z, z, z, z, z, z, z,
-                     zi[:0], np.zeros(0, np.int8), z, z)
-        self._args_a = (self._use_parallel(), self.rolling, self.bonds is not None,
-                        st.pos, st.vel, st.omega, st.radius, st.mass, self._inv_mass, self._inv_inertia,
-                        st.material, nmat, nl["start"], nl["pj"], nl["rev_start"], nl["rev_k"],
-                        nl["xi"], theta, m.kn_flat, m.ks_flat, m.mu_flat, m.beta_flat, m.mur_flat,
-                        fx, fy, ti, tj) + bonds + (
-                        len(w) > 0, nl["near"], w.p0, w.p1, w.velocity, self._wkn, self._wks,
-                        self._wmu, self._wbeta, self._wmur, self._xi_w, self._theta_w,
-                        float(self.gravity[0]), float(self.gravity[1]), self.local_damping, self.dt)
-        self._args_b = (nl["pos_ref"], self.max_speed**2, REDUCE_CHUNK, self._maxd2, self._bad,
-                        self._wall_speed)
-        self._args = True
+            bonds = ka.BondArrays(self._bstart, b.bj, self._brev_start, self._brev_k, b.d0, b.xi, b.intact,
+                                  m.bond_kn_flat, m.bond_ks_flat, m.bond_sn_flat, m.bond_ss_flat,
+                                  *self._bf, b.break_step, b.break_mode, b.break_x, b.break_y)
+        else:
+            bonds = self._no_bonds
+            if bonds is None or bonds.start.shape[0] != n + 1 or bonds.kn.shape[0] != len(m) ** 2:
+                bonds = self._no_bonds = _empty_bonds(n, m)
+        walls = ka.WallArrays(w.p0, w.p1, w.velocity, self._wkn, self._wks, self._wmu, self._wbeta,
+                              self._wmur, self._xi_w, self._theta_w)
+        params = ka.step_params(parallel=self._use_parallel(), rolling=self.rolling,
+                                has_bonds=self.bonds is not None, has_walls=len(w) > 0, gravity=self.gravity,
+                                alpha=self.local_damping, dt=self.dt, max_speed=self.max_speed,
+                                chunk=REDUCE_CHUNK, wall_speed=self._wall_speed, skin=self.skin)
+        groups = (particles, contacts, tables, bonds, walls, params)
+        if not ka.unchanged(groups, self._checked_groups):
+            ka.check_groups(*groups)
+            self._checked_groups = groups
+        return groups
 
     def _advance(self, n):
         """Up to n steps in the compiled loop; returns the number done."""
         if self._need_rebuild:
             self._rebuild()
-        if self._args is None:
-            self._build_args()
         done, self.time, self._wall_travel, bad, nbroken, rebuild, bond_calls = advance(
-            n, self.step, *self._args_a, self.time, *self._args_b, self._wall_travel, 0.5 * self.skin)
+            n, self.step, self.time, self._wall_travel, *self._kernel_groups())
         self.step += done
         self.kernel_calls["pair"] += done
         self.kernel_calls["update"] += done
@@ -444,20 +465,17 @@ class Simulation:
         """Prescribed velocity (m/s) of a wall given by name or index."""
         self.walls.set_velocity(key, velocity)
         self._wall_tables()
-        self._args = None
 
     def wall_velocity(self, key) -> np.ndarray:
         return self.walls.velocity[self.walls.index(key)].copy()
 
     def set_gravity(self, gravity) -> None:
         self.gravity = np.array(gravity, dtype=np.float64).reshape(2)
-        self._args = None
 
     def set_local_damping(self, alpha) -> None:
         if not 0.0 <= alpha < 1.0:
             raise InputError(f"local_damping must be in [0, 1), got {alpha}")
         self.local_damping = float(alpha)
-        self._args = None
 
     def make_bonds(self, mask_or_pairs=None, tolerance: float = BOND_GAP_TOLERANCE) -> int:
         """Bond touching pairs of cohesive particles; returns the number of new bonds.
