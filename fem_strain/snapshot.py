@@ -9,7 +9,15 @@ A :class:`Snapshot` holds, for N particles in 2D:
   (``type``, ``layer``, ``vx``...); names are Python identifiers so that they are
   valid column / point-data names in every file format;
 * ``step`` (int or None), ``time`` (float seconds or None);
-* ``box`` ``(2, 2)`` float64 ``[[xlo, xhi], [ylo, yhi]]`` or None.
+* ``box`` ``(2, 2)`` float64 ``[[xlo, xhi], [ylo, yhi]]`` or None;
+* ``periodic`` ``(bool, bool)``: which of x, y are periodic axes of the box
+  (default ``(False, False)``); ``tilt``: the xy tilt factor of a triclinic
+  cell (LAMMPS convention: cell edges ``a = (xhi - xlo, 0)``, ``b = (tilt, yhi - ylo)``,
+  default 0.0); ``plane``: ``"xy"``/``"xz"``/``"yz"`` when a reader projected 3D
+  data on that plane on purpose, else None.
+
+Periodic snapshots may carry LAMMPS image flags as the integer attributes ``ix``
+and ``iy`` (unwrapped position ``x + ix a + iy b``); see :mod:`fem_strain.periodic`.
 
 Every array is copied on construction (the caller's arrays are never shared) and
 validated; bad input raises :class:`fem_strain.errors.InputError` naming what was
@@ -114,15 +122,24 @@ class Snapshot:
         Simulation time in seconds.
     box : array_like, shape (2, 2), optional
         ``[[xlo, xhi], [ylo, yhi]]`` in metres, finite, with lo <= hi.
+    periodic : (bool, bool), keyword-only
+        Periodic x, y axes (default both False). A periodic axis needs a ``box``
+        with hi > lo on it.
+    tilt : float, keyword-only
+        xy tilt factor of a triclinic cell (metres; default 0.0; needs a ``box``).
+    plane : {"xy", "xz", "yz"} or None, keyword-only
+        The plane 3D data were projected on (recorded by readers given ``plane=``).
 
     N = 0 is allowed (strain methods refuse too few particles themselves).
     """
 
-    __slots__ = ("positions", "ids", "radius", "attrs", "step", "time", "box")
+    __slots__ = ("positions", "ids", "radius", "attrs", "step", "time", "box", "periodic", "tilt", "plane")
 
     _RESERVED = frozenset({"id", "ids", "x", "y", "radius", "positions", "step", "time", "box"})
+    PLANES = ("xy", "xz", "yz")
 
-    def __init__(self, positions, ids=None, radius=None, attrs=None, step=None, time=None, box=None):
+    def __init__(self, positions, ids=None, radius=None, attrs=None, step=None, time=None, box=None, *,
+                 periodic=(False, False), tilt=0.0, plane=None):
         pos = _as_float_array(positions, "positions")
         if pos.ndim == 1 and pos.size == 0:
             pos = pos.reshape(0, 2)
@@ -178,6 +195,51 @@ class Snapshot:
                 raise InputError(f"box: expected finite bounds with lo <= hi, got {b.tolist()}")
             box = b
         self.box = box
+        self.periodic = self._check_periodic(periodic, box)
+        self.tilt = self._check_tilt(tilt, box)
+        if plane is not None and plane not in self.PLANES:
+            raise InputError(f"plane: expected one of {', '.join(self.PLANES)} or None, got {plane!r}")
+        self.plane = plane
+
+    @staticmethod
+    def _check_periodic(periodic, box) -> tuple:
+        try:
+            flags = tuple(periodic)
+        except TypeError:
+            flags = None
+        if flags is None or len(flags) != 2 or not all(isinstance(f, (bool, np.bool_)) for f in flags):
+            raise InputError(f"periodic: expected two booleans (x, y), got {periodic!r}")
+        flags = (bool(flags[0]), bool(flags[1]))
+        for axis, (name, flag) in enumerate(zip("xy", flags)):
+            if not flag:
+                continue
+            if box is None:
+                raise InputError(f"periodic: a periodic {name} axis needs the box (box=[[xlo, xhi], [ylo, yhi]])")
+            if not box[axis, 1] > box[axis, 0]:
+                raise InputError(f"periodic: a periodic {name} axis needs {name}hi > {name}lo, "
+                                 f"got {box[axis].tolist()}")
+        return flags
+
+    @staticmethod
+    def _check_tilt(tilt, box) -> float:
+        if isinstance(tilt, (bool, np.bool_)):
+            raise InputError(f"tilt: expected a number, got {tilt!r}")
+        try:
+            t = float(tilt)
+        except (TypeError, ValueError) as e:
+            raise InputError(f"tilt: expected a number, got {tilt!r}") from e
+        if not np.isfinite(t):
+            raise InputError(f"tilt: expected a finite number, got {tilt!r}")
+        if t != 0.0 and box is None:
+            raise InputError("tilt: a tilted (triclinic) cell needs the box")
+        return t
+
+    def cell(self):
+        """Origin ``(2,)`` and edge vectors ``a``, ``b`` ``(2,)`` of the (possibly tilted) box, or None."""
+        if self.box is None:
+            return None
+        b = self.box
+        return (b[:, 0].copy(), np.array([b[0, 1] - b[0, 0], 0.0]), np.array([self.tilt, b[1, 1] - b[1, 0]]))
 
     @classmethod
     def _check_attr(cls, name, value, n: int) -> np.ndarray:
@@ -232,13 +294,19 @@ class Snapshot:
             extra.append(f"time={self.time:g}")
         if self.box is not None:
             extra.append("box")
+        if any(self.periodic):
+            extra.append("periodic=" + "".join(a for a, p in zip("xy", self.periodic) if p))
+        if self.tilt:
+            extra.append(f"tilt={self.tilt:g}")
+        if self.plane is not None:
+            extra.append(f"plane={self.plane}")
         return f"Snapshot(n={self.n_particles}" + "".join(", " + e for e in extra) + ")"
 
     def take(self, index) -> "Snapshot":
         """New snapshot with the particles ``index`` selects (int array, boolean mask or slice).
 
         All per-particle arrays (positions, ids, radius, attrs) are subset/reordered
-        together; ``step``, ``time`` and ``box`` are kept. Repeated indices would
+        together; ``step``, ``time``, ``box``, ``periodic``, ``tilt`` and ``plane`` are kept. Repeated indices would
         duplicate ids and raise InputError.
         """
         if not isinstance(index, slice):
@@ -261,6 +329,9 @@ class Snapshot:
             step=self.step,
             time=self.time,
             box=self.box,
+            periodic=self.periodic,
+            tilt=self.tilt,
+            plane=self.plane,
         )
 
 
@@ -315,3 +386,69 @@ def pair_snapshots(reference: Snapshot, current: Snapshot, *, common_only: bool 
                 f"snapshots have no particle id in common (reference {rid.size}, current {cid.size} particles)"
             )
     return common, ro[ri], co[ci]
+
+
+#: 3D data are refused when their out-of-plane coordinate ``z`` varies (in one
+#: snapshot, or in its displacement between two) by more than this fraction of the
+#: mean radius (or of the mean particle spacing without radii).
+PLANAR_TOLERANCE = 0.1
+
+
+def _planar_scale(snapshot: Snapshot) -> tuple[float, str]:
+    if snapshot.radius is not None and snapshot.radius.size:
+        return float(snapshot.radius.mean()), "mean radius"
+    from .methods.lsq import mean_spacing
+
+    if snapshot.n_particles < 2:
+        return np.inf, "mean spacing"
+    try:
+        return float(mean_spacing(snapshot.positions)), "mean spacing"
+    except InputError:
+        return np.inf, "mean spacing"
+
+
+_PLANE_HINT = ("pass plane='xy' (or 'xz', 'yz') to read_snapshot to project the positions on that plane on "
+               "purpose (CLI: --plane)")
+
+
+def check_planar(snapshot: Snapshot, where: str = "snapshot") -> None:
+    """InputError if ``snapshot`` is 3D: its ``z`` attribute spreads over more than
+    :data:`PLANAR_TOLERANCE` of the mean radius (or spacing), unless ``plane`` was chosen."""
+    if snapshot.plane is not None:
+        return
+    z = snapshot.attrs.get("z")
+    if z is None or z.size < 2:
+        return
+    spread = float(np.ptp(z))
+    scale, what = _planar_scale(snapshot)
+    if spread > PLANAR_TOLERANCE * scale:
+        raise InputError(
+            f"{where}: the z coordinates spread over {spread:.6g} m, more than {PLANAR_TOLERANCE:g} of the {what} "
+            f"({scale:.6g} m): this is 3D data, and flattening it silently gives wrong strain; {_PLANE_HINT}")
+
+
+def check_planar_pair(reference: Snapshot, current: Snapshot, ref_index, cur_index) -> str | None:
+    """Refuse a 3D pair: each snapshot as :func:`check_planar`, and the z displacement
+    (relative to its median, so a rigid z shift passes) against the same tolerance.
+
+    Returns the plane both snapshots were projected on (None if not projected);
+    InputError if they were projected on different planes.
+    """
+    if reference.plane != current.plane:
+        raise InputError(f"the reference was projected on plane {reference.plane!r} and the current snapshot on "
+                         f"{current.plane!r}: read both with the same plane=")
+    if reference.plane is not None:
+        return reference.plane
+    check_planar(reference, "reference")
+    check_planar(current, "current")
+    zr, zc = reference.attrs.get("z"), current.attrs.get("z")
+    if zr is None or zc is None or ref_index.size < 2:
+        return None
+    dz = zc[cur_index] - zr[ref_index]
+    dev = float(np.abs(dz - np.median(dz)).max())
+    scale, what = _planar_scale(reference)
+    if dev > PLANAR_TOLERANCE * scale:
+        raise InputError(
+            f"the particles move out of the plane: z displacements differ by up to {dev:.6g} m from their median, "
+            f"more than {PLANAR_TOLERANCE:g} of the reference {what} ({scale:.6g} m); {_PLANE_HINT}")
+    return None

@@ -76,12 +76,29 @@ def compute_strain(reference, current, method: str = "fem", fields=None, *, comm
     n = ids.shape[0]
     if n < 3:
         raise InputError(f"at least 3 paired particles are needed to compute strain, got {n}")
-    X = np.ascontiguousarray(ref.positions[ri])
-    x = np.ascontiguousarray(cur.positions[ci])
-    radius = None if ref.radius is None else np.ascontiguousarray(ref.radius[ri])
+    from .snapshot import check_planar_pair
+
+    plane = check_planar_pair(ref, cur, ri, ci)  # 3D data refused unless projected on purpose
+    periodic = None
+    if any(ref.periodic) or any(cur.periodic):
+        # unwrap, canonical images and ghost particles across the seams (fem_strain.periodic)
+        from .periodic import drop_ghosts, prepare_pair
+
+        periodic = prepare_pair(ref, cur, ri, ci, ids, method=method, options=opts)
+        X, x = periodic.X, periodic.x
+        X_in, x_in, radius = periodic.X_all, periodic.x_all, periodic.radius_all
+    else:
+        X = X_in = np.ascontiguousarray(ref.positions[ri])
+        x = x_in = np.ascontiguousarray(cur.positions[ci])
+        radius = None if ref.radius is None else np.ascontiguousarray(ref.radius[ri])
     timings["pairing"] = time.perf_counter() - t0
 
-    out = mod.compute(X, x, radius=radius, fields=fields, **opts)
+    out = mod.compute(X_in, x_in, radius=radius, fields=fields, **opts)
+    if periodic is not None:
+        drop_ghosts(out, n)
+        out.info.update(periodic.info)
+    if plane is not None:
+        out.info["plane"] = plane  # the snapshots' 3D positions were projected on this plane
     timings.update(out.timings)
 
     t0 = time.perf_counter()

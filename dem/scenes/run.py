@@ -182,7 +182,8 @@ def measure(sim: Simulation, cfg: dict, run: dict, reference=None) -> dict:
 def _write_state(out: Path, name: str, sim: Simulation, cfg: dict, time0: float) -> None:
     geo = geometry(cfg)
     st = sim.state
-    box = [[0.0, geo.length], [0.0, float(sim.walls.p1[sim.walls.index("back"), 1])]]
+    # the walled box as it is now (the mobile wall has moved in); written with 'ff' boundaries
+    box = [[0.0, _mobile_x(sim)], [0.0, float(sim.walls.p1[sim.walls.index("back"), 1])]]
     write_snapshot_file(out / name, st.ids, st.pos, st.radius, st.vel, st.omega, st.material,
                         st.attrs["layer"], sim.step, sim.time - time0, box)
 

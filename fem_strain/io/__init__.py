@@ -160,7 +160,8 @@ class _GzipStream:
         self._gz.close()
 
 
-def read_snapshot(path_or_file, format: str | None = None, frame: int = 0) -> Snapshot:
+def read_snapshot(path_or_file, format: str | None = None, frame: int = 0, *, plane: str | None = None,
+                  columns=None) -> Snapshot:
     """Read one snapshot from a file path or a binary file-like object.
 
     Parameters
@@ -172,11 +173,20 @@ def read_snapshot(path_or_file, format: str | None = None, frame: int = 0) -> Sn
         A name from :func:`formats`; default from the extension.
     frame : int
         Frame of a multi-frame file (0-based; negative counts from the end).
+    plane : {"xy", "xz", "yz"}, optional
+        Project 3D positions on this plane on purpose (recorded as ``Snapshot.plane``).
+        Without it, a file whose z coordinates vary by more than
+        ``fem_strain.snapshot.PLANAR_TOLERANCE`` (0.1) of the mean radius (or mean
+        spacing) is refused: it is 3D data, and flattening it silently gives wrong strain.
+    columns : dict or str, optional
+        Explicit column roles, ``{"x": "pos_x", "y": "pos_y", "radius": "RAD"}`` or
+        ``"x=pos_x,y=pos_y,radius=RAD"`` (roles: ``fem_strain.io._columns.ROLES``);
+        columns not mapped are recognised by their usual names, case-insensitively.
 
     Raises
     ------
     InputError
-        Unknown format or extension.
+        Unknown format or extension; bad ``plane``/``columns``; 3D data without ``plane``.
     ReadError
         The file cannot be read; the message names the file, line and expectation.
     """
@@ -185,6 +195,7 @@ def read_snapshot(path_or_file, format: str | None = None, frame: int = 0) -> Sn
             frame = int(frame.__index__())
         except AttributeError:
             raise InputError(f"frame must be an integer, got {frame!r}") from None
+    options = _read_options(plane, columns)
     if isinstance(path_or_file, (str, os.PathLike)):
         source = os.fspath(path_or_file)
         name = format_for(source, format)
@@ -196,7 +207,7 @@ def read_snapshot(path_or_file, format: str | None = None, frame: int = 0) -> Sn
         except OSError as e:
             raise ReadError(f"{source}: cannot open ({e.strerror or e})") from e
         with fh:
-            return _read_stream(spec, fh, source, frame)
+            return _read_stream(spec, fh, source, frame, options)
     if not hasattr(path_or_file, "read"):
         raise InputError(f"expected a path or a binary file object, got {type(path_or_file).__name__}")
     fname = getattr(path_or_file, "name", None)
@@ -208,10 +219,54 @@ def read_snapshot(path_or_file, format: str | None = None, frame: int = 0) -> Sn
     spec = _FORMATS[name]
     if spec["reader"] is None:
         raise InputError(f"format {name!r} cannot be read")
-    return _read_stream(spec, path_or_file, source, frame)
+    return _read_stream(spec, path_or_file, source, frame, options)
 
 
-def _read_stream(spec, stream, source, frame) -> Snapshot:
+def _read_options(plane, columns) -> dict:
+    from ._columns import check_columns_option
+
+    if plane is not None and plane not in Snapshot.PLANES:
+        raise InputError(f"plane: expected one of {', '.join(Snapshot.PLANES)} or None, got {plane!r}")
+    options = {}
+    if plane is not None:
+        options["plane"] = plane
+    columns = check_columns_option(columns)
+    if columns:
+        options["columns"] = columns
+    return options
+
+
+def _accepts(reader, name: str) -> bool:
+    import inspect
+
+    try:
+        params = inspect.signature(reader).parameters
+    except (TypeError, ValueError):
+        return False
+    return name in params or any(p.kind is p.VAR_KEYWORD for p in params.values())
+
+
+def _read_stream(spec, stream, source, frame, options=None) -> Snapshot:
+    options = dict(options or {})
+    reader = spec["reader"]
+    if "columns" in options and not _accepts(reader, "columns"):
+        raise InputError(f"format {spec['name']!r} has no column names to map: columns= applies to text tables "
+                         "and dumps")
+    project = None
+    if "plane" in options and not _accepts(reader, "plane"):
+        project = options.pop("plane")  # generic projection of the z attribute below
+    snap = _call_reader(spec, stream, source, frame, options)
+    if project is not None:
+        from ._columns import project_snapshot
+
+        snap = project_snapshot(snap, project, source)
+    from ..snapshot import check_planar
+
+    check_planar(snap, source)
+    return snap
+
+
+def _call_reader(spec, stream, source, frame, options) -> Snapshot:
     try:
         probe = stream.read(0)
     except Exception as e:  # closed file and friends
@@ -220,7 +275,7 @@ def _read_stream(spec, stream, source, frame) -> Snapshot:
         raise InputError(f"{source}: expected a binary file object (open it with 'rb'), got a text stream")
     stream = _maybe_gunzip(stream, source)
     try:
-        return spec["reader"](stream, source, frame)
+        return spec["reader"](stream, source, frame, **options)
     except ReadError:
         raise
     except InputError as e:  # a Snapshot validation error on file data: say which file

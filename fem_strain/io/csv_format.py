@@ -6,8 +6,9 @@ naming the columns, then one row per particle. Column names are case-insensitive
 and ``radius`` are optional, every other column becomes a numeric attribute
 (names sanitised to identifiers). Values must be numbers; blank lines are ignored.
 
-Our writer also stores step, time and box in one comment line
-``# fem_strain: step=... time=... box=xlo xhi ylo yhi``, read back when present.
+Our writer also stores step, time, box, periodic axes, tilt and plane in one comment line
+``# fem_strain: step=... time=... box=xlo xhi ylo yhi periodic=xy tilt=... plane=xy``,
+read back when present.
 """
 from __future__ import annotations
 
@@ -110,6 +111,15 @@ def _parse_meta(line: bytes, meta: dict, lr: LineReader) -> None:
         if mm:
             v = [float(t) for t in mm.groups()]
             meta["box"] = [[v[0], v[1]], [v[2], v[3]]]
+        mm = re.search(r"periodic=(\S+)", text)
+        if mm:
+            meta["periodic"] = ("x" in mm.group(1), "y" in mm.group(1))
+        mm = re.search(r"tilt=(\S+)", text)
+        if mm:
+            meta["tilt"] = float(mm.group(1))
+        mm = re.search(r"plane=(\S+)", text)
+        if mm:
+            meta["plane"] = mm.group(1)
     except (UnicodeDecodeError, ValueError) as e:
         raise lr.error(f"malformed fem_strain metadata comment {show(line)}") from e
 
@@ -132,6 +142,12 @@ def write(snapshot: Snapshot, path) -> None:
     if snapshot.box is not None:
         b = snapshot.box.tolist()
         meta.append(f"box={b[0][0]!r} {b[0][1]!r} {b[1][0]!r} {b[1][1]!r}")
+    if any(snapshot.periodic):
+        meta.append("periodic=" + "".join(a for a, p in zip("xy", snapshot.periodic) if p))
+    if snapshot.tilt != 0.0:
+        meta.append(f"tilt={snapshot.tilt!r}")
+    if snapshot.plane is not None:
+        meta.append(f"plane={snapshot.plane}")
     with open_write(path) as fh:
         if meta:
             fh.write(("# fem_strain: " + " ".join(meta) + "\n").encode("ascii"))

@@ -20,18 +20,29 @@ A frame is::
 Other ``ITEM:`` sections before ``ITEM: ATOMS`` (``UNITS``...) are skipped.
 Columns may come in any order:
 
-* positions from ``x y``, else ``xu yu``, else scaled ``xs ys`` / ``xsu ysu``
-  (unscaled with the box, tilt included); ``z``-type columns are dropped (2D);
+* positions from ``xu yu``, else ``xsu ysu``, else ``x y``, else scaled ``xs ys``
+  (unscaled with the box, tilt included); the z of the chosen family is kept as
+  the attribute ``z`` when it is not constant, other position columns are dropped;
+  ``columns={"x": "c_pos[1]", ...}`` renames columns first;
 * ``id`` -> ids (default ``arange(N)``; parsed as float64 like every column, so ids
   of 2**53 or more are refused); ``radius`` -> radius, else ``diameter / 2``;
 * every other column -> a numeric attribute; names are sanitised to identifiers
   (``c_foo[1]`` -> ``c_foo_1``); known integer columns (``type``, ``ix``,
   ``mol``, ``layer``...) with integral values become int64, the rest float64.
 
-Triclinic boxes: the tilt factors ``xy xz yz`` are accepted and otherwise ignored:
-``box`` holds the cell's extents ``xlo xhi ylo yhi`` (the bounding-box expansion
-LAMMPS writes for tilted cells is removed) and the tilt is only used to unscale
-``xs ys``. The "general triclinic" ``BOX BOUNDS abc origin`` layout (LAMMPS >= 2023,
+Boundary styles: an axis written ``pp`` is periodic (``Snapshot.periodic``;
+``ff``, ``ss``, ``fm``... are not); image flags ``ix iy`` stay attributes and are
+used by :mod:`fem_strain.periodic`; unwrapped ``xu yu`` (preferred over ``x y``
+when both are present) are wrapped into a periodic cell and given image flags, so
+that every periodic snapshot has the same form.
+
+3D: ``z`` is kept as the attribute ``z`` when it varies; ``read_snapshot`` refuses
+z spreads above 0.1 of the mean radius unless ``plane="xy"|"xz"|"yz"`` projects on
+purpose (see :mod:`fem_strain.io._columns`).
+
+Triclinic boxes: ``box`` holds the cell's extents ``xlo xhi ylo yhi`` (the
+bounding-box expansion LAMMPS writes for tilted cells is removed) and
+``Snapshot.tilt`` the xy tilt factor (also used to unscale ``xs ys``). The "general triclinic" ``BOX BOUNDS abc origin`` layout (LAMMPS >= 2023,
 and what OVITO's exporter writes) is read too; for a cell not aligned with x/y,
 ``box`` is the bounding box of the in-plane parallelogram.
 
@@ -45,10 +56,14 @@ before it are skipped without parsing their numbers.
 Writing
 -------
 One frame: ``ITEM: TIMESTEP`` (step or 0), ``ITEM: TIME`` if set, the number of
-atoms, ``ITEM: BOX BOUNDS pp pp pp`` (the box, or the particles' bounding box
-padded by the largest radius; z from -0.5 to 0.5), and
+atoms, ``ITEM: BOX BOUNDS`` with the snapshot's real boundary styles (``pp`` on its
+periodic axes, ``ff`` on the others, z ``pp`` as LAMMPS's 2D convention wants:
+``ff ff pp`` for a walled 2D box) and its box (or the particles' bounding box
+padded by the largest radius); a tilted cell as LAMMPS writes it
+(``BOX BOUNDS xy xz yz ...``, bounding box of the parallelogram and the tilt);
+z spans the particles' z (attribute ``z``, else 0) plus the largest radius; then
 ``ITEM: ATOMS id type x y z [radius] <attrs...>`` with type from ``attrs["type"]``
-or 1 and z = 0. Integers are written as integers, floats as the shortest text that
+or 1. Integers are written as integers, floats as the shortest text that
 round-trips exactly, so a write/read cycle is bit-exact. :func:`write_frames` and
 :func:`append_frame` write multi-frame files.
 """
@@ -63,6 +78,7 @@ import numpy as np
 from .._atomic import atomic_path
 from ..errors import InputError, ReadError
 from ..snapshot import Snapshot
+from ._columns import check_columns_option, planar_snapshot
 from ._text import LineReader, check_ids, column_values, format_rows, open_write, parse_block, show, AttrNames
 
 NAME = "lammps-dump"
@@ -72,8 +88,9 @@ DESCRIPTION = "LAMMPS/LIGGGHTS text dump (dump custom/atom), multi-frame, gzip"
 
 log = logging.getLogger(__name__)
 
-_POSITION_FAMILIES = [("x", "y"), ("xu", "yu"), ("xs", "ys"), ("xsu", "ysu")]
-_DROP = {"z", "zu", "zs", "zsu"}
+# Unwrapped coordinates first: they resolve periodic images exactly.
+_POSITION_FAMILIES = [("xu", "yu"), ("xsu", "ysu"), ("x", "y"), ("xs", "ys")]
+_POSITION_COLUMNS = {a + s for a in "xyz" for s in ("", "u", "s", "su")}
 # Old LAMMPS dumps wrote "ITEM: ATOMS" with no names: id type xs ys zs [ix iy iz].
 _OLD_COLUMNS = {5: ["id", "type", "xs", "ys", "zs"], 8: ["id", "type", "xs", "ys", "zs", "ix", "iy", "iz"]}
 
@@ -81,7 +98,8 @@ _OLD_COLUMNS = {5: ["id", "type", "xs", "ys", "zs"], 8: ["id", "type", "xs", "ys
 class _Frame:
     """Header of one frame plus the raw bytes of its atom block (parsed on demand)."""
 
-    __slots__ = ("step", "time", "natoms", "natoms_line", "bounds", "cell", "columns", "atoms_line", "block")
+    __slots__ = ("step", "time", "natoms", "natoms_line", "bounds", "cell", "periodic3", "columns", "atoms_line",
+                 "block")
 
 
 def _parse_int(text: bytes, lr: LineReader, what: str) -> int:
@@ -107,6 +125,7 @@ def _read_header(lr: LineReader) -> _Frame | None:
         return None
     f = _Frame()
     f.step = f.time = f.natoms = f.bounds = f.cell = None
+    f.periodic3 = (False, False, False)
     f.natoms_line = None
     while True:
         if line is None:
@@ -168,6 +187,10 @@ def _read_box(item: str, lr: LineReader, f: _Frame) -> None:
     """Parse the 3 box lines into the cell origin and edge vectors ``f.cell = (o, a, b, c)``."""
     tags = item.split()[2:]
     general = "abc" in tags or "origin" in tags
+    flags = [t for t in tags if t not in ("xy", "xz", "yz", "abc", "origin")]
+    if len(flags) == 3:
+        # LAMMPS boundary styles per axis: "pp" periodic, f/s/m (fixed, shrink-wrapped) otherwise
+        f.periodic3 = tuple(t.lower() == "pp" for t in flags)
     triclinic = "xy" in tags
     want = 4 if general else (3 if triclinic else 2)
     expect = ("{0}x {0}y {0}z origin{1}" if general else
@@ -230,7 +253,7 @@ def _read_frame(lr: LineReader, keep: bool, scan: bool = True) -> _Frame | None:
     return f
 
 
-def _snapshot(f: _Frame, lr: LineReader) -> Snapshot:
+def _snapshot(f: _Frame, lr: LineReader, plane=None, columns=None) -> Snapshot:
     """Parse the atom block of ``f`` into a Snapshot."""
     names = list(f.columns)
     n = f.natoms
@@ -253,49 +276,77 @@ def _snapshot(f: _Frame, lr: LineReader) -> Snapshot:
             continue
         cols[name] = col
 
+    return snapshot_from_columns(cols, f, lr, what, plane=plane, columns=columns)
+
+
+def snapshot_from_columns(cols: dict, f: _Frame, lr: LineReader, what: str, *, plane=None, columns=None) -> Snapshot:
+    """Column semantics of a parsed atom block ``{name: (N,) float64}``: positions (unwrapped,
+    scaled or plain), box, periodic flags, ids, radius, attributes. Separate from the
+    number parsing so that any parser can feed it."""
+    if columns:
+        cols = _rename(cols, columns, lr, f)
     fam = next((p for p in _POSITION_FAMILIES if p[0] in cols and p[1] in cols), None)
     if fam is None:
         raise lr.error(f"no position columns (need x y, xu yu, xs ys or xsu ysu); columns are: {what}",
                        f.atoms_line)
+    zname = {"x": "z", "xu": "zu", "xs": "zs", "xsu": "zsu"}[fam[0]]
     if fam[0].startswith("xs"):
         if f.bounds is None:
             raise lr.error("scaled coordinates (xs ys) need an 'ITEM: BOX BOUNDS' section", f.atoms_line)
-        sz = cols.get("zs" if fam[0] == "xs" else "zsu", 0.0)
+        sz = cols.get(zname, 0.0)
         o, a, b, c = f.cell
         sx, sy = cols[fam[0]], cols[fam[1]]
         # r = origin + xs a + ys b + zs c (orthogonal, tilted and general cells alike)
         x = o[0] + sx * a[0] + sy * b[0] + sz * c[0]
         y = o[1] + sx * a[1] + sy * b[1] + sz * c[1]
-        pos = np.column_stack([x, y])
+        z = (o[2] + sx * a[2] + sy * b[2] + sz * c[2]) if zname in cols else None
     else:
-        pos = np.column_stack([cols[fam[0]], cols[fam[1]]])
-    used = set(fam)
-
+        x, y, z = cols[fam[0]], cols[fam[1]], cols.get(zname)
     ids = check_ids(cols.get("id"), lr, f.atoms_line)
-    used.add("id")
     if "radius" in cols:
         radius = cols["radius"]
     elif "diameter" in cols:
         radius = cols["diameter"] / 2.0
-        used.add("diameter")
     else:
         radius = None
-    used.add("radius")
-
+    used = {"id", "radius", "diameter" if radius is not None and "radius" not in cols else "radius"}
     attrs, name_of = {}, AttrNames()
+    images = {}
     for name, col in cols.items():
-        if name in used or name in _DROP or name in ("x", "y"):
+        if name in used or name in _POSITION_COLUMNS:
+            continue
+        if name in ("ix", "iy", "iz"):
+            images[name] = column_values(name, col)
             continue
         attrs[name_of(name)] = column_values(name, col)
-    box = f.bounds
     try:
-        return Snapshot(pos, ids=ids, radius=radius, attrs=attrs, step=f.step, time=f.time, box=box)
+        return planar_snapshot((x, y, z), ids=ids, radius=radius, attrs=attrs, step=f.step, time=f.time,
+                               plane=plane, cell3=f.cell, periodic3=f.periodic3,
+                               unwrapped=fam[0] in ("xu", "xsu"), images=images, source=lr.source)
+    except ReadError:
+        raise
     except InputError as e:
         raise ReadError(f"{lr.source}, frame at line {f.atoms_line}: {e}") from e
 
 
-def read(stream, source: str, frame: int = 0) -> Snapshot:
-    """Read frame ``frame`` of a dump from an open binary stream (``source`` names it in errors)."""
+def _rename(cols: dict, columns, lr: LineReader, f: _Frame) -> dict:
+    """Apply a ``columns={"x": "c_pos[1]", ...}`` mapping to the dump's column names."""
+    mapping = check_columns_option(columns)
+    out = dict(cols)
+    for role, col in mapping.items():
+        if col not in cols:
+            raise lr.error(f"columns maps {role!r} to {col!r}, but the dump has no such column; "
+                           f"available columns: {', '.join(cols)}", f.atoms_line)
+        out.pop(role, None)  # the mapped column replaces a column of that name
+        out[role] = out.pop(col) if col in out else cols[col]
+    return out
+
+
+def read(stream, source: str, frame: int = 0, *, plane=None, columns=None) -> Snapshot:
+    """Read frame ``frame`` of a dump from an open binary stream (``source`` names it in errors).
+
+    ``plane``: ``"xy"``/``"xz"``/``"yz"`` projects 3D positions on that plane on purpose;
+    ``columns``: ``{role: column}`` renames columns (e.g. ``{"x": "c_pos[1]"}``)."""
     lr = LineReader(stream, source)
     if frame >= 0:
         k = 0
@@ -304,7 +355,7 @@ def read(stream, source: str, frame: int = 0) -> Snapshot:
             if f is None:
                 raise ReadError(_count_message(source, frame, k))
             if k == frame:
-                snap = _snapshot(f, lr)  # first, so that a bad block is reported at its own line
+                snap = _snapshot(f, lr, plane, columns)  # first, so that a bad block is reported at its own line
                 _check_next(lr, f)
                 return snap
             k += 1
@@ -319,7 +370,7 @@ def read(stream, source: str, frame: int = 0) -> Snapshot:
         k += 1
     if len(last) < -frame:
         raise ReadError(_count_message(source, frame, k))
-    return _snapshot(last[0], lr)
+    return _snapshot(last[0], lr, plane, columns)
 
 
 def _check_next(lr: LineReader, f: _Frame) -> None:
@@ -338,7 +389,7 @@ def _count_message(source, frame, k):
     return f"{source}: frame {frame} requested, but the file holds {k} frame(s) (valid: 0..{k - 1} or -{k}..-1)"
 
 
-def iter_frames(path_or_file):
+def iter_frames(path_or_file, *, plane=None, columns=None):
     """Yield every frame of a dump as a Snapshot (one frame in memory at a time)."""
     from . import _maybe_gunzip
 
@@ -351,7 +402,7 @@ def iter_frames(path_or_file):
             f = _read_frame(lr, keep=True)
             if f is None:
                 return
-            yield _snapshot(f, lr)
+            yield _snapshot(f, lr, plane, columns)
     finally:
         if own:
             fh.close()
@@ -390,22 +441,44 @@ def _frame_bytes(s: Snapshot) -> bytes:
     typ = s.attrs.get("type")
     if typ is None:
         typ = np.ones(n, dtype=np.int64)
+    z = s.attrs.get("z")
+    if z is None or s.plane not in (None, "xy"):
+        z = np.zeros(n, dtype=np.int64)
     names = ["id", "type", "x", "y", "z"]
-    cols = [s.ids, typ, s.positions[:, 0], s.positions[:, 1], np.zeros(n, dtype=np.int64)]
+    cols = [s.ids, typ, s.positions[:, 0], s.positions[:, 1], z]
     if s.radius is not None:
         names.append("radius")
         cols.append(s.radius)
     for k, v in s.attrs.items():
-        if k != "type":
+        if k not in ("type", "z"):
             names.append(k)
             cols.append(v)
     head = [b"ITEM: TIMESTEP", str(0 if s.step is None else s.step).encode()]
     if s.time is not None:
         head += [b"ITEM: TIME", repr(float(s.time)).encode()]
-    head += [b"ITEM: NUMBER OF ATOMS", str(n).encode(), b"ITEM: BOX BOUNDS pp pp pp"]
-    head += [f"{lo!r} {hi!r}".encode() for lo, hi in box.tolist()]
-    head += [b"-0.5 0.5", ("ITEM: ATOMS " + " ".join(names)).encode()]
+    head += [b"ITEM: NUMBER OF ATOMS", str(n).encode()]
+    head += _box_lines(s, box, z)
+    head += [("ITEM: ATOMS " + " ".join(names)).encode()]
     return b"\n".join(head) + b"\n" + format_rows(cols, " ")
+
+
+def _box_lines(s: Snapshot, box: np.ndarray, z: np.ndarray) -> list[bytes]:
+    """``ITEM: BOX BOUNDS`` with the real boundary styles: ``pp`` on periodic axes, ``ff``
+    (fixed) otherwise, and z periodic as LAMMPS requires of a 2D box; a tilted cell as
+    LAMMPS writes it (``xy xz yz`` and the bounding box of the parallelogram)."""
+    flags = " ".join("pp" if p else "ff" for p in s.periodic) + " pp"
+    # z extent: the particles' own thickness (2D disks of one diameter), around their z
+    r = float(s.radius.max()) if s.radius is not None and s.radius.size else 0.5
+    zlo = float(np.min(z)) - r if z.size else -r
+    zhi = float(np.max(z)) + r if z.size else r
+    (xlo, xhi), (ylo, yhi) = box.tolist()
+    if s.tilt != 0.0:
+        t = float(s.tilt)
+        return [f"ITEM: BOX BOUNDS xy xz yz {flags}".encode(),
+                f"{xlo + min(0.0, t)!r} {xhi + max(0.0, t)!r} {t!r}".encode(),
+                f"{ylo!r} {yhi!r} 0.0".encode(), f"{zlo!r} {zhi!r} 0.0".encode()]
+    return [f"ITEM: BOX BOUNDS {flags}".encode(), f"{xlo!r} {xhi!r}".encode(), f"{ylo!r} {yhi!r}".encode(),
+            f"{zlo!r} {zhi!r}".encode()]
 
 
 def append_frame(snapshot: Snapshot, fh) -> None:

@@ -1,7 +1,8 @@
 """NumPy ``.npz`` snapshots.
 
 Keys read: ``positions`` ``(N, 2)`` (or ``x`` and ``y`` ``(N,)``), optional ``ids``
-(or ``id``), ``radius``, ``step``, ``time``, ``box`` ``(2, 2)``; every other numeric
+(or ``id``), ``radius``, ``step``, ``time``, ``box`` ``(2, 2)``, ``periodic`` ``(2,)``
+bool, ``tilt`` (scalar), ``plane`` (a string: ``xy``/``xz``/``yz``); every other numeric
 ``(N,)`` array becomes an attribute (other shapes and string arrays are skipped).
 Archives are always opened with ``allow_pickle=False``: user data is never
 unpickled, and an object array is a ReadError.
@@ -22,7 +23,7 @@ DESCRIPTION = "NumPy archive: positions (N,2) or x,y; ids, radius, step, time, b
 
 log = logging.getLogger(__name__)
 
-_KNOWN = {"positions", "x", "y", "ids", "id", "radius", "step", "time", "box"}
+_KNOWN = {"positions", "x", "y", "ids", "id", "radius", "step", "time", "box", "periodic", "tilt", "plane"}
 
 
 def read(stream, source: str, frame: int = 0) -> Snapshot:
@@ -69,6 +70,20 @@ def _snapshot(a: dict, source: str) -> Snapshot:
     box = a.get("box")
     if box is not None:
         _numeric(box, "box", source)
+    cell = {}
+    if "periodic" in a:
+        p = a["periodic"]
+        if p.shape != (2,) or p.dtype.kind not in "biu":
+            raise ReadError(f"{source}: 'periodic' must be 2 booleans (x, y), got shape {p.shape} dtype {p.dtype}")
+        cell["periodic"] = tuple(bool(v) for v in p.tolist())
+    tilt = _scalar(a, "tilt", source)
+    if tilt is not None:
+        cell["tilt"] = tilt
+    if "plane" in a:
+        pl = a["plane"]
+        if pl.dtype.kind != "U" or pl.size != 1:
+            raise ReadError(f"{source}: 'plane' must be one string (xy, xz or yz), got dtype {pl.dtype}")
+        cell["plane"] = str(pl.reshape(()))
     attrs, name_of = {}, AttrNames()
     for key, arr in a.items():
         if key in _KNOWN:
@@ -77,7 +92,7 @@ def _snapshot(a: dict, source: str) -> Snapshot:
             attrs[name_of(key)] = arr
         else:
             log.debug("%s: skipping array %r of shape %s dtype %s", source, key, arr.shape, arr.dtype)
-    return Snapshot(pos, ids=ids, radius=radius, attrs=attrs, step=step, time=time, box=box)
+    return Snapshot(pos, ids=ids, radius=radius, attrs=attrs, step=step, time=time, box=box, **cell)
 
 
 def _numeric(arr, key, source):
@@ -105,6 +120,12 @@ def write(snapshot: Snapshot, path) -> None:
         arrays["time"] = np.float64(snapshot.time)
     if snapshot.box is not None:
         arrays["box"] = snapshot.box
+    if any(snapshot.periodic):
+        arrays["periodic"] = np.array(snapshot.periodic)
+    if snapshot.tilt != 0.0:
+        arrays["tilt"] = np.float64(snapshot.tilt)
+    if snapshot.plane is not None:
+        arrays["plane"] = np.array(snapshot.plane)
     arrays.update(snapshot.attrs)
     with open(path, "wb") as fh:  # a handle, so numpy does not append ".npz" to the name
         np.savez(fh, **arrays)
