@@ -83,7 +83,7 @@ def _e_true(F):
 def test_wrapped_flags_wrapped_only_and_unwrapped_agree_and_are_exact(tmp_path, tilt, method):
     results = {}
     for cols in ("wrapped+flags", "wrapped", "unwrapped"):
-        ref, cur, Xcell, ids = _pair(tmp_path, tilt, cols)
+        ref, cur, _, _ = _pair(tmp_path, tilt, cols)
         assert ref.periodic == (True, True) and ref.tilt == tilt
         r = compute_strain(ref, cur, method=method, fields=("E", "F", "J"), warn=False)
         assert r.valid.all(), (cols, np.flatnonzero(~r.valid))  # seams included: ghosts complete every neighbourhood
