@@ -29,6 +29,8 @@ from .methods import describe_methods
 from .result import StrainResult
 from .snapshot import Snapshot, pair_snapshots
 from .strain import StrainWarning, compute_strain
+from .rate import compute_strain_rate
+from .series import StrainSeries, analyze_series
 
 __version__ = "0.1.0"
 
@@ -40,6 +42,9 @@ __all__ = [
     "formats",
     "register_format",
     "compute_strain",
+    "compute_strain_rate",
+    "analyze_series",
+    "StrainSeries",
     "StrainResult",
     "StrainWarning",
     "InputError",

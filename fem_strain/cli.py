@@ -2,6 +2,7 @@
 
     fem-strain demo                       embedded example: strain of a known deformation, VTU + PNG
     fem-strain analyze REF CUR            strain between two particle files
+    fem-strain series FRAMES --out DIR    strain of every frame of a run (summary, ParaView .pvd, --movie)
     fem-strain bench [--quick]            error against run time of every method
     fem-strain serve [--host] [--port]    the HTTP service
     fem-strain formats | methods          what can be read and computed
@@ -203,6 +204,10 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("-o", "--option", action="append", metavar="KEY=VALUE",
                    help="method option, repeatable, e.g. -o recovery=average -o alpha=2 (see 'fem-strain methods')")
     a.set_defaults(func=cmd_analyze)
+
+    from .series_cli import add_series_parser
+
+    add_series_parser(sub)
 
     b = sub.add_parser("bench", help="error against run time of every method (see 'fem-strain bench --help')",
                        add_help=False)

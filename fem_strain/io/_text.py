@@ -108,6 +108,7 @@ class LineReader:
         self._eof = False
         self.lineno = 0  # number of lines consumed so far (= number of the last line read)
         self._pushed = None
+        self._base = 0  # stream offset of self._buf[0], relative to where reading started
 
     def _read_chunk(self) -> bytes:
         if self._eof:
@@ -146,10 +147,16 @@ class LineReader:
                 if not line:
                     return None
                 break
+            self._base += self._pos
             self._buf = self._buf[self._pos:] + data
             self._pos = 0
         self.lineno += 1
         return line.rstrip(b"\r")
+
+    def tell(self) -> int:
+        """Bytes consumed since reading started (the offset of the next line)."""
+        pushed = 0 if self._pushed is None else len(self._pushed) + 1
+        return self._base + self._pos - pushed
 
     def pushback(self, line: bytes) -> None:
         """Give back the line just read (one line of look-ahead)."""
@@ -169,6 +176,7 @@ class LineReader:
                 data = self._read_chunk()
                 if not data:
                     break
+                self._base += len(self._buf)
                 self._buf, self._pos = data, 0
             buf, pos = self._buf, self._pos
             c = buf.count(b"\n", pos)

@@ -409,6 +409,43 @@ def iter_frames(path_or_file, *, plane=None, columns=None):
             fh.close()
 
 
+def frame_index(path) -> list[tuple[int, int]]:
+    """``(byte offset, line number before it)`` of every frame of a dump file, from one
+    pass over the headers (atom blocks are skipped, not parsed). For gzip files the
+    offsets are into the decompressed stream (not seekable: read those by ``frame=``)."""
+    from . import _maybe_gunzip
+
+    source = str(path)
+    out = []
+    with open(path, "rb") as fh:
+        lr = LineReader(_maybe_gunzip(fh, source), source)
+        while True:
+            start, lineno = lr.tell(), lr.lineno
+            if _read_frame(lr, keep=False) is None:
+                return out
+            out.append((start, lineno))
+
+
+def read_frame_at(path, offset: int, lineno: int = 0, *, plane=None, columns=None) -> Snapshot:
+    """The frame of an uncompressed dump that starts at byte ``offset`` (from
+    :func:`frame_index`); ``lineno`` keeps error messages' line numbers right."""
+    source = str(path)
+    try:
+        fh = open(path, "rb")
+    except OSError as e:
+        raise ReadError(f"{source}: cannot open ({e.strerror or e})") from e
+    with fh:
+        fh.seek(offset)
+        lr = LineReader(fh, source)
+        lr.lineno = lineno
+        f = _read_frame(lr, keep=True, scan=False)
+        if f is None:
+            raise ReadError(f"{source}: no frame at byte {offset} (line {lineno + 1}); the file changed?")
+        snap = _snapshot(f, lr, plane, columns)
+        _check_next(lr, f)
+        return snap
+
+
 def count_frames(path_or_file) -> int:
     """Number of frames in a dump (headers are parsed, atom blocks only counted)."""
     from . import _maybe_gunzip
