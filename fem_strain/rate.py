@@ -35,7 +35,7 @@ from .errors import InputError
 from .methods import get_method, validate_options
 from .result import StrainResult, TriMesh
 
-__all__ = ["compute_strain_rate", "RATE_FIELDS"]
+__all__ = ["RATE_FIELDS", "compute_strain_rate"]
 
 #: every rate field, in the default order
 RATE_FIELDS = ("L", "D", "W", "D11", "D22", "D12", "dilatation_rate", "shear_rate_max", "vorticity")

@@ -57,6 +57,7 @@ import json
 import logging
 import os
 import re
+import sys
 import time
 import uuid
 from dataclasses import dataclass
@@ -65,12 +66,12 @@ from pathlib import Path
 import numpy as np
 
 from ._atomic import atomic_open
-from .errors import InputError, ReadError
+from .errors import InputError
 from .measures import FIELDS, evaluate, resolve_fields
 from .result import StrainResult, TriMesh
 from .snapshot import Snapshot, pair_snapshots
 
-__all__ = ["analyze_series", "StrainSeries", "resolve_frames", "load_result", "FrameSource"]
+__all__ = ["FrameSource", "StrainSeries", "analyze_series", "load_result", "resolve_frames"]
 
 log = logging.getLogger(__name__)
 
@@ -348,6 +349,8 @@ def _write(result, path: Path, fmt: str):
 
 def _set_numba_threads():
     """Inside a Dask worker: numba threads = the cores per worker thread (no oversubscription)."""
+    if "distributed" not in sys.modules:  # serial run: importing distributed alone costs a second
+        return
     try:
         from distributed import get_worker
 
@@ -383,7 +386,7 @@ def run_frame(task: _Task, reference: Snapshot | None = None, keep: bool = False
             _write(result, output_path(task.out, task.source.name, task.format), task.format)
             seconds["write"] = time.perf_counter() - t0
         return _row(task.source.name, snap, result, scalars, seconds), (result if keep else None)
-    except Exception as e:  # one bad frame must not stop the series: report it, go on
+    except Exception as e:  # one bad frame must not stop the series: report it, go on  # noqa: BLE001
         return _row(task.source.name, snap, None, scalars, seconds, "failed", _message(e)), None
 
 
@@ -747,7 +750,7 @@ def _run_pairs(sources, reference, common, previous, overwrite, callback, client
             i = futures[fut]
             try:
                 row, _ = fut.result()
-            except Exception as e:  # the worker died more often than the scheduler allows
+            except Exception as e:  # the worker died more often than the scheduler allows  # noqa: BLE001
                 row = _row(sources[i].name, None, None, _scalar_names(common["fields"], common["rate_fields"]),
                            {}, "failed", f"worker lost while analysing this frame ({type(e).__name__}: {e})")
             rows[i] = row

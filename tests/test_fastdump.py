@@ -3,11 +3,12 @@ import re
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from fem_strain import ReadError, read_snapshot
 from fem_strain.io import _text
-from fem_strain.io._fastdump import parse_table, parse_table_kernel, _POW10, _EXACT10
+from fem_strain.io._fastdump import _EXACT10, _POW10, parse_table, parse_table_kernel
 
 
 class _Reader:

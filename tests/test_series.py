@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 
 import fem_strain
-from fem_strain import InputError, Snapshot, analyze_series, compute_strain, compute_strain_rate
+from fem_strain import (
+    InputError,
+    Snapshot,
+    analyze_series,
+    compute_strain,
+    compute_strain_rate,
+)
 from fem_strain.io import lammps_dump, read_snapshot, write_snapshot
 
 N = 1500
@@ -347,7 +353,7 @@ def test_a_killed_worker_costs_only_its_frame(tmp_path, dask_client):
     def kill_one(done, total, row):
         if not killed:
             pids = dask_client.run(os.getpid)
-            pid = sorted(pids.values())[0]
+            pid = min(pids.values())
             os.kill(pid, signal.SIGKILL)
             killed.append(pid)
 

@@ -1,0 +1,269 @@
+"""Whole-run speed: ``analyze_series`` over LAMMPS dump sequences, against OVITO on the same files.
+
+    python benchmarks/series_speed.py [--runs 1e5:20,1e6:10] [--workers 2] [--json PATH] [--no-ovito]
+
+For each run (particles:frames): a jittered particle cloud in random id order,
+deformed progressively by the smooth nonlinear map (frame i: displacement
+i/(frames-1) of the full map, so F is known in closed form), every frame written
+as a LAMMPS text dump ``frame_NNNN.dump`` with the columns of a ``dem`` dump
+(``id type x y z radius vx vy omega layer``, full precision). Measured in the
+same run, on the same files:
+
+* serial ``analyze_series(reference="first")`` (FEM, default fields, npz out):
+  per-frame read / compute / write, medians over frames 1.. (frame 0 builds the
+  mesh); the compute time with the reference mesh rebuilt (cache cleared), so
+  the speed-up of reusing it;
+* the same on a ``LocalCluster`` of ``--workers`` single-threaded processes:
+  wall time per frame, and its ratio to the serial wall time per frame;
+* peak RSS of the serial run (a fresh subprocess) over half the frames and over
+  all of them: memory must not grow with the number of frames;
+* the dump reader against numpy's C parser (``np.loadtxt``, the previous path)
+  on one frame;
+* OVITO's AtomicStrainModifier over the file sequence (``import_file`` of
+  ``frame_*.dump``, ``reference_frame=0``, cutoff 2 mean spacings, a tight 2D
+  cell), per frame including its reading, and the RMS error of E11 of both.
+
+Load matters on a shared machine: the 1-minute load average is printed next to
+every measurement.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def _load():
+    return round(os.getloadavg()[0], 2)
+
+
+def make_run(folder: Path, n: int, frames: int, seed: int = 0):
+    """Write the dumps; returns (X sorted by id, final-map deformation, spacing)."""
+    import fem_strain
+    from fem_strain.benchmark import get_deformation, make_layout
+
+    L = make_layout("jittered", n, seed=seed)
+    X = L.positions
+    n = len(X)
+    rng = np.random.default_rng(seed)
+    d = get_deformation("nonlinear")
+    U = d(X) - X
+    folder.mkdir(parents=True, exist_ok=True)
+    radius = np.full(n, 0.45 * L.spacing)
+    for i in range(frames):
+        a = i / (frames - 1)
+        perm = rng.permutation(n)
+        x = X + a * U
+        s = fem_strain.Snapshot(x[perm], ids=perm + 1, radius=radius[perm], step=1000 * i, time=float(i),
+                                attrs={"type": np.ones(n, dtype=np.int64), "vx": U[perm, 0], "vy": U[perm, 1],
+                                       "omega": np.zeros(n), "layer": (perm % 7).astype(np.int64)})
+        fem_strain.write_snapshot(s, folder / f"frame_{i:04d}.dump")
+    return X, d, L.spacing
+
+
+def exact_E11(d, X, a):
+    F = np.eye(2) + a * (d.F(X) - np.eye(2))
+    return 0.5 * (F[:, 0, 0] ** 2 + F[:, 1, 0] ** 2 - 1.0)
+
+
+def child_rss(folder: str, frames: int, out: str) -> dict:
+    """Serial series over the first ``frames`` files in this (fresh) process; its peak RSS."""
+    import fem_strain
+
+    files = sorted(Path(folder).glob("frame_*.dump"))[:frames]
+    t0 = time.perf_counter()
+    s = fem_strain.analyze_series([str(f) for f in files], reference="first", out=out)
+    wall = time.perf_counter() - t0
+    return {"frames": frames, "failed": len(s.failed), "wall_s": wall,
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+
+
+def bench_reader(path: Path) -> dict:
+    """Our reader (numba parser) against the previous path (np.loadtxt) on one dump; medians of 5."""
+    import fem_strain
+    from fem_strain.io import _text, lammps_dump
+
+    fast, old = [], []
+    fem_strain.read_snapshot(path)
+    orig = lammps_dump.parse_table
+    for _ in range(5):
+        t0 = time.perf_counter()
+        a = fem_strain.read_snapshot(path)
+        fast.append(time.perf_counter() - t0)
+        lammps_dump.parse_table = lambda b, n, c, lr, fl, w: _text.parse_block(b, n, c, lr, fl, None, w)
+        try:
+            t0 = time.perf_counter()
+            b = fem_strain.read_snapshot(path)
+            old.append(time.perf_counter() - t0)
+        finally:
+            lammps_dump.parse_table = orig
+        assert np.array_equal(a.positions, b.positions)
+    return {"file_mb": path.stat().st_size / 1e6, "read_s": float(np.median(fast)),
+            "loadtxt_read_s": float(np.median(old)), "speedup": float(np.median(old) / np.median(fast)),
+            "load": _load()}
+
+
+def bench_ovito(folder: Path, X, d, spacing, frames) -> dict | None:
+    from fem_strain.benchmark import ovito_reference
+
+    if not ovito_reference.available():
+        return None
+    from ovito.io import import_file
+    from ovito.modifiers import AtomicStrainModifier
+
+    cutoff = 2.0 * spacing
+    pipe = import_file(str(folder / "frame_*.dump"), multiple_frames=True)
+
+    def tight_2d_cell(frame, data):
+        pos = np.asarray(data.particles.positions)
+        lo = pos[:, :2].min(axis=0) - cutoff
+        ext = pos[:, :2].max(axis=0) + cutoff - lo
+        cell = data.cell_
+        cell[...] = [[ext[0], 0, 0, lo[0]], [0, ext[1], 0, lo[1]], [0, 0, 1, -0.5]]
+        cell.pbc = (False, False, False)
+        cell.is2D = True
+
+    pipe.modifiers.append(tight_2d_cell)
+    # reference: frame 0 of the same file source (the default), as OVITO users run it
+    mod = AtomicStrainModifier(cutoff=float(cutoff), reference_frame=0, output_deformation_gradients=True,
+                               select_invalid_particles=True)
+    pipe.modifiers.append(mod)
+    times, errs = [], []
+    order = None
+    for i in range(1, frames):
+        t0 = time.perf_counter()
+        data = pipe.compute(i)
+        times.append(time.perf_counter() - t0)
+        ids = np.asarray(data.particles["Particle Identifier"]).astype(np.int64)
+        F = ovito_reference.deformation_gradient(data)
+        valid = ~np.asarray(data.particles["Selection"]).astype(bool)
+        E11 = 0.5 * (F[:, 0, 0] ** 2 + F[:, 1, 0] ** 2 - 1.0)
+        order = ids - 1
+        ex = exact_E11(d, X[order], i / (frames - 1))
+        errs.append(float(np.sqrt(np.mean((E11[valid] - ex[valid]) ** 2))))
+    return {"cutoff_spacings": 2.0, "per_frame_s": float(np.median(times)), "rms_E11_last": errs[-1],
+            "n_invalid_last": int((~valid).sum()), "load": _load()}
+
+
+def bench_series(folder: Path, X, d, frames, workers, tmp: Path) -> dict:
+    import fem_strain
+    import fem_strain.mesh as fmesh
+
+    files = [str(p) for p in sorted(folder.glob("frame_*.dump"))]
+    fem_strain.compute_strain(X[:2000], X[:2000] * 1.01, warn=False)  # numba kernels loaded
+    fmesh._CACHE.clear()
+    t0 = time.perf_counter()
+    s = fem_strain.analyze_series(files, reference="first", out=tmp / "serial")
+    wall = time.perf_counter() - t0
+    rows = [r for r in s.summary[1:] if r["status"] == "ok"]
+    med = {k: float(np.median([r[f"seconds_{k}"] for r in rows])) for k in ("read", "compute", "write")}
+    # accuracy of the last frame against the closed form
+    last = s[s.names[-1]]
+    ex = exact_E11(d, X[last.ids - 1], 1.0)
+    v = last.valid
+    rms = float(np.sqrt(np.mean((last["E11"][v] - ex[v]) ** 2)))
+    # the same frames with the mesh rebuilt each time
+    ref = fem_strain.read_snapshot(files[0])
+    rebuilt = []
+    for f in files[1:4]:
+        cur = fem_strain.read_snapshot(f)
+        fmesh._CACHE.clear()
+        t0 = time.perf_counter()
+        fem_strain.compute_strain(ref, cur, warn=False)
+        rebuilt.append(time.perf_counter() - t0)
+    out = {"serial": {"wall_s": wall, "per_frame_wall_s": wall / frames, "median_frame_s": med,
+                      "per_frame_s": sum(med.values()), "failed": len(s.failed), "load": _load()},
+           "compute_mesh_rebuilt_s": float(np.median(rebuilt)),
+           "mesh_reuse_speedup": float(np.median(rebuilt) / med["compute"]), "rms_E11_last": rms}
+    if workers:
+        from distributed import Client, LocalCluster
+
+        with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                          env={"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}) as cluster, Client(cluster) as c:
+            c.run(lambda: __import__("fem_strain").compute_strain(np.random.rand(500, 2), np.random.rand(500, 2) * 0 +
+                                                                    np.random.rand(500, 2), warn=False) and None)
+            t0 = time.perf_counter()
+            p = fem_strain.analyze_series(files, reference="first", out=tmp / "dask", client=c)
+            pwall = time.perf_counter() - t0
+            rss = c.run(lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+        same = all(np.array_equal(np.load(tmp / "serial" / f"{n}.npz")["E"], np.load(tmp / "dask" / f"{n}.npz")["E"],
+                                  equal_nan=True) for n in s.names)
+        out["dask"] = {"workers": workers, "wall_s": pwall, "per_frame_wall_s": pwall / frames,
+                       "speedup_vs_serial": wall / pwall, "identical_to_serial": bool(same),
+                       "failed": len(p.failed), "worker_peak_rss_mb": sorted(rss.values()), "load": _load()}
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--runs", default="1e5:20,1e6:10", help="particles:frames, comma-separated")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--json", default=None)
+    ap.add_argument("--no-ovito", action="store_true")
+    ap.add_argument("--keep", default=None, help="folder to keep the generated dumps in")
+    ap.add_argument("--child", nargs=3, help=argparse.SUPPRESS)
+    a = ap.parse_args(argv)
+    if a.child:
+        print(json.dumps(child_rss(a.child[0], int(a.child[1]), a.child[2])))
+        return 0
+    results = []
+    for spec in a.runs.split(","):
+        n, frames = spec.split(":")
+        n, frames = int(float(n)), int(frames)
+        tmp = Path(a.keep or tempfile.mkdtemp(prefix="series_speed_")) / f"n{n}"
+        folder = tmp / "frames"
+        t0 = time.perf_counter()
+        X, d, spacing = make_run(folder, n, frames)
+        print(f"# {len(X)} particles x {frames} frames written in {time.perf_counter() - t0:.0f} s "
+              f"(load {_load()})", flush=True)
+        r = {"n_particles": int(len(X)), "frames": frames}
+        r["reader"] = bench_reader(folder / "frame_0001.dump")
+        print(f"# reader {r['reader']}", flush=True)
+        r.update(bench_series(folder, X, d, frames, a.workers, tmp))
+        print(f"# series {r['serial']} dask {r.get('dask')}", flush=True)
+        rss = []
+        for k in (max(2, frames // 2), frames):
+            cmd = [sys.executable, __file__, "--child", str(folder), str(k), str(tmp / f"rss{k}")]
+            rss.append(json.loads(subprocess.run(cmd, capture_output=True, text=True, check=True).stdout))
+        r["peak_rss"] = rss
+        if not a.no_ovito:
+            r["ovito"] = bench_ovito(folder, X, d, spacing, frames)
+            if r["ovito"]:
+                m = r["serial"]["median_frame_s"]
+                r["ovito_ratio"] = r["ovito"]["per_frame_s"] / r["serial"]["per_frame_s"]
+                # OVITO writes nothing: the like-for-like ratio is against our read + compute
+                r["ovito_ratio_read_compute"] = r["ovito"]["per_frame_s"] / (m["read"] + m["compute"])
+        results.append(r)
+        print(json.dumps(r), flush=True)
+    print()
+    print(f"{'N':>8} {'frames':>6} {'read':>7} {'compute':>7} {'write':>7} {'frame':>7} {'rebuilt':>7} "
+          f"{'dask2':>7} {'x':>5} {'rss½':>6} {'rss':>6} {'ovito':>7} {'ratio':>6} {'ratioRC':>7} {'rmsE11':>8} "
+          f"{'ovitoE11':>8}")
+    for r in results:
+        m = r["serial"]["median_frame_s"]
+        dk = r.get("dask", {})
+        ov = r.get("ovito") or {}
+        print(f"{r['n_particles']:>8} {r['frames']:>6} {m['read']:>7.3f} {m['compute']:>7.3f} {m['write']:>7.3f} "
+              f"{r['serial']['per_frame_s']:>7.3f} {r['compute_mesh_rebuilt_s']:>7.3f} "
+              f"{dk.get('per_frame_wall_s', float('nan')):>7.3f} {dk.get('speedup_vs_serial', float('nan')):>5.2f} "
+              f"{r['peak_rss'][0]['peak_rss_mb']:>6.0f} {r['peak_rss'][1]['peak_rss_mb']:>6.0f} "
+              f"{ov.get('per_frame_s', float('nan')):>7.3f} {r.get('ovito_ratio', float('nan')):>6.2f} "
+              f"{r.get('ovito_ratio_read_compute', float('nan')):>7.2f} "
+              f"{r['rms_E11_last']:>8.1e} {ov.get('rms_E11_last', float('nan')):>8.1e}")
+    if a.json:
+        Path(a.json).write_text(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
