@@ -428,8 +428,8 @@ def check_planar(snapshot: Snapshot, where: str = "snapshot") -> None:
 
 
 def check_planar_pair(reference: Snapshot, current: Snapshot, ref_index, cur_index) -> str | None:
-    """Refuse a 3D pair: each snapshot as :func:`check_planar`, and the z displacement
-    (relative to its median, so a rigid z shift passes) against the same tolerance.
+    """Refuse a 3D pair: each snapshot as :func:`check_planar`, and the spread of the z
+    displacements (max - min, so a rigid z shift passes) against the same tolerance.
 
     Returns the plane both snapshots were projected on (None if not projected);
     InputError if they were projected on different planes.
@@ -445,10 +445,10 @@ def check_planar_pair(reference: Snapshot, current: Snapshot, ref_index, cur_ind
     if zr is None or zc is None or ref_index.size < 2:
         return None
     dz = zc[cur_index] - zr[ref_index]
-    dev = float(np.abs(dz - np.median(dz)).max())
+    dev = float(np.ptp(dz))
     scale, what = _planar_scale(reference)
     if dev > PLANAR_TOLERANCE * scale:
         raise InputError(
-            f"the particles move out of the plane: z displacements differ by up to {dev:.6g} m from their median, "
+            f"the particles move out of the plane: their z displacements spread over {dev:.6g} m, "
             f"more than {PLANAR_TOLERANCE:g} of the reference {what} ({scale:.6g} m); {_PLANE_HINT}")
     return None
