@@ -183,3 +183,13 @@ def test_killed_run_resumes_bit_for_bit(tmp_path, cfg_file, full_run):
     assert main(["run", "--resume", str(out), "--no-progress"]) == 0
     for name in ("snapshot_0001.dump", "snapshot_0002.dump", "broken_bonds.csv"):
         assert (out / name).read_bytes() == (full_run / name).read_bytes(), name
+
+
+def test_dumps_declare_the_walled_box(full_run):
+    """'ff' (fixed, walled) x and y, z periodic as LAMMPS's 2D convention; x ends at the mobile wall."""
+    for name, xhi in (("reference.dump", 0.035), ("snapshot_0002.dump", 0.035 - 1e-3)):
+        head = (full_run / name).read_text().splitlines()[:12]
+        i = head.index("ITEM: BOX BOUNDS ff ff pp")
+        lo, hi = map(float, head[i + 1].split())
+        assert lo == 0.0 and hi == pytest.approx(xhi, abs=1e-6)  # the wall stops within a step of 1 mm
+        assert fem_strain.read_snapshot(full_run / name).periodic == (False, False)

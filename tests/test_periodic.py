@@ -52,7 +52,7 @@ def _dump(path, P, ids, box, tilt, radius, *, cols="wrapped+flags", periodic=(Tr
     path.write_text("\n".join(lines + rows) + "\n")
 
 
-def _pair(tmp_path, tilt, cols, seed=0, F=F_TRUE, shift=SHIFT, periodic=(True, True)):
+def _pair(tmp_path, tilt, cols, seed=0, F=F_TRUE, shift=SHIFT, periodic=(True, True), noise=0.0):
     o, a, b = _cell((0.3, -0.2), 2.0, 1.5, tilt)
     Xcell = _lattice(o, a, b, seed=seed)
     rng = np.random.default_rng(seed + 1)
@@ -60,7 +60,7 @@ def _pair(tmp_path, tilt, cols, seed=0, F=F_TRUE, shift=SHIFT, periodic=(True, T
     # the reference comes from a run: some particles already crossed the seams (image flags != 0)
     img = rng.integers(-1, 2, (n, 2)) * np.array(periodic)
     Xu = Xcell + img[:, :1] * a + img[:, 1:] * b
-    xu = Xu @ F.T + shift
+    xu = Xu @ F.T + shift + noise * rng.normal(size=Xu.shape)
     oc, ac, bc = o @ F.T + shift, F @ a, F @ b
     box_r = np.array([[o[0], o[0] + a[0]], [o[1], o[1] + b[1]]])
     box_c = np.array([[oc[0], oc[0] + ac[0]], [oc[1], oc[1] + bc[1]]])
@@ -192,3 +192,59 @@ def test_writer_header_says_the_real_boundaries(tmp_path):
     text = (tmp_path / "p.dump").read_text()
     # LAMMPS's triclinic form: bounding box of the tilted cell, then the tilt factor
     assert "ITEM: BOX BOUNDS xy xz yz pp pp pp\n-0.25 1.0 -0.25\n0.0 1.0 0.0\n" in text
+
+
+@pytest.mark.parametrize("tilt", [0.0, 0.3])
+@pytest.mark.parametrize("cols", ["wrapped+flags", "wrapped"])
+def test_matches_ovito_in_periodic_cells_at_the_seams_too(tmp_path, tilt, cols):
+    pytest.importorskip("ovito")
+    ref, cur, _, _ = _pair(tmp_path, tilt, cols, noise=2e-3)
+    from fem_strain.benchmark.ovito_reference import ovito_atomic_strain_files
+
+    F_ov, invalid, pbc = ovito_atomic_strain_files(tmp_path / f"cur_{cols}.dump", tmp_path / f"ref_{cols}.dump", 0.2)
+    assert pbc == (True, True, True) and not invalid.any()
+    r = compute_strain(ref, cur, method="lsq", fields=("F",), cutoff=0.2, warn=False)
+    assert r.valid.all()
+    assert np.abs(r["F"] - F_TRUE).max() > 1e-3  # non-affine: every particle's F is its own
+    np.testing.assert_allclose(r["F"], F_ov, rtol=0, atol=1e-10)
+
+
+def test_ovito_reads_our_walled_and_periodic_dumps_with_matching_strain(tmp_path):
+    """Our writer's headers are honest: OVITO takes the walls as walls and the periodic cell as periodic."""
+    pytest.importorskip("ovito")
+    from fem_strain import write_snapshot
+    from fem_strain.benchmark.ovito_reference import ovito_atomic_strain_files
+
+    rng = np.random.default_rng(3)
+    o, a, b = _cell((0.0, 0.0), 1.0, 1.0, 0.2)
+    X = _lattice(o, a, b, na=16, nb=16)
+    F = np.array([[1.04, 0.1], [0.0, 0.97]])
+    x = X @ F.T + 1e-3 * rng.normal(size=X.shape)
+    ids = np.arange(1, len(X) + 1)
+    # walled: the box of the walls; OVITO once saw "pp pp pp" here and computed fake strain at the walls
+    box_r, box_c = [[-0.1, 1.3], [-0.1, 1.1]], [[-0.1, 1.4], [-0.1, 1.1]]
+    write_snapshot(Snapshot(X, ids=ids, box=box_r), tmp_path / "ref.dump")
+    write_snapshot(Snapshot(x, ids=ids, box=box_c), tmp_path / "cur.dump")
+    F_ov, invalid, pbc = ovito_atomic_strain_files(tmp_path / "cur.dump", tmp_path / "ref.dump", 0.15)
+    assert pbc == (False, False, True)
+    r = compute_strain(read_snapshot(tmp_path / "ref.dump"), read_snapshot(tmp_path / "cur.dump"),
+                       method="lsq", fields=("F",), cutoff=0.15, warn=False)
+    np.testing.assert_array_equal(invalid, ~r.valid)
+    assert r.valid.all()
+    np.testing.assert_allclose(r["F"], F_ov, rtol=0, atol=1e-10)
+    # periodic and tilted, wrapped with image flags: the same through the seams
+    box = [[0.0, 1.0], [0.0, 1.0]]
+    W, ix, iy = wrap_positions(X, box, 0.2)
+    Fc_a, Fc_b = F @ a, F @ b
+    box_cur = [[0.0, Fc_a[0]], [0.0, Fc_b[1]]]
+    w, jx, jy = wrap_positions(x, box_cur, Fc_b[0])
+    write_snapshot(Snapshot(W, ids=ids, box=box, periodic=(True, True), tilt=0.2, attrs={"ix": ix, "iy": iy}),
+                   tmp_path / "pref.dump")
+    write_snapshot(Snapshot(w, ids=ids, box=box_cur, periodic=(True, True), tilt=Fc_b[0],
+                            attrs={"ix": jx, "iy": jy}), tmp_path / "pcur.dump")
+    F_ov, invalid, pbc = ovito_atomic_strain_files(tmp_path / "pcur.dump", tmp_path / "pref.dump", 0.15)
+    assert pbc == (True, True, True) and not invalid.any()
+    r = compute_strain(read_snapshot(tmp_path / "pref.dump"), read_snapshot(tmp_path / "pcur.dump"),
+                       method="lsq", fields=("F",), cutoff=0.15, warn=False)
+    assert r.valid.all()
+    np.testing.assert_allclose(r["F"], F_ov, rtol=0, atol=1e-10)

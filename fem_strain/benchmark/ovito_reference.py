@@ -12,7 +12,8 @@ import time
 
 import numpy as np
 
-__all__ = ["available", "ovito_atomic_strain", "pipeline_factory", "deformation_gradient"]
+__all__ = ["available", "ovito_atomic_strain", "ovito_atomic_strain_files", "pipeline_factory",
+           "deformation_gradient"]
 
 
 def available() -> bool:
@@ -90,3 +91,30 @@ def ovito_atomic_strain(X, x, cutoff, *, d2min=False):
     invalid = np.asarray(out.particles["Selection"]).astype(bool)
     d2 = np.asarray(out.particles["Nonaffine Squared Displacement"]) if d2min else None
     return deformation_gradient(out), d2, invalid, seconds
+
+
+def _set_2d(frame, data):
+    data.cell_.is2D = True
+
+
+def ovito_atomic_strain_files(current_path, reference_path, cutoff):
+    """OVITO's AtomicStrainModifier on two files as OVITO reads them (its own importer, the
+    file's cell and periodic flags), with the cell switched to 2D.
+
+    Returns F (N, 2, 2) and invalid (N,) in ascending id order, and the cell's pbc flags.
+    """
+    from ovito.io import import_file
+    from ovito.modifiers import AtomicStrainModifier
+    from ovito.pipeline import FileSource
+
+    pipe = import_file(str(current_path))
+    pipe.modifiers.append(_set_2d)
+    mod = AtomicStrainModifier(cutoff=float(cutoff), output_deformation_gradients=True,
+                               select_invalid_particles=True)
+    mod.reference = FileSource()
+    mod.reference.load(str(reference_path))
+    pipe.modifiers.append(mod)
+    out = pipe.compute()
+    order = np.argsort(np.asarray(out.particles.identifiers))
+    invalid = np.asarray(out.particles["Selection"]).astype(bool)[order]
+    return deformation_gradient(out)[order], invalid, tuple(bool(p) for p in out.cell.pbc)
