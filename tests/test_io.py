@@ -63,7 +63,7 @@ def test_formats_listing():
 
 def test_unknown_extension_and_format_list_known_formats(tmp_path):
     with pytest.raises(InputError, match="lammps-dump.*csv.*npz.*vtu"):
-        read_snapshot(tmp_path / "a.xyz")
+        read_snapshot(tmp_path / "a.pdb")
     with pytest.raises(InputError, match="unknown format 'pdb'.*npz"):
         read_snapshot(tmp_path / "a.csv", format="pdb")
     with pytest.raises(InputError, match="known formats"):

@@ -227,8 +227,8 @@ SQ = b"id,x,y\n0,0,0\n1,1,0\n2,0,1\n3,1,1\n"
 
 
 def test_unknown_format_is_415(client):
-    e = _err(_post(client, b"1 2 3", SQ, names=("ref.xyz", "cur.csv")), 415, "unsupported_format")
-    assert "ref.xyz" in e["message"] and "format" in e["message"] and e["detail"]["file"] == "reference"
+    e = _err(_post(client, b"1 2 3", SQ, names=("ref.pdb", "cur.csv")), 415, "unsupported_format")
+    assert "ref.pdb" in e["message"] and "format" in e["message"] and e["detail"]["file"] == "reference"
     _err(_post(client, SQ, SQ, format="pdb"), 415, "unsupported_format")
     e = _err(client.post("/v1/strain", files={"reference": ("r", SQ), "current": ("c.csv", SQ)}), 415,
              "unsupported_format")

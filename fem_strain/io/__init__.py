@@ -3,7 +3,11 @@
 Built-in formats (name: extensions):
 
 * ``lammps-dump``: ``.dump .lammpstrj .atom .liggghts`` (+ ``.gz`` of each) — LAMMPS/LIGGGHTS text dumps;
-* ``csv``: ``.csv .csv.gz`` — header row ``id,x,y[,radius,...]``;
+* ``csv``: ``.csv .csv.gz`` — header row ``id,x,y[,radius,...]`` (aliases such as ``ID,X,Y,RAD``);
+* ``table``: ``.txt .dat .table .tab`` (+ ``.gz``) — whitespace-separated, with a header line
+  (Yade ``export.text``, PFC/FISH tables; ``#``-prefixed headers too);
+* ``xyz``: ``.xyz .extxyz`` (+ ``.gz``) — (extended) XYZ as OVITO and ASE write it
+  (``Properties=``, ``Lattice=``, ``pbc=``), multi-frame;
 * ``npz``: ``.npz`` — NumPy archive, never unpickled;
 * ``vtu``: ``.vtu .vtk`` — VTK via meshio.
 
@@ -20,7 +24,10 @@ Every error while reading is a ``ReadError`` (an ``InputError``) naming the file
 (or ``<stream>``) and, for text formats, the line; raw numpy/meshio/zlib errors
 are wrapped with the cause kept (``raise ... from``).
 
-Reader signature: ``reader(stream: BinaryIO, source: str, frame: int) -> Snapshot``.
+Reader signature: ``reader(stream: BinaryIO, source: str, frame: int, **options) -> Snapshot``;
+``options`` are ``plane=`` and ``columns=`` when the caller gave them, and only for
+readers whose signature accepts them (``plane=`` is otherwise applied to the
+snapshot's ``z`` attribute generically).
 Writer signature: ``writer(snapshot: Snapshot, path: pathlib.Path) -> None`` (the
 path keeps the target's suffixes, e.g. ``.dump.gz``; text writers gzip when it
 ends in ``.gz``).
@@ -306,9 +313,9 @@ def write_snapshot(snapshot: Snapshot, path, format: str | None = None) -> None:
 
 
 def _register_builtins() -> None:
-    from . import csv_format, lammps_dump, npz, vtu
+    from . import csv_format, lammps_dump, npz, table_format, vtu, xyz_format
 
-    for mod in (lammps_dump, csv_format, npz, vtu):
+    for mod in (lammps_dump, csv_format, table_format, xyz_format, npz, vtu):
         register_format(mod.NAME, mod.EXTENSIONS, mod.read, mod.write, mod.DESCRIPTION)
 
 

@@ -190,7 +190,25 @@ def planar_snapshot(coords, *, ids=None, radius=None, attrs=None, step=None, tim
                     periodic=periodic, tilt=tilt, plane=plane)
 
 
-def table_snapshot(cols: dict, *, columns=None, plane=None, meta=None, source="<stream>", check_ids=None):
+def header_roles(names, columns, plane, lr, header_line):
+    """:func:`resolve_roles` for a text table, with errors naming the header's line."""
+    try:
+        roles = resolve_roles(names, columns, lr.source)
+    except InputError as e:
+        raise lr.error(str(e).removeprefix(lr.source + ": "), header_line) from None
+    need = ("x", "y") if plane in (None, "xy") else tuple(plane)
+    missing = [a for a in need if a not in roles]
+    if missing:
+        accepted = "; ".join(f"{a}: {'/'.join(ALIASES[a])}" for a in missing)
+        hint = "" if columns else " or name them with columns= (e.g. columns={'x': 'pos_x', 'y': 'pos_y'})"
+        raise lr.error(f"header row must name columns {' and '.join(map(repr, need))} "
+                       f"(accepted names, any case: {accepted}){hint}; columns are: {', '.join(names)}",
+                       header_line)
+    return roles
+
+
+def table_snapshot(cols: dict, *, columns=None, plane=None, meta=None, source="<stream>", check_ids=None,
+                   roles=None):
     """Snapshot from a parsed table ``{raw name: (N,) float64}`` (CSV, whitespace tables, XYZ).
 
     Roles from :func:`resolve_roles`; ``diameter`` becomes radius / 2; every other
@@ -199,7 +217,8 @@ def table_snapshot(cols: dict, *, columns=None, plane=None, meta=None, source="<
     and ``periodic3`` (3D, e.g. from an XYZ ``Lattice``).
     """
     names = list(cols)
-    roles = resolve_roles(names, columns, source)
+    if roles is None:
+        roles = resolve_roles(names, columns, source)
     for need in ("x", "y") if plane in (None, "xy") else tuple(plane):
         if need not in roles:
             hint = ("; name them with columns= (e.g. columns={'x': 'pos_x', 'y': 'pos_y'})"

@@ -270,3 +270,33 @@ def format_rows(columns: list[np.ndarray], sep: str) -> bytes:
         return b""
     cols = [format_column(c) for c in columns]
     return ("\n".join(map(sep.join, zip(*cols))) + "\n").encode("ascii")
+
+
+def read_table_body(lr: LineReader, ncols: int, delimiter: str | None, what: str,
+                    comments: tuple = (b"#",), on_comment=None) -> np.ndarray:
+    """Parse the rest of a table (after its header) into ``(nrows, ncols)`` float64.
+
+    Blank lines and lines starting with one of ``comments`` are skipped (each comment
+    line is passed to ``on_comment(line)``); errors name the real line numbers.
+    """
+    first = lr.lineno + 1
+    block, _ = lr.read_lines(1 << 62)  # the rest of the file
+    if not any(c in block for c in comments):
+        nrows = block.count(b"\n") + (0 if block.endswith(b"\n") or not block else 1)
+        try:
+            return parse_block(block, nrows, ncols, lr, first, delimiter, what)
+        except ReadError:
+            pass  # maybe blank lines: retry below, which also names the bad line
+    keep, line_numbers = [], []
+    for k, raw in enumerate(block.split(b"\n")):
+        s = raw.strip()
+        if not s:
+            continue
+        if s.startswith(comments):
+            if on_comment is not None:
+                on_comment(raw.rstrip(b"\r"))
+            continue
+        keep.append(raw)
+        line_numbers.append(first + k)
+    block = b"\n".join(keep) + (b"\n" if keep else b"")
+    return parse_block(block, len(keep), ncols, lr, first, delimiter, what, line_numbers)

@@ -2,9 +2,13 @@
 
 Layout: optional comment lines starting with ``#`` (anywhere), then a header row
 naming the columns, then one row per particle. Column names are case-insensitive
-(and may be quoted); ``x`` and ``y`` are required, ``id`` (default ``arange(N)``)
-and ``radius`` are optional, every other column becomes a numeric attribute
-(names sanitised to identifiers). Values must be numbers; blank lines are ignored.
+(and may be quoted) and recognised by their usual aliases (``ID``, ``X``/``pos_x``/``px``,
+``radius``/``rad``/``r``, ``diameter``/``diam``/``d`` as radius/2, ``vx``/``vel_x``...;
+see :mod:`fem_strain.io._columns`), or named with ``columns={"x": "...", ...}``;
+x and y are required, ``id`` (default ``arange(N)``) and the radius are optional,
+every other column becomes a numeric attribute (names sanitised to identifiers).
+A ``z`` column is kept (3D data are refused unless ``plane=`` projects them).
+Values must be numbers; blank lines are ignored.
 
 Our writer also stores step, time, box, periodic axes, tilt and plane in one comment line
 ``# fem_strain: step=... time=... box=xlo xhi ylo yhi periodic=xy tilt=... plane=xy``,
@@ -19,7 +23,8 @@ import numpy as np
 
 from ..errors import ReadError
 from ..snapshot import Snapshot
-from ._text import LineReader, check_ids, column_values, format_rows, open_write, parse_block, show, AttrNames
+from ._columns import header_roles, table_snapshot
+from ._text import LineReader, check_ids, format_rows, open_write, read_table_body, show
 
 NAME = "csv"
 EXTENSIONS = [".csv", ".csv.gz"]
@@ -28,7 +33,7 @@ DESCRIPTION = "CSV table with header row: id,x,y[,radius,...] in any order; othe
 _META = re.compile(rb"^#\s*fem_strain:(.*)$")
 
 
-def read(stream, source: str, frame: int = 0) -> Snapshot:
+def read(stream, source: str, frame: int = 0, *, plane=None, columns=None) -> Snapshot:
     """Read a snapshot from an open binary CSV stream (``source`` names it in errors)."""
     if frame not in (0, -1):
         raise ReadError(f"{source}: frame {frame} requested, but a CSV file holds 1 frame")
@@ -53,48 +58,15 @@ def read(stream, source: str, frame: int = 0) -> Snapshot:
         raise lr.error("header row is not UTF-8 text", header_line) from e
     if any(not n for n in names):
         raise lr.error(f"header row has an empty column name: {show(header)}", header_line)
-    for req in ("x", "y"):
-        if req not in names:
-            raise lr.error(f"header row must name columns 'x' and 'y', got {names}", header_line)
     dup = sorted(n for n, c in Counter(names).items() if c > 1)
     if dup:
         raise lr.error(f"header row names column(s) {dup} more than once", header_line)
-
-    block, _ = lr.read_lines(1 << 62)  # the rest of the file
-    first = header_line + 1
-    what = ",".join(names)
-    table = None
-    if b"#" not in block:
-        nrows = block.count(b"\n") + (0 if block.endswith(b"\n") or not block else 1)
-        try:
-            table = parse_block(block, nrows, len(names), lr, first, ",", what)
-        except ReadError:
-            table = None  # maybe blank lines: retry below, which also names the bad line
-    if table is None:
-        # Comment or blank lines interleaved: drop them, keeping the real line numbers.
-        keep, line_numbers = [], []
-        for k, raw in enumerate(block.split(b"\n")):
-            s = raw.strip()
-            if not s:
-                continue
-            if s.startswith(b"#"):
-                _parse_meta(raw.rstrip(b"\r"), meta, lr)
-                continue
-            keep.append(raw)
-            line_numbers.append(first + k)
-        block = b"\n".join(keep) + (b"\n" if keep else b"")
-        table = parse_block(block, len(keep), len(names), lr, first, ",", what, line_numbers)
-
+    roles = header_roles(names, columns, plane, lr, header_line)
+    table = read_table_body(lr, len(names), ",", ",".join(names),
+                            on_comment=lambda raw: _parse_meta(raw, meta, lr))
     cols = {n: table[:, j] for j, n in enumerate(names)}
-    pos = np.column_stack([cols["x"], cols["y"]]) if len(table) else np.empty((0, 2))
-    ids = check_ids(cols.get("id"), lr, header_line)
-    radius = cols.get("radius")
-    attrs, name_of = {}, AttrNames()
-    for n in names:
-        if n in ("id", "x", "y", "radius"):
-            continue
-        attrs[name_of(n)] = column_values(n, cols[n])
-    return Snapshot(pos, ids=ids, radius=radius, attrs=attrs, **meta)
+    return table_snapshot(cols, roles=roles, plane=plane, meta=meta, source=source,
+                          check_ids=lambda ids: check_ids(ids, lr, header_line))
 
 
 def _parse_meta(line: bytes, meta: dict, lr: LineReader) -> None:
@@ -124,16 +96,8 @@ def _parse_meta(line: bytes, meta: dict, lr: LineReader) -> None:
         raise lr.error(f"malformed fem_strain metadata comment {show(line)}") from e
 
 
-def write(snapshot: Snapshot, path) -> None:
-    """Write ``id,x,y[,radius],attrs...``; floats exact (shortest round-trip repr)."""
-    names = ["id", "x", "y"]
-    cols = [snapshot.ids, snapshot.positions[:, 0], snapshot.positions[:, 1]]
-    if snapshot.radius is not None:
-        names.append("radius")
-        cols.append(snapshot.radius)
-    for k, v in snapshot.attrs.items():
-        names.append(k)
-        cols.append(v)
+def _meta_line(snapshot: Snapshot) -> bytes:
+    """``# fem_strain: step=... time=... box=... periodic=... tilt=... plane=...`` (empty if none is set)."""
     meta = []
     if snapshot.step is not None:
         meta.append(f"step={snapshot.step}")
@@ -148,8 +112,20 @@ def write(snapshot: Snapshot, path) -> None:
         meta.append(f"tilt={snapshot.tilt!r}")
     if snapshot.plane is not None:
         meta.append(f"plane={snapshot.plane}")
+    return ("# fem_strain: " + " ".join(meta) + "\n").encode("ascii") if meta else b""
+
+
+def write(snapshot: Snapshot, path) -> None:
+    """Write ``id,x,y[,radius],attrs...``; floats exact (shortest round-trip repr)."""
+    names = ["id", "x", "y"]
+    cols = [snapshot.ids, snapshot.positions[:, 0], snapshot.positions[:, 1]]
+    if snapshot.radius is not None:
+        names.append("radius")
+        cols.append(snapshot.radius)
+    for k, v in snapshot.attrs.items():
+        names.append(k)
+        cols.append(v)
     with open_write(path) as fh:
-        if meta:
-            fh.write(("# fem_strain: " + " ".join(meta) + "\n").encode("ascii"))
+        fh.write(_meta_line(snapshot))
         fh.write((",".join(names) + "\n").encode("ascii"))
         fh.write(format_rows(cols, ","))
