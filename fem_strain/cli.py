@@ -113,8 +113,10 @@ def cmd_demo(args) -> int:
 def cmd_analyze(args) -> int:
     from . import compute_strain, read_snapshot
 
-    ref = read_snapshot(args.reference, format=args.format, frame=args.ref_frame)
-    cur = read_snapshot(args.current, format=args.format, frame=args.frame)
+    ref = read_snapshot(args.reference, format=args.format, frame=args.ref_frame, columns=args.columns,
+                        plane=args.plane)
+    cur = read_snapshot(args.current, format=args.format, frame=args.frame, columns=args.columns,
+                        plane=args.plane)
     opts = _parse_options(args.option)
     result = compute_strain(ref, cur, method=args.method, fields=args.fields, common_only=args.common_only,
                             warn=False, **opts)
@@ -198,6 +200,11 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--format", default=None, help="input format if the extension does not tell (see 'formats')")
     a.add_argument("--frame", type=int, default=0, help="frame of CUR in a multi-frame dump (default 0; -1 = last)")
     a.add_argument("--ref-frame", type=int, default=0, help="frame of REF in a multi-frame dump (default 0)")
+    a.add_argument("--columns", default=None, metavar="ROLE=COLUMN,...",
+                   help="column names of REF and CUR, e.g. x=pos_x,y=pos_y,radius=RAD (roles: id x y z radius "
+                        "diameter vx vy vz type layer; default: the usual names and aliases, any case)")
+    a.add_argument("--plane", default=None, choices=("xy", "xz", "yz"),
+                   help="project 3D positions on this plane on purpose (3D data are refused without it)")
     a.add_argument("--common-only", action="store_true",
                    help="analyse the particles present in both files instead of refusing differing ids")
     a.add_argument("-o", "--option", action="append", metavar="KEY=VALUE",

@@ -408,7 +408,7 @@ def _planar_scale(snapshot: Snapshot) -> tuple[float, str]:
 
 
 _PLANE_HINT = ("pass plane='xy' (or 'xz', 'yz') to read_snapshot to project the positions on that plane on "
-               "purpose (CLI: --plane)")
+               "purpose (CLI: --plane; HTTP: the form field plane)")
 
 
 def check_planar(snapshot: Snapshot, where: str = "snapshot") -> None:

@@ -51,6 +51,8 @@ class Upload:
     data: bytes
     format: str
     frame: int = 0
+    columns: dict | None = None  # column roles (``columns=`` of read_snapshot)
+    plane: str | None = None  # projection of 3D data (``plane=`` of read_snapshot)
 
     @property
     def source(self) -> str:
@@ -79,7 +81,8 @@ class _NamedBytes(io.BytesIO):
 
 def _read(up: Upload, settings: Settings):
     try:
-        snap = fem_strain.read_snapshot(_NamedBytes(up.data, up.source), format=up.format, frame=up.frame)
+        snap = fem_strain.read_snapshot(_NamedBytes(up.data, up.source), format=up.format, frame=up.frame,
+                                        columns=up.columns, plane=up.plane)
     except ReadError as e:
         raise ServiceError(422, "unreadable_file", str(e), {"file": up.field, "filename": up.filename}) from None
     except InputError as e:

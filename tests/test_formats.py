@@ -196,3 +196,54 @@ def test_xyz_round_trip_and_ovito_reads_ours(tmp_path):
     np.testing.assert_array_equal(np.asarray(data.particles.identifiers), s.ids)
     np.testing.assert_allclose(np.asarray(data.particles.positions)[:, :2], s.positions, rtol=1e-15)
     assert tuple(data.cell.pbc) == (True, False, False)
+
+
+# ---------------------------------------------------------------- CLI and service
+def _pfc_pair(tmp_path):
+    X, r = _cloud(60, seed=4)
+    A = np.array([[1.05, 0.02], [0.0, 0.98]])
+    paths = []
+    for name, P in (("ref.csv", X), ("cur.csv", X @ A.T)):
+        p = tmp_path / name
+        p.write_text("ID,EAST,NORTH,SIZE\n" + _rows(range(60), P[:, 0].tolist(), P[:, 1].tolist(),
+                                                     r.tolist()).replace(" ", ","))
+        paths.append(p)
+    return paths, 0.5 * (A.T @ A - np.eye(2))
+
+
+def test_cli_columns(tmp_path, capsys):
+    from fem_strain.cli import main
+
+    (ref, cur), E = _pfc_pair(tmp_path)
+    assert main(["analyze", str(ref), str(cur)]) == 2
+    assert "header row must name columns 'x' and 'y'" in capsys.readouterr().err
+    out = tmp_path / "r.npz"
+    assert main(["analyze", str(ref), str(cur), "--method", "lsq", "--fields", "E11",
+                 "--columns", "x=EAST,y=NORTH,radius=SIZE", "--out", str(out)]) == 0
+    z = np.load(out)
+    np.testing.assert_allclose(z["E11"][np.isfinite(z["E11"])], E[0, 0], atol=1e-12)
+    assert main(["analyze", str(ref), str(cur), "--columns", "x=EAST,bogus=NORTH"]) == 2
+    assert "unknown role(s) 'bogus'" in capsys.readouterr().err
+
+
+def test_service_columns_field(tmp_path):
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+    from service.config import Settings
+
+    (ref, cur), E = _pfc_pair(tmp_path)
+    files = {"reference": ("ref.csv", ref.read_bytes()), "current": ("cur.csv", cur.read_bytes())}
+    with TestClient(create_app(Settings(max_jobs=1)), raise_server_exceptions=False) as c:
+        r = c.post("/v1/strain", files=files, data={"method": "lsq", "fields": "E11"})
+        assert r.status_code == 422 and "header row must name columns" in r.json()["error"]["message"]
+        r = c.post("/v1/strain", files=files,
+                   data={"method": "lsq", "fields": "E11", "columns": "x=EAST,y=NORTH,radius=SIZE", "output": "npz"})
+        assert r.status_code == 200, r.text
+        import io
+
+        z = np.load(io.BytesIO(r.content))
+        np.testing.assert_allclose(z["E11"][np.isfinite(z["E11"])], E[0, 0], atol=1e-12)
+        r = c.post("/v1/strain", files=files, data={"columns": "x=EAST,nope=1"})
+        err = r.json()["error"]
+        assert r.status_code == 422 and err["code"] == "invalid_input" and "unknown role(s) 'nope'" in err["message"]

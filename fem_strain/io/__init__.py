@@ -44,7 +44,7 @@ from .._atomic import atomic_path
 from ..errors import InputError, ReadError
 from ..snapshot import Snapshot
 
-__all__ = ["register_format", "formats", "read_snapshot", "write_snapshot", "format_for"]
+__all__ = ["register_format", "formats", "read_snapshot", "write_snapshot", "format_for", "parse_columns"]
 
 _FORMATS: dict[str, dict] = {}
 
@@ -229,8 +229,16 @@ def read_snapshot(path_or_file, format: str | None = None, frame: int = 0, *, pl
     return _read_stream(spec, path_or_file, source, frame, options)
 
 
-def _read_options(plane, columns) -> dict:
+def parse_columns(columns):
+    """Validate a ``columns=`` value: a dict role -> column name or ``"x=pos_x,y=pos_y,radius=RAD"``;
+    returns the dict (None for None). InputError names unknown roles and the valid ones."""
     from ._columns import check_columns_option
+
+    return check_columns_option(columns)
+
+
+def _read_options(plane, columns) -> dict:
+    check_columns_option = parse_columns
 
     if plane is not None and plane not in Snapshot.PLANES:
         raise InputError(f"plane: expected one of {', '.join(Snapshot.PLANES)} or None, got {plane!r}")

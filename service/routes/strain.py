@@ -26,7 +26,7 @@ from ..schemas import ErrorResponse, PlotResponse, StrainResponse
 __all__ = ["build_router"]
 
 COMMON_FIELDS = ("reference", "current", "method", "fields", "format", "reference_format", "current_format",
-                 "reference_frame", "current_frame", "output", "common_only")
+                 "reference_frame", "current_frame", "output", "common_only", "columns", "plane")
 PLOT_FIELDS = ("field", "configuration")
 _NONE = ("", "none", "null")
 _MAX_FORM_FIELDS = 64
@@ -100,6 +100,22 @@ def _parse_frame(form, name) -> int:
                            f"form field {name!r} must be an integer frame index (0 = first, -1 = last), got {v!r}") from None
 
 
+def _reader_fields(form):
+    """The ``columns`` (e.g. ``x=pos_x,y=pos_y,radius=RAD``) and ``plane`` fields, validated by the library."""
+    from fem_strain.io import parse_columns
+
+    columns = _one(form, "columns")
+    plane = _one(form, "plane")
+    plane = None if plane is None or str(plane).strip().lower() in _NONE else str(plane).strip()
+    try:
+        columns = None if columns is None or not str(columns).strip() else parse_columns(str(columns))
+        if plane is not None and plane not in fem_strain.Snapshot.PLANES:
+            raise InputError(f"plane must be one of {', '.join(fem_strain.Snapshot.PLANES)}, got {plane!r}")
+    except InputError as e:
+        raise ServiceError(422, "invalid_input", f"form field: {e}") from None
+    return columns, plane
+
+
 async def _upload(form, name: str, explicit_format) -> Upload:
     v = _one(form, name)
     if v is None:
@@ -161,6 +177,7 @@ async def _parse(request: Request, reserved: tuple[str, ...], output_choices: di
         fields = None if fields is None or str(fields).strip() == "" else str(fields)
         output = _negotiate(request, _one(form, "output"), output_choices, default_output)
         common_only = _parse_bool("common_only", _one(form, "common_only", "false"))
+        columns, plane = _reader_fields(form)
         options = {}
         for key in form.keys():
             if key in reserved or key in options:
@@ -170,6 +187,8 @@ async def _parse(request: Request, reserved: tuple[str, ...], output_choices: di
         extra = {k: _one(form, k) for k in reserved if k not in COMMON_FIELDS}
         reference = await _upload(form, "reference", ref_fmt)
         current = await _upload(form, "current", cur_fmt)
+        for up in (reference, current):
+            up.columns, up.plane = columns, plane
     finally:
         await form.close()  # spooled upload buffers are released even when parsing fails
     job = StrainJob(reference, current, method, fields, options, common_only, output, started)
@@ -220,6 +239,10 @@ def _form_schema(plot: bool) -> dict:
         "current_frame": {"type": "integer", "default": 0, "description": "frame of a multi-frame current file (-1: last)"},
         "common_only": {"type": "boolean", "default": False,
                         "description": "analyse the particles present in both files instead of refusing different ids"},
+        "columns": {"type": "string", "description": "column roles of both files, e.g. x=pos_x,y=pos_y,radius=RAD "
+                    "(default: the usual names and aliases, any case)"},
+        "plane": {"type": "string", "enum": ["xy", "xz", "yz"],
+                  "description": "project 3D positions on this plane (3D data are refused without it)"},
     }
     if plot:
         props["field"] = {"type": "string", "default": "E12", "description": "scalar field to draw"}
