@@ -31,7 +31,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import subprocess
 import sys
 import tempfile
@@ -76,6 +75,15 @@ def exact_E11(d, X, a):
     return 0.5 * (F[:, 0, 0] ** 2 + F[:, 1, 0] ** 2 - 1.0)
 
 
+def _hwm_mb():
+    """Peak RSS of this process image (VmHWM; ru_maxrss would include the pre-exec parent's peak)."""
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith("VmHWM"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
 def child_rss(folder: str, frames: int, out: str) -> dict:
     """Serial series over the first ``frames`` files in this (fresh) process; its peak RSS."""
     import fem_strain
@@ -85,7 +93,7 @@ def child_rss(folder: str, frames: int, out: str) -> dict:
     s = fem_strain.analyze_series([str(f) for f in files], reference="first", out=out)
     wall = time.perf_counter() - t0
     return {"frames": frames, "failed": len(s.failed), "wall_s": wall,
-            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+            "peak_rss_mb": _hwm_mb()}
 
 
 def bench_reader(path: Path) -> dict:
@@ -195,7 +203,7 @@ def bench_series(folder: Path, X, d, frames, workers, tmp: Path) -> dict:
             t0 = time.perf_counter()
             p = fem_strain.analyze_series(files, reference="first", out=tmp / "dask", client=c)
             pwall = time.perf_counter() - t0
-            rss = c.run(lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+            rss = c.run(_hwm_mb)
         same = all(np.array_equal(np.load(tmp / "serial" / f"{n}.npz")["E"], np.load(tmp / "dask" / f"{n}.npz")["E"],
                                   equal_nan=True) for n in s.names)
         out["dask"] = {"workers": workers, "wall_s": pwall, "per_frame_wall_s": pwall / frames,

@@ -223,9 +223,10 @@ def _parse_token(buf, i, end, pow10, exact10):
         return 0.0, i, False  # trailing garbage ("1.5x", "1e5.2", ...)
     if man == 0:
         return (-0.0 if neg else 0.0), i, True
-    while man % np.uint64(10) == np.uint64(0) and exp10 < 0:
-        man = man // np.uint64(10)  # "1303157231604361.0": exact integers take the fast path
-        exp10 += 1
+    if man > np.uint64(9007199254740992):
+        while exp10 < 0 and man % np.uint64(10) == np.uint64(0):
+            man = man // np.uint64(10)  # "1303157231604361.0": exact integers take the fast path
+            exp10 += 1
     if man <= np.uint64(9007199254740992) and -22 <= exp10 <= 22:
         # Clinger's fast path: both operands exact, one correctly rounded operation
         v = float(man)
