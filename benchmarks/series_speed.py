@@ -97,28 +97,34 @@ def child_rss(folder: str, frames: int, out: str) -> dict:
 
 
 def bench_reader(path: Path) -> dict:
-    """Our reader (numba parser) against the previous path (np.loadtxt) on one dump; medians of 5."""
+    """Our reader (numba parser) against the previous path (np.loadtxt) on one dump; medians of 5.
+
+    Wall and CPU seconds: on a loaded machine wall time is mostly waiting for a core, the
+    CPU time (all threads of this process) compares the work itself."""
     import fem_strain
     from fem_strain.io import _text, lammps_dump
 
-    fast, old = [], []
+    fast, old, fast_cpu, old_cpu = [], [], [], []
     fem_strain.read_snapshot(path)
     orig = lammps_dump.parse_table
     for _ in range(5):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         a = fem_strain.read_snapshot(path)
         fast.append(time.perf_counter() - t0)
+        fast_cpu.append(time.process_time() - c0)
         lammps_dump.parse_table = lambda b, n, c, lr, fl, w: _text.parse_block(b, n, c, lr, fl, None, w)
         try:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             b = fem_strain.read_snapshot(path)
             old.append(time.perf_counter() - t0)
+            old_cpu.append(time.process_time() - c0)
         finally:
             lammps_dump.parse_table = orig
         assert np.array_equal(a.positions, b.positions)
-    return {"file_mb": path.stat().st_size / 1e6, "read_s": float(np.median(fast)),
-            "loadtxt_read_s": float(np.median(old)), "speedup": float(np.median(old) / np.median(fast)),
-            "load": _load()}
+    med = lambda v: float(np.median(v))  # noqa: E731
+    return {"file_mb": path.stat().st_size / 1e6, "read_s": med(fast), "loadtxt_read_s": med(old),
+            "speedup": med(old) / med(fast), "read_cpu_s": med(fast_cpu), "loadtxt_read_cpu_s": med(old_cpu),
+            "speedup_cpu": med(old_cpu) / med(fast_cpu), "load": _load()}
 
 
 def bench_ovito(folder: Path, X, d, spacing, frames) -> dict | None:

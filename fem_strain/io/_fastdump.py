@@ -27,8 +27,8 @@ from ._text import parse_block
 __all__ = ["parse_table"]
 
 _NB = dict(cache=True, nogil=True)
-# helpers are inlined at numba level: a call per token with array arguments costs
-# two atomic reference-count updates, more than parsing the token
+# helpers take scalars only and are inlined: a call with an array argument costs two
+# atomic reference-count updates, measured at 250 ns here, more than parsing the token
 
 # Decimal exponents covered by the power table (beyond them a float64 is 0 or inf).
 _MIN_EXP10 = -348
@@ -84,58 +84,62 @@ def _mul64(a, b):
 
 
 @numba.njit(inline="always", **_NB)
-def _eisel_lemire(man, exp10, neg, pow10, pow2):
-    """Nearest float64 of ``man * 10**exp10`` (man: uint64 > 0); (value, ok)."""
-    if exp10 < _MIN_EXP10 or exp10 > _MAX_EXP10:
-        return 0.0, False
-    clz = 0  # leading zeros by binary search (no libm call)
-    for k in (32, 16, 8, 4, 2, 1):
-        if man >> np.uint64(64 - k) == np.uint64(0):
-            man = man << np.uint64(k)
-            clz += k
+def _eisel_lemire(man, exp10, p_lo, p_hi):
+    """``man * 10**exp10`` (man: uint64 > 0; p_lo, p_hi: the 128-bit power of ten) as the
+    float's 53-bit mantissa and biased exponent: (mantissa, exponent, ok).
+
+    Scalars only: on this kind of kernel a helper taking an array pays two atomic
+    reference-count updates per call, far more than the arithmetic."""
+    clz = 0  # leading zeros by binary search
+    if man >> np.uint64(32) == np.uint64(0):
+        man = man << np.uint64(32)
+        clz += 32
+    if man >> np.uint64(48) == np.uint64(0):
+        man = man << np.uint64(16)
+        clz += 16
+    if man >> np.uint64(56) == np.uint64(0):
+        man = man << np.uint64(8)
+        clz += 8
+    if man >> np.uint64(60) == np.uint64(0):
+        man = man << np.uint64(4)
+        clz += 4
+    if man >> np.uint64(62) == np.uint64(0):
+        man = man << np.uint64(2)
+        clz += 2
+    if man >> np.uint64(63) == np.uint64(0):
+        man = man << np.uint64(1)
+        clz += 1
     ret_exp2 = ((217706 * exp10) >> 16) + 64 + 1023 - clz  # floor(exp10 log2 10) + ...
-    row = exp10 - _MIN_EXP10
-    x_hi, x_lo = _mul64(man, pow10[row, 1])
+    x_hi, x_lo = _mul64(man, p_hi)
     low9 = np.uint64(0x1FF)
     if x_hi & low9 == low9 and x_lo + man < man:
-        y_hi, y_lo = _mul64(man, pow10[row, 0])
+        y_hi, y_lo = _mul64(man, p_lo)
         merged_hi = x_hi
         merged_lo = x_lo + y_hi
         if merged_lo < x_lo:
             merged_hi += np.uint64(1)
         if merged_hi & low9 == low9 and merged_lo + np.uint64(1) == np.uint64(0) and y_lo + man < man:
-            return 0.0, False
+            return np.uint64(0), 0, False
         x_hi = merged_hi
         x_lo = merged_lo
     msb = x_hi >> np.uint64(63)
     ret_man = x_hi >> (msb + np.uint64(9))
     ret_exp2 -= 1 - int(msb)
-    if x_lo == 0 and x_hi & low9 == 0 and ret_man & np.uint64(3) == np.uint64(1):
-        return 0.0, False  # exactly halfway: undecidable from 128 bits
+    if x_lo == np.uint64(0) and x_hi & low9 == np.uint64(0) and ret_man & np.uint64(3) == np.uint64(1):
+        return np.uint64(0), 0, False  # exactly halfway: undecidable from 128 bits
     ret_man += ret_man & np.uint64(1)
     ret_man = ret_man >> np.uint64(1)
-    if ret_man >> np.uint64(53) > 0:
+    if ret_man >> np.uint64(53) > np.uint64(0):
         ret_man = ret_man >> np.uint64(1)
         ret_exp2 += 1
     if ret_exp2 <= 0 or ret_exp2 >= 0x7FF:
-        return 0.0, False  # subnormal or overflow: leave it to Python
-    # ret_man < 2**53 converts exactly; times an exact power of two, a normal result is exact
-    v = float(ret_man) * pow2[ret_exp2]
-    return (-v if neg else v), True
+        return np.uint64(0), 0, False  # subnormal or overflow: leave it to Python
+    return ret_man, ret_exp2, True
 
 
 @numba.njit(inline="always", **_NB)
 def _is_space(c):
     return c == 32 or c == 9 or c == 13 or c == 11 or c == 12
-
-
-@numba.njit(inline="always", **_NB)
-def _load8(buf, i):
-    """Bytes buf[i:i+8] as a little-endian uint64 (independent loads, no dependency chain)."""
-    return (np.uint64(buf[i]) | (np.uint64(buf[i + 1]) << np.uint64(8))
-            | (np.uint64(buf[i + 2]) << np.uint64(16)) | (np.uint64(buf[i + 3]) << np.uint64(24))
-            | (np.uint64(buf[i + 4]) << np.uint64(32)) | (np.uint64(buf[i + 5]) << np.uint64(40))
-            | (np.uint64(buf[i + 6]) << np.uint64(48)) | (np.uint64(buf[i + 7]) << np.uint64(56)))
 
 
 @numba.njit(inline="always", **_NB)
@@ -146,7 +150,7 @@ def _all_digits8(v):
 
 @numba.njit(inline="always", **_NB)
 def _value8(v):
-    """The number written by 8 ASCII digits packed in v (fast_float's SWAR step)."""
+    """The number written by 8 ASCII digits packed little-endian in v (fast_float's SWAR step)."""
     v = v - np.uint64(0x3030303030303030)
     v = v * np.uint64(10) + (v >> np.uint64(8))
     mask = np.uint64(0x000000FF000000FF)
@@ -155,97 +159,26 @@ def _value8(v):
     return v & np.uint64(0xFFFFFFFF)
 
 
-@numba.njit(inline="always", **_NB)
-def _digits(buf, i, end, man):
-    """Append the run of decimal digits at buf[i:] to man; (man, next index)."""
-    while i + 8 <= end:
-        v = _load8(buf, i)
-        if not _all_digits8(v):
-            break
-        man = man * np.uint64(100000000) + _value8(v)
-        i += 8
-    while i < end:
-        d = np.uint64(buf[i]) - np.uint64(48)  # wraps for bytes below '0'
-        if d > np.uint64(9):
-            break
-        man = man * np.uint64(10) + d
-        i += 1
-    return man, i
-
-
-@numba.njit(inline="always", **_NB)
-def _parse_token(buf, i, end, pow10, exact10):
-    """Parse a decimal number starting at ``buf[i]`` (not a space); returns (value, next index, ok).
-
-    ``next`` is the first byte after the token; ok is False for anything the kernel
-    leaves to Python (the caller then re-parses the whole line there).
-    """
-    neg = False
-    c = buf[i]
-    if c == 45 or c == 43:  # - +
-        neg = c == 45
-        i += 1
-    start = i
-    man, i = _digits(buf, i, end, np.uint64(0))
-    nint = i - start
-    exp10 = 0
-    nfrac = 0
-    lead = 0
-    if i < end and buf[i] == 46:  # .
-        i += 1
-        if man == 0:
-            while i < end and buf[i] == 48:  # leading zeros of 0.000123: not significant
-                i += 1
-                lead += 1
-        fstart = i
-        man, i = _digits(buf, i, end, man)
-        nfrac = i - fstart
-        exp10 = -(nfrac + lead)
-    if nint + nfrac + lead == 0:
-        return 0.0, i, False  # no digit at all
-    if nint + nfrac > 19:
-        return 0.0, i, False  # more digits than a uint64 holds exactly
-    if i < end and (buf[i] == 101 or buf[i] == 69):  # e E
-        i += 1
-        eneg = False
-        if i < end and (buf[i] == 45 or buf[i] == 43):
-            eneg = buf[i] == 45
-            i += 1
-        if i >= end or not (48 <= buf[i] <= 57):
-            return 0.0, i, False
-        e = 0
-        while i < end and 48 <= buf[i] <= 57:
-            if e < 100000:
-                e = e * 10 + (buf[i] - 48)
-            i += 1
-        exp10 += -e if eneg else e
-    if i < end and not (_is_space(buf[i]) or buf[i] == 10):
-        return 0.0, i, False  # trailing garbage ("1.5x", "1e5.2", ...)
-    if man == 0:
-        return (-0.0 if neg else 0.0), i, True
-    if man > np.uint64(9007199254740992):
-        while exp10 < 0 and man % np.uint64(10) == np.uint64(0):
-            man = man // np.uint64(10)  # "1303157231604361.0": exact integers take the fast path
-            exp10 += 1
-    if man <= np.uint64(9007199254740992) and -22 <= exp10 <= 22:
-        # Clinger's fast path: both operands exact, one correctly rounded operation
-        v = float(man)
-        v = v * exact10[exp10] if exp10 >= 0 else v / exact10[-exp10]
-        return (-v if neg else v), i, True
-    v, ok = _eisel_lemire(man, exp10, neg, pow10, exact10[23:])
-    return v, i, ok
-
-
 @numba.njit(**_NB)
 def _parse_rows(buf, start, end, row0, out, status, pow10, exact10):
-    """Parse the lines in ``buf[start:end]`` into ``out[row0:]``; returns the rows seen."""
+    """Parse the lines in ``buf[start:end]`` into ``out[:, row0:]``; returns the rows seen.
+
+    One function on purpose: the token parser is written out inline (no helper that
+    takes ``buf``), see :func:`_eisel_lemire`. A token the kernel does not convert
+    itself marks its line ``_ODD``; a wrong line structure marks it ``_BAD``.
+    """
     ncols = out.shape[0]
     nrows = out.shape[1]
+    u48 = np.uint64(48)
+    u9 = np.uint64(9)
+    u10 = np.uint64(10)
+    u8e8 = np.uint64(100000000)
+    two53 = np.uint64(9007199254740992)
     row = row0
     i = start
     while i < end:
         if row >= nrows:
-            return row - row0 + 1  # more lines than expected: the caller sees the count
+            return row - row0 + 1
         col = 0
         st = _OK
         while True:
@@ -256,17 +189,104 @@ def _parse_rows(buf, start, end, row0, out, status, pow10, exact10):
             if col >= ncols:
                 st = _BAD
                 break
-            v, i, ok = _parse_token(buf, i, end, pow10, exact10)
+            # ---- one token: [sign] digits [. digits] [e [sign] digits]
+            neg = False
+            c = buf[i]
+            if c == 45 or c == 43:  # - +
+                neg = c == 45
+                i += 1
+            man = np.uint64(0)
+            t0 = i
+            while True:  # integer digits, 8 at a time while they last
+                if i + 8 <= end:
+                    v8 = (np.uint64(buf[i]) | (np.uint64(buf[i + 1]) << np.uint64(8))
+                          | (np.uint64(buf[i + 2]) << np.uint64(16)) | (np.uint64(buf[i + 3]) << np.uint64(24))
+                          | (np.uint64(buf[i + 4]) << np.uint64(32)) | (np.uint64(buf[i + 5]) << np.uint64(40))
+                          | (np.uint64(buf[i + 6]) << np.uint64(48)) | (np.uint64(buf[i + 7]) << np.uint64(56)))
+                    if _all_digits8(v8):
+                        man = man * u8e8 + _value8(v8)
+                        i += 8
+                        continue
+                break
+            while i < end:
+                d = np.uint64(buf[i]) - u48  # wraps for bytes below '0'
+                if d > u9:
+                    break
+                man = man * u10 + d
+                i += 1
+            nint = i - t0
+            exp10 = 0
+            nfrac = 0
+            lead = 0
+            if i < end and buf[i] == 46:  # .
+                i += 1
+                if man == np.uint64(0):
+                    while i < end and buf[i] == 48:  # leading zeros of 0.000123: not significant
+                        i += 1
+                        lead += 1
+                t1 = i
+                while True:
+                    if i + 8 <= end:
+                        v8 = (np.uint64(buf[i]) | (np.uint64(buf[i + 1]) << np.uint64(8))
+                              | (np.uint64(buf[i + 2]) << np.uint64(16)) | (np.uint64(buf[i + 3]) << np.uint64(24))
+                              | (np.uint64(buf[i + 4]) << np.uint64(32)) | (np.uint64(buf[i + 5]) << np.uint64(40))
+                              | (np.uint64(buf[i + 6]) << np.uint64(48)) | (np.uint64(buf[i + 7]) << np.uint64(56)))
+                        if _all_digits8(v8):
+                            man = man * u8e8 + _value8(v8)
+                            i += 8
+                            continue
+                    break
+                while i < end:
+                    d = np.uint64(buf[i]) - u48
+                    if d > u9:
+                        break
+                    man = man * u10 + d
+                    i += 1
+                nfrac = i - t1
+                exp10 = -(nfrac + lead)
+            ok = nint + nfrac + lead > 0 and nint + nfrac <= 19  # a digit at all; fits a uint64
+            if ok and i < end and (buf[i] == 101 or buf[i] == 69):  # e E
+                i += 1
+                eneg = False
+                if i < end and (buf[i] == 45 or buf[i] == 43):
+                    eneg = buf[i] == 45
+                    i += 1
+                if i >= end or not (48 <= buf[i] <= 57):
+                    ok = False
+                e = 0
+                while i < end and 48 <= buf[i] <= 57:
+                    if e < 100000:
+                        e = e * 10 + (buf[i] - 48)
+                    i += 1
+                exp10 += -e if eneg else e
+            if ok and i < end and not (_is_space(buf[i]) or buf[i] == 10):
+                ok = False  # trailing garbage ("1.5x", "1e5.2", ...)
+            value = 0.0
+            if ok and man != np.uint64(0):
+                if man > two53:
+                    while exp10 < 0 and man % u10 == np.uint64(0):
+                        man = man // u10  # "1303157231604361.0": exact integers take the fast path
+                        exp10 += 1
+                if man <= two53 and -22 <= exp10 <= 22:
+                    # Clinger's fast path: both operands exact, one correctly rounded operation
+                    value = float(man)
+                    value = value * exact10[exp10] if exp10 >= 0 else value / exact10[-exp10]
+                elif _MIN_EXP10 <= exp10 <= _MAX_EXP10:
+                    m53, e2, ok = _eisel_lemire(man, exp10, pow10[exp10 - _MIN_EXP10, 0],
+                                                pow10[exp10 - _MIN_EXP10, 1])
+                    # a 53-bit mantissa converts exactly; times an exact power of two, so is a normal result
+                    value = float(m53) * exact10[23 + e2]
+                else:
+                    ok = False
             if not ok:
                 st = _ODD
                 break
-            out[col, row] = v
+            out[col, row] = -value if neg else value
             col += 1
         if st == _OK and col != ncols:
             st = _BAD  # too few numbers (an empty line too: np.loadtxt would skip it)
         status[row] = st
-        # skip to the start of the next line
-        while i < end and buf[i] != 10:
+        while i < end and buf[i] != 10:  # skip to the start of the next line
             i += 1
         i += 1
         row += 1
