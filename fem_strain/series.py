@@ -582,7 +582,8 @@ def analyze_series(frames, reference="first", method: str = "fem", fields=None, 
     out: output folder (created); None keeps the results in memory.
     format: ``"npz"``, ``"vtu"`` or ``"csv"``.
     client: a ``distributed.Client`` to run the frames on (``out`` required).
-    progress: a callable ``progress(done, total, row)`` called after every frame.
+    progress: a callable ``progress(done, total, row)`` called after every frame (the CLI's
+        bar), or True to log one INFO record per frame.
     rate: add the strain-rate fields (:func:`~fem_strain.compute_strain_rate`, from
         ``vx vy`` on each frame's own configuration); ``rate_fields`` selects them.
     overwrite: redo frames whose output exists (default: skip them, i.e. resume).
@@ -600,9 +601,15 @@ def analyze_series(frames, reference="first", method: str = "fem", fields=None, 
         rate_fields = _resolve(rate_fields)
     else:
         rate_fields = None
-    if progress is not None and progress is not False and not callable(progress):
-        raise InputError("progress must be a callable progress(done, total, row) (the CLI draws the bar)")
-    callback = progress if callable(progress) else None
+    if progress is True:  # the library never prints: one INFO log record per frame instead
+        def callback(done, total, row):
+            log.info("frame %d/%d %s: %s %s", done, total, row["frame"], row["status"], row.get("message", ""))
+    elif callable(progress):
+        callback = progress
+    elif progress in (None, False):
+        callback = None
+    else:
+        raise InputError("progress must be True (log each frame), False, or a callable progress(done, total, row)")
     if client is not None and out is None:
         raise InputError("a Dask client needs out= (workers write their own outputs and send back only rows)")
     sources = resolve_frames(frames)
@@ -634,10 +641,24 @@ def analyze_series(frames, reference="first", method: str = "fem", fields=None, 
 
     common = dict(method=method, fields=fields, options=options, out=None if outp is None else str(outp),
                   format=format, rate=rate, rate_fields=rate_fields, common_only=common_only)
+    done_rows: dict[str, dict] = {}
+    last_flush = [time.monotonic()]
+
+    def on_row(done, total, row):
+        # summary.csv is rewritten every few seconds: a killed run still leaves the rows of the
+        # frames it finished, so a rerun skips them (their outputs are complete)
+        done_rows[row["frame"]] = row
+        if outp is not None and time.monotonic() - last_flush[0] > 5.0:
+            now = [done_rows.get(s.name) or previous.get(s.name) for s in sources]
+            _write_summary(outp / SUMMARY, [r for r in now if r is not None])
+            last_flush[0] = time.monotonic()
+        if callback:
+            callback(done, total, row)
+
     if accumulate:
-        rows, results = _run_accumulate(sources, reference, common, previous, overwrite, callback)
+        rows, results = _run_accumulate(sources, reference, common, previous, overwrite, on_row)
     else:
-        rows, results = _run_pairs(sources, reference, common, previous, overwrite, callback, client)
+        rows, results = _run_pairs(sources, reference, common, previous, overwrite, on_row, client)
     if outp is not None:
         _write_summary(outp / SUMMARY, rows)
         if format == "vtu":
