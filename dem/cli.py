@@ -222,8 +222,11 @@ def info_text(folder: Path) -> str:
     done = max(0, len(snaps) - 1)
     state = "complete" if done >= len(plan) else \
         f"incomplete: {done}/{len(plan)} snapshots (continue with: dem run --resume {folder})"
-    lines += [f"particles    {run.get('particles')}  (bonds made {run.get('bonds_made')}, "
-              f"solid fraction {_fmt(run.get('solid_fraction'), '.3f')})",
+    lines += [f"particles    {run.get('particles')}  (bonds made {run.get('bonds_made')})",
+              f"packing      solid fraction {_fmt(run.get('solid_fraction'), '.3f')} and "
+              f"{_fmt(run.get('contacts_per_particle'), '.2f')} contacts/particle in the bulk "
+              f"({_fmt(run.get('contacts_per_particle_all'), '.2f')} over all particles; settled "
+              f"{'frictionless first' if run.get('frictionless_first') else 'with friction'})",
               f"time step    {_fmt(run.get('dt_s'), '.3e')} s, wall speed "
               f"{_fmt(run.get('wall_speed_m_per_s'), '.3e')} m/s ({_fmt(run.get('wall_step_m'), '.3e')} m/step)",
               f"wall time    settling {_fmt(run.get('settle_wall_seconds'), '.1f')} s, shortening "

@@ -133,9 +133,12 @@ def validate_config(cfg: dict) -> dict:
     if not 0 <= en["local_damping"] < 1:
         raise InputError(f"engine.local_damping: must be in [0, 1), got {en['local_damping']!r}")
     _pos(cfg, "engine", "gravity", allow_zero=True)
-    for k in ("ke_tol", "vmax_tol", "max_time", "compaction"):
+    for k in ("ke_tol", "vmax_tol", "max_time", "compaction", "frictionless_ke_tol", "frictionless_vmax_tol"):
         _pos(cfg, "settle", k)
     _pos(cfg, "settle", "margin_diameters", allow_zero=True)
+    if not isinstance(cfg["settle"]["frictionless_first"], bool):
+        raise InputError(f"settle.frictionless_first: must be true or false, got "
+                         f"{cfg['settle']['frictionless_first']!r}")
     if not isinstance(cfg["settle"]["check_every_steps"], int) or cfg["settle"]["check_every_steps"] < 1:
         raise InputError("settle.check_every_steps: must be an integer >= 1")
     sh = cfg["shortening"]

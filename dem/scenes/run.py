@@ -272,7 +272,12 @@ def run_sandbox(out, cfg: dict | None = None, *, resume: bool = False, progress:
         sim.set_wall_velocity("mobile", (-v, 0.0))
         summary = {"scene": "sandbox", "scale": scale, "seed": cfg["scene"]["seed"],
                    "particles": info["particles"], "bonds_made": info["bonds"],
-                   "solid_fraction": info["solid_fraction"], "dt_s": sim.dt,
+                   "solid_fraction": info["solid_fraction"],
+                   "solid_fraction_nominal": info["solid_fraction_nominal"],
+                   "contacts_per_particle": info["contacts_per_particle"],
+                   "contacts_per_particle_all": info["contacts_per_particle_all"],
+                   "packing_window_m": info["packing_window_m"],
+                   "frictionless_first": info["frictionless_first"], "dt_s": sim.dt,
                    "wall_speed_m_per_s": v, "wall_step_m": v * sim.dt,
                    "box_length_m": geo.length, "stack_height_m": geo.stack,
                    "band_m": geo.band, "wedge_height_m": geo.wedge_height,

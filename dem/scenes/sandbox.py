@@ -119,6 +119,7 @@ The paper moved its wall 1.07e-6 m per step; here it is ``v dt`` (reported).
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time as _time
@@ -212,19 +213,25 @@ def _walls(geo: Geometry, height: float, wall_mat: int) -> WallSet:
                     Wall((geo.length, 0.0), (geo.length, height), wall_mat, name="mobile")])
 
 
-def _sim(state, table, walls, cfg) -> Simulation:
+def _sim(state, table, walls, cfg, rolling=None) -> Simulation:
     en = cfg["engine"]
     return Simulation(state, table, walls, dt_safety=en["dt_safety"],
                       gravity=(0.0, -en["gravity"]), local_damping=en["local_damping"],
-                      rolling=bool(en["rolling_resistance"]))
+                      rolling=bool(en["rolling_resistance"]) if rolling is None else rolling)
 
 
-def settle(sim: Simulation, cfg: dict, label: str = "settling", progress=None) -> int:
+def settle(sim: Simulation, cfg: dict, label: str = "settling", progress=None,
+           ke_tol: float | None = None, vmax_tol: float | None = None) -> int:
     """Run until at rest (criterion in the module docstring); returns the steps taken.
 
-    progress: optional callable ``progress(steps_done, ke_ratio, vmax_ratio)``.
+    progress: optional callable ``progress(steps_done, ke_ratio, vmax_ratio)``;
+    ke_tol, vmax_tol: override ``settle.ke_tol`` / ``settle.vmax_tol``.
     """
-    st = cfg["settle"]
+    st = dict(cfg["settle"])
+    if ke_tol is not None:
+        st["ke_tol"] = ke_tol
+    if vmax_tol is not None:
+        st["vmax_tol"] = vmax_tol
     g = cfg["engine"]["gravity"] or 9.81
     d_mean = 2.0 * float(sim.state.radius.mean())
     m_mean = float(sim.state.mass.mean())
@@ -263,27 +270,88 @@ def trim_and_layer(pos, radius, geo: Geometry, cfg: dict, index: dict):
     return keep, layer, material.astype(np.int32)
 
 
+def frictionless(table: MaterialTable) -> MaterialTable:
+    """The same materials without friction and rolling resistance (dense settling)."""
+    return MaterialTable([dataclasses.replace(m, friction=0.0, rolling_friction=0.0) for m in table.materials])
+
+
+def packing_window(geo: Geometry) -> tuple[tuple[float, float], tuple[float, float]]:
+    """Bulk window of the flat layer stack where the packing is measured: the whole
+    box length and stack height, minus two largest diameters from the walls,
+    the base and the stack top (so wall and free-surface layering is excluded)."""
+    m = 4.0 * geo.r_max
+    return (m, geo.length - m), (m, geo.stack - m)
+
+
+def measure_packing(sim: Simulation, geo: Geometry) -> dict:
+    """Solid fraction and contacts per particle of the settled pack.
+
+    ``solid_fraction``: area of the disks whose centre lies in
+    :func:`packing_window` over the window's area (disks crossing the window's
+    edge are counted whole on one side and missing on the other: unbiased on
+    average); ``contacts_per_particle``: mean particle-particle contacts
+    (overlap > 0) of the particles centred in the window, walls excluded, rattlers
+    included; ``contacts_per_particle_all``: the same over every particle
+    (surface grains have fewer).  ``solid_fraction_nominal``: disk area over the
+    area under the target surface (the whole scene).
+    """
+    st = sim.state
+    (x0, x1), (y0, y1) = packing_window(geo)
+    inside = (st.pos[:, 0] >= x0) & (st.pos[:, 0] < x1) & (st.pos[:, 1] >= y0) & (st.pos[:, 1] < y1)
+    counts = sim.contact_counts()
+    window_area = max(x1 - x0, 0.0) * max(y1 - y0, 0.0)
+    xs = np.linspace(0, geo.length, 2001)
+    area = float(np.trapezoid(geo.surface(xs), xs))
+    return {"solid_fraction": (float(np.sum(np.pi * st.radius[inside] ** 2) / window_area)
+                               if window_area > 0 else float("nan")),
+            "contacts_per_particle": float(counts[inside].mean()) if inside.any() else float("nan"),
+            "contacts_per_particle_all": float(counts.mean()) if st.n else float("nan"),
+            "solid_fraction_nominal": float(np.sum(np.pi * st.radius ** 2) / area),
+            "packing_window_m": [[x0, x1], [y0, y1]]}
+
+
 def build_reference(cfg: dict, progress=None) -> tuple[Simulation, dict]:
     """Generate the settled, layered, trimmed and bonded reference state.
 
+    With ``settle.frictionless_first`` (the default) the loose packing is a flat
+    fill up to the wedge's top (plus the margin) and settles without friction
+    or rolling resistance (frictionless disks slide into a dense pack, solid
+    fraction ~0.84, instead of locking at ~0.78), is trimmed to the target
+    surface, and then settles again with the real materials: the friction is
+    switched on in a pack already at rest, so it keeps its density.  A
+    frictionless fill cannot hold a slope, hence the flat fill (about 1.5 times
+    the final particles in the first stage).  Without it: columns of the target
+    profile settled with friction (the former procedure, solid fraction ~0.78).
+
     Returns the Simulation (mobile wall still at rest) and an info dict
-    (particle count, steps, solid fraction, number of bonds, times).
+    (particle count, steps, solid fraction, contacts, number of bonds, times).
     ``progress(stage, steps, ke_ratio, vmax_ratio)`` is called while settling.
     """
     geo = geometry(cfg)
     table, index = build_materials(cfg)
+    dense = bool(cfg["settle"]["frictionless_first"])
     rng = np.random.default_rng(cfg["scene"]["seed"])
     margin = cfg["settle"]["margin_diameters"] * 2 * geo.r_max
-    pos, radius = columns_packing(geo.length, geo.surface, geo.r_min, geo.r_max, rng,
+    fill = (lambda x: np.full(np.shape(x), geo.wedge_height)) if dense else geo.surface
+    pos, radius = columns_packing(geo.length, fill, geo.r_min, geo.r_max, rng,
                                   compaction=cfg["settle"]["compaction"], margin=margin)
     wall_h = float(pos[:, 1].max() + 4 * geo.r_max)
-    state = ParticleState.create(pos, radius, table.densities, material=index["sand"],
+    stage1 = frictionless(table) if dense else table
+    state = ParticleState.create(pos, radius, stage1.densities, material=index["sand"],
                                  attrs={"layer": np.zeros(len(pos), np.int64)})
-    info = {"particles_loose": int(len(pos))}
+    info = {"particles_loose": int(len(pos)), "frictionless_first": dense}
     t0 = _time.perf_counter()
-    sim = _sim(state, table, _walls(geo, wall_h, index["wall"]), cfg)
+    sim = _sim(state, stage1, _walls(geo, wall_h, index["wall"]), cfg, rolling=False if dense else None)
     cb = (lambda s, k, v: progress("settling", s, k, v)) if progress else None
-    info["settle_steps_1"] = settle(sim, cfg, "settling (loose packing)", cb)
+    if dense:
+        # frictionless disks creep for a long time in small avalanches after the
+        # pack is already dense: stop at the looser criterion, the frictional
+        # settling of stage 2 freezes the rest
+        info["settle_steps_1"] = settle(sim, cfg, "settling (loose packing, frictionless)", cb,
+                                        ke_tol=cfg["settle"]["frictionless_ke_tol"],
+                                        vmax_tol=cfg["settle"]["frictionless_vmax_tol"])
+    else:
+        info["settle_steps_1"] = settle(sim, cfg, "settling (loose packing)", cb)
 
     # trim, layer, assign materials; new state (the final materials change masses)
     st = sim.state
@@ -311,9 +379,7 @@ def build_reference(cfg: dict, progress=None) -> tuple[Simulation, dict]:
     info["bonds"] = int(sim.make_bonds())
     info["settle_seconds"] = _time.perf_counter() - t0
     info["particles"] = int(sim.state.n)
-    fit_area = float(np.trapezoid(geo.surface(np.linspace(0, geo.length, 2001)),
-                                  np.linspace(0, geo.length, 2001)))
-    info["solid_fraction"] = float(np.sum(np.pi * sim.state.radius ** 2) / fit_area)
+    info.update(measure_packing(sim, geo))
     info["dt"] = float(sim.dt)
     return sim, info
 
