@@ -146,3 +146,26 @@ def test_auto_wall_speed_hits_the_target_inertial_number():
     geo = sandbox.geometry(cfg)
     i = A.inertial_number(v, geo.wedge_height, geo.r_min + geo.r_max, 1560.0, solid_fraction=0.8)
     assert i == pytest.approx(1e-3)
+
+
+def test_frictionless_first_gives_a_dense_pack(tiny):
+    """Dense packing (issue 11 item 1): the bulk solid fraction reported agrees
+    with an independent measurement (grid points covered by a disk), reaches
+    0.83 with >= 3.6 contacts per particle, and beats settling with friction."""
+    cfg, sim, info = tiny
+    assert info["frictionless_first"]
+    (x0, x1), (y0, y1) = info["packing_window_m"]
+    from scipy.spatial import cKDTree
+    h = 2e-5
+    gx, gy = np.meshgrid(np.arange(x0, x1, h) + h / 2, np.arange(y0, y1, h) + h / 2)
+    pts = np.c_[gx.ravel(), gy.ravel()]
+    st = sim.state
+    dist, row = cKDTree(st.pos).query(pts, k=4)
+    covered = np.any(dist < st.radius[row], axis=1).mean()
+    # disks counted whole vs a union area: they differ by the overlaps and the window edge
+    assert covered == pytest.approx(info["solid_fraction"], abs=0.015)
+    assert info["solid_fraction"] >= 0.83 and info["contacts_per_particle"] >= 3.6
+    loose = load_config(overrides={**TINY, "settle": {**TINY["settle"], "frictionless_first": False}})
+    _, info2 = sandbox.build_reference(loose)
+    assert info2["solid_fraction"] < info["solid_fraction"] - 0.02
+    assert info2["contacts_per_particle"] < info["contacts_per_particle"]
