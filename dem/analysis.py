@@ -42,6 +42,10 @@ __all__ = [
     "forward_thrusts_from_points",
     "strain_indicator",
     "inertial_number",
+    "stack_top",
+    "PopUp",
+    "pop_ups",
+    "persistent",
 ]
 
 
@@ -545,3 +549,80 @@ def inertial_number(wall_speed: float, height: float, d_mean: float, rho: float,
     gamma_dot = abs(wall_speed) / height
     pressure = solid_fraction * rho * g * height / 2
     return float(gamma_dot * d_mean * np.sqrt(rho / pressure))
+
+
+# --------------------------------------------------------------------------- structures over time
+def stack_top(positions, radius, x_range: tuple[float, float], bin_width: float | None = None) -> float:
+    """Measured height of a flat layer top (m): the median of :func:`surface_profile`
+    over ``x_range`` (the undeformed foreland of the reference).  The wedge toe is
+    where the surface rises above this (plus a grain), so the toe follows the
+    real packing, not the nominal 3.5 cm."""
+    x, top = surface_profile(positions, radius, bin_width=bin_width, x_range=x_range)
+    good = np.isfinite(top)
+    if not good.any():
+        raise ValueError(f"no particles in x range {x_range}")
+    return float(np.median(top[good]))
+
+
+@dataclass
+class PopUp:
+    """A raised block between a forward thrust (foreland side, ``forward_x``) and a
+    back thrust (wall side, ``back_x``); ``x`` its centre (m)."""
+
+    forward_x: float
+    back_x: float
+
+    @property
+    def x(self) -> float:
+        return 0.5 * (self.forward_x + self.back_x)
+
+    @property
+    def width(self) -> float:
+        return self.back_x - self.forward_x
+
+
+def pop_ups(forward_x, back_x, max_width: float) -> list[PopUp]:
+    """Pop-ups: each back thrust paired with the nearest forward thrust on its
+    foreland side (smaller x), when no other thrust lies between them and they are
+    at most ``max_width`` apart (a pop-up of conjugate 30 deg faults through a
+    stack of height H is about 2 H / tan 30 = 3.5 H wide at the surface).  The
+    forward thrust of a pop-up is still a forward thrust (Buiter et al. count it);
+    a forward thrust bounds at most one pop-up."""
+    fx = np.sort(np.asarray(forward_x, float))
+    bx = np.sort(np.asarray(back_x, float))
+    events = sorted([(float(x), "f") for x in fx] + [(float(x), "b") for x in bx])
+    out, used = [], set()
+    for k in range(1, len(events)):
+        (x0, t0), (x1, t1) = events[k - 1], events[k]
+        if t0 == "f" and t1 == "b" and x1 - x0 <= max_width and (k - 1) not in used:
+            out.append(PopUp(x0, x1))
+            used.add(k - 1)
+    return out
+
+
+def persistent(x_now, x_prev, max_shift: float, tolerance: float) -> np.ndarray:
+    """Mask over ``x_now``: structures (e.g. thrusts at the surface) already present
+    in the previous snapshot.  Between two snapshots a structure may be carried
+    toward the foreland (smaller x) by at most the wall's displacement
+    ``max_shift`` and may wander by ``tolerance`` either way (bin-scale noise),
+    so ``x_now`` matches a previous ``x_p`` when ``x_p - max_shift - tolerance <=
+    x_now <= x_p + tolerance``.  Matching is one-to-one (best first: inside the
+    carried interval, then the smaller shift), so two new structures cannot both
+    claim one old one."""
+    xn = np.asarray(x_now, float)
+    xp = np.asarray(x_prev, float)
+    keep = np.zeros(len(xn), bool)
+    if len(xn) == 0 or len(xp) == 0:
+        return keep
+    cand = []
+    for i, a in enumerate(xn):   # a handful of thrusts per snapshot
+        for j, b in enumerate(xp):
+            if b - max_shift - tolerance <= a <= b + tolerance:
+                # distance outside the interval of carried positions, then the shift
+                cand.append((max(0.0, a - b, (b - max_shift) - a), abs(a - b), i, j))
+    taken = set()
+    for _, _, i, j in sorted(cand):
+        if not keep[i] and j not in taken:
+            keep[i] = True
+            taken.add(j)
+    return keep

@@ -188,7 +188,8 @@ def _cmd_run(args) -> int:
 
 def _fmt(v, spec, scale=1.0):
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
-        return "-"
+        width = spec.split(".")[0]
+        return "-".rjust(int(width) if width.isdigit() else 0)
     return format(v * scale, spec)
 
 
@@ -232,15 +233,20 @@ def info_text(folder: Path) -> str:
               f"wall time    settling {_fmt(run.get('settle_wall_seconds'), '.1f')} s, shortening "
               f"{_fmt(run.get('shorten_wall_seconds', 0.0), '.1f')} s",
               f"status       {state}", ""]
-    head = (f"{'file':<20} {'short cm':>8} {'step':>9} {'slope deg':>9} {'thrusts':>7} "
-            f"{'spacing cm':>10} {'broken':>7} {'KE J':>9} {'I':>9}")
+    head = (f"{'file':<20} {'short cm':>8} {'step':>9} {'slope deg':>9} {'wedge cm':>8} {'thrusts':>7} "
+            f"{'spacing cm':>10} {'back':>4} {'pop-ups':>7} {'wall N/m':>8} {'broken':>7} {'KE J':>9} {'I':>9}")
     lines += [head, "-" * len(head)]
     for r in snaps:
         lines.append(f"{r.get('file', ''):<20} {_fmt(r.get('shortening_m'), '8.3f', 100)} "
                      f"{r.get('step', 0):>9d} {_fmt(r.get('surface_slope_deg'), '9.2f')} "
+                     f"{_fmt(r.get('wedge_length_m'), '8.2f', 100)} "
                      f"{r.get('n_forward_thrusts', 0):>7d} {_fmt(r.get('thrust_spacing_m'), '10.2f', 100)} "
+                     f"{r.get('n_back_thrusts', 0):>4d} {r.get('n_pop_ups', 0):>7d} "
+                     f"{_fmt(r.get('wall_force_x_N_per_m'), '8.2f')} "
                      f"{r.get('n_broken_bonds', 0):>7d} {_fmt(r.get('kinetic_energy_J'), '9.2e')} "
                      f"{_fmt(r.get('inertial_number'), '9.1e')}")
+    lines.append("thrusts, back: persistent (in this and the previous snapshot); wall N/m: horizontal force "
+                 "of the grains on the mobile wall")
     return "\n".join(lines) + "\n"
 
 

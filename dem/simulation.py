@@ -460,6 +460,36 @@ class Simulation:
         """Mean number of particle-particle contacts per particle (walls excluded)."""
         return float(self.contact_counts().mean()) if self.state.n else 0.0
 
+    def wall_force(self, key) -> np.ndarray:
+        """Force (Fx, Fy) the particles exert on a wall (N per metre of thickness).
+
+        Elastic parts of the contact law of ``forces.wall_contacts`` at the
+        current positions: normal ``kn * overlap`` along the wall normal plus
+        tangential ``ks * xi`` from the stored history (dashpots excluded: the
+        quasi-static force, not the damping of the current velocities)."""
+        w = self.walls.index(key)
+        st, m = self.state, self.materials
+        p0, p1 = self.walls.p0[w], self.walls.p1[w]
+        e = p1 - p0
+        s = np.clip(((st.pos - p0) @ e) / float(e @ e), 0.0, 1.0)
+        d_vec = p0 + s[:, None] * e - st.pos          # particle centre -> closest wall point
+        d = np.hypot(d_vec[:, 0], d_vec[:, 1])
+        touch = d < st.radius
+        if not touch.any():
+            return np.zeros(2)
+        d_vec, d = d_vec[touch], d[touch]
+        safe = np.where(d > 0, d, 1.0)
+        n = np.where((d > 0)[:, None], d_vec / safe[:, None],
+                     np.array([e[1], -e[0]]) / math.hypot(*e))   # as the kernel, centre on the wall
+        mat = st.material[touch]
+        wm = self.walls.material[w]
+        fn = m.kn[wm, mat] * (st.radius[touch] - d)
+        ft = m.ks[wm, mat] * self._xi_w[touch, w]
+        # force on the particle: -fn n + ft (-ny, nx); on the wall the opposite
+        fx = fn * n[:, 0] + ft * n[:, 1]
+        fy = fn * n[:, 1] - ft * n[:, 0]
+        return np.array([fx.sum(), fy.sum()])
+
     # ---------------------------------------------------------------- control
     def set_wall_velocity(self, key, velocity) -> None:
         """Prescribed velocity (m/s) of a wall given by name or index."""

@@ -142,3 +142,70 @@ def test_bad_input_is_refused():
         A.surface_profile(np.zeros((3, 3)), 1e-3)
     with pytest.raises(ValueError):
         A.forward_thrusts(np.zeros((3, 2)), 1e-3, np.zeros(3, int), 0.1, T, method="nope")
+
+
+# ------------------------------------------------- structures over time (issue 11 item 5)
+def _pop_up_block(x_forward, x_back, slip=8e-3, L=0.3, H=0.03, dip_deg=30.0):
+    """A pop-up: a forward thrust reaching the surface at x_forward and a back
+    thrust at x_back > x_forward; the block between the two planes is raised
+    by slip * sin(dip) (both faults slip by ``slip``)."""
+    p = _lattice(0, L, 0, H)
+    layer = np.floor(p[:, 1] / T).astype(int)
+    t = np.tan(np.radians(dip_deg))
+    above_fwd = p[:, 1] > H - (p[:, 0] - x_forward) * t     # hanging wall of the forward thrust
+    above_back = p[:, 1] > H + (p[:, 0] - x_back) * t       # hanging wall of the back thrust
+    block = above_fwd & above_back
+    p[block, 1] += slip * np.sin(np.radians(dip_deg))
+    return p, layer, L
+
+
+def test_pop_up_is_a_forward_and_a_back_thrust_bounding_a_raised_block():
+    p, layer, L = _pop_up_block(0.10, 0.20)
+    res = A.forward_thrusts(p, R, layer, wall_x=L, layer_thickness=T)
+    assert res.count == 1 and len(res.back_x) == 1
+    pops = A.pop_ups(res.x, res.back_x, max_width=4 * 0.03)
+    assert len(pops) == 1
+    # the top band crosses the faults half a band below the surface: the forward one
+    # 0.5 T / tan(dip) on the wall side of its trace, the back one on the foreland side;
+    # the block is lifted without the along-dip shift of _faulted_block, which moves
+    # the detected step by up to two bands: 1 cm tolerance
+    off = 0.5 * T / np.tan(np.radians(30))
+    assert abs(pops[0].forward_x - (0.10 + off)) < 2 * T and abs(pops[0].back_x - (0.20 - off)) < 2 * T
+    assert pops[0].width > 0.07
+    # a lone back thrust, or a forward thrust with the back thrust on its foreland side, is no pop-up
+    assert A.pop_ups([0.20], [0.10], max_width=0.12) == []
+    assert A.pop_ups([0.10], [0.30], max_width=0.12) == []
+    # a thrust between the two breaks the pair; only the adjacent forward thrust pairs
+    assert A.pop_ups([0.10, 0.12], [0.14], max_width=0.12)[0].forward_x == 0.12
+    assert A.pop_ups([0.10, 0.16], [0.14], max_width=0.12)[0].forward_x == 0.10
+    assert len(A.pop_ups([0.10], [0.12, 0.14], max_width=0.12)) == 1
+
+
+def test_persistent_thrusts_need_two_consecutive_snapshots():
+    # snapshot k-1: thrusts at 0.10 and 0.16; the wall moved 0.01 since; a thrust is
+    # carried toward the foreland by 0..0.01 and wanders by the tolerance 0.005
+    keep = A.persistent([0.095, 0.152, 0.20], [0.10, 0.16], max_shift=0.01, tolerance=0.005)
+    np.testing.assert_array_equal(keep, [True, True, False])
+    # carried too far, or moved toward the wall beyond the tolerance: new
+    np.testing.assert_array_equal(A.persistent([0.08, 0.107], [0.10], 0.01, 0.005), [False, False])
+    # one old thrust cannot make two new ones persistent (the nearer one wins)
+    np.testing.assert_array_equal(A.persistent([0.094, 0.099], [0.10], 0.01, 0.005), [False, True])
+    assert A.persistent([], [0.1], 0.01, 0.005).shape == (0,)
+    assert not A.persistent([0.1], [], 0.01, 0.005).any()
+    # on real layer geometry: the same faulted block in two snapshots, the second
+    # shifted toward the foreland by 4 mm, and a new thrust that flickers in
+    p1, layer, L, H = _faulted_block([0.10, 0.20])
+    p2, _, _, _ = _faulted_block([0.10 - 0.004, 0.20 - 0.004, 0.26])
+    r1 = A.forward_thrusts(p1, R, layer, wall_x=L, layer_thickness=T)
+    r2 = A.forward_thrusts(p2, R, layer, wall_x=L, layer_thickness=T)
+    assert r1.count == 2 and r2.count == 3
+    assert A.persistent(r2.x, r1.x, max_shift=0.006, tolerance=T).sum() == 2
+
+
+def test_stack_top_is_the_measured_flat_height():
+    p = _lattice(0, 0.1, 0, 0.0346)
+    top = p[:, 1].max() + R
+    assert A.stack_top(p, R, (0.0, 0.1)) == pytest.approx(top, abs=0.3 * R)
+    p, L, H = _wedge(10.0)
+    # the foreland only: the wedge does not raise it
+    assert A.stack_top(p, R, (0.0, L - 0.08 - 0.01)) == pytest.approx(H, abs=2 * R)

@@ -284,3 +284,34 @@ def test_nan_stops_with_simulation_error():
     with pytest.raises(SimulationError, match="step 4: particle id 8") as ei:
         sim.run(5)
     assert ei.value.reason == "nan"
+
+
+# ------------------------------------------------------------------ wall forces
+def test_wall_forces_of_a_pile_at_rest_balance_its_weight():
+    """72 disks settled in a box: the base and side walls together carry the
+    weight (Newton's third law, static equilibrium: sum Fy = -M g), the side
+    walls push outward equally (sum Fx = 0) and the base alone carries the
+    weight less the side walls' friction (Janssen)."""
+    rng = np.random.default_rng(3)
+    n, nx = 72, 12
+    r = rng.uniform(3e-4, 6e-4, n)
+    w = nx * 1.2e-3
+    k = np.arange(n)
+    pos = np.c_[(k % nx + 0.5) * 1.2e-3, (k // nx + 0.5) * 1.2e-3] + rng.uniform(-5e-5, 5e-5, (n, 2))
+    mats = MaterialTable([Material("s", RHO, kn=1e5, friction=0.5, restitution=0.5),
+                          Material("w", 0, kn=np.inf, friction=0.5)])
+    sim = Simulation(ParticleState.create(pos, r, mats.densities), mats, box_walls(0, w, 0, 0.1, 1),
+                     gravity=(0, -G))
+    sim.run(int(round(0.3 / sim.dt)))
+    weight = float(sim.state.mass.sum()) * G
+    f = {k: sim.wall_force(k) for k in ("base", "left", "right")}
+    total = sum(f.values())
+    assert total[1] == pytest.approx(-weight, rel=1e-3)
+    assert abs(total[0]) < 1e-3 * weight
+    assert f["left"][0] < 0 < f["right"][0]          # pushed outward
+    assert -f["base"][1] <= weight * (1 + 1e-3)
+    # a lone disk: the base carries exactly its weight
+    one = ParticleState.create([[0.0, R]], R, table().densities)
+    sim1 = Simulation(one, table(), base(), gravity=(0, -G), local_damping=0.7)
+    sim1.run(20_000)
+    np.testing.assert_allclose(sim1.wall_force("base"), [0.0, -M * G], rtol=1e-6, atol=1e-12)

@@ -22,14 +22,28 @@ Metrics of each snapshot (lengths in m):
 * ``step`` (the engine's step counter, which starts with the last settling
   stage, so the reference's step is that stage's length), ``time_s``
   (simulated time since shortening started);
-* ``surface_slope_deg``, ``toe_x_m``: :func:`dem.analysis.fit_surface_slope`
-  with the flat stack top as the undeformed layer top;
-* ``n_forward_thrusts``, ``thrust_spacing_m``, ``thrust_x_m``:
-  :func:`dem.analysis.forward_thrusts` from layer offsets (and, divided by the
-  scale, ``thrust_spacing_fullsize_m`` and ``thrust_from_wall_fullsize_m``,
-  the distances of the thrusts from the mobile wall, nearest first); the same from the
+* ``surface_slope_deg``, ``toe_x_m``, ``wedge_length_m`` (wall minus toe):
+  :func:`dem.analysis.fit_surface_slope` with the stack top *measured* on the
+  reference (``run.stack_top_measured_m``: :func:`dem.analysis.stack_top`, the
+  median surface height of the foreland, from 2 grain diameters off the back
+  wall to two bands before the wedge) as the undeformed layer top;
+* ``n_forward_thrusts``, ``thrust_spacing_m``, ``thrust_x_m``: forward
+  thrusts by :func:`dem.analysis.forward_thrusts` from layer offsets that are
+  *persistent*: present in this snapshot and in the previous one
+  (:func:`dem.analysis.persistent`: carried toward the foreland by at most the
+  wall's displacement between them, plus one band of tolerance), so a thrust
+  that flickers in one snapshot is not counted; ``n_forward_thrusts_raw`` and
+  ``thrust_x_raw_m`` are the single-snapshot detections.  Divided by the
+  scale: ``thrust_spacing_fullsize_m`` and ``thrust_from_wall_fullsize_m``
+  (distances from the mobile wall, nearest first).  The same from the
   broken-bond map (``n_forward_thrusts_bonds``) and, when ``fem_strain``'s
   strain is available, from ``shear_max`` ridges (``n_forward_thrusts_strain``);
+* ``n_back_thrusts``, ``back_thrust_x_m`` (persistent, as the forward ones) and
+  ``n_pop_ups``, ``pop_up_x_m``, ``pop_up_from_wall_fullsize_m``: a pop-up is a
+  persistent forward thrust with a persistent back thrust on its wall side, no
+  thrust between them, at most 4 stack heights apart (:func:`dem.analysis.pop_ups`);
+* ``wall_force_x_N_per_m``, ``wall_force_y_N_per_m``: the force of the grains
+  on the mobile wall (N per metre of thickness; :meth:`Simulation.wall_force`);
 * ``n_broken_bonds``, ``n_bonds``; ``kinetic_energy_J`` (per metre of
   thickness); ``contacts_per_particle``;
 * ``inertial_number``: ``I = (v / h) d_mean sqrt(rho / P)`` with ``h`` the
@@ -139,8 +153,21 @@ def measure(sim: Simulation, cfg: dict, run: dict, reference=None) -> dict:
     scale = cfg["scene"]["scale"]
     wall_x = _mobile_x(sim)
     disp = geo.length - wall_x
-    fit = analysis.fit_surface_slope(st.pos, st.radius, wall_x, geo.stack)
+    layer_top = run["summary"].get("stack_top_measured_m", geo.stack)
+    fit = analysis.fit_surface_slope(st.pos, st.radius, wall_x, layer_top)
     th = analysis.forward_thrusts(st.pos, st.radius, st.attrs["layer"], wall_x, geo.band)
+    prev = run["metrics"][-1] if run["metrics"] else None
+    if prev is not None:
+        shift = disp - prev["wall_displacement_m"]
+        tol = geo.band
+        fwd_keep = analysis.persistent(th.x, prev.get("thrust_x_raw_m", []), shift, tol)
+        back_keep = analysis.persistent(th.back_x, prev.get("back_thrust_x_raw_m", []), shift, tol)
+    else:
+        fwd_keep = np.zeros(th.count, bool)
+        back_keep = np.zeros(len(th.back_x), bool)
+    fwd, back = th.x[fwd_keep], th.back_x[back_keep]
+    pops = analysis.pop_ups(fwd, back, max_width=4.0 * layer_top)
+    spacing = float(np.mean(np.diff(fwd))) if len(fwd) >= 2 else float("nan")
     broken = _broken_xy(sim)
     thb = analysis.forward_thrusts(st.pos, st.radius, st.attrs["layer"], wall_x, geo.band,
                                    broken_xy=broken, method="bonds")
@@ -154,6 +181,7 @@ def measure(sim: Simulation, cfg: dict, run: dict, reference=None) -> dict:
                                         g=cfg["engine"]["gravity"] or 9.81,
                                         solid_fraction=run["info"]["solid_fraction"]) \
         if run["wall_speed"] > 0 else 0.0
+    force = sim.wall_force("mobile")
     rec = {
         "shortening_m": disp / scale,
         "wall_displacement_m": disp,
@@ -161,12 +189,22 @@ def measure(sim: Simulation, cfg: dict, run: dict, reference=None) -> dict:
         "time_s": float(sim.time - run["time0"]),
         "surface_slope_deg": fit.slope_deg,
         "toe_x_m": fit.toe_x,
-        "n_forward_thrusts": th.count,
-        "thrust_spacing_m": th.spacing_m,
-        "thrust_x_m": [float(v) for v in th.x],
+        "wedge_length_m": wall_x - fit.toe_x,
+        # forward thrusts present in this and the previous snapshot (persistent)
+        "n_forward_thrusts": int(len(fwd)),
+        "thrust_spacing_m": spacing,
+        "thrust_x_m": [float(v) for v in fwd],
         # full-size equivalents (divided by the scale), as the paper reports them
-        "thrust_spacing_fullsize_m": th.spacing_m / scale,
-        "thrust_from_wall_fullsize_m": [float(wall_x - v) / scale for v in th.x[::-1]],
+        "thrust_spacing_fullsize_m": spacing / scale,
+        "thrust_from_wall_fullsize_m": [float(wall_x - v) / scale for v in fwd[::-1]],
+        "n_forward_thrusts_raw": th.count,
+        "thrust_x_raw_m": [float(v) for v in th.x],
+        "n_back_thrusts": int(len(back)),
+        "back_thrust_x_m": [float(v) for v in back],
+        "back_thrust_x_raw_m": [float(v) for v in th.back_x],
+        "n_pop_ups": len(pops),
+        "pop_up_x_m": [p.x for p in pops],
+        "pop_up_from_wall_fullsize_m": [float(wall_x - p.x) / scale for p in pops[::-1]],
         "n_forward_thrusts_bonds": thb.count,
         "n_forward_thrusts_strain": None if ths is None else ths.count,
         "n_broken_bonds": len(sim.broken_bonds),
@@ -175,6 +213,9 @@ def measure(sim: Simulation, cfg: dict, run: dict, reference=None) -> dict:
         "contacts_per_particle": float(sim.contacts_per_particle()),
         "wedge_height_m": h,
         "inertial_number": inertial,
+        # force of the grains on the mobile wall, N per metre of thickness
+        "wall_force_x_N_per_m": float(force[0]),
+        "wall_force_y_N_per_m": float(force[1]),
     }
     return rec
 
@@ -285,6 +326,9 @@ def run_sandbox(out, cfg: dict | None = None, *, resume: bool = False, progress:
                    "settle_wall_seconds": info["settle_seconds"],
                    "shortening_total_m": cfg["shortening"]["shortening"],
                    "snapshot_steps": plan}
+        foreland = (4 * geo.r_max, geo.length - geo.wedge_length - 2 * geo.band)
+        summary["stack_top_measured_m"] = analysis.stack_top(sim.state.pos, sim.state.radius, foreland) \
+            if foreland[1] > foreland[0] + 4 * geo.r_max else geo.stack
         run = {"phase": "shortening", "wall_speed": v, "dt": sim.dt, "step0": int(sim.step),
                "time0": float(sim.time), "plan": plan, "next_index": 1, "metrics": [],
                "info": info, "summary": summary, "geometry": asdict(geo),
