@@ -53,6 +53,16 @@ def _as_float_array(value, name: str) -> np.ndarray:
     return arr
 
 
+def _finite_number(value, name: str) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError) as e:
+        raise InputError(f"{name}: expected a number, got {value!r}") from e
+    if not np.isfinite(v):
+        raise InputError(f"{name}: expected a finite number, got {value!r}")
+    return v
+
+
 def _as_ids(ids, n: int) -> np.ndarray:
     """Validate and copy particle ids into ``(n,)`` int64."""
     if ids is None:
@@ -179,12 +189,7 @@ class Snapshot:
             step = self._check_step(step)
         self.step = step
         if time is not None:
-            try:
-                time = float(time)
-            except (TypeError, ValueError) as e:
-                raise InputError(f"time: expected a number, got {time!r}") from e
-            if not np.isfinite(time):
-                raise InputError(f"time: expected a finite number, got {time!r}")
+            time = _finite_number(time, "time")
         self.time = time
 
         if box is not None:
@@ -224,12 +229,7 @@ class Snapshot:
     def _check_tilt(tilt, box) -> float:
         if isinstance(tilt, (bool, np.bool_)):
             raise InputError(f"tilt: expected a number, got {tilt!r}")
-        try:
-            t = float(tilt)
-        except (TypeError, ValueError) as e:
-            raise InputError(f"tilt: expected a number, got {tilt!r}") from e
-        if not np.isfinite(t):
-            raise InputError(f"tilt: expected a finite number, got {tilt!r}")
+        t = _finite_number(tilt, "tilt")
         if t != 0.0 and box is None:
             raise InputError("tilt: a tilted (triclinic) cell needs the box")
         return t

@@ -115,8 +115,8 @@ def _meta_line(snapshot: Snapshot) -> bytes:
     return ("# fem_strain: " + " ".join(meta) + "\n").encode("ascii") if meta else b""
 
 
-def write(snapshot: Snapshot, path) -> None:
-    """Write ``id,x,y[,radius],attrs...``; floats exact (shortest round-trip repr)."""
+def table_columns(snapshot: Snapshot):
+    """Names and arrays of a table's columns: ``id x y [radius] attrs...``."""
     names = ["id", "x", "y"]
     cols = [snapshot.ids, snapshot.positions[:, 0], snapshot.positions[:, 1]]
     if snapshot.radius is not None:
@@ -125,6 +125,12 @@ def write(snapshot: Snapshot, path) -> None:
     for k, v in snapshot.attrs.items():
         names.append(k)
         cols.append(v)
+    return names, cols
+
+
+def write(snapshot: Snapshot, path) -> None:
+    """Write ``id,x,y[,radius],attrs...``; floats exact (shortest round-trip repr)."""
+    names, cols = table_columns(snapshot)
     with open_write(path) as fh:
         fh.write(_meta_line(snapshot))
         fh.write((",".join(names) + "\n").encode("ascii"))

@@ -28,7 +28,7 @@ from ..errors import ReadError
 from ..snapshot import Snapshot
 from ._columns import header_roles, table_snapshot
 from ._text import LineReader, check_ids, format_rows, open_write, read_table_body, show
-from .csv_format import _meta_line, _parse_meta
+from .csv_format import _meta_line, _parse_meta, table_columns
 
 NAME = "table"
 _BASE = [".txt", ".dat", ".table", ".tab"]
@@ -116,17 +116,8 @@ def read(stream, source: str, frame: int = 0, *, plane=None, columns=None) -> Sn
 
 def write(snapshot: Snapshot, path) -> None:
     """Write ``# id x y [radius] attrs...`` and space-separated rows; floats exact."""
-    names = ["id", "x", "y"]
-    cols = [snapshot.ids, snapshot.positions[:, 0], snapshot.positions[:, 1]]
-    if snapshot.radius is not None:
-        names.append("radius")
-        cols.append(snapshot.radius)
-    for k, v in snapshot.attrs.items():
-        names.append(k)
-        cols.append(v)
-    meta = _meta_line(snapshot)
+    names, cols = table_columns(snapshot)
     with open_write(path) as fh:
-        if meta:
-            fh.write(meta)
+        fh.write(_meta_line(snapshot))
         fh.write(("# " + " ".join(names) + "\n").encode("ascii"))
         fh.write(format_rows(cols, " "))
