@@ -29,6 +29,7 @@ the triangles between real particles) only.
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 
@@ -266,6 +267,7 @@ def drop_ghosts(out, n: int):
     """Restrict a method's output (``MethodOutput``) to the first ``n`` (real) particles, in place."""
     out.H = out.H[:n]
     out.flags = {k: v[:n] for k, v in out.flags.items()}
+    out.warnings = [w for w in (_real_warning(w, out.flags) for w in out.warnings) if w]
     out.extra = {k: (v[:n] if isinstance(v, np.ndarray) and v.ndim >= 1 else v) for k, v in out.extra.items()}
     if out.triangles is not None:
         m = out.triangles.shape[0]
@@ -274,6 +276,19 @@ def drop_ghosts(out, n: int):
         if out.element is not None:
             out.element = {k: _rows(v, m, keep) for k, v in out.element.items()}
     return out
+
+
+def _real_warning(message: str, flags: dict) -> str | None:
+    """A method's warning restated for the real particles: dropped when only ghosts were
+    flagged, its leading particle count corrected, otherwise marked as counting ghosts."""
+    names = [k for k in re.findall(r"flags\['(\w+)'\]", message) if k in flags]
+    if not names:
+        return message
+    count = int(np.logical_or.reduce([flags[k] for k in names]).sum())
+    if count == 0:
+        return None
+    fixed, k = re.subn(r"^\d+ particle\(s\)", f"{count} particle(s)", message)
+    return fixed if k else message + " (counts include the ghost copies across the periodic seams)"
 
 
 def _rows(value, m, keep):

@@ -248,3 +248,19 @@ def test_ovito_reads_our_walled_and_periodic_dumps_with_matching_strain(tmp_path
                        method="lsq", fields=("F",), cutoff=0.15, warn=False)
     assert r.valid.all()
     np.testing.assert_allclose(r["F"], F_ov, rtol=0, atol=1e-10)
+
+
+def test_method_warnings_speak_of_real_particles_only():
+    from fem_strain.methods import MethodOutput
+    from fem_strain.periodic import drop_ghosts
+
+    flags = {"too_few_neighbours": np.array([False, False, True, True]), "collinear": np.array([0, 1, 0, 0], bool)}
+    out = MethodOutput(H=np.zeros((4, 2, 2)), flags=flags, warnings=[
+        "2 particle(s) have fewer than 3 neighbours within the cutoff; see flags['too_few_neighbours']",
+        "1 particle(s) have (nearly) collinear neighbours; see flags['collinear']",
+        "5 inverted element(s) (J <= 0) touching 1 particle(s); see flags['collinear']", "something else"])
+    drop_ghosts(out, 2)  # particles 2, 3 are ghosts
+    assert out.warnings == [
+        "1 particle(s) have (nearly) collinear neighbours; see flags['collinear']",
+        "5 inverted element(s) (J <= 0) touching 1 particle(s); see flags['collinear'] "
+        "(counts include the ghost copies across the periodic seams)", "something else"]

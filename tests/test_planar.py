@@ -85,3 +85,18 @@ def test_plane_option_on_csv_and_bad_values(tmp_path):
     assert s.plane == "xz"
     with pytest.raises(InputError, match="plane: expected one of xy, xz, yz"):
         read_snapshot(p, plane="zz")
+
+
+@pytest.mark.parametrize("ext", [".npz", ".vtu"])
+def test_binary_formats_check_and_project_z_too(tmp_path, ext):
+    from fem_strain import write_snapshot
+
+    P3, r = _slab(5)
+    s = Snapshot(P3[:, :2], radius=r, attrs={"z": P3[:, 2]})
+    write_snapshot(s, tmp_path / ("s" + ext))
+    with pytest.raises(InputError, match="this is 3D data"):
+        read_snapshot(tmp_path / ("s" + ext))
+    t = read_snapshot(tmp_path / ("s" + ext), plane="xz")
+    np.testing.assert_array_equal(t.positions, P3[:, [0, 2]])
+    np.testing.assert_array_equal(t.attrs["offplane"], P3[:, 1])
+    assert t.plane == "xz"

@@ -1,6 +1,7 @@
 """VTK snapshots via meshio: XML unstructured grid (``.vtu``) and legacy ``.vtk``.
 
-Reading: points ``(N, 3)`` or ``(N, 2)`` -> positions (z dropped); point data
+Reading: points ``(N, 3)`` or ``(N, 2)`` -> positions (a varying z is kept as the
+attribute ``z``: 3D data are refused unless ``plane=`` projects them); point data
 ``id``/``ids`` -> ids, ``radius`` -> radius, every other ``(N,)`` (or ``(N, 1)``)
 numeric array -> an attribute; ``(N, k)`` arrays (vectors, tensors) are skipped
 silently. Field data ``step``/``time`` are read back when present (files from
@@ -12,7 +13,7 @@ Safety: meshio parses XML with ElementTree, so documents with a ``<!DOCTYPE`` or
 meshio needs a file name: stream contents go through a temporary file that is
 always removed.
 
-Writing: points with z = 0, one ``vertex`` cell per particle (so ParaView draws
+Writing: points with z from the attribute ``z`` (else 0), one ``vertex`` cell per particle (so ParaView draws
 them), point data ``id`` (int64), ``radius`` and the attributes (bool as uint8). ``.vtu`` is written binary with zlib compression (exact).
 An empty snapshot (N = 0) is refused with InputError: meshio cannot read it back.
 """
@@ -101,6 +102,8 @@ def _snapshot(mesh, source: str) -> Snapshot:
             radius = arr
         else:
             attrs[name_of(key)] = arr
+    if pts.shape[1] == 3 and "z" not in attrs and n and np.ptp(pts[:, 2]) > 0:
+        attrs["z"] = np.asarray(pts[:, 2], dtype=np.float64)  # 3D points: kept for the planarity check
     meta = {}
     for key in ("step", "time"):
         v = mesh.field_data.get(key)
@@ -121,6 +124,8 @@ def write(snapshot: Snapshot, path) -> None:
         raise InputError("VTK output needs at least one particle (meshio cannot read empty meshes)")
     points = np.zeros((n, 3))
     points[:, :2] = snapshot.positions
+    if "z" in snapshot.attrs and snapshot.plane in (None, "xy"):
+        points[:, 2] = snapshot.attrs["z"]
     point_data = {"id": snapshot.ids}
     if snapshot.radius is not None:
         point_data["radius"] = snapshot.radius
