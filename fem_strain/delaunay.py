@@ -122,6 +122,10 @@ def _two_product(a, b):
 
 # Expansions live in one scratch array w and are passed as (offset, length): slicing
 # would create array views whose reference counting dominated the exact path's cost.
+# Offsets are built from a typed base ``o = np.int64(0)``, never passed as bare integer
+# constants: numba compiles a separate specialisation of a callee for every literal
+# integer argument (measured: 78 compilations of these helpers instead of 6, most of
+# the package's first-run compile time).
 
 
 @njit(cache=True)
@@ -251,11 +255,12 @@ def _cross_expansion(w, ax_, axlen, ay_, aylen, bx_, bxlen, by_, bylen, h, t):
 @njit(cache=True)
 def _orient2d_exact(ax, ay, bx, by, cx, cy, w):
     """Exact sign-carrying value of orient2d (see _orient2d) via expansions."""
-    la = _diff_expansion(ax, cx, w, 0)
-    lb = _diff_expansion(by, cy, w, 2)
-    lc = _diff_expansion(ay, cy, w, 4)
-    ld = _diff_expansion(bx, cx, w, 6)
-    n = _cross_expansion(w, 0, la, 4, lc, 6, ld, 2, lb, 16, 40)
+    o = np.int64(0)  # typed base offset (see the note above _diff_expansion)
+    la = _diff_expansion(ax, cx, w, o)
+    lb = _diff_expansion(by, cy, w, o + 2)
+    lc = _diff_expansion(ay, cy, w, o + 4)
+    ld = _diff_expansion(bx, cx, w, o + 6)
+    n = _cross_expansion(w, o, la, o + 4, lc, o + 6, ld, o + 2, lb, o + 16, o + 40)
     return w[16 + n - 1]
 
 
@@ -294,37 +299,38 @@ def _orient2d(ax, ay, bx, by, cx, cy):
 @njit(cache=True)
 def _incircle_exact(ax, ay, bx, by, cx, cy, dx, dy, w):
     """Exact sign-carrying value of incircle (see _incircle) via expansions."""
+    o = np.int64(0)  # typed base offset (see the note above _diff_expansion)
     # differences at 0..11 (2 slots each)
-    l_adx = _diff_expansion(ax, dx, w, 0)
-    l_ady = _diff_expansion(ay, dy, w, 2)
-    l_bdx = _diff_expansion(bx, dx, w, 4)
-    l_bdy = _diff_expansion(by, dy, w, 6)
-    l_cdx = _diff_expansion(cx, dx, w, 8)
-    l_cdy = _diff_expansion(cy, dy, w, 10)
-    T1 = 16  # 8
-    T2 = 24  # 8
-    S1 = 144  # 32
-    S2 = 176  # 512
+    l_adx = _diff_expansion(ax, dx, w, o)
+    l_ady = _diff_expansion(ay, dy, w, o + 2)
+    l_bdx = _diff_expansion(bx, dx, w, o + 4)
+    l_bdy = _diff_expansion(by, dy, w, o + 6)
+    l_cdx = _diff_expansion(cx, dx, w, o + 8)
+    l_cdy = _diff_expansion(cy, dy, w, o + 10)
+    T1 = o + 16  # 8
+    T2 = o + 24  # 8
+    S1 = o + 144  # 32
+    S2 = o + 176  # 512
     # lifts |p - d|^2 at 48, 64, 80 (<= 16 terms each)
-    n1 = _mul_expansion(w, 0, l_adx, 0, l_adx, T1, S1, S2)
-    n2 = _mul_expansion(w, 2, l_ady, 2, l_ady, T2, S1, S2)
-    l_al = _sum_expansion(w, T1, n1, T2, n2, 48)
-    n1 = _mul_expansion(w, 4, l_bdx, 4, l_bdx, T1, S1, S2)
-    n2 = _mul_expansion(w, 6, l_bdy, 6, l_bdy, T2, S1, S2)
-    l_bl = _sum_expansion(w, T1, n1, T2, n2, 64)
-    n1 = _mul_expansion(w, 8, l_cdx, 8, l_cdx, T1, S1, S2)
-    n2 = _mul_expansion(w, 10, l_cdy, 10, l_cdy, T2, S1, S2)
-    l_cl = _sum_expansion(w, T1, n1, T2, n2, 80)
+    n1 = _mul_expansion(w, o, l_adx, o, l_adx, T1, S1, S2)
+    n2 = _mul_expansion(w, o + 2, l_ady, o + 2, l_ady, T2, S1, S2)
+    l_al = _sum_expansion(w, T1, n1, T2, n2, o + 48)
+    n1 = _mul_expansion(w, o + 4, l_bdx, o + 4, l_bdx, T1, S1, S2)
+    n2 = _mul_expansion(w, o + 6, l_bdy, o + 6, l_bdy, T2, S1, S2)
+    l_bl = _sum_expansion(w, T1, n1, T2, n2, o + 64)
+    n1 = _mul_expansion(w, o + 8, l_cdx, o + 8, l_cdx, T1, S1, S2)
+    n2 = _mul_expansion(w, o + 10, l_cdy, o + 10, l_cdy, T2, S1, S2)
+    l_cl = _sum_expansion(w, T1, n1, T2, n2, o + 80)
     # 2x2 minors at 96, 112, 128 (<= 16 terms each); scratch 2224.. (48)
-    l_bc = _cross_expansion(w, 4, l_bdx, 6, l_bdy, 8, l_cdx, 10, l_cdy, 96, 2224)
-    l_ca = _cross_expansion(w, 8, l_cdx, 10, l_cdy, 0, l_adx, 2, l_ady, 112, 2224)
-    l_ab = _cross_expansion(w, 0, l_adx, 2, l_ady, 4, l_bdx, 6, l_bdy, 128, 2224)
+    l_bc = _cross_expansion(w, o + 4, l_bdx, o + 6, l_bdy, o + 8, l_cdx, o + 10, l_cdy, o + 96, o + 2224)
+    l_ca = _cross_expansion(w, o + 8, l_cdx, o + 10, l_cdy, o, l_adx, o + 2, l_ady, o + 112, o + 2224)
+    l_ab = _cross_expansion(w, o, l_adx, o + 2, l_ady, o + 4, l_bdx, o + 6, l_bdy, o + 128, o + 2224)
     # det = alift*bc + blift*ca + clift*ab: <= 512 terms each (688, 1200, 1712), 1536 in all
-    la = _mul_expansion(w, 48, l_al, 96, l_bc, 688, S1, S2)
-    lb = _mul_expansion(w, 64, l_bl, 112, l_ca, 1200, S1, S2)
-    lc = _mul_expansion(w, 80, l_cl, 128, l_ab, 1712, S1, S2)
-    ls = _sum_expansion(w, 688, la, 1200, lb, 2272)  # <= 1024
-    ld = _sum_expansion(w, 2272, ls, 1712, lc, 3296)  # <= 1536, ends at 4832
+    la = _mul_expansion(w, o + 48, l_al, o + 96, l_bc, o + 688, S1, S2)
+    lb = _mul_expansion(w, o + 64, l_bl, o + 112, l_ca, o + 1200, S1, S2)
+    lc = _mul_expansion(w, o + 80, l_cl, o + 128, l_ab, o + 1712, S1, S2)
+    ls = _sum_expansion(w, o + 688, la, o + 1200, lb, o + 2272)  # <= 1024
+    ld = _sum_expansion(w, o + 2272, ls, o + 1712, lc, o + 3296)  # <= 1536, ends at 4832
     return w[3296 + ld - 1]
 
 
@@ -587,14 +593,16 @@ def _sort_order(x, y, cx, cy):
     return ids
 
 
-@njit(cache=True)
+# inlined into the sweep: called with every mix of int32 / int64 / literal -1 arguments,
+# as separate functions they were compiled in 12 specialisations
+@njit(cache=True, inline="always")
 def _link(half, a, b):
     half[a] = b
     if b != -1:
         half[b] = a
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _add_triangle(tri, half, t, i0, i1, i2, a, b, c):
     tri[t] = i0
     tri[t + 1] = i1
@@ -826,9 +834,10 @@ def _triangulate(pts):
     # sequence instead of at random
     x = np.empty(n, np.float64)
     y = np.empty(n, np.float64)
-    s0 = -1
-    s1 = -1
-    s2 = -1
+    # typed, not the literal -1: a literal here made numba compile the whole sweep twice
+    s0 = np.int64(-1)
+    s1 = np.int64(-1)
+    s2 = np.int64(-1)
     for k in range(n):
         j = ids[k]
         x[k] = x0[j]

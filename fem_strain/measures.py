@@ -171,6 +171,14 @@ def _rotation(v):
     return np.arctan2(F[:, 1, 0] - F[:, 0, 1], F[:, 0, 0] + F[:, 1, 1])
 
 
+def _von_mises(v):
+    # OVITO 3.17's AtomicStrainModifier in a 2D cell: sqrt(E12^2 + (E11 - E22)^2 / 2).
+    # With /4 it would be the Mohr radius (shear_max); OVITO's /2 is larger by up to sqrt(2),
+    # so the two are kept as separate fields and never substituted for each other.
+    E = v["E"]
+    return np.sqrt(E[:, 0, 1] ** 2 + 0.5 * (E[:, 0, 0] - E[:, 1, 1]) ** 2)
+
+
 def _E1(v):
     E = v["E"]
     return 0.5 * (E[:, 0, 0] + E[:, 1, 1]) + v["_mohr_radius"]
@@ -219,7 +227,7 @@ _defs = [
     Field("stretch2", "scalar", "minor principal stretch sqrt(1 + 2 E2)", ("E2",), _stretch("E2")),
     Field("theta1", "scalar", "direction of E1 from the x axis, radians in (-pi/2, pi/2]", ("E",), _theta1),
     Field("shear_max", "scalar", "maximum shear (tensor) strain (E1 - E2)/2", ("_mohr_radius",), lambda v: v["_mohr_radius"]),
-    Field("von_mises", "scalar", "OVITO's 2D shear strain sqrt(E12^2 + (E11-E22)^2/4)", ("_mohr_radius",), lambda v: v["_mohr_radius"]),
+    Field("von_mises", "scalar", "OVITO's 2D 'Shear Strain' sqrt(E12^2 + (E11-E22)^2/2) (not shear_max)", ("E",), _von_mises),
 ]
 
 FIELDS: dict[str, Field] = {f.name: f for f in _defs}

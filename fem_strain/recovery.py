@@ -316,11 +316,16 @@ def _fit_node(i, X, U, nb_ptr, nb_idx, min_patch, stamp, patch, G, r, r6, L, y):
             G[a, b] = G[b, a]
     r[0, 0], r[1, 0], r[2, 0], r[3, 0], r[4, 0], r[5, 0] = a0, a1, a2, a3, a4, a5
     r[0, 1], r[1, 1], r[2, 1], r[3, 1], r[4, 1], r[5, 1] = b0, b1, b2, b3, b4, b5
+    # explicit loops and typed block sizes, not ``r6[:, :] = r`` and literal 6 / 3: numba
+    # compiles a broadcasting error path for the slice copy and one _cholesky_solve per
+    # literal (about 8 s of a cold first run)
     if n_patch >= 7:
-        r6[:, :] = r
-        if _cholesky_solve(G, r6, 6, L, y):
+        for a in range(6):
+            r6[a, 0] = r[a, 0]
+            r6[a, 1] = r[a, 1]
+        if _cholesky_solve(G, r6, np.int64(6), L, y):
             return r6[1, 0] / h, r6[2, 0] / h, r6[1, 1] / h, r6[2, 1] / h, 0
-    if n_patch >= 3 and _cholesky_solve(G, r, 3, L, y):
+    if n_patch >= 3 and _cholesky_solve(G, r, np.int64(3), L, y):
         return r[1, 0] / h, r[2, 0] / h, r[1, 1] / h, r[2, 1] / h, 1
     return 0.0, 0.0, 0.0, 0.0, 2
 

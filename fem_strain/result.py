@@ -7,6 +7,11 @@ Scalars are ``(N,)``, tensors ``(N, 2, 2)``. Particles flagged invalid
 Writers (:meth:`to_vtu`, :meth:`to_npz`, :meth:`to_csv`) all go through
 :meth:`StrainResult.point_arrays` / :meth:`cell_arrays`, so every output holds
 the same content; every write is atomic.
+
+``displacement`` is always ``x - X`` (current minus reference position) in
+every output. The particle attributes of the snapshots (``type``, ``layer``,
+``vx``...) travel with the result (:attr:`StrainResult.attrs`, see
+:func:`paired_attributes`) and are written as point data / columns / arrays.
 """
 from __future__ import annotations
 
@@ -21,7 +26,84 @@ from ._atomic import atomic_open, atomic_path
 from .errors import InputError
 from .measures import FIELDS, METHOD_FIELDS, evaluate
 
-__all__ = ["StrainResult", "TriMesh", "LazyFields"]
+__all__ = ["StrainResult", "TriMesh", "LazyFields", "paired_attributes", "ATTRIBUTE_PREFIX"]
+
+#: Prefix given to a snapshot attribute whose name is already an output name (``J``, ``valid``, ``X``...).
+ATTRIBUTE_PREFIX = "attr_"
+#: Prefix of the reference snapshot's value of an attribute that differs in the current snapshot.
+REFERENCE_PREFIX = "reference_"
+
+# names the writers produce themselves; an attribute may not shadow them (see _output_name)
+_BASE_NAMES = frozenset({
+    "id", "ids", "X", "Y", "x", "y", "radius", "displacement", "displacement_x", "displacement_y",
+    "warp_to_reference", "valid", "method", "triangles", "reference_positions", "current_positions",
+})
+_BASE_PREFIXES = ("flag_", "element_", "grid_")
+
+
+def _reserved_output_names() -> frozenset:
+    """Every name a writer may use for its own arrays: base names, all fields and tensor components."""
+    names = set(_BASE_NAMES)
+    for name, f in list(FIELDS.items()) + list(METHOD_FIELDS.items()):
+        if name.startswith("_"):
+            continue
+        names.add(name)
+        if f.kind == "tensor":
+            names.update(f"{name}_{i}{j}" for i in (1, 2) for j in (1, 2))
+    return frozenset(names)
+
+
+def _output_name(name: str, taken) -> str:
+    """``name``, or ``attr_<name>`` (repeated until free) when a writer already uses it."""
+    out = name
+    while out in taken or out.startswith(_BASE_PREFIXES):
+        out = ATTRIBUTE_PREFIX + out
+    return out
+
+
+def paired_attributes(reference, ref_index, current, cur_index):
+    """Per-particle attributes of a paired snapshot couple, in the result's (ascending id) order.
+
+    Rules (the same for every output):
+
+    * an attribute of the **current** snapshot is written under its own name with the
+      current values (velocities, types at the current instant);
+    * an attribute only the **reference** snapshot has (e.g. ``layer`` assigned at the
+      start of a run) is written under its own name with the reference values;
+    * an attribute both have but whose values differ is written twice: the current
+      values under its name and the reference values as ``reference_<name>``;
+    * the reference ``radius`` (the one the mesh filter uses) is written as ``radius``;
+    * a name that is already an output name (a field such as ``J`` or ``E11``, a
+      tensor component such as ``F_12``, ``X``, ``valid``, ``flag_*``...) is written
+      as ``attr_<name>``, so an attribute never shadows or replaces a computed value.
+
+    Returns ``(attrs, sources)``: ``{output name: (M,) array}`` and
+    ``{output name: "current" | "reference"}``.
+    """
+    attrs: dict[str, np.ndarray] = {}
+    sources: dict[str, str] = {}
+    taken = set(_reserved_output_names())
+
+    def put(name, values, source):
+        out = _output_name(name, taken)
+        taken.add(out)
+        arr = np.ascontiguousarray(values)
+        if arr.dtype == bool:
+            arr = arr.astype(np.int8)
+        attrs[out] = arr
+        sources[out] = source
+
+    ref_attrs = getattr(reference, "attrs", None) or {}
+    cur_attrs = getattr(current, "attrs", None) or {}
+    for name, values in cur_attrs.items():
+        put(name, values[cur_index], "current")
+    for name, values in ref_attrs.items():
+        ref_values = values[ref_index]
+        if name not in cur_attrs:
+            put(name, ref_values, "reference")
+        elif not np.array_equal(ref_values, cur_attrs[name][cur_index], equal_nan=ref_values.dtype.kind == "f"):
+            put(REFERENCE_PREFIX + name, ref_values, "reference")
+    return attrs, sources
 
 
 @dataclass(frozen=True)
@@ -91,6 +173,12 @@ class StrainResult(Mapping):
         ``collinear``, ``outside_grid``, ... depending on the method.
     valid : (N,) bool, no invalidating flag set.
     reference_positions, current_positions : (N, 2) float64.
+    displacement : (N, 2) float64, ``current_positions - reference_positions`` (x - X).
+    attrs : {name: (N,)} particle attributes carried from the snapshots (see
+        :func:`paired_attributes` for the naming rules); attr_sources : {name: "current"|"reference"}.
+    radius : (N,) reference radii or None.
+    invalid_flags : names of the flags whose particles carry NaN (the others, e.g.
+        ``inverted``, keep their values); see :meth:`flag_counts`.
     element : per-triangle fields (FEM), lazily evaluated; ``mesh`` : :class:`TriMesh`.
     grid : dict of FD grid arrays (FD only).
     timings : {stage: seconds}; warnings : list of str.
@@ -114,6 +202,10 @@ class StrainResult(Mapping):
         timings: dict | None = None,
         warnings: list | None = None,
         info: dict | None = None,
+        attrs: dict | None = None,
+        attr_sources: dict | None = None,
+        radius=None,
+        invalid_flags=None,
     ):
         self.ids = ids
         self.method = method
@@ -131,6 +223,13 @@ class StrainResult(Mapping):
         self.timings = dict(timings or {})
         self.warnings = list(warnings or [])
         self.info = dict(info or {})
+        self.attrs = dict(attrs or {})
+        self.attr_sources = dict(attr_sources or {name: "current" for name in self.attrs})
+        self.radius = radius
+        if invalid_flags is None:
+            # not told: a flag invalidates when none of its particles kept a value
+            invalid_flags = tuple(k for k, f in self.flags.items() if f.any() and not (f & valid).any())
+        self.invalid_flags = tuple(invalid_flags)
 
     # Mapping protocol over the per-particle fields
     def __getitem__(self, name):
@@ -149,6 +248,30 @@ class StrainResult(Mapping):
     def n_particles(self) -> int:
         return int(self.ids.shape[0])
 
+    @property
+    def displacement(self) -> np.ndarray:
+        """(N, 2) displacement ``x - X`` (current minus reference position), metres."""
+        return self.current_positions - self.reference_positions
+
+    def flag_counts(self) -> dict:
+        """Consistent particle counts: ``{"n", "valid", "flagged", "without_value", "by_flag", "kept_flags"}``.
+
+        valid: particles with values (no invalidating flag); flagged: particles with any
+        flag; without_value: flagged particles whose fields are NaN; by_flag: {flag: count};
+        kept_flags: the flags whose particles keep their values (e.g. ``inverted``).
+        """
+        any_flag = np.zeros(self.n_particles, dtype=bool)
+        for f in self.flags.values():
+            any_flag |= f
+        return {
+            "n": self.n_particles,
+            "valid": int(self.valid.sum()),
+            "flagged": int(any_flag.sum()),
+            "without_value": int((~self.valid).sum()),
+            "by_flag": {k: int(f.sum()) for k, f in self.flags.items()},
+            "kept_flags": tuple(k for k in self.flags if k not in self.invalid_flags),
+        }
+
     def __repr__(self):
         bad = int((~self.valid).sum())
         return (
@@ -158,8 +281,10 @@ class StrainResult(Mapping):
 
     # ---- flat views shared by all writers -------------------------------------------
     def point_arrays(self, tensors: str = "components") -> dict[str, np.ndarray]:
-        """Flat per-particle arrays: ``id``, positions, displacement, fields, flags.
+        """Flat per-particle arrays: ``id``, positions, displacement, radius, attributes, fields, flags.
 
+        ``displacement_x``, ``displacement_y`` are ``x - X`` and ``y - Y``; attributes
+        follow under the names of :func:`paired_attributes`.
         tensors: ``"components"`` splits (N,2,2) into ``name_11``... columns;
         ``"full"`` keeps them as (N, 2, 2).
         """
@@ -168,6 +293,12 @@ class StrainResult(Mapping):
         out["Y"] = self.reference_positions[:, 1]
         out["x"] = self.current_positions[:, 0]
         out["y"] = self.current_positions[:, 1]
+        disp = self.displacement
+        out["displacement_x"] = disp[:, 0]
+        out["displacement_y"] = disp[:, 1]
+        if self.radius is not None:
+            out["radius"] = self.radius
+        out.update(self.attrs)
         for name in self.fields:
             arr = self._values[name]
             if arr.ndim == 3 and tensors == "components":
@@ -220,9 +351,13 @@ class StrainResult(Mapping):
         """Write a VTU (ParaView/OVITO): particles as points, triangles as cells.
 
         configuration: ``"current"`` (deformed, the default, as in the paper's
-        maps) or ``"reference"`` positions for the points; the other one and the
-        displacement are written as point data, so ParaView's *Warp By Vector*
-        switches between them. Tensors are written as 9-component (3x3) arrays,
+        maps) or ``"reference"`` positions for the points; both are also written as
+        point data (``X``, ``Y``, ``x``, ``y``). The vector ``displacement`` is always
+        ``x - X`` (glyphs point the way the material moved). For ParaView's *Warp By
+        Vector*: on a reference-configuration file, warp by ``displacement`` to reach
+        the deformed state; a current-configuration file also holds
+        ``warp_to_reference`` (``X - x``) to warp back. Particle attributes (``type``,
+        ``layer``...) are point data. Tensors are written as 9-component (3x3) arrays,
         which ParaView recognises as tensors, plus their components.
         """
         import meshio
@@ -243,8 +378,10 @@ class StrainResult(Mapping):
                 t[:, :2, :2] = arr
                 point_data[name] = t.reshape(n, 9)
         disp = np.zeros((n, 3))
-        disp[:, :2] = self.current_positions - self.reference_positions
-        point_data["displacement"] = disp if configuration == "reference" else -disp
+        disp[:, :2] = self.displacement
+        point_data["displacement"] = disp
+        if configuration == "current":
+            point_data["warp_to_reference"] = -disp
         if self.mesh is not None and len(self.mesh.triangles):
             cells = [("triangle", self.mesh.triangles.astype(np.int64))]
             cell_data = {}
@@ -265,7 +402,11 @@ class StrainResult(Mapping):
 
     def _npz_arrays(self) -> dict[str, np.ndarray]:
         arrays = {"ids": self.ids, "reference_positions": self.reference_positions,
-                  "current_positions": self.current_positions, "valid": self.valid}
+                  "current_positions": self.current_positions, "displacement": self.displacement,
+                  "valid": self.valid}
+        if self.radius is not None:
+            arrays["radius"] = self.radius
+        arrays.update(self.attrs)
         for name in self.fields:
             arrays[name] = self._values[name]
         for name, f in self.flags.items():
@@ -292,7 +433,8 @@ class StrainResult(Mapping):
         return path
 
     def to_csv(self, path):
-        """Write one row per particle: id, X, Y, x, y, fields (tensor components), flags."""
+        """Write one row per particle: id, X, Y, x, y, displacement_x, displacement_y, radius,
+        attributes, fields (tensor components), flags, valid."""
         arrays = self.point_arrays()
         names = list(arrays)
         if hasattr(path, "write"):

@@ -22,7 +22,7 @@ import numpy as np
 from .errors import InputError
 from .measures import FIELDS, METHOD_FIELDS, evaluate, resolve_fields
 from .methods import get_method, validate_options
-from .result import LazyFields, StrainResult, TriMesh
+from .result import LazyFields, StrainResult, TriMesh, paired_attributes
 
 __all__ = ["compute_strain", "StrainWarning"]
 
@@ -79,6 +79,7 @@ def compute_strain(reference, current, method: str = "fem", fields=None, *, comm
     X = np.ascontiguousarray(ref.positions[ri])
     x = np.ascontiguousarray(cur.positions[ci])
     radius = None if ref.radius is None else np.ascontiguousarray(ref.radius[ri])
+    attrs, attr_sources = paired_attributes(ref, ri, cur, ci)  # type, layer, vx... for the writers
     timings["pairing"] = time.perf_counter() - t0
 
     out = mod.compute(X, x, radius=radius, fields=fields, **opts)
@@ -127,6 +128,10 @@ def compute_strain(reference, current, method: str = "fem", fields=None, *, comm
         timings=timings,
         warnings=out.warnings,
         info=out.info,
+        attrs=attrs,
+        attr_sources=attr_sources,
+        radius=radius,
+        invalid_flags=out.invalid_flags,
     )
     for msg in out.warnings:
         log.warning(msg)

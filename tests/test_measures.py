@@ -48,11 +48,34 @@ def test_against_numpy_linear_algebra():
     np.testing.assert_allclose(v["stretch1"], s[:, 0], atol=1e-12)
     np.testing.assert_allclose(v["stretch2"], s[:, 1], atol=1e-12)
     np.testing.assert_allclose(v["shear_max"], 0.5 * (w[:, 1] - w[:, 0]), atol=1e-12)
-    np.testing.assert_allclose(v["von_mises"], np.sqrt(E[:, 0, 1] ** 2 + 0.25 * (E[:, 0, 0] - E[:, 1, 1]) ** 2), atol=1e-13)
+    np.testing.assert_allclose(v["shear_max"], np.sqrt(E[:, 0, 1] ** 2 + 0.25 * (E[:, 0, 0] - E[:, 1, 1]) ** 2), atol=1e-13)
+    np.testing.assert_allclose(v["von_mises"], np.sqrt(E[:, 0, 1] ** 2 + 0.5 * (E[:, 0, 0] - E[:, 1, 1]) ** 2), atol=1e-13)
     # polar decomposition via SVD: R = U V^T
     U, _, Vt = np.linalg.svd(F)
     R = U @ Vt
     np.testing.assert_allclose(v["rotation"], np.arctan2(R[:, 1, 0], R[:, 0, 0]), atol=1e-12)
+
+
+def test_von_mises_is_ovitos_2d_shear_strain():
+    """OVITO 3.17's AtomicStrainModifier "Shear Strain" in a 2D cell on an affine map (where its F is exact)."""
+    pytest.importorskip("ovito")
+    from fem_strain.benchmark.ovito_reference import pipeline_factory
+    from fem_strain.strain import compute_strain
+
+    g = np.arange(12.0)
+    X = np.column_stack([np.tile(g, 12), np.repeat(g, 12)])
+    X = X + 0.2 * np.random.default_rng(3).uniform(-1.0, 1.0, X.shape)
+    A = np.array([[1.25, 0.3], [0.05, 0.9]])  # E11 - E22 far from 0, so /2 and /4 differ clearly
+    x = X @ A.T + [0.7, -0.4]
+    out = pipeline_factory(X, x, 2.5)()
+    data = out.compute()
+    ovito_shear = np.asarray(data.particles["Shear Strain"])
+    ok = ~np.asarray(data.particles["Selection"]).astype(bool)
+    assert ok.all()
+    r = compute_strain(X, x, method="lsq", fields=("von_mises", "shear_max"), cutoff=2.5, warn=False)
+    np.testing.assert_allclose(r["von_mises"], ovito_shear, rtol=1e-10, atol=0)
+    # shear_max (the Mohr radius) is a different, smaller number whenever E11 != E22
+    assert np.all(r["von_mises"] - r["shear_max"] > 0.01)
 
 
 @pytest.mark.parametrize("angle", [0.0, 30.0, 90.0, 179.0, 180.0, -135.0])
