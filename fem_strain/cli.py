@@ -31,10 +31,23 @@ def _parse_options(pairs):
     return opts
 
 
-def _write_result(result, out: Path):
+def _check_output_path(path, suffixes, flag) -> Path:
+    """InputError, before any work, for an output name the command cannot write."""
+    out = Path(path)
+    if out.suffix.lower() not in suffixes:
+        raise InputError(f"{flag} must end in one of {', '.join(suffixes)}, got {out.name!r}")
+    parent = out.parent if str(out.parent) else Path(".")
+    if not parent.is_dir():
+        raise InputError(f"{flag}: folder {str(parent)!r} does not exist (for {str(out)!r})")
+    if out.is_dir():
+        raise InputError(f"{flag}: {str(out)!r} is a folder, not a file name")
+    return out
+
+
+def _write_result(result, out: Path, configuration: str = "current"):
     suffix = out.suffix.lower()
     if suffix == ".vtu":
-        result.to_vtu(out)
+        result.to_vtu(out, configuration=configuration)
     elif suffix == ".npz":
         result.to_npz(out)
     elif suffix == ".csv":
@@ -101,8 +114,7 @@ def cmd_demo(args) -> int:
         e = field_errors(result[name], ex, result.valid, bd, 2.0 * layout.spacing)
         rng = f"[{ex.min():.3g}, {ex.max():.3g}]"
         print(f"{name:<12}{e['rms']:>12.3e}{e['rms_interior']:>12.3e}{e['rms_boundary']:>12.3e}{e['max_error']:>12.3e}{rng:>24}")
-    flagged = int((~result.valid).sum())
-    print(f"flagged particles: {flagged}")
+    print(_counts_line(result))
     for w in result.warnings:
         print(f"warning: {w}")
     print(f"wrote {vtu.resolve()}  (open in ParaView; point and cell data: {', '.join(result.fields)})")
@@ -110,30 +122,77 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def _counts_line(result) -> str:
+    """Valid / flagged (by reason) / inverted counts that agree with each other and with the warnings."""
+    c = result.flag_counts()
+    parts = [f"{name} {k} ({'values kept' if name in c['kept_flags'] else 'NaN'})"
+             for name, k in c["by_flag"].items() if k]
+    line = f"valid (with values) {c['valid']} of {c['n']}; flagged {c['flagged']}"
+    return line + (": " + ", ".join(parts) if parts else "")
+
+
+def _plot_request(args, method):
+    """The fields --plot draws, checked (with "did you mean") before anything is computed."""
+    from .measures import field_info, resolve_fields
+
+    names = args.plot_fields or args.plot_field
+    if not args.plot:
+        if names or args.vmin is not None or args.vmax is not None or args.cmap or args.percentile is not None:
+            given = [f for f, v in (("--plot-fields", args.plot_fields), ("--plot-field", args.plot_field),
+                                    ("--vmin", args.vmin), ("--vmax", args.vmax), ("--cmap", args.cmap),
+                                    ("--percentile", args.percentile)) if v is not None]
+            raise InputError(f"{', '.join(given)} only apply to a map: add --plot FILE.png")
+        return ()
+    if args.plot_fields and args.plot_field:
+        raise InputError("give --plot-fields (one or several) or --plot-field, not both")
+    if not names:
+        return ()
+    plot = resolve_fields(names, method)
+    tensors = [f for f in plot if field_info(f).kind != "scalar"]
+    if tensors:
+        raise InputError(f"cannot map tensor field(s) {', '.join(tensors)}: plot a component "
+                         "(e.g. E11, E12) or a scalar (J, distortion...)")
+    return plot
+
+
 def cmd_analyze(args) -> int:
     from . import compute_strain, read_snapshot
+    from .measures import resolve_fields
+
+    # every check that needs no data comes first: a bad flag must not cost a long computation
+    out = _check_output_path(args.out, OUTPUT_SUFFIXES, "--out") if args.out else None
+    png = _check_output_path(args.plot, (".png",), "--plot") if args.plot else None
+    fields = resolve_fields(args.fields, args.method)
+    plot_names = _plot_request(args, args.method)
+    if png is not None:
+        from .plot import check_scale_options
+
+        check_scale_options(vmin=args.vmin, vmax=args.vmax, cmap=args.cmap,
+                            percentile=99.0 if args.percentile is None else args.percentile)
+        # a mapped field that was not requested is computed too
+        fields = fields + tuple(f for f in plot_names if f not in fields)
+    opts = _parse_options(args.option)
 
     ref = read_snapshot(args.reference, format=args.format, frame=args.ref_frame)
     cur = read_snapshot(args.current, format=args.format, frame=args.frame)
-    opts = _parse_options(args.option)
-    result = compute_strain(ref, cur, method=args.method, fields=args.fields, common_only=args.common_only,
+    result = compute_strain(ref, cur, method=args.method, fields=fields, common_only=args.common_only,
                             warn=False, **opts)
     print(f"{result.n_particles} particles, method {result.method}, {result.timings['total']:.3f} s; "
-          f"flagged: {int((~result.valid).sum())}")
+          + _counts_line(result))
     _print_summary(result)
     for w in result.warnings:
         print(f"warning: {w}", file=sys.stderr)
-    if args.out:
-        out = Path(args.out)
-        _write_result(result, out)
-        print(f"wrote {out.resolve()}")
-    if args.plot:
-        from .plot import plot_field
+    if out is not None:
+        _write_result(result, out, args.configuration)
+        print(f"wrote {out.resolve()} ({args.configuration} configuration)")
+    if png is not None:
+        from .plot import plot_fields
 
-        field = args.plot_field or next((f for f in ("E12", "J", "E11") if f in result.fields),
-                                        next(f for f in result.fields if result[f].ndim == 1))
-        plot_field(result, field, args.plot)
-        print(f"wrote {Path(args.plot).resolve()} ({field})")
+        names = plot_names or (next((f for f in ("E12", "J", "E11") if f in result.fields),
+                                    None) or next(f for f in result.fields if result[f].ndim == 1),)
+        plot_fields(result, names, png, configuration=args.configuration, vmin=args.vmin, vmax=args.vmax,
+                    cmap=args.cmap, percentile=99.0 if args.percentile is None else args.percentile)
+        print(f"wrote {png.resolve()} ({', '.join(names)} on the {args.configuration} configuration)")
     return 0
 
 
@@ -192,9 +251,24 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--fields", default=None,
                    help="comma-separated fields (default: F,E,E11,E22,E12,J,distortion,shear_max,rotation); "
                    "see 'fem-strain methods'")
-    a.add_argument("--out", default=None, help="write the result: FILE.vtu (ParaView), FILE.npz or FILE.csv")
+    a.add_argument("--out", default=None, help="write the result: FILE.vtu (ParaView), FILE.npz or FILE.csv "
+                   "(checked before computing)")
     a.add_argument("--plot", default=None, metavar="FILE.png", help="write a strain map PNG")
-    a.add_argument("--plot-field", default=None, help="field for --plot (default E12, else the first scalar)")
+    a.add_argument("--plot-fields", default=None, metavar="F1,F2,...",
+                   help="scalar field(s) for --plot, one panel each, e.g. E12,J,distortion (default E12, else "
+                   "the first scalar); computed even when not in --fields")
+    a.add_argument("--plot-field", default=None, metavar="FIELD", help="one field for --plot (as --plot-fields)")
+    a.add_argument("--vmin", type=float, default=None,
+                   help="lower colour limit of --plot (default: a percentile; use the same --vmin/--vmax for maps "
+                   "that must share one scale)")
+    a.add_argument("--vmax", type=float, default=None, help="upper colour limit of --plot (see --vmin)")
+    a.add_argument("--cmap", default=None,
+                   help="matplotlib colour map of --plot (default RdBu_r for signed fields, magma/viridis for "
+                   "magnitudes)")
+    a.add_argument("--percentile", type=float, default=None,
+                   help="automatic colour limits of --plot: the (100-P)th and Pth percentiles (default 99)")
+    a.add_argument("--configuration", default="current", choices=("current", "reference"),
+                   help="positions of the map and of the VTU points: current (deformed, default) or reference")
     a.add_argument("--format", default=None, help="input format if the extension does not tell (see 'formats')")
     a.add_argument("--frame", type=int, default=0, help="frame of CUR in a multi-frame dump (default 0; -1 = last)")
     a.add_argument("--ref-frame", type=int, default=0, help="frame of REF in a multi-frame dump (default 0)")

@@ -12,3 +12,22 @@ class InputError(ValueError):
 
 class ReadError(InputError):
     """A file could not be read; the message names the file, line and expectation."""
+
+
+def did_you_mean(name, choices) -> str:
+    """`` (did you mean 'E12'?)`` for the closest of ``choices`` to ``name``, or ``""``.
+
+    A case-insensitive exact match wins (``e12`` -> ``E12``), then :mod:`difflib`'s
+    closest matches (at most three).
+    """
+    import difflib
+
+    choices = [str(c) for c in choices]
+    text = str(name)
+    close = [c for c in choices if c.lower() == text.lower()]
+    if not close:
+        lower = {c.lower(): c for c in choices}
+        close = [lower[c] for c in difflib.get_close_matches(text.lower(), list(lower), n=3, cutoff=0.6)]
+    if not close:
+        return ""
+    return " (did you mean " + " or ".join(repr(c) for c in close) + "?)"

@@ -24,7 +24,7 @@ from typing import Callable, Iterable
 import numba
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, did_you_mean
 
 _NB = dict(parallel=True, cache=True, nogil=True)
 
@@ -252,29 +252,43 @@ def field_info(name: str) -> Field:
         return FIELDS[name]
     if name in METHOD_FIELDS:
         return METHOD_FIELDS[name]
-    raise InputError(f"unknown field {name!r}; valid fields: {', '.join(public_fields())}")
+    raise InputError(f"unknown field {name!r}{did_you_mean(name, public_fields())}; "
+                     f"valid fields: {', '.join(public_fields())}")
 
 
 def resolve_fields(fields: Iterable[str] | str | None, method: str = "fem") -> tuple[str, ...]:
     """Validate a field request; ``None`` means :data:`DEFAULT_FIELDS`.
 
     Accepts a comma-separated string too (CLI, HTTP). Order is kept, duplicates dropped.
+    Every unknown or unavailable name is reported at once, each with a "did you mean".
     """
     if fields is None:
         return DEFAULT_FIELDS
     if isinstance(fields, str):
         fields = [f.strip() for f in fields.split(",") if f.strip()]
     out: list[str] = []
+    unknown: list[str] = []
+    wrong_method: list[str] = []
+    valid = public_fields(method)
     for name in fields:
         if not isinstance(name, str):
             raise InputError(f"field names must be strings, got {name!r}")
+        if name.startswith("_") or (name not in FIELDS and name not in METHOD_FIELDS):
+            unknown.append(f"{name!r}{did_you_mean(name, valid)}")
+            continue
         f = field_info(name)
         if method not in f.methods:
-            raise InputError(
-                f"field {name!r} is only available with method(s) {', '.join(f.methods)}, not {method!r}"
-            )
+            wrong_method.append(f"field {name!r} is only available with method(s) {', '.join(f.methods)}, "
+                                f"not {method!r}")
+            continue
         if name not in out:
             out.append(name)
+    if unknown or wrong_method:
+        parts = []
+        if unknown:
+            parts.append(f"unknown field{'s' if len(unknown) > 1 else ''} {', '.join(unknown)}")
+        parts.extend(wrong_method)
+        raise InputError("; ".join(parts) + f"; valid fields: {', '.join(valid)}")
     if not out:
         raise InputError(f"no fields requested; valid fields: {', '.join(public_fields(method))}")
     return tuple(out)

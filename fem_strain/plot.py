@@ -1,49 +1,236 @@
 """Strain maps on the deformed (or reference) configuration, with matplotlib.
 
 Signed fields (shear strain, rotation, normal strains) use a diverging map
-centred on zero (``J`` on 1), so shortening and extension or the sense of
-shear read at a glance; colour limits are robust percentiles (1-99 %) so a
-few extreme particles do not wash the map out. Flagged particles are left
-blank, never painted as zero.
+centred on zero (``J`` and the stretches on 1), so shortening and extension or
+the sense of shear read at a glance; magnitudes (``shear_max``, ``von_mises``,
+``d2min``, ``distortion``) use a sequential map. Flagged particles without a
+value are left blank, never painted as zero.
+
+Colour limits
+-------------
+By default they are robust percentiles of the valid values (``percentile=99``:
+the 1st and 99th percentiles; symmetric about the centre for signed fields),
+so a few extreme particles do not wash the map out. The colour bar label says
+which percentile was used, and when the limits clip the data the colour bar
+gets extend arrows at the clipped end(s). Explicit ``vmin`` / ``vmax`` fix the
+scale (a single bound of a signed field is mirrored about its centre).
+
+One scale for several maps (two stages of a run, the frames of a movie):
+pass the same explicit ``vmin`` / ``vmax`` to every call, or compute one
+:class:`ColorScale` from all results with :func:`color_scale` and pass it as
+``scale=``::
+
+    s = color_scale([res_2cm, res_4cm], "E12")      # percentiles over both stages
+    plot_field(res_2cm, "E12", "e12_2cm.png", scale=s)
+    plot_field(res_4cm, "E12", "e12_4cm.png", scale=s)
+
+For movies, :func:`render_frame` draws one frame into an RGB array of a fixed
+size (fixed scale, fixed axes via :func:`common_extent`).
 """
 from __future__ import annotations
 
 import io
+from dataclasses import dataclass
 
 import numpy as np
 
 from ._atomic import atomic_path
-from .errors import InputError
+from .errors import InputError, did_you_mean
 
-__all__ = ["plot_field", "plot_fields"]
+__all__ = ["ColorScale", "color_scale", "check_scale_options", "common_extent", "draw_field", "render_frame", "plot_field",
+           "plot_fields", "png_bytes"]
 
 # fields whose natural centre is not 0
 _CENTRE = {"J": 1.0, "stretch1": 1.0, "stretch2": 1.0}
 _SEQUENTIAL = {"distortion": "viridis", "shear_max": "magma", "von_mises": "magma", "d2min": "magma"}
+# the bound a magnitude cannot cross: the automatic scale is anchored there (0 = undeformed)
+_NATURAL_MAX = {"distortion": 0.0}
+_NATURAL_MIN = {"shear_max": 0.0, "von_mises": 0.0, "d2min": 0.0}
+_DIVERGING = "RdBu_r"
+_CONFIGURATIONS = ("current", "reference")
 
 
-def _draw(ax, result, name, configuration, fig, cmap=None, title=None):
+@dataclass(frozen=True)
+class ColorScale:
+    """A colour scale for one field: limits, colour map, colour-bar label and extend arrows.
+
+    extend: ``"neither"``, ``"min"``, ``"max"`` or ``"both"``: which ends of the data the
+    limits clip (over every result the scale was computed from).
+    """
+
+    name: str
+    vmin: float
+    vmax: float
+    cmap: str
+    label: str
+    extend: str = "neither"
+
+
+def _as_results(results):
+    if hasattr(results, "fields") and hasattr(results, "valid"):
+        return [results]
+    out = list(results)
+    if not out:
+        raise InputError("color_scale: no result given")
+    return out
+
+
+def _scalar_values(result, name) -> np.ndarray:
+    """The valid, finite values of scalar field ``name`` (InputError if absent or a tensor)."""
     if name not in result.fields:
-        raise InputError(f"field {name!r} was not computed; present: {', '.join(result.fields)}")
+        raise InputError(f"field {name!r} was not computed{did_you_mean(name, result.fields)}; "
+                         f"present: {', '.join(result.fields)}")
     v = np.asarray(result[name], dtype=float)
     if v.ndim != 1:
-        raise InputError(f"field {name!r} is a tensor; plot one of its components (e.g. E11, E12)")
-    pos = result.current_positions if configuration == "current" else result.reference_positions
-    ok = result.valid & np.isfinite(v)
-    if ok.any():
-        lo, hi = np.percentile(v[ok], [1.0, 99.0])
+        raise InputError(f"field {name!r} is a tensor; plot one of its components (e.g. E11, E12) or a scalar")
+    return v
+
+
+def _check_cmap(cmap):
+    if cmap is None:
+        return None
+    import matplotlib
+
+    if not isinstance(cmap, str) or cmap not in matplotlib.colormaps:
+        raise InputError(f"unknown colour map {cmap!r}{did_you_mean(cmap, list(matplotlib.colormaps))}; "
+                         "see matplotlib's colormap reference (e.g. RdBu_r, viridis, magma, coolwarm)")
+    return cmap
+
+
+def _check_limit(value, what):
+    if value is None:
+        return None
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        raise InputError(f"{what} must be a number, got {value!r}") from None
+    if not np.isfinite(value):
+        raise InputError(f"{what} must be finite, got {value!r}")
+    return value
+
+
+def check_scale_options(*, vmin=None, vmax=None, cmap=None, percentile=99.0):
+    """Validate colour options before any work: ``(vmin, vmax, cmap, percentile)`` or InputError."""
+    vmin = _check_limit(vmin, "vmin")
+    vmax = _check_limit(vmax, "vmax")
+    cmap = _check_cmap(cmap)
+    if vmin is not None and vmax is not None and not vmin < vmax:
+        raise InputError(f"vmin must be below vmax, got vmin={vmin:g}, vmax={vmax:g}")
+    try:
+        percentile = float(percentile)
+    except (TypeError, ValueError):
+        raise InputError(f"percentile must be a number in (50, 100], got {percentile!r}") from None
+    if not 50.0 < percentile <= 100.0:
+        raise InputError(f"percentile must be in (50, 100], got {percentile!r}")
+    return vmin, vmax, cmap, percentile
+
+
+def color_scale(results, name: str, *, vmin=None, vmax=None, cmap=None, percentile: float = 99.0) -> ColorScale:
+    """One colour scale for field ``name`` over one :class:`~fem_strain.StrainResult` or several.
+
+    results: a StrainResult, or an iterable of them (frames of a series, stages of a run):
+        the percentiles are taken over the valid values of all of them together.
+    vmin, vmax: explicit limits (either may be None: it then comes from the percentile;
+        for a signed field a single given bound is mirrored about the field's centre).
+    cmap: a matplotlib colour-map name (default: diverging ``RdBu_r`` for signed fields,
+        ``viridis`` / ``magma`` for magnitudes).
+    percentile: upper percentile of the automatic limits, in (50, 100]; the lower one is
+        ``100 - percentile`` (default 99: the 1st and 99th percentiles).
+    """
+    results = _as_results(results)
+    vmin, vmax, cmap, percentile = check_scale_options(vmin=vmin, vmax=vmax, cmap=cmap, percentile=percentile)
+    values = []
+    for r in results:
+        v = _scalar_values(r, name)
+        values.append(v[np.asarray(r.valid, dtype=bool) & np.isfinite(v)])
+    v = np.concatenate(values) if values else np.empty(0)
+    sequential = name in _SEQUENTIAL
+    centre = _CENTRE.get(name, 0.0)
+    low_p = 100.0 - percentile
+    if v.size:
+        lo, hi = np.percentile(v, [low_p, percentile])
     else:
-        lo, hi = 0.0, 1.0
-    if name in _SEQUENTIAL:
-        cm = cmap or _SEQUENTIAL[name]
-        vmin, vmax = lo, hi
+        lo, hi = (0.0, 1.0) if sequential else (centre - 1.0, centre + 1.0)
+    auto = vmin is None and vmax is None
+    if sequential:
+        lo = _NATURAL_MIN.get(name, lo)
+        hi = _NATURAL_MAX.get(name, hi)
+        lo_, hi_ = (lo if vmin is None else vmin), (hi if vmax is None else vmax)
+    elif auto:
+        r = max(abs(hi - centre), abs(centre - lo)) or 1e-12
+        lo_, hi_ = centre - r, centre + r
+    elif vmin is None:
+        lo_, hi_ = 2.0 * centre - vmax, vmax
+    elif vmax is None:
+        lo_, hi_ = vmin, 2.0 * centre - vmin
     else:
-        c = _CENTRE.get(name, 0.0)
-        r = max(abs(hi - c), abs(c - lo)) or 1e-12
-        cm = cmap or "RdBu_r"
-        vmin, vmax = c - r, c + r
-    if vmax <= vmin:
-        vmax = vmin + 1e-12
+        lo_, hi_ = vmin, vmax
+    if not lo_ < hi_:
+        if vmin is not None or vmax is not None:
+            raise InputError(f"the colour limits of {name!r} are empty: [{lo_:g}, {hi_:g}] "
+                             "(give both vmin and vmax)")
+        hi_ = lo_ + max(abs(lo_) * 1e-9, 1e-12)  # a uniform field: any small range
+    if v.size:
+        # round-off beyond a natural bound (distortion = +1e-17) is not clipping
+        tol = 1e-12 * max(abs(lo_), abs(hi_))
+        below, above = bool(v.min() < lo_ - tol), bool(v.max() > hi_ + tol)
+    else:
+        below = above = False
+    extend = {(False, False): "neither", (True, False): "min", (False, True): "max", (True, True): "both"}[
+        (below, above)]
+    frames = f", {len(results)} maps" if len(results) > 1 else ""
+    if auto and sequential and (name in _NATURAL_MIN or name in _NATURAL_MAX):
+        how = (f"0 to {percentile:g}th percentile" if name in _NATURAL_MIN
+               else f"{low_p:g}th percentile to 0")
+    elif auto:
+        how = f"{low_p:g}-{percentile:g}th percentile" + ("" if sequential else f", symmetric about {centre:g}")
+    elif vmin is not None and vmax is not None:
+        how = "fixed"
+    else:
+        how = "fixed " + ("max" if vmin is None else "min") + (
+            f", mirrored about {centre:g}" if not sequential else f", other end {low_p:g}-{percentile:g}th percentile")
+    clipped = "; clipped" if extend != "neither" else ""
+    label = f"{name} (scale: {how}{frames}{clipped})"
+    return ColorScale(name=name, vmin=float(lo_), vmax=float(hi_),
+                      cmap=cmap or _SEQUENTIAL.get(name, _DIVERGING), label=label, extend=extend)
+
+
+def common_extent(results, configuration: str = "current", margin: float = 0.02):
+    """(xmin, xmax, ymin, ymax) enclosing the particles of every result (for frames with fixed axes)."""
+    _check_configuration(configuration)
+    results = _as_results(results)
+    pos = np.concatenate([_positions(r, configuration) for r in results])
+    lo, hi = pos.min(axis=0), pos.max(axis=0)
+    pad = margin * float(np.max(hi - lo) or 1.0)
+    return (float(lo[0] - pad), float(hi[0] + pad), float(lo[1] - pad), float(hi[1] + pad))
+
+
+def _check_configuration(configuration):
+    if configuration not in _CONFIGURATIONS:
+        raise InputError(f"configuration must be 'current' or 'reference', got {configuration!r}")
+
+
+def _positions(result, configuration):
+    return result.current_positions if configuration == "current" else result.reference_positions
+
+
+def draw_field(ax, result, name: str, *, scale: ColorScale | None = None, configuration: str = "current",
+               title=None, colorbar: bool = True, extent=None, **scale_options):
+    """Draw scalar field ``name`` of a StrainResult on a matplotlib ``Axes``; returns the artist.
+
+    scale: a :class:`ColorScale` (e.g. shared by several maps); without it one is computed
+        from this result with ``scale_options`` (``vmin``, ``vmax``, ``cmap``, ``percentile``;
+        see :func:`color_scale`).
+    extent: fixed (xmin, xmax, ymin, ymax) axes limits, e.g. :func:`common_extent`.
+    """
+    _check_configuration(configuration)
+    v = _scalar_values(result, name)
+    if scale is None:
+        scale = color_scale(result, name, **scale_options)
+    elif scale_options:
+        raise InputError(f"give either scale= or {', '.join(scale_options)}, not both")
+    pos = _positions(result, configuration)
+    ok = np.asarray(result.valid, dtype=bool) & np.isfinite(v)
     if result.mesh is not None and len(result.mesh.triangles):
         import matplotlib.tri as mtri
 
@@ -51,56 +238,86 @@ def _draw(ax, result, name, configuration, fig, cmap=None, title=None):
         bad = ~ok[tri].all(axis=1)
         T = mtri.Triangulation(pos[:, 0], pos[:, 1], tri, mask=bad)
         vv = np.where(ok, v, 0.0)  # masked triangles are not drawn; the filler never shows
-        art = ax.tripcolor(T, vv, shading="gouraud", cmap=cm, vmin=vmin, vmax=vmax, rasterized=True)
+        art = ax.tripcolor(T, vv, shading="gouraud", cmap=scale.cmap, vmin=scale.vmin, vmax=scale.vmax,
+                           rasterized=True)
     else:
         n = max(1, ok.sum())
         size = max(0.2, min(20.0, 2.0e4 / n))
-        art = ax.scatter(pos[ok, 0], pos[ok, 1], c=v[ok], s=size, cmap=cm, vmin=vmin, vmax=vmax,
-                         linewidths=0, rasterized=True)
+        art = ax.scatter(pos[ok, 0], pos[ok, 1], c=v[ok], s=size, cmap=scale.cmap, vmin=scale.vmin,
+                         vmax=scale.vmax, linewidths=0, rasterized=True)
     ax.set_aspect("equal")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
+    if extent is not None:
+        ax.set_xlim(extent[0], extent[1])
+        ax.set_ylim(extent[2], extent[3])
+    ax.set_xlabel("x (m)" if configuration == "current" else "X (m)")
+    ax.set_ylabel("y (m)" if configuration == "current" else "Y (m)")
     bad_count = int((~ok).sum())
     ax.set_title(title or f"{name} ({result.method}, {configuration} configuration"
-                 + (f", {bad_count} flagged" if bad_count else "") + ")", fontsize=9)
-    fig.colorbar(art, ax=ax, shrink=0.8, label=name)
+                 + (f", {bad_count} without a value" if bad_count else "") + ")", fontsize=9)
+    if colorbar:
+        cb = ax.figure.colorbar(art, ax=ax, shrink=0.8, extend=scale.extend)
+        cb.set_label(scale.label, fontsize=8)
+    return art
 
 
-def plot_field(result, name: str, path_or_file, *, configuration: str = "current", title=None,
-               cmap=None, figsize=None, dpi: int = 130):
-    """Write a PNG map of scalar field ``name`` of a StrainResult to a path or binary file.
-
-    figsize: inches; by default sized to the aspect ratio of the particle cloud.
-    """
-    return plot_fields(result, (name,), path_or_file, configuration=configuration, title=title,
-                       cmap=cmap, figsize=figsize, dpi=dpi)
-
-
-def plot_fields(result, names, path_or_file, *, configuration: str = "current", title=None, cmap=None,
-                figsize=None, dpi: int = 130):
-    """Write a PNG with one panel per scalar field in ``names``."""
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
+def _figure(result, n_panels, configuration, figsize, dpi):
     from matplotlib.figure import Figure
 
-    if configuration not in ("current", "reference"):
-        raise InputError(f"configuration must be 'current' or 'reference', got {configuration!r}")
-    names = list(names)
-    if not names:
-        raise InputError("no field to plot")
-    ncols = min(len(names), 2)
-    nrows = (len(names) + ncols - 1) // ncols
-    pos = result.current_positions if configuration == "current" else result.reference_positions
+    ncols = min(n_panels, 2)
+    nrows = (n_panels + ncols - 1) // ncols
+    pos = _positions(result, configuration)
     span = np.ptp(pos, axis=0) + 1e-300
     aspect = float(np.clip(span[1] / span[0], 0.15, 2.0))
     if figsize is None:
         width = 9.0 if ncols == 1 else 5.5 * ncols
         figsize = (width, (0.85 * width / ncols * aspect + 0.9) * nrows)
-    fig = Figure(figsize=figsize, dpi=dpi, layout="constrained")
+    return Figure(figsize=figsize, dpi=dpi, layout="constrained"), nrows, ncols
+
+
+def _per_field(value, name):
+    """``value[name]`` for a per-field dict, else the one value for every field."""
+    return value.get(name) if isinstance(value, dict) else value
+
+
+def plot_fields(result, names, path_or_file, *, configuration: str = "current", title=None, cmap=None,
+                vmin=None, vmax=None, percentile: float = 99.0, scale=None, figsize=None, dpi: int = 130):
+    """Write a PNG with one panel (and colour bar) per scalar field in ``names``.
+
+    vmin, vmax, cmap: one value for every panel, or ``{field: value}`` per panel.
+    scale: a :class:`ColorScale` or ``{field: ColorScale}`` (shared scales; see :func:`color_scale`).
+    percentile: of the automatic limits (see :func:`color_scale`).
+    figsize: inches; by default sized to the aspect ratio of the particle cloud.
+    """
+    _check_configuration(configuration)
+    names = list(names)
+    if not names:
+        raise InputError("no field to plot")
+    for opt, value in (("vmin", vmin), ("vmax", vmax), ("cmap", cmap), ("scale", scale)):
+        if isinstance(value, dict):
+            extra = sorted(set(value) - set(names))
+            if extra:
+                raise InputError(f"{opt} names field(s) that are not plotted: {', '.join(extra)}")
+    scales = {}
+    for name in names:  # every check before drawing anything
+        s = scale.get(name) if isinstance(scale, dict) else scale
+        if s is not None and not isinstance(s, ColorScale):
+            raise InputError(f"scale must be a ColorScale (see color_scale), got {type(s).__name__}")
+        if s is not None and s.name != name:
+            raise InputError(f"the scale given is for field {s.name!r}, not {name!r}"
+                             + ("; give {field: scale} for several fields" if len(names) > 1 else ""))
+        scales[name] = s or color_scale(result, name, vmin=_per_field(vmin, name),
+                                        vmax=_per_field(vmax, name), cmap=_per_field(cmap, name),
+                                        percentile=percentile)
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    fig, nrows, ncols = _figure(result, len(names), configuration, figsize, dpi)
     for k, name in enumerate(names):
         ax = fig.add_subplot(nrows, ncols, k + 1)
-        _draw(ax, result, name, configuration, fig, cmap=cmap, title=title if len(names) == 1 else None)
+        draw_field(ax, result, name, scale=scales[name], configuration=configuration,
+                   title=title if len(names) == 1 else None)
+    if len(names) > 1 and title:
+        fig.suptitle(title)
     if hasattr(path_or_file, "write"):
         fig.savefig(path_or_file, format="png")
     else:
@@ -109,7 +326,45 @@ def plot_fields(result, names, path_or_file, *, configuration: str = "current", 
     return path_or_file
 
 
+def plot_field(result, name: str, path_or_file, *, configuration: str = "current", title=None, cmap=None,
+               vmin=None, vmax=None, percentile: float = 99.0, scale: ColorScale | None = None, figsize=None,
+               dpi: int = 130):
+    """Write a PNG map of scalar field ``name`` of a StrainResult to a path or binary file.
+
+    vmin, vmax: fixed colour limits (default: percentiles, see :func:`color_scale`);
+    give the same values (or the same ``scale=``) to maps that must share one scale.
+    cmap: matplotlib colour-map name. configuration: ``"current"`` (deformed) or ``"reference"``.
+    """
+    return plot_fields(result, (name,), path_or_file, configuration=configuration, title=title, cmap=cmap,
+                       vmin=vmin, vmax=vmax, percentile=percentile, scale=scale, figsize=figsize, dpi=dpi)
+
+
+def render_frame(result, name: str, *, scale: ColorScale, configuration: str = "current", title=None,
+                 extent=None, figsize=(8.0, 4.5), dpi: int = 100) -> np.ndarray:
+    """One movie frame: field ``name`` of ``result`` drawn with a fixed ``scale`` -> (H, W, 3) uint8 RGB.
+
+    Every frame of a series rendered with the same ``scale`` (:func:`color_scale` over all
+    frames), ``extent`` (:func:`common_extent` over all frames), ``figsize`` and ``dpi`` has the
+    same pixel size, colours and axes, ready for a GIF/MP4 writer.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    if not isinstance(scale, ColorScale):
+        raise InputError(f"render_frame needs a ColorScale (see color_scale), got {type(scale).__name__}")
+    fig = Figure(figsize=figsize, dpi=dpi, layout="constrained")
+    canvas = FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    draw_field(ax, result, name, scale=scale, configuration=configuration, title=title, extent=extent)
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba())[:, :, :3].copy()
+
+
 def png_bytes(result, name: str, **kwargs) -> bytes:
+    """The PNG of :func:`plot_field` as bytes (for HTTP responses)."""
     buf = io.BytesIO()
     plot_field(result, name, buf, **kwargs)
     return buf.getvalue()

@@ -130,6 +130,14 @@ def test_resolve_fields():
     with pytest.raises(InputError, match="only available with method"):
         resolve_fields(("d2min",), "fem")
     assert resolve_fields(("d2min",), "lsq") == ("d2min",)
+    # every problem at once, each unknown name with its closest valid name
+    with pytest.raises(InputError) as e:
+        resolve_fields("E12,E13,e22,vonmises,d2min,shearmax", "fem")
+    msg = str(e.value)
+    for part in ("unknown fields", "'E13' (did you mean 'E1' or 'E12' or 'E11'?)", "'e22' (did you mean 'E22'?)",
+                 "'vonmises' (did you mean 'von_mises'?)", "'shearmax' (did you mean 'shear_max'?)",
+                 "field 'd2min' is only available with method(s) lsq, not 'fem'"):
+        assert part in msg, (part, msg)
     with pytest.raises(InputError):
         resolve_fields(())
     assert all(not n.startswith("_") for n in public_fields())

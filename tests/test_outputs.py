@@ -146,3 +146,155 @@ def test_flag_counts_separate_kept_inverted_from_missing_values():
     assert c["flagged"] == 1 + c["by_flag"]["inverted"]
     inv = r.flags["inverted"]
     assert np.isfinite(r["J"][inv]).all()  # kept, and flagged
+
+
+# ---- maps ----------------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def sheared():
+    """Simple shear gamma = 0.2 plus a few particles pushed far out, so the automatic scale clips."""
+    L = make_layout("packing", 1500, seed=5)
+    X = L.positions
+    x = X + np.column_stack([0.2 * X[:, 1], np.zeros(len(X))])
+    x[:5] += 0.02  # outliers
+    return compute_strain(Snapshot(X, radius=L.radius), Snapshot(x, radius=L.radius),
+                          fields=("E12", "J", "distortion", "shear_max", "E"), warn=False)
+
+
+def test_color_scale_percentiles_symmetry_and_extend(sheared):
+    from fem_strain.plot import color_scale
+
+    v = sheared["E12"][sheared.valid]
+    s = color_scale(sheared, "E12")
+    lo, hi = np.percentile(v, [1, 99])
+    assert s.vmax == pytest.approx(max(abs(lo), abs(hi))) and s.vmin == -s.vmax
+    assert "1-99th percentile" in s.label and s.extend in ("min", "max", "both")
+    s95 = color_scale(sheared, "E12", percentile=95)
+    assert "5-95th percentile" in s95.label and s95.vmax <= s.vmax
+    # J is centred on 1; magnitudes are anchored at their natural zero
+    sj = color_scale(sheared, "J")
+    assert sj.vmin + sj.vmax == pytest.approx(2.0)
+    sd = color_scale(sheared, "distortion")
+    assert sd.vmax == 0.0 and sd.extend in ("neither", "min") and sd.cmap == "viridis"
+    assert color_scale(sheared, "shear_max").vmin == 0.0
+    # explicit limits: fixed, and the arrows say which end clips
+    f = color_scale(sheared, "E12", vmin=-1.0, vmax=1.0)
+    assert (f.vmin, f.vmax, f.extend) == (-1.0, 1.0, "neither") and "fixed" in f.label
+    g = color_scale(sheared, "E12", vmax=0.05)  # one bound of a signed field is mirrored
+    assert (g.vmin, g.vmax) == (-0.05, 0.05) and g.extend == "max"
+
+
+def test_shared_scale_over_two_stages(sheared):
+    from matplotlib.figure import Figure
+
+    from fem_strain.plot import color_scale, draw_field
+
+    X = sheared.reference_positions
+    half = compute_strain(X, X + np.column_stack([0.1 * X[:, 1], np.zeros(len(X))]), fields=("E12",), warn=False)
+    both = color_scale([half, sheared], "E12")
+    v = np.concatenate([half["E12"], sheared["E12"][sheared.valid]])
+    assert both.vmax == pytest.approx(np.max(np.abs(np.percentile(v, [1, 99]))))
+    assert "2 maps" in both.label
+    limits = []
+    for r in (half, sheared):
+        fig = Figure()
+        art = draw_field(fig.add_subplot(), r, "E12", scale=both)
+        limits.append((art.norm.vmin, art.norm.vmax))
+        cbar = fig.axes[-1]
+        assert cbar.get_ylabel() == both.label
+    assert limits[0] == limits[1] == (both.vmin, both.vmax)
+
+
+def test_plot_several_fields_and_options(tmp_path, sheared):
+    import matplotlib.image
+
+    from fem_strain.plot import plot_field, plot_fields
+
+    p = plot_fields(sheared, ("E12", "J", "distortion"), tmp_path / "m.png", vmin={"E12": -0.3},
+                    vmax={"E12": 0.3}, cmap={"J": "coolwarm"}, configuration="reference")
+    img = matplotlib.image.imread(p)
+    assert img.shape[0] > 300 and img.shape[1] > 600
+    one = plot_field(sheared, "E12", tmp_path / "one.png", vmin=-0.2, vmax=0.2, cmap="PuOr")
+    assert matplotlib.image.imread(one).shape[1] > 300
+    with pytest.raises(fem_strain.InputError, match="did you mean 'RdBu'"):
+        plot_field(sheared, "E12", tmp_path / "x.png", cmap="rdbu")
+    with pytest.raises(fem_strain.InputError, match="vmin must be below vmax"):
+        plot_field(sheared, "E12", tmp_path / "x.png", vmin=1.0, vmax=0.0)
+    with pytest.raises(fem_strain.InputError, match="tensor"):
+        plot_field(sheared, "E", tmp_path / "x.png")
+    with pytest.raises(fem_strain.InputError, match="not computed.*did you mean 'E12'"):
+        plot_field(sheared, "e12", tmp_path / "x.png")
+    with pytest.raises(fem_strain.InputError, match="not plotted: E11"):
+        plot_fields(sheared, ("E12",), tmp_path / "x.png", vmin={"E11": 0.0})
+    assert not (tmp_path / "x.png").exists()
+
+
+def test_render_frame_has_a_fixed_size(sheared):
+    from fem_strain.plot import color_scale, common_extent, render_frame
+
+    X = sheared.reference_positions
+    frames = [sheared, compute_strain(X, X * 1.05, fields=("E12",), warn=False)]
+    scale = color_scale(frames, "E12")
+    extent = common_extent(frames)
+    a, b = (render_frame(r, "E12", scale=scale, extent=extent, figsize=(6, 4), dpi=50) for r in frames)
+    assert a.shape == b.shape == (200, 300, 3) and a.dtype == np.uint8
+    assert np.abs(a.astype(int) - b).sum() > 0
+
+
+# ---- the analyze command -------------------------------------------------------------------------------------
+
+def _analyze(*argv):
+    from fem_strain.cli import main
+
+    return main(["analyze", *map(str, argv)])
+
+
+@pytest.mark.parametrize("argv, words", [
+    (("--out", "strain.xlsx"), ["--out must end in one of .vtu, .npz, .csv", "strain.xlsx"]),
+    (("--out", "no/such/folder/s.vtu"), ["folder", "does not exist"]),
+    (("--plot", "map.jpg"), ["--plot must end in one of .png"]),
+    (("--plot-fields", "E12"), ["--plot-fields only apply to a map: add --plot"]),
+    (("--plot-field", "J", "--vmin", "0"), ["--plot-field, --vmin only apply to a map"]),
+    (("--fields", "E13,Jj,shearmax"), ["unknown fields 'E13' (did you mean", "'Jj' (did you mean 'J'?)",
+                                       "'shearmax' (did you mean 'shear_max'?)"]),
+    (("--plot", "m.png", "--plot-fields", "E12,vonmises"), ["'vonmises' (did you mean 'von_mises'?)"]),
+    (("--plot", "m.png", "--plot-fields", "E12,F"), ["cannot map tensor field(s) F"]),
+    (("--plot", "m.png", "--cmap", "virdis"), ["unknown colour map 'virdis' (did you mean 'viridis'"]),
+    (("--plot", "m.png", "--vmin", "1", "--vmax", "-1"), ["vmin must be below vmax"]),
+])
+def test_analyze_refuses_bad_flags_before_reading_anything(tmp_path, capsys, monkeypatch, argv, words):
+    monkeypatch.chdir(tmp_path)
+    # the input files do not exist: a check that ran after reading would report them instead
+    assert _analyze("missing_ref.dump", "missing_cur.dump", *argv) == 2
+    err = capsys.readouterr().err
+    for w in words:
+        assert w in err, (w, err)
+    assert "missing_ref" not in err and "Traceback" not in err
+    assert not list(tmp_path.iterdir())
+
+
+def test_analyze_counts_plot_fields_and_configuration(tmp_path, capsys):
+    g = np.arange(10.0)
+    X = np.column_stack([np.tile(g, 10), np.repeat(g, 10)]) + 0.01 * np.random.default_rng(1).normal(size=(100, 2))
+    X = np.vstack([X, [[40.0, 40.0]]])  # in no triangle
+    x = X + np.column_stack([0.1 * X[:, 1], np.zeros(len(X))])
+    x[44] += [1.7, 0.0]  # folds the triangles around it
+    fem_strain.write_snapshot(Snapshot(X, attrs={"layer": np.arange(101) % 3}), tmp_path / "ref.dump")
+    fem_strain.write_snapshot(Snapshot(x, attrs={"layer": np.arange(101) % 3}), tmp_path / "cur.dump")
+    r = compute_strain(Snapshot(X), Snapshot(x), fields=("J",), warn=False)
+    n_inv = int(r.flags["inverted"].sum())
+    assert n_inv > 0
+    assert _analyze(tmp_path / "ref.dump", tmp_path / "cur.dump", "--fields", "E12", "--out", tmp_path / "s.vtu",
+                    "--plot", tmp_path / "m.png", "--plot-fields", "E12,J,distortion", "--vmin", "-0.5",
+                    "--vmax", "0.5", "--cmap", "PuOr", "--configuration", "reference") == 0
+    cap = capsys.readouterr()
+    head = cap.out.splitlines()[0]
+    # one consistent account: 100 with values, 1 without, the inverted ones kept and flagged
+    assert f"valid (with values) 100 of 101; flagged {1 + n_inv}: no_element 1 (NaN), inverted {n_inv} " \
+           "(values kept)" in head, head
+    assert f"touching {n_inv} particle(s)" in cap.err
+    m = meshio.read(tmp_path / "s.vtu")
+    np.testing.assert_allclose(m.points[:, :2], r.reference_positions)  # --configuration reaches the VTU
+    assert {"E12", "J", "distortion", "layer"} <= set(m.point_data)  # mapped fields were computed too
+    assert (tmp_path / "m.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "E12, J, distortion on the reference configuration" in cap.out
