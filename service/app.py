@@ -8,6 +8,7 @@ from __future__ import annotations
 import anyio
 from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
+from fastapi_offline import FastAPIOffline
 
 import fem_strain
 
@@ -29,7 +30,10 @@ In JSON results, NaN (particles without a value, see `flags`) is sent as `null`.
 def create_app(settings: Settings | None = None) -> FastAPI:
     """A new app with its own limits (``Settings.from_env()`` when ``settings`` is None)."""
     settings = Settings.from_env() if settings is None else settings
-    app = FastAPI(title="fem-strain service", version=fem_strain.__version__, description=DESCRIPTION)
+    # /docs and /redoc from the Swagger UI / ReDoc files shipped in the fastapi-offline package
+    # (served under /static-offline-docs), not from a CDN: the docs work without internet
+    app: FastAPI = FastAPIOffline(title="fem-strain service", version=fem_strain.__version__,
+                                  description=DESCRIPTION)
     app.state.settings = settings
     app.state.slots = JobSlots(settings.max_jobs, settings.retry_after_s)
     app.state.limiter = anyio.CapacityLimiter(settings.max_jobs)

@@ -4,7 +4,9 @@ Driven over the DevTools protocol on ``--remote-debugging-pipe`` (no Playwright)
 the test puts two real files into the page's file inputs, picks a field,
 clicks *Compute strain*, and checks the rendered summary table against the
 library's own numbers for the same files, and that the PNG map decoded.
-A second test runs the page's ``?demo=1`` mode with ``--dump-dom``.
+A second test runs the page's ``?demo=1`` mode with ``--dump-dom``; a third opens ``/docs``
+with every host name but the local server made unresolvable (no internet), and checks that
+Swagger UI rendered the API from files the service serves itself.
 """
 from __future__ import annotations
 
@@ -34,7 +36,7 @@ FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-
 class Browser:
     """Minimal CDP client over chromium's pipe (fd 3: commands in, fd 4: replies out, NUL-framed)."""
 
-    def __init__(self, profile):
+    def __init__(self, profile, extra_flags=()):
         cmd_r, self._cmd_w = os.pipe()
         self._out_r, out_w = os.pipe()
 
@@ -43,7 +45,7 @@ class Browser:
             os.dup2(a, 3)
             os.dup2(b, 4)
 
-        self.proc = subprocess.Popen([CHROMIUM, *FLAGS, f"--user-data-dir={profile}", "--remote-debugging-pipe",
+        self.proc = subprocess.Popen([CHROMIUM, *FLAGS, *extra_flags, f"--user-data-dir={profile}", "--remote-debugging-pipe",
                                       "about:blank"], preexec_fn=child_fds, pass_fds=(3, 4),
                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         os.close(cmd_r)
@@ -199,3 +201,24 @@ def test_demo_mode_renders_with_dump_dom(server, tmp_path):
     for name in ("E12", "J", "distortion"):
         assert f'<tr data-field="{name}">' in dom
     assert 'src="data:image/png;base64,' in dom
+
+
+# no DNS for anything but the local server: a page that needs a CDN cannot load it
+OFFLINE = ["--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1"]
+
+
+def test_docs_render_offline(server, tmp_path):
+    b = Browser(tmp_path / "profile", extra_flags=OFFLINE)
+    try:
+        b.open(server.url + "/docs")
+        # Swagger UI builds one .opblock per operation once its script ran and fetched /openapi.json
+        n = b.wait_for("document.querySelectorAll('.opblock').length >= 4 ? 'rendered' : 'waiting'",
+                       {"rendered"}, timeout=60)
+        assert n == "rendered"
+        paths = b.eval("[...document.querySelectorAll('.opblock-summary-path')].map(e => e.textContent)")
+        assert "/v1/strain" in "".join(paths) and "/v1/formats" in "".join(paths)
+        loaded = b.eval("performance.getEntriesByType('resource').map(e => e.name)")
+        assert any(u.endswith("swagger-ui-bundle.js") for u in loaded)
+        assert all(u.startswith(server.url) for u in loaded), loaded
+    finally:
+        b.close()
