@@ -155,6 +155,24 @@ def _set_threads(n):
     numba.set_num_threads(n)
 
 
+def _outputs_text(out) -> str:
+    """What ``dem run`` prints when it finishes: where it wrote what, and the next command."""
+    out = Path(out)
+    snaps = sorted(out.glob("snapshot_*.dump"))
+    lines = [f"dem run: wrote {out.resolve()}/"]
+    if (out / "reference.dump").exists():
+        lines.append("  reference.dump        the settled state before shortening (the strain reference)")
+    if snaps:
+        span = snaps[0].name if len(snaps) == 1 else f"{snaps[0].name} .. {snaps[-1].name}"
+        lines.append(f"  {span}  {len(snaps)} snapshot(s) during shortening (LAMMPS text dumps)")
+    others = [n for n in ("metrics.json", "broken_bonds.csv", "checkpoint.npz", "config.toml") if (out / n).exists()]
+    if others:
+        lines.append(f"  {', '.join(others)}")
+    if snaps and (out / "reference.dump").exists():
+        lines.append(f"next: fem-strain analyze {out / 'reference.dump'} {snaps[-1]} --plot {out / 'e12.png'}")
+    return "\n".join(lines) + "\n"
+
+
 def _cmd_run(args) -> int:
     from .scenes.config import load_config
     from .scenes.run import run_sandbox
@@ -174,6 +192,7 @@ def _cmd_run(args) -> int:
         run_sandbox(out, resume=True, progress=not args.no_progress,
                     stop_after_snapshot=args.stop_after_snapshot,
                     checkpoint_every_s=args.checkpoint_every_s)
+        print(_outputs_text(out), end="")
         return 0
     if args.scene is None:
         raise InputError("name the scene: dem run sandbox --out DIR")
@@ -183,6 +202,7 @@ def _cmd_run(args) -> int:
     _set_threads(args.threads)
     run_sandbox(args.out, cfg, progress=not args.no_progress,
                 stop_after_snapshot=args.stop_after_snapshot)
+    print(_outputs_text(args.out), end="")
     return 0
 
 

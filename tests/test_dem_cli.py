@@ -1,4 +1,6 @@
 """The `dem` command end to end at a tiny scale: files, columns, metrics, resume, info, errors."""
+import contextlib
+import io
 import json
 import subprocess
 import sys
@@ -31,8 +33,19 @@ def cfg_file(tmp_path_factory):
 @pytest.fixture(scope="module")
 def full_run(tmp_path_factory, cfg_file):
     out = tmp_path_factory.mktemp("runs") / "full"
-    assert main(["run", "sandbox", "--out", str(out), "--config", str(cfg_file), *RUN]) == 0
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        assert main(["run", "sandbox", "--out", str(out), "--config", str(cfg_file), *RUN]) == 0
+    (out.parent / "stdout.txt").write_text(printed.getvalue())  # beside the run folder, not in it
     return out
+
+
+def test_run_prints_where_it_wrote_what(full_run):
+    text = (full_run.parent / "stdout.txt").read_text()
+    assert f"wrote {full_run.resolve()}/" in text
+    assert "reference.dump" in text and "snapshot_0001.dump .. snapshot_0002.dump  2 snapshot(s)" in text
+    assert "metrics.json" in text and "config.toml" in text
+    assert f"fem-strain analyze {full_run / 'reference.dump'} {full_run / 'snapshot_0002.dump'}" in text
 
 
 def test_run_writes_every_file(full_run):
@@ -183,3 +196,20 @@ def test_killed_run_resumes_bit_for_bit(tmp_path, cfg_file, full_run):
     assert main(["run", "--resume", str(out), "--no-progress"]) == 0
     for name in ("snapshot_0001.dump", "snapshot_0002.dump", "broken_bonds.csv"):
         assert (out / name).read_bytes() == (full_run / name).read_bytes(), name
+
+
+def test_readme_library_snippet_runs_on_dem_run_output(full_run, tmp_path, monkeypatch):
+    """The README's library snippet, as written, on the files its `dem run` command writes (tiny scale here)."""
+    import pathlib
+    import re
+    import warnings
+
+    readme = (pathlib.Path(__file__).parents[1] / "README.md").read_text()
+    code = re.search(r"## Using the library.*?```python\n(.*?)```", readme, re.S).group(1)
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "run").symlink_to(full_run)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", fem_strain.StrainWarning)  # a few inverted elements are expected
+        exec(compile(code, "README.md", "exec"), {})
+    for name in ("strain.vtu", "strain.npz", "strain.csv"):
+        assert (tmp_path / name).stat().st_size > 0
