@@ -298,3 +298,24 @@ def test_analyze_counts_plot_fields_and_configuration(tmp_path, capsys):
     assert {"E12", "J", "distortion", "layer"} <= set(m.point_data)  # mapped fields were computed too
     assert (tmp_path / "m.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "E12, J, distortion on the reference configuration" in cap.out
+
+
+def test_periodic_box_outputs_hold_only_the_real_particles(tmp_path):
+    """Ghost particles across a periodic seam never reach the attributes, radius or any writer."""
+    g = np.arange(20.0) + 0.5
+    X = np.column_stack([np.tile(g, 10), np.repeat(g[:10], 20)]) * 1e-3
+    n = len(X)
+    box = [[0.0, 0.02], [0.0, 0.01]]
+    layer = np.arange(n) % 5
+    ref = Snapshot(X, radius=np.full(n, 4e-4), attrs={"layer": layer}, box=box, periodic=(True, False))
+    x = X + [3e-4, 0.0]
+    wrapped = x.copy()
+    wrapped[:, 0] %= 0.02  # wrapped into the box across the seam, as LAMMPS writes it
+    cur = Snapshot(wrapped, radius=np.full(n, 4e-4), attrs={"layer": layer}, box=box, periodic=(True, False))
+    r = compute_strain(ref, cur, fields=("E11", "J"), warn=False)
+    assert r.n_particles == n and r.radius.shape == (n,) and r.attrs["layer"].shape == (n,)
+    np.testing.assert_allclose(r.displacement, np.broadcast_to([3e-4, 0.0], (n, 2)), atol=1e-15)
+    arrays = r.point_arrays()
+    assert {a.shape[0] for a in arrays.values()} == {n}
+    z = np.load(r.to_npz(tmp_path / "p.npz"))
+    np.testing.assert_array_equal(z["layer"], layer)
