@@ -354,7 +354,7 @@ def test_npz_float32_and_xy_keys(tmp_path):
 def test_npz_object_array_never_unpickled(tmp_path):
     p = tmp_path / "evil.npz"
     np.savez(p, positions=np.zeros((2, 2)), radius=np.array([1.0, "x"], dtype=object))
-    with pytest.raises(ReadError, match=r"evil\.npz.*'radius' cannot be loaded safely"):
+    with pytest.raises(ReadError, match=r"evil\.npz.*'radius' holds Python objects"):
         read_snapshot(p)
     np.save(tmp_path / "single.npy", np.zeros((2, 2)))
     with pytest.raises(ReadError, match="npz"):
@@ -532,15 +532,15 @@ def test_clashing_sanitised_names_get_suffixes_in_linear_time(tmp_path):
     assert len(s) == 0 and len(s.attrs) == len(raw) and f"c_0_{len(raw)}" in s.attrs
 
 
-def test_gunzip_limit(tmp_path, monkeypatch):
-    import fem_strain.io as fio
+def test_gunzip_limit(tmp_path):
+    from fem_strain.io import ReadLimits
 
     p = tmp_path / "big.dump.gz"
     p.write_bytes(gzip.compress(_GOOD.encode() + b"\n" * 100000))
     assert len(read_snapshot(p)) == 3
-    monkeypatch.setattr(fio, "MAX_GUNZIP_BYTES", 50000)
     with pytest.raises(ReadError, match="decompresses to more than 50000 bytes"):
-        read_snapshot(p)
+        read_snapshot(p, limits=ReadLimits(max_decompressed_bytes=50000))
+    assert len(read_snapshot(p)) == 3  # a limit is per call, not a setting left behind
 
 
 def test_huge_text_ids_refused(tmp_path):

@@ -359,7 +359,7 @@ def test_temporary_files_are_removed_even_on_failure(client, files, tmp_path, mo
     tmp.mkdir()
     monkeypatch.setattr(tempfile, "tempdir", str(tmp))
     big = files["vtu"][0] * 1  # large enough with the others to roll the multipart spool over to disk
-    pad = b"#" + b"x" * (2 * 1024 * 1024) + b"\n"  # a 2 MiB comment line: the upload spools to a file
+    pad = b"#" + b"x" * (512 * 1024) + b"\n"  # a long comment line (within ReadLimits.max_line_bytes)
     before = _open_fds()
     cases = [
         (files["vtu"][0], files["vtu"][1], ("r.vtu", "c.vtu"), 200),

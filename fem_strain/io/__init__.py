@@ -20,7 +20,13 @@ Every error while reading is a ``ReadError`` (an ``InputError``) naming the file
 (or ``<stream>``) and, for text formats, the line; raw numpy/meshio/zlib errors
 are wrapped with the cause kept (``raise ... from``).
 
-Reader signature: ``reader(stream: BinaryIO, source: str, frame: int) -> Snapshot``.
+Reader signature: ``reader(stream: BinaryIO, source: str, frame: int) -> Snapshot``; a reader that also
+takes a ``limits`` keyword receives the call's :class:`ReadLimits` and checks them as it reads (the
+built-in ones do); for the others only the decompression cap and a final particle count apply.
+
+Limits: ``read_snapshot(..., limits=ReadLimits(max_decompressed_bytes=..., max_particles=...,
+max_line_bytes=..., max_npz_members=...))`` bounds what one read may cost (see :mod:`.limits`);
+exceeding one raises :class:`ReadLimitError` (a ``ReadError``) naming the limit.
 Writer signature: ``writer(snapshot: Snapshot, path: pathlib.Path) -> None`` (the
 path keeps the target's suffixes, e.g. ``.dump.gz``; text writers gzip when it
 ends in ``.gz``).
@@ -28,6 +34,7 @@ ends in ``.gz``).
 from __future__ import annotations
 
 import gzip
+import inspect
 import io as _io
 import os
 import zlib
@@ -36,14 +43,19 @@ from pathlib import Path
 from .._atomic import atomic_path
 from ..errors import InputError, ReadError
 from ..snapshot import Snapshot
+from .limits import DEFAULT_LIMITS, ReadLimitError, ReadLimits, check_particles
 
-__all__ = ["register_format", "formats", "read_snapshot", "write_snapshot", "format_for"]
+__all__ = ["register_format", "formats", "read_snapshot", "write_snapshot", "format_for", "ReadLimits",
+           "ReadLimitError"]
 
 _FORMATS: dict[str, dict] = {}
 
-#: Largest decompressed size accepted from gzip input, in bytes. A small upload can
-#: expand enormously (a "gzip bomb"); services should lower this to their memory budget.
-MAX_GUNZIP_BYTES = 1 << 36
+#: Default largest decompressed size of compressed input, in bytes (``ReadLimits().max_decompressed_bytes``).
+#: A constant: pass ``limits=ReadLimits(max_decompressed_bytes=...)`` to ``read_snapshot`` to lower it.
+MAX_GUNZIP_BYTES = DEFAULT_LIMITS.max_decompressed_bytes
+
+#: most frames a frame index may count (a larger |frame| is refused before any reading)
+_MAX_FRAME_INDEX = 1 << 40
 
 
 def register_format(name, extensions, reader, writer, description: str = "") -> None:
@@ -78,9 +90,17 @@ def register_format(name, extensions, reader, writer, description: str = "") -> 
         "name": name,
         "extensions": exts,
         "reader": reader,
+        "reader_takes_limits": reader is not None and _takes_limits(reader),
         "writer": writer,
         "description": description,
     }
+
+
+def _takes_limits(reader) -> bool:
+    try:
+        return "limits" in inspect.signature(reader).parameters
+    except (TypeError, ValueError):  # builtins without a signature
+        return False
 
 
 def formats() -> list[dict]:
@@ -120,7 +140,7 @@ def format_for(name_or_path=None, format: str | None = None) -> str:
     return best
 
 
-def _maybe_gunzip(stream, source: str):
+def _maybe_gunzip(stream, source: str, limits: ReadLimits = DEFAULT_LIMITS):
     """Wrap ``stream`` in a gzip decompressor when it starts with the gzip magic bytes."""
     if not stream.seekable():
         stream = _io.BytesIO(stream.read())
@@ -128,7 +148,7 @@ def _maybe_gunzip(stream, source: str):
     magic = stream.read(2)
     stream.seek(start)
     if magic == b"\x1f\x8b":
-        return _GzipStream(stream, source)
+        return _GzipStream(stream, source, limits.max_decompressed_bytes)
     return stream
 
 
@@ -136,21 +156,26 @@ class _GzipStream:
     """Minimal read-only gzip stream (``read(n)``) whose decompression errors become
     ReadError naming the file. Not seekable: formats that need seeking (npz) fail cleanly."""
 
-    def __init__(self, raw, source):
+    def __init__(self, raw, source, max_bytes: int | None):
         self._gz = gzip.GzipFile(fileobj=raw, mode="rb")
         self._source = source
         self._total = 0
+        self._max = max_bytes
         self.name = source
 
     def read(self, n=-1):
+        if self._max is not None:
+            # never decompress more than one byte past the cap, whatever the caller asks for
+            room = self._max + 1 - self._total
+            n = room if n is None or n < 0 else min(n, room)
         try:
             data = self._gz.read(n)
         except (OSError, EOFError, zlib.error) as e:
             raise ReadError(f"{self._source}: corrupt gzip data ({e})") from e
         self._total += len(data)
-        if self._total > MAX_GUNZIP_BYTES:
-            raise ReadError(f"{self._source}: decompresses to more than {MAX_GUNZIP_BYTES} bytes "
-                            "(fem_strain.io.MAX_GUNZIP_BYTES)")
+        if self._max is not None and self._total > self._max:
+            raise ReadLimitError(f"{self._source}: decompresses to more than {self._max} bytes "
+                                 "(ReadLimits.max_decompressed_bytes)", "max_decompressed_bytes", self._max)
         return data
 
     def seekable(self):
@@ -160,7 +185,8 @@ class _GzipStream:
         self._gz.close()
 
 
-def read_snapshot(path_or_file, format: str | None = None, frame: int = 0) -> Snapshot:
+def read_snapshot(path_or_file, format: str | None = None, frame: int = 0, *,
+                  limits: ReadLimits | None = None) -> Snapshot:
     """Read one snapshot from a file path or a binary file-like object.
 
     Parameters
@@ -172,6 +198,9 @@ def read_snapshot(path_or_file, format: str | None = None, frame: int = 0) -> Sn
         A name from :func:`formats`; default from the extension.
     frame : int
         Frame of a multi-frame file (0-based; negative counts from the end).
+    limits : ReadLimits, optional
+        Bounds on decompressed size, particles, line length and NPZ members
+        (default ``ReadLimits()``: no particle limit, 64 GiB decompressed).
 
     Raises
     ------
@@ -185,6 +214,12 @@ def read_snapshot(path_or_file, format: str | None = None, frame: int = 0) -> Sn
             frame = int(frame.__index__())
         except AttributeError:
             raise InputError(f"frame must be an integer, got {frame!r}") from None
+    if abs(frame) > _MAX_FRAME_INDEX:
+        raise InputError(f"frame {frame} is out of range (|frame| <= {_MAX_FRAME_INDEX})")
+    if limits is None:
+        limits = DEFAULT_LIMITS
+    elif not isinstance(limits, ReadLimits):
+        raise InputError(f"limits must be a fem_strain.io.ReadLimits, got {type(limits).__name__}")
     if isinstance(path_or_file, (str, os.PathLike)):
         source = os.fspath(path_or_file)
         name = format_for(source, format)
@@ -196,7 +231,7 @@ def read_snapshot(path_or_file, format: str | None = None, frame: int = 0) -> Sn
         except OSError as e:
             raise ReadError(f"{source}: cannot open ({e.strerror or e})") from e
         with fh:
-            return _read_stream(spec, fh, source, frame)
+            return _read_stream(spec, fh, source, frame, limits)
     if not hasattr(path_or_file, "read"):
         raise InputError(f"expected a path or a binary file object, got {type(path_or_file).__name__}")
     fname = getattr(path_or_file, "name", None)
@@ -208,19 +243,22 @@ def read_snapshot(path_or_file, format: str | None = None, frame: int = 0) -> Sn
     spec = _FORMATS[name]
     if spec["reader"] is None:
         raise InputError(f"format {name!r} cannot be read")
-    return _read_stream(spec, path_or_file, source, frame)
+    return _read_stream(spec, path_or_file, source, frame, limits)
 
 
-def _read_stream(spec, stream, source, frame) -> Snapshot:
+def _read_stream(spec, stream, source, frame, limits: ReadLimits) -> Snapshot:
     try:
         probe = stream.read(0)
     except Exception as e:  # closed file and friends
         raise ReadError(f"{source}: cannot read ({e})") from e
     if isinstance(probe, str):
         raise InputError(f"{source}: expected a binary file object (open it with 'rb'), got a text stream")
-    stream = _maybe_gunzip(stream, source)
+    stream = _maybe_gunzip(stream, source, limits)
     try:
-        return spec["reader"](stream, source, frame)
+        if spec["reader_takes_limits"]:
+            snap = spec["reader"](stream, source, frame, limits=limits)
+        else:
+            snap = spec["reader"](stream, source, frame)
     except ReadError:
         raise
     except InputError as e:  # a Snapshot validation error on file data: say which file
@@ -228,7 +266,15 @@ def _read_stream(spec, stream, source, frame) -> Snapshot:
     except MemoryError as e:
         raise ReadError(f"{source}: not enough memory to read (corrupt sizes?)") from e
     except Exception as e:  # never let a raw parser error escape for malformed input
-        raise ReadError(f"{source}: cannot read as {spec['name']} ({type(e).__name__}: {e})") from e
+        raise ReadError(f"{source}: cannot read as {spec['name']} ({_describe(e)})") from e
+    check_particles(snap.n_particles, limits, source)
+    return snap
+
+
+def _describe(e: BaseException) -> str:
+    """``Type: message``, or just the type when the exception has no message (never ``ReadError: ``)."""
+    text = str(e).strip()
+    return f"{type(e).__name__}: {text}" if text else f"{type(e).__name__}, no further detail"
 
 
 def write_snapshot(snapshot: Snapshot, path, format: str | None = None) -> None:

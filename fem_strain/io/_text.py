@@ -10,6 +10,7 @@ import warnings
 import numpy as np
 
 from ..errors import ReadError
+from .limits import ReadLimitError
 
 # Columns that LAMMPS (and our writers) hold as integers. A column with one of these
 # names whose values are all integral is read as int64; every other column is float64.
@@ -20,7 +21,7 @@ INT_COLUMNS = frozenset({"id", "type", "mol", "proc", "procp1", "ix", "iy", "iz"
 # Names a per-particle attribute may not take because they mean something else.
 RESERVED = frozenset({"id", "ids", "x", "y", "radius", "positions", "step", "time", "box"})
 
-MAX_HEADER_LINE = 1 << 20  # a header line longer than this is not a header line
+MAX_HEADER_LINE = 1 << 20  # default longest line (ReadLimits.max_line_bytes): longer is not a text table
 
 
 def sanitise(name: str) -> str:
@@ -100,7 +101,7 @@ class LineReader:
 
     CHUNK = 1 << 23
 
-    def __init__(self, stream, source: str):
+    def __init__(self, stream, source: str, max_line_bytes: int | None = MAX_HEADER_LINE):
         self._stream = stream
         self.source = source
         self._buf = b""
@@ -108,6 +109,9 @@ class LineReader:
         self._eof = False
         self.lineno = 0  # number of lines consumed so far (= number of the last line read)
         self._pushed = None
+        self.max_line = max_line_bytes
+        self._run = 0  # bytes of the current (unfinished) line at the end of the data read so far
+        self._lines_read = 0  # newlines in all the data read so far (for error line numbers)
 
     def _read_chunk(self) -> bytes:
         if self._eof:
@@ -120,7 +124,39 @@ class LineReader:
             raise ReadError(f"{self.source}, line {self.lineno + 1}: cannot read ({e})") from e
         if not data:
             self._eof = True
+        elif self.max_line is not None:
+            self._check_line_lengths(data)
         return data
+
+    def _check_line_lengths(self, data: bytes) -> None:
+        """Refuse a line longer than ``max_line`` as soon as its bytes arrive (before any splitting).
+
+        Cheap whatever the line lengths: only one ``find`` per window of
+        ``max_line / 2`` bytes (a line longer than ``max_line`` covers a whole
+        window without a newline), and the exact length is measured only there."""
+        limit = self.max_line
+        first = data.find(b"\n")
+        if self._run + (len(data) if first < 0 else first) > limit:
+            self._line_too_long(data, 0)
+        if first >= 0:
+            window = max(limit // 2, 1)
+            for start in range(first + 1, len(data), window):
+                if data.find(b"\n", start, start + window) < 0 and start + window <= len(data):
+                    line_start = data.rfind(b"\n", 0, start) + 1
+                    line_end = data.find(b"\n", start)
+                    if (len(data) if line_end < 0 else line_end) - line_start > limit:
+                        self._line_too_long(data, line_start)
+            self._run = len(data) - data.rfind(b"\n") - 1
+        else:
+            self._run += len(data)
+        self._lines_read += data.count(b"\n")
+
+    def _line_too_long(self, data: bytes, offset: int):
+        lineno = self._lines_read + data.count(b"\n", 0, offset) + 1
+        raise ReadLimitError(
+            f"{self.source}, line {lineno}: line longer than {self.max_line} bytes (ReadLimits.max_line_bytes); "
+            "not a text particle table (binary data, or a file without line breaks?)",
+            "max_line_bytes", self.max_line)
 
     def error(self, message: str, lineno: int | None = None) -> ReadError:
         return ReadError(f"{self.source}, line {self.lineno if lineno is None else lineno}: {message}")
@@ -137,8 +173,6 @@ class LineReader:
                 line = self._buf[self._pos:i]
                 self._pos = i + 1
                 break
-            if len(self._buf) - self._pos > MAX_HEADER_LINE:
-                raise self.error("line too long for a header line (binary data?)", self.lineno + 1)
             data = self._read_chunk()
             if not data:
                 line = self._buf[self._pos:]

@@ -19,6 +19,7 @@ import numpy as np
 from ..errors import ReadError
 from ..snapshot import Snapshot
 from ._text import LineReader, check_ids, column_values, format_rows, open_write, parse_block, show, AttrNames
+from .limits import DEFAULT_LIMITS, ReadLimits, check_particles
 
 NAME = "csv"
 EXTENSIONS = [".csv", ".csv.gz"]
@@ -27,11 +28,11 @@ DESCRIPTION = "CSV table with header row: id,x,y[,radius,...] in any order; othe
 _META = re.compile(rb"^#\s*fem_strain:(.*)$")
 
 
-def read(stream, source: str, frame: int = 0) -> Snapshot:
+def read(stream, source: str, frame: int = 0, *, limits: ReadLimits = DEFAULT_LIMITS) -> Snapshot:
     """Read a snapshot from an open binary CSV stream (``source`` names it in errors)."""
     if frame not in (0, -1):
         raise ReadError(f"{source}: frame {frame} requested, but a CSV file holds 1 frame")
-    lr = LineReader(stream, source)
+    lr = LineReader(stream, source, limits.max_line_bytes)
     meta = {}
     header = None
     while True:
@@ -59,7 +60,7 @@ def read(stream, source: str, frame: int = 0) -> Snapshot:
     if dup:
         raise lr.error(f"header row names column(s) {dup} more than once", header_line)
 
-    block, _ = lr.read_lines(1 << 62)  # the rest of the file
+    block = _read_rows(lr, limits, header_line)
     first = header_line + 1
     what = ",".join(names)
     table = None
@@ -94,6 +95,22 @@ def read(stream, source: str, frame: int = 0) -> Snapshot:
             continue
         attrs[name_of(n)] = column_values(n, cols[n])
     return Snapshot(pos, ids=ids, radius=radius, attrs=attrs, **meta)
+
+
+def _read_rows(lr: LineReader, limits: ReadLimits, header_line: int) -> bytes:
+    """The rest of the file, read only while it has at most ``limits.max_particles`` data rows."""
+    if limits.max_particles is None:
+        return lr.read_lines(1 << 62)[0]
+    pieces, rows = [], 0
+    while True:
+        want = limits.max_particles + 1 - rows
+        piece, got = lr.read_lines(want)
+        pieces.append(piece)
+        if got < want:  # end of file
+            return b"".join(pieces)
+        # blank and comment lines are not particles: count only the real rows before refusing
+        rows += sum(1 for raw in piece.split(b"\n") if raw.strip() and not raw.lstrip().startswith(b"#"))
+        check_particles(rows, limits, lr.source, f", lines {header_line + 1}-{lr.lineno}")
 
 
 def _parse_meta(line: bytes, meta: dict, lr: LineReader) -> None:

@@ -64,6 +64,7 @@ from .._atomic import atomic_path
 from ..errors import InputError, ReadError
 from ..snapshot import Snapshot
 from ._text import LineReader, check_ids, column_values, format_rows, open_write, parse_block, show, AttrNames
+from .limits import DEFAULT_LIMITS, ReadLimits, check_particles
 
 NAME = "lammps-dump"
 _BASE = [".dump", ".lammpstrj", ".atom", ".liggghts"]
@@ -207,15 +208,18 @@ def _read_box(item: str, lr: LineReader, f: _Frame) -> None:
         raise lr.error(f"box bounds have lo > hi: {f.bounds.tolist()}")
 
 
-def _read_frame(lr: LineReader, keep: bool, scan: bool = True) -> _Frame | None:
+def _read_frame(lr: LineReader, keep: bool, scan: bool = True, limits: ReadLimits = DEFAULT_LIMITS) -> _Frame | None:
     """Header and atom block of the next frame (block bytes kept only if ``keep``).
 
     ``scan`` looks for an ``ITEM:`` line inside the block (NUMBER OF ATOMS too large);
     a frame that is parsed anyway can skip it, the parser's diagnosis finds it.
+    A frame declaring more atoms than ``limits.max_particles`` is refused from its
+    header, before its block is read.
     """
     f = _read_header(lr)
     if f is None:
         return None
+    check_particles(f.natoms, limits, lr.source, f", line {f.natoms_line} (NUMBER OF ATOMS)")
     block, got = lr.read_lines(f.natoms)
     if got < f.natoms:
         raise lr.error(
@@ -294,13 +298,13 @@ def _snapshot(f: _Frame, lr: LineReader) -> Snapshot:
         raise ReadError(f"{lr.source}, frame at line {f.atoms_line}: {e}") from e
 
 
-def read(stream, source: str, frame: int = 0) -> Snapshot:
+def read(stream, source: str, frame: int = 0, *, limits: ReadLimits = DEFAULT_LIMITS) -> Snapshot:
     """Read frame ``frame`` of a dump from an open binary stream (``source`` names it in errors)."""
-    lr = LineReader(stream, source)
+    lr = LineReader(stream, source, limits.max_line_bytes)
     if frame >= 0:
         k = 0
         while True:
-            f = _read_frame(lr, keep=(k == frame), scan=(k != frame))
+            f = _read_frame(lr, keep=(k == frame), scan=(k != frame), limits=limits)
             if f is None:
                 raise ReadError(_count_message(source, frame, k))
             if k == frame:
@@ -312,7 +316,7 @@ def read(stream, source: str, frame: int = 0) -> Snapshot:
     last = deque(maxlen=-frame)
     k = 0
     while True:
-        f = _read_frame(lr, keep=True)
+        f = _read_frame(lr, keep=True, limits=limits)
         if f is None:
             break
         last.append(f)

@@ -3,18 +3,24 @@
 Keys read: ``positions`` ``(N, 2)`` (or ``x`` and ``y`` ``(N,)``), optional ``ids``
 (or ``id``), ``radius``, ``step``, ``time``, ``box`` ``(2, 2)``; every other numeric
 ``(N,)`` array becomes an attribute (other shapes and string arrays are skipped).
-Archives are always opened with ``allow_pickle=False``: user data is never
-unpickled, and an object array is a ReadError.
+Arrays are always read with ``allow_pickle=False``: user data is never
+unpickled, and an object array is a ReadError. Hostile archives are judged
+from their zip directory and ``.npy`` headers before anything is decompressed
+(member count, declared sizes, see :class:`~fem_strain.io.ReadLimits`).
 """
 from __future__ import annotations
 
+import io
 import logging
+import zipfile
+import zlib
 
 import numpy as np
 
 from ..errors import ReadError
 from ..snapshot import Snapshot
 from ._text import AttrNames
+from .limits import DEFAULT_LIMITS, ReadLimitError, ReadLimits, check_particles
 
 NAME = "npz"
 EXTENSIONS = [".npz"]
@@ -25,24 +31,101 @@ log = logging.getLogger(__name__)
 _KNOWN = {"positions", "x", "y", "ids", "id", "radius", "step", "time", "box"}
 
 
-def read(stream, source: str, frame: int = 0) -> Snapshot:
-    """Read a snapshot from an open binary ``.npz`` stream (``source`` names it in errors)."""
+def read(stream, source: str, frame: int = 0, *, limits: ReadLimits = DEFAULT_LIMITS) -> Snapshot:
+    """Read a snapshot from an open binary ``.npz`` stream (``source`` names it in errors).
+
+    Nothing is decompressed before every member's declared size and the total
+    are checked against ``limits``; only the arrays a snapshot uses are loaded
+    (known keys, and ``(N,)`` numeric arrays as attributes), the others are
+    judged from their ``.npy`` headers alone."""
     if frame not in (0, -1):
         raise ReadError(f"{source}: frame {frame} requested, but an npz file holds 1 frame")
-    try:
-        data = np.load(stream, allow_pickle=False)
-    except ValueError as e:
-        raise ReadError(f"{source}: not a readable npz archive ({e})") from e
-    if not isinstance(data, np.lib.npyio.NpzFile):
+    head = stream.read(6)
+    if head.startswith(b"\x93NUMPY"):
         raise ReadError(f"{source}: expected an npz archive (zip of arrays), got a single .npy array")
-    with data:
-        arrays = {}
-        for key in data.files:
-            try:
-                arrays[key] = data[key]
-            except ValueError as e:  # object arrays need pickle, which is refused
-                raise ReadError(f"{source}: array {key!r} cannot be loaded safely ({e})") from e
+    if stream.seekable():
+        stream.seek(-len(head), 1)
+    else:
+        stream = io.BytesIO(head + stream.read())
+    try:
+        archive = zipfile.ZipFile(stream)
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as e:
+        raise ReadError(f"{source}: not an NPZ archive (a zip of .npy arrays): {e}") from None
+    with archive:
+        members = _members(archive, source, limits)
+        headers = {key: _header(archive, info, source) for key, info in members.items()}
+        n = _particle_count(headers, source)
+        if n is not None:
+            check_particles(n, limits, source)
+        arrays = {key: _load(archive, members[key], headers[key], key, source)
+                  for key, (shape, dtype) in headers.items() if key in _KNOWN or (shape == (n,) and dtype.kind in "biuf")}
+    for key, (shape, dtype) in headers.items():
+        if key not in arrays:
+            log.debug("%s: skipping array %r of shape %s dtype %s", source, key, shape, dtype)
     return _snapshot(arrays, source)
+
+
+def _members(archive, source, limits) -> dict:
+    """``{array name: ZipInfo}`` after checking the member count and declared sizes."""
+    infos = [i for i in archive.infolist() if not i.is_dir()]
+    if limits.max_npz_members is not None and len(infos) > limits.max_npz_members:
+        raise ReadLimitError(f"{source}: NPZ archive has {len(infos)} members, more than the limit of "
+                             f"{limits.max_npz_members} (ReadLimits.max_npz_members)",
+                             "max_npz_members", limits.max_npz_members, len(infos))
+    total = sum(i.file_size for i in infos)
+    cap = limits.max_decompressed_bytes
+    if cap is not None and total > cap:
+        big = max(infos, key=lambda i: i.file_size)
+        raise ReadLimitError(f"{source}: NPZ members declare {total} bytes uncompressed (largest {big.filename!r}: "
+                             f"{big.file_size}), more than the limit of {cap} (ReadLimits.max_decompressed_bytes)",
+                             "max_decompressed_bytes", cap, total)
+    out = {}
+    for info in infos:
+        key = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
+        if key in out:
+            raise ReadError(f"{source}: NPZ archive holds array {key!r} twice")
+        out[key] = info
+    return out
+
+
+def _header(archive, info, source):
+    """(shape, dtype) from a member's ``.npy`` header, checked against its declared size."""
+    try:
+        with archive.open(info) as fp:
+            version = np.lib.format.read_magic(fp)
+            if version == (1, 0):
+                shape, fortran, dtype = np.lib.format.read_array_header_1_0(fp)
+            else:
+                shape, fortran, dtype = np.lib.format.read_array_header_2_0(fp)
+            header_len = fp.tell()
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile, NotImplementedError, zlib.error) as e:
+        raise ReadError(f"{source}: member {info.filename!r} is not a .npy array ({e})") from None
+    if dtype.hasobject:
+        raise ReadError(f"{source}: array {info.filename[:-4]!r} holds Python objects (dtype {dtype}); "
+                        "only numeric arrays are read (object arrays would need unpickling, which is refused)")
+    nbytes = int(np.prod(shape, dtype=object)) * dtype.itemsize
+    if nbytes > info.file_size - header_len:
+        raise ReadError(f"{source}: array {info.filename[:-4]!r} declares shape {shape} ({nbytes} bytes) but its "
+                        f"member holds {info.file_size - header_len} bytes of data; corrupt archive")
+    return tuple(shape), dtype
+
+
+def _particle_count(headers, source):
+    if "positions" in headers:
+        shape = headers["positions"][0]
+        return shape[0] if len(shape) >= 1 else None
+    if "x" in headers:
+        shape = headers["x"][0]
+        return shape[0] if len(shape) == 1 else None
+    return None
+
+
+def _load(archive, info, header, key, source):
+    try:
+        with archive.open(info) as fp:
+            return np.lib.format.read_array(fp, allow_pickle=False)
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error) as e:
+        raise ReadError(f"{source}: array {key!r} cannot be read ({e})") from None
 
 
 def _snapshot(a: dict, source: str) -> Snapshot:
