@@ -32,8 +32,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app = FastAPI(title="fem-strain service", version=fem_strain.__version__, description=DESCRIPTION)
     app.state.settings = settings
     app.state.slots = JobSlots(settings.max_jobs, settings.retry_after_s)
+    app.state.uploads = JobSlots(settings.max_uploads, settings.retry_after_s, "uploads in progress", "max_uploads")
     app.state.limiter = anyio.CapacityLimiter(settings.max_jobs)
-    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes)
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes, idle_s=settings.upload_idle_s,
+                       min_bytes_per_s=settings.upload_min_bytes_per_s)
     install_error_handlers(app)
     app.include_router(strain.build_router())
     app.include_router(meta.router)

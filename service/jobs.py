@@ -1,9 +1,13 @@
 """The work of one request, run in a worker thread (never on the event loop).
 
 Everything here is synchronous and CPU-bound: parse the two uploads with the
-library's readers, check the particle limit, ``compute_strain``, and encode the
-response with the library's writers (``StrainResult.to_bytes``, ``plot_field``)
-or :mod:`service.encode` for JSON. Uploads stay in memory: nothing from a
+library's readers (under ``ReadLimits`` built from the settings for this request),
+check the job's memory budget from the particle count and the options
+(``fem_strain.methods.budget``) before anything big is allocated,
+``compute_strain``, and encode the response with the library's writers
+(``StrainResult.to_bytes``, ``plot_field``) or :mod:`service.encode` for JSON.
+Between these stages the job looks at its :class:`JobControl`: a client that went
+away or a job past ``FEM_STRAIN_MAX_JOB_S`` stops there and frees its slot. Uploads stay in memory: nothing from a
 request ever becomes a path on disk (the VTU reader's own temporary file is
 created and removed by the library).
 """
@@ -21,13 +25,15 @@ from dataclasses import dataclass
 import fem_strain  # noqa: E402
 import numba  # noqa: E402
 from fem_strain import InputError, ReadError  # noqa: E402
+from fem_strain.io import ReadLimitError  # noqa: E402
+from fem_strain.methods.budget import JobTooLarge, check_job  # noqa: E402
 from fem_strain.measures import DEFAULT_FIELDS, FIELDS, field_info  # noqa: E402
 
 from .config import Settings  # noqa: E402
 from .encode import finite_or_null, result_json  # noqa: E402
 from .errors import ServiceError, from_library  # noqa: E402
 
-__all__ = ["Upload", "StrainJob", "run_strain", "run_plot", "OUTPUT_TYPES"]
+__all__ = ["Upload", "StrainJob", "JobControl", "JobStopped", "run_strain", "run_plot", "OUTPUT_TYPES"]
 
 #: output name -> (media type, file suffix)
 OUTPUT_TYPES = {
@@ -69,6 +75,46 @@ class StrainJob:
     started: float  # time.perf_counter() when the request arrived
 
 
+class JobStopped(Exception):
+    """The job was stopped between two stages (``reason``: "disconnect" or "timeout")."""
+
+    def __init__(self, reason: str, stage: str):
+        super().__init__(f"{reason} before {stage}")
+        self.reason = reason
+        self.stage = stage
+
+
+class JobControl:
+    """Shared between the request's event-loop side and its worker thread.
+
+    The event loop calls :meth:`stop` (client disconnected, or the wall-clock
+    limit passed); the worker calls :meth:`check` between stages and stops
+    there. ``deadline`` is a ``time.monotonic()`` value."""
+
+    def __init__(self, deadline: float):
+        self.deadline = deadline
+        self._reason = None
+        self._event = threading.Event()
+        self.stage = "queued"
+
+    def stop(self, reason: str) -> None:
+        if self._reason is None:
+            self._reason = reason
+        self._event.set()
+
+    @property
+    def stopped(self) -> bool:
+        return self._event.is_set()
+
+    def check(self, stage: str) -> None:
+        """Raise JobStopped if the job must not go on to ``stage``."""
+        self.stage = stage
+        if not self._event.is_set() and time.monotonic() > self.deadline:
+            self.stop("timeout")
+        if self._event.is_set():
+            raise JobStopped(self._reason, stage)
+
+
 class _NamedBytes(io.BytesIO):
     """In-memory upload whose ``name`` is what the library's error messages call it."""
 
@@ -79,19 +125,50 @@ class _NamedBytes(io.BytesIO):
 
 def _read(up: Upload, settings: Settings):
     try:
-        snap = fem_strain.read_snapshot(_NamedBytes(up.data, up.source), format=up.format, frame=up.frame)
+        snap = fem_strain.read_snapshot(_NamedBytes(up.data, up.source), format=up.format, frame=up.frame,
+                                        limits=settings.read_limits())
+    except ReadLimitError as e:
+        raise _limit_error(e, up, settings) from None
     except ReadError as e:
         raise ServiceError(422, "unreadable_file", str(e), {"file": up.field, "filename": up.filename}) from None
     except InputError as e:
         raise ServiceError(422, "unreadable_file", f"{up.source}: {e}", {"file": up.field, "filename": up.filename}) from None
-    if snap.n_particles > settings.max_particles:
-        raise ServiceError(
-            413, "too_many_particles",
-            f"{up.source} has {snap.n_particles} particles; this server accepts at most "
-            f"{settings.max_particles} per file (FEM_STRAIN_MAX_PARTICLES)",
-            {"file": up.field, "n_particles": snap.n_particles, "limit": settings.max_particles},
-        )
     return snap
+
+
+_LIMIT_SETTINGS = {"max_particles": ("too_many_particles", "FEM_STRAIN_MAX_PARTICLES"),
+                   "max_decompressed_bytes": ("payload_too_large", "FEM_STRAIN_MAX_UPLOAD_MB / FEM_STRAIN_MAX_JOB_MB"),
+                   "max_line_bytes": ("payload_too_large", None),
+                   "max_npz_members": ("payload_too_large", None)}
+
+
+def _limit_error(e: ReadLimitError, up: Upload, settings: Settings) -> ServiceError:
+    code, var = _LIMIT_SETTINGS.get(e.limit, ("payload_too_large", None))
+    message = str(e)
+    if e.limit == "max_particles":
+        message = (f"{message}; this server accepts at most {settings.max_particles} per file "
+                   "(FEM_STRAIN_MAX_PARTICLES)")
+    elif var:
+        message = f"{message}; set on this server by {var}"
+    return ServiceError(413, code, message, {"file": up.field, "filename": up.filename, "limit": e.maximum,
+                                             "limit_name": e.limit})
+
+
+def _check_budget(job: StrainJob, settings: Settings, ref) -> None:
+    """413 job_too_large before anything is allocated when the options would cost more than the budget."""
+    # the uploads are already in memory and count against the job
+    held = len(job.reference.data) + len(job.current.data)
+    try:
+        check_job(job.method, ref.positions, max_bytes=max(settings.max_job_bytes - held, 0),
+                  max_pairs=settings.max_pairs, **job.options)
+    except JobTooLarge as e:
+        var = "FEM_STRAIN_MAX_JOB_MB" if e.kind == "bytes" else "FEM_STRAIN_MAX_JOB_S"
+        raise ServiceError(413, "job_too_large", f"{e} (this server's budget per job: {var})",
+                           {"option": e.option, "needed": e.needed, "limit": e.limit, "unit": e.kind}) from None
+    except InputError as e:
+        raise from_library(e) from None
+    except (ValueError, OverflowError, ZeroDivisionError, FloatingPointError) as e:
+        raise _numeric_failure(job, e) from None
 
 
 def _numba_is_threadsafe() -> bool:
@@ -102,9 +179,15 @@ def _numba_is_threadsafe() -> bool:
         return False
 
 
-def _compute(job: StrainJob, settings: Settings, fields):
+def _compute(job: StrainJob, settings: Settings, fields, control: JobControl | None = None):
+    control = control or JobControl(float("inf"))
+    control.check("reading the reference file")
     ref = _read(job.reference, settings)
+    control.check("reading the current file")
     cur = _read(job.current, settings)
+    control.check("checking the job budget")
+    _check_budget(job, settings, ref)
+    control.check("computing strain")
     try:
         if _numba_is_threadsafe():
             return fem_strain.compute_strain(ref, cur, job.method, fields, common_only=job.common_only,
@@ -123,11 +206,18 @@ def _compute(job: StrainJob, settings: Settings, fields):
         # have refused the value itself with an InputError
         log.warning("numeric failure in compute_strain (method %s, options %s)", job.method, job.options,
                     exc_info=True)
-        raise ServiceError(
-            422, "invalid_input",
-            f"the computation failed numerically with these inputs ({type(e).__name__}: {e}); "
-            f"check the magnitudes of the method options {sorted(job.options) or '(none given)'} and the coordinates",
-        ) from None
+        raise _numeric_failure(job, e) from None
+
+
+def _numeric_failure(job: StrainJob, e: Exception) -> ServiceError:
+    text = str(e)
+    if len(text) > 200:
+        text = text[:200] + "..."
+    return ServiceError(
+        422, "invalid_input",
+        f"the computation failed numerically with these inputs ({type(e).__name__}: {text}); "
+        f"check the magnitudes of the method options {sorted(job.options) or '(none given)'} and the coordinates",
+    )
 
 
 def _out_of_memory(e) -> ServiceError:
@@ -138,9 +228,11 @@ def _out_of_memory(e) -> ServiceError:
     )
 
 
-def run_strain(job: StrainJob, settings: Settings) -> tuple[bytes, str, str, int]:
+def run_strain(job: StrainJob, settings: Settings, control: JobControl | None = None) -> tuple[bytes, str, str, int]:
     """-> (body, media type, download file name, n_particles)."""
-    result = _compute(job, settings, job.fields)
+    result = _compute(job, settings, job.fields, control)
+    if control is not None:
+        control.check("encoding the response")
     media, suffix = OUTPUT_TYPES[job.output]
     try:
         if job.output == "json":
@@ -156,7 +248,8 @@ def _scalar_defaults(method: str) -> list[str]:
     return [f for f in DEFAULT_FIELDS if f in FIELDS and FIELDS[f].kind == "scalar"]
 
 
-def run_plot(job: StrainJob, settings: Settings, field: str, configuration: str) -> tuple[bytes, str, str, int]:
+def run_plot(job: StrainJob, settings: Settings, field: str, configuration: str,
+             control: JobControl | None = None) -> tuple[bytes, str, str, int]:
     """A PNG of ``field`` on the deformed (or reference) configuration, or JSON with it base64-encoded
     and the summary statistics of ``job.fields`` (default: the plotted field and the scalar defaults)."""
     from fem_strain.plot import plot_field
@@ -172,7 +265,9 @@ def run_plot(job: StrainJob, settings: Settings, field: str, configuration: str)
         names = [field] + [f for f in _scalar_defaults(job.method) if f != field]
     else:
         names = [field] + [f.strip() for f in job.fields.split(",") if f.strip() and f.strip() != field]
-    result = _compute(job, settings, tuple(names))
+    result = _compute(job, settings, tuple(names), control)
+    if control is not None:
+        control.check("drawing the plot")
     buf = io.BytesIO()
     try:
         plot_field(result, field, buf, configuration=configuration)

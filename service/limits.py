@@ -1,4 +1,4 @@
-"""Request-size limit (ASGI middleware) and the bounded pool of job slots.
+"""Upload guard (ASGI middleware: size, idle timeout, minimum rate) and the bounded pools of slots.
 
 The size limit is enforced twice, both before the body is in memory:
 
@@ -7,14 +7,25 @@ The size limit is enforced twice, both before the body is in memory:
 * a missing or lying ``Content-Length`` (chunked uploads) is caught by counting
   the bytes as they are received: the request is aborted with ``413`` as soon
   as the count passes the limit, so at most one chunk beyond it is ever held.
+
+While the body is arriving, every ``receive`` waits at most ``idle_s`` for the
+next piece, and after that grace period the mean rate must stay above
+``min_bytes_per_s``: a client trickling a byte every few seconds is cut off
+with ``408`` instead of holding its upload slot for the whole upload timeout.
+Two pools bound the work: *upload* slots (requests receiving their body) and
+*job* slots (computations); a job slot is taken only once the upload is
+complete, so slow clients can never starve the computations.
 """
 from __future__ import annotations
 
+import time
 from contextlib import contextmanager
+
+import anyio
 
 from .errors import ServiceError, send_error
 
-__all__ = ["BodyLimitMiddleware", "BodyTooLarge", "JobSlots"]
+__all__ = ["BodyLimitMiddleware", "BodyTooLarge", "UploadTooSlow", "JobSlots"]
 
 
 def _too_large(limit: int) -> tuple[str, dict]:
@@ -31,12 +42,20 @@ class BodyTooLarge(ServiceError):
         super().__init__(413, "payload_too_large", msg, detail, headers={"Connection": "close"})
 
 
-class BodyLimitMiddleware:
-    """Pure ASGI middleware: refuse request bodies larger than ``max_bytes`` (413)."""
+class UploadTooSlow(ServiceError):
+    def __init__(self, message: str, detail: dict):
+        super().__init__(408, "upload_timeout", message, detail, headers={"Connection": "close"})
 
-    def __init__(self, app, max_bytes: int):
+
+class BodyLimitMiddleware:
+    """Pure ASGI middleware: refuse request bodies larger than ``max_bytes`` (413), and bodies that
+    stall for ``idle_s`` or arrive slower than ``min_bytes_per_s`` after the first ``idle_s`` (408)."""
+
+    def __init__(self, app, max_bytes: int, idle_s: float | None = None, min_bytes_per_s: int | None = None):
         self.app = app
         self.max_bytes = int(max_bytes)
+        self.idle_s = idle_s
+        self.min_rate = min_bytes_per_s
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
@@ -56,14 +75,31 @@ class BodyLimitMiddleware:
                     return
         received = 0
         started = False
+        body_done = False
+        t0 = time.monotonic()
+        idle, min_rate = self.idle_s, self.min_rate
 
         async def counting_receive():
-            nonlocal received
-            message = await receive()
+            nonlocal received, body_done
+            if body_done or idle is None:
+                message = await receive()  # after the body: only the disconnect is left to wait for
+            else:
+                with anyio.move_on_after(idle) as scope:
+                    message = await receive()
+                if scope.cancelled_caught:
+                    raise UploadTooSlow(f"no upload data for {idle:g} s after {received} bytes "
+                                        "(FEM_STRAIN_UPLOAD_IDLE_S)", {"idle_s": idle, "received_bytes": received})
             if message["type"] == "http.request":
                 received += len(message.get("body", b""))
                 if received > limit:
                     raise BodyTooLarge(limit)
+                body_done = not message.get("more_body", False)
+                elapsed = time.monotonic() - t0
+                if not body_done and min_rate and elapsed > idle and received < min_rate * elapsed:
+                    raise UploadTooSlow(
+                        f"upload too slow: {received} bytes in {elapsed:.0f} s, below the minimum of "
+                        f"{min_rate / 1024:g} KiB/s (FEM_STRAIN_UPLOAD_MIN_KBS)",
+                        {"received_bytes": received, "elapsed_s": round(elapsed, 3), "min_bytes_per_s": min_rate})
             return message
 
         async def tracking_send(message):
@@ -74,34 +110,44 @@ class BodyLimitMiddleware:
 
         try:
             await self.app(scope, counting_receive, tracking_send)
-        except BodyTooLarge as e:  # raised while a route was still reading the body
+        except (BodyTooLarge, UploadTooSlow) as e:  # raised while a route was still reading the body
             if started:
                 raise
             await send_error(send, e.status, e.code, e.message, e.detail)  # (send_error closes too)
 
 
 class JobSlots:
-    """At most ``n`` jobs at once; used only from the event loop thread (no lock needed)."""
+    """At most ``n`` holders at once (jobs, or uploads being received); used only from the event loop
+    thread (no lock needed). ``what`` and ``setting`` name the pool in the 503 message."""
 
-    def __init__(self, n: int, retry_after_s: int):
+    def __init__(self, n: int, retry_after_s: int, what: str = "strain job(s)", setting: str = "max_jobs"):
         self.n = int(n)
         self.retry_after_s = int(retry_after_s)
+        self.what = what
+        self.setting = setting
         self.running = 0
         self.rejected = 0
 
-    @contextmanager
-    def slot(self):
-        """Hold a slot for the duration of the block, or raise 503 with ``Retry-After``."""
+    def acquire(self) -> None:
+        """Take a slot, or raise 503 with ``Retry-After``; pair with :meth:`release`."""
         if self.running >= self.n:
             self.rejected += 1
             raise ServiceError(
                 503, "busy",
-                f"the server is running its maximum of {self.n} strain job(s); retry in {self.retry_after_s} s",
-                {"max_jobs": self.n, "retry_after_s": self.retry_after_s},
+                f"the server is running its maximum of {self.n} {self.what}; retry in {self.retry_after_s} s",
+                {self.setting: self.n, "retry_after_s": self.retry_after_s},
                 headers={"Retry-After": str(self.retry_after_s)},
             )
         self.running += 1
+
+    def release(self) -> None:
+        self.running -= 1
+
+    @contextmanager
+    def slot(self):
+        """Hold a slot for the duration of the block, or raise 503 with ``Retry-After``."""
+        self.acquire()
         try:
             yield
         finally:
-            self.running -= 1
+            self.release()

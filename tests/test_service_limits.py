@@ -113,7 +113,9 @@ def test_too_many_particles_is_413_with_the_limit(small_app):
     r = c.post("/v1/strain", files={"reference": ("r.csv", text), "current": ("c.csv", text)})
     assert r.status_code == 413, r.text
     e = r.json()["error"]
-    assert e["code"] == "too_many_particles" and "150" in e["message"] and "at most 100" in e["message"]
+    # the reader stops after row 101: the message says so instead of counting all 150
+    assert e["code"] == "too_many_particles" and "more than the limit of 100 particles" in e["message"], e
+    assert "at most 100" in e["message"] and "FEM_STRAIN_MAX_PARTICLES" in e["message"]
     assert e["detail"]["limit"] == 100
 
 

@@ -110,7 +110,7 @@ def _read_rows(lr: LineReader, limits: ReadLimits, header_line: int) -> bytes:
             return b"".join(pieces)
         # blank and comment lines are not particles: count only the real rows before refusing
         rows += sum(1 for raw in piece.split(b"\n") if raw.strip() and not raw.lstrip().startswith(b"#"))
-        check_particles(rows, limits, lr.source, f", lines {header_line + 1}-{lr.lineno}")
+        check_particles(rows, limits, lr.source, f", lines {header_line + 1}-{lr.lineno}", at_least=True)
 
 
 def _parse_meta(line: bytes, meta: dict, lr: LineReader) -> None:

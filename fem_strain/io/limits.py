@@ -67,8 +67,12 @@ class ReadLimitError(ReadError):
         self.value = value
 
 
-def check_particles(n: int, limits: ReadLimits, source: str, where: str = "") -> None:
-    """ReadLimitError when ``n`` particles are more than ``limits.max_particles``."""
+def check_particles(n: int, limits: ReadLimits, source: str, where: str = "", at_least: bool = False) -> None:
+    """ReadLimitError when ``n`` particles (``at_least``: counted so far) are more than ``limits.max_particles``."""
     if limits.max_particles is not None and n > limits.max_particles:
-        raise ReadLimitError(f"{source}{where}: {n} particles, more than the limit of {limits.max_particles} "
-                             "(ReadLimits.max_particles)", "max_particles", limits.max_particles, n)
+        if at_least:
+            text = (f"more than the limit of {limits.max_particles} particles (ReadLimits.max_particles); "
+                    "reading stopped there")
+        else:
+            text = f"{n} particles, more than the limit of {limits.max_particles} (ReadLimits.max_particles)"
+        raise ReadLimitError(f"{source}{where}: {text}", "max_particles", limits.max_particles, n)

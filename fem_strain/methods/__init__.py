@@ -25,7 +25,12 @@ import numpy as np
 
 from ..errors import InputError
 
-__all__ = ["Option", "MethodOutput", "get_method", "method_names", "validate_options", "describe_methods"]
+__all__ = ["Option", "MethodOutput", "get_method", "method_names", "validate_options", "describe_methods",
+           "MAX_INT_OPTION"]
+
+#: Largest magnitude of an integer option (counts: neighbours, grid nodes per axis). Far above any useful
+#: value, far below int64, so that no kernel ever sees a number it cannot type (numba TypingError).
+MAX_INT_OPTION = 2**31 - 1
 
 _MODULES = {"fem": "fem_strain.methods.fem", "fd": "fem_strain.methods.fd", "lsq": "fem_strain.methods.lsq"}
 
@@ -65,6 +70,7 @@ class Option:
                 if isinstance(value, bool):
                     raise ValueError
                 value = int(value)
+                _check_int_range(value, self.name, method)
             elif self.type is float:
                 if isinstance(value, bool):
                     raise ValueError
@@ -76,11 +82,15 @@ class Option:
                     value = tuple(int(v) for v in value.replace("x", ",").split(",") if v.strip())
                 else:
                     value = tuple(int(v) for v in value)
+                for v in value:
+                    _check_int_range(v, self.name, method)
             else:
                 value = self.type(value)
-        except (TypeError, ValueError):
+        except InputError:
+            raise
+        except (TypeError, ValueError, OverflowError):
             raise InputError(
-                f"option {self.name!r} of method {method!r} must be a finite {self.type.__name__}, got {value!r}"
+                f"option {self.name!r} of method {method!r} must be a finite {self.type.__name__}, got {_short(value)}"
             ) from None
         if self.choices is not None and value not in self.choices:
             raise InputError(
@@ -91,6 +101,17 @@ class Option:
             if msg:
                 raise InputError(f"option {self.name!r} of method {method!r}: {msg}; got {value!r}")
         return value
+
+
+def _short(value) -> str:
+    text = repr(value)
+    return text if len(text) <= 80 else text[:60] + f"... ({len(text)} characters)"
+
+
+def _check_int_range(value: int, name: str, method: str) -> None:
+    if not -MAX_INT_OPTION <= value <= MAX_INT_OPTION:
+        raise InputError(f"option {name!r} of method {method!r} must be an integer between {-MAX_INT_OPTION} and "
+                         f"{MAX_INT_OPTION}; got {_short(value)}")
 
 
 def positive(v):

@@ -1,26 +1,35 @@
 """POST /v1/strain and POST /v1/strain/plot: multipart uploads in, strain fields out.
 
 The body is parsed here (not by FastAPI's ``File``/``Form`` parameters) so
-that a job slot is taken *before* the upload is read (a full server answers
-503 at once instead of buffering more uploads), and so that every form field
-that is not one of ours is handed to the library as a method option (an
+that the request holds an *upload* slot while its body arrives (a server with
+all upload slots taken answers 503 at once) and a *job* slot only once the
+upload is complete (slow clients never hold compute), and so that every form
+field that is not one of ours is handed to the library as a method option (an
 unknown option is the library's 422, with the list of valid ones).
+
+While its job runs in a worker thread, the request watches its connection:
+a client that goes away, or a job past ``FEM_STRAIN_MAX_JOB_S``, stops the job
+at its next stage (see :class:`service.jobs.JobControl`); the slot is freed when
+the worker returns. A disconnect is one ``info`` log line, not an error.
 """
 from __future__ import annotations
 
+import asyncio
+import logging
 import time
 
 import anyio
 from fastapi import APIRouter, Request, Response
 from starlette.datastructures import FormData, UploadFile
 from starlette.formparsers import MultiPartException, MultiPartParser
+from starlette.requests import ClientDisconnect
 
 import fem_strain
 from fem_strain import InputError
 from fem_strain.io import format_for
 
 from ..errors import ServiceError
-from ..jobs import OUTPUT_TYPES, PLOT_TYPES, StrainJob, Upload, run_plot, run_strain
+from ..jobs import OUTPUT_TYPES, PLOT_TYPES, JobControl, JobStopped, StrainJob, Upload, run_plot, run_strain
 from ..schemas import ErrorResponse, PlotResponse, StrainResponse
 
 __all__ = ["build_router"]
@@ -29,6 +38,9 @@ COMMON_FIELDS = ("reference", "current", "method", "fields", "format", "referenc
                  "reference_frame", "current_frame", "output", "common_only")
 PLOT_FIELDS = ("field", "configuration")
 _NONE = ("", "none", "null")
+log = logging.getLogger(__name__)
+#: status logged for a request whose client went away (nginx's "client closed request"; never sent)
+CLIENT_CLOSED = 499
 _MAX_FORM_FIELDS = 64
 _MAX_TEXT_FIELD = 64 * 1024
 
@@ -147,6 +159,8 @@ async def _parse(request: Request, reserved: tuple[str, ...], output_choices: di
     try:
         with anyio.fail_after(timeout):
             form = await _read_form(request)
+    except ClientDisconnect:
+        raise _ClientGone("during the upload") from None
     except TimeoutError:
         raise ServiceError(408, "upload_timeout",
                            f"the upload was not received within {timeout:g} s (FEM_STRAIN_UPLOAD_TIMEOUT_S)",
@@ -174,6 +188,81 @@ async def _parse(request: Request, reserved: tuple[str, ...], output_choices: di
         await form.close()  # spooled upload buffers are released even when parsing fails
     job = StrainJob(reference, current, method, fields, options, common_only, output, started)
     return job, extra
+
+
+class _ClientGone(Exception):
+    def __init__(self, when: str):
+        super().__init__(when)
+        self.when = when
+
+
+def _client_gone(request: Request, when: str) -> Response:
+    client = request.client
+    log.info("client %s disconnected %s of %s %s; job stopped", f"{client.host}:{client.port}" if client else "?",
+             when, request.method, request.url.path)
+    return Response(status_code=CLIENT_CLOSED)
+
+
+async def _wait_disconnect(request: Request) -> None:
+    """Return when the client disconnects (the body has been read: only ``http.disconnect`` is left)."""
+    while True:
+        message = await request.receive()
+        if message["type"] == "http.disconnect":
+            return
+
+
+def _retrieve(task: asyncio.Task) -> None:
+    if not task.cancelled():
+        task.exception()  # an abandoned job's JobStopped: retrieved, so asyncio does not log it
+
+
+async def _run_job(request: Request, fn, *args) -> Response | tuple:
+    """Run ``fn(*args, control)`` in a worker thread under a job slot, watching the client and the clock.
+
+    Returns ``fn``'s result, or the Response for a client that went away; a job past the wall-clock
+    limit is answered with 413 ``job_timeout`` at once (its worker stops at its next stage)."""
+    state = request.app.state
+    settings = state.settings
+    state.slots.acquire()  # 503 if full: the upload is complete, nothing else is waiting on this slot
+    control = JobControl(time.monotonic() + settings.max_job_s)
+
+    async def work():
+        try:
+            return await anyio.to_thread.run_sync(fn, *args, control, limiter=state.limiter)
+        finally:
+            state.slots.release()  # when the worker returns, not before: its memory is still in use until then
+
+    task = asyncio.ensure_future(work())
+    watcher = asyncio.ensure_future(_wait_disconnect(request))
+    try:
+        done, _ = await asyncio.wait({task, watcher}, timeout=settings.max_job_s,
+                                     return_when=asyncio.FIRST_COMPLETED)
+    except asyncio.CancelledError:  # the server is shutting down or the connection task was cancelled
+        control.stop("disconnect")
+        task.add_done_callback(_retrieve)
+        raise
+    finally:
+        watcher.cancel()
+    if task in done:
+        try:
+            return task.result()
+        except JobStopped as e:
+            if e.reason == "disconnect":
+                return _client_gone(request, f"before {e.stage}")
+            raise _job_timeout(settings, e.stage) from None
+    task.add_done_callback(_retrieve)
+    if watcher in done and not watcher.cancelled():
+        control.stop("disconnect")
+        return _client_gone(request, f"while {control.stage}")
+    control.stop("timeout")
+    raise _job_timeout(settings, control.stage)
+
+
+def _job_timeout(settings, stage: str) -> ServiceError:
+    return ServiceError(413, "job_timeout",
+                        f"the job ran longer than this server's limit of {settings.max_job_s:g} s per job "
+                        f"(FEM_STRAIN_MAX_JOB_S); it was stopped while {stage}. Use fewer particles, a coarser "
+                        "grid or smaller neighbourhoods", {"max_job_s": settings.max_job_s, "stage": stage})
 
 
 _SEND_CHUNK = 1 << 20
@@ -254,10 +343,15 @@ def build_router() -> APIRouter:
         or CSV (the library's writers). Every other form field is a method
         option (see GET /v1/methods)."""
         state = request.app.state
-        with state.slots.slot():
-            job, _ = await _parse(request, COMMON_FIELDS, OUTPUT_TYPES, "json")
-            body, media, fname, n = await anyio.to_thread.run_sync(run_strain, job, state.settings,
-                                                                   limiter=state.limiter)
+        try:
+            with state.uploads.slot():
+                job, _ = await _parse(request, COMMON_FIELDS, OUTPUT_TYPES, "json")
+        except _ClientGone as e:
+            return _client_gone(request, e.when)
+        out = await _run_job(request, run_strain, job, state.settings)
+        if isinstance(out, Response):
+            return out
+        body, media, fname, n = out
         return _response(body, media, fname, n, job.started)
 
     @router.post(
@@ -270,15 +364,20 @@ def build_router() -> APIRouter:
         """A PNG strain map of one scalar field on the deformed configuration (matplotlib), or with
         `output=json` that PNG base64-encoded plus summary statistics (used by the web page)."""
         state = request.app.state
-        with state.slots.slot():
-            job, extra = await _parse(request, COMMON_FIELDS + PLOT_FIELDS, PLOT_TYPES, "png")
-            field = str(extra.get("field") or "E12").strip()
-            configuration = str(extra.get("configuration") or "current").strip()
-            if configuration not in ("current", "reference"):
-                raise ServiceError(422, "invalid_input",
-                                   f"configuration must be 'current' or 'reference', got {configuration!r}")
-            body, media, fname, n = await anyio.to_thread.run_sync(run_plot, job, state.settings, field,
-                                                                   configuration, limiter=state.limiter)
+        try:
+            with state.uploads.slot():
+                job, extra = await _parse(request, COMMON_FIELDS + PLOT_FIELDS, PLOT_TYPES, "png")
+        except _ClientGone as e:
+            return _client_gone(request, e.when)
+        field = str(extra.get("field") or "E12").strip()
+        configuration = str(extra.get("configuration") or "current").strip()
+        if configuration not in ("current", "reference"):
+            raise ServiceError(422, "invalid_input",
+                               f"configuration must be 'current' or 'reference', got {configuration!r}")
+        out = await _run_job(request, run_plot, job, state.settings, field, configuration)
+        if isinstance(out, Response):
+            return out
+        body, media, fname, n = out
         return _response(body, media, fname, n, job.started)
 
     return router
