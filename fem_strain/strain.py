@@ -46,6 +46,22 @@ def _as_snapshot(obj, role):
     raise InputError(f"{role} must be a fem_strain.Snapshot or an (N, 2) array of positions, got {type(obj).__name__}")
 
 
+#: coordinates (m) whose squares and products stay far from float64 overflow and underflow
+_COORD_RANGE = (1e-100, 1e100)
+
+
+def _check_magnitudes(P: np.ndarray, role: str) -> None:
+    """InputError for clouds whose coordinates or extent would overflow (or underflow) the arithmetic."""
+    lo, hi = _COORD_RANGE
+    big = float(np.abs(P).max())
+    ext = float((P.max(axis=0) - P.min(axis=0)).max())
+    if big > hi or 0.0 < ext < lo:
+        raise InputError(
+            f"{role} positions span {ext:.3g} m with coordinates up to {big:.3g} m: outside the range "
+            f"{lo:g}..{hi:g} m that the methods compute without overflow; rescale the positions "
+            "(strain is dimensionless: the same deformation at a sensible scale gives the same fields)")
+
+
 def compute_strain(reference, current, method: str = "fem", fields=None, *, common_only: bool = False,
                    warn: bool = True, **options) -> StrainResult:
     """Finite strain of ``current`` relative to ``reference``.
@@ -78,6 +94,8 @@ def compute_strain(reference, current, method: str = "fem", fields=None, *, comm
         raise InputError(f"at least 3 paired particles are needed to compute strain, got {n}")
     X = np.ascontiguousarray(ref.positions[ri])
     x = np.ascontiguousarray(cur.positions[ci])
+    _check_magnitudes(X, "reference")
+    _check_magnitudes(x, "current")
     radius = None if ref.radius is None else np.ascontiguousarray(ref.radius[ri])
     timings["pairing"] = time.perf_counter() - t0
 

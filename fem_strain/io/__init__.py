@@ -41,7 +41,7 @@ import zlib
 from pathlib import Path
 
 from .._atomic import atomic_path
-from ..errors import InputError, ReadError
+from ..errors import InputError, ReadError, describe_exception
 from ..snapshot import Snapshot
 from .limits import DEFAULT_LIMITS, ReadLimitError, ReadLimits, check_particles
 
@@ -266,15 +266,9 @@ def _read_stream(spec, stream, source, frame, limits: ReadLimits) -> Snapshot:
     except MemoryError as e:
         raise ReadError(f"{source}: not enough memory to read (corrupt sizes?)") from e
     except Exception as e:  # never let a raw parser error escape for malformed input
-        raise ReadError(f"{source}: cannot read as {spec['name']} ({_describe(e)})") from e
+        raise ReadError(f"{source}: cannot read as {spec['name']} ({describe_exception(e)})") from e
     check_particles(snap.n_particles, limits, source)
     return snap
-
-
-def _describe(e: BaseException) -> str:
-    """``Type: message``, or just the type when the exception has no message (never ``ReadError: ``)."""
-    text = str(e).strip()
-    return f"{type(e).__name__}: {text}" if text else f"{type(e).__name__}, no further detail"
 
 
 def write_snapshot(snapshot: Snapshot, path, format: str | None = None) -> None:

@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError, ReadError
+from ..errors import InputError, ReadError, describe_exception
 from ..snapshot import Snapshot
 from ._text import AttrNames
 from .limits import DEFAULT_LIMITS, ReadLimitError, ReadLimits
@@ -85,7 +85,8 @@ def read(stream, source: str, frame: int = 0, *, limits: ReadLimits = DEFAULT_LI
         try:
             mesh = reader(tmp)
         except (Exception, SystemExit) as e:  # meshio raises many types on malformed input
-            raise ReadError(f"{source}: cannot read as {fmt.upper()} ({type(e).__name__}: {e})") from e
+            raise ReadError(f"{source}: cannot read as {fmt.upper()} ({describe_exception(e)}); "
+                            "not a VTK unstructured grid meshio can read") from e
     finally:
         with contextlib.suppress(OSError):
             os.unlink(tmp)

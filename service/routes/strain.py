@@ -125,8 +125,9 @@ async def _upload(form, name: str, explicit_format) -> Upload:
     try:
         fmt = format_for(filename, explicit_format)
     except InputError as e:
+        what = f"{name} file {filename!r}" if filename else f"{name} upload (sent without a file name)"
         raise ServiceError(415, "unsupported_format",
-                           f"{name} file {filename!r}: cannot tell its format ({e}); name the file with a known "
+                           f"{what}: cannot tell its format ({e}); name the file with a known "
                            f"extension or send the 'format' form field",
                            {"file": name, "filename": filename, "known_formats": _known_formats()}) from None
     frame = _parse_frame(form, f"{name}_frame")
