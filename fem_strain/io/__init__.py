@@ -34,7 +34,6 @@ ends in ``.gz``).
 from __future__ import annotations
 
 import gzip
-import inspect
 import io as _io
 import os
 import zlib
@@ -90,17 +89,9 @@ def register_format(name, extensions, reader, writer, description: str = "") -> 
         "name": name,
         "extensions": exts,
         "reader": reader,
-        "reader_takes_limits": reader is not None and _takes_limits(reader),
         "writer": writer,
         "description": description,
     }
-
-
-def _takes_limits(reader) -> bool:
-    try:
-        return "limits" in inspect.signature(reader).parameters
-    except (TypeError, ValueError):  # builtins without a signature
-        return False
 
 
 def formats() -> list[dict]:
@@ -185,8 +176,8 @@ class _GzipStream:
         self._gz.close()
 
 
-def read_snapshot(path_or_file, format: str | None = None, frame: int = 0, *,
-                  limits: ReadLimits | None = None) -> Snapshot:
+def read_snapshot(path_or_file, format: str | None = None, frame: int = 0, *, plane: str | None = None,
+                  columns=None, limits: ReadLimits | None = None) -> Snapshot:
     """Read one snapshot from a file path or a binary file-like object.
 
     Parameters
@@ -198,6 +189,15 @@ def read_snapshot(path_or_file, format: str | None = None, frame: int = 0, *,
         A name from :func:`formats`; default from the extension.
     frame : int
         Frame of a multi-frame file (0-based; negative counts from the end).
+    plane : {"xy", "xz", "yz"}, optional
+        Project 3D positions on this plane on purpose (recorded as ``Snapshot.plane``).
+        Without it, a file whose z coordinates vary by more than
+        ``fem_strain.snapshot.PLANAR_TOLERANCE`` (0.1) of the mean radius (or mean
+        spacing) is refused: it is 3D data, and flattening it silently gives wrong strain.
+    columns : dict or str, optional
+        Explicit column roles, ``{"x": "pos_x", "y": "pos_y", "radius": "RAD"}`` or
+        ``"x=pos_x,y=pos_y,radius=RAD"`` (roles: ``fem_strain.io._columns.ROLES``);
+        columns not mapped are recognised by their usual names, case-insensitively.
     limits : ReadLimits, optional
         Bounds on decompressed size, particles, line length and NPZ members
         (default ``ReadLimits()``: no particle limit, 64 GiB decompressed).
@@ -205,7 +205,7 @@ def read_snapshot(path_or_file, format: str | None = None, frame: int = 0, *,
     Raises
     ------
     InputError
-        Unknown format or extension.
+        Unknown format or extension; bad ``plane``/``columns``; 3D data without ``plane``.
     ReadError
         The file cannot be read; the message names the file, line and expectation.
     """
@@ -216,6 +216,7 @@ def read_snapshot(path_or_file, format: str | None = None, frame: int = 0, *,
             raise InputError(f"frame must be an integer, got {frame!r}") from None
     if abs(frame) > _MAX_FRAME_INDEX:
         raise InputError(f"frame {frame} is out of range (|frame| <= {_MAX_FRAME_INDEX})")
+    options = _read_options(plane, columns)
     if limits is None:
         limits = DEFAULT_LIMITS
     elif not isinstance(limits, ReadLimits):
@@ -231,7 +232,7 @@ def read_snapshot(path_or_file, format: str | None = None, frame: int = 0, *,
         except OSError as e:
             raise ReadError(f"{source}: cannot open ({e.strerror or e})") from e
         with fh:
-            return _read_stream(spec, fh, source, frame, limits)
+            return _read_stream(spec, fh, source, frame, options, limits)
     if not hasattr(path_or_file, "read"):
         raise InputError(f"expected a path or a binary file object, got {type(path_or_file).__name__}")
     fname = getattr(path_or_file, "name", None)
@@ -243,10 +244,57 @@ def read_snapshot(path_or_file, format: str | None = None, frame: int = 0, *,
     spec = _FORMATS[name]
     if spec["reader"] is None:
         raise InputError(f"format {name!r} cannot be read")
-    return _read_stream(spec, path_or_file, source, frame, limits)
+    return _read_stream(spec, path_or_file, source, frame, options, limits)
 
 
-def _read_stream(spec, stream, source, frame, limits: ReadLimits) -> Snapshot:
+def _read_options(plane, columns) -> dict:
+    from ._columns import check_columns_option
+
+    if plane is not None and plane not in Snapshot.PLANES:
+        raise InputError(f"plane: expected one of {', '.join(Snapshot.PLANES)} or None, got {plane!r}")
+    options = {}
+    if plane is not None:
+        options["plane"] = plane
+    columns = check_columns_option(columns)
+    if columns:
+        options["columns"] = columns
+    return options
+
+
+def _accepts(reader, name: str) -> bool:
+    import inspect
+
+    try:
+        params = inspect.signature(reader).parameters
+    except (TypeError, ValueError):
+        return False
+    return name in params or any(p.kind is p.VAR_KEYWORD for p in params.values())
+
+
+def _read_stream(spec, stream, source, frame, options=None, limits: ReadLimits = DEFAULT_LIMITS) -> Snapshot:
+    options = dict(options or {})
+    reader = spec["reader"]
+    if "columns" in options and not _accepts(reader, "columns"):
+        raise InputError(f"format {spec['name']!r} has no column names to map: columns= applies to text tables "
+                         "and dumps")
+    project = None
+    if "plane" in options and not _accepts(reader, "plane"):
+        project = options.pop("plane")  # generic projection of the z attribute below
+    if _accepts(reader, "limits"):
+        options["limits"] = limits
+    snap = _call_reader(spec, stream, source, frame, options, limits)
+    if project is not None:
+        from ._columns import project_snapshot
+
+        snap = project_snapshot(snap, project, source)
+    from ..snapshot import check_planar
+
+    check_planar(snap, source)
+    check_particles(snap.n_particles, limits, source)  # (readers that take limits stop before this)
+    return snap
+
+
+def _call_reader(spec, stream, source, frame, options, limits: ReadLimits) -> Snapshot:
     try:
         probe = stream.read(0)
     except Exception as e:  # closed file and friends
@@ -255,10 +303,7 @@ def _read_stream(spec, stream, source, frame, limits: ReadLimits) -> Snapshot:
         raise InputError(f"{source}: expected a binary file object (open it with 'rb'), got a text stream")
     stream = _maybe_gunzip(stream, source, limits)
     try:
-        if spec["reader_takes_limits"]:
-            snap = spec["reader"](stream, source, frame, limits=limits)
-        else:
-            snap = spec["reader"](stream, source, frame)
+        return spec["reader"](stream, source, frame, **options)
     except ReadError:
         raise
     except InputError as e:  # a Snapshot validation error on file data: say which file
@@ -267,8 +312,6 @@ def _read_stream(spec, stream, source, frame, limits: ReadLimits) -> Snapshot:
         raise ReadError(f"{source}: not enough memory to read (corrupt sizes?)") from e
     except Exception as e:  # never let a raw parser error escape for malformed input
         raise ReadError(f"{source}: cannot read as {spec['name']} ({describe_exception(e)})") from e
-    check_particles(snap.n_particles, limits, source)
-    return snap
 
 
 def write_snapshot(snapshot: Snapshot, path, format: str | None = None) -> None:

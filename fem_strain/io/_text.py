@@ -205,9 +205,9 @@ class LineReader:
                     break
                 self._buf, self._pos = data, 0
             buf, pos = self._buf, self._pos
-            c = buf.count(b"\n", pos)
-            if c >= need:
-                end = _nth_newline(buf, pos, need) + 1
+            i, c = _nth_newline(buf, pos, need)
+            if i >= 0:
+                end = i + 1
                 pieces.append(buf[pos:end])
                 self._pos = end
                 need = 0
@@ -223,15 +223,29 @@ class LineReader:
         return block, got
 
 
-def _nth_newline(buf: bytes, pos: int, k: int) -> int:
-    """Index of the k-th (1-based) newline in ``buf`` at or after ``pos``."""
+def _nth_newline(buf: bytes, pos: int, k: int) -> tuple[int, int]:
+    """(index of the k-th (1-based) newline at or after ``pos``, k) or (-1, newlines after ``pos``).
+
+    Scans only as far as needed (windows growing 4x from about 64 bytes per
+    line): reading many small frames or pieces from one large chunk stays
+    linear in the bytes consumed instead of rescanning the chunk's remainder."""
     if k <= 32:
         i = pos - 1
-        for _ in range(k):
+        for found in range(k):
             i = buf.find(b"\n", i + 1)
-        return i
-    arr = np.frombuffer(buf, dtype=np.uint8, offset=pos)
-    return pos + int(np.flatnonzero(arr == 10)[k - 1])
+            if i < 0:
+                return -1, found
+        return i, k
+    span = max(64 * k, 1 << 16)
+    while True:
+        end = min(len(buf), pos + span)
+        c = buf.count(b"\n", pos, end)
+        if c >= k:
+            arr = np.frombuffer(buf, dtype=np.uint8, count=end - pos, offset=pos)
+            return pos + int(np.flatnonzero(arr == 10)[k - 1]), k
+        if end == len(buf):
+            return -1, c
+        span *= 4
 
 
 def parse_block(block: bytes, nrows: int, ncols: int, reader: LineReader, first_line: int,

@@ -6,8 +6,9 @@ naming the columns, then one row per particle. Column names are case-insensitive
 and ``radius`` are optional, every other column becomes a numeric attribute
 (names sanitised to identifiers). Values must be numbers; blank lines are ignored.
 
-Our writer also stores step, time and box in one comment line
-``# fem_strain: step=... time=... box=xlo xhi ylo yhi``, read back when present.
+Our writer also stores step, time, box, periodic axes, tilt and plane in one comment line
+``# fem_strain: step=... time=... box=xlo xhi ylo yhi periodic=xy tilt=... plane=xy``,
+read back when present.
 """
 from __future__ import annotations
 
@@ -25,6 +26,7 @@ NAME = "csv"
 EXTENSIONS = [".csv", ".csv.gz"]
 DESCRIPTION = "CSV table with header row: id,x,y[,radius,...] in any order; other numeric columns as attributes"
 
+_NOT_A_ROW = re.compile(rb"^[ \t\r]*(?:#|$)", re.MULTILINE)
 _META = re.compile(rb"^#\s*fem_strain:(.*)$")
 
 
@@ -103,14 +105,18 @@ def _read_rows(lr: LineReader, limits: ReadLimits, header_line: int) -> bytes:
         return lr.read_lines(1 << 62)[0]
     pieces, rows = [], 0
     while True:
-        want = limits.max_particles + 1 - rows
+        want = max(limits.max_particles + 1 - rows, 1 << 16)
         piece, got = lr.read_lines(want)
         pieces.append(piece)
         if got < want:  # end of file
             return b"".join(pieces)
-        # blank and comment lines are not particles: count only the real rows before refusing
-        rows += sum(1 for raw in piece.split(b"\n") if raw.strip() and not raw.lstrip().startswith(b"#"))
-        check_particles(rows, limits, lr.source, f", lines {header_line + 1}-{lr.lineno}", at_least=True)
+        # blank and comment lines are not particles: a quick upper bound of the rows first, the exact
+        # count (indented comments, whitespace-only lines) only when it would refuse
+        rows += got - piece.count(b"\n#") - piece.count(b"\n\n") - piece.startswith((b"#", b"\n"))
+        if rows > limits.max_particles:
+            rows = sum(len(p.splitlines()) - len(_NOT_A_ROW.findall(p, 0, len(p) - p.endswith(b"\n")))
+                       for p in pieces)
+            check_particles(rows, limits, lr.source, f", lines {header_line + 1}-{lr.lineno}", at_least=True)
 
 
 def _parse_meta(line: bytes, meta: dict, lr: LineReader) -> None:
@@ -127,6 +133,15 @@ def _parse_meta(line: bytes, meta: dict, lr: LineReader) -> None:
         if mm:
             v = [float(t) for t in mm.groups()]
             meta["box"] = [[v[0], v[1]], [v[2], v[3]]]
+        mm = re.search(r"periodic=(\S+)", text)
+        if mm:
+            meta["periodic"] = ("x" in mm.group(1), "y" in mm.group(1))
+        mm = re.search(r"tilt=(\S+)", text)
+        if mm:
+            meta["tilt"] = float(mm.group(1))
+        mm = re.search(r"plane=(\S+)", text)
+        if mm:
+            meta["plane"] = mm.group(1)
     except (UnicodeDecodeError, ValueError) as e:
         raise lr.error(f"malformed fem_strain metadata comment {show(line)}") from e
 
@@ -149,6 +164,12 @@ def write(snapshot: Snapshot, path) -> None:
     if snapshot.box is not None:
         b = snapshot.box.tolist()
         meta.append(f"box={b[0][0]!r} {b[0][1]!r} {b[1][0]!r} {b[1][1]!r}")
+    if any(snapshot.periodic):
+        meta.append("periodic=" + "".join(a for a, p in zip("xy", snapshot.periodic) if p))
+    if snapshot.tilt != 0.0:
+        meta.append(f"tilt={snapshot.tilt!r}")
+    if snapshot.plane is not None:
+        meta.append(f"plane={snapshot.plane}")
     with open_write(path) as fh:
         if meta:
             fh.write(("# fem_strain: " + " ".join(meta) + "\n").encode("ascii"))
