@@ -57,6 +57,8 @@ class Upload:
     data: bytes
     format: str
     frame: int = 0
+    columns: dict | None = None  # column roles (``columns=`` of read_snapshot)
+    plane: str | None = None  # projection of 3D data (``plane=`` of read_snapshot)
 
     @property
     def source(self) -> str:
@@ -126,7 +128,7 @@ class _NamedBytes(io.BytesIO):
 def _read(up: Upload, settings: Settings):
     try:
         snap = fem_strain.read_snapshot(_NamedBytes(up.data, up.source), format=up.format, frame=up.frame,
-                                        limits=settings.read_limits())
+                                        columns=up.columns, plane=up.plane, limits=settings.read_limits())
     except ReadLimitError as e:
         raise _limit_error(e, up, settings) from None
     except ReadError as e:

@@ -248,6 +248,32 @@ def _nth_newline(buf: bytes, pos: int, k: int) -> tuple[int, int]:
         span *= 4
 
 
+def _read_rows(lr: LineReader, max_rows: int | None, comments: tuple) -> bytes:
+    """The rest of the file, read only while it has at most ``max_rows`` data rows."""
+    if max_rows is None:
+        return lr.read_lines(1 << 62)[0]
+    first = lr.lineno + 1
+    not_a_row = re.compile(rb"^[ \t\r]*(?:" + b"|".join(re.escape(c) for c in comments) + rb"|$)", re.MULTILINE)
+    pieces, rows = [], 0
+    while True:
+        want = max(max_rows + 1 - rows, 1 << 16)
+        piece, got = lr.read_lines(want)
+        pieces.append(piece)
+        if got < want:  # end of file
+            return b"".join(pieces)
+        # blank and comment lines are not particles: a quick upper bound of the rows first, the exact
+        # count (indented comments, whitespace-only lines) only when it would refuse
+        rows += got - piece.count(b"\n\n") - piece.startswith((b"\n",) + tuple(comments))
+        rows -= sum(piece.count(b"\n" + c) for c in comments)
+        if rows > max_rows:
+            rows = sum(len(p.splitlines()) - len(not_a_row.findall(p, 0, len(p) - p.endswith(b"\n")))
+                       for p in pieces)
+            if rows > max_rows:
+                raise ReadLimitError(
+                    f"{lr.source}, lines {first}-{lr.lineno}: more than the limit of {max_rows} particles "
+                    "(ReadLimits.max_particles); reading stopped there", "max_particles", max_rows, rows)
+
+
 def parse_block(block: bytes, nrows: int, ncols: int, reader: LineReader, first_line: int,
                 delimiter: str | None, what: str, line_numbers=None) -> np.ndarray:
     """Parse ``nrows`` lines of ``ncols`` numbers each into ``(nrows, ncols)`` float64.
@@ -318,3 +344,35 @@ def format_rows(columns: list[np.ndarray], sep: str) -> bytes:
         return b""
     cols = [format_column(c) for c in columns]
     return ("\n".join(map(sep.join, zip(*cols))) + "\n").encode("ascii")
+
+
+def read_table_body(lr: LineReader, ncols: int, delimiter: str | None, what: str,
+                    comments: tuple = (b"#",), on_comment=None, max_rows: int | None = None) -> np.ndarray:
+    """Parse the rest of a table (after its header) into ``(nrows, ncols)`` float64.
+
+    Blank lines and lines starting with one of ``comments`` are skipped (each comment
+    line is passed to ``on_comment(line)``); errors name the real line numbers.
+    ``max_rows``: reading stops (ReadLimitError) as soon as more data rows than this
+    have arrived, instead of after the whole file.
+    """
+    first = lr.lineno + 1
+    block = _read_rows(lr, max_rows, comments)
+    if not any(c in block for c in comments):
+        nrows = block.count(b"\n") + (0 if block.endswith(b"\n") or not block else 1)
+        try:
+            return parse_block(block, nrows, ncols, lr, first, delimiter, what)
+        except ReadError:
+            pass  # maybe blank lines: retry below, which also names the bad line
+    keep, line_numbers = [], []
+    for k, raw in enumerate(block.split(b"\n")):
+        s = raw.strip()
+        if not s:
+            continue
+        if s.startswith(comments):
+            if on_comment is not None:
+                on_comment(raw.rstrip(b"\r"))
+            continue
+        keep.append(raw)
+        line_numbers.append(first + k)
+    block = b"\n".join(keep) + (b"\n" if keep else b"")
+    return parse_block(block, len(keep), ncols, lr, first, delimiter, what, line_numbers)
