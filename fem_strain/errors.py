@@ -31,3 +31,10 @@ def did_you_mean(name, choices) -> str:
     if not close:
         return ""
     return " (did you mean " + " or ".join(repr(c) for c in close) + "?)"
+
+
+def describe_exception(e: BaseException) -> str:
+    """``Type: message`` for an error message, or ``Type`` alone when the exception has no text
+    (never the empty ``ReadError: `` some parsers raise)."""
+    text = str(e).strip()
+    return f"{type(e).__name__}: {text}" if text else f"{type(e).__name__}, no further detail"

@@ -29,6 +29,7 @@ from ..snapshot import Snapshot
 from ._columns import header_roles, table_snapshot
 from ._text import LineReader, check_ids, format_rows, open_write, read_table_body, show
 from .csv_format import _meta_line, _parse_meta, table_columns
+from .limits import DEFAULT_LIMITS, ReadLimits
 
 NAME = "table"
 _BASE = [".txt", ".dat", ".table", ".tab"]
@@ -54,11 +55,12 @@ def _strip_marker(line: bytes) -> bytes:
     return s
 
 
-def read(stream, source: str, frame: int = 0, *, plane=None, columns=None) -> Snapshot:
+def read(stream, source: str, frame: int = 0, *, plane=None, columns=None,
+         limits: ReadLimits = DEFAULT_LIMITS) -> Snapshot:
     """Read a snapshot from an open binary whitespace table (``source`` names it in errors)."""
     if frame not in (0, -1):
         raise ReadError(f"{source}: frame {frame} requested, but a table file holds 1 frame")
-    lr = LineReader(stream, source)
+    lr = LineReader(stream, source, limits.max_line_bytes)
     meta = {}
     candidates = []  # (line number, words) of possible header lines before the data
     yade = None
@@ -108,7 +110,8 @@ def read(stream, source: str, frame: int = 0, *, plane=None, columns=None) -> Sn
     roles = header_roles(low, columns, plane, lr, header_line)
     lr.pushback(first_data)
     table = read_table_body(lr, ncols, None, " ".join(low), comments=_COMMENTS,
-                            on_comment=lambda raw: _parse_meta(raw.strip(), meta, lr))
+                            on_comment=lambda raw: _parse_meta(raw.strip(), meta, lr),
+                            max_rows=limits.max_particles)
     cols = {n: table[:, j] for j, n in enumerate(low)}
     return table_snapshot(cols, roles=roles, plane=plane, meta=meta, source=source,
                           check_ids=lambda ids: check_ids(ids, lr, header_line))
