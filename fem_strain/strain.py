@@ -22,7 +22,7 @@ import numpy as np
 from .errors import InputError
 from .measures import FIELDS, METHOD_FIELDS, evaluate, resolve_fields
 from .methods import get_method, validate_options
-from .result import LazyFields, StrainResult, TriMesh
+from .result import LazyFields, StrainResult, TriMesh, paired_attributes
 
 __all__ = ["compute_strain", "StrainWarning"]
 
@@ -44,6 +44,22 @@ def _as_snapshot(obj, role):
         except InputError as e:
             raise InputError(f"{role}: {e}") from None
     raise InputError(f"{role} must be a fem_strain.Snapshot or an (N, 2) array of positions, got {type(obj).__name__}")
+
+
+#: coordinates (m) whose squares and products stay far from float64 overflow and underflow
+_COORD_RANGE = (1e-100, 1e100)
+
+
+def _check_magnitudes(P: np.ndarray, role: str) -> None:
+    """InputError for clouds whose coordinates or extent would overflow (or underflow) the arithmetic."""
+    lo, hi = _COORD_RANGE
+    big = float(np.abs(P).max())
+    ext = float((P.max(axis=0) - P.min(axis=0)).max())
+    if big > hi or 0.0 < ext < lo:
+        raise InputError(
+            f"{role} positions span {ext:.3g} m with coordinates up to {big:.3g} m: outside the range "
+            f"{lo:g}..{hi:g} m that the methods compute without overflow; rescale the positions "
+            "(strain is dimensionless: the same deformation at a sensible scale gives the same fields)")
 
 
 def compute_strain(reference, current, method: str = "fem", fields=None, *, common_only: bool = False,
@@ -91,6 +107,9 @@ def compute_strain(reference, current, method: str = "fem", fields=None, *, comm
         X = X_in = np.ascontiguousarray(ref.positions[ri])
         x = x_in = np.ascontiguousarray(cur.positions[ci])
         radius = None if ref.radius is None else np.ascontiguousarray(ref.radius[ri])
+    attrs, attr_sources = paired_attributes(ref, ri, cur, ci)  # type, layer, vx... for the writers
+    _check_magnitudes(X_in, "reference")
+    _check_magnitudes(x_in, "current")
     timings["pairing"] = time.perf_counter() - t0
 
     out = mod.compute(X_in, x_in, radius=radius, fields=fields, **opts)
@@ -144,6 +163,10 @@ def compute_strain(reference, current, method: str = "fem", fields=None, *, comm
         timings=timings,
         warnings=out.warnings,
         info=out.info,
+        attrs=attrs,
+        attr_sources=attr_sources,
+        radius=None if ref.radius is None else np.ascontiguousarray(ref.radius[ri]),  # no ghosts
+        invalid_flags=out.invalid_flags,
     )
     for msg in out.warnings:
         log.warning(msg)

@@ -10,6 +10,7 @@ import warnings
 import numpy as np
 
 from ..errors import ReadError
+from .limits import ReadLimitError
 
 # Columns that LAMMPS (and our writers) hold as integers. A column with one of these
 # names whose values are all integral is read as int64; every other column is float64.
@@ -20,7 +21,7 @@ INT_COLUMNS = frozenset({"id", "type", "mol", "proc", "procp1", "ix", "iy", "iz"
 # Names a per-particle attribute may not take because they mean something else.
 RESERVED = frozenset({"id", "ids", "x", "y", "radius", "positions", "step", "time", "box"})
 
-MAX_HEADER_LINE = 1 << 20  # a header line longer than this is not a header line
+MAX_HEADER_LINE = 1 << 20  # default longest line (ReadLimits.max_line_bytes): longer is not a text table
 
 
 def sanitise(name: str) -> str:
@@ -100,7 +101,7 @@ class LineReader:
 
     CHUNK = 1 << 23
 
-    def __init__(self, stream, source: str):
+    def __init__(self, stream, source: str, max_line_bytes: int | None = MAX_HEADER_LINE):
         self._stream = stream
         self.source = source
         self._buf = b""
@@ -108,6 +109,9 @@ class LineReader:
         self._eof = False
         self.lineno = 0  # number of lines consumed so far (= number of the last line read)
         self._pushed = None
+        self.max_line = max_line_bytes
+        self._run = 0  # bytes of the current (unfinished) line at the end of the data read so far
+        self._lines_read = 0  # newlines in all the data read so far (for error line numbers)
 
     def _read_chunk(self) -> bytes:
         if self._eof:
@@ -120,7 +124,39 @@ class LineReader:
             raise ReadError(f"{self.source}, line {self.lineno + 1}: cannot read ({e})") from e
         if not data:
             self._eof = True
+        elif self.max_line is not None:
+            self._check_line_lengths(data)
         return data
+
+    def _check_line_lengths(self, data: bytes) -> None:
+        """Refuse a line longer than ``max_line`` as soon as its bytes arrive (before any splitting).
+
+        Cheap whatever the line lengths: only one ``find`` per window of
+        ``max_line / 2`` bytes (a line longer than ``max_line`` covers a whole
+        window without a newline), and the exact length is measured only there."""
+        limit = self.max_line
+        first = data.find(b"\n")
+        if self._run + (len(data) if first < 0 else first) > limit:
+            self._line_too_long(data, 0)
+        if first >= 0:
+            window = max(limit // 2, 1)
+            for start in range(first + 1, len(data), window):
+                if data.find(b"\n", start, start + window) < 0 and start + window <= len(data):
+                    line_start = data.rfind(b"\n", 0, start) + 1
+                    line_end = data.find(b"\n", start)
+                    if (len(data) if line_end < 0 else line_end) - line_start > limit:
+                        self._line_too_long(data, line_start)
+            self._run = len(data) - data.rfind(b"\n") - 1
+        else:
+            self._run += len(data)
+        self._lines_read += data.count(b"\n")
+
+    def _line_too_long(self, data: bytes, offset: int):
+        lineno = self._lines_read + data.count(b"\n", 0, offset) + 1
+        raise ReadLimitError(
+            f"{self.source}, line {lineno}: line longer than {self.max_line} bytes (ReadLimits.max_line_bytes); "
+            "not a text particle table (binary data, or a file without line breaks?)",
+            "max_line_bytes", self.max_line)
 
     def error(self, message: str, lineno: int | None = None) -> ReadError:
         return ReadError(f"{self.source}, line {self.lineno if lineno is None else lineno}: {message}")
@@ -137,8 +173,6 @@ class LineReader:
                 line = self._buf[self._pos:i]
                 self._pos = i + 1
                 break
-            if len(self._buf) - self._pos > MAX_HEADER_LINE:
-                raise self.error("line too long for a header line (binary data?)", self.lineno + 1)
             data = self._read_chunk()
             if not data:
                 line = self._buf[self._pos:]
@@ -171,9 +205,9 @@ class LineReader:
                     break
                 self._buf, self._pos = data, 0
             buf, pos = self._buf, self._pos
-            c = buf.count(b"\n", pos)
-            if c >= need:
-                end = _nth_newline(buf, pos, need) + 1
+            i, c = _nth_newline(buf, pos, need)
+            if i >= 0:
+                end = i + 1
                 pieces.append(buf[pos:end])
                 self._pos = end
                 need = 0
@@ -189,15 +223,55 @@ class LineReader:
         return block, got
 
 
-def _nth_newline(buf: bytes, pos: int, k: int) -> int:
-    """Index of the k-th (1-based) newline in ``buf`` at or after ``pos``."""
+def _nth_newline(buf: bytes, pos: int, k: int) -> tuple[int, int]:
+    """(index of the k-th (1-based) newline at or after ``pos``, k) or (-1, newlines after ``pos``).
+
+    Scans only as far as needed (windows growing 4x from about 64 bytes per
+    line): reading many small frames or pieces from one large chunk stays
+    linear in the bytes consumed instead of rescanning the chunk's remainder."""
     if k <= 32:
         i = pos - 1
-        for _ in range(k):
+        for found in range(k):
             i = buf.find(b"\n", i + 1)
-        return i
-    arr = np.frombuffer(buf, dtype=np.uint8, offset=pos)
-    return pos + int(np.flatnonzero(arr == 10)[k - 1])
+            if i < 0:
+                return -1, found
+        return i, k
+    span = max(64 * k, 1 << 16)
+    while True:
+        end = min(len(buf), pos + span)
+        c = buf.count(b"\n", pos, end)
+        if c >= k:
+            arr = np.frombuffer(buf, dtype=np.uint8, count=end - pos, offset=pos)
+            return pos + int(np.flatnonzero(arr == 10)[k - 1]), k
+        if end == len(buf):
+            return -1, c
+        span *= 4
+
+
+def _read_rows(lr: LineReader, max_rows: int | None, comments: tuple) -> bytes:
+    """The rest of the file, read only while it has at most ``max_rows`` data rows."""
+    if max_rows is None:
+        return lr.read_lines(1 << 62)[0]
+    first = lr.lineno + 1
+    not_a_row = re.compile(rb"^[ \t\r]*(?:" + b"|".join(re.escape(c) for c in comments) + rb"|$)", re.MULTILINE)
+    pieces, rows = [], 0
+    while True:
+        want = max(max_rows + 1 - rows, 1 << 16)
+        piece, got = lr.read_lines(want)
+        pieces.append(piece)
+        if got < want:  # end of file
+            return b"".join(pieces)
+        # blank and comment lines are not particles: a quick upper bound of the rows first, the exact
+        # count (indented comments, whitespace-only lines) only when it would refuse
+        rows += got - piece.count(b"\n\n") - piece.startswith((b"\n",) + tuple(comments))
+        rows -= sum(piece.count(b"\n" + c) for c in comments)
+        if rows > max_rows:
+            rows = sum(len(p.splitlines()) - len(not_a_row.findall(p, 0, len(p) - p.endswith(b"\n")))
+                       for p in pieces)
+            if rows > max_rows:
+                raise ReadLimitError(
+                    f"{lr.source}, lines {first}-{lr.lineno}: more than the limit of {max_rows} particles "
+                    "(ReadLimits.max_particles); reading stopped there", "max_particles", max_rows, rows)
 
 
 def parse_block(block: bytes, nrows: int, ncols: int, reader: LineReader, first_line: int,
@@ -273,14 +347,16 @@ def format_rows(columns: list[np.ndarray], sep: str) -> bytes:
 
 
 def read_table_body(lr: LineReader, ncols: int, delimiter: str | None, what: str,
-                    comments: tuple = (b"#",), on_comment=None) -> np.ndarray:
+                    comments: tuple = (b"#",), on_comment=None, max_rows: int | None = None) -> np.ndarray:
     """Parse the rest of a table (after its header) into ``(nrows, ncols)`` float64.
 
     Blank lines and lines starting with one of ``comments`` are skipped (each comment
     line is passed to ``on_comment(line)``); errors name the real line numbers.
+    ``max_rows``: reading stops (ReadLimitError) as soon as more data rows than this
+    have arrived, instead of after the whole file.
     """
     first = lr.lineno + 1
-    block, _ = lr.read_lines(1 << 62)  # the rest of the file
+    block = _read_rows(lr, max_rows, comments)
     if not any(c in block for c in comments):
         nrows = block.count(b"\n") + (0 if block.endswith(b"\n") or not block else 1)
         try:

@@ -25,6 +25,7 @@ from ..errors import ReadError
 from ..snapshot import Snapshot
 from ._columns import header_roles, table_snapshot
 from ._text import LineReader, check_ids, format_rows, open_write, read_table_body, show
+from .limits import DEFAULT_LIMITS, ReadLimits
 
 NAME = "csv"
 EXTENSIONS = [".csv", ".csv.gz"]
@@ -33,11 +34,12 @@ DESCRIPTION = "CSV table with header row: id,x,y[,radius,...] in any order; othe
 _META = re.compile(rb"^#\s*fem_strain:(.*)$")
 
 
-def read(stream, source: str, frame: int = 0, *, plane=None, columns=None) -> Snapshot:
+def read(stream, source: str, frame: int = 0, *, plane=None, columns=None,
+         limits: ReadLimits = DEFAULT_LIMITS) -> Snapshot:
     """Read a snapshot from an open binary CSV stream (``source`` names it in errors)."""
     if frame not in (0, -1):
         raise ReadError(f"{source}: frame {frame} requested, but a CSV file holds 1 frame")
-    lr = LineReader(stream, source)
+    lr = LineReader(stream, source, limits.max_line_bytes)
     meta = {}
     header = None
     while True:
@@ -63,7 +65,7 @@ def read(stream, source: str, frame: int = 0, *, plane=None, columns=None) -> Sn
         raise lr.error(f"header row names column(s) {dup} more than once", header_line)
     roles = header_roles(names, columns, plane, lr, header_line)
     table = read_table_body(lr, len(names), ",", ",".join(names),
-                            on_comment=lambda raw: _parse_meta(raw, meta, lr))
+                            on_comment=lambda raw: _parse_meta(raw, meta, lr), max_rows=limits.max_particles)
     cols = {n: table[:, j] for j, n in enumerate(names)}
     return table_snapshot(cols, roles=roles, plane=plane, meta=meta, source=source,
                           check_ids=lambda ids: check_ids(ids, lr, header_line))
