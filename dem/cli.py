@@ -155,6 +155,24 @@ def _set_threads(n):
     numba.set_num_threads(n)
 
 
+def _outputs_text(out) -> str:
+    """What ``dem run`` prints when it finishes: where it wrote what, and the next command."""
+    out = Path(out)
+    snaps = sorted(out.glob("snapshot_*.dump"))
+    lines = [f"dem run: wrote {out.resolve()}/"]
+    if (out / "reference.dump").exists():
+        lines.append("  reference.dump        the settled state before shortening (the strain reference)")
+    if snaps:
+        span = snaps[0].name if len(snaps) == 1 else f"{snaps[0].name} .. {snaps[-1].name}"
+        lines.append(f"  {span}  {len(snaps)} snapshot(s) during shortening (LAMMPS text dumps)")
+    others = [n for n in ("metrics.json", "broken_bonds.csv", "checkpoint.npz", "config.toml") if (out / n).exists()]
+    if others:
+        lines.append(f"  {', '.join(others)}")
+    if snaps and (out / "reference.dump").exists():
+        lines.append(f"next: fem-strain analyze {out / 'reference.dump'} {snaps[-1]} --plot {out / 'e12.png'}")
+    return "\n".join(lines) + "\n"
+
+
 def _cmd_run(args) -> int:
     from .scenes.config import load_config
     from .scenes.run import run_sandbox
@@ -174,6 +192,7 @@ def _cmd_run(args) -> int:
         run_sandbox(out, resume=True, progress=not args.no_progress,
                     stop_after_snapshot=args.stop_after_snapshot,
                     checkpoint_every_s=args.checkpoint_every_s)
+        print(_outputs_text(out), end="")
         return 0
     if args.scene is None:
         raise InputError("name the scene: dem run sandbox --out DIR")
@@ -183,12 +202,14 @@ def _cmd_run(args) -> int:
     _set_threads(args.threads)
     run_sandbox(args.out, cfg, progress=not args.no_progress,
                 stop_after_snapshot=args.stop_after_snapshot)
+    print(_outputs_text(args.out), end="")
     return 0
 
 
 def _fmt(v, spec, scale=1.0):
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
-        return "-"
+        width = spec.split(".")[0]
+        return "-".rjust(int(width) if width.isdigit() else 0)
     return format(v * scale, spec)
 
 
@@ -222,22 +243,30 @@ def info_text(folder: Path) -> str:
     done = max(0, len(snaps) - 1)
     state = "complete" if done >= len(plan) else \
         f"incomplete: {done}/{len(plan)} snapshots (continue with: dem run --resume {folder})"
-    lines += [f"particles    {run.get('particles')}  (bonds made {run.get('bonds_made')}, "
-              f"solid fraction {_fmt(run.get('solid_fraction'), '.3f')})",
+    lines += [f"particles    {run.get('particles')}  (bonds made {run.get('bonds_made')})",
+              f"packing      solid fraction {_fmt(run.get('solid_fraction'), '.3f')} and "
+              f"{_fmt(run.get('contacts_per_particle'), '.2f')} contacts/particle in the bulk "
+              f"({_fmt(run.get('contacts_per_particle_all'), '.2f')} over all particles; settled "
+              f"{'frictionless first' if run.get('frictionless_first') else 'with friction'})",
               f"time step    {_fmt(run.get('dt_s'), '.3e')} s, wall speed "
               f"{_fmt(run.get('wall_speed_m_per_s'), '.3e')} m/s ({_fmt(run.get('wall_step_m'), '.3e')} m/step)",
               f"wall time    settling {_fmt(run.get('settle_wall_seconds'), '.1f')} s, shortening "
               f"{_fmt(run.get('shorten_wall_seconds', 0.0), '.1f')} s",
               f"status       {state}", ""]
-    head = (f"{'file':<20} {'short cm':>8} {'step':>9} {'slope deg':>9} {'thrusts':>7} "
-            f"{'spacing cm':>10} {'broken':>7} {'KE J':>9} {'I':>9}")
+    head = (f"{'file':<20} {'short cm':>8} {'step':>9} {'slope deg':>9} {'wedge cm':>8} {'thrusts':>7} "
+            f"{'spacing cm':>10} {'back':>4} {'pop-ups':>7} {'wall N/m':>8} {'broken':>7} {'KE J':>9} {'I':>9}")
     lines += [head, "-" * len(head)]
     for r in snaps:
         lines.append(f"{r.get('file', ''):<20} {_fmt(r.get('shortening_m'), '8.3f', 100)} "
                      f"{r.get('step', 0):>9d} {_fmt(r.get('surface_slope_deg'), '9.2f')} "
+                     f"{_fmt(r.get('wedge_length_m'), '8.2f', 100)} "
                      f"{r.get('n_forward_thrusts', 0):>7d} {_fmt(r.get('thrust_spacing_m'), '10.2f', 100)} "
+                     f"{r.get('n_back_thrusts', 0):>4d} {r.get('n_pop_ups', 0):>7d} "
+                     f"{_fmt(r.get('wall_force_x_N_per_m'), '8.2f')} "
                      f"{r.get('n_broken_bonds', 0):>7d} {_fmt(r.get('kinetic_energy_J'), '9.2e')} "
                      f"{_fmt(r.get('inertial_number'), '9.1e')}")
+    lines.append("thrusts, back: persistent (in this and the previous snapshot); wall N/m: horizontal force "
+                 "of the grains on the mobile wall")
     return "\n".join(lines) + "\n"
 
 

@@ -81,6 +81,7 @@ from ..snapshot import Snapshot
 from ._columns import check_columns_option, planar_snapshot
 from ._fastdump import parse_table
 from ._text import LineReader, check_ids, column_values, format_rows, open_write, show, AttrNames
+from .limits import DEFAULT_LIMITS, ReadLimits, check_particles
 
 NAME = "lammps-dump"
 _BASE = [".dump", ".lammpstrj", ".atom", ".liggghts"]
@@ -231,15 +232,18 @@ def _read_box(item: str, lr: LineReader, f: _Frame) -> None:
         raise lr.error(f"box bounds have lo > hi: {f.bounds.tolist()}")
 
 
-def _read_frame(lr: LineReader, keep: bool, scan: bool = True) -> _Frame | None:
+def _read_frame(lr: LineReader, keep: bool, scan: bool = True, limits: ReadLimits = DEFAULT_LIMITS) -> _Frame | None:
     """Header and atom block of the next frame (block bytes kept only if ``keep``).
 
     ``scan`` looks for an ``ITEM:`` line inside the block (NUMBER OF ATOMS too large);
     a frame that is parsed anyway can skip it, the parser's diagnosis finds it.
+    A frame declaring more atoms than ``limits.max_particles`` is refused from its
+    header, before its block is read.
     """
     f = _read_header(lr)
     if f is None:
         return None
+    check_particles(f.natoms, limits, lr.source, f", line {f.natoms_line} (NUMBER OF ATOMS)")
     block, got = lr.read_lines(f.natoms)
     if got < f.natoms:
         raise lr.error(
@@ -343,16 +347,18 @@ def _rename(cols: dict, columns, lr: LineReader, f: _Frame) -> dict:
     return out
 
 
-def read(stream, source: str, frame: int = 0, *, plane=None, columns=None) -> Snapshot:
+def read(stream, source: str, frame: int = 0, *, plane=None, columns=None,
+         limits: ReadLimits = DEFAULT_LIMITS) -> Snapshot:
     """Read frame ``frame`` of a dump from an open binary stream (``source`` names it in errors).
 
     ``plane``: ``"xy"``/``"xz"``/``"yz"`` projects 3D positions on that plane on purpose;
-    ``columns``: ``{role: column}`` renames columns (e.g. ``{"x": "c_pos[1]"}``)."""
-    lr = LineReader(stream, source)
+    ``columns``: ``{role: column}`` renames columns (e.g. ``{"x": "c_pos[1]"}``);
+    ``limits``: a frame declaring more atoms than ``limits.max_particles`` is refused from its header."""
+    lr = LineReader(stream, source, limits.max_line_bytes)
     if frame >= 0:
         k = 0
         while True:
-            f = _read_frame(lr, keep=(k == frame), scan=(k != frame))
+            f = _read_frame(lr, keep=(k == frame), scan=(k != frame), limits=limits)
             if f is None:
                 raise ReadError(_count_message(source, frame, k))
             if k == frame:
@@ -364,7 +370,7 @@ def read(stream, source: str, frame: int = 0, *, plane=None, columns=None) -> Sn
     last = deque(maxlen=-frame)
     k = 0
     while True:
-        f = _read_frame(lr, keep=True)
+        f = _read_frame(lr, keep=True, limits=limits)
         if f is None:
             break
         last.append(f)

@@ -28,7 +28,8 @@ from ..errors import ReadError
 from ..snapshot import Snapshot
 from ._columns import header_roles, table_snapshot
 from ._text import LineReader, check_ids, format_rows, open_write, read_table_body, show
-from .csv_format import _meta_line, _parse_meta
+from .csv_format import _meta_line, _parse_meta, table_columns
+from .limits import DEFAULT_LIMITS, ReadLimits
 
 NAME = "table"
 _BASE = [".txt", ".dat", ".table", ".tab"]
@@ -54,11 +55,12 @@ def _strip_marker(line: bytes) -> bytes:
     return s
 
 
-def read(stream, source: str, frame: int = 0, *, plane=None, columns=None) -> Snapshot:
+def read(stream, source: str, frame: int = 0, *, plane=None, columns=None,
+         limits: ReadLimits = DEFAULT_LIMITS) -> Snapshot:
     """Read a snapshot from an open binary whitespace table (``source`` names it in errors)."""
     if frame not in (0, -1):
         raise ReadError(f"{source}: frame {frame} requested, but a table file holds 1 frame")
-    lr = LineReader(stream, source)
+    lr = LineReader(stream, source, limits.max_line_bytes)
     meta = {}
     candidates = []  # (line number, words) of possible header lines before the data
     yade = None
@@ -108,7 +110,8 @@ def read(stream, source: str, frame: int = 0, *, plane=None, columns=None) -> Sn
     roles = header_roles(low, columns, plane, lr, header_line)
     lr.pushback(first_data)
     table = read_table_body(lr, ncols, None, " ".join(low), comments=_COMMENTS,
-                            on_comment=lambda raw: _parse_meta(raw.strip(), meta, lr))
+                            on_comment=lambda raw: _parse_meta(raw.strip(), meta, lr),
+                            max_rows=limits.max_particles)
     cols = {n: table[:, j] for j, n in enumerate(low)}
     return table_snapshot(cols, roles=roles, plane=plane, meta=meta, source=source,
                           check_ids=lambda ids: check_ids(ids, lr, header_line))
@@ -116,17 +119,8 @@ def read(stream, source: str, frame: int = 0, *, plane=None, columns=None) -> Sn
 
 def write(snapshot: Snapshot, path) -> None:
     """Write ``# id x y [radius] attrs...`` and space-separated rows; floats exact."""
-    names = ["id", "x", "y"]
-    cols = [snapshot.ids, snapshot.positions[:, 0], snapshot.positions[:, 1]]
-    if snapshot.radius is not None:
-        names.append("radius")
-        cols.append(snapshot.radius)
-    for k, v in snapshot.attrs.items():
-        names.append(k)
-        cols.append(v)
-    meta = _meta_line(snapshot)
+    names, cols = table_columns(snapshot)
     with open_write(path) as fh:
-        if meta:
-            fh.write(meta)
+        fh.write(_meta_line(snapshot))
         fh.write(("# " + " ".join(names) + "\n").encode("ascii"))
         fh.write(format_rows(cols, " "))
