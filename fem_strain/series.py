@@ -660,6 +660,7 @@ def analyze_series(frames, reference="first", method: str = "fem", fields=None, 
     else:
         rows, results = _run_pairs(sources, reference, common, previous, overwrite, on_row, client)
     if outp is not None:
+        _remove_orphans(outp, sources, format)
         _write_summary(outp / SUMMARY, rows)
         if format == "vtu":
             _write_pvd(outp / PVD, rows)
@@ -669,6 +670,23 @@ def analyze_series(frames, reference="first", method: str = "fem", fields=None, 
         log.warning("%d of %d frame(s) failed: %s", len(series.failed), len(rows),
                     "; ".join(f"{k}: {v}" for k, v in list(series.failed.items())[:3]))
     return series
+
+
+def _remove_orphans(outp: Path, sources, fmt):
+    """Temporary files of atomic writes that a killed process (a lost Dask worker) left behind.
+
+    Only this series' names (``.<frame>.<format>.*``), once every task has finished."""
+    for src in sources:
+        for tmp in outp.glob(f".{glob_escape(src.name)}.{fmt}.*"):
+            try:
+                tmp.unlink()
+                log.info("removed %s, left by a process killed while writing", tmp)
+            except OSError:
+                pass
+
+
+def glob_escape(name: str) -> str:
+    return _glob.escape(name)
 
 
 def _plan(sources, reference):
