@@ -320,4 +320,11 @@ def evaluate(H: np.ndarray, fields: Iterable[str], extra: dict | None = None) ->
         values[name] = f.compute(values)
         return values[name]
 
-    return {name: need(name) for name in fields}
+    try:
+        return {name: need(name) for name in fields}
+    finally:
+        # the recursive closure refers to itself (function -> cell -> function), a cycle that
+        # kept every intermediate array alive until the next full GC: about 80 MB per
+        # 1e5-particle frame piled up over a series. Break it so they are freed now.
+        need = None  # noqa: F841
+

@@ -366,3 +366,21 @@ def test_a_killed_worker_costs_only_its_frame(tmp_path, dask_client):
         _npz_equal(tmp_path / "serial" / f"{name}.npz", tmp_path / "dask" / f"{name}.npz")
     assert len(par.names) + len(par.failed) == len(serial.names)
     dask_client.wait_for_workers(2, timeout=60)  # the nanny restarts it for the next test
+
+
+def test_measures_leave_no_reference_cycle():
+    """A series must not pile up frames: evaluate() once kept its intermediates in a cycle
+    (a self-referencing closure) until the next full GC, ~80 MB per 1e5-particle frame."""
+    import gc
+
+    from fem_strain.measures import evaluate
+
+    H = np.random.default_rng(0).normal(scale=0.1, size=(1000, 2, 2))
+    evaluate(H, ("distortion", "E12", "rotation"))  # first call: kernels load (their own garbage)
+    gc.collect()
+    gc.disable()
+    try:
+        evaluate(H, ("distortion", "E12", "rotation"))
+        assert gc.collect() == 0
+    finally:
+        gc.enable()
