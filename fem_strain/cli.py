@@ -72,7 +72,8 @@ def _warm_up(method):
     from . import compute_strain
     from .benchmark import make_layout
 
-    print("loading the numba kernels (compiled on first use, about a minute once; cached afterwards)...",
+    print("loading the numba kernels (compiled on first use: about 25 s of CPU time once, longer on a busy "
+          "machine; cached afterwards)...",
           file=sys.stderr, flush=True)
     t0 = time.perf_counter()
     small = make_layout("packing", 200, seed=0)
