@@ -109,6 +109,16 @@ def _check_limit(value, what):
     return value
 
 
+def _ordinal(p: float) -> str:
+    """1 -> '1st', 99 -> '99th', 97.5 -> '97.5th'."""
+    text = f"{p:g}"
+    if not float(p).is_integer():
+        return text + "th"
+    k = int(p)
+    suffix = "th" if 10 <= k % 100 <= 20 else {1: "st", 2: "nd", 3: "rd"}.get(k % 10, "th")
+    return text + suffix
+
+
 def check_scale_options(*, vmin=None, vmax=None, cmap=None, percentile=99.0):
     """Validate colour options before any work: ``(vmin, vmax, cmap, percentile)`` or InputError."""
     vmin = _check_limit(vmin, "vmin")
@@ -180,15 +190,17 @@ def color_scale(results, name: str, *, vmin=None, vmax=None, cmap=None, percenti
         (below, above)]
     frames = f", {len(results)} maps" if len(results) > 1 else ""
     if auto and sequential and (name in _NATURAL_MIN or name in _NATURAL_MAX):
-        how = (f"0 to {percentile:g}th percentile" if name in _NATURAL_MIN
-               else f"{low_p:g}th percentile to 0")
+        how = (f"0 to {_ordinal(percentile)} percentile" if name in _NATURAL_MIN
+               else f"{_ordinal(low_p)} percentile to 0")
     elif auto:
-        how = f"{low_p:g}-{percentile:g}th percentile" + ("" if sequential else f", symmetric about {centre:g}")
+        how = (f"{_ordinal(low_p)}-{_ordinal(percentile)} percentile"
+               + ("" if sequential else f", symmetric about {centre:g}"))
     elif vmin is not None and vmax is not None:
         how = "fixed"
     else:
         how = "fixed " + ("max" if vmin is None else "min") + (
-            f", mirrored about {centre:g}" if not sequential else f", other end {low_p:g}-{percentile:g}th percentile")
+            f", mirrored about {centre:g}" if not sequential
+            else f", other end {_ordinal(low_p)}-{_ordinal(percentile)} percentile")
     clipped = "; clipped" if extend != "neither" else ""
     label = f"{name} (scale: {how}{frames}{clipped})"
     return ColorScale(name=name, vmin=float(lo_), vmax=float(hi_),
@@ -215,13 +227,15 @@ def _positions(result, configuration):
 
 
 def draw_field(ax, result, name: str, *, scale: ColorScale | None = None, configuration: str = "current",
-               title=None, colorbar: bool = True, extent=None, **scale_options):
+               title=None, colorbar: bool = True, extent=None, colorbar_orientation=None, **scale_options):
     """Draw scalar field ``name`` of a StrainResult on a matplotlib ``Axes``; returns the artist.
 
     scale: a :class:`ColorScale` (e.g. shared by several maps); without it one is computed
         from this result with ``scale_options`` (``vmin``, ``vmax``, ``cmap``, ``percentile``;
         see :func:`color_scale`).
     extent: fixed (xmin, xmax, ymin, ymax) axes limits, e.g. :func:`common_extent`.
+    colorbar_orientation: ``"vertical"``, ``"horizontal"`` or None (horizontal under a wide,
+        flat domain such as a sandbox, where a vertical bar would be too short for its label).
     """
     _check_configuration(configuration)
     v = _scalar_values(result, name)
@@ -255,22 +269,33 @@ def draw_field(ax, result, name: str, *, scale: ColorScale | None = None, config
     ax.set_title(title or f"{name} ({result.method}, {configuration} configuration"
                  + (f", {bad_count} without a value" if bad_count else "") + ")", fontsize=9)
     if colorbar:
-        cb = ax.figure.colorbar(art, ax=ax, shrink=0.8, extend=scale.extend)
+        orientation = colorbar_orientation or ("horizontal" if _aspect(pos) < _WIDE else "vertical")
+        cb = ax.figure.colorbar(art, ax=ax, shrink=0.8, extend=scale.extend, orientation=orientation,
+                                aspect=40 if orientation == "horizontal" else 20)
         cb.set_label(scale.label, fontsize=8)
     return art
+
+
+# below this height/width ratio a domain is "wide": panels stacked in one column, colour bars horizontal
+_WIDE = 0.5
+
+
+def _aspect(pos) -> float:
+    span = np.ptp(pos, axis=0) + 1e-300
+    return float(np.clip(span[1] / span[0], 0.1, 2.0))
 
 
 def _figure(result, n_panels, configuration, figsize, dpi):
     from matplotlib.figure import Figure
 
-    ncols = min(n_panels, 2)
+    aspect = _aspect(_positions(result, configuration))
+    wide = aspect < _WIDE
+    ncols = 1 if wide else min(n_panels, 2)
     nrows = (n_panels + ncols - 1) // ncols
-    pos = _positions(result, configuration)
-    span = np.ptp(pos, axis=0) + 1e-300
-    aspect = float(np.clip(span[1] / span[0], 0.15, 2.0))
     if figsize is None:
         width = 9.0 if ncols == 1 else 5.5 * ncols
-        figsize = (width, (0.85 * width / ncols * aspect + 0.9) * nrows)
+        # map height + title/axis labels (+ a horizontal colour bar with its label)
+        figsize = (width, (0.85 * width / ncols * aspect + (1.6 if wide else 0.9)) * nrows)
     return Figure(figsize=figsize, dpi=dpi, layout="constrained"), nrows, ncols
 
 

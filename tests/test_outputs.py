@@ -168,9 +168,9 @@ def test_color_scale_percentiles_symmetry_and_extend(sheared):
     s = color_scale(sheared, "E12")
     lo, hi = np.percentile(v, [1, 99])
     assert s.vmax == pytest.approx(max(abs(lo), abs(hi))) and s.vmin == -s.vmax
-    assert "1-99th percentile" in s.label and s.extend in ("min", "max", "both")
+    assert "1st-99th percentile" in s.label and s.extend in ("min", "max", "both")
     s95 = color_scale(sheared, "E12", percentile=95)
-    assert "5-95th percentile" in s95.label and s95.vmax <= s.vmax
+    assert "5th-95th percentile" in s95.label and s95.vmax <= s.vmax
     # J is centred on 1; magnitudes are anchored at their natural zero
     sj = color_scale(sheared, "J")
     assert sj.vmin + sj.vmax == pytest.approx(2.0)
@@ -319,3 +319,17 @@ def test_periodic_box_outputs_hold_only_the_real_particles(tmp_path):
     assert {a.shape[0] for a in arrays.values()} == {n}
     z = np.load(r.to_npz(tmp_path / "p.npz"))
     np.testing.assert_array_equal(z["layer"], layer)
+
+
+def test_wide_domain_gets_horizontal_colour_bars_with_the_label():
+    from matplotlib.figure import Figure
+
+    from fem_strain.plot import color_scale, draw_field
+
+    L = make_layout("jittered", 400, seed=3)
+    X = L.positions * [1.0, 0.1]  # a sandbox-like strip, 10:1
+    r = compute_strain(X, X + np.column_stack([0.05 * X[:, 1], np.zeros(len(X))]), fields=("E12",), warn=False)
+    fig = Figure()
+    draw_field(fig.add_subplot(), r, "E12")
+    bar = fig.axes[-1]
+    assert bar.get_xlabel() == color_scale(r, "E12").label and bar.get_ylabel() == ""
