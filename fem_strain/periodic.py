@@ -112,11 +112,11 @@ def unwrapped(snapshot):
     _, a, b = _cell(snapshot)
     ix = _image_flags(snapshot, "ix") if px else None
     iy = _image_flags(snapshot, "iy") if py else None
-    out = P.copy()
+    out = P
     if iy is not None:
-        out += iy[:, None] * b
+        out = out + iy[:, None] * b
     if ix is not None:
-        out += ix[:, None] * a
+        out = out + ix[:, None] * a
     known_y = (not py) or iy is not None
     known_x = (not px) or (ix is not None and (known_y or b[0] == 0.0))
     return out, (known_x, known_y)
@@ -157,6 +157,18 @@ def _min_image(d, a, b, axes, L, margin, ids):
                 f"convention cannot tell such a displacement from its periodic image. Dump the image flags "
                 f"(dump custom ... ix iy) or unwrapped coordinates (xu yu), or compare closer snapshots")
     return d
+
+
+def _shift(P, ka, kb, a, b):
+    """``P - ka a - kb b`` (None: no shift along that edge)."""
+    if ka is None and kb is None:
+        return P
+    out = P.copy()
+    if ka is not None:
+        out -= ka[:, None] * a
+    if kb is not None:
+        out -= kb[:, None] * b
+    return out
 
 
 def ghost_width(method: str, options: dict, spacing: float) -> float:
@@ -203,10 +215,16 @@ def prepare_pair(ref, cur, ri, ci, ids, *, method: str, options: dict) -> Period
     fa, fb = _fractional(X, o_r, a_r, b_r)
     # a particle on the seam may come as fa = -1e-17 in one file and 1 - 1e-17 in another: snap
     # both to the lo edge so that every representation picks the same image
-    ka = np.floor(fa + _SEAM) if periodic[0] else np.zeros_like(fa)
-    kb = np.floor(fb + _SEAM) if periodic[1] else np.zeros_like(fb)
-    Xc = X - ka[:, None] * a_r - kb[:, None] * b_r
-    fa, fb = fa - ka, fb - kb
+    ka = np.floor(fa + _SEAM) if periodic[0] else None
+    kb = np.floor(fb + _SEAM) if periodic[1] else None
+    # the usual case (a wrapped reference) shifts nobody: skip the (N, 2) temporaries then
+    ka = ka if ka is not None and ka.any() else None
+    kb = kb if kb is not None and kb.any() else None
+    Xc = _shift(X, ka, kb, a_r, b_r)
+    if ka is not None:
+        fa = fa - ka
+    if kb is not None:
+        fb = fb - kb
     from .methods.lsq import mean_spacing
 
     spacing = mean_spacing(Xc)
@@ -214,7 +232,8 @@ def prepare_pair(ref, cur, ri, ci, ids, *, method: str, options: dict) -> Period
         L = (a_c[0], b_c[1])
         margin = min(MIN_IMAGE_MARGIN * spacing, 0.25 * min(L[k] for k in range(2) if unresolved[k]))
         d = _min_image(d, a_c, b_c, unresolved, L, margin, ids)
-    xc = X + d - ka[:, None] * a_c - kb[:, None] * b_c
+        x_u = X + d
+    xc = _shift(x_u, ka, kb, a_c, b_c)
 
     # ghosts: images whose reference position lies within w of the cell (perpendicular distance)
     w = ghost_width(method, options, spacing)
@@ -223,17 +242,25 @@ def prepare_pair(ref, cur, ri, ci, ids, *, method: str, options: dict) -> Period
     wb = w / b_r[1] if periodic[1] else 0.0
     ra = range(-math.ceil(wa), math.ceil(wa) + 1) if periodic[0] else range(0, 1)
     rb = range(-math.ceil(wb), math.ceil(wb) + 1) if periodic[1] else range(0, 1)
+    # only particles within the layer of an edge have ghosts: select them once (a thin band of a big cloud)
+    near = np.zeros(fa.shape[0], dtype=bool)
+    if periodic[0]:
+        near |= (fa < wa) | (fa >= 1.0 - wa)
+    if periodic[1]:
+        near |= (fb < wb) | (fb >= 1.0 - wb)
+    cand = np.flatnonzero(near)
+    ca, cb = fa[cand], fb[cand]
     gX, gx, src = [], [], []
     for na in ra:
         for nb in rb:
             if na == 0 and nb == 0:
                 continue
-            sel = np.ones(fa.shape[0], dtype=bool)
+            sel = np.ones(cand.shape[0], dtype=bool)
             if periodic[0]:
-                sel &= (fa + na >= -wa) & (fa + na < 1.0 + wa)
+                sel &= (ca + na >= -wa) & (ca + na < 1.0 + wa)
             if periodic[1]:
-                sel &= (fb + nb >= -wb) & (fb + nb < 1.0 + wb)
-            idx = np.flatnonzero(sel)
+                sel &= (cb + nb >= -wb) & (cb + nb < 1.0 + wb)
+            idx = cand[sel]
             if idx.size == 0:
                 continue
             gX.append(Xc[idx] + na * a_r + nb * b_r)
