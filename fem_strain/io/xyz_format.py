@@ -33,6 +33,7 @@ from ..errors import ReadError
 from ..snapshot import Snapshot
 from ._columns import header_roles, table_snapshot
 from ._text import LineReader, check_ids, format_rows, open_write, show
+from .limits import DEFAULT_LIMITS, ReadLimits, check_particles
 
 NAME = "xyz"
 _BASE = [".xyz", ".extxyz"]
@@ -76,7 +77,7 @@ def _columns(props: str, lr: LineReader):
     return names, types
 
 
-def _frame(lr: LineReader):
+def _frame(lr: LineReader, limits: ReadLimits = DEFAULT_LIMITS):
     """(n, comment, raw block) of the next frame, or None at end of file."""
     line = lr.readline()
     while line is not None and not line.strip():
@@ -90,6 +91,7 @@ def _frame(lr: LineReader):
     if n < 0:
         raise lr.error(f"number of particles must be >= 0, got {n}")
     count_line = lr.lineno
+    check_particles(n, limits, lr.source, f", line {count_line} (number of particles)")  # before the block
     comment = lr.readline()
     if comment is None:
         raise lr.error("unexpected end of file: expected the comment line of an XYZ frame", lr.lineno + 1)
@@ -100,13 +102,14 @@ def _frame(lr: LineReader):
     return n, comment, block, lr.lineno - n + 1
 
 
-def read(stream, source: str, frame: int = 0, *, plane=None, columns=None) -> Snapshot:
+def read(stream, source: str, frame: int = 0, *, plane=None, columns=None,
+         limits: ReadLimits = DEFAULT_LIMITS) -> Snapshot:
     """Read frame ``frame`` (0-based; negative from the end) of an (extended) XYZ stream."""
-    lr = LineReader(stream, source)
+    lr = LineReader(stream, source, limits.max_line_bytes)
     frames = []
     k = 0
     while True:
-        f = _frame(lr)
+        f = _frame(lr, limits)
         if f is None:
             break
         if frame >= 0 and k == frame:
