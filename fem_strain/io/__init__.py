@@ -304,7 +304,12 @@ def _read_stream(spec, stream, source, frame, options=None, limits: ReadLimits =
         snap = project_snapshot(snap, project, source)
     from ..snapshot import check_planar
 
-    check_planar(snap, source)
+    try:
+        check_planar(snap, source)
+    except ReadError:
+        raise
+    except InputError as e:  # readable, but 3D: a ReadError like every refusal of a file's content
+        raise ReadError(str(e)) from None
     check_particles(snap.n_particles, limits, source)  # (readers that take limits stop before this)
     return snap
 
