@@ -245,7 +245,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(func=cmd_demo)
 
     a = sub.add_parser("analyze", help="strain between a reference and a current particle file",
-                       description="Read two snapshots (LAMMPS/LIGGGHTS dump, CSV, NPZ, VTU; see 'fem-strain "
+                       description="Read two snapshots (LAMMPS/LIGGGHTS dump, CSV, whitespace table, XYZ, NPZ, VTU; see 'fem-strain "
                        "formats'), pair particles by id and compute the strain of CUR relative to REF.")
     a.add_argument("reference", metavar="REF", help="reference snapshot file")
     a.add_argument("current", metavar="CUR", help="current (deformed) snapshot file")
