@@ -21,7 +21,10 @@ point cloud that every method can use unchanged:
 3. ghost particles: copies of the particles within a boundary layer of each
    periodic edge, shifted by the reference cell's vectors in the reference and
    by the current cell's vectors in the current configuration, so that the
-   Delaunay mesh, neighbour searches and grids see across the seam.
+   Delaunay mesh, neighbour searches and grids see across the seam. The current
+   vector matching the reference ``b`` is chosen with the mean deformation
+   gradient: after LAMMPS flips a sheared cell's tilt (``b_c`` becomes
+   ``F b - a``), the ghosts still sit where the lattice puts them.
 
 After the method ran, :func:`drop_ghosts` keeps the real particles' values (and
 the triangles between real particles) only.
@@ -159,6 +162,25 @@ def _min_image(d, a, b, axes, L, margin, ids):
     return d
 
 
+def _matching_edges(X, x, a_r, b_r, a_c, b_c, periodic):
+    """Current lattice vectors ``(a', b')`` that the reference edges ``a_r``, ``b_r`` map to.
+
+    The current cell's own ``b_c`` may differ from the image of ``b_r`` by a multiple of
+    ``a_c`` (a flipped tilt); the mean deformation gradient of the (unwrapped)
+    displacements says which lattice vector ``b_c + k a_c`` is the image of ``b_r``.
+    """
+    if not periodic[0] or not periodic[1] or X.shape[0] < 3:
+        return a_c, b_c
+    dX = X - X.mean(axis=0)
+    dx = x - x.mean(axis=0)
+    G = dX.T @ dX
+    if abs(np.linalg.det(G)) <= 1e-12 * max(np.trace(G) ** 2, 1e-300):
+        return a_c, b_c
+    F = (dx.T @ dX) @ np.linalg.inv(G)  # least-squares mean deformation gradient
+    k = round(float((F @ b_r - b_c)[0] / a_c[0]))
+    return a_c, b_c + k * a_c
+
+
 def _shift(P, ka, kb, a, b):
     """``P - ka a - kb b`` (None: no shift along that edge)."""
     if ka is None and kb is None:
@@ -233,7 +255,10 @@ def prepare_pair(ref, cur, ri, ci, ids, *, method: str, options: dict) -> Period
         margin = min(MIN_IMAGE_MARGIN * spacing, 0.25 * min(L[k] for k in range(2) if unresolved[k]))
         d = _min_image(d, a_c, b_c, unresolved, L, margin, ids)
         x_u = X + d
-    xc = _shift(x_u, ka, kb, a_c, b_c)
+    # the current cell's edge vectors that the reference edges became (LAMMPS flips a shearing
+    # cell's tilt by Lx once it passes Lx/2: then b_c is F b_r - a_c, the same lattice)
+    a_m, b_m = _matching_edges(X, x_u, a_r, b_r, a_c, b_c, periodic)
+    xc = _shift(x_u, ka, kb, a_m, b_m)
 
     # ghosts: images whose reference position lies within w of the cell (perpendicular distance)
     w = ghost_width(method, options, spacing)
@@ -264,7 +289,7 @@ def prepare_pair(ref, cur, ri, ci, ids, *, method: str, options: dict) -> Period
             if idx.size == 0:
                 continue
             gX.append(Xc[idx] + na * a_r + nb * b_r)
-            gx.append(xc[idx] + na * a_c + nb * b_c)
+            gx.append(xc[idx] + na * a_m + nb * b_m)
             src.append(idx)
     out = PeriodicPair()
     out.n = Xc.shape[0]

@@ -264,3 +264,24 @@ def test_method_warnings_speak_of_real_particles_only():
         "1 particle(s) have (nearly) collinear neighbours; see flags['collinear']",
         "5 inverted element(s) (J <= 0) touching 1 particle(s); see flags['collinear'] "
         "(counts include the ghost copies across the periodic seams)", "something else"]
+
+
+def test_flipped_tilt_of_a_sheared_cell(tmp_path):
+    # simple shear 0.8 of a square cell: LAMMPS flips the tilt from 0.8 Lx to -0.2 Lx (same lattice);
+    # with image flags the strain stays exact, seams included
+    F = np.array([[1.0, 0.8], [0.0, 1.0]])
+    o, a, b = _cell((0.0, 0.0), 1.5, 1.5, 0.0)
+    X = _lattice(o, a, b, na=18, nb=18)
+    x = X @ F.T
+    n = len(X)
+    ids = np.arange(1, n + 1)
+    box = np.array([[0.0, 1.5], [0.0, 1.5]])
+    flipped = float((F @ b)[0] - a[0])  # -0.3 = -0.2 Lx
+    _dump(tmp_path / "ref.dump", X, ids, box, 0.0, np.full(n, 0.04))
+    _dump(tmp_path / "cur.dump", x, ids, box, flipped, np.full(n, 0.04))
+    assert f" {flipped!r}\n" in (tmp_path / "cur.dump").read_text()
+    ref, cur = read_snapshot(tmp_path / "ref.dump"), read_snapshot(tmp_path / "cur.dump")
+    for method in ("fem", "lsq"):
+        r = compute_strain(ref, cur, method=method, fields=("E",), warn=False)
+        assert r.valid.all()
+        np.testing.assert_allclose(r["E"], np.broadcast_to(_e_true(F), r["E"].shape), rtol=0, atol=1e-10)
