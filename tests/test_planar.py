@@ -100,3 +100,16 @@ def test_binary_formats_check_and_project_z_too(tmp_path, ext):
     np.testing.assert_array_equal(t.positions, P3[:, [0, 2]])
     np.testing.assert_array_equal(t.attrs["offplane"], P3[:, 1])
     assert t.plane == "xz"
+
+
+@pytest.mark.parametrize("ext", [".npz", ".csv", ".txt"])
+def test_plane_survives_our_round_trips(tmp_path, ext):
+    from fem_strain import write_snapshot
+
+    P3, r = _slab(4)
+    s = Snapshot(P3[:, [0, 2]], radius=r, attrs={"offplane": P3[:, 1]}, plane="xz")
+    write_snapshot(s, tmp_path / ("s" + ext))
+    t = read_snapshot(tmp_path / ("s" + ext))
+    assert t.plane == "xz"
+    np.testing.assert_array_equal(t.positions, s.positions)
+    np.testing.assert_array_equal(t.attrs["offplane"], s.attrs["offplane"])
