@@ -223,3 +223,19 @@ def test_readme_library_snippet_runs_on_dem_run_output(full_run, tmp_path, monke
         exec(compile(code, "README.md", "exec"), {})
     for name in ("strain.vtu", "strain.npz", "strain.csv"):
         assert (tmp_path / name).stat().st_size > 0
+
+
+def test_ovito_reads_our_dem_dumps_with_matching_strain(full_run):
+    pytest.importorskip("ovito")
+    from fem_strain.benchmark.ovito_reference import ovito_atomic_strain_files
+
+    ref = fem_strain.read_snapshot(full_run / "reference.dump")
+    cur = fem_strain.read_snapshot(full_run / "snapshot_0002.dump")
+    cutoff = 4.0 * float(ref.radius.mean())  # about two particle spacings
+    F_ov, invalid, pbc = ovito_atomic_strain_files(full_run / "snapshot_0002.dump", full_run / "reference.dump",
+                                                   cutoff)
+    assert pbc == (False, False, True)  # walls are walls (the old 'pp pp pp' made OVITO wrap them)
+    res = fem_strain.compute_strain(ref, cur, method="lsq", fields=("F",), cutoff=cutoff, warn=False)
+    np.testing.assert_array_equal(invalid, ~res.valid)
+    assert res.valid.mean() > 0.99
+    np.testing.assert_allclose(res["F"][res.valid], F_ov[res.valid], rtol=0, atol=1e-10)
