@@ -325,6 +325,9 @@ def drop_ghosts(out, n: int):
         m = out.triangles.shape[0]
         keep = (out.triangles < n).all(axis=1)  # triangles across a seam join real particles to ghosts
         out.triangles = out.triangles[keep]
+        if "n_triangles" in out.info:  # the mesh statistics of the method counted the ghosts' triangles
+            out.info["n_triangles_with_ghosts"] = out.info["n_triangles"]
+            out.info["n_triangles"] = int(keep.sum())
         if out.element is not None:
             out.element = {k: _rows(v, m, keep) for k, v in out.element.items()}
     return out
