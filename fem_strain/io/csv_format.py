@@ -19,7 +19,6 @@ from __future__ import annotations
 import re
 from collections import Counter
 
-import numpy as np
 
 from ..errors import ReadError
 from ..snapshot import Snapshot
