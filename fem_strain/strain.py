@@ -62,6 +62,22 @@ def _check_magnitudes(P: np.ndarray, role: str) -> None:
             "(strain is dimensionless: the same deformation at a sensible scale gives the same fields)")
 
 
+def _flag_inverted_particles(out, invalid):
+    """Per-particle methods (LSQ, FD): flag particles whose F folds (det F <= 0), values kept.
+
+    FEM flags the particles of its folded triangles; this gives every method the same
+    ``inverted`` flag (and warning), so counts and summaries mean the same whatever the method.
+    """
+    H = out.H
+    J = 1.0 + (H[:, 0, 0] + H[:, 1, 1]) + (H[:, 0, 0] * H[:, 1, 1] - H[:, 0, 1] * H[:, 1, 0])
+    with np.errstate(invalid="ignore"):
+        inverted = (J <= 0.0) & ~invalid
+    out.flags["inverted"] = inverted
+    if inverted.any():
+        out.warnings.append(f"{int(inverted.sum())} particle(s) with det F <= 0 (inverted); their values are "
+                            "kept, see flags['inverted']")
+
+
 def compute_strain(reference, current, method: str = "fem", fields=None, *, common_only: bool = False,
                    warn: bool = True, **options) -> StrainResult:
     """Finite strain of ``current`` relative to ``reference``.
@@ -124,6 +140,8 @@ def compute_strain(reference, current, method: str = "fem", fields=None, *, comm
     invalid = np.zeros(n, dtype=bool)
     for name in out.invalid_flags:
         invalid |= out.flags[name]
+    if "inverted" not in out.flags:
+        _flag_inverted_particles(out, invalid)
     h_fields = tuple(f for f in fields if f in FIELDS)
     values = evaluate(out.H, h_fields)
     for f in fields:

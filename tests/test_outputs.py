@@ -333,3 +333,22 @@ def test_wide_domain_gets_horizontal_colour_bars_with_the_label():
     draw_field(fig.add_subplot(), r, "E12")
     bar = fig.axes[-1]
     assert bar.get_xlabel() == color_scale(r, "E12").label and bar.get_ylabel() == ""
+
+
+@pytest.mark.parametrize("method", ["lsq", "fd"])
+def test_every_method_flags_inverted_particles_and_keeps_their_values(method):
+    g = np.arange(12.0)
+    X = np.column_stack([np.tile(g, 12), np.repeat(g, 12)]) + 0.01 * np.random.default_rng(2).normal(size=(144, 2))
+    x = X.copy()
+    centre = np.array([5.5, 5.5])
+    near = np.linalg.norm(X - centre, axis=1) < 2.5
+    x[near] = centre - (X[near] - centre)  # a point reflection of a patch: det F = +1 there...
+    x[near, 0] = 2 * centre[0] - x[near, 0]  # ...then a mirror: det F = -1, a fold
+    r = compute_strain(X, x, method=method, fields=("J",), warn=False)
+    inv = r.flags["inverted"]
+    assert inv.any()
+    np.testing.assert_array_equal(inv, r.valid & (r["J"] <= 0))
+    assert np.isfinite(r["J"][inv]).all() and "inverted" in r.flag_counts()["kept_flags"]
+    assert any("inverted" in w for w in r.warnings)
+    clean = compute_strain(X, X * 1.1, method=method, fields=("J",), warn=False)
+    assert not clean.flags["inverted"].any() and not clean.warnings
