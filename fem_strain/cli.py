@@ -133,8 +133,8 @@ def _counts_line(result) -> str:
 
 
 def _plot_request(args, method):
-    """The fields --plot draws, checked (with "did you mean") before anything is computed."""
-    from .measures import field_info, resolve_fields
+    """The names --plot draws (fields, or particle attributes checked once the files are read)."""
+    from .measures import FIELDS, METHOD_FIELDS, field_info, resolve_fields
 
     names = args.plot_fields or args.plot_field
     if not args.plot:
@@ -148,17 +148,44 @@ def _plot_request(args, method):
         raise InputError("give --plot-fields (one or several) or --plot-field, not both")
     if not names:
         return ()
-    plot = resolve_fields(names, method)
-    tensors = [f for f in plot if field_info(f).kind != "scalar"]
+    names = tuple(dict.fromkeys(n.strip() for n in names.split(",") if n.strip()))
+    fields = [n for n in names if (n in FIELDS and not n.startswith("_")) or n in METHOD_FIELDS]
+    if fields:
+        resolve_fields(fields, method)  # e.g. d2min with fem
+    tensors = [f for f in fields if field_info(f).kind != "scalar"]
     if tensors:
         raise InputError(f"cannot map tensor field(s) {', '.join(tensors)}: plot a component "
                          "(e.g. E11, E12) or a scalar (J, distortion...)")
-    return plot
+    return names
+
+
+def _check_plot_attributes(names, ref, cur, method, common_only):
+    """Names of --plot-fields that are no field must be particle attributes of the files (all reported at once)."""
+    from .errors import did_you_mean
+    from .measures import FIELDS, METHOD_FIELDS, public_fields
+
+    others = [n for n in names if not ((n in FIELDS and not n.startswith("_")) or n in METHOD_FIELDS)]
+    if not others:
+        return
+    from .result import paired_attributes
+    from .snapshot import pair_snapshots
+
+    ids, ri, ci = pair_snapshots(ref, cur, common_only=common_only)  # cheap next to the strain
+    attrs = list(paired_attributes(ref, ri, cur, ci)[0])  # exactly the names the result will carry
+    if ref.radius is not None:
+        attrs.append("radius")
+    unknown = [n for n in others if n not in attrs]
+    if unknown:
+        valid = public_fields(method)
+        raise InputError(
+            f"--plot-fields: unknown field{'s' if len(unknown) > 1 else ''} or particle attribute"
+            f"{'s' if len(unknown) > 1 else ''} " + ", ".join(f"{n!r}{did_you_mean(n, valid + attrs)}" for n in unknown)
+            + f"; valid fields: {', '.join(valid)}; attributes in these files: {', '.join(attrs) or 'none'}")
 
 
 def cmd_analyze(args) -> int:
     from . import compute_strain, read_snapshot
-    from .measures import resolve_fields
+    from .measures import FIELDS, METHOD_FIELDS, resolve_fields
 
     # every check that needs no data comes first: a bad flag must not cost a long computation
     out = _check_output_path(args.out, OUTPUT_SUFFIXES, "--out") if args.out else None
@@ -170,14 +197,15 @@ def cmd_analyze(args) -> int:
 
         check_scale_options(vmin=args.vmin, vmax=args.vmax, cmap=args.cmap,
                             percentile=99.0 if args.percentile is None else args.percentile)
-        # a mapped field that was not requested is computed too
-        fields = fields + tuple(f for f in plot_names if f not in fields)
+        # a mapped field that was not requested is computed too (attributes come with every result)
+        fields = fields + tuple(f for f in plot_names if f not in fields and (f in FIELDS or f in METHOD_FIELDS))
     opts = _parse_options(args.option)
 
     ref = read_snapshot(args.reference, format=args.format, frame=args.ref_frame, columns=args.columns,
                         plane=args.plane)
     cur = read_snapshot(args.current, format=args.format, frame=args.frame, columns=args.columns,
                         plane=args.plane)
+    _check_plot_attributes(plot_names, ref, cur, args.method, args.common_only)  # after reading, before computing
     result = compute_strain(ref, cur, method=args.method, fields=fields, common_only=args.common_only,
                             warn=False, **opts)
     print(f"{result.n_particles} particles, method {result.method}, {result.timings['total']:.3f} s; "
@@ -258,8 +286,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "(checked before computing)")
     a.add_argument("--plot", default=None, metavar="FILE.png", help="write a strain map PNG")
     a.add_argument("--plot-fields", default=None, metavar="F1,F2,...",
-                   help="scalar field(s) for --plot, one panel each, e.g. E12,J,distortion (default E12, else "
-                   "the first scalar); computed even when not in --fields")
+                   help="scalar field(s) or particle attributes (layer, type...) for --plot, one panel each, "
+                   "e.g. E12,J,distortion,layer (default E12, else the first scalar); fields are computed even "
+                   "when not in --fields")
     a.add_argument("--plot-field", default=None, metavar="FIELD", help="one field for --plot (as --plot-fields)")
     a.add_argument("--vmin", type=float, default=None,
                    help="lower colour limit of --plot (default: a percentile; use the same --vmin/--vmax for maps "

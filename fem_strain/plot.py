@@ -75,11 +75,21 @@ def _as_results(results):
     return out
 
 
+def _is_attribute(result, name) -> bool:
+    """A particle attribute carried from the snapshots (``layer``, ``type``, ``vx``...), not a field."""
+    return name not in result.fields and name in (getattr(result, "attrs", None) or {})
+
+
 def _scalar_values(result, name) -> np.ndarray:
-    """The valid, finite values of scalar field ``name`` (InputError if absent or a tensor)."""
+    """The values of scalar field (or particle attribute) ``name`` (InputError if absent or a tensor)."""
+    if _is_attribute(result, name):
+        return np.asarray(result.attrs[name], dtype=float)
     if name not in result.fields:
-        raise InputError(f"field {name!r} was not computed{did_you_mean(name, result.fields)}; "
-                         f"present: {', '.join(result.fields)}")
+        known = list(result.fields) + list(getattr(result, "attrs", None) or {})
+        raise InputError(f"field {name!r} was not computed{did_you_mean(name, known)}; "
+                         f"present: {', '.join(result.fields)}"
+                         + (f"; particle attributes: {', '.join(result.attrs)}" if getattr(result, "attrs", None)
+                            else ""))
     v = np.asarray(result[name], dtype=float)
     if v.ndim != 1:
         raise InputError(f"field {name!r} is a tensor; plot one of its components (e.g. E11, E12) or a scalar")
@@ -154,7 +164,10 @@ def color_scale(results, name: str, *, vmin=None, vmax=None, cmap=None, percenti
         v = _scalar_values(r, name)
         values.append(v[np.asarray(r.valid, dtype=bool) & np.isfinite(v)])
     v = np.concatenate(values) if values else np.empty(0)
-    sequential = name in _SEQUENTIAL
+    attribute = _is_attribute(results[0], name)
+    if attribute:  # layer, type, velocity...: the whole range, no percentile clipping
+        percentile = 100.0
+    sequential = name in _SEQUENTIAL or attribute
     centre = _CENTRE.get(name, 0.0)
     low_p = 100.0 - percentile
     if v.size:
@@ -189,7 +202,9 @@ def color_scale(results, name: str, *, vmin=None, vmax=None, cmap=None, percenti
     extend = {(False, False): "neither", (True, False): "min", (False, True): "max", (True, True): "both"}[
         (below, above)]
     frames = f", {len(results)} maps" if len(results) > 1 else ""
-    if auto and sequential and (name in _NATURAL_MIN or name in _NATURAL_MAX):
+    if auto and attribute:
+        how = f"particle attribute from the {results[0].attr_sources.get(name, 'current')} snapshot, min-max"
+    elif auto and sequential and (name in _NATURAL_MIN or name in _NATURAL_MAX):
         how = (f"0 to {_ordinal(percentile)} percentile" if name in _NATURAL_MIN
                else f"{_ordinal(low_p)} percentile to 0")
     elif auto:
@@ -203,8 +218,9 @@ def color_scale(results, name: str, *, vmin=None, vmax=None, cmap=None, percenti
             else f", other end {_ordinal(low_p)}-{_ordinal(percentile)} percentile")
     clipped = "; clipped" if extend != "neither" else ""
     label = f"{name} (scale: {how}{frames}{clipped})"
-    return ColorScale(name=name, vmin=float(lo_), vmax=float(hi_),
-                      cmap=cmap or _SEQUENTIAL.get(name, _DIVERGING), label=label, extend=extend)
+    default_cmap = "viridis" if attribute else _SEQUENTIAL.get(name, _DIVERGING)
+    return ColorScale(name=name, vmin=float(lo_), vmax=float(hi_), cmap=cmap or default_cmap, label=label,
+                      extend=extend)
 
 
 def common_extent(results, configuration: str = "current", margin: float = 0.02):
@@ -229,6 +245,9 @@ def _positions(result, configuration):
 def draw_field(ax, result, name: str, *, scale: ColorScale | None = None, configuration: str = "current",
                title=None, colorbar: bool = True, extent=None, colorbar_orientation=None, **scale_options):
     """Draw scalar field ``name`` of a StrainResult on a matplotlib ``Axes``; returns the artist.
+
+    ``name`` may also be a particle attribute carried by the result (``layer``, ``type``, ``vx``...:
+    :attr:`StrainResult.attrs`), drawn over its whole range.
 
     scale: a :class:`ColorScale` (e.g. shared by several maps); without it one is computed
         from this result with ``scale_options`` (``vmin``, ``vmax``, ``cmap``, ``percentile``;

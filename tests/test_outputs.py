@@ -257,7 +257,6 @@ def _analyze(*argv):
     (("--plot-field", "J", "--vmin", "0"), ["--plot-field, --vmin only apply to a map"]),
     (("--fields", "E13,Jj,shearmax"), ["unknown fields 'E13' (did you mean", "'Jj' (did you mean 'J'?)",
                                        "'shearmax' (did you mean 'shear_max'?)"]),
-    (("--plot", "m.png", "--plot-fields", "E12,vonmises"), ["'vonmises' (did you mean 'von_mises'?)"]),
     (("--plot", "m.png", "--plot-fields", "E12,F"), ["cannot map tensor field(s) F"]),
     (("--plot", "m.png", "--cmap", "virdis"), ["unknown colour map 'virdis' (did you mean 'viridis'"]),
     (("--plot", "m.png", "--vmin", "1", "--vmax", "-1"), ["vmin must be below vmax"]),
@@ -298,6 +297,15 @@ def test_analyze_counts_plot_fields_and_configuration(tmp_path, capsys):
     assert {"E12", "J", "distortion", "layer"} <= set(m.point_data)  # mapped fields were computed too
     assert (tmp_path / "m.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "E12, J, distortion on the reference configuration" in cap.out
+    # particle attributes can be mapped too; a name that is neither is refused before computing
+    assert _analyze(tmp_path / "ref.dump", tmp_path / "cur.dump", "--plot", tmp_path / "l.png",
+                    "--plot-fields", "E12,layer") == 0
+    assert (tmp_path / "l.png").exists()
+    assert _analyze(tmp_path / "ref.dump", tmp_path / "cur.dump", "--plot", tmp_path / "x.png",
+                    "--plot-fields", "E12,vonmises,layr") == 2
+    err = capsys.readouterr().err
+    assert "'vonmises' (did you mean 'von_mises'?)" in err and "'layr' (did you mean 'layer'?)" in err
+    assert "attributes in these files: type, layer\n" in err and not (tmp_path / "x.png").exists()
 
 
 def test_periodic_box_outputs_hold_only_the_real_particles(tmp_path):
