@@ -120,6 +120,12 @@ def peak_rss_mb(pid: int) -> float:
     return float("nan")
 
 
+def _load() -> str:
+    import os
+
+    return "load average " + " ".join(f"{v:.1f}" for v in os.getloadavg())
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--sizes", default="10000,100000", help="particle counts (comma list)")
@@ -128,7 +134,7 @@ def main(argv=None) -> int:
     p.add_argument("--outputs", default="npz,json", help="outputs for the overhead measurement")
     p.add_argument("--max-jobs", type=int, default=2)
     p.add_argument("--requests", type=int, default=0, help="requests per load phase (default by size)")
-    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--repeats", type=int, default=7)
     p.add_argument("--quick", action="store_true", help="1e4 only, fewer repeats")
     p.add_argument("--json", dest="json_path")
     args = p.parse_args(argv)
@@ -148,12 +154,22 @@ def main(argv=None) -> int:
             asyncio.run(fire(srv.url, ref, cur, args.format, args.fields, outputs[0], 1, 1))
             library_times(ref, cur, args.format, args.fields, outputs[0], 1)
             for out in outputs:
-                lib_total, lib_compute = library_times(ref, cur, args.format, args.fields, out, repeats)
-                _, lat, st = asyncio.run(fire(srv.url, ref, cur, args.format, args.fields, out, repeats, 1))
-                assert all(s == 200 for s in st), st
+                # interleaved (library, service, library, ...): a shared machine's load drifts, and the
+                # ratio must compare runs made under the same load
+                lib, comp, lat, server = [], [], [], []
+                for _ in range(repeats):
+                    a, b = library_times(ref, cur, args.format, args.fields, out, 1)
+                    lib.append(a)
+                    comp.append(b)
+                    _, one, st = asyncio.run(fire(srv.url, ref, cur, args.format, args.fields, out, 1, 1))
+                    assert all(s == 200 for s in st), st
+                    lat += one
+                    server += fire.server_s
+                lib_total, lib_compute = statistics.median(lib), statistics.median(comp)
                 svc = statistics.median(lat)
                 row["overhead"][out] = {"library_s": lib_total, "compute_strain_s": lib_compute, "service_s": svc,
-                                        "server_side_s": statistics.median(fire.server_s),
+                                        "server_side_s": statistics.median(server),
+                                        "ratios": [b / a - 1.0 for a, b in zip(lib, lat)],
                                         "overhead_vs_library": svc / lib_total - 1.0,
                                         "service_over_compute": svc / lib_compute}
             n_load = args.requests or (24 if n < 50_000 else 8)
@@ -172,7 +188,7 @@ def main(argv=None) -> int:
         report["server_peak_rss_mb"] = peak_rss_mb(srv.process.pid)
 
     print(f"fem-strain service load benchmark: {args.format} input, fields {args.fields}, "
-          f"MAX_JOBS={args.max_jobs}, loopback; medians of {repeats}")
+          f"MAX_JOBS={args.max_jobs}, loopback; medians of {repeats} interleaved repeats; {_load()} at the end")
     print(f"{'particles':>10} {'output':>6} {'library s':>10} {'compute s':>10} {'service s':>10} "
           f"{'(server)':>9} {'overhead':>9} {'svc/compute':>11}")
     for row in report["sizes"]:

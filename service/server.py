@@ -1,7 +1,8 @@
 """``fem-strain serve``: run the service with uvicorn.
 
     fem-strain serve [--host 127.0.0.1] [--port 8000] [--workers 1] [--max-jobs N]
-                     [--max-upload-mb MB] [--max-particles N] [--log-level info]
+                     [--max-upload-mb MB] [--max-particles N] [--max-job-mb MB] [--max-job-s S]
+                     [--log-level info]
 
 The limit flags override the ``FEM_STRAIN_*`` environment variables
 (:mod:`service.config`); with ``--workers`` > 1 each worker process has its own
@@ -25,6 +26,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-jobs", type=int, help="concurrent strain jobs per worker (FEM_STRAIN_MAX_JOBS)")
     p.add_argument("--max-upload-mb", type=float, help="largest request body in MiB (FEM_STRAIN_MAX_UPLOAD_MB)")
     p.add_argument("--max-particles", type=int, help="most particles per file (FEM_STRAIN_MAX_PARTICLES)")
+    p.add_argument("--max-job-mb", type=float, help="memory budget of one job in MiB, checked before allocating "
+                   "(FEM_STRAIN_MAX_JOB_MB; default half the machine's memory / max-jobs)")
+    p.add_argument("--max-job-s", type=float, help="wall-clock seconds of one job (FEM_STRAIN_MAX_JOB_S, default 120)")
     p.add_argument("--log-level", default="info", choices=("critical", "error", "warning", "info", "debug"))
     return p
 
@@ -38,7 +42,8 @@ def serve_main(argv: list[str] | None = None) -> int:
     if args.workers < 1:
         parser.error(f"--workers must be >= 1, got {args.workers}")
     overrides = {"FEM_STRAIN_MAX_JOBS": args.max_jobs, "FEM_STRAIN_MAX_UPLOAD_MB": args.max_upload_mb,
-                 "FEM_STRAIN_MAX_PARTICLES": args.max_particles}
+                 "FEM_STRAIN_MAX_PARTICLES": args.max_particles, "FEM_STRAIN_MAX_JOB_MB": args.max_job_mb,
+                 "FEM_STRAIN_MAX_JOB_S": args.max_job_s}
     for var, value in overrides.items():
         if value is not None:
             os.environ[var] = str(value)  # also seen by worker processes
@@ -50,14 +55,29 @@ def serve_main(argv: list[str] | None = None) -> int:
 
     import uvicorn
 
+    log_config = _log_config(args.log_level)
     if args.workers > 1:
         uvicorn.run("service.app:app", host=args.host, port=args.port, workers=args.workers,
-                    log_level=args.log_level)
+                    log_level=args.log_level, log_config=log_config)
     else:
         from .app import create_app
 
-        uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level)
+        uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level,
+                    log_config=log_config)
     return 0
+
+
+def _log_config(level: str) -> dict:
+    """uvicorn's logging setup plus the service's own loggers (disconnects, numeric failures) on the same
+    handler; without it they would go nowhere (no root handler). The library's per-result warnings stay
+    out of the server log: they are in each response's ``warnings``."""
+    import copy
+
+    from uvicorn.config import LOGGING_CONFIG
+
+    cfg = copy.deepcopy(LOGGING_CONFIG)
+    cfg["loggers"]["service"] = {"handlers": ["default"], "level": level.upper(), "propagate": False}
+    return cfg
 
 
 if __name__ == "__main__":  # python -m service.server

@@ -654,8 +654,11 @@ def test_dem_resume_of_a_corrupted_checkpoint_is_a_clear_cli_error(checkpoint, t
 def test_messages_name_the_problem_not_the_internals(client):
     r = _post(client, reference_frame=str(-10**30))
     assert r.status_code == 422 and "OverflowError" not in r.text and "out of range" in r.text, r.text
-    r = client.post("/v1/strain", files={"reference": ("", REF), "current": ("c.csv", CUR)})
-    assert "None" not in r.json()["error"]["message"], r.text
+    body = _multipart().replace(b'filename="r.csv"', b'filename=""')  # a file part without a name
+    r = client.post("/v1/strain", content=body,
+                    headers={"content-type": f"multipart/form-data; boundary={BOUNDARY}"})
+    assert r.status_code == 415 and "None" not in r.json()["error"]["message"], r.text
+    assert "sent without a file name" in r.json()["error"]["message"]
     empty = b'<VTKFile type="UnstructuredGrid"><UnstructuredGrid/><AppendedData encoding="hex"/></VTKFile>'
     r = _post(client, empty, empty, names=("r.vtu", "c.vtu"))  # meshio raises ReadError("")
     assert r.status_code == 422 and "ReadError: )" not in r.text and "no further detail" in r.text, r.text
