@@ -121,7 +121,7 @@ def bench_reader(path: Path) -> dict:
         finally:
             lammps_dump.parse_table = orig
         assert np.array_equal(a.positions, b.positions)
-    med = lambda v: float(np.median(v))  # noqa: E731
+    med = lambda v: float(np.median(v))
     return {"file_mb": path.stat().st_size / 1e6, "read_s": med(fast), "loadtxt_read_s": med(old),
             "speedup": med(old) / med(fast), "read_cpu_s": med(fast_cpu), "loadtxt_read_cpu_s": med(old_cpu),
             "speedup_cpu": med(old_cpu) / med(fast_cpu), "load": _load()}
@@ -240,7 +240,7 @@ def main(argv=None):
         X, d, spacing = make_run(folder, n, frames)
         print(f"# {len(X)} particles x {frames} frames written in {time.perf_counter() - t0:.0f} s "
               f"(load {_load()})", flush=True)
-        r = {"n_particles": int(len(X)), "frames": frames}
+        r = {"n_particles": len(X), "frames": frames}
         r["reader"] = bench_reader(folder / "frame_0001.dump")
         print(f"# reader {r['reader']}", flush=True)
         r.update(bench_series(folder, X, d, frames, a.workers, tmp))

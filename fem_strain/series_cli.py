@@ -117,8 +117,18 @@ def cmd_series(args) -> int:
 
     frames = args.frames if len(args.frames) > 1 else args.frames[0]
     fields = args.fields
-    if args.movie and fields is not None and args.movie not in [f.strip() for f in fields.split(",")]:
-        fields = fields + "," + args.movie  # the movie's field must be in the outputs
+    if args.movie:  # the movie's field must be in the outputs: check and add it before the run
+        from .measures import DEFAULT_FIELDS, field_info
+        from .rate import RATE_FIELDS
+
+        if args.movie in RATE_FIELDS:
+            if not args.rate:
+                raise InputError(f"--movie {args.movie} is a strain-rate field: add --rate")
+        else:
+            field_info(args.movie)  # InputError listing the valid names
+            names = list(DEFAULT_FIELDS) if fields is None else [f.strip() for f in fields.split(",") if f.strip()]
+            if args.movie not in names:
+                fields = ",".join(names + [args.movie])
     options = _parse_options(args.option)
     client, cluster = _dask_client(args.workers, args.scheduler)
     bar = None
