@@ -46,6 +46,8 @@ __all__ = [
     "PopUp",
     "pop_ups",
     "persistent",
+    "local_shear_rate",
+    "local_inertial_numbers",
 ]
 
 
@@ -626,3 +628,73 @@ def persistent(x_now, x_prev, max_shift: float, tolerance: float) -> np.ndarray:
             keep[i] = True
             taken.add(j)
     return keep
+
+
+# --------------------------------------------------------------------------- local rate
+def local_shear_rate(positions, velocities, neighbourhood: float) -> np.ndarray:
+    """Per-particle shear rate (1/s) from the velocities of the particles around it.
+
+    The velocity gradient ``L`` at each particle is the least-squares fit of
+    ``v_j - v_i = L (x_j - x_i)`` over the particles ``j`` within
+    ``neighbourhood`` (m) of it; the shear rate is twice the maximum shear strain
+    rate of its symmetric part ``D``: ``2 sqrt(((Dxx - Dyy) / 2)^2 + Dxy^2)``
+    (``gamma_dot`` of simple shear ``v_x = gamma_dot y``; a rigid rotation gives
+    0).  NaN where fewer than 3 neighbours or a degenerate neighbourhood."""
+    from scipy.spatial import cKDTree
+    p = _as_xy(positions)
+    v = _as_xy(velocities)
+    n = len(p)
+    tree = cKDTree(p)
+    pairs = tree.query_pairs(neighbourhood, output_type="ndarray")
+    out = np.full(n, np.nan)
+    if len(pairs) == 0:
+        return out
+    i = np.concatenate([pairs[:, 0], pairs[:, 1]])
+    j = np.concatenate([pairs[:, 1], pairs[:, 0]])
+    dx = p[j] - p[i]
+    dv = v[j] - v[i]
+    # normal equations per particle: A = sum dx dx^T (2x2), B = sum dv dx^T (2x2), L = B A^-1
+    a = np.zeros((n, 2, 2))
+    b = np.zeros((n, 2, 2))
+    np.add.at(a, i, dx[:, :, None] * dx[:, None, :])
+    np.add.at(b, i, dv[:, :, None] * dx[:, None, :])
+    cnt = np.bincount(i, minlength=n)
+    det = a[:, 0, 0] * a[:, 1, 1] - a[:, 0, 1] * a[:, 1, 0]
+    scale = np.einsum("kii->k", a) ** 2
+    ok = (cnt >= 3) & (det > 1e-6 * scale)
+    inv = np.zeros_like(a)
+    inv[ok, 0, 0] = a[ok, 1, 1] / det[ok]
+    inv[ok, 1, 1] = a[ok, 0, 0] / det[ok]
+    inv[ok, 0, 1] = -a[ok, 0, 1] / det[ok]
+    inv[ok, 1, 0] = -a[ok, 1, 0] / det[ok]
+    grad = b @ inv
+    dxx, dyy = grad[:, 0, 0], grad[:, 1, 1]
+    dxy = 0.5 * (grad[:, 0, 1] + grad[:, 1, 0])
+    rate = 2.0 * np.sqrt((0.5 * (dxx - dyy)) ** 2 + dxy ** 2)
+    out[ok] = rate[ok]
+    return out
+
+
+def local_inertial_numbers(positions, velocities, radius, rho: float, solid_fraction: float,
+                           g: float = 9.81, neighbourhood: float | None = None,
+                           min_depth: float | None = None, bin_width: float | None = None) -> np.ndarray:
+    """Per-particle inertial number ``I = gamma_dot d sqrt(rho / P)``.
+
+    ``gamma_dot``: :func:`local_shear_rate` over ``neighbourhood`` (default 3 mean
+    diameters); ``d`` the mean diameter; ``P = solid_fraction rho g depth`` the
+    lithostatic pressure at the particle's depth below the local top surface
+    (:func:`surface_profile`), the depth floored at ``min_depth`` (default two mean
+    diameters: the free surface has no pressure and would give infinite I).
+    NaN where the shear rate is undefined."""
+    p = _as_xy(positions)
+    r = _as_radius(radius, len(p))
+    d = 2.0 * float(r.mean())
+    neighbourhood = 3.0 * d if neighbourhood is None else neighbourhood
+    min_depth = 2.0 * d if min_depth is None else min_depth
+    rate = local_shear_rate(p, velocities, neighbourhood)
+    sx, top = surface_profile(p, r, bin_width=bin_width)
+    good = np.isfinite(top)
+    local_top = np.interp(p[:, 0], sx[good], top[good])
+    depth = np.maximum(local_top - p[:, 1], min_depth)
+    pressure = solid_fraction * rho * g * depth
+    return rate * d * np.sqrt(rho / pressure)

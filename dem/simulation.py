@@ -456,6 +456,18 @@ class Simulation:
         st = self.state
         return overlap_count(st.pos, st.radius, self._nl["start"], self._nl["pj"])
 
+    def contact_overlaps(self):
+        """Particle-particle contacts now: rows i, j (K,) and overlaps (K,) m (> 0)."""
+        if self._nl is None or self._list_row_of is not None:
+            self._rebuild()
+        st, nl = self.state, self._nl
+        i = np.repeat(np.arange(st.n), np.diff(nl["start"]))
+        j = nl["pj"]
+        d = np.hypot(st.pos[j, 0] - st.pos[i, 0], st.pos[j, 1] - st.pos[i, 1])
+        ov = st.radius[i] + st.radius[j] - d
+        c = ov > 0
+        return i[c], j[c], ov[c]
+
     def contacts_per_particle(self) -> float:
         """Mean number of particle-particle contacts per particle (walls excluded)."""
         return float(self.contact_counts().mean()) if self.state.n else 0.0

@@ -209,3 +209,28 @@ def test_stack_top_is_the_measured_flat_height():
     p, L, H = _wedge(10.0)
     # the foreland only: the wedge does not raise it
     assert A.stack_top(p, R, (0.0, L - 0.08 - 0.01)) == pytest.approx(H, abs=2 * R)
+
+
+def test_local_shear_rate_and_inertial_number_of_simple_shear():
+    """v_x = gamma_dot (y - y0) on a lattice: the local shear rate is gamma_dot
+    everywhere (a rigid rotation adds nothing), and I = gamma_dot d sqrt(rho / P)
+    with P = phi rho g depth below the flat top."""
+    p = _lattice(0, 0.05, 0, 0.02)
+    gd = 0.3
+    v = np.c_[gd * (p[:, 1] - 0.01), np.zeros(len(p))]
+    w = 2.0   # rigid rotation rate
+    v_rot = v + w * np.c_[-(p[:, 1] - 0.01), p[:, 0] - 0.025]
+    for vel in (v, v_rot):
+        rate = A.local_shear_rate(p, vel, 6 * R)
+        assert np.nanmax(np.abs(rate - gd)) < 1e-9 and np.isfinite(rate).all()
+    i_num = A.local_inertial_numbers(p, v, R, rho=1560.0, solid_fraction=0.85)
+    top = p[:, 1].max() + R
+    depth = np.maximum(top - p[:, 1], 4 * R)
+    expected = gd * 2 * R * np.sqrt(1560.0 / (0.85 * 1560.0 * 9.81 * depth))
+    inner = (p[:, 0] > 0.005) & (p[:, 0] < 0.045)   # away from the profile's end bins
+    np.testing.assert_allclose(i_num[inner], expected[inner], rtol=0.05)
+    # a localised band: the rate is high only there
+    band = np.clip((p[:, 1] - 0.009) / 0.002, 0, 1)
+    rate = A.local_shear_rate(p, np.c_[0.01 * band, 0 * band], 3 * R)
+    assert np.nanmedian(rate[np.abs(p[:, 1] - 0.01) < 5e-4]) == pytest.approx(0.01 / 0.002, rel=0.1)
+    assert np.nanmedian(rate[p[:, 1] > 0.015]) < 1e-9

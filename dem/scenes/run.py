@@ -42,6 +42,13 @@ Metrics of each snapshot (lengths in m):
   ``n_pop_ups``, ``pop_up_x_m``, ``pop_up_from_wall_fullsize_m``: a pop-up is a
   persistent forward thrust with a persistent back thrust on its wall side, no
   thrust between them, at most 4 stack heights apart (:func:`dem.analysis.pop_ups`);
+* ``inertial_number_p50``, ``inertial_number_p99``, ``inertial_number_band_median``
+  (the 10 % fastest-shearing particles), ``fraction_inertial_above_1e-3``: per-particle
+  ``I = gamma_dot d sqrt(rho / P)`` from the local velocity gradient (least squares over
+  3 diameters) and the lithostatic pressure below the local surface
+  (:func:`dem.analysis.local_inertial_numbers`);
+* ``overlap_mean_over_radius`` (all contacts) and ``overlap_mean_over_radius_wedge_base``
+  (bottom two bands under the wedge): the stiffness criterion is the latter <= 1e-3;
 * ``wall_force_x_N_per_m``, ``wall_force_y_N_per_m``: the force of the grains
   on the mobile wall (N per metre of thickness; :meth:`Simulation.wall_force`);
 * ``n_broken_bonds``, ``n_bonds``; ``kinetic_energy_J`` (per metre of
@@ -182,6 +189,13 @@ def measure(sim: Simulation, cfg: dict, run: dict, reference=None) -> dict:
                                         solid_fraction=run["info"]["solid_fraction"]) \
         if run["wall_speed"] > 0 else 0.0
     force = sim.wall_force("mobile")
+    # local inertial numbers from the velocities (quasi-static check inside the shear bands)
+    inum = analysis.local_inertial_numbers(st.pos, st.vel, st.radius, cfg["materials"]["sand"]["density"],
+                                           run["info"]["solid_fraction"], g=cfg["engine"]["gravity"] or 9.81)
+    fin = np.isfinite(inum)
+    rate = inum[fin]
+    band = rate >= np.quantile(rate, 0.9) if rate.size else rate.astype(bool)
+    ov = overlap_stats(sim, geo, wall_x)
     rec = {
         "shortening_m": disp / scale,
         "wall_displacement_m": disp,
@@ -213,11 +227,32 @@ def measure(sim: Simulation, cfg: dict, run: dict, reference=None) -> dict:
         "contacts_per_particle": float(sim.contacts_per_particle()),
         "wedge_height_m": h,
         "inertial_number": inertial,
+        # per particle, from the local velocity gradient and lithostatic pressure
+        # (dem.analysis.local_inertial_numbers); "band": the 10 % fastest-shearing particles
+        "inertial_number_p50": float(np.median(rate)) if rate.size else float("nan"),
+        "inertial_number_p99": float(np.quantile(rate, 0.99)) if rate.size else float("nan"),
+        "inertial_number_band_median": float(np.median(rate[band])) if band.any() else float("nan"),
+        "fraction_inertial_above_1e-3": float(np.mean(rate > 1e-3)) if rate.size else float("nan"),
+        **ov,
         # force of the grains on the mobile wall, N per metre of thickness
         "wall_force_x_N_per_m": float(force[0]),
         "wall_force_y_N_per_m": float(force[1]),
     }
     return rec
+
+
+def overlap_stats(sim: Simulation, geo, wall_x: float) -> dict:
+    """Mean contact overlap over the mean radius of the pair: of every contact, and of
+    the contacts in the bottom two bands under the wedge (within one wedge length of
+    the mobile wall: the most loaded part, where the overlap criterion is stated)."""
+    st = sim.state
+    i, j, ov = sim.contact_overlaps()
+    rel = ov / (0.5 * (st.radius[i] + st.radius[j]))
+    mx = 0.5 * (st.pos[i, 0] + st.pos[j, 0])
+    my = 0.5 * (st.pos[i, 1] + st.pos[j, 1])
+    base = (mx > wall_x - geo.wedge_length) & (my < 2 * geo.band)
+    return {"overlap_mean_over_radius": float(rel.mean()) if rel.size else float("nan"),
+            "overlap_mean_over_radius_wedge_base": float(rel[base].mean()) if base.any() else float("nan")}
 
 
 def _write_state(out: Path, name: str, sim: Simulation, cfg: dict, time0: float) -> None:
