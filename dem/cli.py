@@ -248,6 +248,9 @@ def info_text(folder: Path) -> str:
               f"{_fmt(run.get('contacts_per_particle'), '.2f')} contacts/particle in the bulk "
               f"({_fmt(run.get('contacts_per_particle_all'), '.2f')} over all particles; settled "
               f"{'frictionless first' if run.get('frictionless_first') else 'with friction'})",
+              f"stiffness    mean overlap / radius under the wedge "
+              f"{_fmt((snaps[0] if snaps else {}).get('overlap_mean_over_radius_under_wedge'), '.1e')} "
+              f"(criterion <= 1e-3: sand kn {_fmt(run.get('kn_for_overlap_criterion'), '.2e')} N/m)",
               f"time step    {_fmt(run.get('dt_s'), '.3e')} s, wall speed "
               f"{_fmt(run.get('wall_speed_m_per_s'), '.3e')} m/s ({_fmt(run.get('wall_step_m'), '.3e')} m/step)",
               f"wall time    settling {_fmt(run.get('settle_wall_seconds'), '.1f')} s, shortening "

@@ -169,3 +169,36 @@ def test_frictionless_first_gives_a_dense_pack(tiny):
     _, info2 = sandbox.build_reference(loose)
     assert info2["solid_fraction"] < info["solid_fraction"] - 0.02
     assert info2["contacts_per_particle"] < info["contacts_per_particle"]
+
+
+def test_bond_break_stretch_makes_bonds_break_at_that_displacement():
+    """scene.bond_break_stretch = 0.02: a bonded pair of sand grains pulled apart
+    breaks when the stretch reaches 2 % of the mean diameter (the strength is
+    unchanged), not at 1e-4 d as with the contacts' stiffness."""
+    from dem.simulation import Simulation
+    from dem.state import ParticleState
+    cfg = load_config(overrides={"scene": {"bond_break_stretch": 0.02}})
+    table, index = sandbox.build_materials(cfg)
+    s = index["sand"]
+    d_mean = cfg["scene"]["radius_min"] + cfg["scene"]["radius_max"]
+    strength = cfg["scene"]["cohesion"] * d_mean
+    assert table.bond_kn[s, s] * 0.02 * d_mean == pytest.approx(strength)
+    assert table.bond_ks[s, s] == pytest.approx(table.bond_kn[s, s])
+    r = 4.5e-4
+    st = ParticleState.create([[0.0, 0.0], [2 * r, 0.0]], r, table.densities, material=s)
+    sim = Simulation(st, table, dt=1e-6, local_damping=0.0)
+    assert sim.make_bonds() == 1
+    m = float(st.mass[0])
+    # kinetic energy of the relative motion (m_eff = m / 2, speed 2 v: m v^2) 5x the
+    # bond's elastic energy at its strength (its dashpot takes a part)
+    v = np.sqrt(5 * strength**2 / (2 * table.bond_kn[s, s]) / m)
+    sim.state.vel[:] = [[-v, 0.0], [v, 0.0]]
+    d0 = 2 * r
+    while sim.bonds.intact[0] and sim.step < 200_000:
+        sim.run(10)
+    assert not sim.bonds.intact[0] and sim.broken_bonds[0].mode == "tension"
+    stretch = np.hypot(*(sim.state.pos[1] - sim.state.pos[0])) - d0
+    assert stretch == pytest.approx(0.02 * d_mean, rel=0.05)
+    # the default: the contacts' stiffness, a brittle bond
+    table0, _ = sandbox.build_materials(load_config())
+    assert strength / table0.bond_kn[s, s] == pytest.approx(1e-4 * d_mean)

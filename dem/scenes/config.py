@@ -103,6 +103,7 @@ def validate_config(cfg: dict) -> dict:
               "radius_max"):
         _pos(cfg, "scene", k)
     _pos(cfg, "scene", "cohesion", allow_zero=True)
+    _pos(cfg, "scene", "bond_break_stretch", allow_zero=True)
     if not isinstance(sc["seed"], int) or isinstance(sc["seed"], bool) or sc["seed"] < 0:
         raise InputError(f"scene.seed: must be an integer >= 0, got {sc['seed']!r}")
     if not 0 <= sc["wedge_slope_deg"] < 45:

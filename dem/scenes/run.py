@@ -47,8 +47,11 @@ Metrics of each snapshot (lengths in m):
   ``I = gamma_dot d sqrt(rho / P)`` from the local velocity gradient (least squares over
   3 diameters) and the lithostatic pressure below the local surface
   (:func:`dem.analysis.local_inertial_numbers`);
-* ``overlap_mean_over_radius`` (all contacts) and ``overlap_mean_over_radius_wedge_base``
-  (bottom two bands under the wedge): the stiffness criterion is the latter <= 1e-3;
+* ``overlap_mean_over_radius`` (all contacts), ``overlap_mean_over_radius_under_wedge``
+  and ``overlap_mean_over_radius_wedge_base`` (its bottom two bands): the stiffness
+  criterion is ``overlap_mean_over_radius_under_wedge <= 1e-3`` on the reference, and
+  ``run.kn_for_overlap_criterion`` the sand stiffness that would meet it (overlap
+  scales as 1 / kn);
 * ``wall_force_x_N_per_m``, ``wall_force_y_N_per_m``: the force of the grains
   on the mobile wall (N per metre of thickness; :meth:`Simulation.wall_force`);
 * ``n_broken_bonds``, ``n_bonds``; ``kinetic_energy_J`` (per metre of
@@ -167,7 +170,8 @@ def measure(sim: Simulation, cfg: dict, run: dict, reference=None) -> dict:
     if prev is not None:
         shift = disp - prev["wall_displacement_m"]
         tol = geo.band
-        fwd_keep = analysis.persistent(th.x, prev.get("thrust_x_raw_m", []), shift, tol)
+        # (records written before the raw detections were kept hold them in thrust_x_m)
+        fwd_keep = analysis.persistent(th.x, prev.get("thrust_x_raw_m", prev.get("thrust_x_m", [])), shift, tol)
         back_keep = analysis.persistent(th.back_x, prev.get("back_thrust_x_raw_m", []), shift, tol)
     else:
         fwd_keep = np.zeros(th.count, bool)
@@ -242,16 +246,19 @@ def measure(sim: Simulation, cfg: dict, run: dict, reference=None) -> dict:
 
 
 def overlap_stats(sim: Simulation, geo, wall_x: float) -> dict:
-    """Mean contact overlap over the mean radius of the pair: of every contact, and of
-    the contacts in the bottom two bands under the wedge (within one wedge length of
-    the mobile wall: the most loaded part, where the overlap criterion is stated)."""
+    """Mean contact overlap over the mean radius of the pair: of every contact, of the
+    contacts under the wedge (within one initial wedge length of the mobile wall: the
+    stiffness criterion, mean <= 1e-3 on the reference, is stated there) and of those
+    in its bottom two bands (the most loaded)."""
     st = sim.state
     i, j, ov = sim.contact_overlaps()
     rel = ov / (0.5 * (st.radius[i] + st.radius[j]))
     mx = 0.5 * (st.pos[i, 0] + st.pos[j, 0])
     my = 0.5 * (st.pos[i, 1] + st.pos[j, 1])
-    base = (mx > wall_x - geo.wedge_length) & (my < 2 * geo.band)
+    under = mx > wall_x - geo.wedge_length
+    base = under & (my < 2 * geo.band)
     return {"overlap_mean_over_radius": float(rel.mean()) if rel.size else float("nan"),
+            "overlap_mean_over_radius_under_wedge": float(rel[under].mean()) if under.any() else float("nan"),
             "overlap_mean_over_radius_wedge_base": float(rel[base].mean()) if base.any() else float("nan")}
 
 
@@ -372,6 +379,8 @@ def run_sandbox(out, cfg: dict | None = None, *, resume: bool = False, progress:
         reference = _snapshot(sim, run["time0"])
         rec = measure(sim, cfg, run, reference)
         rec["file"] = "reference.dump"
+        summary["kn_for_overlap_criterion"] = (cfg["materials"]["sand"]["kn"]
+                                               * rec["overlap_mean_over_radius_under_wedge"] / 1e-3)
         run["metrics"].append(rec)
         _write_metrics(out, run)
         _write_bonds(out, sim)

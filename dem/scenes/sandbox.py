@@ -189,16 +189,27 @@ def build_materials(cfg: dict) -> tuple[MaterialTable, dict]:
     """Material table from ``cfg["materials"]`` (in file order) and name -> index.
 
     Particle materials get bond strengths ``cohesion * d_mean`` (N/m) unless
-    set explicitly; the ``wall`` material gets none.
+    set explicitly; the ``wall`` material gets none.  With
+    ``scene.bond_break_stretch = e > 0`` the bond springs are made soft enough
+    that a bond reaches its strength, and breaks, at a stretch (or shear
+    displacement) of ``e * d_mean``: pair bond stiffness ``strength / (e d_mean)``
+    in both directions (material ``bond_kn`` twice that: springs in series), so
+    the cohesion is lost over a fault-scale displacement instead of
+    ``strength / kn`` (1e-4 d_mean with the contacts' own stiffness, the
+    default ``e = 0``).  Explicit ``bond_kn`` / ``bond_ks_ratio`` win.
     """
     d_mean = cfg["scene"]["radius_min"] + cfg["scene"]["radius_max"]
     strength = cfg["scene"]["cohesion"] * d_mean
+    stretch = cfg["scene"].get("bond_break_stretch", 0.0)
     mats, index = [], {}
     for name, props in cfg["materials"].items():
         p = dict(props)
         if name != "wall":
             p.setdefault("bond_normal_strength", strength)
             p.setdefault("bond_shear_strength", strength)
+            if stretch > 0 and p["bond_normal_strength"] > 0:
+                p.setdefault("bond_kn", 2.0 * p["bond_normal_strength"] / (stretch * d_mean))
+                p.setdefault("bond_ks_ratio", p["bond_shear_strength"] / p["bond_normal_strength"])
         try:
             mats.append(Material(name=name, **p))
         except (TypeError, ValueError) as e:
