@@ -72,7 +72,8 @@ def _warm_up(method):
     from . import compute_strain
     from .benchmark import make_layout
 
-    print("loading the numba kernels (compiled on first use, about a minute once; cached afterwards)...",
+    print("loading the numba kernels (compiled on first use: about 25 s of CPU time once, longer on a busy "
+          "machine; cached afterwards)...",
           file=sys.stderr, flush=True)
     t0 = time.perf_counter()
     small = make_layout("packing", 200, seed=0)
@@ -245,7 +246,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(func=cmd_demo)
 
     a = sub.add_parser("analyze", help="strain between a reference and a current particle file",
-                       description="Read two snapshots (LAMMPS/LIGGGHTS dump, CSV, NPZ, VTU; see 'fem-strain "
+                       description="Read two snapshots (LAMMPS/LIGGGHTS dump, CSV, whitespace table, XYZ, NPZ, VTU; see 'fem-strain "
                        "formats'), pair particles by id and compute the strain of CUR relative to REF.")
     a.add_argument("reference", metavar="REF", help="reference snapshot file")
     a.add_argument("current", metavar="CUR", help="current (deformed) snapshot file")
