@@ -291,7 +291,9 @@ def draw_field(ax, result, name: str, *, scale: ColorScale | None = None, config
         orientation = colorbar_orientation or ("horizontal" if _aspect(pos) < _WIDE else "vertical")
         cb = ax.figure.colorbar(art, ax=ax, shrink=0.8, extend=scale.extend, orientation=orientation,
                                 aspect=40 if orientation == "horizontal" else 20)
-        cb.set_label(scale.label, fontsize=8)
+        # beside a vertical bar the scale note goes on a second line, so it stays within the bar's height
+        cb.set_label(scale.label if orientation == "horizontal" else scale.label.replace(" (", "\n(", 1),
+                     fontsize=8)
     return art
 
 

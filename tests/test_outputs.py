@@ -201,7 +201,7 @@ def test_shared_scale_over_two_stages(sheared):
         art = draw_field(fig.add_subplot(), r, "E12", scale=both)
         limits.append((art.norm.vmin, art.norm.vmax))
         cbar = fig.axes[-1]
-        assert cbar.get_ylabel() == both.label
+        assert cbar.get_ylabel().replace("\n(", " (") == both.label
     assert limits[0] == limits[1] == (both.vmin, both.vmax)
 
 
