@@ -369,18 +369,19 @@ def test_a_killed_worker_costs_only_its_frame(tmp_path, dask_client):
 
 
 def test_measures_leave_no_reference_cycle():
-    """A series must not pile up frames: evaluate() once kept its intermediates in a cycle
-    (a self-referencing closure) until the next full GC, ~80 MB per 1e5-particle frame."""
+    """A series must not pile up frames: evaluate() once kept its inputs and intermediates in a
+    cycle (a self-referencing closure) until the next full GC, ~80 MB per 1e5-particle frame."""
     import gc
+    import weakref
 
     from fem_strain.measures import evaluate
 
     H = np.random.default_rng(0).normal(scale=0.1, size=(1000, 2, 2))
-    evaluate(H, ("distortion", "E12", "rotation"))  # first call: kernels load (their own garbage)
-    gc.collect()
+    alive = weakref.ref(H)
     gc.disable()
     try:
-        evaluate(H, ("distortion", "E12", "rotation"))
-        assert gc.collect() == 0
+        out = evaluate(H, ("distortion", "E12", "rotation"))
+        del out, H
+        assert alive() is None  # freed by reference counting alone, no cycle
     finally:
         gc.enable()
