@@ -34,9 +34,11 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["RECOVERIES", "recover", "area_average", "l2_projection", "patch_recovery"]
+from .polyfit import N_TERMS, accumulate, clear, coefficients, cubic_moments, factor_nested, wendland_c2
 
-RECOVERIES = ("ppr", "average", "l2")
+__all__ = ["RECOVERIES", "recover", "area_average", "l2_projection", "patch_recovery", "adaptive_recovery", "gauge_recovery"]
+
+RECOVERIES = ("adaptive", "ppr", "average", "l2")
 
 _NB = dict(cache=True, nogil=True)
 _MAX_PATCH = 96
@@ -217,6 +219,53 @@ def node_neighbours(tri, indptr, node_tris):
 
 
 @numba.njit(**_NB)
+def _grow_patch(i, nb_ptr, nb_idx, min_rings, max_rings, min_patch, stamp, patch):
+    """Node i and its mesh rings: at least ``min_rings``, more (up to ``max_rings``) while fewer than ``min_patch`` nodes.
+
+    stamp[j] == i marks j as already in node i's patch (no clearing between
+    nodes). Returns the patch size (capped at patch.shape[0]).
+    """
+    n_patch = 1
+    patch[0] = i
+    stamp[i] = i
+    lo = 0
+    hi = 1
+    for ring in range(max_rings):
+        if ring >= min_rings and n_patch >= min_patch:
+            break
+        for q in range(lo, hi):
+            jq = patch[q]
+            for p in range(nb_ptr[jq], nb_ptr[jq + 1]):
+                j = nb_idx[p]
+                if stamp[j] != i and n_patch < patch.shape[0]:
+                    stamp[j] = i
+                    patch[n_patch] = j
+                    n_patch += 1
+        lo = hi
+        hi = n_patch
+    return n_patch
+
+
+@numba.njit(inline="always", **_NB)
+def _node_average(i, indptr, node_tris, He, area, out):
+    """Area average of the element gradients around node i, written to out[i]."""
+    w = 0.0
+    h00 = h01 = h10 = h11 = 0.0
+    for p in range(indptr[i], indptr[i + 1]):
+        t = node_tris[p]
+        a = area[t]
+        w += a
+        h00 += a * He[t, 0, 0]
+        h01 += a * He[t, 0, 1]
+        h10 += a * He[t, 1, 0]
+        h11 += a * He[t, 1, 1]
+    out[i, 0, 0] = h00 / w
+    out[i, 0, 1] = h01 / w
+    out[i, 1, 0] = h10 / w
+    out[i, 1, 1] = h11 / w
+
+
+@numba.njit(**_NB)
 def _fit_node(i, X, U, nb_ptr, nb_idx, min_patch, stamp, patch, G, r, r6, L, y):
     """Quadratic (else linear) LS fit of U over node i's patch; returns (h00, h01, h10, h11, level)."""
     # stamp[j] == i marks j as already in node i's patch (no clearing between nodes)
@@ -392,8 +441,187 @@ def patch_recovery(mesh, U, He, *, min_patch: int = 9):
     return _ppr(mesh.points, U, nb_ptr, nb_idx, mesh.node_indptr, mesh.node_tris, He, mesh.area, min_patch, n_chunks)
 
 
-def recover(name: str, mesh, U, He):
-    """Dispatch; returns (H_nodes (N, 2, 2), info dict)."""
+#: adaptive recovery: patch of at least 2 rings, grown to 3 while it has fewer than this many nodes
+ADAPTIVE_MIN_PATCH = 16
+#: adaptive recovery: the smoothness indicator above which a node falls back to the area average
+ADAPTIVE_THRESHOLD = 0.15
+_MAX_ADAPTIVE_PATCH = 192
+_FIT_TOL = 1e-10
+
+
+@numba.njit(parallel=True, **_NB)
+def _adaptive(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, min_patch, threshold, n_chunks):
+    n = X.shape[0]
+    out = np.full((n, 2, 2), np.nan)
+    level = np.zeros(n, dtype=np.int8)
+    indicator = np.full(n, np.nan)
+    stamps = np.full((n_chunks, n), -1, dtype=np.int64)
+    for c in numba.prange(n_chunks):
+        stamp = stamps[c]
+        patch = np.empty(_MAX_ADAPTIVE_PATCH, dtype=np.int64)
+        G = np.empty((10, 10))
+        r = np.empty((10, 2))
+        su = np.empty(2)
+        pv = np.empty(10)
+        L = np.empty((10, 10))
+        y = np.empty((10, 2))
+        res = np.empty(4)
+        coef = np.empty((10, 2))
+        lo = c * n // n_chunks
+        hi = (c + 1) * n // n_chunks
+        for i in range(lo, hi):
+            if indptr[i + 1] == indptr[i]:
+                continue
+            n_patch = _grow_patch(i, nb_ptr, nb_idx, 2, 3, min_patch, stamp, patch)
+            hmax = 0.0
+            for q in range(1, n_patch):
+                j = patch[q]
+                dx = X[j, 0] - X[i, 0]
+                dy = X[j, 1] - X[i, 1]
+                hmax = max(hmax, dx * dx + dy * dy)
+            hmax = np.sqrt(hmax)
+            # a cubic needs 10 coefficients: ask for a few more points than that
+            k = 10 if n_patch >= 13 else (6 if n_patch >= 7 else 3)
+            ok = 0
+            inv_h = 0.0
+            if hmax > 0.0 and n_patch >= 3:
+                inv_h = 1.0 / hmax
+                # the 10 x 10 sums hold the smaller fits' as leading blocks
+                cubic_moments(X, U, i, patch, n_patch, inv_h, G, r, su)
+                ok = factor_nested(G, r, su, k, L, y, res, _FIT_TOL)
+            deg = 3 if ok >= 10 else (2 if ok >= 6 else (1 if ok >= 3 else 0))
+            if deg == 0:
+                _node_average(i, indptr, node_tris, He, area, out)
+                level[i] = 3
+                continue
+            # smoothness indicator: RMS residual of the highest fit relative to the linear fit's;
+            # a (numerically) linear patch is smooth
+            rho = 0.0
+            if deg > 1 and res[1] > 1e-24 * (su[0] + su[1]):
+                rho = np.sqrt(res[deg] / res[1])
+            indicator[i] = rho
+            if rho > threshold:
+                _node_average(i, indptr, node_tris, He, area, out)
+                level[i] = 4
+                continue
+            coefficients(L, y, N_TERMS[deg], coef)
+            out[i, 0, 0] = coef[1, 0] * inv_h
+            out[i, 0, 1] = coef[2, 0] * inv_h
+            out[i, 1, 0] = coef[1, 1] * inv_h
+            out[i, 1, 1] = coef[2, 1] * inv_h
+            level[i] = 3 - deg
+    return out, level, indicator
+
+
+def adaptive_recovery(mesh, U, He, *, threshold: float = ADAPTIVE_THRESHOLD, min_patch: int = ADAPTIVE_MIN_PATCH):
+    """(N, 2, 2) adaptive recovery at the nodes from sorted displacements U (N, 2); see the module docstring.
+
+    Returns (H, level, indicator): level (N,) int8 0 cubic, 1 quadratic,
+    2 linear fit, 3 area average (degenerate patch), 4 area average (indicator
+    above ``threshold``); indicator (N,) the smoothness indicator (NaN where
+    no fit was made).
+    """
+    nb_ptr, nb_idx = mesh_neighbours(mesh)
+    n_chunks = max(1, min(numba.get_num_threads(), mesh.n_points))
+    return _adaptive(mesh.points, U, nb_ptr, nb_idx, mesh.node_indptr, mesh.node_tris, He, mesh.area,
+                     min_patch, float(threshold), n_chunks)
+
+
+@numba.njit(parallel=True, **_NB)
+def _gauge(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, length, n_chunks):
+    n = X.shape[0]
+    out = np.full((n, 2, 2), np.nan)
+    level = np.zeros(n, dtype=np.int8)
+    count = np.zeros(n, dtype=np.int64)
+    stamps = np.full((n_chunks, n), -1, dtype=np.int64)
+    queues = np.empty((n_chunks, n), dtype=np.int64)
+    r2max = length * length
+    inv_l = 1.0 / length
+    for c in numba.prange(n_chunks):
+        stamp = stamps[c]
+        queue = queues[c]
+        G = np.empty((6, 6))
+        r = np.empty((6, 2))
+        su = np.empty(2)
+        pv = np.empty(10)
+        L = np.empty((6, 6))
+        y = np.empty((6, 2))
+        res = np.empty(4)
+        coef = np.empty((6, 2))
+        lo = c * n // n_chunks
+        hi = (c + 1) * n // n_chunks
+        for i in range(lo, hi):
+            if indptr[i + 1] == indptr[i]:
+                continue
+            # breadth-first search through the mesh, only through nodes within the length:
+            # the gauge does not reach across a gap, a pore or a concave free surface
+            clear(G, r, su, 6)
+            queue[0] = i
+            stamp[i] = i
+            head = 0
+            tail = 1
+            while head < tail:
+                j = queue[head]
+                head += 1
+                dx = X[j, 0] - X[i, 0]
+                dy = X[j, 1] - X[i, 1]
+                q = np.sqrt(dx * dx + dy * dy) * inv_l
+                accumulate(G, r, su, pv, 6, dx * inv_l, dy * inv_l, wendland_c2(q), U[j, 0] - U[i, 0], U[j, 1] - U[i, 1])
+                for p in range(nb_ptr[j], nb_ptr[j + 1]):
+                    m = nb_idx[p]
+                    if stamp[m] == i:
+                        continue
+                    stamp[m] = i
+                    ex = X[m, 0] - X[i, 0]
+                    ey = X[m, 1] - X[i, 1]
+                    if ex * ex + ey * ey < r2max:
+                        queue[tail] = m
+                        tail += 1
+            count[i] = tail
+            k = 6 if tail >= 7 else 3
+            ok = factor_nested(G, r, su, k, L, y, res, _FIT_TOL) if tail >= 3 else 0
+            deg = 2 if ok >= 6 else (1 if ok >= 3 else 0)
+            if deg == 0:
+                _node_average(i, indptr, node_tris, He, area, out)
+                level[i] = 3
+                continue
+            coefficients(L, y, N_TERMS[deg], coef)
+            out[i, 0, 0] = coef[1, 0] * inv_l
+            out[i, 0, 1] = coef[2, 0] * inv_l
+            out[i, 1, 0] = coef[1, 1] * inv_l
+            out[i, 1, 1] = coef[2, 1] * inv_l
+            level[i] = 3 - deg
+    return out, level, count
+
+
+def gauge_recovery(mesh, U, He, length: float):
+    """(N, 2, 2) gradient over the gauge ``length`` (m): Wendland-weighted quadratic LS fit over mesh-connected particles.
+
+    Returns (H, level, count): level 1 quadratic, 2 linear, 3 area average
+    (fewer than 3 usable particles); count (N,) particles within the length.
+    """
+    nb_ptr, nb_idx = mesh_neighbours(mesh)
+    n_chunks = max(1, min(numba.get_num_threads(), mesh.n_points))
+    return _gauge(mesh.points, U, nb_ptr, nb_idx, mesh.node_indptr, mesh.node_tris, He, mesh.area,
+                  float(length), n_chunks)
+
+
+def _level_counts(level, names):
+    return {name: int((level == k).sum()) for k, name in names.items()}
+
+
+def recover(name: str, mesh, U, He, *, smoothing_length=None, threshold=ADAPTIVE_THRESHOLD):
+    """Dispatch; returns (H_nodes (N, 2, 2), info dict). ``smoothing_length`` (m) replaces the recovery by the gauge fit."""
+    if smoothing_length is not None:
+        H, level, count = gauge_recovery(mesh, U, He, smoothing_length)
+        used = count[mesh.has_element]
+        return H, {"recovery": "gauge", "smoothing_length": float(smoothing_length),
+                   "gauge_fits": _level_counts(level, {1: "quadratic", 2: "linear", 3: "average"}),
+                   "gauge_particles_median": float(np.median(used)) if used.size else 0.0}
+    if name == "adaptive":
+        H, level, ind = adaptive_recovery(mesh, U, He, threshold=threshold)
+        return H, {"recovery_levels": _level_counts(level, {0: "cubic", 1: "quadratic", 2: "linear", 3: "average",
+                                                            4: "average_indicator"})}
     if name == "ppr":
         H, fb = patch_recovery(mesh, U, He)
         return H, {"recovery_fallbacks": {"linear": int((fb == 1).sum()), "average": int((fb == 2).sum())}}

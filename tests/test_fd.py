@@ -52,7 +52,8 @@ def test_first_order_when_only_two_nodes_in_a_direction():
     # a 2-row strip: the y derivative is first order, exact for u linear in y
     X = _lattice(11, 2, 0.1)
     u = np.column_stack([0.2 * X[:, 0] ** 2 + 0.3 * X[:, 1], -0.4 * X[:, 1]])
-    out = fd.compute(X, X + u, fields=(), grid_shape=(11, 2))
+    # IDW: particles on the nodes are hit exactly, so only the differences are tested
+    out = fd.compute(X, X + u, fields=(), grid_shape=(11, 2), interpolation="idw")
     assert (out.grid["order"] == 1).all()
     np.testing.assert_allclose(out.H[:, 0, 0], 0.4 * X[:, 0], atol=1e-12)
     np.testing.assert_allclose(out.H[:, 0, 1], 0.3, atol=1e-12)
@@ -73,7 +74,7 @@ def test_idw_and_mask_against_brute_force(knn):
     X = rng.uniform(0, 1, (600, 2))
     X = X[X[:, 1] < 0.6 + 0.2 * np.sin(6 * X[:, 0])]  # an irregular free surface
     u = np.column_stack([np.sin(X[:, 0]), X[:, 0] * X[:, 1]])
-    out = fd.compute(X, X + u, fields=(), k=5, power=1.5, knn=knn)
+    out = fd.compute(X, X + u, fields=(), k=5, power=1.5, knn=knn, interpolation="idw")
     g = out.grid
     gx, gy = np.meshgrid(g["x"], g["y"])
     nodes = np.column_stack([gx.ravel(), gy.ravel()])

@@ -307,7 +307,7 @@ def test_bad_options(packing):
     X = packing.positions
     with pytest.raises(InputError, match="unknown method 'fe'.*valid methods: fem"):
         compute_strain(X, X, method="fe")
-    with pytest.raises(InputError, match="recovery.*one of ppr, average, l2"):
+    with pytest.raises(InputError, match="recovery.*one of adaptive, ppr, average, l2"):
         compute_strain(X, X, recovery="best")
     with pytest.raises(InputError, match="alpha.*must be > 0"):
         compute_strain(X, X, alpha=-1)

@@ -44,6 +44,7 @@ from scipy.spatial import cKDTree
 
 from ..errors import InputError
 from . import MethodOutput, Option, at_least, positive
+from ..polyfit import accumulate, clear, coefficients, factor_nested, gauge_length, wendland_c2
 from .lsq import cell_sort, mean_spacing, take_rows
 
 NAME = "fd"
@@ -59,15 +60,22 @@ def _shape_check(v):
 OPTIONS = (
     Option("grid_spacing", None, float, "grid spacing h in metres (default: the mean particle spacing sqrt(area / N))", check=positive, allow_none=True),
     Option("grid_shape", None, tuple, "number of grid nodes (nx, ny) instead of grid_spacing", check=_shape_check, allow_none=True),
-    Option("k", 8, int, "number of nearest particles in the inverse-distance weighting", check=at_least(3)),
-    Option("power", 2.0, float, "inverse-distance weighting exponent (weights d^-power)", check=positive),
+    Option("interpolation", "mls", str, "particle -> node interpolation of the displacement: mls (moving least squares, quadratic where the neighbourhood supports it; exact for affine maps, converges) or idw (inverse-distance weighting of the k nearest, the paper's procedure; does not converge)", choices=("mls", "idw")),
+    Option("smoothing_length", None, float, "MLS support radius in metres: the gauge over which the displacement is fitted (the equivalent of lsq's cutoff); default 3 mean spacings", check=positive, allow_none=True),
+    Option("smoothing_factor", None, float, "MLS support radius as a multiple of the mean particle spacing sqrt(area / N) (like lsq's cutoff_factor)", check=positive, allow_none=True),
+    Option("k", 8, int, "interpolation='idw': number of nearest particles in the inverse-distance weighting", check=at_least(3)),
+    Option("power", 2.0, float, "interpolation='idw': inverse-distance weighting exponent (weights d^-power)", check=positive),
     Option("mask_distance", 1.5, float, "mask grid nodes farther than mask_distance x mean spacing from the nearest particle", check=positive),
-    Option("knn", "cells", str, "nearest-particle search: cells (fused numba cell-list kernel) or kdtree (scipy cKDTree.query)", choices=("cells", "kdtree")),
+    Option("knn", "cells", str, "interpolation='idw': nearest-particle search: cells (fused numba cell-list kernel) or kdtree (scipy cKDTree.query)", choices=("cells", "kdtree")),
     Option("grid_fields", True, bool, "also evaluate the requested fields on the grid nodes (result.grid)"),
 )
 
 
 _MAX_NODES = 50_000_000
+#: default MLS support radius, in mean particle spacings
+MLS_RADIUS_FACTOR = 3.0
+#: a node's MLS fit is quadratic only with at least this many particles in its support
+MLS_MIN_QUADRATIC = 8
 
 
 def make_grid(X, h=None, shape=None):
@@ -236,6 +244,80 @@ def idw_cells(P, u, start, ncx, ncy, cell, nx, ny, hx, hy, k, power, hit_tol, ma
     return U, masked
 
 
+@numba.njit(parallel=True, cache=True, nogil=True)
+def mls_cells(P, u, start, ncx, ncy, cell, reach, nx, ny, hx, hy, radius, mask_dist, min_quadratic):
+    """Moving-least-squares values of the particle displacements at the nodes of an (ny, nx) grid.
+
+    P, u: (N, 2) cell-sorted particle positions (relative to the grid origin,
+    >= 0) and displacements; start: (ncx * ncy + 1,) cell starts for square
+    cells of size ``cell``, ``reach`` cells searched around the node's cell
+    (``reach * cell >= radius``). At node a, every particle within ``radius``
+    enters a least-squares fit of u with Wendland C2 weights
+    (:mod:`fem_strain.polyfit`): quadratic when at least ``min_quadratic``
+    particles are in the support and their layout determines it, else linear;
+    the node's value is the fit's constant term. Masked (NaN): nodes whose
+    nearest particle is farther than ``mask_dist``, or with no determined
+    linear fit (fewer than 3 non-collinear particles in the support). Where
+    the quadratic is not fully determined (a strip two particles wide), the
+    fit keeps the leading monomials that are.
+    Returns U (M, 2), masked (M,) bool and level (M,) int8 (2 quadratic,
+    1 linear or partly quadratic, 0 masked), M = nx * ny.
+    """
+    m = nx * ny
+    U = np.full((m, 2), np.nan)
+    masked = np.zeros(m, dtype=np.bool_)
+    level = np.zeros(m, dtype=np.int8)
+    r2 = radius * radius
+    inv_r = 1.0 / radius
+    for j in numba.prange(ny):
+        G = np.empty((6, 6))
+        r = np.empty((6, 2))
+        su = np.empty(2)
+        pv = np.empty(10)
+        L = np.empty((6, 6))
+        y = np.empty((6, 2))
+        res = np.empty(4)
+        coef = np.empty((6, 2))
+        gy = j * hy
+        cy = min(int(gy / cell), ncy - 1)
+        for i in range(nx):
+            gx = i * hx
+            cx = min(int(gx / cell), ncx - 1)
+            clear(G, r, su, 6)
+            cnt = 0
+            d2min = np.inf
+            for yy in range(max(cy - reach, 0), min(cy + reach + 1, ncy)):
+                for xx in range(max(cx - reach, 0), min(cx + reach + 1, ncx)):
+                    c = yy * ncx + xx
+                    for q in range(start[c], start[c + 1]):
+                        dx = P[q, 0] - gx
+                        dy = P[q, 1] - gy
+                        d2 = dx * dx + dy * dy
+                        if d2 < d2min:
+                            d2min = d2
+                        if d2 >= r2:
+                            continue
+                        cnt += 1
+                        accumulate(G, r, su, pv, 6, dx * inv_r, dy * inv_r, wendland_c2(np.sqrt(d2) * inv_r),
+                                   u[q, 0], u[q, 1])
+            a = j * nx + i
+            if d2min > mask_dist * mask_dist or cnt < 3:
+                masked[a] = True
+                continue
+            k = 6 if cnt >= min_quadratic else 3
+            # the leading terms that factored form a valid (smaller) least-squares basis:
+            # e.g. 1, x, y, x^2, xy on a two-row strip, where y^2 is not determined
+            kd = factor_nested(G, r, su, k, L, y, res, 1e-10)
+            if kd < 3:
+                masked[a] = True
+                continue
+            coefficients(L, y, kd, coef)
+            U[a, 0] = coef[0, 0]
+            U[a, 1] = coef[0, 1]
+            level[a] = 2 if kd == 6 else 1
+    return U, masked, level
+
+
 @numba.njit(cache=True, inline="always")
 def _diff(f, ok, n, i, c, stride, h):
     """d f / d s at node index c (position i of n along this direction, neighbours at c +- stride).
@@ -340,11 +422,16 @@ def grid_to_particles(X, order, Hn, valid, x0, y0, hx, hy, nx, ny):
     return H, outside
 
 
-def compute(X, x, *, radius=None, fields=(), grid_spacing=None, grid_shape=None, k=8, power=2.0,
-            mask_distance=1.5, knn="cells", grid_fields=True) -> MethodOutput:
+def compute(X, x, *, radius=None, fields=(), grid_spacing=None, grid_shape=None, interpolation="mls",
+            smoothing_length=None, smoothing_factor=None, k=8, power=2.0, mask_distance=1.5, knn="cells",
+            grid_fields=True) -> MethodOutput:
     """X, x: (N, 2) paired reference/current positions (m). Returns H per particle (N, 2, 2)."""
     if grid_spacing is not None and grid_shape is not None:
         raise InputError("give either grid_spacing or grid_shape for method 'fd', not both")
+    gauge = gauge_length(X, smoothing_length, smoothing_factor, "fd")
+    if gauge is not None and interpolation != "mls":
+        raise InputError("smoothing_length / smoothing_factor set the MLS support of method 'fd': "
+                         "they need interpolation='mls', not 'idw' (whose scale is k)")
     timings = {}
     t0 = time.perf_counter()
     n = X.shape[0]
@@ -361,7 +448,25 @@ def compute(X, x, *, radius=None, fields=(), grid_spacing=None, grid_shape=None,
     t0 = time.perf_counter()
     kk = min(k, n)
     hit_tol = 1e-12 * min(hx, hy)
-    if knn == "cells":
+    level = None
+    mls_radius = None
+    if interpolation == "mls":
+        mls_radius = gauge if gauge is not None else MLS_RADIUS_FACTOR * s
+        ext = np.maximum(Xr.max(axis=0), [(nx - 1) * hx, (ny - 1) * hy])
+        # cells of half the support (2 rings searched), but never many more cells than particles
+        cell = max(0.5 * mls_radius, float(np.sqrt(max(ext[0], s) * max(ext[1], s) / n)))
+        reach = int(np.ceil(mls_radius / cell))
+        ncx = int(ext[0] / cell) + 1
+        ncy = int(ext[1] / cell) + 1
+        perm, start = cell_sort(Xr, cell, ncx, ncy)
+        Ps = take_rows(Xr, perm)
+        us = take_rows(u, perm)
+        timings["mls_sort"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        Un, masked, level = mls_cells(Ps, us, start, ncx, ncy, cell, reach, nx, ny, hx, hy, mls_radius,
+                                      mask_distance * s, MLS_MIN_QUADRATIC)
+        timings["mls"] = time.perf_counter() - t0
+    elif knn == "cells":
         # cell list: about one particle per cell, in a spatially coherent order
         # the cells cover every node, so a ring's clearance r * cell holds for all of them
         ext = np.maximum(Xr.max(axis=0), [(nx - 1) * hx, (ny - 1) * hy])
@@ -396,7 +501,7 @@ def compute(X, x, *, radius=None, fields=(), grid_spacing=None, grid_shape=None,
     timings["differences"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    if knn == "cells":  # the sorted copy: coherent memory access
+    if knn == "cells" or interpolation == "mls":  # the sorted copy: coherent memory access
         H, outside = grid_to_particles(Ps, perm, Hn, valid, 0.0, 0.0, hx, hy, nx, ny)
     else:
         H, outside = grid_to_particles(Xr, np.arange(n), Hn, valid, 0.0, 0.0, hx, hy, nx, ny)
@@ -447,7 +552,11 @@ def compute(X, x, *, radius=None, fields=(), grid_spacing=None, grid_shape=None,
         "n_nodes_masked": int(masked.sum()),
         "n_nodes_valid": int(valid.sum()),
         "n_nodes_first_order": int((order == 1).sum()),
+        "interpolation": interpolation,
     }
+    if level is not None:
+        info["mls_radius"] = mls_radius
+        info["n_nodes_mls_linear"] = int((level == 1).sum())
     return MethodOutput(
         H=H,
         flags={"outside_grid": outside, "degenerate": degenerate},

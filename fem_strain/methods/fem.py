@@ -23,12 +23,15 @@ import numpy as np
 from ..mesh import cached_mesh
 from ..recovery import RECOVERIES, recover
 from . import MethodOutput, Option, positive
+from ..polyfit import gauge_length
 
 NAME = "fem"
 DESCRIPTION = "P1 finite elements (scikit-fem) on the filtered Delaunay mesh of the reference particles, with gradient recovery"
 
 OPTIONS = (
-    Option("recovery", "ppr", str, "element -> particle recovery of H: ppr (quadratic patch fit, 2nd order), average (area-weighted), l2 (scikit-fem L2 projection)", choices=RECOVERIES),
+    Option("recovery", "adaptive", str, "element -> particle recovery of H: adaptive (cubic patch fit with a smoothness indicator falling back to the area average in under-resolved bands), ppr (quadratic patch fit, 2nd order), average (area-weighted), l2 (scikit-fem L2 projection)", choices=RECOVERIES),
+    Option("smoothing_length", None, float, "gauge length in metres: recover H by a Wendland-weighted quadratic least-squares fit over the mesh-connected particles within this distance (the equivalent of lsq's cutoff); replaces the recovery", check=positive, allow_none=True),
+    Option("smoothing_factor", None, float, "gauge length as a multiple of the mean particle spacing sqrt(area / N) (like lsq's cutoff_factor)", check=positive, allow_none=True),
     Option("alpha", 1.5, float, "keep triangles with circumradius <= alpha * local particle spacing", check=positive),
     Option("max_edge", None, float, "also drop triangles whose longest edge exceeds max_edge * local spacing", check=positive, allow_none=True),
     Option("use_radius", True, bool, "take the local spacing from particle radii (2r) when the reference has them"),
@@ -102,9 +105,10 @@ def _node_any(flag_e, indptr, node_tris):
     return out
 
 
-def compute(X, x, *, radius=None, fields=(), recovery="ppr", alpha=1.5, max_edge=None,
-            use_radius=True, gradient="kernel", delaunay="auto") -> MethodOutput:
+def compute(X, x, *, radius=None, fields=(), recovery="adaptive", smoothing_length=None, smoothing_factor=None,
+            alpha=1.5, max_edge=None, use_radius=True, gradient="kernel", delaunay="auto") -> MethodOutput:
     """X, x: (N, 2) paired reference/current positions. Returns H per particle (N, 2, 2)."""
+    gauge = gauge_length(X, smoothing_length, smoothing_factor, "fem")
     timings = {}
     mesh, cached = cached_mesh(
         X, radius if use_radius else None, alpha=alpha, max_edge=max_edge, delaunay_backend=delaunay
@@ -123,7 +127,7 @@ def compute(X, x, *, radius=None, fields=(), recovery="ppr", alpha=1.5, max_edge
     timings["gradient"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    Hs, info = recover(recovery, mesh, xs - mesh.points, He)
+    Hs, info = recover(recovery, mesh, xs - mesh.points, He, smoothing_length=gauge)
     timings["recovery"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()

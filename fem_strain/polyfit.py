@@ -1,0 +1,320 @@
+"""Local polynomial least-squares fits of a 2D displacement field (numba kernels shared by FEM and FD).
+
+One primitive serves three users: the FEM ``"adaptive"`` recovery (unit
+weights, cubic over a mesh patch), the FEM / FD gauge (``smoothing_length``:
+Wendland-weighted quadratic over the particles within the length) and the FD
+grid's moving-least-squares interpolation (``interpolation="mls"``).
+
+The fit is of ``u(X) - u_c`` (two components) in the monomials of the local,
+size-scaled coordinates ``(X - X_c) / h``, ordered by degree::
+
+    1, x, y,  x^2, xy, y^2,  x^3, x^2 y, x y^2, y^3
+
+so the normal matrix of a lower degree is the leading block of the higher
+one, and one Cholesky factorisation ``G = L L^T`` gives the nested fits of
+degree 1, 2 and 3 at once: with ``y = L^-1 r``, the weighted residual of the
+degree-``d`` fit is ``sum w u^2 - |y[:k_d]|^2`` (``k_d`` = 3, 6, 10). A pivot
+smaller than ``tol`` times the largest diagonal entry stops the factorisation
+there: the patch then supports only the lower degrees (too few or too
+collinear points for more).
+
+Weights: unit, or the Wendland C2 kernel ``w(q) = (1 - q)^4 (4 q + 1)`` for
+``q = d / R < 1`` (zero beyond the support radius ``R``; smooth, so the MLS
+interpolant built from it is C2). Fits of any weights and degree >= 1
+reproduce an affine field exactly.
+"""
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+__all__ = ["N_TERMS", "wendland_c2", "accumulate", "clear", "factor_nested", "coefficients", "gauge_length"]
+
+#: number of monomials of the fit of degree 1, 2, 3 (index = degree)
+N_TERMS = (1, 3, 6, 10)
+
+_NB = dict(cache=True, nogil=True)
+
+
+@numba.njit(inline="always", **_NB)
+def wendland_c2(q):
+    """Wendland's C2 kernel (compact support q < 1), w(0) = 1."""
+    if q >= 1.0:
+        return 0.0
+    a = 1.0 - q
+    a2 = a * a
+    return a2 * a2 * (4.0 * q + 1.0)
+
+
+@numba.njit(inline="always", **_NB)
+def clear(G, r, su, k):
+    for a in range(k):
+        for b in range(k):
+            G[a, b] = 0.0
+        r[a, 0] = 0.0
+        r[a, 1] = 0.0
+    su[0] = 0.0
+    su[1] = 0.0
+
+
+@numba.njit(inline="always", **_NB)
+def accumulate(G, r, su, p, k, dx, dy, w, u0, u1):
+    """Add one point (scaled offsets dx, dy, weight w, values u0, u1) to the upper triangle of G (k x k) and r."""
+    p[0] = 1.0
+    p[1] = dx
+    p[2] = dy
+    if k > 3:
+        p[3] = dx * dx
+        p[4] = dx * dy
+        p[5] = dy * dy
+    if k > 6:
+        p[6] = p[3] * dx
+        p[7] = p[3] * dy
+        p[8] = p[5] * dx
+        p[9] = p[5] * dy
+    for a in range(k):
+        wa = w * p[a]
+        for b in range(a, k):
+            G[a, b] += wa * p[b]
+        r[a, 0] += wa * u0
+        r[a, 1] += wa * u1
+    su[0] += w * u0 * u0
+    su[1] += w * u1 * u1
+
+
+@numba.njit(fastmath={"contract"}, **_NB)
+def factor_nested(G, r, su, k, L, y, res, tol):
+    """Cholesky of the upper-triangle-filled G (k x k) in L, forward solve y = L^-1 r (k x 2).
+
+    Returns the number of leading terms factored successfully (pivots above
+    ``tol`` x the largest diagonal entry): 0, or up to k; the usable fit
+    degree is the largest d with N_TERMS[d] <= that number. res[d] is the
+    weighted residual sum of squares (both components) of the degree-d fit
+    for d = 1..3 where available (-1 otherwise).
+    """
+    scale = 0.0
+    for i in range(k):
+        scale = max(scale, G[i, i])
+    ok = 0
+    for j in range(k):
+        s = G[j, j]
+        for q in range(j):
+            s -= L[j, q] * L[j, q]
+        if not s > tol * scale:
+            break
+        L[j, j] = np.sqrt(s)
+        for i in range(j + 1, k):
+            s = G[j, i]
+            for q in range(j):
+                s -= L[i, q] * L[j, q]
+            L[i, j] = s / L[j, j]
+        ok = j + 1
+    for c in range(2):
+        for i in range(ok):
+            s = r[i, c]
+            for q in range(i):
+                s -= L[i, q] * y[q, c]
+            y[i, c] = s / L[i, i]
+    total = su[0] + su[1]
+    acc = 0.0
+    res[0] = -1.0
+    n_done = 0
+    for d in range(1, 4):
+        kd = N_TERMS[d]
+        if kd > ok:
+            res[d] = -1.0
+            continue
+        for i in range(n_done, kd):
+            acc += y[i, 0] * y[i, 0] + y[i, 1] * y[i, 1]
+        n_done = kd
+        res[d] = max(total - acc, 0.0)
+    return ok
+
+
+@numba.njit(**_NB)
+def coefficients(L, y, kd, coef):
+    """Back substitution L^T coef = y for the leading kd terms (coef kd x 2, overwritten)."""
+    for c in range(2):
+        for i in range(kd - 1, -1, -1):
+            s = y[i, c]
+            for q in range(i + 1, kd):
+                s -= L[q, i] * coef[q, c]
+            coef[i, c] = s / L[i, i]
+
+
+def gauge_length(X, smoothing_length, smoothing_factor, method):
+    """The gauge (m) from the ``smoothing_length`` / ``smoothing_factor`` options of ``method``; None if neither is set.
+
+    ``smoothing_factor`` is in mean particle spacings ``sqrt(area / N)``, the
+    unit of lsq's ``cutoff_factor``.
+    """
+    from .errors import InputError
+
+    if smoothing_length is not None and smoothing_factor is not None:
+        raise InputError(f"give either smoothing_length or smoothing_factor for method {method!r}, not both")
+    if smoothing_factor is None:
+        return None if smoothing_length is None else float(smoothing_length)
+    from .methods.lsq import mean_spacing
+
+    return float(smoothing_factor) * mean_spacing(X)
+
+
+@numba.njit(fastmath={"contract", "reassoc"}, **_NB)
+def cubic_moments(X, U, i, patch, n_patch, inv_h, G, r, su):
+    """Unit-weight normal equations of the cubic fit over patch[:n_patch] around point i (G full 10 x 10, r 10 x 2).
+
+    The same sums as :func:`accumulate` with k = 10 and w = 1, written out as
+    the 28 distinct monomial moments in scalars (the adaptive recovery's hot
+    loop; about twice as fast as the generic loop).
+    """
+    m00 = m10 = m01 = m20 = m11 = m02 = m30 = m21 = m12 = m03 = m40 = m31 = m22 = m13 = m04 = m50 = m41 = m32 = m23 = m14 = m05 = m60 = m51 = m42 = m33 = m24 = m15 = m06 = 0.0
+    a0 = a1 = a2 = a3 = a4 = a5 = a6 = a7 = a8 = a9 = 0.0
+    b0 = b1 = b2 = b3 = b4 = b5 = b6 = b7 = b8 = b9 = 0.0
+    s0 = s1 = 0.0
+    xi = X[i, 0]
+    yi = X[i, 1]
+    ui = U[i, 0]
+    vi = U[i, 1]
+    for q in range(n_patch):
+        j = patch[q]
+        x1 = (X[j, 0] - xi) * inv_h
+        y1 = (X[j, 1] - yi) * inv_h
+        u = U[j, 0] - ui
+        v = U[j, 1] - vi
+        x2 = x1 * x1
+        x3 = x2 * x1
+        x4 = x3 * x1
+        x5 = x4 * x1
+        x6 = x5 * x1
+        y2 = y1 * y1
+        y3 = y2 * y1
+        y4 = y3 * y1
+        y5 = y4 * y1
+        y6 = y5 * y1
+        m00 += 1.0
+        m10 += x1
+        m01 += y1
+        m20 += x2
+        m11 += x1 * y1
+        m02 += y2
+        m30 += x3
+        m21 += x2 * y1
+        m12 += x1 * y2
+        m03 += y3
+        m40 += x4
+        m31 += x3 * y1
+        m22 += x2 * y2
+        m13 += x1 * y3
+        m04 += y4
+        m50 += x5
+        m41 += x4 * y1
+        m32 += x3 * y2
+        m23 += x2 * y3
+        m14 += x1 * y4
+        m05 += y5
+        m60 += x6
+        m51 += x5 * y1
+        m42 += x4 * y2
+        m33 += x3 * y3
+        m24 += x2 * y4
+        m15 += x1 * y5
+        m06 += y6
+        a0 += 1.0 * u
+        b0 += 1.0 * v
+        a1 += x1 * u
+        b1 += x1 * v
+        a2 += y1 * u
+        b2 += y1 * v
+        a3 += x2 * u
+        b3 += x2 * v
+        a4 += x1 * y1 * u
+        b4 += x1 * y1 * v
+        a5 += y2 * u
+        b5 += y2 * v
+        a6 += x3 * u
+        b6 += x3 * v
+        a7 += x2 * y1 * u
+        b7 += x2 * y1 * v
+        a8 += x1 * y2 * u
+        b8 += x1 * y2 * v
+        a9 += y3 * u
+        b9 += y3 * v
+        s0 += u * u
+        s1 += v * v
+    G[0, 0] = m00
+    G[0, 1] = m10
+    G[0, 2] = m01
+    G[0, 3] = m20
+    G[0, 4] = m11
+    G[0, 5] = m02
+    G[0, 6] = m30
+    G[0, 7] = m21
+    G[0, 8] = m12
+    G[0, 9] = m03
+    G[1, 1] = m20
+    G[1, 2] = m11
+    G[1, 3] = m30
+    G[1, 4] = m21
+    G[1, 5] = m12
+    G[1, 6] = m40
+    G[1, 7] = m31
+    G[1, 8] = m22
+    G[1, 9] = m13
+    G[2, 2] = m02
+    G[2, 3] = m21
+    G[2, 4] = m12
+    G[2, 5] = m03
+    G[2, 6] = m31
+    G[2, 7] = m22
+    G[2, 8] = m13
+    G[2, 9] = m04
+    G[3, 3] = m40
+    G[3, 4] = m31
+    G[3, 5] = m22
+    G[3, 6] = m50
+    G[3, 7] = m41
+    G[3, 8] = m32
+    G[3, 9] = m23
+    G[4, 4] = m22
+    G[4, 5] = m13
+    G[4, 6] = m41
+    G[4, 7] = m32
+    G[4, 8] = m23
+    G[4, 9] = m14
+    G[5, 5] = m04
+    G[5, 6] = m32
+    G[5, 7] = m23
+    G[5, 8] = m14
+    G[5, 9] = m05
+    G[6, 6] = m60
+    G[6, 7] = m51
+    G[6, 8] = m42
+    G[6, 9] = m33
+    G[7, 7] = m42
+    G[7, 8] = m33
+    G[7, 9] = m24
+    G[8, 8] = m24
+    G[8, 9] = m15
+    G[9, 9] = m06
+    r[0, 0] = a0
+    r[0, 1] = b0
+    r[1, 0] = a1
+    r[1, 1] = b1
+    r[2, 0] = a2
+    r[2, 1] = b2
+    r[3, 0] = a3
+    r[3, 1] = b3
+    r[4, 0] = a4
+    r[4, 1] = b4
+    r[5, 0] = a5
+    r[5, 1] = b5
+    r[6, 0] = a6
+    r[6, 1] = b6
+    r[7, 0] = a7
+    r[7, 1] = b7
+    r[8, 0] = a8
+    r[8, 1] = b8
+    r[9, 0] = a9
+    r[9, 1] = b9
+    su[0] = s0
+    su[1] = s1
