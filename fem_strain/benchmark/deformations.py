@@ -17,7 +17,7 @@ import numpy as np
 from ..errors import InputError
 from ..measures import evaluate
 
-__all__ = ["Deformation", "DEFORMATIONS", "get_deformation", "affine", "rigid", "nonlinear", "shear_band", "exact_fields"]
+__all__ = ["Deformation", "DEFORMATIONS", "SPACING_DEFORMATIONS", "get_deformation", "affine", "rigid", "nonlinear", "shear_band", "band", "noisy", "BANDS", "exact_fields"]
 
 
 @dataclass(frozen=True)
@@ -121,6 +121,40 @@ def shear_band(offset: float = 0.15, width: float = 0.03, dip_deg: float = 30.0,
     return Deformation("shear_band", f"tanh shear band, offset {offset}, half-width {width}, dip {dip_deg} deg", m, F)
 
 
+def noisy(base: Deformation, amplitude: float, spacing: float, seed: int = 12345) -> Deformation:
+    """``base`` plus grain-scale non-affine motion: each particle moves by ``amplitude x spacing`` in a random direction.
+
+    The exact strain is the base map's: the noise stands for the non-affine
+    rearrangements of real granular flow, which a strain measure at the
+    continuum scale should filter out. The direction of particle p is drawn
+    from a generator seeded by ``seed`` and the positions' count, so the same
+    X gives the same x on every call.
+    """
+    a = float(amplitude) * float(spacing)
+
+    def m(X):
+        rng = np.random.default_rng([seed, X.shape[0]])
+        t = rng.uniform(0.0, 2.0 * np.pi, X.shape[0])
+        return base(X) + a * np.column_stack([np.cos(t), np.sin(t)])
+
+    return Deformation(f"noisy_{base.name}", f"{base.description}, plus random non-affine displacements of "
+                       f"{amplitude:g} spacing", m, base.F)
+
+
+#: tanh shear bands of half-width (in mean particle spacings) -> (slip, dip in degrees): from under-resolved to resolved
+BANDS = {2: (0.1, 20.0), 4: (0.2, 30.0), 10: (0.3, 40.0), 20: (0.3, 25.0)}
+#: noise amplitude (in mean spacings) of the noisy benchmark maps
+NOISE_AMPLITUDE = 0.1
+
+
+def band(half_width_spacings: float, spacing: float) -> Deformation:
+    """The shear band of :data:`BANDS` with half-width ``half_width_spacings x spacing`` (slip and dip from the table)."""
+    slip, dip = BANDS.get(half_width_spacings, (0.2, 30.0))
+    d = shear_band(offset=slip, width=half_width_spacings * spacing, dip_deg=dip)
+    return Deformation(f"band{half_width_spacings:g}", f"tanh shear band, half-width {half_width_spacings:g} spacings, "
+                       f"slip {slip:g}, dip {dip:g} deg", d.map, d.F)
+
+
 DEFORMATIONS = {
     "affine": affine,
     "rotation30": lambda: rigid(30.0),
@@ -128,12 +162,22 @@ DEFORMATIONS = {
     "rotation180": lambda: rigid(180.0),
     "nonlinear": nonlinear,
     "shear_band": shear_band,
+    **{f"band{w}": (lambda w: lambda spacing: band(w, spacing))(w) for w in BANDS},
+    "noisy_nonlinear": lambda spacing: noisy(nonlinear(), NOISE_AMPLITUDE, spacing),
+    "noisy_band10": lambda spacing: noisy(band(10, spacing), NOISE_AMPLITUDE, spacing),
 }
+#: deformations defined relative to the layout's mean particle spacing (they take ``spacing=``)
+SPACING_DEFORMATIONS = tuple(n for n in DEFORMATIONS if n.startswith(("band", "noisy_")))
 
 
-def get_deformation(name: str, **kwargs) -> Deformation:
+def get_deformation(name: str, *, spacing: float | None = None, **kwargs) -> Deformation:
+    """The named deformation; those in :data:`SPACING_DEFORMATIONS` need the layout's mean ``spacing`` (m)."""
     if name not in DEFORMATIONS:
         raise InputError(f"unknown deformation {name!r}; valid: {', '.join(DEFORMATIONS)}")
+    if name in SPACING_DEFORMATIONS:
+        if spacing is None:
+            raise InputError(f"deformation {name!r} is defined in particle spacings: give spacing=")
+        return DEFORMATIONS[name](spacing, **kwargs)
     return DEFORMATIONS[name](**kwargs)
 
 

@@ -48,28 +48,66 @@ import numpy as np
 
 from .._atomic import atomic_open
 from ..errors import InputError
-from .deformations import DEFORMATIONS, exact_fields, get_deformation
+from .deformations import DEFORMATIONS, SPACING_DEFORMATIONS, exact_fields, get_deformation
 from .errors import field_errors
 from .layouts import LAYOUTS, make_layout
 
-__all__ = ["bench_main", "run_bench", "markdown_table", "FIELDS", "OPTION_SETS", "BAND_SPACINGS", "pareto_front"]
+__all__ = ["bench_main", "run_bench", "markdown_table", "band_table", "gauge_table", "option_sets", "FIELDS", "OPTION_SETS",
+           "GAUGE_SETS", "BAND_SPACINGS", "pareto_front"]
 
 log = logging.getLogger(__name__)
 
 FIELDS = ("E11", "E22", "E12", "J", "distortion")
 BAND_SPACINGS = 2.0
-#: method -> list of (label, options); spacings are multiples of the layout's mean spacing
+#: method -> list of (label, options); spacings are multiples of the layout's mean spacing.
+#: ``{"procedure": "paper"}`` is not a compute_strain option: it runs the paper's FD procedure
+#: (:mod:`fem_strain.benchmark.paper_fd`) as the FD yardstick.
 OPTION_SETS = {
-    "fem": [("ppr", {"recovery": "ppr"}), ("average", {"recovery": "average"}), ("l2", {"recovery": "l2"})],
-    "fd": [("h=0.5s", {"grid_factor": 0.5}), ("h=1s", {"grid_factor": 1.0}), ("h=2s", {"grid_factor": 2.0})],
+    "fem": [("adaptive", {"recovery": "adaptive"}), ("ppr", {"recovery": "ppr"}),
+            ("average", {"recovery": "average"}), ("l2", {"recovery": "l2"})],
+    "fd": [("mls h=1s", {"interpolation": "mls"}), ("mls h=0.5s", {"interpolation": "mls", "grid_factor": 0.5}),
+           ("mls h=2s", {"interpolation": "mls", "grid_factor": 2.0}), ("idw h=1s", {"interpolation": "idw"}),
+           ("paper", {"procedure": "paper"})],
     "lsq": [("rc=1.5s", {"cutoff_factor": 1.5}), ("rc=2s", {"cutoff_factor": 2.0}), ("rc=3s", {"cutoff_factor": 3.0})],
 }
+#: the gauge sweep, run on the noisy deformations only (in addition to OPTION_SETS): the
+#: smoothing length (fem, fd) or cutoff (lsq) in mean spacings
+GAUGE_SPACINGS = {"fem": (2.0, 3.0, 4.0, 6.0, 8.0), "fd": (4.0, 6.0, 8.0), "lsq": (4.0, 6.0, 8.0)}
+GAUGE_SETS = {
+    "fem": [(f"gauge={g:g}s", {"smoothing_factor": g}) for g in GAUGE_SPACINGS["fem"]],
+    "fd": [(f"mls gauge={g:g}s", {"interpolation": "mls", "smoothing_factor": g}) for g in GAUGE_SPACINGS["fd"]],
+    "lsq": [(f"rc={g:g}s", {"cutoff_factor": g}) for g in GAUGE_SPACINGS["lsq"]],
+}
 #: the option set drawn as the method's line in the plot (others are markers)
-DEFAULT_LABEL = {"fem": "ppr", "fd": "h=1s", "lsq": "rc=2s"}
+DEFAULT_LABEL = {"fem": "adaptive", "fd": "mls h=1s", "lsq": "rc=2s"}
 
-QUICK = dict(sizes=(1000, 10000), deformations=("nonlinear",), layouts=("jittered", "packing"), repeats=1)
-FULL = dict(sizes=(1000, 10000, 100000, 1000000), deformations=("nonlinear", "shear_band"),
+QUICK = dict(sizes=(1000, 10000), deformations=("nonlinear", "band4", "noisy_nonlinear"),
+             layouts=("jittered", "packing"), repeats=1)
+FULL = dict(sizes=(1000, 10000, 100000, 1000000),
+            deformations=("nonlinear", "shear_band", "band2", "band4", "band10", "band20", "noisy_nonlinear",
+                          "noisy_band10"),
             layouts=("packing", "jittered"), repeats=3)
+
+
+def option_sets(method, deformation):
+    """(label, options) of ``method`` run on ``deformation``: the standard sets, plus the gauge sweep on noisy maps."""
+    sets = list(OPTION_SETS[method])
+    if deformation.startswith("noisy_"):
+        sets += GAUGE_SETS.get(method, [])
+    return sets
+
+
+def gauge_spacings(method, opts):
+    """The observation scale of a run in mean spacings: smoothing length, cutoff, MLS support (None: the mesh patch)."""
+    if method == "lsq":
+        return float(opts.get("cutoff_factor", 2.0))
+    if method == "fem":
+        return opts.get("smoothing_factor")
+    if method == "fd" and opts.get("interpolation", "mls") == "mls":
+        from ..methods.fd import MLS_RADIUS_FACTOR
+
+        return float(opts.get("smoothing_factor", MLS_RADIUS_FACTOR))
+    return None
 
 
 class _RSSSampler:
@@ -142,6 +180,29 @@ def _method_options(method, opts, spacing):
     return o
 
 
+class _PaperResult:
+    """The paper's FD procedure, dressed like a StrainResult for the error evaluation."""
+
+    def __init__(self, X, x, fields):
+        from ..measures import evaluate
+        from .paper_fd import paper_fd_gradient
+
+        H = paper_fd_gradient(X, x)
+        self._values = evaluate(H, fields)
+        self.valid = np.ones(X.shape[0], dtype=bool)
+
+    def __getitem__(self, name):
+        return self._values[name]
+
+
+def _run_once(ref, cur, method, fields, mopts):
+    if mopts.get("procedure") == "paper":
+        return _PaperResult(ref.positions, cur.positions, fields)
+    from ..strain import compute_strain
+
+    return compute_strain(ref, cur, method=method, fields=fields, warn=False, **mopts)
+
+
 def _clear_mesh_cache():
     try:
         from .. import mesh
@@ -169,8 +230,6 @@ def pareto_front(times, errors):
 
 def run_bench(sizes, methods, deformations, layouts, repeats, seed=0, progress=True, fields=FIELDS):
     """Run the grid of cases; returns the list of records (see the module docstring)."""
-    from ..strain import compute_strain
-
     for m in methods:
         if m not in OPTION_SETS:
             raise InputError(f"unknown method {m!r}; valid methods: {', '.join(OPTION_SETS)}")
@@ -182,7 +241,7 @@ def run_bench(sizes, methods, deformations, layouts, repeats, seed=0, progress=T
             raise InputError(f"unknown layout {lay!r}; valid: {', '.join(LAYOUTS)}")
     runs = [(lay, n, d, m, label, opts)
             for lay in layouts for n in sizes for d in deformations
-            for m in methods for label, opts in OPTION_SETS[m]]
+            for m in methods for label, opts in option_sets(m, d)]
     bar = None
     if progress:
         try:
@@ -198,9 +257,8 @@ def run_bench(sizes, methods, deformations, layouts, repeats, seed=0, progress=T
     for W in (make_layout("jittered", 400, seed=seed), make_layout("packing", 400, seed=seed)):
         ref = Snapshot(W.positions, radius=W.radius)
         for m in methods:
-            for _, opts in OPTION_SETS[m]:
-                compute_strain(ref, W.positions * 1.01, method=m, fields=fields, warn=False,
-                               **_method_options(m, opts, W.spacing))
+            for _, opts in OPTION_SETS[m] + GAUGE_SETS.get(m, [])[:1]:
+                _run_once(ref, Snapshot(W.positions * 1.01), m, fields, _method_options(m, opts, W.spacing))
     records = []
     layout_cache = {}
     exact_cache = {}
@@ -214,7 +272,7 @@ def run_bench(sizes, methods, deformations, layouts, repeats, seed=0, progress=T
                 layout_cache[(lay, n)] = make_layout(lay, n, seed=seed)
             L = layout_cache[(lay, n)]
             X = L.positions
-            deform = get_deformation(dname)
+            deform = get_deformation(dname, spacing=L.spacing) if dname in SPACING_DEFORMATIONS else get_deformation(dname)
             key = (lay, n, dname)
             if key not in exact_cache:
                 exact_cache[key] = (deform(X), exact_fields(deform, X, fields), L.boundary_distance(X))
@@ -231,12 +289,12 @@ def run_bench(sizes, methods, deformations, layouts, repeats, seed=0, progress=T
                 if rep == 0:
                     with _RSSSampler() as sampler:
                         t0 = time.perf_counter()
-                        result = compute_strain(ref, cur, method=method, fields=fields, warn=False, **mopts)
+                        result = _run_once(ref, cur, method, fields, mopts)
                         times.append(time.perf_counter() - t0)
                     mem = sampler
                 else:
                     t0 = time.perf_counter()
-                    result = compute_strain(ref, cur, method=method, fields=fields, warn=False, **mopts)
+                    result = _run_once(ref, cur, method, fields, mopts)
                     times.append(time.perf_counter() - t0)
             n_flagged = int((~result.valid).sum())
             band = BAND_SPACINGS * L.spacing
@@ -263,6 +321,7 @@ def run_bench(sizes, methods, deformations, layouts, repeats, seed=0, progress=T
                     "n_boundary": err["n_boundary"],
                     "band_m": band,
                     "spacing_m": L.spacing,
+                    "gauge_spacings": gauge_spacings(method, opts),
                     "repeats": repeats,
                 })
             if bar is not None:
@@ -295,7 +354,7 @@ def _runs(records):
 
 def format_table(records, fields=FIELDS) -> str:
     """One line per run: time, memory, flagged, RMS per field, mean interior / boundary RMS over the fields."""
-    head = (f"{'layout':9s} {'N':>8s} {'deform':10s} {'method':6s} {'options':8s} {'time_s':>8s} {'MB':>7s} "
+    head = (f"{'layout':9s} {'N':>8s} {'deform':15s} {'method':6s} {'options':14s} {'time_s':>8s} {'MB':>7s} "
             f"{'flag':>5s} " + " ".join(f"{f[:6]:>9s}" for f in fields) + f" {'int':>9s} {'bnd':>9s}")
     lines = [head, "-" * len(head)]
     for (lay, n, d, m, label), fr in _runs(records).items():
@@ -303,7 +362,7 @@ def format_table(records, fields=FIELDS) -> str:
         rms = " ".join(f"{fr[f]['rms']:9.2e}" if f in fr else f"{'-':>9s}" for f in fields)
         ri = np.nanmean([fr[f]["rms_interior"] for f in fr])
         rb = np.nanmean([fr[f]["rms_boundary"] for f in fr])
-        lines.append(f"{lay:9s} {n:8d} {d:10s} {m:6s} {label:8s} {r0['time_s']:8.3f} {r0['peak_mem_mb']:7.1f} "
+        lines.append(f"{lay:9s} {n:8d} {d:15s} {m:6s} {label:14s} {r0['time_s']:8.3f} {r0['peak_mem_mb']:7.1f} "
                      f"{r0['n_flagged']:5d} {rms} {ri:9.2e} {rb:9.2e}")
     return "\n".join(lines)
 
@@ -332,6 +391,88 @@ def markdown_table(records, *, deformation="nonlinear", layout=None, n_particles
         lines.append(f"| {m} | {label} | {r0['time_s']:.3f} | {cells} | {ri:.2e} | {rb:.2e} | {r0['n_flagged']} | {r0['peak_mem_mb']:.0f} |")
     lines.append("")
     lines.append("`*`: on the error/time Pareto front of that field over all sizes and options.")
+    return "\n".join(lines)
+
+
+def _mean_rms(fr, key):
+    return float(np.nanmean([fr[f][key] for f in fr]))
+
+
+def band_table(records, *, markdown=False) -> str:
+    """Shear bands: each FEM recovery's and MLS-FD's error relative to FEM area averaging, interior and boundary band.
+
+    Ratios of the mean over the fields of the interior / boundary-band RMS,
+    per layout, N and band deformation (``band2`` ... ``band20``: half-width
+    in mean spacings).
+    """
+    runs = _runs(records)
+    rows = []
+    for (lay, n, d, m, label), fr in runs.items():
+        if not d.startswith("band") or (m, label) == ("fem", "average"):
+            continue
+        base = runs.get((lay, n, d, "fem", "average"))
+        if base is None or m == "lsq":
+            continue
+        ri = _mean_rms(fr, "rms_interior") / _mean_rms(base, "rms_interior")
+        rb = _mean_rms(fr, "rms_boundary") / _mean_rms(base, "rms_boundary")
+        rows.append((lay, n, d, m, label, ri, rb, _mean_rms(base, "rms_interior"), _mean_rms(base, "rms_boundary")))
+    if not rows:
+        return ""
+    if markdown:
+        lines = ["| layout | N | band | method | options | interior / average | boundary / average |",
+                 "|---|---:|---|---|---|---:|---:|"]
+        lines += [f"| {r[0]} | {r[1]} | {r[2]} | {r[3]} | {r[4]} | {r[5]:.2f} | {r[6]:.2f} |" for r in rows]
+    else:
+        lines = ["error relative to fem average (mean over the fields of the RMS; average's own RMS in brackets)",
+                 f"{'layout':9s} {'N':>8s} {'band':7s} {'method':6s} {'options':14s} {'int/avg':>8s} {'bnd/avg':>8s}"]
+        lines += [f"{r[0]:9s} {r[1]:8d} {r[2]:7s} {r[3]:6s} {r[4]:14s} {r[5]:8.2f} {r[6]:8.2f}   "
+                  f"(avg {r[7]:.2e} / {r[8]:.2e})" for r in rows]
+    return "\n".join(lines)
+
+
+def gauge_table(records, *, markdown=False) -> str:
+    """Noisy maps: mean RMS over the fields against the observation scale (smoothing length / cutoff, in spacings)."""
+    runs = _runs(records)
+    rows = []
+    for (lay, n, d, m, label), fr in runs.items():
+        if not d.startswith("noisy_"):
+            continue
+        r0 = next(iter(fr.values()))
+        rows.append((lay, n, d, m, label, r0.get("gauge_spacings"), _mean_rms(fr, "rms"), _mean_rms(fr, "rms_interior"),
+                     _mean_rms(fr, "rms_boundary"), r0["time_s"]))
+    if not rows:
+        return ""
+    best = {}
+    for r in rows:
+        key = (r[0], r[1], r[2], r[3])
+        if r[3] == "fd" and r[4] in ("paper", "idw h=1s"):
+            continue
+        if key not in best or r[6] < best[key][6]:
+            best[key] = r
+    if markdown:
+        lines = ["| layout | N | deformation | method | options | gauge (spacings) | RMS | interior | boundary | time (s) |",
+                 "|---|---:|---|---|---|---:|---:|---:|---:|---:|"]
+        for r in rows:
+            g = "-" if r[5] is None else f"{r[5]:g}"
+            mark = " **best**" if best.get((r[0], r[1], r[2], r[3])) is r else ""
+            lines.append(f"| {r[0]} | {r[1]} | {r[2]} | {r[3]} | {r[4]}{mark} | {g} | {r[6]:.2e} | {r[7]:.2e} | "
+                         f"{r[8]:.2e} | {r[9]:.3f} |")
+    else:
+        lines = ["noisy maps: error against the observation scale (mean RMS over the fields; * = the method's best)",
+                 f"{'layout':9s} {'N':>8s} {'deform':15s} {'method':6s} {'options':14s} {'gauge':>6s} {'rms':>9s} "
+                 f"{'int':>9s} {'bnd':>9s} {'time_s':>8s}"]
+        for r in rows:
+            g = "-" if r[5] is None else f"{r[5]:g}"
+            mark = " *" if best.get((r[0], r[1], r[2], r[3])) is r else ""
+            lines.append(f"{r[0]:9s} {r[1]:8d} {r[2]:15s} {r[3]:6s} {r[4]:14s} {g:>6s} {r[6]:9.2e} {r[7]:9.2e} "
+                         f"{r[8]:9.2e} {r[9]:8.3f}{mark}")
+    groups = {}
+    for (lay, n, d, m), r in best.items():
+        groups.setdefault((lay, n, d), {})[m] = r
+    for (lay, n, d), bm in groups.items():
+        if "fem" in bm and "lsq" in bm:
+            lines.append(("" if markdown else "") + f"{'' if not markdown else '- '}{lay} N={n} {d}: best fem "
+                         f"({bm['fem'][4]}) / best lsq ({bm['lsq'][4]}) = {bm['fem'][6] / bm['lsq'][6]:.2f}")
     return "\n".join(lines)
 
 
@@ -409,6 +550,10 @@ def bench_main(argv: list[str] | None = None) -> int:
           f"boundary-band ({BAND_SPACINGS:g} spacings) RMS")
     print(format_table(records))
     print(pareto_summary(records))
+    for extra in (band_table(records), gauge_table(records)):
+        if extra:
+            print()
+            print(extra)
     if a.json:
         with atomic_open(a.json, "w") as fh:
             json.dump(records, fh, indent=1)
@@ -416,6 +561,9 @@ def bench_main(argv: list[str] | None = None) -> int:
     if a.markdown:
         md = markdown_table(records, deformation="nonlinear" if "nonlinear" in deformations else deformations[0],
                             layout=layouts[0])
+        for extra in (band_table(records, markdown=True), gauge_table(records, markdown=True)):
+            if extra:
+                md += "\n\n" + extra
         with atomic_open(a.markdown, "w") as fh:
             fh.write(md + "\n")
         print(f"wrote {a.markdown}")
