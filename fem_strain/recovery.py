@@ -446,6 +446,12 @@ ADAPTIVE_MIN_PATCH = 16
 #: adaptive recovery: the smoothness indicator above which a node falls back to the area average
 ADAPTIVE_THRESHOLD = 0.15
 _MAX_ADAPTIVE_PATCH = 192
+#: gauge fit: polynomial degree (lowered where the particles within the length do not support it)
+GAUGE_DEGREE = 3
+#: gauge fit: at least this many particles per coefficient for a fit of a given degree
+_GAUGE_MIN_PER_TERM = 2
+#: gauge fit: pivot tolerance of the weighted normal equations (outer particles have small weights)
+_GAUGE_TOL = 1e-7
 _FIT_TOL = 1e-10
 
 
@@ -528,7 +534,7 @@ def adaptive_recovery(mesh, U, He, *, threshold: float = ADAPTIVE_THRESHOLD, min
 
 
 @numba.njit(parallel=True, **_NB)
-def _gauge(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, length, n_chunks):
+def _gauge(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, length, degree, n_chunks):
     n = X.shape[0]
     out = np.full((n, 2, 2), np.nan)
     level = np.zeros(n, dtype=np.int8)
@@ -537,17 +543,18 @@ def _gauge(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, length, n_chunks):
     queues = np.empty((n_chunks, n), dtype=np.int64)
     r2max = length * length
     inv_l = 1.0 / length
+    kmax = N_TERMS[degree]
     for c in numba.prange(n_chunks):
         stamp = stamps[c]
         queue = queues[c]
-        G = np.empty((6, 6))
-        r = np.empty((6, 2))
+        G = np.empty((10, 10))
+        r = np.empty((10, 2))
         su = np.empty(2)
         pv = np.empty(10)
-        L = np.empty((6, 6))
-        y = np.empty((6, 2))
+        L = np.empty((10, 10))
+        y = np.empty((10, 2))
         res = np.empty(4)
-        coef = np.empty((6, 2))
+        coef = np.empty((10, 2))
         lo = c * n // n_chunks
         hi = (c + 1) * n // n_chunks
         for i in range(lo, hi):
@@ -555,7 +562,7 @@ def _gauge(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, length, n_chunks):
                 continue
             # breadth-first search through the mesh, only through nodes within the length:
             # the gauge does not reach across a gap, a pore or a concave free surface
-            clear(G, r, su, 6)
+            clear(G, r, su, kmax)
             queue[0] = i
             stamp[i] = i
             head = 0
@@ -566,7 +573,8 @@ def _gauge(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, length, n_chunks):
                 dx = X[j, 0] - X[i, 0]
                 dy = X[j, 1] - X[i, 1]
                 q = np.sqrt(dx * dx + dy * dy) * inv_l
-                accumulate(G, r, su, pv, 6, dx * inv_l, dy * inv_l, wendland_c2(q), U[j, 0] - U[i, 0], U[j, 1] - U[i, 1])
+                accumulate(G, r, su, pv, kmax, dx * inv_l, dy * inv_l, wendland_c2(q), U[j, 0] - U[i, 0],
+                           U[j, 1] - U[i, 1])
                 for p in range(nb_ptr[j], nb_ptr[j + 1]):
                     m = nb_idx[p]
                     if stamp[m] == i:
@@ -578,23 +586,27 @@ def _gauge(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, length, n_chunks):
                         queue[tail] = m
                         tail += 1
             count[i] = tail
-            k = 6 if tail >= 7 else 3
-            ok = factor_nested(G, r, su, k, L, y, res, _FIT_TOL) if tail >= 3 else 0
-            deg = 2 if ok >= 6 else (1 if ok >= 3 else 0)
-            if deg == 0:
+            # a fit of degree d only with a comfortable surplus of particles over its coefficients
+            d = degree
+            while d > 1 and tail < _GAUGE_MIN_PER_TERM * N_TERMS[d]:
+                d -= 1
+            ok = factor_nested(G, r, su, N_TERMS[d], L, y, res, _GAUGE_TOL) if tail >= 3 else 0
+            while d >= 1 and ok < N_TERMS[d]:
+                d -= 1
+            if d == 0:
                 _node_average(i, indptr, node_tris, He, area, out)
                 level[i] = 3
                 continue
-            coefficients(L, y, N_TERMS[deg], coef)
+            coefficients(L, y, N_TERMS[d], coef)
             out[i, 0, 0] = coef[1, 0] * inv_l
             out[i, 0, 1] = coef[2, 0] * inv_l
             out[i, 1, 0] = coef[1, 1] * inv_l
             out[i, 1, 1] = coef[2, 1] * inv_l
-            level[i] = 3 - deg
+            level[i] = 3 - d
     return out, level, count
 
 
-def gauge_recovery(mesh, U, He, length: float):
+def gauge_recovery(mesh, U, He, length: float, degree: int = GAUGE_DEGREE):
     """(N, 2, 2) gradient over the gauge ``length`` (m): Wendland-weighted quadratic LS fit over mesh-connected particles.
 
     Returns (H, level, count): level 1 quadratic, 2 linear, 3 area average
@@ -603,20 +615,20 @@ def gauge_recovery(mesh, U, He, length: float):
     nb_ptr, nb_idx = mesh_neighbours(mesh)
     n_chunks = max(1, min(numba.get_num_threads(), mesh.n_points))
     return _gauge(mesh.points, U, nb_ptr, nb_idx, mesh.node_indptr, mesh.node_tris, He, mesh.area,
-                  float(length), n_chunks)
+                  float(length), int(degree), n_chunks)
 
 
 def _level_counts(level, names):
     return {name: int((level == k).sum()) for k, name in names.items()}
 
 
-def recover(name: str, mesh, U, He, *, smoothing_length=None, threshold=ADAPTIVE_THRESHOLD):
+def recover(name: str, mesh, U, He, *, smoothing_length=None, threshold=ADAPTIVE_THRESHOLD, gauge_degree=GAUGE_DEGREE):
     """Dispatch; returns (H_nodes (N, 2, 2), info dict). ``smoothing_length`` (m) replaces the recovery by the gauge fit."""
     if smoothing_length is not None:
-        H, level, count = gauge_recovery(mesh, U, He, smoothing_length)
+        H, level, count = gauge_recovery(mesh, U, He, smoothing_length, gauge_degree)
         used = count[mesh.has_element]
         return H, {"recovery": "gauge", "smoothing_length": float(smoothing_length),
-                   "gauge_fits": _level_counts(level, {1: "quadratic", 2: "linear", 3: "average"}),
+                   "gauge_fits": _level_counts(level, {0: "cubic", 1: "quadratic", 2: "linear", 3: "average"}),
                    "gauge_particles_median": float(np.median(used)) if used.size else 0.0}
     if name == "adaptive":
         H, level, ind = adaptive_recovery(mesh, U, He, threshold=threshold)
