@@ -113,3 +113,101 @@ def test_absurd_grids_are_refused_cleanly(opts):
     X = np.random.default_rng(0).random((300, 2))
     with pytest.raises(InputError, match="grid"):
         compute_strain(X, X * 1.1, method="fd", **opts)
+
+
+# --- interpolation="mls" (the default): exact for affine maps, second order, and the paper's procedure as yardstick
+
+from fem_strain.benchmark import exact_fields, get_deformation, make_layout  # noqa: E402
+from fem_strain.benchmark.paper_fd import paper_fd_gradient  # noqa: E402
+
+
+def _holed_sandbox(n=2500, seed=1):
+    L = make_layout("sandbox", n, seed=seed)
+    X = L.positions
+    hole = np.hypot(X[:, 0] - 1.2, X[:, 1] - 0.25) < 0.08  # a pore: masked nodes inside the material
+    return L, X[~hole]
+
+
+def test_mls_is_exact_for_an_affine_map_at_free_surfaces_and_holes():
+    L, X = _holed_sandbox()
+    d = get_deformation("affine")
+    out = fd.compute(X, d(X), fields=())
+    A = np.array([[1.3, 0.4], [-0.2, 0.8]])
+    ok = ~out.flags["outside_grid"]
+    assert ok.mean() > 0.99 and out.grid["mask"].sum() > 50
+    assert np.abs(out.H[ok] - (A - np.eye(2))).max() < 1e-10
+    g = out.grid
+    assert np.abs(g["H"][g["valid"]] - (A - np.eye(2))).max() < 1e-10
+    # the paper's IDW is not exact even for a uniform strain
+    H_idw = fd.compute(X, d(X), fields=(), interpolation="idw").H
+    assert np.nanmax(np.abs(H_idw - (A - np.eye(2)))) > 1e-2
+
+
+def _fd_rms(layout, n, dname, seed=0, **opts):
+    L = make_layout(layout, n, seed=seed)
+    X = L.positions
+    d = get_deformation(dname)
+    x = d(X)
+    H = d.H(X)
+    bnd = L.boundary_distance(X) < 2.0 * L.spacing
+    Hm = compute_strain(X, x, method="fd", fields=("H",), warn=False, **opts)["H"]
+    Hp = paper_fd_gradient(X, x)
+
+    def rms(G, m):
+        return float(np.sqrt(np.nanmean(((G - H) ** 2).sum(axis=(1, 2))[m])))
+
+    return len(X), rms(Hm, ~bnd), rms(Hm, bnd), rms(Hp, bnd)
+
+
+def test_mls_converges_at_second_order():
+    """RMS error of H vs N on the smooth nonlinear map: rate 2 in the spacing (measured 1.9-2.1), IDW none."""
+    sizes = (1000, 4000, 16000)
+    for layout in ("jittered", "packing"):
+        rows = [_fd_rms(layout, n, "nonlinear") for n in sizes]
+        h = 1.0 / np.sqrt([r[0] for r in rows])
+        for k in (1, 2):  # interior and boundary band
+            rate = np.polyfit(np.log(h), np.log([r[k] for r in rows]), 1)[0]
+            assert 1.7 < rate < 2.5, (layout, k, rate, rows)
+        assert rows[-1][1] < 2e-4  # measured 0.9-1.0e-4 at N = 16000 (IDW: 4e-2)
+
+
+@pytest.mark.parametrize("layout", ["jittered", "packing", "sandbox"])
+def test_mls_boundary_band_beats_the_paper_procedure(layout):
+    """Boundary-band RMS of H at most a third of the paper's FD (IDW of 4, central differences, copied edges)."""
+    _, _, bnd, paper = _fd_rms(layout, 3000, "nonlinear", seed=2)
+    assert bnd < paper / 3  # measured: about 1/100
+    if layout != "sandbox":
+        # the bench's shear band (half-width 0.03, about 3 spacings here); measured 0.24-0.25
+        _, _, bnd, paper = _fd_rms(layout, 10000, "shear_band", seed=2)
+        assert bnd < paper / 3
+
+
+def test_paper_procedure_as_written():
+    """Particles on the nodes (IDW hits them exactly): interior central differences exact for a quadratic, edges copied."""
+    X = _lattice(11, 9, 0.1)
+    u, H = _quad(X)
+    Hp = paper_fd_gradient(X, X + u, grid_spacing=0.1)
+    ij = np.round(X / 0.1).astype(int)
+    inner = (ij[:, 0] > 0) & (ij[:, 0] < 10) & (ij[:, 1] > 0) & (ij[:, 1] < 8)
+    np.testing.assert_allclose(Hp[inner], H[inner], atol=1e-12)
+    # an edge particle carries the H of its inner neighbour (the corner: the diagonal one)
+    for p in np.nonzero(~inner)[0]:
+        q = np.nonzero((ij == np.clip(ij[p], [1, 1], [9, 7])).all(axis=1))[0][0]
+        np.testing.assert_allclose(Hp[p], H[q], atol=1e-12)
+
+
+def test_smoothing_length_sets_the_mls_support():
+    L = make_layout("jittered", 2000, seed=3)
+    X = L.positions
+    x = get_deformation("nonlinear")(X)
+    a = fd.compute(X, x, fields=(), smoothing_factor=5.0)
+    b = fd.compute(X, x, fields=(), smoothing_length=5.0 * fd.mean_spacing(X))
+    np.testing.assert_array_equal(a.H, b.H)
+    assert a.info["mls_radius"] == pytest.approx(5.0 * fd.mean_spacing(X))
+    c = fd.compute(X, x, fields=())
+    assert c.info["mls_radius"] == pytest.approx(fd.MLS_RADIUS_FACTOR * fd.mean_spacing(X))
+    assert np.abs(a.H - c.H).max() > 1e-6  # a different gauge is a different answer
+    with pytest.raises(InputError, match="interpolation='mls'"):
+        compute_strain(X, x, method="fd", interpolation="idw", smoothing_factor=4.0)
+    with pytest.raises(InputError, match="not both"):
+        compute_strain(X, x, method="fd", smoothing_factor=4.0, smoothing_length=0.1)

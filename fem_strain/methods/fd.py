@@ -76,6 +76,8 @@ _MAX_NODES = 50_000_000
 MLS_RADIUS_FACTOR = 3.0
 #: a node's MLS fit is quadratic only with at least this many particles in its support
 MLS_MIN_QUADRATIC = 8
+#: pivot tolerance of the weighted normal equations (particles near the support edge weigh little)
+MLS_TOL = 1e-7
 
 
 def make_grid(X, h=None, shape=None):
@@ -251,7 +253,8 @@ def mls_cells(P, u, start, ncx, ncy, cell, reach, nx, ny, hx, hy, radius, mask_d
     P, u: (N, 2) cell-sorted particle positions (relative to the grid origin,
     >= 0) and displacements; start: (ncx * ncy + 1,) cell starts for square
     cells of size ``cell``, ``reach`` cells searched around the node's cell
-    (``reach * cell >= radius``). At node a, every particle within ``radius``
+    (unused: the search reach follows the support). At node a, every particle within ``radius``
+    (1.5 or 2 x ``radius`` where fewer than ``min_quadratic`` particles are within it)
     enters a least-squares fit of u with Wendland C2 weights
     (:mod:`fem_strain.polyfit`): quadratic when at least ``min_quadratic``
     particles are in the support and their layout determines it, else linear;
@@ -267,8 +270,6 @@ def mls_cells(P, u, start, ncx, ncy, cell, reach, nx, ny, hx, hy, radius, mask_d
     U = np.full((m, 2), np.nan)
     masked = np.zeros(m, dtype=np.bool_)
     level = np.zeros(m, dtype=np.int8)
-    r2 = radius * radius
-    inv_r = 1.0 / radius
     for j in numba.prange(ny):
         G = np.empty((6, 6))
         r = np.empty((6, 2))
@@ -283,37 +284,52 @@ def mls_cells(P, u, start, ncx, ncy, cell, reach, nx, ny, hx, hy, radius, mask_d
         for i in range(nx):
             gx = i * hx
             cx = min(int(gx / cell), ncx - 1)
-            clear(G, r, su, 6)
-            cnt = 0
-            d2min = np.inf
-            for yy in range(max(cy - reach, 0), min(cy + reach + 1, ncy)):
-                for xx in range(max(cx - reach, 0), min(cx + reach + 1, ncx)):
-                    c = yy * ncx + xx
-                    for q in range(start[c], start[c + 1]):
-                        dx = P[q, 0] - gx
-                        dy = P[q, 1] - gy
-                        d2 = dx * dx + dy * dy
-                        if d2 < d2min:
-                            d2min = d2
-                        if d2 >= r2:
-                            continue
-                        cnt += 1
-                        accumulate(G, r, su, pv, 6, dx * inv_r, dy * inv_r, wendland_c2(np.sqrt(d2) * inv_r),
-                                   u[q, 0], u[q, 1])
             a = j * nx + i
+            # the support grows (x1.5, x2) where it holds too few particles for a quadratic (grid corners, edges)
+            for grow in range(3):
+                rad = radius * (1.0 + 0.5 * grow)
+                r2 = rad * rad
+                inv_r = 1.0 / rad
+                reach_g = int(np.ceil(rad / cell))
+                clear(G, r, su, 6)
+                cnt = 0
+                d2min = np.inf
+                u0 = 0.0
+                u1 = 0.0
+                for yy in range(max(cy - reach_g, 0), min(cy + reach_g + 1, ncy)):
+                    for xx in range(max(cx - reach_g, 0), min(cx + reach_g + 1, ncx)):
+                        c = yy * ncx + xx
+                        for q in range(start[c], start[c + 1]):
+                            dx = P[q, 0] - gx
+                            dy = P[q, 1] - gy
+                            d2 = dx * dx + dy * dy
+                            if d2 < d2min:
+                                d2min = d2
+                            if d2 >= r2:
+                                continue
+                            if cnt == 0:
+                                # values relative to the first particle's: of the order of the displacement
+                                # differences, so the fit's rounding does not scale with the displacement itself
+                                u0 = u[q, 0]
+                                u1 = u[q, 1]
+                            cnt += 1
+                            accumulate(G, r, su, pv, 6, dx * inv_r, dy * inv_r, wendland_c2(np.sqrt(d2) * inv_r),
+                                       u[q, 0] - u0, u[q, 1] - u1)
+                if cnt >= min_quadratic or d2min > mask_dist * mask_dist:
+                    break
             if d2min > mask_dist * mask_dist or cnt < 3:
                 masked[a] = True
                 continue
             k = 6 if cnt >= min_quadratic else 3
             # the leading terms that factored form a valid (smaller) least-squares basis:
             # e.g. 1, x, y, x^2, xy on a two-row strip, where y^2 is not determined
-            kd = factor_nested(G, r, su, k, L, y, res, 1e-10)
+            kd = factor_nested(G, r, su, k, L, y, res, MLS_TOL)
             if kd < 3:
                 masked[a] = True
                 continue
             coefficients(L, y, kd, coef)
-            U[a, 0] = coef[0, 0]
-            U[a, 1] = coef[0, 1]
+            U[a, 0] = coef[0, 0] + u0
+            U[a, 1] = coef[0, 1] + u1
             level[a] = 2 if kd == 6 else 1
     return U, masked, level
 
