@@ -5,7 +5,8 @@ import statistics
 import numpy as np
 import pytest
 
-from fem_strain.benchmark.runner import FIELDS, OPTION_SETS, bench_main, pareto_front
+from fem_strain.benchmark.runner import (FIELDS, OPTION_SETS, QUICK, band_table, bench_main, gauge_table, option_sets,
+                                         pareto_front)
 
 KEYS = {"method", "options", "deformation", "layout", "n_particles", "field", "rms", "rms_interior",
         "rms_boundary", "max_error", "time_s", "peak_mem_mb", "n_flagged", "pareto"}
@@ -22,8 +23,10 @@ def quick(tmp_path_factory):
 def test_quick_schema_and_png(quick):
     recs, png = quick
     runs = {(r["layout"], r["n_particles"], r["deformation"], r["method"], r["options_label"]) for r in recs}
-    n_sets = sum(len(v) for v in OPTION_SETS.values())
-    assert len(runs) == 2 * 2 * n_sets  # 2 layouts x 2 sizes x option sets
+    n_sets = sum(len(option_sets(m, d)) for m in OPTION_SETS for d in QUICK["deformations"])
+    assert len(runs) == 2 * 2 * n_sets  # 2 layouts x 2 sizes x (option sets per deformation)
+    assert {"paper", "mls h=1s", "idw h=1s"} <= {r["options_label"] for r in recs if r["method"] == "fd"}
+    assert any(r["options_label"].startswith("gauge=") for r in recs if r["deformation"] == "noisy_nonlinear")
     assert len(recs) == len(runs) * len(FIELDS)
     for r in recs:
         assert KEYS <= set(r)
@@ -40,8 +43,9 @@ def test_quick_schema_and_png(quick):
 
 def test_quick_errors_are_sane(quick):
     recs, _ = quick
-    by = {(r["layout"], r["n_particles"], r["method"], r["options_label"], r["field"]): r for r in recs}
-    # FEM with patch recovery is first order or better: 10x particles cut its error at least 2.5x
+    by = {(r["layout"], r["n_particles"], r["method"], r["options_label"], r["field"]): r for r in recs
+          if r["deformation"] == "nonlinear"}
+    # FEM with patch recovery is first order or better: 10x particles cut its error at least 2.5x (smooth map)
     for lay in ("jittered", "packing"):
         n_small, n_big = sorted({r["n_particles"] for r in recs if r["layout"] == lay})
         for f in FIELDS:
@@ -49,6 +53,24 @@ def test_quick_errors_are_sane(quick):
             big = by[(lay, n_big, "fem", "ppr", f)]["rms"]
             assert big < small / 2.5
     assert any(r["pareto"] for r in recs if r["method"] == "fem")
+    # the report's claims at N = 1e4: MLS-FD beats the paper's FD in the boundary band (measured ~1/50 on the
+    # smooth map), the adaptive recovery beats area averaging in the band, a gauge beats the default on noise
+    for lay in ("jittered", "packing"):
+        n_big = max(r["n_particles"] for r in recs if r["layout"] == lay)
+        for f in FIELDS:
+            mls = by[(lay, n_big, "fd", "mls h=1s", f)]
+            paper = by[(lay, n_big, "fd", "paper", f)]
+            assert mls["rms_boundary"] < paper["rms_boundary"] / 3
+    runs = {(r["layout"], r["n_particles"], r["deformation"], r["method"], r["options_label"]): r
+            for r in recs if r["field"] == "E12"}
+    for lay in ("jittered", "packing"):
+        n_big = max(r["n_particles"] for r in recs if r["layout"] == lay)
+        ada = runs[(lay, n_big, "band4", "fem", "adaptive")]
+        avg = runs[(lay, n_big, "band4", "fem", "average")]
+        assert ada["rms_interior"] < avg["rms_interior"] and ada["rms_boundary"] < avg["rms_boundary"]
+        noisy = {k[4]: r["rms"] for k, r in runs.items() if k[:4] == (lay, n_big, "noisy_nonlinear", "fem")}
+        assert min(v for k, v in noisy.items() if k.startswith("gauge=")) < noisy["adaptive"] / 3
+    assert "band4" in band_table(recs) and "best fem" in gauge_table(recs)
 
 
 def test_pareto_front_against_brute_force():

@@ -72,7 +72,7 @@ OPTION_SETS = {
 }
 #: the gauge sweep, run on the noisy deformations only (in addition to OPTION_SETS): the
 #: smoothing length (fem, fd) or cutoff (lsq) in mean spacings
-GAUGE_SPACINGS = {"fem": (4.0, 8.0, 12.0, 16.0), "fd": (6.0, 12.0), "lsq": (4.0, 6.0, 8.0, 12.0)}
+GAUGE_SPACINGS = {"fem": (4.0, 8.0, 12.0, 16.0, 24.0), "fd": (6.0, 12.0), "lsq": (4.0, 6.0, 8.0, 12.0)}
 GAUGE_SETS = {
     "fem": [(f"gauge={g:g}s", {"smoothing_factor": g}) for g in GAUGE_SPACINGS["fem"]],
     "fd": [(f"mls gauge={g:g}s", {"interpolation": "mls", "smoothing_factor": g}) for g in GAUGE_SPACINGS["fd"]],
