@@ -116,7 +116,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--sizes", default="1e4,1e5,1e6", help="particle counts (default: %(default)s)")
     p.add_argument("--repeats", type=int, default=3, help="repeats per size, median reported (default: %(default)s)")
-    p.add_argument("--recovery", default="ppr", help="FEM recovery (default: %(default)s)")
+    p.add_argument("--recovery", default="adaptive", help="FEM recovery (default: %(default)s, the library default)")
     p.add_argument("--json", default=None, help="write the records to this JSON file")
     p.add_argument("--no-ovito", action="store_true", help="skip the OVITO comparison")
     p.add_argument("--_child", type=int, default=None, help=argparse.SUPPRESS)

@@ -11,7 +11,36 @@ not the average of ``J``.
 
 Recoveries (all take the sorted :class:`~fem_strain.mesh.ReferenceMesh`):
 
-``"ppr"`` (default)
+``"adaptive"`` (default)
+    A least-squares **cubic** fit of the particle displacements over each
+    node's patch (its 2-ring, grown to the 3-ring while it has fewer than
+    ``ADAPTIVE_MIN_PATCH = 16`` nodes), differentiated at the node, with a
+    per-node **smoothness indicator** that falls back to the area average
+    where the patch does not resolve the field:
+
+        rho = sqrt(SS_cubic / SS_linear)
+
+    the RMS residual of the cubic fit relative to that of the linear fit over
+    the same patch (both from one Cholesky factorisation of the nested normal
+    equations, :mod:`fem_strain.polyfit`). On a resolved field the cubic
+    explains what the linear fit misses, so rho is small (below 0.01 in tanh
+    bands of half-width 10 spacings, ~1e-4 on the smooth benchmark map);
+    across a band only a few spacings wide, or on grain-scale noise, it
+    explains little (rho -> 1). Above ``ADAPTIVE_THRESHOLD = 0.15`` the node
+    takes the area average of its element gradients, which never overshoots.
+    Where the patch is too small or too flat for a cubic (13 nodes), the fit
+    drops to quadratic, then linear (the indicator then compares that fit
+    with the linear one), then to the area average.
+    Measured (``tests/test_fem.py``, packing and jittered, 8000 particles):
+    on tanh shear bands of half-width 2 / 4 / 10 / 20 spacings the H error is
+    about 0.5-1.0 / 0.15-0.45 / 0.03-0.07 / 0.01-0.02 x that of area averaging
+    (interior / boundary band), where PPR is 1.8-2.7x worse at 2-4 spacings
+    and 0.2-0.9x at 10-20; on the smooth nonlinear map the error falls as
+    h^3.2-h^3.6 (PPR h^2), 100-300x below PPR's at 3e4 particles. It costs
+    about 1.4-1.6x PPR's recovery time (see the README's performance section).
+    On grain-scale noise the indicator falls back nearly everywhere (the
+    result is the area average): use a gauge (``smoothing_length``) there.
+``"ppr"``
     Polynomial-preserving recovery (Zhang & Naga 2005): a least-squares
     quadratic fit of the particle displacements over each node's patch (its
     1-ring, grown to the 2-ring where the 1-ring has fewer than 9 nodes, e.g.
@@ -28,6 +57,21 @@ Recoveries (all take the sorted :class:`~fem_strain.mesh.ReferenceMesh`):
     by ``skfem.asm`` on the mesh, solved with Jacobi-preconditioned CG
     (scikit-fem's direct ``project`` is ~25 s at 1e6 triangles). First order
     at nodes, smoother than ``average``; the slowest option.
+
+Gauge (``smoothing_length`` in metres, or ``smoothing_factor`` in mean
+spacings, replaces the recovery): the gradient is recovered over that scale
+by a **kernel-weighted least-squares fit** of the displacements over the
+particles within the length of the node, with the Wendland C2 kernel
+``w = (1 - d/l)^4 (1 + 4 d/l)`` (a smooth coarse-graining kernel of compact
+support ``l``; weight 1 at the node, 0 at ``d = l``), cubic where at least
+2 particles per coefficient are within the length (else quadratic, then
+linear). The particles are collected by a breadth-first search through the
+mesh, only through particles within the length, so the gauge does not reach
+across a gap, a pore or a concave free surface that the mesh does not span.
+The length is the radius of the neighbourhood, as ``lsq``'s ``cutoff``; the
+kernel's weights make the effective averaging width smaller (its weighted
+RMS radius is 0.37 l, a uniform disk's 0.71 l), so a gauge matches an
+``lsq`` cutoff of roughly half its length.
 """
 from __future__ import annotations
 

@@ -13,7 +13,7 @@ import numpy as np
 
 from .._atomic import atomic_path
 
-__all__ = ["plot_report"]
+__all__ = ["plot_report", "plot_gauge"]
 
 _COLOURS = {"fem": "tab:blue", "fd": "tab:red", "lsq": "tab:green"}
 _MARKERS = ["o", "s", "^", "D", "v", "P"]
@@ -50,6 +50,9 @@ def plot_report(records, path, *, deformation=None, layout=None, fields=None, dp
                              if r["method"] == m and r["options_label"] == lab)
                 t, e, _ = zip(*pts)
                 default = lab == DEFAULT_LABEL.get(m, labels[0])
+                if lab == "paper":  # the paper's FD procedure: the yardstick, in black
+                    ax.plot(t, e, marker="x", color="k", linestyle="--", markersize=5, alpha=0.8, label="paper FD")
+                    continue
                 ax.plot(t, e, marker=_MARKERS[li % len(_MARKERS)], color=c, linestyle="-" if default else "none",
                         markersize=5 if default else 4, alpha=1.0 if default else 0.6, label=f"{m} {lab}")
         if rf:
@@ -77,6 +80,70 @@ def plot_report(records, path, *, deformation=None, layout=None, fields=None, dp
     sizes = sorted({r["n_particles"] for r in recs})
     fig.suptitle(f"error vs run time: {deformation} deformation, {layout} layout, N = "
                  + ", ".join(f"{n:.0e}" for n in sizes), fontsize=10)
+    fig.tight_layout()
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=dpi, format="png")
+    plt.close(fig)
+    return path
+
+
+def plot_gauge(records, path, *, layout=None, dpi=110):
+    """Write the error-vs-observation-scale PNG of the noisy deformations (one panel per deformation and size).
+
+    x: the gauge in mean spacings (FEM and FD ``smoothing_factor``, FD's
+    default MLS support, LSQ's ``cutoff_factor``); y: the RMS error averaged
+    over the fields. The FEM mesh recoveries without a gauge (``adaptive``,
+    ``ppr``, ``average``) are horizontal dotted lines.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+    import matplotlib.ticker
+
+    recs = [r for r in records if r["deformation"].startswith("noisy_")]
+    if not recs:
+        raise ValueError("no noisy-deformation records to plot")
+    layout = layout or recs[0]["layout"]
+    recs = [r for r in recs if r["layout"] == layout]
+    panels = sorted({(r["deformation"], r["n_particles"]) for r in recs})
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 3.6), squeeze=False)
+    for ax, (d, n) in zip(axes.ravel(), panels):
+        rs = [r for r in recs if r["deformation"] == d and r["n_particles"] == n]
+        runs = {}
+        for r in rs:
+            runs.setdefault((r["method"], r["options_label"]), []).append(r)
+        lines = {}
+        for (m, lab), fr in runs.items():
+            e = float(np.nanmean([r["rms"] for r in fr]))
+            g = fr[0].get("gauge_spacings")
+            if m == "fem" and g is None:
+                if lab not in ("adaptive", "ppr"):
+                    continue
+                ax.axhline(e, color=_COLOURS["fem"], linestyle=":", linewidth=1.0, alpha=0.8)
+                ax.annotate(f"fem {lab}", (1.0, e), xycoords=("axes fraction", "data"), ha="right", va="bottom",
+                            fontsize=6, color=_COLOURS["fem"])
+                continue
+            if g is None or (m == "fd" and not lab.startswith("mls")) or (m == "fd" and "h=" in lab and lab != "mls h=1s"):
+                continue
+            lines.setdefault(m, []).append((g, e))
+        for m, pts in lines.items():
+            pts.sort()
+            g, e = zip(*pts)
+            name = {"fem": "fem gauge (cubic, Wendland)", "fd": "fd MLS support", "lsq": "lsq cutoff"}.get(m, m)
+            ax.plot(g, e, marker="o", color=_COLOURS.get(m), label=name)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+        ax.set_xticks(sorted({g for pts in lines.values() for g, _ in pts}))
+        ax.set_xlabel("smoothing length / cutoff (mean spacings)")
+        ax.set_ylabel("RMS error (mean over fields)")
+        ax.set_title(f"{d}, N = {n:.0e}", fontsize=9)
+        ax.grid(True, which="both", alpha=0.25)
+        ax.legend(fontsize=7)
+    fig.suptitle(f"error against the observation scale ({layout} layout; grain-scale noise of "
+                 "0.1 spacing on top of the map)", fontsize=10)
     fig.tight_layout()
     with atomic_path(path, suffix=".png") as tmp:
         fig.savefig(tmp, dpi=dpi, format="png")

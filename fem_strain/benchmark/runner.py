@@ -511,7 +511,8 @@ def build_parser():
                    help=f"small run for CI and the README (< 1 minute): sizes {QUICK['sizes']}, "
                         f"{','.join(QUICK['deformations'])}, {','.join(QUICK['layouts'])}, 1 repeat")
     p.add_argument("--json", metavar="PATH", help="write the records (one per run and field) as JSON")
-    p.add_argument("--plot", metavar="PATH.png", help="write the log-log error-vs-time plot")
+    p.add_argument("--plot", metavar="PATH.png", help="write the log-log error-vs-time plot (and, with noisy "
+                   "deformations, PATH_gauge.png: error against the smoothing length / cutoff)")
     p.add_argument("--sizes", type=_parse_sizes, help="particle counts, e.g. 1e3,1e4,1e5,1e6")
     p.add_argument("--methods", type=_parse_list, help=f"methods, default {','.join(OPTION_SETS)}")
     p.add_argument("--deformations", type=_parse_list, help=f"deformations ({', '.join(DEFORMATIONS)})")
@@ -572,6 +573,13 @@ def bench_main(argv: list[str] | None = None) -> int:
 
         plot_report(records, a.plot, deformation=a.plot_deformation, layout=a.plot_layout)
         print(f"wrote {a.plot}")
+        if any(r["deformation"].startswith("noisy_") for r in records):
+            from .plot_report import plot_gauge
+
+            root, ext = os.path.splitext(a.plot)
+            gauge_png = f"{root}_gauge{ext or '.png'}"
+            plot_gauge(records, gauge_png, layout=a.plot_layout)
+            print(f"wrote {gauge_png}")
     return 0
 
 

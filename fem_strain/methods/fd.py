@@ -6,13 +6,37 @@
    along y; ``h = grid_spacing`` (metres) or, by default, the mean particle
    spacing (:func:`mean_spacing`); or ``grid_shape = (nx, ny)``. An extent
    smaller than ``h`` (a strip) is widened symmetrically to ``h``.
-2. The displacement at each node is the inverse-distance-weighted mean
+2. The displacement at each node, by one of two interpolations:
+
+   ``interpolation="mls"`` (default): **moving least squares**. Every
+   particle within the support radius ``R`` of the node (``smoothing_length``
+   in metres, ``smoothing_factor`` in mean spacings, default
+   ``MLS_RADIUS_FACTOR = 3`` mean spacings) enters a least-squares fit of the
+   displacement with the Wendland C2 weight ``(1 - d/R)^4 (1 + 4 d/R)``
+   (:mod:`fem_strain.polyfit`): quadratic where at least
+   ``MLS_MIN_QUADRATIC = 8`` particles are in the support and determine it,
+   else the leading monomials that are determined (linear at least); the
+   node value is the fit's constant term. Where the support holds fewer than
+   8 particles (grid corners and edges, next to holes) it grows to 1.5 R,
+   then 2 R. Only particles enter the fit, so nodes at a free surface or a
+   hole get one-sided fits of the material that is there. Exact for affine
+   maps (to ~1e-11 relative), and the weight is smooth, so the interpolant
+   is C2 and its differences converge: the H error falls as h^2 (measured
+   rate 1.9-2.1 on the smooth benchmark map, ``tests/test_fd.py``), e.g.
+   1e-4 RMS at 16,000 particles, where IDW stays at 0.04.
+
+   ``interpolation="idw"``: the paper's procedure, inverse-distance weighting
    (weights ``d^-power``) of the ``k`` nearest particles (a fused numba
    cell-list search, or ``scipy.spatial.cKDTree.query`` with ``knn="kdtree"``).
    A node closer than ``1e-12 h`` to a particle takes that particle's
-   displacement (no division by zero). A node farther than
-   ``mask_distance`` (default 1.5 mean spacings) from its nearest particle is
-   outside the material and **masked**.
+   displacement (no division by zero). IDW reproduces constants only (not a
+   uniform strain), so its error does not fall with resolution. The paper's
+   exact procedure (4 nearest, central differences, copied edge rows) is in
+   :mod:`fem_strain.benchmark.paper_fd`, as the benchmark's yardstick.
+
+   Either way, a node farther than ``mask_distance`` (default 1.5 mean
+   spacings) from its nearest particle is outside the material and
+   **masked** (MLS also masks a node with fewer than 3 usable particles).
 3. ``H = du/dX`` at each valid node, per direction (x, then y independently):
    second-order central difference ``(f[+1] - f[-1]) / 2h`` when both
    neighbours are valid; otherwise second-order one-sided
@@ -33,6 +57,11 @@ the node is outside the material (IDW masking); ``valid`` (ny, nx) True where
 the node has a gradient; ``u`` (ny, nx, 2) node displacement (m); ``H``
 (ny, nx, 2, 2); and each requested field (``E11`` ... ) on the grid, NaN at
 invalid nodes, evaluated by :mod:`fem_strain.measures`.
+
+``smoothing_length`` is FD's gauge, the equivalent of ``lsq``'s cutoff (a
+radius of the neighbourhood that enters the fit); with Wendland weights the
+effective averaging radius is smaller than a uniform cutoff's (weighted RMS
+radius 0.37 R against 0.71 R).
 """
 from __future__ import annotations
 
@@ -48,7 +77,7 @@ from ..polyfit import accumulate, clear, coefficients, factor_nested, gauge_leng
 from .lsq import cell_sort, mean_spacing, take_rows
 
 NAME = "fd"
-DESCRIPTION = "finite differences on a regular reference grid (IDW of particle displacements to the nodes, 2nd-order differences, bilinear back to the particles)"
+DESCRIPTION = "finite differences on a regular reference grid (moving-least-squares or IDW interpolation of particle displacements to the nodes, 2nd-order differences, bilinear back to the particles)"
 
 
 def _shape_check(v):
@@ -247,13 +276,12 @@ def idw_cells(P, u, start, ncx, ncy, cell, nx, ny, hx, hy, k, power, hit_tol, ma
 
 
 @numba.njit(parallel=True, cache=True, nogil=True)
-def mls_cells(P, u, start, ncx, ncy, cell, reach, nx, ny, hx, hy, radius, mask_dist, min_quadratic):
+def mls_cells(P, u, start, ncx, ncy, cell, nx, ny, hx, hy, radius, mask_dist, min_quadratic):
     """Moving-least-squares values of the particle displacements at the nodes of an (ny, nx) grid.
 
     P, u: (N, 2) cell-sorted particle positions (relative to the grid origin,
     >= 0) and displacements; start: (ncx * ncy + 1,) cell starts for square
-    cells of size ``cell``, ``reach`` cells searched around the node's cell
-    (unused: the search reach follows the support). At node a, every particle within ``radius``
+    cells of size ``cell``. At node a, every particle within ``radius``
     (1.5 or 2 x ``radius`` where fewer than ``min_quadratic`` particles are within it)
     enters a least-squares fit of u with Wendland C2 weights
     (:mod:`fem_strain.polyfit`): quadratic when at least ``min_quadratic``
@@ -471,7 +499,6 @@ def compute(X, x, *, radius=None, fields=(), grid_spacing=None, grid_shape=None,
         ext = np.maximum(Xr.max(axis=0), [(nx - 1) * hx, (ny - 1) * hy])
         # cells of half the support (2 rings searched), but never many more cells than particles
         cell = max(0.5 * mls_radius, float(np.sqrt(max(ext[0], s) * max(ext[1], s) / n)))
-        reach = int(np.ceil(mls_radius / cell))
         ncx = int(ext[0] / cell) + 1
         ncy = int(ext[1] / cell) + 1
         perm, start = cell_sort(Xr, cell, ncx, ncy)
@@ -479,7 +506,7 @@ def compute(X, x, *, radius=None, fields=(), grid_spacing=None, grid_shape=None,
         us = take_rows(u, perm)
         timings["mls_sort"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        Un, masked, level = mls_cells(Ps, us, start, ncx, ncy, cell, reach, nx, ny, hx, hy, mls_radius,
+        Un, masked, level = mls_cells(Ps, us, start, ncx, ncy, cell, nx, ny, hx, hy, mls_radius,
                                       mask_distance * s, MLS_MIN_QUADRATIC)
         timings["mls"] = time.perf_counter() - t0
     elif knn == "cells":
