@@ -227,8 +227,8 @@ SQ = b"id,x,y\n0,0,0\n1,1,0\n2,0,1\n3,1,1\n"
 
 
 def test_unknown_format_is_415(client):
-    e = _err(_post(client, b"1 2 3", SQ, names=("ref.xyz", "cur.csv")), 415, "unsupported_format")
-    assert "ref.xyz" in e["message"] and "format" in e["message"] and e["detail"]["file"] == "reference"
+    e = _err(_post(client, b"1 2 3", SQ, names=("ref.pdb", "cur.csv")), 415, "unsupported_format")
+    assert "ref.pdb" in e["message"] and "format" in e["message"] and e["detail"]["file"] == "reference"
     _err(_post(client, SQ, SQ, format="pdb"), 415, "unsupported_format")
     e = _err(client.post("/v1/strain", files={"reference": ("r", SQ), "current": ("c.csv", SQ)}), 415,
              "unsupported_format")
@@ -359,7 +359,7 @@ def test_temporary_files_are_removed_even_on_failure(client, files, tmp_path, mo
     tmp.mkdir()
     monkeypatch.setattr(tempfile, "tempdir", str(tmp))
     big = files["vtu"][0] * 1  # large enough with the others to roll the multipart spool over to disk
-    pad = b"#" + b"x" * (2 * 1024 * 1024) + b"\n"  # a 2 MiB comment line: the upload spools to a file
+    pad = b"#" + b"x" * (512 * 1024) + b"\n"  # a long comment line (within ReadLimits.max_line_bytes)
     before = _open_fds()
     cases = [
         (files["vtu"][0], files["vtu"][1], ("r.vtu", "c.vtu"), 200),
