@@ -22,31 +22,35 @@ def _norm(E):
     return np.sqrt(np.sum(E ** 2, axis=(1, 2)))
 
 
-# FD (IDW to the grid, power 2, k = 8, h = spacing) is not exact for a linear
-# displacement field: IDW flattens the field near each particle, so a large
-# |H| leaks into E. Measured RMS |E| on this cloud: 0.068 (30 deg), 0.18 (90),
-# 0.24 (180); asserted with a margin, and that it is not zero (the FD error is real).
-FD_ROTATION_RMS = {30: 0.068, 90: 0.18, 180: 0.24}
+# FD with interpolation="idw" (the paper's procedure: power 2, k = 8, h = spacing) is not
+# exact for a linear displacement field: IDW flattens the field near each particle, so a
+# large |H| leaks into E. Measured RMS |E| on this cloud: 0.068 (30 deg), 0.18 (90), 0.24
+# (180); asserted with a margin, and that it is not zero (the IDW error is real). The
+# default MLS interpolation is exact for affine maps, like FEM and LSQ.
+FD_IDW_ROTATION_RMS = {30: 0.068, 90: 0.18, 180: 0.24}
 
 
 @pytest.mark.parametrize("angle", [30, 90, 180])
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("method", METHODS + ("fd-idw",))
 def test_rigid_rotation(cloud, method, angle):
     L, ref = cloud
     d = get_deformation(f"rotation{angle}")
-    r = compute_strain(ref, Snapshot(d(L.positions)), method=method, fields=("E", "J", "rotation"), warn=False)
+    opts = {"interpolation": "idw"} if method == "fd-idw" else {}
+    r = compute_strain(ref, Snapshot(d(L.positions)), method=method.removesuffix("-idw"),
+                       fields=("E", "J", "rotation"), warn=False, **opts)
     ok = r.valid
     assert ok.sum() >= 1990
     n = _norm(r["E"][ok])
-    if method == "fd":
+    if method == "fd-idw":
         rms = np.sqrt(np.mean(n ** 2))
-        assert 0.5 * FD_ROTATION_RMS[angle] < rms < 1.5 * FD_ROTATION_RMS[angle]
+        assert 0.5 * FD_IDW_ROTATION_RMS[angle] < rms < 1.5 * FD_IDW_ROTATION_RMS[angle]
     else:
-        assert n.max() < 1e-12
-        assert np.abs(r["J"][ok] - 1.0).max() < 1e-12
+        tol = 1e-10 if method == "fd" else 1e-12  # FD: differences of fitted node values over h
+        assert n.max() < tol
+        assert np.abs(r["J"][ok] - 1.0).max() < tol
         ang = np.deg2rad(angle)
         dr = np.angle(np.exp(1j * (r["rotation"][ok] - ang)))
-        assert np.abs(dr).max() < 1e-12
+        assert np.abs(dr).max() < tol
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -76,13 +80,18 @@ def test_strong_stretch_and_shortening(cloud, method, stretch):
     ok = r.valid
     ex = 0.5 * (stretch ** 2 - 1.0)
     rel = (r["E11"][ok] - ex) / abs(ex)
+    # FD (MLS, default): differences of fitted node values; FEM's default cubic patch fit is a
+    # little less well conditioned than a linear one (measured worst 1.5e-12 relative)
+    tol = {"fd": 1e-10, "fem": 1e-11}.get(method, 1e-12)
+    assert np.abs(rel).max() < tol
+    np.testing.assert_allclose(r["J"][ok], stretch, rtol=tol)
+    assert np.abs(r["E22"][ok]).max() < tol
     if method == "fd":
-        # IDW error as for rotations; measured relative RMS 0.17 (x10) and 0.05 (x0.1)
+        # interpolation="idw" (the paper's): IDW error as for rotations; measured relative RMS 0.17 (x10), 0.05 (x0.1)
+        r = compute_strain(ref, Snapshot(affine(A, (0.0, 0.0))(L.positions)), method="fd", interpolation="idw",
+                           fields=("E11",), warn=False)
+        rel = (r["E11"][r.valid] - ex) / abs(ex)
         assert np.sqrt(np.mean(rel ** 2)) < {10.0: 0.25, 0.1: 0.08}[stretch]
-    else:
-        assert np.abs(rel).max() < 1e-12
-        np.testing.assert_allclose(r["J"][ok], stretch, rtol=1e-12)
-        assert np.abs(r["E22"][ok]).max() < 1e-12
 
 
 @pytest.mark.parametrize("method", METHODS)
