@@ -30,6 +30,9 @@ import numpy as np
 
 __all__ = ["N_TERMS", "wendland_c2", "accumulate", "clear", "factor_nested", "coefficients", "gauge_length"]
 
+#: largest (particles per fit) x (number of fits) a gauge may ask for: about 10 minutes of fitting
+MAX_GAUGE_WORK = 2e10
+
 #: number of monomials of the fit of degree 1, 2, 3 (index = degree)
 N_TERMS = (1, 3, 6, 10)
 
@@ -152,11 +155,26 @@ def gauge_length(X, smoothing_length, smoothing_factor, method):
 
     if smoothing_length is not None and smoothing_factor is not None:
         raise InputError(f"give either smoothing_length or smoothing_factor for method {method!r}, not both")
-    if smoothing_factor is None:
-        return None if smoothing_length is None else float(smoothing_length)
     from .methods.lsq import mean_spacing
 
-    return float(smoothing_factor) * mean_spacing(X)
+    s = mean_spacing(X)
+    if smoothing_factor is None:
+        if smoothing_length is None:
+            return None
+        length = float(smoothing_length)
+    else:
+        length = float(smoothing_factor) * s
+    # one fit per particle (FEM) or grid node (FD, about as many), each over the particles within
+    # the length: refuse gauges whose work would run for hours rather than start it
+    n = X.shape[0]
+    per_fit = min(float(n), np.pi * (length / s) ** 2)
+    if per_fit * n > MAX_GAUGE_WORK:
+        raise InputError(
+            f"smoothing length {length:.6g} m ({length / s:.3g} mean spacings) for method {method!r} would fit about "
+            f"{per_fit:,.0f} particles at each of {n:,} points; use a gauge below "
+            f"{np.sqrt(MAX_GAUGE_WORK / n / np.pi) * s:.3g} m for this cloud (or lsq for a coarse average)"
+        )
+    return length
 
 
 @numba.njit(fastmath={"contract", "reassoc"}, **_NB)

@@ -517,7 +517,6 @@ def _adaptive(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, min_patch, thre
         G = np.empty((10, 10))
         r = np.empty((10, 2))
         su = np.empty(2)
-        pv = np.empty(10)
         L = np.empty((10, 10))
         y = np.empty((10, 2))
         res = np.empty(4)
@@ -680,7 +679,7 @@ def recover(name: str, mesh, U, He, *, smoothing_length=None, threshold=ADAPTIVE
                    "gauge_fits": _level_counts(level, {0: "cubic", 1: "quadratic", 2: "linear", 3: "average"}),
                    "gauge_particles_median": float(np.median(used)) if used.size else 0.0}
     if name == "adaptive":
-        H, level, ind = adaptive_recovery(mesh, U, He, threshold=threshold)
+        H, level, _ = adaptive_recovery(mesh, U, He, threshold=threshold)
         return H, {"recovery_levels": _level_counts(level, {0: "cubic", 1: "quadratic", 2: "linear", 3: "average",
                                                             4: "average_indicator"})}
     if name == "ppr":

@@ -117,7 +117,7 @@ def test_absurd_grids_are_refused_cleanly(opts):
 
 # --- interpolation="mls" (the default): exact for affine maps, second order, and the paper's procedure as yardstick
 
-from fem_strain.benchmark import exact_fields, get_deformation, make_layout  # noqa: E402
+from fem_strain.benchmark import get_deformation, make_layout  # noqa: E402
 from fem_strain.benchmark.paper_fd import paper_fd_gradient  # noqa: E402
 
 
@@ -129,7 +129,7 @@ def _holed_sandbox(n=2500, seed=1):
 
 
 def test_mls_is_exact_for_an_affine_map_at_free_surfaces_and_holes():
-    L, X = _holed_sandbox()
+    _, X = _holed_sandbox()
     d = get_deformation("affine")
     out = fd.compute(X, d(X), fields=())
     A = np.array([[1.3, 0.4], [-0.2, 0.8]])

@@ -1,6 +1,4 @@
 """FEM strain path against closed-form deformations, twins of its kernels, and bad input."""
-import warnings
-
 import meshio
 import numpy as np
 import pytest
@@ -162,6 +160,18 @@ def test_gauge_filters_grain_scale_noise_better_than_lsq():
     assert err(gauge) < 0.5 * best_lsq  # measured 0.34x (12 spacings: 0.86x, 16: 0.52x)
     # and without a gauge every recovery is noise-dominated
     assert err(compute_strain(X, x, fields=FIELDS, warn=False)) > 2 * best_lsq
+
+
+def test_absurd_gauges_are_refused(packing):
+    big = np.random.default_rng(0).random((200_000, 2))  # refused before any meshing: cheap
+    for method in ("fem", "fd"):
+        with pytest.raises(InputError, match="smoothing length .* would fit about"):
+            compute_strain(big, big * 1.1, method=method, smoothing_length=1e9)
+    X = packing.positions
+    with pytest.raises(InputError, match="not both"):
+        compute_strain(X, X * 1.1, smoothing_length=0.1, smoothing_factor=3)
+    with pytest.raises(InputError, match="smoothing_factor.*> 0"):
+        compute_strain(X, X * 1.1, method="fd", smoothing_factor=-1)
 
 
 def test_gauge_does_not_reach_across_a_gap():

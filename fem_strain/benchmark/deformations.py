@@ -9,6 +9,7 @@ maps are written for coordinates of order 1 and scale with ``length``.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Callable
 
@@ -162,7 +163,7 @@ DEFORMATIONS = {
     "rotation180": lambda: rigid(180.0),
     "nonlinear": nonlinear,
     "shear_band": shear_band,
-    **{f"band{w}": (lambda w: lambda spacing: band(w, spacing))(w) for w in BANDS},
+    **{f"band{w}": functools.partial(band, w) for w in BANDS},
     "noisy_nonlinear": lambda spacing: noisy(nonlinear(), NOISE_AMPLITUDE, spacing),
     "noisy_band10": lambda spacing: noisy(band(10, spacing), NOISE_AMPLITUDE, spacing),
 }

@@ -471,7 +471,7 @@ def gauge_table(records, *, markdown=False) -> str:
         groups.setdefault((lay, n, d), {})[m] = r
     for (lay, n, d), bm in groups.items():
         if "fem" in bm and "lsq" in bm:
-            lines.append(("" if markdown else "") + f"{'' if not markdown else '- '}{lay} N={n} {d}: best fem "
+            lines.append(f"{'- ' if markdown else ''}{lay} N={n} {d}: best fem "
                          f"({bm['fem'][4]}) / best lsq ({bm['lsq'][4]}) = {bm['fem'][6] / bm['lsq'][6]:.2f}")
     return "\n".join(lines)
 
