@@ -549,9 +549,10 @@ def _adaptive(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, min_patch, thre
                 level[i] = 3
                 continue
             # smoothness indicator: RMS residual of the highest fit relative to the linear fit's;
-            # a (numerically) linear patch is smooth
+            # a patch linear to 1e-6 of its displacement variation is smooth (below that the
+            # residuals, differences of sums of squares, are rounding)
             rho = 0.0
-            if deg > 1 and res[1] > 1e-24 * (su[0] + su[1]):
+            if deg > 1 and res[1] > 1e-12 * (su[0] + su[1]):
                 rho = np.sqrt(res[deg] / res[1])
             indicator[i] = rho
             if rho > threshold:

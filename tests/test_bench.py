@@ -23,7 +23,7 @@ def quick(tmp_path_factory):
 def test_quick_schema_and_png(quick):
     recs, png = quick
     runs = {(r["layout"], r["n_particles"], r["deformation"], r["method"], r["options_label"]) for r in recs}
-    n_sets = sum(len(option_sets(m, d)) for m in OPTION_SETS for d in QUICK["deformations"])
+    n_sets = sum(len(option_sets(m, d, 10000)) for m in OPTION_SETS for d in QUICK["deformations"])
     assert len(runs) == 2 * 2 * n_sets  # 2 layouts x 2 sizes x (option sets per deformation)
     assert {"paper", "mls h=1s", "idw h=1s"} <= {r["options_label"] for r in recs if r["method"] == "fd"}
     assert any(r["options_label"].startswith("gauge=") for r in recs if r["deformation"] == "noisy_nonlinear")

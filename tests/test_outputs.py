@@ -157,8 +157,10 @@ def sheared():
     X = L.positions
     x = X + np.column_stack([0.2 * X[:, 1], np.zeros(len(X))])
     x[:5] += 0.02  # outliers
+    # recovery="ppr": its quadratic fit smears the outliers over two rings; the adaptive default
+    # gives their own particles the (more extreme, two-sided) area average
     return compute_strain(Snapshot(X, radius=L.radius), Snapshot(x, radius=L.radius),
-                          fields=("E12", "J", "distortion", "shear_max", "E"), warn=False)
+                          fields=("E12", "J", "distortion", "shear_max", "E"), recovery="ppr", warn=False)
 
 
 def test_color_scale_percentiles_symmetry_and_extend(sheared):

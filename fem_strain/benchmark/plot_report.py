@@ -107,7 +107,11 @@ def plot_gauge(records, path, *, layout=None, dpi=110):
     layout = layout or recs[0]["layout"]
     recs = [r for r in recs if r["layout"] == layout]
     panels = sorted({(r["deformation"], r["n_particles"]) for r in recs})
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 3.6), squeeze=False)
+    ncol = min(2, len(panels))
+    nrow = int(np.ceil(len(panels) / ncol))
+    fig, axes = plt.subplots(nrow, ncol, figsize=(5.6 * ncol, 3.8 * nrow), squeeze=False)
+    for ax in axes.ravel()[len(panels):]:
+        ax.axis("off")
     for ax, (d, n) in zip(axes.ravel(), panels):
         rs = [r for r in recs if r["deformation"] == d and r["n_particles"] == n]
         runs = {}
@@ -137,6 +141,7 @@ def plot_gauge(records, path, *, layout=None, dpi=110):
         ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
         ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_xticks(sorted({g for pts in lines.values() for g, _ in pts}))
+        ax.tick_params(axis="x", labelsize=7)
         ax.set_xlabel("smoothing length / cutoff (mean spacings)")
         ax.set_ylabel("RMS error (mean over fields)")
         ax.set_title(f"{d}, N = {n:.0e}", fontsize=9)

@@ -21,17 +21,30 @@ layout, particle count, deformation, method and method option set, it runs
   (``mem_method = "rss_delta"``; ``"tracemalloc"`` where /proc is missing);
 * ``n_flagged``: particles with an invalidating flag (NaN fields).
 
-Method option sets: FEM recovery ``ppr`` / ``average`` / ``l2``; FD grid
-spacing 0.5, 1, 2 x the mean spacing; LSQ cutoff 1.5, 2, 3 x the mean
-spacing. Particle counts are approximate (a jittered lattice rounds to a
-square). The JSON (``--json``) is a list of records, one per run and field::
+Method option sets (:data:`OPTION_SETS`): FEM recovery ``adaptive`` / ``ppr``
+/ ``average`` / ``l2``; FD with MLS interpolation at grid spacing 0.5, 1, 2 x
+the mean spacing, with IDW (k = 8) at 1 x, and ``paper``: the paper's own FD
+procedure (:mod:`fem_strain.benchmark.paper_fd`, IDW of the 4 nearest, central
+differences, copied edge rows), the FD yardstick; LSQ cutoff 1.5, 2, 3 x the
+mean spacing. On the noisy deformations (``noisy_*``: a map plus random
+non-affine displacements of 0.1 spacing) the **gauge sweep** is added
+(:data:`GAUGE_SETS`, up to :data:`GAUGE_MAX_N` particles): FEM
+``smoothing_factor`` 4-24, FD MLS support 6 and 12, LSQ cutoff 4-12 mean
+spacings; :func:`gauge_table` prints error against that scale and the best
+FEM / best LSQ ratio. The ``band2`` ... ``band20`` deformations are tanh shear
+bands of that half-width in mean spacings (slip 0.1-0.3, dips 20-40 deg);
+:func:`band_table` prints each recovery's error relative to FEM area
+averaging, interior and boundary band. Particle counts are approximate (a
+jittered lattice rounds to a square). The JSON (``--json``) is a list of
+records, one per run and field::
 
     {"method", "options" (dict), "options_label", "deformation", "layout",
      "n_particles", "field", "rms", "rms_interior", "rms_boundary",
      "max_error", "time_s", "times_s" (all repeats), "peak_mem_mb",
      "mem_method", "n_flagged", "n_valid", "n_boundary", "band_m",
-     "spacing_m", "repeats", "pareto" (on the error/time Pareto front of its
-     deformation, layout and field)}
+     "spacing_m", "gauge_spacings" (smoothing length / cutoff / MLS support in
+     mean spacings, None for the FEM mesh recoveries and IDW), "repeats",
+     "pareto" (on the error/time Pareto front of its deformation, layout and field)}
 """
 from __future__ import annotations
 
@@ -89,10 +102,15 @@ FULL = dict(sizes=(1000, 10000, 100000, 1000000),
             layouts=("packing", "jittered"), repeats=3)
 
 
-def option_sets(method, deformation):
+#: the gauge sweep runs up to this many particles (a 24-spacing FEM gauge fits ~1800 particles per particle:
+#: 90 s at 1e5 on the shared 2-core machine, it would be 15 min at 1e6)
+GAUGE_MAX_N = 100_000
+
+
+def option_sets(method, deformation, n_particles=0):
     """(label, options) of ``method`` run on ``deformation``: the standard sets, plus the gauge sweep on noisy maps."""
     sets = list(OPTION_SETS[method])
-    if deformation.startswith("noisy_"):
+    if deformation.startswith("noisy_") and n_particles <= GAUGE_MAX_N:
         sets += GAUGE_SETS.get(method, [])
     return sets
 
@@ -241,7 +259,7 @@ def run_bench(sizes, methods, deformations, layouts, repeats, seed=0, progress=T
             raise InputError(f"unknown layout {lay!r}; valid: {', '.join(LAYOUTS)}")
     runs = [(lay, n, d, m, label, opts)
             for lay in layouts for n in sizes for d in deformations
-            for m in methods for label, opts in option_sets(m, d)]
+            for m in methods for label, opts in option_sets(m, d, n)]
     bar = None
     if progress:
         try:
