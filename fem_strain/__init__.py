@@ -6,8 +6,8 @@ finite elements on the reference Delaunay mesh (scikit-fem), a finite
 difference grid, or local least squares.
 
 >>> import fem_strain
->>> ref = fem_strain.read_snapshot("reference.dump")
->>> cur = fem_strain.read_snapshot("snapshot_0005.dump")
+>>> ref = fem_strain.read_snapshot("run/reference.dump")       # after: dem run sandbox --scale 0.25 --shortening 0.02 --out run/
+>>> cur = fem_strain.read_snapshot("run/snapshot_0002.dump")
 >>> res = fem_strain.compute_strain(ref, cur, fields=("E12", "J", "distortion"))
 >>> res["J"].shape, res.flags["no_element"].sum()
 """
