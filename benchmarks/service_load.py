@@ -79,7 +79,7 @@ def library_times(ref: bytes, cur: bytes, fmt: str, fields: str, output: str, re
 async def fire(url, ref, cur, fmt, fields, output, n_requests, concurrency):
     """n_requests POSTs with at most `concurrency` in flight. Returns (wall s, latencies of 200s, statuses)."""
     sem = asyncio.Semaphore(concurrency)
-    lat, statuses, server_s = [], [], []
+    lat, statuses, server_s, stages = [], [], [], []
     suffix = SUFFIX[fmt]
     limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
     async with httpx.AsyncClient(timeout=600, limits=limits) as client:
@@ -101,12 +101,24 @@ async def fire(url, ref, cur, fmt, fields, output, n_requests, concurrency):
                 if status == 200:
                     lat.append(dt)
                     server_s.append(float(r.headers["x-elapsed-seconds"]))
+                    stages.append(parse_server_timing(r.headers.get("server-timing", "")))
 
         t0 = time.perf_counter()
         await asyncio.gather(*(one() for _ in range(n_requests)))
         wall = time.perf_counter() - t0
     fire.server_s = server_s  # server-side time of the 200s (handler start -> response ready)
+    fire.stages = stages  # the job's stages (Server-Timing header), seconds
     return wall, lat, statuses
+
+
+def parse_server_timing(header: str) -> dict:
+    """``read-reference;dur=12.3, compute;dur=45.6`` -> {"read-reference": 0.0123, "compute": 0.0456}."""
+    out = {}
+    for item in header.split(","):
+        name, _, rest = item.strip().partition(";dur=")
+        if name and rest:
+            out[name] = out.get(name, 0.0) + float(rest) / 1000
+    return out
 
 
 def pct(values, q):
@@ -156,7 +168,7 @@ def main(argv=None) -> int:
             for out in outputs:
                 # interleaved (library, service, library, ...): a shared machine's load drifts, and the
                 # ratio must compare runs made under the same load
-                lib, comp, lat, server = [], [], [], []
+                lib, comp, lat, server, stage_runs = [], [], [], [], []
                 for _ in range(repeats):
                     a, b = library_times(ref, cur, args.format, args.fields, out, 1)
                     lib.append(a)
@@ -165,11 +177,14 @@ def main(argv=None) -> int:
                     assert all(s == 200 for s in st), st
                     lat += one
                     server += fire.server_s
+                    stage_runs += fire.stages
                 lib_total, lib_compute = statistics.median(lib), statistics.median(comp)
                 svc = statistics.median(lat)
                 row["overhead"][out] = {"library_s": lib_total, "compute_strain_s": lib_compute, "service_s": svc,
                                         "server_side_s": statistics.median(server),
                                         "ratios": [b / a - 1.0 for a, b in zip(lib, lat)],
+                                        "server_stages_s": {k: statistics.median(r.get(k, 0.0) for r in stage_runs)
+                                                            for k in (stage_runs[0] if stage_runs else {})},
                                         "overhead_vs_library": svc / lib_total - 1.0,
                                         "service_over_compute": svc / lib_compute}
             n_load = args.requests or (24 if n < 50_000 else 8)
@@ -196,6 +211,11 @@ def main(argv=None) -> int:
             print(f"{row['n_particles']:>10} {out:>6} {o['library_s']:>10.3f} {o['compute_strain_s']:>10.3f} "
                   f"{o['service_s']:>10.3f} {o['server_side_s']:>9.3f} {100 * o['overhead_vs_library']:>8.1f}% "
                   f"{o['service_over_compute']:>11.2f}")
+    print("\nserver-side stages (Server-Timing, medians, ms):")
+    for row in report["sizes"]:
+        for out, o in row["overhead"].items():
+            st = ", ".join(f"{k} {1000 * v:.0f}" for k, v in o.get("server_stages_s", {}).items())
+            print(f"{row['n_particles']:>10} {out:>6}  {st}")
     print(f"\n{'particles':>10} {'upload MB':>9} {'req':>4} {'conc':>4} {'req/s':>7} {'p50 s':>7} {'p99 s':>7}   "
           f"overload: {'req':>3} {'conc':>4} {'200':>4} {'503':>4} {'other':>5} healthy")
     for row in report["sizes"]:

@@ -98,6 +98,9 @@ class JobControl:
         self._reason = None
         self._event = threading.Event()
         self.stage = "queued"
+        #: (stage, seconds) of the stages done, for the ``Server-Timing`` response header
+        self.timings: list[tuple[str, float]] = []
+        self._t = time.perf_counter()
 
     def stop(self, reason: str) -> None:
         if self._reason is None:
@@ -108,9 +111,17 @@ class JobControl:
     def stopped(self) -> bool:
         return self._event.is_set()
 
+    def mark(self, stage: str) -> None:
+        """Record that ``stage`` starts now (closing the timing of the previous one)."""
+        now = time.perf_counter()
+        if self.stage != "queued":
+            self.timings.append((self.stage, now - self._t))
+        self._t = now
+        self.stage = stage
+
     def check(self, stage: str) -> None:
         """Raise JobStopped if the job must not go on to ``stage``."""
-        self.stage = stage
+        self.mark(stage)
         if not self._event.is_set() and time.monotonic() > self.deadline:
             self.stop("timeout")
         if self._event.is_set():

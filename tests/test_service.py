@@ -373,3 +373,12 @@ def test_temporary_files_are_removed_even_on_failure(client, files, tmp_path, mo
         assert r.status_code == status, r.text
     assert list(tmp.iterdir()) == []
     assert _open_fds() <= before + 1
+
+
+def test_server_timing_header_lists_the_job_stages(client, files):
+    r = _post(client, *files["csv"], fields="J", output="npz")
+    assert r.status_code == 200
+    stages = dict(item.strip().split(";dur=") for item in r.headers["server-timing"].split(","))
+    assert list(stages) == ["read-reference", "read-current", "budget", "compute", "encode"]
+    total = sum(float(v) for v in stages.values()) / 1000
+    assert 0 < total <= float(r.headers["x-elapsed-seconds"])  # the stages are parts of the elapsed time

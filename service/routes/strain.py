@@ -248,7 +248,9 @@ async def _run_job(request: Request, fn, *args) -> Response | tuple:
 
     async def work():
         try:
-            return await anyio.to_thread.run_sync(fn, *args, control, limiter=state.limiter)
+            out = await anyio.to_thread.run_sync(fn, *args, control, limiter=state.limiter)
+            control.mark("sending")  # closes the last stage's timing
+            return out
         finally:
             state.slots.release()  # when the worker returns, not before: its memory is still in use until then
 
@@ -265,7 +267,7 @@ async def _run_job(request: Request, fn, *args) -> Response | tuple:
         watcher.cancel()
     if task in done:
         try:
-            return task.result()
+            return task.result() + (control.timings,)
         except JobStopped as e:
             if e.reason == "disconnect":
                 return _client_gone(request, f"before {e.stage}")
@@ -303,8 +305,16 @@ class _ChunkedBody(Response):
             await send({"type": "http.response.body", "body": bytes(view[start:end]), "more_body": end < len(view)})
 
 
-def _response(body: bytes, media: str, filename: str, n: int, started: float) -> Response:
+_TIMING_NAMES = {"reading the reference file": "read-reference", "reading the current file": "read-current",
+                 "checking the job budget": "budget", "computing strain": "compute",
+                 "encoding the response": "encode", "drawing the plot": "plot"}
+
+
+def _response(body: bytes, media: str, filename: str, n: int, started: float, timings=()) -> Response:
     headers = {"X-Particles": str(n), "X-Elapsed-Seconds": f"{time.perf_counter() - started:.6f}"}
+    if timings:  # the job's stages, for browsers' network panels and benchmarks/service_load.py
+        headers["Server-Timing"] = ", ".join(f"{_TIMING_NAMES.get(stage, 'other')};dur={1000 * s:.1f}"
+                                             for stage, s in timings)
     if not media.startswith("application/json"):
         headers["Content-Disposition"] = f'attachment; filename="{filename}"'
     return _ChunkedBody(content=body, media_type=media, headers=headers)
@@ -375,8 +385,8 @@ def build_router() -> APIRouter:
         out = await _run_job(request, run_strain, job, state.settings)
         if isinstance(out, Response):
             return out
-        body, media, fname, n = out
-        return _response(body, media, fname, n, job.started)
+        body, media, fname, n, timings = out
+        return _response(body, media, fname, n, job.started, timings)
 
     @router.post(
         "/v1/strain/plot",
@@ -401,7 +411,7 @@ def build_router() -> APIRouter:
         out = await _run_job(request, run_plot, job, state.settings, field, configuration)
         if isinstance(out, Response):
             return out
-        body, media, fname, n = out
-        return _response(body, media, fname, n, job.started)
+        body, media, fname, n, timings = out
+        return _response(body, media, fname, n, job.started, timings)
 
     return router
