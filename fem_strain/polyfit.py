@@ -28,7 +28,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["N_TERMS", "wendland_c2", "accumulate", "clear", "factor_nested", "coefficients", "gauge_length"]
+__all__ = ["N_TERMS", "wendland_c2", "accumulate", "clear", "factor_nested", "coefficients", "gauge_length",
+           "cubic_moments", "weighted_cubic_moments"]
 
 #: largest (particles per fit) x (number of fits) a gauge may ask for: about 10 minutes of fitting
 MAX_GAUGE_WORK = 2e10
@@ -259,6 +260,163 @@ def cubic_moments(X, U, i, patch, n_patch, inv_h, G, r, su):
         b9 += y3 * v
         s0 += u * u
         s1 += v * v
+    G[0, 0] = m00
+    G[0, 1] = m10
+    G[0, 2] = m01
+    G[0, 3] = m20
+    G[0, 4] = m11
+    G[0, 5] = m02
+    G[0, 6] = m30
+    G[0, 7] = m21
+    G[0, 8] = m12
+    G[0, 9] = m03
+    G[1, 1] = m20
+    G[1, 2] = m11
+    G[1, 3] = m30
+    G[1, 4] = m21
+    G[1, 5] = m12
+    G[1, 6] = m40
+    G[1, 7] = m31
+    G[1, 8] = m22
+    G[1, 9] = m13
+    G[2, 2] = m02
+    G[2, 3] = m21
+    G[2, 4] = m12
+    G[2, 5] = m03
+    G[2, 6] = m31
+    G[2, 7] = m22
+    G[2, 8] = m13
+    G[2, 9] = m04
+    G[3, 3] = m40
+    G[3, 4] = m31
+    G[3, 5] = m22
+    G[3, 6] = m50
+    G[3, 7] = m41
+    G[3, 8] = m32
+    G[3, 9] = m23
+    G[4, 4] = m22
+    G[4, 5] = m13
+    G[4, 6] = m41
+    G[4, 7] = m32
+    G[4, 8] = m23
+    G[4, 9] = m14
+    G[5, 5] = m04
+    G[5, 6] = m32
+    G[5, 7] = m23
+    G[5, 8] = m14
+    G[5, 9] = m05
+    G[6, 6] = m60
+    G[6, 7] = m51
+    G[6, 8] = m42
+    G[6, 9] = m33
+    G[7, 7] = m42
+    G[7, 8] = m33
+    G[7, 9] = m24
+    G[8, 8] = m24
+    G[8, 9] = m15
+    G[9, 9] = m06
+    r[0, 0] = a0
+    r[0, 1] = b0
+    r[1, 0] = a1
+    r[1, 1] = b1
+    r[2, 0] = a2
+    r[2, 1] = b2
+    r[3, 0] = a3
+    r[3, 1] = b3
+    r[4, 0] = a4
+    r[4, 1] = b4
+    r[5, 0] = a5
+    r[5, 1] = b5
+    r[6, 0] = a6
+    r[6, 1] = b6
+    r[7, 0] = a7
+    r[7, 1] = b7
+    r[8, 0] = a8
+    r[8, 1] = b8
+    r[9, 0] = a9
+    r[9, 1] = b9
+    su[0] = s0
+    su[1] = s1
+
+
+@numba.njit(fastmath={"contract", "reassoc"}, **_NB)
+def weighted_cubic_moments(X, U, i, patch, n_patch, inv_h, G, r, su):
+    """:func:`cubic_moments` with Wendland C2 weights of support 1 / inv_h (the gauge fit's hot loop)."""
+    m00 = m10 = m01 = m20 = m11 = m02 = m30 = m21 = m12 = m03 = m40 = m31 = m22 = m13 = m04 = m50 = m41 = m32 = m23 = m14 = m05 = m60 = m51 = m42 = m33 = m24 = m15 = m06 = 0.0
+    a0 = a1 = a2 = a3 = a4 = a5 = a6 = a7 = a8 = a9 = 0.0
+    b0 = b1 = b2 = b3 = b4 = b5 = b6 = b7 = b8 = b9 = 0.0
+    s0 = s1 = 0.0
+    xi = X[i, 0]
+    yi = X[i, 1]
+    ui = U[i, 0]
+    vi = U[i, 1]
+    for q in range(n_patch):
+        j = patch[q]
+        x1 = (X[j, 0] - xi) * inv_h
+        y1 = (X[j, 1] - yi) * inv_h
+        wq = wendland_c2(np.sqrt(x1 * x1 + y1 * y1))
+        u = (U[j, 0] - ui) * wq
+        v = (U[j, 1] - vi) * wq
+        x2 = x1 * x1
+        x3 = x2 * x1
+        x4 = x3 * x1
+        x5 = x4 * x1
+        x6 = x5 * x1
+        y2 = y1 * y1
+        y3 = y2 * y1
+        y4 = y3 * y1
+        y5 = y4 * y1
+        y6 = y5 * y1
+        m00 += wq
+        m10 += wq * x1
+        m01 += wq * y1
+        m20 += wq * x2
+        m11 += wq * x1 * y1
+        m02 += wq * y2
+        m30 += wq * x3
+        m21 += wq * x2 * y1
+        m12 += wq * x1 * y2
+        m03 += wq * y3
+        m40 += wq * x4
+        m31 += wq * x3 * y1
+        m22 += wq * x2 * y2
+        m13 += wq * x1 * y3
+        m04 += wq * y4
+        m50 += wq * x5
+        m41 += wq * x4 * y1
+        m32 += wq * x3 * y2
+        m23 += wq * x2 * y3
+        m14 += wq * x1 * y4
+        m05 += wq * y5
+        m60 += wq * x6
+        m51 += wq * x5 * y1
+        m42 += wq * x4 * y2
+        m33 += wq * x3 * y3
+        m24 += wq * x2 * y4
+        m15 += wq * x1 * y5
+        m06 += wq * y6
+        a0 += 1.0 * u
+        b0 += 1.0 * v
+        a1 += x1 * u
+        b1 += x1 * v
+        a2 += y1 * u
+        b2 += y1 * v
+        a3 += x2 * u
+        b3 += x2 * v
+        a4 += x1 * y1 * u
+        b4 += x1 * y1 * v
+        a5 += y2 * u
+        b5 += y2 * v
+        a6 += x3 * u
+        b6 += x3 * v
+        a7 += x2 * y1 * u
+        b7 += x2 * y1 * v
+        a8 += x1 * y2 * u
+        b8 += x1 * y2 * v
+        a9 += y3 * u
+        b9 += y3 * v
+        s0 += u * (U[j, 0] - ui)
+        s1 += v * (U[j, 1] - vi)
     G[0, 0] = m00
     G[0, 1] = m10
     G[0, 2] = m01

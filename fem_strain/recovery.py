@@ -26,7 +26,8 @@ Recoveries (all take the sorted :class:`~fem_strain.mesh.ReferenceMesh`):
     explains what the linear fit misses, so rho is small (below 0.01 in tanh
     bands of half-width 10 spacings, ~1e-4 on the smooth benchmark map);
     across a band only a few spacings wide, or on grain-scale noise, it
-    explains little (rho -> 1). Above ``ADAPTIVE_THRESHOLD = 0.15`` the node
+    explains little (rho -> 1). Above ``ADAPTIVE_THRESHOLD = 0.15`` (FEM option
+    ``smoothness_threshold``) the node
     takes the area average of its element gradients, which never overshoots.
     Where the patch is too small or too flat for a cubic (13 nodes), the fit
     drops to quadratic, then linear (the indicator then compares that fit
@@ -78,7 +79,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .polyfit import N_TERMS, accumulate, clear, coefficients, cubic_moments, factor_nested, wendland_c2
+from .polyfit import (N_TERMS, accumulate, clear, coefficients, cubic_moments, factor_nested, wendland_c2,
+                      weighted_cubic_moments)
 
 __all__ = ["RECOVERIES", "recover", "area_average", "l2_projection", "patch_recovery", "adaptive_recovery", "gauge_recovery"]
 
@@ -611,7 +613,6 @@ def _gauge(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, length, degree, n_
                 continue
             # breadth-first search through the mesh, only through nodes within the length:
             # the gauge does not reach across a gap, a pore or a concave free surface
-            clear(G, r, su, kmax)
             queue[0] = i
             stamp[i] = i
             head = 0
@@ -619,11 +620,6 @@ def _gauge(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, length, degree, n_
             while head < tail:
                 j = queue[head]
                 head += 1
-                dx = X[j, 0] - X[i, 0]
-                dy = X[j, 1] - X[i, 1]
-                q = np.sqrt(dx * dx + dy * dy) * inv_l
-                accumulate(G, r, su, pv, kmax, dx * inv_l, dy * inv_l, wendland_c2(q), U[j, 0] - U[i, 0],
-                           U[j, 1] - U[i, 1])
                 for p in range(nb_ptr[j], nb_ptr[j + 1]):
                     m = nb_idx[p]
                     if stamp[m] == i:
@@ -635,6 +631,16 @@ def _gauge(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, length, degree, n_
                         queue[tail] = m
                         tail += 1
             count[i] = tail
+            if kmax == 10:
+                weighted_cubic_moments(X, U, i, queue, tail, inv_l, G, r, su)
+            else:
+                clear(G, r, su, kmax)
+                for q in range(tail):
+                    j = queue[q]
+                    dx = (X[j, 0] - X[i, 0]) * inv_l
+                    dy = (X[j, 1] - X[i, 1]) * inv_l
+                    accumulate(G, r, su, pv, kmax, dx, dy, wendland_c2(np.sqrt(dx * dx + dy * dy)),
+                               U[j, 0] - U[i, 0], U[j, 1] - U[i, 1])
             # a fit of degree d only with a comfortable surplus of particles over its coefficients
             d = degree
             while d > 1 and tail < _GAUGE_MIN_PER_TERM * N_TERMS[d]:

@@ -142,6 +142,23 @@ def test_adaptive_recovery_in_shear_bands(half_width, layout):
         assert (level == 0).mean() > 0.95  # resolved: cubic fits nearly everywhere
 
 
+def test_smoothness_threshold_option(packing):
+    """threshold 0 is the area average everywhere a fit exists, 1 never falls back (the cubic fit)."""
+    from fem_strain.benchmark.deformations import band
+
+    X = packing.positions
+    x = band(2, packing.spacing)(X)
+    snap = Snapshot(X, radius=packing.radius)
+    avg = compute_strain(snap, Snapshot(x), fields=("H",), recovery="average", warn=False)["H"]
+    zero = compute_strain(snap, Snapshot(x), fields=("H",), smoothness_threshold=0.0, warn=False)
+    np.testing.assert_allclose(zero["H"], avg, atol=1e-12)
+    one = compute_strain(snap, Snapshot(x), fields=("H",), smoothness_threshold=1.0, warn=False)
+    assert one.info["recovery_levels"]["average_indicator"] == 0
+    assert zero.info["recovery_levels"]["average_indicator"] > 0.9 * len(X)
+    with pytest.raises(InputError, match="smoothness_threshold"):
+        compute_strain(X, x, smoothness_threshold=2.0)
+
+
 def test_gauge_filters_grain_scale_noise_better_than_lsq():
     """Noisy smooth map (non-affine kicks of 0.1 spacing): FEM's cubic gauge fit at 20 spacings against LSQ at its best cutoff."""
     L = make_layout("packing", 10000, seed=0)

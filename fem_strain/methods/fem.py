@@ -30,6 +30,7 @@ DESCRIPTION = "P1 finite elements (scikit-fem) on the filtered Delaunay mesh of 
 
 OPTIONS = (
     Option("recovery", "adaptive", str, "element -> particle recovery of H: adaptive (cubic patch fit with a smoothness indicator falling back to the area average in under-resolved bands), ppr (quadratic patch fit, 2nd order), average (area-weighted), l2 (scikit-fem L2 projection)", choices=RECOVERIES),
+    Option("smoothness_threshold", 0.15, float, "recovery='adaptive': fall back to the area average where the cubic fit's RMS residual exceeds this fraction of the linear fit's (0: always average; 1: never)", check=lambda v: None if 0.0 <= v <= 1.0 else "must be in [0, 1]"),
     Option("smoothing_length", None, float, "gauge length in metres: recover H by a Wendland-weighted quadratic least-squares fit over the mesh-connected particles within this distance (the equivalent of lsq's cutoff); replaces the recovery", check=positive, allow_none=True),
     Option("smoothing_factor", None, float, "gauge length as a multiple of the mean particle spacing sqrt(area / N) (like lsq's cutoff_factor)", check=positive, allow_none=True),
     Option("alpha", 1.5, float, "keep triangles with circumradius <= alpha * local particle spacing", check=positive),
@@ -105,8 +106,8 @@ def _node_any(flag_e, indptr, node_tris):
     return out
 
 
-def compute(X, x, *, radius=None, fields=(), recovery="adaptive", smoothing_length=None, smoothing_factor=None,
-            alpha=1.5, max_edge=None, use_radius=True, gradient="kernel", delaunay="auto") -> MethodOutput:
+def compute(X, x, *, radius=None, fields=(), recovery="adaptive", smoothness_threshold=0.15, smoothing_length=None,
+            smoothing_factor=None, alpha=1.5, max_edge=None, use_radius=True, gradient="kernel", delaunay="auto") -> MethodOutput:
     """X, x: (N, 2) paired reference/current positions. Returns H per particle (N, 2, 2)."""
     gauge = gauge_length(X, smoothing_length, smoothing_factor, "fem")
     timings = {}
@@ -127,7 +128,7 @@ def compute(X, x, *, radius=None, fields=(), recovery="adaptive", smoothing_leng
     timings["gradient"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    Hs, info = recover(recovery, mesh, xs - mesh.points, He, smoothing_length=gauge)
+    Hs, info = recover(recovery, mesh, xs - mesh.points, He, smoothing_length=gauge, threshold=smoothness_threshold)
     timings["recovery"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
