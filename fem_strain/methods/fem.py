@@ -31,7 +31,7 @@ DESCRIPTION = "P1 finite elements (scikit-fem) on the filtered Delaunay mesh of 
 OPTIONS = (
     Option("recovery", "adaptive", str, "element -> particle recovery of H: adaptive (cubic patch fit with a smoothness indicator falling back to the area average in under-resolved bands), ppr (quadratic patch fit, 2nd order), average (area-weighted), l2 (scikit-fem L2 projection)", choices=RECOVERIES),
     Option("smoothness_threshold", 0.15, float, "recovery='adaptive': fall back to the area average where the cubic fit's RMS residual exceeds this fraction of the linear fit's (0: always average; 1: never)", check=lambda v: None if 0.0 <= v <= 1.0 else "must be in [0, 1]"),
-    Option("smoothing_length", None, float, "gauge length in metres: recover H by a Wendland-weighted quadratic least-squares fit over the mesh-connected particles within this distance (the equivalent of lsq's cutoff); replaces the recovery", check=positive, allow_none=True),
+    Option("smoothing_length", None, float, "gauge length in metres: recover H by a Wendland-weighted least-squares cubic (quadratic, linear where fewer particles) fit over the mesh-connected particles within this distance (the equivalent of lsq's cutoff); replaces the recovery", check=positive, allow_none=True),
     Option("smoothing_factor", None, float, "gauge length as a multiple of the mean particle spacing sqrt(area / N) (like lsq's cutoff_factor)", check=positive, allow_none=True),
     Option("alpha", 1.5, float, "keep triangles with circumradius <= alpha * local particle spacing", check=positive),
     Option("max_edge", None, float, "also drop triangles whose longest edge exceeds max_edge * local spacing", check=positive, allow_none=True),
