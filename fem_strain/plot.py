@@ -9,8 +9,10 @@ value are left blank, never painted as zero.
 Colour limits
 -------------
 By default they are robust percentiles of the valid values (``percentile=99``:
-the 1st and 99th percentiles; symmetric about the centre for signed fields),
-so a few extreme particles do not wash the map out. The colour bar label says
+the 1st and 99th percentiles; symmetric about the centre for signed fields;
+magnitudes such as ``shear_max`` or ``distortion`` anchored at their natural 0;
+particle attributes such as ``layer`` over their whole range), so a few extreme
+particles do not wash the map out. The colour bar label says
 which percentile was used, and when the limits clip the data the colour bar
 gets extend arrows at the clipped end(s). Explicit ``vmin`` / ``vmax`` fix the
 scale (a single bound of a signed field is mirrored about its centre).
