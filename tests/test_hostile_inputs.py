@@ -293,6 +293,12 @@ def test_lsq_k_and_cutoff_budgets_name_the_option():
         check_job("lsq", X, max_pairs=10**6, cutoff=1e9)
     assert e.value.option == "cutoff" and e.value.kind == "pairs"
     assert check_job("lsq", X, max_bytes=32 * MIB, max_pairs=10**6).pairs < 10**6  # the defaults pass
+    # the smoothing gauges of FEM and FD are neighbourhoods too (one least-squares fit per particle / node)
+    for method in ("fem", "fd"):
+        with pytest.raises(JobTooLarge, match=r"smoothing length up to about .* mean particle spacings") as e:
+            check_job(method, X, max_pairs=10**6, smoothing_length=40.0)
+        assert e.value.option == "smoothing_length"
+        assert check_job(method, X, max_pairs=10**6, smoothing_factor=2.0).pairs < 10**6
 
 
 def test_the_budget_estimate_is_an_upper_bound_of_the_measured_memory():

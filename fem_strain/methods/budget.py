@@ -20,7 +20,9 @@ Costs per unit, measured with ``ru_maxrss`` on this project's kernels
   distances and indices, then an int64 copy);
 * LSQ with a cutoff: memory is per particle, but the fit visits every pair
   within the cutoff, so a cutoff that covers the whole cloud is O(N^2) time:
-  counted as neighbour pairs, ``N * min(N, density * pi * cutoff^2)``.
+  counted as neighbour pairs, ``N * min(N, density * pi * cutoff^2)``; the same
+  for a ``smoothing_length`` / ``smoothing_factor`` gauge of FEM and FD (one
+  least-squares fit per particle or grid node over the particles within it).
 """
 from __future__ import annotations
 
@@ -60,6 +62,8 @@ class JobEstimate:
     #: how the driver scales: bytes = fixed + per_unit * units(option value); used to say what a limit allows
     per_unit: float
     fixed: int
+    #: option that drives the neighbour pairs when it is not ``driver`` (a smoothing gauge)
+    pairs_driver: str | None = None
 
 
 def estimate_job(method: str, positions, **options) -> JobEstimate:
@@ -77,6 +81,7 @@ def estimate_job(method: str, positions, **options) -> JobEstimate:
     if not np.isfinite(ext).all():
         raise InputError("positions must be finite")
     area = max(float(ext[0]), 1e-300) * max(float(ext[1]), 1e-300)
+    gauge = _gauge_pairs(X, opts, n)
     if method == "fd":
         from .fd import make_grid
         from .lsq import mean_spacing
@@ -89,7 +94,11 @@ def estimate_job(method: str, positions, **options) -> JobEstimate:
         if opts["knn"] == "kdtree":
             per_node += FD_KDTREE_BYTES_PER_NEIGHBOUR * min(opts["k"], n)
         driver = "grid_shape" if opts["grid_shape"] is not None else "grid_spacing"
-        return JobEstimate(base + per_node * nx * ny, nx * ny * min(opts["k"], n), driver, per_node, base)
+        pairs = nx * ny * min(opts["k"], n)
+        if gauge is not None:  # the MLS fit per node visits the particles within the gauge
+            pairs = max(pairs, int(gauge[1] * nx * ny / max(n, 1)))
+        return JobEstimate(base + per_node * nx * ny, pairs, driver, per_node, base,
+                           gauge[0] if gauge is not None and pairs > nx * ny * min(opts["k"], n) else None)
     if method == "lsq":
         if opts["k"] is not None:
             k = min(opts["k"], n)
@@ -103,7 +112,24 @@ def estimate_job(method: str, positions, **options) -> JobEstimate:
         neighbours = max(1.0, min(float(n), n * covered * math.pi / 4))
         driver = "cutoff" if opts["cutoff"] is not None else "cutoff_factor"
         return JobEstimate(base, int(n * neighbours), driver, 0.0, base)
+    if gauge is not None:  # FEM recovery by a least-squares fit over each particle's gauge
+        return JobEstimate(base, gauge[1], "particles", BYTES_PER_PARTICLE, 0, gauge[0])
     return JobEstimate(base, 0, "particles", BYTES_PER_PARTICLE, 0)
+
+
+def _gauge_pairs(X, opts, n):
+    """(option name, neighbour pairs) of a ``smoothing_length`` / ``smoothing_factor`` gauge, or None."""
+    length, name = opts.get("smoothing_length"), "smoothing_length"
+    if length is None and opts.get("smoothing_factor") is not None:
+        from .lsq import mean_spacing
+
+        length, name = opts["smoothing_factor"] * mean_spacing(X), "smoothing_factor"
+    if length is None:
+        return None
+    from .lsq import mean_spacing
+
+    per_fit = min(float(n), math.pi * (length / mean_spacing(X)) ** 2)
+    return name, int(n * per_fit)
 
 
 def check_job(method: str, positions, *, max_bytes: int | None = None, max_pairs: int | None = None,
@@ -131,9 +157,16 @@ def check_job(method: str, positions, *, max_bytes: int | None = None, max_pairs
     if max_pairs is not None and est.pairs > max_pairs:
         per_particle = max(est.pairs / max(n, 1), 1.0)
         allowed = max_pairs / max(n, 1)
-        option = est.driver if est.driver != "particles" else "k"
-        hint = (f"a cutoff about {math.sqrt(allowed / per_particle):.2g}x smaller" if option.startswith("cutoff")
-                else f"at most about {int(allowed):,} neighbours per particle")
+        option = est.pairs_driver or (est.driver if est.driver != "particles" else "k")
+        if option.startswith(("cutoff", "smoothing")):
+            from .lsq import mean_spacing
+
+            spacings = math.sqrt(allowed / math.pi)  # pairs per particle ~ pi (radius / spacing)^2
+            hint = (f"a {'cutoff' if option.startswith('cutoff') else 'smoothing length'} up to about "
+                    f"{spacings * mean_spacing(np.asarray(positions, dtype=np.float64)):.3g} m "
+                    f"({spacings:.3g} mean particle spacings)")
+        else:
+            hint = f"at most about {int(allowed):,} neighbours per particle"
         raise JobTooLarge(
             f"method {method!r} with {n:,} particles and {_shown(options)} would visit about {est.pairs:,} "
             f"neighbour pairs ({per_particle:,.0f} per particle); the limit is {max_pairs:,}, which allows {hint}",
