@@ -7,7 +7,8 @@
     fem-strain serve [--host] [--port]    the HTTP service
     fem-strain formats | methods          what can be read and computed
 
-Exit codes: 0 success, 2 bad input or usage (message on stderr, no traceback).
+Exit codes: 0 success, 2 bad input or usage (message on stderr, no traceback); ``series``: 1 when
+any frame failed (all the others are written).
 """
 from __future__ import annotations
 
