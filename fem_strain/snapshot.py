@@ -104,6 +104,13 @@ def _check_unique(ids: np.ndarray) -> None:
         return
     if np.all(ids[1:] > ids[:-1]):  # already strictly increasing: the common case
         return
+    lo, hi = int(ids.min()), int(ids.max())
+    if hi - lo < 4 * ids.size:
+        # dense ids in any order (a shuffled 1..N): mark them, O(N) instead of a sort
+        seen = np.zeros(hi - lo + 1, dtype=bool)
+        seen[ids - lo] = True
+        if np.count_nonzero(seen) == ids.size:
+            return
     s = np.sort(ids)
     dup = s[1:] == s[:-1]
     if dup.any():

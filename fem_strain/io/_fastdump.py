@@ -22,6 +22,7 @@ import numba
 import numpy as np
 
 from ..errors import ReadError
+from ._scan import count_newlines_kernel
 from ._text import parse_block
 
 __all__ = ["parse_table"]
@@ -295,10 +296,7 @@ def _parse_rows(buf, start, end, row0, out, status, pow10, exact10):
 
 @numba.njit(**_NB)
 def _count_lines(buf, start, end):
-    n = 0
-    for i in range(start, end):
-        if buf[i] == 10:
-            n += 1
+    n = count_newlines_kernel(buf[start:end])
     if end > start and buf[end - 1] != 10:
         n += 1
     return n

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import gzip
 import io
+import os
 import re
 import warnings
 
 import numpy as np
 
 from ..errors import ReadError
+from ._scan import count_newlines, nth_newline
 from .limits import ReadLimitError
 
 # Columns that LAMMPS (and our writers) hold as integers. A column with one of these
@@ -129,31 +131,33 @@ class LineReader:
             self._check_line_lengths(data)
         return data
 
-    def _check_line_lengths(self, data: bytes) -> None:
-        """Refuse a line longer than ``max_line`` as soon as its bytes arrive (before any splitting).
+    def _check_line_lengths(self, data, lo: int = 0, hi: int | None = None) -> None:
+        """Refuse a line longer than ``max_line`` as soon as its bytes ``data[lo:hi]`` arrive
+        (before any splitting).
 
         Cheap whatever the line lengths: only one ``find`` per window of
         ``max_line / 2`` bytes (a line longer than ``max_line`` covers a whole
         window without a newline), and the exact length is measured only there."""
         limit = self.max_line
-        first = data.find(b"\n")
-        if self._run + (len(data) if first < 0 else first) > limit:
-            self._line_too_long(data, 0)
+        hi = len(data) if hi is None else hi
+        first = data.find(b"\n", lo, hi)
+        if self._run + ((hi - lo) if first < 0 else first - lo) > limit:
+            self._line_too_long(data, lo, lo)
         if first >= 0:
             window = max(limit // 2, 1)
-            for start in range(first + 1, len(data), window):
-                if data.find(b"\n", start, start + window) < 0 and start + window <= len(data):
-                    line_start = data.rfind(b"\n", 0, start) + 1
-                    line_end = data.find(b"\n", start)
-                    if (len(data) if line_end < 0 else line_end) - line_start > limit:
-                        self._line_too_long(data, line_start)
-            self._run = len(data) - data.rfind(b"\n") - 1
+            for start in range(first + 1, hi, window):
+                if data.find(b"\n", start, start + window) < 0 and start + window <= hi:
+                    line_start = data.rfind(b"\n", lo, start) + 1
+                    line_end = data.find(b"\n", start, hi)
+                    if (hi if line_end < 0 else line_end) - line_start > limit:
+                        self._line_too_long(data, lo, line_start)
+            self._run = hi - data.rfind(b"\n", lo, hi) - 1
         else:
-            self._run += len(data)
-        self._lines_read += data.count(b"\n")
+            self._run += hi - lo
+        self._lines_read += count_newlines(data, lo, hi)
 
-    def _line_too_long(self, data: bytes, offset: int):
-        lineno = self._lines_read + data.count(b"\n", 0, offset) + 1
+    def _line_too_long(self, data, lo: int, offset: int):
+        lineno = self._lines_read + data.count(b"\n", lo, offset) + 1
         raise ReadLimitError(
             f"{self.source}, line {lineno}: line longer than {self.max_line} bytes (ReadLimits.max_line_bytes); "
             "not a text particle table (binary data, or a file without line breaks?)",
@@ -207,6 +211,10 @@ class LineReader:
             need -= 1
         while need > 0:
             if self._pos >= len(self._buf):
+                if need > self.BULK_LINES and pieces:
+                    bulk = self._read_bulk(pieces, n - need, need)
+                    if bulk is not None:
+                        return bulk
                 data = self._read_chunk()
                 if not data:
                     break
@@ -230,13 +238,65 @@ class LineReader:
         self.lineno += got
         return block, got
 
+    BULK_LINES = 1 << 14  # blocks longer than this many lines (beyond the current chunk) are read in one piece
 
-def _nth_newline(buf: bytes, pos: int, k: int) -> tuple[int, int]:
+    def _read_bulk(self, pieces: list, got: int, need: int) -> tuple[bytearray, int] | None:
+        """The rest of a long block (``need`` more lines after the ``got`` in ``pieces``) read
+        straight into one buffer, sized from the line length so far and the bytes left in the
+        file: no chunk list to join, one copy fewer. Regular files only (None otherwise: the
+        caller reads in chunks); the line-length limit is checked on the new bytes as usual."""
+        stream = self._stream
+        if self._eof or got <= 0 or not hasattr(stream, "readinto"):
+            return None
+        try:
+            left = os.fstat(stream.fileno()).st_size - stream.tell()
+        except (AttributeError, OSError, ValueError, io.UnsupportedOperation):
+            return None
+        head = sum(map(len, pieces))
+        want = min(max(left, 0) + 1, int(head / got * need * 1.02) + (1 << 16))
+        buf = bytearray(head + want)
+        at = 0
+        for p in pieces:
+            buf[at:at + len(p)] = p
+            at += len(p)
+        size, found, end = head, 0, -1
+        while end < 0:
+            if size == len(buf):  # the estimate was short: grow and read on
+                buf.extend(bytes(max(len(buf) // 4, 1 << 16)))
+            with memoryview(buf) as view:
+                try:
+                    r = stream.readinto(view[size:])
+                except (OSError, EOFError) as e:
+                    raise ReadError(f"{self.source}, line {self.lineno + got + found + 1}: cannot read ({e})") from e
+            if not r:
+                self._eof = True
+                break
+            if self.max_line is not None:
+                self._check_line_lengths(buf, size, size + r)
+            i, c = nth_newline(buf, size, need - found, size + r)
+            size += r
+            if i >= 0:
+                end, found = i + 1, need
+            else:
+                found += c
+        if end < 0:  # end of file first
+            end = size
+            if size and buf[size - 1] != 10:
+                found += 1  # a last line without a newline
+        rest = bytes(buf[end:size])
+        del buf[end:]
+        self._base += len(self._buf) + end - head
+        self._buf, self._pos = rest, 0
+        self.lineno += got + found
+        return buf, got + found
+
+
+def _nth_newline(buf, pos: int, k: int) -> tuple[int, int]:
     """(index of the k-th (1-based) newline at or after ``pos``, k) or (-1, newlines after ``pos``).
 
-    Scans only as far as needed (windows growing 4x from about 64 bytes per
-    line): reading many small frames or pieces from one large chunk stays
-    linear in the bytes consumed instead of rescanning the chunk's remainder."""
+    Scans only as far as needed (one vectorised pass in numba for long blocks):
+    reading many small frames or pieces from one large chunk stays linear in the
+    bytes consumed instead of rescanning the chunk's remainder."""
     if k <= 32:
         i = pos - 1
         for found in range(k):
@@ -244,16 +304,7 @@ def _nth_newline(buf: bytes, pos: int, k: int) -> tuple[int, int]:
             if i < 0:
                 return -1, found
         return i, k
-    span = max(64 * k, 1 << 16)
-    while True:
-        end = min(len(buf), pos + span)
-        c = buf.count(b"\n", pos, end)
-        if c >= k:
-            arr = np.frombuffer(buf, dtype=np.uint8, count=end - pos, offset=pos)
-            return pos + int(np.flatnonzero(arr == 10)[k - 1]), k
-        if end == len(buf):
-            return -1, c
-        span *= 4
+    return nth_newline(buf, pos, k)
 
 
 def _read_rows(lr: LineReader, max_rows: int | None, comments: tuple) -> bytes:
