@@ -332,7 +332,9 @@ def parse_table_kernel(buf, nrows, ncols, nchunks, pow10, exact10):
 def _nchunks(size: int) -> int:
     if size < 1 << 16:
         return 1
-    return int(min(64, max(2, 4 * numba.get_num_threads())))
+    # one chunk per thread: measured on 2 cores (1e6-particle block), 2 chunks parse in 0.185 s,
+    # 8 in 0.26 s and 32 in 0.34 s, the one-thread time (the prange iterations are not spread evenly)
+    return int(min(64, max(2, numba.get_num_threads())))
 
 
 def parse_table(block: bytes, nrows: int, ncols: int, reader, first_line: int, what: str) -> np.ndarray:

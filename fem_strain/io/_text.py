@@ -114,7 +114,7 @@ class LineReader:
         self._base = 0  # stream offset of self._buf[0], relative to where reading started
         self.max_line = max_line_bytes
         self._run = 0  # bytes of the current (unfinished) line at the end of the data read so far
-        self._lines_read = 0  # newlines in all the data read so far (for error line numbers)
+        self._inflight = 0  # lines a read_lines call has taken but not yet added to lineno
 
     def _read_chunk(self) -> bytes:
         if self._eof:
@@ -154,10 +154,14 @@ class LineReader:
             self._run = hi - data.rfind(b"\n", lo, hi) - 1
         else:
             self._run += hi - lo
-        self._lines_read += count_newlines(data, lo, hi)
 
     def _line_too_long(self, data, lo: int, offset: int):
-        lineno = self._lines_read + data.count(b"\n", lo, offset) + 1
+        # lines before the new bytes, counted only here (not on every chunk): those handed out
+        # plus those still in the buffer
+        before = self.lineno + self._inflight + (self._pushed is not None)
+        if self._pos < len(self._buf):
+            before += self._buf.count(b"\n", self._pos)
+        lineno = before + data.count(b"\n", lo, offset) + 1
         raise ReadLimitError(
             f"{self.source}, line {lineno}: line longer than {self.max_line} bytes (ReadLimits.max_line_bytes); "
             "not a text particle table (binary data, or a file without line breaks?)",
@@ -211,6 +215,7 @@ class LineReader:
             need -= 1
         while need > 0:
             if self._pos >= len(self._buf):
+                self._inflight = n - need
                 if need > self.BULK_LINES and pieces:
                     bulk = self._read_bulk(pieces, n - need, need)
                     if bulk is not None:
@@ -231,6 +236,7 @@ class LineReader:
                 pieces.append(buf[pos:] if pos else buf)
                 need -= c
                 self._pos = len(buf)
+        self._inflight = 0
         block = b"".join(pieces)
         if need > 0 and block and not block.endswith(b"\n"):
             need -= 1  # a last line without a newline
@@ -272,6 +278,7 @@ class LineReader:
                 self._eof = True
                 break
             if self.max_line is not None:
+                self._inflight = got + found
                 self._check_line_lengths(buf, size, size + r)
             i, c = nth_newline(buf, size, need - found, size + r)
             size += r
@@ -286,7 +293,7 @@ class LineReader:
         rest = bytes(buf[end:size])
         del buf[end:]
         self._base += len(self._buf) + end - head
-        self._buf, self._pos = rest, 0
+        self._buf, self._pos, self._inflight = rest, 0, 0
         self.lineno += got + found
         return buf, got + found
 

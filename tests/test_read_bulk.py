@@ -1,0 +1,114 @@
+"""The reader's newline scans (numba) and the one-piece read of long atom blocks from files,
+against bytes.count / the chunked path on the same bytes (which a BytesIO stream takes)."""
+import io
+
+import numpy as np
+import pytest
+
+from fem_strain import ReadError, Snapshot, read_snapshot, write_snapshot
+from fem_strain.io import _text
+from fem_strain.io._scan import count_newlines, nth_newline
+from fem_strain.io.limits import ReadLimitError, ReadLimits
+
+
+def test_newline_scans_match_python_on_every_offset_and_length():
+    rng = np.random.default_rng(3)
+    buf = bytes(rng.choice([10, 32, 49], size=3000, p=[0.05, 0.5, 0.45]).astype(np.uint8))
+    nl = [i for i, b in enumerate(buf) if b == 10]
+    for start in (0, 1, 255, 256, 257, 1000):
+        for end in (start, start + 1, start + 300, 2999, 3000):
+            assert count_newlines(buf, start, end) == buf.count(b"\n", start, end)
+            after = [i for i in nl if start <= i < end]
+            for k in sorted({1, 2, max(len(after), 1), len(after) + 1, 40}):
+                want = (after[k - 1], k) if 0 < k <= len(after) else (-1, len(after))
+                assert nth_newline(buf, start, k, end) == want, (start, end, k)
+
+
+def _snap(n, seed=0):
+    rng = np.random.default_rng(seed)
+    return Snapshot(rng.random((n, 2)), ids=rng.permutation(n) + 1, radius=rng.uniform(0.1, 0.2, n),
+                    attrs={"vx": rng.standard_normal(n), "type": rng.integers(1, 3, n)}, step=7)
+
+
+@pytest.fixture
+def small_chunks(monkeypatch):
+    # a few KB per chunk and a low threshold: the one-piece read of a block runs on a small file
+    monkeypatch.setattr(_text.LineReader, "CHUNK", 4096)
+    monkeypatch.setattr(_text.LineReader, "BULK_LINES", 50)
+
+
+def _same(a, b):
+    assert np.array_equal(a.positions.view(np.uint64), b.positions.view(np.uint64))
+    assert np.array_equal(a.ids, b.ids) and np.array_equal(a.radius, b.radius)
+    assert a.attrs.keys() == b.attrs.keys()
+    for k in a.attrs:
+        assert a.attrs[k].dtype == b.attrs[k].dtype and np.array_equal(a.attrs[k], b.attrs[k])
+
+
+@pytest.mark.parametrize("frame", [0, 1, 2, -1, -3])
+def test_file_read_equals_stream_read_frame_by_frame(tmp_path, small_chunks, frame):
+    from fem_strain.io import lammps_dump
+
+    snaps = [_snap(700, 0), _snap(1200, 1), _snap(300, 2)]
+    p = tmp_path / "t.dump"
+    lammps_dump.write_frames(snaps, p)
+    got = read_snapshot(p, frame=frame)
+    _same(got, read_snapshot(io.BytesIO(p.read_bytes()), format="lammps-dump", frame=frame))
+    _same(got, snaps[frame])
+
+
+def test_short_size_estimate_grows_the_buffer(tmp_path, small_chunks):
+    # short lines first, then long ones: the size guessed from the first chunk is far too small
+    n = 2000
+    rows = [f"{i + 1} {i * 0.5} {i * 0.25}" for i in range(200)]
+    rows += [f"{i + 1} {np.pi * i!r} {np.e * i!r} " + " " * 80 for i in range(200, n)]
+    text = f"ITEM: NUMBER OF ATOMS\n{n}\nITEM: ATOMS id x y\n" + "\n".join(rows) + "\n"
+    p = tmp_path / "g.dump"
+    p.write_text(text)
+    s = read_snapshot(p)
+    assert s.n_particles == n and s.positions[-1, 0] == np.pi * (n - 1)
+    _same(s, read_snapshot(io.BytesIO(text.encode()), format="lammps-dump"))
+
+
+@pytest.mark.parametrize("tail", ["\n", "", "\r\n"])
+def test_last_line_without_newline_and_crlf(tmp_path, small_chunks, tail):
+    n = 600
+    rows = [f"{i} {i / 3!r} {i / 7!r}" for i in range(n)]
+    sep = "\r\n" if tail == "\r\n" else "\n"
+    text = f"ITEM: NUMBER OF ATOMS{sep}{n}{sep}ITEM: ATOMS id x y{sep}" + sep.join(rows) + tail
+    p = tmp_path / "l.dump"
+    p.write_bytes(text.encode())
+    s = read_snapshot(p)
+    assert s.n_particles == n and s.positions[-1, 1] == (n - 1) / 7
+
+
+def test_truncated_block_same_error_as_stream(tmp_path, small_chunks):
+    text = "ITEM: NUMBER OF ATOMS\n900\nITEM: ATOMS id x y\n" + "".join(f"{i} 0.5 {i}.25\n" for i in range(800))
+    p = tmp_path / "t.dump"
+    p.write_text(text)
+    with pytest.raises(ReadError) as e_file:
+        read_snapshot(p)
+    with pytest.raises(ReadError) as e_stream:
+        read_snapshot(io.BytesIO(text.encode()), format="lammps-dump")
+    assert "file ends after 800 of the 900 atom lines" in str(e_file.value)
+    assert str(e_file.value).split(": ", 1)[1] == str(e_stream.value).split(": ", 1)[1]
+
+
+def test_line_length_limit_checked_on_the_bulk_bytes(tmp_path, small_chunks):
+    rows = [f"{i} 0.5 0.25" for i in range(700)]
+    rows[650] = "1 " * 3000  # line 653 of the file
+    p = tmp_path / "long.dump"
+    p.write_text("ITEM: NUMBER OF ATOMS\n700\nITEM: ATOMS id x y\n" + "\n".join(rows) + "\n")
+    with pytest.raises(ReadLimitError, match=r"line 654: line longer than 1000 bytes"):
+        read_snapshot(p, limits=ReadLimits(max_line_bytes=1000))
+
+
+def test_shuffled_and_duplicated_dense_ids(tmp_path):
+    s = _snap(5000)
+    p = tmp_path / "ok.dump"
+    write_snapshot(s, p)
+    assert np.array_equal(read_snapshot(p).ids, s.ids)
+    ids = s.ids.copy()
+    ids[17] = ids[4000]
+    with pytest.raises(ValueError, match=rf"ids: 1 duplicated id\(s\): {ids[17]}"):
+        Snapshot(s.positions, ids=ids)
