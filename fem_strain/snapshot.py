@@ -44,10 +44,11 @@ def _first(values, n=_SHOW) -> str:
     return text + (", ..." if values.size > n else "")
 
 
-def _as_float_array(value, name: str) -> np.ndarray:
-    """Copy ``value`` into a new C-contiguous float64 array; InputError if not numeric."""
+def _as_float_array(value, name: str, copy: bool = True) -> np.ndarray:
+    """Copy ``value`` into a new C-contiguous float64 array (``copy=False``: only if it is not
+    one already); InputError if not numeric."""
     try:
-        arr = np.array(value, dtype=np.float64, order="C", copy=True)
+        arr = np.array(value, dtype=np.float64, order="C", copy=True if copy else None)
     except (TypeError, ValueError) as e:
         raise InputError(f"{name}: expected numbers, got {type(value).__name__} ({e})") from e
     return arr
@@ -63,7 +64,7 @@ def _finite_number(value, name: str) -> float:
     return v
 
 
-def _as_ids(ids, n: int) -> np.ndarray:
+def _as_ids(ids, n: int, copy: bool = True) -> np.ndarray:
     """Validate and copy particle ids into ``(n,)`` int64."""
     if ids is None:
         return np.arange(n, dtype=np.int64)
@@ -79,7 +80,7 @@ def _as_ids(ids, n: int) -> np.ndarray:
     if kind in "iu":
         if kind == "u" and raw.size and raw.max() > np.iinfo(np.int64).max:
             raise InputError("ids: values exceed the int64 range")
-        return np.array(raw, dtype=np.int64, order="C", copy=True)
+        return np.array(raw, dtype=np.int64, order="C", copy=True if copy else None)
     if kind == "f":
         with np.errstate(invalid="ignore"):
             ints = raw.astype(np.int64)
@@ -146,6 +147,11 @@ class Snapshot:
         xy tilt factor of a triclinic cell (metres; default 0.0; needs a ``box``).
     plane : {"xy", "xz", "yz"} or None, keyword-only
         The plane 3D data were projected on (recorded by readers given ``plane=``).
+    copy : bool, keyword-only
+        True (default): the Snapshot holds copies of the arrays given. False: arrays
+        that already are C-contiguous with the right dtype are kept as given (no
+        copy; the caller hands them over and must not modify them), as the file
+        readers do with the columns they have just parsed.
 
     N = 0 is allowed (strain methods refuse too few particles themselves).
     """
@@ -156,14 +162,14 @@ class Snapshot:
     PLANES = ("xy", "xz", "yz")
 
     def __init__(self, positions, ids=None, radius=None, attrs=None, step=None, time=None, box=None, *,
-                 periodic=(False, False), tilt=0.0, plane=None):
-        pos = _as_float_array(positions, "positions")
+                 periodic=(False, False), tilt=0.0, plane=None, copy=True):
+        pos = _as_float_array(positions, "positions", copy)
         if pos.ndim == 1 and pos.size == 0:
             pos = pos.reshape(0, 2)
         if pos.ndim != 2 or pos.shape[1] != 2:
             raise InputError(f"positions: expected shape (N, 2), got {pos.shape}")
         n = pos.shape[0]
-        self.ids = _as_ids(ids, n)
+        self.ids = _as_ids(ids, n, copy)
         _check_unique(self.ids)
         bad = ~np.isfinite(pos).all(axis=1)
         if bad.any():
@@ -173,7 +179,7 @@ class Snapshot:
         self.positions = pos
 
         if radius is not None:
-            r = _as_float_array(radius, "radius")
+            r = _as_float_array(radius, "radius", copy)
             if r.shape != (n,):
                 raise InputError(f"radius: expected shape ({n},) (one per particle), got {r.shape}")
             bad = ~(np.isfinite(r) & (r > 0))
@@ -190,7 +196,7 @@ class Snapshot:
             if not hasattr(attrs, "items"):
                 raise InputError(f"attrs: expected a dict of name -> (N,) array, got {type(attrs).__name__}")
             for name, value in attrs.items():
-                self.attrs[name] = self._check_attr(name, value, n)
+                self.attrs[name] = self._check_attr(name, value, n, copy)
 
         if step is not None:
             step = self._check_step(step)
@@ -249,13 +255,13 @@ class Snapshot:
         return (b[:, 0].copy(), np.array([b[0, 1] - b[0, 0], 0.0]), np.array([self.tilt, b[1, 1] - b[1, 0]]))
 
     @classmethod
-    def _check_attr(cls, name, value, n: int) -> np.ndarray:
+    def _check_attr(cls, name, value, n: int, copy: bool = True) -> np.ndarray:
         if not isinstance(name, str) or not name.isidentifier():
             raise InputError(f"attrs: attribute name {name!r} is not a valid identifier")
         if name in cls._RESERVED:
             raise InputError(f"attrs: attribute name {name!r} is reserved (use the Snapshot argument instead)")
         try:
-            arr = np.array(value, order="C", copy=True)
+            arr = np.array(value, order="C", copy=True if copy else None)
         except (TypeError, ValueError) as e:
             raise InputError(f"attrs[{name!r}]: expected a numeric array ({e})") from e
         if arr.dtype.kind not in "biuf":

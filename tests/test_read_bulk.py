@@ -112,3 +112,16 @@ def test_shuffled_and_duplicated_dense_ids(tmp_path):
     ids[17] = ids[4000]
     with pytest.raises(ValueError, match=rf"ids: 1 duplicated id\(s\): {ids[17]}"):
         Snapshot(s.positions, ids=ids)
+
+
+def test_snapshot_copy_false_keeps_ready_arrays_and_converts_the_rest():
+    pos = np.random.default_rng(0).random((50, 2))
+    r = np.full(50, 0.1)
+    v = np.arange(50.0)
+    kept = Snapshot(pos, radius=r, attrs={"v": v}, copy=False)
+    assert kept.positions is pos and kept.radius is r and kept.attrs["v"] is v
+    copied = Snapshot(pos, radius=r, attrs={"v": v})
+    assert not np.shares_memory(copied.positions, pos) and not np.shares_memory(copied.attrs["v"], v)
+    converted = Snapshot(pos.tolist(), radius=r.astype(np.float32), ids=np.arange(50.0), copy=False)
+    assert converted.radius.dtype == np.float64 and converted.ids.dtype == np.int64
+    assert np.array_equal(converted.positions, pos)

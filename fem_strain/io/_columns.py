@@ -148,13 +148,14 @@ def _project_cell(cell3, periodic3, plane, source):
 
 def planar_snapshot(coords, *, ids=None, radius=None, attrs=None, step=None, time=None, plane=None,
                     cell3=None, periodic3=(False, False, False), unwrapped=False, images=None,
-                    source="<stream>") -> Snapshot:
+                    source="<stream>", copy=True) -> Snapshot:
     """A Snapshot from 3D coordinate columns, projected on ``plane`` (None: ``"xy"``, unprojected).
 
     coords: ``(x, y, z)`` arrays, z may be None. cell3: 3D cell ``(origin, a, b, c)``
     or None; periodic3: periodic flags of x, y, z. unwrapped: the coordinates are
     unwrapped (``xu yu``), so periodic ones are wrapped into the cell and given
     image flags. images: ``{"ix", "iy", "iz"}`` image-flag columns of the file.
+    copy: False hands the arrays to the Snapshot without copying (a reader's own columns).
     """
     if plane is not None and plane not in _PLANES:
         raise InputError(f"plane: expected one of {', '.join(_PLANES)} or None, got {plane!r}")
@@ -187,7 +188,7 @@ def planar_snapshot(coords, *, ids=None, radius=None, attrs=None, step=None, tim
         if plane is not None or (len(out_of_plane) and np.ptp(out_of_plane) > 0):
             attrs[name] = np.asarray(out_of_plane, dtype=np.float64)
     return Snapshot(pos, ids=ids, radius=radius, attrs=attrs, step=step, time=time, box=box,
-                    periodic=periodic, tilt=tilt, plane=plane)
+                    periodic=periodic, tilt=tilt, plane=plane, copy=copy)
 
 
 def header_roles(names, columns, plane, lr, header_line):

@@ -327,7 +327,8 @@ def snapshot_from_columns(cols: dict, f: _Frame, lr: LineReader, what: str, *, p
     try:
         return planar_snapshot((x, y, z), ids=ids, radius=radius, attrs=attrs, step=f.step, time=f.time,
                                plane=plane, cell3=f.cell, periodic3=f.periodic3,
-                               unwrapped=fam[0] in ("xu", "xsu"), images=images, source=lr.source)
+                               unwrapped=fam[0] in ("xu", "xsu"), images=images, source=lr.source,
+                               copy=False)  # the columns were parsed for this snapshot alone
     except ReadError:
         raise
     except InputError as e:
