@@ -55,7 +55,7 @@ def lammps_style_dump(s: Snapshot, path: Path) -> None:
     n = len(s)
     cols = [s.ids, s.attrs["type"], s.positions[:, 0], s.positions[:, 1], np.zeros(n), s.radius,
             s.attrs["vx"], s.attrs["vy"], s.attrs["omega"], s.attrs["layer"]]
-    text = [list(map(str, c.tolist())) if c.dtype.kind in "iu" else ["%g" % v for v in c.tolist()] for c in cols]
+    text = [list(map(str, c.tolist())) if c.dtype.kind in "iu" else [f"{v:g}" for v in c.tolist()] for c in cols]
     head = (f"ITEM: TIMESTEP\n{s.step}\nITEM: NUMBER OF ATOMS\n{n}\nITEM: BOX BOUNDS pp pp pp\n"
             f"0 0.35\n0 0.05\n-0.5 0.5\nITEM: ATOMS id type x y z radius vx vy omega layer\n")
     with open(path, "w") as fh:

@@ -45,7 +45,7 @@ import math
 
 from numba import njit
 
-from .config import INLINE, NUMBA_OPTS
+from .config import INLINE
 
 
 

@@ -141,5 +141,5 @@ class MaterialTable:
         return [asdict(m) for m in self.materials]
 
     @classmethod
-    def from_list(cls, items) -> "MaterialTable":
+    def from_list(cls, items) -> MaterialTable:
         return cls([Material(**dict(d)) for d in items])

@@ -118,7 +118,7 @@ class Bonds:
         return {f: getattr(self, f).copy() for f in self.FIELDS}
 
     @classmethod
-    def from_dict(cls, d) -> "Bonds":
+    def from_dict(cls, d) -> Bonds:
         b = cls(d["bi"], d["bj"], d["d0"])
         for f in cls.FIELDS:
             setattr(b, f, np.array(d[f], dtype=getattr(b, f).dtype))
@@ -625,7 +625,7 @@ class Simulation:
         return d
 
     @classmethod
-    def from_state_dict(cls, d) -> "Simulation":
+    def from_state_dict(cls, d) -> Simulation:
         """Rebuild a Simulation from ``state_dict()`` (or an npz loaded from it)."""
         d = dict(d)
         fmt = str(np.asarray(d.get("format", "")))

@@ -104,7 +104,7 @@ class ParticleState:
             setattr(self, k, np.ascontiguousarray(getattr(self, k)[order]))
         self.attrs = {k: np.ascontiguousarray(v[order]) for k, v in self.attrs.items()}
 
-    def copy(self) -> "ParticleState":
+    def copy(self) -> ParticleState:
         return ParticleState(**{k: getattr(self, k).copy() for k in ARRAY_FIELDS},
                              attrs={k: v.copy() for k, v in self.attrs.items()})
 
@@ -112,7 +112,7 @@ class ParticleState:
         return {k: v.copy() for k, v in self.arrays().items()}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "ParticleState":
+    def from_dict(cls, d: dict) -> ParticleState:
         attrs = {k[5:]: np.array(v, dtype=np.int64) for k, v in d.items() if k.startswith("attr:")}
         arrs = {k: np.array(d[k]) for k in ARRAY_FIELDS}
         st = cls(**arrs, attrs=attrs)

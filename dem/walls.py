@@ -75,7 +75,7 @@ class WallSet:
                 "material": self.material.copy(), "names": np.array(self.names, dtype=str)}
 
     @classmethod
-    def from_dict(cls, d) -> "WallSet":
+    def from_dict(cls, d) -> WallSet:
         ws = cls()
         ws.p0 = np.array(d["p0"], dtype=np.float64).reshape(-1, 2)
         ws.p1 = np.array(d["p1"], dtype=np.float64).reshape(-1, 2)

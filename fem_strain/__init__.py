@@ -5,30 +5,43 @@ from particle displacements between a reference and a current snapshot, by P1
 finite elements on the reference Delaunay mesh (scikit-fem), a finite
 difference grid, or local least squares.
 
+Two snapshots of 400 particles, the second a simple shear of the first
+(``x' = x + 0.1 y``, so ``E12 = 0.05`` and ``J = 1`` exactly), written as LAMMPS
+dumps and read back:
+
+>>> import tempfile
+>>> from pathlib import Path
+>>> import numpy as np
 >>> import fem_strain
->>> ref = fem_strain.read_snapshot("reference.dump")
->>> cur = fem_strain.read_snapshot("snapshot_0005.dump")
+>>> folder = Path(tempfile.mkdtemp())
+>>> X = np.random.default_rng(0).uniform(0.0, 20.0, size=(400, 2))
+>>> radius = np.full(len(X), 0.5)
+>>> shear = np.array([[1.0, 0.1], [0.0, 1.0]])
+>>> fem_strain.write_snapshot(fem_strain.Snapshot(X, radius=radius), folder / "reference.dump")
+>>> fem_strain.write_snapshot(fem_strain.Snapshot(X @ shear.T, radius=radius), folder / "snapshot_0005.dump")
+>>> ref = fem_strain.read_snapshot(folder / "reference.dump")
+>>> cur = fem_strain.read_snapshot(folder / "snapshot_0005.dump")
 >>> res = fem_strain.compute_strain(ref, cur, fields=("E12", "J", "distortion"))
->>> res["J"].shape, res.flags["no_element"].sum()
+>>> res["J"].shape
+(400,)
+>>> print(f"E12 {np.nanmedian(res['E12']):.4f}, J {np.nanmedian(res['J']):.4f}")
+E12 0.0500, J 1.0000
+>>> import shutil; shutil.rmtree(folder)
 """
 import logging as _logging
-import os as _os
 
-# a library logs, the application decides where it goes (no "last resort" stderr output)
-_logging.getLogger(__name__).addHandler(_logging.NullHandler())
-
-# numba's OpenMP workers spin while idle by default; on a shared 2-core machine
-# that made a 1e3-particle FD call 100x slower (124 ms vs 1.4 ms). Set before
-# any parallel kernel starts the thread pool; a user's own setting wins.
-_os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-
-from .errors import InputError, ReadError  # noqa: E402
+# first: the numba settings (OpenMP wait policy, cache) before any kernel module loads
+from . import numba_config  # noqa: F401
+from .errors import InputError, ReadError
 from .io import formats, read_snapshot, register_format, write_snapshot
 from .measures import DEFAULT_FIELDS
 from .methods import describe_methods
 from .result import StrainResult
 from .snapshot import Snapshot, pair_snapshots
 from .strain import StrainWarning, compute_strain
+
+# a library logs, the application decides where it goes (no "last resort" stderr output)
+_logging.getLogger(__name__).addHandler(_logging.NullHandler())
 
 __version__ = "0.1.0"
 

@@ -19,7 +19,7 @@ digits of a strain of 1e-12.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Iterable
+from collections.abc import Callable, Iterable
 
 import numba
 import numpy as np

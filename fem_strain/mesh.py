@@ -337,7 +337,7 @@ def build_mesh(
 
 
 # A series of snapshots is usually analysed against one reference: triangulate it once.
-_CACHE: "OrderedDict[tuple, ReferenceMesh]" = OrderedDict()
+_CACHE: OrderedDict[tuple, ReferenceMesh] = OrderedDict()
 _CACHE_SIZE = 4
 
 

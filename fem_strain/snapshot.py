@@ -302,7 +302,7 @@ class Snapshot:
             extra.append(f"plane={self.plane}")
         return f"Snapshot(n={self.n_particles}" + "".join(", " + e for e in extra) + ")"
 
-    def take(self, index) -> "Snapshot":
+    def take(self, index) -> Snapshot:
         """New snapshot with the particles ``index`` selects (int array, boolean mask or slice).
 
         All per-particle arrays (positions, ids, radius, attrs) are subset/reordered

@@ -115,7 +115,7 @@ class Settings:
         return int(PAIRS_PER_SECOND * self.max_job_s)
 
     @classmethod
-    def from_env(cls, environ=None) -> "Settings":
+    def from_env(cls, environ=None) -> Settings:
         """Settings from ``environ`` (default ``os.environ``); ValueError names a bad variable."""
         environ = os.environ if environ is None else environ
         kwargs = {}

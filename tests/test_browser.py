@@ -15,10 +15,8 @@ import os
 import select
 import shutil
 import subprocess
-import tempfile
 import time
 
-import numpy as np
 import pytest
 
 import fem_strain

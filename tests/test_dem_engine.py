@@ -12,7 +12,7 @@ from dem import neighbors as nbl
 from dem.materials import Material, MaterialTable
 from dem.simulation import Simulation
 from dem.state import ParticleState
-from dem.walls import Wall, WallSet, box_walls
+from dem.walls import Wall, WallSet
 
 
 # ------------------------------------------------------------- the Python twin

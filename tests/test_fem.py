@@ -1,5 +1,4 @@
 """FEM strain path against closed-form deformations, twins of its kernels, and bad input."""
-import warnings
 
 import meshio
 import numpy as np

@@ -118,7 +118,7 @@ def test_real_server_cuts_a_chunked_upload_over_the_limit(server):
                 if not part:
                     break
                 reply += part
-        except (ConnectionResetError, socket.timeout):
+        except (TimeoutError, ConnectionResetError):
             pass
     assert reply.startswith(b"HTTP/1.1 413"), reply[:200]
     assert b'"payload_too_large"' in reply

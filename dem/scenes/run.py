@@ -221,7 +221,6 @@ def measure(sim: Simulation, cfg: dict, run: dict, reference=None) -> dict:
 
 
 def _write_state(out: Path, name: str, sim: Simulation, cfg: dict, time0: float) -> None:
-    geo = geometry(cfg)
     st = sim.state
     # the walled box as it is now (the mobile wall has moved in); written with 'ff' boundaries
     box = [[0.0, _mobile_x(sim)], [0.0, float(sim.walls.p1[sim.walls.index("back"), 1])]]
@@ -356,7 +355,7 @@ def run_sandbox(out, cfg: dict | None = None, *, resume: bool = False, progress:
     bar = tqdm(total=round(total_cm, 4), unit="cm", desc="shortening (full-size cm)", file=sys.stderr,
                initial=round(done_steps * step_disp / scale * 100, 4),
                bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.3f}/{total:.3f} cm "
-                          "[{elapsed}<{remaining}{postfix}]") if tqdm else None  # tqdm prefixes ", " 
+                          "[{elapsed}<{remaining}{postfix}]") if tqdm else None  # tqdm prefixes ", "
     last_ckpt = _time.monotonic()
     t_start = _time.perf_counter()
     rate_t, rate_s = _time.perf_counter(), done_steps

@@ -124,7 +124,6 @@ import logging
 import math
 import time as _time
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -132,7 +131,7 @@ from fem_strain.errors import InputError
 
 from .. import analysis
 from ..materials import Material, MaterialTable
-from ..simulation import Simulation, SimulationError
+from ..simulation import Simulation
 from ..state import ParticleState
 from ..walls import Wall, WallSet
 from .config import load_config

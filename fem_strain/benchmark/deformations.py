@@ -10,7 +10,7 @@ maps are written for coordinates of order 1 and scale with ``length``.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 

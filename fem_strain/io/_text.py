@@ -77,7 +77,7 @@ def integral(values: np.ndarray):
     return ints
 
 
-def check_ids(ids, reader: "LineReader", lineno: int):
+def check_ids(ids, reader: LineReader, lineno: int):
     """Ids are parsed as float64 with the other columns: refuse those beyond 2**53,
     which would not come back exactly."""
     if ids is not None and ids.size and np.isfinite(ids).all() and np.abs(ids).max() >= 2.0**53:

@@ -49,7 +49,7 @@ class ReadLimits:
             if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
                 raise ValueError(f"ReadLimits.{f.name} must be a positive integer or None, got {v!r}")
 
-    def replace(self, **changes) -> "ReadLimits":
+    def replace(self, **changes) -> ReadLimits:
         """A copy with some limits changed."""
         return replace(self, **changes)
 
