@@ -160,7 +160,7 @@ def slow_client(port, head, body, every_s, stop, result):
                     break
                 answer += chunk
                 break
-            except socket.timeout:
+            except TimeoutError:
                 continue
     finally:
         s.close()
