@@ -24,7 +24,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from fem_strain._atomic import atomic_open  # noqa: E402
+from fem_strain import atomic_open  # noqa: E402
 from fem_strain.delaunay import delaunay  # noqa: E402
 
 

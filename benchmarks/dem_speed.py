@@ -45,7 +45,7 @@ from dem.materials import Material, MaterialTable  # noqa: E402
 from dem.simulation import Simulation  # noqa: E402
 from dem.state import ParticleState  # noqa: E402
 from dem.walls import box_walls  # noqa: E402
-from fem_strain._atomic import atomic_path  # noqa: E402
+from fem_strain import atomic_path  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 HEIGHT = 0.039

@@ -144,7 +144,7 @@ def main(argv=None):
               + f" {m['strain_total']:>7.3f} {m['end_to_end']:>7.3f} {r['peak_mem_mb_over_baseline']:>7.0f} {r['rms']['E11']:>9.2e}"
               + (f" {ov['median_s']:>8.3f} {ov['rms']['E11']:>9.2e} {r['ovito_time_ratio']:>6.2f}" if ov else ""))
     if a.json:
-        from fem_strain._atomic import atomic_open
+        from fem_strain import atomic_open
 
         with atomic_open(a.json, "w") as fh:
             json.dump(records, fh, indent=1)

@@ -31,7 +31,7 @@ import numpy as np
 
 # before any numba parallel kernel runs: idle OpenMP threads sleep instead of spinning (shared machine)
 
-from fem_strain._atomic import atomic_open
+from fem_strain import atomic_open
 from fem_strain.benchmark import get_deformation, make_layout
 from fem_strain.benchmark.ovito_reference import deformation_gradient, pipeline_factory
 from fem_strain.methods.lsq import cell_sort

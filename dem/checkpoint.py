@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fem_strain._atomic import atomic_path
+from fem_strain import atomic_path
 from fem_strain.errors import ReadError
 
 __all__ = ["save_checkpoint", "load_checkpoint", "validate_state", "FORMAT"]

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fem_strain._atomic import atomic_open
+from fem_strain import atomic_open
 
 __all__ = ["dumps_toml", "write_toml", "write_json", "write_snapshot_file",
            "write_broken_bonds", "snapshot_name", "DUMP_ATTRS"]

@@ -32,9 +32,10 @@ import logging as _logging
 
 # first: the numba settings (OpenMP wait policy, cache) before any kernel module loads
 from . import numba_config  # noqa: F401
+from ._atomic import atomic_open, atomic_path
 from .errors import InputError, ReadError
-from .io import formats, read_snapshot, register_format, write_snapshot
-from .measures import DEFAULT_FIELDS
+from .io import format_for, formats, read_snapshot, register_format, write_snapshot
+from .measures import DEFAULT_FIELDS, describe_fields
 from .methods import describe_methods
 from .result import StrainResult
 from .snapshot import Snapshot, pair_snapshots
@@ -53,6 +54,10 @@ __all__ = [
     "formats",
     "register_format",
     "compute_strain",
+    "describe_fields",
+    "format_for",
+    "atomic_open",
+    "atomic_path",
     "StrainResult",
     "StrainWarning",
     "InputError",

@@ -3,20 +3,36 @@
     fem-strain demo                       embedded example: strain of a known deformation, VTU + PNG
     fem-strain analyze REF CUR            strain between two particle files
     fem-strain bench [--quick]            error against run time of every method
-    fem-strain serve [--host] [--port]    the HTTP service
+    fem-strain serve [--host] [--port]    the HTTP service (contributed by the ``service`` package)
     fem-strain formats | methods          what can be read and computed
 
 Exit codes: 0 success, 2 bad input or usage (message on stderr, no traceback).
+
+Other packages contribute subcommands through the entry-point group
+``fem_strain.commands`` (``[project.entry-points."fem_strain.commands"]`` in
+their ``pyproject.toml``): the name is the subcommand, the value a function
+``main(argv: list[str]) -> int`` that parses its own flags (``argv`` is what
+follows the subcommand) and returns the exit status; the first line of its
+docstring is the subcommand's help. ``fem-strain bench`` is dispatched the same
+way, so that this module never imports the packages layered above it.
 """
 from __future__ import annotations
 
 import argparse
+import importlib
+import logging
 import sys
 import time
 from pathlib import Path
 
 from .errors import InputError
 
+log = logging.getLogger(__name__)
+
+#: the entry-point group of the subcommands other packages contribute
+COMMAND_GROUP = "fem_strain.commands"
+#: subcommands of this package that parse their own flags: name -> "module:function"
+OWN_FLAG_COMMANDS = {"bench": "fem_strain.benchmark.runner:bench_main"}
 OUTPUT_SUFFIXES = (".vtu", ".npz", ".csv")
 
 
@@ -286,11 +302,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="method option, repeatable, e.g. -o recovery=average -o alpha=2 (see 'fem-strain methods')")
     a.set_defaults(func=cmd_analyze)
 
-    b = sub.add_parser("bench", help="error against run time of every method (see 'fem-strain bench --help')",
-                       add_help=False)
-    b.set_defaults(func=None, passthrough="bench")
-    s = sub.add_parser("serve", help="start the HTTP service (see 'fem-strain serve --help')", add_help=False)
-    s.set_defaults(func=None, passthrough="serve")
+    for name, target in {**OWN_FLAG_COMMANDS, **contributed_commands()}.items():
+        _add_own_flag_command(sub, name, target)
 
     f = sub.add_parser("formats", help="list the particle file formats")
     f.set_defaults(func=cmd_formats)
@@ -299,22 +312,69 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def contributed_commands() -> dict[str, str]:
+    """Subcommands registered by installed packages in the ``fem_strain.commands`` entry-point group:
+    name -> "module:function".
+
+    When the installed metadata of this distribution predates the group (an editable install not
+    refreshed after ``pyproject.toml`` changed), the group is read from the source tree's
+    ``pyproject.toml`` instead, so a checkout works before ``pip install -e .`` is rerun.
+    """
+    from importlib import metadata
+
+    found = {ep.name: ep.value for ep in metadata.entry_points(group=COMMAND_GROUP)}
+    if not found:
+        found = _commands_from_source_tree()
+    return found
+
+
+def _commands_from_source_tree() -> dict[str, str]:
+    pyproject = Path(__file__).resolve().parents[1] / "pyproject.toml"
+    try:
+        import tomllib
+    except ImportError:  # Python 3.10: no TOML reader in the standard library
+        return {}
+    try:
+        with open(pyproject, "rb") as fh:
+            data = tomllib.load(fh)
+    except (OSError, ValueError):
+        return {}
+    if data.get("project", {}).get("name") != "fem-strain":
+        return {}
+    group = data["project"].get("entry-points", {}).get(COMMAND_GROUP, {})
+    if group:
+        log.debug("%s entry points read from %s (installed metadata predates them)", COMMAND_GROUP, pyproject)
+    return dict(group)
+
+
+def _load(target: str):
+    module, _, attr = target.partition(":")
+    fn = importlib.import_module(module.strip())
+    for part in attr.strip().split("."):
+        fn = getattr(fn, part)
+    return fn
+
+
+def _add_own_flag_command(sub, name: str, target: str) -> None:
+    """A subcommand whose function parses its own flags: everything after the name is handed to it."""
+    try:
+        fn = _load(target)
+    except Exception as e:  # a broken contributed command must not take the whole CLI down
+        print(f"fem-strain: the '{name}' command ({target}) could not be loaded: {e}", file=sys.stderr)
+        return
+    summary = (fn.__doc__ or "").strip().splitlines()
+    help_text = summary[0].rstrip(".") if summary else name
+    help_text = help_text[:1].lower() + help_text[1:]
+    # prefix_chars without '-': no flag is taken for this parser's own; all go to the function
+    c = sub.add_parser(name, help=f"{help_text} (see 'fem-strain {name} --help')", add_help=False,
+                       prefix_chars="\0")
+    c.add_argument("argv", nargs=argparse.REMAINDER)
+    c.set_defaults(func=lambda args: fn(args.argv))
+
+
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
-    # bench and serve own their flags: hand them everything after the subcommand
-    if argv and argv[0] in ("bench", "serve"):
-        try:
-            if argv[0] == "bench":
-                from .benchmark.runner import bench_main
-
-                return int(bench_main(argv[1:]) or 0)
-            from service.server import serve_main
-
-            return int(serve_main(argv[1:]) or 0)
-        except InputError as e:
-            print(f"fem-strain {argv[0]}: error: {e}", file=sys.stderr)
-            return 2
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()

@@ -35,6 +35,7 @@ __all__ = [
     "evaluate",
     "resolve_fields",
     "field_info",
+    "describe_fields",
 ]
 
 
@@ -245,6 +246,13 @@ def public_fields(method: str | None = None) -> list[str]:
     names = [n for n in FIELDS if not n.startswith("_")]
     names += [n for n, f in METHOD_FIELDS.items() if method is None or method in f.methods]
     return names
+
+
+def describe_fields(method: str | None = None) -> list[dict]:
+    """Every field a caller may request (for one method, or all), as plain data:
+    ``{"name", "kind" ("scalar" or "tensor"), "description", "methods"}``."""
+    return [{"name": n, "kind": f.kind, "description": f.description, "methods": list(f.methods)}
+            for n, f in ((n, field_info(n)) for n in public_fields(method))]
 
 
 def field_info(name: str) -> Field:

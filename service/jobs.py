@@ -27,7 +27,7 @@ import numba  # noqa: E402
 from fem_strain import InputError, ReadError  # noqa: E402
 from fem_strain.io import ReadLimitError  # noqa: E402
 from fem_strain.methods.budget import JobTooLarge, check_job  # noqa: E402
-from fem_strain.measures import DEFAULT_FIELDS, FIELDS, field_info  # noqa: E402
+from fem_strain.measures import field_info  # noqa: E402
 
 from .config import Settings  # noqa: E402
 from .encode import finite_or_null, result_json  # noqa: E402
@@ -247,7 +247,7 @@ def run_strain(job: StrainJob, settings: Settings, control: JobControl | None = 
 
 
 def _scalar_defaults(method: str) -> list[str]:
-    return [f for f in DEFAULT_FIELDS if f in FIELDS and FIELDS[f].kind == "scalar"]
+    return [f for f in fem_strain.DEFAULT_FIELDS if field_info(f).kind == "scalar"]
 
 
 def run_plot(job: StrainJob, settings: Settings, field: str, configuration: str,

@@ -34,7 +34,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def serve_main(argv: list[str] | None = None) -> int:
-    """Parse ``argv`` and run uvicorn until interrupted; returns the exit code."""
+    """Start the HTTP service (uvicorn).
+
+    ``fem-strain serve ARGV`` (registered in ``pyproject.toml``'s ``fem_strain.commands``
+    entry-point group): parses ``argv``, runs until interrupted, returns the exit code.
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
     if not 0 <= args.port <= 65535:

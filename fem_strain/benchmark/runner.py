@@ -385,7 +385,10 @@ def build_parser():
 
 
 def bench_main(argv: list[str] | None = None) -> int:
-    """Entry point of ``fem-strain bench``; returns the exit status."""
+    """Error against run time of every strain method on manufactured deformations.
+
+    ``fem-strain bench ARGV``: parses ``argv`` and returns the exit status.
+    """
     # numba's OpenMP layer spins its idle threads by default: on a shared or
     # loaded machine that made 1e3-particle runs ~100x slower (120 ms instead
     # of 1.4 ms for FD). Passive waiting must be set before the first parallel

@@ -4,7 +4,6 @@ from __future__ import annotations
 from fastapi import APIRouter, Request
 
 import fem_strain
-from fem_strain.measures import FIELDS, METHOD_FIELDS, public_fields
 
 from ..schemas import HealthResponse, FormatsResponse, MethodsResponse
 
@@ -27,10 +26,7 @@ async def formats():
 
 def methods_document() -> dict:
     """Methods with options (defaults, types, choices) and fields, from ``describe_methods``."""
-    fields = {}
-    for name in public_fields():
-        f = FIELDS.get(name) or METHOD_FIELDS[name]
-        fields[name] = {"kind": f.kind, "description": f.description, "methods": list(f.methods)}
+    fields = {f.pop("name"): f for f in fem_strain.describe_fields()}
     return {"methods": fem_strain.describe_methods(), "fields": fields,
             "default_fields": list(fem_strain.DEFAULT_FIELDS)}
 

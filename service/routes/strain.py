@@ -26,7 +26,6 @@ from starlette.requests import ClientDisconnect
 
 import fem_strain
 from fem_strain import InputError
-from fem_strain.io import format_for
 
 from ..errors import ServiceError
 from ..jobs import OUTPUT_TYPES, PLOT_TYPES, JobControl, JobStopped, StrainJob, Upload, run_plot, run_strain
@@ -139,7 +138,7 @@ async def _upload(form, name: str, explicit_format) -> Upload:
                            {"file": name})
     filename = v.filename or None
     try:
-        fmt = format_for(filename, explicit_format)
+        fmt = fem_strain.format_for(filename, explicit_format)
     except InputError as e:
         what = f"{name} file {filename!r}" if filename else f"{name} upload (sent without a file name)"
         raise ServiceError(415, "unsupported_format",
