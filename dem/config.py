@@ -36,22 +36,21 @@ Numeric defaults (all dimensionless unless stated):
     is fixed, independent of the thread count, so results are bit-identical on
     1 or 2 threads).
 
-Numba's cache only watches the file of each jitted function: after editing the
-inline laws in ``contact.py`` or ``forces.py``, delete ``dem/__pycache__/*.nbi``
-and ``*.nbc`` (kernels in ``integrate.py`` inline them and would keep the old
-code).
+Caching and the OpenMP wait policy are the house's (:mod:`fem_strain.numba_config`):
+``dem`` registers itself there, so an edit to the inline laws in ``contact.py`` or
+``forces.py`` recompiles the kernels of ``integrate.py`` that inline them instead
+of loading their old machine code.
 """
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
-# GNU OpenMP (numba's "omp" threading layer) spins waiting threads at every
-# barrier by default.  On a shared 2-core machine that made 2 threads up to 7x
-# slower than 1 (measured under load ~9: the spinning thread steals the core of
-# the working one); passive waiting costs a few microseconds per parallel
-# region instead and never loses.  Must be set before the OpenMP runtime
-# starts; a value set by the user wins.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+# before the first kernel module is decorated: OMP_WAIT_POLICY=PASSIVE (spinning OpenMP
+# threads made 2 threads up to 7x slower than 1 on a shared 2-core machine) and the cache
+from fem_strain.numba_config import register_package
+
+register_package(Path(__file__).parent)
 
 #: flags for serial kernels and inline contact laws
 NUMBA_OPTS = dict(cache=True, fastmath=False, nogil=True, error_model="numpy", boundscheck=False)

@@ -30,6 +30,9 @@ E12 0.0500, J 1.0000
 """
 import logging as _logging
 
+# a library logs, the application decides where it goes (no "last resort" stderr output)
+_logging.getLogger(__name__).addHandler(_logging.NullHandler())
+
 # first: the numba settings (OpenMP wait policy, cache) before any kernel module loads
 from . import numba_config  # noqa: F401
 from ._atomic import atomic_open, atomic_path
@@ -40,9 +43,6 @@ from .methods import describe_methods
 from .result import StrainResult
 from .snapshot import Snapshot, pair_snapshots
 from .strain import StrainWarning, compute_strain
-
-# a library logs, the application decides where it goes (no "last resort" stderr output)
-_logging.getLogger(__name__).addHandler(_logging.NullHandler())
 
 __version__ = "0.1.0"
 

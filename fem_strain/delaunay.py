@@ -57,6 +57,7 @@ import numpy as np
 from numba import njit
 
 from .errors import InputError
+from .numba_config import INLINE_OPTS, NUMBA_OPTS
 
 log = logging.getLogger(__name__)
 
@@ -89,7 +90,7 @@ _NEAR_COLLINEAR = 3  # not exactly collinear, but no triangle of finite float ci
 _FLAT_TOL = 1e-12
 
 
-@njit(cache=True)
+@njit(**NUMBA_OPTS)
 def _two_sum(a, b):
     x = a + b
     bv = x - a
@@ -97,7 +98,7 @@ def _two_sum(a, b):
     return x, (a - av) + (b - bv)
 
 
-@njit(cache=True)
+@njit(**NUMBA_OPTS)
 def _two_diff(a, b):
     x = a - b
     bv = a - x
@@ -105,7 +106,7 @@ def _two_diff(a, b):
     return x, (a - av) + (bv - b)
 
 
-@njit(cache=True)
+@njit(**NUMBA_OPTS)
 def _two_product(a, b):
     x = a * b
     c = _SPLITTER * a
@@ -128,7 +129,7 @@ def _two_product(a, b):
 # the package's first-run compile time).
 
 
-@njit(cache=True)
+@njit(**NUMBA_OPTS)
 def _diff_expansion(a, b, w, h):
     """Exact a - b as a zero-eliminated expansion at w[h:]; returns its length (1, 2)."""
     x, y = _two_diff(a, b)
@@ -140,7 +141,7 @@ def _diff_expansion(a, b, w, h):
     return 1
 
 
-@njit(cache=True)
+@njit(**NUMBA_OPTS)
 def _sum_expansion(w, e, elen, f, flen, h):
     """Shewchuk's fast_expansion_sum_zeroelim: w[h:] = w[e:e+elen] + w[f:f+flen]."""
     enow = w[e]
@@ -203,7 +204,7 @@ def _sum_expansion(w, e, elen, f, flen, h):
     return hi
 
 
-@njit(cache=True)
+@njit(**NUMBA_OPTS)
 def _scale_expansion(w, e, elen, b, h):
     """Shewchuk's scale_expansion_zeroelim: w[h:] = w[e:e+elen] * b."""
     q, hh = _two_product(w[e], b)
@@ -228,7 +229,7 @@ def _scale_expansion(w, e, elen, b, h):
     return hi
 
 
-@njit(cache=True)
+@njit(**NUMBA_OPTS)
 def _mul_expansion(w, e, elen, f, flen, h, t1, t2):
     """w[h:] = e * f (length <= 2 elen flen); t1, t2: scratch offsets of that size."""
     hlen = _scale_expansion(w, e, elen, w[f], h)
@@ -241,7 +242,7 @@ def _mul_expansion(w, e, elen, f, flen, h, t1, t2):
     return hlen
 
 
-@njit(cache=True)
+@njit(**NUMBA_OPTS)
 def _cross_expansion(w, ax_, axlen, ay_, aylen, bx_, bxlen, by_, bylen, h, t):
     """w[h:] = a_x * b_y - a_y * b_x for expansions of length <= 2 (result <= 16);
     t: scratch offset of 48 doubles."""
@@ -252,7 +253,7 @@ def _cross_expansion(w, ax_, axlen, ay_, aylen, bx_, bxlen, by_, bylen, h, t):
     return _sum_expansion(w, t, l1, t + 8, l2, h)
 
 
-@njit(cache=True)
+@njit(**NUMBA_OPTS)
 def _orient2d_exact(ax, ay, bx, by, cx, cy, w):
     """Exact sign-carrying value of orient2d (see _orient2d) via expansions."""
     o = np.int64(0)  # typed base offset (see the note above _diff_expansion)
@@ -264,12 +265,12 @@ def _orient2d_exact(ax, ay, bx, by, cx, cy, w):
     return w[16 + n - 1]
 
 
-@njit(cache=True)
+@njit(**NUMBA_OPTS)
 def _orient2d_exact_alloc(ax, ay, bx, by, cx, cy):
     return _orient2d_exact(ax, ay, bx, by, cx, cy, np.empty(96, np.float64))
 
 
-@njit(cache=True)
+@njit(**NUMBA_OPTS)
 def _orient2d(ax, ay, bx, by, cx, cy):
     """Positive if a, b, c are counter-clockwise, negative if clockwise, 0 if collinear.
 
@@ -296,7 +297,7 @@ def _orient2d(ax, ay, bx, by, cx, cy):
     return _orient2d_exact_alloc(ax, ay, bx, by, cx, cy)
 
 
-@njit(cache=True)
+@njit(**NUMBA_OPTS)
 def _incircle_exact(ax, ay, bx, by, cx, cy, dx, dy, w):
     """Exact sign-carrying value of incircle (see _incircle) via expansions."""
     o = np.int64(0)  # typed base offset (see the note above _diff_expansion)
@@ -334,12 +335,12 @@ def _incircle_exact(ax, ay, bx, by, cx, cy, dx, dy, w):
     return w[3296 + ld - 1]
 
 
-@njit(cache=True)
+@njit(**NUMBA_OPTS)
 def _incircle_exact_alloc(ax, ay, bx, by, cx, cy, dx, dy):
     return _incircle_exact(ax, ay, bx, by, cx, cy, dx, dy, np.empty(_WORK_SIZE, np.float64))
 
 
-@njit(cache=True)
+@njit(**NUMBA_OPTS)
 def _incircle(ax, ay, bx, by, cx, cy, dx, dy):
     """Positive if d is inside the circle through a, b, c when a, b, c are
     counter-clockwise (negative if they are clockwise), 0 if cocircular.
@@ -378,7 +379,7 @@ def _incircle(ax, ay, bx, by, cx, cy, dx, dy):
 # --------------------------------------------------------------------------------------
 
 
-@njit(cache=True)
+@njit(**NUMBA_OPTS)
 def _normalise(pts):
     """Scale (N, 2) points by a power of two so that the bounding-box extent lies in
     [0.5, 1). No translation: a power-of-two scale is exact, so every predicate on the
@@ -428,7 +429,7 @@ def _normalise(pts):
     return x, y, cx, cy, tol
 
 
-@njit(cache=True)
+@njit(**NUMBA_OPTS)
 def _circumradius2(ax, ay, bx, by, cx, cy):
     dx = bx - ax
     dy = by - ay
@@ -447,7 +448,7 @@ def _circumradius2(ax, ay, bx, by, cx, cy):
     return r
 
 
-@njit(cache=True)
+@njit(**NUMBA_OPTS)
 def _circumcenter(ax, ay, bx, by, cx, cy):
     dx = bx - ax
     dy = by - ay
@@ -461,7 +462,7 @@ def _circumcenter(ax, ay, bx, by, cx, cy):
     return x, y
 
 
-@njit(cache=True)
+@njit(**NUMBA_OPTS)
 def _pseudo_angle(dx, dy):
     """Monotone in the angle of (dx, dy), in [0, 1]; no trigonometry."""
     s = abs(dx) + abs(dy)
@@ -473,7 +474,7 @@ def _pseudo_angle(dx, dy):
     return (1.0 + p) * 0.25
 
 
-@njit(cache=True)
+@njit(**NUMBA_OPTS)
 def _hash_key(x, y, cx, cy, hash_size):
     k = int(_pseudo_angle(x - cx, y - cy) * hash_size)
     if k >= hash_size:
@@ -481,7 +482,7 @@ def _hash_key(x, y, cx, cy, hash_size):
     return k
 
 
-@njit(cache=True)
+@njit(**NUMBA_OPTS)
 def _seed(x, y, cx, cy):
     """Seed triangle (i0, i1, i2) as delaunator picks it: i0 nearest the bbox centre
     (cx, cy), i1 nearest i0, i2 the point of smallest
@@ -522,7 +523,7 @@ def _seed(x, y, cx, cy):
     return i0, i1, i2, _OK
 
 
-@njit(cache=True)
+@njit(**NUMBA_OPTS)
 def _argsort_nonneg(keys):
     """Stable argsort (int32) of non-negative float64 keys: LSD radix sort on the bit
     patterns (monotone for non-negative doubles), 11-bit digits, constant digits
@@ -558,7 +559,7 @@ def _argsort_nonneg(keys):
     return idx
 
 
-@njit(cache=True)
+@njit(**NUMBA_OPTS)
 def _sort_order(x, y, cx, cy):
     """Insertion order: by squared distance from (cx, cy), ties by x then y, so exact
     duplicates are adjacent. Returns int32 permutation."""
@@ -595,14 +596,14 @@ def _sort_order(x, y, cx, cy):
 
 # inlined into the sweep: called with every mix of int32 / int64 / literal -1 arguments,
 # as separate functions they were compiled in 12 specialisations
-@njit(cache=True, inline="always")
+@njit(**INLINE_OPTS)
 def _link(half, a, b):
     half[a] = b
     if b != -1:
         half[b] = a
 
 
-@njit(cache=True, inline="always")
+@njit(**INLINE_OPTS)
 def _add_triangle(tri, half, t, i0, i1, i2, a, b, c):
     tri[t] = i0
     tri[t + 1] = i1
@@ -612,7 +613,7 @@ def _add_triangle(tri, half, t, i0, i1, i2, a, b, c):
     _link(half, t + 2, c)
 
 
-@njit(cache=True)
+@njit(**NUMBA_OPTS)
 def _legalize(a, tri, half, x, y, hull_tri, hull_prev, hull_start, stack):
     """Flip half-edge a (and, through the stack, the edges it exposes) until the
     triangles around it are Delaunay. Returns the half-edge on the hull side of the last
@@ -675,7 +676,7 @@ def _legalize(a, tri, half, x, y, hull_tri, hull_prev, hull_start, stack):
     return ar
 
 
-@njit(cache=True)
+@njit(**NUMBA_OPTS)
 def _sweep(x, y, s0, s1, s2, ccx, ccy, dup_tol):
     """Sweep-hull triangulation of x, y (already in insertion order; s0, s1, s2 the seed,
     clockwise). Returns (tri, half, hull, status): tri/half int32 of length 3 T
@@ -807,7 +808,7 @@ def _sweep(x, y, s0, s1, s2, ccx, ccy, dup_tol):
     return tri[:nt], half[:nt], hull, status
 
 
-@njit(cache=True)
+@njit(**NUMBA_OPTS)
 def _triangulate(pts):
     """Whole numba path. pts: (N, 2) float64, finite.
 
@@ -873,7 +874,7 @@ def _triangulate(pts):
     return out, _OK, tri, half, hull, st, x, y
 
 
-@njit(cache=True)
+@njit(**NUMBA_OPTS)
 def _check(tri, half, hull, x, y, n_inserted):
     """Sanity check of a sweep result (internal arrays). Returns 0 if valid, else a code
     naming the first failed test. Valid means: every triangle clockwise with an exact

@@ -18,15 +18,15 @@ digits of a strain of 1e-12.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 
 import numba
 import numpy as np
 
 from .errors import InputError, did_you_mean
+from .numba_config import PARALLEL_OPTS
 
-_NB = dict(parallel=True, cache=True, nogil=True)
 
 __all__ = [
     "FIELDS",
@@ -55,7 +55,7 @@ def _c(H, i, j):
 
 # The three measures every default request needs are single fused passes
 # (numpy would make a temporary per operator: ~5x slower at 1e6 particles).
-@numba.njit(**_NB)
+@numba.njit(**PARALLEL_OPTS)
 def _F_kernel(H):
     F = np.empty_like(H)
     for n in numba.prange(H.shape[0]):
@@ -66,7 +66,7 @@ def _F_kernel(H):
     return F
 
 
-@numba.njit(**_NB)
+@numba.njit(**PARALLEL_OPTS)
 def _E_kernel(H):
     E = np.empty_like(H)
     for n in numba.prange(H.shape[0]):
@@ -82,7 +82,7 @@ def _E_kernel(H):
     return E
 
 
-@numba.njit(**_NB)
+@numba.njit(**PARALLEL_OPTS)
 def _J_kernel(H):
     J = np.empty(H.shape[0])
     for n in numba.prange(H.shape[0]):

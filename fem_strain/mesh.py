@@ -36,10 +36,10 @@ import numba
 import numpy as np
 
 from .errors import InputError
+from .numba_config import NUMBA_OPTS, PARALLEL_OPTS
 
 __all__ = ["ReferenceMesh", "build_mesh", "morton_order", "cached_mesh"]
 
-_NB = dict(cache=True, nogil=True)
 
 
 def morton_order(points: np.ndarray, bits: int = 16) -> np.ndarray:
@@ -53,7 +53,7 @@ def morton_order(points: np.ndarray, bits: int = 16) -> np.ndarray:
     return _argsort_nonneg(codes).astype(np.int64)
 
 
-@numba.njit(parallel=True, **_NB)
+@numba.njit(**PARALLEL_OPTS)
 def _morton_codes(P, x0, y0, scale):
     out = np.empty(P.shape[0], dtype=np.float64)
     for i in numba.prange(P.shape[0]):
@@ -71,7 +71,7 @@ def _morton_codes(P, x0, y0, scale):
     return out
 
 
-@numba.njit(parallel=True, **_NB)
+@numba.njit(**PARALLEL_OPTS)
 def _gather_rows(order, tri):
     out = np.empty_like(tri)
     for t in numba.prange(tri.shape[0]):
@@ -80,7 +80,7 @@ def _gather_rows(order, tri):
     return out
 
 
-@numba.njit(**_NB)
+@numba.njit(**NUMBA_OPTS)
 def node_triangles(tri, n_nodes):
     """CSR of the triangles around each node: (indptr (N+1,), indices (3M,))."""
     counts = np.zeros(n_nodes + 1, dtype=np.int64)
@@ -99,7 +99,7 @@ def node_triangles(tri, n_nodes):
     return counts, idx
 
 
-@numba.njit(**_NB)
+@numba.njit(**NUMBA_OPTS)
 def _order_by_first_vertex(tri, keep, n_nodes):
     """Kept triangles, reordered by their smallest vertex index (counting sort, O(M)).
 
@@ -129,7 +129,7 @@ def _order_by_first_vertex(tri, keep, n_nodes):
     return out, src
 
 
-@numba.njit(parallel=True, **_NB)
+@numba.njit(**PARALLEL_OPTS)
 def _keep_triangles(X, tri, h_node, alpha, max_edge):
     """The filter in one pass: (keep (M,) bool, signed area (M,))."""
     R, L, A = _triangle_geometry(X, tri)
@@ -140,7 +140,7 @@ def _keep_triangles(X, tri, h_node, alpha, max_edge):
     return keep, A
 
 
-@numba.njit(parallel=True, **_NB)
+@numba.njit(**PARALLEL_OPTS)
 def _triangle_geometry(X, tri):
     """Circumradius, longest edge and signed area of each triangle (M,)."""
     m = tri.shape[0]
@@ -168,7 +168,7 @@ def _triangle_geometry(X, tri):
     return R, L, A
 
 
-@numba.njit(parallel=True, **_NB)
+@numba.njit(**PARALLEL_OPTS)
 def _edge_spacing(X, tri, indptr, indices):
     """Per node: mean length of its three shortest incident Delaunay edges."""
     n = indptr.shape[0] - 1

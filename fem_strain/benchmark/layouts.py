@@ -19,6 +19,7 @@ import numba
 import numpy as np
 
 from ..errors import InputError
+from ..numba_config import NUMBA_OPTS
 
 __all__ = ["Layout", "make_layout", "LAYOUTS"]
 
@@ -43,7 +44,7 @@ class Layout:
         return np.minimum(d, top - X[:, 1])
 
 
-@numba.njit(cache=True)
+@numba.njit(**NUMBA_OPTS)
 def _relax(pos, rad, width, height, sweeps, cell):
     n = pos.shape[0]
     nx = max(1, int(width / cell))

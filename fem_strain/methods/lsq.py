@@ -41,6 +41,7 @@ from scipy.spatial import cKDTree
 
 from ..errors import InputError
 from . import MethodOutput, Option, at_least, positive
+from ..numba_config import INLINE_OPTS, NUMBA_OPTS, PARALLEL_OPTS
 
 NAME = "lsq"
 DESCRIPTION = "local least-squares fit of F to the neighbours' relative motion (Falk & Langer / OVITO atomic strain), with D2min"
@@ -70,7 +71,7 @@ def mean_spacing(X: np.ndarray, lo=None, hi=None) -> float:
     return float(np.sqrt(lmax * lmin / n))
 
 
-@numba.njit(parallel=True, cache=True, nogil=True)
+@numba.njit(**PARALLEL_OPTS)
 def take_rows(A, order):
     """A[order] for A (N, 2) float64, as a parallel gather."""
     out = np.empty((order.shape[0], 2))
@@ -81,7 +82,7 @@ def take_rows(A, order):
     return out
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(**NUMBA_OPTS)
 def cell_sort(P, cell, ncx, ncy):
     """Counting sort of points P (N, 2) (coordinates >= 0) into square cells of size ``cell``.
 
@@ -108,7 +109,7 @@ def cell_sort(P, cell, ncx, ncy):
     return order, count
 
 
-@numba.njit(parallel=True, cache=True, nogil=True)
+@numba.njit(**PARALLEL_OPTS)
 def _gather_relative(X, x, lo, order):
     n = order.shape[0]
     P = np.empty((n, 2))
@@ -129,7 +130,7 @@ def sorted_relative(X, x, lo, cell, ncx, ncy):
     return order, start, P, U
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(**INLINE_OPTS)
 def _solve(v00, v01, v11, w00, w01, w10, w11, cnt, min_nb, rcond):
     """H = W V^-1 for symmetric V; status 0 ok, 1 too few, 2 collinear."""
     if cnt < min_nb:
@@ -150,7 +151,7 @@ def _solve(v00, v01, v11, w00, w01, w10, w11, cnt, min_nb, rcond):
             w10 * i00 + w11 * i01, w10 * i01 + w11 * i11, 0)
 
 
-@numba.njit(parallel=True, cache=True, nogil=True)
+@numba.njit(**PARALLEL_OPTS)
 def lsq_cells(P, U, order, start, ncx, ncy, cell, reach, cutoff, min_nb, rcond, want_d2):
     """Least-squares H per point over neighbours within ``cutoff``, via a cell list.
 
@@ -229,7 +230,7 @@ def lsq_cells(P, U, order, start, ncx, ncy, cell, reach, cutoff, min_nb, rcond, 
     return H, count, status, d2
 
 
-@numba.njit(parallel=True, cache=True, nogil=True)
+@numba.njit(**PARALLEL_OPTS)
 def lsq_knn(P, U, nbr, min_nb, rcond, want_d2):
     """Least-squares H per point over the neighbours nbr (N, k) (entries >= N or == p are skipped).
 
