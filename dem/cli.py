@@ -102,8 +102,10 @@ def build_parser() -> argparse.ArgumentParser:
             "Lengths are metres. --scale shrinks the box, layers and wedge (not the\n"
             "particles); --shortening and --snapshot-every are full-size-equivalent\n"
             "metres (the wall moves shortening x scale)."))
-    r.add_argument("scene", nargs="?", choices=["sandbox"], default=None,
-                   help="scene to run (only 'sandbox'); not needed with --resume DIR")
+    from .scenes import SCENES
+
+    r.add_argument("scene", nargs="?", choices=tuple(SCENES), default=None,
+                   help=f"scene to run ({', '.join(SCENES)}); not needed with --resume DIR")
     r.add_argument("--out", metavar="DIR", help="output folder (created; must not hold a run)")
     r.add_argument("--scale", type=_positive_float, metavar="S",
                    help="geometric scale of the box, layers and wedge; particle sizes unchanged "

@@ -39,8 +39,8 @@ from ._atomic import atomic_open, atomic_path
 from .errors import InputError, ReadError
 from .io import format_for, formats, read_snapshot, register_format, write_snapshot
 from .measures import DEFAULT_FIELDS, describe_fields
-from .methods import describe_methods
-from .result import StrainResult
+from .methods import DEFAULT_METHOD, describe_methods
+from .result import CONFIGURATIONS, RESULT_FORMATS, StrainResult
 from .snapshot import Snapshot, pair_snapshots
 from .strain import StrainWarning, compute_strain
 
@@ -59,9 +59,12 @@ __all__ = [
     "atomic_open",
     "atomic_path",
     "StrainResult",
+    "CONFIGURATIONS",
+    "RESULT_FORMATS",
     "StrainWarning",
     "InputError",
     "ReadError",
     "DEFAULT_FIELDS",
+    "DEFAULT_METHOD",
     "describe_methods",
 ]

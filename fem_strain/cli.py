@@ -25,7 +25,12 @@ import sys
 import time
 from pathlib import Path
 
+from .benchmark import DEFORMATIONS, LAYOUTS
 from .errors import InputError
+from .methods import DEFAULT_METHOD, method_names
+from .result import CONFIGURATIONS, RESULT_FORMATS
+
+OUTPUT_SUFFIXES = tuple("." + fmt for fmt in RESULT_FORMATS)
 
 log = logging.getLogger(__name__)
 
@@ -33,7 +38,6 @@ log = logging.getLogger(__name__)
 COMMAND_GROUP = "fem_strain.commands"
 #: subcommands of this package that parse their own flags: name -> "module:function"
 OWN_FLAG_COMMANDS = {"bench": "fem_strain.benchmark.runner:bench_main"}
-OUTPUT_SUFFIXES = (".vtu", ".npz", ".csv")
 
 
 def _parse_options(pairs):
@@ -58,18 +62,6 @@ def _check_output_path(path, suffixes, flag) -> Path:
     if out.is_dir():
         raise InputError(f"{flag}: {str(out)!r} is a folder, not a file name")
     return out
-
-
-def _write_result(result, out: Path, configuration: str = "current"):
-    suffix = out.suffix.lower()
-    if suffix == ".vtu":
-        result.to_vtu(out, configuration=configuration)
-    elif suffix == ".npz":
-        result.to_npz(out)
-    elif suffix == ".csv":
-        result.to_csv(out)
-    else:
-        raise InputError(f"--out must end in one of {', '.join(OUTPUT_SUFFIXES)}, got {out.name!r}")
 
 
 def _print_summary(result, file=None):
@@ -230,7 +222,7 @@ def cmd_analyze(args) -> int:
     for w in result.warnings:
         print(f"warning: {w}", file=sys.stderr)
     if out is not None:
-        _write_result(result, out, args.configuration)
+        result.write(out, configuration=args.configuration)
         print(f"wrote {out.resolve()} ({args.configuration} configuration)")
     if png is not None:
         from .plot import plot_fields
@@ -280,12 +272,13 @@ def build_parser() -> argparse.ArgumentParser:
                        "gradient, compute the strain and print the error against the exact solution.")
     d.add_argument("--out", default="fem_strain_demo", help="output folder (default: %(default)s)")
     d.add_argument("--n", type=int, default=20000, help="number of particles (default: %(default)s)")
-    d.add_argument("--layout", default="packing", choices=("packing", "jittered", "sandbox"),
+    d.add_argument("--layout", default="packing", choices=tuple(LAYOUTS),
                    help="particle layout (default: %(default)s, an irregular polydisperse disk packing)")
     d.add_argument("--deformation", default="nonlinear",
-                   choices=("nonlinear", "shear_band", "affine", "rotation30", "rotation90", "rotation180"),
+                   choices=tuple(DEFORMATIONS),
                    help="manufactured deformation (default: %(default)s)")
-    d.add_argument("--method", default="fem", choices=("fem", "fd", "lsq"), help="strain method (default: %(default)s)")
+    d.add_argument("--method", default=DEFAULT_METHOD, choices=method_names(),
+                   help="strain method (default: %(default)s)")
     d.add_argument("--seed", type=int, default=0, help="random seed of the layout (default: %(default)s)")
     d.set_defaults(func=cmd_demo)
 
@@ -294,7 +287,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "formats'), pair particles by id and compute the strain of CUR relative to REF.")
     a.add_argument("reference", metavar="REF", help="reference snapshot file")
     a.add_argument("current", metavar="CUR", help="current (deformed) snapshot file")
-    a.add_argument("--method", default="fem", help="fem (default), fd or lsq")
+    a.add_argument("--method", default=DEFAULT_METHOD,
+                   help=f"{', '.join(method_names())} (default: %(default)s; see 'fem-strain methods')")
     a.add_argument("--fields", default=None,
                    help="comma-separated fields (default: F,E,E11,E22,E12,J,distortion,shear_max,rotation); "
                    "see 'fem-strain methods'")
@@ -315,7 +309,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "magnitudes)")
     a.add_argument("--percentile", type=float, default=None,
                    help="automatic colour limits of --plot: the (100-P)th and Pth percentiles (default 99)")
-    a.add_argument("--configuration", default="current", choices=("current", "reference"),
+    a.add_argument("--configuration", default=CONFIGURATIONS[0], choices=CONFIGURATIONS,
                    help="positions of the map and of the VTU points: current (deformed, default) or reference")
     a.add_argument("--format", default=None, help="input format if the extension does not tell (see 'formats')")
     a.add_argument("--frame", type=int, default=0, help="frame of CUR in a multi-frame dump (default 0; -1 = last)")

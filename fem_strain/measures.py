@@ -25,6 +25,7 @@ import numba
 import numpy as np
 
 from .errors import InputError, did_you_mean
+from .methods import DEFAULT_METHOD
 from .numba_config import PARALLEL_OPTS
 
 
@@ -264,7 +265,7 @@ def field_info(name: str) -> Field:
                      f"valid fields: {', '.join(public_fields())}")
 
 
-def resolve_fields(fields: Iterable[str] | str | None, method: str = "fem") -> tuple[str, ...]:
+def resolve_fields(fields: Iterable[str] | str | None, method: str = DEFAULT_METHOD) -> tuple[str, ...]:
     """Validate a field request; ``None`` means :data:`DEFAULT_FIELDS`.
 
     Accepts a comma-separated string too (CLI, HTTP). Order is kept, duplicates dropped.

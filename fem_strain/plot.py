@@ -36,6 +36,7 @@ import numpy as np
 
 from ._atomic import atomic_path
 from .errors import InputError, did_you_mean
+from .result import check_configuration
 
 __all__ = ["ColorScale", "color_scale", "check_scale_options", "common_extent", "draw_field", "render_frame", "plot_field",
            "plot_fields", "png_bytes"]
@@ -47,7 +48,6 @@ _SEQUENTIAL = {"distortion": "viridis", "shear_max": "magma", "von_mises": "magm
 _NATURAL_MAX = {"distortion": 0.0}
 _NATURAL_MIN = {"shear_max": 0.0, "von_mises": 0.0, "d2min": 0.0}
 _DIVERGING = "RdBu_r"
-_CONFIGURATIONS = ("current", "reference")
 
 
 @dataclass(frozen=True)
@@ -234,8 +234,7 @@ def common_extent(results, configuration: str = "current", margin: float = 0.02)
 
 
 def _check_configuration(configuration):
-    if configuration not in _CONFIGURATIONS:
-        raise InputError(f"configuration must be 'current' or 'reference', got {configuration!r}")
+    check_configuration(configuration)
 
 
 def _positions(result, configuration):

@@ -23,7 +23,19 @@ import numpy as np
 
 from ._atomic import atomic_open, atomic_path
 from .errors import InputError
-from .measures import FIELDS, METHOD_FIELDS, evaluate
+from .measures import FIELDS, evaluate, field_info, public_fields
+
+#: the positions a VTU file or a map is drawn on: deformed (the default) or reference
+CONFIGURATIONS = ("current", "reference")
+#: the result writers (StrainResult.write / to_bytes, the CLI's --out, the service's output=): format -> media type
+RESULT_FORMATS = {"vtu": "application/x-vtu+xml", "npz": "application/x-npz", "csv": "text/csv"}
+
+
+def check_configuration(configuration) -> str:
+    """``configuration`` if it is one of :data:`CONFIGURATIONS`, else InputError."""
+    if configuration not in CONFIGURATIONS:
+        raise InputError(f"configuration must be 'current' or 'reference', got {configuration!r}")
+    return configuration
 
 __all__ = ["StrainResult", "TriMesh", "LazyFields", "paired_attributes", "ATTRIBUTE_PREFIX"]
 
@@ -43,9 +55,8 @@ _BASE_PREFIXES = ("flag_", "element_", "grid_")
 def _reserved_output_names() -> frozenset:
     """Every name a writer may use for its own arrays: base names, all fields and tensor components."""
     names = set(_BASE_NAMES)
-    for name, f in list(FIELDS.items()) + list(METHOD_FIELDS.items()):
-        if name.startswith("_"):
-            continue
+    for name in public_fields():
+        f = field_info(name)
         names.add(name)
         if f.kind == "tensor":
             names.update(f"{name}_{i}{j}" for i in (1, 2) for j in (1, 2))
@@ -315,11 +326,10 @@ class StrainResult(Mapping):
             return {}
         out = {}
         for name in self.fields:
-            if name in FIELDS or name in METHOD_FIELDS:
-                try:
-                    out[name] = self.element[name]
-                except KeyError:
-                    continue
+            try:  # the element values of H's fields (a method's own per-particle fields have none)
+                out[name] = self.element[name]
+            except KeyError:
+                continue
         for name, f in self.element_flags.items():
             out[f"flag_{name}"] = f.astype(np.int8)
         return out
@@ -361,8 +371,7 @@ class StrainResult(Mapping):
         """
         import meshio
 
-        if configuration not in ("current", "reference"):
-            raise InputError(f"configuration must be 'current' or 'reference', got {configuration!r}")
+        check_configuration(configuration)
         base = self.current_positions if configuration == "current" else self.reference_positions
         n = self.n_particles
         points = np.zeros((n, 3))
@@ -443,6 +452,19 @@ class StrainResult(Mapping):
             _write_csv(fh, names, arrays)
         return path
 
+    def write(self, path, *, configuration: str = "current"):
+        """Write to ``path`` in the format its extension names (one of :data:`RESULT_FORMATS`);
+        ``configuration`` places the points of a VTU file (see :meth:`to_vtu`)."""
+        from pathlib import Path
+
+        fmt = Path(path).suffix.lower().lstrip(".")
+        if fmt not in RESULT_FORMATS:
+            raise InputError(f"cannot write a result as {Path(path).name!r}: the name must end in one of "
+                             f"{', '.join('.' + f for f in RESULT_FORMATS)}")
+        if fmt == "vtu":
+            return self.to_vtu(path, configuration=configuration)
+        return getattr(self, f"to_{fmt}")(path)
+
     def to_bytes(self, fmt: str) -> bytes:
         """The bytes of :meth:`to_npz` / :meth:`to_vtu` / :meth:`to_csv` (for HTTP responses)."""
         if fmt == "npz":
@@ -461,7 +483,7 @@ class StrainResult(Mapping):
                 p = Path(d) / "result.vtu"
                 self.to_vtu(p)
                 return p.read_bytes()
-        raise InputError(f"unknown output format {fmt!r}; valid: npz, vtu, csv")
+        raise InputError(f"unknown output format {fmt!r}; valid: {', '.join(RESULT_FORMATS)}")
 
 
 def _write_csv(fh, names, arrays):

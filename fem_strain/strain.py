@@ -20,8 +20,8 @@ import warnings as _warnings
 import numpy as np
 
 from .errors import InputError
-from .measures import FIELDS, METHOD_FIELDS, evaluate, resolve_fields
-from .methods import get_method, validate_options
+from .measures import evaluate, resolve_fields
+from .methods import DEFAULT_METHOD, get_method, validate_options
 from .result import LazyFields, StrainResult, TriMesh, paired_attributes
 
 __all__ = ["compute_strain", "StrainWarning"]
@@ -78,7 +78,7 @@ def _flag_inverted_particles(out, invalid):
                             "kept, see flags['inverted']")
 
 
-def compute_strain(reference, current, method: str = "fem", fields=None, *, common_only: bool = False,
+def compute_strain(reference, current, method: str = DEFAULT_METHOD, fields=None, *, common_only: bool = False,
                    warn: bool = True, **options) -> StrainResult:
     """Finite strain of ``current`` relative to ``reference``.
 
@@ -142,11 +142,8 @@ def compute_strain(reference, current, method: str = "fem", fields=None, *, comm
         invalid |= out.flags[name]
     if "inverted" not in out.flags:
         _flag_inverted_particles(out, invalid)
-    h_fields = tuple(f for f in fields if f in FIELDS)
-    values = evaluate(out.H, h_fields)
-    for f in fields:
-        if f in METHOD_FIELDS:
-            values[f] = out.extra[f]
+    # the fields of H and the method's own (out.extra: d2min...) in one call
+    values = evaluate(out.H, fields, extra=out.extra)
     if invalid.any():
         for name, arr in values.items():
             if arr is out.H or name == "H":

@@ -39,18 +39,19 @@ __all__ = ["Settings", "ENV"]
 
 MIB = 1024 * 1024
 
-#: environment variable -> (settings attribute, parser, default as text)
+#: environment variable -> (settings attribute, parser); an unset variable leaves the
+#: dataclass default of :class:`Settings` (the one place the defaults are written)
 ENV = {
-    "FEM_STRAIN_MAX_UPLOAD_MB": ("max_upload_bytes", lambda s: int(float(s) * MIB), "256"),
-    "FEM_STRAIN_MAX_PARTICLES": ("max_particles", int, "1000000"),
-    "FEM_STRAIN_MAX_JOBS": ("max_jobs", int, "2"),
-    "FEM_STRAIN_RETRY_AFTER_S": ("retry_after_s", int, "5"),
-    "FEM_STRAIN_UPLOAD_TIMEOUT_S": ("upload_timeout_s", float, "300"),
-    "FEM_STRAIN_MAX_JOB_MB": ("max_job_bytes", lambda s: int(float(s) * MIB), None),
-    "FEM_STRAIN_MAX_JOB_S": ("max_job_s", float, "120"),
-    "FEM_STRAIN_MAX_UPLOADS": ("max_uploads", int, None),
-    "FEM_STRAIN_UPLOAD_IDLE_S": ("upload_idle_s", float, "30"),
-    "FEM_STRAIN_UPLOAD_MIN_KBS": ("upload_min_bytes_per_s", lambda s: int(float(s) * 1024), "32"),
+    "FEM_STRAIN_MAX_UPLOAD_MB": ("max_upload_bytes", lambda s: int(float(s) * MIB)),
+    "FEM_STRAIN_MAX_PARTICLES": ("max_particles", int),
+    "FEM_STRAIN_MAX_JOBS": ("max_jobs", int),
+    "FEM_STRAIN_RETRY_AFTER_S": ("retry_after_s", int),
+    "FEM_STRAIN_UPLOAD_TIMEOUT_S": ("upload_timeout_s", float),
+    "FEM_STRAIN_MAX_JOB_MB": ("max_job_bytes", lambda s: int(float(s) * MIB)),
+    "FEM_STRAIN_MAX_JOB_S": ("max_job_s", float),
+    "FEM_STRAIN_MAX_UPLOADS": ("max_uploads", int),
+    "FEM_STRAIN_UPLOAD_IDLE_S": ("upload_idle_s", float),
+    "FEM_STRAIN_UPLOAD_MIN_KBS": ("upload_min_bytes_per_s", lambda s: int(float(s) * 1024)),
 }
 
 #: compressed input may expand to this multiple of the upload limit (and never beyond the job budget)
@@ -119,9 +120,9 @@ class Settings:
         """Settings from ``environ`` (default ``os.environ``); ValueError names a bad variable."""
         environ = os.environ if environ is None else environ
         kwargs = {}
-        for var, (attr, parse, default) in ENV.items():
-            raw = environ.get(var, default)
-            if raw is None:  # derived from the others (see the dataclass defaults)
+        for var, (attr, parse) in ENV.items():
+            raw = environ.get(var)
+            if raw is None:  # the dataclass default (max_job_bytes, max_uploads: derived from the others)
                 continue
             try:
                 kwargs[attr] = parse(str(raw).strip())

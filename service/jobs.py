@@ -36,12 +36,8 @@ from .errors import ServiceError, from_library  # noqa: E402
 __all__ = ["Upload", "StrainJob", "JobControl", "JobStopped", "run_strain", "run_plot", "OUTPUT_TYPES"]
 
 #: output name -> (media type, file suffix)
-OUTPUT_TYPES = {
-    "json": ("application/json", ".json"),
-    "npz": ("application/x-npz", ".npz"),
-    "vtu": ("application/x-vtu+xml", ".vtu"),
-    "csv": ("text/csv", ".csv"),
-}
+OUTPUT_TYPES = {"json": ("application/json", ".json"),
+                **{fmt: (media, "." + fmt) for fmt, media in fem_strain.RESULT_FORMATS.items()}}
 PLOT_TYPES = {"png": ("image/png", ".png"), "json": ("application/json", ".json")}
 
 _numba_lock = threading.Lock()

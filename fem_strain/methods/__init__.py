@@ -27,7 +27,10 @@ import numpy as np
 from ..errors import InputError
 
 __all__ = ["Option", "MethodOutput", "get_method", "method_names", "validate_options", "describe_methods",
-           "MAX_INT_OPTION"]
+           "MAX_INT_OPTION", "DEFAULT_METHOD"]
+
+#: the method of every entry point (compute_strain, the CLI, the service) when none is given
+DEFAULT_METHOD = "fem"
 
 #: Largest magnitude of an integer option (counts: neighbours, grid nodes per axis). Far above any useful
 #: value, far below int64, so that no kernel ever sees a number it cannot type (numba TypingError).

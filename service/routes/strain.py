@@ -25,7 +25,7 @@ from starlette.formparsers import MultiPartException, MultiPartParser
 from starlette.requests import ClientDisconnect
 
 import fem_strain
-from fem_strain import InputError
+from fem_strain import CONFIGURATIONS, InputError
 
 from ..errors import ServiceError
 from ..jobs import OUTPUT_TYPES, PLOT_TYPES, JobControl, JobStopped, StrainJob, Upload, run_plot, run_strain
@@ -186,7 +186,7 @@ async def _parse(request: Request, reserved: tuple[str, ...], output_choices: di
         fmt = None if fmt is None or str(fmt).strip().lower() in _NONE else str(fmt).strip()
         ref_fmt = _one(form, "reference_format") or fmt
         cur_fmt = _one(form, "current_format") or fmt
-        method = str(_one(form, "method", "fem")).strip() or "fem"
+        method = str(_one(form, "method", fem_strain.DEFAULT_METHOD)).strip() or fem_strain.DEFAULT_METHOD
         fields = _one(form, "fields")
         fields = None if fields is None or str(fields).strip() == "" else str(fields)
         output = _negotiate(request, _one(form, "output"), output_choices, default_output)
@@ -318,7 +318,7 @@ def _form_schema(plot: bool) -> dict:
     props = {
         "reference": {"type": "string", "format": "binary", "description": "reference (undeformed) particle file"},
         "current": {"type": "string", "format": "binary", "description": "current (deformed) particle file"},
-        "method": {"type": "string", "default": "fem", "enum": [m["name"] for m in fem_strain.describe_methods()]},
+        "method": {"type": "string", "default": fem_strain.DEFAULT_METHOD, "enum": [m["name"] for m in fem_strain.describe_methods()]},
         "fields": {"type": "string", "description": "comma list of fields; default "
                    + ",".join(fem_strain.DEFAULT_FIELDS) + " (see GET /v1/methods)"},
         "format": {"type": "string", "description": "input format of both files (default: from the file names)"},
@@ -335,7 +335,7 @@ def _form_schema(plot: bool) -> dict:
     }
     if plot:
         props["field"] = {"type": "string", "default": "E12", "description": "scalar field to draw"}
-        props["configuration"] = {"type": "string", "enum": ["current", "reference"], "default": "current"}
+        props["configuration"] = {"type": "string", "enum": list(CONFIGURATIONS), "default": CONFIGURATIONS[0]}
         props["output"] = {"type": "string", "enum": list(PLOT_TYPES), "description": "default: from Accept, else png"}
     else:
         props["output"] = {"type": "string", "enum": list(OUTPUT_TYPES), "description": "default: from Accept, else json"}
@@ -393,8 +393,8 @@ def build_router() -> APIRouter:
         except _ClientGone as e:
             return _client_gone(request, e.when)
         field = str(extra.get("field") or "E12").strip()
-        configuration = str(extra.get("configuration") or "current").strip()
-        if configuration not in ("current", "reference"):
+        configuration = str(extra.get("configuration") or CONFIGURATIONS[0]).strip()
+        if configuration not in CONFIGURATIONS:
             raise ServiceError(422, "invalid_input",
                                f"configuration must be 'current' or 'reference', got {configuration!r}")
         out = await _run_job(request, run_plot, job, state.settings, field, configuration)
