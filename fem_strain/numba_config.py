@@ -45,7 +45,7 @@ NUMBA_OPTS = dict(cache=True, nogil=True)
 #: prange kernels
 PARALLEL_OPTS = dict(NUMBA_OPTS, parallel=True)
 #: helpers inlined into their callers
-INLINE_OPTS = dict(cache=True, inline="always")
+INLINE_OPTS = dict(NUMBA_OPTS, inline="always")
 
 __all__ = ["NUMBA_OPTS", "PARALLEL_OPTS", "INLINE_OPTS", "register_package", "package_source_key"]
 

@@ -28,6 +28,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from .numba_config import INLINE_OPTS, NUMBA_OPTS
+
 __all__ = ["N_TERMS", "wendland_c2", "accumulate", "clear", "factor_nested", "coefficients", "gauge_length"]
 
 #: largest (particles per fit) x (number of fits) a gauge may ask for: about 10 minutes of fitting
@@ -36,10 +38,9 @@ MAX_GAUGE_WORK = 2e10
 #: number of monomials of the fit of degree 1, 2, 3 (index = degree)
 N_TERMS = (1, 3, 6, 10)
 
-_NB = dict(cache=True, nogil=True)
 
 
-@numba.njit(inline="always", **_NB)
+@numba.njit(**INLINE_OPTS)
 def wendland_c2(q):
     """Wendland's C2 kernel (compact support q < 1), w(0) = 1."""
     if q >= 1.0:
@@ -49,7 +50,7 @@ def wendland_c2(q):
     return a2 * a2 * (4.0 * q + 1.0)
 
 
-@numba.njit(inline="always", **_NB)
+@numba.njit(**INLINE_OPTS)
 def clear(G, r, su, k):
     for a in range(k):
         for b in range(k):
@@ -60,7 +61,7 @@ def clear(G, r, su, k):
     su[1] = 0.0
 
 
-@numba.njit(inline="always", **_NB)
+@numba.njit(**INLINE_OPTS)
 def accumulate(G, r, su, p, k, dx, dy, w, u0, u1):
     """Add one point (scaled offsets dx, dy, weight w, values u0, u1) to the upper triangle of G (k x k) and r."""
     p[0] = 1.0
@@ -85,7 +86,7 @@ def accumulate(G, r, su, p, k, dx, dy, w, u0, u1):
     su[1] += w * u1 * u1
 
 
-@numba.njit(fastmath={"contract"}, **_NB)
+@numba.njit(fastmath={"contract"}, **NUMBA_OPTS)
 def factor_nested(G, r, su, k, L, y, res, tol):
     """Cholesky of the upper-triangle-filled G (k x k) in L, forward solve y = L^-1 r (k x 2).
 
@@ -134,7 +135,7 @@ def factor_nested(G, r, su, k, L, y, res, tol):
     return ok
 
 
-@numba.njit(**_NB)
+@numba.njit(**NUMBA_OPTS)
 def coefficients(L, y, kd, coef):
     """Back substitution L^T coef = y for the leading kd terms (coef kd x 2, overwritten)."""
     for c in range(2):
@@ -177,7 +178,7 @@ def gauge_length(X, smoothing_length, smoothing_factor, method):
     return length
 
 
-@numba.njit(fastmath={"contract", "reassoc"}, **_NB)
+@numba.njit(fastmath={"contract", "reassoc"}, **NUMBA_OPTS)
 def cubic_moments(X, U, i, patch, n_patch, inv_h, G, r, su):
     """Unit-weight normal equations of the cubic fit over patch[:n_patch] around point i (G full 10 x 10, r 10 x 2).
 

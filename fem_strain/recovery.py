@@ -79,16 +79,16 @@ import numba
 import numpy as np
 
 from .polyfit import N_TERMS, accumulate, clear, coefficients, cubic_moments, factor_nested, wendland_c2
+from .numba_config import INLINE_OPTS, NUMBA_OPTS, PARALLEL_OPTS
 
 __all__ = ["RECOVERIES", "recover", "area_average", "l2_projection", "patch_recovery", "adaptive_recovery", "gauge_recovery"]
 
 RECOVERIES = ("adaptive", "ppr", "average", "l2")
 
-_NB = dict(cache=True, nogil=True)
 _MAX_PATCH = 96
 
 
-@numba.njit(parallel=True, **_NB)
+@numba.njit(**PARALLEL_OPTS)
 def _area_average(He, area, indptr, node_tris):
     n = indptr.shape[0] - 1
     out = np.full((n, 2, 2), np.nan)
@@ -156,7 +156,7 @@ def l2_projection(mesh, He, *, rtol: float = 1e-10):
     return out.reshape(n, 2, 2)
 
 
-@numba.njit(**_NB)
+@numba.njit(**NUMBA_OPTS)
 def _cholesky_solve(G, r, k, L, y):
     """Solve G a = r (r is (6, 2)) for the leading k x k block in place; False if not SPD enough.
 
@@ -192,7 +192,7 @@ def _cholesky_solve(G, r, k, L, y):
     return True
 
 
-@numba.njit(parallel=True, **_NB)
+@numba.njit(**PARALLEL_OPTS)
 def _fans(tri, indptr, node_tris):
     """For each (node, incident triangle) of the CSR: the next and previous vertex (CCW)."""
     n = indptr.shape[0] - 1
@@ -216,7 +216,7 @@ def _fans(tri, indptr, node_tris):
     return nxt, prv
 
 
-@numba.njit(**_NB)
+@numba.njit(**NUMBA_OPTS)
 def _extra_prev(p, lo, hi, nxt, prv):
     """True if prv[p] is not among nxt[lo:hi] (a boundary neighbour)."""
     v = prv[p]
@@ -226,7 +226,7 @@ def _extra_prev(p, lo, hi, nxt, prv):
     return True
 
 
-@numba.njit(parallel=True, **_NB)
+@numba.njit(**PARALLEL_OPTS)
 def node_neighbours(tri, indptr, node_tris):
     """CSR of the distinct mesh neighbours of each node: (nb_ptr (N+1,), nb_idx).
 
@@ -262,7 +262,7 @@ def node_neighbours(tri, indptr, node_tris):
     return ptr, idx
 
 
-@numba.njit(**_NB)
+@numba.njit(**NUMBA_OPTS)
 def _grow_patch(i, nb_ptr, nb_idx, min_rings, max_rings, min_patch, stamp, patch):
     """Node i and its mesh rings: at least ``min_rings``, more (up to ``max_rings``) while fewer than ``min_patch`` nodes.
 
@@ -290,7 +290,7 @@ def _grow_patch(i, nb_ptr, nb_idx, min_rings, max_rings, min_patch, stamp, patch
     return n_patch
 
 
-@numba.njit(inline="always", **_NB)
+@numba.njit(**INLINE_OPTS)
 def _node_average(i, indptr, node_tris, He, area, out):
     """Area average of the element gradients around node i, written to out[i]."""
     w = 0.0
@@ -309,7 +309,7 @@ def _node_average(i, indptr, node_tris, He, area, out):
     out[i, 1, 1] = h11 / w
 
 
-@numba.njit(**_NB)
+@numba.njit(**NUMBA_OPTS)
 def _fit_node(i, X, U, nb_ptr, nb_idx, min_patch, stamp, patch, G, r, r6, L, y):
     """Quadratic (else linear) LS fit of U over node i's patch; returns (h00, h01, h10, h11, level)."""
     # stamp[j] == i marks j as already in node i's patch (no clearing between nodes)
@@ -423,7 +423,7 @@ def _fit_node(i, X, U, nb_ptr, nb_idx, min_patch, stamp, patch, G, r, r6, L, y):
     return 0.0, 0.0, 0.0, 0.0, 2
 
 
-@numba.njit(parallel=True, **_NB)
+@numba.njit(**PARALLEL_OPTS)
 def _ppr(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, min_patch, n_chunks):
     n = X.shape[0]
     out = np.full((n, 2, 2), np.nan)
@@ -504,7 +504,7 @@ _GAUGE_TOL = 1e-7
 _FIT_TOL = 1e-10
 
 
-@numba.njit(parallel=True, **_NB)
+@numba.njit(**PARALLEL_OPTS)
 def _adaptive(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, min_patch, threshold, n_chunks):
     n = X.shape[0]
     out = np.full((n, 2, 2), np.nan)
@@ -582,7 +582,7 @@ def adaptive_recovery(mesh, U, He, *, threshold: float = ADAPTIVE_THRESHOLD, min
                      min_patch, float(threshold), n_chunks)
 
 
-@numba.njit(parallel=True, **_NB)
+@numba.njit(**PARALLEL_OPTS)
 def _gauge(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, length, degree, n_chunks):
     n = X.shape[0]
     out = np.full((n, 2, 2), np.nan)

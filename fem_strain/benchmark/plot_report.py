@@ -26,7 +26,7 @@ def plot_report(records, path, *, deformation=None, layout=None, fields=None, dp
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
-    from .runner import DEFAULT_LABEL, FIELDS, pareto_front
+    from .report import DEFAULT_LABEL, FIELDS, pareto_front
 
     if not records:
         raise ValueError("no benchmark records to plot")

@@ -75,6 +75,7 @@ from ..errors import InputError
 from . import MethodOutput, Option, at_least, positive
 from ..polyfit import accumulate, clear, coefficients, factor_nested, gauge_length, wendland_c2
 from .lsq import cell_sort, mean_spacing, take_rows
+from ..numba_config import INLINE_OPTS, PARALLEL_OPTS
 
 NAME = "fd"
 DESCRIPTION = "finite differences on a regular reference grid (moving-least-squares or IDW interpolation of particle displacements to the nodes, 2nd-order differences, bilinear back to the particles)"
@@ -148,7 +149,7 @@ def make_grid(X, h=None, shape=None):
     return float(lo[0]), float(lo[1]), float(ext[0]) / (nx - 1), float(ext[1]) / (ny - 1), nx, ny
 
 
-@numba.njit(parallel=True, cache=True, nogil=True)
+@numba.njit(**PARALLEL_OPTS)
 def idw(u, dist, idx, power, hit_tol, mask_dist):
     """Inverse-distance weighting of particle values to nodes.
 
@@ -186,7 +187,7 @@ def idw(u, dist, idx, power, hit_tol, mask_dist):
     return U, masked
 
 
-@numba.njit(parallel=True, cache=True, nogil=True)
+@numba.njit(**PARALLEL_OPTS)
 def idw_cells(P, u, start, ncx, ncy, cell, nx, ny, hx, hy, k, power, hit_tol, mask_dist):
     """Fused k-nearest search + inverse-distance weighting at the nodes of an (ny, nx) grid.
 
@@ -275,7 +276,7 @@ def idw_cells(P, u, start, ncx, ncy, cell, nx, ny, hx, hy, k, power, hit_tol, ma
     return U, masked
 
 
-@numba.njit(parallel=True, cache=True, nogil=True)
+@numba.njit(**PARALLEL_OPTS)
 def mls_cells(P, u, start, ncx, ncy, cell, nx, ny, hx, hy, radius, mask_dist, min_quadratic):
     """Moving-least-squares values of the particle displacements at the nodes of an (ny, nx) grid.
 
@@ -362,7 +363,7 @@ def mls_cells(P, u, start, ncx, ncy, cell, nx, ny, hx, hy, radius, mask_dist, mi
     return U, masked, level
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(**INLINE_OPTS)
 def _diff(f, ok, n, i, c, stride, h):
     """d f / d s at node index c (position i of n along this direction, neighbours at c +- stride).
 
@@ -383,7 +384,7 @@ def _diff(f, ok, n, i, c, stride, h):
     return np.nan, 0
 
 
-@numba.njit(parallel=True, cache=True, nogil=True)
+@numba.njit(**PARALLEL_OPTS)
 def grid_gradient(U0, U1, ok, nx, ny, hx, hy):
     """Displacement gradient at the nodes of an (ny, nx) grid (flattened, x fastest).
 
@@ -417,7 +418,7 @@ def grid_gradient(U0, U1, ok, nx, ny, hx, hy):
     return H, valid, order
 
 
-@numba.njit(parallel=True, cache=True, nogil=True)
+@numba.njit(**PARALLEL_OPTS)
 def grid_to_particles(X, order, Hn, valid, x0, y0, hx, hy, nx, ny):
     """Bilinear interpolation of node H (M, 2, 2) to the points X (N, 2) of the reference grid.
 

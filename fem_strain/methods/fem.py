@@ -24,6 +24,7 @@ from ..mesh import cached_mesh
 from ..recovery import RECOVERIES, recover
 from . import MethodOutput, Option, positive
 from ..polyfit import gauge_length
+from ..numba_config import PARALLEL_OPTS
 
 NAME = "fem"
 DESCRIPTION = "P1 finite elements (scikit-fem) on the filtered Delaunay mesh of the reference particles, with gradient recovery"
@@ -40,7 +41,7 @@ OPTIONS = (
 )
 
 
-@numba.njit(parallel=True, cache=True, nogil=True)
+@numba.njit(**PARALLEL_OPTS)
 def p1_gradients(X, x, tri):
     """P1 displacement gradient per triangle.
 
@@ -93,7 +94,7 @@ def skfem_gradients(mesh, U):
     return H, Je
 
 
-@numba.njit(parallel=True, cache=True, nogil=True)
+@numba.njit(**PARALLEL_OPTS)
 def _node_any(flag_e, indptr, node_tris):
     n = indptr.shape[0] - 1
     out = np.zeros(n, dtype=np.bool_)
