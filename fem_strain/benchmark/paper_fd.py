@@ -26,7 +26,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..methods.fd import make_grid
-from ..methods.lsq import mean_spacing
+from ..spatial import mean_spacing
 
 __all__ = ["paper_fd_gradient", "PAPER_K", "PAPER_POWER"]
 

@@ -79,7 +79,7 @@ def estimate_job(method: str, positions, **options) -> JobEstimate:
     area = max(float(ext[0]), 1e-300) * max(float(ext[1]), 1e-300)
     if method == "fd":
         from .fd import make_grid
-        from .lsq import mean_spacing
+        from ..spatial import mean_spacing
 
         h = opts["grid_spacing"]
         if h is None and opts["grid_shape"] is None:

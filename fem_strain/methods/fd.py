@@ -74,8 +74,8 @@ from scipy.spatial import cKDTree
 from ..errors import InputError
 from . import MethodOutput, Option, at_least, positive
 from ..polyfit import accumulate, clear, coefficients, factor_nested, gauge_length, wendland_c2
-from .lsq import cell_sort, mean_spacing, take_rows
 from ..numba_config import INLINE_OPTS, PARALLEL_OPTS
+from ..spatial import cell_sort, mean_spacing, take_rows
 
 NAME = "fd"
 DESCRIPTION = "finite differences on a regular reference grid (moving-least-squares or IDW interpolation of particle displacements to the nodes, 2nd-order differences, bilinear back to the particles)"

@@ -41,7 +41,8 @@ from scipy.spatial import cKDTree
 
 from ..errors import InputError
 from . import MethodOutput, Option, at_least, positive
-from ..numba_config import INLINE_OPTS, NUMBA_OPTS, PARALLEL_OPTS
+from ..numba_config import INLINE_OPTS, PARALLEL_OPTS
+from ..spatial import cell_sort, mean_spacing
 
 NAME = "lsq"
 DESCRIPTION = "local least-squares fit of F to the neighbours' relative motion (Falk & Langer / OVITO atomic strain), with D2min"
@@ -53,60 +54,6 @@ OPTIONS = (
     Option("min_neighbours", 3, int, "flag particles with fewer neighbours than this", check=at_least(2)),
     Option("rcond", 1e-6, float, "flag a neighbourhood as collinear when lambda_min(V) < rcond * lambda_max(V)", check=lambda v: None if 0 < v < 1 else "must be in (0, 1)"),
 )
-
-
-def mean_spacing(X: np.ndarray, lo=None, hi=None) -> float:
-    """Mean particle spacing ``sqrt(A / N)`` (m) of the cloud ``X`` (N, 2).
-
-    ``A`` is the bounding-box area, with the smaller extent floored at
-    ``Lmax / N`` so that a (nearly) collinear cloud gets its 1D spacing
-    ``Lmax / N`` instead of zero. Shared by the FD and LSQ defaults.
-    """
-    n = X.shape[0]
-    ext = (X.max(axis=0) if hi is None else hi) - (X.min(axis=0) if lo is None else lo)
-    lmax = float(ext.max())
-    if not lmax > 0.0:
-        raise InputError("all reference positions coincide; the particle spacing is zero")
-    lmin = max(float(ext.min()), lmax / n)
-    return float(np.sqrt(lmax * lmin / n))
-
-
-@numba.njit(**PARALLEL_OPTS)
-def take_rows(A, order):
-    """A[order] for A (N, 2) float64, as a parallel gather."""
-    out = np.empty((order.shape[0], 2))
-    for p in numba.prange(order.shape[0]):
-        q = order[p]
-        out[p, 0] = A[q, 0]
-        out[p, 1] = A[q, 1]
-    return out
-
-
-@numba.njit(**NUMBA_OPTS)
-def cell_sort(P, cell, ncx, ncy):
-    """Counting sort of points P (N, 2) (coordinates >= 0) into square cells of size ``cell``.
-
-    Returns order (N,) (sorted -> original) and the cell starts (ncx * ncy + 1,)
-    in the sorted order.
-    """
-    n = P.shape[0]
-    cid = np.empty(n, dtype=np.int64)
-    count = np.zeros(ncx * ncy + 1, dtype=np.int64)
-    for p in range(n):
-        cx = min(int(P[p, 0] / cell), ncx - 1)
-        cy = min(int(P[p, 1] / cell), ncy - 1)
-        c = cy * ncx + cx
-        cid[p] = c
-        count[c + 1] += 1
-    for c in range(ncx * ncy):
-        count[c + 1] += count[c]
-    fill = count[:-1].copy()
-    order = np.empty(n, dtype=np.int64)
-    for p in range(n):
-        c = cid[p]
-        order[fill[c]] = p
-        fill[c] += 1
-    return order, count
 
 
 @numba.njit(**PARALLEL_OPTS)

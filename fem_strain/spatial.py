@@ -1,0 +1,65 @@
+"""Spatial helpers shared by the strain methods (FD, LSQ) and the benchmarks: the mean particle spacing,
+a counting sort of points into square cells, and a parallel row gather."""
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from .errors import InputError
+from .numba_config import NUMBA_OPTS, PARALLEL_OPTS
+
+__all__ = ["mean_spacing", "cell_sort", "take_rows"]
+
+
+def mean_spacing(X: np.ndarray, lo=None, hi=None) -> float:
+    """Mean particle spacing ``sqrt(A / N)`` (m) of the cloud ``X`` (N, 2).
+
+    ``A`` is the bounding-box area, with the smaller extent floored at
+    ``Lmax / N`` so that a (nearly) collinear cloud gets its 1D spacing
+    ``Lmax / N`` instead of zero. Shared by the FD and LSQ defaults.
+    """
+    n = X.shape[0]
+    ext = (X.max(axis=0) if hi is None else hi) - (X.min(axis=0) if lo is None else lo)
+    lmax = float(ext.max())
+    if not lmax > 0.0:
+        raise InputError("all reference positions coincide; the particle spacing is zero")
+    lmin = max(float(ext.min()), lmax / n)
+    return float(np.sqrt(lmax * lmin / n))
+
+
+@numba.njit(**PARALLEL_OPTS)
+def take_rows(A, order):
+    """A[order] for A (N, 2) float64, as a parallel gather."""
+    out = np.empty((order.shape[0], 2))
+    for p in numba.prange(order.shape[0]):
+        q = order[p]
+        out[p, 0] = A[q, 0]
+        out[p, 1] = A[q, 1]
+    return out
+
+
+@numba.njit(**NUMBA_OPTS)
+def cell_sort(P, cell, ncx, ncy):
+    """Counting sort of points P (N, 2) (coordinates >= 0) into square cells of size ``cell``.
+
+    Returns order (N,) (sorted -> original) and the cell starts (ncx * ncy + 1,)
+    in the sorted order.
+    """
+    n = P.shape[0]
+    cid = np.empty(n, dtype=np.int64)
+    count = np.zeros(ncx * ncy + 1, dtype=np.int64)
+    for p in range(n):
+        cx = min(int(P[p, 0] / cell), ncx - 1)
+        cy = min(int(P[p, 1] / cell), ncy - 1)
+        c = cy * ncx + cx
+        cid[p] = c
+        count[c + 1] += 1
+    for c in range(ncx * ncy):
+        count[c + 1] += count[c]
+    fill = count[:-1].copy()
+    order = np.empty(n, dtype=np.int64)
+    for p in range(n):
+        c = cid[p]
+        order[fill[c]] = p
+        fill[c] += 1
+    return order, count
