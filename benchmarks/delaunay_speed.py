@@ -24,8 +24,8 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from fem_strain import atomic_open  # noqa: E402
-from fem_strain.delaunay import delaunay  # noqa: E402
+from fem_strain import atomic_open
+from fem_strain.delaunay import delaunay
 
 
 def layout(name: str, n: int, rng: np.random.Generator) -> np.ndarray:

@@ -46,9 +46,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-import fem_strain  # noqa: E402
-from fem_strain.benchmark import get_deformation, make_layout  # noqa: E402
-from service.launch import running_server, warm_up  # noqa: E402
+import fem_strain
+from fem_strain.benchmark import get_deformation, make_layout
+from service.launch import running_server, warm_up
 
 HOST = "127.0.0.1"  # loopback only
 MIB = 1 << 20

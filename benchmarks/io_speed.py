@@ -28,9 +28,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fem_strain.io import read_snapshot, write_snapshot  # noqa: E402
-from fem_strain.io import lammps_dump  # noqa: E402
-from fem_strain.snapshot import Snapshot, pair_snapshots  # noqa: E402
+from fem_strain.io import read_snapshot, write_snapshot
+from fem_strain.io import lammps_dump
+from fem_strain.snapshot import Snapshot, pair_snapshots
 
 
 def make_snapshot(n: int, seed: int = 0) -> Snapshot:

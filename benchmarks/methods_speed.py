@@ -80,7 +80,7 @@ def main(argv=None) -> int:
     have_ovito = False
     if not a.no_ovito:
         try:
-            import ovito  # noqa: F401
+            import ovito
 
             have_ovito = True
         except ImportError:

@@ -22,9 +22,9 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from fem_strain import Snapshot, compute_strain  # noqa: E402
-from fem_strain import atomic_open  # noqa: E402
-from fem_strain.benchmark import make_layout  # noqa: E402
+from fem_strain import Snapshot, compute_strain
+from fem_strain import atomic_open
+from fem_strain.benchmark import make_layout
 
 F = np.array([[1.05, 0.1], [0.0, 0.97]])
 

@@ -36,9 +36,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 # same OpenMP policy as the server (service.jobs) for the in-process library baseline
 
-import fem_strain  # noqa: E402
-from fem_strain.benchmark import get_deformation, make_layout  # noqa: E402
-from service.launch import running_server  # noqa: E402
+import fem_strain
+from fem_strain.benchmark import get_deformation, make_layout
+from service.launch import running_server
 
 SUFFIX = {"lammps-dump": ".dump", "npz": ".npz", "csv": ".csv"}
 

@@ -62,6 +62,28 @@ def normal_force(kn, cn, delta, vn):
 
 
 @njit(**INLINE)
+def contact_law(delta, vn, vt, xi, dt, kn, ks, beta, m_eff, mu):
+    """The contact law of a particle pair or a particle and a wall, in one place.
+
+    Linear spring-dashpot normal force (damping ratio ``beta`` of the effective
+    mass ``m_eff``) and the incremental tangential spring-dashpot with the
+    Coulomb cap ``mu * max(Fn, 0)``.  ``delta`` overlap (m), ``vn``/``vt``
+    normal/tangential relative velocity, ``xi`` tangential history.
+    Returns (Fn, max(Fn, 0), Ft, xi_new); Fn > 0 repulsive.
+    """
+    if beta > 0.0:
+        cn = dashpot(beta, m_eff, kn)
+        cs = dashpot(beta, m_eff, ks)
+    else:
+        cn = 0.0
+        cs = 0.0
+    fn = normal_force(kn, cn, delta, vn)
+    fnp = max(fn, 0.0)
+    ft, xi = tangential_force(xi, vt, dt, ks, cs, mu * fnp)
+    return fn, fnp, ft, xi
+
+
+@njit(**INLINE)
 def tangential_force(xi, vt, dt, ks, cs, fmax):
     """Incremental tangential spring + dashpot with a Coulomb cap.
 

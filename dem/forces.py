@@ -23,7 +23,7 @@ import numpy as np
 from numba import njit, prange
 
 from .config import INLINE, NUMBA_OPTS, NUMBA_PAR_OPTS
-from .contact import bond_force, dashpot, rolling_torque, tangential_force
+from .contact import bond_force, contact_law, dashpot, rolling_torque
 
 
 
@@ -74,15 +74,7 @@ def _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
         beta = beta_t[p]
         mj = mass[j]
         meff = mi * mj / (mi + mj)
-        if beta > 0.0:
-            cn = dashpot(beta, meff, kn)
-            cs = dashpot(beta, meff, ks)
-        else:
-            cn = 0.0
-            cs = 0.0
-        fn = kn * delta - cn * vn
-        fnp = max(fn, 0.0)
-        ft, xk = tangential_force(xi[k], vt, dt, ks, cs, mu_t[p] * fnp)
+        fn, fnp, ft, xk = contact_law(delta, vn, vt, xi[k], dt, kn, ks, beta, meff, mu_t[p])
         xi[k] = xk
         fx[k] = -fn * nx - ft * ny
         fy[k] = -fn * ny + ft * nx
@@ -300,12 +292,7 @@ def wall_contacts(i, pos, vel, omega, radius, mass, mat_i, nmat, wp0, wp1, wvel,
         kn = wkn_t[p]
         ks = wks_t[p]
         beta = wbeta_t[p]
-        m = mass[i]
-        cn = dashpot(beta, m, kn) if beta > 0.0 else 0.0
-        cs = dashpot(beta, m, ks) if beta > 0.0 else 0.0
-        fn = kn * delta - cn * vn
-        fnp = max(fn, 0.0)
-        ft, xk = tangential_force(xi_w[i, w], vt, dt, ks, cs, wmu_t[p] * fnp)
+        fn, fnp, ft, xk = contact_law(delta, vn, vt, xi_w[i, w], dt, kn, ks, beta, mass[i], wmu_t[p])
         xi_w[i, w] = xk
         sx += -fn * nx - ft * ny
         sy += -fn * ny + ft * nx

@@ -164,6 +164,22 @@ def reverse_index(pj, n):
     return rev_start, rev_k
 
 
+@njit(**INLINE)
+def _remap_row(i, start, pj, old_of_new, old_start, old_pj, old_xi, old_theta, with_theta, xi, theta):
+    """The history of the new pairs of row ``i`` (shared by the serial and the parallel twin)."""
+    oi = old_of_new[i]
+    for k in range(start[i], start[i + 1]):
+        oj = old_of_new[pj[k]]
+        a = min(oi, oj)
+        b = max(oi, oj)
+        for kk in range(old_start[a], old_start[a + 1]):
+            if old_pj[kk] == b:
+                xi[k] = old_xi[kk]
+                if with_theta:
+                    theta[k] = old_theta[kk] if oi < oj else -old_theta[kk]
+                break
+
+
 @njit(**NUMBA_OPTS)
 def remap_history(start, pj, old_of_new, old_start, old_pj, old_xi, old_theta, with_theta):
     """History of the new pairs from the old list, matched by pair identity.
@@ -175,52 +191,21 @@ def remap_history(start, pj, old_of_new, old_start, old_pj, old_xi, old_theta, w
     ``theta`` flips sign.  Pairs not found start from zero.
     """
     n = start.shape[0] - 1
-    p = pj.shape[0]
-    xi = np.zeros(p)
-    theta = np.zeros(p if with_theta else 0)
+    xi = np.zeros(pj.shape[0])
+    theta = np.zeros(pj.shape[0] if with_theta else 0)
     for i in range(n):
-        oi = old_of_new[i]
-        for k in range(start[i], start[i + 1]):
-            oj = old_of_new[pj[k]]
-            a = min(oi, oj)
-            b = max(oi, oj)
-            for kk in range(old_start[a], old_start[a + 1]):
-                if old_pj[kk] == b:
-                    xi[k] = old_xi[kk]
-                    if with_theta:
-                        theta[k] = old_theta[kk] if oi < oj else -old_theta[kk]
-                    break
+        _remap_row(i, start, pj, old_of_new, old_start, old_pj, old_xi, old_theta, with_theta, xi, theta)
     return xi, theta
 
 
 @njit(**NUMBA_PAR_OPTS)
 def remap_history_parallel(start, pj, old_of_new, old_start, old_pj, old_xi, old_theta, with_theta):
-    """Parallel twin of ``remap_history`` (each particle writes its own rows).
-
-    History of the new pairs from the old list, matched by pair identity.
-
-    old_of_new (N,): old row of each new row (identity without reordering).
-    old_start/old_pj: the previous list in old rows, whose pairs are (a, b),
-    a < b.  The tangential displacement ``xi`` is invariant under swapping i and
-    j (both the tangent and the relative velocity flip); the rolling rotation
-    ``theta`` flips sign.  Pairs not found start from zero.
-    """
+    """Parallel twin of ``remap_history`` (each particle writes its own rows)."""
     n = start.shape[0] - 1
-    p = pj.shape[0]
-    xi = np.zeros(p)
-    theta = np.zeros(p if with_theta else 0)
+    xi = np.zeros(pj.shape[0])
+    theta = np.zeros(pj.shape[0] if with_theta else 0)
     for i in prange(n):
-        oi = old_of_new[i]
-        for k in range(start[i], start[i + 1]):
-            oj = old_of_new[pj[k]]
-            a = min(oi, oj)
-            b = max(oi, oj)
-            for kk in range(old_start[a], old_start[a + 1]):
-                if old_pj[kk] == b:
-                    xi[k] = old_xi[kk]
-                    if with_theta:
-                        theta[k] = old_theta[kk] if oi < oj else -old_theta[kk]
-                    break
+        _remap_row(i, start, pj, old_of_new, old_start, old_pj, old_xi, old_theta, with_theta, xi, theta)
     return xi, theta
 
 

@@ -108,11 +108,6 @@ def _J(v):
     return _J_kernel(np.ascontiguousarray(v["H"]))
 
 
-def _half_diff(v):
-    E = v["E"]
-    return 0.5 * (E[:, 0, 0] - E[:, 1, 1])
-
-
 def _E_dev(v):
     E = v["E"]
     d = 0.5 * (E[:, 0, 0] - E[:, 1, 1])

@@ -5,7 +5,7 @@ library's readers (under ``ReadLimits`` built from the settings for this request
 check the job's memory budget from the particle count and the options
 (``fem_strain.methods.budget``) before anything big is allocated,
 ``compute_strain``, and encode the response with the library's writers
-(``StrainResult.to_bytes``, ``plot_field``) or :mod:`service.encode` for JSON.
+(``StrainResult.to_bytes``, ``plot.png_bytes``) or :mod:`service.encode` for JSON.
 Between these stages the job looks at its :class:`JobControl`: a client that went
 away or a job past ``FEM_STRAIN_MAX_JOB_S`` stops there and frees its slot. Uploads stay in memory: nothing from a
 request ever becomes a path on disk (the VTU reader's own temporary file is
@@ -22,16 +22,16 @@ from dataclasses import dataclass
 
 # fem_strain sets OMP_WAIT_POLICY=PASSIVE before numba's first parallel launch: spinning OpenMP
 # threads would steal the CPU from the other job and the event loop on a small shared server.
-import fem_strain  # noqa: E402
-import numba  # noqa: E402
-from fem_strain import InputError, ReadError  # noqa: E402
-from fem_strain.io import ReadLimitError  # noqa: E402
-from fem_strain.methods.budget import JobTooLarge, check_job  # noqa: E402
-from fem_strain.measures import field_info  # noqa: E402
+import fem_strain
+import numba
+from fem_strain import InputError, ReadError
+from fem_strain.io import ReadLimitError
+from fem_strain.methods.budget import JobTooLarge, check_job
+from fem_strain.measures import field_info
 
-from .config import Settings  # noqa: E402
-from .encode import finite_or_null, result_json  # noqa: E402
-from .errors import ServiceError, from_library  # noqa: E402
+from .config import Settings
+from .encode import finite_or_null, result_json
+from .errors import ServiceError, from_library
 
 __all__ = ["Upload", "StrainJob", "JobControl", "JobStopped", "run_strain", "run_plot", "OUTPUT_TYPES"]
 
@@ -250,7 +250,7 @@ def run_plot(job: StrainJob, settings: Settings, field: str, configuration: str,
              control: JobControl | None = None) -> tuple[bytes, str, str, int]:
     """A PNG of ``field`` on the deformed (or reference) configuration, or JSON with it base64-encoded
     and the summary statistics of ``job.fields`` (default: the plotted field and the scalar defaults)."""
-    from fem_strain.plot import plot_field
+    from fem_strain.plot import png_bytes
 
     try:
         info = field_info(field)
@@ -266,12 +266,10 @@ def run_plot(job: StrainJob, settings: Settings, field: str, configuration: str,
     result = _compute(job, settings, tuple(names), control)
     if control is not None:
         control.check("drawing the plot")
-    buf = io.BytesIO()
     try:
-        plot_field(result, field, buf, configuration=configuration)
+        png = png_bytes(result, field, configuration=configuration)
     except InputError as e:
         raise from_library(e) from None
-    png = buf.getvalue()
     if job.output == "png":
         return png, "image/png", f"{field}.png", result.n_particles
     doc = {

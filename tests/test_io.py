@@ -405,7 +405,7 @@ def _plain_snapshot(n, seed=0):
 
 def _ovito():
     try:
-        import ovito.io  # noqa: F401
+        import ovito.io
     except Exception:  # pragma: no cover - optional
         pytest.skip("ovito not available")
     import ovito.io
