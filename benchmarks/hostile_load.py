@@ -45,10 +45,11 @@ import httpx
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 
 import fem_strain
 from fem_strain.benchmark import get_deformation, make_layout
-from service.launch import running_server, warm_up
+from service_harness import running_server, warm_up  # tests/service_harness.py
 
 HOST = "127.0.0.1"  # loopback only
 MIB = 1 << 20

@@ -46,7 +46,7 @@ from .config import (
     SKIN_FRACTION,
 )
 from .forces import overlap_count
-from .integrate import advance, check_time_step, critical_time_step
+from .integrate import advance, check_time_step, default_time_step
 from .materials import MaterialTable
 from .state import ParticleState
 from .walls import WallSet
@@ -202,7 +202,7 @@ class Simulation:
         self.parallel = parallel
         self.k_max = self._k_max()
         if dt is None:
-            dt = dt_safety * critical_time_step(state.mass, self.k_max)
+            dt = default_time_step(state.mass, self.k_max, dt_safety)
         self.dt = check_time_step(float(dt), state.mass, self.k_max)
         self.max_speed = (float(max_speed) if max_speed is not None
                           else RUNAWAY_FRACTION * float(state.radius.min()) / self.dt)

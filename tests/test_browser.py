@@ -21,7 +21,7 @@ import pytest
 
 import fem_strain
 from fem_strain.benchmark import get_deformation, make_layout
-from service.launch import running_server, warm_up
+from service_harness import running_server, warm_up
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="chromium not installed (.ci/install-browser.sh)")

@@ -16,7 +16,7 @@ import pytest
 
 import fem_strain
 from fem_strain.benchmark import get_deformation, make_layout
-from service.launch import running_server, warm_up
+from service_harness import running_server, warm_up
 
 A = np.array([[1.1, 0.25], [0.0, 0.9]])
 

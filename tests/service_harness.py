@@ -1,6 +1,7 @@
 """Start the real service (``fem-strain serve``) in a subprocess on a free loopback port.
 
-For the tests, the browser test and the load benchmark: the server runs as a
+A test harness (not part of the installed packages): for the tests, the browser test and the load
+benchmarks (which put ``tests/`` on ``sys.path``): the server runs as a
 user would run it, in its own process, and is always stopped (SIGINT, then
 SIGKILL) when the block ends.
 
