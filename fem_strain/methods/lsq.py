@@ -98,6 +98,35 @@ def _solve(v00, v01, v11, w00, w01, w10, w11, cnt, min_nb, rcond):
             w10 * i00 + w11 * i01, w10 * i01 + w11 * i11, 0)
 
 
+@numba.njit(**INLINE_OPTS)
+def _add_pair(acc, dx, dy, du, dv):
+    """The sums of V = sum D D^T and W = sum d D^T plus one neighbour (D = dx, dy; d = du, dv)."""
+    v00, v01, v11, w00, w01, w10, w11 = acc
+    return (v00 + dx * dx, v01 + dx * dy, v11 + dy * dy,
+            w00 + du * dx, w01 + du * dy, w10 + dv * dx, w11 + dv * dy)
+
+
+@numba.njit(**INLINE_OPTS)
+def _solve_store(acc, cnt, min_nb, rcond, o, H, count, status):
+    """Solve row ``o`` from its sums and store H, the count and the status; returns (h00, h01, h10, h11, status)."""
+    h00, h01, h10, h11, st = _solve(acc[0], acc[1], acc[2], acc[3], acc[4], acc[5], acc[6], cnt, min_nb, rcond)
+    H[o, 0, 0] = h00
+    H[o, 0, 1] = h01
+    H[o, 1, 0] = h10
+    H[o, 1, 1] = h11
+    count[o] = cnt
+    status[o] = st
+    return h00, h01, h10, h11, st
+
+
+@numba.njit(**INLINE_OPTS)
+def _residual2(dx, dy, du, dv, h00, h01, h10, h11):
+    """|d - H D|^2 of one neighbour (the D2min term)."""
+    ex = du - (h00 * dx + h01 * dy)
+    ey = dv - (h10 * dx + h11 * dy)
+    return ex * ex + ey * ey
+
+
 @numba.njit(**PARALLEL_OPTS)
 def lsq_cells(P, U, order, start, ncx, ncy, cell, reach, cutoff, min_nb, rcond, want_d2):
     """Least-squares H per point over neighbours within ``cutoff``, via a cell list.
@@ -122,13 +151,7 @@ def lsq_cells(P, U, order, start, ncx, ncy, cell, reach, cutoff, min_nb, rcond, 
         uy = U[p, 1]
         cx = min(int(px / cell), ncx - 1)
         cy = min(int(py / cell), ncy - 1)
-        v00 = 0.0
-        v01 = 0.0
-        v11 = 0.0
-        w00 = 0.0
-        w01 = 0.0
-        w10 = 0.0
-        w11 = 0.0
+        acc = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         cnt = 0
         for yy in range(max(cy - reach, 0), min(cy + reach, ncy - 1) + 1):
             for xx in range(max(cx - reach, 0), min(cx + reach, ncx - 1) + 1):
@@ -139,24 +162,10 @@ def lsq_cells(P, U, order, start, ncx, ncy, cell, reach, cutoff, min_nb, rcond, 
                     r2 = dx * dx + dy * dy
                     if r2 > rc2 or q == p:  # distance <= cutoff counts, as in OVITO
                         continue
-                    du = U[q, 0] - ux
-                    dv = U[q, 1] - uy
-                    v00 += dx * dx
-                    v01 += dx * dy
-                    v11 += dy * dy
-                    w00 += du * dx
-                    w01 += du * dy
-                    w10 += dv * dx
-                    w11 += dv * dy
+                    acc = _add_pair(acc, dx, dy, U[q, 0] - ux, U[q, 1] - uy)
                     cnt += 1
-        h00, h01, h10, h11, st = _solve(v00, v01, v11, w00, w01, w10, w11, cnt, min_nb, rcond)
         o = order[p]
-        H[o, 0, 0] = h00
-        H[o, 0, 1] = h01
-        H[o, 1, 0] = h10
-        H[o, 1, 1] = h11
-        count[o] = cnt
-        status[o] = st
+        h00, h01, h10, h11, st = _solve_store(acc, cnt, min_nb, rcond, o, H, count, status)
         if want_d2 and st == 0:
             # residual d - F D = (du - H D) with du the relative displacement
             s = 0.0
@@ -168,9 +177,7 @@ def lsq_cells(P, U, order, start, ncx, ncy, cell, reach, cutoff, min_nb, rcond, 
                         dy = P[q, 1] - py
                         if dx * dx + dy * dy > rc2 or q == p:
                             continue
-                        ex = (U[q, 0] - ux) - (h00 * dx + h01 * dy)
-                        ey = (U[q, 1] - uy) - (h10 * dx + h11 * dy)
-                        s += ex * ex + ey * ey
+                        s += _residual2(dx, dy, U[q, 0] - ux, U[q, 1] - uy, h00, h01, h10, h11)
             d2[o] = s
         elif st != 0:
             d2[o] = np.nan
@@ -190,48 +197,23 @@ def lsq_knn(P, U, nbr, min_nb, rcond, want_d2):
     status = np.zeros(n, dtype=np.int8)
     d2 = np.zeros(n)
     for p in numba.prange(n):
-        v00 = 0.0
-        v01 = 0.0
-        v11 = 0.0
-        w00 = 0.0
-        w01 = 0.0
-        w10 = 0.0
-        w11 = 0.0
+        acc = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         cnt = 0
         for b in range(kk):
             q = nbr[p, b]
             if q >= n or q == p:
                 continue
-            dx = P[q, 0] - P[p, 0]
-            dy = P[q, 1] - P[p, 1]
-            du = U[q, 0] - U[p, 0]
-            dv = U[q, 1] - U[p, 1]
-            v00 += dx * dx
-            v01 += dx * dy
-            v11 += dy * dy
-            w00 += du * dx
-            w01 += du * dy
-            w10 += dv * dx
-            w11 += dv * dy
+            acc = _add_pair(acc, P[q, 0] - P[p, 0], P[q, 1] - P[p, 1], U[q, 0] - U[p, 0], U[q, 1] - U[p, 1])
             cnt += 1
-        h00, h01, h10, h11, st = _solve(v00, v01, v11, w00, w01, w10, w11, cnt, min_nb, rcond)
-        H[p, 0, 0] = h00
-        H[p, 0, 1] = h01
-        H[p, 1, 0] = h10
-        H[p, 1, 1] = h11
-        count[p] = cnt
-        status[p] = st
+        h00, h01, h10, h11, st = _solve_store(acc, cnt, min_nb, rcond, p, H, count, status)
         if want_d2 and st == 0:
             s = 0.0
             for b in range(kk):
                 q = nbr[p, b]
                 if q >= n or q == p:
                     continue
-                dx = P[q, 0] - P[p, 0]
-                dy = P[q, 1] - P[p, 1]
-                ex = (U[q, 0] - U[p, 0]) - (h00 * dx + h01 * dy)
-                ey = (U[q, 1] - U[p, 1]) - (h10 * dx + h11 * dy)
-                s += ex * ex + ey * ey
+                s += _residual2(P[q, 0] - P[p, 0], P[q, 1] - P[p, 1], U[q, 0] - U[p, 0], U[q, 1] - U[p, 1],
+                                h00, h01, h10, h11)
             d2[p] = s
         elif st != 0:
             d2[p] = np.nan
