@@ -83,7 +83,15 @@ from .numba_config import INLINE_OPTS, NUMBA_OPTS, PARALLEL_OPTS
 
 __all__ = ["RECOVERIES", "recover", "area_average", "l2_projection", "patch_recovery", "adaptive_recovery", "gauge_recovery"]
 
-RECOVERIES = ("adaptive", "ppr", "average", "l2")
+#: the recoveries of ``fem``'s ``recovery=`` option: name -> description (the first is the default)
+RECOVERY_DESCRIPTIONS = {
+    "adaptive": "cubic patch fit with a smoothness indicator falling back to the area average in under-resolved "
+                "bands",
+    "ppr": "quadratic patch fit, 2nd order",
+    "average": "area-weighted",
+    "l2": "scikit-fem L2 projection",
+}
+RECOVERIES = tuple(RECOVERY_DESCRIPTIONS)
 
 _MAX_PATCH = 96
 
@@ -679,15 +687,27 @@ def recover(name: str, mesh, U, He, *, smoothing_length=None, threshold=ADAPTIVE
         return H, {"recovery": "gauge", "smoothing_length": float(smoothing_length),
                    "gauge_fits": _level_counts(level, {0: "cubic", 1: "quadratic", 2: "linear", 3: "average"}),
                    "gauge_particles_median": float(np.median(used)) if used.size else 0.0}
-    if name == "adaptive":
-        H, level, _ = adaptive_recovery(mesh, U, He, threshold=threshold)
-        return H, {"recovery_levels": _level_counts(level, {0: "cubic", 1: "quadratic", 2: "linear", 3: "average",
-                                                            4: "average_indicator"})}
-    if name == "ppr":
-        H, fb = patch_recovery(mesh, U, He)
-        return H, {"recovery_fallbacks": {"linear": int((fb == 1).sum()), "average": int((fb == 2).sum())}}
-    if name == "average":
-        return area_average(mesh, He), {}
-    if name == "l2":
-        return l2_projection(mesh, He), {}
-    raise ValueError(name)
+    if name not in _RECOVERY_FUNCTIONS:
+        raise ValueError(f"unknown recovery {name!r}; valid: {', '.join(RECOVERIES)}")
+    return _RECOVERY_FUNCTIONS[name](mesh, U, He, threshold)
+
+
+def _adaptive(mesh, U, He, threshold):
+    H, level, _ = adaptive_recovery(mesh, U, He, threshold=threshold)
+    return H, {"recovery_levels": _level_counts(level, {0: "cubic", 1: "quadratic", 2: "linear", 3: "average",
+                                                        4: "average_indicator"})}
+
+
+def _ppr(mesh, U, He, threshold):
+    H, fb = patch_recovery(mesh, U, He)
+    return H, {"recovery_fallbacks": {"linear": int((fb == 1).sum()), "average": int((fb == 2).sum())}}
+
+
+#: name -> f(mesh, U, He, threshold) -> (H_nodes, info); the names are RECOVERIES
+_RECOVERY_FUNCTIONS = {
+    "adaptive": _adaptive,
+    "ppr": _ppr,
+    "average": lambda mesh, U, He, threshold: (area_average(mesh, He), {}),
+    "l2": lambda mesh, U, He, threshold: (l2_projection(mesh, He), {}),
+}
+assert tuple(_RECOVERY_FUNCTIONS) == RECOVERIES

@@ -21,7 +21,7 @@ import numba
 import numpy as np
 
 from ..mesh import cached_mesh
-from ..recovery import RECOVERIES, recover
+from ..recovery import RECOVERIES, RECOVERY_DESCRIPTIONS, recover
 from . import MethodOutput, Option, positive
 from ..polyfit import gauge_length
 from ..numba_config import PARALLEL_OPTS
@@ -30,7 +30,8 @@ NAME = "fem"
 DESCRIPTION = "P1 finite elements (scikit-fem) on the filtered Delaunay mesh of the reference particles, with gradient recovery"
 
 OPTIONS = (
-    Option("recovery", "adaptive", str, "element -> particle recovery of H: adaptive (cubic patch fit with a smoothness indicator falling back to the area average in under-resolved bands), ppr (quadratic patch fit, 2nd order), average (area-weighted), l2 (scikit-fem L2 projection)", choices=RECOVERIES),
+    Option("recovery", RECOVERIES[0], str, "element -> particle recovery of H: "
+           + ", ".join(f"{name} ({text})" for name, text in RECOVERY_DESCRIPTIONS.items()), choices=RECOVERIES),
     Option("smoothing_length", None, float, "gauge length in metres: recover H by a Wendland-weighted quadratic least-squares fit over the mesh-connected particles within this distance (the equivalent of lsq's cutoff); replaces the recovery", check=positive, allow_none=True),
     Option("smoothing_factor", None, float, "gauge length as a multiple of the mean particle spacing sqrt(area / N) (like lsq's cutoff_factor)", check=positive, allow_none=True),
     Option("alpha", 1.5, float, "keep triangles with circumradius <= alpha * local particle spacing", check=positive),
@@ -106,7 +107,7 @@ def _node_any(flag_e, indptr, node_tris):
     return out
 
 
-def compute(X, x, *, radius=None, fields=(), recovery="adaptive", smoothing_length=None, smoothing_factor=None,
+def compute(X, x, *, radius=None, fields=(), recovery=RECOVERIES[0], smoothing_length=None, smoothing_factor=None,
             alpha=1.5, max_edge=None, use_radius=True, gradient="kernel", delaunay="auto") -> MethodOutput:
     """X, x: (N, 2) paired reference/current positions. Returns H per particle (N, 2, 2)."""
     gauge = gauge_length(X, smoothing_length, smoothing_factor, "fem")
