@@ -116,26 +116,33 @@ def snapshot_name(index: int) -> str:
     return f"snapshot_{index:04d}.dump"
 
 
-def write_snapshot_file(path, ids, pos, radius, vel, omega, material, layer,
-                        step: int, time: float, box) -> None:
-    """One LAMMPS text dump (atomic; ``write_snapshot`` of fem_strain writes it).
+def state_snapshot(ids, pos, radius, vel, omega, material, layer, step: int, time: float, box=None):
+    """The particle state as a ``fem_strain.Snapshot``, rows sorted by id: the one conversion, used for the
+    dumps and for the in-memory strain of a run.
 
     ids (N,) int; pos, vel (N, 2) m, m/s; radius (N,) m; omega (N,) rad/s;
     material (N,) -> ``type`` = material + 1 (LAMMPS types start at 1);
-    layer (N,) int; box ((2, 2)) ``[[xlo, xhi], [ylo, yhi]]`` m.
-    Rows are written sorted by id so dumps of one run line up row by row.
+    layer (N,) int; box ((2, 2)) ``[[xlo, xhi], [ylo, yhi]]`` m or None.
     """
-    from fem_strain.io import write_snapshot
-    from fem_strain.snapshot import Snapshot
+    from fem_strain import Snapshot
 
     order = np.argsort(ids, kind="stable")
     vel = np.asarray(vel)[order]
     attrs = {"type": np.asarray(material)[order].astype(np.int64) + 1,
              "vx": vel[:, 0].copy(), "vy": vel[:, 1].copy(),
              "omega": np.asarray(omega)[order], "layer": np.asarray(layer)[order].astype(np.int64)}
-    snap = Snapshot(np.asarray(pos)[order], ids=np.asarray(ids)[order],
-                    radius=np.asarray(radius)[order], attrs=attrs, step=int(step),
-                    time=float(time), box=np.asarray(box, dtype=np.float64))
+    return Snapshot(np.asarray(pos)[order], ids=np.asarray(ids)[order],
+                    radius=np.asarray(radius)[order], attrs=attrs, step=int(step), time=float(time),
+                    box=None if box is None else np.asarray(box, dtype=np.float64))
+
+
+def write_snapshot_file(path, ids, pos, radius, vel, omega, material, layer,
+                        step: int, time: float, box) -> None:
+    """One LAMMPS text dump of :func:`state_snapshot` (atomic; ``write_snapshot`` of fem_strain writes it).
+    Rows are written sorted by id so dumps of one run line up row by row."""
+    from fem_strain import write_snapshot
+
+    snap = state_snapshot(ids, pos, radius, vel, omega, material, layer, step, time, box)
     # write_snapshot writes atomically (temporary file in the folder, then rename)
     write_snapshot(snap, Path(path), format="lammps-dump")
 

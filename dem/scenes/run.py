@@ -75,7 +75,7 @@ from fem_strain.errors import InputError
 
 from .. import analysis
 from ..checkpoint import load_checkpoint, save_checkpoint
-from ..output import snapshot_name, write_broken_bonds, write_json, write_snapshot_file, write_toml
+from ..output import snapshot_name, state_snapshot, write_broken_bonds, write_json, write_snapshot_file, write_toml
 from ..simulation import Simulation
 from .config import load_config
 from .sandbox import auto_wall_speed, build_reference, geometry
@@ -115,12 +115,9 @@ def _broken_xy(sim: Simulation) -> np.ndarray:
 
 
 def _snapshot(sim: Simulation, time0: float):
-    from fem_strain.snapshot import Snapshot
     st = sim.state
-    order = np.argsort(st.ids, kind="stable")
-    return Snapshot(st.pos[order], ids=st.ids[order], radius=st.radius[order],
-                    attrs={"layer": st.attrs["layer"][order]}, step=int(sim.step),
-                    time=float(sim.time - time0))
+    return state_snapshot(st.ids, st.pos, st.radius, st.vel, st.omega, st.material, st.attrs["layer"], sim.step,
+                          sim.time - time0)
 
 
 def _strain_thrusts(sim, reference, wall_x, band):
