@@ -37,6 +37,7 @@ __all__ = [
     "resolve_fields",
     "field_info",
     "describe_fields",
+    "is_h_field",
 ]
 
 
@@ -242,6 +243,12 @@ def public_fields(method: str | None = None) -> list[str]:
     names = [n for n in FIELDS if not n.startswith("_")]
     names += [n for n, f in METHOD_FIELDS.items() if method is None or method in f.methods]
     return names
+
+
+def is_h_field(name: str) -> bool:
+    """True for a public field that is a function of H (evaluated here, on particles, elements or grid
+    nodes); False for a method's own field (``d2min``) or an unknown name. The one place this is decided."""
+    return name in FIELDS and not name.startswith("_")
 
 
 def describe_fields(method: str | None = None) -> list[dict]:

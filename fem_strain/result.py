@@ -23,7 +23,7 @@ import numpy as np
 
 from ._atomic import atomic_open, atomic_path
 from .errors import InputError
-from .measures import FIELDS, evaluate, field_info, public_fields
+from .measures import evaluate, field_info, is_h_field, public_fields
 
 #: the positions a VTU file or a map is drawn on: deformed (the default) or reference
 CONFIGURATIONS = ("current", "reference")
@@ -149,7 +149,7 @@ class LazyFields(Mapping):
         if name not in self._cache:
             if name in self._extra:
                 self._cache[name] = self._extra[name]
-            elif name in FIELDS and not name.startswith("_"):
+            elif is_h_field(name):
                 val = evaluate(self._H, (name,))[name]
                 if self._invalid is not None and self._invalid.any():
                     val = val.copy()

@@ -562,9 +562,9 @@ def compute(X, x, *, radius=None, fields=(), grid_spacing=None, grid_shape=None,
     }
     if grid_fields:
         t0 = time.perf_counter()
-        from ..measures import FIELDS, evaluate
+        from ..measures import evaluate, is_h_field
 
-        names = tuple(f for f in fields if f in FIELDS and f != "H")
+        names = tuple(f for f in fields if is_h_field(f))
         with np.errstate(invalid="ignore"):
             vals = evaluate(Hn, names)
         for name, arr in vals.items():
