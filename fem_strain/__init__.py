@@ -43,6 +43,8 @@ from .methods import DEFAULT_METHOD, describe_methods
 from .result import CONFIGURATIONS, RESULT_FORMATS, StrainResult
 from .snapshot import Snapshot, pair_snapshots
 from .strain import StrainWarning, compute_strain
+from .rate import compute_strain_rate
+from .series import StrainSeries, analyze_series
 
 __version__ = "0.1.0"
 
@@ -58,6 +60,9 @@ __all__ = [
     "format_for",
     "atomic_open",
     "atomic_path",
+    "compute_strain_rate",
+    "analyze_series",
+    "StrainSeries",
     "StrainResult",
     "CONFIGURATIONS",
     "RESULT_FORMATS",
