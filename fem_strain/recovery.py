@@ -692,21 +692,21 @@ def recover(name: str, mesh, U, He, *, smoothing_length=None, threshold=ADAPTIVE
     return _RECOVERY_FUNCTIONS[name](mesh, U, He, threshold)
 
 
-def _adaptive(mesh, U, He, threshold):
+def _recover_adaptive(mesh, U, He, threshold):
     H, level, _ = adaptive_recovery(mesh, U, He, threshold=threshold)
     return H, {"recovery_levels": _level_counts(level, {0: "cubic", 1: "quadratic", 2: "linear", 3: "average",
                                                         4: "average_indicator"})}
 
 
-def _ppr(mesh, U, He, threshold):
+def _recover_ppr(mesh, U, He, threshold):
     H, fb = patch_recovery(mesh, U, He)
     return H, {"recovery_fallbacks": {"linear": int((fb == 1).sum()), "average": int((fb == 2).sum())}}
 
 
 #: name -> f(mesh, U, He, threshold) -> (H_nodes, info); the names are RECOVERIES
 _RECOVERY_FUNCTIONS = {
-    "adaptive": _adaptive,
-    "ppr": _ppr,
+    "adaptive": _recover_adaptive,
+    "ppr": _recover_ppr,
     "average": lambda mesh, U, He, threshold: (area_average(mesh, He), {}),
     "l2": lambda mesh, U, He, threshold: (l2_projection(mesh, He), {}),
 }
