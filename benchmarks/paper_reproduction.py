@@ -155,11 +155,13 @@ def layer_figure(snap_path: Path, png: Path, title: str) -> None:
     colour = np.where(layer % 2 == 0, "#d9b26f", "#b08848").astype(object)
     colour[layer == 4] = "#c0392b"
     colour[np.asarray(s.attrs["type"]) == 2] = "#2e6fb7"
-    fig, ax = plt.subplots(figsize=(14, 2.6), dpi=120)
+    width = float(xy[:, 0].max() + r.max())
+    height = float(xy[:, 1].max() + r.max())
+    fig, ax = plt.subplots(figsize=(14, 0.9 + 12 * height / width), dpi=90)
     ax.add_collection(EllipseCollection(2 * r, 2 * r, 0.0, units="xy", offsets=xy,
                                         offset_transform=ax.transData, facecolors=list(colour), linewidths=0))
-    ax.set_xlim(0, xy[:, 0].max() + r.max())
-    ax.set_ylim(0, xy[:, 1].max() + r.max())
+    ax.set_xlim(0, width)
+    ax.set_ylim(0, height)
     ax.set_aspect("equal")
     ax.set_title(title)
     ax.set_xlabel("x (m)")
@@ -194,7 +196,7 @@ def strain_figures(ref_path: Path, snap_paths: dict, out: Path) -> dict:
             lo = -hi
         scales[f] = (float(lo), float(hi))
     for cm in snap_paths:
-        fig, axes = plt.subplots(3, 2, figsize=(14, 5.5), dpi=110, sharex=True, sharey=True)
+        fig, axes = plt.subplots(3, 2, figsize=(14, 4.2), dpi=100, sharex=True, sharey=True, layout="constrained")
         for a, f in enumerate(fields):
             for b, method in enumerate(("fem", "fd")):
                 xy, vals = res[cm, method]
@@ -203,7 +205,7 @@ def strain_figures(ref_path: Path, snap_paths: dict, out: Path) -> dict:
                                 vmin=scales[f][0], vmax=scales[f][1], rasterized=True)
                 ax.set_aspect("equal")
                 ax.set_title(f"{f}, {method.upper()}, {cm} cm", fontsize=8)
-            fig.colorbar(sc, ax=axes[a, :], shrink=0.8)
+            fig.colorbar(sc, ax=axes[a, :], shrink=0.9, aspect=10)
         fig.savefig(out / f"strain_{cm}cm.png")
         plt.close(fig)
     return scales

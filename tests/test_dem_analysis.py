@@ -194,7 +194,7 @@ def test_persistent_thrusts_need_two_consecutive_snapshots():
     assert not A.persistent([0.1], [], 0.01, 0.005).any()
     # on real layer geometry: the same faulted block in two snapshots, the second
     # shifted toward the foreland by 4 mm, and a new thrust that flickers in
-    p1, layer, L, H = _faulted_block([0.10, 0.20])
+    p1, layer, L, _ = _faulted_block([0.10, 0.20])
     p2, _, _, _ = _faulted_block([0.10 - 0.004, 0.20 - 0.004, 0.26])
     r1 = A.forward_thrusts(p1, R, layer, wall_x=L, layer_thickness=T)
     r2 = A.forward_thrusts(p2, R, layer, wall_x=L, layer_thickness=T)

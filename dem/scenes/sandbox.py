@@ -63,6 +63,12 @@ Normal stiffness ``kn = 2e5 N/m`` per material (pair: springs in series,
 1e5 N/m between two grains; a rigid wall gives the grain's 2e5), ``ks = 0.5
 kn``: the overlap under the 5 cm wedge is ``~ rho g h d / k ~ 7e-6 m``, 0.8 %
 of a diameter, and the time step is ``0.2 sqrt(m_min / k_max) ~ 9.2e-6 s``.
+Measured on the full-size dense reference (seed 1): mean overlap / radius
+5.5e-3 over all contacts, 5.7e-3 under the wedge, 9.2e-3 in its bottom 1 cm;
+the stated criterion (mean under the wedge <= 1e-3 of a radius) needs
+``kn ~ 1.1e6 N/m`` (overlap scales as 1 / kn; ``run.kn_for_overlap_criterion``
+records it for every run), i.e. 2.4x more steps (dt ~ 1 / sqrt(kn)) -- not
+the default yet: see README, "Reproducing An & So (2021)".
 Disks without rolling resistance cannot reach a 36 deg friction angle (2D
 disks roll); the rolling resistance stands for the angularity of sand grains.
 Walls and base: friction tan 19 deg = 0.344 and rolling resistance 0.15
@@ -89,24 +95,25 @@ the beads at their stable angle.  Not calibrated: the peak-to-stable
 softening (a biaxial test would be needed) and the stiffness, which only has
 to keep overlaps small.
 
-Measured (defaults, seed 1, full size: 15,478 disks, 25,858 bonds, solid
-fraction 0.775; ``dem run sandbox --out DIR``)
+Measured (defaults, seed 1, full size, dense packing: 16,964 disks, 35,225
+bonds, bulk solid fraction 0.849, 3.89 contacts per particle;
+``dem run sandbox --out DIR``; persistent thrusts, see dem/scenes/run.py)
 -------------------------------------------------------------------------
-=============  =========  ==========  ==================  ===================
-shortening     slope      wedge       forward thrusts     paper (PFC2D)
-=============  =========  ==========  ==================  ===================
-0 (reference)  9.9 deg    9.5 cm      0
-2 cm           10.8 deg   11.3 cm     0 (a fold, no step)  15 deg, pop-up 8 cm
-6 cm           10.2 deg   17.0 cm     1                    21 deg
-10 cm          12.0 deg   19.4 cm     3, 3.6 cm apart      18 deg, 4, ~3 cm
-=============  =========  ==========  ==================  ===================
+=============  =========  ==========  ====================  ===================
+shortening     slope      wedge       forward thrusts       paper (PFC2D)
+=============  =========  ==========  ====================  ===================
+2 cm           8.6 deg    11.2 cm     0 (1 single-snapshot)  15 deg, pop-up 8 cm
+6 cm           12.5 deg   18.7 cm     2, 2.3 cm apart        21 deg
+10 cm          11.7 deg   16.6 cm     2, 7.8 cm apart        18 deg, 4, ~3 cm
+=============  =========  ==========  ====================  ===================
 
-(wedge = mobile wall minus toe.)  At 10 cm the slope is in the continuum
-codes' range of Buiter et al. (2006, 12-14 deg), below the PFC2D ones
-(20-22 deg), and above the critical taper minimum (5.4 deg); the wedge length
-matches the mass balance (19.5 cm for 13 deg).  Early on the wedge grows by
-folding over a long forelimb rather than by the paper's sharp pop-up.
-Inertial number 1.0e-3 at the start, 0.7e-3 at 10 cm (the wedge thickens).
+(wedge = mobile wall minus toe.)  A raised block 4-9 cm from the wall is
+visible at 2 cm and detected as a pop-up from 3 cm on; at 10 cm there are two
+pop-ups (4.4 and 11.8 cm from the wall) and two back thrusts.  The slope stays
+below the PFC2D one and near the continuum codes' (Buiter et al. 2006,
+12-14 deg); the wall force implies an effective friction of 25-29 deg.  The
+former loose packing (solid fraction 0.775) gave 10.8 / 10.2 / 12.0 deg.
+Details, figures and what is missing: README, "Reproducing An & So (2021)".
 
 Quasi-static shortening
 -----------------------
