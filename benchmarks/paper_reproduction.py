@@ -157,7 +157,7 @@ def layer_figure(snap_path: Path, png: Path, title: str) -> None:
     colour[np.asarray(s.attrs["type"]) == 2] = "#2e6fb7"
     width = float(xy[:, 0].max() + r.max())
     height = float(xy[:, 1].max() + r.max())
-    fig, ax = plt.subplots(figsize=(14, 0.9 + 12 * height / width), dpi=90)
+    fig, ax = plt.subplots(figsize=(12, 0.8 + 10 * height / width), dpi=70)
     ax.add_collection(EllipseCollection(2 * r, 2 * r, 0.0, units="xy", offsets=xy,
                                         offset_transform=ax.transData, facecolors=list(colour), linewidths=0))
     ax.set_xlim(0, width)
