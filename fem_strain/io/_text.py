@@ -109,6 +109,7 @@ class LineReader:
         self._eof = False
         self.lineno = 0  # number of lines consumed so far (= number of the last line read)
         self._pushed = None
+        self._base = 0  # stream offset of self._buf[0], relative to where reading started
         self.max_line = max_line_bytes
         self._run = 0  # bytes of the current (unfinished) line at the end of the data read so far
         self._lines_read = 0  # newlines in all the data read so far (for error line numbers)
@@ -180,10 +181,16 @@ class LineReader:
                 if not line:
                     return None
                 break
+            self._base += self._pos
             self._buf = self._buf[self._pos:] + data
             self._pos = 0
         self.lineno += 1
         return line.rstrip(b"\r")
+
+    def tell(self) -> int:
+        """Bytes consumed since reading started (the offset of the next line)."""
+        pushed = 0 if self._pushed is None else len(self._pushed) + 1
+        return self._base + self._pos - pushed
 
     def pushback(self, line: bytes) -> None:
         """Give back the line just read (one line of look-ahead)."""
@@ -203,6 +210,7 @@ class LineReader:
                 data = self._read_chunk()
                 if not data:
                     break
+                self._base += len(self._buf)
                 self._buf, self._pos = data, 0
             buf, pos = self._buf, self._pos
             i, c = _nth_newline(buf, pos, need)

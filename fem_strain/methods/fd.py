@@ -6,13 +6,37 @@
    along y; ``h = grid_spacing`` (metres) or, by default, the mean particle
    spacing (:func:`mean_spacing`); or ``grid_shape = (nx, ny)``. An extent
    smaller than ``h`` (a strip) is widened symmetrically to ``h``.
-2. The displacement at each node is the inverse-distance-weighted mean
+2. The displacement at each node, by one of two interpolations:
+
+   ``interpolation="mls"`` (default): **moving least squares**. Every
+   particle within the support radius ``R`` of the node (``smoothing_length``
+   in metres, ``smoothing_factor`` in mean spacings, default
+   ``MLS_RADIUS_FACTOR = 3`` mean spacings) enters a least-squares fit of the
+   displacement with the Wendland C2 weight ``(1 - d/R)^4 (1 + 4 d/R)``
+   (:mod:`fem_strain.polyfit`): quadratic where at least
+   ``MLS_MIN_QUADRATIC = 8`` particles are in the support and determine it,
+   else the leading monomials that are determined (linear at least); the
+   node value is the fit's constant term. Where the support holds fewer than
+   8 particles (grid corners and edges, next to holes) it grows to 1.5 R,
+   then 2 R. Only particles enter the fit, so nodes at a free surface or a
+   hole get one-sided fits of the material that is there. Exact for affine
+   maps (to ~1e-11 relative), and the weight is smooth, so the interpolant
+   is C2 and its differences converge: the H error falls as h^2 (measured
+   rate 1.9-2.1 on the smooth benchmark map, ``tests/test_fd.py``), e.g.
+   1e-4 RMS at 16,000 particles, where IDW stays at 0.04.
+
+   ``interpolation="idw"``: the paper's procedure, inverse-distance weighting
    (weights ``d^-power``) of the ``k`` nearest particles (a fused numba
    cell-list search, or ``scipy.spatial.cKDTree.query`` with ``knn="kdtree"``).
    A node closer than ``1e-12 h`` to a particle takes that particle's
-   displacement (no division by zero). A node farther than
-   ``mask_distance`` (default 1.5 mean spacings) from its nearest particle is
-   outside the material and **masked**.
+   displacement (no division by zero). IDW reproduces constants only (not a
+   uniform strain), so its error does not fall with resolution. The paper's
+   exact procedure (4 nearest, central differences, copied edge rows) is in
+   :mod:`fem_strain.benchmark.paper_fd`, as the benchmark's yardstick.
+
+   Either way, a node farther than ``mask_distance`` (default 1.5 mean
+   spacings) from its nearest particle is outside the material and
+   **masked** (MLS also masks a node with fewer than 3 usable particles).
 3. ``H = du/dX`` at each valid node, per direction (x, then y independently):
    second-order central difference ``(f[+1] - f[-1]) / 2h`` when both
    neighbours are valid; otherwise second-order one-sided
@@ -33,6 +57,11 @@ the node is outside the material (IDW masking); ``valid`` (ny, nx) True where
 the node has a gradient; ``u`` (ny, nx, 2) node displacement (m); ``H``
 (ny, nx, 2, 2); and each requested field (``E11`` ... ) on the grid, NaN at
 invalid nodes, evaluated by :mod:`fem_strain.measures`.
+
+``smoothing_length`` is FD's gauge, the equivalent of ``lsq``'s cutoff (a
+radius of the neighbourhood that enters the fit); with Wendland weights the
+effective averaging radius is smaller than a uniform cutoff's (weighted RMS
+radius 0.37 R against 0.71 R).
 """
 from __future__ import annotations
 
@@ -44,10 +73,11 @@ from scipy.spatial import cKDTree
 
 from ..errors import InputError
 from . import MethodOutput, Option, at_least, positive
+from ..polyfit import accumulate, clear, coefficients, factor_nested, gauge_length, wendland_c2
 from .lsq import cell_sort, mean_spacing, take_rows
 
 NAME = "fd"
-DESCRIPTION = "finite differences on a regular reference grid (IDW of particle displacements to the nodes, 2nd-order differences, bilinear back to the particles)"
+DESCRIPTION = "finite differences on a regular reference grid (moving-least-squares or IDW interpolation of particle displacements to the nodes, 2nd-order differences, bilinear back to the particles)"
 
 
 def _shape_check(v):
@@ -59,15 +89,24 @@ def _shape_check(v):
 OPTIONS = (
     Option("grid_spacing", None, float, "grid spacing h in metres (default: the mean particle spacing sqrt(area / N))", check=positive, allow_none=True),
     Option("grid_shape", None, tuple, "number of grid nodes (nx, ny) instead of grid_spacing", check=_shape_check, allow_none=True),
-    Option("k", 8, int, "number of nearest particles in the inverse-distance weighting", check=at_least(3)),
-    Option("power", 2.0, float, "inverse-distance weighting exponent (weights d^-power)", check=positive),
+    Option("interpolation", "mls", str, "particle -> node interpolation of the displacement: mls (moving least squares, quadratic where the neighbourhood supports it; exact for affine maps, converges) or idw (inverse-distance weighting of the k nearest, the paper's procedure; does not converge)", choices=("mls", "idw")),
+    Option("smoothing_length", None, float, "MLS support radius in metres: the gauge over which the displacement is fitted (the equivalent of lsq's cutoff); default 3 mean spacings", check=positive, allow_none=True),
+    Option("smoothing_factor", None, float, "MLS support radius as a multiple of the mean particle spacing sqrt(area / N) (like lsq's cutoff_factor)", check=positive, allow_none=True),
+    Option("k", 8, int, "interpolation='idw': number of nearest particles in the inverse-distance weighting", check=at_least(3)),
+    Option("power", 2.0, float, "interpolation='idw': inverse-distance weighting exponent (weights d^-power)", check=positive),
     Option("mask_distance", 1.5, float, "mask grid nodes farther than mask_distance x mean spacing from the nearest particle", check=positive),
-    Option("knn", "cells", str, "nearest-particle search: cells (fused numba cell-list kernel) or kdtree (scipy cKDTree.query)", choices=("cells", "kdtree")),
+    Option("knn", "cells", str, "interpolation='idw': nearest-particle search: cells (fused numba cell-list kernel) or kdtree (scipy cKDTree.query)", choices=("cells", "kdtree")),
     Option("grid_fields", True, bool, "also evaluate the requested fields on the grid nodes (result.grid)"),
 )
 
 
 _MAX_NODES = 50_000_000
+#: default MLS support radius, in mean particle spacings
+MLS_RADIUS_FACTOR = 3.0
+#: a node's MLS fit is quadratic only with at least this many particles in its support
+MLS_MIN_QUADRATIC = 8
+#: pivot tolerance of the weighted normal equations (particles near the support edge weigh little)
+MLS_TOL = 1e-7
 
 
 def make_grid(X, h=None, shape=None):
@@ -236,6 +275,93 @@ def idw_cells(P, u, start, ncx, ncy, cell, nx, ny, hx, hy, k, power, hit_tol, ma
     return U, masked
 
 
+@numba.njit(parallel=True, cache=True, nogil=True)
+def mls_cells(P, u, start, ncx, ncy, cell, nx, ny, hx, hy, radius, mask_dist, min_quadratic):
+    """Moving-least-squares values of the particle displacements at the nodes of an (ny, nx) grid.
+
+    P, u: (N, 2) cell-sorted particle positions (relative to the grid origin,
+    >= 0) and displacements; start: (ncx * ncy + 1,) cell starts for square
+    cells of size ``cell``. At node a, every particle within ``radius``
+    (1.5 or 2 x ``radius`` where fewer than ``min_quadratic`` particles are within it)
+    enters a least-squares fit of u with Wendland C2 weights
+    (:mod:`fem_strain.polyfit`): quadratic when at least ``min_quadratic``
+    particles are in the support and their layout determines it, else linear;
+    the node's value is the fit's constant term. Masked (NaN): nodes whose
+    nearest particle is farther than ``mask_dist``, or with no determined
+    linear fit (fewer than 3 non-collinear particles in the support). Where
+    the quadratic is not fully determined (a strip two particles wide), the
+    fit keeps the leading monomials that are.
+    Returns U (M, 2), masked (M,) bool and level (M,) int8 (2 quadratic,
+    1 linear or partly quadratic, 0 masked), M = nx * ny.
+    """
+    m = nx * ny
+    U = np.full((m, 2), np.nan)
+    masked = np.zeros(m, dtype=np.bool_)
+    level = np.zeros(m, dtype=np.int8)
+    for j in numba.prange(ny):
+        G = np.empty((6, 6))
+        r = np.empty((6, 2))
+        su = np.empty(2)
+        pv = np.empty(10)
+        L = np.empty((6, 6))
+        y = np.empty((6, 2))
+        res = np.empty(4)
+        coef = np.empty((6, 2))
+        gy = j * hy
+        cy = min(int(gy / cell), ncy - 1)
+        for i in range(nx):
+            gx = i * hx
+            cx = min(int(gx / cell), ncx - 1)
+            a = j * nx + i
+            # the support grows (x1.5, x2) where it holds too few particles for a quadratic (grid corners, edges)
+            for grow in range(3):
+                rad = radius * (1.0 + 0.5 * grow)
+                r2 = rad * rad
+                inv_r = 1.0 / rad
+                reach_g = int(np.ceil(rad / cell))
+                clear(G, r, su, 6)
+                cnt = 0
+                d2min = np.inf
+                u0 = 0.0
+                u1 = 0.0
+                for yy in range(max(cy - reach_g, 0), min(cy + reach_g + 1, ncy)):
+                    for xx in range(max(cx - reach_g, 0), min(cx + reach_g + 1, ncx)):
+                        c = yy * ncx + xx
+                        for q in range(start[c], start[c + 1]):
+                            dx = P[q, 0] - gx
+                            dy = P[q, 1] - gy
+                            d2 = dx * dx + dy * dy
+                            if d2 < d2min:
+                                d2min = d2
+                            if d2 >= r2:
+                                continue
+                            if cnt == 0:
+                                # values relative to the first particle's: of the order of the displacement
+                                # differences, so the fit's rounding does not scale with the displacement itself
+                                u0 = u[q, 0]
+                                u1 = u[q, 1]
+                            cnt += 1
+                            accumulate(G, r, su, pv, 6, dx * inv_r, dy * inv_r, wendland_c2(np.sqrt(d2) * inv_r),
+                                       u[q, 0] - u0, u[q, 1] - u1)
+                if cnt >= min_quadratic or d2min > mask_dist * mask_dist:
+                    break
+            if d2min > mask_dist * mask_dist or cnt < 3:
+                masked[a] = True
+                continue
+            k = 6 if cnt >= min_quadratic else 3
+            # the leading terms that factored form a valid (smaller) least-squares basis:
+            # e.g. 1, x, y, x^2, xy on a two-row strip, where y^2 is not determined
+            kd = factor_nested(G, r, su, k, L, y, res, MLS_TOL)
+            if kd < 3:
+                masked[a] = True
+                continue
+            coefficients(L, y, kd, coef)
+            U[a, 0] = coef[0, 0] + u0
+            U[a, 1] = coef[0, 1] + u1
+            level[a] = 2 if kd == 6 else 1
+    return U, masked, level
+
+
 @numba.njit(cache=True, inline="always")
 def _diff(f, ok, n, i, c, stride, h):
     """d f / d s at node index c (position i of n along this direction, neighbours at c +- stride).
@@ -340,11 +466,16 @@ def grid_to_particles(X, order, Hn, valid, x0, y0, hx, hy, nx, ny):
     return H, outside
 
 
-def compute(X, x, *, radius=None, fields=(), grid_spacing=None, grid_shape=None, k=8, power=2.0,
-            mask_distance=1.5, knn="cells", grid_fields=True) -> MethodOutput:
+def compute(X, x, *, radius=None, fields=(), grid_spacing=None, grid_shape=None, interpolation="mls",
+            smoothing_length=None, smoothing_factor=None, k=8, power=2.0, mask_distance=1.5, knn="cells",
+            grid_fields=True) -> MethodOutput:
     """X, x: (N, 2) paired reference/current positions (m). Returns H per particle (N, 2, 2)."""
     if grid_spacing is not None and grid_shape is not None:
         raise InputError("give either grid_spacing or grid_shape for method 'fd', not both")
+    gauge = gauge_length(X, smoothing_length, smoothing_factor, "fd")
+    if gauge is not None and interpolation != "mls":
+        raise InputError("smoothing_length / smoothing_factor set the MLS support of method 'fd': "
+                         "they need interpolation='mls', not 'idw' (whose scale is k)")
     timings = {}
     t0 = time.perf_counter()
     n = X.shape[0]
@@ -361,7 +492,24 @@ def compute(X, x, *, radius=None, fields=(), grid_spacing=None, grid_shape=None,
     t0 = time.perf_counter()
     kk = min(k, n)
     hit_tol = 1e-12 * min(hx, hy)
-    if knn == "cells":
+    level = None
+    mls_radius = None
+    if interpolation == "mls":
+        mls_radius = gauge if gauge is not None else MLS_RADIUS_FACTOR * s
+        ext = np.maximum(Xr.max(axis=0), [(nx - 1) * hx, (ny - 1) * hy])
+        # cells of half the support (2 rings searched), but never many more cells than particles
+        cell = max(0.5 * mls_radius, float(np.sqrt(max(ext[0], s) * max(ext[1], s) / n)))
+        ncx = int(ext[0] / cell) + 1
+        ncy = int(ext[1] / cell) + 1
+        perm, start = cell_sort(Xr, cell, ncx, ncy)
+        Ps = take_rows(Xr, perm)
+        us = take_rows(u, perm)
+        timings["mls_sort"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        Un, masked, level = mls_cells(Ps, us, start, ncx, ncy, cell, nx, ny, hx, hy, mls_radius,
+                                      mask_distance * s, MLS_MIN_QUADRATIC)
+        timings["mls"] = time.perf_counter() - t0
+    elif knn == "cells":
         # cell list: about one particle per cell, in a spatially coherent order
         # the cells cover every node, so a ring's clearance r * cell holds for all of them
         ext = np.maximum(Xr.max(axis=0), [(nx - 1) * hx, (ny - 1) * hy])
@@ -396,7 +544,7 @@ def compute(X, x, *, radius=None, fields=(), grid_spacing=None, grid_shape=None,
     timings["differences"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    if knn == "cells":  # the sorted copy: coherent memory access
+    if knn == "cells" or interpolation == "mls":  # the sorted copy: coherent memory access
         H, outside = grid_to_particles(Ps, perm, Hn, valid, 0.0, 0.0, hx, hy, nx, ny)
     else:
         H, outside = grid_to_particles(Xr, np.arange(n), Hn, valid, 0.0, 0.0, hx, hy, nx, ny)
@@ -447,7 +595,11 @@ def compute(X, x, *, radius=None, fields=(), grid_spacing=None, grid_shape=None,
         "n_nodes_masked": int(masked.sum()),
         "n_nodes_valid": int(valid.sum()),
         "n_nodes_first_order": int((order == 1).sum()),
+        "interpolation": interpolation,
     }
+    if level is not None:
+        info["mls_radius"] = mls_radius
+        info["n_nodes_mls_linear"] = int((level == 1).sum())
     return MethodOutput(
         H=H,
         flags={"outside_grid": outside, "degenerate": degenerate},
