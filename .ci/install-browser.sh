@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Install Debian's chromium for tests/test_browser.py (headless). Idempotent and
+# Install Debian's chromium for tests/service/test_browser.py (headless). Idempotent and
 # quick when it is already there; never fatal for the rest of CI: the browser
 # test skips cleanly when no chromium binary is found.
 set -u

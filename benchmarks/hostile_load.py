@@ -45,11 +45,11 @@ import httpx
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests" / "service"))
 
 import fem_strain
 from fem_strain.benchmark import get_deformation, make_layout
-from service_harness import running_server, warm_up  # tests/service_harness.py
+from service_harness import running_server, warm_up  # tests/service/service_harness.py
 
 HOST = "127.0.0.1"  # loopback only
 MIB = 1 << 20

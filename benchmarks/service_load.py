@@ -34,12 +34,12 @@ import httpx
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests" / "service"))
 # same OpenMP policy as the server (service.jobs) for the in-process library baseline
 
 import fem_strain
 from fem_strain.benchmark import get_deformation, make_layout
-from service_harness import running_server  # tests/service_harness.py
+from service_harness import running_server  # tests/service/service_harness.py
 
 SUFFIX = {"lammps-dump": ".dump", "npz": ".npz", "csv": ".csv"}
 

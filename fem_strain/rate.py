@@ -10,7 +10,7 @@ fits all are), so ``H / s = L`` exactly up to round-off, whatever ``s``. ``s`` i
 chosen so that the largest relative velocity moves a particle by 5 % of the
 typical spacing: far from inverting any triangle. The round-off it costs grows
 like ``1e-16 (domain / spacing)^2 / 0.05``: measured 3e-10 relative on an affine
-field over 60 spacings (tests/test_series.py), about 1e-7 at 1000 spacings, far
+field over 60 spacings (tests/fem_strain/test_series.py), about 1e-7 at 1000 spacings, far
 below the noise of DEM velocities.
 
 Fields (per particle, 1/s):

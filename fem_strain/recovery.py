@@ -32,7 +32,7 @@ Recoveries (all take the sorted :class:`~fem_strain.mesh.ReferenceMesh`):
     Where the patch is too small or too flat for a cubic (13 nodes), the fit
     drops to quadratic, then linear (the indicator then compares that fit
     with the linear one), then to the area average.
-    Measured (``tests/test_fem.py``, packing and jittered, 8000 particles):
+    Measured (``tests/fem_strain/test_fem.py``, packing and jittered, 8000 particles):
     on tanh shear bands of half-width 2 / 4 / 10 / 20 spacings the H error is
     about 0.5-1.0 / 0.15-0.45 / 0.03-0.07 / 0.01-0.02 x that of area averaging
     (interior / boundary band), where PPR is 1.8-2.7x worse at 2-4 spacings

@@ -22,7 +22,7 @@
    hole get one-sided fits of the material that is there. Exact for affine
    maps (to ~1e-11 relative), and the weight is smooth, so the interpolant
    is C2 and its differences converge: the H error falls as h^2 (measured
-   rate 1.9-2.1 on the smooth benchmark map, ``tests/test_fd.py``), e.g.
+   rate 1.9-2.1 on the smooth benchmark map, ``tests/fem_strain/test_fd.py``), e.g.
    1e-4 RMS at 16,000 particles, where IDW stays at 0.04.
 
    ``interpolation="idw"``: the paper's procedure, inverse-distance weighting

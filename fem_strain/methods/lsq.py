@@ -17,7 +17,7 @@ their digits. The non-affine residual (``fields`` containing ``"d2min"``) is
 
 summed over the neighbours and **not** divided by their number, as Falk &
 Langer define it and as OVITO outputs it ("Nonaffine Squared Displacement";
-checked against OVITO 3.17 in ``tests/test_lsq.py``).
+checked against OVITO 3.17 in ``tests/fem_strain/test_lsq.py``).
 
 Flags (NaN fields): ``too_few_neighbours`` (fewer than ``min_neighbours``,
 default 3), ``collinear`` (the neighbourhood is (nearly) one-dimensional:

@@ -1,6 +1,6 @@
 """/docs and /redoc load every asset from the service itself (no CDN: they work without internet).
 
-The rendering itself is checked in a real browser with no DNS in tests/test_browser.py.
+The rendering itself is checked in a real browser with no DNS in tests/service/test_browser.py.
 """
 import re
 

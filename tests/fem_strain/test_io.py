@@ -15,7 +15,7 @@ from fem_strain.io import _FORMATS, formats, read_snapshot, register_format, wri
 from fem_strain.io import lammps_dump
 from fem_strain.snapshot import Snapshot
 
-DATA = Path(__file__).parent / "data"
+DATA = Path(__file__).parents[1] / "data"
 EXTS = [".dump", ".dump.gz", ".lammpstrj", ".csv", ".csv.gz", ".npz", ".vtu", ".vtk"]
 
 

@@ -214,7 +214,7 @@ def test_readme_library_snippet_runs_on_dem_run_output(full_run, tmp_path, monke
     import re
     import warnings
 
-    readme = (pathlib.Path(__file__).parents[1] / "README.md").read_text()
+    readme = (pathlib.Path(__file__).parents[2] / "README.md").read_text()
     code = re.search(r"## Using the library.*?```python\n(.*?)```", readme, re.S).group(1)
     monkeypatch.chdir(tmp_path)
     (tmp_path / "run").symlink_to(full_run)
