@@ -39,8 +39,18 @@ import numpy as np
 from ._atomic import atomic_path
 from .errors import InputError, did_you_mean
 
-__all__ = ["ColorScale", "color_scale", "check_scale_options", "common_extent", "draw_field", "render_frame", "plot_field",
-           "plot_fields", "png_bytes"]
+__all__ = [
+    "ColorScale",
+    "check_scale_options",
+    "color_scale",
+    "color_scale_from_percentiles",
+    "common_extent",
+    "draw_field",
+    "plot_field",
+    "plot_fields",
+    "png_bytes",
+    "render_frame",
+]
 
 # fields whose natural centre is not 0
 _CENTRE = {"J": 1.0, "stretch1": 1.0, "stretch2": 1.0}
@@ -169,12 +179,45 @@ def color_scale(results, name: str, *, vmin=None, vmax=None, cmap=None, percenti
     attribute = _is_attribute(results[0], name)
     if attribute:  # layer, type, velocity...: the whole range, no percentile clipping
         percentile = 100.0
+    if v.size:
+        low, high = (float(t) for t in np.percentile(v, [100.0 - percentile, percentile]))
+        data_min, data_max = float(v.min()), float(v.max())
+    else:
+        low = high = data_min = data_max = None
+    source = results[0].attr_sources.get(name, "current") if attribute else None
+    return _make_scale(name, low, high, data_min, data_max, n_maps=len(results), attribute_source=source,
+                       vmin=vmin, vmax=vmax, cmap=cmap, percentile=percentile)
+
+
+def color_scale_from_percentiles(name: str, low, high, *, data_min=None, data_max=None, n_maps: int = 1,
+                                 vmin=None, vmax=None, cmap=None, percentile: float = 99.0) -> ColorScale:
+    """The :func:`color_scale` of field ``name`` from percentiles summarised elsewhere.
+
+    For maps that are not all in memory at once (the frames of a series, read one at a
+    time): ``low``/``high`` are the ``100 - percentile`` and ``percentile`` percentiles of the
+    valid values (e.g. the smallest 1st and largest 99th percentile over the frames of
+    ``summary.csv``), ``data_min``/``data_max`` the extreme values if known (for the colour
+    bar's extend arrows; unknown extremes are taken as clipped, since percentile limits
+    clip by construction). Same scale, label and colour map as :func:`color_scale`.
+    """
+    vmin, vmax, cmap, percentile = check_scale_options(vmin=vmin, vmax=vmax, cmap=cmap, percentile=percentile)
+    low = _check_limit(low, "low percentile")
+    high = _check_limit(high, "high percentile")
+    return _make_scale(name, low, high, _check_limit(data_min, "data_min"), _check_limit(data_max, "data_max"),
+                       n_maps=int(n_maps), attribute_source=None, vmin=vmin, vmax=vmax, cmap=cmap,
+                       percentile=percentile)
+
+
+def _make_scale(name, lo, hi, data_min, data_max, *, n_maps, attribute_source, vmin, vmax, cmap,
+                percentile) -> ColorScale:
+    """Limits, extend arrows and label from the percentiles ``lo``/``hi`` (None: no valid value)."""
+    attribute = attribute_source is not None
     sequential = name in _SEQUENTIAL or attribute
     centre = _CENTRE.get(name, 0.0)
     low_p = 100.0 - percentile
-    if v.size:
-        lo, hi = np.percentile(v, [low_p, percentile])
-    else:
+    have_data = lo is not None and hi is not None
+    p_lo, p_hi = lo, hi  # the percentiles themselves, before natural bounds replace them
+    if not have_data:
         lo, hi = (0.0, 1.0) if sequential else (centre - 1.0, centre + 1.0)
     auto = vmin is None and vmax is None
     if sequential:
@@ -195,17 +238,25 @@ def color_scale(results, name: str, *, vmin=None, vmax=None, cmap=None, percenti
             raise InputError(f"the colour limits of {name!r} are empty: [{lo_:g}, {hi_:g}] "
                              "(give both vmin and vmax)")
         hi_ = lo_ + max(abs(lo_) * 1e-9, 1e-12)  # a uniform field: any small range
-    if v.size:
+    if have_data:
         # round-off beyond a natural bound (distortion = +1e-17) is not clipping
         tol = 1e-12 * max(abs(lo_), abs(hi_))
-        below, above = bool(v.min() < lo_ - tol), bool(v.max() > hi_ + tol)
+        if data_min is not None:
+            below = data_min < lo_ - tol
+        else:  # only percentiles known: a limit at or inside a percentile clips the data beyond it
+            below = percentile < 100.0 and p_lo <= lo_ + tol and name not in _NATURAL_MIN
+        if data_max is not None:
+            above = data_max > hi_ + tol
+        else:
+            above = percentile < 100.0 and p_hi >= hi_ - tol and name not in _NATURAL_MAX
+        below, above = bool(below), bool(above)
     else:
         below = above = False
     extend = {(False, False): "neither", (True, False): "min", (False, True): "max", (True, True): "both"}[
         (below, above)]
-    frames = f", {len(results)} maps" if len(results) > 1 else ""
+    frames = f", {n_maps} maps" if n_maps > 1 else ""
     if auto and attribute:
-        how = f"particle attribute from the {results[0].attr_sources.get(name, 'current')} snapshot, min-max"
+        how = f"particle attribute from the {attribute_source} snapshot, min-max"
     elif auto and sequential and (name in _NATURAL_MIN or name in _NATURAL_MAX):
         how = (f"0 to {_ordinal(percentile)} percentile" if name in _NATURAL_MIN
                else f"{_ordinal(low_p)} percentile to 0")

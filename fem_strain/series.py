@@ -27,7 +27,7 @@ dumps, a list of files, one multi-frame LAMMPS dump, or Snapshots in memory.
 Outputs (``out=DIR``): ``DIR/<frame>.<format>`` for every analysed frame (npz, vtu
 or csv; a multi-frame dump's frames are ``frame_NNNN``), ``DIR/summary.csv`` (one
 row per frame: name, status, step, time, n_particles, n_flagged, n_inverted,
-mean / p1 / p99 of each scalar field, seconds of reading, computing and writing,
+mean / p1 / p99 / min / max of each scalar field, seconds of reading, computing and writing,
 message), ``DIR/series.pvd`` (ParaView collection of the VTUs, by time or step),
 and ``DIR/series.json`` (the settings of the run). Every file is written
 atomically. A frame that cannot be read or analysed is reported in
@@ -304,8 +304,9 @@ def _row(name, snap, result, scalars, seconds, status="ok", message=""):
         if v.size:
             p1, p99 = np.percentile(v, [1.0, 99.0])
             row[f"{f}_mean"], row[f"{f}_p1"], row[f"{f}_p99"] = float(v.mean()), float(p1), float(p99)
+            row[f"{f}_min"], row[f"{f}_max"] = float(v.min()), float(v.max())
         else:
-            row[f"{f}_mean"] = row[f"{f}_p1"] = row[f"{f}_p99"] = ""
+            row[f"{f}_mean"] = row[f"{f}_p1"] = row[f"{f}_p99"] = row[f"{f}_min"] = row[f"{f}_max"] = ""
     row.update({f"seconds_{k}": round(v, 6) for k, v in seconds.items()})
     row["seconds"] = round(sum(seconds.values()), 6)
     row["message"] = message

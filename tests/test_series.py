@@ -290,10 +290,19 @@ def test_cli_series_movie_and_exit_status(tmp_path, capsys):
 def test_movie_scale_is_fixed_and_symmetric_for_signed_fields():
     from fem_strain.movie import series_scale
 
-    rows = [{"E12_p1": -0.01, "E12_p99": 0.02}, {"E12_p1": -0.05, "E12_p99": 0.03}]
-    assert series_scale(rows, "E12") == (-0.05, 0.05)
-    assert series_scale([{"J_p1": 0.9, "J_p99": 1.1}], "J") == (0.9, 1.1)
-    assert series_scale(rows, "E12", vmin=-1, vmax=2) == (-1.0, 2.0)
+    rows = [{"E12_p1": -0.01, "E12_p99": 0.02, "E12_min": -0.06, "E12_max": 0.025},
+            {"E12_p1": -0.05, "E12_p99": 0.03, "E12_min": -0.055, "E12_max": 0.04}]
+    s = series_scale(rows, "E12")
+    assert (s.vmin, s.vmax) == (-0.05, 0.05) and s.cmap == "RdBu_r"
+    assert s.extend == "min"  # -0.06 lies below the scale, 0.04 inside it
+    assert "1st-99th percentile" in s.label and "2 maps" in s.label and "clipped" in s.label
+    j = series_scale([{"J_p1": 0.9, "J_p99": 1.2}], "J")  # J is centred on 1
+    assert (j.vmin, j.vmax) == (pytest.approx(0.8), pytest.approx(1.2))
+    # a magnitude is anchored at 0; without min/max columns (older summaries) the percentile end clips
+    m = series_scale([{"shear_max_p1": 0.001, "shear_max_p99": 0.2}], "shear_max")
+    assert (m.vmin, m.vmax, m.extend) == (0.0, 0.2, "max")
+    f = series_scale(rows, "E12", vmin=-1, vmax=2)
+    assert (f.vmin, f.vmax, f.extend) == (-1.0, 2.0, "neither") and "fixed" in f.label
 
 
 def test_bad_arguments_are_input_errors(tmp_path):
