@@ -28,6 +28,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from .numba_config import INLINE_OPTS, NUMBA_OPTS
+
 __all__ = ["N_TERMS", "wendland_c2", "accumulate", "clear", "factor_nested", "coefficients", "gauge_length",
            "cubic_moments", "weighted_cubic_moments"]
 
@@ -37,10 +39,9 @@ MAX_GAUGE_WORK = 2e10
 #: number of monomials of the fit of degree 1, 2, 3 (index = degree)
 N_TERMS = (1, 3, 6, 10)
 
-_NB = dict(cache=True, nogil=True)
 
 
-@numba.njit(inline="always", **_NB)
+@numba.njit(**INLINE_OPTS)
 def wendland_c2(q):
     """Wendland's C2 kernel (compact support q < 1), w(0) = 1."""
     if q >= 1.0:
@@ -50,7 +51,7 @@ def wendland_c2(q):
     return a2 * a2 * (4.0 * q + 1.0)
 
 
-@numba.njit(inline="always", **_NB)
+@numba.njit(**INLINE_OPTS)
 def clear(G, r, su, k):
     for a in range(k):
         for b in range(k):
@@ -61,7 +62,7 @@ def clear(G, r, su, k):
     su[1] = 0.0
 
 
-@numba.njit(inline="always", **_NB)
+@numba.njit(**INLINE_OPTS)
 def accumulate(G, r, su, p, k, dx, dy, w, u0, u1):
     """Add one point (scaled offsets dx, dy, weight w, values u0, u1) to the upper triangle of G (k x k) and r."""
     p[0] = 1.0
@@ -86,7 +87,7 @@ def accumulate(G, r, su, p, k, dx, dy, w, u0, u1):
     su[1] += w * u1 * u1
 
 
-@numba.njit(fastmath={"contract"}, **_NB)
+@numba.njit(fastmath={"contract"}, **NUMBA_OPTS)
 def factor_nested(G, r, su, k, L, y, res, tol):
     """Cholesky of the upper-triangle-filled G (k x k) in L, forward solve y = L^-1 r (k x 2).
 
@@ -135,7 +136,7 @@ def factor_nested(G, r, su, k, L, y, res, tol):
     return ok
 
 
-@numba.njit(**_NB)
+@numba.njit(**NUMBA_OPTS)
 def coefficients(L, y, kd, coef):
     """Back substitution L^T coef = y for the leading kd terms (coef kd x 2, overwritten)."""
     for c in range(2):
@@ -178,7 +179,7 @@ def gauge_length(X, smoothing_length, smoothing_factor, method):
     return length
 
 
-@numba.njit(fastmath={"contract", "reassoc"}, **_NB)
+@numba.njit(fastmath={"contract", "reassoc"}, **NUMBA_OPTS)
 def cubic_moments(X, U, i, patch, n_patch, inv_h, G, r, su):
     """Unit-weight normal equations of the cubic fit over patch[:n_patch] around point i (G full 10 x 10, r 10 x 2).
 
@@ -339,7 +340,7 @@ def cubic_moments(X, U, i, patch, n_patch, inv_h, G, r, su):
     su[1] = s1
 
 
-@numba.njit(fastmath={"contract", "reassoc"}, **_NB)
+@numba.njit(fastmath={"contract", "reassoc"}, **NUMBA_OPTS)
 def weighted_cubic_moments(X, U, i, patch, n_patch, inv_h, G, r, su):
     """:func:`cubic_moments` with Wendland C2 weights of support 1 / inv_h (the gauge fit's hot loop)."""
     m00 = m10 = m01 = m20 = m11 = m02 = m30 = m21 = m12 = m03 = m40 = m31 = m22 = m13 = m04 = m50 = m41 = m32 = m23 = m14 = m05 = m60 = m51 = m42 = m33 = m24 = m15 = m06 = 0.0

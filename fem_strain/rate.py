@@ -32,7 +32,7 @@ import time
 import numpy as np
 
 from .errors import InputError
-from .methods import get_method, validate_options
+from .methods import DEFAULT_METHOD, get_method, validate_options
 from .result import StrainResult, TriMesh
 
 __all__ = ["RATE_FIELDS", "compute_strain_rate"]
@@ -99,7 +99,7 @@ def _velocities(snapshot):
     return v
 
 
-def compute_strain_rate(snapshot, method: str = "fem", fields=None, *, warn: bool = True,
+def compute_strain_rate(snapshot, method: str = DEFAULT_METHOD, fields=None, *, warn: bool = True,
                         **options) -> StrainResult:
     """Velocity gradient and strain-rate fields of one snapshot from its ``vx``, ``vy``.
 

@@ -81,16 +81,24 @@ import numpy as np
 
 from .polyfit import (N_TERMS, accumulate, clear, coefficients, cubic_moments, factor_nested, wendland_c2,
                       weighted_cubic_moments)
+from .numba_config import INLINE_OPTS, NUMBA_OPTS, PARALLEL_OPTS
 
 __all__ = ["RECOVERIES", "recover", "area_average", "l2_projection", "patch_recovery", "adaptive_recovery", "gauge_recovery"]
 
-RECOVERIES = ("adaptive", "ppr", "average", "l2")
+#: the recoveries of ``fem``'s ``recovery=`` option: name -> description (the first is the default)
+RECOVERY_DESCRIPTIONS = {
+    "adaptive": "cubic patch fit with a smoothness indicator falling back to the area average in under-resolved "
+                "bands",
+    "ppr": "quadratic patch fit, 2nd order",
+    "average": "area-weighted",
+    "l2": "scikit-fem L2 projection",
+}
+RECOVERIES = tuple(RECOVERY_DESCRIPTIONS)
 
-_NB = dict(cache=True, nogil=True)
 _MAX_PATCH = 96
 
 
-@numba.njit(parallel=True, **_NB)
+@numba.njit(**PARALLEL_OPTS)
 def _area_average(He, area, indptr, node_tris):
     n = indptr.shape[0] - 1
     out = np.full((n, 2, 2), np.nan)
@@ -158,7 +166,7 @@ def l2_projection(mesh, He, *, rtol: float = 1e-10):
     return out.reshape(n, 2, 2)
 
 
-@numba.njit(**_NB)
+@numba.njit(**NUMBA_OPTS)
 def _cholesky_solve(G, r, k, L, y):
     """Solve G a = r (r is (6, 2)) for the leading k x k block in place; False if not SPD enough.
 
@@ -194,7 +202,7 @@ def _cholesky_solve(G, r, k, L, y):
     return True
 
 
-@numba.njit(parallel=True, **_NB)
+@numba.njit(**PARALLEL_OPTS)
 def _fans(tri, indptr, node_tris):
     """For each (node, incident triangle) of the CSR: the next and previous vertex (CCW)."""
     n = indptr.shape[0] - 1
@@ -218,7 +226,7 @@ def _fans(tri, indptr, node_tris):
     return nxt, prv
 
 
-@numba.njit(**_NB)
+@numba.njit(**NUMBA_OPTS)
 def _extra_prev(p, lo, hi, nxt, prv):
     """True if prv[p] is not among nxt[lo:hi] (a boundary neighbour)."""
     v = prv[p]
@@ -228,7 +236,7 @@ def _extra_prev(p, lo, hi, nxt, prv):
     return True
 
 
-@numba.njit(parallel=True, **_NB)
+@numba.njit(**PARALLEL_OPTS)
 def node_neighbours(tri, indptr, node_tris):
     """CSR of the distinct mesh neighbours of each node: (nb_ptr (N+1,), nb_idx).
 
@@ -264,7 +272,7 @@ def node_neighbours(tri, indptr, node_tris):
     return ptr, idx
 
 
-@numba.njit(**_NB)
+@numba.njit(**NUMBA_OPTS)
 def _grow_patch(i, nb_ptr, nb_idx, min_rings, max_rings, min_patch, stamp, patch):
     """Node i and its mesh rings: at least ``min_rings``, more (up to ``max_rings``) while fewer than ``min_patch`` nodes.
 
@@ -292,7 +300,7 @@ def _grow_patch(i, nb_ptr, nb_idx, min_rings, max_rings, min_patch, stamp, patch
     return n_patch
 
 
-@numba.njit(inline="always", **_NB)
+@numba.njit(**INLINE_OPTS)
 def _node_average(i, indptr, node_tris, He, area, out):
     """Area average of the element gradients around node i, written to out[i]."""
     w = 0.0
@@ -311,7 +319,7 @@ def _node_average(i, indptr, node_tris, He, area, out):
     out[i, 1, 1] = h11 / w
 
 
-@numba.njit(**_NB)
+@numba.njit(**NUMBA_OPTS)
 def _fit_node(i, X, U, nb_ptr, nb_idx, min_patch, stamp, patch, G, r, r6, L, y):
     """Quadratic (else linear) LS fit of U over node i's patch; returns (h00, h01, h10, h11, level)."""
     # stamp[j] == i marks j as already in node i's patch (no clearing between nodes)
@@ -425,7 +433,7 @@ def _fit_node(i, X, U, nb_ptr, nb_idx, min_patch, stamp, patch, G, r, r6, L, y):
     return 0.0, 0.0, 0.0, 0.0, 2
 
 
-@numba.njit(parallel=True, **_NB)
+@numba.njit(**PARALLEL_OPTS)
 def _ppr(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, min_patch, n_chunks):
     n = X.shape[0]
     out = np.full((n, 2, 2), np.nan)
@@ -506,7 +514,7 @@ _GAUGE_TOL = 1e-7
 _FIT_TOL = 1e-10
 
 
-@numba.njit(parallel=True, **_NB)
+@numba.njit(**PARALLEL_OPTS)
 def _adaptive(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, min_patch, threshold, n_chunks):
     n = X.shape[0]
     out = np.full((n, 2, 2), np.nan)
@@ -584,7 +592,7 @@ def adaptive_recovery(mesh, U, He, *, threshold: float = ADAPTIVE_THRESHOLD, min
                      min_patch, float(threshold), n_chunks)
 
 
-@numba.njit(parallel=True, **_NB)
+@numba.njit(**PARALLEL_OPTS)
 def _gauge(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, length, degree, n_chunks):
     n = X.shape[0]
     out = np.full((n, 2, 2), np.nan)
@@ -685,15 +693,27 @@ def recover(name: str, mesh, U, He, *, smoothing_length=None, threshold=ADAPTIVE
         return H, {"recovery": "gauge", "smoothing_length": float(smoothing_length),
                    "gauge_fits": _level_counts(level, {0: "cubic", 1: "quadratic", 2: "linear", 3: "average"}),
                    "gauge_particles_median": float(np.median(used)) if used.size else 0.0}
-    if name == "adaptive":
-        H, level, _ = adaptive_recovery(mesh, U, He, threshold=threshold)
-        return H, {"recovery_levels": _level_counts(level, {0: "cubic", 1: "quadratic", 2: "linear", 3: "average",
-                                                            4: "average_indicator"})}
-    if name == "ppr":
-        H, fb = patch_recovery(mesh, U, He)
-        return H, {"recovery_fallbacks": {"linear": int((fb == 1).sum()), "average": int((fb == 2).sum())}}
-    if name == "average":
-        return area_average(mesh, He), {}
-    if name == "l2":
-        return l2_projection(mesh, He), {}
-    raise ValueError(name)
+    if name not in _RECOVERY_FUNCTIONS:
+        raise ValueError(f"unknown recovery {name!r}; valid: {', '.join(RECOVERIES)}")
+    return _RECOVERY_FUNCTIONS[name](mesh, U, He, threshold)
+
+
+def _recover_adaptive(mesh, U, He, threshold):
+    H, level, _ = adaptive_recovery(mesh, U, He, threshold=threshold)
+    return H, {"recovery_levels": _level_counts(level, {0: "cubic", 1: "quadratic", 2: "linear", 3: "average",
+                                                        4: "average_indicator"})}
+
+
+def _recover_ppr(mesh, U, He, threshold):
+    H, fb = patch_recovery(mesh, U, He)
+    return H, {"recovery_fallbacks": {"linear": int((fb == 1).sum()), "average": int((fb == 2).sum())}}
+
+
+#: name -> f(mesh, U, He, threshold) -> (H_nodes, info); the names are RECOVERIES
+_RECOVERY_FUNCTIONS = {
+    "adaptive": _recover_adaptive,
+    "ppr": _recover_ppr,
+    "average": lambda mesh, U, He, threshold: (area_average(mesh, He), {}),
+    "l2": lambda mesh, U, He, threshold: (l2_projection(mesh, He), {}),
+}
+assert tuple(_RECOVERY_FUNCTIONS) == RECOVERIES

@@ -68,14 +68,15 @@ import numpy as np
 from ._atomic import atomic_open
 from .errors import InputError
 from .measures import FIELDS, evaluate, resolve_fields
-from .result import StrainResult, TriMesh
+from .methods import DEFAULT_METHOD
+from .result import RESULT_FORMATS, StrainResult, TriMesh
 from .snapshot import Snapshot, pair_snapshots
 
 __all__ = ["FrameSource", "StrainSeries", "analyze_series", "load_result", "resolve_frames"]
 
 log = logging.getLogger(__name__)
 
-FORMATS = ("npz", "vtu", "csv")
+FORMATS = tuple(RESULT_FORMATS)  # the result writers (StrainResult.write)
 SUMMARY = "summary.csv"
 PVD = "series.pvd"
 MANIFEST = "series.json"
@@ -340,12 +341,7 @@ def output_path(out, name, fmt) -> Path:
 
 
 def _write(result, path: Path, fmt: str):
-    if fmt == "npz":
-        result.to_npz(path)
-    elif fmt == "vtu":
-        result.to_vtu(path)
-    else:
-        result.to_csv(path)
+    result.write(path)  # the format is path's extension, output_path(..., fmt)
 
 
 def _set_numba_threads():
@@ -569,7 +565,7 @@ def _manifest(reference, method, fields, options, fmt, accumulate, rate, rate_fi
             "rate": list(rate_fields) if rate else False, "common_only": bool(common_only)}
 
 
-def analyze_series(frames, reference="first", method: str = "fem", fields=None, *, accumulate: bool = False,
+def analyze_series(frames, reference="first", method: str = DEFAULT_METHOD, fields=None, *, accumulate: bool = False,
                    out=None, format: str = "npz", client=None, progress=False, common_only: bool = False,
                    rate: bool = False, rate_fields=None, overwrite: bool = False, **options) -> StrainSeries:
     """Strain of every frame of a run. See the module docstring for the modes and outputs.

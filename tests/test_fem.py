@@ -1,4 +1,5 @@
 """FEM strain path against closed-form deformations, twins of its kernels, and bad input."""
+
 import meshio
 import numpy as np
 import pytest
