@@ -45,10 +45,11 @@ import httpx
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests" / "service"))
 
-import fem_strain  # noqa: E402
-from fem_strain.benchmark import get_deformation, make_layout  # noqa: E402
-from service.launch import running_server, warm_up  # noqa: E402
+import fem_strain
+from fem_strain.benchmark import get_deformation, make_layout
+from service_harness import running_server, warm_up  # tests/service/service_harness.py
 
 HOST = "127.0.0.1"  # loopback only
 MIB = 1 << 20
@@ -160,7 +161,7 @@ def slow_client(port, head, body, every_s, stop, result):
                     break
                 answer += chunk
                 break
-            except socket.timeout:
+            except TimeoutError:
                 continue
     finally:
         s.close()

@@ -46,7 +46,7 @@ from .config import (
     SKIN_FRACTION,
 )
 from .forces import overlap_count
-from .integrate import advance, check_time_step, critical_time_step
+from .integrate import advance, check_time_step, default_time_step
 from .materials import MaterialTable
 from .state import ParticleState
 from .walls import WallSet
@@ -118,7 +118,7 @@ class Bonds:
         return {f: getattr(self, f).copy() for f in self.FIELDS}
 
     @classmethod
-    def from_dict(cls, d) -> "Bonds":
+    def from_dict(cls, d) -> Bonds:
         b = cls(d["bi"], d["bj"], d["d0"])
         for f in cls.FIELDS:
             setattr(b, f, np.array(d[f], dtype=getattr(b, f).dtype))
@@ -202,7 +202,7 @@ class Simulation:
         self.parallel = parallel
         self.k_max = self._k_max()
         if dt is None:
-            dt = dt_safety * critical_time_step(state.mass, self.k_max)
+            dt = default_time_step(state.mass, self.k_max, dt_safety)
         self.dt = check_time_step(float(dt), state.mass, self.k_max)
         self.max_speed = (float(max_speed) if max_speed is not None
                           else RUNAWAY_FRACTION * float(state.radius.min()) / self.dt)
@@ -637,7 +637,7 @@ class Simulation:
         return d
 
     @classmethod
-    def from_state_dict(cls, d) -> "Simulation":
+    def from_state_dict(cls, d) -> Simulation:
         """Rebuild a Simulation from ``state_dict()`` (or an npz loaded from it)."""
         d = dict(d)
         fmt = str(np.asarray(d.get("format", "")))

@@ -4,22 +4,42 @@
     fem-strain analyze REF CUR            strain between two particle files
     fem-strain series FRAMES --out DIR    strain of every frame of a run (summary, ParaView .pvd, --movie)
     fem-strain bench [--quick]            error against run time of every method
-    fem-strain serve [--host] [--port]    the HTTP service
+    fem-strain serve [--host] [--port]    the HTTP service (contributed by the ``service`` package)
     fem-strain formats | methods          what can be read and computed
 
 Exit codes: 0 success, 2 bad input or usage (message on stderr, no traceback); ``series``: 1 when
 any frame failed (all the others are written).
+
+Other packages contribute subcommands through the entry-point group
+``fem_strain.commands`` (``[project.entry-points."fem_strain.commands"]`` in
+their ``pyproject.toml``): the name is the subcommand, the value a function
+``main(argv: list[str]) -> int`` that parses its own flags (``argv`` is what
+follows the subcommand) and returns the exit status; the first line of its
+docstring is the subcommand's help. ``fem-strain bench`` is dispatched the same
+way, so that this module never imports the packages layered above it.
 """
 from __future__ import annotations
 
 import argparse
+import importlib
+import logging
 import sys
 import time
 from pathlib import Path
 
+from .benchmark import DEFORMATIONS, LAYOUTS
 from .errors import InputError
+from .methods import DEFAULT_METHOD, method_names
+from .result import CONFIGURATIONS, RESULT_FORMATS
 
-OUTPUT_SUFFIXES = (".vtu", ".npz", ".csv")
+OUTPUT_SUFFIXES = tuple("." + fmt for fmt in RESULT_FORMATS)
+
+log = logging.getLogger(__name__)
+
+#: the entry-point group of the subcommands other packages contribute
+COMMAND_GROUP = "fem_strain.commands"
+#: subcommands of this package that parse their own flags: name -> "module:function"
+OWN_FLAG_COMMANDS = {"bench": "fem_strain.benchmark.runner:bench_main"}
 
 
 def _parse_options(pairs):
@@ -44,18 +64,6 @@ def _check_output_path(path, suffixes, flag) -> Path:
     if out.is_dir():
         raise InputError(f"{flag}: {str(out)!r} is a folder, not a file name")
     return out
-
-
-def _write_result(result, out: Path, configuration: str = "current"):
-    suffix = out.suffix.lower()
-    if suffix == ".vtu":
-        result.to_vtu(out, configuration=configuration)
-    elif suffix == ".npz":
-        result.to_npz(out)
-    elif suffix == ".csv":
-        result.to_csv(out)
-    else:
-        raise InputError(f"--out must end in one of {', '.join(OUTPUT_SUFFIXES)}, got {out.name!r}")
 
 
 def _print_summary(result, file=None):
@@ -216,7 +224,7 @@ def cmd_analyze(args) -> int:
     for w in result.warnings:
         print(f"warning: {w}", file=sys.stderr)
     if out is not None:
-        _write_result(result, out, args.configuration)
+        result.write(out, configuration=args.configuration)
         print(f"wrote {out.resolve()} ({args.configuration} configuration)")
     if png is not None:
         from .plot import plot_fields
@@ -266,12 +274,13 @@ def build_parser() -> argparse.ArgumentParser:
                        "gradient, compute the strain and print the error against the exact solution.")
     d.add_argument("--out", default="fem_strain_demo", help="output folder (default: %(default)s)")
     d.add_argument("--n", type=int, default=20000, help="number of particles (default: %(default)s)")
-    d.add_argument("--layout", default="packing", choices=("packing", "jittered", "sandbox"),
+    d.add_argument("--layout", default="packing", choices=tuple(LAYOUTS),
                    help="particle layout (default: %(default)s, an irregular polydisperse disk packing)")
     d.add_argument("--deformation", default="nonlinear",
-                   choices=("nonlinear", "shear_band", "affine", "rotation30", "rotation90", "rotation180"),
+                   choices=tuple(DEFORMATIONS),
                    help="manufactured deformation (default: %(default)s)")
-    d.add_argument("--method", default="fem", choices=("fem", "fd", "lsq"), help="strain method (default: %(default)s)")
+    d.add_argument("--method", default=DEFAULT_METHOD, choices=method_names(),
+                   help="strain method (default: %(default)s)")
     d.add_argument("--seed", type=int, default=0, help="random seed of the layout (default: %(default)s)")
     d.set_defaults(func=cmd_demo)
 
@@ -280,7 +289,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "formats'), pair particles by id and compute the strain of CUR relative to REF.")
     a.add_argument("reference", metavar="REF", help="reference snapshot file")
     a.add_argument("current", metavar="CUR", help="current (deformed) snapshot file")
-    a.add_argument("--method", default="fem", help="fem (default), fd or lsq")
+    a.add_argument("--method", default=DEFAULT_METHOD,
+                   help=f"{', '.join(method_names())} (default: %(default)s; see 'fem-strain methods')")
     a.add_argument("--fields", default=None,
                    help="comma-separated fields (default: F,E,E11,E22,E12,J,distortion,shear_max,rotation); "
                    "see 'fem-strain methods'")
@@ -301,7 +311,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "magnitudes)")
     a.add_argument("--percentile", type=float, default=None,
                    help="automatic colour limits of --plot: the (100-P)th and Pth percentiles (default 99)")
-    a.add_argument("--configuration", default="current", choices=("current", "reference"),
+    a.add_argument("--configuration", default=CONFIGURATIONS[0], choices=CONFIGURATIONS,
                    help="positions of the map and of the VTU points: current (deformed, default) or reference")
     a.add_argument("--format", default=None, help="input format if the extension does not tell (see 'formats')")
     a.add_argument("--frame", type=int, default=0, help="frame of CUR in a multi-frame dump (default 0; -1 = last)")
@@ -321,11 +331,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_series_parser(sub)
 
-    b = sub.add_parser("bench", help="error against run time of every method (see 'fem-strain bench --help')",
-                       add_help=False)
-    b.set_defaults(func=None, passthrough="bench")
-    s = sub.add_parser("serve", help="start the HTTP service (see 'fem-strain serve --help')", add_help=False)
-    s.set_defaults(func=None, passthrough="serve")
+    for name, target in {**OWN_FLAG_COMMANDS, **contributed_commands()}.items():
+        _add_own_flag_command(sub, name, target)
 
     f = sub.add_parser("formats", help="list the particle file formats")
     f.set_defaults(func=cmd_formats)
@@ -334,22 +341,69 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def contributed_commands() -> dict[str, str]:
+    """Subcommands registered by installed packages in the ``fem_strain.commands`` entry-point group:
+    name -> "module:function".
+
+    When the installed metadata of this distribution predates the group (an editable install not
+    refreshed after ``pyproject.toml`` changed), the group is read from the source tree's
+    ``pyproject.toml`` instead, so a checkout works before ``pip install -e .`` is rerun.
+    """
+    from importlib import metadata
+
+    found = {ep.name: ep.value for ep in metadata.entry_points(group=COMMAND_GROUP)}
+    if not found:
+        found = _commands_from_source_tree()
+    return found
+
+
+def _commands_from_source_tree() -> dict[str, str]:
+    pyproject = Path(__file__).resolve().parents[1] / "pyproject.toml"
+    try:
+        import tomllib
+    except ImportError:  # Python 3.10: no TOML reader in the standard library
+        return {}
+    try:
+        with open(pyproject, "rb") as fh:
+            data = tomllib.load(fh)
+    except (OSError, ValueError):
+        return {}
+    if data.get("project", {}).get("name") != "fem-strain":
+        return {}
+    group = data["project"].get("entry-points", {}).get(COMMAND_GROUP, {})
+    if group:
+        log.debug("%s entry points read from %s (installed metadata predates them)", COMMAND_GROUP, pyproject)
+    return dict(group)
+
+
+def _load(target: str):
+    module, _, attr = target.partition(":")
+    fn = importlib.import_module(module.strip())
+    for part in attr.strip().split("."):
+        fn = getattr(fn, part)
+    return fn
+
+
+def _add_own_flag_command(sub, name: str, target: str) -> None:
+    """A subcommand whose function parses its own flags: everything after the name is handed to it."""
+    try:
+        fn = _load(target)
+    except Exception as e:  # a broken contributed command must not take the whole CLI down
+        print(f"fem-strain: the '{name}' command ({target}) could not be loaded: {e}", file=sys.stderr)
+        return
+    summary = (fn.__doc__ or "").strip().splitlines()
+    help_text = summary[0].rstrip(".") if summary else name
+    help_text = help_text[:1].lower() + help_text[1:]
+    # prefix_chars without '-': no flag is taken for this parser's own; all go to the function
+    c = sub.add_parser(name, help=f"{help_text} (see 'fem-strain {name} --help')", add_help=False,
+                       prefix_chars="\0")
+    c.add_argument("argv", nargs=argparse.REMAINDER)
+    c.set_defaults(func=lambda args: fn(args.argv))
+
+
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
-    # bench and serve own their flags: hand them everything after the subcommand
-    if argv and argv[0] in ("bench", "serve"):
-        try:
-            if argv[0] == "bench":
-                from .benchmark.runner import bench_main
-
-                return int(bench_main(argv[1:]) or 0)
-            from service.server import serve_main
-
-            return int(serve_main(argv[1:]) or 0)
-        except InputError as e:
-            print(f"fem-strain {argv[0]}: error: {e}", file=sys.stderr)
-            return 2
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()

@@ -18,15 +18,16 @@ digits of a strain of 1e-12.
 """
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import Callable, Iterable
 
 import numba
 import numpy as np
 
 from .errors import InputError, did_you_mean
+from .methods import DEFAULT_METHOD
+from .numba_config import PARALLEL_OPTS
 
-_NB = dict(parallel=True, cache=True, nogil=True)
 
 __all__ = [
     "FIELDS",
@@ -35,6 +36,8 @@ __all__ = [
     "evaluate",
     "resolve_fields",
     "field_info",
+    "describe_fields",
+    "is_h_field",
 ]
 
 
@@ -54,7 +57,7 @@ def _c(H, i, j):
 
 # The three measures every default request needs are single fused passes
 # (numpy would make a temporary per operator: ~5x slower at 1e6 particles).
-@numba.njit(**_NB)
+@numba.njit(**PARALLEL_OPTS)
 def _F_kernel(H):
     F = np.empty_like(H)
     for n in numba.prange(H.shape[0]):
@@ -65,7 +68,7 @@ def _F_kernel(H):
     return F
 
 
-@numba.njit(**_NB)
+@numba.njit(**PARALLEL_OPTS)
 def _E_kernel(H):
     E = np.empty_like(H)
     for n in numba.prange(H.shape[0]):
@@ -81,7 +84,7 @@ def _E_kernel(H):
     return E
 
 
-@numba.njit(**_NB)
+@numba.njit(**PARALLEL_OPTS)
 def _J_kernel(H):
     J = np.empty(H.shape[0])
     for n in numba.prange(H.shape[0]):
@@ -104,11 +107,6 @@ def _E(v):
 
 def _J(v):
     return _J_kernel(np.ascontiguousarray(v["H"]))
-
-
-def _half_diff(v):
-    E = v["E"]
-    return 0.5 * (E[:, 0, 0] - E[:, 1, 1])
 
 
 def _E_dev(v):
@@ -247,6 +245,19 @@ def public_fields(method: str | None = None) -> list[str]:
     return names
 
 
+def is_h_field(name: str) -> bool:
+    """True for a public field that is a function of H (evaluated here, on particles, elements or grid
+    nodes); False for a method's own field (``d2min``) or an unknown name. The one place this is decided."""
+    return name in FIELDS and not name.startswith("_")
+
+
+def describe_fields(method: str | None = None) -> list[dict]:
+    """Every field a caller may request (for one method, or all), as plain data:
+    ``{"name", "kind" ("scalar" or "tensor"), "description", "methods"}``."""
+    return [{"name": n, "kind": f.kind, "description": f.description, "methods": list(f.methods)}
+            for n, f in ((n, field_info(n)) for n in public_fields(method))]
+
+
 def field_info(name: str) -> Field:
     if name in FIELDS and not name.startswith("_"):
         return FIELDS[name]
@@ -256,7 +267,7 @@ def field_info(name: str) -> Field:
                      f"valid fields: {', '.join(public_fields())}")
 
 
-def resolve_fields(fields: Iterable[str] | str | None, method: str = "fem") -> tuple[str, ...]:
+def resolve_fields(fields: Iterable[str] | str | None, method: str = DEFAULT_METHOD) -> tuple[str, ...]:
     """Validate a field request; ``None`` means :data:`DEFAULT_FIELDS`.
 
     Accepts a comma-separated string too (CLI, HTTP). Order is kept, duplicates dropped.
@@ -326,5 +337,5 @@ def evaluate(H: np.ndarray, fields: Iterable[str], extra: dict | None = None) ->
         # the recursive closure refers to itself (function -> cell -> function), a cycle that
         # kept every intermediate array alive until the next full GC: about 80 MB per
         # 1e5-particle frame piled up over a series. Break it so they are freed now.
-        need = None  # noqa: F841
+        need = None
 

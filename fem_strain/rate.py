@@ -10,7 +10,7 @@ fits all are), so ``H / s = L`` exactly up to round-off, whatever ``s``. ``s`` i
 chosen so that the largest relative velocity moves a particle by 5 % of the
 typical spacing: far from inverting any triangle. The round-off it costs grows
 like ``1e-16 (domain / spacing)^2 / 0.05``: measured 3e-10 relative on an affine
-field over 60 spacings (tests/test_series.py), about 1e-7 at 1000 spacings, far
+field over 60 spacings (tests/fem_strain/test_series.py), about 1e-7 at 1000 spacings, far
 below the noise of DEM velocities.
 
 Fields (per particle, 1/s):
@@ -32,7 +32,7 @@ import time
 import numpy as np
 
 from .errors import InputError
-from .methods import get_method, validate_options
+from .methods import DEFAULT_METHOD, get_method, validate_options
 from .result import StrainResult, TriMesh
 
 __all__ = ["RATE_FIELDS", "compute_strain_rate"]
@@ -99,7 +99,7 @@ def _velocities(snapshot):
     return v
 
 
-def compute_strain_rate(snapshot, method: str = "fem", fields=None, *, warn: bool = True,
+def compute_strain_rate(snapshot, method: str = DEFAULT_METHOD, fields=None, *, warn: bool = True,
                         **options) -> StrainResult:
     """Velocity gradient and strain-rate fields of one snapshot from its ``vx``, ``vy``.
 

@@ -27,7 +27,7 @@ dumps, a list of files, one multi-frame LAMMPS dump, or Snapshots in memory.
 Outputs (``out=DIR``): ``DIR/<frame>.<format>`` for every analysed frame (npz, vtu
 or csv; a multi-frame dump's frames are ``frame_NNNN``), ``DIR/summary.csv`` (one
 row per frame: name, status, step, time, n_particles, n_flagged, n_inverted,
-mean / p1 / p99 of each scalar field, seconds of reading, computing and writing,
+mean / p1 / p99 / min / max of each scalar field, seconds of reading, computing and writing,
 message), ``DIR/series.pvd`` (ParaView collection of the VTUs, by time or step),
 and ``DIR/series.json`` (the settings of the run). Every file is written
 atomically. A frame that cannot be read or analysed is reported in
@@ -68,14 +68,15 @@ import numpy as np
 from ._atomic import atomic_open
 from .errors import InputError
 from .measures import FIELDS, evaluate, resolve_fields
-from .result import StrainResult, TriMesh
+from .methods import DEFAULT_METHOD
+from .result import RESULT_FORMATS, StrainResult, TriMesh
 from .snapshot import Snapshot, pair_snapshots
 
 __all__ = ["FrameSource", "StrainSeries", "analyze_series", "load_result", "resolve_frames"]
 
 log = logging.getLogger(__name__)
 
-FORMATS = ("npz", "vtu", "csv")
+FORMATS = tuple(RESULT_FORMATS)  # the result writers (StrainResult.write)
 SUMMARY = "summary.csv"
 PVD = "series.pvd"
 MANIFEST = "series.json"
@@ -304,8 +305,9 @@ def _row(name, snap, result, scalars, seconds, status="ok", message=""):
         if v.size:
             p1, p99 = np.percentile(v, [1.0, 99.0])
             row[f"{f}_mean"], row[f"{f}_p1"], row[f"{f}_p99"] = float(v.mean()), float(p1), float(p99)
+            row[f"{f}_min"], row[f"{f}_max"] = float(v.min()), float(v.max())
         else:
-            row[f"{f}_mean"] = row[f"{f}_p1"] = row[f"{f}_p99"] = ""
+            row[f"{f}_mean"] = row[f"{f}_p1"] = row[f"{f}_p99"] = row[f"{f}_min"] = row[f"{f}_max"] = ""
     row.update({f"seconds_{k}": round(v, 6) for k, v in seconds.items()})
     row["seconds"] = round(sum(seconds.values()), 6)
     row["message"] = message
@@ -339,12 +341,7 @@ def output_path(out, name, fmt) -> Path:
 
 
 def _write(result, path: Path, fmt: str):
-    if fmt == "npz":
-        result.to_npz(path)
-    elif fmt == "vtu":
-        result.to_vtu(path)
-    else:
-        result.to_csv(path)
+    result.write(path)  # the format is path's extension, output_path(..., fmt)
 
 
 def _set_numba_threads():
@@ -568,7 +565,7 @@ def _manifest(reference, method, fields, options, fmt, accumulate, rate, rate_fi
             "rate": list(rate_fields) if rate else False, "common_only": bool(common_only)}
 
 
-def analyze_series(frames, reference="first", method: str = "fem", fields=None, *, accumulate: bool = False,
+def analyze_series(frames, reference="first", method: str = DEFAULT_METHOD, fields=None, *, accumulate: bool = False,
                    out=None, format: str = "npz", client=None, progress=False, common_only: bool = False,
                    rate: bool = False, rate_fields=None, overwrite: bool = False, **options) -> StrainSeries:
     """Strain of every frame of a run. See the module docstring for the modes and outputs.

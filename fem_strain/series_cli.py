@@ -8,6 +8,8 @@ import time
 from pathlib import Path
 
 from .errors import InputError
+from .methods import DEFAULT_METHOD, method_names
+from .result import RESULT_FORMATS
 
 DASK_HINT = "install the optional Dask extra: pip install 'fem-strain[dask]' (dask + distributed)"
 
@@ -29,13 +31,14 @@ def add_series_parser(sub) -> None:
     s.add_argument("--accumulate", action="store_true",
                    help="with previous/K: compose the increments into the total against frame 0 along each "
                    "particle's path (large strain: each increment on its own reference mesh)")
-    s.add_argument("--method", default="fem", help="fem (default), fd or lsq")
+    s.add_argument("--method", default=DEFAULT_METHOD,
+                   help=f"{', '.join(method_names())} (default: %(default)s; see 'fem-strain methods')")
     s.add_argument("--fields", default=None, help="comma-separated strain fields (default: the standard set)")
     s.add_argument("--rate", action="store_true",
                    help="add the strain-rate fields from vx vy (D11, D22, D12, dilatation_rate, shear_rate_max, "
                    "vorticity, L, D, W) on each frame's own configuration")
     s.add_argument("--out", required=True, metavar="DIR", help="output folder")
-    s.add_argument("--format", default="npz", choices=("npz", "vtu", "csv"), help="per-frame output (default npz)")
+    s.add_argument("--format", default="npz", choices=tuple(RESULT_FORMATS), help="per-frame output (default npz)")
     g = s.add_mutually_exclusive_group()
     g.add_argument("--workers", type=int, default=None, metavar="N",
                    help="run on a local Dask cluster of N single-threaded worker processes (" + DASK_HINT + ")")

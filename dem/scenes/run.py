@@ -75,7 +75,7 @@ from fem_strain.errors import InputError
 
 from .. import analysis
 from ..checkpoint import load_checkpoint, save_checkpoint
-from ..output import snapshot_name, write_broken_bonds, write_json, write_snapshot_file, write_toml
+from ..output import snapshot_name, state_snapshot, write_broken_bonds, write_json, write_snapshot_file, write_toml
 from ..simulation import Simulation
 from .config import load_config
 from .sandbox import auto_wall_speed, build_reference, geometry
@@ -115,12 +115,9 @@ def _broken_xy(sim: Simulation) -> np.ndarray:
 
 
 def _snapshot(sim: Simulation, time0: float):
-    from fem_strain.snapshot import Snapshot
     st = sim.state
-    order = np.argsort(st.ids, kind="stable")
-    return Snapshot(st.pos[order], ids=st.ids[order], radius=st.radius[order],
-                    attrs={"layer": st.attrs["layer"][order]}, step=int(sim.step),
-                    time=float(sim.time - time0))
+    return state_snapshot(st.ids, st.pos, st.radius, st.vel, st.omega, st.material, st.attrs["layer"], sim.step,
+                          sim.time - time0)
 
 
 def _strain_thrusts(sim, reference, wall_x, band):
@@ -263,7 +260,6 @@ def overlap_stats(sim: Simulation, geo, wall_x: float) -> dict:
 
 
 def _write_state(out: Path, name: str, sim: Simulation, cfg: dict, time0: float) -> None:
-    geo = geometry(cfg)
     st = sim.state
     # the walled box as it is now (the mobile wall has moved in); written with 'ff' boundaries
     box = [[0.0, _mobile_x(sim)], [0.0, float(sim.walls.p1[sim.walls.index("back"), 1])]]
@@ -400,7 +396,7 @@ def run_sandbox(out, cfg: dict | None = None, *, resume: bool = False, progress:
     bar = tqdm(total=round(total_cm, 4), unit="cm", desc="shortening (full-size cm)", file=sys.stderr,
                initial=round(done_steps * step_disp / scale * 100, 4),
                bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.3f}/{total:.3f} cm "
-                          "[{elapsed}<{remaining}{postfix}]") if tqdm else None  # tqdm prefixes ", " 
+                          "[{elapsed}<{remaining}{postfix}]") if tqdm else None  # tqdm prefixes ", "
     last_ckpt = _time.monotonic()
     t_start = _time.perf_counter()
     rate_t, rate_s = _time.perf_counter(), done_steps

@@ -18,15 +18,19 @@ Modules are imported lazily so that a method nobody asked for costs nothing.
 from __future__ import annotations
 
 import importlib
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
 from ..errors import InputError
 
 __all__ = ["Option", "MethodOutput", "get_method", "method_names", "validate_options", "describe_methods",
-           "MAX_INT_OPTION"]
+           "MAX_INT_OPTION", "DEFAULT_METHOD"]
+
+#: the method of every entry point (compute_strain, the CLI, the service) when none is given
+DEFAULT_METHOD = "fem"
 
 #: Largest magnitude of an integer option (counts: neighbours, grid nodes per axis). Far above any useful
 #: value, far below int64, so that no kernel ever sees a number it cannot type (numba TypingError).

@@ -84,7 +84,7 @@ def estimate_job(method: str, positions, **options) -> JobEstimate:
     gauge = _gauge_pairs(X, opts, n)
     if method == "fd":
         from .fd import make_grid
-        from .lsq import mean_spacing
+        from ..spatial import mean_spacing
 
         h = opts["grid_spacing"]
         if h is None and opts["grid_shape"] is None:

@@ -17,7 +17,7 @@ their digits. The non-affine residual (``fields`` containing ``"d2min"``) is
 
 summed over the neighbours and **not** divided by their number, as Falk &
 Langer define it and as OVITO outputs it ("Nonaffine Squared Displacement";
-checked against OVITO 3.17 in ``tests/test_lsq.py``).
+checked against OVITO 3.17 in ``tests/fem_strain/test_lsq.py``).
 
 Flags (NaN fields): ``too_few_neighbours`` (fewer than ``min_neighbours``,
 default 3), ``collinear`` (the neighbourhood is (nearly) one-dimensional:
@@ -41,6 +41,8 @@ from scipy.spatial import cKDTree
 
 from ..errors import InputError
 from . import MethodOutput, Option, at_least, positive
+from ..numba_config import INLINE_OPTS, PARALLEL_OPTS
+from ..spatial import cell_sort, mean_spacing
 
 NAME = "lsq"
 DESCRIPTION = "local least-squares fit of F to the neighbours' relative motion (Falk & Langer / OVITO atomic strain), with D2min"
@@ -54,61 +56,7 @@ OPTIONS = (
 )
 
 
-def mean_spacing(X: np.ndarray, lo=None, hi=None) -> float:
-    """Mean particle spacing ``sqrt(A / N)`` (m) of the cloud ``X`` (N, 2).
-
-    ``A`` is the bounding-box area, with the smaller extent floored at
-    ``Lmax / N`` so that a (nearly) collinear cloud gets its 1D spacing
-    ``Lmax / N`` instead of zero. Shared by the FD and LSQ defaults.
-    """
-    n = X.shape[0]
-    ext = (X.max(axis=0) if hi is None else hi) - (X.min(axis=0) if lo is None else lo)
-    lmax = float(ext.max())
-    if not lmax > 0.0:
-        raise InputError("all reference positions coincide; the particle spacing is zero")
-    lmin = max(float(ext.min()), lmax / n)
-    return float(np.sqrt(lmax * lmin / n))
-
-
-@numba.njit(parallel=True, cache=True, nogil=True)
-def take_rows(A, order):
-    """A[order] for A (N, 2) float64, as a parallel gather."""
-    out = np.empty((order.shape[0], 2))
-    for p in numba.prange(order.shape[0]):
-        q = order[p]
-        out[p, 0] = A[q, 0]
-        out[p, 1] = A[q, 1]
-    return out
-
-
-@numba.njit(cache=True, nogil=True)
-def cell_sort(P, cell, ncx, ncy):
-    """Counting sort of points P (N, 2) (coordinates >= 0) into square cells of size ``cell``.
-
-    Returns order (N,) (sorted -> original) and the cell starts (ncx * ncy + 1,)
-    in the sorted order.
-    """
-    n = P.shape[0]
-    cid = np.empty(n, dtype=np.int64)
-    count = np.zeros(ncx * ncy + 1, dtype=np.int64)
-    for p in range(n):
-        cx = min(int(P[p, 0] / cell), ncx - 1)
-        cy = min(int(P[p, 1] / cell), ncy - 1)
-        c = cy * ncx + cx
-        cid[p] = c
-        count[c + 1] += 1
-    for c in range(ncx * ncy):
-        count[c + 1] += count[c]
-    fill = count[:-1].copy()
-    order = np.empty(n, dtype=np.int64)
-    for p in range(n):
-        c = cid[p]
-        order[fill[c]] = p
-        fill[c] += 1
-    return order, count
-
-
-@numba.njit(parallel=True, cache=True, nogil=True)
+@numba.njit(**PARALLEL_OPTS)
 def _gather_relative(X, x, lo, order):
     n = order.shape[0]
     P = np.empty((n, 2))
@@ -129,7 +77,7 @@ def sorted_relative(X, x, lo, cell, ncx, ncy):
     return order, start, P, U
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(**INLINE_OPTS)
 def _solve(v00, v01, v11, w00, w01, w10, w11, cnt, min_nb, rcond):
     """H = W V^-1 for symmetric V; status 0 ok, 1 too few, 2 collinear."""
     if cnt < min_nb:
@@ -150,7 +98,36 @@ def _solve(v00, v01, v11, w00, w01, w10, w11, cnt, min_nb, rcond):
             w10 * i00 + w11 * i01, w10 * i01 + w11 * i11, 0)
 
 
-@numba.njit(parallel=True, cache=True, nogil=True)
+@numba.njit(**INLINE_OPTS)
+def _add_pair(acc, dx, dy, du, dv):
+    """The sums of V = sum D D^T and W = sum d D^T plus one neighbour (D = dx, dy; d = du, dv)."""
+    v00, v01, v11, w00, w01, w10, w11 = acc
+    return (v00 + dx * dx, v01 + dx * dy, v11 + dy * dy,
+            w00 + du * dx, w01 + du * dy, w10 + dv * dx, w11 + dv * dy)
+
+
+@numba.njit(**INLINE_OPTS)
+def _solve_store(acc, cnt, min_nb, rcond, o, H, count, status):
+    """Solve row ``o`` from its sums and store H, the count and the status; returns (h00, h01, h10, h11, status)."""
+    h00, h01, h10, h11, st = _solve(acc[0], acc[1], acc[2], acc[3], acc[4], acc[5], acc[6], cnt, min_nb, rcond)
+    H[o, 0, 0] = h00
+    H[o, 0, 1] = h01
+    H[o, 1, 0] = h10
+    H[o, 1, 1] = h11
+    count[o] = cnt
+    status[o] = st
+    return h00, h01, h10, h11, st
+
+
+@numba.njit(**INLINE_OPTS)
+def _residual2(dx, dy, du, dv, h00, h01, h10, h11):
+    """|d - H D|^2 of one neighbour (the D2min term)."""
+    ex = du - (h00 * dx + h01 * dy)
+    ey = dv - (h10 * dx + h11 * dy)
+    return ex * ex + ey * ey
+
+
+@numba.njit(**PARALLEL_OPTS)
 def lsq_cells(P, U, order, start, ncx, ncy, cell, reach, cutoff, min_nb, rcond, want_d2):
     """Least-squares H per point over neighbours within ``cutoff``, via a cell list.
 
@@ -174,13 +151,7 @@ def lsq_cells(P, U, order, start, ncx, ncy, cell, reach, cutoff, min_nb, rcond, 
         uy = U[p, 1]
         cx = min(int(px / cell), ncx - 1)
         cy = min(int(py / cell), ncy - 1)
-        v00 = 0.0
-        v01 = 0.0
-        v11 = 0.0
-        w00 = 0.0
-        w01 = 0.0
-        w10 = 0.0
-        w11 = 0.0
+        acc = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         cnt = 0
         for yy in range(max(cy - reach, 0), min(cy + reach, ncy - 1) + 1):
             for xx in range(max(cx - reach, 0), min(cx + reach, ncx - 1) + 1):
@@ -191,24 +162,10 @@ def lsq_cells(P, U, order, start, ncx, ncy, cell, reach, cutoff, min_nb, rcond, 
                     r2 = dx * dx + dy * dy
                     if r2 > rc2 or q == p:  # distance <= cutoff counts, as in OVITO
                         continue
-                    du = U[q, 0] - ux
-                    dv = U[q, 1] - uy
-                    v00 += dx * dx
-                    v01 += dx * dy
-                    v11 += dy * dy
-                    w00 += du * dx
-                    w01 += du * dy
-                    w10 += dv * dx
-                    w11 += dv * dy
+                    acc = _add_pair(acc, dx, dy, U[q, 0] - ux, U[q, 1] - uy)
                     cnt += 1
-        h00, h01, h10, h11, st = _solve(v00, v01, v11, w00, w01, w10, w11, cnt, min_nb, rcond)
         o = order[p]
-        H[o, 0, 0] = h00
-        H[o, 0, 1] = h01
-        H[o, 1, 0] = h10
-        H[o, 1, 1] = h11
-        count[o] = cnt
-        status[o] = st
+        h00, h01, h10, h11, st = _solve_store(acc, cnt, min_nb, rcond, o, H, count, status)
         if want_d2 and st == 0:
             # residual d - F D = (du - H D) with du the relative displacement
             s = 0.0
@@ -220,16 +177,14 @@ def lsq_cells(P, U, order, start, ncx, ncy, cell, reach, cutoff, min_nb, rcond, 
                         dy = P[q, 1] - py
                         if dx * dx + dy * dy > rc2 or q == p:
                             continue
-                        ex = (U[q, 0] - ux) - (h00 * dx + h01 * dy)
-                        ey = (U[q, 1] - uy) - (h10 * dx + h11 * dy)
-                        s += ex * ex + ey * ey
+                        s += _residual2(dx, dy, U[q, 0] - ux, U[q, 1] - uy, h00, h01, h10, h11)
             d2[o] = s
         elif st != 0:
             d2[o] = np.nan
     return H, count, status, d2
 
 
-@numba.njit(parallel=True, cache=True, nogil=True)
+@numba.njit(**PARALLEL_OPTS)
 def lsq_knn(P, U, nbr, min_nb, rcond, want_d2):
     """Least-squares H per point over the neighbours nbr (N, k) (entries >= N or == p are skipped).
 
@@ -242,48 +197,23 @@ def lsq_knn(P, U, nbr, min_nb, rcond, want_d2):
     status = np.zeros(n, dtype=np.int8)
     d2 = np.zeros(n)
     for p in numba.prange(n):
-        v00 = 0.0
-        v01 = 0.0
-        v11 = 0.0
-        w00 = 0.0
-        w01 = 0.0
-        w10 = 0.0
-        w11 = 0.0
+        acc = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         cnt = 0
         for b in range(kk):
             q = nbr[p, b]
             if q >= n or q == p:
                 continue
-            dx = P[q, 0] - P[p, 0]
-            dy = P[q, 1] - P[p, 1]
-            du = U[q, 0] - U[p, 0]
-            dv = U[q, 1] - U[p, 1]
-            v00 += dx * dx
-            v01 += dx * dy
-            v11 += dy * dy
-            w00 += du * dx
-            w01 += du * dy
-            w10 += dv * dx
-            w11 += dv * dy
+            acc = _add_pair(acc, P[q, 0] - P[p, 0], P[q, 1] - P[p, 1], U[q, 0] - U[p, 0], U[q, 1] - U[p, 1])
             cnt += 1
-        h00, h01, h10, h11, st = _solve(v00, v01, v11, w00, w01, w10, w11, cnt, min_nb, rcond)
-        H[p, 0, 0] = h00
-        H[p, 0, 1] = h01
-        H[p, 1, 0] = h10
-        H[p, 1, 1] = h11
-        count[p] = cnt
-        status[p] = st
+        h00, h01, h10, h11, st = _solve_store(acc, cnt, min_nb, rcond, p, H, count, status)
         if want_d2 and st == 0:
             s = 0.0
             for b in range(kk):
                 q = nbr[p, b]
                 if q >= n or q == p:
                     continue
-                dx = P[q, 0] - P[p, 0]
-                dy = P[q, 1] - P[p, 1]
-                ex = (U[q, 0] - U[p, 0]) - (h00 * dx + h01 * dy)
-                ey = (U[q, 1] - U[p, 1]) - (h10 * dx + h11 * dy)
-                s += ex * ex + ey * ey
+                s += _residual2(P[q, 0] - P[p, 0], P[q, 1] - P[p, 1], U[q, 0] - U[p, 0], U[q, 1] - U[p, 1],
+                                h00, h01, h10, h11)
             d2[p] = s
         elif st != 0:
             d2[p] = np.nan

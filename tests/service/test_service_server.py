@@ -16,7 +16,7 @@ import pytest
 
 import fem_strain
 from fem_strain.benchmark import get_deformation, make_layout
-from service.launch import running_server, warm_up
+from service_harness import running_server, warm_up
 
 A = np.array([[1.1, 0.25], [0.0, 0.9]])
 
@@ -118,7 +118,7 @@ def test_real_server_cuts_a_chunked_upload_over_the_limit(server):
                 if not part:
                     break
                 reply += part
-        except (ConnectionResetError, socket.timeout):
+        except (TimeoutError, ConnectionResetError):
             pass
     assert reply.startswith(b"HTTP/1.1 413"), reply[:200]
     assert b'"payload_too_large"' in reply
