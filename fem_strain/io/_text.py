@@ -11,7 +11,7 @@ import warnings
 import numpy as np
 
 from ..errors import ReadError
-from ._scan import count_newlines, nth_newline
+from ._scan import nth_newline
 from .limits import ReadLimitError
 
 # Columns that LAMMPS (and our writers) hold as integers. A column with one of these
