@@ -179,6 +179,27 @@ def gauge_length(X, smoothing_length, smoothing_factor, method):
     return length
 
 
+# exponents (x, y) of the cubic basis 1, x, y, x^2, xy, y^2, x^3, x^2 y, x y^2, y^3
+_PX = (0, 1, 0, 2, 1, 0, 3, 2, 1, 0)
+_PY = (0, 0, 1, 0, 1, 2, 0, 1, 2, 3)
+
+
+@numba.njit(**INLINE_OPTS)
+def store_cubic_moments(m, a, b, s0, s1, G, r, su):
+    """Write the 28 moments ``m`` (graded order m00 m10 m01 m20 m11 m02 m30 ...: x^k y^l at
+    d(d+1)/2 + l, d = k + l) into the upper triangle of G (10 x 10), ``a``/``b`` into r (10 x 2)
+    and the squared sums into su (2,)."""
+    for p in range(10):
+        for q in range(p, 10):
+            k = _PX[p] + _PX[q]
+            d = k + _PY[p] + _PY[q]
+            G[p, q] = m[d * (d + 1) // 2 + d - k]
+        r[p, 0] = a[p]
+        r[p, 1] = b[p]
+    su[0] = s0
+    su[1] = s1
+
+
 @numba.njit(fastmath={"contract", "reassoc"}, **NUMBA_OPTS)
 def cubic_moments(X, U, i, patch, n_patch, inv_h, G, r, su):
     """Unit-weight normal equations of the cubic fit over patch[:n_patch] around point i (G full 10 x 10, r 10 x 2).
@@ -261,83 +282,10 @@ def cubic_moments(X, U, i, patch, n_patch, inv_h, G, r, su):
         b9 += y3 * v
         s0 += u * u
         s1 += v * v
-    G[0, 0] = m00
-    G[0, 1] = m10
-    G[0, 2] = m01
-    G[0, 3] = m20
-    G[0, 4] = m11
-    G[0, 5] = m02
-    G[0, 6] = m30
-    G[0, 7] = m21
-    G[0, 8] = m12
-    G[0, 9] = m03
-    G[1, 1] = m20
-    G[1, 2] = m11
-    G[1, 3] = m30
-    G[1, 4] = m21
-    G[1, 5] = m12
-    G[1, 6] = m40
-    G[1, 7] = m31
-    G[1, 8] = m22
-    G[1, 9] = m13
-    G[2, 2] = m02
-    G[2, 3] = m21
-    G[2, 4] = m12
-    G[2, 5] = m03
-    G[2, 6] = m31
-    G[2, 7] = m22
-    G[2, 8] = m13
-    G[2, 9] = m04
-    G[3, 3] = m40
-    G[3, 4] = m31
-    G[3, 5] = m22
-    G[3, 6] = m50
-    G[3, 7] = m41
-    G[3, 8] = m32
-    G[3, 9] = m23
-    G[4, 4] = m22
-    G[4, 5] = m13
-    G[4, 6] = m41
-    G[4, 7] = m32
-    G[4, 8] = m23
-    G[4, 9] = m14
-    G[5, 5] = m04
-    G[5, 6] = m32
-    G[5, 7] = m23
-    G[5, 8] = m14
-    G[5, 9] = m05
-    G[6, 6] = m60
-    G[6, 7] = m51
-    G[6, 8] = m42
-    G[6, 9] = m33
-    G[7, 7] = m42
-    G[7, 8] = m33
-    G[7, 9] = m24
-    G[8, 8] = m24
-    G[8, 9] = m15
-    G[9, 9] = m06
-    r[0, 0] = a0
-    r[0, 1] = b0
-    r[1, 0] = a1
-    r[1, 1] = b1
-    r[2, 0] = a2
-    r[2, 1] = b2
-    r[3, 0] = a3
-    r[3, 1] = b3
-    r[4, 0] = a4
-    r[4, 1] = b4
-    r[5, 0] = a5
-    r[5, 1] = b5
-    r[6, 0] = a6
-    r[6, 1] = b6
-    r[7, 0] = a7
-    r[7, 1] = b7
-    r[8, 0] = a8
-    r[8, 1] = b8
-    r[9, 0] = a9
-    r[9, 1] = b9
-    su[0] = s0
-    su[1] = s1
+    store_cubic_moments((m00, m10, m01, m20, m11, m02, m30, m21, m12, m03, m40, m31, m22, m13, m04, m50, m41, m32,
+                         m23, m14, m05, m60, m51, m42, m33, m24, m15, m06),
+                        (a0, a1, a2, a3, a4, a5, a6, a7, a8, a9), (b0, b1, b2, b3, b4, b5, b6, b7, b8, b9), s0, s1,
+                        G, r, su)
 
 
 @numba.njit(fastmath={"contract", "reassoc"}, **NUMBA_OPTS)
@@ -418,80 +366,7 @@ def weighted_cubic_moments(X, U, i, patch, n_patch, inv_h, G, r, su):
         b9 += y3 * v
         s0 += u * (U[j, 0] - ui)
         s1 += v * (U[j, 1] - vi)
-    G[0, 0] = m00
-    G[0, 1] = m10
-    G[0, 2] = m01
-    G[0, 3] = m20
-    G[0, 4] = m11
-    G[0, 5] = m02
-    G[0, 6] = m30
-    G[0, 7] = m21
-    G[0, 8] = m12
-    G[0, 9] = m03
-    G[1, 1] = m20
-    G[1, 2] = m11
-    G[1, 3] = m30
-    G[1, 4] = m21
-    G[1, 5] = m12
-    G[1, 6] = m40
-    G[1, 7] = m31
-    G[1, 8] = m22
-    G[1, 9] = m13
-    G[2, 2] = m02
-    G[2, 3] = m21
-    G[2, 4] = m12
-    G[2, 5] = m03
-    G[2, 6] = m31
-    G[2, 7] = m22
-    G[2, 8] = m13
-    G[2, 9] = m04
-    G[3, 3] = m40
-    G[3, 4] = m31
-    G[3, 5] = m22
-    G[3, 6] = m50
-    G[3, 7] = m41
-    G[3, 8] = m32
-    G[3, 9] = m23
-    G[4, 4] = m22
-    G[4, 5] = m13
-    G[4, 6] = m41
-    G[4, 7] = m32
-    G[4, 8] = m23
-    G[4, 9] = m14
-    G[5, 5] = m04
-    G[5, 6] = m32
-    G[5, 7] = m23
-    G[5, 8] = m14
-    G[5, 9] = m05
-    G[6, 6] = m60
-    G[6, 7] = m51
-    G[6, 8] = m42
-    G[6, 9] = m33
-    G[7, 7] = m42
-    G[7, 8] = m33
-    G[7, 9] = m24
-    G[8, 8] = m24
-    G[8, 9] = m15
-    G[9, 9] = m06
-    r[0, 0] = a0
-    r[0, 1] = b0
-    r[1, 0] = a1
-    r[1, 1] = b1
-    r[2, 0] = a2
-    r[2, 1] = b2
-    r[3, 0] = a3
-    r[3, 1] = b3
-    r[4, 0] = a4
-    r[4, 1] = b4
-    r[5, 0] = a5
-    r[5, 1] = b5
-    r[6, 0] = a6
-    r[6, 1] = b6
-    r[7, 0] = a7
-    r[7, 1] = b7
-    r[8, 0] = a8
-    r[8, 1] = b8
-    r[9, 0] = a9
-    r[9, 1] = b9
-    su[0] = s0
-    su[1] = s1
+    store_cubic_moments((m00, m10, m01, m20, m11, m02, m30, m21, m12, m03, m40, m31, m22, m13, m04, m50, m41, m32,
+                         m23, m14, m05, m60, m51, m42, m33, m24, m15, m06),
+                        (a0, a1, a2, a3, a4, a5, a6, a7, a8, a9), (b0, b1, b2, b3, b4, b5, b6, b7, b8, b9), s0, s1,
+                        G, r, su)
