@@ -4,6 +4,9 @@
                     [--seed N] [--config FILE] [--threads T] [--checkpoint-every-s S]
                     [--wall-speed V] [--no-progress] [-v]
     dem run --resume DIR [--threads T]
+    dem run biaxial --out DIR [--material NAME] [--confining P1,P2,...] [--config FILE]
+    dem calibrate NAME --out DIR [--confining P1,P2,...] [--max-evaluations N]
+                  [--tolerance-deg D] [--config FILE]
     dem info DIR
 
 Exit codes: 0 success; 2 bad flags, configuration or input (a one-line
@@ -85,23 +88,42 @@ def _wall_speed(text: str):
     return "auto" if text == "auto" else _positive_float(text)
 
 
+def _stress_list(text: str) -> list:
+    try:
+        vals = [float(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated stresses in Pa, got {text!r}") from None
+    if not vals or not all(math.isfinite(v) and v > 0 for v in vals):
+        raise argparse.ArgumentTypeError(f"stresses must be finite numbers > 0 Pa, got {text!r}")
+    return vals
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="dem", description="2D discrete element sandbox simulations (numba).",
                 formatter_class=argparse.RawDescriptionHelpFormatter,
                 epilog="Defaults live in dem/defaults.toml (shown by 'dem run --help').")
-    sub = p.add_subparsers(dest="command", metavar="{run,info}", parser_class=_Parser)
+    sub = p.add_subparsers(dest="command", metavar="{run,calibrate,info}", parser_class=_Parser)
     sub.required = True
     r = sub.add_parser(
         "run", help="run a scene into an output folder",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description=(
-            "Run the sandbox shortening experiment (GeoMod2004 / Schreurs et al. 2006, as in\n"
+            "sandbox: the shortening experiment (GeoMod2004 / Schreurs et al. 2006, as in\n"
             "An & So 2021, Fig. 6): generate and settle a layered packing, then push the\n"
             "mobile wall. Writes DIR/config.toml, reference.dump, snapshot_NNNN.dump,\n"
-            "metrics.json, broken_bonds.csv and checkpoint.npz (all atomically).\n\n"
+            "metrics.json, broken_bonds.csv and checkpoint.npz (all atomically).\n"
             "Lengths are metres. --scale shrinks the box, layers and wedge (not the\n"
             "particles); --shortening and --snapshot-every are full-size-equivalent\n"
-            "metres (the wall moves shortening x scale)."))
+            "metres (the wall moves shortening x scale).\n\n"
+            "biaxial: drained biaxial compression of one material ([biaxial] in the\n"
+            "defaults; ~650 disks between frictionless walls, no gravity) at each\n"
+            "confining stress: dense frictionless compaction to sigma3, friction on,\n"
+            "bonds, then the top platen moves down at the strain rate of inertial number\n"
+            "1e-3 while the lateral walls hold sigma3 (servo). Writes DIR/config.toml,\n"
+            "biaxial_curves.csv (sigma1/sigma3 and volumetric strain vs axial strain),\n"
+            "biaxial.json (peak and residual friction angles per test and Mohr-Coulomb\n"
+            "envelopes with cohesion, dilatancy angle) and biaxial.png. About 30-60 s\n"
+            "per confining stress on one core."))
     from .scenes import SCENES
 
     r.add_argument("scene", nargs="?", choices=tuple(SCENES), default=None,
@@ -130,9 +152,44 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--resume", nargs="?", const=True, default=None, metavar="DIR",
                    help="continue the killed run in DIR (or --out) from checkpoint.npz, with "
                         "its config.toml; only --threads and --checkpoint-every-s may be given")
+    r.add_argument("--material", metavar="NAME",
+                   help="biaxial: the material to test (default biaxial.material, sand)")
+    r.add_argument("--confining", type=_stress_list, metavar="P1,P2,...",
+                   help="biaxial: confining stresses in Pa (default biaxial.confining_stresses: "
+                        "100,300,600)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     r.add_argument("--stop-after-snapshot", type=_pos_int, help=argparse.SUPPRESS)
     r.add_argument("-v", "--verbose", action="store_true", help="log progress messages")
+    c = sub.add_parser(
+        "calibrate", help="fit a material's contact friction and rolling resistance (biaxial test)",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=(
+            "Fit the contact friction mu and rolling resistance mu_r of a material so that\n"
+            "the biaxial test ('dem run biaxial') gives the peak and residual friction\n"
+            "angles of [calibration.NAME] in the defaults (sand 36/31 deg, microbeads\n"
+            "22/21 deg; Mohr-Coulomb envelopes over the confining stresses, cohesion\n"
+            "free). One evaluation = one biaxial series (about 2-4 min on one core).\n\n"
+            "Search, in this order: secant on mu at fixed mu_r until the peak angle is\n"
+            "within --tolerance-deg, then secant on mu_r at that mu for the residual angle,\n"
+            "then both again while the budget (--max-evaluations) lasts. The stiffness,\n"
+            "density, damping, bonds and sample are the defaults' (or --config's); the\n"
+            "frictionless compaction is done once per confining stress.\n\n"
+            "Writes DIR/calibration.json (targets, every evaluation, the best one,\n"
+            "converged or not), calibration.csv, calibration.png, calibrated.toml (a\n"
+            "--config file with the best mu, mu_r) and biaxial_best.{json,csv,png}.\n"
+            "Exit code 0 also when the targets were not reached: read 'converged'."))
+    c.add_argument("material", metavar="NAME", help="material of [materials] to calibrate (sand, microbeads)")
+    c.add_argument("--out", metavar="DIR", required=True, help="output folder (created)")
+    c.add_argument("--confining", type=_stress_list, metavar="P1,P2,...",
+                   help="confining stresses in Pa (default biaxial.confining_stresses: 100,300,600)")
+    c.add_argument("--max-evaluations", type=_pos_int, default=8, metavar="N",
+                   help="budget of biaxial series (default 8)")
+    c.add_argument("--tolerance-deg", type=_positive_float, default=1.0, metavar="D",
+                   help="accepted error of each angle, degrees (default 1)")
+    c.add_argument("--config", type=Path, metavar="FILE", help="TOML file overriding the defaults")
+    c.add_argument("--threads", type=_pos_int, metavar="T", help="numba threads (default: all cores)")
+    c.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    c.add_argument("-v", "--verbose", action="store_true", help="log progress messages")
     i = sub.add_parser("info", help="summarise a run folder (configuration and metrics)")
     i.add_argument("dir", metavar="DIR", type=Path, help="output folder of 'dem run'")
     return p
@@ -200,11 +257,105 @@ def _cmd_run(args) -> int:
         raise InputError("name the scene: dem run sandbox --out DIR")
     if args.out is None:
         raise InputError("--out DIR is required")
+    if args.scene == "biaxial":
+        return _cmd_biaxial(args)
+    if args.material is not None or args.confining is not None:
+        raise InputError("--material and --confining are options of 'dem run biaxial'")
     cfg = load_config(args.config, _overrides(args))
     _set_threads(args.threads)
     run_sandbox(args.out, cfg, progress=not args.no_progress,
                 stop_after_snapshot=args.stop_after_snapshot)
     print(_outputs_text(args.out), end="")
+    return 0
+
+
+def _cmd_biaxial(args) -> int:
+    from .scenes.biaxial import run_biaxial
+    from .scenes.config import load_config
+
+    sandbox_only = [f"--{d.replace('_', '-')}" for d in _FLAG_TO_KEY if getattr(args, d) is not None
+                    and d != "seed"]
+    if sandbox_only:
+        raise InputError(f"{', '.join(sandbox_only)}: options of 'dem run sandbox', not of biaxial")
+    ov = {"biaxial": {}}
+    if args.material is not None:
+        ov["biaxial"]["material"] = args.material
+    if args.confining is not None:
+        ov["biaxial"]["confining_stresses"] = args.confining
+    if args.seed is not None:
+        ov["biaxial"]["seed"] = args.seed
+    cfg = load_config(args.config, ov)
+    _set_threads(args.threads)
+    s = run_biaxial(args.out, cfg, progress=not args.no_progress)
+    print(biaxial_text(s, Path(args.out)), end="")
+    return 0
+
+
+def biaxial_text(summary: dict, out: Path) -> str:
+    """The table ``dem run biaxial`` prints."""
+    lines = [f"dem run biaxial: {summary['material']} (friction {summary['contact']['friction']}, rolling "
+             f"{summary['contact']['rolling_friction']}), wrote {Path(out).resolve()}/ "
+             f"(biaxial.json, biaxial_curves.csv, biaxial.png, config.toml)",
+             f"{'sigma3 Pa':>9} {'peak deg':>8} {'at eps_a':>8} {'resid deg':>9} {'psi deg':>7} "
+             f"{'disks':>6} {'solid':>6} {'I max':>8} {'s3 err':>7} {'seconds':>8}"]
+    for t in summary["tests"]:
+        lines.append(f"{t['sigma3_pa']:9.0f} {t['peak_phi_deg']:8.2f} {t['peak_axial_strain']:8.3f} "
+                     f"{t['residual_phi_deg']:9.2f} {t['dilatancy_deg']:7.2f} {t['particles']:6d} "
+                     f"{t['solid_fraction']:6.3f} {t['inertial_number_max']:8.1e} "
+                     f"{100 * t['sigma3_max_rel_error']:6.1f}% {t['prepare_seconds'] + t['shear_seconds']:8.1f}")
+    pk, rs = summary["peak"], summary["residual"]
+    lines.append(f"envelope ({pk['n_points']} confining stresses): peak phi {pk['phi_deg']:.2f} deg, "
+                 f"c {pk['cohesion_pa']:.1f} Pa; residual phi {rs['phi_deg']:.2f} deg, c {rs['cohesion_pa']:.1f} Pa; "
+                 f"mean dilatancy {summary['dilatancy_deg_mean']:.1f} deg")
+    return "\n".join(lines) + "\n"
+
+
+def _cmd_calibrate(args) -> int:
+    from .scenes.calibrate import calibrate, write_calibration_outputs
+    from .scenes.config import load_config
+
+    cfg = load_config(args.config)
+    out = Path(args.out)
+    if (out / "calibration.json").exists():
+        raise InputError(f"{out} already holds a calibration; use another --out")
+    _set_threads(args.threads)
+    bar = None
+    cb = None
+    if not args.no_progress:
+        from tqdm import tqdm
+        n3 = len(args.confining or cfg["biaxial"]["confining_stresses"])
+        bar = tqdm(total=args.max_evaluations * n3, unit="test", desc=f"calibrate {args.material}",
+                   file=sys.stderr)
+        seen = {"key": None}
+
+        def cb(event, data):
+            if event == "test":
+                key = data[:2]
+                if key != seen["key"]:
+                    if seen["key"] is not None:
+                        bar.update(1)
+                    seen["key"] = key
+                bar.set_postfix_str(f"#{data[0]} sigma3 {data[2]:g} Pa eps {100 * data[3]:.0f}%", refresh=False)
+            else:
+                bar.write(f"#{data['evaluation']}: mu {data['friction']:.3f} mu_r {data['rolling_friction']:.3f}"
+                          f" -> peak {data['peak_phi_deg']:.2f} deg, residual {data['residual_phi_deg']:.2f} deg"
+                          f" ({data['seconds']:.0f} s)")
+    try:
+        report = calibrate(cfg, args.material, sigma3_list=args.confining, max_evaluations=args.max_evaluations,
+                           tolerance_deg=args.tolerance_deg, progress=cb)
+    finally:
+        if bar is not None:
+            bar.close()
+    write_calibration_outputs(out, report)
+    b, t = report["best"], report["targets"]
+    print(f"dem calibrate {args.material}: {'converged' if report['converged'] else 'NOT converged'} "
+          f"({report['stopped_by']}, {len(report['history'])} evaluations, {report['seconds']:.0f} s)\n"
+          f"  best: friction {b['friction']:.4g}, rolling_friction {b['rolling_friction']:.4g} -> peak "
+          f"{b['peak_phi_deg']:.2f} deg (target {t['peak_friction_deg']:g}), residual {b['residual_phi_deg']:.2f}"
+          f" deg (target {t['residual_friction_deg']:g}), cohesion {b['peak_cohesion_pa']:.1f} Pa, dilatancy "
+          f"{b['dilatancy_deg']:.1f} deg\n"
+          f"  wrote {out.resolve()}/ (calibration.json, calibration.csv, calibration.png, calibrated.toml, "
+          f"biaxial_best.*)")
     return 0
 
 
@@ -285,6 +436,8 @@ def main(argv=None) -> int:
     try:
         if args.command == "run":
             return _cmd_run(args)
+        if args.command == "calibrate":
+            return _cmd_calibrate(args)
         sys.stdout.write(info_text(args.dir))
         return 0
     except InputError as e:  # includes fem_strain.ReadError

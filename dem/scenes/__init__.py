@@ -1,9 +1,10 @@
-"""Scenes of the DEM: packings and the sandbox shortening experiment.
+"""Scenes of the DEM: packings, the sandbox shortening experiment and the
+biaxial test that calibrates the materials.
 
 ``SCENES`` maps the scene names accepted by ``dem run`` to their modules.
 """
-from . import sandbox
+from . import biaxial, sandbox
 
-SCENES = {"sandbox": sandbox}
+SCENES = {"sandbox": sandbox, "biaxial": biaxial}
 
-__all__ = ["SCENES", "sandbox"]
+__all__ = ["SCENES", "sandbox", "biaxial"]

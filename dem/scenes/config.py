@@ -154,7 +154,37 @@ def validate_config(cfg: dict) -> dict:
         raise InputError(f'shortening.wall_speed: expected a number > 0 (m/s) or "auto", got {ws!r}')
     if sh["shortening"] * sc["scale"] >= sc["box_length"] * sc["scale"] - 4 * sc["radius_max"]:
         raise InputError("shortening.shortening: the wall would run through the box")
+    _validate_biaxial(cfg)
     return cfg
+
+
+def _validate_biaxial(cfg: dict) -> None:
+    bx = cfg["biaxial"]
+    for k in ("width", "height", "axial_strain", "target_inertial_number", "record_every_strain",
+              "residual_from_strain", "smooth_strain", "servo_gain", "servo_max_speed_ratio",
+              "stress_tolerance", "prep_ke_tol", "prep_max_wall_speed"):
+        _pos(cfg, "biaxial", k)
+    _pos(cfg, "biaxial", "servo_integral", allow_zero=True)
+    for k in ("servo_every_steps", "hold_steps", "prep_max_steps", "seed"):
+        v = bx[k]
+        if not isinstance(v, int) or isinstance(v, bool) or v < (0 if k == "seed" else 1):
+            raise InputError(f"biaxial.{k}: must be an integer >= {0 if k == 'seed' else 1}, got {v!r}")
+    if bx["material"] not in cfg["materials"] or bx["material"] == "wall":
+        raise InputError(f"biaxial.material: no particle material {bx['material']!r} "
+                         f"(have {sorted(k for k in cfg['materials'] if k != 'wall')})")
+    s3 = bx["confining_stresses"]
+    if not s3 or not all(_is_number(v) and math.isfinite(v) and v > 0 for v in s3):
+        raise InputError(f"biaxial.confining_stresses: must be a non-empty list of stresses > 0 Pa, got {s3!r}")
+    if not bx["axial_strain"] < 0.5:
+        raise InputError(f"biaxial.axial_strain: must be < 0.5, got {bx['axial_strain']!r}")
+    if not bx["residual_from_strain"] < bx["axial_strain"]:
+        raise InputError("biaxial.residual_from_strain must be below biaxial.axial_strain "
+                         "(the residual window would be empty)")
+    if min(bx["width"], bx["height"]) < 8 * cfg["scene"]["radius_max"]:
+        raise InputError("biaxial.width / height: the sample must be at least 4 of the largest "
+                         "particles across")
+    if not isinstance(bx["bonds"], bool):
+        raise InputError(f"biaxial.bonds: must be true or false, got {bx['bonds']!r}")
 
 
 def load_config(path=None, overrides: dict | None = None) -> dict:
