@@ -293,7 +293,7 @@ def _cmd_biaxial(args) -> int:
 
 def biaxial_text(summary: dict, out: Path) -> str:
     """The table ``dem run biaxial`` prints."""
-    lines = [f"dem run biaxial: {summary['material']} (friction {summary['contact']['friction']}, rolling "
+    lines = [f"biaxial test: {summary['material']} (friction {summary['contact']['friction']}, rolling "
              f"{summary['contact']['rolling_friction']}), wrote {Path(out).resolve()}/ "
              f"(biaxial.json, biaxial_curves.csv, biaxial.png, config.toml)",
              f"{'sigma3 Pa':>9} {'peak deg':>8} {'at eps_a':>8} {'resid deg':>9} {'psi deg':>7} "
@@ -374,6 +374,11 @@ def info_text(folder: Path) -> str:
         raise InputError(f"{folder}: no such folder")
     if not cfg_path.is_file():
         raise InputError(f"{folder}: not a dem run folder (no config.toml)")
+    if (folder / "biaxial.json").is_file():
+        try:
+            return biaxial_text(json.loads((folder / "biaxial.json").read_text(encoding="utf-8")), folder)
+        except (ValueError, KeyError, TypeError) as e:
+            raise InputError(f"{folder / 'biaxial.json'}: not a dem biaxial summary ({e})") from None
     try:
         cfg = tomllib.loads(cfg_path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as e:

@@ -1,0 +1,180 @@
+"""Biaxial scene and calibration: Mohr-Coulomb algebra against closed forms, the
+servo against its target, frictionless disks against frictional ones, the
+calibration search against a synthetic material with a known answer."""
+import json
+import math
+
+import numpy as np
+import pytest
+
+from dem.cli import main
+from dem.scenes import biaxial as B
+from dem.scenes import calibrate as C
+from dem.scenes.config import load_config
+from fem_strain.errors import InputError
+
+# a tiny sample (~80 disks), fast shear (I 5e-3), short test: behaviour, not calibration
+TINY = {"biaxial": {"width": 0.006, "height": 0.012, "axial_strain": 0.03, "residual_from_strain": 0.02,
+                    "target_inertial_number": 5e-3, "record_every_strain": 0.0005, "smooth_strain": 0.004,
+                    "hold_steps": 200}}
+
+
+def _tiny(**materials):
+    ov = {k: dict(v) for k, v in TINY.items()}
+    if materials:
+        ov["materials"] = {"sand": materials}
+    return load_config(overrides=ov)
+
+
+# ---------------------------------------------------------------- Mohr-Coulomb
+@pytest.mark.parametrize("phi, c", [(30.0, 0.0), (36.0, 10.0), (21.0, 4.5), (45.0, 100.0)])
+def test_mohr_coulomb_fit_recovers_phi_and_cohesion_exactly(phi, c):
+    s3 = np.array([100.0, 250.0, 600.0])
+    n = (1 + math.sin(math.radians(phi))) / (1 - math.sin(math.radians(phi)))
+    s1 = n * s3 + 2 * c * math.sqrt(n)          # the envelope, in principal stresses
+    fit = B.mohr_coulomb_fit(s3, s1)
+    assert fit["phi_deg"] == pytest.approx(phi, abs=1e-9)
+    assert fit["cohesion_pa"] == pytest.approx(c, abs=1e-7)
+    assert fit["rms_pa"] < 1e-8
+    # the same pairs from tau = c + sigma tan(phi): the failure circle touches the line
+    centre, radius = (s1 + s3) / 2, (s1 - s3) / 2
+    dist = (c + centre * math.tan(math.radians(phi))) * math.cos(math.radians(phi))
+    np.testing.assert_allclose(radius, dist, rtol=1e-12)
+    np.testing.assert_allclose(B.ratio_for_angle(phi, s3, c), s1 / s3, rtol=1e-12)
+
+
+def test_one_confining_stress_gives_the_cohesionless_angle():
+    fit = B.mohr_coulomb_fit([200.0], [600.0])       # ratio 3: sin phi = 1/2
+    assert fit["phi_deg"] == pytest.approx(30.0, abs=1e-12) and fit["cohesion_pa"] == 0.0
+    assert B.friction_angle_deg(B.ratio_for_angle(31.0)) == pytest.approx(31.0, abs=1e-12)
+
+
+@pytest.mark.parametrize("s3, s1", [([], []), ([100.0, 200.0], [300.0]), ([-1.0, 100.0], [10.0, 300.0]),
+                                    ([100.0, np.nan], [300.0, 500.0]), ([100.0, 200.0], [300.0, 100.0])])
+def test_mohr_coulomb_fit_refuses_bad_input(s3, s1):
+    with pytest.raises(InputError, match="mohr_coulomb_fit"):
+        B.mohr_coulomb_fit(s3, s1)
+
+
+def test_analyse_curve_on_a_synthetic_test():
+    a = np.linspace(0.0, 0.15, 301)
+    ratio = np.where(a < 0.03, 1 + 3 * a / 0.03, 4 - 1.5 * np.clip((a - 0.03) / 0.05, 0, 1))  # peak 4, residual 2.5
+    r = 0.6                                           # steepest dilation rate, then constant volume
+    vol = np.where(a < 0.01, -0.2 * a, -0.002 + r * (np.minimum(a, 0.06) - 0.01))
+    out = B.analyse_curve(a, ratio, vol, residual_from=0.10, smooth=0.002)
+    assert out["peak_ratio"] == pytest.approx(4.0, rel=0.01)
+    assert out["peak_axial_strain"] == pytest.approx(0.03, abs=0.002)
+    assert out["residual_ratio"] == pytest.approx(2.5, rel=1e-9)
+    assert out["peak_phi_deg"] == pytest.approx(math.degrees(math.asin(3 / 5)), abs=0.3)
+    assert out["residual_phi_deg"] == pytest.approx(math.degrees(math.asin(1.5 / 3.5)), abs=1e-6)
+    assert out["dilatancy_deg"] == pytest.approx(math.degrees(math.asin(r / (2 + r))), abs=1e-6)
+    with pytest.raises(InputError, match="residual window"):
+        B.analyse_curve(a, ratio, vol, residual_from=0.2, smooth=0.002)
+
+
+# ---------------------------------------------------------------- DEM
+@pytest.fixture(scope="module")
+def frictional():
+    cfg = _tiny(friction=0.5, rolling_friction=0.15)
+    return cfg, B.biaxial_test(cfg, 200.0)
+
+
+def test_servo_holds_the_confining_stress(frictional):
+    cfg, res = frictional
+    s3 = res.curve["sigma3_pa"]
+    assert res.info["particles"] > 50
+    # prepared within the tolerance, then held while the sample is sheared and dilates
+    assert abs(s3[0] - 200.0) <= cfg["biaxial"]["stress_tolerance"] * 200.0 + 1e-9
+    assert np.mean(np.abs(s3[1:] - 200.0)) < 0.03 * 200.0
+    assert np.max(np.abs(s3[1:] - 200.0)) < 0.10 * 200.0
+    assert res.curve["axial_strain"][-1] >= cfg["biaxial"]["axial_strain"] - 1e-9
+    # the platen is the one loaded wall: base and top carry the same force (quasi-static)
+    st, sb = res.curve["sigma1_pa"][5:], res.curve["sigma1_base_pa"][5:]
+    assert np.median(np.abs(st - sb) / st) < 0.05
+
+
+def test_frictionless_disks_are_much_weaker_than_frictional_ones(frictional):
+    _, res = frictional
+    smooth = B.biaxial_test(_tiny(friction=0.0, rolling_friction=0.0, bond_normal_strength=0.0,
+                                  bond_shear_strength=0.0), 200.0)
+    # frictionless disks: a few degrees (geometric interlocking only); 0.5 + rolling: > 20 deg
+    assert smooth.analysis["peak_phi_deg"] < 12.0
+    assert res.analysis["peak_phi_deg"] > 20.0
+    assert res.analysis["peak_phi_deg"] > smooth.analysis["peak_phi_deg"] + 10.0
+    assert res.analysis["dilatancy_deg"] > smooth.analysis["dilatancy_deg"]
+
+
+def test_cli_run_biaxial_writes_table_curves_and_plot(tmp_path, capsys):
+    cfg_file = tmp_path / "tiny.toml"
+    cfg_file.write_text("[biaxial]\n" + "\n".join(f"{k} = {v!r}" for k, v in TINY["biaxial"].items()) + "\n")
+    out = tmp_path / "bx"
+    assert main(["run", "biaxial", "--out", str(out), "--config", str(cfg_file), "--confining", "150",
+                 "--no-progress"]) == 0
+    text = capsys.readouterr().out
+    assert "peak phi" in text and "150" in text
+    summary = json.loads((out / "biaxial.json").read_text())
+    assert summary["tests"][0]["sigma3_pa"] == 150.0 and summary["peak"]["n_points"] == 1
+    head = (out / "biaxial_curves.csv").read_text().splitlines()
+    assert head[0].split(",") == list(B.CURVE_COLUMNS) and len(head) > 20
+    assert (out / "biaxial.png").stat().st_size > 1000 and (out / "config.toml").is_file()
+    assert main(["info", str(out)]) == 0
+    assert capsys.readouterr().out == text            # dem info DIR prints the same table
+    assert main(["run", "biaxial", "--out", str(out), "--config", str(cfg_file), "--no-progress"]) == 2
+    assert "already holds" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("override, words", [
+    ({"biaxial": {"confining_stresses": []}}, "confining_stresses"),
+    ({"biaxial": {"confining_stresses": [100.0, -5.0]}}, "confining_stresses"),
+    ({"biaxial": {"material": "wall"}}, "biaxial.material"),
+    ({"biaxial": {"residual_from_strain": 0.2}}, "residual_from_strain"),
+    ({"biaxial": {"width": 0.001}}, "width"),
+    ({"biaxial": {"servo_every_steps": 0}}, "servo_every_steps"),
+])
+def test_bad_biaxial_configuration_is_refused(override, words):
+    with pytest.raises(InputError, match=words):
+        load_config(overrides=override)
+
+
+# ---------------------------------------------------------------- calibration search
+def _synthetic_material(monkeypatch, calls):
+    """A material whose envelopes are known planes in (mu, mu_r), instead of DEM runs."""
+    def fake_series(cfg, material, sigma3_list, progress=None, cache=None):
+        mu = cfg["materials"][material]["friction"]
+        mur = cfg["materials"][material]["rolling_friction"]
+        calls.append((mu, mur))
+        peak = 20.0 + 20.0 * mu + 12.0 * mur
+        res = 14.0 + 4.0 * mu + 35.0 * mur
+        summary = {"peak": {"phi_deg": peak, "cohesion_pa": 0.0}, "residual": {"phi_deg": res, "cohesion_pa": 0.0},
+                   "peak_phi_deg_mean_no_cohesion": peak, "residual_phi_deg_mean_no_cohesion": res,
+                   "dilatancy_deg_mean": 10.0,
+                   "tests": [{"inertial_number_max": 1e-4, "sigma3_max_rel_error": 0.0}]}
+        return [], summary
+    monkeypatch.setattr(C, "biaxial_series", fake_series)
+
+
+def test_calibration_search_finds_the_known_parameters(monkeypatch):
+    calls = []
+    _synthetic_material(monkeypatch, calls)
+    cfg = load_config()
+    rep = C.calibrate(cfg, "sand", max_evaluations=20, tolerance_deg=0.2)
+    # exact solution of 20 + 20 mu + 12 mur = 36, 14 + 4 mu + 35 mur = 31
+    mu, mur = np.linalg.solve([[20.0, 12.0], [4.0, 35.0]], [16.0, 17.0])
+    b = rep["best"]
+    assert rep["converged"] and abs(b["peak_error_deg"]) <= 0.2 and abs(b["residual_error_deg"]) <= 0.2
+    assert b["friction"] == pytest.approx(mu, abs=0.02) and b["rolling_friction"] == pytest.approx(mur, abs=0.01)
+    assert len(rep["history"]) == len(calls) <= 20 and calls[0] == (0.55, 0.15)   # starts at the defaults
+
+
+def test_calibration_reports_a_target_out_of_reach(monkeypatch):
+    calls = []
+    _synthetic_material(monkeypatch, calls)
+    cfg = load_config(overrides={"calibration": {"sand": {"peak_friction_deg": 80.0}}})
+    rep = C.calibrate(cfg, "sand", max_evaluations=6, tolerance_deg=0.5)
+    assert not rep["converged"] and len(calls) <= 6
+    assert rep["best"]["friction"] == pytest.approx(C.MU_RANGE[1]) or rep["stopped_by"] == "budget"
+    clay = load_config(overrides={"materials": {"clay": {"density": 1800.0, "kn": 2e5, "friction": 0.2}}})
+    with pytest.raises(InputError, match="no calibration targets"):
+        C.calibrate(clay, "clay")
+    with pytest.raises(InputError, match="max_evaluations"):
+        C.calibrate(cfg, "sand", max_evaluations=0)
