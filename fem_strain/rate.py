@@ -32,7 +32,7 @@ import time
 import numpy as np
 
 from .errors import InputError
-from .methods import DEFAULT_METHOD, get_method, validate_options
+from .methods import DEFAULT_METHOD, get_method, no_stage, validate_options
 from .result import StrainResult, TriMesh
 
 __all__ = ["RATE_FIELDS", "compute_strain_rate"]
@@ -100,7 +100,7 @@ def _velocities(snapshot):
 
 
 def compute_strain_rate(snapshot, method: str = DEFAULT_METHOD, fields=None, *, warn: bool = True,
-                        **options) -> StrainResult:
+                        on_stage=None, **options) -> StrainResult:
     """Velocity gradient and strain-rate fields of one snapshot from its ``vx``, ``vy``.
 
     snapshot: :class:`~fem_strain.Snapshot` with attributes ``vx`` and ``vy`` (m/s).
@@ -111,6 +111,7 @@ def compute_strain_rate(snapshot, method: str = DEFAULT_METHOD, fields=None, *, 
     reference and current positions are both the snapshot's positions; its
     ``flags`` are the method's (``no_element``...), except ``inverted``, which
     does not apply to a rate.
+    on_stage: as for :func:`~fem_strain.compute_strain` (the method's stages, then ``"measures"``).
     """
     import warnings as _warnings
 
@@ -138,7 +139,8 @@ def compute_strain_rate(snapshot, method: str = DEFAULT_METHOD, fields=None, *, 
         span = np.ptp(x, axis=0)
         h = float(np.sqrt(max(span[0] * span[1], span.max() ** 2 * 1e-6) / x.shape[0]))
     s = _VIRTUAL_STEP * h / vmax if vmax > 0 else 1.0
-    out = mod.compute(x, x + s * dv, radius=radius, fields=("H",), **opts)
+    on_stage = on_stage or no_stage
+    out = mod.compute(x, x + s * dv, radius=radius, fields=("H",), on_stage=on_stage, **opts)
     L = out.H / s
 
     invalid = np.zeros(x.shape[0], dtype=bool)
@@ -150,6 +152,7 @@ def compute_strain_rate(snapshot, method: str = DEFAULT_METHOD, fields=None, *, 
             arr = np.array(arr, dtype=np.float64, copy=True)
             arr[invalid] = np.nan
             values[name] = arr
+    on_stage("measures")
     flags = {k: f for k, f in out.flags.items() if k != "inverted"}
     warnings = [w for w in out.warnings if "inverted" not in w]
     mesh = None

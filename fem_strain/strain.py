@@ -16,12 +16,13 @@ from __future__ import annotations
 import logging
 import time
 import warnings as _warnings
+from collections.abc import Callable
 
 import numpy as np
 
 from .errors import InputError
 from .measures import evaluate, resolve_fields
-from .methods import DEFAULT_METHOD, get_method, validate_options
+from .methods import DEFAULT_METHOD, get_method, no_stage, validate_options
 from .result import LazyFields, StrainResult, TriMesh, paired_attributes
 
 __all__ = ["compute_strain", "StrainWarning"]
@@ -79,7 +80,7 @@ def _flag_inverted_particles(out, invalid):
 
 
 def compute_strain(reference, current, method: str = DEFAULT_METHOD, fields=None, *, common_only: bool = False,
-                   warn: bool = True, **options) -> StrainResult:
+                   warn: bool = True, on_stage: Callable[[str], None] | None = None, **options) -> StrainResult:
     """Finite strain of ``current`` relative to ``reference``.
 
     reference, current: :class:`~fem_strain.Snapshot` (paired by id, any order)
@@ -90,6 +91,10 @@ def compute_strain(reference, current, method: str = DEFAULT_METHOD, fields=None
     common_only: analyse the particles present in both snapshots instead of
         refusing snapshots whose ids differ.
     warn: also emit :class:`StrainWarning` for the messages in ``result.warnings``.
+    on_stage: called with the name of each stage as it ends (``"pairing"``, then the
+        method's stages, ``fem_strain.methods.stages(method)``, then ``"measures"``), e.g.
+        to cancel a long call: an exception it raises propagates unchanged and nothing
+        is left half-built (the mesh cache only ever holds complete meshes).
     options: method options (e.g. ``recovery="ppr"``, ``alpha=1.5`` for FEM).
     Returns a :class:`~fem_strain.result.StrainResult` in ascending id order.
     """
@@ -127,8 +132,10 @@ def compute_strain(reference, current, method: str = DEFAULT_METHOD, fields=None
     _check_magnitudes(X_in, "reference")
     _check_magnitudes(x_in, "current")
     timings["pairing"] = time.perf_counter() - t0
+    on_stage = on_stage or no_stage
+    on_stage("pairing")
 
-    out = mod.compute(X_in, x_in, radius=radius, fields=fields, **opts)
+    out = mod.compute(X_in, x_in, radius=radius, fields=fields, on_stage=on_stage, **opts)
     if periodic is not None:
         drop_ghosts(out, n)
         out.info.update(periodic.info)
@@ -154,6 +161,7 @@ def compute_strain(reference, current, method: str = DEFAULT_METHOD, fields=None
     # keep the requested order
     values = {f: values[f] for f in fields}
     timings["measures"] = time.perf_counter() - t0
+    on_stage("measures")
 
     element = mesh = None
     element_flags = None

@@ -12,8 +12,8 @@
   is allocated (FD grid nodes, neighbour lists); more gets ``413 job_too_large`` naming
   the option and what the budget allows.
 * ``FEM_STRAIN_MAX_JOB_S`` (120): wall-clock seconds of one job once its upload is in;
-  a slower job gets ``413 job_timeout`` (checked between stages; its slot is freed when
-  the stage in progress ends). Also bounds neighbour pairs (LSQ cutoffs).
+  a slower job gets ``413 job_timeout`` (checked between stages and between the steps of
+  ``compute_strain``; its slot is freed when the step in progress ends). Also bounds neighbour pairs (LSQ cutoffs).
 * ``FEM_STRAIN_MAX_UPLOADS`` (2 x MAX_JOBS + 2): requests receiving their upload at once;
   beyond it ``503``. A job slot is taken only when the upload is complete, so slow
   clients hold upload slots, never compute.

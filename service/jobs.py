@@ -6,8 +6,10 @@ check the job's memory budget from the particle count and the options
 (``fem_strain.methods.budget``) before anything big is allocated,
 ``compute_strain``, and encode the response with the library's writers
 (``StrainResult.to_bytes``, ``plot.png_bytes``) or :mod:`service.encode` for JSON.
-Between these stages the job looks at its :class:`JobControl`: a client that went
-away or a job past ``FEM_STRAIN_MAX_JOB_S`` stops there and frees its slot. Uploads stay in memory: nothing from a
+Between these stages, and between the library's own steps inside ``compute_strain``
+(its ``on_stage`` hook: pairing, mesh, gradient, recovery, measures for FEM), the job
+looks at its :class:`JobControl`: a client that went away or a job past
+``FEM_STRAIN_MAX_JOB_S`` stops there and frees its slot. Uploads stay in memory: nothing from a
 request ever becomes a path on disk (the VTU reader's own temporary file is
 created and removed by the library).
 """
@@ -118,10 +120,19 @@ class JobControl:
     def check(self, stage: str) -> None:
         """Raise JobStopped if the job must not go on to ``stage``."""
         self.mark(stage)
+        self._raise_if_stopped(stage)
+
+    def step_done(self, step: str) -> None:
+        """The library's ``on_stage`` hook (``compute_strain(..., on_stage=control.step_done)``): raise
+        JobStopped after ``step`` inside the current stage if the job must stop, so that a disconnected
+        or expired job frees its slot within one step of the computation, not at its end."""
+        self._raise_if_stopped(f"{self.stage} (after its {step} step)")
+
+    def _raise_if_stopped(self, where: str) -> None:
         if not self._event.is_set() and time.monotonic() > self.deadline:
             self.stop("timeout")
         if self._event.is_set():
-            raise JobStopped(self._reason, stage)
+            raise JobStopped(self._reason, where)
 
 
 class _NamedBytes(io.BytesIO):
@@ -200,10 +211,10 @@ def _compute(job: StrainJob, settings: Settings, fields, control: JobControl | N
     try:
         if _numba_is_threadsafe():
             return fem_strain.compute_strain(ref, cur, job.method, fields, common_only=job.common_only,
-                                             warn=False, **job.options)
+                                             warn=False, on_stage=control.step_done, **job.options)
         with _numba_lock:
             return fem_strain.compute_strain(ref, cur, job.method, fields, common_only=job.common_only,
-                                             warn=False, **job.options)
+                                             warn=False, on_stage=control.step_done, **job.options)
     except InputError as e:
         raise from_library(e) from None
     except MemoryError as e:  # options that ask for a huge grid/neighbourhood, or a file too big for this server

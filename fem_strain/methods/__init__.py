@@ -5,7 +5,10 @@ Each method is a module with
 * ``NAME``: the method's name (``"fem"``, ``"fd"``, ``"lsq"``),
 * ``DESCRIPTION``: one line,
 * ``OPTIONS``: a tuple of :class:`Option` (name, default, type, description),
-* ``compute(X, x, *, radius, fields, **options) -> MethodOutput``, where ``X``
+* ``STAGES``: the names of its stages, in order; ``compute`` calls
+  ``on_stage(name)`` as each one ends (one line per stage, nothing half-built
+  is kept when the call raises),
+* ``compute(X, x, *, radius, fields, on_stage, **options) -> MethodOutput``, where ``X``
   and ``x`` are the paired reference and current positions ``(N, 2)`` float64
   (validated, in ascending id order; methods sort spatially themselves where it
   pays), and ``options`` are validated and
@@ -27,7 +30,7 @@ import numpy as np
 from ..errors import InputError
 
 __all__ = ["Option", "MethodOutput", "get_method", "method_names", "validate_options", "describe_methods",
-           "MAX_INT_OPTION", "DEFAULT_METHOD"]
+           "MAX_INT_OPTION", "DEFAULT_METHOD", "no_stage", "stages"]
 
 #: the method of every entry point (compute_strain, the CLI, the service) when none is given
 DEFAULT_METHOD = "fem"
@@ -149,6 +152,15 @@ class MethodOutput:
     timings: dict[str, float] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     info: dict[str, Any] = field(default_factory=dict)
+
+
+def no_stage(name: str) -> None:
+    """The default ``on_stage`` hook: does nothing."""
+
+
+def stages(method: str) -> tuple[str, ...]:
+    """The stage names ``compute_strain(..., method, on_stage=)`` reports, in order."""
+    return ("pairing",) + tuple(get_method(method).STAGES) + ("measures",)
 
 
 def method_names() -> tuple[str, ...]:

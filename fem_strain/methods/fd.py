@@ -72,7 +72,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..errors import InputError
-from . import MethodOutput, Option, at_least, positive
+from . import MethodOutput, Option, at_least, no_stage, positive
 from ..polyfit import accumulate, clear, coefficients, factor_nested, gauge_length, wendland_c2
 from ..numba_config import INLINE_OPTS, PARALLEL_OPTS
 from ..spatial import cell_sort, mean_spacing, take_rows
@@ -86,6 +86,9 @@ def _shape_check(v):
         return "must be two integers (nx, ny), each >= 2"
     return None
 
+
+#: reported to ``on_stage`` as each ends (see fem_strain.methods)
+STAGES = ("grid", "interpolation", "gradient", "to_particles", "grid_fields")
 
 OPTIONS = (
     Option("grid_spacing", None, float, "grid spacing h in metres (default: the mean particle spacing sqrt(area / N))", check=positive, allow_none=True),
@@ -469,7 +472,7 @@ def grid_to_particles(X, order, Hn, valid, x0, y0, hx, hy, nx, ny):
 
 def compute(X, x, *, radius=None, fields=(), grid_spacing=None, grid_shape=None, interpolation="mls",
             smoothing_length=None, smoothing_factor=None, k=8, power=2.0, mask_distance=1.5, knn="cells",
-            grid_fields=True) -> MethodOutput:
+            grid_fields=True, on_stage=no_stage) -> MethodOutput:
     """X, x: (N, 2) paired reference/current positions (m). Returns H per particle (N, 2, 2)."""
     if grid_spacing is not None and grid_shape is not None:
         raise InputError("give either grid_spacing or grid_shape for method 'fd', not both")
@@ -489,6 +492,7 @@ def compute(X, x, *, radius=None, fields=(), grid_spacing=None, grid_shape=None,
     gx = np.arange(nx) * hx
     gy = np.arange(ny) * hy
     timings["grid"] = time.perf_counter() - t0
+    on_stage("grid")
 
     t0 = time.perf_counter()
     kk = min(k, n)
@@ -538,11 +542,13 @@ def compute(X, x, *, radius=None, fields=(), grid_spacing=None, grid_shape=None,
         Un, masked = idw(u, dist, idx.astype(np.int64, copy=False), float(power), hit_tol, mask_distance * s)
         timings["idw"] = time.perf_counter() - t0
 
+    on_stage("interpolation")
     t0 = time.perf_counter()
     Hn, valid, order = grid_gradient(
         np.ascontiguousarray(Un[:, 0]), np.ascontiguousarray(Un[:, 1]), ~masked, nx, ny, hx, hy
     )
     timings["differences"] = time.perf_counter() - t0
+    on_stage("gradient")
 
     t0 = time.perf_counter()
     if knn == "cells" or interpolation == "mls":  # the sorted copy: coherent memory access
@@ -550,6 +556,7 @@ def compute(X, x, *, radius=None, fields=(), grid_spacing=None, grid_shape=None,
     else:
         H, outside = grid_to_particles(Xr, np.arange(n), Hn, valid, 0.0, 0.0, hx, hy, nx, ny)
     timings["to_particles"] = time.perf_counter() - t0
+    on_stage("to_particles")
 
     grid = {
         "x": gx + x0,
@@ -570,6 +577,7 @@ def compute(X, x, *, radius=None, fields=(), grid_spacing=None, grid_shape=None,
         for name, arr in vals.items():
             grid[name] = arr.reshape((ny, nx) + arr.shape[1:])
         timings["grid_fields"] = time.perf_counter() - t0
+    on_stage("grid_fields")
 
     warnings = []
     # a cloud thinner than half a particle spacing in one direction (a line of

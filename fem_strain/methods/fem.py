@@ -22,12 +22,15 @@ import numpy as np
 
 from ..mesh import cached_mesh
 from ..recovery import RECOVERIES, RECOVERY_DESCRIPTIONS, recover
-from . import MethodOutput, Option, positive
+from . import MethodOutput, Option, no_stage, positive
 from ..polyfit import gauge_length
 from ..numba_config import PARALLEL_OPTS
 
 NAME = "fem"
 DESCRIPTION = "P1 finite elements (scikit-fem) on the filtered Delaunay mesh of the reference particles, with gradient recovery"
+
+#: reported to ``on_stage`` as each ends (see fem_strain.methods)
+STAGES = ("mesh", "gradient", "recovery")
 
 OPTIONS = (
     Option("recovery", RECOVERIES[0], str, "element -> particle recovery of H: "
@@ -109,7 +112,8 @@ def _node_any(flag_e, indptr, node_tris):
 
 
 def compute(X, x, *, radius=None, fields=(), recovery=RECOVERIES[0], smoothness_threshold=0.15, smoothing_length=None,
-            smoothing_factor=None, alpha=1.5, max_edge=None, use_radius=True, gradient="kernel", delaunay="auto") -> MethodOutput:
+            smoothing_factor=None, alpha=1.5, max_edge=None, use_radius=True, gradient="kernel", delaunay="auto",
+            on_stage=no_stage) -> MethodOutput:
     """X, x: (N, 2) paired reference/current positions. Returns H per particle (N, 2, 2)."""
     gauge = gauge_length(X, smoothing_length, smoothing_factor, "fem")
     timings = {}
@@ -120,6 +124,7 @@ def compute(X, x, *, radius=None, fields=(), recovery=RECOVERIES[0], smoothness_
         timings["mesh_cached"] = 0.0
     else:
         timings.update(mesh.timings)
+    on_stage("mesh")
 
     t0 = time.perf_counter()
     xs = np.ascontiguousarray(x[mesh.order])
@@ -128,10 +133,12 @@ def compute(X, x, *, radius=None, fields=(), recovery=RECOVERIES[0], smoothness_
     else:
         He, Je = skfem_gradients(mesh, xs - mesh.points)
     timings["gradient"] = time.perf_counter() - t0
+    on_stage("gradient")
 
     t0 = time.perf_counter()
     Hs, info = recover(recovery, mesh, xs - mesh.points, He, smoothing_length=gauge, threshold=smoothness_threshold)
     timings["recovery"] = time.perf_counter() - t0
+    on_stage("recovery")
 
     t0 = time.perf_counter()
     inverted_e = Je <= 0.0

@@ -40,12 +40,15 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..errors import InputError
-from . import MethodOutput, Option, at_least, positive
+from . import MethodOutput, Option, at_least, no_stage, positive
 from ..numba_config import INLINE_OPTS, PARALLEL_OPTS
 from ..spatial import cell_sort, mean_spacing
 
 NAME = "lsq"
 DESCRIPTION = "local least-squares fit of F to the neighbours' relative motion (Falk & Langer / OVITO atomic strain), with D2min"
+
+#: reported to ``on_stage`` as each ends (see fem_strain.methods)
+STAGES = ("neighbours", "fit")
 
 OPTIONS = (
     Option("cutoff", None, float, "neighbour cutoff radius in metres, in the reference configuration (overrides cutoff_factor)", check=positive, allow_none=True),
@@ -221,7 +224,7 @@ def lsq_knn(P, U, nbr, min_nb, rcond, want_d2):
 
 
 def compute(X, x, *, radius=None, fields=(), cutoff=None, cutoff_factor=2.0, k=None,
-            min_neighbours=3, rcond=1e-6) -> MethodOutput:
+            min_neighbours=3, rcond=1e-6, on_stage=no_stage) -> MethodOutput:
     """X, x: (N, 2) paired reference/current positions (m). Returns H per particle (N, 2, 2)."""
     timings = {}
     t0 = time.perf_counter()
@@ -242,6 +245,7 @@ def compute(X, x, *, radius=None, fields=(), cutoff=None, cutoff_factor=2.0, k=N
         # P >= 0 relative to the box corner (relative coordinates keep their digits for large offsets)
         order, start, Ps, Us = sorted_relative(X, x, lo, cell, ncx, ncy)
         timings["sort"] = time.perf_counter() - t0
+        on_stage("neighbours")
         t0 = time.perf_counter()
         H, count, status, d2min = lsq_cells(Ps, Us, order, start, ncx, ncy, cell, reach, rc, min_neighbours,
                                             rcond, want_d2)
@@ -255,10 +259,12 @@ def compute(X, x, *, radius=None, fields=(), cutoff=None, cutoff_factor=2.0, k=N
         tree = cKDTree(P, balanced_tree=False, compact_nodes=False)
         _, nbr = tree.query(P, k=k + 1, workers=-1)
         timings["neighbours"] = time.perf_counter() - t0
+        on_stage("neighbours")
         t0 = time.perf_counter()
         H, count, status, d2min = lsq_knn(P, U, nbr.astype(np.int64, copy=False), min_neighbours, rcond, want_d2)
         timings["fit"] = time.perf_counter() - t0
         info["k"] = k
+    on_stage("fit")
     too_few = status == 1
     collinear = status == 2
     warnings = []

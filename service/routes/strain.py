@@ -9,7 +9,7 @@ unknown option is the library's 422, with the list of valid ones).
 
 While its job runs in a worker thread, the request watches its connection:
 a client that goes away, or a job past ``FEM_STRAIN_MAX_JOB_S``, stops the job
-at its next stage (see :class:`service.jobs.JobControl`); the slot is freed when
+at its next stage or step (see :class:`service.jobs.JobControl`); the slot is freed when
 the worker returns. A disconnect is one ``info`` log line, not an error.
 """
 from __future__ import annotations
@@ -239,7 +239,7 @@ async def _run_job(request: Request, fn, *args) -> Response | tuple:
     """Run ``fn(*args, control)`` in a worker thread under a job slot, watching the client and the clock.
 
     Returns ``fn``'s result, or the Response for a client that went away; a job past the wall-clock
-    limit is answered with 413 ``job_timeout`` at once (its worker stops at its next stage)."""
+    limit is answered with 413 ``job_timeout`` at once (its worker stops at its next stage or step)."""
     state = request.app.state
     settings = state.settings
     state.slots.acquire()  # 503 if full: the upload is complete, nothing else is waiting on this slot

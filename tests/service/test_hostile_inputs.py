@@ -534,10 +534,75 @@ def test_a_disconnect_stops_the_job_frees_the_slot_and_logs_one_info_line(monkey
     with caplog.at_level(logging.INFO):
         asyncio.run(run())
     assert app.state.slots.running == 0
-    assert after == [1] and encoded == []  # stopped at the next stage: the response was never encoded
+    # stopped inside compute_strain at its first step (the hook), so neither finished nor encoded
+    assert after == [] and encoded == []
     records = [r for r in caplog.records if r.name.startswith("service")]
     assert [r.levelno for r in records] == [logging.INFO], [(r.levelname, r.getMessage()) for r in records]
     assert "disconnected" in records[0].getMessage() and not records[0].exc_info
+
+
+def _gated_mesh(monkeypatch):
+    """Block the FEM mesh stage (inside compute_strain) on a gate; record whether recovery ever ran."""
+    import fem_strain.methods.fem as fem
+
+    gate, entered, recovered = threading.Event(), threading.Event(), []
+    real_mesh, real_recover = fem.cached_mesh, fem.recover
+
+    def slow_mesh(*args, **kwargs):
+        entered.set()
+        gate.wait(30)
+        return real_mesh(*args, **kwargs)
+
+    monkeypatch.setattr(fem, "cached_mesh", slow_mesh)
+    monkeypatch.setattr(fem, "recover", lambda *a, **k: recovered.append(1) or real_recover(*a, **k))
+    return gate, entered, recovered
+
+
+async def _seconds_until_free(app, limit_s=10.0) -> float:
+    t0 = time.monotonic()
+    while app.state.slots.running and time.monotonic() - t0 < limit_s:
+        await asyncio.sleep(0.01)
+    return time.monotonic() - t0
+
+
+def test_a_job_past_its_limit_inside_compute_stops_at_the_next_step_and_frees_its_slot(monkeypatch):
+    gate, entered, recovered = _gated_mesh(monkeypatch)
+    app = create_app(Settings(max_jobs=1, max_job_s=0.5))
+
+    async def run():
+        conn = _Conn(_whole(_multipart()))
+        await asyncio.wait_for(app(_scope(), conn.receive, conn.send), 20)
+        assert entered.is_set() and app.state.slots.running == 1  # answered while the mesh is being built
+        gate.set()  # the mesh stage ends: the job must stop there, not run recovery and measures
+        return conn, await _seconds_until_free(app)
+
+    conn, free_after = asyncio.run(run())
+    err = conn.json()["error"]
+    assert conn.status == 413 and err["code"] == "job_timeout" and "FEM_STRAIN_MAX_JOB_S" in err["message"]
+    assert app.state.slots.running == 0 and free_after < 2.0
+    assert recovered == []  # stopped inside compute_strain, right after the mesh
+
+
+def test_a_disconnect_inside_compute_stops_at_the_next_step_and_frees_its_slot(monkeypatch, caplog):
+    gate, entered, recovered = _gated_mesh(monkeypatch)
+    app = create_app(Settings(max_jobs=1))
+
+    async def wait_entered():
+        while not entered.is_set():
+            await asyncio.sleep(0.01)
+
+    async def run():
+        conn = _Conn(_whole(_multipart(), then_wait=wait_entered))  # disconnects while the mesh is built
+        await asyncio.wait_for(app(_scope(), conn.receive, conn.send), 20)
+        gate.set()
+        return conn, await _seconds_until_free(app)
+
+    with caplog.at_level(logging.INFO):
+        conn, free_after = asyncio.run(run())
+    assert app.state.slots.running == 0 and free_after < 2.0 and recovered == []
+    assert conn.status in (None, 499)  # nothing is sent to a client that went away
+    records = [r for r in caplog.records if r.name.startswith("service")]
+    assert [r.levelno for r in records] == [logging.INFO], [(r.levelname, r.getMessage()) for r in records]
 
 
 def test_a_disconnect_during_the_upload_is_one_info_line_not_a_500(caplog):
