@@ -106,12 +106,13 @@ def ratio_for_angle(phi_deg, sigma3=None, cohesion=0.0):
     return n + 2 * cohesion * math.sqrt(n) / np.asarray(sigma3, dtype=np.float64)
 
 
-def mohr_coulomb_fit(sigma3, sigma1) -> dict:
+def mohr_coulomb_fit(sigma3, sigma1, cohesionless: bool = False) -> dict:
     """Mohr-Coulomb envelope through (sigma3, sigma1) failure pairs (Pa).
 
     Two or more distinct confining stresses: least-squares line ``sigma1 = N
     sigma3 + q``; ``phi = asin((N - 1) / (N + 1))`` and ``c = q / (2 sqrt N)``.
-    One confining stress: ``c = 0`` and ``phi`` from the ratio.  Returns
+    One confining stress, or ``cohesionless``: ``c = 0`` and the least-squares
+    ``N`` of ``sigma1 = N sigma3`` (``sum s1 s3 / sum s3^2``).  Returns
     ``{"phi_deg", "cohesion_pa", "n_points", "rms_pa"}`` (``rms_pa``: residual
     of the fit).
     """
@@ -122,8 +123,8 @@ def mohr_coulomb_fit(sigma3, sigma1) -> dict:
                          f"{s3.size} and {s1.size} values")
     if not (np.all(np.isfinite(s3)) and np.all(np.isfinite(s1)) and np.all(s3 > 0)):
         raise InputError("mohr_coulomb_fit: stresses must be finite and sigma3 > 0")
-    if np.unique(s3).size < 2:
-        n, q = float(np.mean(s1 / s3)), 0.0
+    if np.unique(s3).size < 2 or cohesionless:
+        n, q = float(np.sum(s1 * s3) / np.sum(s3 * s3)), 0.0
     else:
         n, q = (float(v) for v in np.polyfit(s3, s1, 1))
     if n <= 0:
@@ -485,6 +486,10 @@ def summarize(results, cfg: dict, material: str) -> dict:
            "target_inertial_number": cfg["biaxial"]["target_inertial_number"],
            "peak": mohr_coulomb_fit(s3, [r.analysis["peak_sigma1_pa"] for r in results]),
            "residual": mohr_coulomb_fit(s3, [r.analysis["residual_sigma1_pa"] for r in results]),
+           # the residual is reached after the bonds broke: its envelope through the origin
+           # (the free-cohesion fit of three noisy residuals swings by several degrees)
+           "residual_cohesionless": mohr_coulomb_fit(s3, [r.analysis["residual_sigma1_pa"] for r in results],
+                                                     cohesionless=True),
            "dilatancy_deg_mean": float(np.nanmean([r.analysis["dilatancy_deg"] for r in results])),
            "tests": [{"sigma3_pa": r.sigma3, **r.analysis, **r.info} for r in results]}
     out["peak_phi_deg_mean_no_cohesion"] = float(np.mean([r.analysis["peak_phi_deg"] for r in results]))

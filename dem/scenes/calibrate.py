@@ -4,10 +4,12 @@ its macroscopic friction angles with the biaxial test (:mod:`dem.scenes.biaxial`
 Targets: ``[calibration.NAME]`` of ``dem/defaults.toml`` (peak and residual
 friction angles, cohesion).  One *evaluation* is a biaxial series at the
 confining stresses (default ``biaxial.confining_stresses``) with a given
-contact friction ``mu`` and rolling resistance ``mu_r``; it gives the peak and
-residual friction angles of the Mohr-Coulomb envelopes fitted to the
-(sigma3, sigma1) pairs (cohesion free when there are two or more confining
-stresses).
+contact friction ``mu`` and rolling resistance ``mu_r``; it gives the peak
+friction angle of the Mohr-Coulomb envelope fitted to the (sigma3, sigma1)
+peak pairs (cohesion free when there are two or more confining stresses) and
+the residual friction angle of the cohesionless envelope through the residual
+pairs (the bonds are broken by then; a free cohesion fitted to three noisy
+residuals swings the angle by several degrees).
 
 Search (coordinate secant, in this order; every evaluation is recorded):
 
@@ -106,7 +108,8 @@ def calibrate(cfg: dict, material: str, *, sigma3_list=None, max_evaluations: in
         results, summary = biaxial_series(c, material, sigma3_list, cb, cache)
         rec = {"evaluation": k, "friction": float(mu), "rolling_friction": float(mur),
                "peak_phi_deg": summary["peak"]["phi_deg"], "peak_cohesion_pa": summary["peak"]["cohesion_pa"],
-               "residual_phi_deg": summary["residual"]["phi_deg"],
+               "residual_phi_deg": summary["residual_cohesionless"]["phi_deg"],
+               "residual_phi_deg_free_cohesion": summary["residual"]["phi_deg"],
                "residual_cohesion_pa": summary["residual"]["cohesion_pa"],
                "peak_phi_deg_no_cohesion": summary["peak_phi_deg_mean_no_cohesion"],
                "residual_phi_deg_no_cohesion": summary["residual_phi_deg_mean_no_cohesion"],
@@ -202,7 +205,7 @@ def write_calibration_outputs(out, report) -> None:
     plain = {k: v for k, v in report.items() if not k.startswith("_")}
     write_json(out / "calibration.json", plain)
     cols = ("evaluation", "friction", "rolling_friction", "peak_phi_deg", "peak_cohesion_pa", "residual_phi_deg",
-            "residual_cohesion_pa", "peak_phi_deg_no_cohesion", "residual_phi_deg_no_cohesion", "dilatancy_deg",
+            "residual_phi_deg_free_cohesion", "residual_cohesion_pa", "peak_phi_deg_no_cohesion", "residual_phi_deg_no_cohesion", "dilatancy_deg",
             "peak_error_deg", "residual_error_deg", "inertial_number_max", "sigma3_max_rel_error", "seconds")
     with atomic_open(out / "calibration.csv", "w", encoding="utf-8") as fh:
         fh.write(",".join(cols) + "\n")
@@ -228,7 +231,7 @@ def _plot_history(path, report) -> None:
     k = [r["evaluation"] for r in h]
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(6.4, 6.0), sharex=True)
     ax1.plot(k, [r["peak_phi_deg"] for r in h], "o-", label="peak (envelope)")
-    ax1.plot(k, [r["residual_phi_deg"] for r in h], "s-", label="residual (envelope)")
+    ax1.plot(k, [r["residual_phi_deg"] for r in h], "s-", label="residual (envelope, c = 0)")
     ax1.axhline(t["peak_friction_deg"], color="C0", ls="--", lw=0.8, label="target peak")
     ax1.axhline(t["residual_friction_deg"], color="C1", ls="--", lw=0.8, label="target residual")
     ax1.set_ylabel("friction angle (deg)")

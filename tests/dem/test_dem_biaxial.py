@@ -46,6 +46,9 @@ def test_mohr_coulomb_fit_recovers_phi_and_cohesion_exactly(phi, c):
 def test_one_confining_stress_gives_the_cohesionless_angle():
     fit = B.mohr_coulomb_fit([200.0], [600.0])       # ratio 3: sin phi = 1/2
     assert fit["phi_deg"] == pytest.approx(30.0, abs=1e-12) and fit["cohesion_pa"] == 0.0
+    s3 = np.array([100.0, 300.0, 600.0])
+    fit = B.mohr_coulomb_fit(s3, 3.0 * s3, cohesionless=True)
+    assert fit["phi_deg"] == pytest.approx(30.0, abs=1e-12) and fit["cohesion_pa"] == 0.0
     assert B.friction_angle_deg(B.ratio_for_angle(31.0)) == pytest.approx(31.0, abs=1e-12)
 
 
@@ -146,6 +149,7 @@ def _synthetic_material(monkeypatch, calls):
         peak = 20.0 + 20.0 * mu + 12.0 * mur
         res = 14.0 + 4.0 * mu + 35.0 * mur
         summary = {"peak": {"phi_deg": peak, "cohesion_pa": 0.0}, "residual": {"phi_deg": res, "cohesion_pa": 0.0},
+                   "residual_cohesionless": {"phi_deg": res, "cohesion_pa": 0.0},
                    "peak_phi_deg_mean_no_cohesion": peak, "residual_phi_deg_mean_no_cohesion": res,
                    "dilatancy_deg_mean": 10.0,
                    "tests": [{"inertial_number_max": 1e-4, "sigma3_max_rel_error": 0.0}]}
