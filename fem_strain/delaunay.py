@@ -52,12 +52,14 @@ from __future__ import annotations
 
 import logging
 import math
+from concurrent.futures import ThreadPoolExecutor
 
+import numba
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from .errors import InputError
-from .numba_config import INLINE_OPTS, NUMBA_OPTS
+from .numba_config import INLINE_OPTS, NUMBA_OPTS, PARALLEL_OPTS
 
 log = logging.getLogger(__name__)
 
@@ -809,28 +811,23 @@ def _sweep(x, y, s0, s1, s2, ccx, ccy, dup_tol):
 
 
 @njit(**NUMBA_OPTS)
-def _triangulate(pts):
-    """Whole numba path. pts: (N, 2) float64, finite.
-
-    Returns (out, code, tri, half, hull, status, x, y):
-    out (M, 3) int64 counter-clockwise triangles in input indices; code (see _OK...);
-    the rest are internal (insertion order) arrays for the sanity check, status indexed by
-    input point.
-    """
-    n = pts.shape[0]
-    x0, y0, bcx, bcy, tol = _normalise(pts)
+def _sweep_cloud(x0, y0, bcx, bcy, tol):
+    """Seed, insertion order and sweep of normalised points x0, y0 (bbox centre bcx, bcy,
+    near-duplicate tolerance tol > 0). Returns (code, ids, tri, half, hull, status_k, x, y):
+    ids the insertion order (int32 indices into x0), x, y the coordinates in that order,
+    tri/half/hull/status_k the sweep's arrays in insertion-order indices (see _sweep).
+    On a code other than _OK the arrays are empty."""
     e32 = np.empty(0, np.int32)
-    st = np.zeros(n, np.int8)
-    if n < 3 or not tol > 0.0:
-        return np.empty((0, 3), np.int64), _TOO_FEW, e32, e32, e32, st, x0, y0
+    e64 = np.empty(0, np.float64)
     i0, i1, i2, code = _seed(x0, y0, bcx, bcy)
     if code != _OK:
-        return np.empty((0, 3), np.int64), code, e32, e32, e32, st, x0, y0
+        return code, e32, e32, e32, e32, np.empty(0, np.int8), e64, e64
     # clockwise seed, as delaunator
     if _orient2d(x0[i0], y0[i0], x0[i1], y0[i1], x0[i2], y0[i2]) > 0.0:
         i1, i2 = i2, i1
     ccx, ccy = _circumcenter(x0[i0], y0[i0], x0[i1], y0[i1], x0[i2], y0[i2])
     ids = _sort_order(x0, y0, ccx, ccy)
+    n = x0.shape[0]
     # reorder coordinates into insertion order: the sweep then reads memory mostly in
     # sequence instead of at random
     x = np.empty(n, np.float64)
@@ -850,7 +847,13 @@ def _triangulate(pts):
         elif j == i2:
             s2 = k
     tri, half, hull, status_k = _sweep(x, y, s0, s1, s2, ccx, ccy, tol)
-    # flat cloud: hull area (clockwise ring, shoelace about its first vertex)
+    return _OK, ids, tri, half, hull, status_k, x, y
+
+
+@njit(**NUMBA_OPTS)
+def _is_flat(hull, x, y, tol):
+    """True if the clockwise hull ring encloses less than _FLAT_TOL * extent**2 (extent
+    recovered from the near-duplicate tolerance): a cloud collinear up to round-off."""
     nh = hull.shape[0]
     ox = x[hull[0]]
     oy = y[hull[0]]
@@ -860,7 +863,28 @@ def _triangulate(pts):
         b = hull[(i + 1) % nh]
         area2 += (x[b] - ox) * (y[a] - oy) - (x[a] - ox) * (y[b] - oy)
     ext = tol / _DUP_EPS
-    if area2 <= 2.0 * _FLAT_TOL * ext * ext:
+    return area2 <= 2.0 * _FLAT_TOL * ext * ext
+
+
+@njit(**NUMBA_OPTS)
+def _triangulate(pts):
+    """Whole numba path. pts: (N, 2) float64, finite.
+
+    Returns (out, code, tri, half, hull, status, x, y):
+    out (M, 3) int64 counter-clockwise triangles in input indices; code (see _OK...);
+    the rest are internal (insertion order) arrays for the sanity check, status indexed by
+    input point.
+    """
+    n = pts.shape[0]
+    x0, y0, bcx, bcy, tol = _normalise(pts)
+    e32 = np.empty(0, np.int32)
+    st = np.zeros(n, np.int8)
+    if n < 3 or not tol > 0.0:
+        return np.empty((0, 3), np.int64), _TOO_FEW, e32, e32, e32, st, x0, y0
+    code, ids, tri, half, hull, status_k, x, y = _sweep_cloud(x0, y0, bcx, bcy, tol)
+    if code != _OK:
+        return np.empty((0, 3), np.int64), code, e32, e32, e32, st, x0, y0
+    if _is_flat(hull, x, y, tol):
         return np.empty((0, 3), np.int64), _COLLINEAR, e32, e32, e32, st, x0, y0
     nt = tri.shape[0] // 3
     out = np.empty((nt, 3), np.int64)
@@ -937,11 +961,428 @@ def _check(tri, half, hull, x, y, n_inserted):
     return 0
 
 
+@njit(**PARALLEL_OPTS)
+def _check_parallel(tri, half, hull, x, y, n_inserted):
+    """:func:`_check` with its O(N) loops on all cores: zero exactly when _check gives
+    zero (a failure may report a different one of _check's codes)."""
+    m = tri.shape[0]
+    nt = m // 3
+    if nt == 0:
+        return 1
+    npts = x.shape[0]
+    used = np.zeros(npts, np.bool_)
+    area = 0.0
+    n_not_cw = 0
+    for t in prange(nt):
+        a = tri[3 * t]
+        b = tri[3 * t + 1]
+        c = tri[3 * t + 2]
+        if _orient2d(x[a], y[a], x[b], y[b], x[c], y[c]) >= 0.0:
+            n_not_cw += 1
+        area += (x[b] - x[a]) * (y[c] - y[a]) - (y[b] - y[a]) * (x[c] - x[a])
+        used[a] = True  # concurrent stores of the same value
+        used[b] = True
+        used[c] = True
+    if n_not_cw > 0:
+        return 2
+    n_boundary = 0
+    n_unpaired = 0
+    n_mismatched = 0
+    for e in prange(m):
+        h = half[e]
+        if h == -1:
+            n_boundary += 1
+        elif h < 0 or h >= m or half[h] != e:
+            n_unpaired += 1
+        else:
+            en = e - e % 3 + (e + 1) % 3
+            hn = h - h % 3 + (h + 1) % 3
+            if tri[e] != tri[hn] or tri[en] != tri[h]:
+                n_mismatched += 1
+    if n_unpaired > 0:
+        return 3
+    if n_mismatched > 0:
+        return 4
+    nh = hull.shape[0]
+    if n_boundary != nh:
+        return 5
+    hull_area = 0.0
+    ox = x[hull[0]]
+    oy = y[hull[0]]
+    for i in range(nh):
+        a = hull[i]
+        b = hull[(i + 1) % nh]
+        c = hull[(i + 2) % nh]
+        if _orient2d(x[a], y[a], x[b], y[b], x[c], y[c]) > 0.0:
+            return 6
+        hull_area += (x[a] - ox) * (y[b] - oy) - (x[b] - ox) * (y[a] - oy)
+    nv = 0
+    for i in prange(npts):
+        if used[i]:
+            nv += 1
+    if nv != n_inserted:
+        return 7
+    if nt != 2 * nv - 2 - nh:
+        return 8
+    if abs(area - hull_area) > 1e-9 * abs(hull_area):
+        return 9
+    return 0
+
+
+# --------------------------------------------------------------------------------------
+# Two-core path: split at the median x, one sweep per part (two threads), stitch the gap
+# between the two hulls, Lawson flips from the stitched edges
+# --------------------------------------------------------------------------------------
+
+# Kernel status codes of the two-part path (beyond _OK): the serial sweep is used instead.
+_SPLIT_FAILED = 10  # no useful split (a part too small, or all points in one part)
+_PART_FAILED = 11  # a part did not triangulate (collinear, near-collinear, too few)
+_STITCH_FAILED = 12  # the tangent walk or the gap zipper met a degenerate configuration
+_FLIPS_EXCEEDED = 13  # Lawson flipping did not finish within its flip budget
+
+
+@njit(**NUMBA_OPTS)
+def _split_at_median(x):
+    """Split point indices at (about) the median x: left = x < xm, right = x >= xm, xm the
+    median of an evenly strided sample of x (at most about 8192 values; only the balance of
+    the halves depends on it). Every left point lies strictly left of every right point;
+    exact duplicates (equal x) always land in the same part. Returns int32 (left, right)."""
+    n = x.shape[0]
+    stride = max(1, n // 8192)
+    xm = np.median(x[::stride])
+    # a value of the cloud itself (the median of an even sample is a midpoint)
+    best = np.inf
+    for i in range(0, n, stride):
+        if x[i] >= xm and x[i] < best:
+            best = x[i]
+    xm = best
+    nl = 0
+    for i in range(n):
+        if x[i] < xm:
+            nl += 1
+    left = np.empty(nl, np.int32)
+    right = np.empty(n - nl, np.int32)
+    il = 0
+    ir = 0
+    for i in range(n):
+        if x[i] < xm:
+            left[il] = i
+            il += 1
+        else:
+            right[ir] = i
+            ir += 1
+    return left, right
+
+
+@njit(**NUMBA_OPTS)
+def _triangulate_part(x, y, idx, tol):
+    """Sweep of the points idx of the normalised cloud x, y (near-duplicate tolerance tol
+    of the whole cloud), seeded at the part's own bounding-box centre. Runs in its own
+    thread (nogil). Returns (code, gmap, tri, half, hull, hull_edge, status_k, xk, yk):
+    gmap[k] the index into x, y of the part's k-th point in insertion order; tri, half,
+    hull, status_k, xk, yk as _sweep_cloud (insertion-order indices); hull_edge[i] the
+    half-edge from hull[i] to hull[i + 1] (clockwise ring)."""
+    n = idx.shape[0]
+    e32 = np.empty(0, np.int32)
+    e64 = np.empty(0, np.float64)
+    if n < 3:
+        return _PART_FAILED, e32, e32, e32, e32, e32, np.empty(0, np.int8), e64, e64
+    xs = np.empty(n, np.float64)
+    ys = np.empty(n, np.float64)
+    minx = np.inf
+    maxx = -np.inf
+    miny = np.inf
+    maxy = -np.inf
+    for k in range(n):
+        px = x[idx[k]]
+        py = y[idx[k]]
+        xs[k] = px
+        ys[k] = py
+        minx = min(minx, px)
+        maxx = max(maxx, px)
+        miny = min(miny, py)
+        maxy = max(maxy, py)
+    code, ids, tri, half, hull, status_k, xk, yk = _sweep_cloud(
+        xs, ys, 0.5 * minx + 0.5 * maxx, 0.5 * miny + 0.5 * maxy, tol
+    )
+    if code != _OK:
+        return _PART_FAILED, e32, e32, e32, e32, e32, np.empty(0, np.int8), e64, e64
+    gmap = np.empty(n, np.int32)
+    for k in range(n):
+        gmap[k] = idx[ids[k]]
+    # ring position of each hull vertex, then each unpaired half-edge at its start vertex
+    nh = hull.shape[0]
+    ring_pos = np.full(n, -1, np.int32)
+    for i in range(nh):
+        ring_pos[hull[i]] = i
+    hull_edge = np.full(nh, -1, np.int32)
+    for e in range(tri.shape[0]):
+        if half[e] == -1:
+            i = ring_pos[tri[e]]
+            if i >= 0:
+                hull_edge[i] = e
+    return _OK, gmap, tri, half, hull, hull_edge, status_k, xk, yk
+
+
+@njit(**PARALLEL_OPTS)
+def _concat_parts(xa, ya, tra, hfa, xb, yb, trb, hfb, extra):
+    """Both parts in one index space (part a's points and half-edges first, part b's after
+    them) with room for ``extra`` more half-edges. Returns (x, y, tri, half)."""
+    na = xa.shape[0]
+    nb = xb.shape[0]
+    ma = tra.shape[0]
+    mb = trb.shape[0]
+    x = np.empty(na + nb, np.float64)
+    y = np.empty(na + nb, np.float64)
+    tri = np.empty(ma + mb + extra, np.int32)
+    half = np.empty(ma + mb + extra, np.int32)
+    for i in prange(na):
+        x[i] = xa[i]
+        y[i] = ya[i]
+    for i in prange(nb):
+        x[na + i] = xb[i]
+        y[na + i] = yb[i]
+    for e in prange(ma):
+        tri[e] = tra[e]
+        half[e] = hfa[e]
+    for e in prange(mb):
+        tri[ma + e] = trb[e] + na
+        h = hfb[e]
+        half[ma + e] = h + ma if h >= 0 else -1
+    return x, y, tri, half
+
+
+@njit(**NUMBA_OPTS)
+def _push(stack, top, e):
+    if top == stack.shape[0]:
+        grown = np.empty(2 * stack.shape[0], np.int32)
+        grown[:top] = stack[:top]
+        stack = grown
+    stack[top] = e
+    return stack, top + 1
+
+
+@njit(**NUMBA_OPTS)
+def _stitch(x, y, tri, half, m, ring_a, edge_a, ring_b, edge_b, max_flips):
+    """Join two Delaunay triangulations whose points are separated by a vertical line
+    (every point of a strictly left of every point of b) into the Delaunay triangulation
+    of the union, in place.
+
+    tri, half: both parts (clockwise triangles, half-edges) in one index space, the first
+    m entries used, with room for the gap triangles. ring_a, ring_b: the parts' clockwise
+    hull rings (vertex indices); edge_a[i] the half-edge from ring_a[i] to ring_a[i + 1].
+
+    1. The lower and upper common tangents of the two hulls (walks from a's rightmost and
+       b's leftmost vertex; strict tests, so of collinear points on a tangent the two
+       innermost are joined).
+    2. The gap between them (bounded by a's right chain and b's left chain, both convex)
+       is zipped from the bottom up: each triangle joins the current base edge to the next
+       vertex of one chain; of two valid candidates, the one whose vertex is not strictly
+       inside the other's circumcircle (Guibas-Stolfi's rule), which also keeps every
+       triangle free of the other chain's vertices.
+    3. Lawson flips: the gap triangles' edges (including the parts' former hull edges) go
+       on a stack; an edge whose opposite vertex is strictly inside the circumcircle (exact
+       incircle) is flipped and the four edges of its quadrilateral are pushed. Every edge
+       not pushed was locally Delaunay in its part and kept its two triangles, so when the
+       stack is empty every edge is locally Delaunay: the triangulation is Delaunay.
+
+    Returns (m, hull, code): half-edges used, the clockwise hull ring of the union.
+    """
+    e32 = np.empty(0, np.int32)
+    ha = ring_a.shape[0]
+    hb = ring_b.shape[0]
+    ia = 0
+    for i in range(ha):
+        if x[ring_a[i]] > x[ring_a[ia]]:
+            ia = i
+    ib = 0
+    for i in range(hb):
+        if x[ring_b[i]] < x[ring_b[ib]]:
+            ib = i
+    guard = 2 * (ha + hb) + 8
+
+    # lower tangent: a walks clockwise (down a's right side), b counter-clockwise, while
+    # the next vertex is strictly right of a -> b
+    lo_a = ia
+    lo_b = ib
+    steps = 0
+    moved = True
+    while moved:
+        moved = False
+        while steps < guard:
+            c = lo_a + 1 if lo_a + 1 < ha else 0
+            va = ring_a[lo_a]
+            vb = ring_b[lo_b]
+            vc = ring_a[c]
+            if _orient2d(x[va], y[va], x[vb], y[vb], x[vc], y[vc]) < 0.0:
+                lo_a = c
+                moved = True
+                steps += 1
+            else:
+                break
+        while steps < guard:
+            c = lo_b - 1 if lo_b > 0 else hb - 1
+            va = ring_a[lo_a]
+            vb = ring_b[lo_b]
+            vc = ring_b[c]
+            if _orient2d(x[va], y[va], x[vb], y[vb], x[vc], y[vc]) < 0.0:
+                lo_b = c
+                moved = True
+                steps += 1
+            else:
+                break
+    # upper tangent: a counter-clockwise, b clockwise, while the next vertex is strictly
+    # left of a -> b
+    hi_a = ia
+    hi_b = ib
+    moved = True
+    while moved:
+        moved = False
+        while steps < guard:
+            c = hi_a - 1 if hi_a > 0 else ha - 1
+            va = ring_a[hi_a]
+            vb = ring_b[hi_b]
+            vc = ring_a[c]
+            if _orient2d(x[va], y[va], x[vb], y[vb], x[vc], y[vc]) > 0.0:
+                hi_a = c
+                moved = True
+                steps += 1
+            else:
+                break
+        while steps < guard:
+            c = hi_b + 1 if hi_b + 1 < hb else 0
+            va = ring_a[hi_a]
+            vb = ring_b[hi_b]
+            vc = ring_b[c]
+            if _orient2d(x[va], y[va], x[vb], y[vb], x[vc], y[vc]) > 0.0:
+                hi_b = c
+                moved = True
+                steps += 1
+            else:
+                break
+    if steps >= guard or lo_a == hi_a or lo_b == hi_b:
+        return m, e32, _STITCH_FAILED
+
+    # zip the gap from the lower tangent up: l climbs a's chain counter-clockwise, r
+    # climbs b's chain clockwise; base is the gap half-edge l -> r of the last triangle
+    stack = np.empty(max(64, 3 * (ha + hb)), np.int32)
+    top = 0
+    l = lo_a
+    r = lo_b
+    base = -1
+    while l != hi_a or r != hi_b:
+        vl = ring_a[l]
+        vr = ring_b[r]
+        l2 = l - 1 if l > 0 else ha - 1
+        r2 = r + 1 if r + 1 < hb else 0
+        vl2 = ring_a[l2]
+        vr2 = ring_b[r2]
+        can_l = l != hi_a and _orient2d(x[vl], y[vl], x[vr], y[vr], x[vl2], y[vl2]) > 0.0
+        can_r = r != hi_b and _orient2d(x[vl], y[vl], x[vr], y[vr], x[vr2], y[vr2]) > 0.0
+        if can_l and can_r:
+            # (vl, vr, vr2) counter-clockwise: take vl2 if strictly inside its circle
+            if _incircle(x[vl], y[vl], x[vr], y[vr], x[vr2], y[vr2], x[vl2], y[vl2]) > 0.0:
+                can_r = False
+            else:
+                can_l = False
+        t = m
+        if can_r:
+            # clockwise (vl, vr2, vr): t+1 lies on b's hull edge vr -> vr2
+            tri[t] = vl
+            tri[t + 1] = vr2
+            tri[t + 2] = vr
+            half[t] = -1
+            _link(half, t + 1, edge_b[r])
+            _link(half, t + 2, base)
+            base = t
+            r = r2
+        elif can_l:
+            # clockwise (vl, vl2, vr): t lies on a's hull edge vl2 -> vl
+            tri[t] = vl
+            tri[t + 1] = vl2
+            tri[t + 2] = vr
+            half[t + 1] = -1
+            _link(half, t, edge_a[l2])
+            _link(half, t + 2, base)
+            base = t + 1
+            l = l2
+        else:
+            return m, e32, _STITCH_FAILED
+        m += 3
+        for k in range(3):
+            stack, top = _push(stack, top, t + k)
+
+    # Lawson flips (triangles are clockwise: inside the circle <=> incircle < 0)
+    flips = 0
+    while top > 0:
+        top -= 1
+        a = stack[top]
+        b = half[a]
+        if b == -1:
+            continue
+        a0 = a - a % 3
+        b0 = b - b % 3
+        al = a0 + (a + 1) % 3
+        ar = a0 + (a + 2) % 3
+        bl = b0 + (b + 2) % 3
+        br = b0 + (b + 1) % 3
+        p0 = tri[ar]
+        pr = tri[a]
+        pl = tri[al]
+        p1 = tri[bl]
+        if _incircle(x[p0], y[p0], x[pr], y[pr], x[pl], y[pl], x[p1], y[p1]) < 0.0:
+            flips += 1
+            if flips > max_flips:
+                return m, e32, _FLIPS_EXCEEDED
+            tri[a] = p1
+            tri[b] = p0
+            hbl = half[bl]
+            _link(half, a, hbl)
+            _link(half, b, half[ar])
+            _link(half, ar, bl)
+            stack, top = _push(stack, top, a)
+            stack, top = _push(stack, top, al)
+            stack, top = _push(stack, top, b)
+            stack, top = _push(stack, top, br)
+
+    # hull of the union, clockwise: a's ring from lo_a to hi_a, the upper tangent, b's
+    # ring from hi_b to lo_b, the lower tangent
+    cnt_a = hi_a - lo_a if hi_a > lo_a else hi_a - lo_a + ha
+    cnt_b = lo_b - hi_b if lo_b > hi_b else lo_b - hi_b + hb
+    hull = np.empty(cnt_a + cnt_b + 2, np.int32)
+    k = 0
+    for i in range(cnt_a + 1):
+        j = lo_a + i
+        hull[k] = ring_a[j if j < ha else j - ha]
+        k += 1
+    for i in range(cnt_b + 1):
+        j = hi_b + i
+        hull[k] = ring_b[j if j < hb else j - hb]
+        k += 1
+    return m, hull, _OK
+
+
+@njit(**PARALLEL_OPTS)
+def _parts_output(tri, m, gmap_a, gmap_b, na):
+    """(M, 3) int64 counter-clockwise triangles in the indices of the split cloud from the
+    joined clockwise half-edge arrays (a's vertices first, then b's)."""
+    nt = m // 3
+    out = np.empty((nt, 3), np.int64)
+    for t in prange(nt):
+        for c in range(3):
+            v = tri[3 * t + (3 - c) % 3]  # vertex order 0, 2, 1: counter-clockwise
+            out[t, c] = gmap_a[v] if v < na else gmap_b[v - na]
+    return out
+
+
 # --------------------------------------------------------------------------------------
 # Python wrapper
 # --------------------------------------------------------------------------------------
 
 _MAX_POINTS_NUMBA = 300_000_000  # int32 half-edge indices: 3 (2N - 5) < 2**31
+# Below this many points the two-part path does not pay (thread start, split and stitch
+# against a sweep of a few ms); see benchmarks/delaunay_speed.py.
+_PARALLEL_MIN_POINTS = 50_000
 
 
 def _validate(points) -> np.ndarray:
@@ -988,7 +1429,7 @@ def _near_duplicates_ok(x, y, status_internal_mask, used_mask, tol=1e-6) -> bool
 
 
 def _delaunay_numba(pts: np.ndarray, check: bool):
-    """Numba path. Returns (triangles, ok) where ok is False if check was asked and
+    """Serial numba path. Returns (triangles, ok) where ok is False if check was asked and
     failed (or the kernel gave up on near-collinear input)."""
     if pts.shape[0] > _MAX_POINTS_NUMBA:
         if check:
@@ -1000,11 +1441,19 @@ def _delaunay_numba(pts: np.ndarray, check: bool):
     if code != _OK or not check:
         return out, True
     # x, y and tri are in insertion order; status is by input index
+    return out, _check_result(pts, tri, half, hull, x, y, status, _check)
+
+
+
+def _check_result(pts, tri, half, hull, x, y, status, check_kernel) -> bool:
+    """The sanity checks of the numba paths on internal arrays (x, y the coordinates the
+    kernels used, status by input index): check_kernel (_check or its parallel twin), then
+    every point skipped for lying inside the hull must be a near-duplicate."""
     n_inserted = int(np.count_nonzero(status == 0))
-    res = _check(tri, half, hull, x, y, n_inserted)
+    res = check_kernel(tri, half, hull, x, y, n_inserted)
     if res != 0:
         log.warning("delaunay: numba result failed sanity check %d", res)
-        return out, False
+        return False
     inside = status == 2
     if inside.any():
         xs, ys, bcx, bcy, tol = _normalise(pts)
@@ -1012,15 +1461,86 @@ def _delaunay_numba(pts: np.ndarray, check: bool):
         ys = ys - bcy
         if not _near_duplicates_ok(xs, ys, inside, status == 0):
             log.warning("delaunay: numba sweep skipped points that are not near-duplicates")
-            return out, False
-    return out, True
+            return False
+    return True
 
 
-def delaunay(points, *, backend="auto") -> np.ndarray:
+def _delaunay_two_parts(pts: np.ndarray, check: bool):
+    """Two-core numba path: the points are split at the median x (of the longer bounding-box
+    axis: a tall cloud is turned a quarter turn first, which is exact and keeps every
+    predicate's sign), each part is swept in its own thread, and :func:`_stitch` joins them
+    into the Delaunay triangulation of the whole cloud.
+
+    Returns (triangles, ok) as :func:`_delaunay_numba`, or None when the split does not
+    apply (a part with fewer than 3 points, a part that does not triangulate, a degenerate
+    stitch): the caller then runs the serial sweep.
+    """
+    n = pts.shape[0]
+    if n > _MAX_POINTS_NUMBA:
+        return None
+    x, y, bcx, bcy, tol = _normalise(pts)
+    if not tol > 0.0:
+        return None
+    if np.ptp(y) > np.ptp(x):
+        x, y = -y, x
+    left, right = _split_at_median(x)
+    if left.shape[0] < 3 or right.shape[0] < 3:
+        log.debug("delaunay: no two-part split (%d | %d points)", left.shape[0], right.shape[0])
+        return None
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        future = pool.submit(_triangulate_part, x, y, right, tol)
+        part_a = _triangulate_part(x, y, left, tol)
+        part_b = future.result()
+    code_a, gmap_a, tri_a, half_a, hull_a, edge_a, st_a, xa, ya = part_a
+    code_b, gmap_b, tri_b, half_b, hull_b, edge_b, st_b, xb, yb = part_b
+    if code_a != _OK or code_b != _OK:
+        log.debug("delaunay: a part did not triangulate (codes %d, %d)", code_a, code_b)
+        return None
+    na = xa.shape[0]
+    ma = tri_a.shape[0]
+    mb = tri_b.shape[0]
+    extra = 3 * (hull_a.shape[0] + hull_b.shape[0])
+    X, Y, tri, half = _concat_parts(xa, ya, tri_a, half_a, xb, yb, tri_b, half_b, extra)
+    del tri_a, half_a, tri_b, half_b
+    m, hull, code = _stitch(
+        X, Y, tri, half, ma + mb, hull_a, edge_a,
+        (hull_b + na).astype(np.int32), (edge_b + ma).astype(np.int32), 10 * n + 1000,
+    )
+    if code != _OK:
+        log.warning("delaunay: two-part stitch failed (code %d); using the serial sweep", code)
+        return None
+    tri = tri[:m]
+    half = half[:m]
+    if _is_flat(hull, X, Y, tol):
+        return np.empty((0, 3), np.int64), True
+    out = _parts_output(tri, m, gmap_a, gmap_b, na)
+    if not check:
+        return out, True
+    status = np.zeros(n, np.int8)
+    status[gmap_a] = st_a
+    status[gmap_b] = st_b
+    return out, _check_result(pts, tri, half, hull, X, Y, status, _check_parallel)
+
+
+def _use_two_parts(n: int, parallel) -> bool:
+    if parallel is None:
+        return n >= _PARALLEL_MIN_POINTS and numba.get_num_threads() >= 2
+    return bool(parallel)
+
+
+def delaunay(points, *, backend="auto", parallel=None) -> np.ndarray:
     """Delaunay triangulation of (N, 2) float64 points -> (M, 3) int64 vertex indices, counter-clockwise.
 
     backend: "auto" (numba delaunator, falling back to scipy if it fails an internal sanity check),
     "numba", or "scipy" (scipy.spatial.Delaunay / qhull).
+    parallel: the numba backends' two-core path (split at the median of the longer axis,
+    one sweep per half in two threads, the gap between the halves stitched and made
+    Delaunay by exact edge flips). None (default): used from 50,000 points when numba
+    has at least two threads (``NUMBA_NUM_THREADS``); True: whenever the split applies
+    (at least 3 points on each side, each half triangulable); False: the serial sweep.
+    Wherever the split does not apply, or (under "auto") the result fails the sanity
+    check, the serial sweep runs instead. Both give a Delaunay triangulation; among
+    cocircular points (lattices) they may choose different ones.
 
     points: (N, 2) coordinates in any unit (the result does not depend on the unit: the
     numba path normalises them with an exact power-of-two scale).
@@ -1031,7 +1551,8 @@ def delaunay(points, *, backend="auto") -> np.ndarray:
     Points that appear in no triangle:
       * exact duplicates (all but the first copy);
       * near-duplicates: a point within 2**-52 times the bounding-box extent (in both x
-        and y) of the point inserted just before it in the sweep order;
+        and y) of the point inserted just before it in the sweep order (of its half, on
+        the two-core path);
       * rarely, a point within about 1e-8 extent of another one (float rounding of the
         insertion-order key can put it inside the hull already built); "auto" checks
         that every such point is within 1e-6 extent of an inserted point and falls back
@@ -1043,10 +1564,21 @@ def delaunay(points, *, backend="auto") -> np.ndarray:
     """
     if backend not in ("auto", "numba", "scipy"):
         raise InputError(f"backend must be 'auto', 'numba' or 'scipy', got {backend!r}")
+    if parallel not in (None, True, False):
+        raise InputError(f"parallel must be None, True or False, got {parallel!r}")
     pts = _validate(points)
     if backend == "scipy":
         return _delaunay_scipy(pts)
-    out, ok = _delaunay_numba(pts, check=(backend == "auto"))
+    check = backend == "auto"
+    if _use_two_parts(pts.shape[0], parallel):
+        res = _delaunay_two_parts(pts, check)
+        if res is not None:
+            out, ok = res
+            if ok:
+                return out
+            log.warning("delaunay: two-part result failed the sanity check; using the serial sweep for %d points",
+                        pts.shape[0])
+    out, ok = _delaunay_numba(pts, check=check)
     if ok:
         return out
     if backend == "numba":

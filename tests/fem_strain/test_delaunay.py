@@ -431,3 +431,161 @@ def test_input_not_modified_and_list_input():
     assert np.array_equal(t1, t2)
     # a Fortran-ordered and a float32 array give the same result
     assert np.array_equal(canon(delaunay(np.asfortranarray(p))), canon(t1))
+
+
+# ------------------------------------------------------------ two-core (two-part) path
+
+
+def two_parts(p):
+    """The two-part path forced on p; asserts it applied (no serial fallback) and passed
+    its own sanity check."""
+    res = D._delaunay_two_parts(D._validate(p), True)
+    assert res is not None, "the two-part split did not apply"
+    out, ok = res
+    assert ok, "the two-part result failed its sanity check"
+    return out
+
+
+def tri_area(p, tri):
+    return signed_area2(p, tri).sum() / 2
+
+
+@pytest.mark.parametrize("n,seed", [(40, 20), (3000, 21), (20000, 22)])
+def test_two_parts_equal_serial_on_random_clouds(n, seed):
+    # general position: the Delaunay triangulation is unique, so the sets must be equal
+    p = np.random.default_rng(seed).random((n, 2))
+    ref = canon(delaunay(p, backend="numba", parallel=False))
+    assert np.array_equal(canon(two_parts(p)), ref)
+    assert np.array_equal(canon(delaunay(p, parallel=True)), ref)
+    assert np.array_equal(canon(delaunay(p, backend="numba", parallel=True)), ref)
+
+
+def test_two_parts_equal_serial_on_clusters_strips_and_tall_clouds():
+    rng = np.random.default_rng(23)
+    centres = rng.random((6, 2)) * 100
+    clusters = np.concatenate([c + rng.normal(scale=0.05 + i, size=(500, 2)) for i, c in enumerate(centres)])
+    wide = np.column_stack([rng.random(4000) * 1000.0, rng.random(4000)])  # split across the long axis
+    tall = wide[:, ::-1] * [1.0, 3.0] - [5.0, 1e4]  # the quarter-turn branch
+    for p in (clusters, wide, tall):
+        assert np.array_equal(canon(two_parts(p)), canon(delaunay(p, parallel=False)))
+        assert_valid_triangulation(p, two_parts(p))
+
+
+def points_on_circle(n):
+    ang = np.arange(n) * (2 * np.pi / n)
+    return np.column_stack([np.cos(ang), np.sin(ang)]) * 5.0 + 1.0
+
+
+def seam_collinear_runs(seed):
+    """A random cloud crossed by a dense vertical run of points exactly at the split value
+    (the right part's hull side facing the seam is collinear) and a horizontal run across
+    the seam (collinear points on the tangents' level)."""
+    rng = np.random.default_rng(seed)
+    p = rng.random((3000, 2))
+    xm = np.sort(p[:, 0])[1500]
+    col = np.column_stack([np.full(200, xm), np.linspace(-0.2, 1.2, 200)])
+    row = np.column_stack([np.linspace(-0.1, 1.1, 300), np.full(300, 1.2)])
+    return np.concatenate([p, col, row])
+
+
+@pytest.mark.parametrize(
+    "name",
+    ["square", "square-offset", "square-tall", "triangular", "honeycomb", "circle", "seam-runs", "jittered"],
+)
+def test_two_parts_delaunay_on_cocircular_and_collinear_clouds(name):
+    rng = np.random.default_rng(24)
+    p = {
+        "square": lambda: square_lattice(41, 30),  # the split line passes through a lattice column
+        "square-offset": lambda: square_lattice(40, 30) * 0.1 + 1e6,
+        "square-tall": lambda: square_lattice(17, 60),
+        "triangular": lambda: triangular_lattice(40, 35),
+        "honeycomb": lambda: honeycomb(12, 10),
+        "circle": lambda: points_on_circle(500),
+        "seam-runs": lambda: seam_collinear_runs(25),
+        "jittered": lambda: square_lattice(50, 50) + rng.uniform(-1e-12, 1e-12, (2500, 2)),
+    }[name]()
+    p = p[rng.permutation(len(p))]
+    tri = two_parts(p)
+    # cocircular ties may be broken differently: Delaunay under the exact incircle, the
+    # whole hull covered, every point used, and the same count and area as the serial sweep
+    assert_valid_triangulation(p, tri)
+    ref = delaunay(p, parallel=False)
+    assert len(tri) == len(ref)
+    assert abs(tri_area(p, tri) - tri_area(p, ref)) <= 1e-12 * abs(tri_area(p, ref))
+    assert len(np.unique(tri)) == len(np.unique(ref)) == len(p)
+
+
+def test_two_parts_duplicates_handled_as_serial():
+    rng = np.random.default_rng(26)
+    u = rng.random((2500, 2))
+    dup_of = rng.integers(0, len(u), 400)
+    p = np.concatenate([u, u[dup_of], u[dup_of[:60]]])
+    p = p[rng.permutation(len(p))]
+    tri = two_parts(p)
+    serial = delaunay(p, parallel=False)
+    # one copy of every distinct point; the same triangles once mapped to distinct points
+    _, inv = np.unique(p, axis=0, return_inverse=True)
+    inv = inv.ravel()
+    assert len(np.unique(tri)) == len(u) and len(np.unique(inv[tri])) == len(u)
+    assert np.array_equal(canon(inv[tri]), canon(inv[serial]))
+    assert_valid_triangulation(p, tri)
+    # a lattice with every point doubled (duplicates on the seam column too)
+    g = square_lattice(30, 20)
+    gg = np.concatenate([g, g, g[:7]])
+    gg = gg[rng.permutation(len(gg))]
+    tri = two_parts(gg)
+    assert len(np.unique(tri)) == len(g)
+    assert_valid_triangulation(gg, tri)
+    assert len(tri) == 2 * 29 * 19
+
+
+def test_two_parts_serial_fallback_where_it_should(monkeypatch, caplog):
+    calls = []
+    real = D._delaunay_two_parts
+
+    def spy(pts, check):
+        calls.append(len(pts))
+        return real(pts, check)
+
+    monkeypatch.setattr(D, "_delaunay_two_parts", spy)
+    monkeypatch.setattr(D.numba, "get_num_threads", lambda: 2)
+    p = np.random.default_rng(27).random((3000, 2))
+    ref = canon(delaunay(p, parallel=False))
+    # small clouds: serial by default; from the threshold on, the two-part path
+    assert np.array_equal(canon(delaunay(p)), ref) and calls == []
+    monkeypatch.setattr(D, "_PARALLEL_MIN_POINTS", 1000)
+    assert np.array_equal(canon(delaunay(p)), ref) and calls == [3000]
+    monkeypatch.setattr(D.numba, "get_num_threads", lambda: 1)  # NUMBA_NUM_THREADS=1
+    delaunay(p)
+    assert calls == [3000]
+    # a failed sanity check of the two-part result: logged, then the serial sweep
+    check_parallel = D._check_parallel
+    monkeypatch.setattr(D, "_check_parallel", lambda *a: 9)
+    with caplog.at_level("WARNING", logger="fem_strain.delaunay"):
+        out = delaunay(p, parallel=True)
+    assert np.array_equal(canon(out), ref)
+    assert "two-part result failed the sanity check" in caplog.text
+    monkeypatch.setattr(D, "_check_parallel", check_parallel)
+    # no useful split: fewer than 3 points left of the median, or a collinear half
+    few_left = np.concatenate([[[-1.0, 0.0], [-1.0, 1.0]], np.random.default_rng(28).random((50, 2)) + [5.0, 0.0]])
+    few_left[2:27, 0] = 5.0  # more than half the points share the split value
+    three_columns = square_lattice(3, 3)  # left half = one column: collinear
+    for q in (few_left, three_columns):
+        assert real(D._validate(q), True) is None
+        assert np.array_equal(canon(delaunay(q, parallel=True)), canon(delaunay(q, parallel=False)))
+    with pytest.raises(ValueError, match="parallel"):
+        delaunay(p, parallel="yes")
+
+
+def test_parallel_check_agrees_with_serial_check():
+    p = np.random.default_rng(29).random((600, 2))
+    out, code, tri, half, hull, st, x, y = D._triangulate(p)
+    n_ins = int(np.sum(st == 0))
+    assert D._check_parallel(tri, half, hull, x, y, n_ins) == D._check(tri, half, hull, x, y, n_ins) == 0
+    bad = tri.copy()
+    bad[[3, 4]] = bad[[4, 3]]
+    badh = half.copy()
+    badh[int(np.flatnonzero(badh >= 0)[0])] = -1
+    for args in ((bad, half, hull, x, y, n_ins), (tri, badh, hull, x, y, n_ins), (tri, half, hull, x, y, n_ins + 1),
+                 (tri, half, hull[:-1], x, y, n_ins)):
+        assert D._check(*args) != 0 and D._check_parallel(*args) != 0
