@@ -1,14 +1,25 @@
-"""Speed of fem_strain.delaunay: numba delaunator port vs scipy.spatial.Delaunay (qhull).
+"""Speed of fem_strain.delaunay: serial sweep vs the two-core path, and scipy (qhull).
 
-    python benchmarks/delaunay_speed.py [--sizes 1e4,1e5,1e6] [--repeats 3] [--json PATH]
+    python benchmarks/delaunay_speed.py [--sizes 1e5,1e6,4e6] [--repeats 5] [--json PATH]
+                                        [--layouts ...] [--scipy]
 
-Layouts: uniform random points in the unit square, and a square lattice jittered by
-1e-3 spacing (what a settled granular packing looks like to the triangulator: nearly
-cocircular quadruples everywhere). For each size and layout it prints the median warm
-wall time of each backend over the repeats (numba compile / cache load excluded and
-reported separately), the ratio scipy / numba, the median of the "auto" backend (numba
-plus its sanity check), and whether the two triangulations have the same number of
-triangles. Measured in the same run, on the same arrays.
+Layouts (`--layouts`, comma-separated):
+
+* ``lattice-random``: a square lattice jittered by 1e-3 spacing (what a settled granular
+  packing looks like to the triangulator: nearly cocircular quadruples everywhere), stored
+  in random order (as particles come out of a DEM dump);
+* ``lattice-morton``: the same points after the Morton sort that ``fem_strain.mesh``
+  applies before triangulating (what ``compute_strain`` actually hands over);
+* ``uniform``: uniform random points in the unit square.
+
+For each size and layout: the median wall time over the repeats of ``delaunay(p)`` with
+``parallel=False`` (the serial sweep plus its sanity check, backend "auto") and with
+``parallel=True`` (split, two sweeps in two threads, stitch, parallel sanity check),
+alternated repeat by repeat so that both see the same machine load; their ratio; the
+median stage split of the two-core path; whether both give the same triangle set (sizes
+up to 1e6; above that, the same triangle count); and optionally scipy's qhull. numba
+compile / cache load is excluded and reported separately. The load average is printed
+and written to the JSON: on a shared machine give it next to every number.
 """
 
 from __future__ import annotations
@@ -25,79 +36,103 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 from fem_strain import atomic_open
-from fem_strain.delaunay import delaunay
+from fem_strain import delaunay as D
+from fem_strain.mesh import morton_order
 
 
 def layout(name: str, n: int, rng: np.random.Generator) -> np.ndarray:
-    if name == "random":
+    if name == "uniform":
         return rng.random((n, 2))
-    if name == "jittered-lattice":
+    if name in ("lattice-random", "lattice-morton"):
         m = int(round(np.sqrt(n)))
         g = np.stack(np.meshgrid(np.arange(m, dtype=float), np.arange(m, dtype=float)), -1).reshape(-1, 2)
-        return g + rng.uniform(-1e-3, 1e-3, g.shape)
+        p = (g + rng.uniform(-1e-3, 1e-3, g.shape))[rng.permutation(m * m)]
+        if name == "lattice-morton":
+            p = np.ascontiguousarray(p[morton_order(p)])
+        return p
     raise ValueError(name)
 
 
-def timed(fn, repeats: int):
-    ts = []
-    out = None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn()
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts)), ts, out
+def canon(tri: np.ndarray) -> np.ndarray:
+    t = np.sort(tri, axis=1)
+    return t[np.lexsort(t.T[::-1])]
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--sizes", default="1e4,1e5,1e6", help="comma-separated point counts")
-    ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--layouts", default="random,jittered-lattice")
+    ap.add_argument("--sizes", default="1e5,1e6,4e6", help="comma-separated point counts")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--layouts", default="lattice-random,lattice-morton")
     ap.add_argument("--json", default=None, help="write results to this JSON file")
-    ap.add_argument("--no-scipy", action="store_true", help="skip the (slow) qhull baseline")
+    ap.add_argument("--scipy", action="store_true", help="also time scipy.spatial.Delaunay (qhull, ~10 s at 1e6)")
     args = ap.parse_args(argv)
     sizes = [int(float(s)) for s in args.sizes.split(",") if s]
     rng = np.random.default_rng(12345)
 
-    # first call: numba compile (cold cache) or cache load (warm cache)
+    # first call: numba compile (cold cache) or cache load (warm cache), both paths
     t0 = time.perf_counter()
-    delaunay(rng.random((100, 2)), backend="auto")
+    q = rng.random((2000, 2))
+    D.delaunay(q, parallel=False)
+    D.delaunay(q, parallel=True)
     first_call = time.perf_counter() - t0
-    print(f"first call (numba compile or cache load): {first_call:.2f} s")
+    load0 = os.getloadavg()
+    print(f"first call (numba compile or cache load): {first_call:.2f} s; load average {load0[0]:.2f} {load0[1]:.2f}")
 
     rows = []
-    hdr = f"{'layout':17s} {'N':>9s} {'numba s':>9s} {'auto s':>9s} {'scipy s':>9s} {'scipy/numba':>11s} {'T numba':>9s} {'T scipy':>9s} {'agree':>5s}"
+    stages = ("split", "sweeps", "stitch", "output", "check")
+    hdr = (f"{'layout':15s} {'N':>9s} {'serial s':>9s} {'2-core s':>9s} {'ratio':>6s} "
+           + " ".join(f"{s:>7s}" for s in stages) + f" {'scipy s':>8s} {'same':>5s} {'load':>5s}")
     print(hdr)
     print("-" * len(hdr))
     for name in args.layouts.split(","):
         for n in sizes:
             p = layout(name, n, rng)
-            t_nb, ts_nb, tri_nb = timed(lambda: delaunay(p, backend="numba"), args.repeats)
-            t_auto, ts_auto, tri_auto = timed(lambda: delaunay(p, backend="auto"), args.repeats)
-            if args.no_scipy:
-                t_sp, ts_sp, n_sp = float("nan"), [], -1
+            ts_serial, ts_par, splits = [], [], []
+            tri_s = tri_p = None
+            for _ in range(args.repeats):
+                t0 = time.perf_counter()
+                tri_s = D.delaunay(p, parallel=False)
+                ts_serial.append(time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                tri_p = D.delaunay(p, parallel=True)
+                ts_par.append(time.perf_counter() - t0)
+                st = {}
+                D._delaunay_two_parts(D._validate(p), True, timings=st)
+                splits.append(st)
+            t_s = float(np.median(ts_serial))
+            t_p = float(np.median(ts_par))
+            split = {s: float(np.median([st.get(s, np.nan) for st in splits])) for s in stages}
+            if n <= 1_000_000:
+                same = bool(np.array_equal(canon(tri_s), canon(tri_p)))
             else:
-                t_sp, ts_sp, tri_sp = timed(lambda: delaunay(p, backend="scipy"), args.repeats)
-                n_sp = int(len(tri_sp))
-            agree = n_sp == len(tri_nb) and len(tri_auto) == len(tri_nb)
+                same = len(tri_s) == len(tri_p)
+            t_sp = float("nan")
+            if args.scipy:
+                t0 = time.perf_counter()
+                D.delaunay(p, backend="scipy")
+                t_sp = time.perf_counter() - t0
+            load = os.getloadavg()[0]
             row = dict(
-                layout=name, n=int(len(p)), numba_s=t_nb, auto_s=t_auto, scipy_s=t_sp,
-                ratio=t_sp / t_nb, n_tri_numba=int(len(tri_nb)), n_tri_scipy=n_sp, agree=bool(agree),
-                numba_all=ts_nb, auto_all=ts_auto, scipy_all=ts_sp,
+                layout=name, n=int(len(p)), serial_s=t_s, parallel_s=t_p, ratio=t_s / t_p,
+                parallel_stages_s=split, scipy_s=t_sp, n_tri=int(len(tri_s)), same_triangles=same,
+                serial_all=ts_serial, parallel_all=ts_par, load_average_1min=load,
             )
             rows.append(row)
-            print(
-                f"{name:17s} {len(p):9d} {t_nb:9.3f} {t_auto:9.3f} {t_sp:9.3f} {row['ratio']:11.1f} "
-                f"{len(tri_nb):9d} {n_sp:9d} {'yes' if agree else 'NO':>5s}"
-            )
+            print(f"{name:15s} {len(p):9d} {t_s:9.3f} {t_p:9.3f} {t_s / t_p:6.2f} "
+                  + " ".join(f"{split[s]:7.3f}" for s in stages)
+                  + f" {t_sp:8.2f} {'yes' if same else 'NO':>5s} {load:5.2f}")
     if args.json:
         meta = dict(
             first_call_s=first_call, repeats=args.repeats, python=platform.python_version(),
-            machine=platform.machine(), cpu_count=os.cpu_count(), statistic="median wall time, warm",
+            machine=platform.machine(), cpu_count=os.cpu_count(), load_average_start=load0,
+            load_average_end=os.getloadavg(),
+            statistic="median wall time, warm; serial and two-core alternated repeat by repeat",
+            serial="delaunay(p, parallel=False): serial sweep + sanity check",
+            parallel="delaunay(p, parallel=True): split, two sweeps in two threads, stitch, parallel sanity check",
         )
         with atomic_open(args.json, "w") as f:
             json.dump(dict(meta=meta, rows=rows), f, indent=2)
-    return 0 if all(r["agree"] for r in rows if not args.no_scipy) else 1
+    return 0 if all(r["same_triangles"] for r in rows) else 1
 
 
 if __name__ == "__main__":

@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from concurrent.futures import ThreadPoolExecutor
 
 import numba
@@ -1465,7 +1466,7 @@ def _check_result(pts, tri, half, hull, x, y, status, check_kernel) -> bool:
     return True
 
 
-def _delaunay_two_parts(pts: np.ndarray, check: bool):
+def _delaunay_two_parts(pts: np.ndarray, check: bool, timings: dict | None = None):
     """Two-core numba path: the points are split at the median x (of the longer bounding-box
     axis: a tall cloud is turned a quarter turn first, which is exact and keeps every
     predicate's sign), each part is swept in its own thread, and :func:`_stitch` joins them
@@ -1473,8 +1474,17 @@ def _delaunay_two_parts(pts: np.ndarray, check: bool):
 
     Returns (triangles, ok) as :func:`_delaunay_numba`, or None when the split does not
     apply (a part with fewer than 3 points, a part that does not triangulate, a degenerate
-    stitch): the caller then runs the serial sweep.
+    stitch): the caller then runs the serial sweep. timings: if a dict, it receives the
+    wall seconds of the stages (split, sweeps, stitch, output, check).
     """
+    clock = [time.perf_counter()]
+
+    def lap(stage):
+        now = time.perf_counter()
+        if timings is not None:
+            timings[stage] = now - clock[0]
+        clock[0] = now
+
     n = pts.shape[0]
     if n > _MAX_POINTS_NUMBA:
         return None
@@ -1487,10 +1497,12 @@ def _delaunay_two_parts(pts: np.ndarray, check: bool):
     if left.shape[0] < 3 or right.shape[0] < 3:
         log.debug("delaunay: no two-part split (%d | %d points)", left.shape[0], right.shape[0])
         return None
+    lap("split")
     with ThreadPoolExecutor(max_workers=1) as pool:
         future = pool.submit(_triangulate_part, x, y, right, tol)
         part_a = _triangulate_part(x, y, left, tol)
         part_b = future.result()
+    lap("sweeps")
     code_a, gmap_a, tri_a, half_a, hull_a, edge_a, st_a, xa, ya = part_a
     code_b, gmap_b, tri_b, half_b, hull_b, edge_b, st_b, xb, yb = part_b
     if code_a != _OK or code_b != _OK:
@@ -1501,7 +1513,7 @@ def _delaunay_two_parts(pts: np.ndarray, check: bool):
     mb = tri_b.shape[0]
     extra = 3 * (hull_a.shape[0] + hull_b.shape[0])
     X, Y, tri, half = _concat_parts(xa, ya, tri_a, half_a, xb, yb, tri_b, half_b, extra)
-    del tri_a, half_a, tri_b, half_b
+    del part_a, part_b, tri_a, half_a, tri_b, half_b, xa, ya, xb, yb  # the joined copies replace them
     m, hull, code = _stitch(
         X, Y, tri, half, ma + mb, hull_a, edge_a,
         (hull_b + na).astype(np.int32), (edge_b + ma).astype(np.int32), 10 * n + 1000,
@@ -1511,15 +1523,19 @@ def _delaunay_two_parts(pts: np.ndarray, check: bool):
         return None
     tri = tri[:m]
     half = half[:m]
+    lap("stitch")
     if _is_flat(hull, X, Y, tol):
         return np.empty((0, 3), np.int64), True
     out = _parts_output(tri, m, gmap_a, gmap_b, na)
+    lap("output")
     if not check:
         return out, True
     status = np.zeros(n, np.int8)
     status[gmap_a] = st_a
     status[gmap_b] = st_b
-    return out, _check_result(pts, tri, half, hull, X, Y, status, _check_parallel)
+    ok = _check_result(pts, tri, half, hull, X, Y, status, _check_parallel)
+    lap("check")
+    return out, ok
 
 
 def _use_two_parts(n: int, parallel) -> bool:
