@@ -166,8 +166,8 @@ def calibrate(cfg: dict, material: str, *, sigma3_list=None, max_evaluations: in
     stopped = "tolerance"
     try:
         for _ in range(3):
-            mu = secant(lambda x: (x, mur), mu, "peak_error_deg", *MU_RANGE, _DPHI_DMU, 0.3)
-            mur = secant(lambda x: (mu, x), mur, "residual_error_deg", *MUR_RANGE, _DPHI_DMUR, 0.15)
+            mu = secant(lambda x, mur=mur: (x, mur), mu, "peak_error_deg", *MU_RANGE, _DPHI_DMU, 0.3)
+            mur = secant(lambda x, mu=mu: (mu, x), mur, "residual_error_deg", *MUR_RANGE, _DPHI_DMUR, 0.15)
             last = evaluate(mu, mur)
             if abs(last["peak_error_deg"]) <= tolerance_deg and abs(last["residual_error_deg"]) <= tolerance_deg:
                 break
