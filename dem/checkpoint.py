@@ -126,6 +126,8 @@ def validate_state(sim: dict, path) -> None:
     scalar("rolling", "biu")
     scalar("skin", f, positive=True)
     scalar("max_speed", f, positive=True)
+    if "softening_slip" in sim:
+        scalar("softening_slip", f)
     cap = scalar("cap", i, positive=True)
     if cap > 1 << 20:
         raise bad("cap", f"is an absurd neighbour capacity ({cap})")
@@ -219,6 +221,10 @@ def _validate_neighbours(sim, n, rolling, array, index, bad):
     index("nl/rev_k", (p,), p)
     array("nl/xi", (p,), "f")
     array("nl/theta", (p if rolling else 0,), "f")
+    if "nl/slip" in sim:   # slip softening (absent in older checkpoints)
+        slip = array("nl/slip", None, "f")
+        if slip.shape not in ((0,), (p,)):
+            raise bad("nl/slip", f"has shape {slip.shape}, expected ({p},) or (0,)")
     array("nl/pos_ref", (n_list, 2), "f")
     near = array("nl/near", None, "biu")
     if near.shape not in ((n_list,), (n,)):

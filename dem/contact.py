@@ -27,6 +27,12 @@ total angular momentum is conserved exactly.
   turns with the contact).  ``Ft = ks xi + cs vt``, capped at ``mu max(Fn, 0)``
   (Coulomb); on sliding the spring is reset to ``xi = Ft / ks`` (no elastic
   energy beyond the cap) -- as PFC's slip.
+* Slip softening (optional): the friction coefficient of a particle pair
+  falls linearly with the plastic slip ``s`` accumulated at the contact (m,
+  sum of ``|xi_trial - xi|`` over the steps where the Coulomb cap is hit, reset
+  when the contact opens), from ``mu`` to ``mu_res`` over the slip scale
+  ``s_c``: ``mu(s) = mu_res + (mu - mu_res) max(0, 1 - s / s_c)``
+  (:func:`softened_friction`).  A new contact starts at the peak.
 * Rolling resistance (optional): spring-slider on the relative rotation
   ``theta`` (rad) of i with respect to j, ``M = -kr theta`` on i and ``+kr theta``
   on j, with ``kr = ks r_eff^2`` and cap ``mu_r r_eff max(Fn, 0)``,
@@ -95,6 +101,16 @@ def tangential_force(xi, vt, dt, ks, cs, fmax):
         ft = math.copysign(fmax, ft)
         xi = ft / ks if ks > 0.0 else 0.0
     return ft, xi
+
+
+@njit(**INLINE)
+def softened_friction(mu, mu_res, slip, slip_c):
+    """Slip-softening friction coefficient: linear from ``mu`` at zero slip to
+    ``mu_res`` at ``slip >= slip_c`` (m)."""
+    f = 1.0 - slip / slip_c
+    if f <= 0.0:
+        return mu_res
+    return mu_res + (mu - mu_res) * f
 
 
 @njit(**INLINE)

@@ -13,7 +13,8 @@ contact twice with a full list.
 
 Rolling resistance is a separate kernel (``pair_forces_rolling``) sharing the
 inline body with a compile-time constant, so the plain kernel contains no
-rolling code.  Without bonds the bond kernel is never called.
+rolling code; slip-softening friction likewise (``pair_forces_soft``,
+``pair_forces_rolling_soft``).  Without bonds the bond kernel is never called.
 """
 from __future__ import annotations
 
@@ -23,13 +24,14 @@ import numpy as np
 from numba import njit, prange
 
 from .config import INLINE, NUMBA_OPTS, NUMBA_PAR_OPTS
-from .contact import bond_force, contact_law, dashpot, rolling_torque
+from .contact import bond_force, contact_law, dashpot, rolling_torque, softened_friction
 
 
 
 @njit(**INLINE)
 def _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
-              kn_t, ks_t, mu_t, beta_t, mur_t, dt, xi, theta, fx, fy, ti, tj, rolling):
+              kn_t, ks_t, mu_t, beta_t, mur_t, dt, xi, theta, fx, fy, ti, tj, rolling,
+              softening, mures_t, slip_c, slip):
     xi_ = pos[i, 0]
     yi_ = pos[i, 1]
     ri = radius[i]
@@ -47,6 +49,8 @@ def _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
             xi[k] = 0.0
             if rolling:
                 theta[k] = 0.0
+            if softening:
+                slip[k] = 0.0
             fx[k] = 0.0
             fy[k] = 0.0
             ti[k] = 0.0
@@ -74,7 +78,13 @@ def _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
         beta = beta_t[p]
         mj = mass[j]
         meff = mi * mj / (mi + mj)
-        fn, fnp, ft, xk = contact_law(delta, vn, vt, xi[k], dt, kn, ks, beta, meff, mu_t[p])
+        if softening:
+            mu = softened_friction(mu_t[p], mures_t[p], slip[k], slip_c)
+        else:
+            mu = mu_t[p]
+        fn, fnp, ft, xk = contact_law(delta, vn, vt, xi[k], dt, kn, ks, beta, meff, mu)
+        if softening:   # plastic slip: what the Coulomb cap took off the trial spring
+            slip[k] += abs(xi[k] + vt * dt - xk)
         xi[k] = xk
         fx[k] = -fn * nx - ft * ny
         fy[k] = -fn * ny + ft * nx
@@ -105,7 +115,8 @@ def pair_forces(pos, vel, omega, radius, mass, material, nmat, start, pj,
     dummy = xi[:0]
     for i in prange(n):
         _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
-                  kn_t, ks_t, mu_t, beta_t, beta_t, dt, xi, dummy, fx, fy, ti, tj, False)
+                  kn_t, ks_t, mu_t, beta_t, beta_t, dt, xi, dummy, fx, fy, ti, tj, False,
+                  False, mu_t, 1.0, dummy)
 
 
 @njit(**NUMBA_OPTS)
@@ -116,7 +127,8 @@ def pair_forces_serial(pos, vel, omega, radius, mass, material, nmat, start, pj,
     dummy = xi[:0]
     for i in range(n):
         _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
-                  kn_t, ks_t, mu_t, beta_t, beta_t, dt, xi, dummy, fx, fy, ti, tj, False)
+                  kn_t, ks_t, mu_t, beta_t, beta_t, dt, xi, dummy, fx, fy, ti, tj, False,
+                  False, mu_t, 1.0, dummy)
 
 
 @njit(**NUMBA_PAR_OPTS)
@@ -126,7 +138,8 @@ def pair_forces_rolling(pos, vel, omega, radius, mass, material, nmat, start, pj
     n = start.shape[0] - 1
     for i in prange(n):
         _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
-                  kn_t, ks_t, mu_t, beta_t, mur_t, dt, xi, theta, fx, fy, ti, tj, True)
+                  kn_t, ks_t, mu_t, beta_t, mur_t, dt, xi, theta, fx, fy, ti, tj, True,
+                  False, mu_t, 1.0, theta[:0])
 
 
 @njit(**NUMBA_OPTS)
@@ -136,7 +149,58 @@ def pair_forces_rolling_serial(pos, vel, omega, radius, mass, material, nmat, st
     n = start.shape[0] - 1
     for i in range(n):
         _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
-                  kn_t, ks_t, mu_t, beta_t, mur_t, dt, xi, theta, fx, fy, ti, tj, True)
+                  kn_t, ks_t, mu_t, beta_t, mur_t, dt, xi, theta, fx, fy, ti, tj, True,
+                  False, mu_t, 1.0, theta[:0])
+
+
+@njit(**NUMBA_PAR_OPTS)
+def pair_forces_soft(pos, vel, omega, radius, mass, material, nmat, start, pj,
+                     kn_t, ks_t, mu_t, beta_t, mures_t, slip_c, dt, xi, slip, fx, fy, ti, tj):
+    """As ``pair_forces`` with slip-softening friction (``mures_t`` (M*M,) residual
+    friction, ``slip_c`` slip scale (m), ``slip`` (P,) accumulated plastic slip,
+    updated in place; contact.py)."""
+    n = start.shape[0] - 1
+    dummy = xi[:0]
+    for i in prange(n):
+        _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
+                  kn_t, ks_t, mu_t, beta_t, beta_t, dt, xi, dummy, fx, fy, ti, tj, False,
+                  True, mures_t, slip_c, slip)
+
+
+@njit(**NUMBA_OPTS)
+def pair_forces_soft_serial(pos, vel, omega, radius, mass, material, nmat, start, pj,
+                            kn_t, ks_t, mu_t, beta_t, mures_t, slip_c, dt, xi, slip, fx, fy, ti, tj):
+    """Serial twin of ``pair_forces_soft``."""
+    n = start.shape[0] - 1
+    dummy = xi[:0]
+    for i in range(n):
+        _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
+                  kn_t, ks_t, mu_t, beta_t, beta_t, dt, xi, dummy, fx, fy, ti, tj, False,
+                  True, mures_t, slip_c, slip)
+
+
+@njit(**NUMBA_PAR_OPTS)
+def pair_forces_rolling_soft(pos, vel, omega, radius, mass, material, nmat, start, pj,
+                             kn_t, ks_t, mu_t, beta_t, mur_t, mures_t, slip_c, dt, xi, theta, slip,
+                             fx, fy, ti, tj):
+    """Rolling resistance and slip-softening friction."""
+    n = start.shape[0] - 1
+    for i in prange(n):
+        _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
+                  kn_t, ks_t, mu_t, beta_t, mur_t, dt, xi, theta, fx, fy, ti, tj, True,
+                  True, mures_t, slip_c, slip)
+
+
+@njit(**NUMBA_OPTS)
+def pair_forces_rolling_soft_serial(pos, vel, omega, radius, mass, material, nmat, start, pj,
+                                    kn_t, ks_t, mu_t, beta_t, mur_t, mures_t, slip_c, dt, xi, theta, slip,
+                                    fx, fy, ti, tj):
+    """Serial twin of ``pair_forces_rolling_soft``."""
+    n = start.shape[0] - 1
+    for i in range(n):
+        _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
+                  kn_t, ks_t, mu_t, beta_t, mur_t, dt, xi, theta, fx, fy, ti, tj, True,
+                  True, mures_t, slip_c, slip)
 
 
 @njit(**INLINE)

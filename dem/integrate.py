@@ -31,7 +31,11 @@ from .forces import (
     pair_forces,
     pair_forces_rolling,
     pair_forces_rolling_serial,
+    pair_forces_rolling_soft,
+    pair_forces_rolling_soft_serial,
     pair_forces_serial,
+    pair_forces_soft,
+    pair_forces_soft_serial,
     wall_contacts,
 )
 
@@ -194,8 +198,8 @@ def advance(n_steps, step0, time, wall_travel, particles, contacts, tables, bond
     broke bonds (so the caller records them), or (c) invalidated the neighbour
     list (a particle moved more than half the skin) or the near-wall flags (the
     walls moved more than half the skin).  The
-    specialised kernels are chosen by the flags once per step (``rolling``,
-    ``has_bonds``, ``parallel``): the bond kernel is not called without bonds
+    specialised kernels are chosen by the flags once per step (``softening``,
+    ``rolling``, ``has_bonds``, ``parallel``): the bond kernel is not called without bonds
     and the plain pair kernel contains no rolling code.
 
     Returns (steps done, time, wall_travel, bad row or -1, bonds broken in the
@@ -209,8 +213,27 @@ def advance(n_steps, step0, time, wall_travel, particles, contacts, tables, bond
     half2 = half_skin * half_skin
     nw = w.p0.shape[0]
     bond_calls = 0
+    softening, slip_c = s.softening, s.slip_c
     for k in range(n_steps):
-        if rolling:
+        if softening:
+            if rolling:
+                if parallel:
+                    pair_forces_rolling_soft(pos, vel, omega, radius, mass, material, nmat, c.start, c.pj,
+                                             t.kn, t.ks, t.mu, t.beta, t.mur, t.mu_res, slip_c, dt, c.xi,
+                                             c.theta, c.slip, c.fx, c.fy, c.ti, c.tj)
+                else:
+                    pair_forces_rolling_soft_serial(pos, vel, omega, radius, mass, material, nmat, c.start,
+                                                    c.pj, t.kn, t.ks, t.mu, t.beta, t.mur, t.mu_res, slip_c,
+                                                    dt, c.xi, c.theta, c.slip, c.fx, c.fy, c.ti, c.tj)
+            elif parallel:
+                pair_forces_soft(pos, vel, omega, radius, mass, material, nmat, c.start, c.pj,
+                                 t.kn, t.ks, t.mu, t.beta, t.mu_res, slip_c, dt, c.xi, c.slip,
+                                 c.fx, c.fy, c.ti, c.tj)
+            else:
+                pair_forces_soft_serial(pos, vel, omega, radius, mass, material, nmat, c.start, c.pj,
+                                        t.kn, t.ks, t.mu, t.beta, t.mu_res, slip_c, dt, c.xi, c.slip,
+                                        c.fx, c.fy, c.ti, c.tj)
+        elif rolling:
             if parallel:
                 pair_forces_rolling(pos, vel, omega, radius, mass, material, nmat, c.start, c.pj,
                                     t.kn, t.ks, t.mu, t.beta, t.mur, dt, c.xi, c.theta, c.fx, c.fy, c.ti, c.tj)

@@ -52,6 +52,7 @@ class ContactArrays(NamedTuple):
     rev_k: np.ndarray        # (P,) int64
     xi: np.ndarray           # (P,) float64 tangential history
     theta: np.ndarray        # (P,) float64 rolling history, (0,) without rolling
+    slip: np.ndarray         # (P,) float64 accumulated plastic slip, (0,) without softening
     fx: np.ndarray           # (P,) float64 per-contact force on i, torques on i, j
     fy: np.ndarray
     ti: np.ndarray
@@ -69,6 +70,7 @@ class PairTables(NamedTuple):
     mu: np.ndarray
     beta: np.ndarray
     mur: np.ndarray
+    mu_res: np.ndarray       # residual friction of slip softening (= mu without it)
 
 
 class BondArrays(NamedTuple):
@@ -111,6 +113,8 @@ class StepParams(NamedTuple):
     rolling: bool
     has_bonds: bool
     has_walls: bool
+    softening: bool          # slip-softening contact friction
+    slip_c: float            # m, its slip scale (1.0 when off)
     gx: float                # m/s^2
     gy: float
     alpha: float             # Cundall local damping
@@ -122,10 +126,10 @@ class StepParams(NamedTuple):
 
 
 def step_params(*, parallel, rolling, has_bonds, has_walls, gravity, alpha, dt, max_speed, chunk,
-                wall_speed, skin) -> StepParams:
+                wall_speed, skin, softening=False, slip_c=1.0) -> StepParams:
     """``StepParams`` with every value coerced to the type the kernel was compiled for."""
     return StepParams(bool(parallel), bool(rolling), bool(has_bonds), bool(has_walls),
-                      float(gravity[0]), float(gravity[1]), float(alpha), float(dt),
+                      bool(softening), float(slip_c), float(gravity[0]), float(gravity[1]), float(alpha), float(dt),
                       float(max_speed) ** 2, int(chunk), float(wall_speed), 0.5 * float(skin))
 
 
@@ -138,11 +142,11 @@ _SPEC = {
                      "inv_inertia": (_F, ("N",)), "material": (_I32, ("N",))},
     ContactArrays: {"start": (_I, ("N+1",)), "pj": (_I, ("P",)), "rev_start": (_I, ("N+1",)),
                     "rev_k": (_I, ("P",)), "xi": (_F, ("P",)), "theta": (_F, ("P_rolling",)),
-                    "fx": (_F, ("P",)), "fy": (_F, ("P",)), "ti": (_F, ("P",)), "tj": (_F, ("P",)),
+                    "slip": (_F, ("P_soft",)), "fx": (_F, ("P",)), "fy": (_F, ("P",)), "ti": (_F, ("P",)), "tj": (_F, ("P",)),
                     "pos_ref": (_F, ("N", 2)), "near": (_B, ("N",)), "maxd2": (_F, ("C",)),
                     "bad": (_I, ("C",))},
     PairTables: {"kn": (_F, ("M*M",)), "ks": (_F, ("M*M",)), "mu": (_F, ("M*M",)),
-                 "beta": (_F, ("M*M",)), "mur": (_F, ("M*M",))},
+                 "beta": (_F, ("M*M",)), "mur": (_F, ("M*M",)), "mu_res": (_F, ("M*M",))},
     BondArrays: {"start": (_I, ("N+1",)), "bj": (_I, ("B",)), "rev_start": (_I, ("N+1",)),
                  "rev_k": (_I, ("B",)), "d0": (_F, ("B",)), "xi": (_F, ("B",)), "intact": (_B, ("B",)),
                  "kn": (_F, ("M*M",)), "ks": (_F, ("M*M",)), "sn": (_F, ("M*M",)), "ss": (_F, ("M*M",)),
@@ -154,7 +158,8 @@ _SPEC = {
                  "beta": (_F, ("W*M",)), "mur": (_F, ("W*M",)), "xi": (_F, ("N", "W")),
                  "theta": (_F, ("N_rolling", "W"))},
 }
-_SCALARS = {"parallel": bool, "rolling": bool, "has_bonds": bool, "has_walls": bool, "gx": float,
+_SCALARS = {"parallel": bool, "rolling": bool, "has_bonds": bool, "has_walls": bool, "softening": bool,
+            "slip_c": float, "gx": float,
             "gy": float, "alpha": float, "dt": float, "vlim2": float, "chunk": int,
             "wall_speed": float, "half_skin": float}
 GROUPS = (ParticleArrays, ContactArrays, PairTables, BondArrays, WallArrays, StepParams)
@@ -206,12 +211,15 @@ def check_groups(particles, contacts, tables, bonds, walls, params) -> None:
     m = tables.nmat
     w = walls.p0.shape[0]
     sizes = {"N": n, "N+1": n + 1, "P": p, "P_rolling": p if params.rolling else 0,
+             "P_soft": p if params.softening else 0,
              "N_rolling": n if params.rolling else 0, "B": bonds.bj.shape[0], "W": w,
              "M*M": m * m, "W*M": w * m, "C": max(1, -(-n // params.chunk))}
     for cls, group in ((ParticleArrays, particles), (ContactArrays, contacts), (PairTables, tables),
                        (BondArrays, bonds), (WallArrays, walls)):
         for field, (dtype, shape) in _SPEC[cls].items():
             _check_array(group, field, dtype, shape, sizes)
+    if params.softening and not params.slip_c > 0:
+        raise InputError(f"StepParams.slip_c must be > 0 with softening, got {params.slip_c}")
     if params.has_walls != (w > 0):
         raise InputError(f"StepParams.has_walls is {params.has_walls} but there are {w} walls")
     if contacts.start[-1] != p:

@@ -6,6 +6,8 @@ Pair rule (documented contract; PFC2D linear contact model conventions):
   shear stiffness ks = ks_ratio * kn and the bond stiffnesses (a rigid wall
   material with ``kn = inf`` gives the particle's own stiffness);
 * friction coefficient: ``mu = min(mu1, mu2)``; rolling coefficient likewise;
+  the residual friction of slip softening (``residual_friction``, default the
+  friction itself: no softening) likewise, ``mu_res = min(res1, res2)``;
 * restitution: ``e = min(e1, e2)`` -> damping ratio
   ``beta = -ln e / sqrt(pi^2 + ln^2 e)`` and dashpots ``c_n = 2 beta sqrt(m_eff kn)``,
   ``c_s = 2 beta sqrt(m_eff ks)`` with ``m_eff = m_i m_j / (m_i + m_j)``
@@ -45,6 +47,7 @@ class Material:
     bond_shear_strength: float = 0.0
     bond_kn: float | None = None
     bond_ks_ratio: float | None = None
+    residual_friction: float | None = None   # slip softening: friction after the slip scale
 
     def __post_init__(self):
         if not (self.kn > 0):
@@ -59,6 +62,9 @@ class Material:
             raise InputError(f"material {self.name!r}: restitution must be in (0, 1], got {self.restitution}")
         if not (self.rolling_friction >= 0):
             raise InputError(f"material {self.name!r}: rolling_friction must be >= 0")
+        if self.residual_friction is not None and not (0 <= self.residual_friction <= self.friction):
+            raise InputError(f"material {self.name!r}: residual_friction must be in [0, friction = "
+                             f"{self.friction}], got {self.residual_friction}")
         if not (self.bond_normal_strength >= 0 and self.bond_shear_strength >= 0):
             raise InputError(f"material {self.name!r}: bond strengths must be >= 0")
 
@@ -89,7 +95,7 @@ class MaterialTable:
     """Materials by index, with (M, M) pair parameter arrays (row-major, flattened
     views ``*_flat`` for the kernels: entry ``a * M + b``)."""
 
-    FIELDS = ("kn", "ks", "mu", "beta", "mur", "bond_kn", "bond_ks", "bond_sn", "bond_ss")
+    FIELDS = ("kn", "ks", "mu", "mu_res", "beta", "mur", "bond_kn", "bond_ks", "bond_sn", "bond_ss")
 
     def __init__(self, materials):
         mats = list(materials)
@@ -108,6 +114,8 @@ class MaterialTable:
         self.kn = series(kn[a], kn[b])
         self.ks = series(ks[a], ks[b])
         self.mu = np.minimum(get("friction")[a], get("friction")[b])
+        res = np.array([m.friction if m.residual_friction is None else m.residual_friction for m in mats])
+        self.mu_res = np.minimum(res[a], res[b])
         self.beta = damping_ratio(np.minimum(get("restitution")[a], get("restitution")[b]))
         self.mur = np.minimum(get("rolling_friction")[a], get("rolling_friction")[b])
         sn, ss = get("bond_normal_strength"), get("bond_shear_strength")
@@ -126,6 +134,11 @@ class MaterialTable:
     @property
     def densities(self) -> np.ndarray:
         return np.array([m.density for m in self.materials], dtype=np.float64)
+
+    @property
+    def softens(self) -> bool:
+        """Some pair has a residual friction below its friction."""
+        return bool(np.any(self.mu_res < self.mu))
 
     def index(self, name: str) -> int:
         for i, m in enumerate(self.materials):

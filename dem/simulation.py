@@ -155,6 +155,9 @@ class Simulation:
         rolling_friction > 0
     skin : Verlet skin (m), default SKIN_FRACTION * mean radius
     max_speed : runaway threshold (m/s); default RUNAWAY_FRACTION * r_min / dt
+    softening_slip : slip scale (m) of slip-softening contact friction, > 0 to
+        enable it when some pair has ``residual_friction`` below its friction
+        (contact.py); default 0: off (the pair kernels without it run)
     parallel : use the parallel kernels; default (None): when N >=
         config.PARALLEL_MIN_PARTICLES and numba has more than one thread
         (re-decided at every neighbour-list rebuild).  Results are identical
@@ -164,7 +167,7 @@ class Simulation:
     def __init__(self, state: ParticleState, materials: MaterialTable, walls=None, *, dt=None,
                  dt_safety=DT_SAFETY, gravity=(0.0, 0.0), local_damping=LOCAL_DAMPING,
                  rolling=None, skin=None, max_speed=None, neighbor_capacity=NEIGHBOR_CAPACITY,
-                 parallel=None):
+                 parallel=None, softening_slip=0.0):
         if not isinstance(state, ParticleState):
             raise InputError("state must be a ParticleState")
         if not isinstance(materials, MaterialTable):
@@ -194,6 +197,10 @@ class Simulation:
             rolling = bool(np.any(materials.mur[np.ix_(used, used)] > 0)
                            or (len(walls) and np.any(materials.mur[np.ix_(wused, used)] > 0)))
         self.rolling = bool(rolling)
+        self.softening_slip = float(softening_slip)
+        if not (self.softening_slip >= 0 and math.isfinite(self.softening_slip)):
+            raise InputError(f"softening_slip must be a finite length >= 0 (m), got {softening_slip}")
+        self.softening = self.softening_slip > 0 and materials.softens
         rmean = float(state.radius.mean()) if state.n else 1.0
         self.skin = float(skin) if skin is not None else SKIN_FRACTION * rmean
         if not self.skin > 0:
@@ -270,10 +277,16 @@ class Simulation:
             remap = nbl.remap_history_parallel if par else nbl.remap_history
             xi, theta = remap(nl["start"], nl["pj"], old_of_new, old["start"], old["pj"],
                               old["xi"], old["theta"], self.rolling)
+            if self.softening:   # slip is invariant under swapping i and j, as xi
+                slip, _ = remap(nl["start"], nl["pj"], old_of_new, old["start"], old["pj"],
+                                old["slip"], old["theta"][:0], False)
+            else:
+                slip = np.zeros(0)
         else:
             p = nl["pj"].shape[0]
             xi, theta = np.zeros(p), np.zeros(p if self.rolling else 0)
-        nl["xi"], nl["theta"] = xi, theta
+            slip = np.zeros(p if self.softening else 0)
+        nl["xi"], nl["theta"], nl["slip"] = xi, theta, slip
         if self.bonds is not None:
             new_of_old = np.empty_like(order)
             new_of_old[order] = np.arange(order.shape[0])
@@ -338,9 +351,10 @@ class Simulation:
         particles = ka.ParticleArrays(st.pos, st.vel, st.omega, st.radius, st.mass, self._inv_mass,
                                       self._inv_inertia, st.material)
         contacts = ka.ContactArrays(nl["start"], nl["pj"], nl["rev_start"], nl["rev_k"], nl["xi"],
-                                    nl["theta"], fx, fy, ti, tj, nl["pos_ref"], nl["near"],
+                                    nl["theta"], nl["slip"], fx, fy, ti, tj, nl["pos_ref"], nl["near"],
                                     self._maxd2, self._bad)
-        tables = ka.PairTables(len(m), m.kn_flat, m.ks_flat, m.mu_flat, m.beta_flat, m.mur_flat)
+        tables = ka.PairTables(len(m), m.kn_flat, m.ks_flat, m.mu_flat, m.beta_flat, m.mur_flat,
+                               m.mu_res_flat)
         if self.bonds is not None:
             b = self.bonds
             bonds = ka.BondArrays(self._bstart, b.bj, self._brev_start, self._brev_k, b.d0, b.xi, b.intact,
@@ -355,7 +369,9 @@ class Simulation:
         params = ka.step_params(parallel=self._use_parallel(), rolling=self.rolling,
                                 has_bonds=self.bonds is not None, has_walls=len(w) > 0, gravity=self.gravity,
                                 alpha=self.local_damping, dt=self.dt, max_speed=self.max_speed,
-                                chunk=REDUCE_CHUNK, wall_speed=self._wall_speed, skin=self.skin)
+                                chunk=REDUCE_CHUNK, wall_speed=self._wall_speed, skin=self.skin,
+                                softening=self.softening,
+                                slip_c=self.softening_slip if self.softening else 1.0)
         groups = (particles, contacts, tables, bonds, walls, params)
         if not ka.unchanged(groups, self._checked_groups):
             ka.check_groups(*groups)
@@ -614,6 +630,7 @@ class Simulation:
         d = {"format": STATE_FORMAT, "step": self.step, "time": self.time, "dt": self.dt,
              "gravity": self.gravity.copy(), "local_damping": self.local_damping,
              "rolling": self.rolling, "skin": self.skin, "max_speed": self.max_speed,
+             "softening_slip": self.softening_slip,
              "cap": self._cap, "need_rebuild": self._need_rebuild, "wall_travel": self._wall_travel,
              "materials": json.dumps(self.materials.to_list())}
         d.update({f"state/{k}": v for k, v in self.state.to_dict().items()})
@@ -621,7 +638,7 @@ class Simulation:
         d["xi_w"] = self._xi_w.copy()
         d["theta_w"] = self._theta_w.copy()
         if self._nl is not None:
-            for k in ("start", "pj", "rev_start", "rev_k", "xi", "theta", "pos_ref", "near"):
+            for k in ("start", "pj", "rev_start", "rev_k", "xi", "theta", "slip", "pos_ref", "near"):
                 d[f"nl/{k}"] = self._nl[k].copy()
         if self._list_row_of is not None:
             d["list_row_of"] = self._list_row_of.copy()
@@ -648,7 +665,8 @@ class Simulation:
         walls = WallSet.from_dict({k[6:]: v for k, v in d.items() if k.startswith("walls/")})
         sim = cls(state, mats, walls, dt=float(d["dt"]), gravity=np.asarray(d["gravity"]),
                   local_damping=float(d["local_damping"]), rolling=bool(d["rolling"]),
-                  skin=float(d["skin"]), max_speed=float(d["max_speed"]), neighbor_capacity=int(d["cap"]))
+                  skin=float(d["skin"]), max_speed=float(d["max_speed"]), neighbor_capacity=int(d["cap"]),
+                  softening_slip=float(d.get("softening_slip", 0.0)))
         sim.step = int(d["step"])
         sim.time = float(d["time"])
         sim._need_rebuild = bool(d["need_rebuild"])
@@ -658,6 +676,11 @@ class Simulation:
         if "nl/start" in d:
             sim._nl = {k: np.array(d[f"nl/{k}"]) for k in
                        ("start", "pj", "rev_start", "rev_k", "xi", "theta", "pos_ref", "near")}
+            # checkpoints from before slip softening have no nl/slip (and no softening)
+            slip = np.array(d.get("nl/slip", np.zeros(0)), np.float64)
+            p = sim._nl["pj"].shape[0]
+            sim._nl["slip"] = slip if slip.shape[0] == (p if sim.softening else 0) else \
+                np.zeros(p if sim.softening else 0)
             sim._nl["cap"] = sim._cap
             if "list_row_of" in d:
                 sim._list_row_of = np.array(d["list_row_of"], np.int64)

@@ -73,7 +73,7 @@ from ..simulation import Simulation
 from ..state import ParticleState
 from ..walls import Wall, WallSet
 from .packing import lattice_packing
-from .sandbox import SettleError, build_materials
+from .sandbox import SettleError, build_materials, softening_slip
 
 log = logging.getLogger(__name__)
 
@@ -212,7 +212,7 @@ def _tables(cfg, material: str):
     platen = Material(name="platen", density=m.density, kn=math.inf, ks_ratio=m.ks_ratio, friction=0.0,
                       restitution=m.restitution, rolling_friction=0.0)
     real = MaterialTable([m, platen])
-    smooth = MaterialTable([dataclasses.replace(m, friction=0.0, rolling_friction=0.0), platen])
+    smooth = MaterialTable([dataclasses.replace(m, friction=0.0, rolling_friction=0.0, residual_friction=None), platen])
     return smooth, real
 
 
@@ -270,7 +270,7 @@ class _Servo:
 def _sim(state, table, walls, cfg, rolling):
     en = cfg["engine"]
     return Simulation(state, table, walls, dt_safety=en["dt_safety"], gravity=(0.0, 0.0),
-                      local_damping=en["local_damping"], rolling=rolling)
+                      local_damping=en["local_damping"], rolling=rolling, softening_slip=softening_slip(cfg))
 
 
 def _move_isotropic(sim, v):

@@ -23,7 +23,8 @@ from fem_strain.errors import InputError
 __all__ = ["default_config", "load_config", "merge_config", "validate_config"]
 
 _MATERIAL_KEYS = {"density", "kn", "ks_ratio", "friction", "rolling_friction", "restitution",
-                  "bond_normal_strength", "bond_shear_strength", "bond_kn", "bond_ks_ratio"}
+                  "bond_normal_strength", "bond_shear_strength", "bond_kn", "bond_ks_ratio",
+                  "residual_friction"}
 
 
 def default_config() -> dict:
@@ -134,6 +135,7 @@ def validate_config(cfg: dict) -> dict:
     if not 0 <= en["local_damping"] < 1:
         raise InputError(f"engine.local_damping: must be in [0, 1), got {en['local_damping']!r}")
     _pos(cfg, "engine", "gravity", allow_zero=True)
+    _pos(cfg, "engine", "friction_softening_slip", allow_zero=True)
     for k in ("ke_tol", "vmax_tol", "max_time", "compaction", "frictionless_ke_tol", "frictionless_vmax_tol"):
         _pos(cfg, "settle", k)
     _pos(cfg, "settle", "margin_diameters", allow_zero=True)

@@ -230,11 +230,17 @@ def _walls(geo: Geometry, height: float, wall_mat: int) -> WallSet:
                     Wall((geo.length, 0.0), (geo.length, height), wall_mat, name="mobile")])
 
 
+def softening_slip(cfg: dict) -> float:
+    """Slip scale (m) of slip-softening friction: ``engine.friction_softening_slip x d_mean``."""
+    return cfg["engine"]["friction_softening_slip"] * (cfg["scene"]["radius_min"] + cfg["scene"]["radius_max"])
+
+
 def _sim(state, table, walls, cfg, rolling=None) -> Simulation:
     en = cfg["engine"]
     return Simulation(state, table, walls, dt_safety=en["dt_safety"],
                       gravity=(0.0, -en["gravity"]), local_damping=en["local_damping"],
-                      rolling=bool(en["rolling_resistance"]) if rolling is None else rolling)
+                      rolling=bool(en["rolling_resistance"]) if rolling is None else rolling,
+                      softening_slip=softening_slip(cfg))
 
 
 def settle(sim: Simulation, cfg: dict, label: str = "settling", progress=None,
@@ -289,7 +295,7 @@ def trim_and_layer(pos, radius, geo: Geometry, cfg: dict, index: dict):
 
 def frictionless(table: MaterialTable) -> MaterialTable:
     """The same materials without friction and rolling resistance (dense settling)."""
-    return MaterialTable([dataclasses.replace(m, friction=0.0, rolling_friction=0.0) for m in table.materials])
+    return MaterialTable([dataclasses.replace(m, friction=0.0, rolling_friction=0.0, residual_friction=None) for m in table.materials])
 
 
 def packing_window(geo: Geometry) -> tuple[tuple[float, float], tuple[float, float]]:
