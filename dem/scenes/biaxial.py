@@ -539,10 +539,10 @@ def plot_biaxial(path, results, summary, title=None) -> None:
         ax1.plot(100 * c["axial_strain"], c["stress_ratio"], lw=1, label=lab)
         ax2.plot(100 * c["axial_strain"], 100 * c["volumetric_strain"], lw=1,
                  label=f"σ3 = {r.sigma3:g} Pa: ψ = {r.analysis['dilatancy_deg']:.1f}°")
-    pk, rs = summary["peak"], summary["residual"]
+    pk, rs = summary["peak"], summary.get("residual_cohesionless", summary["residual"])
     ax1.set_ylabel("σ1 / σ3")
     ax1.set_title(title or (f"{summary['material']}: envelope peak φ {pk['phi_deg']:.1f}° c {pk['cohesion_pa']:.1f} Pa, "
-                            f"residual φ {rs['phi_deg']:.1f}°"), fontsize=9)
+                            f"residual φ {rs['phi_deg']:.1f}° (c = 0)"), fontsize=9)
     ax1.legend(fontsize=7)
     ax1.grid(alpha=0.3)
     ax2.set_xlabel("axial strain (%)")

@@ -149,8 +149,9 @@ log = logging.getLogger(__name__)
 __all__ = ["SettleError", "Geometry", "geometry", "build_materials", "build_reference",
            "settle", "trim_and_layer", "CALIBRATION_NOTE"]
 
-CALIBRATION_NOTE = ("repose angle (repose_angle, 600 particles): sand 33.0 deg "
-                    "(target 31-36), microbeads 21.2 deg (target 21-22)")
+CALIBRATION_NOTE = ("biaxial test (dem calibrate, dem/defaults.toml): sand peak 35.9 deg, residual "
+                    "31.9 deg (targets 36 / 31); before it, the heap repose angle (repose_angle, 600 "
+                    "particles) of the former sand parameters: 33.0 deg")
 
 
 class SettleError(RuntimeError):

@@ -167,7 +167,8 @@ def test_calibration_search_finds_the_known_parameters(monkeypatch):
     b = rep["best"]
     assert rep["converged"] and abs(b["peak_error_deg"]) <= 0.2 and abs(b["residual_error_deg"]) <= 0.2
     assert b["friction"] == pytest.approx(mu, abs=0.02) and b["rolling_friction"] == pytest.approx(mur, abs=0.01)
-    assert len(rep["history"]) == len(calls) <= 20 and calls[0] == (0.55, 0.15)   # starts at the defaults
+    start = (cfg["materials"]["sand"]["friction"], cfg["materials"]["sand"]["rolling_friction"])
+    assert len(rep["history"]) == len(calls) <= 20 and calls[0] == start   # starts at the defaults
 
 
 def test_calibration_reports_a_target_out_of_reach(monkeypatch):
