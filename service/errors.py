@@ -10,11 +10,17 @@
 ``detail`` carries structured context (which upload, the limit, FastAPI's
 validation errors) or ``null``.
 
-Library exceptions map to statuses here and nowhere else: ``ReadError`` -> 422
-(the message names the upload and the line), ``InputError`` -> 422; limits
--> 413; unknown formats -> 415; a full job queue -> 503 with ``Retry-After``.
-Anything else is a bug: 500 with a generic message (the traceback goes to the
-log, never to the client).
+Library exceptions map to statuses here and nowhere else (:func:`from_library`;
+:mod:`service.jobs` raises them, wrapped in :class:`~service.jobs.JobFailed` where
+the mapping needs to know which upload or which options): ``ReadLimitError`` ->
+413 (``too_many_particles`` / ``payload_too_large``, naming the setting),
+``JobTooLarge`` and ``MemoryError`` -> 413 ``job_too_large``, ``ReadError`` -> 422
+``unreadable_file`` (the message names the upload and the line), ``InputError`` ->
+422 ``invalid_input``, numeric failures (overflow...) -> 422; a job past its
+wall-clock limit -> 413 ``job_timeout``; invalid form fields (the pydantic models of
+:mod:`service.schemas`) -> 422 ``invalid_input``; unknown formats -> 415; a full job
+queue -> 503 with ``Retry-After``. Anything else is a bug: 500 with a generic
+message (the traceback goes to the log, never to the client).
 """
 from __future__ import annotations
 
@@ -25,11 +31,17 @@ from http import HTTPStatus
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from fem_strain import InputError, ReadError
+from fem_strain.io import ReadLimitError
+from fem_strain.methods.budget import JobTooLarge
 
-__all__ = ["ServiceError", "error_body", "error_response", "install_error_handlers", "send_error"]
+from .jobs import NUMERIC_FAILURES, JobFailed
+
+__all__ = ["ServiceError", "error_body", "error_response", "from_library", "from_validation", "job_timeout",
+           "install_error_handlers", "send_error"]
 
 log = logging.getLogger(__name__)
 
@@ -67,9 +79,70 @@ def error_response(status: int, code: str, message: str, detail=None, headers=No
     return JSONResponse(error_body(code, message, detail), status_code=status, headers=headers)
 
 
-def from_library(exc: InputError, status: int = 422) -> ServiceError:
-    code = "unreadable_file" if isinstance(exc, ReadError) else "invalid_input"
-    return ServiceError(status, code, str(exc))
+#: ReadLimits field -> (error code, the settings that set it on this server)
+_READ_LIMITS = {"max_particles": ("too_many_particles", "FEM_STRAIN_MAX_PARTICLES"),
+                "max_decompressed_bytes": ("payload_too_large", "FEM_STRAIN_MAX_UPLOAD_MB / FEM_STRAIN_MAX_JOB_MB"),
+                "max_line_bytes": ("payload_too_large", None),
+                "max_npz_members": ("payload_too_large", None)}
+
+
+def from_library(exc: BaseException) -> ServiceError:
+    """The HTTP error of a library exception raised by a job (a :class:`JobFailed` carries its context)."""
+    upload, options = None, None
+    if isinstance(exc, JobFailed):
+        upload, options, exc = exc.upload, exc.options, exc.error
+    where = {"file": upload.field, "filename": upload.filename} if upload is not None else None
+    if isinstance(exc, ReadLimitError):
+        code, var = _READ_LIMITS.get(exc.limit, ("payload_too_large", None))
+        message = str(exc)
+        if exc.limit == "max_particles":
+            message = f"{message}; this server accepts at most {exc.maximum} per file ({var})"
+        elif var:
+            message = f"{message}; set on this server by {var}"
+        return ServiceError(413, code, message, {**(where or {}), "limit": exc.maximum, "limit_name": exc.limit})
+    if isinstance(exc, JobTooLarge):
+        var = "FEM_STRAIN_MAX_JOB_MB" if exc.kind == "bytes" else "FEM_STRAIN_MAX_JOB_S"
+        return ServiceError(413, "job_too_large", f"{exc} (this server's budget per job: {var})",
+                            {"option": exc.option, "needed": exc.needed, "limit": exc.limit, "unit": exc.kind})
+    if isinstance(exc, ReadError):
+        return ServiceError(422, "unreadable_file", str(exc), where)
+    if isinstance(exc, InputError):
+        if upload is not None:  # a reader's InputError (bad columns, plane...) about this upload
+            return ServiceError(422, "unreadable_file", f"{upload.source}: {exc}", where)
+        return ServiceError(422, "invalid_input", str(exc))
+    if isinstance(exc, MemoryError):  # options that ask for a huge grid/neighbourhood, or a file too big
+        return ServiceError(
+            413, "job_too_large",
+            f"the computation needs more memory than this server can give ({exc or 'MemoryError'}); "
+            "use fewer particles or smaller method options (e.g. a coarser grid_spacing / smaller grid_shape)")
+    if isinstance(exc, NUMERIC_FAILURES):
+        text = str(exc)
+        if len(text) > 200:
+            text = text[:200] + "..."
+        return ServiceError(
+            422, "invalid_input",
+            f"the computation failed numerically with these inputs ({type(exc).__name__}: {text}); "
+            f"check the magnitudes of the method options {sorted(options or ()) or '(none given)'} and the "
+            "coordinates")
+    raise TypeError(f"not a library failure: {type(exc).__name__}") from exc
+
+
+def from_validation(exc: ValidationError) -> ServiceError:
+    """422 ``invalid_input`` for form fields refused by a :mod:`service.schemas` model (first one named)."""
+    errors = []
+    for e in exc.errors(include_url=False):
+        msg = str(e["ctx"]["error"]) if e.get("type") == "value_error" and "error" in e.get("ctx", {}) else e["msg"]
+        errors.append({"loc": [str(p) for p in e.get("loc", ())], "msg": msg, "type": str(e.get("type", ""))})
+    first = errors[0]
+    name = ".".join(first["loc"])
+    return ServiceError(422, "invalid_input", f"form field {name!r}: {first['msg']}", errors)
+
+
+def job_timeout(max_job_s: float, stage: str) -> ServiceError:
+    return ServiceError(413, "job_timeout",
+                        f"the job ran longer than this server's limit of {max_job_s:g} s per job "
+                        f"(FEM_STRAIN_MAX_JOB_S); it was stopped while {stage}. Use fewer particles, a coarser "
+                        "grid or smaller neighbourhoods", {"max_job_s": max_job_s, "stage": stage})
 
 
 async def send_error(send, status: int, code: str, message: str, detail=None, headers=None) -> None:
@@ -89,10 +162,16 @@ def install_error_handlers(app: FastAPI) -> None:
     async def _service(request: Request, exc: ServiceError):
         return error_response(exc.status, exc.code, exc.message, exc.detail, exc.headers)
 
-    @app.exception_handler(InputError)  # a library error that escaped a route's own mapping
-    async def _input(request: Request, exc: InputError):
+    @app.exception_handler(InputError)  # library errors raised by a job
+    @app.exception_handler(JobFailed)
+    async def _library(request: Request, exc: Exception):
         e = from_library(exc)
-        return error_response(e.status, e.code, e.message)
+        return error_response(e.status, e.code, e.message, e.detail)
+
+    @app.exception_handler(ValidationError)  # the form models of service.schemas
+    async def _form(request: Request, exc: ValidationError):
+        e = from_validation(exc)
+        return error_response(e.status, e.code, e.message, e.detail)
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError):

@@ -26,16 +26,15 @@ from dataclasses import dataclass
 # threads would steal the CPU from the other job and the event loop on a small shared server.
 import fem_strain
 import numba
-from fem_strain import InputError, ReadError
-from fem_strain.io import ReadLimitError
-from fem_strain.methods.budget import JobTooLarge, check_job
+from fem_strain import InputError
+from fem_strain.methods.budget import check_job
 from fem_strain.measures import field_info
 
 from .config import Settings
 from .encode import finite_or_null, result_json
-from .errors import ServiceError, from_library
 
-__all__ = ["Upload", "StrainJob", "JobControl", "JobStopped", "run_strain", "run_plot", "OUTPUT_TYPES"]
+__all__ = ["Upload", "StrainJob", "JobControl", "JobStopped", "JobFailed", "run_strain", "run_plot", "OUTPUT_TYPES",
+           "NUMERIC_FAILURES"]
 
 #: output name -> (media type, file suffix)
 OUTPUT_TYPES = {"json": ("application/json", ".json"),
@@ -73,6 +72,22 @@ class StrainJob:
     common_only: bool
     output: str
     started: float  # time.perf_counter() when the request arrived
+
+
+#: arithmetic or array sizes blown up by extreme input values or options (``fd grid_spacing=1e308`` ->
+#: OverflowError, ``=1e9`` -> numpy "array is too big"): the request's fault, not a bug
+NUMERIC_FAILURES = (ValueError, OverflowError, ZeroDivisionError, FloatingPointError)
+
+
+class JobFailed(Exception):
+    """A library exception (or MemoryError, a numeric failure) of a job, with the context that
+    :func:`service.errors.from_library` needs to map it to HTTP: which upload, which options."""
+
+    def __init__(self, error: BaseException, *, upload: Upload | None = None, options: dict | None = None):
+        super().__init__(str(error))
+        self.error = error
+        self.upload = upload
+        self.options = options
 
 
 class JobStopped(Exception):
@@ -145,50 +160,23 @@ class _NamedBytes(io.BytesIO):
 
 def _read(up: Upload, settings: Settings):
     try:
-        snap = fem_strain.read_snapshot(_NamedBytes(up.data, up.source), format=up.format, frame=up.frame,
+        return fem_strain.read_snapshot(_NamedBytes(up.data, up.source), format=up.format, frame=up.frame,
                                         columns=up.columns, plane=up.plane, limits=settings.read_limits())
-    except ReadLimitError as e:
-        raise _limit_error(e, up, settings) from None
-    except ReadError as e:
-        raise ServiceError(422, "unreadable_file", str(e), {"file": up.field, "filename": up.filename}) from None
-    except InputError as e:
-        raise ServiceError(422, "unreadable_file", f"{up.source}: {e}", {"file": up.field, "filename": up.filename}) from None
-    return snap
-
-
-_LIMIT_SETTINGS = {"max_particles": ("too_many_particles", "FEM_STRAIN_MAX_PARTICLES"),
-                   "max_decompressed_bytes": ("payload_too_large", "FEM_STRAIN_MAX_UPLOAD_MB / FEM_STRAIN_MAX_JOB_MB"),
-                   "max_line_bytes": ("payload_too_large", None),
-                   "max_npz_members": ("payload_too_large", None)}
-
-
-def _limit_error(e: ReadLimitError, up: Upload, settings: Settings) -> ServiceError:
-    code, var = _LIMIT_SETTINGS.get(e.limit, ("payload_too_large", None))
-    message = str(e)
-    if e.limit == "max_particles":
-        message = (f"{message}; this server accepts at most {settings.max_particles} per file "
-                   "(FEM_STRAIN_MAX_PARTICLES)")
-    elif var:
-        message = f"{message}; set on this server by {var}"
-    return ServiceError(413, code, message, {"file": up.field, "filename": up.filename, "limit": e.maximum,
-                                             "limit_name": e.limit})
+    except InputError as e:  # ReadError, ReadLimitError, or a reader option refused
+        raise JobFailed(e, upload=up) from None
 
 
 def _check_budget(job: StrainJob, settings: Settings, ref) -> None:
-    """413 job_too_large before anything is allocated when the options would cost more than the budget."""
+    """JobTooLarge before anything is allocated when the options would cost more than the budget."""
     # the uploads are already in memory and count against the job
     held = len(job.reference.data) + len(job.current.data)
     try:
         check_job(job.method, ref.positions, max_bytes=max(settings.max_job_bytes - held, 0),
                   max_pairs=settings.max_pairs, **job.options)
-    except JobTooLarge as e:
-        var = "FEM_STRAIN_MAX_JOB_MB" if e.kind == "bytes" else "FEM_STRAIN_MAX_JOB_S"
-        raise ServiceError(413, "job_too_large", f"{e} (this server's budget per job: {var})",
-                           {"option": e.option, "needed": e.needed, "limit": e.limit, "unit": e.kind}) from None
-    except InputError as e:
-        raise from_library(e) from None
-    except (ValueError, OverflowError, ZeroDivisionError, FloatingPointError) as e:
-        raise _numeric_failure(job, e) from None
+    except InputError:  # JobTooLarge, or an option refused
+        raise
+    except NUMERIC_FAILURES as e:
+        raise JobFailed(e, options=job.options) from None
 
 
 def _numba_is_threadsafe() -> bool:
@@ -215,37 +203,16 @@ def _compute(job: StrainJob, settings: Settings, fields, control: JobControl | N
         with _numba_lock:
             return fem_strain.compute_strain(ref, cur, job.method, fields, common_only=job.common_only,
                                              warn=False, on_stage=control.step_done, **job.options)
-    except InputError as e:
-        raise from_library(e) from None
+    except InputError:
+        raise
     except MemoryError as e:  # options that ask for a huge grid/neighbourhood, or a file too big for this server
-        raise _out_of_memory(e) from None
-    except (ValueError, OverflowError, ZeroDivisionError, FloatingPointError) as e:
-        # (InputError, a ValueError, is handled above.) Arithmetic or array sizes blown up by extreme
-        # input values or options (fd grid_spacing=1e308 -> OverflowError, =1e9 -> numpy "array is too
-        # big"): the request's fault, so 422, but logged with the traceback, because the library should
-        # have refused the value itself with an InputError
+        raise JobFailed(e) from None
+    except NUMERIC_FAILURES as e:
+        # (InputError, a ValueError, is re-raised above.) The request's fault, so 422, but logged with the
+        # traceback, because the library should have refused the value itself with an InputError
         log.warning("numeric failure in compute_strain (method %s, options %s)", job.method, job.options,
                     exc_info=True)
-        raise _numeric_failure(job, e) from None
-
-
-def _numeric_failure(job: StrainJob, e: Exception) -> ServiceError:
-    text = str(e)
-    if len(text) > 200:
-        text = text[:200] + "..."
-    return ServiceError(
-        422, "invalid_input",
-        f"the computation failed numerically with these inputs ({type(e).__name__}: {text}); "
-        f"check the magnitudes of the method options {sorted(job.options) or '(none given)'} and the coordinates",
-    )
-
-
-def _out_of_memory(e) -> ServiceError:
-    return ServiceError(
-        413, "job_too_large",
-        f"the computation needs more memory than this server can give ({e or 'MemoryError'}); "
-        "use fewer particles or smaller method options (e.g. a coarser grid_spacing / smaller grid_shape)",
-    )
+        raise JobFailed(e, options=job.options) from None
 
 
 def run_strain(job: StrainJob, settings: Settings, control: JobControl | None = None) -> tuple[bytes, str, str, int]:
@@ -260,7 +227,7 @@ def run_strain(job: StrainJob, settings: Settings, control: JobControl | None = 
         else:
             body = result.to_bytes(job.output)
     except MemoryError as e:
-        raise _out_of_memory(e) from None
+        raise JobFailed(e) from None
     return body, media, f"strain{suffix}", result.n_particles
 
 
@@ -274,13 +241,9 @@ def run_plot(job: StrainJob, settings: Settings, field: str, configuration: str,
     and the summary statistics of ``job.fields`` (default: the plotted field and the scalar defaults)."""
     from fem_strain.plot import png_bytes
 
-    try:
-        info = field_info(field)
-    except InputError as e:
-        raise from_library(e) from None
+    info = field_info(field)  # InputError for an unknown name
     if info.kind != "scalar":
-        raise ServiceError(422, "invalid_input",
-                           f"field {field!r} is a tensor; plot one of its components (e.g. E11, E12) or a scalar")
+        raise InputError(f"field {field!r} is a tensor; plot one of its components (e.g. E11, E12) or a scalar")
     if job.fields is None:
         names = [field] + [f for f in _scalar_defaults(job.method) if f != field]
     else:
@@ -288,10 +251,7 @@ def run_plot(job: StrainJob, settings: Settings, field: str, configuration: str,
     result = _compute(job, settings, tuple(names), control)
     if control is not None:
         control.check("drawing the plot")
-    try:
-        png = png_bytes(result, field, configuration=configuration)
-    except InputError as e:
-        raise from_library(e) from None
+    png = png_bytes(result, field, configuration=configuration)
     if job.output == "png":
         return png, "image/png", f"{field}.png", result.n_particles
     doc = {

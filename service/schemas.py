@@ -1,13 +1,147 @@
-"""Pydantic models of the HTTP edge only (responses, for validation of what we send and for /docs).
+"""Pydantic models of the HTTP edge only: the form fields of the strain requests (validated, and the
+source of their OpenAPI schema) and the responses (for /docs).
 
 The strain response itself is encoded by :mod:`service.encode` for speed; its
 model here documents the shape.
 """
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+import fem_strain
+from fem_strain import CONFIGURATIONS, DEFAULT_FIELDS, RESULT_FORMATS, InputError, Snapshot
+from fem_strain.methods import DEFAULT_METHOD, method_names
+
+#: text values that mean "not given" (a browser form sends empty fields)
+NONE_VALUES = ("", "none", "null")
+_TRUE = ("1", "true", "yes", "on")
+_FALSE = ("0", "false", "no", "off", "")
+
+
+def _blank_to_none(v):
+    if v is None:
+        return None
+    text = str(v).strip()
+    return None if text.lower() in NONE_VALUES else text
+
+
+class StrainForm(BaseModel):
+    """The text fields of ``POST /v1/strain`` (multipart), validated once the upload is complete.
+
+    The files ``reference`` and ``current`` are not part of it (they are read by the
+    library's readers); every field not named here is a method option, kept as text in
+    :attr:`options` and validated by the library (``GET /v1/methods`` lists them)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    method: str = Field(DEFAULT_METHOD, description="strain method (see GET /v1/methods)",
+                        json_schema_extra={"enum": list(method_names())})
+    fields: str | None = Field(None, description="comma list of fields; default " + ",".join(DEFAULT_FIELDS)
+                               + " (see GET /v1/methods)")
+    format: str | None = Field(None, description="input format of both files (default: from the file names)")
+    reference_format: str | None = Field(None, description="input format of the reference file (default: format)")
+    current_format: str | None = Field(None, description="input format of the current file (default: format)")
+    reference_frame: int = Field(0, description="frame of a multi-frame reference file (-1: last)")
+    current_frame: int = Field(0, description="frame of a multi-frame current file (-1: last)")
+    output: Literal[("json",) + tuple(RESULT_FORMATS)] | None = Field(
+        None, description="response format; default: from the Accept header, else json")
+    common_only: bool = Field(False, description="analyse the particles present in both files instead of "
+                              "refusing different ids")
+    columns: str | None = Field(None, description="column roles of both files, e.g. x=pos_x,y=pos_y,radius=RAD "
+                                "(default: the usual names and aliases, any case)")
+    plane: Literal[Snapshot.PLANES] | None = Field(None, description="project 3D positions on this plane "
+                                                   "(3D data are refused without it)")
+
+    @field_validator("method", mode="before")
+    @classmethod
+    def _method(cls, v):
+        return str(v).strip() or DEFAULT_METHOD  # an unknown name is the library's error, with the valid ones
+
+    @field_validator("fields", mode="before")
+    @classmethod
+    def _fields(cls, v):
+        return None if v is None or not str(v).strip() else str(v)
+
+    @field_validator("format", "reference_format", "current_format", "columns", "plane", mode="before")
+    @classmethod
+    def _optional_text(cls, v):
+        return _blank_to_none(v)
+
+    @field_validator("output", mode="before")
+    @classmethod
+    def _output(cls, v):
+        out = _blank_to_none(v)
+        if out is not None and out.lower() not in cls.output_choices():
+            raise ValueError(f"output must be one of {', '.join(cls.output_choices())}; got {v!r}")
+        return None if out is None else out.lower()
+
+    @field_validator("reference_frame", "current_frame", mode="before")
+    @classmethod
+    def _frame(cls, v):
+        try:
+            return int(str(v).strip())
+        except ValueError:
+            raise ValueError(f"must be an integer frame index (0 = first, -1 = last), got {v!r}") from None
+
+    @field_validator("common_only", mode="before")
+    @classmethod
+    def _bool(cls, v):
+        low = str(v).strip().lower()
+        if low in _TRUE or low in _FALSE:
+            return low in _TRUE
+        raise ValueError(f"must be true or false, got {v!r}")
+
+    @field_validator("columns")
+    @classmethod
+    def _columns(cls, v):
+        if v is not None:
+            try:
+                fem_strain.io.parse_columns(v)
+            except InputError as e:
+                raise ValueError(str(e)) from None
+        return v
+
+    @classmethod
+    def output_choices(cls) -> tuple[str, ...]:
+        return ("json",) + tuple(RESULT_FORMATS)
+
+    @property
+    def column_roles(self) -> dict | None:
+        """``columns`` as ``read_snapshot``'s ``columns=`` dict (None: the default names)."""
+        return None if self.columns is None else fem_strain.io.parse_columns(self.columns)
+
+    @property
+    def options(self) -> dict[str, str | None]:
+        """The method options: every other field, as text (``""``, ``none``, ``null`` -> None)."""
+        return {k: _blank_to_none(v) for k, v in (self.model_extra or {}).items()}
+
+
+class PlotForm(StrainForm):
+    """The text fields of ``POST /v1/strain/plot``: those of the strain request plus the plot's."""
+
+    output: Literal["png", "json"] | None = Field(None, description="png, or json (the PNG in base64 and "
+                                                   "summary statistics); default: from Accept, else png")
+    field: str = Field("E12", description="scalar field to draw")
+    configuration: Literal[CONFIGURATIONS] = Field(CONFIGURATIONS[0], description="positions the map is drawn on")
+
+    @field_validator("field", mode="before")
+    @classmethod
+    def _field(cls, v):
+        return _blank_to_none(v) or "E12"
+
+    @field_validator("configuration", mode="before")
+    @classmethod
+    def _configuration(cls, v):
+        c = _blank_to_none(v) or CONFIGURATIONS[0]
+        if c not in CONFIGURATIONS:
+            raise ValueError(f"must be one of {', '.join(CONFIGURATIONS)}, got {v!r}")
+        return c
+
+    @classmethod
+    def output_choices(cls) -> tuple[str, ...]:
+        return ("png", "json")
 
 
 class ErrorInfo(BaseModel):

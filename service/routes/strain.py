@@ -3,9 +3,12 @@
 The body is parsed here (not by FastAPI's ``File``/``Form`` parameters) so
 that the request holds an *upload* slot while its body arrives (a server with
 all upload slots taken answers 503 at once) and a *job* slot only once the
-upload is complete (slow clients never hold compute), and so that every form
-field that is not one of ours is handed to the library as a method option (an
-unknown option is the library's 422, with the list of valid ones).
+upload is complete (slow clients never hold compute). The body is received
+whole and split in memory (:mod:`service.multipart`); its text fields are then
+validated by one pydantic model (:class:`service.schemas.StrainForm` /
+:class:`~service.schemas.PlotForm`, also the source of the OpenAPI schema), and
+every form field that is not one of the model's is handed to the library as a
+method option (an unknown option is the library's 422, with the list of valid ones).
 
 While its job runs in a worker thread, the request watches its connection:
 a client that goes away, or a job past ``FEM_STRAIN_MAX_JOB_S``, stops the job
@@ -20,23 +23,19 @@ import time
 
 import anyio
 from fastapi import APIRouter, Request, Response
-from starlette.datastructures import FormData, UploadFile
-from starlette.formparsers import MultiPartException, MultiPartParser
+from pydantic import ValidationError
 from starlette.requests import ClientDisconnect
 
 import fem_strain
-from fem_strain import CONFIGURATIONS, InputError
 
-from ..errors import ServiceError
+from ..errors import ServiceError, from_validation, job_timeout
 from ..jobs import OUTPUT_TYPES, PLOT_TYPES, JobControl, JobStopped, StrainJob, Upload, run_plot, run_strain
-from ..schemas import ErrorResponse, PlotResponse, StrainResponse
+from ..multipart import FilePart, MultipartError, boundary_of, parse_multipart, receive_body
+from ..schemas import ErrorResponse, PlotForm, PlotResponse, StrainForm, StrainResponse
 
 __all__ = ["build_router"]
 
-COMMON_FIELDS = ("reference", "current", "method", "fields", "format", "reference_format", "current_format",
-                 "reference_frame", "current_frame", "output", "common_only", "columns", "plane")
-PLOT_FIELDS = ("field", "configuration")
-_NONE = ("", "none", "null")
+FILE_FIELDS = ("reference", "current")
 log = logging.getLogger(__name__)
 #: status logged for a request whose client went away (nginx's "client closed request"; never sent)
 CLIENT_CLOSED = 499
@@ -48,34 +47,10 @@ def _known_formats() -> str:
     return ", ".join(f"{f['name']} ({' '.join(f['extensions'])})" for f in fem_strain.formats() if f["can_read"])
 
 
-def _one(form, name, default=None):
-    values = form.getlist(name)
-    if not values:
-        return default
-    if len(values) > 1:
-        raise ServiceError(422, "invalid_input", f"form field {name!r} given {len(values)} times; give it once")
-    v = values[0]
-    if isinstance(v, UploadFile) and name not in ("reference", "current"):
-        raise ServiceError(422, "invalid_input", f"form field {name!r} must be a text value, not a file")
-    return v
-
-
-def _parse_bool(name, value) -> bool:
-    low = str(value).strip().lower()
-    if low in ("1", "true", "yes", "on"):
-        return True
-    if low in ("0", "false", "no", "off", ""):
-        return False
-    raise ServiceError(422, "invalid_input", f"form field {name!r} must be true or false, got {value!r}")
-
-
 def _negotiate(request: Request, output, choices: dict, default: str) -> str:
-    """The output format from the ``output`` field, else the Accept header (q-values honoured)."""
+    """The output format from the (validated) ``output`` field, else the Accept header (q-values honoured)."""
     if output is not None:
-        out = str(output).strip().lower()
-        if out not in choices:
-            raise ServiceError(422, "invalid_input", f"output must be one of {', '.join(choices)}; got {output!r}")
-        return out
+        return output
     accept = request.headers.get("accept", "")
     if not accept.strip():
         return default
@@ -102,111 +77,77 @@ def _negotiate(request: Request, output, choices: dict, default: str) -> str:
                        + ", ".join(m for m, _ in choices.values()) + " (or use the output form field)")
 
 
-def _parse_frame(form, name) -> int:
-    v = _one(form, name, "0")
-    try:
-        return int(str(v).strip())
-    except ValueError:
-        raise ServiceError(422, "invalid_input",
-                           f"form field {name!r} must be an integer frame index (0 = first, -1 = last), got {v!r}") from None
-
-
-def _reader_fields(form):
-    """The ``columns`` (e.g. ``x=pos_x,y=pos_y,radius=RAD``) and ``plane`` fields, validated by the library."""
-    from fem_strain.io import parse_columns
-
-    columns = _one(form, "columns")
-    plane = _one(form, "plane")
-    plane = None if plane is None or str(plane).strip().lower() in _NONE else str(plane).strip()
-    try:
-        columns = None if columns is None or not str(columns).strip() else parse_columns(str(columns))
-        if plane is not None and plane not in fem_strain.Snapshot.PLANES:
-            raise InputError(f"plane must be one of {', '.join(fem_strain.Snapshot.PLANES)}, got {plane!r}")
-    except InputError as e:
-        raise ServiceError(422, "invalid_input", f"form field: {e}") from None
-    return columns, plane
-
-
-async def _upload(form, name: str, explicit_format) -> Upload:
-    v = _one(form, name)
-    if v is None:
+def _upload(files: dict, name: str, explicit_format, frame: int) -> Upload:
+    part = files.get(name)
+    if part is None:
         raise ServiceError(422, "missing_field",
                            f"missing file {name!r}: POST multipart/form-data with files 'reference' and 'current'",
                            {"file": name})
-    if not isinstance(v, UploadFile):
-        raise ServiceError(422, "missing_field", f"form field {name!r} must be a file upload, not a text value",
-                           {"file": name})
-    filename = v.filename or None
+    filename = part.filename or None
     try:
         fmt = fem_strain.format_for(filename, explicit_format)
-    except InputError as e:
+    except fem_strain.InputError as e:
         what = f"{name} file {filename!r}" if filename else f"{name} upload (sent without a file name)"
         raise ServiceError(415, "unsupported_format",
                            f"{what}: cannot tell its format ({e}); name the file with a known "
                            f"extension or send the 'format' form field",
                            {"file": name, "filename": filename, "known_formats": _known_formats()}) from None
-    frame = _parse_frame(form, f"{name}_frame")
-    data = await v.read()
-    return Upload(field=name, filename=filename, data=data, format=fmt, frame=frame)
+    return Upload(field=name, filename=filename, data=part.data, format=fmt, frame=frame)
 
 
-async def _read_form(request: Request) -> FormData:
-    """Parse the multipart body with the uploads kept in memory.
-
-    Starlette's default spools file parts over 1 MiB to temporary files; the
-    body is already bounded by the size limit, so keeping it in memory costs
-    no more than that limit and saves a disk round trip per upload (and leaves
-    no temporary file to clean up)."""
+async def _read_parts(request: Request) -> list[tuple[str, str | FilePart]]:
+    """The form's parts in order: the whole body in memory (bounded by the upload limit), then split."""
     ctype = request.headers.get("content-type", "")
     if not ctype.lower().startswith("multipart/form-data"):
-        return await request.form(max_files=2, max_fields=_MAX_FORM_FIELDS, max_part_size=_MAX_TEXT_FIELD)
-    parser = MultiPartParser(request.headers, request.stream(), max_files=2, max_fields=_MAX_FORM_FIELDS,
-                             max_part_size=_MAX_TEXT_FIELD)
-    parser.spool_max_size = request.app.state.settings.max_upload_bytes + 1
+        form = await request.form(max_files=0, max_fields=_MAX_FORM_FIELDS, max_part_size=_MAX_TEXT_FIELD)
+        return [(k, str(v)) for k, v in form.multi_items()]
+    length = request.headers.get("content-length")
     try:
-        return await parser.parse()
-    except MultiPartException as e:
-        raise ServiceError(400, "bad_request", f"malformed multipart body: {e.message}") from None
+        boundary = boundary_of(ctype)
+        body = await receive_body(request.stream(), int(length) if length is not None else None)
+        return parse_multipart(body, boundary, max_files=len(FILE_FIELDS), max_fields=_MAX_FORM_FIELDS,
+                               max_field_size=_MAX_TEXT_FIELD)
+    except MultipartError as e:
+        raise ServiceError(400, "bad_request", f"malformed multipart body: {e}") from None
 
 
-async def _parse(request: Request, reserved: tuple[str, ...], output_choices: dict, default_output: str):
+async def _parse(request: Request, model: type[StrainForm], output_choices: dict, default_output: str):
     started = time.perf_counter()
     timeout = request.app.state.settings.upload_timeout_s
     try:
         with anyio.fail_after(timeout):
-            form = await _read_form(request)
+            parts = await _read_parts(request)
     except ClientDisconnect:
         raise _ClientGone("during the upload") from None
     except TimeoutError:
         raise ServiceError(408, "upload_timeout",
                            f"the upload was not received within {timeout:g} s (FEM_STRAIN_UPLOAD_TIMEOUT_S)",
                            {"timeout_s": timeout}, headers={"Connection": "close"}) from None
+    files, text = {}, {}
+    for name, value in parts:
+        if name in files or name in text:
+            n = sum(1 for k, _ in parts if k == name)
+            raise ServiceError(422, "invalid_input", f"form field {name!r} given {n} times; give it once")
+        if name in FILE_FIELDS:
+            if not isinstance(value, FilePart):
+                raise ServiceError(422, "missing_field", f"form field {name!r} must be a file upload, not a text "
+                                   "value", {"file": name})
+            files[name] = value
+        elif isinstance(value, FilePart):
+            raise ServiceError(422, "invalid_input", f"form field {name!r} must be a text value, not a file")
+        else:
+            text[name] = value
     try:
-        fmt = _one(form, "format")
-        fmt = None if fmt is None or str(fmt).strip().lower() in _NONE else str(fmt).strip()
-        ref_fmt = _one(form, "reference_format") or fmt
-        cur_fmt = _one(form, "current_format") or fmt
-        method = str(_one(form, "method", fem_strain.DEFAULT_METHOD)).strip() or fem_strain.DEFAULT_METHOD
-        fields = _one(form, "fields")
-        fields = None if fields is None or str(fields).strip() == "" else str(fields)
-        output = _negotiate(request, _one(form, "output"), output_choices, default_output)
-        common_only = _parse_bool("common_only", _one(form, "common_only", "false"))
-        columns, plane = _reader_fields(form)
-        options = {}
-        for key in form.keys():
-            if key in reserved or key in options:
-                continue
-            v = _one(form, key)
-            options[key] = None if str(v).strip().lower() in _NONE else str(v).strip()
-        extra = {k: _one(form, k) for k in reserved if k not in COMMON_FIELDS}
-        reference = await _upload(form, "reference", ref_fmt)
-        current = await _upload(form, "current", cur_fmt)
-        for up in (reference, current):
-            up.columns, up.plane = columns, plane
-    finally:
-        await form.close()  # spooled upload buffers are released even when parsing fails
-    job = StrainJob(reference, current, method, fields, options, common_only, output, started)
-    return job, extra
+        form = model.model_validate(text)
+    except ValidationError as e:
+        raise from_validation(e) from None
+    output = _negotiate(request, form.output, output_choices, default_output)
+    reference = _upload(files, "reference", form.reference_format or form.format, form.reference_frame)
+    current = _upload(files, "current", form.current_format or form.format, form.current_frame)
+    for up in (reference, current):
+        up.columns, up.plane = form.column_roles, form.plane
+    job = StrainJob(reference, current, form.method, form.fields, form.options, form.common_only, output, started)
+    return job, form
 
 
 class _ClientGone(Exception):
@@ -270,20 +211,13 @@ async def _run_job(request: Request, fn, *args) -> Response | tuple:
         except JobStopped as e:
             if e.reason == "disconnect":
                 return _client_gone(request, f"before {e.stage}")
-            raise _job_timeout(settings, e.stage) from None
+            raise job_timeout(settings.max_job_s, e.stage) from None
     task.add_done_callback(_retrieve)
     if watcher in done and not watcher.cancelled():
         control.stop("disconnect")
         return _client_gone(request, f"while {control.stage}")
     control.stop("timeout")
-    raise _job_timeout(settings, control.stage)
-
-
-def _job_timeout(settings, stage: str) -> ServiceError:
-    return ServiceError(413, "job_timeout",
-                        f"the job ran longer than this server's limit of {settings.max_job_s:g} s per job "
-                        f"(FEM_STRAIN_MAX_JOB_S); it was stopped while {stage}. Use fewer particles, a coarser "
-                        "grid or smaller neighbourhoods", {"max_job_s": settings.max_job_s, "stage": stage})
+    raise job_timeout(settings.max_job_s, control.stage)
 
 
 _SEND_CHUNK = 1 << 20
@@ -319,40 +253,25 @@ def _response(body: bytes, media: str, filename: str, n: int, started: float, ti
     return _ChunkedBody(content=body, media_type=media, headers=headers)
 
 
-def _form_schema(plot: bool) -> dict:
-    """OpenAPI multipart schema, with method options generated from the library."""
-    opts = {}
-    for m in fem_strain.describe_methods():
-        for o in m["options"]:
-            opts.setdefault(o["name"], f"{m['name']}: {o['description']} (default {o['default']!r})")
+def _form_schema(model: type[StrainForm]) -> dict:
+    """OpenAPI multipart schema: the two files, the model's fields, and the method options (from the library)."""
     props = {
         "reference": {"type": "string", "format": "binary", "description": "reference (undeformed) particle file"},
         "current": {"type": "string", "format": "binary", "description": "current (deformed) particle file"},
-        "method": {"type": "string", "default": fem_strain.DEFAULT_METHOD, "enum": [m["name"] for m in fem_strain.describe_methods()]},
-        "fields": {"type": "string", "description": "comma list of fields; default "
-                   + ",".join(fem_strain.DEFAULT_FIELDS) + " (see GET /v1/methods)"},
-        "format": {"type": "string", "description": "input format of both files (default: from the file names)"},
-        "reference_format": {"type": "string"},
-        "current_format": {"type": "string"},
-        "reference_frame": {"type": "integer", "default": 0, "description": "frame of a multi-frame reference file (-1: last)"},
-        "current_frame": {"type": "integer", "default": 0, "description": "frame of a multi-frame current file (-1: last)"},
-        "common_only": {"type": "boolean", "default": False,
-                        "description": "analyse the particles present in both files instead of refusing different ids"},
-        "columns": {"type": "string", "description": "column roles of both files, e.g. x=pos_x,y=pos_y,radius=RAD "
-                    "(default: the usual names and aliases, any case)"},
-        "plane": {"type": "string", "enum": ["xy", "xz", "yz"],
-                  "description": "project 3D positions on this plane (3D data are refused without it)"},
     }
-    if plot:
-        props["field"] = {"type": "string", "default": "E12", "description": "scalar field to draw"}
-        props["configuration"] = {"type": "string", "enum": list(CONFIGURATIONS), "default": CONFIGURATIONS[0]}
-        props["output"] = {"type": "string", "enum": list(PLOT_TYPES), "description": "default: from Accept, else png"}
-    else:
-        props["output"] = {"type": "string", "enum": list(OUTPUT_TYPES), "description": "default: from Accept, else json"}
-    for name, desc in opts.items():
-        props.setdefault(name, {"type": "string", "description": "method option, " + desc})
+    for name, prop in model.model_json_schema()["properties"].items():
+        prop = dict(prop)
+        prop.pop("title", None)
+        alts = [a for a in prop.pop("anyOf", ()) if a.get("type") != "null"]  # optional: a form field left out
+        if len(alts) == 1:
+            prop = {**alts[0], **prop}
+        props[name] = prop
+    for m in fem_strain.describe_methods():
+        for o in m["options"]:
+            props.setdefault(o["name"], {"type": "string", "description": f"method option, {m['name']}: "
+                                         f"{o['description']} (default {o['default']!r})"})
     return {"requestBody": {"required": True, "content": {"multipart/form-data": {
-        "schema": {"type": "object", "required": ["reference", "current"], "properties": props}}}}}
+        "schema": {"type": "object", "required": list(FILE_FIELDS), "properties": props}}}}}
 
 
 _ERRORS = {s: {"model": ErrorResponse} for s in (400, 406, 408, 413, 415, 422, 503)}
@@ -363,7 +282,7 @@ def build_router() -> APIRouter:
 
     @router.post(
         "/v1/strain",
-        openapi_extra=_form_schema(False),
+        openapi_extra=_form_schema(StrainForm),
         responses={200: {"model": StrainResponse, "content": {m: {} for m, _ in OUTPUT_TYPES.values()}},
                    **_ERRORS},
         response_class=Response,
@@ -378,7 +297,7 @@ def build_router() -> APIRouter:
         state = request.app.state
         try:
             with state.uploads.slot():
-                job, _ = await _parse(request, COMMON_FIELDS, OUTPUT_TYPES, "json")
+                job, _ = await _parse(request, StrainForm, OUTPUT_TYPES, "json")
         except _ClientGone as e:
             return _client_gone(request, e.when)
         out = await _run_job(request, run_strain, job, state.settings)
@@ -389,7 +308,7 @@ def build_router() -> APIRouter:
 
     @router.post(
         "/v1/strain/plot",
-        openapi_extra=_form_schema(True),
+        openapi_extra=_form_schema(PlotForm),
         responses={200: {"model": PlotResponse, "content": {"image/png": {}}}, **_ERRORS},
         response_class=Response,
     )
@@ -399,14 +318,10 @@ def build_router() -> APIRouter:
         state = request.app.state
         try:
             with state.uploads.slot():
-                job, extra = await _parse(request, COMMON_FIELDS + PLOT_FIELDS, PLOT_TYPES, "png")
+                job, form = await _parse(request, PlotForm, PLOT_TYPES, "png")
         except _ClientGone as e:
             return _client_gone(request, e.when)
-        field = str(extra.get("field") or "E12").strip()
-        configuration = str(extra.get("configuration") or CONFIGURATIONS[0]).strip()
-        if configuration not in CONFIGURATIONS:
-            raise ServiceError(422, "invalid_input",
-                               f"configuration must be 'current' or 'reference', got {configuration!r}")
+        field, configuration = form.field.strip(), form.configuration
         out = await _run_job(request, run_plot, job, state.settings, field, configuration)
         if isinstance(out, Response):
             return out

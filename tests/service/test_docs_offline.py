@@ -4,13 +4,9 @@ The rendering itself is checked in a real browser with no DNS in tests/service/t
 """
 import re
 
-from fastapi.testclient import TestClient
-
-from service.app import create_app
 
 
-def test_docs_pages_reference_only_local_assets():
-    client = TestClient(create_app())
+def test_docs_pages_reference_only_local_assets(client):
     for page in ("/docs", "/redoc"):
         r = client.get(page)
         assert r.status_code == 200

@@ -22,7 +22,6 @@ import zlib
 
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
 from hypothesis import HealthCheck, given, settings as hsettings, strategies as st
 
 import fem_strain
@@ -48,9 +47,8 @@ SMALL = Settings(max_upload_bytes=4 * MIB, max_particles=5000, max_jobs=1, max_j
 
 
 @pytest.fixture(scope="module")
-def client():
-    with TestClient(create_app(SMALL), raise_server_exceptions=False) as c:
-        yield c
+def service_settings():  # the shared `client` (tests/service/conftest.py) with these limits
+    return SMALL
 
 
 def _post(c, ref=REF, cur=CUR, names=("r.csv", "c.csv"), **data):

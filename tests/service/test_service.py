@@ -14,7 +14,6 @@ import zipfile
 
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
 
 import fem_strain
 from fem_strain.benchmark import make_layout
@@ -25,12 +24,6 @@ A = np.array([[1.3, 0.4], [-0.2, 0.8]])
 B = np.array([0.1, -0.3])
 N = 300
 SUFFIX = {"lammps-dump": ".dump", "csv": ".csv", "npz": ".npz", "vtu": ".vtu"}
-
-
-@pytest.fixture(scope="module")
-def client():
-    with TestClient(create_app(Settings(max_jobs=2)), raise_server_exceptions=False) as c:
-        yield c
 
 
 @pytest.fixture(scope="module")
@@ -284,7 +277,7 @@ def test_missing_and_misused_fields(client):
     _err(r, 400, "bad_request")  # a third file: refused by the multipart parser
 
 
-def test_framework_errors_share_the_shape():
+def test_framework_errors_share_the_shape(make_client):
     app = create_app(Settings())
 
     @app.get("/test/int")
@@ -295,14 +288,14 @@ def test_framework_errors_share_the_shape():
     async def boom():
         raise RuntimeError("secret internal detail")
 
-    with TestClient(app, raise_server_exceptions=False) as c:
-        e = _err(c.get("/test/int", params={"n": "x"}), 422, "validation_error")
-        assert "n" in e["message"] and isinstance(e["detail"], list)
-        _err(c.get("/nowhere"), 404, "not_found")
-        _err(c.delete("/healthz"), 405, "method_not_allowed")
-        _err(c.get("/v1/strain"), 405, "method_not_allowed")
-        e = _err(c.get("/test/boom"), 500, "internal_error")
-        assert "secret" not in e["message"]
+    c = make_client(app)
+    e = _err(c.get("/test/int", params={"n": "x"}), 422, "validation_error")
+    assert "n" in e["message"] and isinstance(e["detail"], list)
+    _err(c.get("/nowhere"), 404, "not_found")
+    _err(c.delete("/healthz"), 405, "method_not_allowed")
+    _err(c.get("/v1/strain"), 405, "method_not_allowed")
+    e = _err(c.get("/test/boom"), 500, "internal_error")
+    assert "secret" not in e["message"]
 
 
 # ---- safety ------------------------------------------------------------------------------------

@@ -10,12 +10,10 @@ import gzip
 
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import fem_strain
-from service.app import create_app
 from service.config import Settings
 
 SUFFIXES = [".dump", ".csv", ".npz", ".vtu", ".vtk", ".csv.gz"]
@@ -23,10 +21,8 @@ OK = {200, 413, 415, 422}
 
 
 @pytest.fixture(scope="module")
-def client():
-    app = create_app(Settings(max_upload_bytes=1024 * 1024, max_particles=5000, max_jobs=2))
-    with TestClient(app, raise_server_exceptions=False) as c:
-        yield c
+def service_settings():  # the shared `client` (tests/service/conftest.py) with these limits
+    return Settings(max_upload_bytes=1024 * 1024, max_particles=5000, max_jobs=2)
 
 
 @pytest.fixture(scope="module")

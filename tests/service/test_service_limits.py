@@ -12,7 +12,6 @@ import time
 
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
 
 import fem_strain
 from service.app import create_app
@@ -92,8 +91,8 @@ def test_body_under_the_limit_passes_the_counter(small_app):
     assert status == 422 and body["error"]["code"] == "missing_field"
 
 
-def test_testclient_over_the_limit(small_app):
-    c = TestClient(small_app, raise_server_exceptions=False)
+def test_testclient_over_the_limit(small_app, make_client):
+    c = make_client(small_app)
     big = b"id,x,y\n" + b"0,0,0\n" * (LIMIT // 6 + 10)
     r = c.post("/v1/strain", files={"reference": ("r.csv", big), "current": ("c.csv", SQ)})
     assert r.status_code == 413 and r.json()["error"]["code"] == "payload_too_large"
@@ -106,8 +105,8 @@ def test_testclient_over_the_limit(small_app):
     assert r.status_code == 413 and r.json()["error"]["code"] == "payload_too_large"
 
 
-def test_too_many_particles_is_413_with_the_limit(small_app):
-    c = TestClient(small_app, raise_server_exceptions=False)
+def test_too_many_particles_is_413_with_the_limit(small_app, make_client):
+    c = make_client(small_app)
     rows = "".join(f"{i},{i % 11},{i // 11}\n" for i in range(150))
     text = ("id,x,y\n" + rows).encode()
     r = c.post("/v1/strain", files={"reference": ("r.csv", text), "current": ("c.csv", text)})
@@ -118,7 +117,7 @@ def test_too_many_particles_is_413_with_the_limit(small_app):
     assert e["detail"]["limit"] == 100
 
 
-def test_busy_server_answers_503_and_healthz_stays_up(monkeypatch):
+def test_busy_server_answers_503_and_healthz_stays_up(monkeypatch, make_client):
     app = create_app(Settings(max_jobs=1, retry_after_s=7))
     gate = threading.Event()
     entered = threading.Event()
@@ -131,40 +130,40 @@ def test_busy_server_answers_503_and_healthz_stays_up(monkeypatch):
 
     monkeypatch.setattr(fem_strain, "compute_strain", slow)
     files = {"reference": ("r.csv", SQ), "current": ("c.csv", SQ)}
-    with TestClient(app, raise_server_exceptions=False) as c:
-        first = {}
-        t = threading.Thread(target=lambda: first.setdefault("r", c.post("/v1/strain", files=files, data={"fields": "J"})))
-        t.start()
-        try:
-            assert entered.wait(30)
-            # the job runs in a worker thread: the event loop still serves health checks
-            h = c.get("/healthz")
-            assert h.status_code == 200 and h.json()["jobs"] == {"running": 1, "max": 1, "rejected": 0}
-            r = c.post("/v1/strain", files=files)
-            assert r.status_code == 503 and r.headers["retry-after"] == "7"
-            assert r.json()["error"]["code"] == "busy" and r.json()["error"]["detail"]["max_jobs"] == 1
-            r = c.post("/v1/strain/plot", files=files)
-            assert r.status_code == 503
-            assert c.get("/healthz").json()["jobs"]["rejected"] == 2
-        finally:
-            gate.set()
-            t.join(30)
-        assert first["r"].status_code == 200, first["r"].text
-        np.testing.assert_allclose(first["r"].json()["fields"]["J"], 1.0)
-        # the slot is released: the next job runs
-        assert c.post("/v1/strain", files=files, data={"fields": "J"}).status_code == 200
-        assert c.get("/healthz").json()["jobs"]["running"] == 0
+    c = make_client(app)
+    first = {}
+    t = threading.Thread(target=lambda: first.setdefault("r", c.post("/v1/strain", files=files, data={"fields": "J"})))
+    t.start()
+    try:
+        assert entered.wait(30)
+        # the job runs in a worker thread: the event loop still serves health checks
+        h = c.get("/healthz")
+        assert h.status_code == 200 and h.json()["jobs"] == {"running": 1, "max": 1, "rejected": 0}
+        r = c.post("/v1/strain", files=files)
+        assert r.status_code == 503 and r.headers["retry-after"] == "7"
+        assert r.json()["error"]["code"] == "busy" and r.json()["error"]["detail"]["max_jobs"] == 1
+        r = c.post("/v1/strain/plot", files=files)
+        assert r.status_code == 503
+        assert c.get("/healthz").json()["jobs"]["rejected"] == 2
+    finally:
+        gate.set()
+        t.join(30)
+    assert first["r"].status_code == 200, first["r"].text
+    np.testing.assert_allclose(first["r"].json()["fields"]["J"], 1.0)
+    # the slot is released: the next job runs
+    assert c.post("/v1/strain", files=files, data={"fields": "J"}).status_code == 200
+    assert c.get("/healthz").json()["jobs"]["running"] == 0
 
 
-def test_slot_is_released_after_failures():
+def test_slot_is_released_after_failures(make_client):
     app = create_app(Settings(max_jobs=1))
-    with TestClient(app, raise_server_exceptions=False) as c:
-        for _ in range(3):
-            r = c.post("/v1/strain", files={"reference": ("r.csv", b"garbage"), "current": ("c.csv", SQ)})
-            assert r.status_code == 422
-        r = c.post("/v1/strain", files={"reference": ("r.csv", SQ), "current": ("c.csv", SQ)}, data={"fields": "J"})
-        assert r.status_code == 200
-        assert c.get("/healthz").json()["jobs"]["running"] == 0
+    c = make_client(app)
+    for _ in range(3):
+        r = c.post("/v1/strain", files={"reference": ("r.csv", b"garbage"), "current": ("c.csv", SQ)})
+        assert r.status_code == 422
+    r = c.post("/v1/strain", files={"reference": ("r.csv", SQ), "current": ("c.csv", SQ)}, data={"fields": "J"})
+    assert r.status_code == 200
+    assert c.get("/healthz").json()["jobs"]["running"] == 0
 
 
 def test_a_trickling_upload_times_out_and_frees_its_slot():

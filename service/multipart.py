@@ -1,0 +1,153 @@
+"""An in-memory ``multipart/form-data`` parser for the strain uploads.
+
+The body is bounded by ``FEM_STRAIN_MAX_UPLOAD_MB`` (checked as it arrives, by
+:class:`service.limits.BodyLimitMiddleware`), so it is received whole into one
+buffer, sized from ``Content-Length`` when the client sent one (one allocation,
+no regrowth), and split with ``bytes.find`` (C speed): each file part is one
+copy of its bytes, each text field a short string. Starlette's streaming parser
+(python-multipart) calls back into Python for every received chunk and writes
+the files into spooled buffers that are copied again when read; at 1e5
+particles (a 9 MB body) that was about half of the service's fixed cost.
+
+Format (RFC 7578 / RFC 2046): an optional preamble, then for each part
+``--BOUNDARY CRLF headers CRLF CRLF content`` and the closing
+``CRLF --BOUNDARY--`` (a body that stops without it ends its last part, as
+python-multipart reads it). Anything else is a :class:`MultipartError` (400).
+"""
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from dataclasses import dataclass
+
+from python_multipart.multipart import parse_options_header
+
+__all__ = ["FilePart", "MultipartError", "boundary_of", "parse_multipart", "receive_body"]
+
+#: largest header block of one part (Content-Disposition with a long file name, Content-Type...)
+MAX_PART_HEADERS = 16 * 1024
+
+
+class MultipartError(ValueError):
+    """A malformed body or one past the part limits; the message is meant for the client."""
+
+
+@dataclass(frozen=True)
+class FilePart:
+    """One uploaded file: the client's file name ("" when sent without one), its Content-Type, its bytes."""
+
+    filename: str
+    content_type: str | None
+    data: bytes
+
+
+def boundary_of(content_type: str) -> bytes:
+    """The boundary of a ``multipart/form-data; boundary=...`` Content-Type."""
+    _, params = parse_options_header(content_type)
+    boundary = params.get(b"boundary")
+    if not boundary:
+        raise MultipartError("the Content-Type multipart/form-data has no boundary parameter")
+    if len(boundary) > 200:  # RFC 2046: at most 70 characters
+        raise MultipartError("the multipart boundary is longer than 200 characters")
+    return boundary
+
+
+async def receive_body(chunks: AsyncIterator[bytes], content_length: int | None) -> bytearray | memoryview:
+    """The whole body from ``chunks``; with a declared length, one buffer of that size filled in place."""
+    if content_length is None:
+        body = bytearray()
+        async for chunk in chunks:
+            body += chunk
+        return body
+    body = bytearray(content_length)
+    view = memoryview(body)
+    n = 0
+    extra = None  # past a lying Content-Length: kept receiving, so that the size limit (413) applies
+    async for chunk in chunks:
+        end = n + len(chunk)
+        if extra is not None or end > content_length:
+            extra = bytearray() if extra is None else extra
+            extra += chunk
+        else:
+            view[n:end] = chunk
+        n = end
+    if n != content_length:
+        raise MultipartError(f"the body has {n} bytes, not its declared Content-Length of {content_length}")
+    return body
+
+
+def _decode(raw: bytes) -> str:
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError:
+        return raw.decode("latin-1")
+
+
+def _part_headers(block: bytes) -> dict[str, str]:
+    headers = {}
+    for line in block.split(b"\r\n"):
+        name, sep, value = line.partition(b":")
+        if not sep or not name.strip():
+            raise MultipartError(f"malformed part header line {_decode(line[:80])!r}")
+        headers[_decode(name).strip().lower()] = _decode(value).strip()
+    return headers
+
+
+def parse_multipart(body: bytes | bytearray, boundary: bytes, *, max_files: int, max_fields: int,
+                    max_field_size: int) -> list[tuple[str, str | FilePart]]:
+    """The parts of ``body`` in order, as (name, text) or (name, FilePart)."""
+    delimiter = b"--" + boundary
+    if body.startswith(delimiter):
+        pos = 0
+    else:  # a preamble before the first delimiter
+        pos = body.find(b"\r\n" + delimiter)
+        if pos < 0:
+            raise MultipartError("no multipart boundary found in the body")
+        pos += 2
+    next_delimiter = b"\r\n" + delimiter
+    view = memoryview(body)  # slices of a view are not copies: each part's content is copied once
+    parts: list[tuple[str, str | FilePart]] = []
+    n_files = n_fields = 0
+    while True:
+        pos += len(delimiter)
+        if body[pos:pos + 2] == b"--":  # the closing delimiter; an epilogue after it is ignored
+            return parts
+        while body[pos:pos + 1] in (b" ", b"\t"):  # transport padding
+            pos += 1
+        if body[pos:pos + 2] != b"\r\n":
+            raise MultipartError("malformed multipart body: expected CRLF after the boundary")
+        pos += 2
+        head_end = body.find(b"\r\n\r\n", pos, pos + MAX_PART_HEADERS + 4)
+        if head_end < 0:
+            if body.find(b"\r\n\r\n", pos) < 0:
+                raise MultipartError("the multipart body ends inside a part's headers")
+            raise MultipartError(f"a part's headers are longer than {MAX_PART_HEADERS} bytes")
+        headers = _part_headers(bytes(view[pos:head_end])) if head_end > pos else {}
+        start = head_end + 4
+        end = body.find(next_delimiter, start)
+        last = end < 0
+        if last:  # no closing boundary: the part runs to the end of the body (as python-multipart reads it)
+            end = len(body)
+        disposition = headers.get("content-disposition")
+        if disposition is None:
+            raise MultipartError("a part has no Content-Disposition header")
+        kind, options = parse_options_header(disposition)
+        name = options.get(b"name")
+        if kind != b"form-data" or name is None:
+            raise MultipartError("a part's Content-Disposition is not form-data with a name")
+        name = _decode(name)
+        if b"filename" in options:
+            n_files += 1
+            if n_files > max_files:
+                raise MultipartError(f"too many files: at most {max_files} per request")
+            parts.append((name, FilePart(_decode(options[b"filename"]), headers.get("content-type"),
+                                         bytes(view[start:end]))))
+        else:
+            n_fields += 1
+            if n_fields > max_fields:
+                raise MultipartError(f"too many fields: at most {max_fields} per request")
+            if end - start > max_field_size:
+                raise MultipartError(f"form field {name!r} is longer than {max_field_size // 1024} KiB")
+            parts.append((name, _decode(bytes(view[start:end]))))
+        if last:
+            return parts
+        pos = end + 2
