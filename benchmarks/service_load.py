@@ -7,7 +7,11 @@ deformation, LAMMPS text dumps by default):
 1. **overhead**: median latency of sequential requests against the library doing
    the same work in this process on the same bytes (read both files,
    ``compute_strain``, write the same output with the library's writer), and
-   against ``compute_strain`` alone;
+   against ``compute_strain`` alone. The requests are sent with the standard
+   library's ``http.client`` (like curl, it reads a body with a few large reads;
+   ``--client httpx`` uses httpx, whose pure-Python HTTP/1.1 reader alone takes
+   ~40 ms more for a 17 MB response on this machine: a cost of that client, not
+   of the service);
 2. **load**: N requests from a bounded async httpx client at concurrency
    ``MAX_JOBS``: requests/s, p50/p99 latency;
 3. **overload**: the same at 4x the job limit without retrying: the excess must be
@@ -22,13 +26,16 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import http.client
 import io
 import json
 import statistics
 import sys
 import tempfile
 import time
+import uuid
 from pathlib import Path
+from urllib.parse import urlsplit
 
 import httpx
 import numpy as np
@@ -112,6 +119,28 @@ async def fire(url, ref, cur, fmt, fields, output, n_requests, concurrency):
     return wall, lat, statuses
 
 
+def post_stdlib(url, ref, cur, fmt, fields, output, conn=None):
+    """One POST with http.client (a persistent connection ``conn`` when given); like ``fire(..., 1, 1)``."""
+    suffix = SUFFIX[fmt]
+    b = uuid.uuid4().hex
+    parts = [f'--{b}\r\nContent-Disposition: form-data; name="{k}"\r\n\r\n{v}\r\n'.encode()
+             for k, v in (("fields", fields), ("output", output))]
+    for name, data in (("reference", ref), ("current", cur)):
+        parts += [f'--{b}\r\nContent-Disposition: form-data; name="{name}"; filename="{name}{suffix}"\r\n'
+                  f"Content-Type: application/octet-stream\r\n\r\n".encode(), data, b"\r\n"]
+    parts.append(f"--{b}--\r\n".encode())
+    t0 = time.perf_counter()
+    body = b"".join(parts)  # (the client's own work, timed as httpx's is)
+    conn.request("POST", "/v1/strain", body=body, headers={"Content-Type": f"multipart/form-data; boundary={b}"})
+    r = conn.getresponse()
+    r.read()
+    dt = time.perf_counter() - t0
+    assert r.status == 200, (r.status, r.read()[:300])
+    fire.server_s = [float(r.getheader("x-elapsed-seconds"))]
+    fire.stages = [parse_server_timing(r.getheader("server-timing", ""))]
+    return dt
+
+
 def parse_server_timing(header: str) -> dict:
     """``read-reference;dur=12.3, compute;dur=45.6`` -> {"read-reference": 0.0123, "compute": 0.0456}."""
     out = {}
@@ -149,12 +178,15 @@ def main(argv=None) -> int:
     p.add_argument("--requests", type=int, default=0, help="requests per load phase (default by size)")
     p.add_argument("--repeats", type=int, default=7)
     p.add_argument("--quick", action="store_true", help="1e4 only, fewer repeats")
+    p.add_argument("--client", default="http.client", choices=("http.client", "httpx"),
+                   help="HTTP client of the overhead measurement (load phases always use httpx)")
     p.add_argument("--json", dest="json_path")
     args = p.parse_args(argv)
     sizes = [10_000] if args.quick else [int(float(s)) for s in args.sizes.split(",")]
     repeats = 3 if args.quick else args.repeats
     outputs = args.outputs.split(",")
-    report = {"format": args.format, "fields": args.fields, "max_jobs": args.max_jobs, "sizes": []}
+    report = {"format": args.format, "fields": args.fields, "max_jobs": args.max_jobs, "client": args.client,
+              "sizes": []}
 
     with tempfile.TemporaryDirectory() as tmp, running_server(
             env={"FEM_STRAIN_MAX_JOBS": str(args.max_jobs), "FEM_STRAIN_MAX_UPLOAD_MB": "1024",
@@ -166,6 +198,8 @@ def main(argv=None) -> int:
             # warm both sides (numba caches, first-call imports)
             asyncio.run(fire(srv.url, ref, cur, args.format, args.fields, outputs[0], 1, 1))
             library_times(ref, cur, args.format, args.fields, outputs[0], 1)
+            split = urlsplit(srv.url)
+            conn = http.client.HTTPConnection(split.hostname, split.port, timeout=600)
             for out in outputs:
                 # interleaved (library, service, library, ...): a shared machine's load drifts, and the
                 # ratio must compare runs made under the same load
@@ -174,9 +208,12 @@ def main(argv=None) -> int:
                     a, b = library_times(ref, cur, args.format, args.fields, out, 1)
                     lib.append(a)
                     comp.append(b)
-                    _, one, st = asyncio.run(fire(srv.url, ref, cur, args.format, args.fields, out, 1, 1))
-                    assert all(s == 200 for s in st), st
-                    lat += one
+                    if args.client == "httpx":
+                        _, one, st = asyncio.run(fire(srv.url, ref, cur, args.format, args.fields, out, 1, 1))
+                        assert all(s == 200 for s in st), st
+                        lat += one
+                    else:
+                        lat.append(post_stdlib(srv.url, ref, cur, args.format, args.fields, out, conn))
                     server += fire.server_s
                     stage_runs += fire.stages
                 lib_total, lib_compute = statistics.median(lib), statistics.median(comp)
@@ -187,6 +224,8 @@ def main(argv=None) -> int:
                                         "server_stages_s": {k: statistics.median(r.get(k, 0.0) for r in stage_runs)
                                                             for k in (stage_runs[0] if stage_runs else {})},
                                         "overhead_vs_library": svc / lib_total - 1.0,
+                                        # median of the paired (interleaved) ratios: robust to the load drifting
+                                        "overhead_paired": statistics.median(b / a - 1.0 for a, b in zip(lib, lat)),
                                         "service_over_compute": svc / lib_compute}
             n_load = args.requests or (24 if n < 50_000 else 8)
             wall, lat, st = asyncio.run(fire(srv.url, ref, cur, args.format, args.fields, "npz", n_load,
@@ -204,13 +243,15 @@ def main(argv=None) -> int:
         report["server_peak_rss_mb"] = peak_rss_mb(srv.process.pid)
 
     print(f"fem-strain service load benchmark: {args.format} input, fields {args.fields}, "
-          f"MAX_JOBS={args.max_jobs}, loopback; medians of {repeats} interleaved repeats; {_load()} at the end")
+          f"MAX_JOBS={args.max_jobs}, loopback, {args.client} client; medians of {repeats} interleaved repeats; "
+          f"{_load()} at the end")
     print(f"{'particles':>10} {'output':>6} {'library s':>10} {'compute s':>10} {'service s':>10} "
-          f"{'(server)':>9} {'overhead':>9} {'svc/compute':>11}")
+          f"{'(server)':>9} {'overhead':>9} {'paired':>7} {'svc/compute':>11}")
     for row in report["sizes"]:
         for out, o in row["overhead"].items():
             print(f"{row['n_particles']:>10} {out:>6} {o['library_s']:>10.3f} {o['compute_strain_s']:>10.3f} "
                   f"{o['service_s']:>10.3f} {o['server_side_s']:>9.3f} {100 * o['overhead_vs_library']:>8.1f}% "
+                  f"{100 * o['overhead_paired']:>6.1f}% "
                   f"{o['service_over_compute']:>11.2f}")
     print("\nserver-side stages (Server-Timing, medians, ms):")
     for row in report["sizes"]:
@@ -226,7 +267,8 @@ def main(argv=None) -> int:
               f"          {ov['requests']:>3} {ov['concurrency']:>4} {ov['ok']:>4} {ov['busy_503']:>4} "
               f"{len(ov['other']):>5} {ov['healthy_after']}")
     print(f"\nserver peak RSS (VmHWM): {report['server_peak_rss_mb']:.0f} MB")
-    print("overhead = service median latency / library (read + compute_strain + same writer) - 1; "
+    print("overhead = service median latency / library (read + compute_strain + same writer) - 1; paired = "
+          "median over the repeats of (service / library of the same repeat) - 1; "
           "(server) = server-side part of it; svc/compute = service latency / compute_strain alone")
     if args.json_path:
         Path(args.json_path).write_text(json.dumps(report, indent=2))

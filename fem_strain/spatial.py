@@ -1,5 +1,5 @@
-"""Spatial helpers shared by the strain methods (FD, LSQ) and the benchmarks: the mean particle spacing,
-a counting sort of points into square cells, and a parallel row gather."""
+"""Spatial helpers shared by the strain methods (FD, LSQ) and the benchmarks: the bounding box, the mean
+particle spacing, a counting sort of points into square cells, and a parallel row gather."""
 from __future__ import annotations
 
 import numba
@@ -8,7 +8,15 @@ import numpy as np
 from .errors import InputError
 from .numba_config import NUMBA_OPTS, PARALLEL_OPTS
 
-__all__ = ["mean_spacing", "cell_sort", "take_rows"]
+__all__ = ["bounds", "mean_spacing", "cell_sort", "take_rows"]
+
+
+def bounds(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(X.min(axis=0), X.max(axis=0))`` of an (N, 2) array, column by column: numpy's axis-0
+    reduction of a two-column array is about 14x slower (2 ms against 0.14 ms at 1e5 rows)."""
+    lo = np.array([X[:, 0].min(), X[:, 1].min()])
+    hi = np.array([X[:, 0].max(), X[:, 1].max()])
+    return lo, hi
 
 
 def mean_spacing(X: np.ndarray, lo=None, hi=None) -> float:
@@ -19,7 +27,9 @@ def mean_spacing(X: np.ndarray, lo=None, hi=None) -> float:
     ``Lmax / N`` instead of zero. Shared by the FD and LSQ defaults.
     """
     n = X.shape[0]
-    ext = (X.max(axis=0) if hi is None else hi) - (X.min(axis=0) if lo is None else lo)
+    if lo is None or hi is None:
+        lo, hi = bounds(X)
+    ext = hi - lo
     lmax = float(ext.max())
     if not lmax > 0.0:
         raise InputError("all reference positions coincide; the particle spacing is zero")

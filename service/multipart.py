@@ -92,6 +92,17 @@ def _part_headers(block: bytes) -> dict[str, str]:
     return headers
 
 
+def _find_delimiter(body, delimiter: bytes, start: int) -> int:
+    """``body.find(delimiter, start)``, fast when the content has no CR (most particle files).
+
+    A one-byte find is a ``memchr`` (several GB/s); a long needle whose bytes (hex digits,
+    dashes) are common in numeric text makes ``find`` step about one byte at a time."""
+    cr = body.find(b"\r", start)
+    if cr < 0 or body.startswith(delimiter, cr):
+        return cr
+    return body.find(delimiter, cr)
+
+
 def parse_multipart(body: bytes | bytearray, boundary: bytes, *, max_files: int, max_fields: int,
                     max_field_size: int) -> list[tuple[str, str | FilePart]]:
     """The parts of ``body`` in order, as (name, text) or (name, FilePart)."""
@@ -123,7 +134,7 @@ def parse_multipart(body: bytes | bytearray, boundary: bytes, *, max_files: int,
             raise MultipartError(f"a part's headers are longer than {MAX_PART_HEADERS} bytes")
         headers = _part_headers(bytes(view[pos:head_end])) if head_end > pos else {}
         start = head_end + 4
-        end = body.find(next_delimiter, start)
+        end = _find_delimiter(body, next_delimiter, start)
         last = end < 0
         if last:  # no closing boundary: the part runs to the end of the body (as python-multipart reads it)
             end = len(body)

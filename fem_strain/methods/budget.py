@@ -76,7 +76,9 @@ def estimate_job(method: str, positions, **options) -> JobEstimate:
         raise InputError(f"positions must be an (N, 2) array, got shape {X.shape}")
     n = X.shape[0]
     base = BYTES_PER_PARTICLE * n
-    lo, hi = X.min(axis=0), X.max(axis=0)
+    from ..spatial import bounds
+
+    lo, hi = bounds(X)
     ext = hi - lo
     if not np.isfinite(ext).all():
         raise InputError("positions must be finite")

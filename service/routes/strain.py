@@ -228,14 +228,16 @@ class _ChunkedBody(Response):
 
     Handing the server one 15 MB ``bytes`` makes asyncio's transport buffer it
     whole and shift the remainder after every partial socket send (quadratic
-    memmoves); slices let the server's flow control pace the writes instead."""
+    memmoves); slices let the server's flow control pace the writes instead.
+    The slices are views of the body, not copies (uvicorn's h11 and httptools
+    writers and the test client take any bytes-like object)."""
 
     async def __call__(self, scope, receive, send):
         await send({"type": "http.response.start", "status": self.status_code, "headers": self.raw_headers})
         view = memoryview(self.body)
         for start in range(0, max(len(view), 1), _SEND_CHUNK):
             end = start + _SEND_CHUNK
-            await send({"type": "http.response.body", "body": bytes(view[start:end]), "more_body": end < len(view)})
+            await send({"type": "http.response.body", "body": view[start:end], "more_body": end < len(view)})
 
 
 _TIMING_NAMES = {"reading the reference file": "read-reference", "reading the current file": "read-current",
