@@ -62,12 +62,22 @@ def make_inputs(n: int, fmt: str, folder: Path):
     return len(L.positions), paths[0].read_bytes(), paths[1].read_bytes()
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` so far (all its threads)."""
+    import os
+
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def library_times(ref: bytes, cur: bytes, fmt: str, fields: str, output: str, repeats: int):
-    """Median seconds of (read + compute + write output) and of compute_strain alone, in-process."""
+    """Median seconds of (read + compute + write output) and of compute_strain alone, in-process;
+    ``library_times.cpu``: CPU seconds of the last repeat (this process, all threads)."""
     from service.encode import result_json
 
     total, compute = [], []
     for _ in range(repeats):
+        c0 = time.process_time()
         t0 = time.perf_counter()
         a = fem_strain.read_snapshot(io.BytesIO(ref), format=fmt)
         b = fem_strain.read_snapshot(io.BytesIO(cur), format=fmt)
@@ -79,6 +89,7 @@ def library_times(ref: bytes, cur: bytes, fmt: str, fields: str, output: str, re
         else:
             res.to_bytes(output)
         t3 = time.perf_counter()
+        library_times.cpu = time.process_time() - c0
         total.append(t3 - t0)
         compute.append(t2 - t1)
     return statistics.median(total), statistics.median(compute)
@@ -203,17 +214,20 @@ def main(argv=None) -> int:
             for out in outputs:
                 # interleaved (library, service, library, ...): a shared machine's load drifts, and the
                 # ratio must compare runs made under the same load
-                lib, comp, lat, server, stage_runs = [], [], [], [], []
+                lib, comp, lat, server, stage_runs, cpu_lib, cpu_srv = [], [], [], [], [], [], []
                 for _ in range(repeats):
                     a, b = library_times(ref, cur, args.format, args.fields, out, 1)
                     lib.append(a)
                     comp.append(b)
+                    cpu_lib.append(library_times.cpu)
+                    c0 = cpu_seconds(srv.process.pid)
                     if args.client == "httpx":
                         _, one, st = asyncio.run(fire(srv.url, ref, cur, args.format, args.fields, out, 1, 1))
                         assert all(s == 200 for s in st), st
                         lat += one
                     else:
                         lat.append(post_stdlib(srv.url, ref, cur, args.format, args.fields, out, conn))
+                    cpu_srv.append(cpu_seconds(srv.process.pid) - c0)
                     server += fire.server_s
                     stage_runs += fire.stages
                 lib_total, lib_compute = statistics.median(lib), statistics.median(comp)
@@ -226,6 +240,11 @@ def main(argv=None) -> int:
                                         "overhead_vs_library": svc / lib_total - 1.0,
                                         # median of the paired (interleaved) ratios: robust to the load drifting
                                         "overhead_paired": statistics.median(b / a - 1.0 for a, b in zip(lib, lat)),
+                                        # CPU seconds: the server process per request against this process's
+                                        # library run (both all threads; far less sensitive to the load)
+                                        "cpu_library_s": statistics.median(cpu_lib),
+                                        "cpu_server_s": statistics.median(cpu_srv),
+                                        "cpu_overhead": statistics.median(cpu_srv) / statistics.median(cpu_lib) - 1,
                                         "service_over_compute": svc / lib_compute}
             n_load = args.requests or (24 if n < 50_000 else 8)
             wall, lat, st = asyncio.run(fire(srv.url, ref, cur, args.format, args.fields, "npz", n_load,
@@ -246,13 +265,15 @@ def main(argv=None) -> int:
           f"MAX_JOBS={args.max_jobs}, loopback, {args.client} client; medians of {repeats} interleaved repeats; "
           f"{_load()} at the end")
     print(f"{'particles':>10} {'output':>6} {'library s':>10} {'compute s':>10} {'service s':>10} "
-          f"{'(server)':>9} {'overhead':>9} {'paired':>7} {'svc/compute':>11}")
+          f"{'(server)':>9} {'overhead':>9} {'paired':>7} {'svc/compute':>11} {'CPU lib s':>9} {'CPU srv s':>9} "
+          f"{'CPU ovh':>7}")
     for row in report["sizes"]:
         for out, o in row["overhead"].items():
             print(f"{row['n_particles']:>10} {out:>6} {o['library_s']:>10.3f} {o['compute_strain_s']:>10.3f} "
                   f"{o['service_s']:>10.3f} {o['server_side_s']:>9.3f} {100 * o['overhead_vs_library']:>8.1f}% "
                   f"{100 * o['overhead_paired']:>6.1f}% "
-                  f"{o['service_over_compute']:>11.2f}")
+                  f"{o['service_over_compute']:>11.2f} {o['cpu_library_s']:>9.3f} {o['cpu_server_s']:>9.3f} "
+                  f"{100 * o['cpu_overhead']:>6.1f}%")
     print("\nserver-side stages (Server-Timing, medians, ms):")
     for row in report["sizes"]:
         for out, o in row["overhead"].items():
@@ -268,7 +289,8 @@ def main(argv=None) -> int:
               f"{len(ov['other']):>5} {ov['healthy_after']}")
     print(f"\nserver peak RSS (VmHWM): {report['server_peak_rss_mb']:.0f} MB")
     print("overhead = service median latency / library (read + compute_strain + same writer) - 1; paired = "
-          "median over the repeats of (service / library of the same repeat) - 1; "
+          "median over the repeats of (service / library of the same repeat) - 1; CPU = CPU seconds of the "
+          "server process per request against the library's in this process; "
           "(server) = server-side part of it; svc/compute = service latency / compute_strain alone")
     if args.json_path:
         Path(args.json_path).write_text(json.dumps(report, indent=2))

@@ -10,6 +10,7 @@ from fem_strain.benchmark import exact_fields, get_deformation, make_layout
 from fem_strain.mesh import build_mesh
 from fem_strain.methods.fem import p1_gradients, skfem_gradients
 from fem_strain.recovery import adaptive_recovery, area_average, l2_projection, patch_recovery
+import naive  # tests/naive.py: the slow, obviously correct twins
 
 FIELDS = ("E11", "E22", "E12", "J", "distortion")
 
@@ -345,11 +346,14 @@ def _small_mesh():
 
 def test_area_average_twin():
     mesh, U, He = _small_mesh()
-    got = area_average(mesh, He)
-    for i in range(mesh.n_points):
-        ts = np.nonzero((mesh.triangles == i).any(axis=1))[0]
-        w = mesh.area[ts]
-        np.testing.assert_allclose(got[i], (He[ts] * w[:, None, None]).sum(0) / w.sum(), atol=1e-13)
+    np.testing.assert_allclose(area_average(mesh, He), naive.area_average(mesh.triangles, mesh.area, He,
+                                                                          mesh.n_points), atol=1e-13)
+
+
+def test_p1_kernel_equals_the_per_triangle_solve():
+    mesh, U, He = _small_mesh()
+    np.testing.assert_allclose(He, naive.p1_gradients(mesh.points, mesh.points + U, mesh.triangles),
+                               rtol=0, atol=1e-12)
 
 
 def test_ppr_twin():

@@ -1,10 +1,10 @@
 """method="lsq": least-squares F against a slow twin, closed forms, flags, and OVITO's AtomicStrainModifier."""
 import numpy as np
 import pytest
-from scipy.spatial import cKDTree
 
 from fem_strain.methods import lsq
 from fem_strain.strain import compute_strain
+from naive import lsq_gradients  # tests/naive.py: the slow, obviously correct twins
 
 
 def _cloud(n=400, seed=0):
@@ -18,37 +18,17 @@ def _deform(X, seed=1):
     return x + 0.003 * rng.normal(size=X.shape)
 
 
-def _twin(X, x, cutoff=None, k=None):
-    """Obviously-correct per-particle least squares with numpy (lstsq), slow."""
-    tree = cKDTree(X)
-    H = np.full((len(X), 2, 2), np.nan)
-    d2 = np.full(len(X), np.nan)
-    for i in range(len(X)):
-        if k is None:
-            nb = [j for j in tree.query_ball_point(X[i], cutoff) if j != i and np.sum((X[j] - X[i]) ** 2) <= cutoff ** 2]
-        else:
-            nb = [j for j in tree.query(X[i], k + 1)[1] if j != i][:k]
-        if len(nb) < 3:
-            continue
-        D = X[nb] - X[i]
-        d = x[nb] - x[i]
-        Ft, *_ = np.linalg.lstsq(D, d, rcond=None)  # d ~ D F^T
-        H[i] = Ft.T - np.eye(2)
-        d2[i] = np.sum((d - D @ Ft) ** 2)
-    return H, d2
-
-
 def test_matches_slow_twin_cutoff_and_knn():
     X = _cloud()
     x = _deform(X)
-    H0, d0 = _twin(X, x, cutoff=0.12)
+    H0, d0 = lsq_gradients(X, x, cutoff=0.12)
     out = lsq.compute(X, x, fields=("d2min",), cutoff=0.12)
     ok = np.isfinite(d0)
     assert ok.sum() > 390
     np.testing.assert_array_equal(ok, ~(out.flags["too_few_neighbours"] | out.flags["collinear"]))
     np.testing.assert_allclose(out.H[ok], H0[ok], rtol=0, atol=1e-12)
     np.testing.assert_allclose(out.extra["d2min"][ok], d0[ok], rtol=1e-9, atol=1e-18)
-    H1, d1 = _twin(X, x, k=7)
+    H1, d1 = lsq_gradients(X, x, k=7)
     outk = lsq.compute(X, x, fields=("d2min",), k=7)
     np.testing.assert_allclose(outk.H, H1, rtol=0, atol=1e-12)
     np.testing.assert_allclose(outk.extra["d2min"], d1, rtol=1e-9, atol=1e-18)

@@ -4,6 +4,7 @@ import pytest
 
 from fem_strain import InputError
 from fem_strain.measures import DEFAULT_FIELDS, FIELDS, evaluate, public_fields, resolve_fields
+from naive import green_lagrange
 
 rng = np.random.default_rng(42)
 
@@ -18,8 +19,7 @@ def test_against_numpy_linear_algebra():
     F = random_F()
     H = F - np.eye(2)
     v = evaluate(H, public_fields("fem"))
-    C = np.einsum("nki,nkj->nij", F, F)
-    E = 0.5 * (C - np.eye(2))
+    E = green_lagrange(F)
     np.testing.assert_allclose(v["F"], F, atol=1e-15)
     np.testing.assert_allclose(v["E"], E, atol=1e-13)
     np.testing.assert_allclose(v["E11"], E[:, 0, 0], atol=1e-13)

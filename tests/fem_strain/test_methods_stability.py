@@ -8,6 +8,7 @@ from fem_strain.benchmark.deformations import affine
 from fem_strain.errors import InputError
 from fem_strain.snapshot import Snapshot
 from fem_strain.strain import compute_strain
+from naive import green_lagrange
 
 METHODS = ("fem", "fd", "lsq")
 
@@ -127,7 +128,7 @@ def test_sandbox_free_surface_flags_are_few(method):
     # the error stays bounded right at the irregular surface; measured RMS E11
     # error in the 2-spacing band: FEM 0.0016, LSQ 0.011, FD 0.37 (IDW extrapolates
     # into the unmasked air above the surface: the paper's boundary problem)
-    exact = 0.5 * ((d.F(X)[:, 0, 0]) ** 2 + d.F(X)[:, 1, 0] ** 2 - 1.0)
+    exact = green_lagrange(d.F(X))[:, 0, 0]
     near = r.valid & (S.boundary_distance(X) < 2 * S.spacing)
     err = np.sqrt(np.mean((r["E11"][near] - exact[near]) ** 2))
     assert err < {"fem": 0.02, "lsq": 0.03, "fd": 0.5}[method]

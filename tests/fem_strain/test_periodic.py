@@ -4,6 +4,7 @@ import pytest
 
 from fem_strain import InputError, Snapshot, compute_strain, read_snapshot
 from fem_strain.periodic import wrap_positions
+from naive import green_lagrange
 
 F_TRUE = np.array([[1.08, 0.12], [0.0, 0.93]])  # a_c = F a_r stays along x: a LAMMPS deforming cell
 SHIFT = np.array([0.05, -0.03])
@@ -74,10 +75,6 @@ def _pair(tmp_path, tilt, cols, seed=0, F=F_TRUE, shift=SHIFT, periodic=(True, T
     return read_snapshot(pr), read_snapshot(pc), Xcell, ids
 
 
-def _e_true(F):
-    return 0.5 * (F.T @ F - np.eye(2))
-
-
 @pytest.mark.parametrize("tilt", [0.0, 0.3])
 @pytest.mark.parametrize("method", ["fem", "lsq"])
 def test_wrapped_flags_wrapped_only_and_unwrapped_agree_and_are_exact(tmp_path, tilt, method):
@@ -88,7 +85,7 @@ def test_wrapped_flags_wrapped_only_and_unwrapped_agree_and_are_exact(tmp_path, 
         r = compute_strain(ref, cur, method=method, fields=("E", "F", "J"), warn=False)
         assert r.valid.all(), (cols, np.flatnonzero(~r.valid))  # seams included: ghosts complete every neighbourhood
         results[cols] = r
-    E = _e_true(F_TRUE)
+    E = green_lagrange(F_TRUE)
     for cols, r in results.items():
         np.testing.assert_allclose(r["E"], np.broadcast_to(E, r["E"].shape), rtol=0, atol=1e-10, err_msg=cols)
         np.testing.assert_allclose(r["J"], np.linalg.det(F_TRUE), rtol=0, atol=1e-10)
@@ -114,7 +111,7 @@ def test_fd_variants_agree(tmp_path, tilt):
         assert r.valid.all()
         # FD interpolates to a grid, not exact for an affine map: measured max error 0.022 at the seams as in
         # the interior of a non-periodic cloud (0.019); without ghosts the cloud's edges reach 0.15
-        assert np.abs(r["E"] - _e_true(F_TRUE)).max() < 0.03
+        assert np.abs(r["E"] - green_lagrange(F_TRUE)).max() < 0.03
     np.testing.assert_allclose(out[0]["E"], out[1]["E"], rtol=0, atol=1e-10)
     np.testing.assert_allclose(out[0]["E"], out[2]["E"], rtol=0, atol=1e-10)
 
@@ -124,7 +121,7 @@ def test_periodic_in_x_only_walls_in_y(tmp_path):
     assert ref.periodic == (True, False)
     r = compute_strain(ref, cur, method="lsq", fields=("E",), warn=False)
     # along the walls the neighbourhood is one-sided but complete; an affine map stays exact everywhere
-    np.testing.assert_allclose(r["E"][r.valid], np.broadcast_to(_e_true(F_TRUE), (r.valid.sum(), 2, 2)),
+    np.testing.assert_allclose(r["E"][r.valid], np.broadcast_to(green_lagrange(F_TRUE), (r.valid.sum(), 2, 2)),
                                rtol=0, atol=1e-10)
     assert r.valid.mean() > 0.99
 
@@ -138,7 +135,7 @@ def test_without_image_flags_a_displacement_beyond_half_the_box_is_refused(tmp_p
     # the same motion with image flags is fine
     ref, cur, _, _ = _pair(tmp_path, 0.0, "wrapped+flags", F=F, shift=np.zeros(2))
     r = compute_strain(ref, cur, method="lsq", fields=("E",), warn=False)
-    np.testing.assert_allclose(r["E"], np.broadcast_to(_e_true(F), r["E"].shape), atol=1e-10)
+    np.testing.assert_allclose(r["E"], np.broadcast_to(green_lagrange(F), r["E"].shape), atol=1e-10)
 
 
 def test_snapshot_validation_and_take():
@@ -284,4 +281,4 @@ def test_flipped_tilt_of_a_sheared_cell(tmp_path):
     for method in ("fem", "lsq"):
         r = compute_strain(ref, cur, method=method, fields=("E",), warn=False)
         assert r.valid.all()
-        np.testing.assert_allclose(r["E"], np.broadcast_to(_e_true(F), r["E"].shape), rtol=0, atol=1e-10)
+        np.testing.assert_allclose(r["E"], np.broadcast_to(green_lagrange(F), r["E"].shape), rtol=0, atol=1e-10)

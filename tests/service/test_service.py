@@ -20,6 +20,8 @@ from fem_strain.benchmark import make_layout
 from service.app import create_app
 from service.config import Settings
 
+from naive import green_lagrange  # tests/naive.py
+
 A = np.array([[1.3, 0.4], [-0.2, 0.8]])
 B = np.array([0.1, -0.3])
 N = 300
@@ -86,7 +88,7 @@ def test_every_format_gives_the_closed_form_strain(client, files, fmt):
     assert F.shape == (N, 4)
     np.testing.assert_allclose(F, np.tile(A.ravel(), (N, 1)), atol=1e-9)
     np.testing.assert_allclose(doc["fields"]["J"], np.linalg.det(A), atol=1e-9)
-    E = 0.5 * (A.T @ A - np.eye(2))
+    E = green_lagrange(A)
     np.testing.assert_allclose(doc["fields"]["E12"], E[0, 1], atol=1e-9)
     assert doc["ids"] == sorted(doc["ids"]) and len(doc["ids"]) == N
     assert set(doc["flags"]) >= {"no_element", "inverted"} and not any(doc["flags"]["inverted"])
