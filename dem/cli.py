@@ -116,14 +116,15 @@ def build_parser() -> argparse.ArgumentParser:
             "particles); --shortening and --snapshot-every are full-size-equivalent\n"
             "metres (the wall moves shortening x scale).\n\n"
             "biaxial: drained biaxial compression of one material ([biaxial] in the\n"
-            "defaults; ~650 disks between frictionless walls, no gravity) at each\n"
+            "defaults; ~960 disks between frictionless walls, no gravity) at each\n"
             "confining stress: dense frictionless compaction to sigma3, friction on,\n"
             "bonds, then the top platen moves down at the strain rate of inertial number\n"
-            "1e-3 while the lateral walls hold sigma3 (servo). Writes DIR/config.toml,\n"
+            "8e-4 (measured <= 1e-3) while the lateral walls hold sigma3 (servo). Writes\n"
+            "DIR/config.toml,\n"
             "biaxial_curves.csv (sigma1/sigma3 and volumetric strain vs axial strain),\n"
             "biaxial.json (peak and residual friction angles per test and Mohr-Coulomb\n"
-            "envelopes with cohesion, dilatancy angle) and biaxial.png. About 30-60 s\n"
-            "per confining stress on one core."))
+            "envelopes, cohesion, dilatancy angle) and biaxial.png. About 0.5-2.5 min\n"
+            "per confining stress on one core (not resumable: run it again)."))
     from .scenes import SCENES
 
     r.add_argument("scene", nargs="?", choices=tuple(SCENES), default=None,
@@ -167,8 +168,9 @@ def build_parser() -> argparse.ArgumentParser:
             "Fit the contact friction mu and rolling resistance mu_r of a material so that\n"
             "the biaxial test ('dem run biaxial') gives the peak and residual friction\n"
             "angles of [calibration.NAME] in the defaults (sand 36/31 deg, microbeads\n"
-            "22/21 deg; Mohr-Coulomb envelopes over the confining stresses, cohesion\n"
-            "free). One evaluation = one biaxial series (about 2-4 min on one core).\n\n"
+            "22/21 deg; Mohr-Coulomb envelopes over the confining stresses: the peak's\n"
+            "with free cohesion, the residual's through the origin). One evaluation = one\n"
+            "biaxial series (about 4-5 min on one loaded core).\n\n"
             "Search, in this order: secant on mu at fixed mu_r until the peak angle is\n"
             "within --tolerance-deg, then secant on mu_r at that mu for the residual angle,\n"
             "then both again while the budget (--max-evaluations) lasts. The stiffness,\n"
@@ -247,6 +249,8 @@ def _cmd_run(args) -> int:
         if given:
             raise InputError(f"--resume takes its configuration from {out}/config.toml; "
                              f"drop {', '.join(given)}")
+        if (Path(out) / "biaxial.json").exists() or "dem run biaxial" in _first_lines(Path(out) / "config.toml"):
+            raise InputError(f"{out} is a biaxial run: biaxial runs are not resumable, run it again")
         _set_threads(args.threads)
         run_sandbox(out, resume=True, progress=not args.no_progress,
                     stop_after_snapshot=args.stop_after_snapshot,
@@ -267,6 +271,14 @@ def _cmd_run(args) -> int:
                 stop_after_snapshot=args.stop_after_snapshot)
     print(_outputs_text(args.out), end="")
     return 0
+
+
+def _first_lines(path: Path, n: int = 3) -> str:
+    try:
+        with open(path, encoding="utf-8") as fh:
+            return "".join(fh.readline() for _ in range(n))
+    except OSError:
+        return ""
 
 
 def _cmd_biaxial(args) -> int:

@@ -124,6 +124,8 @@ def test_cli_run_biaxial_writes_table_curves_and_plot(tmp_path, capsys):
     assert capsys.readouterr().out == text            # dem info DIR prints the same table
     assert main(["run", "biaxial", "--out", str(out), "--config", str(cfg_file), "--no-progress"]) == 2
     assert "already holds" in capsys.readouterr().err
+    assert main(["run", "--resume", str(out)]) == 2
+    assert "not resumable" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("override, words", [
