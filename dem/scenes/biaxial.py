@@ -530,7 +530,7 @@ def plot_biaxial(path, results, summary, title=None) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from fem_strain._atomic import atomic_path
+    from fem_strain import atomic_path
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(6.4, 7.2), sharex=True)
     for r in results:
         c = r.curve

@@ -225,7 +225,7 @@ def _plot_history(path, report) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from fem_strain._atomic import atomic_path
+    from fem_strain import atomic_path
     h = report["history"]
     t = report["targets"]
     k = [r["evaluation"] for r in h]
