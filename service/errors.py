@@ -34,6 +34,7 @@ from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+import fem_strain
 from fem_strain import InputError, ReadError
 from fem_strain.io import ReadLimitError
 from fem_strain.methods.budget import JobTooLarge
@@ -41,7 +42,7 @@ from fem_strain.methods.budget import JobTooLarge
 from .jobs import NUMERIC_FAILURES, JobFailed
 
 __all__ = ["ServiceError", "error_body", "error_response", "from_library", "from_validation", "job_timeout",
-           "install_error_handlers", "send_error"]
+           "unsupported_format", "install_error_handlers", "send_error"]
 
 log = logging.getLogger(__name__)
 
@@ -125,6 +126,16 @@ def from_library(exc: BaseException) -> ServiceError:
             f"check the magnitudes of the method options {sorted(options or ()) or '(none given)'} and the "
             "coordinates")
     raise TypeError(f"not a library failure: {type(exc).__name__}") from exc
+
+
+def unsupported_format(exc: InputError, field: str, filename: str | None) -> ServiceError:
+    """415 for an upload whose format ``fem_strain.format_for`` cannot tell (``exc``)."""
+    what = f"{field} file {filename!r}" if filename else f"{field} upload (sent without a file name)"
+    known = ", ".join(f"{f['name']} ({' '.join(f['extensions'])})" for f in fem_strain.formats() if f["can_read"])
+    return ServiceError(415, "unsupported_format",
+                        f"{what}: cannot tell its format ({exc}); name the file with a known "
+                        f"extension or send the 'format' form field",
+                        {"file": field, "filename": filename, "known_formats": known})
 
 
 def from_validation(exc: ValidationError) -> ServiceError:

@@ -28,7 +28,7 @@ from starlette.requests import ClientDisconnect
 
 import fem_strain
 
-from ..errors import ServiceError, from_validation, job_timeout
+from ..errors import ServiceError, from_validation, job_timeout, unsupported_format
 from ..jobs import OUTPUT_TYPES, PLOT_TYPES, JobControl, JobStopped, StrainJob, Upload, run_plot, run_strain
 from ..multipart import FilePart, MultipartError, boundary_of, parse_multipart, receive_body
 from ..schemas import ErrorResponse, PlotForm, PlotResponse, StrainForm, StrainResponse
@@ -41,10 +41,6 @@ log = logging.getLogger(__name__)
 CLIENT_CLOSED = 499
 _MAX_FORM_FIELDS = 64
 _MAX_TEXT_FIELD = 64 * 1024
-
-
-def _known_formats() -> str:
-    return ", ".join(f"{f['name']} ({' '.join(f['extensions'])})" for f in fem_strain.formats() if f["can_read"])
 
 
 def _negotiate(request: Request, output, choices: dict, default: str) -> str:
@@ -87,11 +83,7 @@ def _upload(files: dict, name: str, explicit_format, frame: int) -> Upload:
     try:
         fmt = fem_strain.format_for(filename, explicit_format)
     except fem_strain.InputError as e:
-        what = f"{name} file {filename!r}" if filename else f"{name} upload (sent without a file name)"
-        raise ServiceError(415, "unsupported_format",
-                           f"{what}: cannot tell its format ({e}); name the file with a known "
-                           f"extension or send the 'format' form field",
-                           {"file": name, "filename": filename, "known_formats": _known_formats()}) from None
+        raise unsupported_format(e, name, filename) from None
     return Upload(field=name, filename=filename, data=part.data, format=fmt, frame=frame)
 
 
