@@ -39,6 +39,7 @@ from ._atomic import atomic_open, atomic_path
 from .errors import InputError, ReadError
 from .io import format_for, formats, read_snapshot, register_format, write_snapshot
 from .measures import DEFAULT_FIELDS, describe_fields
+from .mesh import clear_mesh_cache, mesh_cache_info, set_mesh_cache_bytes
 from .methods import DEFAULT_METHOD, describe_methods
 from .result import CONFIGURATIONS, RESULT_FORMATS, StrainResult
 from .snapshot import Snapshot, pair_snapshots
@@ -72,4 +73,7 @@ __all__ = [
     "DEFAULT_FIELDS",
     "DEFAULT_METHOD",
     "describe_methods",
+    "set_mesh_cache_bytes",
+    "mesh_cache_info",
+    "clear_mesh_cache",
 ]

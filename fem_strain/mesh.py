@@ -28,6 +28,9 @@ gradient and recovery kernels run several times faster on sorted data.
 from __future__ import annotations
 
 import hashlib
+import os
+import re
+import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
@@ -38,7 +41,8 @@ import numpy as np
 from .errors import InputError
 from .numba_config import NUMBA_OPTS, PARALLEL_OPTS
 
-__all__ = ["ReferenceMesh", "build_mesh", "morton_order", "cached_mesh"]
+__all__ = ["ReferenceMesh", "build_mesh", "morton_order", "cached_mesh", "set_mesh_cache_bytes", "mesh_cache_bytes",
+           "mesh_cache_info", "clear_mesh_cache"]
 
 
 
@@ -337,23 +341,99 @@ def build_mesh(
 
 
 # A series of snapshots is usually analysed against one reference: triangulate it once.
-_CACHE: OrderedDict[tuple, ReferenceMesh] = OrderedDict()
-_CACHE_SIZE = 4
+# The cache is bounded by bytes, not by a count: one mesh costs ~150 B per particle, so four
+# meshes of 4e6 particles held 2.4 GB. Entries are (mesh, nbytes); least recently used go first.
+_CACHE: OrderedDict[tuple, tuple[ReferenceMesh, int]] = OrderedDict()
+_CACHE_LOCK = threading.Lock()
+MESH_CACHE_ENV = "FEM_STRAIN_MESH_CACHE_BYTES"
+DEFAULT_MESH_CACHE_BYTES = 1 << 30  # 1 GiB: one mesh of ~7e6 particles, or a few of 1e6
+_cache_budget: int | None = None  # None: from MESH_CACHE_ENV, else DEFAULT_MESH_CACHE_BYTES
+
+_UNITS = {"": 1, "k": 1 << 10, "m": 1 << 20, "g": 1 << 30, "t": 1 << 40}
+
+
+def _parse_bytes(value, where: str) -> int:
+    """A byte count from an int or a string such as "0", "512M", "2G", "1.5g", "300000000"."""
+    if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
+        n = int(value)
+    else:
+        m = re.fullmatch(r"\s*([0-9]*\.?[0-9]+)\s*([kmgt]?)i?b?\s*", str(value).lower())
+        if m is None:
+            raise InputError(f"{where}: expected a byte count such as 0, 500000000, 512M or 2G, got {value!r}")
+        n = int(float(m.group(1)) * _UNITS[m.group(2)])
+    if n < 0:
+        raise InputError(f"{where}: the mesh cache budget must be >= 0 bytes (0 disables the cache), got {value!r}")
+    return n
+
+
+def _mesh_nbytes(mesh: ReferenceMesh) -> int:
+    return int(sum(v.nbytes for v in vars(mesh).values() if isinstance(v, np.ndarray)))
+
+
+def mesh_cache_bytes() -> int:
+    """The mesh cache budget in bytes (see :func:`set_mesh_cache_bytes`)."""
+    if _cache_budget is not None:
+        return _cache_budget
+    env = os.environ.get(MESH_CACHE_ENV)
+    if env is None or not env.strip():
+        return DEFAULT_MESH_CACHE_BYTES
+    return _parse_bytes(env, f"environment variable {MESH_CACHE_ENV}")
+
+
+def set_mesh_cache_bytes(budget) -> int:
+    """Bound the FEM mesh cache to ``budget`` bytes; returns the previous budget.
+
+    budget: bytes (int) or a string such as ``"512M"``, ``"2G"``; ``0`` disables
+    the cache; ``None`` restores the default (``FEM_STRAIN_MESH_CACHE_BYTES`` from
+    the environment, else 1 GiB). Least recently used meshes are evicted until
+    the rest fit; a mesh larger than the budget is simply not cached.
+    """
+    global _cache_budget
+    previous = mesh_cache_bytes()
+    _cache_budget = None if budget is None else _parse_bytes(budget, "set_mesh_cache_bytes")
+    with _CACHE_LOCK:
+        _evict(mesh_cache_bytes(), 0)
+    return previous
+
+
+def clear_mesh_cache() -> None:
+    """Drop every cached mesh (frees their memory once no result refers to them)."""
+    with _CACHE_LOCK:
+        _CACHE.clear()
+
+
+def mesh_cache_info() -> dict:
+    """``{"entries", "bytes", "budget", "sizes"}``: what the mesh cache holds now (sizes oldest first)."""
+    with _CACHE_LOCK:
+        sizes = [nb for _, nb in _CACHE.values()]
+    return {"entries": len(sizes), "bytes": int(sum(sizes)), "budget": mesh_cache_bytes(), "sizes": sizes}
+
+
+def _evict(budget: int, incoming: int) -> None:
+    """Drop least recently used entries until ``incoming`` more bytes fit in ``budget`` (lock held)."""
+    total = sum(nb for _, nb in _CACHE.values())
+    while _CACHE and total + incoming > budget:
+        _, (_, nb) = _CACHE.popitem(last=False)
+        total -= nb
 
 
 def cached_mesh(points, radius=None, **options) -> tuple[ReferenceMesh, bool]:
-    """:func:`build_mesh` with a small LRU keyed by the bytes of the reference
-    positions (and radii and options). Returns (mesh, was_cached)."""
+    """:func:`build_mesh` with an LRU cache bounded by bytes (:func:`set_mesh_cache_bytes`), keyed
+    by the bytes of the reference positions (and radii and options). Returns (mesh, was_cached)."""
     h = hashlib.blake2b(np.ascontiguousarray(points).view(np.uint8), digest_size=16)
     if radius is not None:
         h.update(np.ascontiguousarray(radius).view(np.uint8))
     key = (h.hexdigest(), points.shape, radius is not None, tuple(sorted(options.items())))
-    mesh = _CACHE.get(key)
-    if mesh is not None:
-        _CACHE.move_to_end(key)
-        return mesh, True
+    budget = mesh_cache_bytes()  # a bad environment value fails here, before the work
+    with _CACHE_LOCK:
+        entry = _CACHE.get(key)
+        if entry is not None:
+            _CACHE.move_to_end(key)
+            return entry[0], True
     mesh = build_mesh(points, radius, **options)
-    _CACHE[key] = mesh
-    while len(_CACHE) > _CACHE_SIZE:
-        _CACHE.popitem(last=False)
+    nbytes = _mesh_nbytes(mesh)
+    if nbytes <= budget:
+        with _CACHE_LOCK:
+            _evict(budget, nbytes)
+            _CACHE[key] = (mesh, nbytes)
     return mesh, False
