@@ -41,27 +41,67 @@ def _collection(P, ids, lo, ext):
     return d
 
 
-def pipeline_factory(X, x, cutoff, *, d2min=False):
+CELLS = ("tight", "shared")
+
+
+def _cell_box(P, cutoff, margin):
+    """(origin, extent) of a 2D cell around the points P, ``margin`` cutoffs on each side.
+
+    A cell must have a positive area for OVITO: a direction the points do not
+    span gets an extent of one cutoff.
+    """
+    lo = P.min(axis=0) - margin * cutoff
+    ext = np.maximum(P.max(axis=0) + margin * cutoff - lo, cutoff)
+    return lo, ext
+
+
+def pipeline_factory(X, x, cutoff, *, d2min=False, cells="tight", margin=0.0):
     """A function that builds a fresh OVITO pipeline (AtomicStrainModifier, 2D cell, no pbc) on X -> x.
 
     Building the input collections once and the pipeline per call lets a
     benchmark time ``pipeline.compute()`` alone, with no caching across repeats.
+
+    cells: ``"tight"`` (default) gives each configuration its own cell, the
+        bounding box of its positions (plus ``margin`` cutoffs); ``"shared"``
+        puts both in one cell spanning both configurations plus ``margin``
+        cutoffs (the harness before issue 14 used ``"shared"`` with
+        ``margin=1``).
+    margin: extra cell border on each side, in units of the cutoff.
+
+    The results do not depend on the cells (tested): with ``affine_mapping``
+    Off and no periodic axis, OVITO computes displacements in reduced cell
+    coordinates, ``u = A_ref (A_cur^-1 x) - X``, and maps the current neighbour
+    vectors back by ``A_cur A_ref^-1``, which cancels exactly, so ``F`` is the
+    fit of ``x`` against ``X`` whatever the cells. The reference cell only sets
+    the neighbour finder's bin grid (bins at least one cutoff wide, at most
+    128^3 of them; particles outside a non-periodic cell go to the border
+    bins). A cell much larger than the cloud leaves most bins empty and makes
+    OVITO slower (DESIGN.md 6: 1.5 s tight against 1.8-7 s loose at 1e6), so
+    benchmarks use ``"tight"``.
     """
     from ovito.modifiers import AtomicStrainModifier
-    from ovito.pipeline import Pipeline, StaticSource
+    from ovito.pipeline import Pipeline, ReferenceConfigurationModifier, StaticSource
 
+    if cells not in CELLS:
+        raise ValueError(f"cells must be one of {CELLS}, got {cells!r}")
+    if not margin >= 0.0:
+        raise ValueError(f"margin must be >= 0 (in cutoffs), got {margin!r}")
     X = np.asarray(X, dtype=float)
     x = np.asarray(x, dtype=float)
     ids = np.arange(X.shape[0], dtype=np.int64)
-    lo = np.minimum(X.min(axis=0), x.min(axis=0)) - 1.0 * cutoff
-    ext = np.maximum(X.max(axis=0), x.max(axis=0)) - lo + 1.0 * cutoff
-    ref = _collection(X, ids, lo, ext)
-    cur = _collection(x, ids, lo, ext)
+    if cells == "tight":
+        ref = _collection(X, ids, *_cell_box(X, cutoff, margin))
+        cur = _collection(x, ids, *_cell_box(x, cutoff, margin))
+    else:
+        box = _cell_box(np.concatenate([X, x]), cutoff, margin)
+        ref = _collection(X, ids, *box)
+        cur = _collection(x, ids, *box)
 
     def make():
         mod = AtomicStrainModifier(cutoff=float(cutoff), output_deformation_gradients=True,
                                    output_nonaffine_squared_displacements=bool(d2min),
-                                   select_invalid_particles=True)
+                                   select_invalid_particles=True,
+                                   affine_mapping=ReferenceConfigurationModifier.AffineMapping.Off)
         mod.reference = StaticSource(data=ref)
         pipe = Pipeline(source=StaticSource(data=cur))
         pipe.modifiers.append(mod)
@@ -78,13 +118,14 @@ def deformation_gradient(data) -> np.ndarray:
     return F
 
 
-def ovito_atomic_strain(X, x, cutoff, *, d2min=False):
+def ovito_atomic_strain(X, x, cutoff, *, d2min=False, cells="tight", margin=0.0):
     """F (N, 2, 2), d2min (N,) or None, invalid (N,) bool, seconds of OVITO's compute.
 
-    X, x: (N, 2) reference and current positions (paired by row); 2D cell, no pbc.
+    X, x: (N, 2) reference and current positions (paired by row); 2D cells, no pbc
+    (``cells``, ``margin``: see :func:`pipeline_factory`).
     OVITO returns zeros for particles with too few neighbours: they come back flagged in ``invalid``.
     """
-    pipe = pipeline_factory(X, x, cutoff, d2min=d2min)()
+    pipe = pipeline_factory(X, x, cutoff, d2min=d2min, cells=cells, margin=margin)()
     t0 = time.perf_counter()
     out = pipe.compute()
     seconds = time.perf_counter() - t0
