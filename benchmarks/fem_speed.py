@@ -282,7 +282,7 @@ def main(argv=None):
                                           else (a.repeats if n <= 1_000_000 else 1))
         print(json.dumps(run_one(cloud, n, a.repeats, orep, not a.no_ovito, a.recovery, a.mem_profile)))
         return 0
-    records = []
+    records, failures = [], []
     import fem_strain
 
     for n in [int(float(s)) for s in a.sizes.split(",")]:
@@ -297,9 +297,11 @@ def main(argv=None):
                 cmd.append("--mem-profile")
             load0 = _uptime()
             out = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONWARNINGS": "ignore"})
-            if out.returncode:
-                print(out.stderr, file=sys.stderr)
-                return 1
+            if out.returncode:  # e.g. out of memory at 1e7: say so and go on with the other sizes
+                tail = out.stderr.strip().splitlines()[-3:]
+                print(f"FAILED {cloud} {n} (exit {out.returncode}): " + " | ".join(tail), file=sys.stderr)
+                failures.append({"cloud": cloud, "n_particles": n, "exit_code": out.returncode, "stderr_tail": tail})
+                continue
             rec = json.loads(out.stdout.strip().splitlines()[-1])
             rec["load_before"], rec["load_after"] = load0, _uptime()
             records.append(rec)
@@ -327,12 +329,14 @@ def main(argv=None):
         big = [k for k in by_n if 3.6e6 <= k <= 4.4e6]
         if small and big:
             print(f"{cloud}: growth 4e6/1e6 = {by_n[big[0]] / by_n[small[0]]:.2f}x (linear: 4.0x)")
+    for f in failures:
+        print(f"{f['cloud']:>8} {f['n_particles']:>9} FAILED (exit {f['exit_code']})")
     print(f"load average after: {' '.join(_uptime())}")
     if a.json:
         with fem_strain.atomic_open(a.json, "w") as fh:
-            json.dump(records, fh, indent=1)
+            json.dump(records + failures, fh, indent=1)
         print(f"wrote {a.json}")
-    return 0
+    return 1 if failures else 0
 
 
 if __name__ == "__main__":

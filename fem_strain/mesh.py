@@ -341,12 +341,13 @@ def build_mesh(
 
 
 # A series of snapshots is usually analysed against one reference: triangulate it once.
-# The cache is bounded by bytes, not by a count: one mesh costs ~150 B per particle, so four
-# meshes of 4e6 particles held 2.4 GB. Entries are (mesh, nbytes); least recently used go first.
-_CACHE: OrderedDict[tuple, tuple[ReferenceMesh, int]] = OrderedDict()
+# The cache is bounded by bytes, not by a count (four meshes of 4e6 particles held several GB).
+# Sizes are counted live: recovery attaches arrays to a cached mesh (its neighbour CSR) after
+# it was stored. Least recently used meshes go first.
+_CACHE: OrderedDict[tuple, ReferenceMesh] = OrderedDict()
 _CACHE_LOCK = threading.Lock()
 MESH_CACHE_ENV = "FEM_STRAIN_MESH_CACHE_BYTES"
-DEFAULT_MESH_CACHE_BYTES = 1 << 30  # 1 GiB: one mesh of ~7e6 particles, or a few of 1e6
+DEFAULT_MESH_CACHE_BYTES = 1 << 30  # 1 GiB: ~210 B per particle with the recovery's neighbour CSR: one 4e6 mesh, four of 1e6
 _cache_budget: int | None = None  # None: from MESH_CACHE_ENV, else DEFAULT_MESH_CACHE_BYTES
 
 _UNITS = {"": 1, "k": 1 << 10, "m": 1 << 20, "g": 1 << 30, "t": 1 << 40}
@@ -367,7 +368,13 @@ def _parse_bytes(value, where: str) -> int:
 
 
 def _mesh_nbytes(mesh: ReferenceMesh) -> int:
-    return int(sum(v.nbytes for v in vars(mesh).values() if isinstance(v, np.ndarray)))
+    """Bytes of the arrays a mesh holds, including tuples of arrays attached later (``_neighbours``)."""
+    total = 0
+    for v in vars(mesh).values():
+        for a in (v if isinstance(v, (tuple, list)) else (v,)):
+            if isinstance(a, np.ndarray):
+                total += a.nbytes
+    return int(total)
 
 
 def mesh_cache_bytes() -> int:
@@ -405,16 +412,16 @@ def clear_mesh_cache() -> None:
 def mesh_cache_info() -> dict:
     """``{"entries", "bytes", "budget", "sizes"}``: what the mesh cache holds now (sizes oldest first)."""
     with _CACHE_LOCK:
-        sizes = [nb for _, nb in _CACHE.values()]
+        sizes = [_mesh_nbytes(m) for m in _CACHE.values()]
     return {"entries": len(sizes), "bytes": int(sum(sizes)), "budget": mesh_cache_bytes(), "sizes": sizes}
 
 
 def _evict(budget: int, incoming: int) -> None:
     """Drop least recently used entries until ``incoming`` more bytes fit in ``budget`` (lock held)."""
-    total = sum(nb for _, nb in _CACHE.values())
+    total = sum(_mesh_nbytes(m) for m in _CACHE.values())
     while _CACHE and total + incoming > budget:
-        _, (_, nb) = _CACHE.popitem(last=False)
-        total -= nb
+        _, mesh = _CACHE.popitem(last=False)
+        total -= _mesh_nbytes(mesh)
 
 
 def cached_mesh(points, radius=None, **options) -> tuple[ReferenceMesh, bool]:
@@ -426,14 +433,15 @@ def cached_mesh(points, radius=None, **options) -> tuple[ReferenceMesh, bool]:
     key = (h.hexdigest(), points.shape, radius is not None, tuple(sorted(options.items())))
     budget = mesh_cache_bytes()  # a bad environment value fails here, before the work
     with _CACHE_LOCK:
-        entry = _CACHE.get(key)
-        if entry is not None:
+        mesh = _CACHE.get(key)
+        if mesh is not None:
             _CACHE.move_to_end(key)
-            return entry[0], True
+            return mesh, True
+        _evict(budget, 0)  # meshes may have grown since they were stored
     mesh = build_mesh(points, radius, **options)
     nbytes = _mesh_nbytes(mesh)
     if nbytes <= budget:
         with _CACHE_LOCK:
             _evict(budget, nbytes)
-            _CACHE[key] = (mesh, nbytes)
+            _CACHE[key] = mesh
     return mesh, False

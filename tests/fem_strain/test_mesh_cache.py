@@ -24,8 +24,10 @@ def cloud(n, seed):
 
 
 def nbytes_of(mesh):
-    """Independent count: the documented arrays of a ReferenceMesh, listed by name."""
-    return sum(getattr(mesh, name).nbytes for name in ARRAYS)
+    """Independent count: the documented arrays of a ReferenceMesh, listed by name, and the
+    neighbour CSR the recovery attaches to it."""
+    extra = sum(a.nbytes for a in getattr(mesh, "_neighbours", ()))
+    return sum(getattr(mesh, name).nbytes for name in ARRAYS) + extra
 
 
 def test_byte_accounting_matches_the_mesh_arrays():
@@ -102,6 +104,19 @@ def test_bad_budget_argument(bad):
     with pytest.raises(InputError, match="set_mesh_cache_bytes"):
         fem_strain.set_mesh_cache_bytes(bad)
     assert fem_strain.mesh_cache_info()["budget"] == fmesh.DEFAULT_MESH_CACHE_BYTES  # unchanged
+
+
+def test_arrays_the_recovery_attaches_later_are_counted_and_evicted():
+    X = cloud(400, 8)
+    fem_strain.compute_strain(X, X * 1.01, fields=("J",), warn=False)  # adaptive recovery: neighbour CSR
+    (mesh,) = fmesh._CACHE.values()
+    assert len(mesh._neighbours) == 2
+    grown = nbytes_of(mesh)
+    assert grown > sum(getattr(mesh, name).nbytes for name in ARRAYS)
+    assert fem_strain.mesh_cache_info()["bytes"] == grown
+    # a budget just below the grown size (above the size it was stored with) evicts it
+    fem_strain.set_mesh_cache_bytes(grown - 1)
+    assert fem_strain.mesh_cache_info()["entries"] == 0
 
 
 def test_compute_strain_reuses_the_mesh_only_within_the_budget():
