@@ -11,7 +11,7 @@ layout, particle count, deformation, method and method option set, it runs
   ``BAND_SPACINGS = 2`` mean particle spacings of the reference domain's
   boundary (``Layout.boundary_distance``), the interior is the rest;
 * ``time_s``: median wall time of the ``compute_strain`` call over the repeats
-  (pairing, method and measures; the FEM mesh cache ``fem_strain.mesh._CACHE``
+  (pairing, method and measures; the FEM mesh cache (``fem_strain.clear_mesh_cache()``)
   is cleared before every repeat, so the triangulation is counted);
 * ``peak_mem_mb``: peak increase of the process resident set size (RSS) over
   its value before the call, sampled every 2 ms during the first repeat, after
@@ -220,12 +220,9 @@ def _run_once(ref, cur, method, fields, mopts):
 
 
 def _clear_mesh_cache():
-    try:
-        from .. import mesh
+    from ..mesh import clear_mesh_cache
 
-        mesh._CACHE.clear()
-    except (ImportError, AttributeError):  # pragma: no cover - a mesh module without a cache
-        pass
+    clear_mesh_cache()
 
 
 def run_bench(sizes, methods, deformations, layouts, repeats, seed=0, progress=True, fields=FIELDS):

@@ -4,7 +4,7 @@ import pytest
 
 pytest.importorskip("ovito")
 
-from fem_strain.benchmark.ovito_reference import ovito_atomic_strain, pipeline_factory  # noqa: E402
+from fem_strain.benchmark.ovito_reference import ovito_atomic_strain, pipeline_factory
 
 
 def _cloud(n=1500, seed=4):
