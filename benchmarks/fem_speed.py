@@ -253,6 +253,35 @@ def run_one(cloud, n, repeats, ovito_repeats, ovito, recovery, mem_profile):
     return out
 
 
+def markdown_table(records):
+    """The README table (one row per cloud and size) and the 4e6/1e6 growth lines."""
+    lines = ["| cloud | N | " + " | ".join(STAGES) + " | **compute_strain** | peak RSS growth | OVITO | ours / OVITO "
+             "| RMS E11 (ours / OVITO) | load |",
+             "|---|---|" + "---|" * len(STAGES) + "---|---|---|---|---|---|"]
+    for r in records:
+        if "median_s" not in r:
+            lines.append(f"| {r['cloud']} | {r['n_particles'] / 1e6:.3g}e6 | failed (exit {r.get('exit_code')}) |")
+            continue
+        m = r["median_s"]
+        ov = r.get("ovito")
+        bpp = r.get("rss_growth_bytes_per_particle")
+        ov_s = (f"{ov['median_s']:.2f} s" + (f" ({ov['repeats']} run)" if ov["repeats"] == 1 else "")) if ov \
+            else f"not run ({r.get('ovito_skipped')})"
+        lines.append(
+            f"| {r['cloud']} | {r['n_particles'] / 1e6:.3g}e6 | " + " | ".join(f"{m[s]:.3f}" for s in STAGES)
+            + f" | **{m['total']:.2f} s** | {bpp:.0f} B/particle | {ov_s} | "
+            + (f"**{r['ratio_to_ovito']:.2f}x**" if ov else "-")
+            + f" | {r['rms']['E11']:.1e} / " + (f"{ov['rms']['E11']:.1e}" if ov else "-")
+            + f" | {'-'.join(dict.fromkeys(str(x) for x in (r.get('load_before', ['?'])[0], r.get('load_after', ['?'])[0])))} |")
+    for cloud in dict.fromkeys(r["cloud"] for r in records):
+        by_n = {r["n_particles"]: r["median_s"]["total"] for r in records if r["cloud"] == cloud and "median_s" in r}
+        small = [k for k in by_n if 0.9e6 <= k <= 1.1e6]
+        big = [k for k in by_n if 3.6e6 <= k <= 4.4e6]
+        if small and big:
+            lines.append(f"\n{cloud}: 4e6 / 1e6 = {by_n[big[0]] / by_n[small[0]]:.2f}x (linear: 4.0x)")
+    return "\n".join(lines)
+
+
 def _uptime():
     try:
         return open("/proc/loadavg").read().split()[:3]
@@ -273,8 +302,14 @@ def main(argv=None):
     p.add_argument("--json", default=None, help="write the records to this JSON file")
     p.add_argument("--no-ovito", action="store_true", help="skip the OVITO comparison")
     p.add_argument("--mem-profile", action="store_true", help="also sample RSS per stage (perturbs the timing)")
+    p.add_argument("--markdown", default=None, metavar="A.json[,B.json]",
+                   help="only print the README table from JSON files of earlier runs, then exit")
     p.add_argument("--_child", default=None, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
+    if a.markdown:
+        records = [r for path in a.markdown.split(",") for r in json.load(open(path))]
+        print(markdown_table(records))
+        return 0
     if a._child is not None:
         cloud, n = a._child.split(":")
         n = int(n)
