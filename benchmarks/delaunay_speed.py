@@ -16,7 +16,11 @@ For each size and layout: the median wall time over the repeats of ``delaunay(p)
 ``parallel=False`` (the serial sweep plus its sanity check, backend "auto") and with
 ``parallel=True`` (split, two sweeps in two threads, stitch, parallel sanity check),
 alternated repeat by repeat so that both see the same machine load; their ratio; the
-median stage split of the two-core path; whether both give the same triangle set (sizes
+median stage split of the two-core path (wall s); the CPU seconds of both calls (all
+threads) and, for the two-core path, the wall time it would take with a free core per
+thread, estimated conservatively as its CPU seconds minus the shorter of its two
+concurrent sweeps ("2c est"; on a loaded machine the wall ratio cannot show the second
+core, this can), with the ratio serial CPU / 2c est; whether both give the same triangle set (sizes
 up to 1e6; above that, the same triangle count); and optionally scipy's qhull. numba
 compile / cache load is excluded and reported separately. The load average is printed
 and written to the JSON: on a shared machine give it next to every number.
@@ -81,26 +85,37 @@ def main(argv=None) -> int:
     rows = []
     stages = ("split", "sweeps", "stitch", "output", "check")
     hdr = (f"{'layout':15s} {'N':>9s} {'serial s':>9s} {'2-core s':>9s} {'ratio':>6s} "
-           + " ".join(f"{s:>7s}" for s in stages) + f" {'scipy s':>8s} {'same':>5s} {'load':>5s}")
+           + " ".join(f"{s:>7s}" for s in stages)
+           + f" {'ser cpu':>8s} {'2c cpu':>7s} {'2c est':>7s} {'ratio':>6s} {'scipy s':>8s} {'same':>5s} {'load':>5s}")
     print(hdr)
     print("-" * len(hdr))
     for name in args.layouts.split(","):
         for n in sizes:
             p = layout(name, n, rng)
-            ts_serial, ts_par, splits = [], [], []
+            ts_serial, ts_par, cpu_serial, cpu_par, est_par, splits = [], [], [], [], [], []
             tri_s = tri_p = None
             for _ in range(args.repeats):
-                t0 = time.perf_counter()
+                c0, t0 = time.process_time(), time.perf_counter()
                 tri_s = D.delaunay(p, parallel=False)
                 ts_serial.append(time.perf_counter() - t0)
+                cpu_serial.append(time.process_time() - c0)
                 t0 = time.perf_counter()
                 tri_p = D.delaunay(p, parallel=True)
                 ts_par.append(time.perf_counter() - t0)
                 st = {}
+                c0 = time.process_time()
                 D._delaunay_two_parts(D._validate(p), True, timings=st)
+                cpu = time.process_time() - c0
+                cpu_par.append(cpu)
+                # the wall time with a free core per thread, conservatively: all CPU work but
+                # the shorter of the two concurrent sweeps (prange stages counted as serial)
+                est_par.append(cpu - min(st["sweep_cpu_a"], st["sweep_cpu_b"]))
                 splits.append(st)
             t_s = float(np.median(ts_serial))
             t_p = float(np.median(ts_par))
+            c_s = float(np.median(cpu_serial))
+            c_p = float(np.median(cpu_par))
+            e_p = float(np.median(est_par))
             split = {s: float(np.median([st.get(s, np.nan) for st in splits])) for s in stages}
             if n <= 1_000_000:
                 same = bool(np.array_equal(canon(tri_s), canon(tri_p)))
@@ -116,11 +131,13 @@ def main(argv=None) -> int:
                 layout=name, n=int(len(p)), serial_s=t_s, parallel_s=t_p, ratio=t_s / t_p,
                 parallel_stages_s=split, scipy_s=t_sp, n_tri=int(len(tri_s)), same_triangles=same,
                 serial_all=ts_serial, parallel_all=ts_par, load_average_1min=load,
+                serial_cpu_s=c_s, parallel_cpu_s=c_p, parallel_free_cores_estimate_s=e_p,
+                ratio_cpu_estimate=c_s / e_p,
             )
             rows.append(row)
             print(f"{name:15s} {len(p):9d} {t_s:9.3f} {t_p:9.3f} {t_s / t_p:6.2f} "
                   + " ".join(f"{split[s]:7.3f}" for s in stages)
-                  + f" {t_sp:8.2f} {'yes' if same else 'NO':>5s} {load:5.2f}")
+                  + f" {c_s:8.3f} {c_p:7.3f} {e_p:7.3f} {c_s / e_p:6.2f} {t_sp:8.2f} {'yes' if same else 'NO':>5s} {load:5.2f}")
     if args.json:
         meta = dict(
             first_call_s=first_call, repeats=args.repeats, python=platform.python_version(),

@@ -1466,6 +1466,12 @@ def _check_result(pts, tri, half, hull, x, y, status, check_kernel) -> bool:
     return True
 
 
+def _timed_part(x, y, idx, tol):
+    t0 = time.thread_time()
+    part = _triangulate_part(x, y, idx, tol)
+    return part, time.thread_time() - t0
+
+
 def _delaunay_two_parts(pts: np.ndarray, check: bool, timings: dict | None = None):
     """Two-core numba path: the points are split at the median x (of the longer bounding-box
     axis: a tall cloud is turned a quarter turn first, which is exact and keeps every
@@ -1475,7 +1481,8 @@ def _delaunay_two_parts(pts: np.ndarray, check: bool, timings: dict | None = Non
     Returns (triangles, ok) as :func:`_delaunay_numba`, or None when the split does not
     apply (a part with fewer than 3 points, a part that does not triangulate, a degenerate
     stitch): the caller then runs the serial sweep. timings: if a dict, it receives the
-    wall seconds of the stages (split, sweeps, stitch, output, check).
+    wall seconds of the stages (split, sweeps, stitch, output, check) and the CPU seconds
+    of each thread's sweep (sweep_cpu_a, sweep_cpu_b).
     """
     clock = [time.perf_counter()]
 
@@ -1499,10 +1506,13 @@ def _delaunay_two_parts(pts: np.ndarray, check: bool, timings: dict | None = Non
         return None
     lap("split")
     with ThreadPoolExecutor(max_workers=1) as pool:
-        future = pool.submit(_triangulate_part, x, y, right, tol)
-        part_a = _triangulate_part(x, y, left, tol)
-        part_b = future.result()
+        future = pool.submit(_timed_part, x, y, right, tol)
+        part_a, cpu_a = _timed_part(x, y, left, tol)
+        part_b, cpu_b = future.result()
     lap("sweeps")
+    if timings is not None:
+        timings["sweep_cpu_a"] = cpu_a
+        timings["sweep_cpu_b"] = cpu_b
     code_a, gmap_a, tri_a, half_a, hull_a, edge_a, st_a, xa, ya = part_a
     code_b, gmap_b, tri_b, half_b, hull_b, edge_b, st_b, xb, yb = part_b
     if code_a != _OK or code_b != _OK:

@@ -466,7 +466,11 @@ def test_two_parts_equal_serial_on_clusters_strips_and_tall_clouds():
     clusters = np.concatenate([c + rng.normal(scale=0.05 + i, size=(500, 2)) for i, c in enumerate(centres)])
     wide = np.column_stack([rng.random(4000) * 1000.0, rng.random(4000)])  # split across the long axis
     tall = wide[:, ::-1] * [1.0, 3.0] - [5.0, 1e4]  # the quarter-turn branch
-    for p in (clusters, wide, tall):
+    # nearly cocircular, every point near the hull: the halves' fans differ from the whole
+    # cloud's triangulation far from the seam, so the flips must travel
+    ang = rng.random(1500) * 2 * np.pi
+    ring = np.column_stack([np.cos(ang), np.sin(ang)]) * (1.0 + rng.uniform(-1e-3, 1e-3, (1500, 1)))
+    for p in (clusters, wide, tall, ring):
         assert np.array_equal(canon(two_parts(p)), canon(delaunay(p, parallel=False)))
         assert_valid_triangulation(p, two_parts(p))
 
