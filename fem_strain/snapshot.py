@@ -171,8 +171,9 @@ class Snapshot:
         n = pos.shape[0]
         self.ids = _as_ids(ids, n, copy)
         _check_unique(self.ids)
-        bad = ~np.isfinite(pos).all(axis=1)
-        if bad.any():
+        # whole-array test first: the per-row reduction (axis=1) is 20x slower and only names the culprits
+        bad = None if np.isfinite(pos).all() else ~np.isfinite(pos).all(axis=1)
+        if bad is not None:
             raise InputError(
                 f"positions: {int(bad.sum())} particle(s) with NaN/Inf coordinates, ids {_first(self.ids[bad])}"
             )
@@ -348,36 +349,39 @@ class Snapshot:
         )
 
 
-def _sorted_order(ids: np.ndarray) -> np.ndarray:
-    """Indices that sort ``ids`` (identity when already increasing, saving the sort)."""
-    if ids.size < 2 or np.all(ids[1:] > ids[:-1]):
-        return np.arange(ids.size, dtype=np.intp)
+def _sorted_order(ids: np.ndarray):
+    """Indices that sort the unique ``ids``, or None when they already increase (the identity).
+
+    O(N) unless the ids are sparse: strictly increasing ids (``arange``, ids written in
+    order) need one comparison pass, dense ids in any order (a shuffled 1..N) one
+    scatter into their range; only sparse unordered ids are argsorted.
+    """
+    n = ids.size
+    if n < 2 or np.all(ids[1:] > ids[:-1]):
+        return None
+    lo, hi = int(ids.min()), int(ids.max())
+    if hi - lo < 4 * n:
+        slot = np.full(hi - lo + 1, -1, dtype=np.intp)
+        slot[ids - lo] = np.arange(n, dtype=np.intp)
+        return slot[slot >= 0]  # unique ids: exactly n slots are filled, in ascending id order
     return np.argsort(ids)  # ids are unique, so stability is irrelevant
 
 
-def pair_snapshots(reference: Snapshot, current: Snapshot, *, common_only: bool = False):
-    """Match particles of two snapshots by id (any order in either).
-
-    Returns
-    -------
-    ids : (M,) int64
-        The paired ids, sorted ascending.
-    ref_index, cur_index : (M,) intp
-        ``reference.positions[ref_index]`` pairs with ``current.positions[cur_index]``
-        (and both with ``ids``).
-
-    Ids present in only one snapshot raise InputError (with both counts and the
-    first few missing ids of each side) unless ``common_only=True``, which pairs
-    the intersection (InputError if it is empty).
-    """
+def pair_indices(reference: Snapshot, current: Snapshot, *, common_only: bool = False):
+    """:func:`pair_snapshots` without materialising identity index arrays: ``(ids, ref_index,
+    cur_index)`` where an index is None when it is the identity (``arange``), which saves
+    the caller a gather of every per-particle array. Same checks and messages."""
     rid, cid = reference.ids, current.ids
-    if rid.shape == cid.shape and np.array_equal(rid, cid):
+    if rid is cid or (rid.shape == cid.shape and np.array_equal(rid, cid)):
         # Same particles in the same order: the usual case for consecutive dumps.
         order = _sorted_order(rid)
+        if order is None:
+            return rid.copy(), None, None
         return rid[order], order, order.copy()
     ro = _sorted_order(rid)
     co = _sorted_order(cid)
-    rs, cs = rid[ro], cid[co]
+    rs = rid if ro is None else rid[ro]
+    cs = cid if co is None else cid[co]
     if rs.shape == cs.shape and np.array_equal(rs, cs):
         return rs, ro, co  # same particles, different order: no set intersection needed
     common, ri, ci = np.intersect1d(rs, cs, assume_unique=True, return_indices=True)
@@ -398,7 +402,29 @@ def pair_snapshots(reference: Snapshot, current: Snapshot, *, common_only: bool 
             raise InputError(
                 f"snapshots have no particle id in common (reference {rid.size}, current {cid.size} particles)"
             )
-    return common, ro[ri], co[ci]
+    return common, (ri if ro is None else ro[ri]), (ci if co is None else co[ci])
+
+
+def pair_snapshots(reference: Snapshot, current: Snapshot, *, common_only: bool = False):
+    """Match particles of two snapshots by id (any order in either).
+
+    Returns
+    -------
+    ids : (M,) int64
+        The paired ids, sorted ascending.
+    ref_index, cur_index : (M,) intp
+        ``reference.positions[ref_index]`` pairs with ``current.positions[cur_index]``
+        (and both with ``ids``).
+
+    Ids present in only one snapshot raise InputError (with both counts and the
+    first few missing ids of each side) unless ``common_only=True``, which pairs
+    the intersection (InputError if it is empty).
+    """
+    ids, ri, ci = pair_indices(reference, current, common_only=common_only)
+    identity = None
+    if ri is None or ci is None:
+        identity = np.arange(ids.size, dtype=np.intp)
+    return ids, (identity if ri is None else ri), (identity.copy() if ci is None else ci)
 
 
 #: 3D data are refused when their out-of-plane coordinate ``z`` varies (in one
@@ -455,9 +481,14 @@ def check_planar_pair(reference: Snapshot, current: Snapshot, ref_index, cur_ind
     check_planar(reference, "reference")
     check_planar(current, "current")
     zr, zc = reference.attrs.get("z"), current.attrs.get("z")
-    if zr is None or zc is None or ref_index.size < 2:
+    if zr is None or zc is None:
         return None
-    dz = zc[cur_index] - zr[ref_index]
+    # an index of None is the identity (see pair_indices)
+    zr = zr if ref_index is None else zr[ref_index]
+    zc = zc if cur_index is None else zc[cur_index]
+    if zr.size < 2:
+        return None
+    dz = zc - zr
     dev = float(np.ptp(dz))
     scale, what = _planar_scale(reference)
     if dev > PLANAR_TOLERANCE * scale:

@@ -8,7 +8,7 @@ import numpy as np
 from .errors import InputError
 from .numba_config import NUMBA_OPTS, PARALLEL_OPTS
 
-__all__ = ["mean_spacing", "cell_sort", "take_rows"]
+__all__ = ["mean_spacing", "cell_sort", "take_rows", "bounds"]
 
 
 def mean_spacing(X: np.ndarray, lo=None, hi=None) -> float:
@@ -36,6 +36,21 @@ def take_rows(A, order):
         out[p, 0] = A[q, 0]
         out[p, 1] = A[q, 1]
     return out
+
+
+@numba.njit(**NUMBA_OPTS)
+def bounds(A):
+    """One pass over A (N, 2) float64 (N >= 1): (xmin, xmax, ymin, ymax, max |coordinate|)."""
+    x0 = x1 = A[0, 0]
+    y0 = y1 = A[0, 1]
+    for p in range(1, A.shape[0]):
+        x = A[p, 0]
+        y = A[p, 1]
+        x0 = min(x0, x)
+        x1 = max(x1, x)
+        y0 = min(y0, y)
+        y1 = max(y1, y)
+    return x0, x1, y0, y1, max(max(-x0, x1), max(-y0, y1))
 
 
 @numba.njit(**NUMBA_OPTS)

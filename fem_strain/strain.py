@@ -23,6 +23,7 @@ from .errors import InputError
 from .measures import evaluate, resolve_fields
 from .methods import DEFAULT_METHOD, get_method, validate_options
 from .result import LazyFields, StrainResult, TriMesh, paired_attributes
+from .spatial import bounds, take_rows
 
 __all__ = ["compute_strain", "StrainWarning"]
 
@@ -40,7 +41,7 @@ def _as_snapshot(obj, role):
         return obj
     if isinstance(obj, (np.ndarray, list, tuple)):
         try:
-            return Snapshot(obj)
+            return Snapshot(obj)  # a private copy: the result may hold its positions without another
         except InputError as e:
             raise InputError(f"{role}: {e}") from None
     raise InputError(f"{role} must be a fem_strain.Snapshot or an (N, 2) array of positions, got {type(obj).__name__}")
@@ -53,13 +54,33 @@ _COORD_RANGE = (1e-100, 1e100)
 def _check_magnitudes(P: np.ndarray, role: str) -> None:
     """InputError for clouds whose coordinates or extent would overflow (or underflow) the arithmetic."""
     lo, hi = _COORD_RANGE
-    big = float(np.abs(P).max())
-    ext = float((P.max(axis=0) - P.min(axis=0)).max())
+    x0, x1, y0, y1, big = bounds(P)  # one pass (numpy's axis reductions took 90 ms per 1e6 cloud)
+    ext = max(x1 - x0, y1 - y0)
     if big > hi or 0.0 < ext < lo:
         raise InputError(
             f"{role} positions span {ext:.3g} m with coordinates up to {big:.3g} m: outside the range "
             f"{lo:g}..{hi:g} m that the methods compute without overflow; rescale the positions "
             "(strain is dimensionless: the same deformation at a sensible scale gives the same fields)")
+
+
+def _index(index, n):
+    """A pairing index as an array (None from ``pair_indices`` is the identity)."""
+    return np.arange(n, dtype=np.intp) if index is None else index
+
+
+def _paired_rows(P, index, *, owned):
+    """(M, 2) C-contiguous rows of P in pairing order, never the caller's own array.
+
+    The identity (``index`` None) costs nothing when P belongs to a Snapshot made here from
+    the caller's array (``owned``) and one copy otherwise; other orders a parallel gather
+    (numpy's fancy indexing of (N, 2) rows took 4x longer)."""
+    if index is None:
+        return P if owned else P.copy()
+    return take_rows(P, index)
+
+
+def _paired_values(values, index):
+    return values.copy() if index is None else np.ascontiguousarray(values[index])
 
 
 def _flag_inverted_particles(out, invalid):
@@ -102,9 +123,9 @@ def compute_strain(reference, current, method: str = DEFAULT_METHOD, fields=None
     t0 = time.perf_counter()
     ref = _as_snapshot(reference, "reference")
     cur = _as_snapshot(current, "current")
-    from .snapshot import pair_snapshots
+    from .snapshot import pair_indices
 
-    ids, ri, ci = pair_snapshots(ref, cur, common_only=common_only)
+    ids, ri, ci = pair_indices(ref, cur, common_only=common_only)  # None: the identity
     n = ids.shape[0]
     if n < 3:
         raise InputError(f"at least 3 paired particles are needed to compute strain, got {n}")
@@ -116,14 +137,18 @@ def compute_strain(reference, current, method: str = DEFAULT_METHOD, fields=None
         # unwrap, canonical images and ghost particles across the seams (fem_strain.periodic)
         from .periodic import drop_ghosts, prepare_pair
 
-        periodic = prepare_pair(ref, cur, ri, ci, ids, method=method, options=opts)
+        periodic = prepare_pair(ref, cur, _index(ri, n), _index(ci, n), ids, method=method, options=opts)
         X, x = periodic.X, periodic.x
         X_in, x_in, radius = periodic.X_all, periodic.x_all, periodic.radius_all
     else:
-        X = X_in = np.ascontiguousarray(ref.positions[ri])
-        x = x_in = np.ascontiguousarray(cur.positions[ci])
-        radius = None if ref.radius is None else np.ascontiguousarray(ref.radius[ri])
-    attrs, attr_sources = paired_attributes(ref, ri, cur, ci)  # type, layer, vx... for the writers
+        X = X_in = _paired_rows(ref.positions, ri, owned=ref is not reference)
+        x = x_in = _paired_rows(cur.positions, ci, owned=cur is not current)
+        radius = None if ref.radius is None else _paired_values(ref.radius, ri)
+    if ref.attrs or cur.attrs:
+        # type, layer, vx... for the writers
+        attrs, attr_sources = paired_attributes(ref, _index(ri, n), cur, _index(ci, n))
+    else:
+        attrs, attr_sources = {}, {}
     _check_magnitudes(X_in, "reference")
     _check_magnitudes(x_in, "current")
     timings["pairing"] = time.perf_counter() - t0
@@ -180,7 +205,7 @@ def compute_strain(reference, current, method: str = DEFAULT_METHOD, fields=None
         info=out.info,
         attrs=attrs,
         attr_sources=attr_sources,
-        radius=None if ref.radius is None else np.ascontiguousarray(ref.radius[ri]),  # no ghosts
+        radius=None if ref.radius is None else (radius[:n] if periodic is None else _paired_values(ref.radius, ri)),
         invalid_flags=out.invalid_flags,
     )
     for msg in out.warnings:

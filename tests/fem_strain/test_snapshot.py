@@ -204,3 +204,48 @@ def test_pair_matches_twin(ref_ids, cur_ids):
         got = pair_snapshots(ref, cur, common_only=True)
     for g, w in zip(got, want):
         np.testing.assert_array_equal(g, w)
+
+
+def test_pair_indices_identity_and_orders_match_twin():
+    """pair_indices: None for the identity (ids already increasing), else the same indices as
+    the dictionary twin for dense shuffled ids (the O(N) scatter) and sparse ids (argsort)."""
+    from fem_strain.snapshot import pair_indices
+
+    rng = np.random.default_rng(4)
+    s = _snap(50, ids=np.arange(10, 60))
+    ids, ri, ci = pair_indices(s, s)
+    assert ri is None and ci is None and ids.tolist() == list(range(10, 60))
+    assert ids is not s.ids  # the result never aliases the snapshot's ids
+    got = pair_snapshots(s, s)
+    assert got[1].tolist() == got[2].tolist() == list(range(50))
+    for ids_r in (rng.permutation(300) - 7, rng.choice(10**12, 300, replace=False)):
+        ids_c = ids_r[rng.permutation(300)]
+        ref, cur = _snap(300, ids=ids_r), _snap(300, ids=ids_c, seed=2)
+        for g, w in zip(pair_snapshots(ref, cur), _twin_pair(ids_r, ids_c)):
+            np.testing.assert_array_equal(g, w)
+        ids, ri, ci = pair_indices(ref, ref)
+        np.testing.assert_array_equal(ids, np.sort(ids_r))
+        np.testing.assert_array_equal(ri, np.argsort(ids_r))
+
+
+def test_compute_strain_independent_of_storage_order():
+    """The same particles in id order, shuffled (dense ids), with sparse ids, or as bare arrays:
+    identical fields, and the result never aliases the caller's arrays."""
+    import fem_strain
+
+    rng = np.random.default_rng(5)
+    n = 400
+    X = rng.random((n, 2))
+    x = X @ np.array([[1.1, 0.2], [0.0, 0.9]]).T + 0.3 * X**2
+    base = fem_strain.compute_strain(X, x, fields=("E11", "J"), warn=False)
+    assert not np.shares_memory(base.reference_positions, X)
+    for ids in (np.arange(n) + 1, rng.permutation(n) + 1, rng.choice(10**12, n, replace=False)):
+        perm = rng.permutation(n)
+        ref = Snapshot(X, ids=ids)
+        cur = Snapshot(x[perm], ids=ids[perm])
+        res = fem_strain.compute_strain(ref, cur, fields=("E11", "J"), warn=False)
+        order = np.argsort(ids)
+        np.testing.assert_array_equal(res.ids, ids[order])
+        np.testing.assert_allclose(res["E11"], base["E11"][order], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(res["J"], base["J"][order], rtol=0, atol=1e-12)
+        assert not np.shares_memory(res.reference_positions, ref.positions)
