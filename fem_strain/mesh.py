@@ -36,7 +36,8 @@ import numba
 import numpy as np
 
 from .errors import InputError
-from .numba_config import NUMBA_OPTS, PARALLEL_OPTS
+from .numba_config import INLINE_OPTS, NUMBA_OPTS, PARALLEL_OPTS
+from .spatial import take_rows
 
 __all__ = ["ReferenceMesh", "build_mesh", "morton_order", "cached_mesh"]
 
@@ -73,79 +74,97 @@ def _morton_codes(P, x0, y0, scale):
 
 @numba.njit(**PARALLEL_OPTS)
 def _gather_rows(order, tri):
-    out = np.empty_like(tri)
+    out = np.empty(tri.shape, dtype=np.int64)
     for t in numba.prange(tri.shape[0]):
         for k in range(3):
             out[t, k] = order[tri[t, k]]
     return out
 
 
-@numba.njit(**NUMBA_OPTS)
-def node_triangles(tri, n_nodes):
-    """CSR of the triangles around each node: (indptr (N+1,), indices (3M,))."""
-    counts = np.zeros(n_nodes + 1, dtype=np.int64)
-    for t in range(tri.shape[0]):
-        for k in range(3):
-            counts[tri[t, k] + 1] += 1
-    for i in range(n_nodes):
-        counts[i + 1] += counts[i]
-    fill = counts[:-1].copy()
-    idx = np.empty(counts[n_nodes], dtype=np.int64)
-    for t in range(tri.shape[0]):
-        for k in range(3):
-            v = tri[t, k]
-            idx[fill[v]] = t
-            fill[v] += 1
-    return counts, idx
+def filter_chunks(n: int) -> int:
+    """Node ranges of the chunked filter kernels: one per thread (the result does not depend on it)."""
+    return max(1, min(numba.get_num_threads(), n))
 
 
-@numba.njit(**NUMBA_OPTS)
-def _order_by_first_vertex(tri, keep, n_nodes):
-    """Kept triangles, reordered by their smallest vertex index (counting sort, O(M)).
-
-    The vertices are in Z-order, so this puts neighbouring triangles next to each
-    other in memory; the sweep of the Delaunay leaves them in insertion order,
-    which made every node-by-node kernel wait on cache misses.
-    """
-    counts = np.zeros(n_nodes + 1, dtype=np.int64)
-    m = 0
-    for t in range(tri.shape[0]):
-        if keep[t]:
-            counts[min(tri[t, 0], min(tri[t, 1], tri[t, 2])) + 1] += 1
-            m += 1
-    for i in range(n_nodes):
-        counts[i + 1] += counts[i]
-    out = np.empty((m, 3), dtype=np.int64)
-    src = np.empty(m, dtype=np.int64)
-    for t in range(tri.shape[0]):
-        if keep[t]:
-            v = min(tri[t, 0], min(tri[t, 1], tri[t, 2]))
-            k = counts[v]
-            counts[v] += 1
-            out[k, 0] = tri[t, 0]
-            out[k, 1] = tri[t, 1]
-            out[k, 2] = tri[t, 2]
-            src[k] = t
-    return out, src
+def _index_dtype(n_entries: int):
+    """int32 for index arrays whose entries and length fit (halves their memory and bandwidth), else int64."""
+    return np.int32 if n_entries < np.iinfo(np.int32).max else np.int64
 
 
-@numba.njit(**PARALLEL_OPTS)
-def _keep_triangles(X, tri, h_node, alpha, max_edge):
-    """The filter in one pass: (keep (M,) bool, signed area (M,))."""
-    R, L, A = _triangle_geometry(X, tri)
-    keep = np.empty(tri.shape[0], dtype=np.bool_)
-    for t in numba.prange(tri.shape[0]):
-        h = (h_node[tri[t, 0]] + h_node[tri[t, 1]] + h_node[tri[t, 2]]) / 3.0
-        keep[t] = A[t] > 0.0 and R[t] <= alpha * h and L[t] <= max_edge * h
-    return keep, A
+@numba.njit(**INLINE_OPTS)
+def _push_distinct(best, i, d):
+    """Insert edge length d into node i's three smallest distinct lengths best[i] (ascending)."""
+    b0 = best[i, 0]
+    b1 = best[i, 1]
+    b2 = best[i, 2]
+    # each edge is seen twice (two triangles); keep distinct values only
+    if d == b0 or d == b1 or d == b2:
+        return
+    if d < b0:
+        best[i, 2] = b1
+        best[i, 1] = b0
+        best[i, 0] = d
+    elif d < b1:
+        best[i, 2] = b1
+        best[i, 1] = d
+    elif d < b2:
+        best[i, 2] = d
 
 
-@numba.njit(**PARALLEL_OPTS)
-def _triangle_geometry(X, tri):
-    """Circumradius, longest edge and signed area of each triangle (M,)."""
+@numba.njit(**INLINE_OPTS)
+def _push_edge(X, best, i, j, lo, hi):
+    """Edge i-j: its length into the spacing lists of those of i, j that lie in [lo, hi)."""
+    own_i = lo <= i < hi
+    own_j = lo <= j < hi
+    if own_i or own_j:
+        dx = X[j, 0] - X[i, 0]
+        dy = X[j, 1] - X[i, 1]
+        d = np.sqrt(dx * dx + dy * dy)  # the same bits from either end
+        if own_i:
+            _push_distinct(best, i, d)
+        if own_j:
+            _push_distinct(best, j, d)
+
+
+def _edge_spacing_chunks_body(X, tri, n_chunks):
+    n = X.shape[0]
+    best = np.full((n, 3), np.inf)
+    h = np.empty(n)
+    for c in numba.prange(n_chunks):
+        # each chunk owns the nodes [lo, hi): it reads every triangle, writes only its own nodes
+        lo = c * n // n_chunks
+        hi = (c + 1) * n // n_chunks
+        for t in range(tri.shape[0]):
+            a = tri[t, 0]
+            b = tri[t, 1]
+            e = tri[t, 2]
+            _push_edge(X, best, a, b, lo, hi)
+            _push_edge(X, best, b, e, lo, hi)
+            _push_edge(X, best, e, a, lo, hi)
+        for i in range(lo, hi):
+            b0 = best[i, 0]
+            b1 = best[i, 1]
+            b2 = best[i, 2]
+            if b0 == np.inf:
+                h[i] = np.nan
+            elif b1 == np.inf:
+                h[i] = b0
+            elif b2 == np.inf:
+                h[i] = 0.5 * (b0 + b1)
+            else:
+                h[i] = (b0 + b1 + b2) / 3.0
+    return h
+
+
+#: per node, the mean of its three shortest distinct Delaunay edges, in one pass over the triangles
+#: (no node -> triangle CSR); chunks own node ranges, so any chunk count gives the same bits
+edge_spacing_chunks = numba.njit(**PARALLEL_OPTS)(_edge_spacing_chunks_body)
+edge_spacing_chunks_serial = numba.njit(**NUMBA_OPTS)(_edge_spacing_chunks_body)
+
+
+def _filter_keys_body(X, tri, h_node, alpha, max_edge):
     m = tri.shape[0]
-    R = np.empty(m)
-    L = np.empty(m)
+    key = np.empty(m, dtype=tri.dtype)
     A = np.empty(m)
     for t in numba.prange(m):
         a, b, c = tri[t, 0], tri[t, 1], tri[t, 2]
@@ -160,52 +179,88 @@ def _triangle_geometry(X, tri):
         lc = np.sqrt(e3x * e3x + e3y * e3y)
         area = 0.5 * (e1x * e2y - e1y * e2x)
         A[t] = area
-        L[t] = max(la, max(lb, lc))
+        h = (h_node[a] + h_node[b] + h_node[c]) / 3.0
+        ok = False
         if area > 0.0:
-            R[t] = la * lb * lc / (4.0 * area)
-        else:
-            R[t] = np.inf
-    return R, L, A
+            R = la * lb * lc / (4.0 * area)
+            ok = R <= alpha * h and max(la, max(lb, lc)) <= max_edge * h
+        key[t] = min(a, min(b, c)) if ok else -1
+    return key, A
 
 
-@numba.njit(**PARALLEL_OPTS)
-def _edge_spacing(X, tri, indptr, indices):
-    """Per node: mean length of its three shortest incident Delaunay edges."""
-    n = indptr.shape[0] - 1
-    h = np.full(n, np.nan)
-    for i in numba.prange(n):
-        b0 = np.inf
-        b1 = np.inf
-        b2 = np.inf
-        for p in range(indptr[i], indptr[i + 1]):
-            t = indices[p]
+#: the filter test of every triangle in one pass: (key (M,) = smallest vertex of a kept triangle
+#: else -1, signed area (M,)); circumradius and longest edge never stored
+filter_keys = numba.njit(**PARALLEL_OPTS)(_filter_keys_body)
+filter_keys_serial = numba.njit(**NUMBA_OPTS)(_filter_keys_body)
+
+
+def _compact_by_key_body(tri, key, A, n_nodes, n_chunks):
+    """Kept triangles (key >= 0) ordered by key, ties by original index (a stable counting sort);
+    with their areas. Chunks own key ranges: every chunk count gives the same arrays."""
+    counts = np.zeros(n_nodes + 1, dtype=np.int64)
+    for c in numba.prange(n_chunks):
+        lo = c * n_nodes // n_chunks
+        hi = (c + 1) * n_nodes // n_chunks
+        for t in range(key.shape[0]):
+            k = key[t]
+            if lo <= k < hi:
+                counts[k + 1] += 1
+    for i in range(n_nodes):
+        counts[i + 1] += counts[i]
+    m = counts[n_nodes]
+    out = np.empty((m, 3), dtype=tri.dtype)
+    area = np.empty(m)
+    for c in numba.prange(n_chunks):
+        lo = c * n_nodes // n_chunks
+        hi = (c + 1) * n_nodes // n_chunks
+        # slots of keys in [lo, hi) are contiguous from counts[lo], in key then index order
+        nxt = counts[lo:hi].copy()
+        for t in range(key.shape[0]):
+            k = key[t]
+            if lo <= k < hi:
+                q = nxt[k - lo]
+                nxt[k - lo] = q + 1
+                out[q, 0] = tri[t, 0]
+                out[q, 1] = tri[t, 1]
+                out[q, 2] = tri[t, 2]
+                area[q] = A[t]
+    return out, area
+
+
+compact_by_key = numba.njit(**PARALLEL_OPTS)(_compact_by_key_body)
+compact_by_key_serial = numba.njit(**NUMBA_OPTS)(_compact_by_key_body)
+
+
+def _node_triangles_chunks_body(tri, n_nodes, n_chunks):
+    """CSR of the triangles around each node (indptr (N+1,) int64, indices (3M,) of tri's dtype), each
+    node's triangles in ascending order; chunks own node ranges (same arrays for any chunk count)."""
+    counts = np.zeros(n_nodes + 1, dtype=np.int64)
+    for c in numba.prange(n_chunks):
+        lo = c * n_nodes // n_chunks
+        hi = (c + 1) * n_nodes // n_chunks
+        for t in range(tri.shape[0]):
             for k in range(3):
-                j = tri[t, k]
-                if j == i:
-                    continue
-                dx = X[j, 0] - X[i, 0]
-                dy = X[j, 1] - X[i, 1]
-                d = np.sqrt(dx * dx + dy * dy)
-                # each edge is seen twice (two triangles); keep distinct values only
-                if d == b0 or d == b1 or d == b2:
-                    continue
-                if d < b0:
-                    b2 = b1
-                    b1 = b0
-                    b0 = d
-                elif d < b1:
-                    b2 = b1
-                    b1 = d
-                elif d < b2:
-                    b2 = d
-        if b0 < np.inf:
-            if b1 == np.inf:
-                h[i] = b0
-            elif b2 == np.inf:
-                h[i] = 0.5 * (b0 + b1)
-            else:
-                h[i] = (b0 + b1 + b2) / 3.0
-    return h
+                v = tri[t, k]
+                if lo <= v < hi:
+                    counts[v + 1] += 1
+    for i in range(n_nodes):
+        counts[i + 1] += counts[i]
+    idx = np.empty(counts[n_nodes], dtype=tri.dtype)
+    for c in numba.prange(n_chunks):
+        lo = c * n_nodes // n_chunks
+        hi = (c + 1) * n_nodes // n_chunks
+        fill = counts[lo:hi].copy()
+        for t in range(tri.shape[0]):
+            for k in range(3):
+                v = tri[t, k]
+                if lo <= v < hi:
+                    idx[fill[v - lo]] = t
+                    fill[v - lo] += 1
+    return counts, idx
+
+
+node_triangles = numba.njit(**PARALLEL_OPTS)(_node_triangles_chunks_body)
+node_triangles_serial = numba.njit(**NUMBA_OPTS)(_node_triangles_chunks_body)
 
 
 @dataclass
@@ -217,10 +272,12 @@ class ReferenceMesh:
 
     points: (N, 2) float64 sorted reference positions.
     order: (N,) int64, sorted -> original index.
-    triangles: (M, 3) int64 kept triangles (sorted indices, CCW).
+    triangles: (M, 3) int32 (int64 beyond 2**31 entries) kept triangles (sorted indices, CCW), ordered
+        by their smallest vertex so that neighbouring triangles are neighbours in memory.
     area: (M,) triangle areas in the reference configuration.
     spacing: (N,) local particle spacing used by the filter.
-    node_indptr, node_tris: CSR of the kept triangles around each node.
+    node_indptr, node_tris: CSR of the kept triangles around each node (indptr int64, node_tris of the
+        triangles' dtype).
     has_element: (N,) bool.
     n_delaunay: number of Delaunay triangles before filtering.
     """
@@ -250,7 +307,7 @@ class ReferenceMesh:
         """``skfem.MeshTri`` on the sorted points (vertices without a triangle included)."""
         from skfem import MeshTri
 
-        return MeshTri(np.ascontiguousarray(self.points.T), np.ascontiguousarray(self.triangles.T))
+        return MeshTri(np.ascontiguousarray(self.points.T), np.ascontiguousarray(self.triangles.T, dtype=np.int64))
 
 
 def _delaunay(points: np.ndarray, backend: str) -> np.ndarray:
@@ -291,34 +348,36 @@ def build_mesh(
     if n < 3:
         raise InputError(f"at least 3 particles are needed for a triangulation, got {n}")
     order = morton_order(points)
-    P = np.ascontiguousarray(points[order])
+    P = take_rows(points, order)
     timings["sort"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     tri = _delaunay(P, delaunay_backend)
     timings["triangulation"] = time.perf_counter() - t0
-    if tri.shape[0] == 0:
+    n_delaunay = int(tri.shape[0])
+    if n_delaunay == 0:
         raise InputError(
             f"the {n} reference positions do not span an area (all collinear or coincident): no triangle can be formed"
         )
 
     t0 = time.perf_counter()
-    tri = np.ascontiguousarray(tri, dtype=np.int64)
+    # int32 vertex and triangle indices while they fit: half the memory and bandwidth of int64
+    tri = np.ascontiguousarray(tri, dtype=_index_dtype(max(3 * tri.shape[0], n + 1)))
+    chunks = filter_chunks(n)
     if radius is not None:
         h_node = 2.0 * np.asarray(radius, dtype=np.float64)[order]
     else:
-        ip, ix = node_triangles(tri, n)
-        h_node = _edge_spacing(P, tri, ip, ix)
-    keep, A = _keep_triangles(P, tri, h_node, alpha, np.inf if max_edge is None else max_edge)
-    kept, src = _order_by_first_vertex(tri, keep, n)
-    area = A[src]
-    indptr, node_tris = node_triangles(kept, n)
+        h_node = edge_spacing_chunks(P, tri, chunks)
+    key, A = filter_keys(P, tri, h_node, alpha, np.inf if max_edge is None else max_edge)
+    kept, area = compact_by_key(tri, key, A, n, chunks)
+    del key, A, tri
+    indptr, node_tris = node_triangles(kept, n, chunks)
     has_element = np.diff(indptr) > 0
     timings["filter"] = time.perf_counter() - t0
     if kept.shape[0] == 0:
         raise InputError(
             f"no triangle passed the mesh filter (alpha={alpha}, max_edge={max_edge}) out of "
-            f"{tri.shape[0]} Delaunay triangles; the particles are too sparse for the spacing, increase alpha"
+            f"{n_delaunay} Delaunay triangles; the particles are too sparse for the spacing, increase alpha"
         )
     return ReferenceMesh(
         points=P,
@@ -329,7 +388,7 @@ def build_mesh(
         node_indptr=indptr,
         node_tris=node_tris,
         has_element=has_element,
-        n_delaunay=int(tri.shape[0]),
+        n_delaunay=n_delaunay,
         alpha=alpha,
         max_edge=max_edge,
         timings=timings,

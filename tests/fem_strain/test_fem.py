@@ -196,7 +196,7 @@ def test_gauge_does_not_reach_across_a_gap():
     """Two blocks 4 spacings apart, each deformed by its own affine map: a gauge of 6 spacings stays in each block."""
     g = np.stack(np.meshgrid(np.arange(20), np.arange(20)), -1).reshape(-1, 2) * 0.05
     # jittered: on an exact lattice the mesh filter keeps some triangles across the gap
-    # (mesh._edge_spacing keeps distinct edge lengths only, so equal lattice edges count once)
+    # (mesh.edge_spacing_chunks keeps distinct edge lengths only, so equal lattice edges count once)
     g = g + np.random.default_rng(1).uniform(-0.01, 0.01, g.shape)
     X = np.vstack([g, g + [0.95 + 0.2, 0.0]])
     left = X[:, 0] < 1.0

@@ -1,0 +1,96 @@
+"""The chunked (parallel) mesh-filter kernels against their serial twins and naive numpy references.
+
+Each chunked kernel splits the nodes into ranges owned by one chunk, so its result must be
+bit-identical for any chunk count and for the parallel and serial compilations of the same body.
+The numpy references restate the filter of mesh.py's docstring independently.
+"""
+import numpy as np
+import pytest
+
+from fem_strain import mesh as fm
+from fem_strain.delaunay import delaunay
+
+
+def _clouds():
+    rng = np.random.default_rng(7)
+    jitter = np.stack(np.meshgrid(np.arange(40), np.arange(30)), -1).reshape(-1, 2).astype(float)
+    jitter += rng.uniform(-0.3, 0.3, jitter.shape)
+    lattice = np.stack(np.meshgrid(np.arange(25), np.arange(20)), -1).reshape(-1, 2).astype(float)  # co-circular
+    dup = np.vstack([jitter[:300], jitter[:20]])  # duplicates: nodes in no triangle
+    # a concave free surface: slivers across the notch must go
+    notch = jitter[~((jitter[:, 0] > 15) & (jitter[:, 0] < 25) & (jitter[:, 1] > 12))]
+    for name, P in (("jittered", jitter), ("lattice", lattice), ("duplicates", dup), ("notch", notch)):
+        P = np.ascontiguousarray(P[fm.morton_order(P)])
+        tri = delaunay(P)
+        yield name, P, np.ascontiguousarray(tri, dtype=np.int32)
+
+
+def _spacing_twin(P, tri):
+    """Mean of each node's three shortest distinct incident edge lengths (NaN without an edge)."""
+    n = P.shape[0]
+    e = np.vstack([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]).astype(np.int64)
+    e = np.vstack([e, e[:, ::-1]])
+    d = np.sqrt(((P[e[:, 1]] - P[e[:, 0]]) ** 2).sum(axis=1))
+    h = np.full(n, np.nan)
+    for i in range(n):
+        ds = np.unique(d[e[:, 0] == i])[:3]  # unique: sorted, distinct
+        if ds.size:
+            h[i] = ds.sum() / ds.size if ds.size < 3 else (ds[0] + ds[1] + ds[2]) / 3.0
+    return h
+
+
+def _keep_twin(P, tri, h, alpha, max_edge):
+    a, b, c = (P[tri[:, k]] for k in range(3))
+    la = np.linalg.norm(b - a, axis=1)
+    lb = np.linalg.norm(c - a, axis=1)
+    lc = np.linalg.norm(c - b, axis=1)
+    area = 0.5 * ((b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        R = np.where(area > 0, la * lb * lc / (4 * area), np.inf)
+    hm = h[tri].mean(axis=1)
+    return (area > 0) & (R <= alpha * hm * (1 + 1e-12)) & (np.maximum(np.maximum(la, lb), lc) <= max_edge * hm), area
+
+
+@pytest.mark.parametrize("chunks", [1, 3, 7])
+def test_chunked_filter_kernels_match_serial_twins_and_references(chunks):
+    for name, P, tri in _clouds():
+        n = P.shape[0]
+        h = fm.edge_spacing_chunks(P, tri, chunks)
+        np.testing.assert_array_equal(h, fm.edge_spacing_chunks_serial(P, tri, 1), err_msg=name)
+        np.testing.assert_allclose(h, _spacing_twin(P, tri), rtol=1e-14, err_msg=name)
+        if name == "duplicates":
+            assert np.isnan(h).sum() == 20  # the second copy of each duplicate is in no triangle
+        for alpha, max_edge in ((1.5, np.inf), (0.8, 1.2)):
+            key, A = fm.filter_keys(P, tri, h, alpha, max_edge)
+            key_s, A_s = fm.filter_keys_serial(P, tri, h, alpha, max_edge)
+            np.testing.assert_array_equal(key, key_s)
+            np.testing.assert_array_equal(A, A_s)
+            keep_twin, area_twin = _keep_twin(P, tri, h, alpha, max_edge)
+            np.testing.assert_array_equal(key >= 0, keep_twin, err_msg=f"{name} alpha={alpha}")
+            np.testing.assert_array_equal(key[key >= 0], tri[key >= 0].min(axis=1))
+            kept, area = fm.compact_by_key(tri, key, A, n, chunks)
+            kept_s, area_s = fm.compact_by_key_serial(tri, key, A, n, 1)
+            np.testing.assert_array_equal(kept, kept_s)
+            np.testing.assert_array_equal(area, area_s)
+            sel = np.flatnonzero(key >= 0)
+            src = sel[np.argsort(key[sel], kind="stable")]  # by smallest vertex, ties by Delaunay order
+            np.testing.assert_array_equal(kept, tri[src])
+            np.testing.assert_array_equal(area, area_twin[src])
+            ip, it = fm.node_triangles(kept, n, chunks)
+            ip_s, it_s = fm.node_triangles_serial(kept, n, 1)
+            np.testing.assert_array_equal(ip, ip_s)
+            np.testing.assert_array_equal(it, it_s)
+            for i in range(0, n, 37):
+                np.testing.assert_array_equal(it[ip[i]:ip[i + 1]], np.flatnonzero((kept == i).any(axis=1)))
+        if name == "notch":
+            assert (key < 0).sum() > 10  # the slivers across the notch are dropped
+
+
+def test_build_mesh_int32_indices_and_original_order():
+    name, P, tri = next(_clouds())
+    perm = np.random.default_rng(3).permutation(P.shape[0])
+    m = fm.build_mesh(P[perm])
+    assert m.triangles.dtype == np.int32 and m.node_tris.dtype == np.int32
+    orig = m.triangles_original()
+    assert orig.dtype == np.int64
+    np.testing.assert_array_equal(orig, m.order[m.triangles])
