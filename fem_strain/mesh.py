@@ -93,30 +93,27 @@ def _index_dtype(n_entries: int):
 
 @numba.njit(**INLINE_OPTS)
 def _push_distinct(best, i, d):
-    """Insert edge length d into node i's three smallest distinct lengths best[i] (ascending)."""
+    """Insert edge length d into node i's three smallest distinct lengths best[i] (ascending).
+
+    Branch-free (min/max selects): the comparisons are unpredictable, and the branchy
+    insertion took 3.5x longer at 1e6 particles."""
     b0 = best[i, 0]
     b1 = best[i, 1]
     b2 = best[i, 2]
-    # each edge is seen twice (two triangles); keep distinct values only
-    if d == b0 or d == b1 or d == b2:
-        return
-    if d < b0:
-        best[i, 2] = b1
-        best[i, 1] = b0
-        best[i, 0] = d
-    elif d < b1:
-        best[i, 2] = b1
-        best[i, 1] = d
-    elif d < b2:
-        best[i, 2] = d
+    # each edge is seen twice (two triangles): a length already present inserts nothing
+    # (bitwise |: a short-circuit "or" compiles to the branches this avoids)
+    d = np.inf if (d == b0) | (d == b1) | (d == b2) else d
+    best[i, 0] = min(b0, d)
+    best[i, 1] = min(b1, max(b0, d))
+    best[i, 2] = min(b2, max(b1, d))
 
 
 @numba.njit(**INLINE_OPTS)
 def _push_edge(X, best, i, j, lo, hi):
     """Edge i-j: its length into the spacing lists of those of i, j that lie in [lo, hi)."""
-    own_i = lo <= i < hi
-    own_j = lo <= j < hi
-    if own_i or own_j:
+    own_i = (lo <= i) & (i < hi)
+    own_j = (lo <= j) & (j < hi)
+    if own_i | own_j:
         dx = X[j, 0] - X[i, 0]
         dy = X[j, 1] - X[i, 1]
         d = np.sqrt(dx * dx + dy * dy)  # the same bits from either end
@@ -162,9 +159,9 @@ edge_spacing_chunks = numba.njit(**PARALLEL_OPTS)(_edge_spacing_chunks_body)
 edge_spacing_chunks_serial = numba.njit(**NUMBA_OPTS)(_edge_spacing_chunks_body)
 
 
-def _filter_keys_body(X, tri, h_node, alpha, max_edge):
+def _filter_body(X, tri, h_node, alpha, max_edge):
     m = tri.shape[0]
-    key = np.empty(m, dtype=tri.dtype)
+    keep = np.empty(m, dtype=np.bool_)
     A = np.empty(m)
     for t in numba.prange(m):
         a, b, c = tri[t, 0], tri[t, 1], tri[t, 2]
@@ -184,51 +181,72 @@ def _filter_keys_body(X, tri, h_node, alpha, max_edge):
         if area > 0.0:
             R = la * lb * lc / (4.0 * area)
             ok = R <= alpha * h and max(la, max(lb, lc)) <= max_edge * h
-        key[t] = min(a, min(b, c)) if ok else -1
-    return key, A
+        keep[t] = ok
+    return keep, A
 
 
-#: the filter test of every triangle in one pass: (key (M,) = smallest vertex of a kept triangle
-#: else -1, signed area (M,)); circumradius and longest edge never stored
-filter_keys = numba.njit(**PARALLEL_OPTS)(_filter_keys_body)
-filter_keys_serial = numba.njit(**NUMBA_OPTS)(_filter_keys_body)
+#: the filter test of every triangle in one pass: (keep (M,) bool, signed area (M,)); the
+#: circumradius and longest edge are never stored
+filter_triangles = numba.njit(**PARALLEL_OPTS)(_filter_body)
+filter_triangles_serial = numba.njit(**NUMBA_OPTS)(_filter_body)
 
 
-def _compact_by_key_body(tri, key, A, n_nodes, n_chunks):
-    """Kept triangles (key >= 0) ordered by key, ties by original index (a stable counting sort);
-    with their areas. Chunks own key ranges: every chunk count gives the same arrays."""
+def _sort_by_first_vertex_body(tri, n_nodes, n_chunks):
+    """Triangles ordered by their smallest vertex, ties by original index (a stable counting sort).
+
+    The vertices are in Z-order, so this puts neighbouring triangles next to each other in
+    memory; the Delaunay sweep leaves them in insertion order, which made every pass that
+    touches the vertices of consecutive triangles (the spacing, the filter, the CSR, the
+    recovery) wait on cache misses. Chunks own ranges of the smallest vertex: every chunk
+    count gives the same array."""
     counts = np.zeros(n_nodes + 1, dtype=np.int64)
     for c in numba.prange(n_chunks):
         lo = c * n_nodes // n_chunks
         hi = (c + 1) * n_nodes // n_chunks
-        for t in range(key.shape[0]):
-            k = key[t]
+        for t in range(tri.shape[0]):
+            k = min(tri[t, 0], min(tri[t, 1], tri[t, 2]))
             if lo <= k < hi:
                 counts[k + 1] += 1
     for i in range(n_nodes):
         counts[i + 1] += counts[i]
-    m = counts[n_nodes]
-    out = np.empty((m, 3), dtype=tri.dtype)
-    area = np.empty(m)
+    out = np.empty(tri.shape, dtype=tri.dtype)
     for c in numba.prange(n_chunks):
         lo = c * n_nodes // n_chunks
         hi = (c + 1) * n_nodes // n_chunks
-        # slots of keys in [lo, hi) are contiguous from counts[lo], in key then index order
+        # the slots of keys in [lo, hi) are contiguous from counts[lo], in key then index order
         nxt = counts[lo:hi].copy()
-        for t in range(key.shape[0]):
-            k = key[t]
+        for t in range(tri.shape[0]):
+            k = min(tri[t, 0], min(tri[t, 1], tri[t, 2]))
             if lo <= k < hi:
                 q = nxt[k - lo]
                 nxt[k - lo] = q + 1
                 out[q, 0] = tri[t, 0]
                 out[q, 1] = tri[t, 1]
                 out[q, 2] = tri[t, 2]
-                area[q] = A[t]
+    return out
+
+
+@numba.njit(**NUMBA_OPTS)
+def compact_triangles(tri, keep, A):
+    """(tri[keep], A[keep]) in one pass (numpy's boolean indexing of (M, 3) rows took 3x longer)."""
+    m = 0
+    for t in range(keep.shape[0]):
+        m += keep[t]
+    out = np.empty((m, 3), dtype=tri.dtype)
+    area = np.empty(m)
+    q = 0
+    for t in range(keep.shape[0]):
+        if keep[t]:
+            out[q, 0] = tri[t, 0]
+            out[q, 1] = tri[t, 1]
+            out[q, 2] = tri[t, 2]
+            area[q] = A[t]
+            q += 1
     return out, area
 
 
-compact_by_key = numba.njit(**PARALLEL_OPTS)(_compact_by_key_body)
-compact_by_key_serial = numba.njit(**NUMBA_OPTS)(_compact_by_key_body)
+sort_by_first_vertex = numba.njit(**PARALLEL_OPTS)(_sort_by_first_vertex_body)
+sort_by_first_vertex_serial = numba.njit(**NUMBA_OPTS)(_sort_by_first_vertex_body)
 
 
 def _node_triangles_chunks_body(tri, n_nodes, n_chunks):
@@ -364,13 +382,14 @@ def build_mesh(
     # int32 vertex and triangle indices while they fit: half the memory and bandwidth of int64
     tri = np.ascontiguousarray(tri, dtype=_index_dtype(max(3 * tri.shape[0], n + 1)))
     chunks = filter_chunks(n)
+    tri = sort_by_first_vertex(tri, n, chunks)  # first: every later pass then reads neighbouring vertices
     if radius is not None:
         h_node = 2.0 * np.asarray(radius, dtype=np.float64)[order]
     else:
         h_node = edge_spacing_chunks(P, tri, chunks)
-    key, A = filter_keys(P, tri, h_node, alpha, np.inf if max_edge is None else max_edge)
-    kept, area = compact_by_key(tri, key, A, n, chunks)
-    del key, A, tri
+    keep, A = filter_triangles(P, tri, h_node, alpha, np.inf if max_edge is None else max_edge)
+    kept, area = compact_triangles(tri, keep, A)  # the kept triangles stay in first-vertex order
+    del keep, A, tri
     indptr, node_tris = node_triangles(kept, n, chunks)
     has_element = np.diff(indptr) > 0
     timings["filter"] = time.perf_counter() - t0

@@ -60,22 +60,22 @@ def test_chunked_filter_kernels_match_serial_twins_and_references(chunks):
         np.testing.assert_allclose(h, _spacing_twin(P, tri), rtol=1e-14, err_msg=name)
         if name == "duplicates":
             assert np.isnan(h).sum() == 20  # the second copy of each duplicate is in no triangle
+        srt = fm.sort_by_first_vertex(tri, n, chunks)
+        np.testing.assert_array_equal(srt, fm.sort_by_first_vertex_serial(tri, n, 1))
+        # by smallest vertex, ties by Delaunay order
+        np.testing.assert_array_equal(srt, tri[np.argsort(tri.min(axis=1), kind="stable")])
+        np.testing.assert_array_equal(fm.edge_spacing_chunks(P, srt, chunks), h)  # any triangle order
         for alpha, max_edge in ((1.5, np.inf), (0.8, 1.2)):
-            key, A = fm.filter_keys(P, tri, h, alpha, max_edge)
-            key_s, A_s = fm.filter_keys_serial(P, tri, h, alpha, max_edge)
-            np.testing.assert_array_equal(key, key_s)
+            keep, A = fm.filter_triangles(P, srt, h, alpha, max_edge)
+            keep_s, A_s = fm.filter_triangles_serial(P, srt, h, alpha, max_edge)
+            np.testing.assert_array_equal(keep, keep_s)
             np.testing.assert_array_equal(A, A_s)
-            keep_twin, area_twin = _keep_twin(P, tri, h, alpha, max_edge)
-            np.testing.assert_array_equal(key >= 0, keep_twin, err_msg=f"{name} alpha={alpha}")
-            np.testing.assert_array_equal(key[key >= 0], tri[key >= 0].min(axis=1))
-            kept, area = fm.compact_by_key(tri, key, A, n, chunks)
-            kept_s, area_s = fm.compact_by_key_serial(tri, key, A, n, 1)
-            np.testing.assert_array_equal(kept, kept_s)
-            np.testing.assert_array_equal(area, area_s)
-            sel = np.flatnonzero(key >= 0)
-            src = sel[np.argsort(key[sel], kind="stable")]  # by smallest vertex, ties by Delaunay order
-            np.testing.assert_array_equal(kept, tri[src])
-            np.testing.assert_array_equal(area, area_twin[src])
+            keep_twin, area_twin = _keep_twin(P, srt, h, alpha, max_edge)
+            np.testing.assert_array_equal(keep, keep_twin, err_msg=f"{name} alpha={alpha}")
+            np.testing.assert_array_equal(A, area_twin)
+            kept, area = fm.compact_triangles(srt, keep, A)
+            np.testing.assert_array_equal(kept, srt[keep])
+            np.testing.assert_array_equal(area, A[keep])
             ip, it = fm.node_triangles(kept, n, chunks)
             ip_s, it_s = fm.node_triangles_serial(kept, n, 1)
             np.testing.assert_array_equal(ip, ip_s)
@@ -83,7 +83,7 @@ def test_chunked_filter_kernels_match_serial_twins_and_references(chunks):
             for i in range(0, n, 37):
                 np.testing.assert_array_equal(it[ip[i]:ip[i + 1]], np.flatnonzero((kept == i).any(axis=1)))
         if name == "notch":
-            assert (key < 0).sum() > 10  # the slivers across the notch are dropped
+            assert (~keep).sum() > 10  # the slivers across the notch are dropped
 
 
 def test_build_mesh_int32_indices_and_original_order():
