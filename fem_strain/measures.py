@@ -85,6 +85,25 @@ def _E_kernel(H):
 
 
 @numba.njit(**PARALLEL_OPTS)
+def _E_component_kernel(H, i, j):
+    """E[:, i, j] straight from H (the same expressions as _E_kernel, so the same bits), without
+    the (M, 2, 2) E a scalar request does not need."""
+    out = np.empty(H.shape[0])
+    for n in numba.prange(H.shape[0]):
+        h11 = H[n, 0, 0]
+        h12 = H[n, 0, 1]
+        h21 = H[n, 1, 0]
+        h22 = H[n, 1, 1]
+        if i == 0 and j == 0:
+            out[n] = h11 + 0.5 * (h11 * h11 + h21 * h21)
+        elif i == 1 and j == 1:
+            out[n] = h22 + 0.5 * (h12 * h12 + h22 * h22)
+        else:
+            out[n] = 0.5 * (h12 + h21 + h11 * h12 + h21 * h22)
+    return out
+
+
+@numba.njit(**PARALLEL_OPTS)
 def _J_kernel(H):
     J = np.empty(H.shape[0])
     for n in numba.prange(H.shape[0]):
@@ -205,13 +224,23 @@ def _component(tensor, i, j):
     return lambda v: np.ascontiguousarray(v[tensor][:, i, j])
 
 
+def _E_component(i, j):
+    """A component of E: copied from E when it is being computed anyway, else straight from H."""
+    def f(v):
+        if "E" in v:
+            return np.ascontiguousarray(v["E"][:, i, j])
+        return _E_component_kernel(np.ascontiguousarray(v["H"]), i, j)
+
+    return f
+
+
 _defs = [
     Field("H", "tensor", "displacement gradient du_i/dX_j", (), lambda v: v["H"]),
     Field("F", "tensor", "deformation gradient F = I + H", ("H",), _F),
     Field("E", "tensor", "Green-Lagrange strain (F^T F - I)/2", ("H",), _E),
-    Field("E11", "scalar", "Green-Lagrange E11 (horizontal normal)", ("E",), _component("E", 0, 0)),
-    Field("E22", "scalar", "Green-Lagrange E22 (vertical normal)", ("E",), _component("E", 1, 1)),
-    Field("E12", "scalar", "Green-Lagrange E12 = E21 (shear)", ("E",), _component("E", 0, 1)),
+    Field("E11", "scalar", "Green-Lagrange E11 (horizontal normal)", ("H",), _E_component(0, 0)),
+    Field("E22", "scalar", "Green-Lagrange E22 (vertical normal)", ("H",), _E_component(1, 1)),
+    Field("E12", "scalar", "Green-Lagrange E12 = E21 (shear)", ("H",), _E_component(0, 1)),
     Field("J", "scalar", "area ratio det F = v/V (<= 0: inverted)", ("H",), _J),
     Field("E_dev", "tensor", "deviatoric Green-Lagrange strain E - tr(E)/2 I", ("E",), _E_dev),
     Field("distortion", "scalar", "second invariant of the deviator II_E' = -E'_ij E'_ij / 2 (<= 0)", ("E",), _distortion),

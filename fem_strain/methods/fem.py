@@ -25,6 +25,7 @@ from ..recovery import RECOVERIES, RECOVERY_DESCRIPTIONS, recover
 from . import MethodOutput, Option, positive
 from ..polyfit import gauge_length
 from ..numba_config import PARALLEL_OPTS
+from ..spatial import take_rows
 
 NAME = "fem"
 DESCRIPTION = "P1 finite elements (scikit-fem) on the filtered Delaunay mesh of the reference particles, with gradient recovery"
@@ -122,7 +123,7 @@ def compute(X, x, *, radius=None, fields=(), recovery=RECOVERIES[0], smoothness_
         timings.update(mesh.timings)
 
     t0 = time.perf_counter()
-    xs = np.ascontiguousarray(x[mesh.order])
+    xs = take_rows(x, mesh.order)
     if gradient == "kernel":
         He, Je = p1_gradients(mesh.points, xs, mesh.triangles)
     else:
@@ -130,14 +131,14 @@ def compute(X, x, *, radius=None, fields=(), recovery=RECOVERIES[0], smoothness_
     timings["gradient"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    Hs, info = recover(recovery, mesh, xs - mesh.points, He, smoothing_length=gauge, threshold=smoothness_threshold)
+    # H comes back in the caller's order: the recovery kernels scatter through mesh.order themselves
+    H, info = recover(recovery, mesh, xs - mesh.points, He, smoothing_length=gauge, threshold=smoothness_threshold,
+                      order=mesh.order)
     timings["recovery"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     inverted_e = Je <= 0.0
     n = X.shape[0]
-    H = np.empty((n, 2, 2))
-    H[mesh.order] = Hs
     no_element = np.empty(n, dtype=bool)
     no_element[mesh.order] = ~mesh.has_element
     inverted = np.zeros(n, dtype=bool)
