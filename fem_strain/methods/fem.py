@@ -138,8 +138,11 @@ def compute(X, x, *, radius=None, fields=(), recovery=RECOVERIES[0], smoothness_
 
     t0 = time.perf_counter()
     # H comes back in the caller's order: the recovery kernels scatter through mesh.order themselves
-    H, info = recover(recovery, mesh, xs - mesh.points, He, smoothing_length=gauge, threshold=smoothness_threshold,
+    U = xs - mesh.points
+    del xs  # one (N, 2) array alive through the recovery, not two
+    H, info = recover(recovery, mesh, U, He, smoothing_length=gauge, threshold=smoothness_threshold,
                       order=mesh.order)
+    del U
     timings["recovery"] = time.perf_counter() - t0
     on_stage("recovery")
 
