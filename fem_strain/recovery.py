@@ -83,7 +83,7 @@ from .polyfit import (N_TERMS, accumulate, clear, coefficients, cubic_moments, f
                       weighted_cubic_moments)
 from .numba_config import INLINE_OPTS, NUMBA_OPTS, PARALLEL_OPTS
 
-__all__ = ["RECOVERIES", "recover", "area_average", "l2_projection", "patch_recovery", "adaptive_recovery", "gauge_recovery"]
+__all__ = ["RECOVERIES", "recover", "scatter_rows", "area_average", "l2_projection", "patch_recovery", "adaptive_recovery", "gauge_recovery"]
 
 #: the recoveries of ``fem``'s ``recovery=`` option: name -> description (the first is the default)
 RECOVERY_DESCRIPTIONS = {
@@ -99,7 +99,7 @@ _MAX_PATCH = 96
 
 
 @numba.njit(**PARALLEL_OPTS)
-def _area_average(He, area, indptr, node_tris, dest):
+def _area_average(He, area, indptr, node_tris):
     n = indptr.shape[0] - 1
     out = np.full((n, 2, 2), np.nan)
     for i in numba.prange(n):
@@ -117,23 +117,32 @@ def _area_average(He, area, indptr, node_tris, dest):
             s10 += a * He[t, 1, 0]
             s11 += a * He[t, 1, 1]
         if w > 0.0:
-            out[dest[i], 0, 0] = s00 / w
-            out[dest[i], 0, 1] = s01 / w
-            out[dest[i], 1, 0] = s10 / w
-            out[dest[i], 1, 1] = s11 / w
+            out[i, 0, 0] = s00 / w
+            out[i, 0, 1] = s01 / w
+            out[i, 1, 0] = s10 / w
+            out[i, 1, 1] = s11 / w
     return out
 
 
-def _destination(mesh, order):
-    """Row of each sorted node in the output: ``order`` (the mesh's sorted -> original permutation,
-    so the kernels scatter straight into the caller's order: no separate unsort pass), or the identity."""
-    return np.arange(mesh.n_points) if order is None else np.ascontiguousarray(order)
+@numba.njit(**PARALLEL_OPTS)
+def scatter_rows(Hs, order):
+    """out[order[k]] = Hs[k] for (N, 2, 2) Hs: the sorted nodes back to the caller's order, in parallel.
+
+    A separate pass on purpose: writing through ``order`` inside the recovery kernels
+    (random rows from both threads) made the adaptive recovery 0.65 s slower at 1e6."""
+    out = np.empty_like(Hs)
+    for k in numba.prange(Hs.shape[0]):
+        o = order[k]
+        out[o, 0, 0] = Hs[k, 0, 0]
+        out[o, 0, 1] = Hs[k, 0, 1]
+        out[o, 1, 0] = Hs[k, 1, 0]
+        out[o, 1, 1] = Hs[k, 1, 1]
+    return out
 
 
-def area_average(mesh, He, *, order=None):
-    """(N, 2, 2) area-weighted node average of element gradients He (M, 2, 2); row ``order[k]`` holds
-    sorted node k when ``order`` is given (see :func:`recover`), else row k."""
-    return _area_average(He, mesh.area, mesh.node_indptr, mesh.node_tris, _destination(mesh, order))
+def area_average(mesh, He):
+    """(N, 2, 2) area-weighted node average of element gradients He (M, 2, 2)."""
+    return _area_average(He, mesh.area, mesh.node_indptr, mesh.node_tris)
 
 
 def l2_projection(mesh, He, *, rtol: float = 1e-10):
@@ -209,40 +218,57 @@ def _cholesky_solve(G, r, k, L, y):
     return True
 
 
-@numba.njit(**INLINE_OPTS)
-def _fan_next_prev(tri, t, i):
-    """The vertices after and before node i in CCW triangle t."""
-    a = tri[t, 0]
-    b = tri[t, 1]
-    c = tri[t, 2]
-    if a == i:
-        return b, c
-    if b == i:
-        return c, a
-    return a, b
+@numba.njit(**PARALLEL_OPTS)
+def _fans(tri, indptr, node_tris):
+    """For each (node, incident triangle) of the CSR: the next and previous vertex (CCW)."""
+    n = indptr.shape[0] - 1
+    nxt = np.empty(node_tris.shape[0], dtype=tri.dtype)  # int32 with int32 meshes
+    prv = np.empty(node_tris.shape[0], dtype=tri.dtype)
+    for i in numba.prange(n):
+        for p in range(indptr[i], indptr[i + 1]):
+            t = node_tris[p]
+            a = tri[t, 0]
+            b = tri[t, 1]
+            c = tri[t, 2]
+            if a == i:
+                nxt[p] = b
+                prv[p] = c
+            elif b == i:
+                nxt[p] = c
+                prv[p] = a
+            else:
+                nxt[p] = a
+                prv[p] = b
+    return nxt, prv
 
 
-@numba.njit(**INLINE_OPTS)
-def _is_extra_prev(tri, node_tris, lo, hi, i, v):
-    """True if v (the previous vertex of one of node i's triangles) is no triangle's next vertex:
-    a neighbour across the boundary of i's fan."""
+@numba.njit(**NUMBA_OPTS)
+def _extra_prev(p, lo, hi, nxt, prv):
+    """True if prv[p] is not among nxt[lo:hi] (a boundary neighbour)."""
+    v = prv[p]
     for q in range(lo, hi):
-        nq, _ = _fan_next_prev(tri, node_tris[q], i)
-        if nq == v:
+        if nxt[q] == v:
             return False
     return True
 
 
 def _node_neighbours_body(tri, indptr, node_tris):
+    """CSR of the distinct mesh neighbours of each node: (nb_ptr (N+1,), nb_idx).
+
+    In a planar triangulation with consistently oriented (CCW) triangles each
+    directed edge i -> j belongs to at most one triangle, so the "next"
+    vertices of i's triangles are already distinct; a "previous" vertex adds a
+    neighbour only on the boundary of the fan. No allocation, no set.
+    """
     n = indptr.shape[0] - 1
+    nxt, prv = _fans(tri, indptr, node_tris)
     counts = np.zeros(n + 1, dtype=np.int64)
     for i in numba.prange(n):
         lo = indptr[i]
         hi = indptr[i + 1]
         c = hi - lo
         for p in range(lo, hi):
-            _, v = _fan_next_prev(tri, node_tris[p], i)
-            if _is_extra_prev(tri, node_tris, lo, hi, i, v):
+            if _extra_prev(p, lo, hi, nxt, prv):
                 c += 1
         counts[i + 1] = c
     ptr = np.cumsum(counts)
@@ -252,22 +278,15 @@ def _node_neighbours_body(tri, indptr, node_tris):
         hi = indptr[i + 1]
         c = ptr[i]
         for p in range(lo, hi):
-            v, _ = _fan_next_prev(tri, node_tris[p], i)
-            idx[c] = v
+            idx[c] = nxt[p]
             c += 1
         for p in range(lo, hi):
-            _, v = _fan_next_prev(tri, node_tris[p], i)
-            if _is_extra_prev(tri, node_tris, lo, hi, i, v):
-                idx[c] = v
+            if _extra_prev(p, lo, hi, nxt, prv):
+                idx[c] = prv[p]
                 c += 1
     return ptr, idx
 
 
-#: CSR of the distinct mesh neighbours of each node: (nb_ptr (N+1,) int64, nb_idx of the triangles'
-#: dtype). In a planar triangulation with consistently oriented (CCW) triangles each directed edge
-#: i -> j belongs to at most one triangle, so the "next" vertices of i's triangles are already
-#: distinct; a "previous" vertex adds a neighbour only on the boundary of the fan. No allocation
-#: per node, no set, no (3M,) next/previous temporaries: each node owns its rows.
 node_neighbours = numba.njit(**PARALLEL_OPTS)(_node_neighbours_body)
 node_neighbours_serial = numba.njit(**NUMBA_OPTS)(_node_neighbours_body)
 
@@ -301,8 +320,8 @@ def _grow_patch(i, nb_ptr, nb_idx, min_rings, max_rings, min_patch, stamp, patch
 
 
 @numba.njit(**INLINE_OPTS)
-def _node_average(i, o, indptr, node_tris, He, area, out):
-    """Area average of the element gradients around node i, written to out[o]."""
+def _node_average(i, indptr, node_tris, He, area, out):
+    """Area average of the element gradients around node i, written to out[i]."""
     w = 0.0
     h00 = h01 = h10 = h11 = 0.0
     for p in range(indptr[i], indptr[i + 1]):
@@ -313,10 +332,10 @@ def _node_average(i, o, indptr, node_tris, He, area, out):
         h01 += a * He[t, 0, 1]
         h10 += a * He[t, 1, 0]
         h11 += a * He[t, 1, 1]
-    out[o, 0, 0] = h00 / w
-    out[o, 0, 1] = h01 / w
-    out[o, 1, 0] = h10 / w
-    out[o, 1, 1] = h11 / w
+    out[i, 0, 0] = h00 / w
+    out[i, 0, 1] = h01 / w
+    out[i, 1, 0] = h10 / w
+    out[i, 1, 1] = h11 / w
 
 
 @numba.njit(**NUMBA_OPTS)
@@ -434,12 +453,12 @@ def _fit_node(i, X, U, nb_ptr, nb_idx, min_patch, stamp, patch, G, r, r6, L, y):
 
 
 @numba.njit(**PARALLEL_OPTS)
-def _ppr(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, min_patch, n_chunks, dest):
+def _ppr(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, min_patch, n_chunks):
     n = X.shape[0]
     out = np.full((n, 2, 2), np.nan)
     level = np.zeros(n, dtype=np.int8)
     # one contiguous chunk per thread, each with its own work arrays and stamp array
-    stamps = np.full((n_chunks, n), -1, dtype=nb_idx.dtype)  # int32 with int32 meshes
+    stamps = np.full((n_chunks, n), -1, dtype=np.int64)
     for c in numba.prange(n_chunks):
         stamp = stamps[c]
         patch = np.empty(_MAX_PATCH, dtype=np.int64)
@@ -471,10 +490,10 @@ def _ppr(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, min_patch, n_chunks,
                 h01 /= w
                 h10 /= w
                 h11 /= w
-            out[dest[i], 0, 0] = h00
-            out[dest[i], 0, 1] = h01
-            out[dest[i], 1, 0] = h10
-            out[dest[i], 1, 1] = h11
+            out[i, 0, 0] = h00
+            out[i, 0, 1] = h01
+            out[i, 1, 0] = h10
+            out[i, 1, 1] = h11
     return out, level
 
 
@@ -487,7 +506,7 @@ def mesh_neighbours(mesh):
     return nb
 
 
-def patch_recovery(mesh, U, He, *, min_patch: int = 9, order=None):
+def patch_recovery(mesh, U, He, *, min_patch: int = 9):
     """(N, 2, 2) PPR gradient at the nodes from sorted displacements U (N, 2).
 
     The patch is the node and its mesh neighbours, grown by the neighbours'
@@ -497,8 +516,7 @@ def patch_recovery(mesh, U, He, *, min_patch: int = 9, order=None):
     """
     nb_ptr, nb_idx = mesh_neighbours(mesh)
     n_chunks = max(1, min(numba.get_num_threads(), mesh.n_points))
-    return _ppr(mesh.points, U, nb_ptr, nb_idx, mesh.node_indptr, mesh.node_tris, He, mesh.area, min_patch, n_chunks,
-                _destination(mesh, order))
+    return _ppr(mesh.points, U, nb_ptr, nb_idx, mesh.node_indptr, mesh.node_tris, He, mesh.area, min_patch, n_chunks)
 
 
 #: adaptive recovery: patch of at least 2 rings, grown to 3 while it has fewer than this many nodes
@@ -516,12 +534,12 @@ _FIT_TOL = 1e-10
 
 
 @numba.njit(**PARALLEL_OPTS)
-def _adaptive(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, min_patch, threshold, n_chunks, dest):
+def _adaptive(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, min_patch, threshold, n_chunks):
     n = X.shape[0]
     out = np.full((n, 2, 2), np.nan)
     level = np.zeros(n, dtype=np.int8)
     indicator = np.full(n, np.nan)
-    stamps = np.full((n_chunks, n), -1, dtype=nb_idx.dtype)  # int32 with int32 meshes
+    stamps = np.full((n_chunks, n), -1, dtype=np.int64)
     for c in numba.prange(n_chunks):
         stamp = stamps[c]
         patch = np.empty(_MAX_ADAPTIVE_PATCH, dtype=np.int64)
@@ -556,7 +574,7 @@ def _adaptive(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, min_patch, thre
                 ok = factor_nested(G, r, su, k, L, y, res, _FIT_TOL)
             deg = 3 if ok >= 10 else (2 if ok >= 6 else (1 if ok >= 3 else 0))
             if deg == 0:
-                _node_average(i, dest[i], indptr, node_tris, He, area, out)
+                _node_average(i, indptr, node_tris, He, area, out)
                 level[i] = 3
                 continue
             # smoothness indicator: RMS residual of the highest fit relative to the linear fit's;
@@ -567,20 +585,19 @@ def _adaptive(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, min_patch, thre
                 rho = np.sqrt(res[deg] / res[1])
             indicator[i] = rho
             if rho > threshold:
-                _node_average(i, dest[i], indptr, node_tris, He, area, out)
+                _node_average(i, indptr, node_tris, He, area, out)
                 level[i] = 4
                 continue
             coefficients(L, y, N_TERMS[deg], coef)
-            out[dest[i], 0, 0] = coef[1, 0] * inv_h
-            out[dest[i], 0, 1] = coef[2, 0] * inv_h
-            out[dest[i], 1, 0] = coef[1, 1] * inv_h
-            out[dest[i], 1, 1] = coef[2, 1] * inv_h
+            out[i, 0, 0] = coef[1, 0] * inv_h
+            out[i, 0, 1] = coef[2, 0] * inv_h
+            out[i, 1, 0] = coef[1, 1] * inv_h
+            out[i, 1, 1] = coef[2, 1] * inv_h
             level[i] = 3 - deg
     return out, level, indicator
 
 
-def adaptive_recovery(mesh, U, He, *, threshold: float = ADAPTIVE_THRESHOLD, min_patch: int = ADAPTIVE_MIN_PATCH,
-                      order=None):
+def adaptive_recovery(mesh, U, He, *, threshold: float = ADAPTIVE_THRESHOLD, min_patch: int = ADAPTIVE_MIN_PATCH):
     """(N, 2, 2) adaptive recovery at the nodes from sorted displacements U (N, 2); see the module docstring.
 
     Returns (H, level, indicator): level (N,) int8 0 cubic, 1 quadratic,
@@ -591,16 +608,16 @@ def adaptive_recovery(mesh, U, He, *, threshold: float = ADAPTIVE_THRESHOLD, min
     nb_ptr, nb_idx = mesh_neighbours(mesh)
     n_chunks = max(1, min(numba.get_num_threads(), mesh.n_points))
     return _adaptive(mesh.points, U, nb_ptr, nb_idx, mesh.node_indptr, mesh.node_tris, He, mesh.area,
-                     min_patch, float(threshold), n_chunks, _destination(mesh, order))
+                     min_patch, float(threshold), n_chunks)
 
 
 @numba.njit(**PARALLEL_OPTS)
-def _gauge(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, length, degree, n_chunks, dest):
+def _gauge(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, length, degree, n_chunks):
     n = X.shape[0]
     out = np.full((n, 2, 2), np.nan)
     level = np.zeros(n, dtype=np.int8)
     count = np.zeros(n, dtype=np.int64)
-    stamps = np.full((n_chunks, n), -1, dtype=nb_idx.dtype)  # int32 with int32 meshes
+    stamps = np.full((n_chunks, n), -1, dtype=np.int64)
     queues = np.empty((n_chunks, n), dtype=np.int64)
     r2max = length * length
     inv_l = 1.0 / length
@@ -659,19 +676,19 @@ def _gauge(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, length, degree, n_
             while d >= 1 and ok < N_TERMS[d]:
                 d -= 1
             if d == 0:
-                _node_average(i, dest[i], indptr, node_tris, He, area, out)
+                _node_average(i, indptr, node_tris, He, area, out)
                 level[i] = 3
                 continue
             coefficients(L, y, N_TERMS[d], coef)
-            out[dest[i], 0, 0] = coef[1, 0] * inv_l
-            out[dest[i], 0, 1] = coef[2, 0] * inv_l
-            out[dest[i], 1, 0] = coef[1, 1] * inv_l
-            out[dest[i], 1, 1] = coef[2, 1] * inv_l
+            out[i, 0, 0] = coef[1, 0] * inv_l
+            out[i, 0, 1] = coef[2, 0] * inv_l
+            out[i, 1, 0] = coef[1, 1] * inv_l
+            out[i, 1, 1] = coef[2, 1] * inv_l
             level[i] = 3 - d
     return out, level, count
 
 
-def gauge_recovery(mesh, U, He, length: float, degree: int = GAUGE_DEGREE, *, order=None):
+def gauge_recovery(mesh, U, He, length: float, degree: int = GAUGE_DEGREE):
     """(N, 2, 2) gradient over the gauge ``length`` (m): Wendland-weighted quadratic LS fit over mesh-connected particles.
 
     Returns (H, level, count): level 1 quadratic, 2 linear, 3 area average
@@ -680,57 +697,45 @@ def gauge_recovery(mesh, U, He, length: float, degree: int = GAUGE_DEGREE, *, or
     nb_ptr, nb_idx = mesh_neighbours(mesh)
     n_chunks = max(1, min(numba.get_num_threads(), mesh.n_points))
     return _gauge(mesh.points, U, nb_ptr, nb_idx, mesh.node_indptr, mesh.node_tris, He, mesh.area,
-                  float(length), int(degree), n_chunks, _destination(mesh, order))
+                  float(length), int(degree), n_chunks)
 
 
 def _level_counts(level, names):
     return {name: int((level == k).sum()) for k, name in names.items()}
 
 
-def recover(name: str, mesh, U, He, *, smoothing_length=None, threshold=ADAPTIVE_THRESHOLD, gauge_degree=GAUGE_DEGREE,
-            order=None):
-    """Dispatch; returns (H_nodes (N, 2, 2), info dict). ``smoothing_length`` (m) replaces the recovery by the gauge fit.
-
-    ``order`` (N,): the mesh's sorted -> original permutation; H then comes back in the original
-    order (row ``order[k]`` = sorted node k), written by the kernels themselves, so no separate
-    unsort pass and no sorted (N, 2, 2) temporary. Without it, H is in the mesh's sorted order.
-    """
+def recover(name: str, mesh, U, He, *, smoothing_length=None, threshold=ADAPTIVE_THRESHOLD, gauge_degree=GAUGE_DEGREE):
+    """Dispatch; returns (H_nodes (N, 2, 2) in the mesh's sorted order, info dict). ``smoothing_length`` (m)
+    replaces the recovery by the gauge fit. :func:`scatter_rows` puts H back in the caller's order."""
     if smoothing_length is not None:
-        H, level, count = gauge_recovery(mesh, U, He, smoothing_length, gauge_degree, order=order)
+        H, level, count = gauge_recovery(mesh, U, He, smoothing_length, gauge_degree)
         used = count[mesh.has_element]
-        return H, {"recovery": "gauge", "smoothing_length": float(smoothing_length),
-                   "gauge_fits": _level_counts(level, {0: "cubic", 1: "quadratic", 2: "linear", 3: "average"}),
-                   "gauge_particles_median": float(np.median(used)) if used.size else 0.0}
-    if name not in _RECOVERY_FUNCTIONS:
+        info = {"recovery": "gauge", "smoothing_length": float(smoothing_length),
+                "gauge_fits": _level_counts(level, {0: "cubic", 1: "quadratic", 2: "linear", 3: "average"}),
+                "gauge_particles_median": float(np.median(used)) if used.size else 0.0}
+    elif name not in _RECOVERY_FUNCTIONS:
         raise ValueError(f"unknown recovery {name!r}; valid: {', '.join(RECOVERIES)}")
-    return _RECOVERY_FUNCTIONS[name](mesh, U, He, threshold, order)
+    else:
+        H, info = _RECOVERY_FUNCTIONS[name](mesh, U, He, threshold)
+    return H, info
 
 
-def _recover_adaptive(mesh, U, He, threshold, order):
-    H, level, _ = adaptive_recovery(mesh, U, He, threshold=threshold, order=order)
+def _recover_adaptive(mesh, U, He, threshold):
+    H, level, _ = adaptive_recovery(mesh, U, He, threshold=threshold)
     return H, {"recovery_levels": _level_counts(level, {0: "cubic", 1: "quadratic", 2: "linear", 3: "average",
                                                         4: "average_indicator"})}
 
 
-def _recover_ppr(mesh, U, He, threshold, order):
-    H, fb = patch_recovery(mesh, U, He, order=order)
+def _recover_ppr(mesh, U, He, threshold):
+    H, fb = patch_recovery(mesh, U, He)
     return H, {"recovery_fallbacks": {"linear": int((fb == 1).sum()), "average": int((fb == 2).sum())}}
 
 
-def _recover_l2(mesh, U, He, threshold, order):
-    Hs = l2_projection(mesh, He)
-    if order is None:
-        return Hs, {}
-    H = np.empty_like(Hs)
-    H[order] = Hs
-    return H, {}
-
-
-#: name -> f(mesh, U, He, threshold, order) -> (H_nodes, info); the names are RECOVERIES
+#: name -> f(mesh, U, He, threshold) -> (H_nodes, info); the names are RECOVERIES
 _RECOVERY_FUNCTIONS = {
     "adaptive": _recover_adaptive,
     "ppr": _recover_ppr,
-    "average": lambda mesh, U, He, threshold, order: (area_average(mesh, He, order=order), {}),
-    "l2": _recover_l2,
+    "average": lambda mesh, U, He, threshold: (area_average(mesh, He), {}),
+    "l2": lambda mesh, U, He, threshold: (l2_projection(mesh, He), {}),
 }
 assert tuple(_RECOVERY_FUNCTIONS) == RECOVERIES

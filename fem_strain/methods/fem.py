@@ -21,7 +21,7 @@ import numba
 import numpy as np
 
 from ..mesh import cached_mesh
-from ..recovery import RECOVERIES, RECOVERY_DESCRIPTIONS, recover
+from ..recovery import RECOVERIES, RECOVERY_DESCRIPTIONS, recover, scatter_rows
 from . import MethodOutput, Option, no_stage, positive
 from ..polyfit import gauge_length
 from ..numba_config import PARALLEL_OPTS
@@ -137,16 +137,16 @@ def compute(X, x, *, radius=None, fields=(), recovery=RECOVERIES[0], smoothness_
     on_stage("gradient")
 
     t0 = time.perf_counter()
-    # H comes back in the caller's order: the recovery kernels scatter through mesh.order themselves
     U = xs - mesh.points
     del xs  # one (N, 2) array alive through the recovery, not two
-    H, info = recover(recovery, mesh, U, He, smoothing_length=gauge, threshold=smoothness_threshold,
-                      order=mesh.order)
+    Hs, info = recover(recovery, mesh, U, He, smoothing_length=gauge, threshold=smoothness_threshold)
     del U
     timings["recovery"] = time.perf_counter() - t0
     on_stage("recovery")
 
     t0 = time.perf_counter()
+    H = scatter_rows(Hs, mesh.order)  # the sorted nodes back to the caller's order
+    del Hs
     inverted_e = Je <= 0.0
     n = X.shape[0]
     no_element = np.empty(n, dtype=bool)

@@ -1,10 +1,9 @@
 """Parallel recovery kernels against their serial twins and naive references.
 
 The recoveries split the nodes into contiguous chunks, one per thread, each with its own work
-arrays: the result must not depend on the chunk count. With ``order`` they scatter straight into
-the caller's particle order: the same numbers as recovering in the sorted order and permuting.
+arrays: the result must not depend on the chunk count. ``scatter_rows`` puts the sorted nodes back
+in the caller's order.
 """
-import numba
 import numpy as np
 import pytest
 
@@ -49,22 +48,20 @@ def test_node_neighbours_match_serial_twin_and_sets(scene):
 def test_recoveries_independent_of_chunks_and_scatter(scene, name):
     mesh, U, He = scene
     nb_ptr, nb_idx = rc.mesh_neighbours(mesh)
-    ident = np.arange(mesh.n_points)
     args = (mesh.points, U, nb_ptr, nb_idx, mesh.node_indptr, mesh.node_tris, He, mesh.area)
     if name == "adaptive":
-        runs = [rc._adaptive(*args, 16, 0.15, c, ident) for c in (1, 2, 5)]
+        runs = [rc._adaptive(*args, 16, 0.15, c) for c in (1, 2, 5)]
     elif name == "ppr":
-        runs = [rc._ppr(*args, 9, c, ident) for c in (1, 2, 5)]
+        runs = [rc._ppr(*args, 9, c) for c in (1, 2, 5)]
     else:
-        runs = [(rc._area_average(He, mesh.area, mesh.node_indptr, mesh.node_tris, ident),)]
+        runs = [(rc._area_average(He, mesh.area, mesh.node_indptr, mesh.node_tris),)]
     for other in runs[1:]:
         for a, b in zip(runs[0], other):
             np.testing.assert_array_equal(a, b)
     H_sorted, _ = rc.recover(name, mesh, U, He)
     np.testing.assert_array_equal(H_sorted, runs[0][0])
-    H, _ = rc.recover(name, mesh, U, He, order=mesh.order)
+    assert np.isfinite(H_sorted).all()
+    H = rc.scatter_rows(H_sorted, mesh.order)
     want = np.empty_like(H_sorted)
     want[mesh.order] = H_sorted
     np.testing.assert_array_equal(H, want)
-    assert np.isfinite(H).all()
-    assert numba.get_num_threads() >= 1
