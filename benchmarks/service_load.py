@@ -7,7 +7,11 @@ deformation, LAMMPS text dumps by default):
 1. **overhead**: median latency of sequential requests against the library doing
    the same work in this process on the same bytes (read both files,
    ``compute_strain``, write the same output with the library's writer), and
-   against ``compute_strain`` alone;
+   against ``compute_strain`` alone. The requests are sent with the standard
+   library's ``http.client`` (like curl, it reads a body with a few large reads;
+   ``--client httpx`` uses httpx, whose pure-Python HTTP/1.1 reader alone takes
+   ~40 ms more for a 17 MB response on this machine: a cost of that client, not
+   of the service);
 2. **load**: N requests from a bounded async httpx client at concurrency
    ``MAX_JOBS``: requests/s, p50/p99 latency;
 3. **overload**: the same at 4x the job limit without retrying: the excess must be
@@ -22,13 +26,16 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import http.client
 import io
 import json
 import statistics
 import sys
 import tempfile
 import time
+import uuid
 from pathlib import Path
+from urllib.parse import urlsplit
 
 import httpx
 import numpy as np
@@ -55,12 +62,22 @@ def make_inputs(n: int, fmt: str, folder: Path):
     return len(L.positions), paths[0].read_bytes(), paths[1].read_bytes()
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` so far (all its threads)."""
+    import os
+
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def library_times(ref: bytes, cur: bytes, fmt: str, fields: str, output: str, repeats: int):
-    """Median seconds of (read + compute + write output) and of compute_strain alone, in-process."""
+    """Median seconds of (read + compute + write output) and of compute_strain alone, in-process;
+    ``library_times.cpu``: CPU seconds of the last repeat (this process, all threads)."""
     from service.encode import result_json
 
     total, compute = [], []
     for _ in range(repeats):
+        c0 = time.process_time()
         t0 = time.perf_counter()
         a = fem_strain.read_snapshot(io.BytesIO(ref), format=fmt)
         b = fem_strain.read_snapshot(io.BytesIO(cur), format=fmt)
@@ -72,6 +89,7 @@ def library_times(ref: bytes, cur: bytes, fmt: str, fields: str, output: str, re
         else:
             res.to_bytes(output)
         t3 = time.perf_counter()
+        library_times.cpu = time.process_time() - c0
         total.append(t3 - t0)
         compute.append(t2 - t1)
     return statistics.median(total), statistics.median(compute)
@@ -112,6 +130,28 @@ async def fire(url, ref, cur, fmt, fields, output, n_requests, concurrency):
     return wall, lat, statuses
 
 
+def post_stdlib(url, ref, cur, fmt, fields, output, conn=None):
+    """One POST with http.client (a persistent connection ``conn`` when given); like ``fire(..., 1, 1)``."""
+    suffix = SUFFIX[fmt]
+    b = uuid.uuid4().hex
+    parts = [f'--{b}\r\nContent-Disposition: form-data; name="{k}"\r\n\r\n{v}\r\n'.encode()
+             for k, v in (("fields", fields), ("output", output))]
+    for name, data in (("reference", ref), ("current", cur)):
+        parts += [f'--{b}\r\nContent-Disposition: form-data; name="{name}"; filename="{name}{suffix}"\r\n'
+                  f"Content-Type: application/octet-stream\r\n\r\n".encode(), data, b"\r\n"]
+    parts.append(f"--{b}--\r\n".encode())
+    body = b"".join(parts)  # the upload ready in memory, as the library's input bytes are
+    t0 = time.perf_counter()
+    conn.request("POST", "/v1/strain", body=body, headers={"Content-Type": f"multipart/form-data; boundary={b}"})
+    r = conn.getresponse()
+    r.read()
+    dt = time.perf_counter() - t0
+    assert r.status == 200, (r.status, r.read()[:300])
+    fire.server_s = [float(r.getheader("x-elapsed-seconds"))]
+    fire.stages = [parse_server_timing(r.getheader("server-timing", ""))]
+    return dt
+
+
 def parse_server_timing(header: str) -> dict:
     """``read-reference;dur=12.3, compute;dur=45.6`` -> {"read-reference": 0.0123, "compute": 0.0456}."""
     out = {}
@@ -149,12 +189,16 @@ def main(argv=None) -> int:
     p.add_argument("--requests", type=int, default=0, help="requests per load phase (default by size)")
     p.add_argument("--repeats", type=int, default=7)
     p.add_argument("--quick", action="store_true", help="1e4 only, fewer repeats")
+    p.add_argument("--overhead-only", action="store_true", help="skip the load and overload phases")
+    p.add_argument("--client", default="http.client", choices=("http.client", "httpx"),
+                   help="HTTP client of the overhead measurement (load phases always use httpx)")
     p.add_argument("--json", dest="json_path")
     args = p.parse_args(argv)
     sizes = [10_000] if args.quick else [int(float(s)) for s in args.sizes.split(",")]
     repeats = 3 if args.quick else args.repeats
     outputs = args.outputs.split(",")
-    report = {"format": args.format, "fields": args.fields, "max_jobs": args.max_jobs, "sizes": []}
+    report = {"format": args.format, "fields": args.fields, "max_jobs": args.max_jobs, "client": args.client,
+              "sizes": []}
 
     with tempfile.TemporaryDirectory() as tmp, running_server(
             env={"FEM_STRAIN_MAX_JOBS": str(args.max_jobs), "FEM_STRAIN_MAX_UPLOAD_MB": "1024",
@@ -166,17 +210,25 @@ def main(argv=None) -> int:
             # warm both sides (numba caches, first-call imports)
             asyncio.run(fire(srv.url, ref, cur, args.format, args.fields, outputs[0], 1, 1))
             library_times(ref, cur, args.format, args.fields, outputs[0], 1)
+            split = urlsplit(srv.url)
+            conn = http.client.HTTPConnection(split.hostname, split.port, timeout=600)
             for out in outputs:
                 # interleaved (library, service, library, ...): a shared machine's load drifts, and the
                 # ratio must compare runs made under the same load
-                lib, comp, lat, server, stage_runs = [], [], [], [], []
+                lib, comp, lat, server, stage_runs, cpu_lib, cpu_srv = [], [], [], [], [], [], []
                 for _ in range(repeats):
                     a, b = library_times(ref, cur, args.format, args.fields, out, 1)
                     lib.append(a)
                     comp.append(b)
-                    _, one, st = asyncio.run(fire(srv.url, ref, cur, args.format, args.fields, out, 1, 1))
-                    assert all(s == 200 for s in st), st
-                    lat += one
+                    cpu_lib.append(library_times.cpu)
+                    c0 = cpu_seconds(srv.process.pid)
+                    if args.client == "httpx":
+                        _, one, st = asyncio.run(fire(srv.url, ref, cur, args.format, args.fields, out, 1, 1))
+                        assert all(s == 200 for s in st), st
+                        lat += one
+                    else:
+                        lat.append(post_stdlib(srv.url, ref, cur, args.format, args.fields, out, conn))
+                    cpu_srv.append(cpu_seconds(srv.process.pid) - c0)
                     server += fire.server_s
                     stage_runs += fire.stages
                 lib_total, lib_compute = statistics.median(lib), statistics.median(comp)
@@ -187,7 +239,17 @@ def main(argv=None) -> int:
                                         "server_stages_s": {k: statistics.median(r.get(k, 0.0) for r in stage_runs)
                                                             for k in (stage_runs[0] if stage_runs else {})},
                                         "overhead_vs_library": svc / lib_total - 1.0,
+                                        # median of the paired (interleaved) ratios: robust to the load drifting
+                                        "overhead_paired": statistics.median(b / a - 1.0 for a, b in zip(lib, lat)),
+                                        # CPU seconds: the server process per request against this process's
+                                        # library run (both all threads; far less sensitive to the load)
+                                        "cpu_library_s": statistics.median(cpu_lib),
+                                        "cpu_server_s": statistics.median(cpu_srv),
+                                        "cpu_overhead": statistics.median(cpu_srv) / statistics.median(cpu_lib) - 1,
                                         "service_over_compute": svc / lib_compute}
+            if args.overhead_only:
+                report["sizes"].append(row)
+                continue
             n_load = args.requests or (24 if n < 50_000 else 8)
             wall, lat, st = asyncio.run(fire(srv.url, ref, cur, args.format, args.fields, "npz", n_load,
                                              args.max_jobs))
@@ -204,14 +266,18 @@ def main(argv=None) -> int:
         report["server_peak_rss_mb"] = peak_rss_mb(srv.process.pid)
 
     print(f"fem-strain service load benchmark: {args.format} input, fields {args.fields}, "
-          f"MAX_JOBS={args.max_jobs}, loopback; medians of {repeats} interleaved repeats; {_load()} at the end")
+          f"MAX_JOBS={args.max_jobs}, loopback, {args.client} client; medians of {repeats} interleaved repeats; "
+          f"{_load()} at the end")
     print(f"{'particles':>10} {'output':>6} {'library s':>10} {'compute s':>10} {'service s':>10} "
-          f"{'(server)':>9} {'overhead':>9} {'svc/compute':>11}")
+          f"{'(server)':>9} {'overhead':>9} {'paired':>7} {'svc/compute':>11} {'CPU lib s':>9} {'CPU srv s':>9} "
+          f"{'CPU ovh':>7}")
     for row in report["sizes"]:
         for out, o in row["overhead"].items():
             print(f"{row['n_particles']:>10} {out:>6} {o['library_s']:>10.3f} {o['compute_strain_s']:>10.3f} "
                   f"{o['service_s']:>10.3f} {o['server_side_s']:>9.3f} {100 * o['overhead_vs_library']:>8.1f}% "
-                  f"{o['service_over_compute']:>11.2f}")
+                  f"{100 * o['overhead_paired']:>6.1f}% "
+                  f"{o['service_over_compute']:>11.2f} {o['cpu_library_s']:>9.3f} {o['cpu_server_s']:>9.3f} "
+                  f"{100 * o['cpu_overhead']:>6.1f}%")
     print("\nserver-side stages (Server-Timing, medians, ms):")
     for row in report["sizes"]:
         for out, o in row["overhead"].items():
@@ -220,17 +286,22 @@ def main(argv=None) -> int:
     print(f"\n{'particles':>10} {'upload MB':>9} {'req':>4} {'conc':>4} {'req/s':>7} {'p50 s':>7} {'p99 s':>7}   "
           f"overload: {'req':>3} {'conc':>4} {'200':>4} {'503':>4} {'other':>5} healthy")
     for row in report["sizes"]:
+        if "load" not in row:
+            continue
         ld, ov = row["load"], row["overload"]
         print(f"{row['n_particles']:>10} {row['upload_mb']:>9.1f} {ld['requests']:>4} {ld['concurrency']:>4} "
               f"{ld['requests_per_s']:>7.2f} {ld['p50_s']:>7.3f} {ld['p99_s']:>7.3f}   "
               f"          {ov['requests']:>3} {ov['concurrency']:>4} {ov['ok']:>4} {ov['busy_503']:>4} "
               f"{len(ov['other']):>5} {ov['healthy_after']}")
     print(f"\nserver peak RSS (VmHWM): {report['server_peak_rss_mb']:.0f} MB")
-    print("overhead = service median latency / library (read + compute_strain + same writer) - 1; "
+    print("overhead = service median latency / library (read + compute_strain + same writer) - 1; paired = "
+          "median over the repeats of (service / library of the same repeat) - 1; CPU = CPU seconds of the "
+          "server process per request against the library's in this process; "
           "(server) = server-side part of it; svc/compute = service latency / compute_strain alone")
     if args.json_path:
         Path(args.json_path).write_text(json.dumps(report, indent=2))
-    bad = [r for r in report["sizes"] if r["overload"]["other"] or not r["overload"]["healthy_after"]]
+    bad = [r for r in report["sizes"] if "overload" in r and (r["overload"]["other"]
+                                                              or not r["overload"]["healthy_after"])]
     return 1 if bad else 0
 
 

@@ -24,7 +24,7 @@ from .errors import InputError
 from .measures import evaluate, resolve_fields
 from .methods import DEFAULT_METHOD, get_method, no_stage, validate_options
 from .result import LazyFields, StrainResult, TriMesh, paired_attributes
-from .spatial import bounds, take_rows
+from .spatial import bounds_pass, take_rows
 
 __all__ = ["compute_strain", "StrainWarning"]
 
@@ -55,7 +55,7 @@ _COORD_RANGE = (1e-100, 1e100)
 def _check_magnitudes(P: np.ndarray, role: str) -> None:
     """InputError for clouds whose coordinates or extent would overflow (or underflow) the arithmetic."""
     lo, hi = _COORD_RANGE
-    x0, x1, y0, y1, big = bounds(P)  # one pass (numpy's axis reductions took 90 ms per 1e6 cloud)
+    x0, x1, y0, y1, big = bounds_pass(P)  # one pass (numpy's axis reductions took 90 ms per 1e6 cloud)
     ext = max(x1 - x0, y1 - y0)
     if big > hi or 0.0 < ext < lo:
         raise InputError(
