@@ -83,7 +83,7 @@ from .polyfit import (N_TERMS, accumulate, clear, coefficients, cubic_moments, f
                       weighted_cubic_moments)
 from .numba_config import INLINE_OPTS, NUMBA_OPTS, PARALLEL_OPTS
 
-__all__ = ["RECOVERIES", "recover", "area_average", "l2_projection", "patch_recovery", "adaptive_recovery", "gauge_recovery"]
+__all__ = ["RECOVERIES", "recover", "scatter_rows", "area_average", "l2_projection", "patch_recovery", "adaptive_recovery", "gauge_recovery"]
 
 #: the recoveries of ``fem``'s ``recovery=`` option: name -> description (the first is the default)
 RECOVERY_DESCRIPTIONS = {
@@ -121,6 +121,22 @@ def _area_average(He, area, indptr, node_tris):
             out[i, 0, 1] = s01 / w
             out[i, 1, 0] = s10 / w
             out[i, 1, 1] = s11 / w
+    return out
+
+
+@numba.njit(**PARALLEL_OPTS)
+def scatter_rows(Hs, order):
+    """out[order[k]] = Hs[k] for (N, 2, 2) Hs: the sorted nodes back to the caller's order, in parallel.
+
+    A separate pass on purpose: writing through ``order`` inside the recovery kernels
+    (random rows from both threads) made the adaptive recovery 0.65 s slower at 1e6."""
+    out = np.empty_like(Hs)
+    for k in numba.prange(Hs.shape[0]):
+        o = order[k]
+        out[o, 0, 0] = Hs[k, 0, 0]
+        out[o, 0, 1] = Hs[k, 0, 1]
+        out[o, 1, 0] = Hs[k, 1, 0]
+        out[o, 1, 1] = Hs[k, 1, 1]
     return out
 
 
@@ -206,8 +222,8 @@ def _cholesky_solve(G, r, k, L, y):
 def _fans(tri, indptr, node_tris):
     """For each (node, incident triangle) of the CSR: the next and previous vertex (CCW)."""
     n = indptr.shape[0] - 1
-    nxt = np.empty(node_tris.shape[0], dtype=np.int64)
-    prv = np.empty(node_tris.shape[0], dtype=np.int64)
+    nxt = np.empty(node_tris.shape[0], dtype=tri.dtype)  # int32 with int32 meshes
+    prv = np.empty(node_tris.shape[0], dtype=tri.dtype)
     for i in numba.prange(n):
         for p in range(indptr[i], indptr[i + 1]):
             t = node_tris[p]
@@ -236,8 +252,7 @@ def _extra_prev(p, lo, hi, nxt, prv):
     return True
 
 
-@numba.njit(**PARALLEL_OPTS)
-def node_neighbours(tri, indptr, node_tris):
+def _node_neighbours_body(tri, indptr, node_tris):
     """CSR of the distinct mesh neighbours of each node: (nb_ptr (N+1,), nb_idx).
 
     In a planar triangulation with consistently oriented (CCW) triangles each
@@ -257,7 +272,7 @@ def node_neighbours(tri, indptr, node_tris):
                 c += 1
         counts[i + 1] = c
     ptr = np.cumsum(counts)
-    idx = np.empty(ptr[n], dtype=np.int64)
+    idx = np.empty(ptr[n], dtype=tri.dtype)
     for i in numba.prange(n):
         lo = indptr[i]
         hi = indptr[i + 1]
@@ -270,6 +285,10 @@ def node_neighbours(tri, indptr, node_tris):
                 idx[c] = prv[p]
                 c += 1
     return ptr, idx
+
+
+node_neighbours = numba.njit(**PARALLEL_OPTS)(_node_neighbours_body)
+node_neighbours_serial = numba.njit(**NUMBA_OPTS)(_node_neighbours_body)
 
 
 @numba.njit(**NUMBA_OPTS)
@@ -686,16 +705,19 @@ def _level_counts(level, names):
 
 
 def recover(name: str, mesh, U, He, *, smoothing_length=None, threshold=ADAPTIVE_THRESHOLD, gauge_degree=GAUGE_DEGREE):
-    """Dispatch; returns (H_nodes (N, 2, 2), info dict). ``smoothing_length`` (m) replaces the recovery by the gauge fit."""
+    """Dispatch; returns (H_nodes (N, 2, 2) in the mesh's sorted order, info dict). ``smoothing_length`` (m)
+    replaces the recovery by the gauge fit. :func:`scatter_rows` puts H back in the caller's order."""
     if smoothing_length is not None:
         H, level, count = gauge_recovery(mesh, U, He, smoothing_length, gauge_degree)
         used = count[mesh.has_element]
-        return H, {"recovery": "gauge", "smoothing_length": float(smoothing_length),
-                   "gauge_fits": _level_counts(level, {0: "cubic", 1: "quadratic", 2: "linear", 3: "average"}),
-                   "gauge_particles_median": float(np.median(used)) if used.size else 0.0}
-    if name not in _RECOVERY_FUNCTIONS:
+        info = {"recovery": "gauge", "smoothing_length": float(smoothing_length),
+                "gauge_fits": _level_counts(level, {0: "cubic", 1: "quadratic", 2: "linear", 3: "average"}),
+                "gauge_particles_median": float(np.median(used)) if used.size else 0.0}
+    elif name not in _RECOVERY_FUNCTIONS:
         raise ValueError(f"unknown recovery {name!r}; valid: {', '.join(RECOVERIES)}")
-    return _RECOVERY_FUNCTIONS[name](mesh, U, He, threshold)
+    else:
+        H, info = _RECOVERY_FUNCTIONS[name](mesh, U, He, threshold)
+    return H, info
 
 
 def _recover_adaptive(mesh, U, He, threshold):
