@@ -37,7 +37,7 @@ def check_configuration(configuration) -> str:
         raise InputError(f"configuration must be 'current' or 'reference', got {configuration!r}")
     return configuration
 
-__all__ = ["StrainResult", "TriMesh", "LazyFields", "paired_attributes", "ATTRIBUTE_PREFIX"]
+__all__ = ["StrainResult", "TriMesh", "LazyFields", "paired_attributes", "check_element_fields", "ATTRIBUTE_PREFIX"]
 
 #: Prefix given to a snapshot attribute whose name is already an output name (``J``, ``valid``, ``X``...).
 ATTRIBUTE_PREFIX = "attr_"
@@ -159,11 +159,37 @@ class LazyFields(Mapping):
                 raise KeyError(name)
         return self._cache[name]
 
+    def __contains__(self, name):
+        # without evaluating (Mapping's default would compute the field to find out)
+        return name in self._cache or name in self._extra or is_h_field(name)
+
     def __iter__(self):
         return iter(self._names + tuple(k for k in self._extra if k not in self._names))
 
     def __len__(self):
         return len(tuple(iter(self)))
+
+
+def check_element_fields(element):
+    """The writers' ``element=`` normalised: ``True`` (the per-particle fields), ``()`` (none:
+    ``False``/``None``/empty) or a tuple of names of fields of ``H`` (``"E12,J"`` or a
+    sequence; also ``area``). InputError for anything else."""
+    if element is True:
+        return True
+    if element is None or element is False:
+        return ()
+    if isinstance(element, str):
+        names = tuple(n.strip() for n in element.split(",") if n.strip())
+    else:
+        try:
+            names = tuple(element)
+        except TypeError:
+            raise InputError(f"element fields must be True, False or field names, got {element!r}") from None
+    bad = [n for n in names if not (isinstance(n, str) and (is_h_field(n) or n == "area"))]
+    if bad:
+        raise InputError(f"element fields must be fields of the displacement gradient (e.g. E12, J, F) or "
+                         f"'area', got {', '.join(map(repr, bad))}")
+    return tuple(dict.fromkeys(names))
 
 
 def _tensor_components(name, arr):
@@ -320,16 +346,29 @@ class StrainResult(Mapping):
         out["valid"] = self.valid.astype(np.int8)
         return out
 
-    def cell_arrays(self) -> dict[str, np.ndarray]:
-        """Per-triangle arrays (FEM): the same field names as the particles."""
-        if self.element is None:
+    def element_names(self, element=True) -> tuple:
+        """The per-triangle fields a writer includes (see :meth:`cell_arrays`).
+
+        element: ``True`` the per-particle fields that have element values (the
+        default of :meth:`to_vtu` / :meth:`to_npz`), ``False``/``None`` none at all,
+        or field names (a string ``"E12,J"`` or a sequence) of any field of ``H``
+        (see :func:`check_element_fields`).
+        """
+        element = check_element_fields(element)
+        if self.element is None or element == ():
+            return ()
+        if element is True:
+            return tuple(name for name in self.fields if name in self.element)
+        return element
+
+    def cell_arrays(self, element=True) -> dict[str, np.ndarray]:
+        """Per-triangle arrays (FEM): the same field names as the particles, and the
+        element flags. ``element`` selects the fields (:meth:`element_names`); with
+        ``element=False`` nothing is evaluated and the result is empty."""
+        names = self.element_names(element)
+        if self.element is None or check_element_fields(element) == ():
             return {}
-        out = {}
-        for name in self.fields:
-            try:  # the element values of H's fields (a method's own per-particle fields have none)
-                out[name] = self.element[name]
-            except KeyError:
-                continue
+        out = {name: self.element[name] for name in names}
         for name, f in self.element_flags.items():
             out[f"flag_{name}"] = f.astype(np.int8)
         return out
@@ -356,7 +395,7 @@ class StrainResult(Mapping):
         return out
 
     # ---- writers --------------------------------------------------------------------
-    def to_vtu(self, path, *, configuration: str = "current"):
+    def to_vtu(self, path, *, configuration: str = "current", element=True):
         """Write a VTU (ParaView/OVITO): particles as points, triangles as cells.
 
         configuration: ``"current"`` (deformed, the default, as in the paper's
@@ -368,6 +407,8 @@ class StrainResult(Mapping):
         ``warp_to_reference`` (``X - x``) to warp back. Particle attributes (``type``,
         ``layer``...) are point data. Tensors are written as 9-component (3x3) arrays,
         which ParaView recognises as tensors, plus their components.
+        ``element``: the per-triangle cell data (:meth:`element_names`; ``False``
+        writes the triangles without cell data and evaluates no element field).
         """
         import meshio
 
@@ -393,7 +434,7 @@ class StrainResult(Mapping):
         if self.mesh is not None and len(self.mesh.triangles):
             cells = [("triangle", self.mesh.triangles.astype(np.int64))]
             cell_data = {}
-            for name, arr in self.cell_arrays().items():
+            for name, arr in self.cell_arrays(element).items():
                 if arr.ndim == 3:
                     t = np.zeros((arr.shape[0], 3, 3))
                     t[:, :2, :2] = arr
@@ -408,7 +449,7 @@ class StrainResult(Mapping):
             meshio.write(str(tmp), mesh, file_format="vtu")
         return path
 
-    def _npz_arrays(self) -> dict[str, np.ndarray]:
+    def _npz_arrays(self, element=True) -> dict[str, np.ndarray]:
         arrays = {"ids": self.ids, "reference_positions": self.reference_positions,
                   "current_positions": self.current_positions, "displacement": self.displacement,
                   "valid": self.valid}
@@ -421,7 +462,7 @@ class StrainResult(Mapping):
             arrays[f"flag_{name}"] = f
         if self.mesh is not None:
             arrays["triangles"] = self.mesh.triangles
-            for name, arr in self.cell_arrays().items():
+            for name, arr in self.cell_arrays(element).items():
                 arrays[f"element_{name}"] = arr
         if self.grid is not None:
             for name, arr in self.grid.items():
@@ -430,14 +471,17 @@ class StrainResult(Mapping):
         arrays["method"] = np.array(self.method)
         return arrays
 
-    def to_npz(self, path):
-        """Write an NPZ with full tensors, flags, mesh/grid; loadable with ``allow_pickle=False``."""
+    def to_npz(self, path, *, element=True):
+        """Write an NPZ with full tensors, flags, mesh/grid; loadable with ``allow_pickle=False``.
+        ``element``: which per-triangle fields go in as ``element_<name>`` (:meth:`element_names`;
+        ``False``: none, only the ``triangles``)."""
+        arrays = self._npz_arrays(element)
         if hasattr(path, "write"):
-            np.savez(path, **self._npz_arrays())
+            np.savez(path, **arrays)
             return path
         with atomic_path(path, suffix=".npz") as tmp:
             with open(tmp, "wb") as fh:
-                np.savez(fh, **self._npz_arrays())
+                np.savez(fh, **arrays)
         return path
 
     def to_csv(self, path):
@@ -452,9 +496,10 @@ class StrainResult(Mapping):
             _write_csv(fh, names, arrays)
         return path
 
-    def write(self, path, *, configuration: str = "current"):
+    def write(self, path, *, configuration: str = "current", element=True):
         """Write to ``path`` in the format its extension names (one of :data:`RESULT_FORMATS`);
-        ``configuration`` places the points of a VTU file (see :meth:`to_vtu`)."""
+        ``configuration`` places the points of a VTU file (see :meth:`to_vtu`); ``element``
+        selects the per-triangle fields of VTU and NPZ (:meth:`element_names`; CSV has none)."""
         from pathlib import Path
 
         fmt = Path(path).suffix.lower().lstrip(".")
@@ -462,8 +507,10 @@ class StrainResult(Mapping):
             raise InputError(f"cannot write a result as {Path(path).name!r}: the name must end in one of "
                              f"{', '.join('.' + f for f in RESULT_FORMATS)}")
         if fmt == "vtu":
-            return self.to_vtu(path, configuration=configuration)
-        return getattr(self, f"to_{fmt}")(path)
+            return self.to_vtu(path, configuration=configuration, element=element)
+        if fmt == "npz":
+            return self.to_npz(path, element=element)
+        return self.to_csv(path)
 
     def to_bytes(self, fmt: str) -> bytes:
         """The bytes of :meth:`to_npz` / :meth:`to_vtu` / :meth:`to_csv` (for HTTP responses)."""

@@ -69,7 +69,7 @@ from ._atomic import atomic_open
 from .errors import InputError
 from .measures import FIELDS, evaluate, resolve_fields
 from .methods import DEFAULT_METHOD
-from .result import RESULT_FORMATS, StrainResult, TriMesh
+from .result import RESULT_FORMATS, StrainResult, TriMesh, check_element_fields
 from .snapshot import Snapshot, pair_snapshots
 
 __all__ = ["FrameSource", "StrainSeries", "analyze_series", "load_result", "resolve_frames"]
@@ -272,6 +272,7 @@ class _Task:
     rate: bool
     rate_fields: tuple | None
     common_only: bool
+    element_fields: object = ()  # the writers' element= (result.check_element_fields)
 
 
 def _scalar_names(fields, rate_fields):
@@ -340,8 +341,9 @@ def output_path(out, name, fmt) -> Path:
     return Path(out) / f"{name}.{fmt}"
 
 
-def _write(result, path: Path, fmt: str):
-    result.write(path)  # the format is path's extension, output_path(..., fmt)
+def _write(result, path: Path, fmt: str, element_fields=()):
+    # the format is path's extension (output_path(..., fmt)); per-triangle fields only when asked for
+    result.write(path, element=element_fields)
 
 
 def _set_numba_threads():
@@ -380,7 +382,7 @@ def run_frame(task: _Task, reference: Snapshot | None = None, keep: bool = False
         seconds["compute"] = time.perf_counter() - t0
         if task.out is not None:
             t0 = time.perf_counter()
-            _write(result, output_path(task.out, task.source.name, task.format), task.format)
+            _write(result, output_path(task.out, task.source.name, task.format), task.format, task.element_fields)
             seconds["write"] = time.perf_counter() - t0
         return _row(task.source.name, snap, result, scalars, seconds), (result if keep else None)
     except Exception as e:  # one bad frame must not stop the series: report it, go on  # noqa: BLE001
@@ -558,16 +560,20 @@ class StrainSeries:
                 + (f", out={str(self.out)!r}" if self.out else "") + ")")
 
 
-def _manifest(reference, method, fields, options, fmt, accumulate, rate, rate_fields, common_only):
-    return {"reference": _describe_reference(reference), "method": method, "fields": list(fields),
+def _manifest(reference, method, fields, options, fmt, accumulate, rate, rate_fields, common_only, element_fields):
+    man = {"reference": _describe_reference(reference), "method": method, "fields": list(fields),
             "options": {k: (list(v) if isinstance(v, tuple) else v) for k, v in options.items()},
             "format": fmt, "accumulate": bool(accumulate),
             "rate": list(rate_fields) if rate else False, "common_only": bool(common_only)}
+    if element_fields != ():  # only when set: folders written before the option existed still resume
+        man["element_fields"] = element_fields if element_fields is True else list(element_fields)
+    return man
 
 
 def analyze_series(frames, reference="first", method: str = DEFAULT_METHOD, fields=None, *, accumulate: bool = False,
                    out=None, format: str = "npz", client=None, progress=False, common_only: bool = False,
-                   rate: bool = False, rate_fields=None, overwrite: bool = False, **options) -> StrainSeries:
+                   rate: bool = False, rate_fields=None, overwrite: bool = False, element_fields=False,
+                   **options) -> StrainSeries:
     """Strain of every frame of a run. See the module docstring for the modes and outputs.
 
     frames: a folder (``reference.*`` first, then every snapshot file in natural
@@ -584,6 +590,9 @@ def analyze_series(frames, reference="first", method: str = DEFAULT_METHOD, fiel
     rate: add the strain-rate fields (:func:`~fem_strain.compute_strain_rate`, from
         ``vx vy`` on each frame's own configuration); ``rate_fields`` selects them.
     overwrite: redo frames whose output exists (default: skip them, i.e. resume).
+    element_fields: per-triangle (FEM element) fields in each npz/vtu output: ``False``
+        (default: none is evaluated; a VTU still has the triangles as cells, an npz the
+        ``triangles``), ``True`` (the element values of every field), or names (``"E12,J"``).
     """
     if format not in FORMATS:
         raise InputError(f"format must be one of {', '.join(FORMATS)}, got {format!r}")
@@ -592,6 +601,10 @@ def analyze_series(frames, reference="first", method: str = DEFAULT_METHOD, fiel
     reference = _check_reference(reference, accumulate)
     fields = resolve_fields(fields, method)
     options = validate_options(method, options)
+    element_fields = check_element_fields(element_fields)
+    if element_fields != () and format == "csv":
+        raise InputError("element_fields: a csv output holds one row per particle and no per-element data; "
+                         "use format='npz' or 'vtu'")
     if rate:
         from .rate import _resolve
 
@@ -620,7 +633,8 @@ def analyze_series(frames, reference="first", method: str = DEFAULT_METHOD, fiel
     if out is not None:
         outp = Path(out)
         outp.mkdir(parents=True, exist_ok=True)
-        man = _manifest(reference, method, fields, options, format, accumulate, rate, rate_fields, common_only)
+        man = _manifest(reference, method, fields, options, format, accumulate, rate, rate_fields, common_only,
+                        element_fields)
         mpath = outp / MANIFEST
         if mpath.is_file() and not overwrite:
             try:
@@ -637,7 +651,8 @@ def analyze_series(frames, reference="first", method: str = DEFAULT_METHOD, fiel
             previous = _read_summary(outp / SUMMARY)
 
     common = dict(method=method, fields=fields, options=options, out=None if outp is None else str(outp),
-                  format=format, rate=rate, rate_fields=rate_fields, common_only=common_only)
+                  format=format, rate=rate, rate_fields=rate_fields, common_only=common_only,
+                  element_fields=element_fields)
     done_rows: dict[str, dict] = {}
     last_flush = [time.monotonic()]
 
@@ -708,6 +723,17 @@ def _skip(outp, name, fmt, previous, overwrite):
     return {**row, "status": "skipped"}
 
 
+def _in_id_order(snap: Snapshot) -> Snapshot:
+    """``snap`` with its particles in ascending id order (the order of every result), once for
+    a reference shared by the whole series: pairing each frame against it then finds the
+    reference ids already sorted (an O(N) check instead of a sort per frame) and gathers its
+    positions and attributes sequentially. Same values, so the same results and mesh cache key."""
+    ids = snap.ids
+    if ids.size < 2 or bool(np.all(ids[1:] > ids[:-1])):
+        return snap
+    return snap.take(np.argsort(ids))
+
+
 def _run_pairs(sources, reference, common, previous, overwrite, callback, client):
     plan = _plan(sources, reference)
     fixed = None
@@ -717,6 +743,8 @@ def _run_pairs(sources, reference, common, previous, overwrite, callback, client
         from .io import read_snapshot
 
         fixed = read_snapshot(reference)
+    if fixed is not None:
+        fixed = _in_id_order(fixed)
     shared_first = reference == "first"
     outp = None if common["out"] is None else Path(common["out"])
     rows: dict[int, dict] = {}
@@ -736,7 +764,7 @@ def _run_pairs(sources, reference, common, previous, overwrite, callback, client
     shared = fixed
     if shared_first and todo:
         try:
-            shared = sources[0].load()
+            shared = _in_id_order(sources[0].load())
         except InputError as e:  # without its reference no frame can be analysed
             for i, _ in todo:
                 rows[i] = _row(sources[i].name, None, None, [], {}, "failed",
@@ -855,7 +883,8 @@ def _run_accumulate(sources, reference, common, previous, overwrite, callback):
             else:
                 if outp is not None:
                     t0 = time.perf_counter()
-                    _write(result, output_path(outp, src.name, common["format"]), common["format"])
+                    _write(result, output_path(outp, src.name, common["format"]), common["format"],
+                           common["element_fields"])
                     seconds["write"] = time.perf_counter() - t0
                 row = _row(src.name, snap, result, scalars, seconds)
             if results is not None:

@@ -50,6 +50,9 @@ def add_series_parser(sub) -> None:
     s.add_argument("--vmax", type=float, default=None, help="upper colour limit of --movie (default: from the series)")
     s.add_argument("--fps", type=float, default=4.0, help="frames per second of --movie (default 4)")
     s.add_argument("--overwrite", action="store_true", help="redo frames whose output already exists")
+    s.add_argument("--element-fields", nargs="?", const=True, default=False, metavar="NAMES",
+                   help="also write per-triangle (FEM element) values in npz/vtu outputs: of every field, or "
+                        "of the comma-separated NAMES (default: none; the triangles are still written)")
     s.add_argument("--common-only", action="store_true",
                    help="analyse the particles present in both frames instead of failing frames whose ids differ")
     s.add_argument("-o", "--option", action="append", metavar="KEY=VALUE",
@@ -151,7 +154,7 @@ def cmd_series(args) -> int:
         series = analyze_series(frames, reference=_reference(args.reference), method=args.method, fields=fields,
                                 accumulate=args.accumulate, out=args.out, format=args.format, client=client,
                                 progress=progress, common_only=args.common_only, rate=args.rate,
-                                overwrite=args.overwrite, **options)
+                                overwrite=args.overwrite, element_fields=args.element_fields, **options)
     finally:
         if bar is not None:
             bar.close()

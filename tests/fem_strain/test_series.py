@@ -394,3 +394,52 @@ def test_measures_leave_no_reference_cycle():
         assert alive() is None  # freed by reference counting alone, no cycle
     finally:
         gc.enable()
+
+
+def test_outputs_hold_only_the_element_fields_asked_for(tmp_path):
+    """Series outputs: per-particle fields as asked; per-triangle values only with element_fields
+    (none by default, and then none is evaluated); the values written are the element values."""
+    import meshio
+
+    snaps = _affine_frames(3)
+    plain = analyze_series(snaps, reference="first", fields="E12,J", out=tmp_path / "plain")
+    with np.load(tmp_path / "plain" / "frame_0002.npz") as z:
+        names = set(z.files)
+        assert "E12" in names and "J" in names and "triangles" in names
+        assert not any(k.startswith("element_") for k in names)
+        assert "E11" not in names and "F" not in names  # fields nobody asked for are not written
+    res = compute_strain(snaps[0], snaps[2], fields=("E12", "J"), warn=False)
+    res.to_npz(tmp_path / "x.npz", element=False)
+    assert res.element._cache == {}  # writing evaluated no element field
+    analyze_series(snaps, reference="first", fields="E12,J", out=tmp_path / "el", element_fields="J")
+    with np.load(tmp_path / "el" / "frame_0002.npz") as z:
+        assert sorted(k for k in z.files if k.startswith("element_")) == ["element_J"] + \
+            sorted(f"element_flag_{k}" for k in res.element_flags)
+        assert np.allclose(z["element_J"], np.linalg.det(_affine(2)), atol=1e-12)
+    analyze_series(snaps, reference="first", fields="E12", out=tmp_path / "v", format="vtu")
+    m = meshio.read(tmp_path / "v" / "frame_0001.vtu")
+    assert m.cells[0].type == "triangle" and len(m.cells[0].data) == len(res.mesh.triangles)
+    assert not m.cell_data and "E12" in m.point_data
+    analyze_series(snaps, reference="first", fields="E12", out=tmp_path / "v2", format="vtu", element_fields=True)
+    m = meshio.read(tmp_path / "v2" / "frame_0001.vtu")
+    want = compute_strain(snaps[0], snaps[1], fields=("E12",), warn=False).element["E12"]
+    assert np.array_equal(m.cell_data["E12"][0], want, equal_nan=True)
+    assert len(plain) == 3
+    with pytest.raises(InputError, match="element fields"):
+        analyze_series(snaps, reference="first", out=tmp_path / "bad", element_fields="d2min")
+    with pytest.raises(InputError, match="csv"):
+        analyze_series(snaps, reference="first", out=tmp_path / "bad2", format="csv", element_fields=True)
+    # the default of the writers themselves is unchanged: every field's element values
+    res.to_npz(tmp_path / "all.npz")
+    with np.load(tmp_path / "all.npz") as z:
+        assert {"element_E12", "element_J"} <= set(z.files)
+
+
+def test_cli_series_element_fields(tmp_path):
+    from fem_strain.cli import main
+
+    run = _write_run(tmp_path / "run", _affine_frames(3))
+    assert main(["series", str(run), "--out", str(tmp_path / "s"), "--fields", "E12,J",
+                 "--element-fields", "E12"]) == 0
+    with np.load(tmp_path / "s" / "snapshot_0001.npz") as z:
+        assert "element_E12" in z.files and "element_J" not in z.files
