@@ -344,22 +344,45 @@ def parse_table(block: bytes, nrows: int, ncols: int, reader, first_line: int, w
     ``delimiter=None`` (which it falls back to for odd lines and malformed blocks);
     bit-identical values.
     """
+    if isinstance(block, np.ndarray):  # a mapped block (LineReader.map_lines): bytes only for the Python path
+        buf, block = block, _LazyBytes(block)
+    else:
+        buf = np.frombuffer(block, dtype=np.uint8)
     if nrows == 0 or ncols == 0:
-        return parse_block(block, nrows, ncols, reader, first_line, None, what)
-    buf = np.frombuffer(block, dtype=np.uint8)
-    columns, status, nlines = parse_table_kernel(buf, nrows, ncols, _nchunks(len(block)), _POW10, _EXACT10)
+        return parse_block(_raw(block), nrows, ncols, reader, first_line, None, what)
+    columns, status, nlines = parse_table_kernel(buf, nrows, ncols, _nchunks(buf.shape[0]), _POW10, _EXACT10)
     table = columns.T  # (nrows, ncols) view whose columns are contiguous (cheap to take apart)
     if nlines != nrows or (status == _BAD).any():
-        return parse_block(block, nrows, ncols, reader, first_line, None, what)
+        return parse_block(_raw(block), nrows, ncols, reader, first_line, None, what)
     odd = np.flatnonzero(status == _ODD)
     if odd.size:
         # the Python path for the lines the kernel left alone (nan, inf, >19 digits...)
-        lines = block.split(b"\n")
+        lines = _raw(block).split(b"\n")
         sub = b"\n".join(lines[k] for k in odd.tolist()) + b"\n"
         try:
             table[odd] = parse_block(sub, odd.size, ncols, reader, first_line, None, what,
                                      line_numbers=(first_line + odd).tolist())
         except ReadError:
             # diagnose on the whole block: the message is then exactly the Python path's
-            return parse_block(block, nrows, ncols, reader, first_line, None, what)
+            return parse_block(_raw(block), nrows, ncols, reader, first_line, None, what)
     return table
+
+
+def _raw(block):
+    """The block as bytes-like for the Python path (a mapped block is copied then, once)."""
+    return bytes(block) if isinstance(block, _LazyBytes) else block
+
+
+class _LazyBytes:
+    """``bytes(x)`` of a uint8 array, made once and only if asked for (the Python paths)."""
+
+    __slots__ = ("_array", "_bytes")
+
+    def __init__(self, array):
+        self._array = array
+        self._bytes = None
+
+    def __bytes__(self):
+        if self._bytes is None:
+            self._bytes = self._array.tobytes()
+        return self._bytes

@@ -6,12 +6,13 @@ import gzip
 import io
 import os
 import re
+import stat
 import warnings
 
 import numpy as np
 
 from ..errors import ReadError
-from ._scan import nth_newline
+from ._scan import count_newlines, nth_newline
 from .limits import ReadLimitError
 
 # Columns that LAMMPS (and our writers) hold as integers. A column with one of these
@@ -102,6 +103,9 @@ class LineReader:
     """
 
     CHUNK = 1 << 23
+    # the first read is small: a header is all most callers need before a block is mapped
+    # (map_lines) or read in one piece, and 8 MB read ahead would be copied for nothing
+    FIRST_CHUNK = 1 << 16
 
     def __init__(self, stream, source: str, max_line_bytes: int | None = MAX_HEADER_LINE):
         self._stream = stream
@@ -120,7 +124,7 @@ class LineReader:
         if self._eof:
             return b""
         try:
-            data = self._stream.read(self.CHUNK)
+            data = self._stream.read(self.CHUNK if self._base or self._buf else min(self.CHUNK, self.FIRST_CHUNK))
         except ReadError:
             raise
         except (OSError, EOFError) as e:
@@ -161,7 +165,7 @@ class LineReader:
         before = self.lineno + self._inflight + (self._pushed is not None)
         if self._pos < len(self._buf):
             before += self._buf.count(b"\n", self._pos)
-        lineno = before + data.count(b"\n", lo, offset) + 1
+        lineno = before + count_newlines(data, lo, offset) + 1
         raise ReadLimitError(
             f"{self.source}, line {lineno}: line longer than {self.max_line} bytes (ReadLimits.max_line_bytes); "
             "not a text particle table (binary data, or a file without line breaks?)",
@@ -245,6 +249,67 @@ class LineReader:
         return block, got
 
     BULK_LINES = 1 << 14  # blocks longer than this many lines (beyond the current chunk) are read in one piece
+    MAP_BYTES = 1 << 22  # map_lines maps the file for blocks reaching this far beyond the buffered data
+
+    def map_lines(self, n: int):
+        """The next ``n`` lines as a read-only uint8 array over a memory map of the file,
+        and how many lines there were; the reader then continues after them.
+
+        Copying a block out of the page cache into fresh memory costs more than parsing
+        half of it (page faults of the new buffer: 0.1-0.3 s for a 140 MB block here); a
+        map costs about a millisecond. Only for a block of a regular, uncompressed file
+        that reaches :attr:`MAP_BYTES` beyond the data already buffered, with every one of
+        its ``n`` lines present; otherwise (streams, gzip, short or truncated blocks)
+        :meth:`read_lines` as usual, so its results and errors are unchanged.
+
+        The array keeps the map (and so the file's pages) alive: drop it after parsing.
+        A file truncated by another process while it is mapped can crash the reader
+        (SIGBUS); files replaced by rename, appended to or rewritten through a
+        temporary file (as this project's writers do) are safe.
+        """
+        mapped = self._map_block(n)
+        return mapped if mapped is not None else self.read_lines(n)
+
+    def _map_block(self, n: int):
+        import mmap
+
+        stream = self._stream
+        if (n <= self.BULK_LINES or self._pushed is not None or self._eof
+                or not isinstance(stream, io.BufferedReader) or not isinstance(stream.raw, io.FileIO)):
+            return None
+        try:
+            fd = stream.fileno()
+            st = os.fstat(fd)
+            if not stat.S_ISREG(st.st_mode):
+                return None
+            buffered_end = stream.tell()  # file offset just after the data in self._buf
+        except (OSError, ValueError, io.UnsupportedOperation):
+            return None
+        start = buffered_end - (len(self._buf) - self._pos)
+        if start < 0 or st.st_size - buffered_end < self.MAP_BYTES:
+            return None
+        try:
+            mm = mmap.mmap(fd, 0, access=mmap.ACCESS_READ)
+        except (OSError, ValueError):
+            return None
+        whole = np.frombuffer(mm, dtype=np.uint8)
+        if len(mm) != st.st_size or not np.array_equal(
+                whole[start:buffered_end], np.frombuffer(self._buf, dtype=np.uint8, offset=self._pos)):
+            return None  # the file changed under us: read it the ordinary way
+        i, _ = nth_newline(whole, start, n)
+        if i < 0:
+            return None  # fewer lines than announced: read_lines reports it exactly
+        end = i + 1
+        if self.max_line is not None and end > buffered_end:
+            self._check_line_lengths(mm, buffered_end, end)  # (its error counts the buffered lines itself)
+        try:
+            stream.seek(end)
+        except (OSError, ValueError) as e:
+            raise ReadError(f"{self.source}, line {self.lineno + 1}: cannot read ({e})") from e
+        self._base += self._pos + (end - start)
+        self._buf, self._pos, self._run, self._inflight = b"", 0, 0, 0
+        self.lineno += n
+        return whole[start:end], n
 
     def _read_bulk(self, pieces: list, got: int, need: int) -> tuple[bytearray, int] | None:
         """The rest of a long block (``need`` more lines after the ``got`` in ``pieces``) read

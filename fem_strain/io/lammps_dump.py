@@ -244,7 +244,8 @@ def _read_frame(lr: LineReader, keep: bool, scan: bool = True, limits: ReadLimit
     if f is None:
         return None
     check_particles(f.natoms, limits, lr.source, f", line {f.natoms_line} (NUMBER OF ATOMS)")
-    block, got = lr.read_lines(f.natoms)
+    # the frame to parse is mapped, not copied (LineReader.map_lines); the others are scanned as bytes
+    block, got = lr.map_lines(f.natoms) if keep and not scan else lr.read_lines(f.natoms)
     if got < f.natoms:
         raise lr.error(
             f"file ends after {got} of the {f.natoms} atom lines announced by NUMBER OF ATOMS "
@@ -263,7 +264,8 @@ def _snapshot(f: _Frame, lr: LineReader, plane=None, columns=None) -> Snapshot:
     names = list(f.columns)
     n = f.natoms
     if not names:
-        first = f.block.split(b"\n", 1)[0].split()
+        head = f.block[:1 << 16]
+        first = (head.tobytes() if isinstance(head, np.ndarray) else head).split(b"\n", 1)[0].split()
         names = _OLD_COLUMNS.get(len(first))
         if names is None:
             raise lr.error("'ITEM: ATOMS' names no columns and the layout is not the old "

@@ -30,11 +30,14 @@ def _snap(n, seed=0):
                     attrs={"vx": rng.standard_normal(n), "type": rng.integers(1, 3, n)}, step=7)
 
 
-@pytest.fixture
-def small_chunks(monkeypatch):
-    # a few KB per chunk and a low threshold: the one-piece read of a block runs on a small file
+@pytest.fixture(params=["mapped", "read"])
+def small_chunks(monkeypatch, request):
+    # a few KB per chunk and a low threshold: the one-piece read of a block runs on a small file,
+    # once with the block mapped (LineReader.map_lines) and once read into a buffer
     monkeypatch.setattr(_text.LineReader, "CHUNK", 4096)
     monkeypatch.setattr(_text.LineReader, "BULK_LINES", 50)
+    monkeypatch.setattr(_text.LineReader, "MAP_BYTES", 0 if request.param == "mapped" else 1 << 62)
+    return request.param
 
 
 def _same(a, b):
@@ -125,3 +128,38 @@ def test_snapshot_copy_false_keeps_ready_arrays_and_converts_the_rest():
     converted = Snapshot(pos.tolist(), radius=r.astype(np.float32), ids=np.arange(50.0), copy=False)
     assert converted.radius.dtype == np.float64 and converted.ids.dtype == np.int64
     assert np.array_equal(converted.positions, pos)
+
+
+def test_mapped_block_is_a_view_of_the_file_and_the_reader_goes_on_after_it(tmp_path, small_chunks):
+    """The frame parsed is mapped (no copy) when the fixture allows it; frames before and
+    after it, read_frame_at and the check after the block see the same file positions."""
+    from fem_strain.io import lammps_dump
+
+    snaps = [_snap(400, 0), _snap(900, 1), _snap(500, 2)]
+    p = tmp_path / "m.dump"
+    lammps_dump.write_frames(snaps, p)
+    with open(p, "rb") as fh:
+        lr = _text.LineReader(fh, str(p))
+        f0 = lammps_dump._read_frame(lr, keep=False)
+        f1 = lammps_dump._read_frame(lr, keep=True, scan=False)
+        assert isinstance(f1.block, np.ndarray) == (small_chunks == "mapped")
+        assert bytes(f1.block) == p.read_bytes()[lr.tell() - len(bytes(f1.block)):lr.tell()]
+        f2 = lammps_dump._read_frame(lr, keep=True, scan=False)
+        assert (f0.natoms, f1.natoms, f2.natoms) == (400, 900, 500) and lr.lineno == p.read_text().count("\n")
+        assert lammps_dump._read_frame(lr, keep=True) is None
+    for k, (offset, lineno) in enumerate(lammps_dump.frame_index(p)):
+        _same(lammps_dump.read_frame_at(p, offset, lineno), snaps[k])
+
+
+def test_mapped_block_errors_are_the_stream_errors(tmp_path, small_chunks):
+    good = "".join(f"{i} 0.5 {i}.25\n" for i in range(800))
+    bad = good.replace("\n517 0.5 517.25\n", "\n517 0.5 x17.25\n")
+    for body, tail in ((bad, ""), (good, "1 2 3\n"), (good.replace("\n300 0.5", "\n300 0.5 7"), "")):
+        text = "ITEM: NUMBER OF ATOMS\n800\nITEM: ATOMS id x y\n" + body + tail
+        p = tmp_path / "e.dump"
+        p.write_text(text)
+        with pytest.raises(ReadError) as e_file:
+            read_snapshot(p)
+        with pytest.raises(ReadError) as e_stream:
+            read_snapshot(io.BytesIO(text.encode()), format="lammps-dump")
+        assert str(e_file.value).split(": ", 1)[1] == str(e_stream.value).split(": ", 1)[1]
