@@ -25,7 +25,7 @@ from ..errors import ReadError
 from ._scan import count_newlines_kernel
 from ._text import parse_block
 
-__all__ = ["parse_table"]
+__all__ = ["parse_columns", "parse_table"]
 
 _NB = dict(cache=True, nogil=True)
 # helpers take scalars only and are inlined: a call with an array argument costs two
@@ -161,15 +161,18 @@ def _value8(v):
 
 
 @numba.njit(**_NB)
-def _parse_rows(buf, start, end, row0, out, status, pow10, exact10):
-    """Parse the lines in ``buf[start:end]`` into ``out[:, row0:]``; returns the rows seen.
+def _parse_rows(buf, start, end, row0, out0, out1, group, slot, status, pow10, exact10):
+    """Parse the lines in ``buf[start:end]`` into rows ``row0...`` of the two tables; returns the rows seen.
+
+    Column ``j`` of the text goes to ``out0[slot[j]]`` if ``group[j] == 0``, else to
+    ``out1[slot[j]]`` (the columns a Snapshot keeps, and those it converts and drops).
 
     One function on purpose: the token parser is written out inline (no helper that
     takes ``buf``), see :func:`_eisel_lemire`. A token the kernel does not convert
     itself marks its line ``_ODD``; a wrong line structure marks it ``_BAD``.
     """
-    ncols = out.shape[0]
-    nrows = out.shape[1]
+    ncols = group.shape[0]
+    nrows = status.shape[0]
     u48 = np.uint64(48)
     u9 = np.uint64(9)
     u10 = np.uint64(10)
@@ -282,7 +285,12 @@ def _parse_rows(buf, start, end, row0, out, status, pow10, exact10):
             if not ok:
                 st = _ODD
                 break
-            out[col, row] = -value if neg else value
+            if neg:
+                value = -value
+            if group[col] == 0:
+                out0[slot[col], row] = value
+            else:
+                out1[slot[col], row] = value
             col += 1
         if st == _OK and col != ncols:
             st = _BAD  # too few numbers (an empty line too: np.loadtxt would skip it)
@@ -303,8 +311,19 @@ def _count_lines(buf, start, end):
 
 
 @numba.njit(parallel=True, **_NB)
-def parse_table_kernel(buf, nrows, ncols, nchunks, pow10, exact10):
-    """Parse ``nrows`` lines of ``ncols`` numbers; (table (ncols, nrows), row status, line count)."""
+def parse_table_kernel(buf, nrows, group, nchunks, pow10, exact10):
+    """Parse ``nrows`` lines of ``len(group)`` numbers: (table 0, table 1, row status, line count).
+
+    Table g is (columns j with ``group[j] == g``, nrows), in the order of the text: each
+    column contiguous. Two tables so that a reader can keep the columns it hands over as
+    they are, and free the others (converted or combined) as one block."""
+    ncols = group.shape[0]
+    slot = np.zeros(ncols, dtype=np.int64)
+    sizes = np.zeros(2, dtype=np.int64)
+    for j in range(ncols):
+        g = 1 if group[j] != 0 else 0
+        slot[j] = sizes[g]
+        sizes[g] += 1
     size = buf.shape[0]
     bounds = np.empty(nchunks + 1, dtype=np.int64)
     bounds[0] = 0
@@ -320,13 +339,14 @@ def parse_table_kernel(buf, nrows, ncols, nchunks, pow10, exact10):
     first = np.zeros(nchunks + 1, dtype=np.int64)
     for k in range(nchunks):
         first[k + 1] = first[k] + counts[k]
-    out = np.empty((ncols, nrows), dtype=np.float64)  # column-major: each column contiguous
+    out0 = np.empty((sizes[0], nrows), dtype=np.float64)  # column-major: each column contiguous
+    out1 = np.empty((sizes[1], nrows), dtype=np.float64)
     status = np.zeros(nrows, dtype=np.uint8)
     if first[nchunks] != nrows:
-        return out, status, first[nchunks]
+        return out0, out1, status, first[nchunks]
     for k in numba.prange(nchunks):
-        _parse_rows(buf, bounds[k], bounds[k + 1], first[k], out, status, pow10, exact10)
-    return out, status, first[nchunks]
+        _parse_rows(buf, bounds[k], bounds[k + 1], first[k], out0, out1, group, slot, status, pow10, exact10)
+    return out0, out1, status, first[nchunks]
 
 
 def _nchunks(size: int) -> int:
@@ -342,30 +362,59 @@ def parse_table(block: bytes, nrows: int, ncols: int, reader, first_line: int, w
 
     Same contract and errors as :func:`fem_strain.io._text.parse_block` with
     ``delimiter=None`` (which it falls back to for odd lines and malformed blocks);
-    bit-identical values.
+    bit-identical values. ``block``: bytes-like, or a uint8 array (a mapped block).
     """
+    table, kept, _ = _parse(block, nrows, np.ones(ncols, dtype=bool), reader, first_line, what)
+    return table if table is not None else kept.T  # (nrows, ncols) view whose columns are contiguous
+
+
+def parse_columns(block, nrows: int, keep, reader, first_line: int, what: str) -> list[np.ndarray]:
+    """The ``len(keep)`` columns of a numeric block as (nrows,) float64 arrays (errors as
+    :func:`parse_table`). The columns with ``keep[j]`` True are rows of one table, the others
+    of another, so that dropping the latter (columns a reader converts: ids, integer
+    types, positions it stacks) frees their memory instead of a view keeping it alive."""
+    keep = np.asarray(keep, dtype=bool)
+    table, kept, other = _parse(block, nrows, keep, reader, first_line, what)
+    if table is not None:
+        return [table[:, j] for j in range(keep.size)]
+    slot = np.cumsum(keep) - 1
+    slot[~keep] = np.cumsum(~keep)[~keep] - 1
+    return [kept[slot[j]] if keep[j] else other[slot[j]] for j in range(keep.size)]
+
+
+def _parse(block, nrows, keep, reader, first_line, what):
+    """(table, None, None) from the Python path, or (None, kept columns, other columns)."""
+    ncols = keep.size
     if isinstance(block, np.ndarray):  # a mapped block (LineReader.map_lines): bytes only for the Python path
         buf, block = block, _LazyBytes(block)
     else:
         buf = np.frombuffer(block, dtype=np.uint8)
     if nrows == 0 or ncols == 0:
-        return parse_block(_raw(block), nrows, ncols, reader, first_line, None, what)
-    columns, status, nlines = parse_table_kernel(buf, nrows, ncols, _nchunks(buf.shape[0]), _POW10, _EXACT10)
-    table = columns.T  # (nrows, ncols) view whose columns are contiguous (cheap to take apart)
+        return parse_block(_raw(block), nrows, ncols, reader, first_line, None, what), None, None
+    group = (~keep).astype(np.int64)
+    kept, other, status, nlines = parse_table_kernel(buf, nrows, group, _nchunks(buf.shape[0]), _POW10, _EXACT10)
     if nlines != nrows or (status == _BAD).any():
-        return parse_block(_raw(block), nrows, ncols, reader, first_line, None, what)
+        return parse_block(_raw(block), nrows, ncols, reader, first_line, None, what), None, None
     odd = np.flatnonzero(status == _ODD)
     if odd.size:
         # the Python path for the lines the kernel left alone (nan, inf, >19 digits...)
         lines = _raw(block).split(b"\n")
         sub = b"\n".join(lines[k] for k in odd.tolist()) + b"\n"
         try:
-            table[odd] = parse_block(sub, odd.size, ncols, reader, first_line, None, what,
-                                     line_numbers=(first_line + odd).tolist())
+            fixed = parse_block(sub, odd.size, ncols, reader, first_line, None, what,
+                                line_numbers=(first_line + odd).tolist())
         except ReadError:
             # diagnose on the whole block: the message is then exactly the Python path's
-            return parse_block(_raw(block), nrows, ncols, reader, first_line, None, what)
-    return table
+            return parse_block(_raw(block), nrows, ncols, reader, first_line, None, what), None, None
+        ik = io = 0
+        for j in range(ncols):
+            if keep[j]:
+                kept[ik, odd] = fixed[:, j]
+                ik += 1
+            else:
+                other[io, odd] = fixed[:, j]
+                io += 1
+    return None, kept, other
 
 
 def _raw(block):

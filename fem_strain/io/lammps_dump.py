@@ -79,8 +79,8 @@ from .._atomic import atomic_path
 from ..errors import InputError, ReadError
 from ..snapshot import Snapshot
 from ._columns import check_columns_option, planar_snapshot
-from ._fastdump import parse_table
-from ._text import LineReader, check_ids, column_values, format_rows, open_write, show, AttrNames
+from ._fastdump import parse_columns
+from ._text import INT_COLUMNS, LineReader, check_ids, column_values, format_rows, open_write, show, AttrNames
 from .limits import DEFAULT_LIMITS, ReadLimits, check_particles
 
 NAME = "lammps-dump"
@@ -271,11 +271,10 @@ def _snapshot(f: _Frame, lr: LineReader, plane=None, columns=None) -> Snapshot:
             raise lr.error("'ITEM: ATOMS' names no columns and the layout is not the old "
                            "'id type xs ys zs [ix iy iz]'", f.atoms_line)
     what = " ".join(names)
-    table = parse_table(f.block, n, len(names), lr, f.atoms_line + 1, what)
+    parsed = parse_columns(f.block, n, _kept_columns(names, columns), lr, f.atoms_line + 1, what)
 
     cols: dict[str, np.ndarray] = {}
-    for j, name in enumerate(names):
-        col = table[:, j]
+    for name, col in zip(names, parsed):
         if name in cols:
             if not np.array_equal(cols[name], col, equal_nan=True):
                 raise lr.error(f"column {name!r} appears more than once with different values; "
@@ -284,6 +283,24 @@ def _snapshot(f: _Frame, lr: LineReader, plane=None, columns=None) -> Snapshot:
         cols[name] = col
 
     return snapshot_from_columns(cols, f, lr, what, plane=plane, columns=columns)
+
+
+# columns the Snapshot does not hold as parsed (converted to int64, stacked into positions, halved)
+_CONVERTED = INT_COLUMNS | _POSITION_COLUMNS | {"diameter"}
+
+
+def _kept_columns(names, columns) -> np.ndarray:
+    """Which parsed columns the Snapshot keeps as they are (radius, float attributes): they are
+    parsed into one table, the converted ones into another that is freed after conversion."""
+    drop = set(_CONVERTED)
+    if columns:
+        try:
+            mapping = check_columns_option(columns)
+        except InputError:
+            mapping = {}  # reported by _rename, after the block is known to parse
+        for role, col in mapping.items():
+            (drop.add if role in _CONVERTED else drop.discard)(col)
+    return np.array([name not in drop for name in names], dtype=bool)
 
 
 def snapshot_from_columns(cols: dict, f: _Frame, lr: LineReader, what: str, *, plane=None, columns=None) -> Snapshot:

@@ -18,6 +18,13 @@ class _Reader:
         return ReadError(f"test, line {lineno}: {message}")
 
 
+def _owner(a):
+    """The array whose memory ``a`` views (itself if it owns it)."""
+    while isinstance(a.base, np.ndarray):
+        a = a.base
+    return a
+
+
 def _bits(a):
     return np.asarray(a, dtype=np.float64).view(np.uint64)
 
@@ -65,7 +72,7 @@ def test_kernel_handles_the_common_tokens_itself():
     vals = rng.standard_normal(3000) * 10.0 ** rng.integers(-20, 5, 3000)
     block = ("\n".join(f"{v!r} {v:g}" for v in vals.tolist()) + "\n").encode()
     buf = np.frombuffer(block, dtype=np.uint8)
-    _, status, nlines = parse_table_kernel(buf, 3000, 2, 4, _POW10, _EXACT10)
+    _, _, status, nlines = parse_table_kernel(buf, 3000, np.zeros(2, dtype=np.int64), 4, _POW10, _EXACT10)
     assert nlines == 3000 and (status == 0).all()
 
 
@@ -129,3 +136,51 @@ def test_dump_reader_uses_it_and_stays_exact(tmp_path):
     s = read_snapshot(p)
     assert np.array_equal(s.positions[:, 0], x)
     assert np.array_equal(_bits(s.positions[:, 1]), _bits([float(f"{b:g}") for b in y.tolist()]))
+
+
+def test_chunked_parse_equals_one_chunk_and_kept_columns_own_their_table():
+    """Any number of line-aligned chunks gives the one-chunk tables bit for bit; the kept
+    columns are one table and the others another (so dropping those frees them)."""
+    rng = np.random.default_rng(11)
+    n = 4000
+    vals = rng.standard_normal((n, 5)) * 10.0 ** rng.integers(-30, 30, (n, 5))
+    lines = [" ".join([str(i + 1)] + [repr(v) for v in row]) for i, row in enumerate(vals.tolist())]
+    lines[17] = lines[17].rsplit(" ", 1)[0] + " nan"  # an odd token: patched in by the Python path
+    block = ("\n".join(lines) + "\n").encode()
+    buf = np.frombuffer(block, dtype=np.uint8)
+    group = np.array([1, 0, 1, 0, 0, 1])
+    ref = parse_table_kernel(buf, n, group, 1, _POW10, _EXACT10)
+    for nchunks in (2, 3, 7, 64):
+        got = parse_table_kernel(buf, n, group, nchunks, _POW10, _EXACT10)
+        assert got[3] == ref[3] == n and np.array_equal(got[2], ref[2])
+        ok = ref[2] == 0  # the odd line's row is left for the Python path
+        assert np.array_equal(_bits(got[0][:, ok]), _bits(ref[0][:, ok]))
+        assert np.array_equal(_bits(got[1][:, ok]), _bits(ref[1][:, ok]))
+    from fem_strain.io._fastdump import parse_columns
+
+    keep = group == 0
+    cols = parse_columns(block, n, keep, _Reader(), 1, "id a b c d e")
+    table = parse_table(block, n, 6, _Reader(), 1, "id a b c d e")
+    for j, c in enumerate(cols):
+        assert np.array_equal(_bits(c), _bits(table[:, j]))
+    assert np.isnan(cols[5][17]) and np.isnan(table[17, 5])
+    owner = [_owner(c) for c in cols]
+    assert owner[1] is owner[3] is owner[4] and owner[1].shape == (3, n)
+    assert owner[0] is owner[2] is owner[5] and owner[0] is not owner[1]
+
+
+def test_snapshot_keeps_only_the_columns_it_holds(tmp_path):
+    """A read Snapshot's float columns do not keep the parsed ids/positions/types alive."""
+    from fem_strain import Snapshot, write_snapshot
+
+    n = 3000
+    rng = np.random.default_rng(2)
+    s = Snapshot(rng.random((n, 2)), ids=rng.permutation(n) + 1, radius=rng.uniform(1, 2, n),
+                 attrs={"vx": rng.random(n), "type": rng.integers(1, 3, n), "layer": rng.integers(0, 5, n)})
+    p = tmp_path / "k.dump"
+    write_snapshot(s, p)
+    got = read_snapshot(p)
+    assert np.array_equal(got.radius, s.radius) and np.array_equal(got.attrs["vx"], s.attrs["vx"])
+    owner = _owner(got.radius)
+    assert owner is _owner(got.attrs["vx"])
+    assert owner.nbytes == 2 * n * 8  # radius and vx only: no id, type, x, y, z, layer
