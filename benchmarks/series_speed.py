@@ -9,7 +9,8 @@ as a LAMMPS text dump ``frame_NNNN.dump`` with the columns of a ``dem`` dump
 (``id type x y z radius vx vy omega layer``, full precision). Measured in the
 same run, on the same files:
 
-* serial ``analyze_series(reference="first")`` (FEM, default fields, npz out):
+* serial ``analyze_series(reference="first")`` (FEM, default fields, npz out, no
+  per-element fields: the default of a series):
   per-frame read / compute / write, medians over frames 1.. (frame 0 builds the
   mesh); the compute time with the reference mesh rebuilt (cache cleared), so
   the speed-up of reusing it;
@@ -106,20 +107,25 @@ def bench_reader(path: Path) -> dict:
 
     fast, old, fast_cpu, old_cpu = [], [], [], []
     fem_strain.read_snapshot(path)
-    orig = lammps_dump.parse_table
+    orig = lammps_dump.parse_columns
+
+    def loadtxt_columns(block, n, keep, lr, first_line, what):
+        raw = block.tobytes() if isinstance(block, np.ndarray) else block
+        return list(_text.parse_block(raw, n, len(keep), lr, first_line, None, what).T)
+
     for _ in range(5):
         t0, c0 = time.perf_counter(), time.process_time()
         a = fem_strain.read_snapshot(path)
         fast.append(time.perf_counter() - t0)
         fast_cpu.append(time.process_time() - c0)
-        lammps_dump.parse_table = lambda b, n, c, lr, fl, w: _text.parse_block(b, n, c, lr, fl, None, w)
+        lammps_dump.parse_columns = loadtxt_columns
         try:
             t0, c0 = time.perf_counter(), time.process_time()
             b = fem_strain.read_snapshot(path)
             old.append(time.perf_counter() - t0)
             old_cpu.append(time.process_time() - c0)
         finally:
-            lammps_dump.parse_table = orig
+            lammps_dump.parse_columns = orig
         assert np.array_equal(a.positions, b.positions)
     med = lambda v: float(np.median(v))
     return {"file_mb": path.stat().st_size / 1e6, "read_s": med(fast), "loadtxt_read_s": med(old),
@@ -195,7 +201,16 @@ def bench_series(folder: Path, X, d, frames, workers, tmp: Path) -> dict:
         t0 = time.perf_counter()
         fem_strain.compute_strain(ref, cur, warn=False)
         rebuilt.append(time.perf_counter() - t0)
-    out = {"serial": {"wall_s": wall, "per_frame_wall_s": wall / frames, "median_frame_s": med,
+    # writing a result of a few fields (E12, J, distortion; no per-element values), medians of 5
+    few = fem_strain.compute_strain(ref, fem_strain.read_snapshot(files[-1]), fields=("E12", "J", "distortion"),
+                                    warn=False)
+    few_t = []
+    for _ in range(5):
+        t0 = time.perf_counter()
+        few.to_npz(tmp / "few.npz", element=False)
+        few_t.append(time.perf_counter() - t0)
+    out = {"write_few_fields_npz_s": float(np.median(few_t)), "write_few_fields_mb": (tmp / "few.npz").stat().st_size / 1e6,
+           "serial": {"wall_s": wall, "per_frame_wall_s": wall / frames, "median_frame_s": med,
                       "per_frame_s": sum(med.values()), "failed": len(s.failed), "load": _load()},
            "compute_mesh_rebuilt_s": float(np.median(rebuilt)),
            "mesh_reuse_speedup": float(np.median(rebuilt) / med["compute"]), "rms_E11_last": rms}
@@ -274,6 +289,9 @@ def main(argv=None):
               f"{ov.get('per_frame_s', float('nan')):>7.3f} {r.get('ovito_ratio', float('nan')):>6.2f} "
               f"{r.get('ovito_ratio_read_compute', float('nan')):>7.2f} "
               f"{r['rms_E11_last']:>8.1e} {ov.get('rms_E11_last', float('nan')):>8.1e}")
+    for r in results:
+        print(f"# {r['n_particles']}: npz of 3 fields (E12 J distortion, no element values) written in "
+              f"{r['write_few_fields_npz_s'] * 1e3:.1f} ms ({r['write_few_fields_mb']:.1f} MB)")
     if a.json:
         Path(a.json).write_text(json.dumps(results, indent=1))
     return 0

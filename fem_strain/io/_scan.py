@@ -11,7 +11,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["count_newlines", "nth_newline"]
+__all__ = ["count_newlines", "nth_newline", "nth_newline_parallel"]
 
 _NB = dict(cache=True, nogil=True)
 
@@ -56,6 +56,23 @@ def _nth_kernel(buf, k):
     return -1, n
 
 
+@numba.njit(parallel=True, **_NB)
+def _nth_parallel_kernel(buf, k, npieces):
+    """:func:`_nth_kernel` with the counting spread over ``npieces`` pieces on the threads."""
+    size = buf.shape[0]
+    counts = np.zeros(npieces, dtype=np.int64)
+    for p in numba.prange(npieces):
+        counts[p] = count_newlines_kernel(buf[(size * p) // npieces:(size * (p + 1)) // npieces])
+    n = 0
+    for p in range(npieces):
+        if n + counts[p] >= k:
+            lo = (size * p) // npieces
+            i, _ = _nth_kernel(buf[lo:(size * (p + 1)) // npieces], k - n)
+            return lo + i, k
+        n += counts[p]
+    return -1, n
+
+
 def _as_u8(buf) -> np.ndarray:
     return buf if isinstance(buf, np.ndarray) else np.frombuffer(buf, dtype=np.uint8)
 
@@ -70,4 +87,16 @@ def nth_newline(buf, start: int, k: int, end: int | None = None) -> tuple[int, i
     if k <= 0:
         return start - 1, 0
     i, c = _nth_kernel(_as_u8(buf)[start:end], k)
+    return (int(i) + start if i >= 0 else -1), int(c)
+
+
+def nth_newline_parallel(buf, start: int, k: int, end: int | None = None) -> tuple[int, int]:
+    """:func:`nth_newline` counting on all numba threads: for long ranges that are known to
+    hold about ``k`` lines (a window sized from the line length), where one thread scans
+    at about 5 GB/s and the parse that follows waits for it."""
+    if k <= 0:
+        return start - 1, 0
+    arr = _as_u8(buf)[start:end]
+    pieces = int(numba.get_num_threads()) if arr.shape[0] >= 1 << 22 else 1
+    i, c = _nth_parallel_kernel(arr, k, max(1, pieces))
     return (int(i) + start if i >= 0 else -1), int(c)

@@ -9,10 +9,11 @@ import re
 import stat
 import warnings
 
+import numba
 import numpy as np
 
 from ..errors import ReadError
-from ._scan import count_newlines, nth_newline
+from ._scan import count_newlines, nth_newline, nth_newline_parallel
 from .limits import ReadLimitError
 
 # Columns that LAMMPS (and our writers) hold as integers. A column with one of these
@@ -69,23 +70,47 @@ def column_values(name: str, values: np.ndarray) -> np.ndarray:
 def integral(values: np.ndarray):
     """``values`` as int64 if every value is an integer of magnitude < 2**53, else None.
 
-    One cast and one comparison: NaN and Inf never compare equal to their cast.
-    """
+    One pass in numba for float64 columns (a cast, a comparison and the range check of
+    numpy were four passes: 30 ms for three columns of a 1e6-particle dump)."""
+    values = np.asarray(values)
+    if values.dtype == np.float64 and values.ndim == 1:
+        ints = np.empty(values.shape[0], dtype=np.int64)
+        return ints if _integral_kernel(values, ints) else None
     with np.errstate(invalid="ignore"):
         ints = values.astype(np.int64)
-    if not np.array_equal(ints, values):
+    if not np.array_equal(ints, values):  # NaN and Inf never compare equal to their cast
         return None
     if ints.size and max(-int(ints.min()), int(ints.max())) >= 2**53:
         return None
     return ints
 
 
+@numba.njit(cache=True, nogil=True)
+def _integral_kernel(values, out):
+    """``out[:] = values`` as int64 if every value is an integer with ``|v| < 2**53``; else False."""
+    lim = 9007199254740992.0
+    for i in range(values.shape[0]):
+        v = values[i]
+        if not (-lim < v < lim):  # NaN fails here too
+            return False
+        k = np.int64(v)
+        if k != v:
+            return False
+        out[i] = k
+    return True
+
+
 def check_ids(ids, reader: LineReader, lineno: int):
     """Ids are parsed as float64 with the other columns: refuse those beyond 2**53,
     which would not come back exactly."""
-    if ids is not None and ids.size and np.isfinite(ids).all() and np.abs(ids).max() >= 2.0**53:
+    if ids is None or not ids.size:
+        return ids
+    ints = integral(ids)
+    if ints is not None:
+        return ints  # the usual case, converted in one pass (the Snapshot then takes them as they are)
+    if np.isfinite(ids).all() and np.abs(ids).max() >= 2.0**53:
         raise reader.error("ids of 2**53 or more cannot be read exactly from text; renumber the particles", lineno)
-    return ids
+    return ids  # non-integral: the Snapshot says which
 
 
 def show(line: bytes, n: int = 60) -> str:
@@ -293,10 +318,16 @@ class LineReader:
         except (OSError, ValueError):
             return None
         whole = np.frombuffer(mm, dtype=np.uint8)
-        if len(mm) != st.st_size or not np.array_equal(
-                whole[start:buffered_end], np.frombuffer(self._buf, dtype=np.uint8, offset=self._pos)):
+        head = np.frombuffer(self._buf, dtype=np.uint8, offset=self._pos)
+        if len(mm) != st.st_size or not np.array_equal(whole[start:buffered_end], head):
             return None  # the file changed under us: read it the ordinary way
-        i, _ = nth_newline(whole, start, n)
+        # the block's end: counted on all threads within a window sized from the line length so
+        # far (a multi-frame file is not scanned to its end), then on from there if it was short
+        lines = count_newlines(head)
+        window = start + int(len(head) / max(lines, 1) * n * 1.05) + (1 << 16)
+        i, c = nth_newline_parallel(whole, start, n, min(window, st.st_size))
+        if i < 0 and window < st.st_size:
+            i, _ = nth_newline(whole, window, n - c)
         if i < 0:
             return None  # fewer lines than announced: read_lines reports it exactly
         end = i + 1

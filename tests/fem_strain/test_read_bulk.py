@@ -163,3 +163,15 @@ def test_mapped_block_errors_are_the_stream_errors(tmp_path, small_chunks):
         with pytest.raises(ReadError) as e_stream:
             read_snapshot(io.BytesIO(text.encode()), format="lammps-dump")
         assert str(e_file.value).split(": ", 1)[1] == str(e_stream.value).split(": ", 1)[1]
+
+
+def test_parallel_nth_newline_matches_the_serial_scan():
+    from fem_strain.io._scan import nth_newline_parallel
+
+    rng = np.random.default_rng(4)
+    buf = bytes(rng.choice([10, 32, 49], size=(1 << 22) + 777, p=[0.02, 0.5, 0.48]).astype(np.uint8))
+    total = buf.count(b"\n")
+    for start in (0, 3, 100001):
+        for k in (1, 2, 5000, total // 2, total - buf.count(b"\n", 0, start), total + 5):
+            assert nth_newline_parallel(buf, start, k) == nth_newline(buf, start, k), (start, k)
+    assert nth_newline_parallel(buf, 10, 300, 5000) == nth_newline(buf, 10, 300, 5000)
