@@ -181,7 +181,7 @@ def bench_series(folder: Path, X, d, frames, workers, tmp: Path) -> dict:
 
     files = [str(p) for p in sorted(folder.glob("frame_*.dump"))]
     fem_strain.compute_strain(X[:2000], X[:2000] * 1.01, warn=False)  # numba kernels loaded
-    fmesh._CACHE.clear()
+    fmesh.clear_mesh_cache()
     t0 = time.perf_counter()
     s = fem_strain.analyze_series(files, reference="first", out=tmp / "serial")
     wall = time.perf_counter() - t0
@@ -197,7 +197,7 @@ def bench_series(folder: Path, X, d, frames, workers, tmp: Path) -> dict:
     rebuilt = []
     for f in files[1:4]:
         cur = fem_strain.read_snapshot(f)
-        fmesh._CACHE.clear()
+        fmesh.clear_mesh_cache()
         t0 = time.perf_counter()
         fem_strain.compute_strain(ref, cur, warn=False)
         rebuilt.append(time.perf_counter() - t0)
