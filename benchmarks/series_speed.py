@@ -1,6 +1,7 @@
 """Whole-run speed: ``analyze_series`` over LAMMPS dump sequences, against OVITO on the same files.
 
     python benchmarks/series_speed.py [--runs 1e5:20,1e6:10] [--workers 2] [--json PATH] [--no-ovito]
+    python benchmarks/series_speed.py --runs 1e5:20 --ab c78bc9f [--rounds 3]   # this tree against a commit
 
 For each run (particles:frames): a jittered particle cloud in random id order,
 deformed progressively by the smooth nonlinear map (frame i: displacement
@@ -233,6 +234,59 @@ def bench_series(folder: Path, X, d, frames, workers, tmp: Path) -> dict:
     return out
 
 
+# per-frame medians (frames 1..) of a serial npz series, in a fresh process over the tree on PYTHONPATH
+_SPLIT_CHILD = """
+import json, sys, tempfile
+from pathlib import Path
+import numpy as np
+import fem_strain
+assert fem_strain.__file__.startswith(sys.argv[3]), fem_strain.__file__
+files = [str(f) for f in sorted(Path(sys.argv[1]).glob("frame_*.dump"))[:int(sys.argv[2])]]
+fem_strain.compute_strain(np.random.rand(2000, 2), np.random.rand(2000, 2), warn=False)  # kernels loaded
+with tempfile.TemporaryDirectory() as out:
+    s = fem_strain.analyze_series(files, reference="first", out=out)
+rows = [r for r in s.summary[1:] if r["status"] == "ok"]
+print(json.dumps({k: float(np.median([r["seconds_" + k] for r in rows])) for k in ("read", "compute", "write")}))
+"""
+
+
+def ab_compare(ref: str, n: int, frames: int, rounds: int, keep) -> int:
+    """This tree against commit ``ref`` (``git archive``): the per-frame split of each in fresh processes,
+    alternating, plus OVITO over the same files in every round; medians over rounds."""
+    import tarfile
+    from io import BytesIO
+
+    root = Path(__file__).resolve().parents[1]
+    tmp = Path(keep or tempfile.mkdtemp(prefix="series_ab_"))
+    folder = tmp / f"n{n}" / "frames"
+    X, d, spacing = make_run(folder, n, frames)
+    old = tmp / f"tree_{ref}"
+    tar = subprocess.run(["git", "-C", str(root), "archive", ref, "fem_strain"], check=True, capture_output=True).stdout
+    with tarfile.open(fileobj=BytesIO(tar)) as t:
+        t.extractall(old, filter="data")
+    res = {"before": [], "after": [], "ovito": [], "load": [_load()]}
+    for _ in range(rounds):
+        for key, tree in (("before", old), ("after", root)):
+            env = dict(os.environ, PYTHONPATH=str(tree))
+            # -c from the frames' folder: this script's own sys.path entry would import this tree
+            out = subprocess.run([sys.executable, "-c", _SPLIT_CHILD, str(folder), str(frames), str(tree)], env=env,
+                                 capture_output=True, text=True, check=True, cwd=folder).stdout
+            res[key].append(json.loads(out.splitlines()[-1]))
+        ov = bench_ovito(folder, X, d, spacing, frames)
+        res["ovito"].append(float("nan") if ov is None else ov["per_frame_s"])
+        res["load"].append(_load())
+    print(f"# {len(X)} particles x {frames} frames, {rounds} rounds, load {min(res['load'])}-{max(res['load'])}, "
+          f"before = {ref}")
+    ovito = float(np.median(res["ovito"]))
+    print(f"{'tree':>8} {'read':>7} {'compute':>7} {'write':>7} {'frame':>7} {'ovito':>7} {'ovito/RC':>8}")
+    for key in ("before", "after"):
+        m = {k: float(np.median([r[k] for r in res[key]])) for k in ("read", "compute", "write")}
+        print(f"{key:>8} {m['read']:7.3f} {m['compute']:7.3f} {m['write']:7.3f} {sum(m.values()):7.3f} {ovito:7.3f} "
+              f"{ovito / (m['read'] + m['compute']):8.2f}")
+    print(json.dumps(res))
+    return 0
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", default="1e5:20,1e6:10", help="particles:frames, comma-separated")
@@ -240,11 +294,18 @@ def main(argv=None):
     ap.add_argument("--json", default=None)
     ap.add_argument("--no-ovito", action="store_true")
     ap.add_argument("--keep", default=None, help="folder to keep the generated dumps in")
+    ap.add_argument("--ab", default=None, metavar="REF",
+                    help="instead: per-frame split of this tree against commit REF (fresh processes, alternating) "
+                         "and OVITO, on the first run of --runs")
+    ap.add_argument("--rounds", type=int, default=3, help="rounds of --ab")
     ap.add_argument("--child", nargs=3, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.child:
         print(json.dumps(child_rss(a.child[0], int(a.child[1]), a.child[2])))
         return 0
+    if a.ab:
+        n, frames = a.runs.split(",")[0].split(":")
+        return ab_compare(a.ab, int(float(n)), int(frames), a.rounds, a.keep)
     results = []
     for spec in a.runs.split(","):
         n, frames = spec.split(":")
