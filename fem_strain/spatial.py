@@ -8,12 +8,13 @@ import numpy as np
 from .errors import InputError
 from .numba_config import NUMBA_OPTS, PARALLEL_OPTS
 
-__all__ = ["bounds", "mean_spacing", "cell_sort", "take_rows"]
+__all__ = ["bounds", "bounds_pass", "mean_spacing", "cell_sort", "take_rows"]
 
 
 def bounds(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(X.min(axis=0), X.max(axis=0))`` of an (N, 2) array, column by column: numpy's axis-0
-    reduction of a two-column array is about 14x slower (2 ms against 0.14 ms at 1e5 rows)."""
+    reduction of a two-column array is about 14x slower (2 ms against 0.14 ms at 1e5 rows).
+    Any dtype, NaN propagates; :func:`bounds_pass` is the one-pass kernel for validated float64 clouds."""
     lo = np.array([X[:, 0].min(), X[:, 1].min()])
     hi = np.array([X[:, 0].max(), X[:, 1].max()])
     return lo, hi
@@ -46,6 +47,21 @@ def take_rows(A, order):
         out[p, 0] = A[q, 0]
         out[p, 1] = A[q, 1]
     return out
+
+
+@numba.njit(**NUMBA_OPTS)
+def bounds_pass(A):
+    """One pass over a finite A (N, 2) float64 (N >= 1): (xmin, xmax, ymin, ymax, max |coordinate|)."""
+    x0 = x1 = A[0, 0]
+    y0 = y1 = A[0, 1]
+    for p in range(1, A.shape[0]):
+        x = A[p, 0]
+        y = A[p, 1]
+        x0 = min(x0, x)
+        x1 = max(x1, x)
+        y0 = min(y0, y)
+        y1 = max(y1, y)
+    return x0, x1, y0, y1, max(max(-x0, x1), max(-y0, y1))
 
 
 @numba.njit(**NUMBA_OPTS)

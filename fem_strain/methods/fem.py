@@ -21,10 +21,11 @@ import numba
 import numpy as np
 
 from ..mesh import cached_mesh
-from ..recovery import RECOVERIES, RECOVERY_DESCRIPTIONS, recover
+from ..recovery import RECOVERIES, RECOVERY_DESCRIPTIONS, recover, scatter_rows
 from . import MethodOutput, Option, no_stage, positive
 from ..polyfit import gauge_length
 from ..numba_config import PARALLEL_OPTS
+from ..spatial import take_rows
 
 NAME = "fem"
 DESCRIPTION = "P1 finite elements (scikit-fem) on the filtered Delaunay mesh of the reference particles, with gradient recovery"
@@ -127,7 +128,7 @@ def compute(X, x, *, radius=None, fields=(), recovery=RECOVERIES[0], smoothness_
     on_stage("mesh")
 
     t0 = time.perf_counter()
-    xs = np.ascontiguousarray(x[mesh.order])
+    xs = take_rows(x, mesh.order)
     if gradient == "kernel":
         He, Je = p1_gradients(mesh.points, xs, mesh.triangles)
     else:
@@ -136,15 +137,18 @@ def compute(X, x, *, radius=None, fields=(), recovery=RECOVERIES[0], smoothness_
     on_stage("gradient")
 
     t0 = time.perf_counter()
-    Hs, info = recover(recovery, mesh, xs - mesh.points, He, smoothing_length=gauge, threshold=smoothness_threshold)
+    U = xs - mesh.points
+    del xs  # one (N, 2) array alive through the recovery, not two
+    Hs, info = recover(recovery, mesh, U, He, smoothing_length=gauge, threshold=smoothness_threshold)
+    del U
     timings["recovery"] = time.perf_counter() - t0
     on_stage("recovery")
 
     t0 = time.perf_counter()
+    H = scatter_rows(Hs, mesh.order)  # the sorted nodes back to the caller's order
+    del Hs
     inverted_e = Je <= 0.0
     n = X.shape[0]
-    H = np.empty((n, 2, 2))
-    H[mesh.order] = Hs
     no_element = np.empty(n, dtype=bool)
     no_element[mesh.order] = ~mesh.has_element
     inverted = np.zeros(n, dtype=bool)
