@@ -425,7 +425,7 @@ def build_mesh(
 _CACHE: OrderedDict[tuple, ReferenceMesh] = OrderedDict()
 _CACHE_LOCK = threading.Lock()
 MESH_CACHE_ENV = "FEM_STRAIN_MESH_CACHE_BYTES"
-DEFAULT_MESH_CACHE_BYTES = 1 << 30  # 1 GiB: ~210 B per particle with the recovery's neighbour CSR: one 4e6 mesh, four of 1e6
+DEFAULT_MESH_CACHE_BYTES = 1 << 30  # 1 GiB: ~140 B per particle with the recovery's neighbour CSR: one 7e6 mesh, seven of 1e6
 _cache_budget: int | None = None  # None: from MESH_CACHE_ENV, else DEFAULT_MESH_CACHE_BYTES
 
 _UNITS = {"": 1, "k": 1 << 10, "m": 1 << 20, "g": 1 << 30, "t": 1 << 40}
