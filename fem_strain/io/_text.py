@@ -6,12 +6,14 @@ import gzip
 import io
 import os
 import re
+import stat
 import warnings
 
+import numba
 import numpy as np
 
 from ..errors import ReadError
-from ._scan import nth_newline
+from ._scan import count_newlines, nth_newline, nth_newline_parallel
 from .limits import ReadLimitError
 
 # Columns that LAMMPS (and our writers) hold as integers. A column with one of these
@@ -68,23 +70,47 @@ def column_values(name: str, values: np.ndarray) -> np.ndarray:
 def integral(values: np.ndarray):
     """``values`` as int64 if every value is an integer of magnitude < 2**53, else None.
 
-    One cast and one comparison: NaN and Inf never compare equal to their cast.
-    """
+    One pass in numba for float64 columns (a cast, a comparison and the range check of
+    numpy were four passes: 30 ms for three columns of a 1e6-particle dump)."""
+    values = np.asarray(values)
+    if values.dtype == np.float64 and values.ndim == 1:
+        ints = np.empty(values.shape[0], dtype=np.int64)
+        return ints if _integral_kernel(values, ints) else None
     with np.errstate(invalid="ignore"):
         ints = values.astype(np.int64)
-    if not np.array_equal(ints, values):
+    if not np.array_equal(ints, values):  # NaN and Inf never compare equal to their cast
         return None
     if ints.size and max(-int(ints.min()), int(ints.max())) >= 2**53:
         return None
     return ints
 
 
+@numba.njit(cache=True, nogil=True)
+def _integral_kernel(values, out):
+    """``out[:] = values`` as int64 if every value is an integer with ``|v| < 2**53``; else False."""
+    lim = 9007199254740992.0
+    for i in range(values.shape[0]):
+        v = values[i]
+        if not (-lim < v < lim):  # NaN fails here too
+            return False
+        k = np.int64(v)
+        if k != v:
+            return False
+        out[i] = k
+    return True
+
+
 def check_ids(ids, reader: LineReader, lineno: int):
     """Ids are parsed as float64 with the other columns: refuse those beyond 2**53,
     which would not come back exactly."""
-    if ids is not None and ids.size and np.isfinite(ids).all() and np.abs(ids).max() >= 2.0**53:
+    if ids is None or not ids.size:
+        return ids
+    ints = integral(ids)
+    if ints is not None:
+        return ints  # the usual case, converted in one pass (the Snapshot then takes them as they are)
+    if np.isfinite(ids).all() and np.abs(ids).max() >= 2.0**53:
         raise reader.error("ids of 2**53 or more cannot be read exactly from text; renumber the particles", lineno)
-    return ids
+    return ids  # non-integral: the Snapshot says which
 
 
 def show(line: bytes, n: int = 60) -> str:
@@ -102,6 +128,9 @@ class LineReader:
     """
 
     CHUNK = 1 << 23
+    # the first read is small: a header is all most callers need before a block is mapped
+    # (map_lines) or read in one piece, and 8 MB read ahead would be copied for nothing
+    FIRST_CHUNK = 1 << 16
 
     def __init__(self, stream, source: str, max_line_bytes: int | None = MAX_HEADER_LINE):
         self._stream = stream
@@ -120,7 +149,7 @@ class LineReader:
         if self._eof:
             return b""
         try:
-            data = self._stream.read(self.CHUNK)
+            data = self._stream.read(self.CHUNK if self._base or self._buf else min(self.CHUNK, self.FIRST_CHUNK))
         except ReadError:
             raise
         except (OSError, EOFError) as e:
@@ -161,7 +190,7 @@ class LineReader:
         before = self.lineno + self._inflight + (self._pushed is not None)
         if self._pos < len(self._buf):
             before += self._buf.count(b"\n", self._pos)
-        lineno = before + data.count(b"\n", lo, offset) + 1
+        lineno = before + count_newlines(data, lo, offset) + 1
         raise ReadLimitError(
             f"{self.source}, line {lineno}: line longer than {self.max_line} bytes (ReadLimits.max_line_bytes); "
             "not a text particle table (binary data, or a file without line breaks?)",
@@ -245,6 +274,73 @@ class LineReader:
         return block, got
 
     BULK_LINES = 1 << 14  # blocks longer than this many lines (beyond the current chunk) are read in one piece
+    MAP_BYTES = 1 << 22  # map_lines maps the file for blocks reaching this far beyond the buffered data
+
+    def map_lines(self, n: int):
+        """The next ``n`` lines as a read-only uint8 array over a memory map of the file,
+        and how many lines there were; the reader then continues after them.
+
+        Copying a block out of the page cache into fresh memory costs more than parsing
+        half of it (page faults of the new buffer: 0.1-0.3 s for a 140 MB block here); a
+        map costs about a millisecond. Only for a block of a regular, uncompressed file
+        that reaches :attr:`MAP_BYTES` beyond the data already buffered, with every one of
+        its ``n`` lines present; otherwise (streams, gzip, short or truncated blocks)
+        :meth:`read_lines` as usual, so its results and errors are unchanged.
+
+        The array keeps the map (and so the file's pages) alive: drop it after parsing.
+        A file truncated by another process while it is mapped can crash the reader
+        (SIGBUS); files replaced by rename, appended to or rewritten through a
+        temporary file (as this project's writers do) are safe.
+        """
+        mapped = self._map_block(n)
+        return mapped if mapped is not None else self.read_lines(n)
+
+    def _map_block(self, n: int):
+        import mmap
+
+        stream = self._stream
+        if (n <= self.BULK_LINES or self._pushed is not None or self._eof
+                or not isinstance(stream, io.BufferedReader) or not isinstance(stream.raw, io.FileIO)):
+            return None
+        try:
+            fd = stream.fileno()
+            st = os.fstat(fd)
+            if not stat.S_ISREG(st.st_mode):
+                return None
+            buffered_end = stream.tell()  # file offset just after the data in self._buf
+        except (OSError, ValueError, io.UnsupportedOperation):
+            return None
+        start = buffered_end - (len(self._buf) - self._pos)
+        if start < 0 or st.st_size - buffered_end < self.MAP_BYTES:
+            return None
+        try:
+            mm = mmap.mmap(fd, 0, access=mmap.ACCESS_READ)
+        except (OSError, ValueError):
+            return None
+        whole = np.frombuffer(mm, dtype=np.uint8)
+        head = np.frombuffer(self._buf, dtype=np.uint8, offset=self._pos)
+        if len(mm) != st.st_size or not np.array_equal(whole[start:buffered_end], head):
+            return None  # the file changed under us: read it the ordinary way
+        # the block's end: counted on all threads within a window sized from the line length so
+        # far (a multi-frame file is not scanned to its end), then on from there if it was short
+        lines = count_newlines(head)
+        window = start + int(len(head) / max(lines, 1) * n * 1.05) + (1 << 16)
+        i, c = nth_newline_parallel(whole, start, n, min(window, st.st_size))
+        if i < 0 and window < st.st_size:
+            i, _ = nth_newline(whole, window, n - c)
+        if i < 0:
+            return None  # fewer lines than announced: read_lines reports it exactly
+        end = i + 1
+        if self.max_line is not None and end > buffered_end:
+            self._check_line_lengths(mm, buffered_end, end)  # (its error counts the buffered lines itself)
+        try:
+            stream.seek(end)
+        except (OSError, ValueError) as e:
+            raise ReadError(f"{self.source}, line {self.lineno + 1}: cannot read ({e})") from e
+        self._base += self._pos + (end - start)
+        self._buf, self._pos, self._run, self._inflight = b"", 0, 0, 0
+        self.lineno += n
+        return whole[start:end], n
 
     def _read_bulk(self, pieces: list, got: int, need: int) -> tuple[bytearray, int] | None:
         """The rest of a long block (``need`` more lines after the ``got`` in ``pieces``) read
