@@ -415,7 +415,10 @@ def run_sandbox(out, cfg: dict | None = None, *, resume: bool = False, progress:
                         bar.set_postfix_str(f"{(done_steps - rate_s) / (now - rate_t):.0f} steps/s",
                                             refresh=False)
                         rate_t, rate_s = now, done_steps
-                    bar.update(n * step_disp / scale * 100)  # tqdm redraws at most every 0.1 s
+                    # absolute position, clipped to the total: summed float increments overshoot it
+                    # by rounding and tqdm then warns "clamping frac" at the end
+                    done_cm = min(bar.total, done_steps * step_disp / scale * 100)
+                    bar.update(max(0.0, done_cm - bar.n))  # tqdm redraws at most every 0.1 s
             if done_steps >= target:
                 rec = measure(sim, cfg, run, reference)
                 name = snapshot_name(k)

@@ -5,6 +5,7 @@ import json
 import subprocess
 import sys
 import tomllib
+import warnings
 
 import numpy as np
 import pytest
@@ -33,11 +34,21 @@ def cfg_file(tmp_path_factory):
 @pytest.fixture(scope="module")
 def full_run(tmp_path_factory, cfg_file):
     out = tmp_path_factory.mktemp("runs") / "full"
-    printed = io.StringIO()
-    with contextlib.redirect_stdout(printed):
-        assert main(["run", "sandbox", "--out", str(out), "--config", str(cfg_file), *RUN]) == 0
+    printed, bars = io.StringIO(), io.StringIO()
+    args = [a for a in RUN if a != "--no-progress"]  # the progress bars are part of what is tested
+    with contextlib.redirect_stdout(printed), contextlib.redirect_stderr(bars), \
+            warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert main(["run", "sandbox", "--out", str(out), "--config", str(cfg_file), *args]) == 0
     (out.parent / "stdout.txt").write_text(printed.getvalue())  # beside the run folder, not in it
+    (out.parent / "stderr.txt").write_text(bars.getvalue())
+    (out.parent / "warnings.txt").write_text("\n".join(f"{w.category.__name__}: {w.message}" for w in caught))
     return out
+
+
+def test_progress_bar_ends_at_its_total_without_warnings(full_run):
+    assert "0.400/0.400 cm" in (full_run.parent / "stderr.txt").read_text()
+    assert "Tqdm" not in (full_run.parent / "warnings.txt").read_text()
 
 
 def test_run_prints_where_it_wrote_what(full_run):
