@@ -899,73 +899,12 @@ def _triangulate(pts):
     return out, _OK, tri, half, hull, st, x, y
 
 
-@njit(**NUMBA_OPTS)
-def _check(tri, half, hull, x, y, n_inserted):
+def _check_body(tri, half, hull, x, y, n_inserted):
     """Sanity check of a sweep result (internal arrays). Returns 0 if valid, else a code
-    naming the first failed test. Valid means: every triangle clockwise with an exact
+    naming the first failed test (in the order below). Valid means: every triangle clockwise with an exact
     non-zero orientation; half-edges paired consistently; the unpaired half-edges are the
     hull ring, which is convex; every inserted point is a vertex; Euler's count
     T = 2 V - 2 - h holds; the triangle areas add up to the hull area."""
-    m = tri.shape[0]
-    nt = m // 3
-    if nt == 0:
-        return 1
-    npts = x.shape[0]
-    used = np.zeros(npts, np.bool_)
-    area = 0.0
-    for t in range(nt):
-        a = tri[3 * t]
-        b = tri[3 * t + 1]
-        c = tri[3 * t + 2]
-        if _orient2d(x[a], y[a], x[b], y[b], x[c], y[c]) >= 0.0:
-            return 2
-        area += (x[b] - x[a]) * (y[c] - y[a]) - (y[b] - y[a]) * (x[c] - x[a])
-        used[a] = True
-        used[b] = True
-        used[c] = True
-    n_boundary = 0
-    for e in range(m):
-        h = half[e]
-        if h == -1:
-            n_boundary += 1
-            continue
-        if h < 0 or h >= m or half[h] != e:
-            return 3
-        en = e - e % 3 + (e + 1) % 3
-        hn = h - h % 3 + (h + 1) % 3
-        if tri[e] != tri[hn] or tri[en] != tri[h]:
-            return 4
-    nh = hull.shape[0]
-    if n_boundary != nh:
-        return 5
-    hull_area = 0.0
-    ox = x[hull[0]]
-    oy = y[hull[0]]
-    for i in range(nh):
-        a = hull[i]
-        b = hull[(i + 1) % nh]
-        c = hull[(i + 2) % nh]
-        if _orient2d(x[a], y[a], x[b], y[b], x[c], y[c]) > 0.0:
-            return 6  # not convex (the ring is clockwise)
-        hull_area += (x[a] - ox) * (y[b] - oy) - (x[b] - ox) * (y[a] - oy)
-    nv = 0
-    for i in range(npts):
-        if used[i]:
-            nv += 1
-    if nv != n_inserted:
-        return 7
-    if nt != 2 * nv - 2 - nh:
-        return 8
-    # both clockwise: negative; relative agreement to round-off of the sums
-    if abs(area - hull_area) > 1e-9 * abs(hull_area):
-        return 9
-    return 0
-
-
-@njit(**PARALLEL_OPTS)
-def _check_parallel(tri, half, hull, x, y, n_inserted):
-    """:func:`_check` with its O(N) loops on all cores: zero exactly when _check gives
-    zero (a failure may report a different one of _check's codes)."""
     m = tri.shape[0]
     nt = m // 3
     if nt == 0:
@@ -1028,6 +967,12 @@ def _check_parallel(tri, half, hull, x, y, n_inserted):
     if abs(area - hull_area) > 1e-9 * abs(hull_area):
         return 9
     return 0
+
+
+# one body, two compilations: the serial check is the reference of the parallel one
+# (zero exactly together; the loops count failures instead of returning early, so prange may split them)
+_check = njit(**NUMBA_OPTS)(_check_body)
+_check_parallel = njit(**PARALLEL_OPTS)(_check_body)
 
 
 # --------------------------------------------------------------------------------------
