@@ -44,9 +44,12 @@ STAGES_CM = (2, 6, 10)
 TARGETS = {
     2: {"slope_deg": "15 +- 3", "pop_up_from_wall_cm": "6-10 (paper ~8)"},
     6: {"slope_deg": "21 +- 3", "forward_thrusts": "2 (paper)"},
+    # the issue's target at every stage: the décollement stays a detachment
     10: {"slope_deg": "18 +- 3 (paper); Buiter 12-22", "wedge_length_cm": "12-18 (Buiter)",
          "forward_thrusts": "3-5 (paper 4)", "spacing_cm": "~3"},
 }
+for _t in TARGETS.values():
+    _t["decollement_uplift_outside_cm"] = "<= 1 (issue 11)"
 ROWS = [  # (key in the per-stage record, label, format)
     ("slope_deg", "surface slope (deg)", "{:.1f}"),
     ("wedge_length_cm", "wedge length (cm)", "{:.1f}"),
@@ -56,6 +59,9 @@ ROWS = [  # (key in the per-stage record, label, format)
     ("back_thrusts", "persistent back thrusts", "{:.0f}"),
     ("pop_ups", "pop-ups", "{:.0f}"),
     ("pop_up_from_wall_cm", "nearest pop-up from the wall (cm)", "{:.1f}"),
+    ("decollement_uplift_outside_cm", "microbeads carried up, outside pop-ups (cm)", "{:.1f}"),
+    ("decollement_uplift_outside_from_wall_cm", "... where (cm from the mobile wall)", "{:.1f}"),
+    ("decollement_uplift_max_cm", "microbeads carried up, anywhere (cm)", "{:.1f}"),
     ("wall_force_N_per_m", "wall force (N/m)", "{:.2f}"),
     ("inertial_p99", "inertial number, 99th percentile", "{:.1e}"),
     ("inertial_band", "inertial number, shear-band median", "{:.1e}"),
@@ -84,11 +90,38 @@ def run_seed(folder: Path, seed: int, scale: float, only_existing: bool) -> dict
     return m
 
 
-def stage_record(m: dict, cm: int) -> dict | None:
+def decollement_post_hoc(folder: Path, m: dict, s: dict) -> dict:
+    """The ``decollement_uplift_*`` fields of snapshot record ``s`` from its dump, for runs whose
+    metrics.json predates them (the same procedure as ``dem.scenes.run.measure``)."""
+    import fem_strain
+    from dem import analysis
+    from dem.scenes.config import load_config
+    from dem.scenes.run import decollement_fields, decollement_height
+    from dem.scenes.sandbox import build_materials, geometry
+    cfg = load_config(folder / "config.toml")
+    geo = geometry(cfg)
+    _, index = build_materials(cfg)
+    if "microbeads" not in index:
+        return decollement_fields(None, None, None, 0.0, geo, [], 1.0)
+    mb_type = index["microbeads"] + 1
+    ref = fem_strain.read_snapshot(folder / "reference.dump")
+    cur = fem_strain.read_snapshot(folder / s["file"])
+    h0 = decollement_height(ref.positions, np.asarray(ref.attrs["type"]) == mb_type)
+    wall_x = geo.length - s["wall_displacement_m"]
+    layer_top = m["run"].get("stack_top_measured_m", geo.stack)
+    pops = analysis.pop_ups(s.get("thrust_x_m", []), s.get("back_thrust_x_m", []), max_width=4.0 * layer_top)
+    return decollement_fields(cur.positions, np.asarray(cur.attrs["type"]) == mb_type, h0, wall_x, geo, pops,
+                              m["run"]["scale"])
+
+
+def stage_record(m: dict, cm: int, folder: Path | None = None) -> dict | None:
     snaps = [s for s in m["snapshots"] if abs(100 * s["shortening_m"] - cm) < 0.01]
     if not snaps:
         return None
     s = snaps[0]
+    if "decollement_uplift_max_fullsize_m" not in s and folder is not None:
+        s = {**s, **decollement_post_hoc(folder, m, s)}
+    up_out, up_max = s.get("decollement_uplift_outside_pop_ups_fullsize_m"), s.get("decollement_uplift_max_fullsize_m")
     pop = s.get("pop_up_from_wall_fullsize_m") or []
     spacing = s.get("thrust_spacing_fullsize_m")
     return {"file": s["file"], "slope_deg": s["surface_slope_deg"],
@@ -97,6 +130,11 @@ def stage_record(m: dict, cm: int) -> dict | None:
             "spacing_cm": None if spacing is None else 100 * spacing,
             "back_thrusts": s.get("n_back_thrusts"), "pop_ups": s.get("n_pop_ups"),
             "pop_up_from_wall_cm": 100 * pop[0] if pop else None,
+            "decollement_uplift_outside_cm": None if up_out is None else 100 * up_out,
+            "decollement_uplift_max_cm": None if up_max is None else 100 * up_max,
+            "decollement_uplift_outside_from_wall_cm": None if s.get("decollement_uplift_outside_x_m") is None else
+            100 * (m["run"]["box_length_m"] - s["wall_displacement_m"] - s["decollement_uplift_outside_x_m"])
+            / m["run"]["scale"],
             "wall_force_N_per_m": s.get("wall_force_x_N_per_m"),
             "inertial_p99": s.get("inertial_number_p99"), "inertial_band": s.get("inertial_number_band_median"),
             "overlap_wedge_base": s.get("overlap_mean_over_radius_wedge_base")}
@@ -233,7 +271,7 @@ def main(argv=None):
         if m is None:
             continue
         runs[seed] = m
-        per_seed[seed] = {cm: stage_record(m, cm) for cm in STAGES_CM}
+        per_seed[seed] = {cm: stage_record(m, cm, a.runs / f"seed{seed}") for cm in STAGES_CM}
     seeds_done = [s for s, r in per_seed.items() if any(r.values())]
     summary = summarise(per_seed)
     if seeds_done:

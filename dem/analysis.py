@@ -11,6 +11,8 @@ can redo it by hand on a picture of the snapshot:
 * :func:`surface_profile` - the top surface, one value per x-bin.
 * :func:`fit_surface_slope` / :func:`surface_slope` - the surface slope of the
   wedge (the inset of the paper's Fig. 8a).
+* :func:`decollement_uplift` - how far a layer (the microbead décollement) is
+  carried up above its reference height, inside and outside the pop-ups.
 * :func:`forward_thrusts` - forward (foreland-vergent) thrusts reaching the
   surface, their count and mean spacing (Buiter et al. 2006 count forward
   thrusts only), from layer offsets (always available), from the map of
@@ -45,6 +47,8 @@ __all__ = [
     "stack_top",
     "PopUp",
     "pop_ups",
+    "DecollementUplift",
+    "decollement_uplift",
     "persistent",
     "local_shear_rate",
     "local_inertial_numbers",
@@ -600,6 +604,66 @@ def pop_ups(forward_x, back_x, max_width: float) -> list[PopUp]:
             out.append(PopUp(x0, x1))
             used.add(k - 1)
     return out
+
+
+@dataclass
+class DecollementUplift:
+    """Height of a layer's centre line above its reference height, per x-bin.
+
+    x: bin centres (m); uplift: median height of the layer's particles in each bin
+    minus the reference height (m; NaN where the bin holds fewer than ``min_count``
+    of them); inside: bins inside an excluded span (a pop-up).  ``max_m`` / ``x_max_m``
+    over every bin, ``max_outside_m`` / ``x_max_outside_m`` over the bins outside the
+    spans (NaN when there is none)."""
+
+    x: np.ndarray
+    uplift: np.ndarray
+    inside: np.ndarray
+    max_m: float
+    x_max_m: float
+    max_outside_m: float
+    x_max_outside_m: float
+
+
+def _nanargmax_or_nan(x, v):
+    good = np.isfinite(v)
+    if not good.any():
+        return float("nan"), float("nan")
+    k = int(np.argmax(np.where(good, v, -np.inf)))
+    return float(v[k]), float(x[k])
+
+
+def decollement_uplift(positions, in_layer, reference_height: float, x_range: tuple[float, float],
+                       bin_width: float, exclude=(), min_count: int = 3) -> DecollementUplift:
+    """How far a layer is carried up: the median height of its particles per x-bin
+    minus ``reference_height`` (its median height on the flat reference).
+
+    positions: (N, 2) m; in_layer: (N,) bool, the layer's particles (e.g. the
+    microbeads); x_range: the bins' extent (m); exclude: spans ``(x0, x1)`` (m) whose
+    bins count as *inside* (pop-ups: the issue's target is that the décollement is
+    not carried up more than 1 cm outside them).  A bin is inside when its centre is
+    in a span.  A detachment that works keeps the uplift near zero away from the
+    pop-ups; a layer folded into a dome under the wedge shows the dome's height.
+    """
+    p = _as_xy(positions)
+    m = np.asarray(in_layer, dtype=bool)
+    if m.shape != (p.shape[0],):
+        raise ValueError(f"in_layer must have shape ({p.shape[0]},), got {m.shape}")
+    if not np.isfinite(reference_height):
+        raise ValueError(f"reference_height must be finite, got {reference_height!r}")
+    if min_count < 1:
+        raise ValueError(f"min_count must be >= 1, got {min_count}")
+    edges = _bin_edges(float(x_range[0]), float(x_range[1]), bin_width)
+    med, counts = _binned_median(p[m, 0], p[m, 1], edges)
+    up = np.where(counts >= min_count, med - reference_height, np.nan)
+    xc = 0.5 * (edges[:-1] + edges[1:])
+    inside = np.zeros(len(xc), bool)
+    for x0, x1 in exclude:
+        lo, hi = min(x0, x1), max(x0, x1)
+        inside |= (xc >= lo) & (xc <= hi)
+    mx, xm = _nanargmax_or_nan(xc, up)
+    mo, xo = _nanargmax_or_nan(xc, np.where(inside, np.nan, up))
+    return DecollementUplift(xc, up, inside, mx, xm, mo, xo)
 
 
 def persistent(x_now, x_prev, max_shift: float, tolerance: float) -> np.ndarray:

@@ -52,6 +52,16 @@ Metrics of each snapshot (lengths in m):
   criterion is ``overlap_mean_over_radius_under_wedge <= 1e-3`` on the reference, and
   ``run.kn_for_overlap_criterion`` the sand stiffness that would meet it (overlap
   scales as 1 / kn);
+* ``decollement_uplift_max_m`` / ``decollement_uplift_x_m`` and
+  ``decollement_uplift_outside_pop_ups_m`` / ``decollement_uplift_outside_x_m``
+  (``..._fullsize_m``: divided by the scale): how far the microbead décollement is
+  carried up, by :func:`dem.analysis.decollement_uplift`: the median height of the
+  microbeads per x-bin one band wide (from two grain diameters off the back wall
+  to one band before the mobile wall) minus their median height on the reference
+  (``run.decollement_height_measured_m``), the maximum over every bin and over the
+  bins outside the pop-ups (a pop-up's span between its two thrusts' surface traces,
+  widened by one band of detection tolerance; the pop-up block narrows downward, so
+  its base lies inside that span); None when the scene has no microbeads;
 * ``wall_force_x_N_per_m``, ``wall_force_y_N_per_m``: the force of the grains
   on the mobile wall (N per metre of thickness; :meth:`Simulation.wall_force`);
 * ``n_broken_bonds``, ``n_bonds``; ``kinetic_energy_J`` (per metre of
@@ -197,6 +207,7 @@ def measure(sim: Simulation, cfg: dict, run: dict, reference=None) -> dict:
     rate = inum[fin]
     band = rate >= np.quantile(rate, 0.9) if rate.size else rate.astype(bool)
     ov = overlap_stats(sim, geo, wall_x)
+    uplift = decollement_record(sim, geo, run, wall_x, pops, scale, reference)
     rec = {
         "shortening_m": disp / scale,
         "wall_displacement_m": disp,
@@ -235,11 +246,56 @@ def measure(sim: Simulation, cfg: dict, run: dict, reference=None) -> dict:
         "inertial_number_band_median": float(np.median(rate[band])) if band.any() else float("nan"),
         "fraction_inertial_above_1e-3": float(np.mean(rate > 1e-3)) if rate.size else float("nan"),
         **ov,
+        **uplift,
         # force of the grains on the mobile wall, N per metre of thickness
         "wall_force_x_N_per_m": float(force[0]),
         "wall_force_y_N_per_m": float(force[1]),
     }
     return rec
+
+
+def microbead_mask(sim: Simulation) -> np.ndarray | None:
+    """(N,) bool: the particles of material ``microbeads``, or None if the scene has none."""
+    try:
+        k = sim.materials.index("microbeads")
+    except InputError:
+        return None
+    m = sim.state.material == k
+    return m if m.any() else None
+
+
+def decollement_height(positions, in_layer) -> float:
+    """Reference height of a layer (m): the median height of its particles."""
+    return float(np.median(np.asarray(positions)[np.asarray(in_layer, bool), 1]))
+
+
+DECOLLEMENT_KEYS = ("decollement_uplift_max_m", "decollement_uplift_x_m", "decollement_uplift_outside_pop_ups_m",
+                    "decollement_uplift_outside_x_m", "decollement_uplift_max_fullsize_m",
+                    "decollement_uplift_outside_pop_ups_fullsize_m")
+
+
+def decollement_fields(positions, in_layer, height0, wall_x: float, geo, pops, scale: float) -> dict:
+    """The ``decollement_uplift_*`` fields of a snapshot record (module docstring) from the particle
+    positions, the microbead mask, their reference height and the snapshot's pop-ups; all None when
+    the scene has no microbeads (mask or height None) or the box is too short."""
+    lo, hi = 4 * geo.r_max, wall_x - geo.band
+    if in_layer is None or height0 is None or not hi > lo + geo.band:
+        return dict.fromkeys(DECOLLEMENT_KEYS)
+    spans = [(p.forward_x - geo.band, p.back_x + geo.band) for p in pops]
+    up = analysis.decollement_uplift(positions, in_layer, height0, (lo, hi), geo.band, exclude=spans)
+    vals = (up.max_m, up.x_max_m, up.max_outside_m, up.x_max_outside_m, up.max_m / scale, up.max_outside_m / scale)
+    return {k: (float(v) if np.isfinite(v) else None) for k, v in zip(DECOLLEMENT_KEYS, vals)}
+
+
+def decollement_record(sim: Simulation, geo, run: dict, wall_x: float, pops, scale: float, reference=None) -> dict:
+    """:func:`decollement_fields` of the current state."""
+    mask = microbead_mask(sim)
+    h0 = run["summary"].get("decollement_height_measured_m")
+    if h0 is None and mask is not None and reference is not None:
+        # runs started before this measure: take it from the reference snapshot (type = material + 1)
+        ref_mb = np.asarray(reference.attrs["type"]) == sim.materials.index("microbeads") + 1
+        h0 = decollement_height(reference.positions, ref_mb) if ref_mb.any() else None
+    return decollement_fields(sim.state.pos, mask, h0, wall_x, geo, pops, scale)
 
 
 def overlap_stats(sim: Simulation, geo, wall_x: float) -> dict:
@@ -367,6 +423,8 @@ def run_sandbox(out, cfg: dict | None = None, *, resume: bool = False, progress:
         foreland = (4 * geo.r_max, geo.length - geo.wedge_length - 2 * geo.band)
         summary["stack_top_measured_m"] = analysis.stack_top(sim.state.pos, sim.state.radius, foreland) \
             if foreland[1] > foreland[0] + 4 * geo.r_max else geo.stack
+        mb = microbead_mask(sim)
+        summary["decollement_height_measured_m"] = None if mb is None else decollement_height(sim.state.pos, mb)
         run = {"phase": "shortening", "wall_speed": v, "dt": sim.dt, "step0": int(sim.step),
                "time0": float(sim.time), "plan": plan, "next_index": 1, "metrics": [],
                "info": info, "summary": summary, "geometry": asdict(geo),

@@ -234,3 +234,47 @@ def test_local_shear_rate_and_inertial_number_of_simple_shear():
     rate = A.local_shear_rate(p, np.c_[0.01 * band, 0 * band], 3 * R)
     assert np.nanmedian(rate[np.abs(p[:, 1] - 0.01) < 5e-4]) == pytest.approx(0.01 / 0.002, rel=0.1)
     assert np.nanmedian(rate[p[:, 1] > 0.015]) < 1e-9
+
+
+# ------------------------------------------------- the décollement (issue 11 target: a detachment)
+def _microbead_band(lift, L=0.3, h0=0.0075, seed=3):
+    """A 0.5 cm microbead band centred at h0 on a lattice, every particle raised by lift(x)."""
+    p = _lattice(0, L, h0 - T / 2, h0 + T / 2, seed=seed)
+    p[:, 1] += lift(p[:, 0])
+    return p, np.median(_lattice(0, L, h0 - T / 2, h0 + T / 2, seed=seed)[:, 1])
+
+
+def test_decollement_uplift_of_a_flat_band_is_zero():
+    p, h0 = _microbead_band(lambda x: 0.0 * x)
+    up = A.decollement_uplift(p, np.ones(len(p), bool), h0, (0.0, 0.3), T)
+    assert np.nanmax(np.abs(up.uplift)) < R   # medians of a lattice band: within a grain
+    assert len(up.x) == 60 and not up.inside.any()
+
+
+def test_decollement_uplift_finds_the_dome_and_ignores_it_inside_a_pop_up():
+    # a 2 cm dome (a block lifted over 0.18-0.22 m) and a 0.6 cm bump at 0.05-0.07 m; bins of one band
+    dome = lambda x: 0.02 * ((x > 0.18) & (x < 0.22)) + 0.006 * ((x > 0.05) & (x < 0.07))
+    p, h0 = _microbead_band(dome)
+    sand = _lattice(0, 0.3, 0.0, 0.005, seed=9)          # other particles, not in the layer
+    pos = np.concatenate([p, sand + [0.0, 0.03]])
+    mask = np.r_[np.ones(len(p), bool), np.zeros(len(sand), bool)]
+    free = A.decollement_uplift(pos, mask, h0, (0.0, 0.3), T)
+    assert free.max_m == pytest.approx(0.02, abs=R) and 0.18 < free.x_max_m < 0.22
+    assert free.max_outside_m == free.max_m           # nothing excluded
+    popped = A.decollement_uplift(pos, mask, h0, (0.0, 0.3), T, exclude=[(0.17, 0.23)])
+    assert popped.max_m == free.max_m
+    assert popped.max_outside_m == pytest.approx(0.006, abs=R) and 0.05 < popped.x_max_outside_m < 0.07
+    assert popped.inside.sum() == 12                  # bins centred in 0.17-0.23
+    # a bin with fewer than min_count layer particles is not measured
+    few = A.decollement_uplift(pos, mask, h0, (0.0, 0.3), T, min_count=10 ** 6)
+    assert np.isnan(few.uplift).all() and np.isnan(few.max_m) and np.isnan(few.max_outside_m)
+
+
+def test_decollement_uplift_refuses_bad_input():
+    p, h0 = _microbead_band(lambda x: 0.0 * x)
+    with pytest.raises(ValueError, match="in_layer"):
+        A.decollement_uplift(p, np.ones(3, bool), h0, (0.0, 0.3), T)
+    with pytest.raises(ValueError, match="reference_height"):
+        A.decollement_uplift(p, np.ones(len(p), bool), float("nan"), (0.0, 0.3), T)
+    with pytest.raises(ValueError, match="bin width"):
+        A.decollement_uplift(p, np.ones(len(p), bool), h0, (0.0, 0.3), 0.0)

@@ -96,6 +96,13 @@ def test_metrics_and_config(full_run):
     # the wall moved at 0.01 m/s for exactly the time elapsed
     assert snaps[-1]["time_s"] * 0.01 == pytest.approx(snaps[-1]["wall_displacement_m"], rel=1e-9)
     assert met["run"]["wall_speed_m_per_s"] == 0.01
+    # the microbead band (band 1 of 1.25 mm at this scale: centres in [1, 2) bands) is measured on the
+    # reference, whose own uplift is then that of a flat band: below half a band everywhere
+    band = 0.005 * 0.25
+    assert met["run"]["decollement_height_measured_m"] == pytest.approx(1.5 * band, abs=0.25 * band)
+    assert abs(snaps[0]["decollement_uplift_max_m"]) < 0.5 * band
+    assert snaps[0]["decollement_uplift_max_fullsize_m"] == pytest.approx(snaps[0]["decollement_uplift_max_m"] / 0.25)
+    assert all(s["decollement_uplift_outside_pop_ups_m"] is not None for s in snaps)
     # config.toml is the exact configuration: reloading it gives the same dict
     used = load_config(full_run / "config.toml")
     assert used["scene"]["box_length"] == 0.14 and used["shortening"]["shortening"] == 0.004
@@ -126,6 +133,12 @@ def test_info_prints_summary_and_table(full_run, capsys):
     assert "status       complete" in text
     assert "snapshot_0002.dump" in text and "slope deg" in text
     assert "scale 0.25" in text
+    # the décollement column shows the recorded rise, in cm
+    met = json.loads((full_run / "metrics.json").read_text())
+    row = next(line for line in text.splitlines() if line.startswith("snapshot_0002.dump"))
+    cols = text.splitlines()[[i for i, ln in enumerate(text.splitlines()) if ln.startswith("file ")][0]].split()
+    up = met["snapshots"][2]["decollement_uplift_outside_pop_ups_m"]
+    assert "mb" in cols and f"{100 * up:.2f}" in row.split()
 
 
 @pytest.mark.parametrize("argv, words", [
