@@ -63,6 +63,7 @@ ROWS = [  # (key in the per-stage record, label, format)
     ("decollement_uplift_outside_from_wall_cm", "... where (cm from the mobile wall)", "{:.1f}"),
     ("decollement_uplift_max_cm", "microbeads carried up, anywhere (cm)", "{:.1f}"),
     ("wall_force_N_per_m", "wall force (N/m)", "{:.2f}"),
+    ("wall_force_friction_deg", "friction angle from the wall force (deg)", "{:.1f}"),
     ("inertial_p99", "inertial number, 99th percentile", "{:.1e}"),
     ("inertial_band", "inertial number, shear-band median", "{:.1e}"),
     ("overlap_wedge_base", "mean overlap / radius, wedge base", "{:.1e}"),
@@ -90,6 +91,12 @@ def run_seed(folder: Path, seed: int, scale: float, only_existing: bool) -> dict
     return m
 
 
+def _sand_density(folder: Path | None) -> float:
+    from dem.scenes.config import load_config
+    cfg = load_config(folder / "config.toml") if folder is not None else load_config()
+    return float(cfg["materials"]["sand"]["density"])
+
+
 def decollement_post_hoc(folder: Path, m: dict, s: dict) -> dict:
     """The ``decollement_uplift_*`` fields of snapshot record ``s`` from its dump, for runs whose
     metrics.json predates them (the same procedure as ``dem.scenes.run.measure``)."""
@@ -114,6 +121,20 @@ def decollement_post_hoc(folder: Path, m: dict, s: dict) -> dict:
                               m["run"]["scale"])
 
 
+def wall_force_friction_deg(force: float, height: float, solid_fraction: float, density: float,
+                            g: float = 9.81) -> float | None:
+    """The friction angle whose Rankine passive pressure gives the measured wall force:
+    ``F = K_p gamma H^2 / 2`` with ``gamma = phi rho g`` the bulk unit weight and ``H`` the wedge height at
+    the wall, ``K_p = (1 + sin f) / (1 - sin f)``; wall friction and cohesion neglected (both raise
+    ``F``, so this reads high by a few degrees).  A summary of how strong the wedge is, not a calibration."""
+    if not (force and height and force > 0 and height > 0):
+        return None
+    kp = 2.0 * force / (solid_fraction * density * g * height ** 2)
+    if kp <= 1.0:
+        return None
+    return float(np.degrees(np.arcsin((kp - 1.0) / (kp + 1.0))))
+
+
 def stage_record(m: dict, cm: int, folder: Path | None = None) -> dict | None:
     snaps = [s for s in m["snapshots"] if abs(100 * s["shortening_m"] - cm) < 0.01]
     if not snaps:
@@ -136,6 +157,9 @@ def stage_record(m: dict, cm: int, folder: Path | None = None) -> dict | None:
             100 * (m["run"]["box_length_m"] - s["wall_displacement_m"] - s["decollement_uplift_outside_x_m"])
             / m["run"]["scale"],
             "wall_force_N_per_m": s.get("wall_force_x_N_per_m"),
+            "wall_force_friction_deg": wall_force_friction_deg(
+                s.get("wall_force_x_N_per_m"), s.get("wedge_height_m"), m["run"]["solid_fraction"],
+                _sand_density(folder)),
             "inertial_p99": s.get("inertial_number_p99"), "inertial_band": s.get("inertial_number_band_median"),
             "overlap_wedge_base": s.get("overlap_mean_over_radius_wedge_base")}
 
@@ -159,16 +183,20 @@ def summarise(per_seed: dict) -> dict:
 
 
 def markdown(summary: dict, runs: dict, seeds_done: list) -> str:
-    lines = [f"Seeds: {', '.join(map(str, seeds_done)) or 'none'}; mean (spread = max - min over the seeds).", ""]
+    lines = [f"Seeds: {', '.join(map(str, seeds_done)) or 'none'}; per seed (in seed order), then the mean and "
+             "the spread (max - min) over the seeds that reached the stage.", ""]
     for cm in STAGES_CM:
-        lines += [f"**{cm} cm**", "", "| quantity | this model | paper / Buiter et al. |", "|---|---|---|"]
+        lines += [f"**{cm} cm**", "", "| quantity | per seed | mean (spread) | paper / Buiter et al. |",
+                  "|---|---|---|---|"]
         for key, label, fmt in ROWS:
             c = summary[cm][key]
+            per = " / ".join("-" if not _finite(v) else fmt.format(v) for v in c["per_seed"].values()) or "-"
             if c["mean"] is None:
                 val = "-"
             else:
-                val = fmt.format(c["mean"]) + (f" ({fmt.format(c['spread'])})" if c["spread"] is not None else "")
-            lines.append(f"| {label} | {val} | {TARGETS.get(cm, {}).get(key, '')} |")
+                mfmt = "{:.1f}" if fmt == "{:.0f}" else fmt   # counts: a mean of 0 and 1 is 0.5, not 0
+                val = mfmt.format(c["mean"]) + (f" ({fmt.format(c['spread'])})" if c["spread"] is not None else "")
+            lines.append(f"| {label} | {per} | {val} | {TARGETS.get(cm, {}).get(key, '')} |")
         lines.append("")
     lines.append("| seed | particles | solid fraction | contacts/particle | settling s | shortening s |")
     lines.append("|---|---|---|---|---|---|")
@@ -177,6 +205,42 @@ def markdown(summary: dict, runs: dict, seeds_done: list) -> str:
         lines.append(f"| {seed} | {r['particles']} | {r.get('solid_fraction', float('nan')):.3f} | "
                      f"{r.get('contacts_per_particle', float('nan')):.2f} | {r['settle_wall_seconds']:.0f} | "
                      f"{r.get('shorten_wall_seconds', float('nan')):.0f} |")
+    return "\n".join(lines) + "\n"
+
+
+def snapshot_table(runs: dict, folders: dict) -> str:
+    """Markdown: every snapshot of every seed (the README's per-snapshot table), seeds side by side."""
+    def cell(values, fmt, unit=""):
+        return " / ".join("-" if not _finite(v) else fmt.format(v) + unit for v in values)
+
+    seeds = list(runs)
+    n = max(len(m["snapshots"]) for m in runs.values())
+    lines = [f"Seeds {' / '.join(map(str, seeds))}; thrusts persistent, single-snapshot count in brackets.", "",
+             "| shortening | slope | wedge length | forward thrusts (raw) | back thrusts | pop-ups, from the wall | "
+             "microbeads up, outside pop-ups | wall force | φ from the wall force | broken bonds | I band median |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for k in range(n):
+        recs = {sd: m["snapshots"][k] for sd, m in runs.items() if k < len(m["snapshots"])}
+        cm = 100 * next(iter(recs.values()))["shortening_m"]
+        full = {sd: {**r, **decollement_post_hoc(folders[sd], runs[sd], r)}
+                if k and "decollement_uplift_max_fullsize_m" not in r else r for sd, r in recs.items()}
+        rs = [full[sd] for sd in recs]
+        phi = [wall_force_friction_deg(r.get("wall_force_x_N_per_m"), r.get("wedge_height_m"),
+                                       runs[sd]["run"]["solid_fraction"], _sand_density(folders[sd]))
+               if k else None for sd, r in full.items()]
+        thr = " / ".join(f"{r['n_forward_thrusts']} ({r.get('n_forward_thrusts_raw', '-')})" for r in rs)
+        pops = " / ".join(", ".join(f"{100 * v:.1f}" for v in (r.get("pop_up_from_wall_fullsize_m") or [])) or "-"
+                          for r in rs)
+        up = [None if r.get("decollement_uplift_outside_pop_ups_fullsize_m") is None
+              else 100 * r["decollement_uplift_outside_pop_ups_fullsize_m"] for r in rs]
+        broken = [100 * r["n_broken_bonds"] / r["n_bonds"] if r.get("n_bonds") else None for r in rs]
+        lines.append(
+            f"| {cm:.0f} cm | {cell([r['surface_slope_deg'] for r in rs], '{:.1f}', '°')} | "
+            f"{cell([100 * r['wedge_length_m'] / runs[sd]['run']['scale'] if k and 'wedge_length_m' in r else None for sd, r in full.items()], '{:.1f}')} cm | "
+            f"{thr} | {' / '.join(str(r.get('n_back_thrusts', '-')) for r in rs)} | {pops} cm | "
+            f"{cell(up, '{:.1f}')} cm | {cell([r.get('wall_force_x_N_per_m') for r in rs], '{:.0f}')} N/m | "
+            f"{cell(phi, '{:.1f}', '°')} | {cell(broken, '{:.0f}')} % | "
+            f"{cell([r.get('inertial_number_band_median') for r in rs], '{:.1e}')} |")
     return "\n".join(lines) + "\n"
 
 
@@ -283,6 +347,8 @@ def main(argv=None):
     else:
         scales = {}
     md = markdown(summary, runs, seeds_done)
+    if runs:
+        (a.out / "snapshots.md").write_text(snapshot_table(runs, {sd: a.runs / f"seed{sd}" for sd in runs}))
     (a.out / "reproduction.md").write_text(md)
     (a.out / "reproduction.json").write_text(json.dumps(
         {"seeds": seeds_done, "stages_cm": STAGES_CM, "summary": summary, "per_seed": per_seed,
