@@ -170,6 +170,12 @@ def _parse_rows(buf, start, end, row0, out0, out1, group, slot, status, pow10, e
     One function on purpose: the token parser is written out inline (no helper that
     takes ``buf``), see :func:`_eisel_lemire`. A token the kernel does not convert
     itself marks its line ``_ODD``; a wrong line structure marks it ``_BAD``.
+
+    ``buf`` is indexed with unsigned integers: a signed index gets numba's negative-index
+    wrap-around (a compare and a select per byte), which also keeps LLVM from merging the
+    eight byte loads of a digit group into one; unsigned, the kernel ran 1.5x faster
+    (1e6-particle block: 0.34 -> 0.22 s on one thread, 0.19 -> 0.13 s on two). Every ``i``
+    here is an offset into ``buf`` and never negative.
     """
     ncols = group.shape[0]
     nrows = status.shape[0]
@@ -186,16 +192,16 @@ def _parse_rows(buf, start, end, row0, out0, out1, group, slot, status, pow10, e
         col = 0
         st = _OK
         while True:
-            while i < end and _is_space(buf[i]):
+            while i < end and _is_space(buf[np.uint64(i)]):
                 i += 1
-            if i >= end or buf[i] == 10:
+            if i >= end or buf[np.uint64(i)] == 10:
                 break
             if col >= ncols:
                 st = _BAD
                 break
             # ---- one token: [sign] digits [. digits] [e [sign] digits]
             neg = False
-            c = buf[i]
+            c = buf[np.uint64(i)]
             if c == 45 or c == 43:  # - +
                 neg = c == 45
                 i += 1
@@ -203,17 +209,17 @@ def _parse_rows(buf, start, end, row0, out0, out1, group, slot, status, pow10, e
             t0 = i
             while True:  # integer digits, 8 at a time while they last
                 if i + 8 <= end:
-                    v8 = (np.uint64(buf[i]) | (np.uint64(buf[i + 1]) << np.uint64(8))
-                          | (np.uint64(buf[i + 2]) << np.uint64(16)) | (np.uint64(buf[i + 3]) << np.uint64(24))
-                          | (np.uint64(buf[i + 4]) << np.uint64(32)) | (np.uint64(buf[i + 5]) << np.uint64(40))
-                          | (np.uint64(buf[i + 6]) << np.uint64(48)) | (np.uint64(buf[i + 7]) << np.uint64(56)))
+                    v8 = (np.uint64(buf[np.uint64(i)]) | (np.uint64(buf[np.uint64(i + 1)]) << np.uint64(8))
+                          | (np.uint64(buf[np.uint64(i + 2)]) << np.uint64(16)) | (np.uint64(buf[np.uint64(i + 3)]) << np.uint64(24))
+                          | (np.uint64(buf[np.uint64(i + 4)]) << np.uint64(32)) | (np.uint64(buf[np.uint64(i + 5)]) << np.uint64(40))
+                          | (np.uint64(buf[np.uint64(i + 6)]) << np.uint64(48)) | (np.uint64(buf[np.uint64(i + 7)]) << np.uint64(56)))
                     if _all_digits8(v8):
                         man = man * u8e8 + _value8(v8)
                         i += 8
                         continue
                 break
             while i < end:
-                d = np.uint64(buf[i]) - u48  # wraps for bytes below '0'
+                d = np.uint64(buf[np.uint64(i)]) - u48  # wraps for bytes below '0'
                 if d > u9:
                     break
                 man = man * u10 + d
@@ -222,26 +228,26 @@ def _parse_rows(buf, start, end, row0, out0, out1, group, slot, status, pow10, e
             exp10 = 0
             nfrac = 0
             lead = 0
-            if i < end and buf[i] == 46:  # .
+            if i < end and buf[np.uint64(i)] == 46:  # .
                 i += 1
                 if man == np.uint64(0):
-                    while i < end and buf[i] == 48:  # leading zeros of 0.000123: not significant
+                    while i < end and buf[np.uint64(i)] == 48:  # leading zeros of 0.000123: not significant
                         i += 1
                         lead += 1
                 t1 = i
                 while True:
                     if i + 8 <= end:
-                        v8 = (np.uint64(buf[i]) | (np.uint64(buf[i + 1]) << np.uint64(8))
-                              | (np.uint64(buf[i + 2]) << np.uint64(16)) | (np.uint64(buf[i + 3]) << np.uint64(24))
-                              | (np.uint64(buf[i + 4]) << np.uint64(32)) | (np.uint64(buf[i + 5]) << np.uint64(40))
-                              | (np.uint64(buf[i + 6]) << np.uint64(48)) | (np.uint64(buf[i + 7]) << np.uint64(56)))
+                        v8 = (np.uint64(buf[np.uint64(i)]) | (np.uint64(buf[np.uint64(i + 1)]) << np.uint64(8))
+                              | (np.uint64(buf[np.uint64(i + 2)]) << np.uint64(16)) | (np.uint64(buf[np.uint64(i + 3)]) << np.uint64(24))
+                              | (np.uint64(buf[np.uint64(i + 4)]) << np.uint64(32)) | (np.uint64(buf[np.uint64(i + 5)]) << np.uint64(40))
+                              | (np.uint64(buf[np.uint64(i + 6)]) << np.uint64(48)) | (np.uint64(buf[np.uint64(i + 7)]) << np.uint64(56)))
                         if _all_digits8(v8):
                             man = man * u8e8 + _value8(v8)
                             i += 8
                             continue
                     break
                 while i < end:
-                    d = np.uint64(buf[i]) - u48
+                    d = np.uint64(buf[np.uint64(i)]) - u48
                     if d > u9:
                         break
                     man = man * u10 + d
@@ -249,21 +255,21 @@ def _parse_rows(buf, start, end, row0, out0, out1, group, slot, status, pow10, e
                 nfrac = i - t1
                 exp10 = -(nfrac + lead)
             ok = nint + nfrac + lead > 0 and nint + nfrac <= 19  # a digit at all; fits a uint64
-            if ok and i < end and (buf[i] == 101 or buf[i] == 69):  # e E
+            if ok and i < end and (buf[np.uint64(i)] == 101 or buf[np.uint64(i)] == 69):  # e E
                 i += 1
                 eneg = False
-                if i < end and (buf[i] == 45 or buf[i] == 43):
-                    eneg = buf[i] == 45
+                if i < end and (buf[np.uint64(i)] == 45 or buf[np.uint64(i)] == 43):
+                    eneg = buf[np.uint64(i)] == 45
                     i += 1
-                if i >= end or not (48 <= buf[i] <= 57):
+                if i >= end or not (48 <= buf[np.uint64(i)] <= 57):
                     ok = False
                 e = 0
-                while i < end and 48 <= buf[i] <= 57:
+                while i < end and 48 <= buf[np.uint64(i)] <= 57:
                     if e < 100000:
-                        e = e * 10 + (buf[i] - 48)
+                        e = e * 10 + (buf[np.uint64(i)] - 48)
                     i += 1
                 exp10 += -e if eneg else e
-            if ok and i < end and not (_is_space(buf[i]) or buf[i] == 10):
+            if ok and i < end and not (_is_space(buf[np.uint64(i)]) or buf[np.uint64(i)] == 10):
                 ok = False  # trailing garbage ("1.5x", "1e5.2", ...)
             value = 0.0
             if ok and man != np.uint64(0):
@@ -295,7 +301,7 @@ def _parse_rows(buf, start, end, row0, out0, out1, group, slot, status, pow10, e
         if st == _OK and col != ncols:
             st = _BAD  # too few numbers (an empty line too: np.loadtxt would skip it)
         status[row] = st
-        while i < end and buf[i] != 10:  # skip to the start of the next line
+        while i < end and buf[np.uint64(i)] != 10:  # skip to the start of the next line
             i += 1
         i += 1
         row += 1

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import gzip
 import io
+import logging
 import os
 import re
 import stat
@@ -24,6 +25,8 @@ INT_COLUMNS = frozenset({"id", "type", "mol", "proc", "procp1", "ix", "iy", "iz"
 
 # Names a per-particle attribute may not take because they mean something else.
 RESERVED = frozenset({"id", "ids", "x", "y", "radius", "positions", "step", "time", "box"})
+
+log = logging.getLogger(__name__)
 
 MAX_HEADER_LINE = 1 << 20  # default longest line (ReadLimits.max_line_bytes): longer is not a text table
 
@@ -144,6 +147,7 @@ class LineReader:
         self.max_line = max_line_bytes
         self._run = 0  # bytes of the current (unfinished) line at the end of the data read so far
         self._inflight = 0  # lines a read_lines call has taken but not yet added to lineno
+        self._lease_fd = None  # own read-only descriptor holding the read lease of a mapped block
 
     def _read_chunk(self) -> bytes:
         if self._eof:
@@ -281,62 +285,99 @@ class LineReader:
         and how many lines there were; the reader then continues after them.
 
         Copying a block out of the page cache into fresh memory costs more than parsing
-        half of it (page faults of the new buffer: 0.1-0.3 s for a 140 MB block here); a
-        map costs about a millisecond. Only for a block of a regular, uncompressed file
-        that reaches :attr:`MAP_BYTES` beyond the data already buffered, with every one of
-        its ``n`` lines present; otherwise (streams, gzip, short or truncated blocks)
-        :meth:`read_lines` as usual, so its results and errors are unchanged.
+        a sixth of it (page faults of the new buffer: 0.04 s of a 0.2 s read of a 140 MB
+        block on a quiet machine, 0.1-0.3 s loaded); a map costs about a millisecond. Only
+        for a block of a regular, uncompressed file that reaches :attr:`MAP_BYTES` beyond
+        the data already buffered, with every one of its ``n`` lines present; otherwise
+        (streams, gzip, short or truncated blocks) :meth:`read_lines` as usual, so its
+        results and errors are unchanged.
 
-        The array keeps the map (and so the file's pages) alive: drop it after parsing.
-        A file truncated by another process while it is mapped can crash the reader
-        (SIGBUS); files replaced by rename, appended to or rewritten through a
-        temporary file (as this project's writers do) are safe.
+        A mapped file that another process truncates (LAMMPS reopening its dump with
+        ``w`` in a restarted run) would kill this process with SIGBUS at the next touch of
+        a vanished page. So a block is mapped only under a read **lease** on the file
+        (Linux ``F_SETLEASE``, taken before the file's size is checked): until
+        :meth:`release_map` (or the end of the read) every open for writing and every
+        ``truncate`` by another process waits (non-blocking opens fail with EAGAIN); the
+        block parsed is then the file as it was, the writer goes on afterwards. Where no
+        lease can be had — the file is open for writing (a running simulation appending
+        to it), belongs to another user, lives on NFS or another file system without
+        leases, or the system is not Linux — the block is read into memory instead, so a
+        truncation shows as a short or changed block (ReadError), never a crash.
+        Blocks too large to parse well within the kernel's lease-break time are read too
+        (see :func:`_map_allowed`).
         """
         mapped = self._map_block(n)
         return mapped if mapped is not None else self.read_lines(n)
+
+    def release_map(self) -> None:
+        """End the lease of a block from :meth:`map_lines` (a writer waiting for it goes on).
+        Call it once nothing touches the mapped array any more; closing the reader's
+        file ends it too. Harmless when nothing is mapped."""
+        fd, self._lease_fd = self._lease_fd, None
+        if fd is not None:
+            if _lease_broken(fd):
+                log.debug("%s: another process opened it for writing while it was read; the block read is "
+                          "the file as it was before (the writer waited for the read)", self.source)
+            os.close(fd)  # ends the lease
 
     def _map_block(self, n: int):
         import mmap
 
         stream = self._stream
-        if (n <= self.BULK_LINES or self._pushed is not None or self._eof
+        if (n <= self.BULK_LINES or self._pushed is not None or self._eof or self._lease_fd is not None
                 or not isinstance(stream, io.BufferedReader) or not isinstance(stream.raw, io.FileIO)):
             return None
         try:
             fd = stream.fileno()
-            st = os.fstat(fd)
-            if not stat.S_ISREG(st.st_mode):
+            if not stat.S_ISREG(os.fstat(fd).st_mode):
                 return None
             buffered_end = stream.tell()  # file offset just after the data in self._buf
         except (OSError, ValueError, io.UnsupportedOperation):
             return None
         start = buffered_end - (len(self._buf) - self._pos)
-        if start < 0 or st.st_size - buffered_end < self.MAP_BYTES:
+        lease = _read_lease(fd)
+        if lease is None:
             return None
+        mm = whole = head = None
         try:
-            mm = mmap.mmap(fd, 0, access=mmap.ACCESS_READ)
-        except (OSError, ValueError):
-            return None
-        whole = np.frombuffer(mm, dtype=np.uint8)
-        head = np.frombuffer(self._buf, dtype=np.uint8, offset=self._pos)
-        if len(mm) != st.st_size or not np.array_equal(whole[start:buffered_end], head):
-            return None  # the file changed under us: read it the ordinary way
-        # the block's end: counted on all threads within a window sized from the line length so
-        # far (a multi-frame file is not scanned to its end), then on from there if it was short
-        lines = count_newlines(head)
-        window = start + int(len(head) / max(lines, 1) * n * 1.05) + (1 << 16)
-        i, c = nth_newline_parallel(whole, start, n, min(window, st.st_size))
-        if i < 0 and window < st.st_size:
-            i, _ = nth_newline(whole, window, n - c)
-        if i < 0:
-            return None  # fewer lines than announced: read_lines reports it exactly
-        end = i + 1
-        if self.max_line is not None and end > buffered_end:
-            self._check_line_lengths(mm, buffered_end, end)  # (its error counts the buffered lines itself)
-        try:
-            stream.seek(end)
-        except (OSError, ValueError) as e:
-            raise ReadError(f"{self.source}, line {self.lineno + 1}: cannot read ({e})") from e
+            st = os.fstat(lease)  # under the lease: the file cannot shrink from here on
+            if (start < 0 or st.st_size - buffered_end < self.MAP_BYTES
+                    or not _map_allowed(st.st_size - start)):
+                return None
+            try:
+                mm = mmap.mmap(lease, 0, access=mmap.ACCESS_READ)
+            except (OSError, ValueError):
+                return None
+            whole = np.frombuffer(mm, dtype=np.uint8)
+            head = np.frombuffer(self._buf, dtype=np.uint8, offset=self._pos)
+            if len(mm) != st.st_size or not np.array_equal(whole[start:buffered_end], head):
+                return None  # the file changed under us: read it the ordinary way
+            # the block's end: counted on all threads within a window sized from the line length so
+            # far (a multi-frame file is not scanned to its end), then on from there if it was short
+            lines = count_newlines(head)
+            window = start + int(len(head) / max(lines, 1) * n * 1.05) + (1 << 16)
+            i, c = nth_newline_parallel(whole, start, n, min(window, st.st_size))
+            if i < 0 and window < st.st_size:
+                i, _ = nth_newline(whole, window, n - c)
+            if i < 0:
+                return None  # fewer lines than announced: read_lines reports it exactly
+            end = i + 1
+            if self.max_line is not None and end > buffered_end:
+                self._check_line_lengths(mm, buffered_end, end)  # (its error counts the buffered lines itself)
+            try:
+                stream.seek(end)
+            except (OSError, ValueError) as e:
+                raise ReadError(f"{self.source}, line {self.lineno + 1}: cannot read ({e})") from e
+            self._lease_fd, lease = lease, None  # held until release_map
+        finally:
+            if lease is not None:
+                whole = head = None
+                if mm is not None:
+                    try:
+                        mm.close()
+                    except BufferError:  # (an array still exported: it goes with the garbage)
+                        pass
+                os.close(lease)
         self._base += self._pos + (end - start)
         self._buf, self._pos, self._run, self._inflight = b"", 0, 0, 0
         self.lineno += n
@@ -392,6 +433,70 @@ class LineReader:
         self._buf, self._pos, self._inflight = rest, 0, 0
         self.lineno += got + found
         return buf, got + found
+
+
+# Mapping a block needs a read lease (LineReader.map_lines); a writer waits for it at most the
+# kernel's lease-break time (/proc/sys/fs/lease-break-time, 45 s by default), after which the
+# lease is broken by force and the file may shrink under the map. A block is mapped only if it
+# parses well within that time even at this very low rate (the parser does 0.7 GB/s on a quiet
+# machine here, ten times less on a heavily loaded one); larger blocks are read into memory.
+_MAP_PARSE_RATE = 20e6  # bytes per second of lease-break time
+
+
+def _map_allowed(nbytes: int) -> bool:
+    try:
+        with open("/proc/sys/fs/lease-break-time", "rb") as fh:
+            seconds = float(fh.read())
+    except (OSError, ValueError):
+        seconds = 45.0  # the kernel's default
+    return nbytes <= seconds * _MAP_PARSE_RATE
+
+
+def _read_lease(fd: int) -> int | None:
+    """A new read-only descriptor of the open file ``fd`` holding a read lease, or None.
+
+    Under a read lease another process's open for writing or truncate blocks until the
+    lease is released (closing the descriptor), so the file cannot shrink under a map.
+    The kernel signals the holder when a writer arrives; the signal is set to SIGURG
+    (ignored by default) before the lease is taken and its recipient is then cleared, so
+    that a writer can never kill this process with the default SIGIO. A descriptor of our
+    own: the caller's file object (its offset, owner and signal settings) is not touched."""
+    try:
+        import fcntl
+
+        setlease, getlease, setsig, setown = fcntl.F_SETLEASE, fcntl.F_GETLEASE, fcntl.F_SETSIG, fcntl.F_SETOWN
+        rdlck = fcntl.F_RDLCK
+    except (ImportError, AttributeError):
+        return None  # not Linux
+    try:
+        own = os.open(f"/proc/self/fd/{fd}", os.O_RDONLY | os.O_CLOEXEC)
+    except OSError:
+        return None
+    try:
+        a, b = os.fstat(fd), os.fstat(own)
+        if (a.st_dev, a.st_ino) != (b.st_dev, b.st_ino):
+            raise OSError("not the same file")
+        import signal
+
+        fcntl.fcntl(own, setsig, int(signal.SIGURG))
+        fcntl.fcntl(own, setlease, rdlck)  # EAGAIN: open for writing somewhere; EACCES, EINVAL: no lease here
+        fcntl.fcntl(own, setown, 0)  # nobody receives the lease-break signal
+        if fcntl.fcntl(own, getlease) != rdlck:
+            raise OSError("lease broken at once")
+    except OSError:
+        os.close(own)
+        return None
+    return own
+
+
+def _lease_broken(fd: int) -> bool:
+    """True when a writer has been waiting on the read lease held by ``fd``."""
+    import fcntl
+
+    try:
+        return fcntl.fcntl(fd, fcntl.F_GETLEASE) != fcntl.F_RDLCK
+    except OSError:
+        return True
 
 
 def _nth_newline(buf, pos: int, k: int) -> tuple[int, int]:

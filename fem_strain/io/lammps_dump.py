@@ -382,7 +382,7 @@ def read(stream, source: str, frame: int = 0, *, plane=None, columns=None,
             if f is None:
                 raise ReadError(_count_message(source, frame, k))
             if k == frame:
-                snap = _snapshot(f, lr, plane, columns)  # first, so that a bad block is reported at its own line
+                snap = _parse_frame(f, lr, plane, columns)  # first, so that a bad block is reported at its own line
                 _check_next(lr, f)
                 return snap
             k += 1
@@ -467,9 +467,19 @@ def read_frame_at(path, offset: int, lineno: int = 0, *, plane=None, columns=Non
         f = _read_frame(lr, keep=True, scan=False)
         if f is None:
             raise ReadError(f"{source}: no frame at byte {offset} (line {lineno + 1}); the file changed?")
-        snap = _snapshot(f, lr, plane, columns)
+        snap = _parse_frame(f, lr, plane, columns)
         _check_next(lr, f)
         return snap
+
+
+def _parse_frame(f: _Frame, lr: LineReader, plane, columns) -> Snapshot:
+    """:func:`_snapshot` of a frame whose block may be mapped: the map's lease ends as soon as
+    the block is parsed (a writer waiting for it goes on), and the block is dropped."""
+    try:
+        return _snapshot(f, lr, plane, columns)
+    finally:
+        f.block = None
+        lr.release_map()
 
 
 def count_frames(path_or_file) -> int:

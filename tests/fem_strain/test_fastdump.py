@@ -56,9 +56,11 @@ def test_bit_exact_against_python_float():
 
 
 @settings(max_examples=300, deadline=None)
-@given(st.floats(allow_nan=False, allow_infinity=False), st.sampled_from(["r", "g", "e17", "e12", "f"]))
+@given(st.floats(allow_nan=False, allow_infinity=False), st.sampled_from(["r", "g", "g17", "g8", "e17", "e12", "f"]))
 def test_any_float_text_round_trips(v, fmt):
-    text = {"r": repr(v), "g": "%g" % v, "e17": "%.17e" % v, "e12": "%.12e" % v, "f": "%.6f" % v}[fmt]
+    # g8: LAMMPS's own dump format ("%g" with 8 digits: dump_modify format float %.8g)
+    text = {"r": repr(v), "g": "%g" % v, "g17": "%.17g" % v, "g8": "%.8g" % v, "e17": "%.17e" % v,
+            "e12": "%.12e" % v, "f": "%.6f" % v}[fmt]
     got = parse_table((text + " 1\n").encode(), 1, 2, _Reader(), 1, "a b")
     assert _bits(got[0, 0]) == _bits(float(text))
 
