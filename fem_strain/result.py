@@ -74,6 +74,9 @@ def _output_name(name: str, taken) -> str:
 def paired_attributes(reference, ref_index, current, cur_index):
     """Per-particle attributes of a paired snapshot couple, in the result's (ascending id) order.
 
+    ``ref_index``, ``cur_index``: the pairing (:func:`~fem_strain.snapshot.pair_indices`; None
+    is the identity, which saves a gather of every attribute).
+
     Rules (the same for every output):
 
     * an attribute of the **current** snapshot is written under its own name with the
@@ -94,25 +97,32 @@ def paired_attributes(reference, ref_index, current, cur_index):
     sources: dict[str, str] = {}
     taken = set(_reserved_output_names())
 
-    def put(name, values, source):
+    def put(name, values, source, own):
         out = _output_name(name, taken)
         taken.add(out)
         arr = np.ascontiguousarray(values)
         if arr.dtype == bool:
             arr = arr.astype(np.int8)
+        elif not own and arr is values:
+            arr = arr.copy()  # the identity pairing: never hand out the snapshot's own array
         attrs[out] = arr
         sources[out] = source
 
+    def paired(values, index):
+        return values if index is None else values[index]
+
     ref_attrs = getattr(reference, "attrs", None) or {}
     cur_attrs = getattr(current, "attrs", None) or {}
+    cur_paired = {}
     for name, values in cur_attrs.items():
-        put(name, values[cur_index], "current")
+        cur_paired[name] = paired(values, cur_index)  # gathered once: written, and compared below
+        put(name, cur_paired[name], "current", own=cur_index is not None)
     for name, values in ref_attrs.items():
-        ref_values = values[ref_index]
+        ref_values = paired(values, ref_index)
         if name not in cur_attrs:
-            put(name, ref_values, "reference")
-        elif not np.array_equal(ref_values, cur_attrs[name][cur_index], equal_nan=ref_values.dtype.kind == "f"):
-            put(REFERENCE_PREFIX + name, ref_values, "reference")
+            put(name, ref_values, "reference", own=ref_index is not None)
+        elif not np.array_equal(ref_values, cur_paired[name], equal_nan=ref_values.dtype.kind == "f"):
+            put(REFERENCE_PREFIX + name, ref_values, "reference", own=ref_index is not None)
     return attrs, sources
 
 

@@ -368,10 +368,18 @@ def run_frame(task: _Task, reference: Snapshot | None = None, keep: bool = False
 
     Never raises for a bad frame: the row then has status ``failed`` and the message.
     """
+    snap, result, seconds, failed = _analyse_frame(task, reference)
+    if failed is not None:
+        return failed, None
+    return _finish_frame(task, snap, result, seconds), (result if keep else None)
+
+
+def _analyse_frame(task: _Task, reference: Snapshot | None):
+    """Read and compute one frame: ``(snap, result, seconds, None)``, or ``(snap, None, seconds,
+    failed row)`` for a frame that cannot be read or analysed."""
     _set_numba_threads()
     seconds = {"read": 0.0, "compute": 0.0, "write": 0.0}
     snap = None
-    scalars = _scalar_names(task.fields, task.rate_fields if task.rate else None)
     try:
         t0 = time.perf_counter()
         snap = task.source.load()
@@ -380,13 +388,54 @@ def run_frame(task: _Task, reference: Snapshot | None = None, keep: bool = False
         t0 = time.perf_counter()
         result = _compute(ref, snap, task)
         seconds["compute"] = time.perf_counter() - t0
+        return snap, result, seconds, None
+    except Exception as e:  # one bad frame must not stop the series: report it, go on  # noqa: BLE001
+        return snap, None, seconds, _failed_row(task, snap, seconds, e)
+
+
+def _finish_frame(task: _Task, snap: Snapshot, result: StrainResult, seconds: dict) -> dict:
+    """Write a computed frame's output (when the series has an ``out``) and return its summary row;
+    a write that fails fails the frame (nothing half-written stays: the writers are atomic)."""
+    try:
         if task.out is not None:
             t0 = time.perf_counter()
             _write(result, output_path(task.out, task.source.name, task.format), task.format, task.element_fields)
             seconds["write"] = time.perf_counter() - t0
-        return _row(task.source.name, snap, result, scalars, seconds), (result if keep else None)
-    except Exception as e:  # one bad frame must not stop the series: report it, go on  # noqa: BLE001
-        return _row(task.source.name, snap, None, scalars, seconds, "failed", _message(e)), None
+        return _row(task.source.name, snap, result, _task_scalars(task), seconds)
+    except Exception as e:  # noqa: BLE001 - reported with the frame
+        return _failed_row(task, snap, seconds, e)
+
+
+def _task_scalars(task: _Task):
+    return _scalar_names(task.fields, task.rate_fields if task.rate else None)
+
+
+def _failed_row(task, snap, seconds, e):
+    return _row(task.source.name, snap, None, _task_scalars(task), seconds, "failed", _message(e))
+
+
+def _write_behind(out, element_fields):
+    """A one-thread executor that writes each frame's output while the next frame is computed
+    (serial series into a folder), or None to write in line.
+
+    Writing a frame is mostly the kernel's work (copying into the page cache, ``fsync``) and
+    the summary statistics are numpy: both run beside the next frame's read and compute,
+    which leave a core partly idle. Per-element fields may be evaluated while writing, by numba
+    kernels: from a second thread only on a thread-safe numba threading layer (omp, tbb;
+    the workqueue layer aborts on concurrent parallel launches)."""
+    if out is None:
+        return None
+    if element_fields:
+        import numba
+
+        try:
+            if numba.threading_layer() not in ("omp", "tbb"):
+                return None
+        except ValueError:  # no parallel kernel has run yet: the layer is not chosen
+            return None
+    from concurrent.futures import ThreadPoolExecutor
+
+    return ThreadPoolExecutor(max_workers=1, thread_name_prefix="fem-strain-write")
 
 
 def _message(e: BaseException) -> str:
@@ -771,36 +820,28 @@ def _run_pairs(sources, reference, common, previous, overwrite, callback, client
                                f"reference frame {sources[0].name}: {e}")
             return [rows[i] for i in sorted(rows)], results
 
+    def record(i, row, res, t_read):
+        nonlocal done
+        if "seconds_read" in row:
+            row["seconds_read"] = round(row["seconds_read"] + t_read, 6)
+            row["seconds"] = round(row["seconds"] + t_read, 6)
+        rows[i] = row
+        if res is not None:
+            results[sources[i].name] = res
+        done += 1
+        if callback:
+            callback(done, total, row)
+
     if client is None:
         # previous / k: each frame is read once and kept while it is still someone's reference
         loaded: dict[int, Snapshot] = {}
         ref_of = dict(plan)
-        for i, task in todo:
-            t0 = time.perf_counter()
-            j = ref_of[i]
-            if task.ref_source is not None:
-                for idx in (j, i):
-                    if idx not in loaded:
-                        try:
-                            loaded[idx] = sources[idx].load()
-                        except Exception:  # noqa: BLE001 - run_frame reports it with the frame
-                            pass
-                if j in loaded and i in loaded:
-                    task = dataclasses.replace(task, source=dataclasses.replace(task.source, snapshot=loaded[i]),
-                                               ref_source=dataclasses.replace(task.ref_source, snapshot=loaded[j]))
-                for idx in [m for m in loaded if m <= j]:  # no later frame refers to these
-                    del loaded[idx]
-            t_read = time.perf_counter() - t0
-            row, res = run_frame(task, shared, keep=results is not None)
-            if "seconds_read" in row:
-                row["seconds_read"] = round(row["seconds_read"] + t_read, 6)
-                row["seconds"] = round(row["seconds"] + t_read, 6)
-            rows[i] = row
-            if res is not None:
-                results[task.source.name] = res
-            done += 1
-            if callback:
-                callback(done, total, row)
+        behind = _write_behind(common["out"], common["element_fields"])
+        try:
+            _serial_loop(todo, sources, loaded, ref_of, shared, results, behind, record)
+        finally:
+            if behind is not None:
+                behind.shutdown(wait=True)  # a frame being written is finished, never left half-done
     else:
         from distributed import as_completed
 
@@ -823,6 +864,44 @@ def _run_pairs(sources, reference, common, previous, overwrite, callback, client
                 callback(done, total, row)
             fut.release()
     return [rows[i] for i in sorted(rows)], results
+
+
+def _serial_loop(todo, sources, loaded, ref_of, shared, results, behind, record):
+    """The frames of :func:`_run_pairs` one after the other in this process; with ``behind``
+    (:func:`_write_behind`) each frame's output is written while the next one is computed
+    (at most two frames' results in memory), rows recorded in frame order."""
+    pending = None  # (frame index, future of its summary row, extra read seconds)
+    for i, task in todo:
+        t0 = time.perf_counter()
+        j = ref_of[i]
+        if task.ref_source is not None:
+            for idx in (j, i):
+                if idx not in loaded:
+                    try:
+                        loaded[idx] = sources[idx].load()
+                    except Exception:  # noqa: BLE001 - run_frame reports it with the frame
+                        pass
+            if j in loaded and i in loaded:
+                task = dataclasses.replace(task, source=dataclasses.replace(task.source, snapshot=loaded[i]),
+                                           ref_source=dataclasses.replace(task.ref_source, snapshot=loaded[j]))
+            for idx in [m for m in loaded if m <= j]:  # no later frame refers to these
+                del loaded[idx]
+        t_read = time.perf_counter() - t0
+        if behind is None:
+            row, res = run_frame(task, shared, keep=results is not None)
+            record(i, row, res, t_read)
+            continue
+        snap, result, seconds, failed = _analyse_frame(task, shared)
+        if pending is not None:  # the previous frame was written meanwhile
+            record(pending[0], pending[1].result(), None, pending[2])
+            pending = None
+        if failed is not None:
+            record(i, failed, None, t_read)
+        else:
+            pending = (i, behind.submit(_finish_frame, task, snap, result, seconds), t_read)
+        del snap, result
+    if pending is not None:
+        record(pending[0], pending[1].result(), None, pending[2])
 
 
 def _run_accumulate(sources, reference, common, previous, overwrite, callback):

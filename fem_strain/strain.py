@@ -151,7 +151,7 @@ def compute_strain(reference, current, method: str = DEFAULT_METHOD, fields=None
         radius = None if ref.radius is None else _paired_values(ref.radius, ri)
     if ref.attrs or cur.attrs:
         # type, layer, vx... for the writers
-        attrs, attr_sources = paired_attributes(ref, _index(ri, n), cur, _index(ci, n))
+        attrs, attr_sources = paired_attributes(ref, ri, cur, ci)
     else:
         attrs, attr_sources = {}, {}
     _check_magnitudes(X_in, "reference")

@@ -163,6 +163,40 @@ def test_corrupt_frame_is_reported_and_the_rest_written(tmp_path):
     assert len(rows) == 6 and "failed" in rows[3] and "E12_p99" in rows[0]
 
 
+def test_failed_write_behind_fails_only_its_frame(tmp_path, monkeypatch):
+    """Outputs are written while the next frame is computed: a write that fails is that frame's
+    failure (in order, with its message, nothing left under its name), every other frame is written
+    with the same values as a series written in line."""
+    import fem_strain.series as series_mod
+
+    snaps = _affine_frames()
+    run = _write_run(tmp_path / "run", snaps)
+    write = series_mod._write
+    threads = set()
+
+    def failing_write(result, path, fmt, element_fields=()):
+        import threading
+
+        threads.add(threading.current_thread().name)
+        if path.name == "snapshot_0002.npz":
+            raise OSError(28, "No space left on device")
+        return write(result, path, fmt, element_fields)
+
+    monkeypatch.setattr(series_mod, "_write", failing_write)
+    series = analyze_series(run, reference="first", out=tmp_path / "out", fields="E12,J")
+    assert all(t.startswith("fem-strain-write") for t in threads)  # the writes ran behind the computation
+    assert list(series.failed) == ["snapshot_0002"] and "No space left" in series.failed["snapshot_0002"]
+    assert [r["frame"] for r in series.summary] == ["reference"] + [f"snapshot_{i:04d}" for i in range(1, 5)]
+    assert not (tmp_path / "out" / "snapshot_0002.npz").exists()
+    monkeypatch.setattr(series_mod, "_write_behind", lambda *a: None)
+    inline = analyze_series(run, reference="first", out=tmp_path / "inline", fields="E12,J")
+    rows = {r["frame"]: r for r in series.summary}
+    rows_inline = {r["frame"]: r for r in inline.summary}
+    for name in ("reference", "snapshot_0001", "snapshot_0003", "snapshot_0004"):
+        assert np.array_equal(series[name]["E12"], inline[name]["E12"], equal_nan=True)
+        assert rows[name]["J_p99"] == rows_inline[name]["J_p99"] and rows[name]["status"] == "ok"
+
+
 def test_resume_skips_completed_frames_and_refuses_other_settings(tmp_path):
     snaps = _affine_frames()
     run = _write_run(tmp_path / "run", snaps)
