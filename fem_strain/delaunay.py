@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -64,7 +65,7 @@ from .numba_config import INLINE_OPTS, NUMBA_OPTS, PARALLEL_OPTS
 
 log = logging.getLogger(__name__)
 
-__all__ = ["delaunay"]
+__all__ = ["delaunay", "delaunay_by_first_vertex"]
 
 # --------------------------------------------------------------------------------------
 # Exact arithmetic (Shewchuk). All kernels need IEEE round-to-nearest and no fastmath /
@@ -869,34 +870,28 @@ def _is_flat(hull, x, y, tol):
 
 @njit(**NUMBA_OPTS)
 def _triangulate(pts):
-    """Whole numba path. pts: (N, 2) float64, finite.
+    """Whole serial numba path. pts: (N, 2) float64, finite.
 
-    Returns (out, code, tri, half, hull, status, x, y):
-    out (M, 3) int64 counter-clockwise triangles in input indices; code (see _OK...);
-    the rest are internal (insertion order) arrays for the sanity check, status indexed by
-    input point.
+    Returns (ids, code, tri, half, hull, status, x, y): ids the insertion order (int32
+    indices into pts; the output kernels map tri's vertices through it); code (see _OK...);
+    tri, half, hull, x, y the sweep's internal (insertion order) arrays for the sanity
+    check and the output, status indexed by input point. On a code other than _OK the
+    arrays are empty.
     """
     n = pts.shape[0]
     x0, y0, bcx, bcy, tol = _normalise(pts)
     e32 = np.empty(0, np.int32)
     st = np.zeros(n, np.int8)
     if n < 3 or not tol > 0.0:
-        return np.empty((0, 3), np.int64), _TOO_FEW, e32, e32, e32, st, x0, y0
+        return e32, _TOO_FEW, e32, e32, e32, st, x0, y0
     code, ids, tri, half, hull, status_k, x, y = _sweep_cloud(x0, y0, bcx, bcy, tol)
     if code != _OK:
-        return np.empty((0, 3), np.int64), code, e32, e32, e32, st, x0, y0
+        return e32, code, e32, e32, e32, st, x0, y0
     if _is_flat(hull, x, y, tol):
-        return np.empty((0, 3), np.int64), _COLLINEAR, e32, e32, e32, st, x0, y0
-    nt = tri.shape[0] // 3
-    out = np.empty((nt, 3), np.int64)
-    for t in range(nt):
-        # internal triangles are clockwise: swap two vertices
-        out[t, 0] = ids[tri[3 * t]]
-        out[t, 1] = ids[tri[3 * t + 2]]
-        out[t, 2] = ids[tri[3 * t + 1]]
+        return e32, _COLLINEAR, e32, e32, e32, st, x0, y0
     for k in range(n):
         st[ids[k]] = status_k[k]
-    return out, _OK, tri, half, hull, st, x, y
+    return ids, _OK, tri, half, hull, st, x, y
 
 
 def _check_body(tri, half, hull, x, y, n_inserted):
@@ -969,10 +964,7 @@ def _check_body(tri, half, hull, x, y, n_inserted):
     return 0
 
 
-# one body, two compilations: the serial check is the reference of the parallel one
-# (zero exactly together; the loops count failures instead of returning early, so prange may split them)
 _check = njit(**NUMBA_OPTS)(_check_body)
-_check_parallel = njit(**PARALLEL_OPTS)(_check_body)
 
 
 # --------------------------------------------------------------------------------------
@@ -1070,32 +1062,22 @@ def _triangulate_part(x, y, idx, tol):
     return _OK, gmap, tri, half, hull, hull_edge, status_k, xk, yk
 
 
-@njit(**PARALLEL_OPTS)
-def _concat_parts(xa, ya, tra, hfa, xb, yb, trb, hfb, extra):
-    """Both parts in one index space (part a's points and half-edges first, part b's after
-    them) with room for ``extra`` more half-edges. Returns (x, y, tri, half)."""
-    na = xa.shape[0]
-    nb = xb.shape[0]
-    ma = tra.shape[0]
-    mb = trb.shape[0]
-    x = np.empty(na + nb, np.float64)
-    y = np.empty(na + nb, np.float64)
-    tri = np.empty(ma + mb + extra, np.int32)
-    half = np.empty(ma + mb + extra, np.int32)
-    for i in prange(na):
-        x[i] = xa[i]
-        y[i] = ya[i]
-    for i in prange(nb):
-        x[na + i] = xb[i]
-        y[na + i] = yb[i]
-    for e in prange(ma):
-        tri[e] = tra[e]
-        half[e] = hfa[e]
-    for e in prange(mb):
-        tri[ma + e] = trb[e] + na
-        h = hfb[e]
-        half[ma + e] = h + ma if h >= 0 else -1
-    return x, y, tri, half
+@njit(**NUMBA_OPTS)
+def _place_points(X, Y, xk, yk, v_off):
+    """A part's coordinates into the joined arrays X, Y from index v_off (run in the part's thread)."""
+    for i in range(xk.shape[0]):
+        X[v_off + i] = xk[i]
+        Y[v_off + i] = yk[i]
+
+
+@njit(**NUMBA_OPTS)
+def _place_half_edges(TRI, HALF, tri, half, v_off, e_off):
+    """A part's half-edges into the joined arrays TRI, HALF from index e_off, its vertex
+    indices shifted by v_off and its half-edge indices by e_off (run in the part's thread)."""
+    for e in range(tri.shape[0]):
+        TRI[e_off + e] = tri[e] + v_off
+        h = half[e]
+        HALF[e_off + e] = h + e_off if h >= 0 else -1
 
 
 @njit(**NUMBA_OPTS)
@@ -1132,9 +1114,13 @@ def _stitch(x, y, tri, half, m, ring_a, edge_a, ring_b, edge_b, max_flips):
        not pushed was locally Delaunay in its part and kept its two triangles, so when the
        stack is empty every edge is locally Delaunay: the triangulation is Delaunay.
 
-    Returns (m, hull, code): half-edges used, the clockwise hull ring of the union.
+    Returns (m, hull, code, touched): half-edges used, the clockwise hull ring of the
+    union, and the triangles (indices t of half-edges 3t..3t+2) the stitch created or
+    changed, with repeats: every other triangle is a part's, unchanged (see _check_seam).
     """
     e32 = np.empty(0, np.int32)
+    touched = np.empty(max(64, 2 * (ring_a.shape[0] + ring_b.shape[0])), np.int32)
+    n_touched = 0
     ha = ring_a.shape[0]
     hb = ring_b.shape[0]
     ia = 0
@@ -1207,7 +1193,7 @@ def _stitch(x, y, tri, half, m, ring_a, edge_a, ring_b, edge_b, max_flips):
             else:
                 break
     if steps >= guard or lo_a == hi_a or lo_b == hi_b:
-        return m, e32, _STITCH_FAILED
+        return m, e32, _STITCH_FAILED, e32
 
     # zip the gap from the lower tangent up: l climbs a's chain counter-clockwise, r
     # climbs b's chain clockwise; base is the gap half-edge l -> r of the last triangle
@@ -1253,8 +1239,9 @@ def _stitch(x, y, tri, half, m, ring_a, edge_a, ring_b, edge_b, max_flips):
             base = t + 1
             l = l2
         else:
-            return m, e32, _STITCH_FAILED
+            return m, e32, _STITCH_FAILED, e32
         m += 3
+        touched, n_touched = _push(touched, n_touched, t // 3)
         for k in range(3):
             stack, top = _push(stack, top, t + k)
 
@@ -1279,13 +1266,15 @@ def _stitch(x, y, tri, half, m, ring_a, edge_a, ring_b, edge_b, max_flips):
         if _incircle(x[p0], y[p0], x[pr], y[pr], x[pl], y[pl], x[p1], y[p1]) < 0.0:
             flips += 1
             if flips > max_flips:
-                return m, e32, _FLIPS_EXCEEDED
+                return m, e32, _FLIPS_EXCEEDED, e32
             tri[a] = p1
             tri[b] = p0
             hbl = half[bl]
             _link(half, a, hbl)
             _link(half, b, half[ar])
             _link(half, ar, bl)
+            touched, n_touched = _push(touched, n_touched, a0 // 3)
+            touched, n_touched = _push(touched, n_touched, b0 // 3)
             stack, top = _push(stack, top, a)
             stack, top = _push(stack, top, al)
             stack, top = _push(stack, top, b)
@@ -1305,20 +1294,141 @@ def _stitch(x, y, tri, half, m, ring_a, edge_a, ring_b, edge_b, max_flips):
         j = hi_b + i
         hull[k] = ring_b[j if j < hb else j - hb]
         k += 1
-    return m, hull, _OK
+    return m, hull, _OK, touched[:n_touched]
+
+
+@njit(**INLINE_OPTS)
+def _out_vertex(tri, e, gmap_a, gmap_b, na):
+    v = tri[e]
+    return gmap_a[v] if v < na else gmap_b[v - na]
 
 
 @njit(**PARALLEL_OPTS)
-def _parts_output(tri, m, gmap_a, gmap_b, na):
-    """(M, 3) int64 counter-clockwise triangles in the indices of the split cloud from the
-    joined clockwise half-edge arrays (a's vertices first, then b's)."""
+def _parts_output(tri, gmap_a, gmap_b, na, out):
+    """out[t] = counter-clockwise triangle t in the caller's indices, from the clockwise
+    half-edge arrays tri (vertices below na map through gmap_a, the others through
+    gmap_b; the serial sweep passes its insertion order as gmap_a and na = N)."""
+    for t in prange(tri.shape[0] // 3):
+        out[t, 0] = _out_vertex(tri, 3 * t, gmap_a, gmap_b, na)
+        out[t, 1] = _out_vertex(tri, 3 * t + 2, gmap_a, gmap_b, na)  # vertex order 0, 2, 1
+        out[t, 2] = _out_vertex(tri, 3 * t + 1, gmap_a, gmap_b, na)
+
+
+def _output_by_first_vertex_body(tri, gmap_a, gmap_b, na, n_nodes, n_chunks, out):
+    """The rows of :func:`_parts_output`, ordered by their smallest vertex, ties by triangle
+    index (a stable counting sort), written straight into out: no unsorted copy. The
+    mesh's later passes (spacing, filter, CSR, recovery) then read neighbouring vertices
+    for neighbouring triangles. Chunks own ranges of the smallest vertex, so every chunk
+    count gives the same array."""
+    nt = tri.shape[0] // 3
+    counts = np.zeros(n_nodes + 1, dtype=np.int64)
+    for c in prange(n_chunks):
+        lo = c * n_nodes // n_chunks
+        hi = (c + 1) * n_nodes // n_chunks
+        for t in range(nt):
+            k = min(_out_vertex(tri, 3 * t, gmap_a, gmap_b, na),
+                    min(_out_vertex(tri, 3 * t + 1, gmap_a, gmap_b, na), _out_vertex(tri, 3 * t + 2, gmap_a, gmap_b, na)))
+            if lo <= k < hi:
+                counts[k + 1] += 1
+    for i in range(n_nodes):
+        counts[i + 1] += counts[i]
+    for c in prange(n_chunks):
+        lo = c * n_nodes // n_chunks
+        hi = (c + 1) * n_nodes // n_chunks
+        # the slots of keys in [lo, hi) are contiguous from counts[lo], in key then index order
+        nxt = counts[lo:hi].copy()
+        for t in range(nt):
+            v0 = _out_vertex(tri, 3 * t, gmap_a, gmap_b, na)
+            v1 = _out_vertex(tri, 3 * t + 2, gmap_a, gmap_b, na)
+            v2 = _out_vertex(tri, 3 * t + 1, gmap_a, gmap_b, na)
+            k = min(v0, min(v1, v2))
+            if lo <= k < hi:
+                q = nxt[k - lo]
+                nxt[k - lo] = q + 1
+                out[q, 0] = v0
+                out[q, 1] = v1
+                out[q, 2] = v2
+
+
+_output_by_first_vertex = njit(**PARALLEL_OPTS)(_output_by_first_vertex_body)
+_output_by_first_vertex_serial = njit(**NUMBA_OPTS)(_output_by_first_vertex_body)
+
+
+def _check_seam_body(tri, half, hull, x, y, touched, n_inserted):
+    """Sanity check of the stitched union whose two parts each passed :func:`_check`.
+    Returns 0 if valid, else the code of the first failed test (as _check's; 10: an edge
+    of a stitched triangle is not locally Delaunay).
+
+    Every triangle not in ``touched`` is a triangle of a part, unchanged, so it is still
+    clockwise with a non-zero exact orientation, and the parts' points are all vertices.
+    What the stitch can break is checked here: every half-edge paired consistently (the
+    stitch relinks the parts' former hull edges and the neighbours of flipped triangles:
+    one pass over all half-edges), the unpaired ones are the union's hull ring, which is
+    convex, Euler's count T = 2 V - 2 - h for the union, and every touched triangle
+    clockwise with each of its edges locally Delaunay under the exact incircle."""
+    m = tri.shape[0]
     nt = m // 3
-    out = np.empty((nt, 3), np.int64)
-    for t in prange(nt):
-        for c in range(3):
-            v = tri[3 * t + (3 - c) % 3]  # vertex order 0, 2, 1: counter-clockwise
-            out[t, c] = gmap_a[v] if v < na else gmap_b[v - na]
-    return out
+    if nt == 0:
+        return 1
+    n_boundary = 0
+    n_unpaired = 0
+    n_mismatched = 0
+    for e in prange(m):
+        h = half[e]
+        if h == -1:
+            n_boundary += 1
+        elif h < 0 or h >= m or half[h] != e:
+            n_unpaired += 1
+        else:
+            en = e - e % 3 + (e + 1) % 3
+            hn = h - h % 3 + (h + 1) % 3
+            if tri[e] != tri[hn] or tri[en] != tri[h]:
+                n_mismatched += 1
+    if n_unpaired > 0:
+        return 3
+    if n_mismatched > 0:
+        return 4
+    nh = hull.shape[0]
+    if n_boundary != nh:
+        return 5
+    for i in range(nh):
+        a = hull[i]
+        b = hull[(i + 1) % nh]
+        c = hull[(i + 2) % nh]
+        if _orient2d(x[a], y[a], x[b], y[b], x[c], y[c]) > 0.0:
+            return 6
+    if nt != 2 * n_inserted - 2 - nh:
+        return 8
+    n_not_cw = 0
+    n_not_delaunay = 0
+    for i in prange(touched.shape[0]):
+        t = touched[i]
+        a = tri[3 * t]
+        b = tri[3 * t + 1]
+        c = tri[3 * t + 2]
+        if _orient2d(x[a], y[a], x[b], y[b], x[c], y[c]) >= 0.0:
+            n_not_cw += 1
+        for k in range(3):
+            e = 3 * t + k
+            h = half[e]
+            if h >= 0:
+                # as the flips test it: the far vertex of h strictly inside the circle of t
+                p0 = tri[3 * t + (k + 2) % 3]
+                pr = tri[e]
+                pl = tri[3 * t + (k + 1) % 3]
+                p1 = tri[h - h % 3 + (h + 2) % 3]
+                if _incircle(x[p0], y[p0], x[pr], y[pr], x[pl], y[pl], x[p1], y[p1]) < 0.0:
+                    n_not_delaunay += 1
+    if n_not_cw > 0:
+        return 2
+    if n_not_delaunay > 0:
+        return 10
+    return 0
+
+
+# one body, two compilations: the serial one is the reference of the parallel one
+_check_seam = njit(**PARALLEL_OPTS)(_check_seam_body)
+_check_seam_serial = njit(**NUMBA_OPTS)(_check_seam_body)
 
 
 # --------------------------------------------------------------------------------------
@@ -1375,31 +1485,29 @@ def _near_duplicates_ok(x, y, status_internal_mask, used_mask, tol=1e-6) -> bool
 
 
 def _delaunay_numba(pts: np.ndarray, check: bool):
-    """Serial numba path. Returns (triangles, ok) where ok is False if check was asked and
-    failed (or the kernel gave up on near-collinear input)."""
+    """Serial numba path. Returns (tri, gmap, ok): the sweep's clockwise half-edge vertex
+    array and its map to input indices (the arguments of the output kernels, with na = N),
+    and ok False if check was asked and failed. No triangle (too few, collinear,
+    near-collinear: flat to float precision) gives an empty tri and ok True."""
     if pts.shape[0] > _MAX_POINTS_NUMBA:
         if check:
-            return None, False
+            return None, None, False
         raise InputError(f"the numba backend handles at most {_MAX_POINTS_NUMBA} points, got {pts.shape[0]}")
-    out, code, tri, half, hull, status, x, y = _triangulate(pts)
-    if code == _NEAR_COLLINEAR:  # flat to float precision: no useful triangle
-        return out, True
+    ids, code, tri, half, hull, status, x, y = _triangulate(pts)
     if code != _OK or not check:
-        return out, True
+        return tri, ids, True
     # x, y and tri are in insertion order; status is by input index
-    return out, _check_result(pts, tri, half, hull, x, y, status, _check)
-
-
-
-def _check_result(pts, tri, half, hull, x, y, status, check_kernel) -> bool:
-    """The sanity checks of the numba paths on internal arrays (x, y the coordinates the
-    kernels used, status by input index): check_kernel (_check or its parallel twin), then
-    every point skipped for lying inside the hull must be a near-duplicate."""
     n_inserted = int(np.count_nonzero(status == 0))
-    res = check_kernel(tri, half, hull, x, y, n_inserted)
+    res = _check(tri, half, hull, x, y, n_inserted)
     if res != 0:
         log.warning("delaunay: numba result failed sanity check %d", res)
-        return False
+        return tri, ids, False
+    return tri, ids, _skipped_points_ok(pts, status)
+
+
+def _skipped_points_ok(pts, status) -> bool:
+    """Every point the sweeps skipped for lying inside the hull (status 2) must be a
+    near-duplicate of an inserted one (status 0); status by input index."""
     inside = status == 2
     if inside.any():
         xs, ys, bcx, bcy, tol = _normalise(pts)
@@ -1411,23 +1519,31 @@ def _check_result(pts, tri, half, hull, x, y, status, check_kernel) -> bool:
     return True
 
 
-def _timed_part(x, y, idx, tol):
+def _sweep_half(x, y, idx, tol, check, X, Y, v_off):
+    """One part's work in its own thread: the sweep, the serial path's full sanity check of
+    the part (:func:`_check`, 0 if valid or not asked), and its coordinates copied into the
+    joined arrays. Returns (part, check code, inserted count, sweep CPU s, total CPU s)."""
     t0 = time.thread_time()
     part = _triangulate_part(x, y, idx, tol)
-    return part, time.thread_time() - t0
+    t1 = time.thread_time()
+    code, gmap, tri, half, hull, hull_edge, status_k, xk, yk = part
+    res = 0
+    n_inserted = 0
+    if code == _OK:
+        n_inserted = int(np.count_nonzero(status_k == 0))
+        if check:
+            res = _check(tri, half, hull, xk, yk, n_inserted)
+        _place_points(X, Y, xk, yk, v_off)
+    return part, res, n_inserted, t1 - t0, time.thread_time() - t0
 
 
-def _delaunay_two_parts(pts: np.ndarray, check: bool, timings: dict | None = None):
-    """Two-core numba path: the points are split at the median x (of the longer bounding-box
-    axis: a tall cloud is turned a quarter turn first, which is exact and keeps every
-    predicate's sign), each part is swept in its own thread, and :func:`_stitch` joins them
-    into the Delaunay triangulation of the whole cloud.
+def _two_parts_mesh(pts: np.ndarray, check: bool, timings: dict | None = None):
+    """The two-core path up to the stitched half-edge arrays (see :func:`_delaunay_two_parts`).
 
-    Returns (triangles, ok) as :func:`_delaunay_numba`, or None when the split does not
-    apply (a part with fewer than 3 points, a part that does not triangulate, a degenerate
-    stitch): the caller then runs the serial sweep. timings: if a dict, it receives the
-    wall seconds of the stages (split, sweeps, stitch, output, check) and the CPU seconds
-    of each thread's sweep (sweep_cpu_a, sweep_cpu_b).
+    Returns None where the split does not apply, else (tri, gmap_a, gmap_b, na, ok, seam):
+    tri the joined clockwise half-edge vertex array (part a's vertices below na), ok the
+    verdict of the sanity checks (True if not asked), and seam the internal arrays
+    (X, Y, half, hull, touched, n_inserted, codes) for tests; tri empty if the union is flat.
     """
     clock = [time.perf_counter()]
 
@@ -1446,50 +1562,115 @@ def _delaunay_two_parts(pts: np.ndarray, check: bool, timings: dict | None = Non
     if np.ptp(y) > np.ptp(x):
         x, y = -y, x
     left, right = _split_at_median(x)
-    if left.shape[0] < 3 or right.shape[0] < 3:
-        log.debug("delaunay: no two-part split (%d | %d points)", left.shape[0], right.shape[0])
+    na = left.shape[0]
+    nb = right.shape[0]
+    if na < 3 or nb < 3:
+        log.debug("delaunay: no two-part split (%d | %d points)", na, nb)
         return None
+    # the joined arrays, allocated before the sweeps so that each thread places its own part
+    # (part a's half-edges first, b's right after them, then at most 3 per hull vertex for
+    # the gap); pages beyond what is written are never touched
+    X = np.empty(n, np.float64)
+    Y = np.empty(n, np.float64)
+    cap = 3 * ((2 * na - 5) + (2 * nb - 5) + n)
+    TRI = np.empty(cap, np.int32)
+    HALF = np.empty(cap, np.int32)
     lap("split")
+    a_placed = threading.Event()
+    ma_box = [-1]
+
+    def work_b():
+        out = _sweep_half(x, y, right, tol, check, X, Y, na)
+        part = out[0]
+        a_placed.wait()  # b's half-edges go right after a's: wait for a's count
+        if part[0] == _OK and ma_box[0] >= 0:
+            _place_half_edges(TRI, HALF, part[2], part[3], na, ma_box[0])
+        return out
+
     with ThreadPoolExecutor(max_workers=1) as pool:
-        future = pool.submit(_timed_part, x, y, right, tol)
-        part_a, cpu_a = _timed_part(x, y, left, tol)
-        part_b, cpu_b = future.result()
+        future = pool.submit(work_b)
+        try:
+            res_a = _sweep_half(x, y, left, tol, check, X, Y, 0)
+            if res_a[0][0] == _OK:
+                _place_half_edges(TRI, HALF, res_a[0][2], res_a[0][3], 0, 0)
+                ma_box[0] = res_a[0][2].shape[0]
+        finally:
+            a_placed.set()
+        res_b = future.result()
     lap("sweeps")
+    part_a, chk_a, nins_a, cpu_a, cpu_all_a = res_a
+    part_b, chk_b, nins_b, cpu_b, cpu_all_b = res_b
     if timings is not None:
         timings["sweep_cpu_a"] = cpu_a
         timings["sweep_cpu_b"] = cpu_b
-    code_a, gmap_a, tri_a, half_a, hull_a, edge_a, st_a, xa, ya = part_a
-    code_b, gmap_b, tri_b, half_b, hull_b, edge_b, st_b, xb, yb = part_b
+        timings["thread_cpu_a"] = cpu_all_a
+        timings["thread_cpu_b"] = cpu_all_b
+    code_a, gmap_a, tri_a, _, hull_a, edge_a, st_a, _, _ = part_a
+    code_b, gmap_b, tri_b, _, hull_b, edge_b, st_b, _, _ = part_b
     if code_a != _OK or code_b != _OK:
         log.debug("delaunay: a part did not triangulate (codes %d, %d)", code_a, code_b)
         return None
-    na = xa.shape[0]
     ma = tri_a.shape[0]
     mb = tri_b.shape[0]
-    extra = 3 * (hull_a.shape[0] + hull_b.shape[0])
-    X, Y, tri, half = _concat_parts(xa, ya, tri_a, half_a, xb, yb, tri_b, half_b, extra)
-    del part_a, part_b, tri_a, half_a, tri_b, half_b, xa, ya, xb, yb  # the joined copies replace them
-    m, hull, code = _stitch(
-        X, Y, tri, half, ma + mb, hull_a, edge_a,
+    del part_a, part_b, res_a, res_b, tri_a, tri_b  # the joined copies replace them
+    m, hull, code, touched = _stitch(
+        X, Y, TRI, HALF, ma + mb, hull_a, edge_a,
         (hull_b + na).astype(np.int32), (edge_b + ma).astype(np.int32), 10 * n + 1000,
     )
     if code != _OK:
         log.warning("delaunay: two-part stitch failed (code %d); using the serial sweep", code)
         return None
-    tri = tri[:m]
-    half = half[:m]
+    tri = TRI[:m]
+    half = HALF[:m]
     lap("stitch")
+    n_inserted = nins_a + nins_b
+    seam = (X, Y, half, hull, touched, n_inserted, (chk_a, chk_b))
     if _is_flat(hull, X, Y, tol):
-        return np.empty((0, 3), np.int64), True
-    out = _parts_output(tri, m, gmap_a, gmap_b, na)
-    lap("output")
+        return np.empty(0, np.int32), gmap_a, gmap_b, na, True, seam
     if not check:
-        return out, True
-    status = np.zeros(n, np.int8)
-    status[gmap_a] = st_a
-    status[gmap_b] = st_b
-    ok = _check_result(pts, tri, half, hull, X, Y, status, _check_parallel)
+        return tri, gmap_a, gmap_b, na, True, seam
+    ok = True
+    if chk_a != 0 or chk_b != 0:
+        log.warning("delaunay: a part of the two-part path failed sanity check %d / %d", chk_a, chk_b)
+        ok = False
+    else:
+        res = _check_seam(tri, half, hull, X, Y, touched, n_inserted)
+        if res != 0:
+            log.warning("delaunay: the two-part seam failed sanity check %d", res)
+            ok = False
+    if ok:
+        status = np.zeros(n, np.int8)
+        status[gmap_a] = st_a
+        status[gmap_b] = st_b
+        ok = _skipped_points_ok(pts, status)
     lap("check")
+    return tri, gmap_a, gmap_b, na, ok, seam
+
+
+def _delaunay_two_parts(pts: np.ndarray, check: bool, timings: dict | None = None):
+    """Two-core numba path: the points are split at the median x (of the longer bounding-box
+    axis: a tall cloud is turned a quarter turn first, which is exact and keeps every
+    predicate's sign), each part is swept in its own thread, which also runs the serial
+    path's sanity check on its part and copies the part into the joined arrays, and
+    :func:`_stitch` joins them into the Delaunay triangulation of the whole cloud; the
+    stitched region is checked by :func:`_check_seam`.
+
+    Returns (triangles (M, 3) int64 as :func:`delaunay`, ok) as the serial path would, or
+    None when the split does not apply (a part with fewer than 3 points, a part that does
+    not triangulate, a degenerate stitch): the caller then runs the serial sweep.
+    timings: if a dict, it receives the wall seconds of the stages (split, sweeps -- with
+    the parts' checks and placement --, stitch, check, output) and the CPU seconds of each
+    thread's sweep (sweep_cpu_a, sweep_cpu_b) and of all its work (thread_cpu_a, _b).
+    """
+    res = _two_parts_mesh(pts, check, timings)
+    if res is None:
+        return None
+    tri, gmap_a, gmap_b, na, ok, _ = res
+    t0 = time.perf_counter()
+    out = np.empty((tri.shape[0] // 3, 3), np.int64)
+    _parts_output(tri, gmap_a, gmap_b, na, out)
+    if timings is not None:
+        timings["output"] = time.perf_counter() - t0
     return out, ok
 
 
@@ -1533,26 +1714,63 @@ def delaunay(points, *, backend="auto", parallel=None) -> np.ndarray:
     y = 2 x + 1 evaluated in floats): an empty (0, 3) array (qhull rejects these too).
     Raises ``InputError`` (a ``ValueError``) for a wrong shape, NaN or Inf.
     """
+    return _delaunay_any(points, backend, parallel, None)
+
+
+def delaunay_by_first_vertex(points, *, backend="auto", parallel=None, n_chunks=None) -> np.ndarray:
+    """The triangles of :func:`delaunay` (same options, same set, same vertex order in
+    each row), int32 while the indices fit (int64 beyond), the rows ordered by their
+    smallest vertex, ties in :func:`delaunay`'s order (a stable counting sort, fused into
+    the numba paths' output pass: no unsorted copy is made). For points in a spatial
+    (Morton) order this puts neighbouring triangles next to each other in memory: what
+    :func:`fem_strain.mesh.build_mesh` wants. n_chunks: parallel chunks of the sort
+    (default: numba's thread count; the result does not depend on it)."""
+    if n_chunks is None:
+        n_chunks = numba.get_num_threads()
+    return _delaunay_any(points, backend, parallel, max(1, int(n_chunks)))
+
+
+def _emit(tri, gmap_a, gmap_b, na, n, sort_chunks):
+    """The output (M, 3) of the clockwise half-edge vertex array tri (see _parts_output):
+    int64 in triangle order (sort_chunks None), else sorted by smallest vertex with the
+    index dtype of the mesh (int32 while 3 M and N + 1 fit)."""
+    nt = tri.shape[0] // 3
+    if sort_chunks is None:
+        out = np.empty((nt, 3), np.int64)
+        _parts_output(tri, gmap_a, gmap_b, na, out)
+        return out
+    big = max(3 * nt, n + 1) >= np.iinfo(np.int32).max
+    out = np.empty((nt, 3), np.int64 if big else np.int32)
+    _output_by_first_vertex(tri, gmap_a, gmap_b, na, n, min(sort_chunks, max(n, 1)), out)
+    return out
+
+
+def _delaunay_any(points, backend, parallel, sort_chunks):
     if backend not in ("auto", "numba", "scipy"):
         raise InputError(f"backend must be 'auto', 'numba' or 'scipy', got {backend!r}")
     if parallel not in (None, True, False):
         raise InputError(f"parallel must be None, True or False, got {parallel!r}")
     pts = _validate(points)
-    if backend == "scipy":
-        return _delaunay_scipy(pts)
-    check = backend == "auto"
-    if _use_two_parts(pts.shape[0], parallel):
-        res = _delaunay_two_parts(pts, check)
-        if res is not None:
-            out, ok = res
-            if ok:
-                return out
-            log.warning("delaunay: two-part result failed the sanity check; using the serial sweep for %d points",
-                        pts.shape[0])
-    out, ok = _delaunay_numba(pts, check=check)
-    if ok:
+    n = pts.shape[0]
+    if backend != "scipy":
+        check = backend == "auto"
+        if _use_two_parts(n, parallel):
+            res = _two_parts_mesh(pts, check)
+            if res is not None:
+                tri, gmap_a, gmap_b, na, ok, _ = res
+                if ok:
+                    return _emit(tri, gmap_a, gmap_b, na, n, sort_chunks)
+                log.warning("delaunay: two-part result failed the sanity check; using the serial sweep for %d points",
+                            n)
+        tri, ids, ok = _delaunay_numba(pts, check=check)
+        if ok or backend == "numba":
+            if tri is None:
+                return np.empty((0, 3), np.int64)
+            return _emit(tri, ids, ids, n, n, sort_chunks)
+        log.warning("delaunay: falling back to scipy.spatial.Delaunay for %d points", n)
+    out = _delaunay_scipy(pts)
+    if sort_chunks is None:
         return out
-    if backend == "numba":
-        return out
-    log.warning("delaunay: falling back to scipy.spatial.Delaunay for %d points", pts.shape[0])
-    return _delaunay_scipy(pts)
+    # the last resort only: numpy's stable sort is the reference of the counting sort
+    big = max(3 * out.shape[0], n + 1) >= np.iinfo(np.int32).max
+    return out[np.argsort(out.min(axis=1), kind="stable")].astype(np.int64 if big else np.int32)

@@ -40,27 +40,35 @@ import numpy as np
 
 from .errors import InputError
 from .numba_config import INLINE_OPTS, NUMBA_OPTS, PARALLEL_OPTS
-from .spatial import take_rows
+from .spatial import bounds_pass, take_rows
 
 __all__ = ["ReferenceMesh", "build_mesh", "morton_order", "cached_mesh", "set_mesh_cache_bytes", "mesh_cache_bytes",
            "mesh_cache_info", "clear_mesh_cache"]
 
 
 
-def morton_order(points: np.ndarray, bits: int = 16) -> np.ndarray:
-    """Permutation (N,) int64 sorting ``points`` (N, 2) along a Z-order curve."""
-    from .delaunay import _argsort_nonneg  # the package's one radix sort
-
-    lo = points.min(axis=0)
-    span = float(np.max(points.max(axis=0) - lo)) or 1.0
-    # codes < 2**32 are exact as float64, which the radix sort takes
-    codes = _morton_codes(points, lo[0], lo[1], ((1 << bits) - 1) / span)
-    return _argsort_nonneg(codes).astype(np.int64)
+def morton_order(points: np.ndarray, bits: int = 16, n_chunks: int | None = None) -> np.ndarray:
+    """Permutation (N,) int64 sorting ``points`` (N, 2) along a Z-order curve (``bits`` <= 16 per axis),
+    ties in input order. n_chunks: parallel chunks of the sort (default: one per thread; the result
+    does not depend on it)."""
+    if not 1 <= bits <= 16:
+        raise InputError(f"morton_order: bits must be in 1..16 (a 32-bit code), got {bits}")
+    n = points.shape[0]
+    if n == 0:
+        return np.empty(0, np.int64)
+    if n >= 1 << 32:
+        raise InputError(f"morton_order: at most 2**32 - 1 points, got {n}")
+    x0, x1, y0, y1, _ = bounds_pass(points)
+    span = max(x1 - x0, y1 - y0) or 1.0
+    keys = _morton_keys(points, x0, y0, ((1 << bits) - 1) / span)
+    return _sort_high_words(keys, filter_chunks(n) if n_chunks is None else max(1, min(int(n_chunks), n)))
 
 
 @numba.njit(**PARALLEL_OPTS)
-def _morton_codes(P, x0, y0, scale):
-    out = np.empty(P.shape[0], dtype=np.float64)
+def _morton_keys(P, x0, y0, scale):
+    """Per point, its 32-bit Z-order code in the high half of a uint64 and its index in the low half:
+    sorting these words sorts by code with ties in index order, and carries the permutation along."""
+    out = np.empty(P.shape[0], dtype=np.uint64)
     for i in numba.prange(P.shape[0]):
         x = np.uint64((P[i, 0] - x0) * scale)
         y = np.uint64((P[i, 1] - y0) * scale)
@@ -72,8 +80,62 @@ def _morton_codes(P, x0, y0, scale):
         y = (y | (y << np.uint64(4))) & np.uint64(0x0F0F0F0F)
         y = (y | (y << np.uint64(2))) & np.uint64(0x33333333)
         y = (y | (y << np.uint64(1))) & np.uint64(0x55555555)
-        out[i] = np.float64(x | (y << np.uint64(1)))
+        out[i] = ((x | (y << np.uint64(1))) << np.uint64(32)) | np.uint64(i)
     return out
+
+
+def _sort_high_words_body(keys, n_chunks):
+    """The low 32 bits (int64) of ``keys`` (uint64, overwritten) after a stable sort on their high 32
+    bits: LSD radix sort, three passes of 11 bits, a pass whose digit is the same everywhere skipped.
+
+    Each pass: every chunk (a contiguous range of the current order) counts its digits, then scatters
+    its words to the slots after the earlier chunks' words of the same digit, so the sort is stable
+    and gives the same array for any chunk count. One array of packed words moves instead of a key
+    array and an index array (the sweep's ``delaunay._argsort_nonneg`` sorts full 64-bit float keys,
+    so it cannot pack them): measured 3-4x faster than that sort on float codes at 1e6-4e6 points."""
+    n = keys.shape[0]
+    tmp = np.empty_like(keys)
+    counts = np.zeros((n_chunks, 2048), dtype=np.int64)
+    for p in range(3):
+        shift = np.uint64(32 + 11 * p)
+        counts[:] = 0
+        for c in numba.prange(n_chunks):
+            lo = c * n // n_chunks
+            hi = (c + 1) * n // n_chunks
+            for i in range(lo, hi):
+                counts[c, (keys[i] >> shift) & np.uint64(2047)] += 1
+        trivial = False
+        total = 0
+        for d in range(2048):
+            s = 0
+            for c in range(n_chunks):
+                s += counts[c, d]
+            trivial |= s == n
+            # slots: digit-major, chunk-minor
+            for c in range(n_chunks):
+                v = counts[c, d]
+                counts[c, d] = total
+                total += v
+        if trivial:
+            continue
+        for c in numba.prange(n_chunks):
+            lo = c * n // n_chunks
+            hi = (c + 1) * n // n_chunks
+            for i in range(lo, hi):
+                k = keys[i]
+                d = (k >> shift) & np.uint64(2047)
+                q = counts[c, d]
+                counts[c, d] = q + 1
+                tmp[q] = k
+        keys, tmp = tmp, keys
+    order = np.empty(n, dtype=np.int64)
+    for i in numba.prange(n):
+        order[i] = np.int64(keys[i] & np.uint64(0xFFFFFFFF))
+    return order
+
+
+_sort_high_words = numba.njit(**PARALLEL_OPTS)(_sort_high_words_body)
+_sort_high_words_serial = numba.njit(**NUMBA_OPTS)(_sort_high_words_body)
 
 
 @numba.njit(**PARALLEL_OPTS)
@@ -88,11 +150,6 @@ def _gather_rows(order, tri):
 def filter_chunks(n: int) -> int:
     """Node ranges of the chunked filter kernels: one per thread (the result does not depend on it)."""
     return max(1, min(numba.get_num_threads(), n))
-
-
-def _index_dtype(n_entries: int):
-    """int32 for index arrays whose entries and length fit (halves their memory and bandwidth), else int64."""
-    return np.int32 if n_entries < np.iinfo(np.int32).max else np.int64
 
 
 @numba.njit(**INLINE_OPTS)
@@ -163,94 +220,67 @@ edge_spacing_chunks = numba.njit(**PARALLEL_OPTS)(_edge_spacing_chunks_body)
 edge_spacing_chunks_serial = numba.njit(**NUMBA_OPTS)(_edge_spacing_chunks_body)
 
 
-def _filter_body(X, tri, h_node, alpha, max_edge):
+@numba.njit(**INLINE_OPTS)
+def _triangle_test(X, tri, t, h_node, alpha, max_edge):
+    """(keep, signed area) of triangle t: circumradius <= alpha h and longest edge <= max_edge h, h the
+    mean spacing of its vertices; zero or negative area never kept."""
+    a, b, c = tri[t, 0], tri[t, 1], tri[t, 2]
+    e1x = X[b, 0] - X[a, 0]
+    e1y = X[b, 1] - X[a, 1]
+    e2x = X[c, 0] - X[a, 0]
+    e2y = X[c, 1] - X[a, 1]
+    e3x = X[c, 0] - X[b, 0]
+    e3y = X[c, 1] - X[b, 1]
+    la = np.sqrt(e1x * e1x + e1y * e1y)
+    lb = np.sqrt(e2x * e2x + e2y * e2y)
+    lc = np.sqrt(e3x * e3x + e3y * e3y)
+    area = 0.5 * (e1x * e2y - e1y * e2x)
+    h = (h_node[a] + h_node[b] + h_node[c]) / 3.0
+    ok = False
+    if area > 0.0:
+        R = la * lb * lc / (4.0 * area)
+        ok = R <= alpha * h and max(la, max(lb, lc)) <= max_edge * h
+    return ok, area
+
+
+def _filter_compact_body(X, tri, h_node, alpha, max_edge, n_chunks):
     m = tri.shape[0]
     keep = np.empty(m, dtype=np.bool_)
-    A = np.empty(m)
-    for t in numba.prange(m):
-        a, b, c = tri[t, 0], tri[t, 1], tri[t, 2]
-        e1x = X[b, 0] - X[a, 0]
-        e1y = X[b, 1] - X[a, 1]
-        e2x = X[c, 0] - X[a, 0]
-        e2y = X[c, 1] - X[a, 1]
-        e3x = X[c, 0] - X[b, 0]
-        e3y = X[c, 1] - X[b, 1]
-        la = np.sqrt(e1x * e1x + e1y * e1y)
-        lb = np.sqrt(e2x * e2x + e2y * e2y)
-        lc = np.sqrt(e3x * e3x + e3y * e3y)
-        area = 0.5 * (e1x * e2y - e1y * e2x)
-        A[t] = area
-        h = (h_node[a] + h_node[b] + h_node[c]) / 3.0
-        ok = False
-        if area > 0.0:
-            R = la * lb * lc / (4.0 * area)
-            ok = R <= alpha * h and max(la, max(lb, lc)) <= max_edge * h
-        keep[t] = ok
-    return keep, A
-
-
-#: the filter test of every triangle in one pass: (keep (M,) bool, signed area (M,)); the
-#: circumradius and longest edge are never stored
-filter_triangles = numba.njit(**PARALLEL_OPTS)(_filter_body)
-filter_triangles_serial = numba.njit(**NUMBA_OPTS)(_filter_body)
-
-
-def _sort_by_first_vertex_body(tri, n_nodes, n_chunks):
-    """Triangles ordered by their smallest vertex, ties by original index (a stable counting sort).
-
-    The vertices are in Z-order, so this puts neighbouring triangles next to each other in
-    memory; the Delaunay sweep leaves them in insertion order, which made every pass that
-    touches the vertices of consecutive triangles (the spacing, the filter, the CSR, the
-    recovery) wait on cache misses. Chunks own ranges of the smallest vertex: every chunk
-    count gives the same array."""
-    counts = np.zeros(n_nodes + 1, dtype=np.int64)
+    starts = np.zeros(n_chunks + 1, dtype=np.int64)
     for c in numba.prange(n_chunks):
-        lo = c * n_nodes // n_chunks
-        hi = (c + 1) * n_nodes // n_chunks
-        for t in range(tri.shape[0]):
-            k = min(tri[t, 0], min(tri[t, 1], tri[t, 2]))
-            if lo <= k < hi:
-                counts[k + 1] += 1
-    for i in range(n_nodes):
-        counts[i + 1] += counts[i]
-    out = np.empty(tri.shape, dtype=tri.dtype)
+        lo = c * m // n_chunks
+        hi = (c + 1) * m // n_chunks
+        k = 0
+        for t in range(lo, hi):
+            ok, _ = _triangle_test(X, tri, t, h_node, alpha, max_edge)
+            keep[t] = ok
+            k += ok
+        starts[c + 1] = k
+    for c in range(n_chunks):
+        starts[c + 1] += starts[c]
+    out = np.empty((starts[n_chunks], 3), dtype=tri.dtype)
+    area = np.empty(starts[n_chunks])
     for c in numba.prange(n_chunks):
-        lo = c * n_nodes // n_chunks
-        hi = (c + 1) * n_nodes // n_chunks
-        # the slots of keys in [lo, hi) are contiguous from counts[lo], in key then index order
-        nxt = counts[lo:hi].copy()
-        for t in range(tri.shape[0]):
-            k = min(tri[t, 0], min(tri[t, 1], tri[t, 2]))
-            if lo <= k < hi:
-                q = nxt[k - lo]
-                nxt[k - lo] = q + 1
-                out[q, 0] = tri[t, 0]
-                out[q, 1] = tri[t, 1]
-                out[q, 2] = tri[t, 2]
-    return out
-
-
-@numba.njit(**NUMBA_OPTS)
-def compact_triangles(tri, keep, A):
-    """(tri[keep], A[keep]) in one pass (numpy's boolean indexing of (M, 3) rows took 3x longer)."""
-    m = 0
-    for t in range(keep.shape[0]):
-        m += keep[t]
-    out = np.empty((m, 3), dtype=tri.dtype)
-    area = np.empty(m)
-    q = 0
-    for t in range(keep.shape[0]):
-        if keep[t]:
-            out[q, 0] = tri[t, 0]
-            out[q, 1] = tri[t, 1]
-            out[q, 2] = tri[t, 2]
-            area[q] = A[t]
-            q += 1
+        lo = c * m // n_chunks
+        hi = (c + 1) * m // n_chunks
+        q = starts[c]
+        for t in range(lo, hi):
+            if keep[t]:
+                a, b, e = tri[t, 0], tri[t, 1], tri[t, 2]
+                out[q, 0] = a
+                out[q, 1] = b
+                out[q, 2] = e
+                # the same expression as the test's: the same bits
+                area[q] = 0.5 * ((X[b, 0] - X[a, 0]) * (X[e, 1] - X[a, 1]) - (X[b, 1] - X[a, 1]) * (X[e, 0] - X[a, 0]))
+                q += 1
     return out, area
 
 
-sort_by_first_vertex = numba.njit(**PARALLEL_OPTS)(_sort_by_first_vertex_body)
-sort_by_first_vertex_serial = numba.njit(**NUMBA_OPTS)(_sort_by_first_vertex_body)
+#: the filter test of every triangle and the compaction of the kept ones, (kept (K, 3), signed area (K,)),
+#: in triangle order; chunks own contiguous triangle ranges (each writes its kept rows after the earlier
+#: chunks'), so any chunk count gives the same arrays; the circumradius and edges are never stored
+filter_triangles = numba.njit(**PARALLEL_OPTS)(_filter_compact_body)
+filter_triangles_serial = numba.njit(**NUMBA_OPTS)(_filter_compact_body)
 
 
 def _node_triangles_chunks_body(tri, n_nodes, n_chunks):
@@ -332,19 +362,11 @@ class ReferenceMesh:
         return MeshTri(np.ascontiguousarray(self.points.T), np.ascontiguousarray(self.triangles.T, dtype=np.int64))
 
 
-def _delaunay(points: np.ndarray, backend: str) -> np.ndarray:
-    try:
-        from .delaunay import delaunay
-    except ImportError:  # pragma: no cover - module always ships; kept as a fallback path
-        delaunay = None
-    if delaunay is not None:
-        return delaunay(points, backend=backend)
-    from scipy.spatial import Delaunay, QhullError
+def _delaunay(points: np.ndarray, backend: str, n_chunks: int) -> np.ndarray:
+    """Delaunay triangles of the sorted points, int32 where they fit, ordered by smallest vertex."""
+    from .delaunay import delaunay_by_first_vertex
 
-    try:
-        return Delaunay(points).simplices.astype(np.int64)
-    except QhullError:
-        return np.empty((0, 3), dtype=np.int64)
+    return delaunay_by_first_vertex(points, backend=backend, n_chunks=n_chunks)
 
 
 def build_mesh(
@@ -374,7 +396,10 @@ def build_mesh(
     timings["sort"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    tri = _delaunay(P, delaunay_backend)
+    chunks = filter_chunks(n)
+    # int32 indices while they fit (half the memory and bandwidth of int64), ordered by smallest vertex
+    # in the triangulation's own output pass: every later pass then reads neighbouring vertices
+    tri = _delaunay(P, delaunay_backend, chunks)
     timings["triangulation"] = time.perf_counter() - t0
     n_delaunay = int(tri.shape[0])
     if n_delaunay == 0:
@@ -383,17 +408,12 @@ def build_mesh(
         )
 
     t0 = time.perf_counter()
-    # int32 vertex and triangle indices while they fit: half the memory and bandwidth of int64
-    tri = np.ascontiguousarray(tri, dtype=_index_dtype(max(3 * tri.shape[0], n + 1)))
-    chunks = filter_chunks(n)
-    tri = sort_by_first_vertex(tri, n, chunks)  # first: every later pass then reads neighbouring vertices
     if radius is not None:
         h_node = 2.0 * np.asarray(radius, dtype=np.float64)[order]
     else:
         h_node = edge_spacing_chunks(P, tri, chunks)
-    keep, A = filter_triangles(P, tri, h_node, alpha, np.inf if max_edge is None else max_edge)
-    kept, area = compact_triangles(tri, keep, A)  # the kept triangles stay in first-vertex order
-    del keep, A, tri
+    kept, area = filter_triangles(P, tri, h_node, alpha, np.inf if max_edge is None else max_edge, chunks)
+    del tri  # the kept triangles stay in first-vertex order
     indptr, node_tris = node_triangles(kept, n, chunks)
     has_element = np.diff(indptr) > 0
     timings["filter"] = time.perf_counter() - t0

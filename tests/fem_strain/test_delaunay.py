@@ -9,7 +9,7 @@ from scipy.spatial import ConvexHull
 from scipy.spatial import Delaunay as QhullDelaunay
 
 from fem_strain import delaunay as D
-from fem_strain.delaunay import delaunay
+from fem_strain.delaunay import delaunay, delaunay_by_first_vertex
 
 # ----------------------------------------------------------------------------- helpers
 
@@ -271,7 +271,7 @@ def test_auto_falls_back_to_scipy_when_sanity_check_fails(monkeypatch):
 
 def test_sanity_check_detects_corruption():
     p = np.random.default_rng(6).random((400, 2))
-    out, code, tri, half, hull, st, x, y = D._triangulate(p)
+    ids, code, tri, half, hull, st, x, y = D._triangulate(p)
     n_ins = int(np.sum(st == 0))
     assert code == D._OK and D._check(tri, half, hull, x, y, n_ins) == 0
     bad = tri.copy()
@@ -546,12 +546,13 @@ def test_two_parts_duplicates_handled_as_serial():
 def test_two_parts_serial_fallback_where_it_should(monkeypatch, caplog):
     calls = []
     real = D._delaunay_two_parts
+    real_mesh = D._two_parts_mesh
 
-    def spy(pts, check):
+    def spy(pts, check, timings=None):
         calls.append(len(pts))
-        return real(pts, check)
+        return real_mesh(pts, check, timings)
 
-    monkeypatch.setattr(D, "_delaunay_two_parts", spy)
+    monkeypatch.setattr(D, "_two_parts_mesh", spy)
     monkeypatch.setattr(D.numba, "get_num_threads", lambda: 2)
     p = np.random.default_rng(27).random((3000, 2))
     ref = canon(delaunay(p, parallel=False))
@@ -562,14 +563,16 @@ def test_two_parts_serial_fallback_where_it_should(monkeypatch, caplog):
     monkeypatch.setattr(D.numba, "get_num_threads", lambda: 1)  # NUMBA_NUM_THREADS=1
     delaunay(p)
     assert calls == [3000]
-    # a failed sanity check of the two-part result: logged, then the serial sweep
-    check_parallel = D._check_parallel
-    monkeypatch.setattr(D, "_check_parallel", lambda *a: 9)
-    with caplog.at_level("WARNING", logger="fem_strain.delaunay"):
-        out = delaunay(p, parallel=True)
-    assert np.array_equal(canon(out), ref)
-    assert "two-part result failed the sanity check" in caplog.text
-    monkeypatch.setattr(D, "_check_parallel", check_parallel)
+    # a failed sanity check of the two-part result (a part's, or the seam's): logged, then the serial sweep
+    for name in ("_check_seam", "_check"):
+        kernel = getattr(D, name)
+        monkeypatch.setattr(D, name, lambda *a: 9)
+        with caplog.at_level("WARNING", logger="fem_strain.delaunay"):
+            out = delaunay(p, parallel=True)  # (a failed part check: the serial one fails too, then qhull)
+        assert np.array_equal(canon(out), ref)
+        assert "two-part result failed the sanity check" in caplog.text
+        monkeypatch.setattr(D, name, kernel)
+        caplog.clear()
     # no useful split: fewer than 3 points left of the median, or a collinear half
     few_left = np.concatenate([[[-1.0, 0.0], [-1.0, 1.0]], np.random.default_rng(28).random((50, 2)) + [5.0, 0.0]])
     few_left[2:27, 0] = 5.0  # more than half the points share the split value
@@ -581,15 +584,105 @@ def test_two_parts_serial_fallback_where_it_should(monkeypatch, caplog):
         delaunay(p, parallel="yes")
 
 
-def test_parallel_check_agrees_with_serial_check():
-    p = np.random.default_rng(29).random((600, 2))
-    out, code, tri, half, hull, st, x, y = D._triangulate(p)
-    n_ins = int(np.sum(st == 0))
-    assert D._check_parallel(tri, half, hull, x, y, n_ins) == D._check(tri, half, hull, x, y, n_ins) == 0
-    bad = tri.copy()
-    bad[[3, 4]] = bad[[4, 3]]
-    badh = half.copy()
-    badh[int(np.flatnonzero(badh >= 0)[0])] = -1
-    for args in ((bad, half, hull, x, y, n_ins), (tri, badh, hull, x, y, n_ins), (tri, half, hull, x, y, n_ins + 1),
-                 (tri, half, hull[:-1], x, y, n_ins)):
-        assert D._check(*args) != 0 and D._check_parallel(*args) != 0
+def two_parts_internals(p):
+    res = D._two_parts_mesh(D._validate(p), True)
+    assert res is not None and res[4]
+    tri, gmap_a, gmap_b, na, ok, (X, Y, half, hull, touched, n_ins, codes) = res
+    assert codes == (0, 0)
+    return tri, half, hull, X, Y, touched, n_ins
+
+
+@pytest.mark.parametrize("name", ["random", "lattice"])
+def test_seam_check_passes_and_catches_a_bad_seam(name):
+    """The seam check (parallel and serial twins) on a good stitch, and on stitches broken
+    the ways a stitch bug would break them: a flip undone (not Delaunay), a reversed
+    triangle, a broken or crossed link, a wrong count, a dented hull."""
+    rng = np.random.default_rng(30)
+    p = rng.random((3000, 2)) if name == "random" else square_lattice(60, 50) + rng.uniform(-1e-3, 1e-3, (3000, 2))
+    tri, half, hull, X, Y, touched, n_ins = two_parts_internals(p)
+    assert touched.size > 0 and np.unique(touched).size < tri.size // 3  # the seam, not the whole mesh
+    good = (tri, half, hull, X, Y, touched, n_ins)
+    assert D._check_seam(*good) == D._check_seam_serial(*good) == 0
+    # the full check of the whole union agrees that it is valid
+    assert D._check(tri, half, hull, X, Y, n_ins) == 0
+
+    # undo one flip: the edge of a touched triangle inside a strictly convex quadrilateral
+    # flipped to the other diagonal (a valid triangulation that is not Delaunay)
+    def cross(i, j, k):
+        return (X[j] - X[i]) * (Y[k] - Y[i]) - (Y[j] - Y[i]) * (X[k] - X[i])
+
+    def convex_quad_edge():
+        for t in touched[::-1]:
+            for k in range(3):
+                e = 3 * int(t) + k
+                b = int(half[e])
+                if b < 0:
+                    continue
+                a0, b0 = e - e % 3, b - b % 3
+                q0, qr, ql, q1 = tri[a0 + (e + 2) % 3], tri[e], tri[a0 + (e + 1) % 3], tri[b0 + (b + 2) % 3]
+                # clockwise triangles (q0, qr, ql) and (q1, ql, qr): the new diagonal q0-q1 splits
+                # the quad into two clockwise triangles only if it is strictly convex
+                if cross(q0, qr, q1) < 0 and cross(q0, q1, ql) < 0:
+                    return t, e, b
+        raise AssertionError("no convex quadrilateral on the seam")
+
+    t, e, b = convex_quad_edge()
+    a0, b0 = e - e % 3, b - b % 3
+    al, ar = a0 + (e + 1) % 3, a0 + (e + 2) % 3
+    bl, br = b0 + (b + 2) % 3, b0 + (b + 1) % 3
+    p0, p1 = tri[ar], tri[bl]
+    undone_t, undone_h = tri.copy(), half.copy()
+
+    def link(h, x, y):
+        h[x] = y
+        if y != -1:
+            h[y] = x
+
+    hbl, har = half[bl], half[ar]
+    undone_t[e], undone_t[b] = p1, p0
+    link(undone_h, e, hbl)
+    link(undone_h, b, har)
+    link(undone_h, ar, bl)
+    flipped = (undone_t, undone_h, hull, X, Y, touched, n_ins)
+    assert D._check(undone_t, undone_h, hull, X, Y, n_ins) == 0  # still a valid triangulation
+    assert D._check_seam(*flipped) == D._check_seam_serial(*flipped) == 10  # but not Delaunay
+
+    reversed_t = tri.copy()
+    reversed_t[[3 * t + 1, 3 * t + 2]] = reversed_t[[3 * t + 2, 3 * t + 1]]
+    crossed = half.copy()
+    f = int(np.flatnonzero(crossed >= 0)[5])
+    crossed[f] = crossed[crossed[f]]  # a half-edge paired with the wrong partner
+    unlinked = half.copy()
+    unlinked[int(np.flatnonzero(unlinked >= 0)[7])] = -1
+    dented = hull.copy()
+    dented[[1, 2]] = dented[[2, 1]]
+    for args in ((reversed_t, half, hull, X, Y, touched, n_ins), (tri, crossed, hull, X, Y, touched, n_ins),
+                 (tri, unlinked, hull, X, Y, touched, n_ins), (tri, half, hull, X, Y, touched, n_ins + 1),
+                 (tri, half, hull[:-1], X, Y, touched, n_ins), (tri, half, dented, X, Y, touched, n_ins)):
+        assert D._check_seam(*args) != 0 and D._check_seam(*args) == D._check_seam_serial(*args)
+
+
+@pytest.mark.parametrize("chunks", [1, 2, 7])
+def test_output_by_first_vertex_matches_serial_twin_and_numpy(chunks):
+    """The fused output + counting sort of both numba paths against its serial twin and a
+    stable numpy sort of delaunay()'s rows; delaunay_by_first_vertex on every backend."""
+    rng = np.random.default_rng(31)
+    p = rng.random((4000, 2))
+    tri, gmap_a, gmap_b, na, ok, _ = D._two_parts_mesh(D._validate(p), True)
+    plain = np.empty((tri.size // 3, 3), np.int64)
+    D._parts_output(tri, gmap_a, gmap_b, na, plain)
+    ref = plain[np.argsort(plain.min(axis=1), kind="stable")]
+    for kernel, c in ((D._output_by_first_vertex, chunks), (D._output_by_first_vertex_serial, 1)):
+        for dtype in (np.int32, np.int64):
+            out = np.full(plain.shape, -1, dtype)
+            kernel(tri, gmap_a, gmap_b, na, len(p), c, out)
+            np.testing.assert_array_equal(out, ref)
+    for backend in ("auto", "numba", "scipy"):
+        for parallel in (False, True):
+            rows = delaunay(p, backend=backend, parallel=parallel)
+            srt = delaunay_by_first_vertex(p, backend=backend, parallel=parallel, n_chunks=chunks)
+            assert srt.dtype == np.int32
+            np.testing.assert_array_equal(srt, rows[np.argsort(rows.min(axis=1), kind="stable")])
+    # no triangle: the same empty answer
+    line = np.column_stack([np.arange(10.0), np.arange(10.0)])
+    assert delaunay_by_first_vertex(line).shape == (0, 3)

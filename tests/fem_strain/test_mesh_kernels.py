@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from fem_strain import mesh as fm
-from fem_strain.delaunay import delaunay
+from fem_strain.delaunay import delaunay, delaunay_by_first_vertex
 
 
 def _clouds():
@@ -60,22 +60,20 @@ def test_chunked_filter_kernels_match_serial_twins_and_references(chunks):
         np.testing.assert_allclose(h, _spacing_twin(P, tri), rtol=1e-14, err_msg=name)
         if name == "duplicates":
             assert np.isnan(h).sum() == 20  # the second copy of each duplicate is in no triangle
-        srt = fm.sort_by_first_vertex(tri, n, chunks)
-        np.testing.assert_array_equal(srt, fm.sort_by_first_vertex_serial(tri, n, 1))
-        # by smallest vertex, ties by Delaunay order
+        # by smallest vertex, ties by Delaunay order, straight from the triangulation's output pass
+        srt = delaunay_by_first_vertex(P, n_chunks=chunks)
+        assert srt.dtype == np.int32
         np.testing.assert_array_equal(srt, tri[np.argsort(tri.min(axis=1), kind="stable")])
         np.testing.assert_array_equal(fm.edge_spacing_chunks(P, srt, chunks), h)  # any triangle order
         for alpha, max_edge in ((1.5, np.inf), (0.8, 1.2)):
-            keep, A = fm.filter_triangles(P, srt, h, alpha, max_edge)
-            keep_s, A_s = fm.filter_triangles_serial(P, srt, h, alpha, max_edge)
-            np.testing.assert_array_equal(keep, keep_s)
-            np.testing.assert_array_equal(A, A_s)
-            keep_twin, area_twin = _keep_twin(P, srt, h, alpha, max_edge)
-            np.testing.assert_array_equal(keep, keep_twin, err_msg=f"{name} alpha={alpha}")
-            np.testing.assert_array_equal(A, area_twin)
-            kept, area = fm.compact_triangles(srt, keep, A)
-            np.testing.assert_array_equal(kept, srt[keep])
-            np.testing.assert_array_equal(area, A[keep])
+            kept, area = fm.filter_triangles(P, srt, h, alpha, max_edge, chunks)
+            kept_s, area_s = fm.filter_triangles_serial(P, srt, h, alpha, max_edge, 1)
+            np.testing.assert_array_equal(kept, kept_s)
+            np.testing.assert_array_equal(area, area_s)
+            keep, area_twin = _keep_twin(P, srt, h, alpha, max_edge)
+            np.testing.assert_array_equal(kept, srt[keep], err_msg=f"{name} alpha={alpha}")
+            np.testing.assert_array_equal(area, area_twin[keep])
+            assert kept.dtype == srt.dtype
             ip, it = fm.node_triangles(kept, n, chunks)
             ip_s, it_s = fm.node_triangles_serial(kept, n, 1)
             np.testing.assert_array_equal(ip, ip_s)
@@ -94,3 +92,29 @@ def test_build_mesh_int32_indices_and_original_order():
     orig = m.triangles_original()
     assert orig.dtype == np.int64
     np.testing.assert_array_equal(orig, m.order[m.triangles])
+
+
+@pytest.mark.parametrize("chunks", [1, 2, 5])
+def test_morton_order_radix_sort_matches_a_stable_numpy_sort(chunks):
+    """The packed-word radix sort against numpy's stable argsort of the Z-order codes computed
+    independently (bit interleaving in Python integers), ties in input order."""
+    rng = np.random.default_rng(11)
+    # a dense cloud (many shared codes at 8 bits: ties), a far offset, a tall strip, exact duplicates
+    clouds = [rng.random((5000, 2)), rng.random((3000, 2)) * [1e-3, 1.0] + 1e6, np.repeat(rng.random((700, 2)), 3, axis=0)]
+    for P in clouds:
+        for bits in (16, 8):
+            lo = P.min(axis=0)
+            scale = ((1 << bits) - 1) / float(np.max(P.max(axis=0) - lo))
+            q = ((P - lo) * scale).astype(np.uint64)
+            codes = np.zeros(len(P), np.uint64)
+            for b in range(16):  # bit b of x goes to bit 2 b, of y to 2 b + 1
+                codes |= ((q[:, 0] >> np.uint64(b)) & np.uint64(1)) << np.uint64(2 * b)
+                codes |= ((q[:, 1] >> np.uint64(b)) & np.uint64(1)) << np.uint64(2 * b + 1)
+            ref = np.argsort(codes, kind="stable")
+            order = fm.morton_order(P, bits=bits, n_chunks=chunks)
+            assert order.dtype == np.int64
+            np.testing.assert_array_equal(order, ref)
+            keys = fm._morton_keys(P, lo[0], lo[1], scale)
+            np.testing.assert_array_equal(fm._sort_high_words_serial(keys.copy(), 1), ref)
+    with pytest.raises(ValueError, match="bits"):
+        fm.morton_order(clouds[0], bits=17)
