@@ -52,7 +52,6 @@ from __future__ import annotations
 
 import logging
 import math
-import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -681,16 +680,15 @@ def _legalize(a, tri, half, x, y, hull_tri, hull_prev, hull_start, stack):
 
 
 @njit(**NUMBA_OPTS)
-def _sweep(x, y, s0, s1, s2, ccx, ccy, dup_tol):
+def _sweep(x, y, s0, s1, s2, ccx, ccy, dup_tol, tri, half):
     """Sweep-hull triangulation of x, y (already in insertion order; s0, s1, s2 the seed,
-    clockwise). Returns (tri, half, hull, status): tri/half int32 of length 3 T
-    (clockwise triangles), hull int32 vertex ring, status int8 per point
-    (0 inserted, 1 skipped as a near-duplicate of the previous point, 2 skipped because it
-    saw no hull edge, i.e. it lies inside/on the hull: only near-duplicates do)."""
+    clockwise) into tri, half (int32, room for 3 max(2 N - 5, 1) half-edges: the caller
+    provides them, so the two-core path sweeps straight into its joined arrays). Returns
+    (tri, half, hull, status): views of tri/half of length 3 T (clockwise triangles), hull
+    int32 vertex ring, status int8 per point (0 inserted, 1 skipped as a near-duplicate of
+    the previous point, 2 skipped because it saw no hull edge, i.e. it lies inside/on the
+    hull: only near-duplicates do)."""
     n = x.shape[0]
-    max_tri = max(2 * n - 5, 1)
-    tri = np.empty(3 * max_tri, np.int32)
-    half = np.empty(3 * max_tri, np.int32)
     hull_prev = np.empty(n, np.int32)
     hull_next = np.empty(n, np.int32)
     hull_tri = np.full(n, -1, np.int32)
@@ -813,12 +811,13 @@ def _sweep(x, y, s0, s1, s2, ccx, ccy, dup_tol):
 
 
 @njit(**NUMBA_OPTS)
-def _sweep_cloud(x0, y0, bcx, bcy, tol):
+def _sweep_cloud(x0, y0, bcx, bcy, tol, x, y, tri, half):
     """Seed, insertion order and sweep of normalised points x0, y0 (bbox centre bcx, bcy,
-    near-duplicate tolerance tol > 0). Returns (code, ids, tri, half, hull, status_k, x, y):
-    ids the insertion order (int32 indices into x0), x, y the coordinates in that order,
-    tri/half/hull/status_k the sweep's arrays in insertion-order indices (see _sweep).
-    On a code other than _OK the arrays are empty."""
+    near-duplicate tolerance tol > 0). x, y (N,) receive the coordinates in insertion
+    order, tri, half the half-edges (see _sweep). Returns (code, ids, tri, half, hull,
+    status_k, x, y): ids the insertion order (int32 indices into x0), tri/half/hull/status_k
+    the sweep's arrays in insertion-order indices (see _sweep). On a code other than _OK
+    the arrays are empty."""
     e32 = np.empty(0, np.int32)
     e64 = np.empty(0, np.float64)
     i0, i1, i2, code = _seed(x0, y0, bcx, bcy)
@@ -832,8 +831,6 @@ def _sweep_cloud(x0, y0, bcx, bcy, tol):
     n = x0.shape[0]
     # reorder coordinates into insertion order: the sweep then reads memory mostly in
     # sequence instead of at random
-    x = np.empty(n, np.float64)
-    y = np.empty(n, np.float64)
     # typed, not the literal -1: a literal here made numba compile the whole sweep twice
     s0 = np.int64(-1)
     s1 = np.int64(-1)
@@ -848,7 +845,7 @@ def _sweep_cloud(x0, y0, bcx, bcy, tol):
             s1 = k
         elif j == i2:
             s2 = k
-    tri, half, hull, status_k = _sweep(x, y, s0, s1, s2, ccx, ccy, tol)
+    tri, half, hull, status_k = _sweep(x, y, s0, s1, s2, ccx, ccy, tol, tri, half)
     return _OK, ids, tri, half, hull, status_k, x, y
 
 
@@ -884,7 +881,11 @@ def _triangulate(pts):
     st = np.zeros(n, np.int8)
     if n < 3 or not tol > 0.0:
         return e32, _TOO_FEW, e32, e32, e32, st, x0, y0
-    code, ids, tri, half, hull, status_k, x, y = _sweep_cloud(x0, y0, bcx, bcy, tol)
+    m = 3 * max(2 * n - 5, 1)
+    code, ids, tri, half, hull, status_k, x, y = _sweep_cloud(
+        x0, y0, bcx, bcy, tol, np.empty(n, np.float64), np.empty(n, np.float64), np.empty(m, np.int32),
+        np.empty(m, np.int32),
+    )
     if code != _OK:
         return e32, code, e32, e32, e32, st, x0, y0
     if _is_flat(hull, x, y, tol):
@@ -1013,13 +1014,14 @@ def _split_at_median(x):
 
 
 @njit(**NUMBA_OPTS)
-def _triangulate_part(x, y, idx, tol):
+def _triangulate_part(x, y, idx, tol, xk, yk, tri, half):
     """Sweep of the points idx of the normalised cloud x, y (near-duplicate tolerance tol
-    of the whole cloud), seeded at the part's own bounding-box centre. Runs in its own
+    of the whole cloud), seeded at the part's own bounding-box centre, into xk, yk, tri,
+    half (the part's slices of the joined arrays; see _sweep_cloud). Runs in its own
     thread (nogil). Returns (code, gmap, tri, half, hull, hull_edge, status_k, xk, yk):
     gmap[k] the index into x, y of the part's k-th point in insertion order; tri, half,
-    hull, status_k, xk, yk as _sweep_cloud (insertion-order indices); hull_edge[i] the
-    half-edge from hull[i] to hull[i + 1] (clockwise ring)."""
+    hull, status_k, xk, yk as _sweep_cloud (insertion-order indices of the part);
+    hull_edge[i] the half-edge from hull[i] to hull[i + 1] (clockwise ring)."""
     n = idx.shape[0]
     e32 = np.empty(0, np.int32)
     e64 = np.empty(0, np.float64)
@@ -1041,7 +1043,7 @@ def _triangulate_part(x, y, idx, tol):
         miny = min(miny, py)
         maxy = max(maxy, py)
     code, ids, tri, half, hull, status_k, xk, yk = _sweep_cloud(
-        xs, ys, 0.5 * minx + 0.5 * maxx, 0.5 * miny + 0.5 * maxy, tol
+        xs, ys, 0.5 * minx + 0.5 * maxx, 0.5 * miny + 0.5 * maxy, tol, xk, yk, tri, half
     )
     if code != _OK:
         return _PART_FAILED, e32, e32, e32, e32, e32, np.empty(0, np.int8), e64, e64
@@ -1063,21 +1065,14 @@ def _triangulate_part(x, y, idx, tol):
 
 
 @njit(**NUMBA_OPTS)
-def _place_points(X, Y, xk, yk, v_off):
-    """A part's coordinates into the joined arrays X, Y from index v_off (run in the part's thread)."""
-    for i in range(xk.shape[0]):
-        X[v_off + i] = xk[i]
-        Y[v_off + i] = yk[i]
-
-
-@njit(**NUMBA_OPTS)
-def _place_half_edges(TRI, HALF, tri, half, v_off, e_off):
-    """A part's half-edges into the joined arrays TRI, HALF from index e_off, its vertex
-    indices shifted by v_off and its half-edge indices by e_off (run in the part's thread)."""
+def _offset_part(tri, half, v_off, e_off):
+    """A part swept into its slice of the joined arrays, moved into their index space in
+    place (in the part's thread): vertex indices + v_off, half-edge indices + e_off."""
     for e in range(tri.shape[0]):
-        TRI[e_off + e] = tri[e] + v_off
+        tri[e] += v_off
         h = half[e]
-        HALF[e_off + e] = h + e_off if h >= 0 else -1
+        if h >= 0:
+            half[e] = h + e_off
 
 
 @njit(**NUMBA_OPTS)
@@ -1088,6 +1083,25 @@ def _push(stack, top, e):
         stack = grown
     stack[top] = e
     return stack, top + 1
+
+
+@njit(**NUMBA_OPTS)
+def _link_recorded(half, a, b, touched, n_touched):
+    """_link(half, a, b), first recording the triangles of a, b and of their partners before
+    the link (the stitch initialises a new triangle's half-edges to -1 before linking): so a
+    half-edge whose partner changed, or that still points at a half-edge that was relinked,
+    always lies in a recorded triangle."""
+    touched, n_touched = _push(touched, n_touched, a // 3)
+    old = half[a]
+    if old >= 0:
+        touched, n_touched = _push(touched, n_touched, old // 3)
+    if b >= 0:
+        touched, n_touched = _push(touched, n_touched, b // 3)
+        old = half[b]
+        if old >= 0:
+            touched, n_touched = _push(touched, n_touched, old // 3)
+    _link(half, a, b)
+    return touched, n_touched
 
 
 @njit(**NUMBA_OPTS)
@@ -1115,8 +1129,10 @@ def _stitch(x, y, tri, half, m, ring_a, edge_a, ring_b, edge_b, max_flips):
        stack is empty every edge is locally Delaunay: the triangulation is Delaunay.
 
     Returns (m, hull, code, touched): half-edges used, the clockwise hull ring of the
-    union, and the triangles (indices t of half-edges 3t..3t+2) the stitch created or
-    changed, with repeats: every other triangle is a part's, unchanged (see _check_seam).
+    union, and, with repeats, the triangles (indices t of half-edges 3t..3t+2) the stitch
+    created or changed and every triangle holding a half-edge whose partner it rewrote or
+    that was paired with a rewritten one (see _link_recorded): every other triangle and
+    link is a part's, unchanged (what _check_seam relies on).
     """
     e32 = np.empty(0, np.int32)
     touched = np.empty(max(64, 2 * (ring_a.shape[0] + ring_b.shape[0])), np.int32)
@@ -1224,8 +1240,10 @@ def _stitch(x, y, tri, half, m, ring_a, edge_a, ring_b, edge_b, max_flips):
             tri[t + 1] = vr2
             tri[t + 2] = vr
             half[t] = -1
-            _link(half, t + 1, edge_b[r])
-            _link(half, t + 2, base)
+            half[t + 1] = -1
+            half[t + 2] = -1
+            touched, n_touched = _link_recorded(half, t + 1, edge_b[r], touched, n_touched)
+            touched, n_touched = _link_recorded(half, t + 2, base, touched, n_touched)
             base = t
             r = r2
         elif can_l:
@@ -1233,15 +1251,16 @@ def _stitch(x, y, tri, half, m, ring_a, edge_a, ring_b, edge_b, max_flips):
             tri[t] = vl
             tri[t + 1] = vl2
             tri[t + 2] = vr
+            half[t] = -1
             half[t + 1] = -1
-            _link(half, t, edge_a[l2])
-            _link(half, t + 2, base)
+            half[t + 2] = -1
+            touched, n_touched = _link_recorded(half, t, edge_a[l2], touched, n_touched)
+            touched, n_touched = _link_recorded(half, t + 2, base, touched, n_touched)
             base = t + 1
             l = l2
         else:
             return m, e32, _STITCH_FAILED, e32
         m += 3
-        touched, n_touched = _push(touched, n_touched, t // 3)
         for k in range(3):
             stack, top = _push(stack, top, t + k)
 
@@ -1270,11 +1289,9 @@ def _stitch(x, y, tri, half, m, ring_a, edge_a, ring_b, edge_b, max_flips):
             tri[a] = p1
             tri[b] = p0
             hbl = half[bl]
-            _link(half, a, hbl)
-            _link(half, b, half[ar])
-            _link(half, ar, bl)
-            touched, n_touched = _push(touched, n_touched, a0 // 3)
-            touched, n_touched = _push(touched, n_touched, b0 // 3)
+            touched, n_touched = _link_recorded(half, a, hbl, touched, n_touched)
+            touched, n_touched = _link_recorded(half, b, half[ar], touched, n_touched)
+            touched, n_touched = _link_recorded(half, ar, bl, touched, n_touched)
             stack, top = _push(stack, top, a)
             stack, top = _push(stack, top, al)
             stack, top = _push(stack, top, b)
@@ -1303,87 +1320,127 @@ def _out_vertex(tri, e, gmap_a, gmap_b, na):
     return gmap_a[v] if v < na else gmap_b[v - na]
 
 
+@njit(**INLINE_OPTS)
+def _live(t, hole_lo, hole_hi):
+    """The t-th live triangle's index, skipping the unused half-edges [hole_lo, hole_hi)
+    (multiples of 3) between the two-core path's parts."""
+    t = np.int64(t)  # a prange index may be unsigned: mixed with int64 it would give a float
+    return t if 3 * t < hole_lo else t + (hole_hi - hole_lo) // 3
+
+
 @njit(**PARALLEL_OPTS)
-def _parts_output(tri, gmap_a, gmap_b, na, out):
-    """out[t] = counter-clockwise triangle t in the caller's indices, from the clockwise
-    half-edge arrays tri (vertices below na map through gmap_a, the others through
-    gmap_b; the serial sweep passes its insertion order as gmap_a and na = N)."""
-    for t in prange(tri.shape[0] // 3):
-        out[t, 0] = _out_vertex(tri, 3 * t, gmap_a, gmap_b, na)
-        out[t, 1] = _out_vertex(tri, 3 * t + 2, gmap_a, gmap_b, na)  # vertex order 0, 2, 1
-        out[t, 2] = _out_vertex(tri, 3 * t + 1, gmap_a, gmap_b, na)
+def _parts_output(tri, gmap_a, gmap_b, na, hole_lo, hole_hi, out):
+    """out[t] = counter-clockwise t-th live triangle in the caller's indices, from the
+    clockwise half-edge arrays tri (vertices below na map through gmap_a, the others
+    through gmap_b; the serial sweep passes its insertion order as gmap_a, na = N and an
+    empty hole)."""
+    for i in prange(out.shape[0]):
+        t = _live(i, hole_lo, hole_hi)
+        out[i, 0] = _out_vertex(tri, 3 * t, gmap_a, gmap_b, na)
+        out[i, 1] = _out_vertex(tri, 3 * t + 2, gmap_a, gmap_b, na)  # vertex order 0, 2, 1
+        out[i, 2] = _out_vertex(tri, 3 * t + 1, gmap_a, gmap_b, na)
 
 
-def _output_by_first_vertex_body(tri, gmap_a, gmap_b, na, n_nodes, n_chunks, out):
+def _output_by_first_vertex_body(tri, gmap_a, gmap_b, na, hole_lo, hole_hi, n_nodes, n_chunks, out):
     """The rows of :func:`_parts_output`, ordered by their smallest vertex, ties by triangle
     index (a stable counting sort), written straight into out: no unsorted copy. The
     mesh's later passes (spacing, filter, CSR, recovery) then read neighbouring vertices
-    for neighbouring triangles. Chunks own ranges of the smallest vertex, so every chunk
-    count gives the same array."""
-    nt = tri.shape[0] // 3
-    counts = np.zeros(n_nodes + 1, dtype=np.int64)
+    for neighbouring triangles. Chunks own contiguous triangle ranges, each with its own
+    histogram; a chunk's rows of one key go after the earlier chunks' rows of that key, so
+    every chunk count gives the same array."""
+    nt = out.shape[0]
+    counts = np.zeros((n_chunks, n_nodes), dtype=np.int64)
     for c in prange(n_chunks):
-        lo = c * n_nodes // n_chunks
-        hi = (c + 1) * n_nodes // n_chunks
-        for t in range(nt):
+        for i in range(c * nt // n_chunks, (c + 1) * nt // n_chunks):
+            t = _live(i, hole_lo, hole_hi)
             k = min(_out_vertex(tri, 3 * t, gmap_a, gmap_b, na),
                     min(_out_vertex(tri, 3 * t + 1, gmap_a, gmap_b, na), _out_vertex(tri, 3 * t + 2, gmap_a, gmap_b, na)))
-            if lo <= k < hi:
-                counts[k + 1] += 1
-    for i in range(n_nodes):
-        counts[i + 1] += counts[i]
+            counts[c, k] += 1
+    # slots: key-major, chunk-minor
+    total = 0
+    for k in range(n_nodes):
+        for c in range(n_chunks):
+            v = counts[c, k]
+            counts[c, k] = total
+            total += v
     for c in prange(n_chunks):
-        lo = c * n_nodes // n_chunks
-        hi = (c + 1) * n_nodes // n_chunks
-        # the slots of keys in [lo, hi) are contiguous from counts[lo], in key then index order
-        nxt = counts[lo:hi].copy()
-        for t in range(nt):
+        for i in range(c * nt // n_chunks, (c + 1) * nt // n_chunks):
+            t = _live(i, hole_lo, hole_hi)
             v0 = _out_vertex(tri, 3 * t, gmap_a, gmap_b, na)
             v1 = _out_vertex(tri, 3 * t + 2, gmap_a, gmap_b, na)
             v2 = _out_vertex(tri, 3 * t + 1, gmap_a, gmap_b, na)
             k = min(v0, min(v1, v2))
-            if lo <= k < hi:
-                q = nxt[k - lo]
-                nxt[k - lo] = q + 1
-                out[q, 0] = v0
-                out[q, 1] = v1
-                out[q, 2] = v2
+            q = counts[c, k]
+            counts[c, k] = q + 1
+            out[q, 0] = v0
+            out[q, 1] = v1
+            out[q, 2] = v2
 
 
 _output_by_first_vertex = njit(**PARALLEL_OPTS)(_output_by_first_vertex_body)
 _output_by_first_vertex_serial = njit(**NUMBA_OPTS)(_output_by_first_vertex_body)
 
 
-def _check_seam_body(tri, half, hull, x, y, touched, n_inserted):
+def _check_seam_body(tri, half, hull, x, y, touched, n_inserted, hole_lo, hole_hi):
     """Sanity check of the stitched union whose two parts each passed :func:`_check`.
     Returns 0 if valid, else the code of the first failed test (as _check's; 10: an edge
     of a stitched triangle is not locally Delaunay).
 
-    Every triangle not in ``touched`` is a triangle of a part, unchanged, so it is still
-    clockwise with a non-zero exact orientation, and the parts' points are all vertices.
-    What the stitch can break is checked here: every half-edge paired consistently (the
-    stitch relinks the parts' former hull edges and the neighbours of flipped triangles:
-    one pass over all half-edges), the unpaired ones are the union's hull ring, which is
-    convex, Euler's count T = 2 V - 2 - h for the union, and every touched triangle
-    clockwise with each of its edges locally Delaunay under the exact incircle."""
+    Every triangle and link outside ``touched`` is a part's, unchanged (see
+    :func:`_link_recorded`), so it is still clockwise with a non-zero exact orientation,
+    paired consistently, and every inserted point is still a vertex (a flip keeps the four
+    vertices of its quadrilateral). What the stitch can break is checked here: every
+    half-edge of a touched triangle in range and paired consistently, the touched triangles
+    clockwise and each of their edges locally Delaunay under the exact incircle (what the
+    flips guarantee), the number of unpaired half-edges (one streaming pass: no random
+    access) equal to the union's hull ring, which is convex, and Euler's count
+    T = 2 V - 2 - h for the union. The half-edges [hole_lo, hole_hi) are unused (the room
+    left between the parts): nothing may point into them."""
     m = tri.shape[0]
-    nt = m // 3
-    if nt == 0:
+    nt = (m - (hole_hi - hole_lo)) // 3
+    if nt <= 0:
         return 1
     n_boundary = 0
+    n_out_of_range = 0
+    for e in prange(m):
+        if hole_lo <= e < hole_hi:
+            continue
+        h = half[e]
+        n_boundary += h == -1
+        n_out_of_range += (h < -1) | (h >= m) | ((h >= hole_lo) & (h < hole_hi))
+    if n_out_of_range > 0:
+        return 3
     n_unpaired = 0
     n_mismatched = 0
-    for e in prange(m):
-        h = half[e]
-        if h == -1:
-            n_boundary += 1
-        elif h < 0 or h >= m or half[h] != e:
-            n_unpaired += 1
-        else:
-            en = e - e % 3 + (e + 1) % 3
+    n_not_cw = 0
+    n_not_delaunay = 0
+    for i in prange(touched.shape[0]):
+        t = touched[i]
+        a = tri[3 * t]
+        b = tri[3 * t + 1]
+        c = tri[3 * t + 2]
+        if _orient2d(x[a], y[a], x[b], y[b], x[c], y[c]) >= 0.0:
+            n_not_cw += 1
+        for k in range(3):
+            e = 3 * t + k
+            h = half[e]
+            if h == -1:
+                continue
+            if half[h] != e:
+                n_unpaired += 1
+                continue
+            en = 3 * t + (k + 1) % 3
             hn = h - h % 3 + (h + 1) % 3
             if tri[e] != tri[hn] or tri[en] != tri[h]:
                 n_mismatched += 1
+                continue
+            # as the flips test it: the far vertex of h strictly inside the circle of t
+            p0 = tri[3 * t + (k + 2) % 3]
+            pr = tri[e]
+            pl = tri[en]
+            p1 = tri[h - h % 3 + (h + 2) % 3]
+            if _incircle(x[p0], y[p0], x[pr], y[pr], x[pl], y[pl], x[p1], y[p1]) < 0.0:
+                n_not_delaunay += 1
     if n_unpaired > 0:
         return 3
     if n_mismatched > 0:
@@ -1399,26 +1456,6 @@ def _check_seam_body(tri, half, hull, x, y, touched, n_inserted):
             return 6
     if nt != 2 * n_inserted - 2 - nh:
         return 8
-    n_not_cw = 0
-    n_not_delaunay = 0
-    for i in prange(touched.shape[0]):
-        t = touched[i]
-        a = tri[3 * t]
-        b = tri[3 * t + 1]
-        c = tri[3 * t + 2]
-        if _orient2d(x[a], y[a], x[b], y[b], x[c], y[c]) >= 0.0:
-            n_not_cw += 1
-        for k in range(3):
-            e = 3 * t + k
-            h = half[e]
-            if h >= 0:
-                # as the flips test it: the far vertex of h strictly inside the circle of t
-                p0 = tri[3 * t + (k + 2) % 3]
-                pr = tri[e]
-                pl = tri[3 * t + (k + 1) % 3]
-                p1 = tri[h - h % 3 + (h + 2) % 3]
-                if _incircle(x[p0], y[p0], x[pr], y[pr], x[pl], y[pl], x[p1], y[p1]) < 0.0:
-                    n_not_delaunay += 1
     if n_not_cw > 0:
         return 2
     if n_not_delaunay > 0:
@@ -1519,12 +1556,13 @@ def _skipped_points_ok(pts, status) -> bool:
     return True
 
 
-def _sweep_half(x, y, idx, tol, check, X, Y, v_off):
-    """One part's work in its own thread: the sweep, the serial path's full sanity check of
-    the part (:func:`_check`, 0 if valid or not asked), and its coordinates copied into the
-    joined arrays. Returns (part, check code, inserted count, sweep CPU s, total CPU s)."""
+def _sweep_half(x, y, idx, tol, check, xk, yk, tri, half, v_off, e_off):
+    """One part's work in its own thread: the sweep into its slices of the joined arrays,
+    the serial path's full sanity check of the part (:func:`_check`, 0 if valid or not
+    asked), then its indices moved into the joined index space (vertices + v_off,
+    half-edges + e_off). Returns (part, check code, inserted count, sweep CPU s, total CPU s)."""
     t0 = time.thread_time()
-    part = _triangulate_part(x, y, idx, tol)
+    part = _triangulate_part(x, y, idx, tol, xk, yk, tri, half)
     t1 = time.thread_time()
     code, gmap, tri, half, hull, hull_edge, status_k, xk, yk = part
     res = 0
@@ -1533,17 +1571,19 @@ def _sweep_half(x, y, idx, tol, check, X, Y, v_off):
         n_inserted = int(np.count_nonzero(status_k == 0))
         if check:
             res = _check(tri, half, hull, xk, yk, n_inserted)
-        _place_points(X, Y, xk, yk, v_off)
+        if v_off or e_off:
+            _offset_part(tri, half, v_off, e_off)
     return part, res, n_inserted, t1 - t0, time.thread_time() - t0
 
 
 def _two_parts_mesh(pts: np.ndarray, check: bool, timings: dict | None = None):
     """The two-core path up to the stitched half-edge arrays (see :func:`_delaunay_two_parts`).
 
-    Returns None where the split does not apply, else (tri, gmap_a, gmap_b, na, ok, seam):
-    tri the joined clockwise half-edge vertex array (part a's vertices below na), ok the
-    verdict of the sanity checks (True if not asked), and seam the internal arrays
-    (X, Y, half, hull, touched, n_inserted, codes) for tests; tri empty if the union is flat.
+    Returns None where the split does not apply, else (tri, gmap_a, gmap_b, na, hole_lo,
+    hole_hi, ok, seam): tri the joined clockwise half-edge vertex array (part a's vertices
+    below na; the half-edges [hole_lo, hole_hi) unused), ok the verdict of the sanity
+    checks (True if not asked), and seam the internal arrays (X, Y, half, hull, touched,
+    n_inserted, codes) for tests; tri empty if the union is flat.
     """
     clock = [time.perf_counter()]
 
@@ -1567,35 +1607,22 @@ def _two_parts_mesh(pts: np.ndarray, check: bool, timings: dict | None = None):
     if na < 3 or nb < 3:
         log.debug("delaunay: no two-part split (%d | %d points)", na, nb)
         return None
-    # the joined arrays, allocated before the sweeps so that each thread places its own part
-    # (part a's half-edges first, b's right after them, then at most 3 per hull vertex for
-    # the gap); pages beyond what is written are never touched
+    # the joined arrays, allocated before the sweeps: each part is swept straight into its
+    # slice (a's half-edges from 0, b's from off_b, the most a can use; between them an
+    # unused hole), then the gap's triangles (at most one per hull vertex) after b's; no
+    # copy. Pages never written are never touched.
     X = np.empty(n, np.float64)
     Y = np.empty(n, np.float64)
-    cap = 3 * ((2 * na - 5) + (2 * nb - 5) + n)
-    TRI = np.empty(cap, np.int32)
-    HALF = np.empty(cap, np.int32)
+    off_b = 3 * max(2 * na - 5, 1)
+    end_b = off_b + 3 * max(2 * nb - 5, 1)
+    TRI = np.empty(end_b + 3 * n, np.int32)
+    HALF = np.empty(end_b + 3 * n, np.int32)
     lap("split")
-    a_placed = threading.Event()
-    ma_box = [-1]
-
-    def work_b():
-        out = _sweep_half(x, y, right, tol, check, X, Y, na)
-        part = out[0]
-        a_placed.wait()  # b's half-edges go right after a's: wait for a's count
-        if part[0] == _OK and ma_box[0] >= 0:
-            _place_half_edges(TRI, HALF, part[2], part[3], na, ma_box[0])
-        return out
-
     with ThreadPoolExecutor(max_workers=1) as pool:
-        future = pool.submit(work_b)
-        try:
-            res_a = _sweep_half(x, y, left, tol, check, X, Y, 0)
-            if res_a[0][0] == _OK:
-                _place_half_edges(TRI, HALF, res_a[0][2], res_a[0][3], 0, 0)
-                ma_box[0] = res_a[0][2].shape[0]
-        finally:
-            a_placed.set()
+        future = pool.submit(
+            _sweep_half, x, y, right, tol, check, X[na:], Y[na:], TRI[off_b:end_b], HALF[off_b:end_b], na, off_b
+        )
+        res_a = _sweep_half(x, y, left, tol, check, X[:na], Y[:na], TRI[:off_b], HALF[:off_b], 0, 0)
         res_b = future.result()
     lap("sweeps")
     part_a, chk_a, nins_a, cpu_a, cpu_all_a = res_a
@@ -1612,10 +1639,10 @@ def _two_parts_mesh(pts: np.ndarray, check: bool, timings: dict | None = None):
         return None
     ma = tri_a.shape[0]
     mb = tri_b.shape[0]
-    del part_a, part_b, res_a, res_b, tri_a, tri_b  # the joined copies replace them
+    del part_a, part_b, res_a, res_b, tri_a, tri_b  # views of the joined arrays
     m, hull, code, touched = _stitch(
-        X, Y, TRI, HALF, ma + mb, hull_a, edge_a,
-        (hull_b + na).astype(np.int32), (edge_b + ma).astype(np.int32), 10 * n + 1000,
+        X, Y, TRI, HALF, off_b + mb, hull_a, edge_a,
+        (hull_b + na).astype(np.int32), (edge_b + off_b).astype(np.int32), 10 * n + 1000,
     )
     if code != _OK:
         log.warning("delaunay: two-part stitch failed (code %d); using the serial sweep", code)
@@ -1626,32 +1653,32 @@ def _two_parts_mesh(pts: np.ndarray, check: bool, timings: dict | None = None):
     n_inserted = nins_a + nins_b
     seam = (X, Y, half, hull, touched, n_inserted, (chk_a, chk_b))
     if _is_flat(hull, X, Y, tol):
-        return np.empty(0, np.int32), gmap_a, gmap_b, na, True, seam
+        return np.empty(0, np.int32), gmap_a, gmap_b, na, 0, 0, True, seam
     if not check:
-        return tri, gmap_a, gmap_b, na, True, seam
+        return tri, gmap_a, gmap_b, na, ma, off_b, True, seam
     ok = True
     if chk_a != 0 or chk_b != 0:
         log.warning("delaunay: a part of the two-part path failed sanity check %d / %d", chk_a, chk_b)
         ok = False
     else:
-        res = _check_seam(tri, half, hull, X, Y, touched, n_inserted)
+        res = _check_seam(tri, half, hull, X, Y, touched, n_inserted, ma, off_b)
         if res != 0:
             log.warning("delaunay: the two-part seam failed sanity check %d", res)
             ok = False
-    if ok:
+    if ok and ((st_a == 2).any() or (st_b == 2).any()):
         status = np.zeros(n, np.int8)
         status[gmap_a] = st_a
         status[gmap_b] = st_b
         ok = _skipped_points_ok(pts, status)
     lap("check")
-    return tri, gmap_a, gmap_b, na, ok, seam
+    return tri, gmap_a, gmap_b, na, ma, off_b, ok, seam
 
 
 def _delaunay_two_parts(pts: np.ndarray, check: bool, timings: dict | None = None):
     """Two-core numba path: the points are split at the median x (of the longer bounding-box
     axis: a tall cloud is turned a quarter turn first, which is exact and keeps every
-    predicate's sign), each part is swept in its own thread, which also runs the serial
-    path's sanity check on its part and copies the part into the joined arrays, and
+    predicate's sign), each part is swept in its own thread straight into its slice of the
+    joined arrays (no copy), and the same thread runs the serial path's sanity check on it;
     :func:`_stitch` joins them into the Delaunay triangulation of the whole cloud; the
     stitched region is checked by :func:`_check_seam`.
 
@@ -1665,10 +1692,9 @@ def _delaunay_two_parts(pts: np.ndarray, check: bool, timings: dict | None = Non
     res = _two_parts_mesh(pts, check, timings)
     if res is None:
         return None
-    tri, gmap_a, gmap_b, na, ok, _ = res
+    tri, gmap_a, gmap_b, na, hole_lo, hole_hi, ok, _ = res
     t0 = time.perf_counter()
-    out = np.empty((tri.shape[0] // 3, 3), np.int64)
-    _parts_output(tri, gmap_a, gmap_b, na, out)
+    out = _emit(tri, gmap_a, gmap_b, na, hole_lo, hole_hi, pts.shape[0], None)
     if timings is not None:
         timings["output"] = time.perf_counter() - t0
     return out, ok
@@ -1730,18 +1756,18 @@ def delaunay_by_first_vertex(points, *, backend="auto", parallel=None, n_chunks=
     return _delaunay_any(points, backend, parallel, max(1, int(n_chunks)))
 
 
-def _emit(tri, gmap_a, gmap_b, na, n, sort_chunks):
+def _emit(tri, gmap_a, gmap_b, na, hole_lo, hole_hi, n, sort_chunks):
     """The output (M, 3) of the clockwise half-edge vertex array tri (see _parts_output):
     int64 in triangle order (sort_chunks None), else sorted by smallest vertex with the
     index dtype of the mesh (int32 while 3 M and N + 1 fit)."""
-    nt = tri.shape[0] // 3
+    nt = (tri.shape[0] - (hole_hi - hole_lo)) // 3
     if sort_chunks is None:
         out = np.empty((nt, 3), np.int64)
-        _parts_output(tri, gmap_a, gmap_b, na, out)
+        _parts_output(tri, gmap_a, gmap_b, na, hole_lo, hole_hi, out)
         return out
     big = max(3 * nt, n + 1) >= np.iinfo(np.int32).max
     out = np.empty((nt, 3), np.int64 if big else np.int32)
-    _output_by_first_vertex(tri, gmap_a, gmap_b, na, n, min(sort_chunks, max(n, 1)), out)
+    _output_by_first_vertex(tri, gmap_a, gmap_b, na, hole_lo, hole_hi, n, min(sort_chunks, max(n, 1)), out)
     return out
 
 
@@ -1757,16 +1783,16 @@ def _delaunay_any(points, backend, parallel, sort_chunks):
         if _use_two_parts(n, parallel):
             res = _two_parts_mesh(pts, check)
             if res is not None:
-                tri, gmap_a, gmap_b, na, ok, _ = res
+                tri, gmap_a, gmap_b, na, hole_lo, hole_hi, ok, _ = res
                 if ok:
-                    return _emit(tri, gmap_a, gmap_b, na, n, sort_chunks)
+                    return _emit(tri, gmap_a, gmap_b, na, hole_lo, hole_hi, n, sort_chunks)
                 log.warning("delaunay: two-part result failed the sanity check; using the serial sweep for %d points",
                             n)
         tri, ids, ok = _delaunay_numba(pts, check=check)
         if ok or backend == "numba":
             if tri is None:
                 return np.empty((0, 3), np.int64)
-            return _emit(tri, ids, ids, n, n, sort_chunks)
+            return _emit(tri, ids, ids, n, 0, 0, n, sort_chunks)
         log.warning("delaunay: falling back to scipy.spatial.Delaunay for %d points", n)
     out = _delaunay_scipy(pts)
     if sort_chunks is None:

@@ -140,7 +140,8 @@ _sort_high_words_serial = numba.njit(**NUMBA_OPTS)(_sort_high_words_body)
 
 @numba.njit(**PARALLEL_OPTS)
 def _gather_rows(order, tri):
-    out = np.empty(tri.shape, dtype=np.int64)
+    """order[tri] in tri's dtype (the mesh's index dtype: the values are particle indices < N)."""
+    out = np.empty(tri.shape, dtype=tri.dtype)
     for t in numba.prange(tri.shape[0]):
         for k in range(3):
             out[t, k] = order[tri[t, k]]
@@ -352,7 +353,8 @@ class ReferenceMesh:
         return self.points.shape[0]
 
     def triangles_original(self) -> np.ndarray:
-        """(M, 3) triangles indexed in the original (unsorted) order."""
+        """(M, 3) triangles indexed in the original (unsorted) order, in the dtype of ``triangles``
+        (int32 while the indices fit: 12 B per triangle instead of 24)."""
         return _gather_rows(self.order, self.triangles)
 
     def to_skfem(self):
@@ -522,13 +524,20 @@ def _evict(budget: int, incoming: int) -> None:
         total -= _mesh_nbytes(mesh)
 
 
+def _content_digest(points, radius) -> str:
+    """SHA-256 of the bytes of the positions (and radii): it runs on the CPU's SHA instructions,
+    measured 1.4-1.7x faster than BLAKE2b here (0.016 against 0.027 s for 1e6 positions and radii;
+    two threads on halves gained nothing more)."""
+    h = hashlib.sha256(np.ascontiguousarray(points).reshape(-1).view(np.uint8))
+    if radius is not None:
+        h.update(np.ascontiguousarray(radius).reshape(-1).view(np.uint8))
+    return h.hexdigest()
+
+
 def cached_mesh(points, radius=None, **options) -> tuple[ReferenceMesh, bool]:
     """:func:`build_mesh` with an LRU cache bounded by bytes (:func:`set_mesh_cache_bytes`), keyed
     by the bytes of the reference positions (and radii and options). Returns (mesh, was_cached)."""
-    h = hashlib.blake2b(np.ascontiguousarray(points).view(np.uint8), digest_size=16)
-    if radius is not None:
-        h.update(np.ascontiguousarray(radius).view(np.uint8))
-    key = (h.hexdigest(), points.shape, radius is not None, tuple(sorted(options.items())))
+    key = (_content_digest(points, radius), points.shape, radius is not None, tuple(sorted(options.items())))
     budget = mesh_cache_bytes()  # a bad environment value fails here, before the work
     with _CACHE_LOCK:
         mesh = _CACHE.get(key)

@@ -119,7 +119,9 @@ def paired_attributes(reference, ref_index, current, cur_index):
 @dataclass(frozen=True)
 class TriMesh:
     """The filtered reference triangulation: ``points`` (N, 2) reference positions,
-    ``triangles`` (M, 3) int64 indices into the result's particle order (CCW)."""
+    ``triangles`` (M, 3) indices into the result's particle order (CCW): int32 from the FEM
+    path while the indices fit (below 2**31; int64 beyond), as issue 14 asks ("int32
+    indices where N allows"); other producers may give int64."""
 
     points: np.ndarray
     triangles: np.ndarray
@@ -128,7 +130,7 @@ class TriMesh:
         """The same mesh as a ``skfem.MeshTri`` (only the particles that are vertices are unaffected)."""
         from skfem import MeshTri
 
-        return MeshTri(np.ascontiguousarray(self.points.T), np.ascontiguousarray(self.triangles.T))
+        return MeshTri(np.ascontiguousarray(self.points.T), np.ascontiguousarray(self.triangles.T, dtype=np.int64))
 
 
 class LazyFields(Mapping):

@@ -586,25 +586,35 @@ def test_two_parts_serial_fallback_where_it_should(monkeypatch, caplog):
 
 def two_parts_internals(p):
     res = D._two_parts_mesh(D._validate(p), True)
-    assert res is not None and res[4]
-    tri, gmap_a, gmap_b, na, ok, (X, Y, half, hull, touched, n_ins, codes) = res
-    assert codes == (0, 0)
-    return tri, half, hull, X, Y, touched, n_ins
+    assert res is not None and res[6]
+    tri, gmap_a, gmap_b, na, lo, hi, ok, (X, Y, half, hull, touched, n_ins, codes) = res
+    assert codes == (0, 0) and 0 < lo <= hi < len(tri)
+    return tri, half, hull, X, Y, touched, n_ins, lo, hi
+
+
+def without_hole(tri, half, lo, hi):
+    """The joined half-edge arrays with the unused half-edges [lo, hi) between the parts
+    removed, for the whole-mesh check."""
+    keep = np.r_[0:lo, hi:len(tri)]
+    h = half[keep].copy()
+    h[h >= hi] -= hi - lo
+    return tri[keep].copy(), h
 
 
 @pytest.mark.parametrize("name", ["random", "lattice"])
 def test_seam_check_passes_and_catches_a_bad_seam(name):
     """The seam check (parallel and serial twins) on a good stitch, and on stitches broken
     the ways a stitch bug would break them: a flip undone (not Delaunay), a reversed
-    triangle, a broken or crossed link, a wrong count, a dented hull."""
+    triangle, a broken or crossed link, a wrong count, a dented hull. (Defects inside a
+    part are its own full check's business: test_sanity_check_detects_corruption.)"""
     rng = np.random.default_rng(30)
     p = rng.random((3000, 2)) if name == "random" else square_lattice(60, 50) + rng.uniform(-1e-3, 1e-3, (3000, 2))
-    tri, half, hull, X, Y, touched, n_ins = two_parts_internals(p)
-    assert touched.size > 0 and np.unique(touched).size < tri.size // 3  # the seam, not the whole mesh
-    good = (tri, half, hull, X, Y, touched, n_ins)
+    tri, half, hull, X, Y, touched, n_ins, lo, hi = two_parts_internals(p)
+    assert touched.size > 0 and np.unique(touched).size < tri.size // 30  # the seam, not the whole mesh
+    good = (tri, half, hull, X, Y, touched, n_ins, lo, hi)
     assert D._check_seam(*good) == D._check_seam_serial(*good) == 0
     # the full check of the whole union agrees that it is valid
-    assert D._check(tri, half, hull, X, Y, n_ins) == 0
+    assert D._check(*without_hole(tri, half, lo, hi), hull, X, Y, n_ins) == 0
 
     # undo one flip: the edge of a touched triangle inside a strictly convex quadrilateral
     # flipped to the other diagonal (a valid triangulation that is not Delaunay)
@@ -643,22 +653,28 @@ def test_seam_check_passes_and_catches_a_bad_seam(name):
     link(undone_h, e, hbl)
     link(undone_h, b, har)
     link(undone_h, ar, bl)
-    flipped = (undone_t, undone_h, hull, X, Y, touched, n_ins)
-    assert D._check(undone_t, undone_h, hull, X, Y, n_ins) == 0  # still a valid triangulation
+    flipped = (undone_t, undone_h, hull, X, Y, touched, n_ins, lo, hi)
+    assert D._check(*without_hole(undone_t, undone_h, lo, hi), hull, X, Y, n_ins) == 0  # still a valid triangulation
     assert D._check_seam(*flipped) == D._check_seam_serial(*flipped) == 10  # but not Delaunay
 
     reversed_t = tri.copy()
     reversed_t[[3 * t + 1, 3 * t + 2]] = reversed_t[[3 * t + 2, 3 * t + 1]]
+    # links the stitch wrote (half-edges of touched triangles): a wrong partner, a cut one
+    seam_edges = (3 * touched[:, None] + np.arange(3)).ravel()
+    seam_edges = seam_edges[half[seam_edges] >= 0]
     crossed = half.copy()
-    f = int(np.flatnonzero(crossed >= 0)[5])
-    crossed[f] = crossed[crossed[f]]  # a half-edge paired with the wrong partner
+    f, g = int(seam_edges[len(seam_edges) // 2]), int(seam_edges[-1])
+    crossed[f] = crossed[g]  # f now claims g's partner
     unlinked = half.copy()
-    unlinked[int(np.flatnonzero(unlinked >= 0)[7])] = -1
+    unlinked[int(seam_edges[1])] = -1
     dented = hull.copy()
     dented[[1, 2]] = dented[[2, 1]]
-    for args in ((reversed_t, half, hull, X, Y, touched, n_ins), (tri, crossed, hull, X, Y, touched, n_ins),
-                 (tri, unlinked, hull, X, Y, touched, n_ins), (tri, half, hull, X, Y, touched, n_ins + 1),
-                 (tri, half, hull[:-1], X, Y, touched, n_ins), (tri, half, dented, X, Y, touched, n_ins)):
+    into_hole = half.copy()
+    into_hole[int(seam_edges[2])] = lo  # a link into the unused half-edges
+    for args in ((reversed_t, half, hull, X, Y, touched, n_ins, lo, hi), (tri, crossed, hull, X, Y, touched, n_ins, lo, hi),
+                 (tri, unlinked, hull, X, Y, touched, n_ins, lo, hi), (tri, half, hull, X, Y, touched, n_ins + 1, lo, hi),
+                 (tri, half, hull[:-1], X, Y, touched, n_ins, lo, hi), (tri, half, dented, X, Y, touched, n_ins, lo, hi),
+                 (tri, into_hole, hull, X, Y, touched, n_ins, lo, hi)):
         assert D._check_seam(*args) != 0 and D._check_seam(*args) == D._check_seam_serial(*args)
 
 
@@ -668,14 +684,18 @@ def test_output_by_first_vertex_matches_serial_twin_and_numpy(chunks):
     stable numpy sort of delaunay()'s rows; delaunay_by_first_vertex on every backend."""
     rng = np.random.default_rng(31)
     p = rng.random((4000, 2))
-    tri, gmap_a, gmap_b, na, ok, _ = D._two_parts_mesh(D._validate(p), True)
-    plain = np.empty((tri.size // 3, 3), np.int64)
-    D._parts_output(tri, gmap_a, gmap_b, na, plain)
+    tri, gmap_a, gmap_b, na, lo, hi, ok, _ = D._two_parts_mesh(D._validate(p), True)
+    plain = np.empty(((tri.size - (hi - lo)) // 3, 3), np.int64)
+    D._parts_output(tri, gmap_a, gmap_b, na, lo, hi, plain)
+    # the live triangles, mapped to input indices and turned counter-clockwise, independently
+    live = np.r_[0:lo, hi:len(tri)].reshape(-1, 3)[:, [0, 2, 1]]
+    v = tri[live]
+    np.testing.assert_array_equal(plain, np.where(v < na, gmap_a[np.minimum(v, na - 1)], gmap_b[np.maximum(v - na, 0)]))
     ref = plain[np.argsort(plain.min(axis=1), kind="stable")]
     for kernel, c in ((D._output_by_first_vertex, chunks), (D._output_by_first_vertex_serial, 1)):
         for dtype in (np.int32, np.int64):
             out = np.full(plain.shape, -1, dtype)
-            kernel(tri, gmap_a, gmap_b, na, len(p), c, out)
+            kernel(tri, gmap_a, gmap_b, na, lo, hi, len(p), c, out)
             np.testing.assert_array_equal(out, ref)
     for backend in ("auto", "numba", "scipy"):
         for parallel in (False, True):

@@ -90,7 +90,7 @@ def test_build_mesh_int32_indices_and_original_order():
     m = fm.build_mesh(P[perm])
     assert m.triangles.dtype == np.int32 and m.node_tris.dtype == np.int32
     orig = m.triangles_original()
-    assert orig.dtype == np.int64
+    assert orig.dtype == np.int32  # what res.mesh.triangles holds: 12 B per triangle
     np.testing.assert_array_equal(orig, m.order[m.triangles])
 
 
