@@ -14,7 +14,7 @@ Layouts (`--layouts`, comma-separated):
 
 For each size and layout: the median wall time over the repeats of ``delaunay(p)`` with
 ``parallel=False`` (the serial sweep plus its sanity check, backend "auto") and with
-``parallel=True`` (split, two sweeps in two threads, stitch, parallel sanity check),
+``parallel=True`` (split, two sweeps in two threads each with its half's sanity check, stitch, seam check),
 alternated repeat by repeat so that both see the same machine load; their ratio; the
 median stage split of the two-core path (wall s); the CPU seconds of both calls (all
 threads) and, for the two-core path, the wall time it would take with a free core per
@@ -145,7 +145,7 @@ def main(argv=None) -> int:
             load_average_end=os.getloadavg(),
             statistic="median wall time, warm; serial and two-core alternated repeat by repeat",
             serial="delaunay(p, parallel=False): serial sweep + sanity check",
-            parallel="delaunay(p, parallel=True): split, two sweeps in two threads, stitch, parallel sanity check",
+            parallel="delaunay(p, parallel=True): split, two sweeps in two threads, each half checked in its thread, stitch, seam check",
         )
         with atomic_open(args.json, "w") as f:
             json.dump(dict(meta=meta, rows=rows), f, indent=2)

@@ -638,8 +638,8 @@ def test_seam_check_passes_and_catches_a_bad_seam(name):
 
     t, e, b = convex_quad_edge()
     a0, b0 = e - e % 3, b - b % 3
-    al, ar = a0 + (e + 1) % 3, a0 + (e + 2) % 3
-    bl, br = b0 + (b + 2) % 3, b0 + (b + 1) % 3
+    ar = a0 + (e + 2) % 3
+    bl = b0 + (b + 2) % 3
     p0, p1 = tri[ar], tri[bl]
     undone_t, undone_h = tri.copy(), half.copy()
 
