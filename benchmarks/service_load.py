@@ -75,7 +75,7 @@ def library_times(ref: bytes, cur: bytes, fmt: str, fields: str, output: str, re
     ``library_times.cpu``: CPU seconds of the last repeat (this process, all threads)."""
     from service.encode import result_json
 
-    total, compute = [], []
+    total, compute, stages = [], [], []
     for _ in range(repeats):
         c0 = time.process_time()
         t0 = time.perf_counter()
@@ -92,6 +92,8 @@ def library_times(ref: bytes, cur: bytes, fmt: str, fields: str, output: str, re
         library_times.cpu = time.process_time() - c0
         total.append(t3 - t0)
         compute.append(t2 - t1)
+        stages.append({"read": t1 - t0, "compute": t2 - t1, "encode": t3 - t2})
+    library_times.stages = stages  # per repeat: read (both files), compute, encode (seconds)
     return statistics.median(total), statistics.median(compute)
 
 
@@ -192,6 +194,10 @@ def main(argv=None) -> int:
     p.add_argument("--overhead-only", action="store_true", help="skip the load and overload phases")
     p.add_argument("--client", default="http.client", choices=("http.client", "httpx"),
                    help="HTTP client of the overhead measurement (load phases always use httpx)")
+    p.add_argument("--cold-mesh", action="store_true",
+                   help="disable the FEM mesh cache on both sides (every request and every library repeat "
+                        "builds its mesh; default: both reuse it after the warm-up, as a repeat on the same "
+                        "reference does)")
     p.add_argument("--json", dest="json_path")
     args = p.parse_args(argv)
     sizes = [10_000] if args.quick else [int(float(s)) for s in args.sizes.split(",")]
@@ -200,9 +206,15 @@ def main(argv=None) -> int:
     report = {"format": args.format, "fields": args.fields, "max_jobs": args.max_jobs, "client": args.client,
               "sizes": []}
 
-    with tempfile.TemporaryDirectory() as tmp, running_server(
-            env={"FEM_STRAIN_MAX_JOBS": str(args.max_jobs), "FEM_STRAIN_MAX_UPLOAD_MB": "1024",
-                 "FEM_STRAIN_RETRY_AFTER_S": "1"}, log_path=Path(tmp) / "server.log") as srv:
+    env = {"FEM_STRAIN_MAX_JOBS": str(args.max_jobs), "FEM_STRAIN_MAX_UPLOAD_MB": "1024",
+           "FEM_STRAIN_RETRY_AFTER_S": "1"}
+    report["mesh_cache"] = not args.cold_mesh
+    if args.cold_mesh:
+        from fem_strain.mesh import MESH_CACHE_ENV, set_mesh_cache_bytes
+
+        env[MESH_CACHE_ENV] = "0"
+        set_mesh_cache_bytes(0)
+    with tempfile.TemporaryDirectory() as tmp, running_server(env=env, log_path=Path(tmp) / "server.log") as srv:
         folder = Path(tmp)
         for n_req in sizes:
             n, ref, cur = make_inputs(n_req, args.format, folder)
@@ -216,8 +228,10 @@ def main(argv=None) -> int:
                 # interleaved (library, service, library, ...): a shared machine's load drifts, and the
                 # ratio must compare runs made under the same load
                 lib, comp, lat, server, stage_runs, cpu_lib, cpu_srv = [], [], [], [], [], [], []
+                lib_stages = []
                 for _ in range(repeats):
                     a, b = library_times(ref, cur, args.format, args.fields, out, 1)
+                    lib_stages += library_times.stages
                     lib.append(a)
                     comp.append(b)
                     cpu_lib.append(library_times.cpu)
@@ -238,6 +252,8 @@ def main(argv=None) -> int:
                                         "ratios": [b / a - 1.0 for a, b in zip(lib, lat)],
                                         "server_stages_s": {k: statistics.median(r.get(k, 0.0) for r in stage_runs)
                                                             for k in (stage_runs[0] if stage_runs else {})},
+                                        "library_stages_s": {k: statistics.median(r[k] for r in lib_stages)
+                                                             for k in lib_stages[0]},
                                         "overhead_vs_library": svc / lib_total - 1.0,
                                         # median of the paired (interleaved) ratios: robust to the load drifting
                                         "overhead_paired": statistics.median(b / a - 1.0 for a, b in zip(lib, lat)),
@@ -266,7 +282,8 @@ def main(argv=None) -> int:
         report["server_peak_rss_mb"] = peak_rss_mb(srv.process.pid)
 
     print(f"fem-strain service load benchmark: {args.format} input, fields {args.fields}, "
-          f"MAX_JOBS={args.max_jobs}, loopback, {args.client} client; medians of {repeats} interleaved repeats; "
+          f"MAX_JOBS={args.max_jobs}, loopback, {args.client} client, mesh cache "
+          f"{'off (cold meshes)' if args.cold_mesh else 'on (both sides)'}; medians of {repeats} interleaved repeats; "
           f"{_load()} at the end")
     print(f"{'particles':>10} {'output':>6} {'library s':>10} {'compute s':>10} {'service s':>10} "
           f"{'(server)':>9} {'overhead':>9} {'paired':>7} {'svc/compute':>11} {'CPU lib s':>9} {'CPU srv s':>9} "
@@ -278,11 +295,12 @@ def main(argv=None) -> int:
                   f"{100 * o['overhead_paired']:>6.1f}% "
                   f"{o['service_over_compute']:>11.2f} {o['cpu_library_s']:>9.3f} {o['cpu_server_s']:>9.3f} "
                   f"{100 * o['cpu_overhead']:>6.1f}%")
-    print("\nserver-side stages (Server-Timing, medians, ms):")
+    print("\nserver-side stages (Server-Timing, medians, ms) | the library's in this process:")
     for row in report["sizes"]:
         for out, o in row["overhead"].items():
-            st = ", ".join(f"{k} {1000 * v:.0f}" for k, v in o.get("server_stages_s", {}).items())
-            print(f"{row['n_particles']:>10} {out:>6}  {st}")
+            st = ", ".join(f"{k} {1000 * v:.1f}" for k, v in o.get("server_stages_s", {}).items())
+            ls = ", ".join(f"{k} {1000 * v:.1f}" for k, v in o.get("library_stages_s", {}).items())
+            print(f"{row['n_particles']:>10} {out:>6}  {st} | {ls}")
     print(f"\n{'particles':>10} {'upload MB':>9} {'req':>4} {'conc':>4} {'req/s':>7} {'p50 s':>7} {'p99 s':>7}   "
           f"overload: {'req':>3} {'conc':>4} {'200':>4} {'503':>4} {'other':>5} healthy")
     for row in report["sizes"]:

@@ -24,6 +24,9 @@
 * ``FEM_STRAIN_RETRY_AFTER_S`` (5): the ``Retry-After`` header of a ``503``.
 * ``FEM_STRAIN_UPLOAD_TIMEOUT_S`` (300): seconds to receive a whole upload; slower
   gets ``408``.
+* ``FEM_STRAIN_STREAM_RESPONSES`` (1): send an NPZ response while it is encoded (chunked,
+  no ``Content-Length``; :mod:`service.stream`); ``0`` encodes it whole first and sends it
+  with a ``Content-Length`` (for clients or proxies that need one).
 
 Memory bound: peak server memory stays under about ``MAX_JOBS x MAX_JOB_MB`` plus the
 uploads being received (``MAX_UPLOADS x MAX_UPLOAD_MB``) plus the process itself
@@ -52,7 +55,16 @@ ENV = {
     "FEM_STRAIN_MAX_UPLOADS": ("max_uploads", int),
     "FEM_STRAIN_UPLOAD_IDLE_S": ("upload_idle_s", float),
     "FEM_STRAIN_UPLOAD_MIN_KBS": ("upload_min_bytes_per_s", lambda s: int(float(s) * 1024)),
+    "FEM_STRAIN_STREAM_RESPONSES": ("stream_responses", lambda s: _parse_switch(s)),
 }
+
+
+def _parse_switch(text: str) -> bool:
+    value = {"1": True, "true": True, "yes": True, "on": True, "0": False, "false": False, "no": False,
+             "off": False}.get(text.lower())
+    if value is None:
+        raise ValueError(text)
+    return value
 
 #: compressed input may expand to this multiple of the upload limit (and never beyond the job budget)
 DECOMPRESSION_FACTOR = 4
@@ -60,6 +72,7 @@ DECOMPRESSION_FACTOR = 4
 #: on one core under load; half of that, so that a job near the bound still ends within the limit)
 PAIRS_PER_SECOND = 20_000_000
 _FLOAT_SETTINGS = ("upload_timeout_s", "max_job_s", "upload_idle_s")
+_SWITCHES = ("stream_responses",)
 
 
 def machine_memory_bytes() -> int:
@@ -91,13 +104,19 @@ class Settings:
     max_uploads: int | None = None
     upload_idle_s: float = 30.0
     upload_min_bytes_per_s: int = 32 * 1024
+    #: NPZ responses sent while they are encoded (chunked); False: encoded whole, with a Content-Length
+    stream_responses: bool = True
 
     def __post_init__(self):
         if self.max_job_bytes is None and isinstance(self.max_jobs, int) and self.max_jobs > 0:
             object.__setattr__(self, "max_job_bytes", machine_memory_bytes() // 2 // self.max_jobs)
         if self.max_uploads is None and isinstance(self.max_jobs, int):
             object.__setattr__(self, "max_uploads", 2 * self.max_jobs + 2)
+        if not isinstance(self.stream_responses, bool):
+            raise ValueError(f"setting stream_responses must be True or False, got {self.stream_responses!r}")
         for f in fields(self):
+            if f.name in _SWITCHES:
+                continue
             v = getattr(self, f.name)
             kinds = (int, float) if f.name in _FLOAT_SETTINGS else (int,)
             if isinstance(v, bool) or not isinstance(v, kinds) or not v > 0:
@@ -127,8 +146,9 @@ class Settings:
             try:
                 kwargs[attr] = parse(str(raw).strip())
             except ValueError:
-                raise ValueError(f"environment variable {var}={raw!r} is not a number") from None
-            if not kwargs[attr] > 0:
+                what = "0 or 1" if attr in _SWITCHES else "a number"
+                raise ValueError(f"environment variable {var}={raw!r} is not {what}") from None
+            if attr not in _SWITCHES and not kwargs[attr] > 0:
                 raise ValueError(f"environment variable {var}={raw!r} must be positive")
         return cls(**kwargs)
 

@@ -16,11 +16,11 @@ created and removed by the library).
 from __future__ import annotations
 
 import base64
-import io
 import logging
 import threading
 import time
 from dataclasses import dataclass
+from dataclasses import field as dataclass_field
 
 # fem_strain sets OMP_WAIT_POLICY=PASSIVE before numba's first parallel launch: spinning OpenMP
 # threads would steal the CPU from the other job and the event loop on a small shared server.
@@ -32,9 +32,11 @@ from fem_strain.measures import field_info
 
 from .config import Settings
 from .encode import finite_or_null, result_json
+from .multipart import UploadFile
+from .stream import BodyPieces
 
 __all__ = ["Upload", "StrainJob", "JobControl", "JobStopped", "JobFailed", "run_strain", "run_plot", "OUTPUT_TYPES",
-           "NUMERIC_FAILURES"]
+           "STREAMED_OUTPUTS", "NUMERIC_FAILURES"]
 
 #: output name -> (media type, file suffix)
 OUTPUT_TYPES = {"json": ("application/json", ".json"),
@@ -47,11 +49,12 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class Upload:
-    """One uploaded file: form field name, client's file name (only ever shown in messages), bytes, format."""
+    """One uploaded file: form field name, client's file name (only ever shown in messages), its bytes
+    (a view of the request body, read without copying it whole), format."""
 
     field: str
     filename: str | None
-    data: bytes
+    data: bytes | memoryview
     format: str
     frame: int = 0
     columns: dict | None = None  # column roles (``columns=`` of read_snapshot)
@@ -72,6 +75,10 @@ class StrainJob:
     common_only: bool
     output: str
     started: float  # time.perf_counter() when the request arrived
+    #: (stage, seconds) of receiving and splitting the upload, for the ``Server-Timing`` header
+    upload_timings: list = dataclass_field(default_factory=list)
+    #: where a streamed output (:data:`STREAMED_OUTPUTS`) is written while it is sent; None: in one piece
+    stream: object = None
 
 
 #: arithmetic or array sizes blown up by extreme input values or options (``fd grid_spacing=1e308`` ->
@@ -150,17 +157,9 @@ class JobControl:
             raise JobStopped(self._reason, where)
 
 
-class _NamedBytes(io.BytesIO):
-    """In-memory upload whose ``name`` is what the library's error messages call it."""
-
-    def __init__(self, data: bytes, name: str):
-        super().__init__(data)
-        self.name = name
-
-
 def _read(up: Upload, settings: Settings):
     try:
-        return fem_strain.read_snapshot(_NamedBytes(up.data, up.source), format=up.format, frame=up.frame,
+        return fem_strain.read_snapshot(UploadFile(up.data, up.source), format=up.format, frame=up.frame,
                                         columns=up.columns, plane=up.plane, limits=settings.read_limits())
     except InputError as e:  # ReadError, ReadLimitError, or a reader option refused
         raise JobFailed(e, upload=up) from None
@@ -215,20 +214,45 @@ def _compute(job: StrainJob, settings: Settings, fields, control: JobControl | N
         raise JobFailed(e, options=job.options) from None
 
 
+#: outputs whose body is written straight into the response while it is sent (see :mod:`service.stream`)
+STREAMED_OUTPUTS = frozenset({"npz"})
+
+
 def run_strain(job: StrainJob, settings: Settings, control: JobControl | None = None) -> tuple[bytes, str, str, int]:
-    """-> (body, media type, download file name, n_particles)."""
+    """-> (body, media type, download file name, n_particles); ``body`` is ``bytes`` or, for NPZ, a
+    :class:`service.stream.BodyPieces`.
+
+    With ``job.stream`` (a :class:`service.stream.BodyStream`) and a streamed output, the body is
+    written into the stream instead (``body`` is then None): :meth:`~service.stream.BodyStream.begin`
+    is called with ``(media type, file name, n_particles, the stages so far)`` once the strain is
+    computed, and the stream is finished (or failed) before this returns."""
     result = _compute(job, settings, job.fields, control)
     if control is not None:
         control.check("encoding the response")
     media, suffix = OUTPUT_TYPES[job.output]
+    fname = f"strain{suffix}"
+    stream = job.stream if job.output in STREAMED_OUTPUTS else None
+    if stream is not None:
+        stream.begin((media, fname, result.n_particles, list(control.timings) if control is not None else []))
+        try:
+            result.to_npz(stream)
+        except BaseException as e:  # JobStopped (client gone, time out) or a failure: the body is cut short
+            stream.fail(e)
+            raise
+        stream.finish()
+        return None, media, fname, result.n_particles
     try:
         if job.output == "json":
             body = result_json(result, elapsed_s_fn=lambda: time.perf_counter() - job.started)
+        elif job.output == "npz":  # as pieces: the NPZ is never copied into one growing buffer
+            body = BodyPieces()
+            result.to_npz(body)
+            body.finish()
         else:
             body = result.to_bytes(job.output)
     except MemoryError as e:
         raise JobFailed(e) from None
-    return body, media, f"strain{suffix}", result.n_particles
+    return body, media, fname, result.n_particles
 
 
 def _scalar_defaults(method: str) -> list[str]:

@@ -3,8 +3,9 @@
 The body is bounded by ``FEM_STRAIN_MAX_UPLOAD_MB`` (checked as it arrives, by
 :class:`service.limits.BodyLimitMiddleware`), so it is received whole into one
 buffer, sized from ``Content-Length`` when the client sent one (one allocation,
-no regrowth), and split with ``bytes.find`` (C speed): each file part is one
-copy of its bytes, each text field a short string. Starlette's streaming parser
+no regrowth), and split with ``bytes.find`` (C speed): each file part is a
+view of the body (no copy; :class:`UploadFile` reads it as a file), each text
+field a short string. Starlette's streaming parser
 (python-multipart) calls back into Python for every received chunk and writes
 the files into spooled buffers that are copied again when read; at 1e5
 particles (a 9 MB body) that was about half of the service's fixed cost.
@@ -16,12 +17,13 @@ python-multipart reads it). Anything else is a :class:`MultipartError` (400).
 """
 from __future__ import annotations
 
+import io
 from collections.abc import AsyncIterator
 from dataclasses import dataclass
 
 from python_multipart.multipart import parse_options_header
 
-__all__ = ["FilePart", "MultipartError", "boundary_of", "parse_multipart", "receive_body"]
+__all__ = ["FilePart", "MultipartError", "UploadFile", "boundary_of", "parse_multipart", "receive_body"]
 
 #: largest header block of one part (Content-Disposition with a long file name, Content-Type...)
 MAX_PART_HEADERS = 16 * 1024
@@ -33,11 +35,87 @@ class MultipartError(ValueError):
 
 @dataclass(frozen=True)
 class FilePart:
-    """One uploaded file: the client's file name ("" when sent without one), its Content-Type, its bytes."""
+    """One uploaded file: the client's file name ("" when sent without one), its Content-Type, and its
+    bytes as a read-only view of the request body (not a copy; it keeps the body alive)."""
 
     filename: str
     content_type: str | None
-    data: bytes
+    data: memoryview
+
+
+class UploadFile(io.BufferedIOBase):
+    """A read-only, seekable binary file over a bytes-like object, without copying it.
+
+    ``io.BytesIO(view)`` would copy a whole upload first; here only what the
+    reader asks for is copied: ``read(n)`` returns a new ``bytes`` of the next
+    ``n`` bytes, as ``BytesIO.read(n)`` does. ``name`` is what the library's
+    error messages call the file."""
+
+    def __init__(self, data, name: str | None = None):
+        super().__init__()
+        self._view = memoryview(data).cast("B")
+        self._pos = 0
+        if name is not None:
+            self.name = name
+
+    def readable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def _end(self, size) -> int:
+        self._checkClosed()
+        n = len(self._view)
+        if size is None or size < 0:
+            return n
+        return min(self._pos + size, n)
+
+    def read(self, size: int | None = -1) -> bytes:
+        end = self._end(size)
+        out = self._view[self._pos:end].tobytes() if end > self._pos else b""
+        self._pos = max(self._pos, end)
+        return out
+
+    read1 = read
+
+    def readinto(self, buffer) -> int:
+        with memoryview(buffer) as target:
+            target = target.cast("B")
+            end = self._end(len(target))
+            k = max(end - self._pos, 0)
+            target[:k] = self._view[self._pos:self._pos + k]
+        self._pos += k
+        return k
+
+    readinto1 = readinto
+
+    def readline(self, size: int | None = -1) -> bytes:
+        end = self._end(size)
+        start = pos = self._pos
+        window = 4096  # searched in growing windows: a line costs about twice its length, not the file's
+        while pos < end:
+            stop = min(pos + window, end)
+            hit = self._view[pos:stop].tobytes().find(b"\n")
+            if hit >= 0:
+                return self.read(pos + hit + 1 - start)
+            pos, window = stop, 2 * window
+        return self.read(end - start)
+
+    def seek(self, offset: int, whence: int = io.SEEK_SET) -> int:
+        self._checkClosed()
+        base = {io.SEEK_SET: 0, io.SEEK_CUR: self._pos, io.SEEK_END: len(self._view)}.get(whence)
+        if base is None:
+            raise ValueError(f"invalid whence ({whence!r})")
+        pos = base + int(offset)
+        if pos < 0:
+            raise ValueError(f"negative seek position {pos}")
+        self._pos = pos
+        return pos
+
+    def tell(self) -> int:
+        self._checkClosed()
+        return self._pos
 
 
 def boundary_of(content_type: str) -> bytes:
@@ -115,7 +193,7 @@ def parse_multipart(body: bytes | bytearray, boundary: bytes, *, max_files: int,
             raise MultipartError("no multipart boundary found in the body")
         pos += 2
     next_delimiter = b"\r\n" + delimiter
-    view = memoryview(body)  # slices of a view are not copies: each part's content is copied once
+    view = memoryview(body)  # slices of a view are not copies: file parts are views of the body
     parts: list[tuple[str, str | FilePart]] = []
     n_files = n_fields = 0
     while True:
@@ -151,7 +229,7 @@ def parse_multipart(body: bytes | bytearray, boundary: bytes, *, max_files: int,
             if n_files > max_files:
                 raise MultipartError(f"too many files: at most {max_files} per request")
             parts.append((name, FilePart(_decode(options[b"filename"]), headers.get("content-type"),
-                                         bytes(view[start:end]))))
+                                         view[start:end].toreadonly())))
         else:
             n_fields += 1
             if n_fields > max_fields:

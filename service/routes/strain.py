@@ -23,14 +23,16 @@ import time
 
 import anyio
 from fastapi import APIRouter, Request, Response
+from fastapi.responses import StreamingResponse
 from pydantic import ValidationError
 from starlette.requests import ClientDisconnect
 
 import fem_strain
 
 from ..errors import ServiceError, from_validation, job_timeout, unsupported_format
-from ..jobs import OUTPUT_TYPES, PLOT_TYPES, JobControl, JobStopped, StrainJob, Upload, run_plot, run_strain
+from ..jobs import OUTPUT_TYPES, PLOT_TYPES, STREAMED_OUTPUTS, JobControl, JobStopped, StrainJob, Upload, run_plot, run_strain
 from ..multipart import FilePart, MultipartError, boundary_of, parse_multipart, receive_body
+from ..stream import BodyPieces, BodyStream
 from ..schemas import ErrorResponse, PlotForm, PlotResponse, StrainForm, StrainResponse
 
 __all__ = ["build_router"]
@@ -87,8 +89,9 @@ def _upload(files: dict, name: str, explicit_format, frame: int) -> Upload:
     return Upload(field=name, filename=filename, data=part.data, format=fmt, frame=frame)
 
 
-async def _read_parts(request: Request) -> list[tuple[str, str | FilePart]]:
-    """The form's parts in order: the whole body in memory (bounded by the upload limit), then split."""
+async def _read_parts(request: Request, timings: list) -> list[tuple[str, str | FilePart]]:
+    """The form's parts in order: the whole body in memory (bounded by the upload limit), then split.
+    Appends the seconds of both steps to ``timings`` (for the ``Server-Timing`` header)."""
     ctype = request.headers.get("content-type", "")
     if not ctype.lower().startswith("multipart/form-data"):
         form = await request.form(max_files=0, max_fields=_MAX_FORM_FIELDS, max_part_size=_MAX_TEXT_FIELD)
@@ -96,9 +99,13 @@ async def _read_parts(request: Request) -> list[tuple[str, str | FilePart]]:
     length = request.headers.get("content-length")
     try:
         boundary = boundary_of(ctype)
+        t0 = time.perf_counter()
         body = await receive_body(request.stream(), int(length) if length is not None else None)
-        return parse_multipart(body, boundary, max_files=len(FILE_FIELDS), max_fields=_MAX_FORM_FIELDS,
-                               max_field_size=_MAX_TEXT_FIELD)
+        t1 = time.perf_counter()
+        parts = parse_multipart(body, boundary, max_files=len(FILE_FIELDS), max_fields=_MAX_FORM_FIELDS,
+                                max_field_size=_MAX_TEXT_FIELD)
+        timings += [("receiving the upload", t1 - t0), ("parsing the form", time.perf_counter() - t1)]
+        return parts
     except MultipartError as e:
         raise ServiceError(400, "bad_request", f"malformed multipart body: {e}") from None
 
@@ -106,9 +113,10 @@ async def _read_parts(request: Request) -> list[tuple[str, str | FilePart]]:
 async def _parse(request: Request, model: type[StrainForm], output_choices: dict, default_output: str):
     started = time.perf_counter()
     timeout = request.app.state.settings.upload_timeout_s
+    upload_timings = []
     try:
         with anyio.fail_after(timeout):
-            parts = await _read_parts(request)
+            parts = await _read_parts(request, upload_timings)
     except ClientDisconnect:
         raise _ClientGone("during the upload") from None
     except TimeoutError:
@@ -138,7 +146,8 @@ async def _parse(request: Request, model: type[StrainForm], output_choices: dict
     current = _upload(files, "current", form.current_format or form.format, form.current_frame)
     for up in (reference, current):
         up.columns, up.plane = form.column_roles, form.plane
-    job = StrainJob(reference, current, form.method, form.fields, form.options, form.common_only, output, started)
+    job = StrainJob(reference, current, form.method, form.fields, form.options, form.common_only, output, started,
+                    upload_timings)
     return job, form
 
 
@@ -168,15 +177,22 @@ def _retrieve(task: asyncio.Task) -> None:
         task.exception()  # an abandoned job's JobStopped: retrieved, so asyncio does not log it
 
 
-async def _run_job(request: Request, fn, *args) -> Response | tuple:
+async def _run_job(request: Request, fn, *args, streamed: bool = False) -> Response | tuple | _Streaming:
     """Run ``fn(*args, control)`` in a worker thread under a job slot, watching the client and the clock.
 
     Returns ``fn``'s result, or the Response for a client that went away; a job past the wall-clock
-    limit is answered with 413 ``job_timeout`` at once (its worker stops at its next stage or step)."""
+    limit is answered with 413 ``job_timeout`` at once (its worker stops at its next stage or step).
+    With ``streamed``, the job (``args[0]``) gets a :class:`~service.stream.BodyStream` to write its
+    body into, and a :class:`_Streaming` is returned as soon as the body starts (the worker is still
+    writing it; the disconnect watcher and the job's task are handed over)."""
     state = request.app.state
     settings = state.settings
     state.slots.acquire()  # 503 if full: the upload is complete, nothing else is waiting on this slot
     control = JobControl(time.monotonic() + settings.max_job_s)
+    stream = None
+    if streamed:
+        stream = BodyStream(asyncio.get_running_loop(), check=lambda: control.step_done("sending"))
+        args[0].stream = stream
 
     async def work():
         try:
@@ -188,15 +204,26 @@ async def _run_job(request: Request, fn, *args) -> Response | tuple:
 
     task = asyncio.ensure_future(work())
     watcher = asyncio.ensure_future(_wait_disconnect(request))
+    waiting = {task, watcher}
+    started = None
+    if stream is not None:
+        started = asyncio.ensure_future(stream.started.wait())
+        waiting.add(started)
+    handed_over = False
     try:
-        done, _ = await asyncio.wait({task, watcher}, timeout=settings.max_job_s,
-                                     return_when=asyncio.FIRST_COMPLETED)
+        done, _ = await asyncio.wait(waiting, timeout=settings.max_job_s, return_when=asyncio.FIRST_COMPLETED)
+        if stream is not None and stream.head is not None:  # the body has started (the job may be done too)
+            handed_over = True
+            return _Streaming(stream, task, watcher, control)
     except asyncio.CancelledError:  # the server is shutting down or the connection task was cancelled
         control.stop("disconnect")
         task.add_done_callback(_retrieve)
         raise
     finally:
-        watcher.cancel()
+        if started is not None:
+            started.cancel()
+        if not handed_over:
+            watcher.cancel()
     if task in done:
         try:
             return task.result() + (control.timings,)
@@ -212,11 +239,20 @@ async def _run_job(request: Request, fn, *args) -> Response | tuple:
     raise job_timeout(settings.max_job_s, control.stage)
 
 
+class _Streaming:
+    """A job whose body is being written (see :func:`_run_job`): the stream, the job's task, the
+    disconnect watcher and the control, for :class:`_StreamedBody`."""
+
+    def __init__(self, stream: BodyStream, task: asyncio.Future, watcher: asyncio.Future, control: JobControl):
+        self.stream, self.task, self.watcher, self.control = stream, task, watcher, control
+
+
 _SEND_CHUNK = 1 << 20
 
 
 class _ChunkedBody(Response):
-    """A complete body sent in 1 MiB slices (with Content-Length).
+    """A complete body (``bytes``, or the pieces of a :class:`~service.stream.BodyPieces`) sent in
+    1 MiB slices, with Content-Length.
 
     Handing the server one 15 MB ``bytes`` makes asyncio's transport buffer it
     whole and shift the remainder after every partial socket send (quadratic
@@ -224,27 +260,79 @@ class _ChunkedBody(Response):
     The slices are views of the body, not copies (uvicorn's h11 and httptools
     writers and the test client take any bytes-like object)."""
 
+    def __init__(self, body, media_type: str, headers: dict):
+        pieces = (body.pieces if isinstance(body, BodyPieces) else [body]) or [b""]
+        self._pieces = pieces
+        super().__init__(content=pieces[0] if len(pieces) == 1 else b"", media_type=media_type, headers=headers)
+        if len(pieces) != 1:
+            size = str(sum(len(p) for p in pieces)).encode()
+            self.raw_headers = [(k, size if k == b"content-length" else v) for k, v in self.raw_headers]
+
     async def __call__(self, scope, receive, send):
         await send({"type": "http.response.start", "status": self.status_code, "headers": self.raw_headers})
-        view = memoryview(self.body)
-        for start in range(0, max(len(view), 1), _SEND_CHUNK):
-            end = start + _SEND_CHUNK
-            await send({"type": "http.response.body", "body": view[start:end], "more_body": end < len(view)})
+        last = len(self._pieces) - 1
+        for k, piece in enumerate(self._pieces):
+            view = memoryview(piece)
+            for start in range(0, max(len(view), 1), _SEND_CHUNK):
+                end = start + _SEND_CHUNK
+                await send({"type": "http.response.body", "body": view[start:end],
+                            "more_body": end < len(view) or k < last})
 
 
-_TIMING_NAMES = {"reading the reference file": "read-reference", "reading the current file": "read-current",
+class _StreamedBody(StreamingResponse):
+    """A body sent while its job's worker writes it (no Content-Length: chunked), in 1 MiB slices.
+
+    A client that goes away meanwhile stops the writer (it raises JobStopped at its next piece);
+    a writer that fails or runs out of time cuts the body short and the connection is closed, so
+    the client sees an incomplete response, never a complete-looking truncated one."""
+
+    def __init__(self, streaming: _Streaming, request: Request, headers: dict, media: str):
+        self._job = streaming
+        self._request = request
+        super().__init__(self._job.stream.pieces(), headers=headers, media_type=media)
+
+    async def __call__(self, scope, receive, send):
+        job = self._job
+        job.watcher.add_done_callback(lambda w: w.cancelled() or job.control.stop("disconnect"))
+        job.task.add_done_callback(_retrieve)
+        try:
+            await send({"type": "http.response.start", "status": self.status_code, "headers": self.raw_headers})
+            async for piece in self.body_iterator:
+                view = memoryview(piece)
+                for start in range(0, len(view), _SEND_CHUNK):
+                    await send({"type": "http.response.body", "body": view[start:start + _SEND_CHUNK],
+                                "more_body": True})
+            await send({"type": "http.response.body", "body": b"", "more_body": False})
+        except JobStopped as e:
+            if e.reason == "disconnect":
+                _client_gone(self._request, f"while {e.stage}")
+                return  # (uvicorn closes the connection quietly: the client is gone)
+            log.warning("strain job stopped (%s) while %s its response; the body was cut short", e.reason, e.stage)
+            raise
+        finally:
+            job.control.stop("disconnect")  # no-op once the writer has finished; else it stops at its next piece
+            job.watcher.cancel()
+
+
+_TIMING_NAMES = {"receiving the upload": "receive", "parsing the form": "parse",
+                 "reading the reference file": "read-reference", "reading the current file": "read-current",
                  "checking the job budget": "budget", "computing strain": "compute",
                  "encoding the response": "encode", "drawing the plot": "plot"}
 
 
-def _response(body: bytes, media: str, filename: str, n: int, started: float, timings=()) -> Response:
+def _response(body: bytes | _Streaming, media: str, filename: str, n: int, started: float, timings=(),
+              request: Request | None = None) -> Response:
+    """The 200 response: ``body`` complete, or a :class:`_Streaming` job still writing it (then
+    ``X-Elapsed-Seconds`` and ``Server-Timing`` cover the time until its body starts)."""
     headers = {"X-Particles": str(n), "X-Elapsed-Seconds": f"{time.perf_counter() - started:.6f}"}
     if timings:  # the job's stages, for browsers' network panels and benchmarks/service_load.py
         headers["Server-Timing"] = ", ".join(f"{_TIMING_NAMES.get(stage, 'other')};dur={1000 * s:.1f}"
                                              for stage, s in timings)
     if not media.startswith("application/json"):
         headers["Content-Disposition"] = f'attachment; filename="{filename}"'
-    return _ChunkedBody(content=body, media_type=media, headers=headers)
+    if isinstance(body, _Streaming):
+        return _StreamedBody(body, request, headers, media)
+    return _ChunkedBody(body, media, headers)
 
 
 def _form_schema(model: type[StrainForm]) -> dict:
@@ -294,11 +382,15 @@ def build_router() -> APIRouter:
                 job, _ = await _parse(request, StrainForm, OUTPUT_TYPES, "json")
         except _ClientGone as e:
             return _client_gone(request, e.when)
-        out = await _run_job(request, run_strain, job, state.settings)
+        out = await _run_job(request, run_strain, job, state.settings,
+                             streamed=state.settings.stream_responses and job.output in STREAMED_OUTPUTS)
         if isinstance(out, Response):
             return out
+        if isinstance(out, _Streaming):
+            media, fname, n, timings = out.stream.head
+            return _response(out, media, fname, n, job.started, job.upload_timings + timings, request)
         body, media, fname, n, timings = out
-        return _response(body, media, fname, n, job.started, timings)
+        return _response(body, media, fname, n, job.started, job.upload_timings + timings)
 
     @router.post(
         "/v1/strain/plot",
@@ -320,6 +412,6 @@ def build_router() -> APIRouter:
         if isinstance(out, Response):
             return out
         body, media, fname, n, timings = out
-        return _response(body, media, fname, n, job.started, timings)
+        return _response(body, media, fname, n, job.started, job.upload_timings + timings)
 
     return router

@@ -370,9 +370,12 @@ def test_temporary_files_are_removed_even_on_failure(client, files, tmp_path, mo
 
 
 def test_server_timing_header_lists_the_job_stages(client, files):
-    r = _post(client, *files["csv"], fields="J", output="npz")
-    assert r.status_code == 200
-    stages = dict(item.strip().split(";dur=") for item in r.headers["server-timing"].split(","))
-    assert list(stages) == ["read-reference", "read-current", "budget", "compute", "encode"]
-    total = sum(float(v) for v in stages.values()) / 1000
-    assert 0 < total <= float(r.headers["x-elapsed-seconds"])  # the stages are parts of the elapsed time
+    before = ["receive", "parse", "read-reference", "read-current", "budget", "compute"]
+    # a streamed body (NPZ) starts when the strain is computed: its encoding is not in the header
+    for output, stages_expected in (("csv", before + ["encode"]), ("npz", before)):
+        r = _post(client, *files["csv"], fields="J", output=output)
+        assert r.status_code == 200
+        stages = dict(item.strip().split(";dur=") for item in r.headers["server-timing"].split(","))
+        assert list(stages) == stages_expected
+        total = sum(float(v) for v in stages.values()) / 1000
+        assert 0 < total <= float(r.headers["x-elapsed-seconds"])  # the stages are parts of the elapsed time

@@ -205,3 +205,7 @@ def test_settings_from_environment():
     assert Settings.from_env({"FEM_STRAIN_UPLOAD_TIMEOUT_S": "2.5"}).upload_timeout_s == 2.5
     with pytest.raises(ValueError, match="FEM_STRAIN_MAX_PARTICLES"):
         Settings.from_env({"FEM_STRAIN_MAX_PARTICLES": "0"})
+    assert d.stream_responses is True
+    assert Settings.from_env({"FEM_STRAIN_STREAM_RESPONSES": "0"}).stream_responses is False
+    with pytest.raises(ValueError, match="FEM_STRAIN_STREAM_RESPONSES.*0 or 1"):
+        Settings.from_env({"FEM_STRAIN_STREAM_RESPONSES": "sometimes"})

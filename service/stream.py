@@ -1,0 +1,166 @@
+"""A response body written by a worker thread while the event loop sends it.
+
+The NPZ writer (``StrainResult.to_npz``, the library's) writes into a
+:class:`BodyStream` from the job's worker thread; the event loop takes the
+pieces and sends them as they come, so the encoding and the socket writes
+overlap instead of following each other, and the body is never held whole
+(at 1e5 particles an 18.8 MB NPZ was encoded into one buffer, then sent).
+The stream is non-seekable, so ``zipfile`` writes each member's sizes and
+CRC in a data descriptor after its data (a valid ZIP that ``numpy.load``
+reads; the central directory is the same). The length is not known in
+advance: the response has no ``Content-Length`` and goes out chunked.
+
+Memory is bounded: the writer blocks while more than ``max_buffered`` bytes
+wait to be sent, and gives up (:class:`~service.jobs.JobStopped`) when the
+job is stopped meanwhile (client gone, wall-clock limit).
+"""
+from __future__ import annotations
+
+import asyncio
+import collections
+import io
+import threading
+
+__all__ = ["BodyStream", "BodyPieces"]
+
+#: writes smaller than this (ZIP and .npy headers) are gathered into one piece before they are queued
+_COALESCE = 64 * 1024
+#: how often a blocked writer looks at its job's control (seconds)
+_POLL_S = 0.5
+
+
+class _PieceWriter:
+    """A write-only, non-seekable binary file that hands what is written on as pieces (no growing
+    buffer): large writes as they are, small ones (ZIP and .npy headers) gathered first. Subclasses
+    say where a piece goes (:meth:`_put`)."""
+
+    def writable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return False
+
+    def readable(self) -> bool:
+        return False
+
+    def read(self, size: int = -1):
+        # present because numpy's savez takes an object with ``read`` for a file (else it wants a path)
+        raise io.UnsupportedOperation("a response body is write-only")
+
+    def write(self, data) -> int:
+        n = len(data)
+        if n < _COALESCE:
+            self._small += data
+            if len(self._small) >= _COALESCE:
+                self._flush_small()
+            return n
+        self._flush_small()
+        # numpy's writer hands over fresh ``bytes`` (``tobytes``); anything else is copied, because its
+        # buffer may be reused by the writer before the piece is sent
+        self._put(data if type(data) is bytes else bytes(data))
+        return n
+
+    def flush(self) -> None:
+        pass  # pieces are handed on by write(); small ones go with the next large one or at the end
+
+    def _flush_small(self) -> None:
+        if self._small:
+            piece, self._small = bytes(self._small), bytearray()
+            self._put(piece)
+
+    def _put(self, piece: bytes) -> None:
+        raise NotImplementedError
+
+
+class BodyPieces(_PieceWriter):
+    """The whole body as a list of pieces (``pieces``, ``size`` in bytes) once :meth:`finish` is called:
+    sent with a ``Content-Length``, without first copying it into one buffer."""
+
+    def __init__(self):
+        self._small = bytearray()
+        self.pieces: list[bytes] = []
+        self.size = 0
+
+    def _put(self, piece: bytes) -> None:
+        self.pieces.append(piece)
+        self.size += len(piece)
+
+    def finish(self) -> None:
+        self._flush_small()
+
+
+class BodyStream(_PieceWriter):
+    """Worker side: a write-only, non-seekable binary file (``write``, ``flush``; no ``tell``/``seek``);
+    :meth:`begin` once the response's headers are known, :meth:`finish` or :meth:`fail` at the end.
+    Event-loop side: ``await started.wait()``, then ``async for piece in stream.pieces()``.
+
+    ``check`` (called with no argument while the writer waits for room) raises to stop the writer,
+    e.g. :meth:`service.jobs.JobControl.step_done` bound to a stage name."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, *, max_buffered: int = 8 << 20, check=None):
+        self._loop = loop
+        self._max = int(max_buffered)
+        self._check = check
+        self._cond = threading.Condition()
+        self._queue: collections.deque = collections.deque()
+        self._queued = 0  # bytes in the queue
+        self._small = bytearray()
+        self._done = False
+        self._error: BaseException | None = None
+        self._ready = asyncio.Event()  # set (from any thread, via the loop) when there is something to take
+        self.started = asyncio.Event()  # set once begin() has been called
+        self.head = None  # what begin() was given (media type, file name, particles, ...)
+
+    # -- worker thread ------------------------------------------------------------------------------
+    def begin(self, head) -> None:
+        """The body starts: the event loop may send the headers (``head`` is handed to it as is)."""
+        self.head = head
+        self._loop.call_soon_threadsafe(self.started.set)
+
+    def finish(self) -> None:
+        """The body is complete."""
+        self._flush_small()
+        with self._cond:
+            self._done = True
+        self._loop.call_soon_threadsafe(self._ready.set)
+
+    def fail(self, error: BaseException) -> None:
+        """The writer failed after :meth:`begin`: the event loop stops sending (the body is cut short)."""
+        with self._cond:
+            self._error = error
+            self._done = True
+        self._loop.call_soon_threadsafe(self._ready.set)
+        if not self.started.is_set():
+            self._loop.call_soon_threadsafe(self.started.set)
+
+    def _put(self, piece: bytes) -> None:
+        if self._check is not None:
+            self._check()  # a stopped job writes no further piece
+        with self._cond:
+            while self._queued and self._queued + len(piece) > self._max:
+                if not self._cond.wait(_POLL_S) and self._check is not None:
+                    self._check()  # raises when the job must stop (nobody may be taking pieces any more)
+            self._queue.append(piece)
+            self._queued += len(piece)
+        self._loop.call_soon_threadsafe(self._ready.set)
+
+    # -- event loop -----------------------------------------------------------------------------------
+    async def pieces(self):
+        """The body's pieces in order; raises the writer's error (see :meth:`fail`) where it happened."""
+        while True:
+            with self._cond:
+                taken = list(self._queue)
+                self._queue.clear()
+                self._queued = 0
+                done, error = self._done, self._error
+                if not taken and not done:
+                    self._ready.clear()  # under the lock: a put after this sets it again
+                self._cond.notify_all()
+            for piece in taken:
+                yield piece
+            if done and not taken:
+                if error is not None:
+                    raise error
+                return
+            if not taken:
+                await self._ready.wait()
