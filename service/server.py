@@ -7,15 +7,23 @@
 The limit flags override the ``FEM_STRAIN_*`` environment variables
 (:mod:`service.config`); with ``--workers`` > 1 each worker process has its own
 job limit.
+
+The server's threads allocate from one glibc malloc arena (``MALLOC_ARENA_MAX=1``
+unless the environment sets it): jobs run in worker threads, and with a per-thread
+arena the library's temporaries were slower there than in a main thread (measured:
+``compute_strain`` at 1e5 particles 3-8 ms slower in a worker thread by default, no
+slower with one arena), and its GIL switch interval is 0.5 ms instead of 5 ms, so
+that the event loop gets the interpreter back promptly while a job thread runs.
 """
 from __future__ import annotations
 
 import argparse
 import os
+import sys
 
 from .config import ENV, Settings
 
-__all__ = ["serve_main", "build_parser"]
+__all__ = ["serve_main", "build_parser", "one_malloc_arena"]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -56,6 +64,10 @@ def serve_main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         parser.error(str(e))
     assert set(overrides) <= set(ENV)
+    one_malloc_arena()
+    # the event loop waits for the GIL while a job thread computes or encodes: at CPython's default
+    # 5 ms it could answer a streamed body's next piece, or a thread's result, only that often
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
 
     import uvicorn
 
@@ -69,6 +81,27 @@ def serve_main(argv: list[str] | None = None) -> int:
         uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level,
                     log_config=log_config)
     return 0
+
+
+#: GIL switch interval of the server process (CPython's default is 5 ms)
+SWITCH_INTERVAL_S = 0.0005
+
+
+def one_malloc_arena() -> bool:
+    """Make this process's threads (and, through the environment, uvicorn's worker processes)
+    allocate from glibc's main malloc arena, unless ``MALLOC_ARENA_MAX`` is already set.
+    Returns whether it was applied here (False on a C library without ``mallopt``)."""
+    if "MALLOC_ARENA_MAX" in os.environ:
+        return False  # the operator's choice (glibc read it at start-up)
+    os.environ["MALLOC_ARENA_MAX"] = "1"  # read at start-up by worker processes (--workers > 1)
+    import ctypes
+
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):  # not glibc (musl, macOS): nothing to do
+        return False
+    m_arena_max = -8  # glibc's M_ARENA_MAX
+    return bool(mallopt(m_arena_max, 1))
 
 
 def _log_config(level: str) -> dict:

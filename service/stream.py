@@ -94,8 +94,9 @@ class BodyStream(_PieceWriter):
     :meth:`begin` once the response's headers are known, :meth:`finish` or :meth:`fail` at the end.
     Event-loop side: ``await started.wait()``, then ``async for piece in stream.pieces()``.
 
-    ``check`` (called with no argument while the writer waits for room) raises to stop the writer,
-    e.g. :meth:`service.jobs.JobControl.step_done` bound to a stage name."""
+    ``check`` (called with no argument before each piece is queued, and every 0.5 s while the
+    writer waits for room) raises to stop the writer, e.g. :meth:`service.jobs.JobControl.step_done`
+    bound to a stage name."""
 
     def __init__(self, loop: asyncio.AbstractEventLoop, *, max_buffered: int = 8 << 20, check=None):
         self._loop = loop

@@ -7,6 +7,8 @@ The size tests drive the ASGI app directly with a counting ``receive`` so that
 from __future__ import annotations
 
 import asyncio
+import os
+import platform
 import threading
 import time
 
@@ -209,3 +211,14 @@ def test_settings_from_environment():
     assert Settings.from_env({"FEM_STRAIN_STREAM_RESPONSES": "0"}).stream_responses is False
     with pytest.raises(ValueError, match="FEM_STRAIN_STREAM_RESPONSES.*0 or 1"):
         Settings.from_env({"FEM_STRAIN_STREAM_RESPONSES": "sometimes"})
+
+
+def test_the_server_process_uses_one_malloc_arena_unless_the_operator_chose(monkeypatch):
+    from service.server import one_malloc_arena
+
+    monkeypatch.setenv("MALLOC_ARENA_MAX", "4")
+    assert one_malloc_arena() is False and os.environ["MALLOC_ARENA_MAX"] == "4"  # left as set
+    monkeypatch.delenv("MALLOC_ARENA_MAX")
+    applied = one_malloc_arena()
+    assert os.environ["MALLOC_ARENA_MAX"] == "1"  # for uvicorn's worker processes
+    assert applied is (platform.libc_ver()[0] == "glibc")
