@@ -471,6 +471,10 @@ class StrainResult(Mapping):
         arrays["method"] = np.array(self.method)
         return arrays
 
+    def npz_arrays(self, element=True) -> dict[str, np.ndarray]:
+        """The arrays :meth:`to_npz` writes, by member name (``numpy.savez(file, **arrays)``)."""
+        return self._npz_arrays(element)
+
     def to_npz(self, path, *, element=True):
         """Write an NPZ with full tensors, flags, mesh/grid; loadable with ``allow_pickle=False``.
         ``element``: which per-triangle fields go in as ``element_<name>`` (:meth:`element_names`;

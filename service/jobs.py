@@ -26,6 +26,7 @@ from dataclasses import field as dataclass_field
 # threads would steal the CPU from the other job and the event loop on a small shared server.
 import fem_strain
 import numba
+import numpy as np
 from fem_strain import InputError
 from fem_strain.methods.budget import check_job
 from fem_strain.measures import field_info
@@ -33,7 +34,7 @@ from fem_strain.measures import field_info
 from .config import Settings
 from .encode import finite_or_null, result_json
 from .multipart import UploadFile
-from .stream import BodyPieces
+from .stream import BodyPieces, npz_size
 
 __all__ = ["Upload", "StrainJob", "JobControl", "JobStopped", "JobFailed", "run_strain", "run_plot", "OUTPUT_TYPES",
            "STREAMED_OUTPUTS", "NUMERIC_FAILURES"]
@@ -224,8 +225,8 @@ def run_strain(job: StrainJob, settings: Settings, control: JobControl | None = 
 
     With ``job.stream`` (a :class:`service.stream.BodyStream`) and a streamed output, the body is
     written into the stream instead (``body`` is then None): :meth:`~service.stream.BodyStream.begin`
-    is called with ``(media type, file name, n_particles, the stages so far)`` once the strain is
-    computed, and the stream is finished (or failed) before this returns."""
+    is called with ``(media type, file name, n_particles, the stages so far, the body's length or
+    None)`` once the strain is computed, and the stream is finished (or failed) before this returns."""
     result = _compute(job, settings, job.fields, control)
     if control is not None:
         control.check("encoding the response")
@@ -233,13 +234,15 @@ def run_strain(job: StrainJob, settings: Settings, control: JobControl | None = 
     fname = f"strain{suffix}"
     stream = job.stream if job.output in STREAMED_OUTPUTS else None
     if stream is not None:
-        stream.begin((media, fname, result.n_particles, list(control.timings) if control is not None else []))
+        arrays = result.npz_arrays()  # what to_npz writes; its length is known before a byte is written
+        size = npz_size(arrays)
+        stream.begin((media, fname, result.n_particles, list(control.timings) if control is not None else [], size))
         try:
-            result.to_npz(stream)
+            np.savez(stream, **arrays)  # = result.to_npz(stream), from the same arrays
+            stream.finish(size)
         except BaseException as e:  # JobStopped (client gone, time out) or a failure: the body is cut short
             stream.fail(e)
             raise
-        stream.finish()
         return None, media, fname, result.n_particles
     try:
         if job.output == "json":

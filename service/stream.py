@@ -21,12 +21,50 @@ import collections
 import io
 import threading
 
-__all__ = ["BodyStream", "BodyPieces"]
+__all__ = ["BodyStream", "BodyPieces", "npz_size"]
 
 #: writes smaller than this (ZIP and .npy headers) are gathered into one piece before they are queued
 _COALESCE = 64 * 1024
 #: how often a blocked writer looks at its job's control (seconds)
 _POLL_S = 0.5
+
+
+def npz_size(arrays: dict) -> int | None:
+    """The exact length of ``numpy.savez(stream, **arrays)`` on a non-seekable ``stream``, or None
+    when it cannot be known without writing (object or structured arrays: pickled or unusual headers).
+
+    Lets a streamed NPZ go out with a ``Content-Length`` (no chunked framing: uvicorn copies every
+    chunk it frames, and clients join the chunks). The layout is what ``numpy.savez`` and ``zipfile``
+    write: per member a local header (30 bytes, the name, a 20-byte ZIP64 extra: numpy forces ZIP64),
+    the ``.npy`` header (from numpy's own header writer) and data, a 24-byte ZIP64 data descriptor
+    (the stream is not seekable); then the central directory (46 bytes, the name, a ZIP64 extra when
+    a size or offset passes 2 GiB) and the end record (22 bytes, ZIP64 records before it past 65535
+    members or 2 GiB). ``tests/service/test_streaming.py`` checks it against ``numpy.savez``, and
+    :meth:`BodyStream.finish` checks every streamed body against it."""
+    import numpy as np
+
+    limit = (1 << 31) - 1  # zipfile.ZIP64_LIMIT
+    offset = central = 0
+    for key, value in arrays.items():
+        a = np.asanyarray(value)
+        if a.dtype.hasobject or a.dtype.names is not None or not type(a.dtype)._legacy:
+            return None
+        header = io.BytesIO()
+        d = np.lib.format.header_data_from_array_1_0(a)
+        try:
+            np.lib.format.write_array_header_1_0(header, d)
+        except ValueError:  # a header too long for format 1.0: numpy writes 2.0
+            header = io.BytesIO()
+            np.lib.format.write_array_header_2_0(header, d)
+        name = len((key + ".npy").encode("ascii" if (key + ".npy").isascii() else "utf-8"))
+        data = header.tell() + a.nbytes
+        zip64_fields = 2 * (data > limit) + (offset > limit)
+        central += 46 + name + (4 + 8 * zip64_fields if zip64_fields else 0)
+        offset += 30 + name + 20 + data + 24
+    end = 22
+    if len(arrays) > 0xFFFF or offset > limit or central > limit:
+        end += 56 + 20
+    return offset + central + end
 
 
 class _PieceWriter:
@@ -47,8 +85,11 @@ class _PieceWriter:
         # present because numpy's savez takes an object with ``read`` for a file (else it wants a path)
         raise io.UnsupportedOperation("a response body is write-only")
 
+    written = 0  # bytes written so far
+
     def write(self, data) -> int:
         n = len(data)
+        self.written += n
         if n < _COALESCE:
             self._small += data
             if len(self._small) >= _COALESCE:
@@ -118,8 +159,11 @@ class BodyStream(_PieceWriter):
         self.head = head
         self._loop.call_soon_threadsafe(self.started.set)
 
-    def finish(self) -> None:
-        """The body is complete."""
+    def finish(self, expected_size: int | None = None) -> None:
+        """The body is complete; with ``expected_size`` (the Content-Length sent), a body of another
+        length raises RuntimeError instead (the caller fails the stream: the connection is cut)."""
+        if expected_size is not None and self.written != expected_size:
+            raise RuntimeError(f"the streamed body has {self.written} bytes, not the {expected_size} announced")
         self._flush_small()
         with self._cond:
             self._done = True

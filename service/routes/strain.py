@@ -321,10 +321,13 @@ _TIMING_NAMES = {"receiving the upload": "receive", "parsing the form": "parse",
 
 
 def _response(body: bytes | _Streaming, media: str, filename: str, n: int, started: float, timings=(),
-              request: Request | None = None) -> Response:
+              request: Request | None = None, size: int | None = None) -> Response:
     """The 200 response: ``body`` complete, or a :class:`_Streaming` job still writing it (then
-    ``X-Elapsed-Seconds`` and ``Server-Timing`` cover the time until its body starts)."""
+    ``X-Elapsed-Seconds`` and ``Server-Timing`` cover the time until its body starts, and ``size``,
+    when known, is its Content-Length; else it goes out chunked)."""
     headers = {"X-Particles": str(n), "X-Elapsed-Seconds": f"{time.perf_counter() - started:.6f}"}
+    if isinstance(body, _Streaming) and size is not None:
+        headers["Content-Length"] = str(size)
     if timings:  # the job's stages, for browsers' network panels and benchmarks/service_load.py
         headers["Server-Timing"] = ", ".join(f"{_TIMING_NAMES.get(stage, 'other')};dur={1000 * s:.1f}"
                                              for stage, s in timings)
@@ -387,8 +390,8 @@ def build_router() -> APIRouter:
         if isinstance(out, Response):
             return out
         if isinstance(out, _Streaming):
-            media, fname, n, timings = out.stream.head
-            return _response(out, media, fname, n, job.started, job.upload_timings + timings, request)
+            media, fname, n, timings, size = out.stream.head
+            return _response(out, media, fname, n, job.started, job.upload_timings + timings, request, size)
         body, media, fname, n, timings = out
         return _response(body, media, fname, n, job.started, job.upload_timings + timings)
 

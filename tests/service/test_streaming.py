@@ -1,6 +1,7 @@
 """The NPZ response is written by the job's worker while the event loop sends it (service.stream).
 
-Checked: the streamed archive holds exactly the library's arrays (names, dtypes, values); the
+Checked: the streamed archive holds exactly the library's arrays (names, dtypes, values) and its
+Content-Length, known before it is written, is numpy.savez's exact length; the
 writer never queues more than its bound and stops when told to while it waits; a failure in the
 middle cuts the body short (never a complete-looking truncated body); a client that goes away
 while the body streams stops the writer, frees the job slot and is one info log line; uploads are
@@ -22,7 +23,7 @@ import fem_strain
 from service.app import create_app
 from service.config import Settings
 from service.multipart import UploadFile
-from service.stream import BodyStream
+from service.stream import BodyStream, npz_size
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 
@@ -45,7 +46,7 @@ def test_the_streamed_npz_holds_the_library_arrays():
             r = client.post("/v1/strain", files={"reference": ("r.csv", ref), "current": ("c.csv", cur)},
                             data={"output": "npz", "fields": "E12,J"})
         assert r.status_code == 200 and r.headers["content-type"] == "application/x-npz"
-        assert ("content-length" in r.headers) is not streamed  # streamed: sent while it was written
+        assert int(r.headers["content-length"]) == len(r.content)  # streamed: known before it was written
         bodies[streamed] = r.content
     fixed = np.load(io.BytesIO(bodies[False]), allow_pickle=False)
     got = np.load(io.BytesIO(bodies[True]), allow_pickle=False)
@@ -60,6 +61,56 @@ def test_the_streamed_npz_holds_the_library_arrays():
         assert np.array_equal(got[name], want[name], equal_nan=got[name].dtype.kind == "f"), name
         assert np.array_equal(fixed[name], want[name], equal_nan=got[name].dtype.kind == "f"), name
     np.testing.assert_allclose(got["J"], np.linalg.det([[1.1, 0.2], [0.0, 0.95]]), rtol=1e-12)
+
+
+class _Sink:
+    """A non-seekable file (like the response stream): what numpy.savez writes there, counted."""
+
+    def __init__(self):
+        self.n = 0
+
+    def write(self, data):
+        self.n += len(data)
+        return len(data)
+
+    def read(self, size=-1):
+        raise io.UnsupportedOperation
+
+    def flush(self):
+        pass
+
+
+def _savez_size(arrays) -> int:
+    sink = _Sink()
+    np.savez(sink, **arrays)
+    return sink.n
+
+
+def test_npz_size_is_the_length_numpy_savez_writes():
+    rng = np.random.default_rng(0)
+    big = rng.random((300, 2, 2))
+    cases = [
+        {},
+        {"a": np.arange(5)},
+        {"method": np.array("fem"), "scalar": np.float64(3.5), "flags": rng.random(7) > 0.5},
+        {"empty": np.zeros((0, 3)), "int8": np.ones(9, np.int8), "i32": np.ones((4, 3), np.int32)},
+        {"view": big[:, 0, 1], "fortran": np.asfortranarray(rng.random((6, 5))), "tensor": big},
+        {"long_shape_" + "x" * 40: np.zeros((1,) * 20), "élément_ü": np.arange(3.0)},  # a UTF-8 member name
+        {f"m{k}": np.arange(k) for k in range(70)},
+    ]
+    for arrays in cases:
+        assert npz_size(arrays) == _savez_size(arrays), list(arrays)
+    assert npz_size({"objects": np.array([{"a": 1}], dtype=object)}) is None  # pickled: not predictable
+
+
+def test_npz_size_of_a_strain_result():
+    rng = np.random.default_rng(5)
+    X = rng.random((500, 2))
+    a = fem_strain.Snapshot(X, radius=np.full(500, 0.01), attrs={"layer": (X[:, 1] * 4).astype(np.int64)})
+    b = fem_strain.Snapshot(X + 0.01 * np.sin(4 * X))
+    for fields in (None, "E12,J"):
+        arrays = fem_strain.compute_strain(a, b, fields=fields, warn=False).npz_arrays()
+        assert npz_size(arrays) == _savez_size(arrays)
 
 
 def _drain(stream: BodyStream, taken: list, delay: float = 0.0):
@@ -141,9 +192,9 @@ def test_a_failure_in_the_middle_cuts_the_body_short():
 
 def test_a_client_gone_while_the_body_streams_stops_the_writer(monkeypatch, caplog):
     finished = []
-    real = fem_strain.StrainResult.to_npz
+    real = np.savez
 
-    def slow_npz(self, stream, **kw):
+    def slow_npz(stream, **arrays):
         stream.write(b"PK" + b"\0" * 200_000)  # the body has started...
         for _ in range(1000):  # ...and the client goes away meanwhile: wait until the job is told so
             try:
@@ -152,10 +203,10 @@ def test_a_client_gone_while_the_body_streams_stops_the_writer(monkeypatch, capl
                 break
             time.sleep(0.01)
         stream.write(b"\0" * 200_000)  # must stop here: its next piece
-        real(self, stream, **kw)
+        real(stream, **arrays)
         finished.append(1)
 
-    monkeypatch.setattr(fem_strain.StrainResult, "to_npz", slow_npz)
+    monkeypatch.setattr(np, "savez", slow_npz)  # the NPZ writer the service streams
     app = create_app(Settings(max_jobs=1))
 
     async def run():
