@@ -5,9 +5,14 @@ Starts the real server (``fem-strain serve``) on a free loopback port and, for
 deformation, LAMMPS text dumps by default):
 
 1. **overhead**: median latency of sequential requests against the library doing
-   the same work in this process on the same bytes (read both files,
-   ``compute_strain``, write the same output with the library's writer), and
-   against ``compute_strain`` alone. The requests are sent with the standard
+   the same work in this process on the same bytes (read both files from memory,
+   ``compute_strain``, write the same output with the library's writer:
+   ``to_bytes``, or the service's JSON encoder), and against ``compute_strain``
+   alone. Both sides are warmed up first, so both reuse the cached FEM mesh of the
+   reference on every repeat (``--cold-mesh`` turns the cache off on both sides);
+   the upload body is built before the clock starts, as the library's input bytes
+   are. ``--floor`` also times the same upload and a reply of the same size
+   through a bare uvicorn app that does no work. The requests are sent with the standard
    library's ``http.client`` (like curl, it reads a body with a few large reads;
    ``--client httpx`` uses httpx, whose pure-Python HTTP/1.1 reader alone takes
    ~40 ms more for a 17 MB response on this machine: a cost of that client, not
@@ -20,7 +25,8 @@ deformation, LAMMPS text dumps by default):
 and reports the server's peak RSS (VmHWM). Prints a table; ``--json PATH`` writes
 the numbers.
 
-    python benchmarks/service_load.py [--quick] [--json out.json]
+    python benchmarks/service_load.py [--quick] [--overhead-only] [--outputs npz,json,vtu,csv] [--floor]
+                                      [--cold-mesh] [--json out.json]
 """
 from __future__ import annotations
 
@@ -149,9 +155,64 @@ def post_stdlib(url, ref, cur, fmt, fields, output, conn=None):
     r.read()
     dt = time.perf_counter() - t0
     assert r.status == 200, (r.status, r.read()[:300])
+    post_stdlib.last = (body, f"multipart/form-data; boundary={b}", int(r.getheader("content-length") or 0))
     fire.server_s = [float(r.getheader("x-elapsed-seconds"))]
     fire.stages = [parse_server_timing(r.getheader("server-timing", ""))]
     return dt
+
+
+#: a bare ASGI app on the same server stack (uvicorn + httptools): reads the whole body, answers
+#: ``?n=BYTES`` ready-made bytes with a Content-Length in 1 MiB slices, as the service sends its bodies
+_FLOOR_APP = """
+import sys, uvicorn
+from urllib.parse import parse_qs
+_replies = {}
+async def app(scope, receive, send):
+    if scope["type"] != "http":
+        return
+    while (await receive()).get("more_body"):
+        pass
+    n = int(parse_qs(scope["query_string"].decode())["n"][0])
+    body = memoryview(_replies.setdefault(n, bytes(n)))
+    await send({"type": "http.response.start", "status": 200,
+                "headers": [(b"content-length", str(n).encode())]})
+    for k in range(0, max(n, 1), 1 << 20):
+        await send({"type": "http.response.body", "body": body[k:k + (1 << 20)], "more_body": k + (1 << 20) < n})
+uvicorn.run(app, host="127.0.0.1", port=int(sys.argv[1]), http="httptools", log_level="warning", lifespan="off")
+"""
+
+
+def transport_floor(body: bytes, ctype: str, reply_bytes: int, repeats: int) -> float:
+    """Median seconds for ``body`` up and ``reply_bytes`` down through a bare uvicorn app (no work):
+    what any service on this server stack pays to move the same bytes over loopback."""
+    import subprocess
+
+    from service_harness import free_port
+
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-c", _FLOOR_APP, str(port)])
+    try:
+        conn = None
+        for _ in range(100):
+            try:
+                conn = http.client.HTTPConnection("127.0.0.1", port, timeout=60)
+                conn.request("GET", "/?n=1")
+                conn.getresponse().read()
+                break
+            except OSError:
+                conn = None
+                time.sleep(0.1)
+        lat = []
+        for _ in range(repeats + 2):
+            t0 = time.perf_counter()
+            conn.request("POST", f"/?n={reply_bytes}", body=body, headers={"Content-Type": ctype})
+            r = conn.getresponse()
+            assert len(r.read()) == reply_bytes
+            lat.append(time.perf_counter() - t0)
+        return statistics.median(lat[2:])
+    finally:
+        proc.terminate()
+        proc.wait(10)
 
 
 def parse_server_timing(header: str) -> dict:
@@ -198,6 +259,9 @@ def main(argv=None) -> int:
                    help="disable the FEM mesh cache on both sides (every request and every library repeat "
                         "builds its mesh; default: both reuse it after the warm-up, as a repeat on the same "
                         "reference does)")
+    p.add_argument("--floor", action="store_true",
+                   help="also time the same upload and a reply of the same size through a bare uvicorn app "
+                        "that does no work (the transport floor of this server stack)")
     p.add_argument("--json", dest="json_path")
     args = p.parse_args(argv)
     sizes = [10_000] if args.quick else [int(float(s)) for s in args.sizes.split(",")]
@@ -263,6 +327,11 @@ def main(argv=None) -> int:
                                         "cpu_server_s": statistics.median(cpu_srv),
                                         "cpu_overhead": statistics.median(cpu_srv) / statistics.median(cpu_lib) - 1,
                                         "service_over_compute": svc / lib_compute}
+                if args.floor and args.client == "http.client":
+                    up, ctype, down = post_stdlib.last
+                    floor = transport_floor(up, ctype, down, repeats)
+                    row["overhead"][out].update(response_bytes=down, transport_floor_s=floor,
+                                                floor_over_library=floor / lib_total)
             if args.overhead_only:
                 report["sizes"].append(row)
                 continue
@@ -295,6 +364,14 @@ def main(argv=None) -> int:
                   f"{100 * o['overhead_paired']:>6.1f}% "
                   f"{o['service_over_compute']:>11.2f} {o['cpu_library_s']:>9.3f} {o['cpu_server_s']:>9.3f} "
                   f"{100 * o['cpu_overhead']:>6.1f}%")
+    floors = [(row["n_particles"], out, o) for row in report["sizes"] for out, o in row["overhead"].items()
+              if "transport_floor_s" in o]
+    if floors:
+        print("\ntransport floor (same upload, reply of the same size, bare uvicorn app, no work):")
+        for n, out, o in floors:
+            print(f"{n:>10} {out:>6}  {o['response_bytes'] / 1e6:6.1f} MB reply  floor {1000 * o['transport_floor_s']:6.1f} ms"
+                  f" = {100 * o['floor_over_library']:5.1f} % of the library's time; service - library "
+                  f"{1000 * (o['service_s'] - o['library_s']):6.1f} ms")
     print("\nserver-side stages (Server-Timing, medians, ms) | the library's in this process:")
     for row in report["sizes"]:
         for out, o in row["overhead"].items():
