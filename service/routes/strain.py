@@ -13,7 +13,8 @@ method option (an unknown option is the library's 422, with the list of valid on
 While its job runs in a worker thread, the request watches its connection:
 a client that goes away, or a job past ``FEM_STRAIN_MAX_JOB_S``, stops the job
 at its next stage or step (see :class:`service.jobs.JobControl`); the slot is freed when
-the worker returns. A disconnect is one ``info`` log line, not an error.
+the worker returns. A disconnect is one ``info`` log line, not an error. An NPZ body is
+sent while the worker still writes it (:mod:`service.stream`), with its Content-Length.
 """
 from __future__ import annotations
 
