@@ -177,6 +177,17 @@ def test_a_writer_waiting_for_room_stops_when_its_check_raises():
     assert asyncio.run(run()) is False and outcome == ["stopped"]
 
 
+def test_a_body_of_another_length_than_announced_is_refused():
+    async def run():
+        stream = BodyStream(asyncio.get_running_loop())
+        stream.write(b"x" * 10)
+        with pytest.raises(RuntimeError, match="10 bytes, not the 11 announced"):
+            stream.finish(11)
+        stream.finish(10)
+
+    asyncio.run(run())
+
+
 def test_a_failure_in_the_middle_cuts_the_body_short():
     async def run():
         stream = BodyStream(asyncio.get_running_loop())
