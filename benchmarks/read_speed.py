@@ -6,7 +6,8 @@ fresh process (after one warm-up read in that process), the trees alternating, s
 load of the machine hits both alike. The old reader comes from ``git archive <ref>``
 (default c233f85, the last ``np.loadtxt`` reader).
 
-Usage: ``python benchmarks/read_speed.py [--n 100000,1000000] [--repeats 5] [--ref c233f85,988f7a7] [--json out.json]``
+Usage: ``python benchmarks/read_speed.py [--n 100000,1000000] [--repeats 5] [--ref c233f85,988f7a7] [--json out.json]
+[--keep DIR [--make-only]]``
 
 Wall and CPU seconds of the read are printed: on a loaded machine the wall time includes waiting for
 a core, the CPU time (all threads) is the work.
@@ -52,6 +53,16 @@ def _write_dump(n: int, path: Path) -> None:
     write_snapshot(s, path)
 
 
+def _dump(folder: Path, n: int) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"n{n}.dump"
+    if not path.is_file():
+        tmp = path.with_name(f".n{n}.partial.dump")
+        _write_dump(n, tmp)
+        tmp.replace(path)
+    return path
+
+
 def _one_read(tree: Path, path: Path) -> tuple[float, float]:
     env = dict(os.environ, PYTHONPATH=str(tree))
     # run from the dump's folder: ``python -c`` puts the working directory first on sys.path
@@ -67,6 +78,9 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--ref", default="c233f85", help="git commit(s) of the reader(s) to compare against, comma-separated")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--keep", type=Path, default=None,
+                    help="folder for the dumps: written once, reused by later runs (time them separately)")
+    ap.add_argument("--make-only", action="store_true", help="write the dumps into --keep and stop")
     args = ap.parse_args(argv)
     sizes = [int(float(v)) for v in args.n.split(",")]
     refs = args.ref.split(",")
@@ -82,9 +96,12 @@ def main(argv=None) -> int:
             with tarfile.open(fileobj=BytesIO(tar)) as t:
                 t.extractall(trees[ref], filter="data")
         trees["new"] = ROOT
+        if args.make_only:
+            for n in sizes:
+                _dump(args.keep or d, n)
+            return 0
         for n in sizes:
-            path = d / f"n{n}.dump"
-            _write_dump(n, path)
+            path = _dump(args.keep or d, n)
             times = {k: [] for k in trees}
             for _ in range(args.repeats):
                 for k, tree in trees.items():  # alternating, so the load hits every tree alike

@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -49,7 +50,10 @@ def _load():
 
 
 def make_run(folder: Path, n: int, frames: int, seed: int = 0):
-    """Write the dumps; returns (X sorted by id, final-map deformation, spacing)."""
+    """Write the dumps; returns (X sorted by id, final-map deformation, spacing).
+
+    Dumps already in ``folder`` from the same (n, frames, seed) are kept (``--keep``: write them
+    once, e.g. under a low CPU priority, and time them later)."""
     import fem_strain
     from fem_strain.benchmark import get_deformation, make_layout
 
@@ -59,6 +63,10 @@ def make_run(folder: Path, n: int, frames: int, seed: int = 0):
     rng = np.random.default_rng(seed)
     d = get_deformation("nonlinear")
     U = d(X) - X
+    stamp = folder / "made.json"
+    key = {"n": n, "frames": frames, "seed": seed}
+    if stamp.is_file() and json.loads(stamp.read_text()) == key:
+        return X, d, L.spacing
     folder.mkdir(parents=True, exist_ok=True)
     radius = np.full(n, 0.45 * L.spacing)
     for i in range(frames):
@@ -69,6 +77,7 @@ def make_run(folder: Path, n: int, frames: int, seed: int = 0):
                                 attrs={"type": np.ones(n, dtype=np.int64), "vx": U[perm, 0], "vy": U[perm, 1],
                                        "omega": np.zeros(n), "layer": (perm % 7).astype(np.int64)})
         fem_strain.write_snapshot(s, folder / f"frame_{i:04d}.dump")
+    stamp.write_text(json.dumps(key))
     return X, d, L.spacing
 
 
@@ -176,7 +185,7 @@ def bench_ovito(folder: Path, X, d, spacing, frames) -> dict | None:
             "n_invalid_last": int((~valid).sum()), "load": _load()}
 
 
-def bench_series(folder: Path, X, d, frames, workers, tmp: Path) -> dict:
+def bench_series(folder: Path, X, d, frames, workers, tmp: Path, baseline_options=None) -> dict:
     import fem_strain
     import fem_strain.mesh as fmesh
 
@@ -188,6 +197,18 @@ def bench_series(folder: Path, X, d, frames, workers, tmp: Path) -> dict:
     wall = time.perf_counter() - t0
     rows = [r for r in s.summary[1:] if r["status"] == "ok"]
     med = {k: float(np.median([r[f"seconds_{k}"] for r in rows])) for k in ("read", "compute", "write")}
+    # the steady state: the same series again with the reference mesh already built (frame 0 then
+    # costs what any frame costs); outputs are written behind the next frame's computation, so the
+    # wall time per frame is below the sum of the read / compute / write medians
+    t0 = time.perf_counter()
+    fem_strain.analyze_series(files, reference="first", out=tmp / "steady")
+    steady = (time.perf_counter() - t0) / frames
+    base = None
+    if baseline_options:
+        b = fem_strain.analyze_series(files, reference="first", out=tmp / "baseline", **baseline_options)
+        brows = [r for r in b.summary[1:] if r["status"] == "ok"]
+        base = {"options": baseline_options,
+                **{k: float(np.median([r[f"seconds_{k}"] for r in brows])) for k in ("read", "compute", "write")}}
     # accuracy of the last frame against the closed form
     last = s[s.names[-1]]
     ex = exact_E11(d, X[last.ids - 1], 1.0)
@@ -212,7 +233,9 @@ def bench_series(folder: Path, X, d, frames, workers, tmp: Path) -> dict:
         few_t.append(time.perf_counter() - t0)
     out = {"write_few_fields_npz_s": float(np.median(few_t)), "write_few_fields_mb": (tmp / "few.npz").stat().st_size / 1e6,
            "serial": {"wall_s": wall, "per_frame_wall_s": wall / frames, "median_frame_s": med,
-                      "per_frame_s": sum(med.values()), "failed": len(s.failed), "load": _load()},
+                      "per_frame_s": sum(med.values()), "steady_wall_per_frame_s": steady,
+                      "failed": len(s.failed), "load": _load()},
+           "baseline": base,
            "compute_mesh_rebuilt_s": float(np.median(rebuilt)),
            "mesh_reuse_speedup": float(np.median(rebuilt) / med["compute"]), "rms_E11_last": rms}
     if workers:
@@ -298,6 +321,9 @@ def main(argv=None):
                     help="instead: per-frame split of this tree against commit REF (fresh processes, alternating) "
                          "and OVITO, on the first run of --runs")
     ap.add_argument("--rounds", type=int, default=3, help="rounds of --ab")
+    ap.add_argument("--baseline", default=None, metavar="OPT=VALUE,...",
+                    help="also a serial series with these options (e.g. factor_reuse=off): its per-frame split")
+    ap.add_argument("--make-only", action="store_true", help="write the dumps into --keep and stop")
     ap.add_argument("--child", nargs=3, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.child:
@@ -316,27 +342,41 @@ def main(argv=None):
         X, d, spacing = make_run(folder, n, frames)
         print(f"# {len(X)} particles x {frames} frames written in {time.perf_counter() - t0:.0f} s "
               f"(load {_load()})", flush=True)
-        r = {"n_particles": len(X), "frames": frames}
+        if a.make_only:
+            continue
+        r = {"n_particles": len(X), "frames": frames, "load_start": _load()}
         r["reader"] = bench_reader(folder / "frame_0001.dump")
         print(f"# reader {r['reader']}", flush=True)
-        r.update(bench_series(folder, X, d, frames, a.workers, tmp))
+        baseline = None
+        if a.baseline:
+            baseline = {}
+            for item in a.baseline.split(","):
+                k, v = item.split("=", 1)
+                baseline[k] = v
+        outs = Path(tempfile.mkdtemp(prefix="out_", dir=tmp))  # fresh: kept dumps, never kept results
+        r.update(bench_series(folder, X, d, frames, a.workers, outs, baseline))
         print(f"# series {r['serial']} dask {r.get('dask')}", flush=True)
         rss = []
         for k in (max(2, frames // 2), frames):
-            cmd = [sys.executable, __file__, "--child", str(folder), str(k), str(tmp / f"rss{k}")]
+            cmd = [sys.executable, __file__, "--child", str(folder), str(k), str(outs / f"rss{k}")]
             rss.append(json.loads(subprocess.run(cmd, capture_output=True, text=True, check=True).stdout))
         r["peak_rss"] = rss
+        shutil.rmtree(outs, ignore_errors=True)
         if not a.no_ovito:
             r["ovito"] = bench_ovito(folder, X, d, spacing, frames)
             if r["ovito"]:
                 m = r["serial"]["median_frame_s"]
                 r["ovito_ratio"] = r["ovito"]["per_frame_s"] / r["serial"]["per_frame_s"]
+                r["ovito_ratio_steady_wall"] = r["ovito"]["per_frame_s"] / r["serial"]["steady_wall_per_frame_s"]
                 # OVITO writes nothing: the like-for-like ratio is against our read + compute
                 r["ovito_ratio_read_compute"] = r["ovito"]["per_frame_s"] / (m["read"] + m["compute"])
+        r["load_end"] = _load()
         results.append(r)
         print(json.dumps(r), flush=True)
     print()
-    print(f"{'N':>8} {'frames':>6} {'read':>7} {'compute':>7} {'write':>7} {'frame':>7} {'rebuilt':>7} "
+    if not results:
+        return 0
+    print(f"{'N':>8} {'frames':>6} {'read':>7} {'compute':>7} {'write':>7} {'frame':>7} {'wall':>7} {'rebuilt':>7} "
           f"{'dask2':>7} {'x':>5} {'rss½':>6} {'rss':>6} {'ovito':>7} {'ratio':>6} {'ratioRC':>7} {'rmsE11':>8} "
           f"{'ovitoE11':>8}")
     for r in results:
@@ -344,12 +384,20 @@ def main(argv=None):
         dk = r.get("dask", {})
         ov = r.get("ovito") or {}
         print(f"{r['n_particles']:>8} {r['frames']:>6} {m['read']:>7.3f} {m['compute']:>7.3f} {m['write']:>7.3f} "
-              f"{r['serial']['per_frame_s']:>7.3f} {r['compute_mesh_rebuilt_s']:>7.3f} "
+              f"{r['serial']['per_frame_s']:>7.3f} {r['serial']['steady_wall_per_frame_s']:>7.3f} "
+              f"{r['compute_mesh_rebuilt_s']:>7.3f} "
               f"{dk.get('per_frame_wall_s', float('nan')):>7.3f} {dk.get('speedup_vs_serial', float('nan')):>5.2f} "
               f"{r['peak_rss'][0]['peak_rss_mb']:>6.0f} {r['peak_rss'][1]['peak_rss_mb']:>6.0f} "
               f"{ov.get('per_frame_s', float('nan')):>7.3f} {r.get('ovito_ratio', float('nan')):>6.2f} "
               f"{r.get('ovito_ratio_read_compute', float('nan')):>7.2f} "
               f"{r['rms_E11_last']:>8.1e} {ov.get('rms_E11_last', float('nan')):>8.1e}")
+    for r in results:
+        print(f"# {r['n_particles']}: load {r['load_start']}-{r['load_end']}; OVITO / our wall per frame "
+              f"(steady, writing included) {r.get('ovito_ratio_steady_wall', float('nan')):.2f}")
+        if r.get("baseline"):
+            b = r["baseline"]
+            print(f"# {r['n_particles']}: with {b['options']}: read {b['read']:.3f} compute {b['compute']:.3f} "
+                  f"write {b['write']:.3f}")
     for r in results:
         print(f"# {r['n_particles']}: npz of 3 fields (E12 J distortion, no element values) written in "
               f"{r['write_few_fields_npz_s'] * 1e3:.1f} ms ({r['write_few_fields_mb']:.1f} MB)")

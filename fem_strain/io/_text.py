@@ -341,8 +341,7 @@ class LineReader:
         mm = whole = head = None
         try:
             st = os.fstat(lease)  # under the lease: the file cannot shrink from here on
-            if (start < 0 or st.st_size - buffered_end < self.MAP_BYTES
-                    or not _map_allowed(st.st_size - start)):
+            if start < 0 or st.st_size - buffered_end < self.MAP_BYTES:
                 return None
             try:
                 mm = mmap.mmap(lease, 0, access=mmap.ACCESS_READ)
@@ -362,6 +361,8 @@ class LineReader:
             if i < 0:
                 return None  # fewer lines than announced: read_lines reports it exactly
             end = i + 1
+            if not _map_allowed(end - start):
+                return None  # too long to parse surely within the lease: read it into memory
             if self.max_line is not None and end > buffered_end:
                 self._check_line_lengths(mm, buffered_end, end)  # (its error counts the buffered lines itself)
             try:

@@ -117,3 +117,32 @@ def test_truncation_before_the_block_is_a_read_error(tmp_path):
     assert out.returncode == 3, out.stdout + out.stderr
     assert "ReadError:" in out.stdout and "t.dump, line" in out.stdout
     assert "file ends after" in out.stdout and "truncated file?" in out.stdout
+
+
+def test_block_too_long_for_the_lease_is_read_not_mapped(tmp_path, monkeypatch):
+    """A block that might outlast the kernel's lease-break time (after which a writer may truncate
+    anyway) is read into memory: here every block is 'too long' and none is mapped."""
+    import numpy as np
+
+    from fem_strain import Snapshot, read_snapshot, write_snapshot
+    from fem_strain.io import _text
+
+    monkeypatch.setattr(_text.LineReader, "BULK_LINES", 50)
+    monkeypatch.setattr(_text.LineReader, "MAP_BYTES", 0)
+    n = 3000
+    rng = np.random.default_rng(2)
+    snap = Snapshot(rng.random((n, 2)), ids=rng.permutation(n) + 1, radius=rng.uniform(0.1, 0.2, n))
+    write_snapshot(snap, tmp_path / "t.dump")
+    mapped = []
+    map_block = _text.LineReader._map_block
+    monkeypatch.setattr(_text.LineReader, "_map_block",
+                        lambda self, k: mapped.append(map_block(self, k)) or mapped[-1])
+    got = read_snapshot(tmp_path / "t.dump")
+    if _leases_work(tmp_path):
+        assert mapped[-1] is not None  # within the lease time: mapped
+    monkeypatch.setattr(_text, "_MAP_PARSE_RATE", 1e-3)
+    again = read_snapshot(tmp_path / "t.dump")
+    assert mapped[-1] is None
+    for s in (got, again):
+        assert np.array_equal(s.positions.view(np.uint64), snap.positions.view(np.uint64))
+        assert np.array_equal(s.ids, snap.ids) and np.array_equal(s.radius, snap.radius)
