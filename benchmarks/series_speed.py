@@ -249,10 +249,16 @@ def bench_series(folder: Path, X, d, frames, workers, tmp: Path, baseline_option
             p = fem_strain.analyze_series(files, reference="first", out=tmp / "dask", client=c)
             pwall = time.perf_counter() - t0
             rss = c.run(_hwm_mb)
+        diffs = [np.abs(np.load(tmp / "serial" / f"{n}.npz")["E"] - np.load(tmp / "dask" / f"{n}.npz")["E"])
+                 for n in s.names]
         same = all(np.array_equal(np.load(tmp / "serial" / f"{n}.npz")["E"], np.load(tmp / "dask" / f"{n}.npz")["E"],
                                   equal_nan=True) for n in s.names)
+        # single-threaded workers triangulate on one thread: another triangle order, so sums in
+        # another order (the issue allows 1e-12)
+        max_diff = float(max(np.nanmax(d) if np.isfinite(d).any() else 0.0 for d in diffs))
         out["dask"] = {"workers": workers, "wall_s": pwall, "per_frame_wall_s": pwall / frames,
                        "speedup_vs_serial": wall / pwall, "identical_to_serial": bool(same),
+                       "max_abs_diff_E_vs_serial": max_diff,
                        "failed": len(p.failed), "worker_peak_rss_mb": sorted(rss.values()), "load": _load()}
     return out
 
