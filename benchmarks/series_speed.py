@@ -2,6 +2,8 @@
 
     python benchmarks/series_speed.py [--runs 1e5:20,1e6:10] [--workers 2] [--json PATH] [--no-ovito]
     python benchmarks/series_speed.py --runs 1e5:20 --ab c78bc9f [--rounds 3]   # this tree against a commit
+    python benchmarks/series_speed.py --runs 1e6:10 --keep DIR --make-only     # write the dumps (e.g. under low)
+    python benchmarks/series_speed.py --runs 1e6:10 --keep DIR [--baseline factor_reuse=off]   # then time them
 
 For each run (particles:frames): a jittered particle cloud in random id order,
 deformed progressively by the smooth nonlinear map (frame i: displacement
