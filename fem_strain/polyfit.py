@@ -31,7 +31,8 @@ import numpy as np
 from .numba_config import INLINE_OPTS, NUMBA_OPTS
 
 __all__ = ["N_TERMS", "wendland_c2", "accumulate", "clear", "factor_nested", "coefficients", "gauge_length",
-           "cubic_moments", "weighted_cubic_moments"]
+           "weighted_cubic_moments", "LANES", "PAD", "gather_patch", "scale_and_pad", "cubic_moments_lane",
+           "cubic_rhs_lane", "factor_lanes", "solve_lanes", "coefficients_lanes"]
 
 #: largest (particles per fit) x (number of fits) a gauge may ask for: about 10 minutes of fitting
 MAX_GAUGE_WORK = 2e10
@@ -201,96 +202,8 @@ def store_cubic_moments(m, a, b, s0, s1, G, r, su):
 
 
 @numba.njit(fastmath={"contract", "reassoc"}, **NUMBA_OPTS)
-def cubic_moments(X, U, i, patch, n_patch, inv_h, G, r, su):
-    """Unit-weight normal equations of the cubic fit over patch[:n_patch] around point i (G full 10 x 10, r 10 x 2).
-
-    The same sums as :func:`accumulate` with k = 10 and w = 1, written out as
-    the 28 distinct monomial moments in scalars (the adaptive recovery's hot
-    loop; about twice as fast as the generic loop).
-    """
-    m00 = m10 = m01 = m20 = m11 = m02 = m30 = m21 = m12 = m03 = m40 = m31 = m22 = m13 = m04 = m50 = m41 = m32 = m23 = m14 = m05 = m60 = m51 = m42 = m33 = m24 = m15 = m06 = 0.0
-    a0 = a1 = a2 = a3 = a4 = a5 = a6 = a7 = a8 = a9 = 0.0
-    b0 = b1 = b2 = b3 = b4 = b5 = b6 = b7 = b8 = b9 = 0.0
-    s0 = s1 = 0.0
-    xi = X[i, 0]
-    yi = X[i, 1]
-    ui = U[i, 0]
-    vi = U[i, 1]
-    for q in range(n_patch):
-        j = patch[q]
-        x1 = (X[j, 0] - xi) * inv_h
-        y1 = (X[j, 1] - yi) * inv_h
-        u = U[j, 0] - ui
-        v = U[j, 1] - vi
-        x2 = x1 * x1
-        x3 = x2 * x1
-        x4 = x3 * x1
-        x5 = x4 * x1
-        x6 = x5 * x1
-        y2 = y1 * y1
-        y3 = y2 * y1
-        y4 = y3 * y1
-        y5 = y4 * y1
-        y6 = y5 * y1
-        m00 += 1.0
-        m10 += x1
-        m01 += y1
-        m20 += x2
-        m11 += x1 * y1
-        m02 += y2
-        m30 += x3
-        m21 += x2 * y1
-        m12 += x1 * y2
-        m03 += y3
-        m40 += x4
-        m31 += x3 * y1
-        m22 += x2 * y2
-        m13 += x1 * y3
-        m04 += y4
-        m50 += x5
-        m41 += x4 * y1
-        m32 += x3 * y2
-        m23 += x2 * y3
-        m14 += x1 * y4
-        m05 += y5
-        m60 += x6
-        m51 += x5 * y1
-        m42 += x4 * y2
-        m33 += x3 * y3
-        m24 += x2 * y4
-        m15 += x1 * y5
-        m06 += y6
-        a0 += 1.0 * u
-        b0 += 1.0 * v
-        a1 += x1 * u
-        b1 += x1 * v
-        a2 += y1 * u
-        b2 += y1 * v
-        a3 += x2 * u
-        b3 += x2 * v
-        a4 += x1 * y1 * u
-        b4 += x1 * y1 * v
-        a5 += y2 * u
-        b5 += y2 * v
-        a6 += x3 * u
-        b6 += x3 * v
-        a7 += x2 * y1 * u
-        b7 += x2 * y1 * v
-        a8 += x1 * y2 * u
-        b8 += x1 * y2 * v
-        a9 += y3 * u
-        b9 += y3 * v
-        s0 += u * u
-        s1 += v * v
-    store_cubic_moments((m00, m10, m01, m20, m11, m02, m30, m21, m12, m03, m40, m31, m22, m13, m04, m50, m41, m32,
-                         m23, m14, m05, m60, m51, m42, m33, m24, m15, m06),
-                        (a0, a1, a2, a3, a4, a5, a6, a7, a8, a9), (b0, b1, b2, b3, b4, b5, b6, b7, b8, b9), s0, s1,
-                        G, r, su)
-
-
-@numba.njit(fastmath={"contract", "reassoc"}, **NUMBA_OPTS)
 def weighted_cubic_moments(X, U, i, patch, n_patch, inv_h, G, r, su):
-    """:func:`cubic_moments` with Wendland C2 weights of support 1 / inv_h (the gauge fit's hot loop)."""
+    """Normal equations of the cubic fit with Wendland C2 weights of support 1 / inv_h (the gauge fit's hot loop)."""
     m00 = m10 = m01 = m20 = m11 = m02 = m30 = m21 = m12 = m03 = m40 = m31 = m22 = m13 = m04 = m50 = m41 = m32 = m23 = m14 = m05 = m60 = m51 = m42 = m33 = m24 = m15 = m06 = 0.0
     a0 = a1 = a2 = a3 = a4 = a5 = a6 = a7 = a8 = a9 = 0.0
     b0 = b1 = b2 = b3 = b4 = b5 = b6 = b7 = b8 = b9 = 0.0
@@ -370,3 +283,283 @@ def weighted_cubic_moments(X, U, i, patch, n_patch, inv_h, G, r, su):
                          m23, m14, m05, m60, m51, m42, m33, m24, m15, m06),
                         (a0, a1, a2, a3, a4, a5, a6, a7, a8, a9), (b0, b1, b2, b3, b4, b5, b6, b7, b8, b9), s0, s1,
                         G, r, su)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The same unit-weight cubic fit for LANES patches at once (the adaptive recovery's hot path). The patch of each
+# lane is gathered once into contiguous buffers of scaled offsets (px, py: (X_j - X_c) / h; pu, pv: U_j - U_c),
+# zero-padded to a multiple of PAD points so the sums vectorise over the points (a zero point adds nothing to any
+# moment but the count, which is set from n_patch). The 10 x 10 systems are stored lane-last, G[a, c, lane], and
+# factored together: every lane runs exactly the arithmetic of :func:`factor_nested` / :func:`coefficients` on
+# its own numbers (same operations in the same order), but eight independent dependency chains keep the core busy
+# where one 10 x 10 Cholesky waits on its square roots and divisions. Factor and solve are separate so a fixed
+# reference can keep the factor and only solve for new right-hand sides (``recovery.AdaptiveFactor``).
+
+#: systems factored together
+LANES = 8
+#: the patch buffers are zero-padded to a multiple of this many points
+PAD = 4
+
+
+@numba.njit(**NUMBA_OPTS)
+def gather_patch(i, X, U, patch, n_patch, px, py, pu, pv):
+    """Offsets of patch[:n_patch] from point i into px, py (positions) and pu, pv (U); returns the largest distance."""
+    xi = X[i, 0]
+    yi = X[i, 1]
+    ui = U[i, 0]
+    vi = U[i, 1]
+    h2 = 0.0
+    for q in range(n_patch):
+        j = patch[q]
+        dx = X[j, 0] - xi
+        dy = X[j, 1] - yi
+        px[q] = dx
+        py[q] = dy
+        pu[q] = U[j, 0] - ui
+        pv[q] = U[j, 1] - vi
+        h2 = max(h2, dx * dx + dy * dy)
+    return np.sqrt(h2)
+
+
+@numba.njit(**NUMBA_OPTS)
+def scale_and_pad(px, py, pu, pv, n_patch, inv_h):
+    """Scale the position offsets by inv_h and zero-pad all four buffers to a multiple of PAD; returns the padded length."""
+    n_pad = (n_patch + PAD - 1) // PAD * PAD
+    for q in range(n_patch):
+        px[q] *= inv_h
+        py[q] *= inv_h
+    for q in range(n_patch, n_pad):
+        px[q] = 0.0
+        py[q] = 0.0
+        pu[q] = 0.0
+        pv[q] = 0.0
+    return n_pad
+
+
+@numba.njit(fastmath={"contract", "reassoc"}, **NUMBA_OPTS)
+def cubic_moments_lane(px, py, n_pad, n_patch, G, b):
+    """Upper triangle of the unit-weight cubic normal matrix of the padded patch buffers into G[:, :, b].
+
+    The 55 entries are the 28 distinct monomial moments of degree <= 6 (m_kl = sum x^k y^l).
+    """
+    m00 = float(n_patch)
+    m10 = m01 = m20 = m11 = m02 = m30 = m21 = m12 = m03 = m40 = m31 = m22 = m13 = m04 = 0.0
+    m50 = m41 = m32 = m23 = m14 = m05 = m60 = m51 = m42 = m33 = m24 = m15 = m06 = 0.0
+    for q in range(n_pad):
+        x1 = px[q]
+        y1 = py[q]
+        x2 = x1 * x1
+        x3 = x2 * x1
+        x4 = x3 * x1
+        x5 = x4 * x1
+        x6 = x5 * x1
+        y2 = y1 * y1
+        y3 = y2 * y1
+        y4 = y3 * y1
+        y5 = y4 * y1
+        y6 = y5 * y1
+        m10 += x1
+        m01 += y1
+        m20 += x2
+        m11 += x1 * y1
+        m02 += y2
+        m30 += x3
+        m21 += x2 * y1
+        m12 += x1 * y2
+        m03 += y3
+        m40 += x4
+        m31 += x3 * y1
+        m22 += x2 * y2
+        m13 += x1 * y3
+        m04 += y4
+        m50 += x5
+        m41 += x4 * y1
+        m32 += x3 * y2
+        m23 += x2 * y3
+        m14 += x1 * y4
+        m05 += y5
+        m60 += x6
+        m51 += x5 * y1
+        m42 += x4 * y2
+        m33 += x3 * y3
+        m24 += x2 * y4
+        m15 += x1 * y5
+        m06 += y6
+    G[0, 0, b] = m00
+    G[0, 1, b] = m10
+    G[0, 2, b] = m01
+    G[0, 3, b] = m20
+    G[0, 4, b] = m11
+    G[0, 5, b] = m02
+    G[0, 6, b] = m30
+    G[0, 7, b] = m21
+    G[0, 8, b] = m12
+    G[0, 9, b] = m03
+    G[1, 1, b] = m20
+    G[1, 2, b] = m11
+    G[1, 3, b] = m30
+    G[1, 4, b] = m21
+    G[1, 5, b] = m12
+    G[1, 6, b] = m40
+    G[1, 7, b] = m31
+    G[1, 8, b] = m22
+    G[1, 9, b] = m13
+    G[2, 2, b] = m02
+    G[2, 3, b] = m21
+    G[2, 4, b] = m12
+    G[2, 5, b] = m03
+    G[2, 6, b] = m31
+    G[2, 7, b] = m22
+    G[2, 8, b] = m13
+    G[2, 9, b] = m04
+    G[3, 3, b] = m40
+    G[3, 4, b] = m31
+    G[3, 5, b] = m22
+    G[3, 6, b] = m50
+    G[3, 7, b] = m41
+    G[3, 8, b] = m32
+    G[3, 9, b] = m23
+    G[4, 4, b] = m22
+    G[4, 5, b] = m13
+    G[4, 6, b] = m41
+    G[4, 7, b] = m32
+    G[4, 8, b] = m23
+    G[4, 9, b] = m14
+    G[5, 5, b] = m04
+    G[5, 6, b] = m32
+    G[5, 7, b] = m23
+    G[5, 8, b] = m14
+    G[5, 9, b] = m05
+    G[6, 6, b] = m60
+    G[6, 7, b] = m51
+    G[6, 8, b] = m42
+    G[6, 9, b] = m33
+    G[7, 7, b] = m42
+    G[7, 8, b] = m33
+    G[7, 9, b] = m24
+    G[8, 8, b] = m24
+    G[8, 9, b] = m15
+    G[9, 9, b] = m06
+
+
+@numba.njit(fastmath={"contract", "reassoc"}, **NUMBA_OPTS)
+def cubic_rhs_lane(px, py, pu, pv, n_pad, r, su, b):
+    """Right-hand sides of the cubic fit (r[:, c, b] = sum p_a u_c) and the squared sums su[c, b] of the padded buffers."""
+    a0 = a1 = a2 = a3 = a4 = a5 = a6 = a7 = a8 = a9 = 0.0
+    b0 = b1 = b2 = b3 = b4 = b5 = b6 = b7 = b8 = b9 = 0.0
+    s0 = s1 = 0.0
+    for q in range(n_pad):
+        x1 = px[q]
+        y1 = py[q]
+        u = pu[q]
+        v = pv[q]
+        x2 = x1 * x1
+        x3 = x2 * x1
+        y2 = y1 * y1
+        y3 = y2 * y1
+        a0 += u
+        b0 += v
+        a1 += x1 * u
+        b1 += x1 * v
+        a2 += y1 * u
+        b2 += y1 * v
+        a3 += x2 * u
+        b3 += x2 * v
+        a4 += x1 * y1 * u
+        b4 += x1 * y1 * v
+        a5 += y2 * u
+        b5 += y2 * v
+        a6 += x3 * u
+        b6 += x3 * v
+        a7 += x2 * y1 * u
+        b7 += x2 * y1 * v
+        a8 += x1 * y2 * u
+        b8 += x1 * y2 * v
+        a9 += y3 * u
+        b9 += y3 * v
+        s0 += u * u
+        s1 += v * v
+    r[0, 0, b], r[1, 0, b], r[2, 0, b], r[3, 0, b], r[4, 0, b] = a0, a1, a2, a3, a4
+    r[5, 0, b], r[6, 0, b], r[7, 0, b], r[8, 0, b], r[9, 0, b] = a5, a6, a7, a8, a9
+    r[0, 1, b], r[1, 1, b], r[2, 1, b], r[3, 1, b], r[4, 1, b] = b0, b1, b2, b3, b4
+    r[5, 1, b], r[6, 1, b], r[7, 1, b], r[8, 1, b], r[9, 1, b] = b5, b6, b7, b8, b9
+    su[0, b] = s0
+    su[1, b] = s1
+
+
+@numba.njit(fastmath={"contract"}, **NUMBA_OPTS)
+def factor_lanes(G, kf, L, okf, tol, n_lanes, scale, live, s):
+    """:func:`factor_nested`'s Cholesky for lanes 0..n_lanes-1 of G (10, 10, LANES), lane b using its leading kf[b] terms.
+
+    okf[b] (float) = number of leading terms factored (pivots above tol x the largest of the kf[b] diagonal
+    entries). Columns beyond a lane's okf get a unit diagonal and zeros below it, so the solves below stay
+    finite for every lane without branching on it. scale, live, s: (LANES,) work arrays.
+    """
+    for b in range(n_lanes):
+        sc = 0.0
+        for i in range(10):
+            sc = max(sc, G[i, i, b] if i < kf[b] else 0.0)
+        scale[b] = tol * sc
+        live[b] = 1.0
+        okf[b] = 0.0
+    for j in range(10):
+        for b in range(n_lanes):
+            s[b] = G[j, j, b]
+        for q in range(j):
+            for b in range(n_lanes):
+                s[b] -= L[j, q, b] * L[j, q, b]
+        for b in range(n_lanes):
+            g = live[b] * (1.0 if s[b] > scale[b] else 0.0) * (1.0 if j < kf[b] else 0.0)
+            live[b] = g
+            okf[b] += g
+            L[j, j, b] = np.sqrt(s[b] * g + (1.0 - g))
+        for i in range(j + 1, 10):
+            for b in range(n_lanes):
+                s[b] = G[j, i, b]
+            for q in range(j):
+                for b in range(n_lanes):
+                    s[b] -= L[i, q, b] * L[j, q, b]
+            for b in range(n_lanes):
+                L[i, j, b] = (s[b] / L[j, j, b]) * live[b]
+
+
+@numba.njit(fastmath={"contract"}, **NUMBA_OPTS)
+def solve_lanes(L, r, su, okf, n_lanes, y, res, s):
+    """Forward solve y = L^-1 r (10 x 2 per lane) and the nested residuals res[d, b] of :func:`factor_nested`."""
+    for c in range(2):
+        for i in range(10):
+            for b in range(n_lanes):
+                s[b] = r[i, c, b]
+            for q in range(i):
+                for b in range(n_lanes):
+                    s[b] -= L[i, q, b] * y[q, c, b]
+            for b in range(n_lanes):
+                y[i, c, b] = s[b] / L[i, i, b]
+    for b in range(n_lanes):
+        total = su[0, b] + su[1, b]
+        acc = 0.0
+        res[0, b] = -1.0
+        n_done = 0
+        for d in range(1, 4):
+            kd = N_TERMS[d]
+            if kd > okf[b]:
+                res[d, b] = -1.0
+                continue
+            for i in range(n_done, kd):
+                acc += y[i, 0, b] * y[i, 0, b] + y[i, 1, b] * y[i, 1, b]
+            n_done = kd
+            res[d, b] = max(total - acc, 0.0)
+
+
+@numba.njit(**NUMBA_OPTS)
+def coefficients_lanes(L, y, kdf, n_lanes, coef, s):
+    """:func:`coefficients` per lane for its leading kdf[b] terms (coef[i, :, b] = 0 beyond them)."""
+    for c in range(2):
+        for i in range(9, -1, -1):
+            for b in range(n_lanes):
+                s[b] = y[i, c, b]
+            for q in range(i + 1, 10):
+                for b in range(n_lanes):
+                    s[b] -= L[q, i, b] * coef[q, c, b]
+            for b in range(n_lanes):
+                coef[i, c, b] = (s[b] / L[i, i, b]) * (1.0 if i < kdf[b] else 0.0)

@@ -79,7 +79,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .polyfit import (N_TERMS, accumulate, clear, coefficients, cubic_moments, factor_nested, wendland_c2,
+from .polyfit import (LANES, N_TERMS, PAD, accumulate, clear, coefficients, coefficients_lanes, cubic_moments_lane,
+                      cubic_rhs_lane, factor_lanes, factor_nested, gather_patch, scale_and_pad, solve_lanes, wendland_c2,
                       weighted_cubic_moments)
 from .numba_config import INLINE_OPTS, NUMBA_OPTS, PARALLEL_OPTS
 
@@ -292,11 +293,15 @@ node_neighbours_serial = numba.njit(**NUMBA_OPTS)(_node_neighbours_body)
 
 
 @numba.njit(**NUMBA_OPTS)
-def _grow_patch(i, nb_ptr, nb_idx, min_rings, max_rings, min_patch, stamp, patch):
+def _grow_patch(i, nb_ptr, nb_idx, min_rings, max_rings, min_patch, cap, stamp, patch):
     """Node i and its mesh rings: at least ``min_rings``, more (up to ``max_rings``) while fewer than ``min_patch`` nodes.
 
     stamp[j] == i marks j as already in node i's patch (no clearing between
-    nodes). Returns the patch size (capped at patch.shape[0]).
+    nodes). Returns the patch size (capped at ``cap``; patch needs room for
+    ``cap`` + the largest node degree). A neighbour list that cannot overflow
+    the cap is added without a branch per neighbour (every neighbour is
+    written at the end, the count advances only for new ones): about half of
+    the 2-ring's candidates are repeats, and the branch mispredicted.
     """
     n_patch = 1
     patch[0] = i
@@ -308,12 +313,22 @@ def _grow_patch(i, nb_ptr, nb_idx, min_rings, max_rings, min_patch, stamp, patch
             break
         for q in range(lo, hi):
             jq = patch[q]
-            for p in range(nb_ptr[jq], nb_ptr[jq + 1]):
-                j = nb_idx[p]
-                if stamp[j] != i and n_patch < patch.shape[0]:
-                    stamp[j] = i
+            start = nb_ptr[jq]
+            stop = nb_ptr[jq + 1]
+            if n_patch + (stop - start) <= cap:
+                for p in range(start, stop):
+                    j = nb_idx[p]
                     patch[n_patch] = j
-                    n_patch += 1
+                    fresh = stamp[j] != i
+                    stamp[j] = i
+                    n_patch += fresh
+            else:
+                for p in range(start, stop):
+                    j = nb_idx[p]
+                    if stamp[j] != i and n_patch < cap:
+                        stamp[j] = i
+                        patch[n_patch] = j
+                        n_patch += 1
         lo = hi
         hi = n_patch
     return n_patch
@@ -533,68 +548,116 @@ _GAUGE_TOL = 1e-7
 _FIT_TOL = 1e-10
 
 
+@numba.njit(**NUMBA_OPTS)
+def _finish_lanes(node, n_lanes, okf, res, su, inv_h, threshold, L, y, kdf, coef, s,
+                  indptr, node_tris, He, area, out, level, indicator):
+    """The adaptive decision and output of a batch of fitted nodes (factored and solved lanes)."""
+    for b in range(n_lanes):
+        i = node[b]
+        ok = okf[b]
+        deg = 3 if ok >= 10 else (2 if ok >= 6 else (1 if ok >= 3 else 0))
+        kdf[b] = 0.0
+        if deg == 0:
+            _node_average(i, indptr, node_tris, He, area, out)
+            level[i] = 3
+            continue
+        # smoothness indicator: RMS residual of the highest fit relative to the linear fit's;
+        # a patch linear to 1e-6 of its displacement variation is smooth (below that the
+        # residuals, differences of sums of squares, are rounding)
+        rho = 0.0
+        if deg > 1 and res[1, b] > 1e-12 * (su[0, b] + su[1, b]):
+            rho = np.sqrt(res[deg, b] / res[1, b])
+        indicator[i] = rho
+        if rho > threshold:
+            _node_average(i, indptr, node_tris, He, area, out)
+            level[i] = 4
+            continue
+        kdf[b] = N_TERMS[deg]
+        level[i] = 3 - deg
+    coefficients_lanes(L, y, kdf, n_lanes, coef, s)
+    for b in range(n_lanes):
+        if kdf[b] > 0.0:
+            i = node[b]
+            out[i, 0, 0] = coef[1, 0, b] * inv_h[b]
+            out[i, 0, 1] = coef[2, 0, b] * inv_h[b]
+            out[i, 1, 0] = coef[1, 1, b] * inv_h[b]
+            out[i, 1, 1] = coef[2, 1, b] * inv_h[b]
+
+
 @numba.njit(**PARALLEL_OPTS)
-def _adaptive(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, min_patch, threshold, n_chunks):
+def _adaptive(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, min_patch, threshold, stamps):
+    """The adaptive recovery over contiguous chunks of nodes, one per row of ``stamps`` (n_chunks, N), -1 filled.
+
+    Nodes go through in batches of LANES: each node's patch is grown and gathered and its
+    moments summed into its lane, then the batch is factored and solved together
+    (:mod:`fem_strain.polyfit`'s lane kernels, the arithmetic of ``factor_nested`` per lane).
+    """
     n = X.shape[0]
+    n_chunks = stamps.shape[0]
     out = np.full((n, 2, 2), np.nan)
     level = np.zeros(n, dtype=np.int8)
     indicator = np.full(n, np.nan)
-    stamps = np.full((n_chunks, n), -1, dtype=np.int64)
+    max_degree = 0
+    for i in range(n):
+        max_degree = max(max_degree, nb_ptr[i + 1] - nb_ptr[i])
     for c in numba.prange(n_chunks):
         stamp = stamps[c]
-        patch = np.empty(_MAX_ADAPTIVE_PATCH, dtype=np.int64)
-        G = np.empty((10, 10))
-        r = np.empty((10, 2))
-        su = np.empty(2)
-        L = np.empty((10, 10))
-        y = np.empty((10, 2))
-        res = np.empty(4)
-        coef = np.empty((10, 2))
-        lo = c * n // n_chunks
+        patch = np.empty(_MAX_ADAPTIVE_PATCH + max_degree, dtype=np.int64)
+        px = np.empty(_MAX_ADAPTIVE_PATCH + PAD)
+        py = np.empty(_MAX_ADAPTIVE_PATCH + PAD)
+        pu = np.empty(_MAX_ADAPTIVE_PATCH + PAD)
+        pv = np.empty(_MAX_ADAPTIVE_PATCH + PAD)
+        G = np.zeros((10, 10, LANES))
+        r = np.zeros((10, 2, LANES))
+        su = np.zeros((2, LANES))
+        L = np.zeros((10, 10, LANES))
+        y = np.zeros((10, 2, LANES))
+        res = np.zeros((4, LANES))
+        coef = np.zeros((10, 2, LANES))
+        kf = np.zeros(LANES)
+        okf = np.zeros(LANES)
+        kdf = np.zeros(LANES)
+        inv_h = np.zeros(LANES)
+        node = np.zeros(LANES, dtype=np.int64)
+        scale = np.zeros(LANES)
+        live = np.zeros(LANES)
+        s = np.zeros(LANES)
+        i = c * n // n_chunks
         hi = (c + 1) * n // n_chunks
-        for i in range(lo, hi):
-            if indptr[i + 1] == indptr[i]:
-                continue
-            n_patch = _grow_patch(i, nb_ptr, nb_idx, 2, 3, min_patch, stamp, patch)
-            hmax = 0.0
-            for q in range(1, n_patch):
-                j = patch[q]
-                dx = X[j, 0] - X[i, 0]
-                dy = X[j, 1] - X[i, 1]
-                hmax = max(hmax, dx * dx + dy * dy)
-            hmax = np.sqrt(hmax)
-            # a cubic needs 10 coefficients: ask for a few more points than that
-            k = 10 if n_patch >= 13 else (6 if n_patch >= 7 else 3)
-            ok = 0
-            inv_h = 0.0
-            if hmax > 0.0 and n_patch >= 3:
-                inv_h = 1.0 / hmax
-                # the 10 x 10 sums hold the smaller fits' as leading blocks
-                cubic_moments(X, U, i, patch, n_patch, inv_h, G, r, su)
-                ok = factor_nested(G, r, su, k, L, y, res, _FIT_TOL)
-            deg = 3 if ok >= 10 else (2 if ok >= 6 else (1 if ok >= 3 else 0))
-            if deg == 0:
-                _node_average(i, indptr, node_tris, He, area, out)
-                level[i] = 3
-                continue
-            # smoothness indicator: RMS residual of the highest fit relative to the linear fit's;
-            # a patch linear to 1e-6 of its displacement variation is smooth (below that the
-            # residuals, differences of sums of squares, are rounding)
-            rho = 0.0
-            if deg > 1 and res[1] > 1e-12 * (su[0] + su[1]):
-                rho = np.sqrt(res[deg] / res[1])
-            indicator[i] = rho
-            if rho > threshold:
-                _node_average(i, indptr, node_tris, He, area, out)
-                level[i] = 4
-                continue
-            coefficients(L, y, N_TERMS[deg], coef)
-            out[i, 0, 0] = coef[1, 0] * inv_h
-            out[i, 0, 1] = coef[2, 0] * inv_h
-            out[i, 1, 0] = coef[1, 1] * inv_h
-            out[i, 1, 1] = coef[2, 1] * inv_h
-            level[i] = 3 - deg
+        while i < hi:
+            nl = 0
+            while nl < LANES and i < hi:
+                if indptr[i + 1] == indptr[i]:
+                    i += 1
+                    continue
+                n_patch = _grow_patch(i, nb_ptr, nb_idx, 2, 3, min_patch, _MAX_ADAPTIVE_PATCH, stamp, patch)
+                hmax = gather_patch(i, X, U, patch, n_patch, px, py, pu, pv)
+                node[nl] = i
+                # a cubic needs 10 coefficients: ask for a few more points than that
+                kf[nl] = 10.0 if n_patch >= 13 else (6.0 if n_patch >= 7 else 3.0)
+                inv_h[nl] = 0.0
+                if hmax > 0.0 and n_patch >= 3:
+                    inv_h[nl] = 1.0 / hmax
+                    # the 10 x 10 sums hold the smaller fits' as leading blocks
+                    n_pad = scale_and_pad(px, py, pu, pv, n_patch, inv_h[nl])
+                    cubic_moments_lane(px, py, n_pad, n_patch, G, nl)
+                    cubic_rhs_lane(px, py, pu, pv, n_pad, r, su, nl)
+                else:
+                    kf[nl] = 0.0  # no fit: the lane factors nothing and falls back to the area average
+                nl += 1
+                i += 1
+            if nl == 0:
+                break
+            factor_lanes(G, kf, L, okf, _FIT_TOL, nl, scale, live, s)
+            solve_lanes(L, r, su, okf, nl, y, res, s)
+            _finish_lanes(node, nl, okf, res, su, inv_h, threshold, L, y, kdf, coef, s,
+                          indptr, node_tris, He, area, out, level, indicator)
     return out, level, indicator
+
+
+def _stamps(n_chunks: int, n: int) -> np.ndarray:
+    """Per-chunk patch stamps (n_chunks, n), -1 filled; int32 while node indices fit."""
+    return np.full((n_chunks, n), -1, dtype=np.int32 if n < 2**31 - 1 else np.int64)
 
 
 def adaptive_recovery(mesh, U, He, *, threshold: float = ADAPTIVE_THRESHOLD, min_patch: int = ADAPTIVE_MIN_PATCH):
@@ -608,7 +671,7 @@ def adaptive_recovery(mesh, U, He, *, threshold: float = ADAPTIVE_THRESHOLD, min
     nb_ptr, nb_idx = mesh_neighbours(mesh)
     n_chunks = max(1, min(numba.get_num_threads(), mesh.n_points))
     return _adaptive(mesh.points, U, nb_ptr, nb_idx, mesh.node_indptr, mesh.node_tris, He, mesh.area,
-                     min_patch, float(threshold), n_chunks)
+                     min_patch, float(threshold), _stamps(n_chunks, mesh.n_points))
 
 
 @numba.njit(**PARALLEL_OPTS)

@@ -50,7 +50,7 @@ def test_recoveries_independent_of_chunks_and_scatter(scene, name):
     nb_ptr, nb_idx = rc.mesh_neighbours(mesh)
     args = (mesh.points, U, nb_ptr, nb_idx, mesh.node_indptr, mesh.node_tris, He, mesh.area)
     if name == "adaptive":
-        runs = [rc._adaptive(*args, 16, 0.15, c) for c in (1, 2, 5)]
+        runs = [rc._adaptive(*args, 16, 0.15, rc._stamps(c, mesh.n_points)) for c in (1, 2, 5)]
     elif name == "ppr":
         runs = [rc._ppr(*args, 9, c) for c in (1, 2, 5)]
     else:
@@ -65,3 +65,121 @@ def test_recoveries_independent_of_chunks_and_scatter(scene, name):
     want = np.empty_like(H_sorted)
     want[mesh.order] = H_sorted
     np.testing.assert_array_equal(H, want)
+
+
+def _adaptive_twin(mesh, U, He, threshold=0.15, min_patch=16, tol=1e-10):
+    """The adaptive recovery written plainly: ring patches from Python sets, the scaled cubic Vandermonde
+    matrix, its normal equations and a nested Cholesky of the leading 3 / 6 / 10 terms with the same pivot rule."""
+    n = mesh.n_points
+    nbrs = [set() for _ in range(n)]
+    for a, b, c in mesh.triangles.tolist():
+        nbrs[a] |= {b, c}
+        nbrs[b] |= {a, c}
+        nbrs[c] |= {a, b}
+    avg = rc._area_average(He, mesh.area, mesh.node_indptr, mesh.node_tris)
+    H = np.full((n, 2, 2), np.nan)
+    level = np.zeros(n, dtype=np.int8)
+    indicator = np.full(n, np.nan)
+    X = mesh.points
+    for i in range(n):
+        if mesh.node_indptr[i + 1] == mesh.node_indptr[i]:
+            continue
+        patch, front = {i}, {i}
+        for ring in range(3):
+            if ring >= 2 and len(patch) >= min_patch:
+                break
+            front = set().union(*(nbrs[j] for j in front)) - patch
+            patch |= front
+        idx = np.array(sorted(patch))
+        d = X[idx] - X[i]
+        h = np.sqrt((d ** 2).sum(1).max())
+        k = 10 if len(idx) >= 13 else (6 if len(idx) >= 7 else 3)
+        ok = 0
+        if h > 0 and len(idx) >= 3:
+            x, y = (d / h).T
+            B = np.stack([x ** 0, x, y, x * x, x * y, y * y, x ** 3, x * x * y, x * y * y, y ** 3], 1)[:, :k]
+            u = U[idx] - U[i]
+            G, r = B.T @ B, B.T @ u
+            Lc = np.zeros((k, k))
+            for j in range(k):  # Cholesky column by column, stopped at the first small pivot
+                s = G[j, j] - Lc[j, :j] @ Lc[j, :j]
+                if not s > tol * G.diagonal().max():
+                    break
+                Lc[j, j] = np.sqrt(s)
+                Lc[j + 1:, j] = (G[j + 1:, j] - Lc[j + 1:, :j] @ Lc[j, :j]) / Lc[j, j]
+                ok = j + 1
+        deg = 3 if ok >= 10 else (2 if ok >= 6 else (1 if ok >= 3 else 0))
+        if deg == 0:
+            H[i], level[i] = avg[i], 3
+            continue
+        res = {}
+        for dd in range(1, deg + 1):  # residual sum of squares of the degree-dd least-squares fit
+            kd = (1, 3, 6, 10)[dd]
+            coef = np.linalg.solve(G[:kd, :kd], r[:kd])
+            res[dd] = ((u - B[:, :kd] @ coef) ** 2).sum()
+        total = (u ** 2).sum()
+        rho = np.sqrt(res[deg] / res[1]) if deg > 1 and res[1] > 1e-12 * total else 0.0
+        indicator[i] = rho
+        if rho > threshold:
+            H[i], level[i] = avg[i], 4
+            continue
+        H[i] = coef[1:3].T / h
+        level[i] = 3 - deg
+    return H, level, indicator
+
+
+def test_adaptive_matches_plain_twin(scene):
+    """The lane-batched kernel (gathered patches, vectorised moment sums, eight Cholesky factorisations at once)
+    gives the plain least-squares fit's gradient, fit degree and fallback decision at every node."""
+    mesh, U, He = scene
+    H, level, indicator = rc.adaptive_recovery(mesh, U, He)
+    H_t, level_t, ind_t = _adaptive_twin(mesh, U, He)
+    counts = np.bincount(level, minlength=5)
+    assert counts[0] > 0.5 * mesh.n_points and counts[4] > 0, counts  # cubic fits and indicator fallbacks both occur
+    np.testing.assert_array_equal(level, level_t)
+    np.testing.assert_allclose(H, H_t, rtol=0, atol=1e-10 * np.abs(H_t[np.isfinite(H_t)]).max())
+    fit = np.isfinite(ind_t)
+    np.testing.assert_array_equal(np.isfinite(indicator), fit)
+    np.testing.assert_allclose(indicator[fit], ind_t[fit], rtol=1e-6, atol=1e-9)
+
+
+def test_grow_patch_branch_free_matches_capped_loop():
+    """The branch-free ring growth gives the same patch, in the same order, as the plain capped loop, also when
+    the cap truncates a patch (a fan node of degree 40)."""
+    import numba
+
+    @numba.njit
+    def plain(i, nb_ptr, nb_idx, min_rings, max_rings, min_patch, cap, stamp, patch):
+        n_patch = 1
+        patch[0] = i
+        stamp[i] = i
+        lo, hi = 0, 1
+        for ring in range(max_rings):
+            if ring >= min_rings and n_patch >= min_patch:
+                break
+            for q in range(lo, hi):
+                jq = patch[q]
+                for p in range(nb_ptr[jq], nb_ptr[jq + 1]):
+                    j = nb_idx[p]
+                    if stamp[j] != i and n_patch < cap:
+                        stamp[j] = i
+                        patch[n_patch] = j
+                        n_patch += 1
+            lo, hi = hi, n_patch
+        return n_patch
+
+    rng = np.random.default_rng(5)
+    t = np.linspace(0, 2 * np.pi, 40, endpoint=False)
+    X = np.r_[[[0.0, 0.0]], np.c_[np.cos(t), np.sin(t)], rng.uniform(-3, 3, (300, 2))]
+    mesh = build_mesh(X, alpha=1e9)
+    nb_ptr, nb_idx = rc.node_neighbours(mesh.triangles, mesh.node_indptr, mesh.node_tris)
+    deg = int(np.diff(nb_ptr).max())
+    for cap in (192, 30, 12):
+        s1 = np.full(mesh.n_points, -1, dtype=np.int32)
+        s2 = np.full(mesh.n_points, -1, dtype=np.int64)
+        p1 = np.empty(cap + deg, dtype=np.int64)
+        p2 = np.empty(cap + deg, dtype=np.int64)
+        for i in range(mesh.n_points):
+            n1 = rc._grow_patch(i, nb_ptr, nb_idx, 2, 3, 16, cap, s1, p1)
+            n2 = plain(i, nb_ptr, nb_idx, 2, 3, 16, cap, s2, p2)
+            assert n1 == n2 and (p1[:n1] == p2[:n2]).all()
