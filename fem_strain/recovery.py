@@ -37,8 +37,9 @@ Recoveries (all take the sorted :class:`~fem_strain.mesh.ReferenceMesh`):
     about 0.5-1.0 / 0.15-0.45 / 0.03-0.07 / 0.01-0.02 x that of area averaging
     (interior / boundary band), where PPR is 1.8-2.7x worse at 2-4 spacings
     and 0.2-0.9x at 10-20; on the smooth nonlinear map the error falls as
-    h^3.2-h^3.6 (PPR h^2), 100-300x below PPR's at 3e4 particles. It costs
-    about 1.4-1.6x PPR's recovery time (see the README's performance section).
+    h^3.2-h^3.6 (PPR h^2), 100-300x below PPR's at 3e4 particles. The
+    kernel fits eight nodes at a time (see ``_adaptive`` and the README's
+    performance section).
     On grain-scale noise the indicator falls back nearly everywhere (the
     result is the area average): use a gauge (``smoothing_length``) there.
 ``"ppr"``
