@@ -502,6 +502,34 @@ def _evict(budget: int, incoming: int) -> None:
         total -= _mesh_nbytes(mesh)
 
 
+def _in_cache(mesh: ReferenceMesh) -> bool:
+    return any(m is mesh for m in _CACHE.values())
+
+
+def cached_mesh_has_room(mesh: ReferenceMesh, extra: int) -> bool:
+    """True if ``mesh`` is in the cache and would still fit the budget with ``extra`` more bytes attached."""
+    budget = mesh_cache_bytes()
+    with _CACHE_LOCK:
+        return _in_cache(mesh) and _mesh_nbytes(mesh) + int(extra) <= budget
+
+
+def attach_to_cached_mesh(mesh: ReferenceMesh, name: str, value) -> bool:
+    """Keep ``value`` (an array or a tuple of arrays, e.g. the recovery's fit factor) on a cached mesh as
+    attribute ``name``, counted in the budget: attached only if the mesh is in the cache and still fits the
+    budget with it; older meshes are then evicted, least recently used first, until all fit. Returns whether
+    it was attached."""
+    budget = mesh_cache_bytes()
+    extra = sum(a.nbytes for a in (value if isinstance(value, tuple) else (value,)) if isinstance(a, np.ndarray))
+    with _CACHE_LOCK:
+        if not _in_cache(mesh) or _mesh_nbytes(mesh) + extra > budget:
+            return False
+        setattr(mesh, name, value)
+        for key in [k for k, m in _CACHE.items() if m is mesh]:
+            _CACHE.move_to_end(key)  # most recently used: evicted last
+        _evict(budget, 0)
+    return True
+
+
 def cached_mesh(points, radius=None, **options) -> tuple[ReferenceMesh, bool]:
     """:func:`build_mesh` with an LRU cache bounded by bytes (:func:`set_mesh_cache_bytes`), keyed
     by the bytes of the reference positions (and radii and options). Returns (mesh, was_cached)."""

@@ -32,7 +32,8 @@ from .numba_config import INLINE_OPTS, NUMBA_OPTS
 
 __all__ = ["N_TERMS", "wendland_c2", "accumulate", "clear", "factor_nested", "coefficients", "gauge_length",
            "weighted_cubic_moments", "LANES", "PAD", "gather_patch", "scale_and_pad", "cubic_moments_lane",
-           "cubic_rhs_lane", "factor_lanes", "solve_lanes", "coefficients_lanes"]
+           "cubic_rhs_lane", "factor_lanes", "solve_lanes", "coefficients_lanes", "PACKED_TERMS", "pack_lane",
+           "unpack_lane"]
 
 #: largest (particles per fit) x (number of fits) a gauge may ask for: about 10 minutes of fitting
 MAX_GAUGE_WORK = 2e10
@@ -297,20 +298,23 @@ def weighted_cubic_moments(X, U, i, patch, n_patch, inv_h, G, r, su):
 
 #: systems factored together
 LANES = 8
+#: entries of a packed lower-triangular 10 x 10 factor
+PACKED_TERMS = 55
 #: the patch buffers are zero-padded to a multiple of this many points
 PAD = 4
 
 
 @numba.njit(**NUMBA_OPTS)
-def gather_patch(i, X, U, patch, n_patch, px, py, pu, pv):
-    """Offsets of patch[:n_patch] from point i into px, py (positions) and pu, pv (U); returns the largest distance."""
+def gather_patch(i, X, U, patch, start, n_patch, px, py, pu, pv):
+    """Offsets of patch[start:start + n_patch] from point i into px, py (positions) and pu, pv (U); returns the
+    largest distance."""
     xi = X[i, 0]
     yi = X[i, 1]
     ui = U[i, 0]
     vi = U[i, 1]
     h2 = 0.0
     for q in range(n_patch):
-        j = patch[q]
+        j = patch[start + q]
         dx = X[j, 0] - xi
         dy = X[j, 1] - yi
         px[q] = dx
@@ -563,3 +567,23 @@ def coefficients_lanes(L, y, kdf, n_lanes, coef, s):
                     s[b] -= L[q, i, b] * coef[q, c, b]
             for b in range(n_lanes):
                 coef[i, c, b] = (s[b] / L[i, i, b]) * (1.0 if i < kdf[b] else 0.0)
+
+
+@numba.njit(**NUMBA_OPTS)
+def pack_lane(L, b, out, row):
+    """The lower triangle of lane b of L (10, 10, LANES) into out[row, :55], row by row."""
+    k = 0
+    for i in range(10):
+        for j in range(i + 1):
+            out[row, k] = L[i, j, b]
+            k += 1
+
+
+@numba.njit(**NUMBA_OPTS)
+def unpack_lane(packed, row, L, b):
+    """Inverse of :func:`pack_lane`."""
+    k = 0
+    for i in range(10):
+        for j in range(i + 1):
+            L[i, j, b] = packed[row, k]
+            k += 1

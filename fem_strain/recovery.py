@@ -80,12 +80,15 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .polyfit import (LANES, N_TERMS, PAD, accumulate, clear, coefficients, coefficients_lanes, cubic_moments_lane,
-                      cubic_rhs_lane, factor_lanes, factor_nested, gather_patch, scale_and_pad, solve_lanes, wendland_c2,
-                      weighted_cubic_moments)
+from typing import NamedTuple
+
+from .polyfit import (LANES, N_TERMS, PACKED_TERMS, PAD, accumulate, clear, coefficients, coefficients_lanes,
+                      cubic_moments_lane, cubic_rhs_lane, factor_lanes, factor_nested, gather_patch, pack_lane,
+                      scale_and_pad, solve_lanes, unpack_lane, wendland_c2, weighted_cubic_moments)
 from .numba_config import INLINE_OPTS, NUMBA_OPTS, PARALLEL_OPTS
 
-__all__ = ["RECOVERIES", "recover", "scatter_rows", "area_average", "l2_projection", "patch_recovery", "adaptive_recovery", "gauge_recovery"]
+__all__ = ["RECOVERIES", "recover", "scatter_rows", "area_average", "l2_projection", "patch_recovery", "adaptive_recovery",
+           "gauge_recovery", "AdaptiveFactor", "adaptive_factor", "FACTOR_REUSE"]
 
 #: the recoveries of ``fem``'s ``recovery=`` option: name -> description (the first is the default)
 RECOVERY_DESCRIPTIONS = {
@@ -220,72 +223,79 @@ def _cholesky_solve(G, r, k, L, y):
     return True
 
 
-@numba.njit(**PARALLEL_OPTS)
-def _fans(tri, indptr, node_tris):
-    """For each (node, incident triangle) of the CSR: the next and previous vertex (CCW)."""
-    n = indptr.shape[0] - 1
-    nxt = np.empty(node_tris.shape[0], dtype=tri.dtype)  # int32 with int32 meshes
-    prv = np.empty(node_tris.shape[0], dtype=tri.dtype)
-    for i in numba.prange(n):
-        for p in range(indptr[i], indptr[i + 1]):
-            t = node_tris[p]
-            a = tri[t, 0]
-            b = tri[t, 1]
-            c = tri[t, 2]
-            if a == i:
-                nxt[p] = b
-                prv[p] = c
-            elif b == i:
-                nxt[p] = c
-                prv[p] = a
-            else:
-                nxt[p] = a
-                prv[p] = b
-    return nxt, prv
+@numba.njit(**INLINE_OPTS)
+def _fan(i, lo, hi, tri, node_tris, nxt, prv):
+    """The next and previous vertex (CCW) of each of node i's triangles node_tris[lo:hi], into nxt, prv[:hi - lo]."""
+    for p in range(lo, hi):
+        t = node_tris[p]
+        a = tri[t, 0]
+        b = tri[t, 1]
+        c = tri[t, 2]
+        if a == i:
+            nxt[p - lo] = b
+            prv[p - lo] = c
+        elif b == i:
+            nxt[p - lo] = c
+            prv[p - lo] = a
+        else:
+            nxt[p - lo] = a
+            prv[p - lo] = b
 
 
-@numba.njit(**NUMBA_OPTS)
-def _extra_prev(p, lo, hi, nxt, prv):
-    """True if prv[p] is not among nxt[lo:hi] (a boundary neighbour)."""
+@numba.njit(**INLINE_OPTS)
+def _extra_prev(p, m, nxt, prv):
+    """True if prv[p] is not among nxt[:m] (a boundary neighbour)."""
     v = prv[p]
-    for q in range(lo, hi):
+    for q in range(m):
         if nxt[q] == v:
             return False
     return True
 
 
-def _node_neighbours_body(tri, indptr, node_tris):
-    """CSR of the distinct mesh neighbours of each node: (nb_ptr (N+1,), nb_idx).
+def _node_neighbours_body(tri, indptr, node_tris, n_chunks):
+    """CSR of the distinct mesh neighbours of each node: (nb_ptr (N+1,), nb_idx), over n_chunks contiguous chunks.
 
     In a planar triangulation with consistently oriented (CCW) triangles each
     directed edge i -> j belongs to at most one triangle, so the "next"
     vertices of i's triangles are already distinct; a "previous" vertex adds a
-    neighbour only on the boundary of the fan. No allocation, no set.
+    neighbour only on the boundary of the fan. Each node's fan is read into a
+    small per-thread buffer (no per-triangle-corner temporaries: they were
+    48 MB at 1e6 nodes and half of this kernel's time), no set.
     """
     n = indptr.shape[0] - 1
-    nxt, prv = _fans(tri, indptr, node_tris)
+    max_fan = 0
+    for i in range(n):
+        max_fan = max(max_fan, indptr[i + 1] - indptr[i])
     counts = np.zeros(n + 1, dtype=np.int64)
-    for i in numba.prange(n):
-        lo = indptr[i]
-        hi = indptr[i + 1]
-        c = hi - lo
-        for p in range(lo, hi):
-            if _extra_prev(p, lo, hi, nxt, prv):
-                c += 1
-        counts[i + 1] = c
+    for c in numba.prange(n_chunks):
+        nxt = np.empty(max_fan, dtype=tri.dtype)
+        prv = np.empty(max_fan, dtype=tri.dtype)
+        for i in range(c * n // n_chunks, (c + 1) * n // n_chunks):
+            lo = indptr[i]
+            m = indptr[i + 1] - lo
+            _fan(i, lo, lo + m, tri, node_tris, nxt, prv)
+            k = m
+            for p in range(m):
+                if _extra_prev(p, m, nxt, prv):
+                    k += 1
+            counts[i + 1] = k
     ptr = np.cumsum(counts)
     idx = np.empty(ptr[n], dtype=tri.dtype)
-    for i in numba.prange(n):
-        lo = indptr[i]
-        hi = indptr[i + 1]
-        c = ptr[i]
-        for p in range(lo, hi):
-            idx[c] = nxt[p]
-            c += 1
-        for p in range(lo, hi):
-            if _extra_prev(p, lo, hi, nxt, prv):
-                idx[c] = prv[p]
-                c += 1
+    for c in numba.prange(n_chunks):
+        nxt = np.empty(max_fan, dtype=tri.dtype)
+        prv = np.empty(max_fan, dtype=tri.dtype)
+        for i in range(c * n // n_chunks, (c + 1) * n // n_chunks):
+            lo = indptr[i]
+            m = indptr[i + 1] - lo
+            _fan(i, lo, lo + m, tri, node_tris, nxt, prv)
+            k = ptr[i]
+            for p in range(m):
+                idx[k] = nxt[p]
+                k += 1
+            for p in range(m):
+                if _extra_prev(p, m, nxt, prv):
+                    idx[k] = prv[p]
+                    k += 1
     return ptr, idx
 
 
@@ -517,7 +527,8 @@ def mesh_neighbours(mesh):
     """Distinct-neighbour CSR of the mesh nodes, built once and kept on the (cached) mesh."""
     nb = getattr(mesh, "_neighbours", None)
     if nb is None:
-        nb = node_neighbours(mesh.triangles, mesh.node_indptr, mesh.node_tris)
+        nb = node_neighbours(mesh.triangles, mesh.node_indptr, mesh.node_tris,
+                             max(1, min(numba.get_num_threads(), mesh.n_points)))
         mesh._neighbours = nb
     return nb
 
@@ -585,6 +596,38 @@ def _finish_lanes(node, n_lanes, okf, res, su, inv_h, threshold, L, y, kdf, coef
             out[i, 1, 1] = coef[2, 1, b] * inv_h[b]
 
 
+@numba.njit(**NUMBA_OPTS)
+def _lane_work():
+    """Work arrays of one thread's batches: G, r, su, L, y, res, coef (lane last) and per-lane kf, okf, kdf,
+    inv_h, node, scale, live, s."""
+    return (np.zeros((10, 10, LANES)), np.zeros((10, 2, LANES)), np.zeros((2, LANES)), np.zeros((10, 10, LANES)),
+            np.zeros((10, 2, LANES)), np.zeros((4, LANES)), np.zeros((10, 2, LANES)), np.zeros(LANES),
+            np.zeros(LANES), np.zeros(LANES), np.zeros(LANES), np.zeros(LANES, dtype=np.int64), np.zeros(LANES),
+            np.zeros(LANES), np.zeros(LANES))
+
+
+@numba.njit(**NUMBA_OPTS)
+def _patch_buffer(nb_ptr):
+    """One thread's patch buffer for :func:`_grow_patch`: room for the cap plus the largest node degree."""
+    max_degree = 0
+    for i in range(nb_ptr.shape[0] - 1):
+        max_degree = max(max_degree, nb_ptr[i + 1] - nb_ptr[i])
+    return np.empty(_MAX_ADAPTIVE_PATCH + max_degree, dtype=np.int64)
+
+
+@numba.njit(**NUMBA_OPTS)
+def _offset_work():
+    """One thread's gathered-offset buffers px, py, pu, pv (:func:`fem_strain.polyfit.gather_patch`)."""
+    m = _MAX_ADAPTIVE_PATCH + PAD
+    return np.empty(m), np.empty(m), np.empty(m), np.empty(m)
+
+
+@numba.njit(**NUMBA_OPTS)
+def _fit_terms(n_patch):
+    """Terms of the patch's fit: a cubic needs 10 coefficients, so ask for a few more points than that."""
+    return 10.0 if n_patch >= 13 else (6.0 if n_patch >= 7 else 3.0)
+
+
 @numba.njit(**PARALLEL_OPTS)
 def _adaptive(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, min_patch, threshold, stamps):
     """The adaptive recovery over contiguous chunks of nodes, one per row of ``stamps`` (n_chunks, N), -1 filled.
@@ -598,31 +641,11 @@ def _adaptive(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, min_patch, thre
     out = np.full((n, 2, 2), np.nan)
     level = np.zeros(n, dtype=np.int8)
     indicator = np.full(n, np.nan)
-    max_degree = 0
-    for i in range(n):
-        max_degree = max(max_degree, nb_ptr[i + 1] - nb_ptr[i])
     for c in numba.prange(n_chunks):
         stamp = stamps[c]
-        patch = np.empty(_MAX_ADAPTIVE_PATCH + max_degree, dtype=np.int64)
-        px = np.empty(_MAX_ADAPTIVE_PATCH + PAD)
-        py = np.empty(_MAX_ADAPTIVE_PATCH + PAD)
-        pu = np.empty(_MAX_ADAPTIVE_PATCH + PAD)
-        pv = np.empty(_MAX_ADAPTIVE_PATCH + PAD)
-        G = np.zeros((10, 10, LANES))
-        r = np.zeros((10, 2, LANES))
-        su = np.zeros((2, LANES))
-        L = np.zeros((10, 10, LANES))
-        y = np.zeros((10, 2, LANES))
-        res = np.zeros((4, LANES))
-        coef = np.zeros((10, 2, LANES))
-        kf = np.zeros(LANES)
-        okf = np.zeros(LANES)
-        kdf = np.zeros(LANES)
-        inv_h = np.zeros(LANES)
-        node = np.zeros(LANES, dtype=np.int64)
-        scale = np.zeros(LANES)
-        live = np.zeros(LANES)
-        s = np.zeros(LANES)
+        patch = _patch_buffer(nb_ptr)
+        px, py, pu, pv = _offset_work()
+        G, r, su, L, y, res, coef, kf, okf, kdf, inv_h, node, scale, live, s = _lane_work()
         i = c * n // n_chunks
         hi = (c + 1) * n // n_chunks
         while i < hi:
@@ -632,10 +655,9 @@ def _adaptive(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, min_patch, thre
                     i += 1
                     continue
                 n_patch = _grow_patch(i, nb_ptr, nb_idx, 2, 3, min_patch, _MAX_ADAPTIVE_PATCH, stamp, patch)
-                hmax = gather_patch(i, X, U, patch, n_patch, px, py, pu, pv)
+                hmax = gather_patch(i, X, U, patch, 0, n_patch, px, py, pu, pv)
                 node[nl] = i
-                # a cubic needs 10 coefficients: ask for a few more points than that
-                kf[nl] = 10.0 if n_patch >= 13 else (6.0 if n_patch >= 7 else 3.0)
+                kf[nl] = _fit_terms(n_patch)
                 inv_h[nl] = 0.0
                 if hmax > 0.0 and n_patch >= 3:
                     inv_h[nl] = 1.0 / hmax
@@ -656,21 +678,184 @@ def _adaptive(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, min_patch, thre
     return out, level, indicator
 
 
+@numba.njit(**PARALLEL_OPTS)
+def _adaptive_patch_sizes(nb_ptr, nb_idx, indptr, min_patch, stamps):
+    """(N,) size of each node's adaptive patch (0 for nodes in no triangle)."""
+    n = indptr.shape[0] - 1
+    n_chunks = stamps.shape[0]
+    sizes = np.zeros(n, dtype=np.int64)
+    for c in numba.prange(n_chunks):
+        stamp = stamps[c]
+        patch = _patch_buffer(nb_ptr)
+        for i in range(c * n // n_chunks, (c + 1) * n // n_chunks):
+            if indptr[i + 1] > indptr[i]:
+                sizes[i] = _grow_patch(i, nb_ptr, nb_idx, 2, 3, min_patch, _MAX_ADAPTIVE_PATCH, stamp, patch)
+    return sizes
+
+
+@numba.njit(**PARALLEL_OPTS)
+def _adaptive_factor(X, nb_ptr, nb_idx, indptr, min_patch, stamps, patch_ptr, patch_idx, packed, fit_ok, fit_inv_h):
+    """The displacement-independent half of :func:`_adaptive`, kept per node: the patch (into patch_idx at
+    patch_ptr), the Cholesky factor of its normal matrix (packed rows), the number of terms factored and 1 / h."""
+    n = X.shape[0]
+    n_chunks = stamps.shape[0]
+    for c in numba.prange(n_chunks):
+        stamp = stamps[c]
+        patch = _patch_buffer(nb_ptr)
+        px, py, pu, pv = _offset_work()
+        G, r, su, L, y, res, coef, kf, okf, kdf, inv_h, node, scale, live, s = _lane_work()
+        i = c * n // n_chunks
+        hi = (c + 1) * n // n_chunks
+        while i < hi:
+            nl = 0
+            while nl < LANES and i < hi:
+                if indptr[i + 1] == indptr[i]:
+                    i += 1
+                    continue
+                n_patch = _grow_patch(i, nb_ptr, nb_idx, 2, 3, min_patch, _MAX_ADAPTIVE_PATCH, stamp, patch)
+                for q in range(n_patch):
+                    patch_idx[patch_ptr[i] + q] = patch[q]
+                hmax = gather_patch(i, X, X, patch, 0, n_patch, px, py, pu, pv)
+                node[nl] = i
+                kf[nl] = _fit_terms(n_patch)
+                inv_h[nl] = 0.0
+                if hmax > 0.0 and n_patch >= 3:
+                    inv_h[nl] = 1.0 / hmax
+                    n_pad = scale_and_pad(px, py, pu, pv, n_patch, inv_h[nl])
+                    cubic_moments_lane(px, py, n_pad, n_patch, G, nl)
+                else:
+                    kf[nl] = 0.0
+                nl += 1
+                i += 1
+            if nl == 0:
+                break
+            factor_lanes(G, kf, L, okf, _FIT_TOL, nl, scale, live, s)
+            for b in range(nl):
+                pack_lane(L, b, packed, node[b])
+                fit_ok[node[b]] = okf[b]
+                fit_inv_h[node[b]] = inv_h[b]
+
+
+@numba.njit(**PARALLEL_OPTS)
+def _adaptive_reuse(X, U, patch_ptr, patch_idx, packed, fit_ok, fit_inv_h, indptr, node_tris, He, area, threshold,
+                    n_chunks):
+    """:func:`_adaptive` from a kept factor (:func:`_adaptive_factor`): only the right-hand sides are summed,
+    then the same solve and decision; identical results."""
+    n = X.shape[0]
+    out = np.full((n, 2, 2), np.nan)
+    level = np.zeros(n, dtype=np.int8)
+    indicator = np.full(n, np.nan)
+    for c in numba.prange(n_chunks):
+        px, py, pu, pv = _offset_work()
+        G, r, su, L, y, res, coef, kf, okf, kdf, inv_h, node, scale, live, s = _lane_work()
+        i = c * n // n_chunks
+        hi = (c + 1) * n // n_chunks
+        while i < hi:
+            nl = 0
+            while nl < LANES and i < hi:
+                if indptr[i + 1] == indptr[i]:
+                    i += 1
+                    continue
+                start = patch_ptr[i]
+                n_patch = patch_ptr[i + 1] - start
+                gather_patch(i, X, U, patch_idx, start, n_patch, px, py, pu, pv)
+                node[nl] = i
+                okf[nl] = fit_ok[i]
+                inv_h[nl] = fit_inv_h[i]
+                if inv_h[nl] > 0.0:
+                    n_pad = scale_and_pad(px, py, pu, pv, n_patch, inv_h[nl])
+                    cubic_rhs_lane(px, py, pu, pv, n_pad, r, su, nl)
+                unpack_lane(packed, i, L, nl)
+                nl += 1
+                i += 1
+            if nl == 0:
+                break
+            solve_lanes(L, r, su, okf, nl, y, res, s)
+            _finish_lanes(node, nl, okf, res, su, inv_h, threshold, L, y, kdf, coef, s,
+                          indptr, node_tris, He, area, out, level, indicator)
+    return out, level, indicator
+
+
 def _stamps(n_chunks: int, n: int) -> np.ndarray:
     """Per-chunk patch stamps (n_chunks, n), -1 filled; int32 while node indices fit."""
     return np.full((n_chunks, n), -1, dtype=np.int32 if n < 2**31 - 1 else np.int64)
 
 
-def adaptive_recovery(mesh, U, He, *, threshold: float = ADAPTIVE_THRESHOLD, min_patch: int = ADAPTIVE_MIN_PATCH):
+class AdaptiveFactor(NamedTuple):
+    """What the adaptive recovery's fit keeps of a mesh: everything that does not depend on the displacements.
+
+    The normal matrix of a node's cubic fit depends only on the reference positions of its patch, so its
+    Cholesky factor serves every frame of a series against one reference; a frame then only sums the
+    right-hand sides and solves (:func:`_adaptive_reuse`). About 530 B per node (the factor is 55 float64).
+    """
+
+    min_patch: int
+    patch_ptr: np.ndarray  # (N + 1,) int64
+    patch_idx: np.ndarray  # (patch_ptr[-1],) the patches, in the order the cold path grows them
+    packed: np.ndarray  # (N, 55) lower triangles of the factors, row by row
+    fit_ok: np.ndarray  # (N,) int8 terms factored (0: no fit)
+    inv_h: np.ndarray  # (N,) 1 / patch radius (0: no fit)
+
+
+#: attribute of the (cached) ReferenceMesh that holds its AdaptiveFactor
+FACTOR_ATTRIBUTE = "_adaptive_factor"
+
+
+def adaptive_factor(mesh, *, min_patch: int = ADAPTIVE_MIN_PATCH, keep: bool = True):
+    """The :class:`AdaptiveFactor` of ``mesh``: the kept one, else built now.
+
+    keep=True: build it only if the mesh is in the mesh cache and the factor fits in the cache's byte
+    budget next to it (other meshes are evicted first, least recently used); it is then kept on the mesh
+    and counted in :func:`fem_strain.mesh.mesh_cache_info`. Returns None when it would not be kept.
+    keep=False: build and return it without keeping it.
+    """
+    from .mesh import attach_to_cached_mesh, cached_mesh_has_room
+
+    factor = getattr(mesh, FACTOR_ATTRIBUTE, None)
+    if factor is not None and factor.min_patch == min_patch:
+        return factor
+    nb_ptr, nb_idx = mesh_neighbours(mesh)
+    n = mesh.n_points
+    n_chunks = max(1, min(numba.get_num_threads(), n))
+    sizes = _adaptive_patch_sizes(nb_ptr, nb_idx, mesh.node_indptr, min_patch, _stamps(n_chunks, n))
+    patch_ptr = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(sizes, out=patch_ptr[1:])
+    del sizes
+    idx_dtype = mesh.triangles.dtype
+    nbytes = patch_ptr.nbytes + int(patch_ptr[-1]) * np.dtype(idx_dtype).itemsize + n * (PACKED_TERMS * 8 + 1 + 8)
+    if keep and not cached_mesh_has_room(mesh, nbytes):
+        return None
+    patch_idx = np.empty(int(patch_ptr[-1]), dtype=idx_dtype)
+    packed = np.zeros((n, PACKED_TERMS))
+    fit_ok = np.zeros(n, dtype=np.int8)
+    inv_h = np.zeros(n)
+    _adaptive_factor(mesh.points, nb_ptr, nb_idx, mesh.node_indptr, min_patch, _stamps(n_chunks, n), patch_ptr,
+                     patch_idx, packed, fit_ok, inv_h)
+    factor = AdaptiveFactor(int(min_patch), patch_ptr, patch_idx, packed, fit_ok, inv_h)
+    if keep:
+        attach_to_cached_mesh(mesh, FACTOR_ATTRIBUTE, factor)
+    return factor
+
+
+def adaptive_recovery(mesh, U, He, *, threshold: float = ADAPTIVE_THRESHOLD, min_patch: int = ADAPTIVE_MIN_PATCH,
+                      factor=None):
     """(N, 2, 2) adaptive recovery at the nodes from sorted displacements U (N, 2); see the module docstring.
 
     Returns (H, level, indicator): level (N,) int8 0 cubic, 1 quadratic,
     2 linear fit, 3 area average (degenerate patch), 4 area average (indicator
     above ``threshold``); indicator (N,) the smoothness indicator (NaN where
-    no fit was made).
+    no fit was made). ``factor``: an :class:`AdaptiveFactor` of this mesh and
+    ``min_patch`` (:func:`adaptive_factor`): the same results, only the
+    right-hand sides are summed.
     """
-    nb_ptr, nb_idx = mesh_neighbours(mesh)
     n_chunks = max(1, min(numba.get_num_threads(), mesh.n_points))
+    if factor is not None:
+        if factor.min_patch != min_patch or factor.patch_ptr.shape[0] != mesh.n_points + 1:
+            raise ValueError("the AdaptiveFactor was built for another mesh or min_patch")
+        return _adaptive_reuse(mesh.points, U, factor.patch_ptr, factor.patch_idx, factor.packed, factor.fit_ok,
+                               factor.inv_h, mesh.node_indptr, mesh.node_tris, He, mesh.area, float(threshold),
+                               n_chunks)
+    nb_ptr, nb_idx = mesh_neighbours(mesh)
     return _adaptive(mesh.points, U, nb_ptr, nb_idx, mesh.node_indptr, mesh.node_tris, He, mesh.area,
                      min_patch, float(threshold), _stamps(n_chunks, mesh.n_points))
 
@@ -768,9 +953,22 @@ def _level_counts(level, names):
     return {name: int((level == k).sum()) for k, name in names.items()}
 
 
-def recover(name: str, mesh, U, He, *, smoothing_length=None, threshold=ADAPTIVE_THRESHOLD, gauge_degree=GAUGE_DEGREE):
+#: ``factor_reuse`` values of the FEM path (see :func:`recover`)
+FACTOR_REUSE = ("auto", "always", "off")
+
+
+def recover(name: str, mesh, U, He, *, smoothing_length=None, threshold=ADAPTIVE_THRESHOLD, gauge_degree=GAUGE_DEGREE,
+            factor_reuse="off", mesh_reused=False):
     """Dispatch; returns (H_nodes (N, 2, 2) in the mesh's sorted order, info dict). ``smoothing_length`` (m)
-    replaces the recovery by the gauge fit. :func:`scatter_rows` puts H back in the caller's order."""
+    replaces the recovery by the gauge fit. :func:`scatter_rows` puts H back in the caller's order.
+
+    ``factor_reuse`` (adaptive recovery): ``"auto"`` uses the :class:`AdaptiveFactor` kept on the mesh and
+    builds one when the mesh is used again (``mesh_reused``: it came from the mesh cache), so a single call
+    pays nothing; ``"always"`` builds it on the first call too; ``"off"`` neither uses nor builds one.
+    The factor is kept only where the mesh cache's budget has room for it; results are identical either way.
+    """
+    if factor_reuse not in FACTOR_REUSE:
+        raise ValueError(f"unknown factor_reuse {factor_reuse!r}; valid: {', '.join(FACTOR_REUSE)}")
     if smoothing_length is not None:
         H, level, count = gauge_recovery(mesh, U, He, smoothing_length, gauge_degree)
         used = count[mesh.has_element]
@@ -779,15 +977,27 @@ def recover(name: str, mesh, U, He, *, smoothing_length=None, threshold=ADAPTIVE
                 "gauge_particles_median": float(np.median(used)) if used.size else 0.0}
     elif name not in _RECOVERY_FUNCTIONS:
         raise ValueError(f"unknown recovery {name!r}; valid: {', '.join(RECOVERIES)}")
+    elif name == "adaptive":
+        H, info = _recover_adaptive(mesh, U, He, threshold, factor_reuse, mesh_reused)
     else:
         H, info = _RECOVERY_FUNCTIONS[name](mesh, U, He, threshold)
     return H, info
 
 
-def _recover_adaptive(mesh, U, He, threshold):
-    H, level, _ = adaptive_recovery(mesh, U, He, threshold=threshold)
+def _recover_adaptive(mesh, U, He, threshold, factor_reuse="off", mesh_reused=False):
+    factor, how = None, "off"
+    if factor_reuse != "off":
+        factor = getattr(mesh, FACTOR_ATTRIBUTE, None)
+        how = "reused"
+        if factor is None and (factor_reuse == "always" or mesh_reused):
+            factor = adaptive_factor(mesh)
+            how = "built" if factor is not None else "no room in the mesh cache"
+        elif factor is None:
+            how = "not built (first use of the mesh)"
+    H, level, _ = adaptive_recovery(mesh, U, He, threshold=threshold, factor=factor)
     return H, {"recovery_levels": _level_counts(level, {0: "cubic", 1: "quadratic", 2: "linear", 3: "average",
-                                                        4: "average_indicator"})}
+                                                        4: "average_indicator"}),
+               "fit_factor": how}
 
 
 def _recover_ppr(mesh, U, He, threshold):

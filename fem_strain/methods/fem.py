@@ -21,7 +21,7 @@ import numba
 import numpy as np
 
 from ..mesh import cached_mesh
-from ..recovery import RECOVERIES, RECOVERY_DESCRIPTIONS, recover, scatter_rows
+from ..recovery import FACTOR_REUSE, RECOVERIES, RECOVERY_DESCRIPTIONS, recover, scatter_rows
 from . import MethodOutput, Option, no_stage, positive
 from ..polyfit import gauge_length
 from ..numba_config import PARALLEL_OPTS
@@ -37,6 +37,7 @@ OPTIONS = (
     Option("recovery", RECOVERIES[0], str, "element -> particle recovery of H: "
            + ", ".join(f"{name} ({text})" for name, text in RECOVERY_DESCRIPTIONS.items()), choices=RECOVERIES),
     Option("smoothness_threshold", 0.15, float, "recovery='adaptive': fall back to the area average where the cubic fit's RMS residual exceeds this fraction of the linear fit's (0: always average; 1: never)", check=lambda v: None if 0.0 <= v <= 1.0 else "must be in [0, 1]"),
+    Option("factor_reuse", "auto", str, "recovery='adaptive': keep each node's fit factorisation (it depends only on the reference) on the cached mesh and reuse it for later calls on that mesh: auto (build it when a cached mesh is used again, so a single call pays nothing), always (build it on the first call too), off; kept only where the mesh cache's byte budget has room (~530 B per particle); results identical", choices=FACTOR_REUSE),
     Option("smoothing_length", None, float, "gauge length in metres: recover H by a Wendland-weighted least-squares cubic (quadratic, linear where fewer particles) fit over the mesh-connected particles within this distance (the equivalent of lsq's cutoff); replaces the recovery", check=positive, allow_none=True),
     Option("smoothing_factor", None, float, "gauge length as a multiple of the mean particle spacing sqrt(area / N) (like lsq's cutoff_factor)", check=positive, allow_none=True),
     Option("alpha", 1.5, float, "keep triangles with circumradius <= alpha * local particle spacing", check=positive),
@@ -112,7 +113,8 @@ def _node_any(flag_e, indptr, node_tris):
     return out
 
 
-def compute(X, x, *, radius=None, fields=(), recovery=RECOVERIES[0], smoothness_threshold=0.15, smoothing_length=None,
+def compute(X, x, *, radius=None, fields=(), recovery=RECOVERIES[0], smoothness_threshold=0.15, factor_reuse="auto",
+            smoothing_length=None,
             smoothing_factor=None, alpha=1.5, max_edge=None, use_radius=True, gradient="kernel", delaunay="auto",
             on_stage=no_stage) -> MethodOutput:
     """X, x: (N, 2) paired reference/current positions. Returns H per particle (N, 2, 2)."""
@@ -139,7 +141,8 @@ def compute(X, x, *, radius=None, fields=(), recovery=RECOVERIES[0], smoothness_
     t0 = time.perf_counter()
     U = xs - mesh.points
     del xs  # one (N, 2) array alive through the recovery, not two
-    Hs, info = recover(recovery, mesh, U, He, smoothing_length=gauge, threshold=smoothness_threshold)
+    Hs, info = recover(recovery, mesh, U, He, smoothing_length=gauge, threshold=smoothness_threshold,
+                       factor_reuse=factor_reuse, mesh_reused=cached)
     del U
     timings["recovery"] = time.perf_counter() - t0
     on_stage("recovery")

@@ -29,10 +29,11 @@ def scene():
 
 def test_node_neighbours_match_serial_twin_and_sets(scene):
     mesh = scene[0]
-    ptr, idx = rc.node_neighbours(mesh.triangles, mesh.node_indptr, mesh.node_tris)
-    ptr_s, idx_s = rc.node_neighbours_serial(mesh.triangles, mesh.node_indptr, mesh.node_tris)
-    np.testing.assert_array_equal(ptr, ptr_s)
-    np.testing.assert_array_equal(idx, idx_s)
+    ptr, idx = rc.node_neighbours(mesh.triangles, mesh.node_indptr, mesh.node_tris, 2)
+    for chunks in (1, 3):
+        ptr_s, idx_s = rc.node_neighbours_serial(mesh.triangles, mesh.node_indptr, mesh.node_tris, chunks)
+        np.testing.assert_array_equal(ptr, ptr_s)
+        np.testing.assert_array_equal(idx, idx_s)
     assert idx.dtype == mesh.triangles.dtype
     nbrs = [set() for _ in range(mesh.n_points)]
     for a, b, c in mesh.triangles.tolist():
@@ -172,7 +173,7 @@ def test_grow_patch_branch_free_matches_capped_loop():
     t = np.linspace(0, 2 * np.pi, 40, endpoint=False)
     X = np.r_[[[0.0, 0.0]], np.c_[np.cos(t), np.sin(t)], rng.uniform(-3, 3, (300, 2))]
     mesh = build_mesh(X, alpha=1e9)
-    nb_ptr, nb_idx = rc.node_neighbours(mesh.triangles, mesh.node_indptr, mesh.node_tris)
+    nb_ptr, nb_idx = rc.node_neighbours(mesh.triangles, mesh.node_indptr, mesh.node_tris, 2)
     deg = int(np.diff(nb_ptr).max())
     for cap in (192, 30, 12):
         s1 = np.full(mesh.n_points, -1, dtype=np.int32)
@@ -183,3 +184,22 @@ def test_grow_patch_branch_free_matches_capped_loop():
             n1 = rc._grow_patch(i, nb_ptr, nb_idx, 2, 3, 16, cap, s1, p1)
             n2 = plain(i, nb_ptr, nb_idx, 2, 3, 16, cap, s2, p2)
             assert n1 == n2 and (p1[:n1] == p2[:n2]).all()
+
+
+def test_kept_factor_gives_identical_recovery(scene):
+    """The factor kept for a fixed reference (patches, Cholesky factors, 1 / h) reproduces the cold kernel bit for
+    bit, for any displacement field on that mesh and any chunk count."""
+    mesh, U, He = scene
+    factor = rc.adaptive_factor(mesh, keep=False)
+    assert factor.packed.shape == (mesh.n_points, 55) and factor.patch_ptr[-1] == factor.patch_idx.size
+    rng = np.random.default_rng(3)
+    for V in (U, U * 3.0 + 0.01 * rng.standard_normal(U.shape)):
+        cold = rc.adaptive_recovery(mesh, V, He)
+        for c in (1, 3):
+            warm = rc._adaptive_reuse(mesh.points, V, factor.patch_ptr, factor.patch_idx, factor.packed, factor.fit_ok,
+                                      factor.inv_h, mesh.node_indptr, mesh.node_tris, He, mesh.area, 0.15, c)
+            for a, b in zip(cold, warm):
+                np.testing.assert_array_equal(a, b)
+    assert np.bincount(rc.adaptive_recovery(mesh, V, He, factor=factor)[1], minlength=5)[4] > 0  # noise: fallbacks
+    with pytest.raises(ValueError):
+        rc.adaptive_recovery(mesh, U, He, factor=factor, min_patch=9)
