@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 
 import fem_strain
-from fem_strain import recovery as rc
 from fem_strain.benchmark import get_deformation, make_layout
 
 
