@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import fem_strain
+import fem_strain.mesh as fmesh
 from fem_strain.benchmark import get_deformation, make_layout
 
 
@@ -19,11 +20,11 @@ def frames():
 
 
 @pytest.fixture(autouse=True)
-def _fresh_cache():
+def _fresh_cache(monkeypatch):
     fem_strain.clear_mesh_cache()
-    previous = fem_strain.set_mesh_cache_bytes(None)
+    monkeypatch.setattr(fmesh, "_cache_budget", None)  # the default budget here, whatever it was before
+    monkeypatch.delenv(fmesh.MESH_CACHE_ENV, raising=False)
     yield
-    fem_strain.set_mesh_cache_bytes(previous)
     fem_strain.clear_mesh_cache()
 
 
