@@ -5,9 +5,14 @@ Starts the real server (``fem-strain serve``) on a free loopback port and, for
 deformation, LAMMPS text dumps by default):
 
 1. **overhead**: median latency of sequential requests against the library doing
-   the same work in this process on the same bytes (read both files,
-   ``compute_strain``, write the same output with the library's writer), and
-   against ``compute_strain`` alone. The requests are sent with the standard
+   the same work in this process on the same bytes (read both files from memory,
+   ``compute_strain``, write the same output with the library's writer:
+   ``to_bytes``, or the service's JSON encoder), and against ``compute_strain``
+   alone. Both sides are warmed up first, so both reuse the cached FEM mesh of the
+   reference on every repeat (``--cold-mesh`` turns the cache off on both sides);
+   the upload body is built before the clock starts, as the library's input bytes
+   are. ``--floor`` also times the same upload and a reply of the same size
+   through a bare uvicorn app that does no work. The requests are sent with the standard
    library's ``http.client`` (like curl, it reads a body with a few large reads;
    ``--client httpx`` uses httpx, whose pure-Python HTTP/1.1 reader alone takes
    ~40 ms more for a 17 MB response on this machine: a cost of that client, not
@@ -20,7 +25,8 @@ deformation, LAMMPS text dumps by default):
 and reports the server's peak RSS (VmHWM). Prints a table; ``--json PATH`` writes
 the numbers.
 
-    python benchmarks/service_load.py [--quick] [--json out.json]
+    python benchmarks/service_load.py [--quick] [--overhead-only] [--outputs npz,json,vtu,csv] [--floor]
+                                      [--cold-mesh] [--json out.json]
 """
 from __future__ import annotations
 
@@ -75,7 +81,7 @@ def library_times(ref: bytes, cur: bytes, fmt: str, fields: str, output: str, re
     ``library_times.cpu``: CPU seconds of the last repeat (this process, all threads)."""
     from service.encode import result_json
 
-    total, compute = [], []
+    total, compute, stages = [], [], []
     for _ in range(repeats):
         c0 = time.process_time()
         t0 = time.perf_counter()
@@ -92,6 +98,8 @@ def library_times(ref: bytes, cur: bytes, fmt: str, fields: str, output: str, re
         library_times.cpu = time.process_time() - c0
         total.append(t3 - t0)
         compute.append(t2 - t1)
+        stages.append({"read": t1 - t0, "compute": t2 - t1, "encode": t3 - t2})
+    library_times.stages = stages  # per repeat: read (both files), compute, encode (seconds)
     return statistics.median(total), statistics.median(compute)
 
 
@@ -147,9 +155,64 @@ def post_stdlib(url, ref, cur, fmt, fields, output, conn=None):
     r.read()
     dt = time.perf_counter() - t0
     assert r.status == 200, (r.status, r.read()[:300])
+    post_stdlib.last = (body, f"multipart/form-data; boundary={b}", int(r.getheader("content-length") or 0))
     fire.server_s = [float(r.getheader("x-elapsed-seconds"))]
     fire.stages = [parse_server_timing(r.getheader("server-timing", ""))]
     return dt
+
+
+#: a bare ASGI app on the same server stack (uvicorn + httptools): reads the whole body, answers
+#: ``?n=BYTES`` ready-made bytes with a Content-Length in 1 MiB slices, as the service sends its bodies
+_FLOOR_APP = """
+import sys, uvicorn
+from urllib.parse import parse_qs
+_replies = {}
+async def app(scope, receive, send):
+    if scope["type"] != "http":
+        return
+    while (await receive()).get("more_body"):
+        pass
+    n = int(parse_qs(scope["query_string"].decode())["n"][0])
+    body = memoryview(_replies.setdefault(n, bytes(n)))
+    await send({"type": "http.response.start", "status": 200,
+                "headers": [(b"content-length", str(n).encode())]})
+    for k in range(0, max(n, 1), 1 << 20):
+        await send({"type": "http.response.body", "body": body[k:k + (1 << 20)], "more_body": k + (1 << 20) < n})
+uvicorn.run(app, host="127.0.0.1", port=int(sys.argv[1]), http="httptools", log_level="warning", lifespan="off")
+"""
+
+
+def transport_floor(body: bytes, ctype: str, reply_bytes: int, repeats: int) -> float:
+    """Median seconds for ``body`` up and ``reply_bytes`` down through a bare uvicorn app (no work):
+    what any service on this server stack pays to move the same bytes over loopback."""
+    import subprocess
+
+    from service_harness import free_port
+
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-c", _FLOOR_APP, str(port)])
+    try:
+        conn = None
+        for _ in range(100):
+            try:
+                conn = http.client.HTTPConnection("127.0.0.1", port, timeout=60)
+                conn.request("GET", "/?n=1")
+                conn.getresponse().read()
+                break
+            except OSError:
+                conn = None
+                time.sleep(0.1)
+        lat = []
+        for _ in range(repeats + 2):
+            t0 = time.perf_counter()
+            conn.request("POST", f"/?n={reply_bytes}", body=body, headers={"Content-Type": ctype})
+            r = conn.getresponse()
+            assert len(r.read()) == reply_bytes
+            lat.append(time.perf_counter() - t0)
+        return statistics.median(lat[2:])
+    finally:
+        proc.terminate()
+        proc.wait(10)
 
 
 def parse_server_timing(header: str) -> dict:
@@ -192,6 +255,13 @@ def main(argv=None) -> int:
     p.add_argument("--overhead-only", action="store_true", help="skip the load and overload phases")
     p.add_argument("--client", default="http.client", choices=("http.client", "httpx"),
                    help="HTTP client of the overhead measurement (load phases always use httpx)")
+    p.add_argument("--cold-mesh", action="store_true",
+                   help="disable the FEM mesh cache on both sides (every request and every library repeat "
+                        "builds its mesh; default: both reuse it after the warm-up, as a repeat on the same "
+                        "reference does)")
+    p.add_argument("--floor", action="store_true",
+                   help="also time the same upload and a reply of the same size through a bare uvicorn app "
+                        "that does no work (the transport floor of this server stack)")
     p.add_argument("--json", dest="json_path")
     args = p.parse_args(argv)
     sizes = [10_000] if args.quick else [int(float(s)) for s in args.sizes.split(",")]
@@ -200,9 +270,15 @@ def main(argv=None) -> int:
     report = {"format": args.format, "fields": args.fields, "max_jobs": args.max_jobs, "client": args.client,
               "sizes": []}
 
-    with tempfile.TemporaryDirectory() as tmp, running_server(
-            env={"FEM_STRAIN_MAX_JOBS": str(args.max_jobs), "FEM_STRAIN_MAX_UPLOAD_MB": "1024",
-                 "FEM_STRAIN_RETRY_AFTER_S": "1"}, log_path=Path(tmp) / "server.log") as srv:
+    env = {"FEM_STRAIN_MAX_JOBS": str(args.max_jobs), "FEM_STRAIN_MAX_UPLOAD_MB": "1024",
+           "FEM_STRAIN_RETRY_AFTER_S": "1"}
+    report["mesh_cache"] = not args.cold_mesh
+    if args.cold_mesh:
+        from fem_strain.mesh import MESH_CACHE_ENV, set_mesh_cache_bytes
+
+        env[MESH_CACHE_ENV] = "0"
+        set_mesh_cache_bytes(0)
+    with tempfile.TemporaryDirectory() as tmp, running_server(env=env, log_path=Path(tmp) / "server.log") as srv:
         folder = Path(tmp)
         for n_req in sizes:
             n, ref, cur = make_inputs(n_req, args.format, folder)
@@ -216,8 +292,10 @@ def main(argv=None) -> int:
                 # interleaved (library, service, library, ...): a shared machine's load drifts, and the
                 # ratio must compare runs made under the same load
                 lib, comp, lat, server, stage_runs, cpu_lib, cpu_srv = [], [], [], [], [], [], []
+                lib_stages = []
                 for _ in range(repeats):
                     a, b = library_times(ref, cur, args.format, args.fields, out, 1)
+                    lib_stages += library_times.stages
                     lib.append(a)
                     comp.append(b)
                     cpu_lib.append(library_times.cpu)
@@ -238,6 +316,8 @@ def main(argv=None) -> int:
                                         "ratios": [b / a - 1.0 for a, b in zip(lib, lat)],
                                         "server_stages_s": {k: statistics.median(r.get(k, 0.0) for r in stage_runs)
                                                             for k in (stage_runs[0] if stage_runs else {})},
+                                        "library_stages_s": {k: statistics.median(r[k] for r in lib_stages)
+                                                             for k in lib_stages[0]},
                                         "overhead_vs_library": svc / lib_total - 1.0,
                                         # median of the paired (interleaved) ratios: robust to the load drifting
                                         "overhead_paired": statistics.median(b / a - 1.0 for a, b in zip(lib, lat)),
@@ -247,6 +327,11 @@ def main(argv=None) -> int:
                                         "cpu_server_s": statistics.median(cpu_srv),
                                         "cpu_overhead": statistics.median(cpu_srv) / statistics.median(cpu_lib) - 1,
                                         "service_over_compute": svc / lib_compute}
+                if args.floor and args.client == "http.client":
+                    up, ctype, down = post_stdlib.last
+                    floor = transport_floor(up, ctype, down, repeats)
+                    row["overhead"][out].update(response_bytes=down, transport_floor_s=floor,
+                                                floor_over_library=floor / lib_total)
             if args.overhead_only:
                 report["sizes"].append(row)
                 continue
@@ -266,7 +351,8 @@ def main(argv=None) -> int:
         report["server_peak_rss_mb"] = peak_rss_mb(srv.process.pid)
 
     print(f"fem-strain service load benchmark: {args.format} input, fields {args.fields}, "
-          f"MAX_JOBS={args.max_jobs}, loopback, {args.client} client; medians of {repeats} interleaved repeats; "
+          f"MAX_JOBS={args.max_jobs}, loopback, {args.client} client, mesh cache "
+          f"{'off (cold meshes)' if args.cold_mesh else 'on (both sides)'}; medians of {repeats} interleaved repeats; "
           f"{_load()} at the end")
     print(f"{'particles':>10} {'output':>6} {'library s':>10} {'compute s':>10} {'service s':>10} "
           f"{'(server)':>9} {'overhead':>9} {'paired':>7} {'svc/compute':>11} {'CPU lib s':>9} {'CPU srv s':>9} "
@@ -278,11 +364,20 @@ def main(argv=None) -> int:
                   f"{100 * o['overhead_paired']:>6.1f}% "
                   f"{o['service_over_compute']:>11.2f} {o['cpu_library_s']:>9.3f} {o['cpu_server_s']:>9.3f} "
                   f"{100 * o['cpu_overhead']:>6.1f}%")
-    print("\nserver-side stages (Server-Timing, medians, ms):")
+    floors = [(row["n_particles"], out, o) for row in report["sizes"] for out, o in row["overhead"].items()
+              if "transport_floor_s" in o]
+    if floors:
+        print("\ntransport floor (same upload, reply of the same size, bare uvicorn app, no work):")
+        for n, out, o in floors:
+            print(f"{n:>10} {out:>6}  {o['response_bytes'] / 1e6:6.1f} MB reply  floor {1000 * o['transport_floor_s']:6.1f} ms"
+                  f" = {100 * o['floor_over_library']:5.1f} % of the library's time; service - library "
+                  f"{1000 * (o['service_s'] - o['library_s']):6.1f} ms")
+    print("\nserver-side stages (Server-Timing, medians, ms) | the library's in this process:")
     for row in report["sizes"]:
         for out, o in row["overhead"].items():
-            st = ", ".join(f"{k} {1000 * v:.0f}" for k, v in o.get("server_stages_s", {}).items())
-            print(f"{row['n_particles']:>10} {out:>6}  {st}")
+            st = ", ".join(f"{k} {1000 * v:.1f}" for k, v in o.get("server_stages_s", {}).items())
+            ls = ", ".join(f"{k} {1000 * v:.1f}" for k, v in o.get("library_stages_s", {}).items())
+            print(f"{row['n_particles']:>10} {out:>6}  {st} | {ls}")
     print(f"\n{'particles':>10} {'upload MB':>9} {'req':>4} {'conc':>4} {'req/s':>7} {'p50 s':>7} {'p99 s':>7}   "
           f"overload: {'req':>3} {'conc':>4} {'200':>4} {'503':>4} {'other':>5} healthy")
     for row in report["sizes"]:
