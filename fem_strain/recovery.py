@@ -37,8 +37,9 @@ Recoveries (all take the sorted :class:`~fem_strain.mesh.ReferenceMesh`):
     about 0.5-1.0 / 0.15-0.45 / 0.03-0.07 / 0.01-0.02 x that of area averaging
     (interior / boundary band), where PPR is 1.8-2.7x worse at 2-4 spacings
     and 0.2-0.9x at 10-20; on the smooth nonlinear map the error falls as
-    h^3.2-h^3.6 (PPR h^2), 100-300x below PPR's at 3e4 particles. It costs
-    about 1.4-1.6x PPR's recovery time (see the README's performance section).
+    h^3.2-h^3.6 (PPR h^2), 100-300x below PPR's at 3e4 particles. The
+    kernel fits eight nodes at a time (see ``_adaptive`` and the README's
+    performance section).
     On grain-scale noise the indicator falls back nearly everywhere (the
     result is the area average): use a gauge (``smoothing_length``) there.
 ``"ppr"``
@@ -79,11 +80,15 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .polyfit import (N_TERMS, accumulate, clear, coefficients, cubic_moments, factor_nested, wendland_c2,
-                      weighted_cubic_moments)
+from typing import NamedTuple
+
+from .polyfit import (LANES, N_TERMS, PACKED_TERMS, PAD, accumulate, clear, coefficients, coefficients_lanes,
+                      cubic_moments_lane, cubic_rhs_lane, factor_lanes, factor_nested, gather_patch, pack_lane,
+                      scale_and_pad, solve_lanes, unpack_lane, wendland_c2, weighted_cubic_moments)
 from .numba_config import INLINE_OPTS, NUMBA_OPTS, PARALLEL_OPTS
 
-__all__ = ["RECOVERIES", "recover", "scatter_rows", "area_average", "l2_projection", "patch_recovery", "adaptive_recovery", "gauge_recovery"]
+__all__ = ["RECOVERIES", "recover", "scatter_rows", "area_average", "l2_projection", "patch_recovery", "adaptive_recovery",
+           "gauge_recovery", "AdaptiveFactor", "adaptive_factor", "FACTOR_REUSE"]
 
 #: the recoveries of ``fem``'s ``recovery=`` option: name -> description (the first is the default)
 RECOVERY_DESCRIPTIONS = {
@@ -218,72 +223,79 @@ def _cholesky_solve(G, r, k, L, y):
     return True
 
 
-@numba.njit(**PARALLEL_OPTS)
-def _fans(tri, indptr, node_tris):
-    """For each (node, incident triangle) of the CSR: the next and previous vertex (CCW)."""
-    n = indptr.shape[0] - 1
-    nxt = np.empty(node_tris.shape[0], dtype=tri.dtype)  # int32 with int32 meshes
-    prv = np.empty(node_tris.shape[0], dtype=tri.dtype)
-    for i in numba.prange(n):
-        for p in range(indptr[i], indptr[i + 1]):
-            t = node_tris[p]
-            a = tri[t, 0]
-            b = tri[t, 1]
-            c = tri[t, 2]
-            if a == i:
-                nxt[p] = b
-                prv[p] = c
-            elif b == i:
-                nxt[p] = c
-                prv[p] = a
-            else:
-                nxt[p] = a
-                prv[p] = b
-    return nxt, prv
+@numba.njit(**INLINE_OPTS)
+def _fan(i, lo, hi, tri, node_tris, nxt, prv):
+    """The next and previous vertex (CCW) of each of node i's triangles node_tris[lo:hi], into nxt, prv[:hi - lo]."""
+    for p in range(lo, hi):
+        t = node_tris[p]
+        a = tri[t, 0]
+        b = tri[t, 1]
+        c = tri[t, 2]
+        if a == i:
+            nxt[p - lo] = b
+            prv[p - lo] = c
+        elif b == i:
+            nxt[p - lo] = c
+            prv[p - lo] = a
+        else:
+            nxt[p - lo] = a
+            prv[p - lo] = b
 
 
-@numba.njit(**NUMBA_OPTS)
-def _extra_prev(p, lo, hi, nxt, prv):
-    """True if prv[p] is not among nxt[lo:hi] (a boundary neighbour)."""
+@numba.njit(**INLINE_OPTS)
+def _extra_prev(p, m, nxt, prv):
+    """True if prv[p] is not among nxt[:m] (a boundary neighbour)."""
     v = prv[p]
-    for q in range(lo, hi):
+    for q in range(m):
         if nxt[q] == v:
             return False
     return True
 
 
-def _node_neighbours_body(tri, indptr, node_tris):
-    """CSR of the distinct mesh neighbours of each node: (nb_ptr (N+1,), nb_idx).
+def _node_neighbours_body(tri, indptr, node_tris, n_chunks):
+    """CSR of the distinct mesh neighbours of each node: (nb_ptr (N+1,), nb_idx), over n_chunks contiguous chunks.
 
     In a planar triangulation with consistently oriented (CCW) triangles each
     directed edge i -> j belongs to at most one triangle, so the "next"
     vertices of i's triangles are already distinct; a "previous" vertex adds a
-    neighbour only on the boundary of the fan. No allocation, no set.
+    neighbour only on the boundary of the fan. Each node's fan is read into a
+    small per-thread buffer (no per-triangle-corner temporaries: they were
+    48 MB at 1e6 nodes and half of this kernel's time), no set.
     """
     n = indptr.shape[0] - 1
-    nxt, prv = _fans(tri, indptr, node_tris)
+    max_fan = 0
+    for i in range(n):
+        max_fan = max(max_fan, indptr[i + 1] - indptr[i])
     counts = np.zeros(n + 1, dtype=np.int64)
-    for i in numba.prange(n):
-        lo = indptr[i]
-        hi = indptr[i + 1]
-        c = hi - lo
-        for p in range(lo, hi):
-            if _extra_prev(p, lo, hi, nxt, prv):
-                c += 1
-        counts[i + 1] = c
+    for c in numba.prange(n_chunks):
+        nxt = np.empty(max_fan, dtype=tri.dtype)
+        prv = np.empty(max_fan, dtype=tri.dtype)
+        for i in range(c * n // n_chunks, (c + 1) * n // n_chunks):
+            lo = indptr[i]
+            m = indptr[i + 1] - lo
+            _fan(i, lo, lo + m, tri, node_tris, nxt, prv)
+            k = m
+            for p in range(m):
+                if _extra_prev(p, m, nxt, prv):
+                    k += 1
+            counts[i + 1] = k
     ptr = np.cumsum(counts)
     idx = np.empty(ptr[n], dtype=tri.dtype)
-    for i in numba.prange(n):
-        lo = indptr[i]
-        hi = indptr[i + 1]
-        c = ptr[i]
-        for p in range(lo, hi):
-            idx[c] = nxt[p]
-            c += 1
-        for p in range(lo, hi):
-            if _extra_prev(p, lo, hi, nxt, prv):
-                idx[c] = prv[p]
-                c += 1
+    for c in numba.prange(n_chunks):
+        nxt = np.empty(max_fan, dtype=tri.dtype)
+        prv = np.empty(max_fan, dtype=tri.dtype)
+        for i in range(c * n // n_chunks, (c + 1) * n // n_chunks):
+            lo = indptr[i]
+            m = indptr[i + 1] - lo
+            _fan(i, lo, lo + m, tri, node_tris, nxt, prv)
+            k = ptr[i]
+            for p in range(m):
+                idx[k] = nxt[p]
+                k += 1
+            for p in range(m):
+                if _extra_prev(p, m, nxt, prv):
+                    idx[k] = prv[p]
+                    k += 1
     return ptr, idx
 
 
@@ -292,11 +304,15 @@ node_neighbours_serial = numba.njit(**NUMBA_OPTS)(_node_neighbours_body)
 
 
 @numba.njit(**NUMBA_OPTS)
-def _grow_patch(i, nb_ptr, nb_idx, min_rings, max_rings, min_patch, stamp, patch):
+def _grow_patch(i, nb_ptr, nb_idx, min_rings, max_rings, min_patch, cap, stamp, patch):
     """Node i and its mesh rings: at least ``min_rings``, more (up to ``max_rings``) while fewer than ``min_patch`` nodes.
 
     stamp[j] == i marks j as already in node i's patch (no clearing between
-    nodes). Returns the patch size (capped at patch.shape[0]).
+    nodes). Returns the patch size (capped at ``cap``; patch needs room for
+    ``cap`` + the largest node degree). A neighbour list that cannot overflow
+    the cap is added without a branch per neighbour (every neighbour is
+    written at the end, the count advances only for new ones): about half of
+    the 2-ring's candidates are repeats, and the branch mispredicted.
     """
     n_patch = 1
     patch[0] = i
@@ -308,12 +324,22 @@ def _grow_patch(i, nb_ptr, nb_idx, min_rings, max_rings, min_patch, stamp, patch
             break
         for q in range(lo, hi):
             jq = patch[q]
-            for p in range(nb_ptr[jq], nb_ptr[jq + 1]):
-                j = nb_idx[p]
-                if stamp[j] != i and n_patch < patch.shape[0]:
-                    stamp[j] = i
+            start = nb_ptr[jq]
+            stop = nb_ptr[jq + 1]
+            if n_patch + (stop - start) <= cap:
+                for p in range(start, stop):
+                    j = nb_idx[p]
                     patch[n_patch] = j
-                    n_patch += 1
+                    fresh = stamp[j] != i
+                    stamp[j] = i
+                    n_patch += fresh
+            else:
+                for p in range(start, stop):
+                    j = nb_idx[p]
+                    if stamp[j] != i and n_patch < cap:
+                        stamp[j] = i
+                        patch[n_patch] = j
+                        n_patch += 1
         lo = hi
         hi = n_patch
     return n_patch
@@ -501,7 +527,8 @@ def mesh_neighbours(mesh):
     """Distinct-neighbour CSR of the mesh nodes, built once and kept on the (cached) mesh."""
     nb = getattr(mesh, "_neighbours", None)
     if nb is None:
-        nb = node_neighbours(mesh.triangles, mesh.node_indptr, mesh.node_tris)
+        nb = node_neighbours(mesh.triangles, mesh.node_indptr, mesh.node_tris,
+                             max(1, min(numba.get_num_threads(), mesh.n_points)))
         mesh._neighbours = nb
     return nb
 
@@ -533,82 +560,304 @@ _GAUGE_TOL = 1e-7
 _FIT_TOL = 1e-10
 
 
+@numba.njit(**NUMBA_OPTS)
+def _finish_lanes(node, n_lanes, okf, res, su, inv_h, threshold, L, y, kdf, coef, s,
+                  indptr, node_tris, He, area, out, level, indicator):
+    """The adaptive decision and output of a batch of fitted nodes (factored and solved lanes)."""
+    for b in range(n_lanes):
+        i = node[b]
+        ok = okf[b]
+        deg = 3 if ok >= 10 else (2 if ok >= 6 else (1 if ok >= 3 else 0))
+        kdf[b] = 0.0
+        if deg == 0:
+            _node_average(i, indptr, node_tris, He, area, out)
+            level[i] = 3
+            continue
+        # smoothness indicator: RMS residual of the highest fit relative to the linear fit's;
+        # a patch linear to 1e-6 of its displacement variation is smooth (below that the
+        # residuals, differences of sums of squares, are rounding)
+        rho = 0.0
+        if deg > 1 and res[1, b] > 1e-12 * (su[0, b] + su[1, b]):
+            rho = np.sqrt(res[deg, b] / res[1, b])
+        indicator[i] = rho
+        if rho > threshold:
+            _node_average(i, indptr, node_tris, He, area, out)
+            level[i] = 4
+            continue
+        kdf[b] = N_TERMS[deg]
+        level[i] = 3 - deg
+    coefficients_lanes(L, y, kdf, n_lanes, coef, s)
+    for b in range(n_lanes):
+        if kdf[b] > 0.0:
+            i = node[b]
+            out[i, 0, 0] = coef[1, 0, b] * inv_h[b]
+            out[i, 0, 1] = coef[2, 0, b] * inv_h[b]
+            out[i, 1, 0] = coef[1, 1, b] * inv_h[b]
+            out[i, 1, 1] = coef[2, 1, b] * inv_h[b]
+
+
+@numba.njit(**NUMBA_OPTS)
+def _lane_work():
+    """Work arrays of one thread's batches: G, r, su, L, y, res, coef (lane last) and per-lane kf, okf, kdf,
+    inv_h, node, scale, live, s."""
+    return (np.zeros((10, 10, LANES)), np.zeros((10, 2, LANES)), np.zeros((2, LANES)), np.zeros((10, 10, LANES)),
+            np.zeros((10, 2, LANES)), np.zeros((4, LANES)), np.zeros((10, 2, LANES)), np.zeros(LANES),
+            np.zeros(LANES), np.zeros(LANES), np.zeros(LANES), np.zeros(LANES, dtype=np.int64), np.zeros(LANES),
+            np.zeros(LANES), np.zeros(LANES))
+
+
+@numba.njit(**NUMBA_OPTS)
+def _patch_buffer(nb_ptr):
+    """One thread's patch buffer for :func:`_grow_patch`: room for the cap plus the largest node degree."""
+    max_degree = 0
+    for i in range(nb_ptr.shape[0] - 1):
+        max_degree = max(max_degree, nb_ptr[i + 1] - nb_ptr[i])
+    return np.empty(_MAX_ADAPTIVE_PATCH + max_degree, dtype=np.int64)
+
+
+@numba.njit(**NUMBA_OPTS)
+def _offset_work():
+    """One thread's gathered-offset buffers px, py, pu, pv (:func:`fem_strain.polyfit.gather_patch`)."""
+    m = _MAX_ADAPTIVE_PATCH + PAD
+    return np.empty(m), np.empty(m), np.empty(m), np.empty(m)
+
+
+@numba.njit(**NUMBA_OPTS)
+def _fit_terms(n_patch):
+    """Terms of the patch's fit: a cubic needs 10 coefficients, so ask for a few more points than that."""
+    return 10.0 if n_patch >= 13 else (6.0 if n_patch >= 7 else 3.0)
+
+
 @numba.njit(**PARALLEL_OPTS)
-def _adaptive(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, min_patch, threshold, n_chunks):
+def _adaptive(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, min_patch, threshold, stamps):
+    """The adaptive recovery over contiguous chunks of nodes, one per row of ``stamps`` (n_chunks, N), -1 filled.
+
+    Nodes go through in batches of LANES: each node's patch is grown and gathered and its
+    moments summed into its lane, then the batch is factored and solved together
+    (:mod:`fem_strain.polyfit`'s lane kernels, the arithmetic of ``factor_nested`` per lane).
+    """
+    n = X.shape[0]
+    n_chunks = stamps.shape[0]
+    out = np.full((n, 2, 2), np.nan)
+    level = np.zeros(n, dtype=np.int8)
+    indicator = np.full(n, np.nan)
+    for c in numba.prange(n_chunks):
+        stamp = stamps[c]
+        patch = _patch_buffer(nb_ptr)
+        px, py, pu, pv = _offset_work()
+        G, r, su, L, y, res, coef, kf, okf, kdf, inv_h, node, scale, live, s = _lane_work()
+        i = c * n // n_chunks
+        hi = (c + 1) * n // n_chunks
+        while i < hi:
+            nl = 0
+            while nl < LANES and i < hi:
+                if indptr[i + 1] == indptr[i]:
+                    i += 1
+                    continue
+                n_patch = _grow_patch(i, nb_ptr, nb_idx, 2, 3, min_patch, _MAX_ADAPTIVE_PATCH, stamp, patch)
+                hmax = gather_patch(i, X, U, patch, 0, n_patch, px, py, pu, pv)
+                node[nl] = i
+                kf[nl] = _fit_terms(n_patch)
+                inv_h[nl] = 0.0
+                if hmax > 0.0 and n_patch >= 3:
+                    inv_h[nl] = 1.0 / hmax
+                    # the 10 x 10 sums hold the smaller fits' as leading blocks
+                    n_pad = scale_and_pad(px, py, pu, pv, n_patch, inv_h[nl])
+                    cubic_moments_lane(px, py, n_pad, n_patch, G, nl)
+                    cubic_rhs_lane(px, py, pu, pv, n_pad, r, su, nl)
+                else:
+                    kf[nl] = 0.0  # no fit: the lane factors nothing and falls back to the area average
+                nl += 1
+                i += 1
+            if nl == 0:
+                break
+            factor_lanes(G, kf, L, okf, _FIT_TOL, nl, scale, live, s)
+            solve_lanes(L, r, su, okf, nl, y, res, s)
+            _finish_lanes(node, nl, okf, res, su, inv_h, threshold, L, y, kdf, coef, s,
+                          indptr, node_tris, He, area, out, level, indicator)
+    return out, level, indicator
+
+
+@numba.njit(**PARALLEL_OPTS)
+def _adaptive_patch_sizes(nb_ptr, nb_idx, indptr, min_patch, stamps):
+    """(N,) size of each node's adaptive patch (0 for nodes in no triangle)."""
+    n = indptr.shape[0] - 1
+    n_chunks = stamps.shape[0]
+    sizes = np.zeros(n, dtype=np.int64)
+    for c in numba.prange(n_chunks):
+        stamp = stamps[c]
+        patch = _patch_buffer(nb_ptr)
+        for i in range(c * n // n_chunks, (c + 1) * n // n_chunks):
+            if indptr[i + 1] > indptr[i]:
+                sizes[i] = _grow_patch(i, nb_ptr, nb_idx, 2, 3, min_patch, _MAX_ADAPTIVE_PATCH, stamp, patch)
+    return sizes
+
+
+@numba.njit(**PARALLEL_OPTS)
+def _adaptive_factor(X, nb_ptr, nb_idx, indptr, min_patch, stamps, patch_ptr, patch_idx, packed, fit_ok, fit_inv_h):
+    """The displacement-independent half of :func:`_adaptive`, kept per node: the patch (into patch_idx at
+    patch_ptr), the Cholesky factor of its normal matrix (packed rows), the number of terms factored and 1 / h."""
+    n = X.shape[0]
+    n_chunks = stamps.shape[0]
+    for c in numba.prange(n_chunks):
+        stamp = stamps[c]
+        patch = _patch_buffer(nb_ptr)
+        px, py, pu, pv = _offset_work()
+        G, r, su, L, y, res, coef, kf, okf, kdf, inv_h, node, scale, live, s = _lane_work()
+        i = c * n // n_chunks
+        hi = (c + 1) * n // n_chunks
+        while i < hi:
+            nl = 0
+            while nl < LANES and i < hi:
+                if indptr[i + 1] == indptr[i]:
+                    i += 1
+                    continue
+                n_patch = _grow_patch(i, nb_ptr, nb_idx, 2, 3, min_patch, _MAX_ADAPTIVE_PATCH, stamp, patch)
+                for q in range(n_patch):
+                    patch_idx[patch_ptr[i] + q] = patch[q]
+                hmax = gather_patch(i, X, X, patch, 0, n_patch, px, py, pu, pv)
+                node[nl] = i
+                kf[nl] = _fit_terms(n_patch)
+                inv_h[nl] = 0.0
+                if hmax > 0.0 and n_patch >= 3:
+                    inv_h[nl] = 1.0 / hmax
+                    n_pad = scale_and_pad(px, py, pu, pv, n_patch, inv_h[nl])
+                    cubic_moments_lane(px, py, n_pad, n_patch, G, nl)
+                else:
+                    kf[nl] = 0.0
+                nl += 1
+                i += 1
+            if nl == 0:
+                break
+            factor_lanes(G, kf, L, okf, _FIT_TOL, nl, scale, live, s)
+            for b in range(nl):
+                pack_lane(L, b, packed, node[b])
+                fit_ok[node[b]] = okf[b]
+                fit_inv_h[node[b]] = inv_h[b]
+
+
+@numba.njit(**PARALLEL_OPTS)
+def _adaptive_reuse(X, U, patch_ptr, patch_idx, packed, fit_ok, fit_inv_h, indptr, node_tris, He, area, threshold,
+                    n_chunks):
+    """:func:`_adaptive` from a kept factor (:func:`_adaptive_factor`): only the right-hand sides are summed,
+    then the same solve and decision; identical results."""
     n = X.shape[0]
     out = np.full((n, 2, 2), np.nan)
     level = np.zeros(n, dtype=np.int8)
     indicator = np.full(n, np.nan)
-    stamps = np.full((n_chunks, n), -1, dtype=np.int64)
     for c in numba.prange(n_chunks):
-        stamp = stamps[c]
-        patch = np.empty(_MAX_ADAPTIVE_PATCH, dtype=np.int64)
-        G = np.empty((10, 10))
-        r = np.empty((10, 2))
-        su = np.empty(2)
-        L = np.empty((10, 10))
-        y = np.empty((10, 2))
-        res = np.empty(4)
-        coef = np.empty((10, 2))
-        lo = c * n // n_chunks
+        px, py, pu, pv = _offset_work()
+        G, r, su, L, y, res, coef, kf, okf, kdf, inv_h, node, scale, live, s = _lane_work()
+        i = c * n // n_chunks
         hi = (c + 1) * n // n_chunks
-        for i in range(lo, hi):
-            if indptr[i + 1] == indptr[i]:
-                continue
-            n_patch = _grow_patch(i, nb_ptr, nb_idx, 2, 3, min_patch, stamp, patch)
-            hmax = 0.0
-            for q in range(1, n_patch):
-                j = patch[q]
-                dx = X[j, 0] - X[i, 0]
-                dy = X[j, 1] - X[i, 1]
-                hmax = max(hmax, dx * dx + dy * dy)
-            hmax = np.sqrt(hmax)
-            # a cubic needs 10 coefficients: ask for a few more points than that
-            k = 10 if n_patch >= 13 else (6 if n_patch >= 7 else 3)
-            ok = 0
-            inv_h = 0.0
-            if hmax > 0.0 and n_patch >= 3:
-                inv_h = 1.0 / hmax
-                # the 10 x 10 sums hold the smaller fits' as leading blocks
-                cubic_moments(X, U, i, patch, n_patch, inv_h, G, r, su)
-                ok = factor_nested(G, r, su, k, L, y, res, _FIT_TOL)
-            deg = 3 if ok >= 10 else (2 if ok >= 6 else (1 if ok >= 3 else 0))
-            if deg == 0:
-                _node_average(i, indptr, node_tris, He, area, out)
-                level[i] = 3
-                continue
-            # smoothness indicator: RMS residual of the highest fit relative to the linear fit's;
-            # a patch linear to 1e-6 of its displacement variation is smooth (below that the
-            # residuals, differences of sums of squares, are rounding)
-            rho = 0.0
-            if deg > 1 and res[1] > 1e-12 * (su[0] + su[1]):
-                rho = np.sqrt(res[deg] / res[1])
-            indicator[i] = rho
-            if rho > threshold:
-                _node_average(i, indptr, node_tris, He, area, out)
-                level[i] = 4
-                continue
-            coefficients(L, y, N_TERMS[deg], coef)
-            out[i, 0, 0] = coef[1, 0] * inv_h
-            out[i, 0, 1] = coef[2, 0] * inv_h
-            out[i, 1, 0] = coef[1, 1] * inv_h
-            out[i, 1, 1] = coef[2, 1] * inv_h
-            level[i] = 3 - deg
+        while i < hi:
+            nl = 0
+            while nl < LANES and i < hi:
+                if indptr[i + 1] == indptr[i]:
+                    i += 1
+                    continue
+                start = patch_ptr[i]
+                n_patch = patch_ptr[i + 1] - start
+                gather_patch(i, X, U, patch_idx, start, n_patch, px, py, pu, pv)
+                node[nl] = i
+                okf[nl] = fit_ok[i]
+                inv_h[nl] = fit_inv_h[i]
+                if inv_h[nl] > 0.0:
+                    n_pad = scale_and_pad(px, py, pu, pv, n_patch, inv_h[nl])
+                    cubic_rhs_lane(px, py, pu, pv, n_pad, r, su, nl)
+                unpack_lane(packed, i, L, nl)
+                nl += 1
+                i += 1
+            if nl == 0:
+                break
+            solve_lanes(L, r, su, okf, nl, y, res, s)
+            _finish_lanes(node, nl, okf, res, su, inv_h, threshold, L, y, kdf, coef, s,
+                          indptr, node_tris, He, area, out, level, indicator)
     return out, level, indicator
 
 
-def adaptive_recovery(mesh, U, He, *, threshold: float = ADAPTIVE_THRESHOLD, min_patch: int = ADAPTIVE_MIN_PATCH):
+def _stamps(n_chunks: int, n: int) -> np.ndarray:
+    """Per-chunk patch stamps (n_chunks, n), -1 filled; int32 while node indices fit."""
+    return np.full((n_chunks, n), -1, dtype=np.int32 if n < 2**31 - 1 else np.int64)
+
+
+class AdaptiveFactor(NamedTuple):
+    """What the adaptive recovery's fit keeps of a mesh: everything that does not depend on the displacements.
+
+    The normal matrix of a node's cubic fit depends only on the reference positions of its patch, so its
+    Cholesky factor serves every frame of a series against one reference; a frame then only sums the
+    right-hand sides and solves (:func:`_adaptive_reuse`). About 530 B per node (the factor is 55 float64).
+    """
+
+    min_patch: int
+    patch_ptr: np.ndarray  # (N + 1,) int64
+    patch_idx: np.ndarray  # (patch_ptr[-1],) the patches, in the order the cold path grows them
+    packed: np.ndarray  # (N, 55) lower triangles of the factors, row by row
+    fit_ok: np.ndarray  # (N,) int8 terms factored (0: no fit)
+    inv_h: np.ndarray  # (N,) 1 / patch radius (0: no fit)
+
+
+#: attribute of the (cached) ReferenceMesh that holds its AdaptiveFactor
+FACTOR_ATTRIBUTE = "_adaptive_factor"
+
+
+def adaptive_factor(mesh, *, min_patch: int = ADAPTIVE_MIN_PATCH, keep: bool = True):
+    """The :class:`AdaptiveFactor` of ``mesh``: the kept one, else built now.
+
+    keep=True: build it only if the mesh is in the mesh cache and the factor fits in the cache's byte
+    budget next to it (other meshes are evicted first, least recently used); it is then kept on the mesh
+    and counted in :func:`fem_strain.mesh.mesh_cache_info`. Returns None when it would not be kept.
+    keep=False: build and return it without keeping it.
+    """
+    from .mesh import attach_to_cached_mesh, cached_mesh_has_room
+
+    factor = getattr(mesh, FACTOR_ATTRIBUTE, None)
+    if factor is not None and factor.min_patch == min_patch:
+        return factor
+    nb_ptr, nb_idx = mesh_neighbours(mesh)
+    n = mesh.n_points
+    n_chunks = max(1, min(numba.get_num_threads(), n))
+    sizes = _adaptive_patch_sizes(nb_ptr, nb_idx, mesh.node_indptr, min_patch, _stamps(n_chunks, n))
+    patch_ptr = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(sizes, out=patch_ptr[1:])
+    del sizes
+    idx_dtype = mesh.triangles.dtype
+    nbytes = patch_ptr.nbytes + int(patch_ptr[-1]) * np.dtype(idx_dtype).itemsize + n * (PACKED_TERMS * 8 + 1 + 8)
+    if keep and not cached_mesh_has_room(mesh, nbytes):
+        return None
+    patch_idx = np.empty(int(patch_ptr[-1]), dtype=idx_dtype)
+    packed = np.zeros((n, PACKED_TERMS))
+    fit_ok = np.zeros(n, dtype=np.int8)
+    inv_h = np.zeros(n)
+    _adaptive_factor(mesh.points, nb_ptr, nb_idx, mesh.node_indptr, min_patch, _stamps(n_chunks, n), patch_ptr,
+                     patch_idx, packed, fit_ok, inv_h)
+    factor = AdaptiveFactor(int(min_patch), patch_ptr, patch_idx, packed, fit_ok, inv_h)
+    if keep:
+        attach_to_cached_mesh(mesh, FACTOR_ATTRIBUTE, factor)
+    return factor
+
+
+def adaptive_recovery(mesh, U, He, *, threshold: float = ADAPTIVE_THRESHOLD, min_patch: int = ADAPTIVE_MIN_PATCH,
+                      factor=None):
     """(N, 2, 2) adaptive recovery at the nodes from sorted displacements U (N, 2); see the module docstring.
 
     Returns (H, level, indicator): level (N,) int8 0 cubic, 1 quadratic,
     2 linear fit, 3 area average (degenerate patch), 4 area average (indicator
     above ``threshold``); indicator (N,) the smoothness indicator (NaN where
-    no fit was made).
+    no fit was made). ``factor``: an :class:`AdaptiveFactor` of this mesh and
+    ``min_patch`` (:func:`adaptive_factor`): the same results, only the
+    right-hand sides are summed.
     """
-    nb_ptr, nb_idx = mesh_neighbours(mesh)
     n_chunks = max(1, min(numba.get_num_threads(), mesh.n_points))
+    if factor is not None:
+        if factor.min_patch != min_patch or factor.patch_ptr.shape[0] != mesh.n_points + 1:
+            raise ValueError("the AdaptiveFactor was built for another mesh or min_patch")
+        return _adaptive_reuse(mesh.points, U, factor.patch_ptr, factor.patch_idx, factor.packed, factor.fit_ok,
+                               factor.inv_h, mesh.node_indptr, mesh.node_tris, He, mesh.area, float(threshold),
+                               n_chunks)
+    nb_ptr, nb_idx = mesh_neighbours(mesh)
     return _adaptive(mesh.points, U, nb_ptr, nb_idx, mesh.node_indptr, mesh.node_tris, He, mesh.area,
-                     min_patch, float(threshold), n_chunks)
+                     min_patch, float(threshold), _stamps(n_chunks, mesh.n_points))
 
 
 @numba.njit(**PARALLEL_OPTS)
@@ -704,9 +953,22 @@ def _level_counts(level, names):
     return {name: int((level == k).sum()) for k, name in names.items()}
 
 
-def recover(name: str, mesh, U, He, *, smoothing_length=None, threshold=ADAPTIVE_THRESHOLD, gauge_degree=GAUGE_DEGREE):
+#: ``factor_reuse`` values of the FEM path (see :func:`recover`)
+FACTOR_REUSE = ("auto", "always", "off")
+
+
+def recover(name: str, mesh, U, He, *, smoothing_length=None, threshold=ADAPTIVE_THRESHOLD, gauge_degree=GAUGE_DEGREE,
+            factor_reuse="off", mesh_reused=False):
     """Dispatch; returns (H_nodes (N, 2, 2) in the mesh's sorted order, info dict). ``smoothing_length`` (m)
-    replaces the recovery by the gauge fit. :func:`scatter_rows` puts H back in the caller's order."""
+    replaces the recovery by the gauge fit. :func:`scatter_rows` puts H back in the caller's order.
+
+    ``factor_reuse`` (adaptive recovery): ``"auto"`` uses the :class:`AdaptiveFactor` kept on the mesh and
+    builds one when the mesh is used again (``mesh_reused``: it came from the mesh cache), so a single call
+    pays nothing; ``"always"`` builds it on the first call too; ``"off"`` neither uses nor builds one.
+    The factor is kept only where the mesh cache's budget has room for it; results are identical either way.
+    """
+    if factor_reuse not in FACTOR_REUSE:
+        raise ValueError(f"unknown factor_reuse {factor_reuse!r}; valid: {', '.join(FACTOR_REUSE)}")
     if smoothing_length is not None:
         H, level, count = gauge_recovery(mesh, U, He, smoothing_length, gauge_degree)
         used = count[mesh.has_element]
@@ -715,15 +977,27 @@ def recover(name: str, mesh, U, He, *, smoothing_length=None, threshold=ADAPTIVE
                 "gauge_particles_median": float(np.median(used)) if used.size else 0.0}
     elif name not in _RECOVERY_FUNCTIONS:
         raise ValueError(f"unknown recovery {name!r}; valid: {', '.join(RECOVERIES)}")
+    elif name == "adaptive":
+        H, info = _recover_adaptive(mesh, U, He, threshold, factor_reuse, mesh_reused)
     else:
         H, info = _RECOVERY_FUNCTIONS[name](mesh, U, He, threshold)
     return H, info
 
 
-def _recover_adaptive(mesh, U, He, threshold):
-    H, level, _ = adaptive_recovery(mesh, U, He, threshold=threshold)
+def _recover_adaptive(mesh, U, He, threshold, factor_reuse="off", mesh_reused=False):
+    factor, how = None, "off"
+    if factor_reuse != "off":
+        factor = getattr(mesh, FACTOR_ATTRIBUTE, None)
+        how = "reused"
+        if factor is None and (factor_reuse == "always" or mesh_reused):
+            factor = adaptive_factor(mesh)
+            how = "built" if factor is not None else "no room in the mesh cache"
+        elif factor is None:
+            how = "not built (first use of the mesh)"
+    H, level, _ = adaptive_recovery(mesh, U, He, threshold=threshold, factor=factor)
     return H, {"recovery_levels": _level_counts(level, {0: "cubic", 1: "quadratic", 2: "linear", 3: "average",
-                                                        4: "average_indicator"})}
+                                                        4: "average_indicator"}),
+               "fit_factor": how}
 
 
 def _recover_ppr(mesh, U, He, threshold):
