@@ -36,9 +36,10 @@ Rerunning into the same folder with the same settings skips the frames whose
 output exists (resume); ``overwrite=True`` redoes them; different settings are
 refused rather than mixed.
 
-Memory: one or two frames at a time per process (plus the reference and, for
-``accumulate``, the last k total deformation gradients), whatever the number of
-frames. A multi-frame dump is indexed once (byte offset of every frame) so each
+Memory: a few frames at a time per process, whatever the number of frames: in a
+serial series into a folder, the frame being computed, the next one being read
+ahead and at most :data:`WRITES_IN_FLIGHT` results being written (plus the
+reference and, for ``accumulate``, the last k total deformation gradients). A multi-frame dump is indexed once (byte offset of every frame) so each
 frame is read by seeking to it.
 
 Distributed (``client=`` a ``distributed.Client``): the frames become Dask tasks;
@@ -50,6 +51,7 @@ failures, a ``.failed`` entry); nothing already written is touched.
 """
 from __future__ import annotations
 
+import collections
 import csv
 import dataclasses
 import glob as _glob
@@ -70,7 +72,7 @@ from .errors import InputError
 from .measures import FIELDS, evaluate, resolve_fields
 from .methods import DEFAULT_METHOD
 from .result import RESULT_FORMATS, StrainResult, TriMesh, check_element_fields
-from .snapshot import Snapshot, pair_snapshots
+from .snapshot import Snapshot, _sorted_order, pair_snapshots
 
 __all__ = ["FrameSource", "StrainSeries", "analyze_series", "load_result", "resolve_frames"]
 
@@ -80,6 +82,10 @@ FORMATS = tuple(RESULT_FORMATS)  # the result writers (StrainResult.write)
 SUMMARY = "summary.csv"
 PVD = "series.pvd"
 MANIFEST = "series.json"
+#: results a serial series writes at once (one thread each) while the next frame is computed:
+#: a write is mostly waiting for the disk (``fsync``), as long as a frame's computation at 1e5
+#: particles, so with one at a time the computation waited for it
+WRITES_IN_FLIGHT = 2
 
 
 # ----------------------------------------------------------------------------- frames
@@ -415,8 +421,8 @@ def _failed_row(task, snap, seconds, e):
 
 
 def _write_behind(out, element_fields):
-    """A one-thread executor that writes each frame's output while the next frame is computed
-    (serial series into a folder), or None to write in line.
+    """An executor of :data:`WRITES_IN_FLIGHT` threads that writes each frame's output while the
+    next frame is computed (serial series into a folder), or None to write in line.
 
     Writing a frame is mostly the kernel's work (copying into the page cache, ``fsync``) and
     the summary statistics are numpy: both run beside the next frame's read and compute,
@@ -425,17 +431,22 @@ def _write_behind(out, element_fields):
     the workqueue layer aborts on concurrent parallel launches)."""
     if out is None:
         return None
-    if element_fields:
-        import numba
-
-        try:
-            if numba.threading_layer() not in ("omp", "tbb"):
-                return None
-        except ValueError:  # no parallel kernel has run yet: the layer is not chosen
-            return None
+    if element_fields and not _numba_threadsafe():
+        return None
     from concurrent.futures import ThreadPoolExecutor
 
-    return ThreadPoolExecutor(max_workers=1, thread_name_prefix="fem-strain-write")
+    return ThreadPoolExecutor(max_workers=WRITES_IN_FLIGHT, thread_name_prefix="fem-strain-write")
+
+
+def _numba_threadsafe() -> bool:
+    """True when numba's parallel kernels may be launched from two threads at once: a
+    thread-safe threading layer (omp, tbb; the workqueue layer aborts on concurrent launches)."""
+    import numba
+
+    try:
+        return numba.threading_layer() in ("omp", "tbb")
+    except ValueError:  # no parallel kernel has run yet: the layer is not chosen
+        return False
 
 
 def _message(e: BaseException) -> str:
@@ -777,10 +788,8 @@ def _in_id_order(snap: Snapshot) -> Snapshot:
     a reference shared by the whole series: pairing each frame against it then finds the
     reference ids already sorted (an O(N) check instead of a sort per frame) and gathers its
     positions and attributes sequentially. Same values, so the same results and mesh cache key."""
-    ids = snap.ids
-    if ids.size < 2 or bool(np.all(ids[1:] > ids[:-1])):
-        return snap
-    return snap.take(np.argsort(ids))
+    order = _sorted_order(snap.ids)  # O(N) for dense ids; the same permutation as an argsort
+    return snap if order is None else snap.take(order)
 
 
 def _run_pairs(sources, reference, common, previous, overwrite, callback, client):
@@ -868,40 +877,117 @@ def _run_pairs(sources, reference, common, previous, overwrite, callback, client
 
 def _serial_loop(todo, sources, loaded, ref_of, shared, results, behind, record):
     """The frames of :func:`_run_pairs` one after the other in this process; with ``behind``
-    (:func:`_write_behind`) each frame's output is written while the next one is computed
-    (at most two frames' results in memory), rows recorded in frame order."""
-    pending = None  # (frame index, future of its summary row, extra read seconds)
-    for i, task in todo:
-        t0 = time.perf_counter()
-        j = ref_of[i]
-        if task.ref_source is not None:
-            for idx in (j, i):
+    (:func:`_write_behind`) each frame's output is written while the next ones are computed
+    (at most :data:`WRITES_IN_FLIGHT` + 1 results in memory), rows recorded in frame order. The next frame is
+    read ahead on a thread of its own while this one is computed (:class:`_ReadAhead`)."""
+    ahead = _ReadAhead(sources)
+    pending = collections.deque()  # (frame index, future of its summary row, extra read seconds)
+    try:
+        for p, (i, task) in enumerate(todo):
+            # before this frame: its own and its reference's snapshots, read ahead during the last one
+            t_read = 0.0
+            j = ref_of[i]
+            need = [i] if task.ref_source is None else [j, i]
+            for idx in need:
                 if idx not in loaded:
-                    try:
-                        loaded[idx] = sources[idx].load()
-                    except Exception:  # noqa: BLE001 - run_frame reports it with the frame
-                        pass
-            if j in loaded and i in loaded:
-                task = dataclasses.replace(task, source=dataclasses.replace(task.source, snapshot=loaded[i]),
-                                           ref_source=dataclasses.replace(task.ref_source, snapshot=loaded[j]))
-            for idx in [m for m in loaded if m <= j]:  # no later frame refers to these
-                del loaded[idx]
-        t_read = time.perf_counter() - t0
-        if behind is None:
-            row, res = run_frame(task, shared, keep=results is not None)
-            record(i, row, res, t_read)
-            continue
-        snap, result, seconds, failed = _analyse_frame(task, shared)
-        if pending is not None:  # the previous frame was written meanwhile
-            record(pending[0], pending[1].result(), None, pending[2])
-            pending = None
-        if failed is not None:
-            record(i, failed, None, t_read)
-        else:
-            pending = (i, behind.submit(_finish_frame, task, snap, result, seconds), t_read)
-        del snap, result
-    if pending is not None:
-        record(pending[0], pending[1].result(), None, pending[2])
+                    snap, secs = ahead.take(idx)
+                    t_read += secs
+                    if snap is not None:
+                        loaded[idx] = snap
+            if p + 1 < len(todo):  # the next frame is read while this one is computed
+                i2, task2 = todo[p + 1]
+                ahead.start([idx for idx in ([i2] if task2.ref_source is None else [ref_of[i2], i2])
+                             if idx not in loaded and idx not in need])
+            if task.ref_source is None:
+                if i in loaded:
+                    task = dataclasses.replace(task, source=dataclasses.replace(task.source, snapshot=loaded.pop(i)))
+            else:
+                if j in loaded and i in loaded:
+                    task = dataclasses.replace(task, source=dataclasses.replace(task.source, snapshot=loaded[i]),
+                                               ref_source=dataclasses.replace(task.ref_source, snapshot=loaded[j]))
+                for idx in [m for m in loaded if m <= j]:  # no later frame refers to these
+                    del loaded[idx]
+            if behind is None:
+                row, res = run_frame(task, shared, keep=results is not None)
+                record(i, row, res, t_read)
+                continue
+            snap, result, seconds, failed = _analyse_frame(task, shared)
+            while len(pending) >= WRITES_IN_FLIGHT:  # the previous frames were written meanwhile
+                k, fut, t = pending.popleft()
+                record(k, fut.result(), None, t)
+            if failed is not None:
+                record(i, failed, None, t_read)
+            else:
+                pending.append((i, behind.submit(_finish_frame, task, snap, result, seconds), t_read))
+            del snap, result, task
+        while pending:
+            k, fut, t = pending.popleft()
+            record(k, fut.result(), None, t)
+    finally:
+        ahead.close()
+
+
+def _one_numba_thread():
+    import numba
+
+    numba.set_num_threads(1)  # per thread: this thread's parallel kernels run on it alone
+
+
+class _ReadAhead:
+    """Reads frames on one thread of its own while the calling thread computes the current one.
+
+    A serial series alternates reading (partly single-threaded Python and numpy, partly numba's
+    parser) and computing; in line, the cores idle through part of each. Reading frame i+1
+    beside frame i's computation keeps them busy. Reads are the same calls (same bytes in, same
+    arrays out); a frame that cannot be read is not reported here: :meth:`take` returns None and
+    the frame's own analysis reads it again and reports the error with the frame. At most the
+    next frame (and its reference) are read ahead: memory stays bounded."""
+
+    def __init__(self, sources):
+        self.sources = sources
+        self.futures: dict[int, object] = {}
+        self.pool = None
+
+    def _read(self, idx):
+        t0 = time.perf_counter()
+        src = self.sources[idx]
+        try:
+            snap = src.load()
+            if src.snapshot is None:
+                # in ascending id order, like the reference: the pairing in compute_strain then finds
+                # the same ids in the same order (no gathers on the computing thread); the values and
+                # their order in every result are the same whatever the order of the file's lines
+                snap = _in_id_order(snap)
+        except Exception:  # noqa: BLE001 - reported by the frame's own read
+            snap = None
+        return snap, time.perf_counter() - t0
+
+    def start(self, indices):
+        indices = [k for k in indices if k not in self.futures and self.sources[k].snapshot is None]
+        # the reader's parser is a parallel numba kernel, launched beside the computation's
+        if not indices or not _numba_threadsafe():
+            return
+        if self.pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fem-strain-read",
+                                           initializer=_one_numba_thread)
+        for k in indices:
+            self.futures[k] = self.pool.submit(self._read, k)
+
+    def take(self, idx):
+        """(snapshot or None, seconds its read took); read here when it was not read ahead."""
+        fut = self.futures.pop(idx, None)
+        if fut is None:
+            return self._read(idx)
+        return fut.result()
+
+    def close(self):
+        if self.pool is not None:
+            for fut in self.futures.values():
+                fut.cancel()
+            self.pool.shutdown(wait=True)  # a read under way finishes (its lease is released)
+            self.futures.clear()
 
 
 def _run_accumulate(sources, reference, common, previous, overwrite, callback):

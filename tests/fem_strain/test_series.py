@@ -197,6 +197,69 @@ def test_failed_write_behind_fails_only_its_frame(tmp_path, monkeypatch):
         assert rows[name]["J_p99"] == rows_inline[name]["J_p99"] and rows[name]["status"] == "ok"
 
 
+def _duplicate_first_id(path):
+    """The first atom line of a dump gets the id of the second one (a file no Snapshot can hold)."""
+    lines = path.read_text().splitlines()
+    k = next(i for i, t in enumerate(lines) if t.startswith("ITEM: ATOMS")) + 1
+    lines[k] = " ".join([lines[k + 1].split()[0]] + lines[k].split()[1:])
+    path.write_text("\n".join(lines) + "\n")
+
+
+def test_frames_read_ahead_pair_by_id_like_compute_strain(tmp_path, monkeypatch):
+    """The next frame is read (and put in id order) on a thread of its own while one is computed:
+    every frame still equals compute_strain of the two files as written (shuffled ids), a frame with a
+    duplicated id or a missing particle fails with the reader's / the pairing's own message, and the
+    series is the same array for array as one that reads every frame in line."""
+    import threading
+
+    import fem_strain.series as series_mod
+
+    snaps = _affine_frames(6)
+    snaps[3] = snaps[3].take(np.arange(1, snaps[3].n_particles))  # one particle missing
+    run = _write_run(tmp_path / "run", snaps)
+    _duplicate_first_id(run / "snapshot_0002.dump")
+    threads = set()
+    read = series_mod._ReadAhead._read
+
+    def spy(self, idx):
+        threads.add(threading.current_thread().name)
+        return read(self, idx)
+
+    monkeypatch.setattr(series_mod._ReadAhead, "_read", spy)
+    fields = ("F", "E12", "J")
+    series = analyze_series(run, reference="first", out=tmp_path / "out", fields=fields)
+    assert any(t.startswith("fem-strain-read") for t in threads)
+    assert list(series.failed) == ["snapshot_0002", "snapshot_0003"]
+    assert "duplicated id" in series.failed["snapshot_0002"]
+    assert "1 id(s) only in the reference" in series.failed["snapshot_0003"]
+    ref = read_snapshot(run / "reference.dump")
+    for name in ("reference", "snapshot_0001", "snapshot_0004", "snapshot_0005"):
+        path = run / ("reference.dump" if name == "reference" else f"{name}.dump")
+        want = compute_strain(ref, read_snapshot(path), fields=fields, warn=False)
+        got = series[name]
+        assert np.array_equal(got.ids, want.ids) and np.array_equal(got.current_positions, want.current_positions)
+        for f in fields:
+            assert np.array_equal(got[f], want[f], equal_nan=True)
+    # the common subset on request, as compute_strain gives it
+    common = analyze_series(run, reference="first", fields=fields, common_only=True)
+    want = compute_strain(ref, read_snapshot(run / "snapshot_0003.dump"), fields=fields, common_only=True, warn=False)
+    assert np.array_equal(common["snapshot_0003"].ids, want.ids) and want.ids.size == snaps[0].n_particles - 1
+    assert np.array_equal(common["snapshot_0003"]["F"], want["F"], equal_nan=True)
+    # read in line (no read-ahead): the same files, array for array
+    previous = analyze_series(run, reference="previous", out=tmp_path / "ahead_previous", fields=fields)
+    monkeypatch.setattr(series_mod._ReadAhead, "start", lambda self, indices: None)
+    for ahead, folder in ((series, "out"), (previous, "ahead_previous")):
+        reference = "first" if ahead is series else "previous"
+        inline = analyze_series(run, reference=reference, out=tmp_path / f"inline_{reference}", fields=fields)
+        assert ahead.names == inline.names and list(ahead.failed) == list(inline.failed)
+        for name in ahead.names:
+            a = np.load(tmp_path / folder / f"{name}.npz")
+            b = np.load(tmp_path / f"inline_{reference}" / f"{name}.npz")
+            assert sorted(a.files) == sorted(b.files)
+            for key in a.files:
+                assert np.array_equal(a[key], b[key], equal_nan=a[key].dtype.kind == "f"), (name, key)
+
+
 def test_resume_skips_completed_frames_and_refuses_other_settings(tmp_path):
     snaps = _affine_frames()
     run = _write_run(tmp_path / "run", snaps)
