@@ -131,15 +131,10 @@ def _is_snapshot_file(path: Path) -> bool:
 
 def _frame_name(path: str) -> str:
     """``snapshot_0005.dump.gz`` -> ``snapshot_0005`` (the format's extension removed)."""
-    from .io import _FORMATS, format_for
+    from .io import format_extension
 
     name = os.path.basename(path)
-    exts = _FORMATS[format_for(path)]["extensions"]
-    low = name.lower()
-    for ext in sorted(exts, key=len, reverse=True):
-        if low.endswith(ext):
-            return name[: -len(ext)] or name
-    return name
+    return name[: -len(format_extension(path))] or name
 
 
 def _multi_frame_sources(path: str) -> list[FrameSource] | None:

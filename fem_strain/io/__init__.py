@@ -51,7 +51,8 @@ from ..errors import InputError, ReadError, describe_exception
 from ..snapshot import Snapshot
 from .limits import DEFAULT_LIMITS, ReadLimitError, ReadLimits, check_particles
 
-__all__ = ["register_format", "formats", "read_snapshot", "write_snapshot", "format_for", "parse_columns",
+__all__ = ["register_format", "formats", "read_snapshot", "write_snapshot", "format_for", "format_extension",
+           "parse_columns",
            "ReadLimits", "ReadLimitError"]
 
 _FORMATS: dict[str, dict] = {}
@@ -125,17 +126,28 @@ def format_for(name_or_path=None, format: str | None = None) -> str:
         if format not in _FORMATS:
             raise InputError(f"unknown format {format!r}; known formats: {_known()}")
         return format
+    return _match_extension(name_or_path)[0]
+
+
+def format_extension(name_or_path) -> str:
+    """The ending of a file name that names its format, lower case (``"run/a.DUMP.gz"`` -> ``".dump.gz"``):
+    the longest registered extension it ends with (InputError when none does). A frame's name
+    in a series is the file name without it."""
+    return _match_extension(name_or_path)[1]
+
+
+def _match_extension(name_or_path) -> tuple[str, str]:
     if name_or_path is None:
         raise InputError(f"cannot tell the file format without a file name: pass format=; known formats: {_known()}")
     fname = os.path.basename(os.fspath(name_or_path)).lower()
-    best, best_len = None, 0
+    best, best_ext = None, ""
     for spec in _FORMATS.values():
         for ext in spec["extensions"]:
-            if fname.endswith(ext) and len(ext) > best_len:
-                best, best_len = spec["name"], len(ext)
+            if fname.endswith(ext) and len(ext) > len(best_ext):
+                best, best_ext = spec["name"], ext
     if best is None:
         raise InputError(f"unknown file extension in {os.fspath(name_or_path)!r}; known formats: {_known()}")
-    return best
+    return best, best_ext
 
 
 def _maybe_gunzip(stream, source: str, limits: ReadLimits = DEFAULT_LIMITS):

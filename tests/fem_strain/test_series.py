@@ -402,6 +402,17 @@ def test_movie_scale_is_fixed_and_symmetric_for_signed_fields():
     assert (f.vmin, f.vmax, f.extend) == (-1.0, 2.0, "neither") and "fixed" in f.label
 
 
+def test_frame_names_drop_the_format_extension():
+    from fem_strain.io import format_extension
+    from fem_strain.series import _frame_name
+
+    assert format_extension("run/a.DUMP.gz") == ".dump.gz" and format_extension("x.lammpstrj") == ".lammpstrj"
+    assert _frame_name("run/snapshot_0005.dump.gz") == "snapshot_0005" and _frame_name("r/Ref.NPZ") == "Ref"
+    assert _frame_name("r/.npz") == ".npz"  # nothing would be left: the whole name
+    with pytest.raises(InputError, match="unknown file extension"):
+        format_extension("notes.docx")
+
+
 def test_bad_arguments_are_input_errors(tmp_path):
     snaps = _affine_frames(3)
     with pytest.raises(InputError, match="accumulate"):
