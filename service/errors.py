@@ -146,7 +146,9 @@ def from_validation(exc: ValidationError) -> ServiceError:
         errors.append({"loc": [str(p) for p in e.get("loc", ())], "msg": msg, "type": str(e.get("type", ""))})
     first = errors[0]
     name = ".".join(first["loc"])
-    return ServiceError(422, "invalid_input", f"form field {name!r}: {first['msg']}", errors)
+    # a check across fields (a model validator: vmin < vmax) has no location; its message names the fields
+    message = f"form field {name!r}: {first['msg']}" if name else first["msg"]
+    return ServiceError(422, "invalid_input", message, errors)
 
 
 def job_timeout(max_job_s: float, stage: str) -> ServiceError:

@@ -262,10 +262,11 @@ def _scalar_defaults(method: str) -> list[str]:
     return [f for f in fem_strain.DEFAULT_FIELDS if field_info(f).kind == "scalar"]
 
 
-def run_plot(job: StrainJob, settings: Settings, field: str, configuration: str,
+def run_plot(job: StrainJob, settings: Settings, field: str, configuration: str, scale: dict | None = None,
              control: JobControl | None = None) -> tuple[bytes, str, str, int]:
     """A PNG of ``field`` on the deformed (or reference) configuration, or JSON with it base64-encoded
-    and the summary statistics of ``job.fields`` (default: the plotted field and the scalar defaults)."""
+    and the summary statistics of ``job.fields`` (default: the plotted field and the scalar defaults).
+    ``scale``: ``vmin`` / ``vmax`` / ``cmap`` of :func:`fem_strain.plot.plot_field` (validated by the form)."""
     from fem_strain.plot import png_bytes
 
     info = field_info(field)  # InputError for an unknown name
@@ -278,7 +279,7 @@ def run_plot(job: StrainJob, settings: Settings, field: str, configuration: str,
     result = _compute(job, settings, tuple(names), control)
     if control is not None:
         control.check("drawing the plot")
-    png = png_bytes(result, field, configuration=configuration)
+    png = png_bytes(result, field, configuration=configuration, **(scale or {}))
     if job.output == "png":
         return png, "image/png", f"{field}.png", result.n_particles
     doc = {

@@ -8,11 +8,12 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 import fem_strain
 from fem_strain import CONFIGURATIONS, DEFAULT_FIELDS, RESULT_FORMATS, InputError, Snapshot
 from fem_strain.methods import DEFAULT_METHOD, method_names
+from fem_strain.plot import check_scale_options
 
 #: text values that mean "not given" (a browser form sends empty fields)
 NONE_VALUES = ("", "none", "null")
@@ -125,6 +126,23 @@ class PlotForm(StrainForm):
                                                    "summary statistics); default: from Accept, else png")
     field: str = Field("E12", description="scalar field to draw")
     configuration: Literal[CONFIGURATIONS] = Field(CONFIGURATIONS[0], description="positions the map is drawn on")
+    vmin: float | None = Field(None, description="lower end of the colour scale (default: from the data's "
+                               "percentiles; with vmax alone, symmetric for a signed field)")
+    vmax: float | None = Field(None, description="upper end of the colour scale (default: from the data)")
+    cmap: str | None = Field(None, description="matplotlib colour map, e.g. RdBu_r, viridis (default: "
+                             "diverging for signed fields)")
+
+    @field_validator("vmin", "vmax", "cmap", mode="before")
+    @classmethod
+    def _scale_text(cls, v):
+        return _blank_to_none(v)
+
+    @model_validator(mode="after")
+    def _scale(self):
+        # the library's own checks (finite numbers, vmin < vmax, a known colour map), before any upload is
+        # read; its InputError is a ValueError: pydantic reports it as this form's 422
+        check_scale_options(vmin=self.vmin, vmax=self.vmax, cmap=self.cmap)
+        return self
 
     @field_validator("field", mode="before")
     @classmethod

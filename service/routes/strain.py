@@ -412,7 +412,8 @@ def build_router() -> APIRouter:
         except _ClientGone as e:
             return _client_gone(request, e.when)
         field, configuration = form.field.strip(), form.configuration
-        out = await _run_job(request, run_plot, job, state.settings, field, configuration)
+        scale = {"vmin": form.vmin, "vmax": form.vmax, "cmap": form.cmap}
+        out = await _run_job(request, run_plot, job, state.settings, field, configuration, scale)
         if isinstance(out, Response):
             return out
         body, media, fname, n, timings = out

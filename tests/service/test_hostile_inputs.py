@@ -15,6 +15,7 @@ import io
 import json
 import logging
 import os
+import tempfile
 import threading
 import time
 import zipfile
@@ -245,6 +246,30 @@ def test_vtu_appended_raw_compressed_arrays_are_checked_too():
     with pytest.raises(ReadLimitError, match="expands beyond"):
         _read(doc(lying), "vtu")
 
+
+
+def test_vtu_lzma_blocks_are_bounded_too():
+    import lzma
+
+    import meshio
+
+    P = np.c_[RNG.random((64, 2)), np.zeros(64)]
+    with tempfile.TemporaryDirectory() as d:
+        meshio.write(os.path.join(d, "a.vtu"), meshio.Mesh(P, [("vertex", np.arange(64).reshape(-1, 1))]),
+                     compression="lzma")
+        good = open(os.path.join(d, "a.vtu"), "rb").read()
+    assert b"vtkLZMADataCompressor" in good
+    np.testing.assert_array_equal(_read(good, "vtu").positions, P[:, :2])
+    with pytest.raises(ReadLimitError, match="compressed array 'Points' declares 1536 bytes"):
+        _read(good, "vtu", max_decompressed_bytes=1000)
+    bomb = lzma.compress(b"\0" * (16 * MIB))  # a block header declaring 1536 bytes that inflates to 16 MiB
+    header = base64.b64encode(np.array([1, 1536, 1536, len(bomb)], np.uint32).tobytes())
+    start = good.index(b'Name="Points"') if b'Name="Points"' in good else good.index(b"<Points>")
+    body0 = good.index(b">", good.index(b"<DataArray", start)) + 1
+    body1 = good.index(b"</DataArray>", body0)
+    evil = good[:body0] + b"\n" + header + base64.b64encode(bomb) + b"\n" + good[body1:]
+    with pytest.raises(ReadLimitError, match=r"block 0 expands beyond the 1536 bytes"):
+        _read(evil, "vtu")
 
 def test_vtu_in_utf16_is_refused():
     good = _vtu(8).decode("ascii")

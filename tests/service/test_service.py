@@ -197,6 +197,26 @@ def test_plot_png_and_json(client, files):
     _err(_post(client, ref, cur, url="/v1/strain/plot", configuration="sideways"), 422, "invalid_input")
 
 
+
+def test_plot_colour_options_are_the_library_s(client, files):
+    """vmin / vmax / cmap give the PNG the library draws with the same options; bad values are one 422."""
+    from fem_strain.plot import png_bytes
+
+    ref, cur = files["csv"]
+    opts = {"vmin": "0.9", "vmax": "1.3", "cmap": "viridis"}
+    r = _post(client, ref, cur, url="/v1/strain/plot", field="J", **opts)
+    assert r.status_code == 200, r.text
+    a = fem_strain.read_snapshot(io.BytesIO(ref), format="csv")
+    b = fem_strain.read_snapshot(io.BytesIO(cur), format="csv")
+    res = fem_strain.compute_strain(a, b, fields=("J",), warn=False)
+    assert r.content == png_bytes(res, "J", vmin=0.9, vmax=1.3, cmap="viridis")
+    assert r.content != _post(client, ref, cur, url="/v1/strain/plot", field="J").content  # the options count
+    for bad, words in (({"vmin": "abc"}, "vmin"), ({"vmax": "nan"}, "vmax must be finite"),
+                       ({"vmin": "2", "vmax": "1"}, "vmin must be below vmax"),
+                       ({"cmap": "viridiss"}, "unknown colour map 'viridiss'")):
+        e = _err(_post(client, ref, cur, url="/v1/strain/plot", field="J", **bad), 422, "invalid_input")
+        assert words in e["message"], e
+
 # ---- metadata ----------------------------------------------------------------------------------
 def test_formats_methods_health_docs(client):
     names = [f["name"] for f in client.get("/v1/formats").json()["formats"]]

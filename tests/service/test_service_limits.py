@@ -207,6 +207,16 @@ def test_settings_from_environment():
     assert Settings.from_env({"FEM_STRAIN_UPLOAD_TIMEOUT_S": "2.5"}).upload_timeout_s == 2.5
     with pytest.raises(ValueError, match="FEM_STRAIN_MAX_PARTICLES"):
         Settings.from_env({"FEM_STRAIN_MAX_PARTICLES": "0"})
+    # the job budgets: from the environment, else half the machine's memory per job slot; upload slots
+    # 2 x MAX_JOBS + 2 (a job slot is only taken once an upload is complete)
+    j = Settings.from_env({"FEM_STRAIN_MAX_JOB_MB": "64", "FEM_STRAIN_MAX_JOB_S": "7.5", "FEM_STRAIN_MAX_JOBS": "3"})
+    assert (j.max_job_bytes, j.max_job_s, j.max_uploads) == (64 * 1024 * 1024, 7.5, 8)
+    from service.config import machine_memory_bytes
+
+    assert d.max_job_bytes == machine_memory_bytes() // 2 // d.max_jobs and d.max_job_s == 120.0
+    assert d.read_limits().max_decompressed_bytes == min(4 * d.max_upload_bytes, d.max_job_bytes)
+    with pytest.raises(ValueError, match="FEM_STRAIN_MAX_JOB_MB"):
+        Settings.from_env({"FEM_STRAIN_MAX_JOB_MB": "-1"})
     assert d.stream_responses is True
     assert Settings.from_env({"FEM_STRAIN_STREAM_RESPONSES": "0"}).stream_responses is False
     with pytest.raises(ValueError, match="FEM_STRAIN_STREAM_RESPONSES.*0 or 1"):
