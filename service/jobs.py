@@ -26,7 +26,6 @@ from dataclasses import field as dataclass_field
 # threads would steal the CPU from the other job and the event loop on a small shared server.
 import fem_strain
 import numba
-import numpy as np
 from fem_strain import InputError
 from fem_strain.methods.budget import check_job
 from fem_strain.measures import field_info
@@ -34,7 +33,7 @@ from fem_strain.measures import field_info
 from .config import Settings
 from .encode import finite_or_null, result_json
 from .multipart import UploadFile
-from .stream import BodyPieces, npz_size
+from .stream import BodyPieces, npz_size, write_npz
 
 __all__ = ["Upload", "StrainJob", "JobControl", "JobStopped", "JobFailed", "run_strain", "run_plot", "OUTPUT_TYPES",
            "STREAMED_OUTPUTS", "NUMERIC_FAILURES"]
@@ -238,7 +237,7 @@ def run_strain(job: StrainJob, settings: Settings, control: JobControl | None = 
         size = npz_size(arrays)
         stream.begin((media, fname, result.n_particles, list(control.timings) if control is not None else [], size))
         try:
-            np.savez(stream, **arrays)  # = result.to_npz(stream), from the same arrays
+            write_npz(stream, arrays)  # = result.to_npz(stream) (numpy.savez), from the same arrays
             stream.finish(size)
         except BaseException as e:  # JobStopped (client gone, time out) or a failure: the body is cut short
             stream.fail(e)
@@ -249,7 +248,7 @@ def run_strain(job: StrainJob, settings: Settings, control: JobControl | None = 
             body = result_json(result, elapsed_s_fn=lambda: time.perf_counter() - job.started)
         elif job.output == "npz":  # as pieces: the NPZ is never copied into one growing buffer
             body = BodyPieces()
-            result.to_npz(body)
+            write_npz(body, result.npz_arrays())  # = result.to_npz(body), without copying the arrays
             body.finish()
         else:
             body = result.to_bytes(job.output)

@@ -21,12 +21,62 @@ import collections
 import io
 import threading
 
-__all__ = ["BodyStream", "BodyPieces", "npz_size"]
+__all__ = ["BodyStream", "BodyPieces", "npz_size", "write_npz"]
 
 #: writes smaller than this (ZIP and .npy headers) are gathered into one piece before they are queued
 _COALESCE = 64 * 1024
 #: how often a blocked writer looks at its job's control (seconds)
 _POLL_S = 0.5
+
+
+#: slice of an array's data handed to ``zipfile`` at a time by :func:`write_npz`
+_SLICE = 1 << 20
+
+
+def _plain(a) -> bool:
+    """An array whose ``.npy`` bytes are its header and its C-order buffer (no pickle, no odd dtype)."""
+    return not (a.dtype.hasobject or a.dtype.names is not None or not type(a.dtype)._legacy)
+
+
+def _npy_header(a) -> bytes:
+    """The ``.npy`` header numpy's ``write_array`` writes for a plain array (format 1.0, else 2.0)."""
+    import numpy as np
+
+    header = io.BytesIO()
+    d = np.lib.format.header_data_from_array_1_0(a)
+    try:
+        np.lib.format.write_array_header_1_0(header, d)
+    except ValueError:  # a header too long for format 1.0: numpy writes 2.0
+        header = io.BytesIO()
+        np.lib.format.write_array_header_2_0(header, d)
+    return header.getvalue()
+
+
+def write_npz(fh, arrays: dict) -> None:
+    """``numpy.savez(fh, **arrays)`` with the same bytes, written without copying the arrays.
+
+    numpy hands ``zipfile`` each array as one ``tobytes()`` copy, whose CRC is computed whole
+    before a byte of it is written; here a C-contiguous array goes in as read-only views of
+    1 MiB slices of its own buffer, so the CRC of one slice is computed while the event loop
+    sends the one before (``zlib.crc32`` releases the GIL), and no copy of the body is made
+    (a :class:`_PieceWriter` keeps read-only views as they are). Anything else (non-contiguous,
+    object or structured arrays) is written by numpy's own ``write_array``, as ``savez`` does.
+    ``tests/service/test_streaming.py`` compares the bytes with ``numpy.savez``'s."""
+    import zipfile
+
+    import numpy as np
+
+    with zipfile.ZipFile(fh, mode="w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
+        for key, value in arrays.items():
+            a = np.asanyarray(value)
+            with zf.open(key + ".npy", "w", force_zip64=True) as member:  # as numpy.savez (gh-10776)
+                if not (_plain(a) and a.flags.c_contiguous):
+                    np.lib.format.write_array(member, a, allow_pickle=True)
+                    continue
+                member.write(_npy_header(a))
+                data = memoryview(a.reshape(-1)).cast("B").toreadonly() if a.size else b""
+                for start in range(0, len(data), _SLICE):
+                    member.write(data[start:start + _SLICE])
 
 
 def npz_size(arrays: dict) -> int | None:
@@ -47,17 +97,10 @@ def npz_size(arrays: dict) -> int | None:
     offset = central = 0
     for key, value in arrays.items():
         a = np.asanyarray(value)
-        if a.dtype.hasobject or a.dtype.names is not None or not type(a.dtype)._legacy:
+        if not _plain(a):
             return None
-        header = io.BytesIO()
-        d = np.lib.format.header_data_from_array_1_0(a)
-        try:
-            np.lib.format.write_array_header_1_0(header, d)
-        except ValueError:  # a header too long for format 1.0: numpy writes 2.0
-            header = io.BytesIO()
-            np.lib.format.write_array_header_2_0(header, d)
         name = len((key + ".npy").encode("ascii" if (key + ".npy").isascii() else "utf-8"))
-        data = header.tell() + a.nbytes
+        data = len(_npy_header(a)) + a.nbytes
         zip64_fields = 2 * (data > limit) + (offset > limit)
         central += 46 + name + (4 + 8 * zip64_fields if zip64_fields else 0)
         offset += 30 + name + 20 + data + 24
@@ -96,9 +139,11 @@ class _PieceWriter:
                 self._flush_small()
             return n
         self._flush_small()
-        # numpy's writer hands over fresh ``bytes`` (``tobytes``); anything else is copied, because its
-        # buffer may be reused by the writer before the piece is sent
-        self._put(data if type(data) is bytes else bytes(data))
+        # kept as they are: ``bytes`` (numpy's ``tobytes``), and read-only views (:func:`write_npz`'s slices
+        # of the result's arrays, which nothing writes to while they are sent); anything else is copied,
+        # because its buffer may be reused by the writer before the piece is sent
+        keep = type(data) is bytes or (type(data) is memoryview and data.readonly)
+        self._put(data if keep else bytes(data))
         return n
 
     def flush(self) -> None:

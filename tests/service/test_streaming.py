@@ -23,7 +23,7 @@ import fem_strain
 from service.app import create_app
 from service.config import Settings
 from service.multipart import UploadFile
-from service.stream import BodyStream, npz_size
+from service.stream import BodyPieces, BodyStream, npz_size, write_npz
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 
@@ -102,6 +102,40 @@ def test_npz_size_is_the_length_numpy_savez_writes():
         assert npz_size(arrays) == _savez_size(arrays), list(arrays)
     assert npz_size({"objects": np.array([{"a": 1}], dtype=object)}) is None  # pickled: not predictable
 
+
+class _Collect(_Sink):
+    def __init__(self):
+        super().__init__()
+        self.parts = []
+
+    def write(self, data):
+        self.parts.append(bytes(data))
+        return super().write(data)
+
+
+def test_write_npz_writes_the_bytes_of_numpy_savez_without_copying_the_arrays(monkeypatch):
+    monkeypatch.setattr(time, "time", lambda: 1.7e9)  # the ZIP members' timestamps, equal on both sides
+    rng = np.random.default_rng(1)
+    big = rng.random((300_000, 2))  # 4.8 MB: several 1 MiB slices
+    cases = [
+        {},
+        {"big": big, "ids": np.arange(300_000), "valid": big[:, 0] > 0.5, "method": np.array("fem")},
+        {"view": big[::3, 1], "fortran": np.asfortranarray(rng.random((6, 5))), "empty": np.zeros((0, 3)),
+         "scalar": np.float64(2.5), "objects": np.array([{"a": 1}], dtype=object), "élément": np.arange(3.0)},
+        {"long_shape_" + "x" * 40: np.zeros((1,) * 20)},
+    ]
+    for arrays in cases:
+        want, got = _Collect(), _Collect()
+        np.savez(want, **arrays)
+        write_npz(got, arrays)
+        assert b"".join(got.parts) == b"".join(want.parts), list(arrays)
+    body = BodyPieces()
+    write_npz(body, {"big": big})
+    body.finish()
+    views = [p for p in body.pieces if isinstance(p, memoryview)]
+    assert len(views) == -(-big.nbytes // (1 << 20)) and all(p.readonly and p.obj is not None for p in views)  # slices of `big` itself
+    assert np.shares_memory(np.frombuffer(views[0], np.uint8), big)
+    assert np.array_equal(np.load(io.BytesIO(b"".join(bytes(p) for p in body.pieces)))["big"], big)
 
 def test_npz_size_of_a_strain_result():
     rng = np.random.default_rng(5)
@@ -202,10 +236,12 @@ def test_a_failure_in_the_middle_cuts_the_body_short():
 
 
 def test_a_client_gone_while_the_body_streams_stops_the_writer(monkeypatch, caplog):
-    finished = []
-    real = np.savez
+    import service.jobs as jobs
 
-    def slow_npz(stream, **arrays):
+    finished = []
+    real = jobs.write_npz
+
+    def slow_npz(stream, arrays):
         stream.write(b"PK" + b"\0" * 200_000)  # the body has started...
         for _ in range(1000):  # ...and the client goes away meanwhile: wait until the job is told so
             try:
@@ -214,10 +250,10 @@ def test_a_client_gone_while_the_body_streams_stops_the_writer(monkeypatch, capl
                 break
             time.sleep(0.01)
         stream.write(b"\0" * 200_000)  # must stop here: its next piece
-        real(stream, **arrays)
+        real(stream, arrays)
         finished.append(1)
 
-    monkeypatch.setattr(np, "savez", slow_npz)  # the NPZ writer the service streams
+    monkeypatch.setattr(jobs, "write_npz", slow_npz)  # the NPZ writer the service streams
     app = create_app(Settings(max_jobs=1))
 
     async def run():
