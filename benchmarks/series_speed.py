@@ -15,8 +15,10 @@ same run, on the same files:
 * serial ``analyze_series(reference="first")`` (FEM, default fields, npz out, no
   per-element fields: the default of a series):
   per-frame read / compute / write, medians over frames 1.. (frame 0 builds the
-  mesh); the compute time with the reference mesh rebuilt (cache cleared), so
-  the speed-up of reusing it;
+  mesh; the next frame is read on one thread and the previous ones written on two
+  others while a frame is computed, so these overlap: the steady wall time per
+  frame of a whole series is the result); the compute time with the reference mesh
+  rebuilt (cache cleared), so the speed-up of reusing it;
 * the same on a ``LocalCluster`` of ``--workers`` single-threaded processes:
   wall time per frame, and its ratio to the serial wall time per frame;
 * peak RSS of the serial run (a fresh subprocess) over half the frames and over
@@ -400,8 +402,9 @@ def main(argv=None):
               f"{r.get('ovito_ratio_read_compute', float('nan')):>7.2f} "
               f"{r['rms_E11_last']:>8.1e} {ov.get('rms_E11_last', float('nan')):>8.1e}")
     for r in results:
+        q = r.get("ovito_ratio_steady_wall", float("nan"))
         print(f"# {r['n_particles']}: load {r['load_start']}-{r['load_end']}; OVITO / our wall per frame "
-              f"(steady, writing included) {r.get('ovito_ratio_steady_wall', float('nan')):.2f}")
+              f"(steady, writing included) {q:.2f}: our whole frame is {1 / q:.3f} of OVITO's time (goal <= 1/3)")
         if r.get("baseline"):
             b = r["baseline"]
             print(f"# {r['n_particles']}: with {b['options']}: read {b['read']:.3f} compute {b['compute']:.3f} "

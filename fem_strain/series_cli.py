@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
 import time
@@ -87,7 +88,10 @@ def _dask_client(workers, scheduler):
 
 
 def _labels(frames, series):
-    """Frame label text: step and, for a dem run folder, the shortening from its metrics.json."""
+    """Frame label text: step and, for a dem run folder, the shortening from its metrics.json.
+
+    The shortening is the wall's displacement in the frame's own metres (the map's axes); a run
+    at ``--scale`` below 1 records its full-size equivalent too (``shortening_m``), added in brackets."""
     short = {}
     if len(frames) == 1 and Path(frames[0]).is_dir():
         mpath = Path(frames[0]) / "metrics.json"
@@ -102,7 +106,9 @@ def _labels(frames, series):
                 from .series import _frame_name
 
                 try:
-                    short[_frame_name(str(r["file"]))] = float(r["shortening_m"])
+                    full = float(r["shortening_m"])
+                    wall = float(r.get("wall_displacement_m", full))
+                    short[_frame_name(str(r["file"]))] = (wall, full)
                 except (InputError, TypeError, ValueError):
                     pass
     out = {}
@@ -112,7 +118,10 @@ def _labels(frames, series):
         if r.get("step", "") not in ("", None):
             text += f"   step {r['step']}"
         if name in short:
-            text += f"   shortening {100 * short[name]:.3g} cm"
+            wall, full = short[name]
+            text += f"   shortening {100 * wall:.3g} cm"
+            if not math.isclose(wall, full, rel_tol=1e-6, abs_tol=1e-12):
+                text += f" ({100 * full:.3g} cm full size)"
         out[name] = text
     return out
 

@@ -384,6 +384,26 @@ def test_cli_series_movie_and_exit_status(tmp_path, capsys):
     assert "snapshot_0002 failed" in err and "expected an integer" in err
 
 
+def test_movie_labels_give_the_wall_displacement_and_the_full_size_shortening(tmp_path):
+    """A dem run at --scale 0.25 records shortening_m at full size and the wall's own displacement:
+    the label gives the displacement on the map's axes, the full-size value in brackets."""
+    import json
+
+    from fem_strain.series import StrainSeries
+    from fem_strain.series_cli import _labels
+
+    (tmp_path / "metrics.json").write_text(json.dumps({"run": {"scale": 0.25}, "snapshots": [
+        {"file": "reference.dump", "shortening_m": 0.0, "wall_displacement_m": 0.0},
+        {"file": "snapshot_0001.dump", "shortening_m": 0.03, "wall_displacement_m": 0.0075},
+        {"file": "snapshot_0002.dump", "shortening_m": 0.02}]}))  # full size: one number
+    rows = [{"frame": n, "status": "ok", "step": 10 * i}
+            for i, n in enumerate(["reference", "snapshot_0001", "snapshot_0002"])]
+    labels = _labels([str(tmp_path)], StrainSeries(rows))
+    assert labels == {"reference": "reference   step 0   shortening 0 cm",
+                      "snapshot_0001": "snapshot_0001   step 10   shortening 0.75 cm (3 cm full size)",
+                      "snapshot_0002": "snapshot_0002   step 20   shortening 2 cm"}
+
+
 def test_movie_scale_is_fixed_and_symmetric_for_signed_fields():
     from fem_strain.movie import series_scale
 
