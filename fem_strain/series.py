@@ -38,7 +38,8 @@ refused rather than mixed.
 
 Memory: a few frames at a time per process, whatever the number of frames: in a
 serial series into a folder, the frame being computed, the next one being read
-ahead and at most :data:`WRITES_IN_FLIGHT` results being written (plus the
+ahead and at most :data:`WRITES_IN_FLIGHT` results being written (one above
+:data:`SECOND_WRITE_MAX_PARTICLES` particles; plus the
 reference and, for ``accumulate``, the last k total deformation gradients). A multi-frame dump is indexed once (byte offset of every frame) so each
 frame is read by seeking to it.
 
@@ -86,6 +87,9 @@ MANIFEST = "series.json"
 #: a write is mostly waiting for the disk (``fsync``), as long as a frame's computation at 1e5
 #: particles, so with one at a time the computation waited for it
 WRITES_IN_FLIGHT = 2
+#: frames with more particles are written one at a time: memory before speed (a 1e6-particle
+#: result of the default fields is about 250 MB, and there its write is shorter than its computation)
+SECOND_WRITE_MAX_PARTICLES = 250_000
 
 
 # ----------------------------------------------------------------------------- frames
@@ -907,7 +911,8 @@ def _serial_loop(todo, sources, loaded, ref_of, shared, results, behind, record)
                 record(i, row, res, t_read)
                 continue
             snap, result, seconds, failed = _analyse_frame(task, shared)
-            while len(pending) >= WRITES_IN_FLIGHT:  # the previous frames were written meanwhile
+            depth = WRITES_IN_FLIGHT if result is None or result.n_particles <= SECOND_WRITE_MAX_PARTICLES else 1
+            while len(pending) >= depth:  # the previous frames were written meanwhile
                 k, fut, t = pending.popleft()
                 record(k, fut.result(), None, t)
             if failed is not None:

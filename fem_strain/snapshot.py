@@ -323,7 +323,8 @@ class Snapshot:
         together; ``step``, ``time``, ``box``, ``periodic``, ``tilt`` and ``plane`` are kept. Repeated indices would
         duplicate ids and raise InputError.
         """
-        if not isinstance(index, slice):
+        fresh = not isinstance(index, slice)  # fancy indexing copies: no second copy below
+        if fresh:
             index = np.asarray(index)
             if index.dtype == bool:
                 if index.shape != (self.n_particles,):
@@ -346,6 +347,7 @@ class Snapshot:
             periodic=self.periodic,
             tilt=self.tilt,
             plane=self.plane,
+            copy=not fresh,
         )
 
 
