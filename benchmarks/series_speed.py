@@ -276,16 +276,23 @@ import fem_strain
 assert fem_strain.__file__.startswith(sys.argv[3]), fem_strain.__file__
 files = [str(f) for f in sorted(Path(sys.argv[1]).glob("frame_*.dump"))[:int(sys.argv[2])]]
 fem_strain.compute_strain(np.random.rand(2000, 2), np.random.rand(2000, 2), warn=False)  # kernels loaded
+import time
 with tempfile.TemporaryDirectory() as out:
     s = fem_strain.analyze_series(files, reference="first", out=out)
+with tempfile.TemporaryDirectory() as out:  # the steady state: the mesh built, the readers compiled
+    t0 = time.perf_counter()
+    fem_strain.analyze_series(files, reference="first", out=out)
+    wall = (time.perf_counter() - t0) / len(files)
 rows = [r for r in s.summary[1:] if r["status"] == "ok"]
-print(json.dumps({k: float(np.median([r["seconds_" + k] for r in rows])) for k in ("read", "compute", "write")}))
+split = {k: float(np.median([r["seconds_" + k] for r in rows])) for k in ("read", "compute", "write")}
+print(json.dumps({**split, "wall": wall}))
 """
 
 
 def ab_compare(ref: str, n: int, frames: int, rounds: int, keep) -> int:
-    """This tree against commit ``ref`` (``git archive``): the per-frame split of each in fresh processes,
-    alternating, plus OVITO over the same files in every round; medians over rounds."""
+    """This tree against commit ``ref`` (``git archive``): the per-frame split and the steady wall time per
+    frame of each in fresh processes, alternating, plus OVITO over the same files in every round; medians
+    over rounds."""
     import tarfile
     from io import BytesIO
 
@@ -311,11 +318,12 @@ def ab_compare(ref: str, n: int, frames: int, rounds: int, keep) -> int:
     print(f"# {len(X)} particles x {frames} frames, {rounds} rounds, load {min(res['load'])}-{max(res['load'])}, "
           f"before = {ref}")
     ovito = float(np.median(res["ovito"]))
-    print(f"{'tree':>8} {'read':>7} {'compute':>7} {'write':>7} {'frame':>7} {'ovito':>7} {'ovito/RC':>8}")
+    print(f"{'tree':>8} {'read':>7} {'compute':>7} {'write':>7} {'wall':>7} {'ovito':>7} {'wall/ovito':>10}")
     for key in ("before", "after"):
-        m = {k: float(np.median([r[k] for r in res[key]])) for k in ("read", "compute", "write")}
-        print(f"{key:>8} {m['read']:7.3f} {m['compute']:7.3f} {m['write']:7.3f} {sum(m.values()):7.3f} {ovito:7.3f} "
-              f"{ovito / (m['read'] + m['compute']):8.2f}")
+        # read / compute / write overlap on threads: the steady wall time per frame is the result
+        m = {k: float(np.median([r[k] for r in res[key]])) for k in ("read", "compute", "write", "wall")}
+        print(f"{key:>8} {m['read']:7.3f} {m['compute']:7.3f} {m['write']:7.3f} {m['wall']:7.3f} {ovito:7.3f} "
+              f"{m['wall'] / ovito:10.3f}")
     print(json.dumps(res))
     return 0
 
