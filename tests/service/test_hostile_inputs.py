@@ -115,6 +115,19 @@ def test_lammps_header_declaring_millions_of_atoms_is_refused_before_the_block()
         _read(gzip.compress(head + b"1 0 0\n" * 1000), "lammps-dump", max_particles=1_000_000)
 
 
+def test_xyz_and_npz_particle_counts_are_refused_from_their_headers(monkeypatch):
+    head = b"21000000\nLattice=\"1 0 0 0 1 0 0 0 1\" Properties=id:I:1:pos:R:2\n"
+    stream = _CountingStream(head + b"1 0 0\n" * (2 * MIB))
+    with pytest.raises(ReadLimitError, match=r"line 1 \(number of particles\): 21000000 particles") as e:
+        fem_strain.read_snapshot(stream, format="xyz", limits=ReadLimits(max_particles=1_000_000))
+    assert e.value.limit == "max_particles" and stream.bytes_read <= 9 * MIB  # not the whole block
+    loaded = []
+    real = np.lib.format.read_array
+    monkeypatch.setattr(np.lib.format, "read_array", lambda fp, **kw: loaded.append(1) or real(fp, **kw))
+    with pytest.raises(ReadLimitError, match="48 particles, more than the limit of 10"):
+        _read(_npz(positions=GRID), "npz", max_particles=10)
+    assert loaded == []  # refused from the member's declared shape, before loading it
+
 def test_gzip_decompression_is_capped_per_call():
     data = gzip.compress(b"x,y\n" + b"0,0\n" * 200_000)
     with pytest.raises(ReadLimitError, match="decompresses to more than 100000 bytes"):
