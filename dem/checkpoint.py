@@ -25,6 +25,7 @@ a raw ``KeyError``.
 from __future__ import annotations
 
 import json
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -61,6 +62,10 @@ def load_checkpoint(path) -> tuple[dict, dict]:
     except FileNotFoundError:
         raise ReadError(f"{path}: no checkpoint (the run never reached its first checkpoint)") from None
     except Exception as e:  # zipfile / format errors
+        if not zipfile.is_zipfile(path) or "allow_pickle" in str(e):
+            # numpy takes any non-zip file for a pickle and advises ``allow_pickle=``: never shown, never done
+            raise ReadError(f"{path}: not an NPZ archive of arrays (a zip of .npy files), so not a checkpoint; "
+                            "checkpoints are never pickled") from None
         raise ReadError(f"{path}: not a readable checkpoint ({e})") from e
     fmt = str(items.pop("format", np.array("")))
     if fmt != FORMAT:

@@ -757,6 +757,29 @@ def test_dem_resume_of_a_corrupted_checkpoint_is_a_clear_cli_error(checkpoint, t
     assert err.startswith("dem: error:") and "checkpoint.npz: member 'sim:nl/pj'" in err and "Traceback" not in err
 
 
+
+def test_a_pickle_or_garbage_checkpoint_is_not_an_npz_archive_without_pickle_advice(tmp_path, capsys):
+    import pickle
+
+    from dem.checkpoint import load_checkpoint
+    from dem.cli import main
+
+    evil = io.BytesIO()
+    with zipfile.ZipFile(evil, "w") as z:  # a zip whose member is a pickled object array
+        b = io.BytesIO()
+        np.save(b, np.array([{"a": 1}], dtype=object), allow_pickle=True)
+        z.writestr("sim:state/pos.npy", b.getvalue())
+    for data in (pickle.dumps({"sim:state/pos": [1, 2]}), b"garbage" * 10, evil.getvalue()):
+        (tmp_path / "checkpoint.npz").write_bytes(data)
+        with pytest.raises(ReadError) as e:
+            load_checkpoint(tmp_path / "checkpoint.npz")
+        assert "allow_pickle" not in str(e.value) and "not an NPZ archive" in str(e.value), str(e.value)
+    (tmp_path / "config.toml").write_text("")
+    (tmp_path / "checkpoint.npz").write_bytes(pickle.dumps([1]))
+    assert main(["run", "--resume", str(tmp_path), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("dem: error:") and "not an NPZ archive" in err and "allow_pickle" not in err, err
+
 # ------------------------------------------------------------------ 5. messages
 def test_messages_name_the_problem_not_the_internals(client):
     r = _post(client, reference_frame=str(-10**30))
