@@ -85,6 +85,85 @@ def time_segment(state: dict, threads: int, warmup: int, steps: int) -> tuple[fl
     return wall, cpu, sim.contacts_per_particle()
 
 
+def profile_segment(state: dict, threads: int, warmup: int, steps: int, calls: int) -> dict:
+    """Where a step's time goes: a real segment with the rebuilds (and near-wall refreshes) timed,
+    then each compiled kernel of the step called ``calls`` times on its own (same arrays, same
+    kernel variant as the run uses).  Seconds per call; a Python-level call adds a few microseconds
+    of dispatch, measured on the cheapest kernel-sized call (``dispatch_s``)."""
+    from dem import forces
+    from dem import integrate
+    numba.set_num_threads(threads)
+    sim = Simulation.from_state_dict(state)
+    sim.run(warmup)
+    spent = {"rebuild": 0.0, "near_walls": 0.0, "advance": 0.0}
+    entries = [0]
+    for name, attr in (("rebuild", "_rebuild"), ("near_walls", "_refresh_near_walls"), ("advance", "_advance")):
+        fn = getattr(sim, attr)
+
+        def timed(*args, fn=fn, name=name):
+            t = time.perf_counter()
+            r = fn(*args)
+            spent[name] += time.perf_counter() - t
+            if name == "advance":
+                entries[0] += 1
+            return r
+        setattr(sim, attr, timed)
+    r0 = sim.kernel_calls["rebuild"]
+    t0 = time.perf_counter()
+    sim.run(steps)
+    total = time.perf_counter() - t0
+    rebuilds = sim.kernel_calls["rebuild"] - r0
+    p, c, t, b, w, s = sim._kernel_groups()
+    par = s.parallel
+    if s.softening:
+        raise SystemExit("--profile: slip softening is not profiled")
+
+    def pair():
+        if s.rolling:
+            k = forces.pair_forces_rolling if par else forces.pair_forces_rolling_serial
+            k(p.pos, p.vel, p.omega, p.radius, p.mass, p.material, t.nmat, c.start, c.pj,
+              t.kn, t.ks, t.mu, c.cn, c.cs, c.reff, t.mur, s.dt, c.xi, c.theta, c.fx, c.fy, c.ti, c.tj)
+        else:
+            k = forces.pair_forces if par else forces.pair_forces_serial
+            k(p.pos, p.vel, p.omega, p.radius, p.mass, p.material, t.nmat, c.start, c.pj,
+              t.kn, t.ks, t.mu, c.cn, c.cs, s.dt, c.xi, c.fx, c.fy, c.ti, c.tj)
+
+    def bond():
+        k = forces.bond_forces if par else forces.bond_forces_serial
+        k(p.pos, p.vel, p.omega, p.radius, p.mass, p.material, t.nmat, b.start, b.bj,
+          b.d0, b.xi, b.intact, b.kn, b.ks, b.sn, b.ss, t.beta, s.dt, sim.step,
+          b.fx, b.fy, b.ti, b.tj, b.break_step, b.break_mode, b.break_x, b.break_y)
+
+    def update():
+        k = integrate.update if par else integrate.update_serial
+        k(p.pos, p.vel, p.omega, p.radius, p.mass, p.inv_mass, p.inv_inertia, p.material, t.nmat,
+          c.start, c.rev_start, c.rev_k, c.fx, c.fy, c.ti, c.tj,
+          s.has_bonds, b.start, b.rev_start, b.rev_k, b.fx, b.fy, b.ti, b.tj,
+          s.has_walls, c.near, w.p0, w.p1, w.vel, w.kn, w.ks, w.mu, w.beta, w.mur,
+          w.xi, w.theta, s.rolling, s.gx, s.gy, s.alpha, s.dt, c.pos_ref, s.vlim2, s.chunk, c.maxd2, c.bad)
+
+    kernels = {"pair": pair, "update": update}
+    if s.has_bonds:
+        kernels["bond"] = bond
+    out = {"threads": threads, "parallel": bool(par), "rolling": bool(s.rolling), "bonds": len(sim.bonds or ()),
+           "bonds_intact": sim.bonds.n_intact if sim.bonds is not None else 0, "pairs_listed": int(c.pj.shape[0]),
+           "segment_steps": steps, "segment_s": total, "segment_s_per_step": total / steps,
+           "rebuilds": rebuilds, "rebuild_s": spent["rebuild"], "near_walls_s": spent["near_walls"],
+           "compiled_loop_entries": entries[0],
+           "steps_per_rebuild": steps / max(rebuilds, 1)}
+    for name, fn in kernels.items():
+        fn()
+        t1 = time.perf_counter()
+        for _ in range(calls):
+            fn()
+        out[f"{name}_s"] = (time.perf_counter() - t1) / calls
+    t1 = time.perf_counter()
+    for _ in range(max(1, calls // 10)):
+        sim._rebuild()
+    out["rebuild_call_s"] = (time.perf_counter() - t1) / max(1, calls // 10)
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("checkpoint", type=Path, help="checkpoint.npz of a dem run sandbox")
@@ -97,6 +176,9 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--json", type=Path, default=RESULTS / "sandbox_segment_speed.json")
+    ap.add_argument("--profile", type=int, default=0, metavar="CALLS",
+                    help="instead of the timing: where a step's time goes (rebuilds within a --steps segment, "
+                         "then each kernel called CALLS times), at the run's stiffness and every --kn")
     a = ap.parse_args(argv)
     if a.steps < 1 or a.repeats < 1 or a.warmup < 0 or a.relax < 0:
         raise SystemExit("--steps and --repeats must be >= 1, --warmup and --relax >= 0")
@@ -120,6 +202,21 @@ def main(argv=None):
             sim.run(a.relax)
             st = sim.state_dict()
         steps_10cm = plan[-1] * float(state["dt"]) / float(st["dt"])
+        if a.profile:
+            for t in a.threads:
+                row = dict(profile_segment(st, t, a.warmup, a.steps, a.profile), kn=kn,
+                           load_average=os.getloadavg()[0])
+                rows.append(row)
+                print(f"kn {kn:9.3g}  {t} thread(s): segment {1e3 * row['segment_s_per_step']:.3f} ms/step, "
+                      f"{row['rebuilds']} rebuilds ({row['steps_per_rebuild']:.0f} steps each, "
+                      f"{1e3 * row['rebuild_s'] / a.steps:.3f} ms/step), near-wall refreshes "
+                      f"{1e3 * row['near_walls_s'] / a.steps:.3f} ms/step, {row['compiled_loop_entries']} entries "
+                      f"into the compiled loop; per call: "
+                      + ", ".join(f"{k[:-2]} {1e3 * row[k]:.3f} ms" for k in ("pair_s", "bond_s", "update_s",
+                                                                              "rebuild_call_s") if k in row)
+                      + f"; {row['pairs_listed']} listed pairs, {row['bonds_intact']}/{row['bonds']} bonds intact;"
+                      f" load {row['load_average']:.2f}", flush=True)
+            continue
         for t in a.threads:
             reps = [time_segment(st, t, a.warmup, a.steps) for _ in range(a.repeats)]
             wall = statistics.median(r[0] for r in reps)
@@ -137,7 +234,7 @@ def main(argv=None):
                   flush=True)
     for kn in sorted({r["kn"] for r in rows}):
         by_t = {r["threads"]: r for r in rows if r["kn"] == kn}
-        if 1 in by_t and 2 in by_t:
+        if 1 in by_t and 2 in by_t and not a.profile:
             by_t[2]["speedup_vs_1_thread"] = by_t[1]["seconds_per_step"] / by_t[2]["seconds_per_step"]
             print(f"kn {kn:.3g}: 2 threads {by_t[2]['speedup_vs_1_thread']:.2f}x one thread")
     a.json.parent.mkdir(parents=True, exist_ok=True)

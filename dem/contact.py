@@ -68,6 +68,15 @@ def normal_force(kn, cn, delta, vn):
 
 
 @njit(**INLINE)
+def dashpots(beta, m_eff, kn, ks):
+    """Normal and tangential dashpot coefficients (cn, cs) (kg/s) of damping ratio
+    ``beta`` (0: none) for the effective mass ``m_eff``."""
+    if beta > 0.0:
+        return dashpot(beta, m_eff, kn), dashpot(beta, m_eff, ks)
+    return 0.0, 0.0
+
+
+@njit(**INLINE)
 def contact_law(delta, vn, vt, xi, dt, kn, ks, beta, m_eff, mu):
     """The contact law of a particle pair or a particle and a wall, in one place.
 
@@ -77,12 +86,14 @@ def contact_law(delta, vn, vt, xi, dt, kn, ks, beta, m_eff, mu):
     normal/tangential relative velocity, ``xi`` tangential history.
     Returns (Fn, max(Fn, 0), Ft, xi_new); Fn > 0 repulsive.
     """
-    if beta > 0.0:
-        cn = dashpot(beta, m_eff, kn)
-        cs = dashpot(beta, m_eff, ks)
-    else:
-        cn = 0.0
-        cs = 0.0
+    cn, cs = dashpots(beta, m_eff, kn, ks)
+    return contact_law_damped(delta, vn, vt, xi, dt, kn, ks, cn, cs, mu)
+
+
+@njit(**INLINE)
+def contact_law_damped(delta, vn, vt, xi, dt, kn, ks, cn, cs, mu):
+    """``contact_law`` with the dashpot coefficients given (the particle pairs
+    compute them once per neighbour list: ``forces.pair_constants``)."""
     fn = normal_force(kn, cn, delta, vn)
     fnp = max(fn, 0.0)
     ft, xi = tangential_force(xi, vt, dt, ks, cs, mu * fnp)

@@ -24,18 +24,17 @@ import numpy as np
 from numba import njit, prange
 
 from .config import INLINE, NUMBA_OPTS, NUMBA_PAR_OPTS
-from .contact import bond_force, contact_law, dashpot, rolling_torque, softened_friction
+from .contact import bond_force, contact_law, contact_law_damped, dashpot, dashpots, rolling_torque, softened_friction
 
 
 
 @njit(**INLINE)
 def _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
-              kn_t, ks_t, mu_t, beta_t, mur_t, dt, xi, theta, fx, fy, ti, tj, rolling,
+              kn_t, ks_t, mu_t, cn_a, cs_a, reff_a, mur_t, dt, xi, theta, fx, fy, ti, tj, rolling,
               softening, mures_t, slip_c, slip):
     xi_ = pos[i, 0]
     yi_ = pos[i, 1]
     ri = radius[i]
-    mi = mass[i]
     wi = omega[i]
     mat_i = material[i] * nmat
     for k in range(start[i], start[i + 1]):
@@ -75,14 +74,11 @@ def _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
         p = mat_i + material[j]
         kn = kn_t[p]
         ks = ks_t[p]
-        beta = beta_t[p]
-        mj = mass[j]
-        meff = mi * mj / (mi + mj)
         if softening:
             mu = softened_friction(mu_t[p], mures_t[p], slip[k], slip_c)
         else:
             mu = mu_t[p]
-        fn, fnp, ft, xk = contact_law(delta, vn, vt, xi[k], dt, kn, ks, beta, meff, mu)
+        fn, fnp, ft, xk = contact_law_damped(delta, vn, vt, xi[k], dt, kn, ks, cn_a[k], cs_a[k], mu)
         if softening:   # plastic slip: what the Coulomb cap took off the trial spring
             slip[k] += abs(xi[k] + vt * dt - xk)
         xi[k] = xk
@@ -91,7 +87,7 @@ def _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
         tqi = li * ft
         tqj = lj * ft
         if rolling:
-            reff = ri * rj / rs
+            reff = reff_a[k]
             m, th = rolling_torque(theta[k], wi - omega[j], dt, ks * reff * reff,
                                    mur_t[p] * reff * fnp)
             theta[k] = th
@@ -103,59 +99,60 @@ def _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
 
 @njit(**NUMBA_PAR_OPTS)
 def pair_forces(pos, vel, omega, radius, mass, material, nmat, start, pj,
-                kn_t, ks_t, mu_t, beta_t, dt, xi, fx, fy, ti, tj):
+                kn_t, ks_t, mu_t, cn, cs, dt, xi, fx, fy, ti, tj):
     """Contact forces of all listed pairs (no rolling resistance), parallel.
 
     pos, vel (N, 2); omega, radius, mass (N,); material (N,) int32; start (N+1,),
-    pj (P,) half list; *_t flattened (M*M,) pair tables; xi (P,) tangential
-    history, updated in place.  Outputs (P,): fx, fy force on i (N), ti, tj
+    pj (P,) half list; *_t flattened (M*M,) pair tables; cn, cs (P,) the pairs'
+    dashpots (``pair_constants``); xi (P,) tangential history, updated in place.  Outputs (P,): fx, fy force on i (N), ti, tj
     torques on i and j (N m).
     """
     n = start.shape[0] - 1
     dummy = xi[:0]
     for i in prange(n):
         _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
-                  kn_t, ks_t, mu_t, beta_t, beta_t, dt, xi, dummy, fx, fy, ti, tj, False,
+                  kn_t, ks_t, mu_t, cn, cs, dummy, cn, dt, xi, dummy, fx, fy, ti, tj, False,
                   False, mu_t, 1.0, dummy)
 
 
 @njit(**NUMBA_OPTS)
 def pair_forces_serial(pos, vel, omega, radius, mass, material, nmat, start, pj,
-                       kn_t, ks_t, mu_t, beta_t, dt, xi, fx, fy, ti, tj):
+                       kn_t, ks_t, mu_t, cn, cs, dt, xi, fx, fy, ti, tj):
     """Serial twin of ``pair_forces`` (small systems: no thread launch cost)."""
     n = start.shape[0] - 1
     dummy = xi[:0]
     for i in range(n):
         _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
-                  kn_t, ks_t, mu_t, beta_t, beta_t, dt, xi, dummy, fx, fy, ti, tj, False,
+                  kn_t, ks_t, mu_t, cn, cs, dummy, cn, dt, xi, dummy, fx, fy, ti, tj, False,
                   False, mu_t, 1.0, dummy)
 
 
 @njit(**NUMBA_PAR_OPTS)
 def pair_forces_rolling(pos, vel, omega, radius, mass, material, nmat, start, pj,
-                        kn_t, ks_t, mu_t, beta_t, mur_t, dt, xi, theta, fx, fy, ti, tj):
-    """As ``pair_forces`` plus rolling resistance (theta (P,) rolling history)."""
+                        kn_t, ks_t, mu_t, cn, cs, reff, mur_t, dt, xi, theta, fx, fy, ti, tj):
+    """As ``pair_forces`` plus rolling resistance (theta (P,) rolling history, reff (P,)
+    the pairs' effective radii from ``pair_constants``)."""
     n = start.shape[0] - 1
     for i in prange(n):
         _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
-                  kn_t, ks_t, mu_t, beta_t, mur_t, dt, xi, theta, fx, fy, ti, tj, True,
+                  kn_t, ks_t, mu_t, cn, cs, reff, mur_t, dt, xi, theta, fx, fy, ti, tj, True,
                   False, mu_t, 1.0, theta[:0])
 
 
 @njit(**NUMBA_OPTS)
 def pair_forces_rolling_serial(pos, vel, omega, radius, mass, material, nmat, start, pj,
-                               kn_t, ks_t, mu_t, beta_t, mur_t, dt, xi, theta, fx, fy, ti, tj):
+                               kn_t, ks_t, mu_t, cn, cs, reff, mur_t, dt, xi, theta, fx, fy, ti, tj):
     """Serial twin of ``pair_forces_rolling``."""
     n = start.shape[0] - 1
     for i in range(n):
         _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
-                  kn_t, ks_t, mu_t, beta_t, mur_t, dt, xi, theta, fx, fy, ti, tj, True,
+                  kn_t, ks_t, mu_t, cn, cs, reff, mur_t, dt, xi, theta, fx, fy, ti, tj, True,
                   False, mu_t, 1.0, theta[:0])
 
 
 @njit(**NUMBA_PAR_OPTS)
 def pair_forces_soft(pos, vel, omega, radius, mass, material, nmat, start, pj,
-                     kn_t, ks_t, mu_t, beta_t, mures_t, slip_c, dt, xi, slip, fx, fy, ti, tj):
+                     kn_t, ks_t, mu_t, cn, cs, mures_t, slip_c, dt, xi, slip, fx, fy, ti, tj):
     """As ``pair_forces`` with slip-softening friction (``mures_t`` (M*M,) residual
     friction, ``slip_c`` slip scale (m), ``slip`` (P,) accumulated plastic slip,
     updated in place; contact.py)."""
@@ -163,51 +160,72 @@ def pair_forces_soft(pos, vel, omega, radius, mass, material, nmat, start, pj,
     dummy = xi[:0]
     for i in prange(n):
         _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
-                  kn_t, ks_t, mu_t, beta_t, beta_t, dt, xi, dummy, fx, fy, ti, tj, False,
+                  kn_t, ks_t, mu_t, cn, cs, dummy, cn, dt, xi, dummy, fx, fy, ti, tj, False,
                   True, mures_t, slip_c, slip)
 
 
 @njit(**NUMBA_OPTS)
 def pair_forces_soft_serial(pos, vel, omega, radius, mass, material, nmat, start, pj,
-                            kn_t, ks_t, mu_t, beta_t, mures_t, slip_c, dt, xi, slip, fx, fy, ti, tj):
+                            kn_t, ks_t, mu_t, cn, cs, mures_t, slip_c, dt, xi, slip, fx, fy, ti, tj):
     """Serial twin of ``pair_forces_soft``."""
     n = start.shape[0] - 1
     dummy = xi[:0]
     for i in range(n):
         _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
-                  kn_t, ks_t, mu_t, beta_t, beta_t, dt, xi, dummy, fx, fy, ti, tj, False,
+                  kn_t, ks_t, mu_t, cn, cs, dummy, cn, dt, xi, dummy, fx, fy, ti, tj, False,
                   True, mures_t, slip_c, slip)
 
 
 @njit(**NUMBA_PAR_OPTS)
 def pair_forces_rolling_soft(pos, vel, omega, radius, mass, material, nmat, start, pj,
-                             kn_t, ks_t, mu_t, beta_t, mur_t, mures_t, slip_c, dt, xi, theta, slip,
+                             kn_t, ks_t, mu_t, cn, cs, reff, mur_t, mures_t, slip_c, dt, xi, theta, slip,
                              fx, fy, ti, tj):
     """Rolling resistance and slip-softening friction."""
     n = start.shape[0] - 1
     for i in prange(n):
         _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
-                  kn_t, ks_t, mu_t, beta_t, mur_t, dt, xi, theta, fx, fy, ti, tj, True,
+                  kn_t, ks_t, mu_t, cn, cs, reff, mur_t, dt, xi, theta, fx, fy, ti, tj, True,
                   True, mures_t, slip_c, slip)
 
 
 @njit(**NUMBA_OPTS)
 def pair_forces_rolling_soft_serial(pos, vel, omega, radius, mass, material, nmat, start, pj,
-                                    kn_t, ks_t, mu_t, beta_t, mur_t, mures_t, slip_c, dt, xi, theta, slip,
+                                    kn_t, ks_t, mu_t, cn, cs, reff, mur_t, mures_t, slip_c, dt, xi, theta, slip,
                                     fx, fy, ti, tj):
     """Serial twin of ``pair_forces_rolling_soft``."""
     n = start.shape[0] - 1
     for i in range(n):
         _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
-                  kn_t, ks_t, mu_t, beta_t, mur_t, dt, xi, theta, fx, fy, ti, tj, True,
+                  kn_t, ks_t, mu_t, cn, cs, reff, mur_t, dt, xi, theta, fx, fy, ti, tj, True,
                   True, mures_t, slip_c, slip)
+
+
+@njit(**NUMBA_OPTS)
+def pair_constants(start, pj, radius, mass, material, nmat, kn_t, ks_t, beta_t, rolling, cn, cs, reff):
+    """What the contact law of each listed pair needs that does not change while the list is
+    valid: the dashpots cn, cs (kg/s) and, with rolling, the effective radius reff (m), into
+    the (P,) arrays given (reff (0,) without rolling).  Once per neighbour list instead of
+    in every step (two square roots and two divisions per contact and step), with the same
+    arithmetic, so the forces are the same to the last bit."""
+    n = start.shape[0] - 1
+    for i in range(n):
+        ri = radius[i]
+        mi = mass[i]
+        mat_i = material[i] * nmat
+        for k in range(start[i], start[i + 1]):
+            j = pj[k]
+            p = mat_i + material[j]
+            mj = mass[j]
+            cn[k], cs[k] = dashpots(beta_t[p], mi * mj / (mi + mj), kn_t[p], ks_t[p])
+            if rolling:
+                rj = radius[j]
+                reff[k] = ri * rj / (ri + rj)
 
 
 @njit(**INLINE)
 def _bond_row(i, pos, vel, omega, radius, mass, material, nmat, bstart, bj,
               d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, beta_t, dt, step,
               fx, fy, ti, tj, break_step, break_mode, break_x, break_y):
-    nbroken = 0
     for k in range(bstart[i], bstart[i + 1]):
         if not intact[k]:
             fx[k] = 0.0
@@ -249,35 +267,32 @@ def _bond_row(i, pos, vel, omega, radius, mass, material, nmat, bstart, bj,
             break_mode[k] = mode
             break_x[k] = pos[i, 0] + li * nx
             break_y[k] = pos[i, 1] + li * ny
-            nbroken += 1
         fx[k] = -fn * nx - ft * ny
         fy[k] = -fn * ny + ft * nx
         ti[k] = li * ft
         tj[k] = lj * ft
-    return nbroken
 
 
 @njit(**NUMBA_PAR_OPTS)
 def bond_forces(pos, vel, omega, radius, mass, material, nmat, bstart, bj,
                 d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, beta_t, dt, step,
                 fx, fy, ti, tj, break_step, break_mode, break_x, break_y):
-    """Forces of the contact bonds (B bonds, CSR by their i particle like the pairs).
+    """Forces of the contact bonds (CSR by their i particle like the pairs).
 
-    bstart (N+1,), bj (B,); d0 (B,) rest distance (m); xi_b (B,) bond shear
-    displacement; intact (B,) bool.  A bond that breaks this step gets
-    intact False, break_step = step, break_mode 1 (tension) / 2 (shear) and
-    break_x/y the contact point.  Bond tables are the flattened (M*M,) pair
-    tables.  Returns the number of bonds broken this step.
+    bstart (N+1,) over the first bstart[N] bonds (the ones that may still be
+    intact; later ones are broken and inert), bj (B,); d0 (B,) rest distance
+    (m); xi_b (B,) bond shear displacement; intact (B,) bool.  A bond that
+    breaks this step gets intact False, break_step = step, break_mode 1
+    (tension) / 2 (shear) and break_x/y the contact point: the caller finds
+    the breaks of a call by ``break_step`` (nothing is counted here, so the
+    step loop need not stop at a break and no per-step scratch is allocated).
+    Bond tables are the flattened (M*M,) pair tables.
     """
     n = bstart.shape[0] - 1
-    # per-row counts, summed afterwards (a scalar reduction through the inlined
-    # row function trips numba's parfor pass; this is also deterministic)
-    cnt = np.zeros(n, np.int64)
     for i in prange(n):
-        cnt[i] = _bond_row(i, pos, vel, omega, radius, mass, material, nmat, bstart, bj,
-                           d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, beta_t, dt, step,
-                           fx, fy, ti, tj, break_step, break_mode, break_x, break_y)
-    return cnt.sum()
+        _bond_row(i, pos, vel, omega, radius, mass, material, nmat, bstart, bj,
+                  d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, beta_t, dt, step,
+                  fx, fy, ti, tj, break_step, break_mode, break_x, break_y)
 
 
 @njit(**NUMBA_OPTS)
@@ -286,12 +301,10 @@ def bond_forces_serial(pos, vel, omega, radius, mass, material, nmat, bstart, bj
                        fx, fy, ti, tj, break_step, break_mode, break_x, break_y):
     """Serial twin of ``bond_forces``."""
     n = bstart.shape[0] - 1
-    nbroken = 0
     for i in range(n):
-        nbroken += _bond_row(i, pos, vel, omega, radius, mass, material, nmat, bstart, bj,
-                             d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, beta_t, dt, step,
-                             fx, fy, ti, tj, break_step, break_mode, break_x, break_y)
-    return nbroken
+        _bond_row(i, pos, vel, omega, radius, mass, material, nmat, bstart, bj,
+                  d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, beta_t, dt, step,
+                  fx, fy, ti, tj, break_step, break_mode, break_x, break_y)
 
 
 @njit(**INLINE)

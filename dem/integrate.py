@@ -194,16 +194,20 @@ def advance(n_steps, step0, time, wall_travel, particles, contacts, tables, bond
     particle arrays, contact/bond/wall history and the walls' positions are
     updated in place.
 
-    The loop stops early after a step that (a) produced a bad particle, (b)
-    broke bonds (so the caller records them), or (c) invalidated the neighbour
-    list (a particle moved more than half the skin) or the near-wall flags (the
-    walls moved more than half the skin).  The
+    The loop stops early after a step that (a) produced a bad particle or (b)
+    invalidated the neighbour list (a particle moved more than half the skin)
+    or the near-wall flags (the walls moved more than half the skin).  Bond
+    breaks do not stop it: each broken bond carries its step (``break_step``),
+    from which the caller records the breaks of the call in order (stopping
+    at every break made the early shortening, with a break every step or two,
+    return to Python at nearly every step: about a third of the step time at
+    full size).  The
     specialised kernels are chosen by the flags once per step (``softening``,
     ``rolling``, ``has_bonds``, ``parallel``): the bond kernel is not called without bonds
     and the plain pair kernel contains no rolling code.
 
-    Returns (steps done, time, wall_travel, bad row or -1, bonds broken in the
-    last step, rebuild needed, number of bond-kernel calls); the caller
+    Returns (steps done, time, wall_travel, bad row or -1, rebuild needed,
+    number of bond-kernel calls); the caller
     refreshes the near-wall flags when wall_travel > half_skin.
     """
     p, c, t, b, w, s = particles, contacts, tables, bonds, walls, params
@@ -219,47 +223,46 @@ def advance(n_steps, step0, time, wall_travel, particles, contacts, tables, bond
             if rolling:
                 if parallel:
                     pair_forces_rolling_soft(pos, vel, omega, radius, mass, material, nmat, c.start, c.pj,
-                                             t.kn, t.ks, t.mu, t.beta, t.mur, t.mu_res, slip_c, dt, c.xi,
+                                             t.kn, t.ks, t.mu, c.cn, c.cs, c.reff, t.mur, t.mu_res, slip_c, dt, c.xi,
                                              c.theta, c.slip, c.fx, c.fy, c.ti, c.tj)
                 else:
                     pair_forces_rolling_soft_serial(pos, vel, omega, radius, mass, material, nmat, c.start,
-                                                    c.pj, t.kn, t.ks, t.mu, t.beta, t.mur, t.mu_res, slip_c,
+                                                    c.pj, t.kn, t.ks, t.mu, c.cn, c.cs, c.reff, t.mur, t.mu_res, slip_c,
                                                     dt, c.xi, c.theta, c.slip, c.fx, c.fy, c.ti, c.tj)
             elif parallel:
                 pair_forces_soft(pos, vel, omega, radius, mass, material, nmat, c.start, c.pj,
-                                 t.kn, t.ks, t.mu, t.beta, t.mu_res, slip_c, dt, c.xi, c.slip,
+                                 t.kn, t.ks, t.mu, c.cn, c.cs, t.mu_res, slip_c, dt, c.xi, c.slip,
                                  c.fx, c.fy, c.ti, c.tj)
             else:
                 pair_forces_soft_serial(pos, vel, omega, radius, mass, material, nmat, c.start, c.pj,
-                                        t.kn, t.ks, t.mu, t.beta, t.mu_res, slip_c, dt, c.xi, c.slip,
+                                        t.kn, t.ks, t.mu, c.cn, c.cs, t.mu_res, slip_c, dt, c.xi, c.slip,
                                         c.fx, c.fy, c.ti, c.tj)
         elif rolling:
             if parallel:
                 pair_forces_rolling(pos, vel, omega, radius, mass, material, nmat, c.start, c.pj,
-                                    t.kn, t.ks, t.mu, t.beta, t.mur, dt, c.xi, c.theta, c.fx, c.fy, c.ti, c.tj)
+                                    t.kn, t.ks, t.mu, c.cn, c.cs, c.reff, t.mur, dt, c.xi, c.theta, c.fx, c.fy, c.ti, c.tj)
             else:
                 pair_forces_rolling_serial(pos, vel, omega, radius, mass, material, nmat, c.start, c.pj,
-                                           t.kn, t.ks, t.mu, t.beta, t.mur, dt, c.xi, c.theta,
+                                           t.kn, t.ks, t.mu, c.cn, c.cs, c.reff, t.mur, dt, c.xi, c.theta,
                                            c.fx, c.fy, c.ti, c.tj)
         else:
             if parallel:
                 pair_forces(pos, vel, omega, radius, mass, material, nmat, c.start, c.pj,
-                            t.kn, t.ks, t.mu, t.beta, dt, c.xi, c.fx, c.fy, c.ti, c.tj)
+                            t.kn, t.ks, t.mu, c.cn, c.cs, dt, c.xi, c.fx, c.fy, c.ti, c.tj)
             else:
                 pair_forces_serial(pos, vel, omega, radius, mass, material, nmat, c.start, c.pj,
-                                   t.kn, t.ks, t.mu, t.beta, dt, c.xi, c.fx, c.fy, c.ti, c.tj)
-        nbroken = 0
+                                   t.kn, t.ks, t.mu, c.cn, c.cs, dt, c.xi, c.fx, c.fy, c.ti, c.tj)
         if has_bonds:
             bond_calls += 1
             if parallel:
-                nbroken = bond_forces(pos, vel, omega, radius, mass, material, nmat, b.start, b.bj,
-                                      b.d0, b.xi, b.intact, b.kn, b.ks, b.sn, b.ss, t.beta, dt, step0 + k + 1,
-                                      b.fx, b.fy, b.ti, b.tj, b.break_step, b.break_mode, b.break_x, b.break_y)
+                bond_forces(pos, vel, omega, radius, mass, material, nmat, b.start, b.bj,
+                            b.d0, b.xi, b.intact, b.kn, b.ks, b.sn, b.ss, t.beta, dt, step0 + k + 1,
+                            b.fx, b.fy, b.ti, b.tj, b.break_step, b.break_mode, b.break_x, b.break_y)
             else:
-                nbroken = bond_forces_serial(pos, vel, omega, radius, mass, material, nmat, b.start, b.bj,
-                                             b.d0, b.xi, b.intact, b.kn, b.ks, b.sn, b.ss, t.beta, dt,
-                                             step0 + k + 1, b.fx, b.fy, b.ti, b.tj, b.break_step,
-                                             b.break_mode, b.break_x, b.break_y)
+                bond_forces_serial(pos, vel, omega, radius, mass, material, nmat, b.start, b.bj,
+                                   b.d0, b.xi, b.intact, b.kn, b.ks, b.sn, b.ss, t.beta, dt,
+                                   step0 + k + 1, b.fx, b.fy, b.ti, b.tj, b.break_step,
+                                   b.break_mode, b.break_x, b.break_y)
         if parallel:
             md2, bad = update(pos, vel, omega, radius, mass, p.inv_mass, p.inv_inertia, material, nmat,
                               c.start, c.rev_start, c.rev_k, c.fx, c.fy, c.ti, c.tj,
@@ -282,6 +285,6 @@ def advance(n_steps, step0, time, wall_travel, particles, contacts, tables, bond
                     w.p1[q, e] += dx
             wall_travel += s.wall_speed * dt
         time += dt
-        if bad >= 0 or nbroken > 0 or md2 > half2 or wall_travel > half_skin:
-            return k + 1, time, wall_travel, bad, nbroken, md2 > half2, bond_calls
-    return n_steps, time, wall_travel, -1, 0, False, bond_calls
+        if bad >= 0 or md2 > half2 or wall_travel > half_skin:
+            return k + 1, time, wall_travel, bad, md2 > half2, bond_calls
+    return n_steps, time, wall_travel, -1, False, bond_calls

@@ -10,8 +10,9 @@ read by name, free at run time):
                     the displacement reference, near-wall flags and the
                     per-chunk reduction scratch
 ``PairTables``      the flattened (M*M,) pair parameter tables of the contact law
-``BondArrays``      contact bonds (CSR by their first particle), their tables
-                    and break records; without bonds: empty arrays of the same
+``BondArrays``      contact bonds (CSR by their first particle over the first
+                    ``start[N]`` bonds, the only ones the kernels see), their
+                    tables and break records; without bonds: empty arrays of the same
                     types and consistent shapes (the bond kernel is not called)
 ``WallArrays``      wall segments, their (W*M,) tables and the (N, W) history
 ``StepParams``      scalars of the step: flags, gravity, damping, dt, limits
@@ -53,6 +54,9 @@ class ContactArrays(NamedTuple):
     xi: np.ndarray           # (P,) float64 tangential history
     theta: np.ndarray        # (P,) float64 rolling history, (0,) without rolling
     slip: np.ndarray         # (P,) float64 accumulated plastic slip, (0,) without softening
+    cn: np.ndarray           # (P,) float64 normal / tangential dashpots of each pair (kg/s)
+    cs: np.ndarray
+    reff: np.ndarray         # (P,) float64 effective radius of each pair (m), (0,) without rolling
     fx: np.ndarray           # (P,) float64 per-contact force on i, torques on i, j
     fy: np.ndarray
     ti: np.ndarray
@@ -142,13 +146,14 @@ _SPEC = {
                      "inv_inertia": (_F, ("N",)), "material": (_I32, ("N",))},
     ContactArrays: {"start": (_I, ("N+1",)), "pj": (_I, ("P",)), "rev_start": (_I, ("N+1",)),
                     "rev_k": (_I, ("P",)), "xi": (_F, ("P",)), "theta": (_F, ("P_rolling",)),
-                    "slip": (_F, ("P_soft",)), "fx": (_F, ("P",)), "fy": (_F, ("P",)), "ti": (_F, ("P",)), "tj": (_F, ("P",)),
+                    "slip": (_F, ("P_soft",)), "cn": (_F, ("P",)), "cs": (_F, ("P",)),
+                    "reff": (_F, ("P_rolling",)), "fx": (_F, ("P",)), "fy": (_F, ("P",)), "ti": (_F, ("P",)), "tj": (_F, ("P",)),
                     "pos_ref": (_F, ("N", 2)), "near": (_B, ("N",)), "maxd2": (_F, ("C",)),
                     "bad": (_I, ("C",))},
     PairTables: {"kn": (_F, ("M*M",)), "ks": (_F, ("M*M",)), "mu": (_F, ("M*M",)),
                  "beta": (_F, ("M*M",)), "mur": (_F, ("M*M",)), "mu_res": (_F, ("M*M",))},
     BondArrays: {"start": (_I, ("N+1",)), "bj": (_I, ("B",)), "rev_start": (_I, ("N+1",)),
-                 "rev_k": (_I, ("B",)), "d0": (_F, ("B",)), "xi": (_F, ("B",)), "intact": (_B, ("B",)),
+                 "rev_k": (_I, ("B_active",)), "d0": (_F, ("B",)), "xi": (_F, ("B",)), "intact": (_B, ("B",)),
                  "kn": (_F, ("M*M",)), "ks": (_F, ("M*M",)), "sn": (_F, ("M*M",)), "ss": (_F, ("M*M",)),
                  "fx": (_F, ("B",)), "fy": (_F, ("B",)), "ti": (_F, ("B",)), "tj": (_F, ("B",)),
                  "break_step": (_I, ("B",)), "break_mode": (_I8, ("B",)), "break_x": (_F, ("B",)),
@@ -213,6 +218,7 @@ def check_groups(particles, contacts, tables, bonds, walls, params) -> None:
     sizes = {"N": n, "N+1": n + 1, "P": p, "P_rolling": p if params.rolling else 0,
              "P_soft": p if params.softening else 0,
              "N_rolling": n if params.rolling else 0, "B": bonds.bj.shape[0], "W": w,
+             "B_active": int(_array_of(bonds, "start")[-1]) if _array_of(bonds, "start").size else 0,
              "M*M": m * m, "W*M": w * m, "C": max(1, -(-n // params.chunk))}
     for cls, group in ((ParticleArrays, particles), (ContactArrays, contacts), (PairTables, tables),
                        (BondArrays, bonds), (WallArrays, walls)):
@@ -224,9 +230,9 @@ def check_groups(particles, contacts, tables, bonds, walls, params) -> None:
         raise InputError(f"StepParams.has_walls is {params.has_walls} but there are {w} walls")
     if contacts.start[-1] != p:
         raise InputError(f"ContactArrays.start must end at the number of pairs {p}, got {contacts.start[-1]}")
-    if params.has_bonds and bonds.start[-1] != bonds.bj.shape[0]:
-        raise InputError(f"BondArrays.start must end at the number of bonds {bonds.bj.shape[0]}, "
-                         f"got {bonds.start[-1]}")
+    if not 0 <= bonds.start[-1] <= bonds.bj.shape[0]:
+        raise InputError(f"BondArrays.start must end at most at the number of bonds {bonds.bj.shape[0]} "
+                         f"(the bonds the kernels see), got {bonds.start[-1]}")
 
 
 def unchanged(groups, previous) -> bool:

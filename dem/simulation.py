@@ -45,7 +45,7 @@ from .config import (
     RUNAWAY_FRACTION,
     SKIN_FRACTION,
 )
-from .forces import overlap_count
+from .forces import overlap_count, pair_constants
 from .integrate import advance, check_time_step, default_time_step
 from .materials import MaterialTable
 from .state import ParticleState
@@ -82,11 +82,19 @@ class BrokenBond:
 
 
 class Bonds:
-    """Contact bonds as arrays (B,), sorted by their first particle row ``bi``.
+    """Contact bonds as arrays (B,).
 
     bi, bj rows (bi < bj); d0 rest distance (m); xi shear displacement (m);
     intact bool; break_step (-1 while intact), break_mode (0, 1 tension,
     2 shear), break_x, break_y (m).  Broken bonds stay in the arrays.
+
+    Order (``Simulation._sort_bonds``, at every particle reordering): the bonds
+    intact at that moment first, by (bi, bj), then the broken ones.  The kernels
+    see only the first ``Simulation._bond_active`` bonds (those intact at the
+    last sort; a bond that breaks later stays in that range, inert, until the
+    next sort), so bonds broken long ago cost nothing per step -- late in a
+    sandbox run 99 % of the bonds are broken.  The intact bonds keep their
+    (bi, bj) order, so every force sum is the same as over all bonds.
     """
 
     FIELDS = ("bi", "bj", "d0", "xi", "intact", "break_step", "break_mode", "break_x", "break_y")
@@ -297,12 +305,23 @@ class Simulation:
         else:
             nl["near"] = np.zeros(st.n, np.bool_)
         self._nl = nl
+        self._pair_constants()
         self._list_row_of = None
         self._need_rebuild = False
         self._wall_travel = 0.0
         self._refresh_inverse()
         self._alloc_scratch()
         self.kernel_calls["rebuild"] += 1
+
+    def _pair_constants(self):
+        """The per-pair dashpots (and effective radii) of the current list (``forces.pair_constants``):
+        they depend only on the pair's materials, masses and radii, fixed while the list is valid."""
+        st, m, nl = self.state, self.materials, self._nl
+        p = nl["pj"].shape[0]
+        nl["cn"], nl["cs"] = np.empty(p), np.empty(p)
+        nl["reff"] = np.empty(p if self.rolling else 0)
+        pair_constants(nl["start"], nl["pj"], st.radius, st.mass, st.material, len(m), m.kn_flat, m.ks_flat,
+                       m.beta_flat, self.rolling, nl["cn"], nl["cs"], nl["reff"])
 
     def _alloc_scratch(self):
         if self._nl is not None:
@@ -322,16 +341,23 @@ class Simulation:
         bj = new_of_old[b.bj]
         b.bi = np.minimum(bi, bj)   # d0 and xi are invariant under swapping i and j
         b.bj = np.maximum(bi, bj)
-        idx = np.lexsort((b.bj, b.bi))
-        b.take(idx)
-        self._bond_index()
+        self._sort_bonds()
 
-    def _bond_index(self):
+    def _sort_bonds(self):
+        """Intact bonds first, by (bi, bj), then the broken ones (class Bonds), and the index."""
+        b = self.bonds
+        b.take(np.lexsort((b.bj, b.bi, ~b.intact)))
+        self._bond_index(b.n_intact)
+
+    def _bond_index(self, active):
+        """CSR index of the first ``active`` bonds (the kernels' range; all later ones are broken)."""
         n = self.state.n
         b = self.bonds
+        self._bond_active = int(active)
+        bi, bj = b.bi[:active], b.bj[:active]
         self._bstart = np.zeros(n + 1, np.int64)
-        np.cumsum(np.bincount(b.bi, minlength=n), out=self._bstart[1:])
-        self._brev_start, self._brev_k = nbl.reverse_index(b.bj, n)
+        np.cumsum(np.bincount(bi, minlength=n), out=self._bstart[1:])
+        self._brev_start, self._brev_k = nbl.reverse_index(bj, n)
 
     # ----------------------------------------------------------------- steps
     def _use_parallel(self) -> bool:
@@ -351,7 +377,8 @@ class Simulation:
         particles = ka.ParticleArrays(st.pos, st.vel, st.omega, st.radius, st.mass, self._inv_mass,
                                       self._inv_inertia, st.material)
         contacts = ka.ContactArrays(nl["start"], nl["pj"], nl["rev_start"], nl["rev_k"], nl["xi"],
-                                    nl["theta"], nl["slip"], fx, fy, ti, tj, nl["pos_ref"], nl["near"],
+                                    nl["theta"], nl["slip"], nl["cn"], nl["cs"], nl["reff"], fx, fy, ti, tj,
+                                    nl["pos_ref"], nl["near"],
                                     self._maxd2, self._bad)
         tables = ka.PairTables(len(m), m.kn_flat, m.ks_flat, m.mu_flat, m.beta_flat, m.mur_flat,
                                m.mu_res_flat)
@@ -367,7 +394,8 @@ class Simulation:
         walls = ka.WallArrays(w.p0, w.p1, w.velocity, self._wkn, self._wks, self._wmu, self._wbeta,
                               self._wmur, self._xi_w, self._theta_w)
         params = ka.step_params(parallel=self._use_parallel(), rolling=self.rolling,
-                                has_bonds=self.bonds is not None, has_walls=len(w) > 0, gravity=self.gravity,
+                                has_bonds=self.bonds is not None and self._bond_active > 0,
+                                has_walls=len(w) > 0, gravity=self.gravity,
                                 alpha=self.local_damping, dt=self.dt, max_speed=self.max_speed,
                                 chunk=REDUCE_CHUNK, wall_speed=self._wall_speed, skin=self.skin,
                                 softening=self.softening,
@@ -382,16 +410,17 @@ class Simulation:
         """Up to n steps in the compiled loop; returns the number done."""
         if self._need_rebuild:
             self._rebuild()
-        done, self.time, self._wall_travel, bad, nbroken, rebuild, bond_calls = advance(
+        step0 = self.step
+        done, self.time, self._wall_travel, bad, rebuild, bond_calls = advance(
             n, self.step, self.time, self._wall_travel, *self._kernel_groups())
         self.step += done
         self.kernel_calls["pair"] += done
         self.kernel_calls["update"] += done
         self.kernel_calls["bond"] += bond_calls   # counted inside the compiled loop
+        if bond_calls:
+            self._record_breaks(step0)
         if bad >= 0:
             self._raise_bad(int(bad))
-        if nbroken:
-            self._record_breaks()
         if rebuild:
             self._need_rebuild = True
         elif self._wall_travel > 0.5 * self.skin:
@@ -420,12 +449,15 @@ class Simulation:
         raise SimulationError(f"step {self.step}: particle id {int(st.ids[row])}: {what}",
                               step=self.step, particle_id=int(st.ids[row]), reason=reason)
 
-    def _record_breaks(self):
+    def _record_breaks(self, after_step):
+        """Append the bonds broken after step ``after_step`` to ``broken_bonds``, by step and,
+        within a step, in bond order (no reordering happens inside one compiled call)."""
         b = self.bonds
-        new = np.flatnonzero(b.break_step == self.step)
+        new = np.flatnonzero(b.break_step[:self._bond_active] > after_step)
+        new = new[np.argsort(b.break_step[new], kind="stable")]
         ids = self.state.ids
         for k in new:
-            self.broken_bonds.append(BrokenBond(int(self.step), float(b.break_x[k]), float(b.break_y[k]),
+            self.broken_bonds.append(BrokenBond(int(b.break_step[k]), float(b.break_x[k]), float(b.break_y[k]),
                                                 int(ids[b.bi[k]]), int(ids[b.bj[k]]),
                                                 BREAK_MODES[int(b.break_mode[k])]))
 
@@ -587,9 +619,7 @@ class Simulation:
             if bi.size == 0:
                 return 0
             self.bonds = Bonds(bi, bj, d0)
-        idx = np.lexsort((self.bonds.bj, self.bonds.bi))
-        self.bonds.take(idx)
-        self._bond_index()
+        self._sort_bonds()
         self._alloc_scratch()
         log.info("made %d bonds (%d in all)", bi.size, len(self.bonds))
         return int(bi.size)
@@ -644,6 +674,7 @@ class Simulation:
             d["list_row_of"] = self._list_row_of.copy()
         if self.bonds is not None:
             d.update({f"bonds/{k}": v for k, v in self.bonds.to_dict().items()})
+            d["bonds_active"] = self._bond_active
         bb = self.broken_bonds
         d["broken/step"] = np.array([b.step for b in bb], np.int64)
         d["broken/x"] = np.array([b.x for b in bb], np.float64)
@@ -684,9 +715,15 @@ class Simulation:
             sim._nl["cap"] = sim._cap
             if "list_row_of" in d:
                 sim._list_row_of = np.array(d["list_row_of"], np.int64)
+            else:   # (a list in other rows than the state's is rebuilt before any step)
+                sim._pair_constants()
         if "bonds/bi" in d:
             sim.bonds = Bonds.from_dict({k[6:]: v for k, v in d.items() if k.startswith("bonds/")})
-            sim._bond_index()
+            # the kernels' range as it was (checkpoints from before it: all bonds, the same forces)
+            active = int(np.asarray(d.get("bonds_active", len(sim.bonds))))
+            if not 0 <= active <= len(sim.bonds) or sim.bonds.intact[active:].any():
+                active = len(sim.bonds)
+            sim._bond_index(active)
         modes = np.asarray(d["broken/mode"])
         sim.broken_bonds = [BrokenBond(int(s), float(x), float(y), int(i), int(j), BREAK_MODES[int(m)])
                             for s, x, y, i, j, m in zip(d["broken/step"], d["broken/x"], d["broken/y"],

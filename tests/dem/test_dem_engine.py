@@ -384,6 +384,51 @@ def test_checkpoint_round_trip_is_bit_for_bit(rolling, bonds):
         assert a.broken_bonds == c.broken_bonds and len(a.broken_bonds) > 0
 
 
+def test_bond_breaks_do_not_stop_the_compiled_loop_and_are_recorded_in_order():
+    """One long call and one call per step give the same state and the same break records
+    (step, pair, mode and order), and the long call's compiled loop ran on past breaks;
+    after a rebuild the broken bonds are out of the kernels' range."""
+    sims = [make_sim(n=150, seed=9, bonds=True, rolling=True, alpha=0.3, skin=2e-4) for _ in range(2)]
+    for sim in sims:   # stronger bonds: they break over several steps, not all at once
+        for f in ("bond_sn_flat", "bond_ss_flat"):
+            getattr(sim.materials, f)[:] *= 3.0
+    a, b = sims
+    returns = set()
+    advance = a._advance
+
+    def tracked(n):
+        done = advance(n)
+        returns.add(a.step)
+        return done
+    a._advance = tracked
+    a.run(300)
+    for _ in range(300):
+        b.run(1)
+    break_steps = {r.step for r in a.broken_bonds}
+    assert len(break_steps) > 3 and break_steps - returns   # some breaks inside a compiled call
+    assert a.broken_bonds == b.broken_bonds
+    assert [r.step for r in a.broken_bonds] == sorted(r.step for r in a.broken_bonds)
+    for k, v in a.state.arrays().items():
+        assert np.array_equal(v, b.state.arrays()[k]), k
+    a._rebuild()
+    bd = a.bonds
+    assert a._bond_active == bd.n_intact < len(bd) and not bd.intact[a._bond_active:].any()
+    assert a._bstart[-1] == a._bond_active and a._brev_k.shape[0] == a._bond_active
+    key = bd.bi[:a._bond_active] * a.state.n + bd.bj[:a._bond_active]
+    assert np.all(np.diff(key) > 0)   # intact bonds still in (bi, bj) order
+
+
+def test_all_bonds_broken_runs_no_bond_kernel():
+    sim = make_sim(n=100, seed=2, bonds=True)
+    sim.bonds.intact[:] = False
+    sim.bonds.break_step[:] = 0
+    sim._rebuild()
+    calls = sim.kernel_calls["bond"]
+    sim.run(20)
+    assert sim._bond_active == 0 and sim.kernel_calls["bond"] == calls
+    assert sim.broken_bonds == []   # breaks are recorded once, when they happen in a step
+
+
 # ------------------------------------------------- leave out what is not needed
 def test_bond_free_simulation_has_no_bond_arrays_and_runs_no_bond_kernel():
     sim = make_sim(n=100, seed=2, bonds=False)

@@ -76,7 +76,11 @@ def test_mis_shaped_fields_are_refused():
                     r"WallArrays\.xi .*shape \(N=24, W=3\), got float64 \(24, 5\)")
     # the rolling flag must agree with the shapes of the rolling histories
     _expect_refused(g[:5] + [g[5]._replace(rolling=False)], r"ContactArrays\.theta .*\(P_rolling=0,\)")
-    _expect_refused([g[0], c._replace(theta=c.theta[:0])] + g[2:4] + [g[4], g[5]._replace(rolling=False)],
+    _expect_refused([g[0], c._replace(reff=c.reff[:0])] + g[2:5] + [g[5]._replace(rolling=False)],
+                    r"ContactArrays\.theta .*\(P_rolling=0,\)")
+    _expect_refused([g[0], c._replace(theta=c.theta[:0])] + g[2:5] + [g[5]._replace(rolling=False)],
+                    r"ContactArrays\.reff .*\(P_rolling=0,\), got float64 \(" + str(n_pairs) + r",\)")
+    _expect_refused([g[0], c._replace(theta=c.theta[:0], reff=c.reff[:0])] + g[2:4] + [g[4], g[5]._replace(rolling=False)],
                     r"WallArrays\.theta .*\(N_rolling=0, W=3\), got float64 \(24, 3\)")
     _expect_refused(g[:2] + [g[2]._replace(kn=g[2].kn[:1])] + g[3:], r"PairTables\.kn .*\(M\*M=4,\)")
     _expect_refused(g[:5] + [g[5]._replace(has_walls=False)], r"has_walls is False but there are 3 walls")

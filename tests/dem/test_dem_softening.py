@@ -39,7 +39,7 @@ def test_sliding_contact_follows_the_law_until_the_residual():
     got, want = [], []
     for step in range(1, 801):
         pair_forces_soft_serial(pos, vel, omega, radius, mass, material, 1, start, pj, t(kn), t(ks), t(mu),
-                                t(0.0), t(mu_res), s_c, dt, xi, slip, *f)
+                                t(0.0), t(0.0), t(mu_res), s_c, dt, xi, slip, *f)
         ft = f[1][0]                      # force on i along y = t: ft
         u = step * vt * dt
         # closed form of s + mu(s) fn / ks = u on the softening branch, then the residual
@@ -58,7 +58,7 @@ def test_sliding_contact_follows_the_law_until_the_residual():
     # the contact opens: the slip is forgotten (a new contact starts at the peak)
     pos[1, 0] = 2 * r + 1e-6
     pair_forces_soft_serial(pos, vel, omega, radius, mass, material, 1, start, pj, t(kn), t(ks), t(mu),
-                            t(0.0), t(mu_res), s_c, dt, xi, slip, *f)
+                            t(0.0), t(0.0), t(mu_res), s_c, dt, xi, slip, *f)
     assert slip[0] == 0.0 and xi[0] == 0.0
 
 
