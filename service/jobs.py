@@ -26,7 +26,6 @@ from dataclasses import field as dataclass_field
 # threads would steal the CPU from the other job and the event loop on a small shared server.
 import fem_strain
 import numba
-import numpy as np
 from fem_strain import InputError
 from fem_strain.methods.budget import check_job
 from fem_strain.measures import field_info
@@ -34,7 +33,7 @@ from fem_strain.measures import field_info
 from .config import Settings
 from .encode import finite_or_null, result_json
 from .multipart import UploadFile
-from .stream import BodyPieces, npz_size
+from .stream import BodyPieces, npz_size, write_npz
 
 __all__ = ["Upload", "StrainJob", "JobControl", "JobStopped", "JobFailed", "run_strain", "run_plot", "OUTPUT_TYPES",
            "STREAMED_OUTPUTS", "NUMERIC_FAILURES"]
@@ -238,7 +237,7 @@ def run_strain(job: StrainJob, settings: Settings, control: JobControl | None = 
         size = npz_size(arrays)
         stream.begin((media, fname, result.n_particles, list(control.timings) if control is not None else [], size))
         try:
-            np.savez(stream, **arrays)  # = result.to_npz(stream), from the same arrays
+            write_npz(stream, arrays)  # = result.to_npz(stream) (numpy.savez), from the same arrays
             stream.finish(size)
         except BaseException as e:  # JobStopped (client gone, time out) or a failure: the body is cut short
             stream.fail(e)
@@ -249,7 +248,7 @@ def run_strain(job: StrainJob, settings: Settings, control: JobControl | None = 
             body = result_json(result, elapsed_s_fn=lambda: time.perf_counter() - job.started)
         elif job.output == "npz":  # as pieces: the NPZ is never copied into one growing buffer
             body = BodyPieces()
-            result.to_npz(body)
+            write_npz(body, result.npz_arrays())  # = result.to_npz(body), without copying the arrays
             body.finish()
         else:
             body = result.to_bytes(job.output)
@@ -262,10 +261,11 @@ def _scalar_defaults(method: str) -> list[str]:
     return [f for f in fem_strain.DEFAULT_FIELDS if field_info(f).kind == "scalar"]
 
 
-def run_plot(job: StrainJob, settings: Settings, field: str, configuration: str,
+def run_plot(job: StrainJob, settings: Settings, field: str, configuration: str, scale: dict | None = None,
              control: JobControl | None = None) -> tuple[bytes, str, str, int]:
     """A PNG of ``field`` on the deformed (or reference) configuration, or JSON with it base64-encoded
-    and the summary statistics of ``job.fields`` (default: the plotted field and the scalar defaults)."""
+    and the summary statistics of ``job.fields`` (default: the plotted field and the scalar defaults).
+    ``scale``: ``vmin`` / ``vmax`` / ``cmap`` of :func:`fem_strain.plot.plot_field` (validated by the form)."""
     from fem_strain.plot import png_bytes
 
     info = field_info(field)  # InputError for an unknown name
@@ -278,7 +278,7 @@ def run_plot(job: StrainJob, settings: Settings, field: str, configuration: str,
     result = _compute(job, settings, tuple(names), control)
     if control is not None:
         control.check("drawing the plot")
-    png = png_bytes(result, field, configuration=configuration)
+    png = png_bytes(result, field, configuration=configuration, **(scale or {}))
     if job.output == "png":
         return png, "image/png", f"{field}.png", result.n_particles
     doc = {
