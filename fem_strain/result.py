@@ -408,7 +408,7 @@ class StrainResult(Mapping):
 
     # ---- writers --------------------------------------------------------------------
     def to_vtu(self, path, *, configuration: str = "current", element=True):
-        """Write a VTU (ParaView/OVITO): particles as points, triangles as cells.
+        """Write a VTU (ParaView, VTK, meshio): particles as points, triangles as cells.
 
         configuration: ``"current"`` (deformed, the default, as in the paper's
         maps) or ``"reference"`` positions for the points; both are also written as
@@ -421,8 +421,10 @@ class StrainResult(Mapping):
         which ParaView recognises as tensors, plus their components.
         ``element``: the per-triangle cell data (:meth:`element_names`; ``False``
         writes the triangles without cell data and evaluates no element field).
+        ``path``: a file name (written atomically) or an open text stream. Binary,
+        zlib-compressed arrays (:mod:`fem_strain.io._vtu_writer`).
         """
-        import meshio
+        from .io._vtu_writer import write_unstructured_grid
 
         check_configuration(configuration)
         base = self.current_positions if configuration == "current" else self.reference_positions
@@ -431,34 +433,28 @@ class StrainResult(Mapping):
         points[:, :2] = base
         point_data = {}
         for name, arr in self.point_arrays().items():
-            point_data[name] = np.ascontiguousarray(arr)
+            point_data[name] = arr
         for name in self.fields:
             arr = self._values[name]
             if arr.ndim == 3:
-                t = np.zeros((n, 3, 3))
-                t[:, :2, :2] = arr
-                point_data[name] = t.reshape(n, 9)
+                point_data[name] = _as_3x3(arr)
         disp = np.zeros((n, 3))
         disp[:, :2] = self.displacement
         point_data["displacement"] = disp
         if configuration == "current":
             point_data["warp_to_reference"] = -disp
+        cell_data = {}
         if self.mesh is not None and len(self.mesh.triangles):
-            cells = [("triangle", self.mesh.triangles.astype(np.int64))]
-            cell_data = {}
+            cell_type, cells = "triangle", self.mesh.triangles
             for name, arr in self.cell_arrays(element).items():
-                if arr.ndim == 3:
-                    t = np.zeros((arr.shape[0], 3, 3))
-                    t[:, :2, :2] = arr
-                    cell_data[name] = [t.reshape(-1, 9)]
-                else:
-                    cell_data[name] = [np.ascontiguousarray(arr)]
+                cell_data[name] = _as_3x3(arr) if arr.ndim == 3 else arr
         else:
-            cells = [("vertex", np.arange(n, dtype=np.int64).reshape(-1, 1))]
-            cell_data = {}
-        mesh = meshio.Mesh(points, cells, point_data=point_data, cell_data=cell_data)
-        with atomic_path(path, suffix=".vtu") as tmp:
-            meshio.write(str(tmp), mesh, file_format="vtu")
+            cell_type, cells = "vertex", np.arange(n, dtype=np.int64).reshape(-1, 1)
+        if hasattr(path, "write"):
+            write_unstructured_grid(path, points, cell_type, cells, point_data, cell_data)
+            return path
+        with atomic_open(path, "w", encoding="ascii") as fh:
+            write_unstructured_grid(fh, points, cell_type, cells, point_data, cell_data)
         return path
 
     def _npz_arrays(self, element=True) -> dict[str, np.ndarray]:
@@ -539,14 +535,17 @@ class StrainResult(Mapping):
             self.to_csv(buf)
             return buf.getvalue().encode()
         if fmt == "vtu":
-            import tempfile
-            from pathlib import Path
-
-            with tempfile.TemporaryDirectory() as d:
-                p = Path(d) / "result.vtu"
-                self.to_vtu(p)
-                return p.read_bytes()
+            buf = io.StringIO()
+            self.to_vtu(buf)
+            return buf.getvalue().encode("ascii")
         raise InputError(f"unknown output format {fmt!r}; valid: {', '.join(RESULT_FORMATS)}")
+
+
+def _as_3x3(t: np.ndarray) -> np.ndarray:
+    """(K, 2, 2) tensors as (K, 9) rows of 3x3 matrices, the tensor layout ParaView recognises."""
+    out = np.zeros((t.shape[0], 3, 3))
+    out[:, :2, :2] = t
+    return out.reshape(-1, 9)
 
 
 def _write_csv(fh, names, arrays):

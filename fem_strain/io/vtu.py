@@ -5,8 +5,8 @@ attribute ``z``: 3D data are refused unless ``plane=`` projects them); point dat
 ``id``/``ids`` -> ids, ``radius`` -> radius, every other ``(N,)`` (or ``(N, 1)``)
 numeric array -> an attribute; ``(N, k)`` arrays (vectors, tensors) are skipped
 silently. Field data ``step``/``time`` are read back when present (files from
-other tools); meshio 5.3 writes no field data, so our VTK files keep neither
-step, time nor box.
+other tools, and our own ``.vtu``); legacy ``.vtk`` files written here keep neither
+step, time nor box (meshio 5.3 writes no field data there).
 
 Safety: meshio parses XML with ElementTree, so documents with a ``<!DOCTYPE`` or
 ``<!ENTITY`` declaration are refused before meshio sees them (no entity expansion);
@@ -20,7 +20,9 @@ meshio needs a file name: stream contents go through a temporary file that is
 always removed.
 
 Writing: points with z from the attribute ``z`` (else 0), one ``vertex`` cell per particle (so ParaView draws
-them), point data ``id`` (int64), ``radius`` and the attributes (bool as uint8). ``.vtu`` is written binary with zlib compression (exact).
+them), point data ``id`` (int64), ``radius`` and the attributes (bool as uint8); ``.vtu`` also keeps ``step`` and
+``time`` as field data. ``.vtu`` is written binary with zlib compression (exact) by :mod:`._vtu_writer`,
+``.vtk`` by meshio.
 An empty snapshot (N = 0) is refused with InputError: meshio cannot read it back.
 """
 from __future__ import annotations
@@ -261,9 +263,7 @@ def _snapshot(mesh, source: str) -> Snapshot:
 
 
 def write(snapshot: Snapshot, path) -> None:
-    """Write ``snapshot`` with meshio to ``path`` (format from its extension, default vtu)."""
-    import meshio
-
+    """Write ``snapshot`` to ``path``: ``.vtu`` by :mod:`._vtu_writer`, legacy ``.vtk`` by meshio."""
     n = snapshot.n_particles
     if n == 0:
         # meshio writes such a file but cannot read it back; refuse rather than write garbage.
@@ -277,7 +277,14 @@ def write(snapshot: Snapshot, path) -> None:
         point_data["radius"] = snapshot.radius
     for k, v in snapshot.attrs.items():
         point_data[k] = v.astype(np.uint8) if v.dtype == bool else v  # VTK has no bool arrays
-    cells = [("vertex", np.arange(n, dtype=np.int64).reshape(-1, 1))]
-    mesh = meshio.Mesh(points, cells, point_data=point_data)
-    fmt = "vtk" if Path(path).name.lower().endswith(".vtk") else "vtu"
-    mesh.write(path, file_format=fmt)
+    vertices = np.arange(n, dtype=np.int64).reshape(-1, 1)
+    if Path(path).name.lower().endswith(".vtk"):
+        import meshio
+
+        meshio.Mesh(points, [("vertex", vertices)], point_data=point_data).write(path, file_format="vtk")
+        return
+    from ._vtu_writer import write_unstructured_grid
+
+    field_data = {k: v for k, v in (("step", snapshot.step), ("time", snapshot.time)) if v is not None}
+    with open(path, "w", encoding="ascii") as fh:
+        write_unstructured_grid(fh, points, "vertex", vertices, point_data, field_data=field_data)

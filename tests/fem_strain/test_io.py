@@ -81,9 +81,11 @@ def test_round_trip_bit_exact(tmp_path, ext):
     p = tmp_path / ("snap" + ext)
     write_snapshot(s, p)
     r = read_snapshot(p)
-    # VTK files (meshio writes no field data) keep neither step, time nor box.
+    # .vtu keeps step and time as field data, not the box; legacy .vtk (meshio writes no field data) none.
     _assert_same(r, s, meta=ext not in (".vtu", ".vtk"))
-    if ext in (".vtu", ".vtk"):
+    if ext == ".vtu":
+        assert r.box is None and r.step == s.step and r.time == s.time
+    if ext == ".vtk":
         assert r.box is None and r.step is None and r.time is None
     assert [q.name for q in tmp_path.iterdir()] == [p.name]  # atomic write left no temporary
 
