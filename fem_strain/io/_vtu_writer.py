@@ -7,9 +7,10 @@ vs 0.62, 2.5x slower). Here blocks are compressed at level 1 and, because
 ``zlib.compress`` releases the GIL, on as many threads as numba is allowed to
 use (``numba.get_num_threads()``: a Dask worker with one thread stays serial).
 
-The file is the layout meshio and VTK write (``header_type="UInt64"``,
+The file is the layout meshio and VTK write (``header_type="UInt32"``: the header counts blocks of 32 KiB,
+so arrays up to 128 TiB;
 ``vtkZLibDataCompressor``, each array inline as base64 of the block header
-followed by base64 of the compressed blocks), which ParaView, OVITO and meshio
+followed by base64 of the compressed blocks), which ParaView, VTK and meshio
 read. Field data (``step``, ``time``) are written as one-value arrays.
 """
 from __future__ import annotations
@@ -56,7 +57,7 @@ def _encode(arr: np.ndarray, pool) -> str:
     n = len(data)
     blocks = _compressed_blocks(data, pool)
     last = n - (len(blocks) - 1) * BLOCK if blocks else 0
-    header = np.array([len(blocks), BLOCK, last] + [len(b) for b in blocks], dtype="<u8")
+    header = np.array([len(blocks), BLOCK, last] + [len(b) for b in blocks], dtype="<u4")
     return base64.b64encode(header.tobytes()).decode() + base64.b64encode(b"".join(blocks)).decode()
 
 
@@ -96,7 +97,7 @@ def write_unstructured_grid(fh, points, cell_type: str, connectivity, point_data
     pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="fem-strain-vtu") if threads > 1 else None
     try:
         fh.write('<?xml version="1.0"?>\n<VTKFile type="UnstructuredGrid" version="1.0" '
-                 'byte_order="LittleEndian" header_type="UInt64" compressor="vtkZLibDataCompressor">\n'
+                 'byte_order="LittleEndian" header_type="UInt32" compressor="vtkZLibDataCompressor">\n'
                  "<UnstructuredGrid>\n")
         if field_data:
             fh.write("<FieldData>\n")

@@ -17,11 +17,11 @@ _NUMPY = {"Float64": "<f8", "Float32": "<f4", "Int64": "<i8", "Int32": "<i4", "U
 
 
 def _decode(text: str, dtype) -> np.ndarray:
-    """VTK's compressed binary layout, from its specification: base64(UInt64 header) + base64(zlib blocks)."""
+    """VTK's compressed binary layout, from its specification: base64(UInt32 header) + base64(zlib blocks)."""
     text = text.strip()
-    nblocks = int(np.frombuffer(base64.b64decode(text[:32])[:8], "<u8")[0])
-    hlen = 4 * -(-8 * (3 + nblocks) // 3)  # base64 characters of the header
-    header = np.frombuffer(base64.b64decode(text[:hlen]), "<u8")
+    nblocks = int(np.frombuffer(base64.b64decode(text[:16])[:4], "<u4")[0])
+    hlen = 4 * -(-4 * (3 + nblocks) // 3)  # base64 characters of the header
+    header = np.frombuffer(base64.b64decode(text[:hlen]), "<u4")
     assert header[0] == nblocks and (nblocks == 0 or header[1] == BLOCK)
     payload = base64.b64decode(text[hlen:])
     out, pos = [], 0
@@ -36,7 +36,7 @@ def _decode(text: str, dtype) -> np.ndarray:
 
 def _arrays(xml_text: str) -> dict:
     root = ET.fromstring(xml_text)
-    assert root.get("header_type") == "UInt64" and root.get("compressor") == "vtkZLibDataCompressor"
+    assert root.get("header_type") == "UInt32" and root.get("compressor") == "vtkZLibDataCompressor"
     found = {}
     for parent in root.iter():
         for da in parent.findall("DataArray"):

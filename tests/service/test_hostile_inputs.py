@@ -368,7 +368,11 @@ _OPTIONS = sorted({(m["name"], o["name"]) for m in fem_strain.describe_methods()
 def test_no_option_value_gives_a_500(client, option, value):
     method, name = option
     r = _post(client, method=method, **{name: value})
-    assert r.status_code in (200, 413, 422), (method, name, value, r.status_code, r.text)
+    # 503 busy is a correct answer too: a job stopped by its time limit keeps its slot until the stage in
+    # progress ends, so on a loaded machine the next example can find the one slot still taken.
+    assert r.status_code in (200, 413, 422, 503), (method, name, value, r.status_code, r.text)
+    if r.status_code == 503:
+        assert r.json()["error"]["code"] == "busy" and r.headers.get("retry-after"), r.text
     if r.status_code != 200:
         assert r.json()["error"]["message"]
 
