@@ -530,7 +530,8 @@ def _seed(x, y, cx, cy):
 def _argsort_nonneg(keys):
     """Stable argsort (int32) of non-negative float64 keys: LSD radix sort on the bit
     patterns (monotone for non-negative doubles), 11-bit digits, constant digits
-    skipped. About 2.5x faster than np.argsort at 1e6 keys."""
+    skipped. About 2.5x faster than np.argsort at 1e6 keys. Returns (order, the keys'
+    bit patterns (uint64) in that order)."""
     n = keys.shape[0]
     k = keys.view(np.uint64).copy()
     tk = np.empty_like(k)
@@ -559,7 +560,7 @@ def _argsort_nonneg(keys):
             ti[pos] = idx[i]
         k, tk = tk, k
         idx, ti = ti, idx
-    return idx
+    return idx, k
 
 
 @njit(**NUMBA_OPTS)
@@ -572,13 +573,15 @@ def _sort_order(x, y, cx, cy):
         dx = x[i] - cx
         dy = y[i] - cy
         dist[i] = dx * dx + dy * dy
-    ids = _argsort_nonneg(dist)
-    # break ties (rare except on lattices): sort each run of equal keys by (x, y)
+    ids, sorted_bits = _argsort_nonneg(dist)
+    # break ties (rare except on lattices): sort each run of equal keys by (x, y); the runs are
+    # found on the sorted bit patterns (equal bits <=> equal distances, all >= +0.0), read in
+    # sequence, not through ids at random
     k = 0
     while k < n:
         j = k + 1
-        dk = dist[ids[k]]
-        while j < n and dist[ids[j]] == dk:
+        dk = sorted_bits[k]
+        while j < n and sorted_bits[j] == dk:
             j += 1
         m = j - k
         if m > 1:

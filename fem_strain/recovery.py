@@ -225,31 +225,29 @@ def _cholesky_solve(G, r, k, L, y):
 
 @numba.njit(**INLINE_OPTS)
 def _fan(i, lo, hi, tri, node_tris, nxt, prv):
-    """The next and previous vertex (CCW) of each of node i's triangles node_tris[lo:hi], into nxt, prv[:hi - lo]."""
+    """The next and previous vertex (CCW) of each of node i's triangles node_tris[lo:hi], into nxt, prv[:hi - lo].
+
+    Selects, not an if-chain of stores: which corner is i is unpredictable, and the branches
+    took about half of :func:`node_neighbours`."""
     for p in range(lo, hi):
         t = node_tris[p]
         a = tri[t, 0]
         b = tri[t, 1]
         c = tri[t, 2]
-        if a == i:
-            nxt[p - lo] = b
-            prv[p - lo] = c
-        elif b == i:
-            nxt[p - lo] = c
-            prv[p - lo] = a
-        else:
-            nxt[p - lo] = a
-            prv[p - lo] = b
+        ia = a == i
+        ib = b == i
+        nxt[p - lo] = b if ia else (c if ib else a)
+        prv[p - lo] = c if ia else (a if ib else b)
 
 
 @numba.njit(**INLINE_OPTS)
-def _extra_prev(p, m, nxt, prv):
-    """True if prv[p] is not among nxt[:m] (a boundary neighbour)."""
-    v = prv[p]
+def _is_next(v, m, nxt):
+    """True if v is among nxt[:m]; a full scan without an early exit (m is a node's triangle count, ~6):
+    the exit branch mispredicted."""
+    found = False
     for q in range(m):
-        if nxt[q] == v:
-            return False
-    return True
+        found |= nxt[q] == v
+    return found
 
 
 def _node_neighbours_body(tri, indptr, node_tris, n_chunks):
@@ -258,15 +256,18 @@ def _node_neighbours_body(tri, indptr, node_tris, n_chunks):
     In a planar triangulation with consistently oriented (CCW) triangles each
     directed edge i -> j belongs to at most one triangle, so the "next"
     vertices of i's triangles are already distinct; a "previous" vertex adds a
-    neighbour only on the boundary of the fan. Each node's fan is read into a
-    small per-thread buffer (no per-triangle-corner temporaries: they were
-    48 MB at 1e6 nodes and half of this kernel's time), no set.
+    neighbour only on the boundary of the fan. Each node's list: the next vertices
+    in the order of its triangles, then those previous vertices in the same order.
+    Each node's fan is read into a small per-thread buffer (no per-triangle-corner
+    temporaries: they were 48 MB at 1e6 nodes and half of this kernel's time), no set;
+    a counting pass, then a filling pass.
     """
     n = indptr.shape[0] - 1
     max_fan = 0
     for i in range(n):
         max_fan = max(max_fan, indptr[i + 1] - indptr[i])
-    counts = np.zeros(n + 1, dtype=np.int64)
+    ptr = np.empty(n + 1, dtype=np.int64)
+    ptr[0] = 0
     for c in numba.prange(n_chunks):
         nxt = np.empty(max_fan, dtype=tri.dtype)
         prv = np.empty(max_fan, dtype=tri.dtype)
@@ -276,10 +277,10 @@ def _node_neighbours_body(tri, indptr, node_tris, n_chunks):
             _fan(i, lo, lo + m, tri, node_tris, nxt, prv)
             k = m
             for p in range(m):
-                if _extra_prev(p, m, nxt, prv):
-                    k += 1
-            counts[i + 1] = k
-    ptr = np.cumsum(counts)
+                k += not _is_next(prv[p], m, nxt)
+            ptr[i + 1] = k
+    for i in range(n):
+        ptr[i + 1] += ptr[i]
     idx = np.empty(ptr[n], dtype=tri.dtype)
     for c in numba.prange(n_chunks):
         nxt = np.empty(max_fan, dtype=tri.dtype)
@@ -290,11 +291,12 @@ def _node_neighbours_body(tri, indptr, node_tris, n_chunks):
             _fan(i, lo, lo + m, tri, node_tris, nxt, prv)
             k = ptr[i]
             for p in range(m):
-                idx[k] = nxt[p]
-                k += 1
+                idx[k + p] = nxt[p]
+            k += m
             for p in range(m):
-                if _extra_prev(p, m, nxt, prv):
-                    idx[k] = prv[p]
+                v = prv[p]
+                if not _is_next(v, m, nxt):  # rare (boundary fans): a well-predicted branch
+                    idx[k] = v
                     k += 1
     return ptr, idx
 

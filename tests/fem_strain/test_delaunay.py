@@ -284,6 +284,56 @@ def test_sanity_check_detects_corruption():
     assert D._check(tri, half, hull, x, y, n_ins + 1) != 0
 
 
+def _reference_pairing_code(tri, half):
+    """The pairing verdict tested from both ends of every pair (the check's former loop)."""
+    m = len(half)
+    unpaired = mismatched = 0
+    for e in range(m):
+        h = int(half[e])
+        if h == -1:
+            continue
+        if h < 0 or h >= m or half[h] != e:
+            unpaired += 1
+        elif tri[e] != tri[h - h % 3 + (h + 1) % 3] or tri[e - e % 3 + (e + 1) % 3] != tri[h]:
+            mismatched += 1
+    return 3 if unpaired else (4 if mismatched else 0)
+
+
+def test_sanity_check_catches_every_broken_pairing():
+    """Every way to break the half-edge involution (or pair non-twins) is caught by _check, with the
+    code of a plain two-ended pairing test (3: unpaired, 4: vertices of a pair disagree)."""
+    p = np.random.default_rng(7).random((300, 2))
+    ids, code, tri, half, hull, st, x, y = D._triangulate(p)
+    n_ins = int(np.sum(st == 0))
+    assert D._check(tri, half, hull, x, y, n_ins) == 0
+    rng = np.random.default_rng(8)
+    paired = np.flatnonzero(half >= 0)
+    cases = []
+    for _ in range(40):
+        e, f = (int(v) for v in rng.choice(paired, 2, replace=False))
+        h = int(half[e])
+        if f == h:
+            continue
+        for edit in (
+            {e: int(half[f])},  # two half-edges point at one partner (a three-way link)
+            {h: f},  # the partner points elsewhere, e still points at it
+            {e: e},  # a self-link
+            {e: h, h: e, f: h},  # a third half-edge joins a consistent pair
+            {e: f, f: e},  # a consistent pair of non-twins (vertex test)
+            {e: len(half) + 3},  # out of range
+            {e: -2},
+        ):
+            bad = half.copy()
+            for k, v in edit.items():
+                bad[k] = v
+            cases.append(bad)
+    for bad in cases:
+        want = _reference_pairing_code(tri, bad)
+        assert want != 0
+        got = D._check(tri, bad, hull, x, y, n_ins)
+        assert got == want, (got, want)
+
+
 # --------------------------------------------------------------- degenerate lattices
 
 

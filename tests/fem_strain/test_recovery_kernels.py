@@ -43,6 +43,32 @@ def test_node_neighbours_match_serial_twin_and_sets(scene):
     for i in range(mesh.n_points):
         got = idx[ptr[i]:ptr[i + 1]].tolist()
         assert len(got) == len(set(got)) and set(got) == nbrs[i]
+        # the order the patch sums depend on: the next vertex (CCW) of each of the node's triangles in
+        # their CSR order, then the previous vertices that are no next vertex, in the same order
+        fan = [mesh.triangles[t].tolist() for t in mesh.node_tris[mesh.node_indptr[i]:mesh.node_indptr[i + 1]]]
+        nxt = [r[(r.index(i) + 1) % 3] for r in fan]
+        prv = [r[(r.index(i) + 2) % 3] for r in fan]
+        assert got == nxt + [v for v in prv if v not in nxt]
+
+
+def test_node_neighbours_of_pinched_and_open_fans():
+    """A vertex where two fans meet at a point (two boundary neighbours missing from the next
+    vertices), an open fan, a closed one: serial and parallel twins against sets, any chunk count."""
+    from fem_strain.mesh import node_triangles
+
+    P = np.array([[0, 0], [1, 0], [0.5, 1], [-1, 0], [-0.5, -1], [2, 1], [1.5, 2], [2.5, 2]], float)
+    tri = np.array([[0, 1, 2], [0, 3, 4], [1, 5, 2], [5, 7, 6], [2, 5, 6]], np.int32)  # CCW
+    assert all((P[b] - P[a])[0] * (P[c] - P[a])[1] - (P[b] - P[a])[1] * (P[c] - P[a])[0] > 0 for a, b, c in tri)
+    indptr, node_tris = node_triangles(tri, len(P), 1)
+    runs = [rc.node_neighbours(tri, indptr, node_tris, c) for c in (1, 2, 3)]
+    runs += [rc.node_neighbours_serial(tri, indptr, node_tris, c) for c in (1, 4)]
+    for ptr, idx in runs[1:]:
+        np.testing.assert_array_equal(ptr, runs[0][0])
+        np.testing.assert_array_equal(idx, runs[0][1])
+    ptr, idx = runs[0]
+    assert idx[ptr[0]:ptr[1]].tolist() == [1, 3, 2, 4]  # pinched at 0: next 1, 3; previous 2, 4
+    assert sorted(idx[ptr[2]:ptr[3]].tolist()) == [0, 1, 5, 6]
+    assert sorted(idx[ptr[5]:ptr[6]].tolist()) == [1, 2, 6, 7]
 
 
 @pytest.mark.parametrize("name", ["adaptive", "ppr", "average"])
