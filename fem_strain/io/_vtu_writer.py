@@ -1,17 +1,17 @@
 """Write a VTK XML UnstructuredGrid (``.vtu``): binary, zlib-compressed, blocks compressed on threads.
 
 meshio's writer compresses every 32 KiB block at zlib's default level 6 in one
-thread; on float64 strain fields that is 90 % of the writer's time and saves
-only ~1 % of size over level 1 (measured on a 1e5-particle result: ratio 0.61
-vs 0.62, 2.5x slower). Here blocks are compressed at level 1 and, because
+thread: 92 % of its time writing a 1e5-particle result (cProfile), and on arrays
+shaped like that result (random floats, ids, triangles) level 6 was 2.5x slower
+than level 1 for a compressed size of 0.61 against 0.62 of the raw bytes
+(``benchmarks/vtu_write_speed.py`` compares the two writers). Here blocks are compressed at level 1 and, because
 ``zlib.compress`` releases the GIL, on as many threads as numba is allowed to
 use (``numba.get_num_threads()``: a Dask worker with one thread stays serial).
 
-The file is the layout meshio and VTK write (``header_type="UInt32"``: the header counts blocks of 32 KiB,
-so arrays up to 128 TiB;
-``vtkZLibDataCompressor``, each array inline as base64 of the block header
-followed by base64 of the compressed blocks), which ParaView, VTK and meshio
-read. Field data (``step``, ``time``) are written as one-value arrays.
+The file is the layout meshio and VTK write: ``header_type="UInt32"`` (the
+header counts 32 KiB blocks, so arrays up to 128 TiB), ``vtkZLibDataCompressor``,
+each array inline as base64 of the block header followed by base64 of the
+compressed blocks; ParaView, VTK and meshio read it. Field data (``step``, ``time``) are written as one-value arrays.
 """
 from __future__ import annotations
 
@@ -41,7 +41,7 @@ def _threads() -> int:
         return 1
 
 
-def _compressed_blocks(data: bytes, pool) -> list[bytes]:
+def _compressed_blocks(data: memoryview, pool) -> list[bytes]:
     chunks = [data[i:i + BLOCK] for i in range(0, len(data), BLOCK)]
     if pool is None or len(chunks) < 8:
         return [zlib.compress(c, LEVEL) for c in chunks]
