@@ -1,15 +1,26 @@
 """FEM strain path, cold: wall time by stage and peak memory growth at 1e6-1e7 particles, against OVITO.
 
-    python benchmarks/fem_speed.py [--clouds packing,lattice] [--sizes 1e6,4e6,1e7] [--repeats 3]
-                                   [--ovito-max 4e6] [--json PATH] [--no-ovito] [--mem-profile]
+    python benchmarks/fem_speed.py [--clouds packing,lattice] [--orders random,spatial] [--sizes 1e6,4e6,1e7]
+                                   [--repeats 3] [--ovito-max 4e6] [--json PATH] [--no-ovito] [--mem-profile]
 
-Clouds (both stored in random order, as DEM output in id order is spatially
-random; deformed by the smooth nonlinear map of ``fem_strain.benchmark``):
+Clouds (deformed by the smooth nonlinear map of ``fem_strain.benchmark``):
 
 * ``packing``: the irregular polydisperse disk packing (``make_layout("packing")``)
   with radii, so the mesh filter takes the spacing from ``2 r``;
 * ``lattice``: a jittered square lattice (``make_layout("jittered")``, jitter
   0.25 spacings) without radii, so the spacing comes from the Delaunay edges.
+
+Input orders (``--orders``, the order of the rows handed to both codes; the
+same positions either way):
+
+* ``random`` (default): a random permutation, as DEM output written in id
+  order is spatially random once the particles have moved;
+* ``spatial``: the order a code that sorts its particles in memory writes
+  them, e.g. LAMMPS with ``atom_modify sort`` (its default) and no
+  ``dump_modify sort id``: square bins of one mean spacing, rows of bins
+  bottom to top, bins left to right within a row (x fastest, as LAMMPS's
+  bin index), the random order kept inside a bin (a stable sort). OVITO's
+  neighbour search is about 3x faster on such input.
 
 Both are handed to ``compute_strain`` as in-memory Snapshots (default ids;
 reading files has its own benchmark, ``benchmarks/read_speed.py``), with the
@@ -98,6 +109,22 @@ def make_cloud(cloud, n):
     return np.ascontiguousarray(X), R, spacing
 
 
+ORDERS = ("random", "spatial")
+
+
+def apply_order(X, R, spacing, order):
+    """(X, R) reordered as ``order`` says (see the module docstring); ``random`` is how make_cloud stores them."""
+    if order == "random":
+        return X, R
+    if order != "spatial":
+        raise SystemExit(f"unknown order {order!r}; valid: {', '.join(ORDERS)}")
+    lo = X.min(axis=0)
+    col = np.floor((X[:, 0] - lo[0]) / spacing).astype(np.int64)
+    row = np.floor((X[:, 1] - lo[1]) / spacing).astype(np.int64)
+    perm = np.argsort(row * (int(col.max()) + 1) + col, kind="stable")
+    return np.ascontiguousarray(X[perm]), None if R is None else R[perm]
+
+
 def _clear_mesh_cache():
     import fem_strain.mesh as fmesh
 
@@ -158,7 +185,7 @@ def _stage_peaks(res, t0, t1, rows, base_bytes):
     return out
 
 
-def run_one(cloud, n, repeats, ovito_repeats, ovito, recovery, mem_profile):
+def run_one(cloud, n, repeats, ovito_repeats, ovito, recovery, mem_profile, order="random"):
     import gc
 
     import fem_strain
@@ -166,6 +193,7 @@ def run_one(cloud, n, repeats, ovito_repeats, ovito, recovery, mem_profile):
     from fem_strain.benchmark import ovito_reference
 
     X, R, spacing = make_cloud(cloud, n)
+    X, R = apply_order(X, R, spacing, order)
     d = get_deformation("nonlinear")
     x = d(X)
     ref = fem_strain.Snapshot(X, radius=R)
@@ -204,7 +232,7 @@ def run_one(cloud, n, repeats, ovito_repeats, ovito, recovery, mem_profile):
     ex = exact_fields(d, res.reference_positions, ("E11", "E12", "J"))
     v = res.valid
     err = {f: float(np.sqrt(np.mean((res[f][v] - ex[f][v]) ** 2))) for f in ex}
-    out = {"cloud": cloud, "n_particles": int(len(X)), "recovery": recovery, "fields": list(FIELDS),
+    out = {"cloud": cloud, "order": order, "n_particles": int(len(X)), "recovery": recovery, "fields": list(FIELDS),
            "repeats": repeats, "median_s": med, "all_total_s": [r["total"] for r in rows],
            "rss_growth_bytes": rss_growth,
            "rss_growth_bytes_per_particle": None if rss_growth is None else rss_growth / len(X),
@@ -255,12 +283,13 @@ def run_one(cloud, n, repeats, ovito_repeats, ovito, recovery, mem_profile):
 
 def markdown_table(records):
     """The README table (one row per cloud and size) and the 4e6/1e6 growth lines."""
-    lines = ["| cloud | N | " + " | ".join(STAGES) + " | **compute_strain** | peak RSS growth | OVITO | ours / OVITO "
+    lines = ["| cloud | order | N | " + " | ".join(STAGES) + " | **compute_strain** | peak RSS growth | OVITO | ours / OVITO "
              "| RMS E11 (ours / OVITO) | load |",
-             "|---|---|" + "---|" * len(STAGES) + "---|---|---|---|---|---|"]
+             "|---|---|---|" + "---|" * len(STAGES) + "---|---|---|---|---|---|"]
     for r in records:
         if "median_s" not in r:
-            lines.append(f"| {r['cloud']} | {r['n_particles'] / 1e6:.3g}e6 | failed (exit {r.get('exit_code')}) |")
+            lines.append(f"| {r['cloud']} | {r.get('order', 'random')} | {r['n_particles'] / 1e6:.3g}e6 "
+                         f"| failed (exit {r.get('exit_code')}) |")
             continue
         m = r["median_s"]
         ov = r.get("ovito")
@@ -268,18 +297,27 @@ def markdown_table(records):
         ov_s = (f"{ov['median_s']:.2f} s" + (f" ({ov['repeats']} run)" if ov["repeats"] == 1 else "")) if ov \
             else f"not run ({r.get('ovito_skipped')})"
         lines.append(
-            f"| {r['cloud']} | {r['n_particles'] / 1e6:.3g}e6 | " + " | ".join(f"{m[s]:.3f}" for s in STAGES)
+            f"| {r['cloud']} | {r.get('order', 'random')} | {r['n_particles'] / 1e6:.3g}e6 | "
+            + " | ".join(f"{m[s]:.3f}" for s in STAGES)
             + f" | **{m['total']:.2f} s** | {bpp:.0f} B/particle | {ov_s} | "
             + (f"**{r['ratio_to_ovito']:.2f}x**" if ov else "-")
             + f" | {r['rms']['E11']:.1e} / " + (f"{ov['rms']['E11']:.1e}" if ov else "-")
             + f" | {'-'.join(dict.fromkeys(str(x) for x in (r.get('load_before', ['?'])[0], r.get('load_after', ['?'])[0])))} |")
-    for cloud in dict.fromkeys(r["cloud"] for r in records):
-        by_n = {r["n_particles"]: r["median_s"]["total"] for r in records if r["cloud"] == cloud and "median_s" in r}
+    lines += ["\n" + g for g in growth_lines(records)]
+    return "\n".join(lines)
+
+
+def growth_lines(records):
+    """'cloud (order): 4e6 / 1e6 = ...' for each cloud and order run at both sizes."""
+    out = []
+    for key in dict.fromkeys((r["cloud"], r.get("order", "random")) for r in records if "median_s" in r):
+        by_n = {r["n_particles"]: r["median_s"]["total"] for r in records
+                if "median_s" in r and (r["cloud"], r.get("order", "random")) == key}
         small = [k for k in by_n if 0.9e6 <= k <= 1.1e6]
         big = [k for k in by_n if 3.6e6 <= k <= 4.4e6]
         if small and big:
-            lines.append(f"\n{cloud}: 4e6 / 1e6 = {by_n[big[0]] / by_n[small[0]]:.2f}x (linear: 4.0x)")
-    return "\n".join(lines)
+            out.append(f"{key[0]} ({key[1]}): 4e6 / 1e6 = {by_n[big[0]] / by_n[small[0]]:.2f}x (linear: 4.0x)")
+    return out
 
 
 def _uptime():
@@ -292,6 +330,8 @@ def _uptime():
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--clouds", default="packing,lattice", help="clouds to run (default: %(default)s)")
+    p.add_argument("--orders", default="random",
+                   help="input orders, comma-separated: random, spatial (see above; default: %(default)s)")
     p.add_argument("--sizes", default="1e6,4e6,1e7", help="particle counts (default: %(default)s)")
     p.add_argument("--repeats", type=int, default=3, help="cold repeats per size, median reported (default: %(default)s)")
     p.add_argument("--ovito-max", type=float, default=4e6,
@@ -311,61 +351,63 @@ def main(argv=None):
         print(markdown_table(records))
         return 0
     if a._child is not None:
-        cloud, n = a._child.split(":")
+        cloud, n, order = a._child.split(":")
         n = int(n)
         orep = 0 if n > a.ovito_max else (a.ovito_repeats if a.ovito_repeats is not None
                                           else (a.repeats if n <= 1_000_000 else 1))
-        print(json.dumps(run_one(cloud, n, a.repeats, orep, not a.no_ovito, a.recovery, a.mem_profile)))
+        print(json.dumps(run_one(cloud, n, a.repeats, orep, not a.no_ovito, a.recovery, a.mem_profile, order)))
         return 0
     records, failures = [], []
     import fem_strain
 
-    for n in [int(float(s)) for s in a.sizes.split(",")]:
-        for cloud in a.clouds.split(","):
-            cmd = [sys.executable, __file__, "--_child", f"{cloud}:{n}", "--repeats", str(a.repeats),
-                   "--recovery", a.recovery, "--ovito-max", str(a.ovito_max)]
-            if a.ovito_repeats is not None:
-                cmd += ["--ovito-repeats", str(a.ovito_repeats)]
-            if a.no_ovito:
-                cmd.append("--no-ovito")
-            if a.mem_profile:
-                cmd.append("--mem-profile")
-            load0 = _uptime()
-            out = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONWARNINGS": "ignore"})
-            if out.returncode:  # e.g. out of memory at 1e7: say so and go on with the other sizes
-                tail = out.stderr.strip().splitlines()[-3:]
-                print(f"FAILED {cloud} {n} (exit {out.returncode}): " + " | ".join(tail), file=sys.stderr)
-                failures.append({"cloud": cloud, "n_particles": n, "exit_code": out.returncode, "stderr_tail": tail})
-                continue
-            rec = json.loads(out.stdout.strip().splitlines()[-1])
-            rec["load_before"], rec["load_after"] = load0, _uptime()
-            records.append(rec)
-            print(f"done {cloud} {n}: {rec['median_s']['total']:.3f} s, load {' '.join(rec['load_after'])}",
-                  file=sys.stderr, flush=True)
+    orders = a.orders.split(",")
+    bad = [o for o in orders if o not in ORDERS]
+    if bad:
+        p.error(f"unknown --orders {', '.join(bad)}; valid: {', '.join(ORDERS)}")
+    runs = [(n, cloud, order) for n in [int(float(s)) for s in a.sizes.split(",")]
+            for cloud in a.clouds.split(",") for order in orders]
+    for n, cloud, order in runs:
+        cmd = [sys.executable, __file__, "--_child", f"{cloud}:{n}:{order}", "--repeats", str(a.repeats),
+               "--recovery", a.recovery, "--ovito-max", str(a.ovito_max)]
+        if a.ovito_repeats is not None:
+            cmd += ["--ovito-repeats", str(a.ovito_repeats)]
+        if a.no_ovito:
+            cmd.append("--no-ovito")
+        if a.mem_profile:
+            cmd.append("--mem-profile")
+        load0 = _uptime()
+        out = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONWARNINGS": "ignore"})
+        if out.returncode:  # e.g. out of memory at 1e7: say so and go on with the other sizes
+            tail = out.stderr.strip().splitlines()[-3:]
+            print(f"FAILED {cloud} {order} {n} (exit {out.returncode}): " + " | ".join(tail), file=sys.stderr)
+            failures.append({"cloud": cloud, "order": order, "n_particles": n, "exit_code": out.returncode,
+                             "stderr_tail": tail})
+            continue
+        rec = json.loads(out.stdout.strip().splitlines()[-1])
+        rec["load_before"], rec["load_after"] = load0, _uptime()
+        records.append(rec)
+        print(f"done {cloud} {order} {n}: {rec['median_s']['total']:.3f} s, load {' '.join(rec['load_after'])}",
+              file=sys.stderr, flush=True)
     print(f"FEM cold ({a.recovery}, fields {','.join(FIELDS)}), median of {a.repeats} repeats, seconds per stage;"
           " 'total' = compute_strain; RSS = peak RSS growth during the first call per particle")
-    hdr = (f"{'cloud':>8} {'N':>9} " + " ".join(f"{s[:7]:>7}" for s in STAGES)
+    hdr = (f"{'cloud':>8} {'order':>8} {'N':>9} " + " ".join(f"{s[:7]:>7}" for s in STAGES)
            + f" {'total':>7} {'B/part':>7} {'rmsE11':>9} {'ovito_s':>8} {'ovitoE11':>9} {'ratio':>6}")
     print(hdr)
     for r in records:
         m = r["median_s"]
         ov = r.get("ovito")
         bpp = r["rss_growth_bytes_per_particle"]
-        print(f"{r['cloud']:>8} {r['n_particles']:>9} " + " ".join(f"{m[s]:>7.3f}" for s in STAGES)
+        print(f"{r['cloud']:>8} {r['order']:>8} {r['n_particles']:>9} " + " ".join(f"{m[s]:>7.3f}" for s in STAGES)
               + f" {m['total']:>7.3f} {bpp if bpp is not None else float('nan'):>7.0f} {r['rms']['E11']:>9.2e}"
               + (f" {ov['median_s']:>8.3f} {ov['rms']['E11']:>9.2e} {r['ratio_to_ovito']:>6.2f}" if ov
                  else f"  OVITO skipped: {r.get('ovito_skipped')}"))
         if r.get("stage_peak_mb"):
-            print(f"{'':>18} peak RSS growth per stage (MB): "
+            print(f"{'':>27} peak RSS growth per stage (MB): "
                   + ", ".join(f"{k} {v:.0f}" for k, v in r["stage_peak_mb"].items()))
-    for cloud in a.clouds.split(","):
-        by_n = {r["n_particles"]: r["median_s"]["total"] for r in records if r["cloud"] == cloud}
-        small = [k for k in by_n if 0.9e6 <= k <= 1.1e6]
-        big = [k for k in by_n if 3.6e6 <= k <= 4.4e6]
-        if small and big:
-            print(f"{cloud}: growth 4e6/1e6 = {by_n[big[0]] / by_n[small[0]]:.2f}x (linear: 4.0x)")
+    for line in growth_lines(records):
+        print(line)
     for f in failures:
-        print(f"{f['cloud']:>8} {f['n_particles']:>9} FAILED (exit {f['exit_code']})")
+        print(f"{f['cloud']:>8} {f['order']:>8} {f['n_particles']:>9} FAILED (exit {f['exit_code']})")
     print(f"load average after: {' '.join(_uptime())}")
     if a.json:
         with fem_strain.atomic_open(a.json, "w") as fh:
