@@ -291,9 +291,10 @@ def weighted_cubic_moments(X, U, i, patch, n_patch, inv_h, G, r, su):
 # lane is gathered once into contiguous buffers of scaled offsets (px, py: (X_j - X_c) / h; pu, pv: U_j - U_c),
 # zero-padded to a multiple of PAD points so the sums vectorise over the points (a zero point adds nothing to any
 # moment but the count, which is set from n_patch). The 10 x 10 systems are stored lane-last, G[a, c, lane], and
-# factored together: every lane runs exactly the arithmetic of :func:`factor_nested` / :func:`coefficients` on
-# its own numbers (same operations in the same order), but eight independent dependency chains keep the core busy
-# where one 10 x 10 Cholesky waits on its square roots and divisions. Factor and solve are separate so a fixed
+# factored together: every lane runs the arithmetic of :func:`factor_nested` / :func:`coefficients` on its own
+# numbers (the same operations in the same order, except that it multiplies by each pivot's reciprocal where those
+# divide by the pivot), and eight independent dependency chains keep the core busy where one 10 x 10 Cholesky
+# waits on its square roots and divisions. Factor and solve are separate so a fixed
 # reference can keep the factor and only solve for new right-hand sides (``recovery.AdaptiveFactor``).
 
 #: systems factored together
@@ -302,6 +303,7 @@ LANES = 8
 PACKED_TERMS = 55
 #: the patch buffers are zero-padded to a multiple of this many points
 PAD = 4
+assert LANES == 8, "factor_lanes, solve_lanes and coefficients_lanes are written out for eight lanes"
 
 
 @numba.njit(**NUMBA_OPTS)
@@ -491,54 +493,173 @@ def cubic_rhs_lane(px, py, pu, pv, n_pad, r, su, b):
     su[1, b] = s1
 
 
+# The three kernels below are written out lane by lane (one line per lane, b = 0..7) rather than as loops over the
+# lanes: numba leaves LLVM's SLP vectoriser off (NUMBA_SLP_VECTORIZE=0) and the loop vectoriser gives up on
+# eight-trip loops over arrays it cannot prove distinct, so the lane loops ran as scalar loops with their own
+# overhead; the straight-line lanes keep eight independent chains in registers for the out-of-order core. They
+# also multiply by the pivot reciprocals instead of dividing (one division per pivot and lane). Measured on the
+# 1e6 jittered lattice, one thread: the adaptive kernel 0.86 -> 0.76 s (factor, solve and back substitution
+# 0.33 -> 0.23 s). The results differ from a division by a pivot by rounding only.
 @numba.njit(fastmath={"contract"}, **NUMBA_OPTS)
-def factor_lanes(G, kf, L, okf, tol, n_lanes, scale, live, s):
+def factor_lanes(G, kf, L, okf, tol, n_lanes, scale, live):
     """:func:`factor_nested`'s Cholesky for lanes 0..n_lanes-1 of G (10, 10, LANES), lane b using its leading kf[b] terms.
 
     okf[b] (float) = number of leading terms factored (pivots above tol x the largest of the kf[b] diagonal
     entries). Columns beyond a lane's okf get a unit diagonal and zeros below it, so the solves below stay
-    finite for every lane without branching on it. scale, live, s: (LANES,) work arrays.
+    finite for every lane without branching on it; lanes n_lanes.. are factored as empty (unit L) and must
+    hold finite numbers. scale, live: (LANES,) work arrays.
     """
-    for b in range(n_lanes):
+    for b in range(LANES):
         sc = 0.0
         for i in range(10):
             sc = max(sc, G[i, i, b] if i < kf[b] else 0.0)
         scale[b] = tol * sc
-        live[b] = 1.0
+        live[b] = 1.0 if b < n_lanes else 0.0
         okf[b] = 0.0
     for j in range(10):
-        for b in range(n_lanes):
-            s[b] = G[j, j, b]
+        s0 = G[j, j, 0]
+        s1 = G[j, j, 1]
+        s2 = G[j, j, 2]
+        s3 = G[j, j, 3]
+        s4 = G[j, j, 4]
+        s5 = G[j, j, 5]
+        s6 = G[j, j, 6]
+        s7 = G[j, j, 7]
         for q in range(j):
-            for b in range(n_lanes):
-                s[b] -= L[j, q, b] * L[j, q, b]
-        for b in range(n_lanes):
-            g = live[b] * (1.0 if s[b] > scale[b] else 0.0) * (1.0 if j < kf[b] else 0.0)
-            live[b] = g
-            okf[b] += g
-            L[j, j, b] = np.sqrt(s[b] * g + (1.0 - g))
+            a0 = L[j, q, 0]
+            a1 = L[j, q, 1]
+            a2 = L[j, q, 2]
+            a3 = L[j, q, 3]
+            a4 = L[j, q, 4]
+            a5 = L[j, q, 5]
+            a6 = L[j, q, 6]
+            a7 = L[j, q, 7]
+            s0 -= a0 * a0
+            s1 -= a1 * a1
+            s2 -= a2 * a2
+            s3 -= a3 * a3
+            s4 -= a4 * a4
+            s5 -= a5 * a5
+            s6 -= a6 * a6
+            s7 -= a7 * a7
+        # the pivot test of each lane as a 0/1 factor, not a branch
+        g0 = live[0] * (1.0 if s0 > scale[0] else 0.0) * (1.0 if j < kf[0] else 0.0)
+        g1 = live[1] * (1.0 if s1 > scale[1] else 0.0) * (1.0 if j < kf[1] else 0.0)
+        g2 = live[2] * (1.0 if s2 > scale[2] else 0.0) * (1.0 if j < kf[2] else 0.0)
+        g3 = live[3] * (1.0 if s3 > scale[3] else 0.0) * (1.0 if j < kf[3] else 0.0)
+        g4 = live[4] * (1.0 if s4 > scale[4] else 0.0) * (1.0 if j < kf[4] else 0.0)
+        g5 = live[5] * (1.0 if s5 > scale[5] else 0.0) * (1.0 if j < kf[5] else 0.0)
+        g6 = live[6] * (1.0 if s6 > scale[6] else 0.0) * (1.0 if j < kf[6] else 0.0)
+        g7 = live[7] * (1.0 if s7 > scale[7] else 0.0) * (1.0 if j < kf[7] else 0.0)
+        live[0] = g0
+        live[1] = g1
+        live[2] = g2
+        live[3] = g3
+        live[4] = g4
+        live[5] = g5
+        live[6] = g6
+        live[7] = g7
+        okf[0] += g0
+        okf[1] += g1
+        okf[2] += g2
+        okf[3] += g3
+        okf[4] += g4
+        okf[5] += g5
+        okf[6] += g6
+        okf[7] += g7
+        d0 = np.sqrt(s0 * g0 + (1.0 - g0))
+        d1 = np.sqrt(s1 * g1 + (1.0 - g1))
+        d2 = np.sqrt(s2 * g2 + (1.0 - g2))
+        d3 = np.sqrt(s3 * g3 + (1.0 - g3))
+        d4 = np.sqrt(s4 * g4 + (1.0 - g4))
+        d5 = np.sqrt(s5 * g5 + (1.0 - g5))
+        d6 = np.sqrt(s6 * g6 + (1.0 - g6))
+        d7 = np.sqrt(s7 * g7 + (1.0 - g7))
+        L[j, j, 0] = d0
+        L[j, j, 1] = d1
+        L[j, j, 2] = d2
+        L[j, j, 3] = d3
+        L[j, j, 4] = d4
+        L[j, j, 5] = d5
+        L[j, j, 6] = d6
+        L[j, j, 7] = d7
+        w0 = g0 / d0
+        w1 = g1 / d1
+        w2 = g2 / d2
+        w3 = g3 / d3
+        w4 = g4 / d4
+        w5 = g5 / d5
+        w6 = g6 / d6
+        w7 = g7 / d7
         for i in range(j + 1, 10):
-            for b in range(n_lanes):
-                s[b] = G[j, i, b]
+            s0 = G[j, i, 0]
+            s1 = G[j, i, 1]
+            s2 = G[j, i, 2]
+            s3 = G[j, i, 3]
+            s4 = G[j, i, 4]
+            s5 = G[j, i, 5]
+            s6 = G[j, i, 6]
+            s7 = G[j, i, 7]
             for q in range(j):
-                for b in range(n_lanes):
-                    s[b] -= L[i, q, b] * L[j, q, b]
-            for b in range(n_lanes):
-                L[i, j, b] = (s[b] / L[j, j, b]) * live[b]
+                s0 -= L[i, q, 0] * L[j, q, 0]
+                s1 -= L[i, q, 1] * L[j, q, 1]
+                s2 -= L[i, q, 2] * L[j, q, 2]
+                s3 -= L[i, q, 3] * L[j, q, 3]
+                s4 -= L[i, q, 4] * L[j, q, 4]
+                s5 -= L[i, q, 5] * L[j, q, 5]
+                s6 -= L[i, q, 6] * L[j, q, 6]
+                s7 -= L[i, q, 7] * L[j, q, 7]
+            L[i, j, 0] = s0 * w0
+            L[i, j, 1] = s1 * w1
+            L[i, j, 2] = s2 * w2
+            L[i, j, 3] = s3 * w3
+            L[i, j, 4] = s4 * w4
+            L[i, j, 5] = s5 * w5
+            L[i, j, 6] = s6 * w6
+            L[i, j, 7] = s7 * w7
 
 
 @numba.njit(fastmath={"contract"}, **NUMBA_OPTS)
-def solve_lanes(L, r, su, okf, n_lanes, y, res, s):
-    """Forward solve y = L^-1 r (10 x 2 per lane) and the nested residuals res[d, b] of :func:`factor_nested`."""
+def solve_lanes(L, r, su, okf, n_lanes, y, res, dinv):
+    """Forward solve y = L^-1 r (10 x 2 per lane, all LANES lanes) and the nested residuals res[d, b] of
+    :func:`factor_nested` for lanes 0..n_lanes-1; dinv (10, LANES) gets the pivot reciprocals
+    (for :func:`coefficients_lanes`)."""
+    for i in range(10):
+        dinv[i, 0] = 1.0 / L[i, i, 0]
+        dinv[i, 1] = 1.0 / L[i, i, 1]
+        dinv[i, 2] = 1.0 / L[i, i, 2]
+        dinv[i, 3] = 1.0 / L[i, i, 3]
+        dinv[i, 4] = 1.0 / L[i, i, 4]
+        dinv[i, 5] = 1.0 / L[i, i, 5]
+        dinv[i, 6] = 1.0 / L[i, i, 6]
+        dinv[i, 7] = 1.0 / L[i, i, 7]
     for c in range(2):
         for i in range(10):
-            for b in range(n_lanes):
-                s[b] = r[i, c, b]
+            s0 = r[i, c, 0]
+            s1 = r[i, c, 1]
+            s2 = r[i, c, 2]
+            s3 = r[i, c, 3]
+            s4 = r[i, c, 4]
+            s5 = r[i, c, 5]
+            s6 = r[i, c, 6]
+            s7 = r[i, c, 7]
             for q in range(i):
-                for b in range(n_lanes):
-                    s[b] -= L[i, q, b] * y[q, c, b]
-            for b in range(n_lanes):
-                y[i, c, b] = s[b] / L[i, i, b]
+                s0 -= L[i, q, 0] * y[q, c, 0]
+                s1 -= L[i, q, 1] * y[q, c, 1]
+                s2 -= L[i, q, 2] * y[q, c, 2]
+                s3 -= L[i, q, 3] * y[q, c, 3]
+                s4 -= L[i, q, 4] * y[q, c, 4]
+                s5 -= L[i, q, 5] * y[q, c, 5]
+                s6 -= L[i, q, 6] * y[q, c, 6]
+                s7 -= L[i, q, 7] * y[q, c, 7]
+            y[i, c, 0] = s0 * dinv[i, 0]
+            y[i, c, 1] = s1 * dinv[i, 1]
+            y[i, c, 2] = s2 * dinv[i, 2]
+            y[i, c, 3] = s3 * dinv[i, 3]
+            y[i, c, 4] = s4 * dinv[i, 4]
+            y[i, c, 5] = s5 * dinv[i, 5]
+            y[i, c, 6] = s6 * dinv[i, 6]
+            y[i, c, 7] = s7 * dinv[i, 7]
     for b in range(n_lanes):
         total = su[0, b] + su[1, b]
         acc = 0.0
@@ -555,18 +676,38 @@ def solve_lanes(L, r, su, okf, n_lanes, y, res, s):
             res[d, b] = max(total - acc, 0.0)
 
 
-@numba.njit(**NUMBA_OPTS)
-def coefficients_lanes(L, y, kdf, n_lanes, coef, s):
-    """:func:`coefficients` per lane for its leading kdf[b] terms (coef[i, :, b] = 0 beyond them)."""
+@numba.njit(fastmath={"contract"}, **NUMBA_OPTS)
+def coefficients_lanes(L, y, kdf, coef, dinv):
+    """:func:`coefficients` per lane (all LANES lanes) for its leading kdf[b] terms (coef[i, :, b] = 0 beyond
+    them), with the pivot reciprocals dinv of :func:`solve_lanes`. Rows 1..9 only: the constant term (row 0)
+    is the fit's value at the node, which no caller reads."""
     for c in range(2):
-        for i in range(9, -1, -1):
-            for b in range(n_lanes):
-                s[b] = y[i, c, b]
+        for i in range(9, 0, -1):
+            s0 = y[i, c, 0]
+            s1 = y[i, c, 1]
+            s2 = y[i, c, 2]
+            s3 = y[i, c, 3]
+            s4 = y[i, c, 4]
+            s5 = y[i, c, 5]
+            s6 = y[i, c, 6]
+            s7 = y[i, c, 7]
             for q in range(i + 1, 10):
-                for b in range(n_lanes):
-                    s[b] -= L[q, i, b] * coef[q, c, b]
-            for b in range(n_lanes):
-                coef[i, c, b] = (s[b] / L[i, i, b]) * (1.0 if i < kdf[b] else 0.0)
+                s0 -= L[q, i, 0] * coef[q, c, 0]
+                s1 -= L[q, i, 1] * coef[q, c, 1]
+                s2 -= L[q, i, 2] * coef[q, c, 2]
+                s3 -= L[q, i, 3] * coef[q, c, 3]
+                s4 -= L[q, i, 4] * coef[q, c, 4]
+                s5 -= L[q, i, 5] * coef[q, c, 5]
+                s6 -= L[q, i, 6] * coef[q, c, 6]
+                s7 -= L[q, i, 7] * coef[q, c, 7]
+            coef[i, c, 0] = s0 * dinv[i, 0] * (1.0 if i < kdf[0] else 0.0)
+            coef[i, c, 1] = s1 * dinv[i, 1] * (1.0 if i < kdf[1] else 0.0)
+            coef[i, c, 2] = s2 * dinv[i, 2] * (1.0 if i < kdf[2] else 0.0)
+            coef[i, c, 3] = s3 * dinv[i, 3] * (1.0 if i < kdf[3] else 0.0)
+            coef[i, c, 4] = s4 * dinv[i, 4] * (1.0 if i < kdf[4] else 0.0)
+            coef[i, c, 5] = s5 * dinv[i, 5] * (1.0 if i < kdf[5] else 0.0)
+            coef[i, c, 6] = s6 * dinv[i, 6] * (1.0 if i < kdf[6] else 0.0)
+            coef[i, c, 7] = s7 * dinv[i, 7] * (1.0 if i < kdf[7] else 0.0)
 
 
 @numba.njit(**NUMBA_OPTS)

@@ -563,7 +563,7 @@ _FIT_TOL = 1e-10
 
 
 @numba.njit(**NUMBA_OPTS)
-def _finish_lanes(node, n_lanes, okf, res, su, inv_h, threshold, L, y, kdf, coef, s,
+def _finish_lanes(node, n_lanes, okf, res, su, inv_h, threshold, L, y, kdf, coef, dinv,
                   indptr, node_tris, He, area, out, level, indicator):
     """The adaptive decision and output of a batch of fitted nodes (factored and solved lanes)."""
     for b in range(n_lanes):
@@ -588,7 +588,7 @@ def _finish_lanes(node, n_lanes, okf, res, su, inv_h, threshold, L, y, kdf, coef
             continue
         kdf[b] = N_TERMS[deg]
         level[i] = 3 - deg
-    coefficients_lanes(L, y, kdf, n_lanes, coef, s)
+    coefficients_lanes(L, y, kdf, coef, dinv)
     for b in range(n_lanes):
         if kdf[b] > 0.0:
             i = node[b]
@@ -600,12 +600,16 @@ def _finish_lanes(node, n_lanes, okf, res, su, inv_h, threshold, L, y, kdf, coef
 
 @numba.njit(**NUMBA_OPTS)
 def _lane_work():
-    """Work arrays of one thread's batches: G, r, su, L, y, res, coef (lane last) and per-lane kf, okf, kdf,
-    inv_h, node, scale, live, s."""
-    return (np.zeros((10, 10, LANES)), np.zeros((10, 2, LANES)), np.zeros((2, LANES)), np.zeros((10, 10, LANES)),
+    """Work arrays of one thread's batches: G, r, su, L, y, res, coef, dinv (lane last) and per-lane kf, okf,
+    kdf, inv_h, node, scale, live. L starts as unit factors: the lane kernels run all LANES lanes, and a
+    lane no node has used yet must hold finite numbers."""
+    L = np.zeros((10, 10, LANES))
+    for a in range(10):
+        L[a, a, :] = 1.0
+    return (np.zeros((10, 10, LANES)), np.zeros((10, 2, LANES)), np.zeros((2, LANES)), L,
             np.zeros((10, 2, LANES)), np.zeros((4, LANES)), np.zeros((10, 2, LANES)), np.zeros(LANES),
             np.zeros(LANES), np.zeros(LANES), np.zeros(LANES), np.zeros(LANES, dtype=np.int64), np.zeros(LANES),
-            np.zeros(LANES), np.zeros(LANES))
+            np.zeros(LANES), np.ones((10, LANES)))
 
 
 @numba.njit(**NUMBA_OPTS)
@@ -647,7 +651,7 @@ def _adaptive(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, min_patch, thre
         stamp = stamps[c]
         patch = _patch_buffer(nb_ptr)
         px, py, pu, pv = _offset_work()
-        G, r, su, L, y, res, coef, kf, okf, kdf, inv_h, node, scale, live, s = _lane_work()
+        G, r, su, L, y, res, coef, kf, okf, kdf, inv_h, node, scale, live, dinv = _lane_work()
         i = c * n // n_chunks
         hi = (c + 1) * n // n_chunks
         while i < hi:
@@ -673,9 +677,9 @@ def _adaptive(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, min_patch, thre
                 i += 1
             if nl == 0:
                 break
-            factor_lanes(G, kf, L, okf, _FIT_TOL, nl, scale, live, s)
-            solve_lanes(L, r, su, okf, nl, y, res, s)
-            _finish_lanes(node, nl, okf, res, su, inv_h, threshold, L, y, kdf, coef, s,
+            factor_lanes(G, kf, L, okf, _FIT_TOL, nl, scale, live)
+            solve_lanes(L, r, su, okf, nl, y, res, dinv)
+            _finish_lanes(node, nl, okf, res, su, inv_h, threshold, L, y, kdf, coef, dinv,
                           indptr, node_tris, He, area, out, level, indicator)
     return out, level, indicator
 
@@ -705,7 +709,7 @@ def _adaptive_factor(X, nb_ptr, nb_idx, indptr, min_patch, stamps, patch_ptr, pa
         stamp = stamps[c]
         patch = _patch_buffer(nb_ptr)
         px, py, pu, pv = _offset_work()
-        G, r, su, L, y, res, coef, kf, okf, kdf, inv_h, node, scale, live, s = _lane_work()
+        G, r, su, L, y, res, coef, kf, okf, kdf, inv_h, node, scale, live, dinv = _lane_work()
         i = c * n // n_chunks
         hi = (c + 1) * n // n_chunks
         while i < hi:
@@ -731,7 +735,7 @@ def _adaptive_factor(X, nb_ptr, nb_idx, indptr, min_patch, stamps, patch_ptr, pa
                 i += 1
             if nl == 0:
                 break
-            factor_lanes(G, kf, L, okf, _FIT_TOL, nl, scale, live, s)
+            factor_lanes(G, kf, L, okf, _FIT_TOL, nl, scale, live)
             for b in range(nl):
                 pack_lane(L, b, packed, node[b])
                 fit_ok[node[b]] = okf[b]
@@ -749,7 +753,7 @@ def _adaptive_reuse(X, U, patch_ptr, patch_idx, packed, fit_ok, fit_inv_h, indpt
     indicator = np.full(n, np.nan)
     for c in numba.prange(n_chunks):
         px, py, pu, pv = _offset_work()
-        G, r, su, L, y, res, coef, kf, okf, kdf, inv_h, node, scale, live, s = _lane_work()
+        G, r, su, L, y, res, coef, kf, okf, kdf, inv_h, node, scale, live, dinv = _lane_work()
         i = c * n // n_chunks
         hi = (c + 1) * n // n_chunks
         while i < hi:
@@ -772,8 +776,8 @@ def _adaptive_reuse(X, U, patch_ptr, patch_idx, packed, fit_ok, fit_inv_h, indpt
                 i += 1
             if nl == 0:
                 break
-            solve_lanes(L, r, su, okf, nl, y, res, s)
-            _finish_lanes(node, nl, okf, res, su, inv_h, threshold, L, y, kdf, coef, s,
+            solve_lanes(L, r, su, okf, nl, y, res, dinv)
+            _finish_lanes(node, nl, okf, res, su, inv_h, threshold, L, y, kdf, coef, dinv,
                           indptr, node_tris, He, area, out, level, indicator)
     return out, level, indicator
 
