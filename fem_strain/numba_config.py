@@ -47,7 +47,8 @@ PARALLEL_OPTS = dict(NUMBA_OPTS, parallel=True)
 #: helpers inlined into their callers
 INLINE_OPTS = dict(NUMBA_OPTS, inline="always")
 
-__all__ = ["NUMBA_OPTS", "PARALLEL_OPTS", "INLINE_OPTS", "register_package", "package_source_key"]
+__all__ = ["NUMBA_OPTS", "PARALLEL_OPTS", "INLINE_OPTS", "register_package", "package_source_key",
+           "parallel_launch_is_threadsafe"]
 
 _PACKAGES: list[Path] = []
 
@@ -125,3 +126,18 @@ def register_package(root) -> None:
 
 
 register_package(Path(__file__).parent)
+
+
+def parallel_launch_is_threadsafe() -> bool:
+    """True when numba's parallel kernels may be launched from two Python threads at once.
+
+    That needs a thread-safe threading layer (``omp`` or ``tbb``); the ``workqueue``
+    layer aborts the process on concurrent launches. Before the first parallel kernel
+    has run, no layer is chosen yet and the answer is False (be careful once).
+    """
+    import numba
+
+    try:
+        return numba.threading_layer() in ("omp", "tbb")
+    except ValueError:  # no parallel kernel has run yet: the layer is not chosen
+        return False

@@ -73,7 +73,8 @@ from .errors import InputError
 from .measures import FIELDS, evaluate, resolve_fields
 from .methods import DEFAULT_METHOD
 from .result import RESULT_FORMATS, StrainResult, TriMesh, check_element_fields
-from .snapshot import Snapshot, _sorted_order, pair_snapshots
+from .numba_config import parallel_launch_is_threadsafe
+from .snapshot import Snapshot, pair_snapshots, sorted_order
 
 __all__ = ["FrameSource", "StrainSeries", "analyze_series", "load_result", "resolve_frames"]
 
@@ -310,8 +311,9 @@ def _row(name, snap, result, scalars, seconds, status="ok", message=""):
             v = np.empty(0)
         if v.size:
             p1, p99 = np.percentile(v, [1.0, 99.0])
-            row[f"{f}_mean"], row[f"{f}_p1"], row[f"{f}_p99"] = float(v.mean()), float(p1), float(p99)
-            row[f"{f}_min"], row[f"{f}_max"] = float(v.min()), float(v.max())
+            # + 0.0: a -0.0 (e.g. the distortion of the reference frame itself) is written as 0.0
+            row[f"{f}_mean"], row[f"{f}_p1"], row[f"{f}_p99"] = float(v.mean()) + 0.0, float(p1) + 0.0, float(p99) + 0.0
+            row[f"{f}_min"], row[f"{f}_max"] = float(v.min()) + 0.0, float(v.max()) + 0.0
         else:
             row[f"{f}_mean"] = row[f"{f}_p1"] = row[f"{f}_p99"] = row[f"{f}_min"] = row[f"{f}_max"] = ""
     row.update({f"seconds_{k}": round(v, 6) for k, v in seconds.items()})
@@ -430,22 +432,11 @@ def _write_behind(out, element_fields):
     the workqueue layer aborts on concurrent parallel launches)."""
     if out is None:
         return None
-    if element_fields and not _numba_threadsafe():
+    if element_fields and not parallel_launch_is_threadsafe():
         return None
     from concurrent.futures import ThreadPoolExecutor
 
     return ThreadPoolExecutor(max_workers=WRITES_IN_FLIGHT, thread_name_prefix="fem-strain-write")
-
-
-def _numba_threadsafe() -> bool:
-    """True when numba's parallel kernels may be launched from two threads at once: a
-    thread-safe threading layer (omp, tbb; the workqueue layer aborts on concurrent launches)."""
-    import numba
-
-    try:
-        return numba.threading_layer() in ("omp", "tbb")
-    except ValueError:  # no parallel kernel has run yet: the layer is not chosen
-        return False
 
 
 def _message(e: BaseException) -> str:
@@ -787,7 +778,7 @@ def _in_id_order(snap: Snapshot) -> Snapshot:
     a reference shared by the whole series: pairing each frame against it then finds the
     reference ids already sorted (an O(N) check instead of a sort per frame) and gathers its
     positions and attributes sequentially. Same values, so the same results and mesh cache key."""
-    order = _sorted_order(snap.ids)  # O(N) for dense ids; the same permutation as an argsort
+    order = sorted_order(snap.ids)  # O(N) for dense ids; the same permutation as an argsort
     return snap if order is None else snap.take(order)
 
 
@@ -965,7 +956,7 @@ class _ReadAhead:
     def start(self, indices):
         indices = [k for k in indices if k not in self.futures and self.sources[k].snapshot is None]
         # the reader's parser is a parallel numba kernel, launched beside the computation's
-        if not indices or not _numba_threadsafe():
+        if not indices or not parallel_launch_is_threadsafe():
             return
         if self.pool is None:
             from concurrent.futures import ThreadPoolExecutor

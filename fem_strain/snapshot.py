@@ -351,7 +351,7 @@ class Snapshot:
         )
 
 
-def _sorted_order(ids: np.ndarray):
+def sorted_order(ids: np.ndarray):
     """Indices that sort the unique ``ids``, or None when they already increase (the identity).
 
     O(N) unless the ids are sparse: strictly increasing ids (``arange``, ids written in
@@ -376,12 +376,12 @@ def pair_indices(reference: Snapshot, current: Snapshot, *, common_only: bool = 
     rid, cid = reference.ids, current.ids
     if rid is cid or (rid.shape == cid.shape and np.array_equal(rid, cid)):
         # Same particles in the same order: the usual case for consecutive dumps.
-        order = _sorted_order(rid)
+        order = sorted_order(rid)
         if order is None:
             return rid.copy(), None, None
         return rid[order], order, order.copy()
-    ro = _sorted_order(rid)
-    co = _sorted_order(cid)
+    ro = sorted_order(rid)
+    co = sorted_order(cid)
     rs = rid if ro is None else rid[ro]
     cs = cid if co is None else cid[co]
     if rs.shape == cs.shape and np.array_equal(rs, cs):

@@ -25,7 +25,7 @@ from dataclasses import field as dataclass_field
 # fem_strain sets OMP_WAIT_POLICY=PASSIVE before numba's first parallel launch: spinning OpenMP
 # threads would steal the CPU from the other job and the event loop on a small shared server.
 import fem_strain
-import numba
+from fem_strain.numba_config import parallel_launch_is_threadsafe
 from fem_strain import InputError
 from fem_strain.methods.budget import check_job
 from fem_strain.measures import field_info
@@ -178,14 +178,6 @@ def _check_budget(job: StrainJob, settings: Settings, ref) -> None:
         raise JobFailed(e, options=job.options) from None
 
 
-def _numba_is_threadsafe() -> bool:
-    # numba's "workqueue" layer aborts the process on concurrent parallel launches; tbb/omp are safe.
-    try:
-        return numba.threading_layer() != "workqueue"
-    except ValueError:  # no parallel kernel has run yet: layer unknown, be careful once
-        return False
-
-
 def _compute(job: StrainJob, settings: Settings, fields, control: JobControl | None = None):
     control = control or JobControl(float("inf"))
     control.check("reading the reference file")
@@ -196,7 +188,7 @@ def _compute(job: StrainJob, settings: Settings, fields, control: JobControl | N
     _check_budget(job, settings, ref)
     control.check("computing strain")
     try:
-        if _numba_is_threadsafe():
+        if parallel_launch_is_threadsafe():
             return fem_strain.compute_strain(ref, cur, job.method, fields, common_only=job.common_only,
                                              warn=False, on_stage=control.step_done, **job.options)
         with _numba_lock:
