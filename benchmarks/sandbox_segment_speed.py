@@ -3,6 +3,7 @@ at the run's own contact stiffness and at the stiffness of the overlap criterion
 
     python benchmarks/sandbox_segment_speed.py CHECKPOINT [--steps N] [--relax N] [--warmup N]
                                                [--kn KN ...] [--threads T ...] [--repeats R] [--json PATH]
+                                               [--baseline-tree DIR [--rounds K]] [--no-rebond]
 
 CHECKPOINT is a ``checkpoint.npz`` of ``dem run sandbox`` (copy it out of a live run first: it is
 rewritten there).  For each stiffness the engine state is rebuilt from the checkpoint (the run's own
@@ -15,7 +16,10 @@ configuration: materials, walls, bonds, wall speed, damping, neighbour lists), t
   stiffness that follows it) is multiplied by ``KN / kn_sand``, the time step by ``sqrt(kn_sand / KN)``
   (``dt = dt_safety sqrt(m_min / k_max)`` as the run chooses it) and the runaway threshold by its
   inverse; the wall keeps its speed in m/s.  The pack, settled at the softer contacts, is first relaxed
-  for ``--relax`` untimed steps (its overlaps shrink by the stiffness ratio), then warmed up and timed.
+  for ``--relax`` untimed steps (its overlaps shrink by the stiffness ratio, which stretches and breaks
+  nearly every bond), then **re-bonded**: every bond intact in the checkpoint is made intact again at
+  its current length (no force, as bonding does), so the stiff pack carries the checkpoint's bonds and
+  the timing counts their cost (``--no-rebond``: time the pack as relaxed, bonds mostly broken).
 
 Every repeat starts again from the same state, at each thread count.  Reported: median seconds per step
 and particle-steps per second (wall clock; process CPU time for one thread), the 2-thread speed-up, the
@@ -23,6 +27,12 @@ shortening steps to 10 cm at that stiffness (``plan[-1] x dt_run / dt``) and the
 time, i.e. steps x median seconds per step: the cost per step changes little along a run (the contact
 count is nearly constant) but it is an extrapolation from one point of it, not a measured full run.
 Settling is not timed here (it is about 85,000 steps at kn 2e5, more at the stiffer contacts).
+
+``--baseline-tree DIR`` times another checkout of the project (e.g. ``main`` before a change) on the
+very same prepared states in the same invocation: the states are prepared once (by this tree), then
+each of ``--rounds`` rounds times the baseline's engine and this one in fresh processes, alternating,
+and the table gives both and their ratio (medians over rounds x repeats).
+
 Run it under ``/work/wt/_notes/bench`` (or on a quiet machine) after one untimed run has compiled the
 kernels; the load average is printed and recorded.
 """
@@ -33,16 +43,21 @@ import json
 import math
 import os
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+# a --baseline-tree worker imports the engine of that tree (set by the parent), everyone else this one
+ENGINE_TREE = Path(os.environ.get("SEGMENT_SPEED_TREE", ROOT)).resolve()
+sys.path.insert(0, str(ENGINE_TREE))
 
 import numba  # noqa: E402
+import numpy as np  # noqa: E402
 
-from dem.checkpoint import load_checkpoint  # noqa: E402
+from dem.checkpoint import load_checkpoint, save_checkpoint  # noqa: E402
 from dem.simulation import Simulation  # noqa: E402
 from fem_strain import atomic_path  # noqa: E402
 
@@ -74,6 +89,39 @@ def sand_kn(state: dict) -> float:
     raise SystemExit("no material 'sand' in the checkpoint: not a sandbox run")
 
 
+def rebonded(sim: Simulation, intact_pairs: set) -> int:
+    """Make every bond whose particle-id pair is in ``intact_pairs`` intact again at its current
+    length (zero force, shear displacement 0, as ``make_bonds`` forms a bond); returns how many were
+    broken and are restored.  Used after stiffening, which breaks nearly all bonds."""
+    b = sim.bonds
+    if b is None:
+        return 0
+    ids = sim.state.ids
+    pos = sim.state.pos
+    restore = np.array([not b.intact[k] and (int(ids[b.bi[k]]), int(ids[b.bj[k]])) in intact_pairs
+                        for k in range(len(b))], dtype=bool)
+    d = np.hypot(*(pos[b.bj] - pos[b.bi]).T)
+    b.d0[restore] = d[restore]
+    b.xi[restore] = 0.0
+    b.intact[restore] = True
+    b.break_step[restore] = -1
+    b.break_mode[restore] = 0
+    b.break_x[restore] = np.nan
+    b.break_y[restore] = np.nan
+    sim._sort_bonds()      # the kernels' range: intact bonds first (Simulation's own invariant)
+    sim._alloc_scratch()
+    return int(restore.sum())
+
+
+def intact_bond_pairs(state: dict) -> set:
+    """Particle-id pairs (i < j by row) of the bonds intact in a Simulation state dict."""
+    if "bonds/bi" not in state:
+        return set()
+    ids = np.asarray(state["state/ids"])
+    bi, bj, ok = (np.asarray(state[k]) for k in ("bonds/bi", "bonds/bj", "bonds/intact"))
+    return {(int(ids[i]), int(ids[j])) for i, j in zip(bi[ok], bj[ok])}
+
+
 def time_segment(state: dict, threads: int, warmup: int, steps: int) -> tuple[float, float, float]:
     """(wall seconds, process CPU seconds, contacts per particle) of ``steps`` steps after ``warmup``."""
     numba.set_num_threads(threads)
@@ -90,8 +138,8 @@ def profile_segment(state: dict, threads: int, warmup: int, steps: int, calls: i
     then each compiled kernel of the step called ``calls`` times on its own (same arrays, same
     kernel variant as the run uses).  Seconds per call; a Python-level call adds a few microseconds
     of dispatch, measured on the cheapest kernel-sized call (``dispatch_s``)."""
-    from dem import forces
     from dem import integrate
+    from dem.forces import CONTACT_FORCES
     numba.set_num_threads(threads)
     sim = Simulation.from_state_dict(state)
     sim.run(warmup)
@@ -118,33 +166,23 @@ def profile_segment(state: dict, threads: int, warmup: int, steps: int, calls: i
     if s.softening:
         raise SystemExit("--profile: slip softening is not profiled")
 
-    def pair():
-        if s.rolling:
-            k = forces.pair_forces_rolling if par else forces.pair_forces_rolling_serial
-            k(p.pos, p.vel, p.omega, p.radius, p.mass, p.material, t.nmat, c.start, c.pj,
-              t.kn, t.ks, t.mu, c.cn, c.cs, c.reff, t.mur, s.dt, c.xi, c.theta, c.fx, c.fy, c.ti, c.tj)
-        else:
-            k = forces.pair_forces if par else forces.pair_forces_serial
-            k(p.pos, p.vel, p.omega, p.radius, p.mass, p.material, t.nmat, c.start, c.pj,
-              t.kn, t.ks, t.mu, c.cn, c.cs, s.dt, c.xi, c.fx, c.fy, c.ti, c.tj)
-
-    def bond():
-        k = forces.bond_forces if par else forces.bond_forces_serial
-        k(p.pos, p.vel, p.omega, p.radius, p.mass, p.material, t.nmat, b.start, b.bj,
-          b.d0, b.xi, b.intact, b.kn, b.ks, b.sn, b.ss, t.beta, s.dt, sim.step,
-          b.fx, b.fy, b.ti, b.tj, b.break_step, b.break_mode, b.break_x, b.break_y)
+    def forces_():
+        # the step's contact-force kernel (pairs and bonds in one region), the variant the run uses
+        k = CONTACT_FORCES[(bool(s.rolling), False, bool(par))]
+        k(p.pos, p.vel, p.omega, p.radius, p.material, t.nmat, c.start, c.pj, t.kn, t.ks, t.mu, c.cn, c.cs,
+          c.reff, t.mur, t.mu_res, s.slip_c, s.dt, c.xi, c.theta, c.slip, c.f, s.has_bonds, b.start, b.bj, b.d0,
+          b.xi, b.intact, b.kn, b.ks, b.sn, b.ss, b.cn, b.cs, sim.step, b.f, b.break_step, b.break_mode,
+          b.break_x, b.break_y)
 
     def update():
         k = integrate.update if par else integrate.update_serial
         k(p.pos, p.vel, p.omega, p.radius, p.mass, p.inv_mass, p.inv_inertia, p.material, t.nmat,
-          c.start, c.rev_start, c.rev_k, c.fx, c.fy, c.ti, c.tj,
-          s.has_bonds, b.start, b.rev_start, b.rev_k, b.fx, b.fy, b.ti, b.tj,
+          c.start, c.rev_start, c.rev_k, c.f,
+          s.has_bonds, b.start, b.rev_start, b.rev_k, b.f,
           s.has_walls, c.near, w.p0, w.p1, w.vel, w.kn, w.ks, w.mu, w.beta, w.mur,
           w.xi, w.theta, s.rolling, s.gx, s.gy, s.alpha, s.dt, c.pos_ref, s.vlim2, s.chunk, c.maxd2, c.bad)
 
-    kernels = {"pair": pair, "update": update}
-    if s.has_bonds:
-        kernels["bond"] = bond
+    kernels = {"forces": forces_, "update": update}
     out = {"threads": threads, "parallel": bool(par), "rolling": bool(s.rolling), "bonds": len(sim.bonds or ()),
            "bonds_intact": sim.bonds.n_intact if sim.bonds is not None else 0, "pairs_listed": int(c.pj.shape[0]),
            "segment_steps": steps, "segment_s": total, "segment_s_per_step": total / steps,
@@ -164,26 +202,94 @@ def profile_segment(state: dict, threads: int, warmup: int, steps: int, calls: i
     return out
 
 
+def prepared_states(state: dict, run: dict, kns: list, relax: int, threads: int, rebond: bool) -> list:
+    """[(kn, state dict, steps to 10 cm, bonds restored)]: the checkpoint itself at its own stiffness,
+    and for every other kn the stiffened pack relaxed (and re-bonded) as the module docstring says."""
+    kn0 = sand_kn(state)
+    plan = run["plan"]
+    out = []
+    for kn in [kn0] + [k for k in kns if k != kn0]:
+        st, restored = state, 0
+        if kn != kn0:
+            st = stiffened(state, kn / kn0)
+            if relax or rebond:
+                numba.set_num_threads(threads)
+                sim = Simulation.from_state_dict(st)
+                sim.run(relax)
+                if rebond:
+                    restored = rebonded(sim, intact_bond_pairs(state))
+                st = sim.state_dict()
+        out.append((kn, st, plan[-1] * float(state["dt"]) / float(st["dt"]), restored))
+    return out
+
+
+def _row(kn, st, steps_10cm, restored, threads, steps, repeats, n, reps, tree):
+    wall = statistics.median(r[0] for r in reps)
+    cpu = statistics.median(r[1] for r in reps)
+    b_intact = int(np.asarray(st["bonds/intact"]).sum()) if "bonds/intact" in st else 0
+    return {"kn": kn, "dt_s": float(st["dt"]), "threads": threads, "steps": steps, "repeats": repeats,
+            "tree": str(tree), "bonds_intact_at_start": b_intact, "bonds_restored": restored,
+            "seconds_per_step": wall / steps, "particle_steps_per_s": n * steps / wall,
+            "cpu_particle_steps_per_s": n * steps / cpu, "cpu_per_wall": cpu / wall,
+            "contacts_per_particle": reps[-1][2], "walls_s": [r[0] for r in reps], "steps_to_10cm": steps_10cm,
+            "extrapolated_shortening_s": steps_10cm * wall / steps, "load_average": os.getloadavg()[0]}
+
+
+def _worker(a) -> None:
+    """--worker: time one prepared state with this process's engine; one JSON line per thread count."""
+    import dem
+    if not Path(dem.__file__).resolve().is_relative_to(ENGINE_TREE):
+        raise SystemExit(f"worker imported {dem.__file__}, not the engine of {ENGINE_TREE}")
+    st, meta = load_checkpoint(a.worker)
+    n = int(st["state/pos"].shape[0])
+    for t in a.threads:
+        reps = [time_segment(st, t, a.warmup, a.steps) for _ in range(a.repeats)]
+        row = _row(meta["kn"], st, meta["steps_10cm"], meta["restored"], t, a.steps, a.repeats, n, reps,
+                   ENGINE_TREE)
+        print("ROW " + json.dumps(row), flush=True)
+
+
+def _print_row(r, label=""):
+    print(f"{label}kn {r['kn']:9.3g}  dt {r['dt_s']:.3g} s  {r['threads']} thread(s): "
+          f"{1e3 * r['seconds_per_step']:.3f} ms/step, {r['particle_steps_per_s'] / 1e6:.2f} M particle-steps/s "
+          f"(CPU/wall {r['cpu_per_wall']:.2f}), contacts/particle {r['contacts_per_particle']:.2f}, "
+          f"{r['bonds_intact_at_start']} bonds intact; {r['steps_to_10cm']:,.0f} steps to 10 cm -> "
+          f"{r['extrapolated_shortening_s'] / 60:.1f} min (extrapolated); load {r['load_average']:.2f}", flush=True)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("checkpoint", type=Path, help="checkpoint.npz of a dem run sandbox")
+    ap.add_argument("checkpoint", type=Path, nargs="?", help="checkpoint.npz of a dem run sandbox")
     ap.add_argument("--steps", type=int, default=3000, help="timed steps per repeat")
     ap.add_argument("--warmup", type=int, default=200, help="untimed steps before each timed segment")
     ap.add_argument("--relax", type=int, default=3000,
                     help="untimed steps at a changed stiffness before the repeats (the pack re-equilibrates)")
+    ap.add_argument("--no-rebond", action="store_true",
+                    help="do not restore the checkpoint's intact bonds after stiffening and relaxing")
     ap.add_argument("--kn", type=float, nargs="*", default=None,
                     help="sand stiffnesses (N/m) besides the run's own; default: the run's kn_for_overlap_criterion")
+    ap.add_argument("--only-kn", action="store_true", help="time only the --kn stiffnesses, not the run's own")
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--json", type=Path, default=RESULTS / "sandbox_segment_speed.json")
     ap.add_argument("--profile", type=int, default=0, metavar="CALLS",
                     help="instead of the timing: where a step's time goes (rebuilds within a --steps segment, "
                          "then each kernel called CALLS times), at the run's stiffness and every --kn")
+    ap.add_argument("--baseline-tree", type=Path, default=None, metavar="DIR",
+                    help="also time the engine of this checkout on the same states, alternating with this one")
+    ap.add_argument("--rounds", type=int, default=2, help="with --baseline-tree: alternations (fresh processes)")
+    ap.add_argument("--worker", type=Path, default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
-    if a.steps < 1 or a.repeats < 1 or a.warmup < 0 or a.relax < 0:
-        raise SystemExit("--steps and --repeats must be >= 1, --warmup and --relax >= 0")
+    if a.steps < 1 or a.repeats < 1 or a.warmup < 0 or a.relax < 0 or a.rounds < 1:
+        raise SystemExit("--steps, --repeats and --rounds must be >= 1, --warmup and --relax >= 0")
     if max(a.threads) > numba.config.NUMBA_NUM_THREADS:
         raise SystemExit(f"--threads {max(a.threads)} above NUMBA_NUM_THREADS={numba.config.NUMBA_NUM_THREADS}")
+    if a.worker is not None:
+        return _worker(a)
+    if a.checkpoint is None:
+        raise SystemExit("CHECKPOINT is required")
+    if a.baseline_tree is not None and not (a.baseline_tree / "dem" / "simulation.py").is_file():
+        raise SystemExit(f"--baseline-tree {a.baseline_tree}: no dem/simulation.py there")
     state, run = load_checkpoint(a.checkpoint)
     kn0 = sand_kn(state)
     plan = run["plan"]
@@ -192,17 +298,17 @@ def main(argv=None):
     n = int(state["state/pos"].shape[0])
     load0 = os.getloadavg()
     print(f"{a.checkpoint}: {n} disks, shortening step {done} of {plan[-1]} (10 cm at kn {kn0:.3g}), "
-          f"load average {load0[0]:.2f}", flush=True)
+          f"load average {load0[0]:.2f}, {time.strftime('%H:%M:%S', time.gmtime())} UTC", flush=True)
+    states = prepared_states(state, run, extra, a.relax, max(a.threads), not a.no_rebond)
+    if a.only_kn:
+        states = [s for s in states if s[0] != kn0 or kn0 in extra]
+    for kn, st, _, restored in states:
+        if kn != kn0:
+            print(f"kn {kn:.3g}: relaxed {a.relax} steps, {restored} bonds restored, "
+                  f"{int(np.asarray(st['bonds/intact']).sum()) if 'bonds/intact' in st else 0} intact", flush=True)
     rows = []
-    for kn in [kn0] + [k for k in extra if k != kn0]:
-        st = state if kn == kn0 else stiffened(state, kn / kn0)
-        if kn != kn0 and a.relax:
-            numba.set_num_threads(max(a.threads))
-            sim = Simulation.from_state_dict(st)
-            sim.run(a.relax)
-            st = sim.state_dict()
-        steps_10cm = plan[-1] * float(state["dt"]) / float(st["dt"])
-        if a.profile:
+    if a.profile:
+        for kn, st, _, _ in states:
             for t in a.threads:
                 row = dict(profile_segment(st, t, a.warmup, a.steps, a.profile), kn=kn,
                            load_average=os.getloadavg()[0])
@@ -212,35 +318,62 @@ def main(argv=None):
                       f"{1e3 * row['rebuild_s'] / a.steps:.3f} ms/step), near-wall refreshes "
                       f"{1e3 * row['near_walls_s'] / a.steps:.3f} ms/step, {row['compiled_loop_entries']} entries "
                       f"into the compiled loop; per call: "
-                      + ", ".join(f"{k[:-2]} {1e3 * row[k]:.3f} ms" for k in ("pair_s", "bond_s", "update_s",
+                      + ", ".join(f"{k[:-2]} {1e3 * row[k]:.3f} ms" for k in ("forces_s", "update_s",
                                                                               "rebuild_call_s") if k in row)
                       + f"; {row['pairs_listed']} listed pairs, {row['bonds_intact']}/{row['bonds']} bonds intact;"
                       f" load {row['load_average']:.2f}", flush=True)
-            continue
-        for t in a.threads:
-            reps = [time_segment(st, t, a.warmup, a.steps) for _ in range(a.repeats)]
-            wall = statistics.median(r[0] for r in reps)
-            cpu = statistics.median(r[1] for r in reps)
-            row = {"kn": kn, "dt_s": float(st["dt"]), "threads": t, "steps": a.steps, "repeats": a.repeats,
-                   "seconds_per_step": wall / a.steps, "particle_steps_per_s": n * a.steps / wall,
-                   "cpu_particle_steps_per_s": n * a.steps / cpu, "contacts_per_particle": reps[-1][2],
-                   "walls_s": [r[0] for r in reps], "steps_to_10cm": steps_10cm,
-                   "extrapolated_shortening_s": steps_10cm * wall / a.steps, "load_average": os.getloadavg()[0]}
-            rows.append(row)
-            print(f"kn {kn:9.3g}  dt {row['dt_s']:.3g} s  {t} thread(s): {1e3 * row['seconds_per_step']:.3f} ms/step, "
-                  f"{row['particle_steps_per_s'] / 1e6:.2f} M particle-steps/s (CPU {row['cpu_particle_steps_per_s'] / 1e6:.2f} M), "
-                  f"contacts/particle {row['contacts_per_particle']:.2f}; {steps_10cm:,.0f} steps to 10 cm -> "
-                  f"{row['extrapolated_shortening_s'] / 60:.1f} min (extrapolated); load {row['load_average']:.2f}",
-                  flush=True)
-    for kn in sorted({r["kn"] for r in rows}):
-        by_t = {r["threads"]: r for r in rows if r["kn"] == kn}
-        if 1 in by_t and 2 in by_t and not a.profile:
-            by_t[2]["speedup_vs_1_thread"] = by_t[1]["seconds_per_step"] / by_t[2]["seconds_per_step"]
-            print(f"kn {kn:.3g}: 2 threads {by_t[2]['speedup_vs_1_thread']:.2f}x one thread")
+    elif a.baseline_tree is None:
+        for kn, st, steps_10cm, restored in states:
+            for t in a.threads:
+                reps = [time_segment(st, t, a.warmup, a.steps) for _ in range(a.repeats)]
+                row = _row(kn, st, steps_10cm, restored, t, a.steps, a.repeats, n, reps, ENGINE_TREE)
+                rows.append(row)
+                _print_row(row)
+    else:
+        trees = [a.baseline_tree.resolve(), ENGINE_TREE]
+        with tempfile.TemporaryDirectory() as tmp:
+            paths = []
+            for q, (kn, st, steps_10cm, restored) in enumerate(states):
+                paths.append(Path(tmp) / f"state{q}.npz")
+                save_checkpoint(paths[-1], st, {"kn": kn, "steps_10cm": steps_10cm, "restored": restored})
+            for rnd in range(a.rounds):
+                for path in paths:
+                    for tree in trees:
+                        cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", str(path),
+                               "--steps", str(a.steps), "--warmup", str(a.warmup), "--repeats", str(a.repeats),
+                               "--threads", *map(str, a.threads)]
+                        out = subprocess.run(cmd, env=dict(os.environ, SEGMENT_SPEED_TREE=str(tree)),
+                                             capture_output=True, text=True)
+                        if out.returncode:
+                            raise SystemExit(f"worker on {tree} failed:\n{out.stderr[-3000:]}")
+                        for line in out.stdout.splitlines():
+                            if line.startswith("ROW "):
+                                row = dict(json.loads(line[4:]), round=rnd)
+                                rows.append(row)
+                                _print_row(row, f"round {rnd} {'baseline' if tree == trees[0] else 'this    '} ")
+        print("medians over rounds x repeats (ms/step): kn, threads, baseline, this tree, baseline/this")
+        for kn in sorted({r["kn"] for r in rows}):
+            for t in a.threads:
+                med = [statistics.median(x for r in rows if r["kn"] == kn and r["threads"] == t
+                                         and r["tree"] == str(tree) for x in r["walls_s"]) / a.steps
+                       for tree in trees]
+                print(f"  kn {kn:.3g}  {t} thread(s): {1e3 * med[0]:.3f}  {1e3 * med[1]:.3f}  {med[0] / med[1]:.3f}x")
+    if not a.profile:
+        for tree in sorted({r["tree"] for r in rows}):
+            for kn in sorted({r["kn"] for r in rows}):
+                by_t = {}
+                for r in rows:
+                    if r["kn"] == kn and r["tree"] == tree:
+                        by_t.setdefault(r["threads"], []).append(r["seconds_per_step"])
+                if 1 in by_t and 2 in by_t:
+                    print(f"{tree}: kn {kn:.3g}: 2 threads "
+                          f"{statistics.median(by_t[1]) / statistics.median(by_t[2]):.2f}x one thread")
     a.json.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(a.json) as tmp:
         Path(tmp).write_text(json.dumps({"checkpoint": str(a.checkpoint), "particles": n, "shortening_step": done,
                                          "plan_steps_10cm_run_kn": plan[-1], "kn_run": kn0,
+                                         "baseline_tree": str(a.baseline_tree) if a.baseline_tree else None,
+                                         "utc_end": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                                          "load_average_start": load0, "load_average_end": os.getloadavg(),
                                          "rows": rows}, indent=2))
     return rows

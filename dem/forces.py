@@ -1,20 +1,26 @@
 """Pair loop, bond loop and wall contacts -> per-contact forces, gathered per particle.
 
 Thread safety and determinism: every parallel loop writes only to its own
-slots.  The pair (and bond) kernels run over the half list (each contact once)
-and store the contact force and the two torques per contact (``fx, fy, ti,
-tj``, arrays of the list's length); ``gather`` then sums, for each particle, the
-contacts where it is the i side (contiguous in the CSR list) and those where
-it is the j side (``rev_k``), always in the same order.  No atomics, no
+slots.  The force kernels run over the half list (each contact once) and store
+the contact force and the two torques per contact (``f[k] = fx, fy, ti, tj``,
+an (P, 4) array: interleaved, so that the gather's indirect reads of a contact
+touch one cache line instead of four); ``gather`` then sums, for each particle,
+the contacts where it is the i side (contiguous in the CSR list) and those
+where it is the j side (``rev_k``), always in the same order.  No atomics, no
 per-thread buffers, and the result does not depend on the number of threads
 (bit for bit), which the checkpoint/resume guarantee relies on.  The cost is
 one extra pass over the per-contact arrays, cheaper than computing every
 contact twice with a full list.
 
-Rolling resistance is a separate kernel (``pair_forces_rolling``) sharing the
-inline body with a compile-time constant, so the plain kernel contains no
-rolling code; slip-softening friction likewise (``pair_forces_soft``,
-``pair_forces_rolling_soft``).  Without bonds the bond kernel is never called.
+One kernel computes the pairs and the bonds of each row (one parallel region
+per step for all contact forces, not one per kind).  Rolling resistance and
+slip-softening friction are compile-time constants of the inline row body, so
+the plain kernel (``contact_forces``) contains no rolling or softening code;
+the variants are ``contact_forces_rolling``, ``_soft``, ``_rolling_soft`` and
+their serial twins (table ``CONTACT_FORCES``).  Without bonds the bond rows are
+skipped (``has_bonds``).  What does not change while a list (or bond index) is
+valid -- dashpots, effective radii -- is computed once then
+(``pair_constants``, ``bond_constants``), with the same arithmetic.
 """
 from __future__ import annotations
 
@@ -27,10 +33,9 @@ from .config import INLINE, NUMBA_OPTS, NUMBA_PAR_OPTS
 from .contact import bond_force, contact_law, contact_law_damped, dashpot, dashpots, rolling_torque, softened_friction
 
 
-
 @njit(**INLINE)
-def _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
-              kn_t, ks_t, mu_t, cn_a, cs_a, reff_a, mur_t, dt, xi, theta, fx, fy, ti, tj, rolling,
+def _pair_row(i, pos, vel, omega, radius, material, nmat, start, pj,
+              kn_t, ks_t, mu_t, cn_a, cs_a, reff_a, mur_t, dt, xi, theta, f, rolling,
               softening, mures_t, slip_c, slip):
     xi_ = pos[i, 0]
     yi_ = pos[i, 1]
@@ -50,10 +55,10 @@ def _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
                 theta[k] = 0.0
             if softening:
                 slip[k] = 0.0
-            fx[k] = 0.0
-            fy[k] = 0.0
-            ti[k] = 0.0
-            tj[k] = 0.0
+            f[k, 0] = 0.0
+            f[k, 1] = 0.0
+            f[k, 2] = 0.0
+            f[k, 3] = 0.0
             continue
         d = math.sqrt(d2)
         if d > 0.0:
@@ -82,8 +87,8 @@ def _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
         if softening:   # plastic slip: what the Coulomb cap took off the trial spring
             slip[k] += abs(xi[k] + vt * dt - xk)
         xi[k] = xk
-        fx[k] = -fn * nx - ft * ny
-        fy[k] = -fn * ny + ft * nx
+        f[k, 0] = -fn * nx - ft * ny
+        f[k, 1] = -fn * ny + ft * nx
         tqi = li * ft
         tqj = lj * ft
         if rolling:
@@ -93,111 +98,195 @@ def _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
             theta[k] = th
             tqi -= m
             tqj += m
-        ti[k] = tqi
-        tj[k] = tqj
+        f[k, 2] = tqi
+        f[k, 3] = tqj
+
+
+@njit(**INLINE)
+def _bond_row(i, pos, vel, omega, radius, material, nmat, bstart, bj,
+              d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, cbn_a, cbs_a, dt, step,
+              bf, break_step, break_mode, break_x, break_y):
+    for k in range(bstart[i], bstart[i + 1]):
+        if not intact[k]:
+            bf[k, 0] = 0.0
+            bf[k, 1] = 0.0
+            bf[k, 2] = 0.0
+            bf[k, 3] = 0.0
+            continue
+        j = bj[k]
+        dx = pos[j, 0] - pos[i, 0]
+        dy = pos[j, 1] - pos[i, 1]
+        d = math.sqrt(dx * dx + dy * dy)
+        if d > 0.0:
+            nx = dx / d
+            ny = dy / d
+        else:
+            nx = 1.0
+            ny = 0.0
+        ri = radius[i]
+        rj = radius[j]
+        li = 0.5 * (d + ri - rj)   # lever arms to the bond's contact point, li + lj = d
+        lj = d - li
+        dvx = vel[j, 0] - vel[i, 0]
+        dvy = vel[j, 1] - vel[i, 1]
+        vn = dvx * nx + dvy * ny
+        vt = dvy * nx - dvx * ny - (omega[i] * li + omega[j] * lj)
+        p = material[i] * nmat + material[j]
+        fn, ft, xk, mode = bond_force(d0[k], d, xi_b[k], vn, vt, dt, kbn_t[p], kbs_t[p], cbn_a[k], cbs_a[k],
+                                      sn_t[p], ss_t[p])
+        xi_b[k] = xk
+        if mode != 0:
+            intact[k] = False
+            break_step[k] = step
+            break_mode[k] = mode
+            break_x[k] = pos[i, 0] + li * nx
+            break_y[k] = pos[i, 1] + li * ny
+        bf[k, 0] = -fn * nx - ft * ny
+        bf[k, 1] = -fn * ny + ft * nx
+        bf[k, 2] = li * ft
+        bf[k, 3] = lj * ft
+
+
+# The force kernels: pairs and (when has_bonds) bonds of each row i in ONE loop, so a step
+# launches one parallel region for all contact forces instead of one per kind (a region
+# costs ~15 us at two threads with the house's passive OpenMP wait).  Arguments, the same
+# for all eight (two of them, reff/mur and mures/slip_c, unused by the variants without
+# rolling or softening: pass any arrays of the right type, e.g. (0,)):
+#   pos, vel (N, 2); omega, radius (N,); material (N,) int32; nmat M; start (N+1,), pj (P,)
+#   the half list; kn_t, ks_t, mu_t, mur_t, mures_t flattened (M*M,) pair tables (mures_t
+#   the residual friction of slip softening, slip_c its slip scale, m); cn, cs, reff (P,)
+#   the pairs' dashpots and effective radii (``pair_constants``); dt; xi, theta, slip (P,)
+#   tangential / rolling / plastic-slip history, updated in place; f (P, 4) out: per
+#   contact force on i (x, y, N) and torques on i and j (N m), interleaved so that the
+#   gather's indirect reads of a contact touch one cache line, not four;
+#   has_bonds; the bonds (CSR by their i particle over the first bstart[N] bonds, the ones
+#   that may still be intact): bstart (N+1,), bj, d0 (rest distance), xi_b (shear
+#   displacement), intact (bool), cbn, cbs (dashpots, ``bond_constants``) (B,); kbn_t,
+#   kbs_t, sn_t, ss_t (M*M,) bond tables; step (the step number recorded at a break); bf
+#   (B, 4) out like f; break_step, break_mode (1 tension, 2 shear), break_x, break_y (B,):
+#   a bond that breaks gets intact False and these (nothing is counted here, so the step
+#   loop need not stop at a break).
 
 
 @njit(**NUMBA_PAR_OPTS)
-def pair_forces(pos, vel, omega, radius, mass, material, nmat, start, pj,
-                kn_t, ks_t, mu_t, cn, cs, dt, xi, fx, fy, ti, tj):
-    """Contact forces of all listed pairs (no rolling resistance), parallel.
-
-    pos, vel (N, 2); omega, radius, mass (N,); material (N,) int32; start (N+1,),
-    pj (P,) half list; *_t flattened (M*M,) pair tables; cn, cs (P,) the pairs'
-    dashpots (``pair_constants``); xi (P,) tangential history, updated in place.  Outputs (P,): fx, fy force on i (N), ti, tj
-    torques on i and j (N m).
-    """
-    n = start.shape[0] - 1
-    dummy = xi[:0]
-    for i in prange(n):
-        _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
-                  kn_t, ks_t, mu_t, cn, cs, dummy, cn, dt, xi, dummy, fx, fy, ti, tj, False,
-                  False, mu_t, 1.0, dummy)
+def contact_forces(pos, vel, omega, radius, material, nmat, start, pj, kn_t, ks_t, mu_t, cn, cs, reff, mur_t,
+                   mures_t, slip_c, dt, xi, theta, slip, f,
+                   has_bonds, bstart, bj, d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, cbn, cbs, step,
+                   bf, break_step, break_mode, break_x, break_y):
+    """Contact (and bond) forces, plain contact law, parallel (arguments: above)."""
+    for i in prange(start.shape[0] - 1):
+        _pair_row(i, pos, vel, omega, radius, material, nmat, start, pj, kn_t, ks_t, mu_t, cn, cs, reff, mur_t,
+                  dt, xi, theta, f, False, False, mures_t, slip_c, slip)
+        if has_bonds:
+            _bond_row(i, pos, vel, omega, radius, material, nmat, bstart, bj, d0, xi_b, intact,
+                      kbn_t, kbs_t, sn_t, ss_t, cbn, cbs, dt, step, bf, break_step, break_mode, break_x, break_y)
 
 
 @njit(**NUMBA_OPTS)
-def pair_forces_serial(pos, vel, omega, radius, mass, material, nmat, start, pj,
-                       kn_t, ks_t, mu_t, cn, cs, dt, xi, fx, fy, ti, tj):
-    """Serial twin of ``pair_forces`` (small systems: no thread launch cost)."""
-    n = start.shape[0] - 1
-    dummy = xi[:0]
-    for i in range(n):
-        _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
-                  kn_t, ks_t, mu_t, cn, cs, dummy, cn, dt, xi, dummy, fx, fy, ti, tj, False,
-                  False, mu_t, 1.0, dummy)
+def contact_forces_serial(pos, vel, omega, radius, material, nmat, start, pj, kn_t, ks_t, mu_t, cn, cs, reff,
+                          mur_t, mures_t, slip_c, dt, xi, theta, slip, f,
+                          has_bonds, bstart, bj, d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, cbn, cbs, step,
+                          bf, break_step, break_mode, break_x, break_y):
+    """Serial twin of ``contact_forces`` (small systems: no thread launch cost)."""
+    for i in range(start.shape[0] - 1):
+        _pair_row(i, pos, vel, omega, radius, material, nmat, start, pj, kn_t, ks_t, mu_t, cn, cs, reff, mur_t,
+                  dt, xi, theta, f, False, False, mures_t, slip_c, slip)
+        if has_bonds:
+            _bond_row(i, pos, vel, omega, radius, material, nmat, bstart, bj, d0, xi_b, intact,
+                      kbn_t, kbs_t, sn_t, ss_t, cbn, cbs, dt, step, bf, break_step, break_mode, break_x, break_y)
 
 
 @njit(**NUMBA_PAR_OPTS)
-def pair_forces_rolling(pos, vel, omega, radius, mass, material, nmat, start, pj,
-                        kn_t, ks_t, mu_t, cn, cs, reff, mur_t, dt, xi, theta, fx, fy, ti, tj):
-    """As ``pair_forces`` plus rolling resistance (theta (P,) rolling history, reff (P,)
-    the pairs' effective radii from ``pair_constants``)."""
-    n = start.shape[0] - 1
-    for i in prange(n):
-        _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
-                  kn_t, ks_t, mu_t, cn, cs, reff, mur_t, dt, xi, theta, fx, fy, ti, tj, True,
-                  False, mu_t, 1.0, theta[:0])
+def contact_forces_rolling(pos, vel, omega, radius, material, nmat, start, pj, kn_t, ks_t, mu_t, cn, cs, reff,
+                           mur_t, mures_t, slip_c, dt, xi, theta, slip, f,
+                           has_bonds, bstart, bj, d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, cbn, cbs, step,
+                           bf, break_step, break_mode, break_x, break_y):
+    """As ``contact_forces`` plus rolling resistance (theta, reff (P,), mur_t used)."""
+    for i in prange(start.shape[0] - 1):
+        _pair_row(i, pos, vel, omega, radius, material, nmat, start, pj, kn_t, ks_t, mu_t, cn, cs, reff, mur_t,
+                  dt, xi, theta, f, True, False, mures_t, slip_c, slip)
+        if has_bonds:
+            _bond_row(i, pos, vel, omega, radius, material, nmat, bstart, bj, d0, xi_b, intact,
+                      kbn_t, kbs_t, sn_t, ss_t, cbn, cbs, dt, step, bf, break_step, break_mode, break_x, break_y)
 
 
 @njit(**NUMBA_OPTS)
-def pair_forces_rolling_serial(pos, vel, omega, radius, mass, material, nmat, start, pj,
-                               kn_t, ks_t, mu_t, cn, cs, reff, mur_t, dt, xi, theta, fx, fy, ti, tj):
-    """Serial twin of ``pair_forces_rolling``."""
-    n = start.shape[0] - 1
-    for i in range(n):
-        _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
-                  kn_t, ks_t, mu_t, cn, cs, reff, mur_t, dt, xi, theta, fx, fy, ti, tj, True,
-                  False, mu_t, 1.0, theta[:0])
+def contact_forces_rolling_serial(pos, vel, omega, radius, material, nmat, start, pj, kn_t, ks_t, mu_t, cn, cs,
+                                  reff, mur_t, mures_t, slip_c, dt, xi, theta, slip, f,
+                                  has_bonds, bstart, bj, d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, cbn, cbs,
+                                  step, bf, break_step, break_mode, break_x, break_y):
+    """Serial twin of ``contact_forces_rolling``."""
+    for i in range(start.shape[0] - 1):
+        _pair_row(i, pos, vel, omega, radius, material, nmat, start, pj, kn_t, ks_t, mu_t, cn, cs, reff, mur_t,
+                  dt, xi, theta, f, True, False, mures_t, slip_c, slip)
+        if has_bonds:
+            _bond_row(i, pos, vel, omega, radius, material, nmat, bstart, bj, d0, xi_b, intact,
+                      kbn_t, kbs_t, sn_t, ss_t, cbn, cbs, dt, step, bf, break_step, break_mode, break_x, break_y)
 
 
 @njit(**NUMBA_PAR_OPTS)
-def pair_forces_soft(pos, vel, omega, radius, mass, material, nmat, start, pj,
-                     kn_t, ks_t, mu_t, cn, cs, mures_t, slip_c, dt, xi, slip, fx, fy, ti, tj):
-    """As ``pair_forces`` with slip-softening friction (``mures_t`` (M*M,) residual
-    friction, ``slip_c`` slip scale (m), ``slip`` (P,) accumulated plastic slip,
-    updated in place; contact.py)."""
-    n = start.shape[0] - 1
-    dummy = xi[:0]
-    for i in prange(n):
-        _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
-                  kn_t, ks_t, mu_t, cn, cs, dummy, cn, dt, xi, dummy, fx, fy, ti, tj, False,
-                  True, mures_t, slip_c, slip)
+def contact_forces_soft(pos, vel, omega, radius, material, nmat, start, pj, kn_t, ks_t, mu_t, cn, cs, reff,
+                        mur_t, mures_t, slip_c, dt, xi, theta, slip, f,
+                        has_bonds, bstart, bj, d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, cbn, cbs, step,
+                        bf, break_step, break_mode, break_x, break_y):
+    """As ``contact_forces`` with slip-softening friction (slip (P,), mures_t, slip_c used; contact.py)."""
+    for i in prange(start.shape[0] - 1):
+        _pair_row(i, pos, vel, omega, radius, material, nmat, start, pj, kn_t, ks_t, mu_t, cn, cs, reff, mur_t,
+                  dt, xi, theta, f, False, True, mures_t, slip_c, slip)
+        if has_bonds:
+            _bond_row(i, pos, vel, omega, radius, material, nmat, bstart, bj, d0, xi_b, intact,
+                      kbn_t, kbs_t, sn_t, ss_t, cbn, cbs, dt, step, bf, break_step, break_mode, break_x, break_y)
 
 
 @njit(**NUMBA_OPTS)
-def pair_forces_soft_serial(pos, vel, omega, radius, mass, material, nmat, start, pj,
-                            kn_t, ks_t, mu_t, cn, cs, mures_t, slip_c, dt, xi, slip, fx, fy, ti, tj):
-    """Serial twin of ``pair_forces_soft``."""
-    n = start.shape[0] - 1
-    dummy = xi[:0]
-    for i in range(n):
-        _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
-                  kn_t, ks_t, mu_t, cn, cs, dummy, cn, dt, xi, dummy, fx, fy, ti, tj, False,
-                  True, mures_t, slip_c, slip)
+def contact_forces_soft_serial(pos, vel, omega, radius, material, nmat, start, pj, kn_t, ks_t, mu_t, cn, cs,
+                               reff, mur_t, mures_t, slip_c, dt, xi, theta, slip, f,
+                               has_bonds, bstart, bj, d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, cbn, cbs,
+                               step, bf, break_step, break_mode, break_x, break_y):
+    """Serial twin of ``contact_forces_soft``."""
+    for i in range(start.shape[0] - 1):
+        _pair_row(i, pos, vel, omega, radius, material, nmat, start, pj, kn_t, ks_t, mu_t, cn, cs, reff, mur_t,
+                  dt, xi, theta, f, False, True, mures_t, slip_c, slip)
+        if has_bonds:
+            _bond_row(i, pos, vel, omega, radius, material, nmat, bstart, bj, d0, xi_b, intact,
+                      kbn_t, kbs_t, sn_t, ss_t, cbn, cbs, dt, step, bf, break_step, break_mode, break_x, break_y)
 
 
 @njit(**NUMBA_PAR_OPTS)
-def pair_forces_rolling_soft(pos, vel, omega, radius, mass, material, nmat, start, pj,
-                             kn_t, ks_t, mu_t, cn, cs, reff, mur_t, mures_t, slip_c, dt, xi, theta, slip,
-                             fx, fy, ti, tj):
+def contact_forces_rolling_soft(pos, vel, omega, radius, material, nmat, start, pj, kn_t, ks_t, mu_t, cn, cs,
+                                reff, mur_t, mures_t, slip_c, dt, xi, theta, slip, f,
+                                has_bonds, bstart, bj, d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, cbn, cbs,
+                                step, bf, break_step, break_mode, break_x, break_y):
     """Rolling resistance and slip-softening friction."""
-    n = start.shape[0] - 1
-    for i in prange(n):
-        _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
-                  kn_t, ks_t, mu_t, cn, cs, reff, mur_t, dt, xi, theta, fx, fy, ti, tj, True,
-                  True, mures_t, slip_c, slip)
+    for i in prange(start.shape[0] - 1):
+        _pair_row(i, pos, vel, omega, radius, material, nmat, start, pj, kn_t, ks_t, mu_t, cn, cs, reff, mur_t,
+                  dt, xi, theta, f, True, True, mures_t, slip_c, slip)
+        if has_bonds:
+            _bond_row(i, pos, vel, omega, radius, material, nmat, bstart, bj, d0, xi_b, intact,
+                      kbn_t, kbs_t, sn_t, ss_t, cbn, cbs, dt, step, bf, break_step, break_mode, break_x, break_y)
 
 
 @njit(**NUMBA_OPTS)
-def pair_forces_rolling_soft_serial(pos, vel, omega, radius, mass, material, nmat, start, pj,
-                                    kn_t, ks_t, mu_t, cn, cs, reff, mur_t, mures_t, slip_c, dt, xi, theta, slip,
-                                    fx, fy, ti, tj):
-    """Serial twin of ``pair_forces_rolling_soft``."""
-    n = start.shape[0] - 1
-    for i in range(n):
-        _pair_row(i, pos, vel, omega, radius, mass, material, nmat, start, pj,
-                  kn_t, ks_t, mu_t, cn, cs, reff, mur_t, dt, xi, theta, fx, fy, ti, tj, True,
-                  True, mures_t, slip_c, slip)
+def contact_forces_rolling_soft_serial(pos, vel, omega, radius, material, nmat, start, pj, kn_t, ks_t, mu_t, cn,
+                                       cs, reff, mur_t, mures_t, slip_c, dt, xi, theta, slip, f,
+                                       has_bonds, bstart, bj, d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, cbn,
+                                       cbs, step, bf, break_step, break_mode, break_x, break_y):
+    """Serial twin of ``contact_forces_rolling_soft``."""
+    for i in range(start.shape[0] - 1):
+        _pair_row(i, pos, vel, omega, radius, material, nmat, start, pj, kn_t, ks_t, mu_t, cn, cs, reff, mur_t,
+                  dt, xi, theta, f, True, True, mures_t, slip_c, slip)
+        if has_bonds:
+            _bond_row(i, pos, vel, omega, radius, material, nmat, bstart, bj, d0, xi_b, intact,
+                      kbn_t, kbs_t, sn_t, ss_t, cbn, cbs, dt, step, bf, break_step, break_mode, break_x, break_y)
+
+
+#: the force kernel of each (rolling, softening, parallel): one place that knows the variants
+#: (the step loop dispatches inline for speed; tests and benchmarks use this table)
+CONTACT_FORCES = {(False, False, True): contact_forces, (False, False, False): contact_forces_serial,
+                  (True, False, True): contact_forces_rolling, (True, False, False): contact_forces_rolling_serial,
+                  (False, True, True): contact_forces_soft, (False, True, False): contact_forces_soft_serial,
+                  (True, True, True): contact_forces_rolling_soft,
+                  (True, True, False): contact_forces_rolling_soft_serial}
 
 
 @njit(**NUMBA_OPTS)
@@ -222,106 +311,37 @@ def pair_constants(start, pj, radius, mass, material, nmat, kn_t, ks_t, beta_t, 
                 reff[k] = ri * rj / (ri + rj)
 
 
-@njit(**INLINE)
-def _bond_row(i, pos, vel, omega, radius, mass, material, nmat, bstart, bj,
-              d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, beta_t, dt, step,
-              fx, fy, ti, tj, break_step, break_mode, break_x, break_y):
-    for k in range(bstart[i], bstart[i + 1]):
-        if not intact[k]:
-            fx[k] = 0.0
-            fy[k] = 0.0
-            ti[k] = 0.0
-            tj[k] = 0.0
-            continue
+@njit(**NUMBA_OPTS)
+def bond_constants(bi, bj, mass, material, nmat, kbn_t, kbs_t, beta_t, cbn, cbs):
+    """The dashpots cbn, cbs (kg/s) of each bond k (rows bi[k], bj[k]) into the arrays given:
+    like ``pair_constants``, once per bond index (at every particle reordering) instead of
+    two square roots and a division per bond and step, with the kernel's former arithmetic
+    (no dashpot when the pair's beta is 0), so the forces are the same to the last bit."""
+    for k in range(bj.shape[0]):
+        i = bi[k]
         j = bj[k]
-        dx = pos[j, 0] - pos[i, 0]
-        dy = pos[j, 1] - pos[i, 1]
-        d = math.sqrt(dx * dx + dy * dy)
-        if d > 0.0:
-            nx = dx / d
-            ny = dy / d
-        else:
-            nx = 1.0
-            ny = 0.0
-        ri = radius[i]
-        rj = radius[j]
-        li = 0.5 * (d + ri - rj)   # lever arms to the bond's contact point, li + lj = d
-        lj = d - li
-        dvx = vel[j, 0] - vel[i, 0]
-        dvy = vel[j, 1] - vel[i, 1]
-        vn = dvx * nx + dvy * ny
-        vt = dvy * nx - dvx * ny - (omega[i] * li + omega[j] * lj)
         p = material[i] * nmat + material[j]
-        kbn = kbn_t[p]
-        kbs = kbs_t[p]
         beta = beta_t[p]
         meff = mass[i] * mass[j] / (mass[i] + mass[j])
-        cbn = dashpot(beta, meff, kbn) if beta > 0.0 else 0.0
-        cbs = dashpot(beta, meff, kbs) if beta > 0.0 else 0.0
-        fn, ft, xk, mode = bond_force(d0[k], d, xi_b[k], vn, vt, dt, kbn, kbs, cbn, cbs,
-                                      sn_t[p], ss_t[p])
-        xi_b[k] = xk
-        if mode != 0:
-            intact[k] = False
-            break_step[k] = step
-            break_mode[k] = mode
-            break_x[k] = pos[i, 0] + li * nx
-            break_y[k] = pos[i, 1] + li * ny
-        fx[k] = -fn * nx - ft * ny
-        fy[k] = -fn * ny + ft * nx
-        ti[k] = li * ft
-        tj[k] = lj * ft
-
-
-@njit(**NUMBA_PAR_OPTS)
-def bond_forces(pos, vel, omega, radius, mass, material, nmat, bstart, bj,
-                d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, beta_t, dt, step,
-                fx, fy, ti, tj, break_step, break_mode, break_x, break_y):
-    """Forces of the contact bonds (CSR by their i particle like the pairs).
-
-    bstart (N+1,) over the first bstart[N] bonds (the ones that may still be
-    intact; later ones are broken and inert), bj (B,); d0 (B,) rest distance
-    (m); xi_b (B,) bond shear displacement; intact (B,) bool.  A bond that
-    breaks this step gets intact False, break_step = step, break_mode 1
-    (tension) / 2 (shear) and break_x/y the contact point: the caller finds
-    the breaks of a call by ``break_step`` (nothing is counted here, so the
-    step loop need not stop at a break and no per-step scratch is allocated).
-    Bond tables are the flattened (M*M,) pair tables.
-    """
-    n = bstart.shape[0] - 1
-    for i in prange(n):
-        _bond_row(i, pos, vel, omega, radius, mass, material, nmat, bstart, bj,
-                  d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, beta_t, dt, step,
-                  fx, fy, ti, tj, break_step, break_mode, break_x, break_y)
-
-
-@njit(**NUMBA_OPTS)
-def bond_forces_serial(pos, vel, omega, radius, mass, material, nmat, bstart, bj,
-                       d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, beta_t, dt, step,
-                       fx, fy, ti, tj, break_step, break_mode, break_x, break_y):
-    """Serial twin of ``bond_forces``."""
-    n = bstart.shape[0] - 1
-    for i in range(n):
-        _bond_row(i, pos, vel, omega, radius, mass, material, nmat, bstart, bj,
-                  d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, beta_t, dt, step,
-                  fx, fy, ti, tj, break_step, break_mode, break_x, break_y)
+        cbn[k] = dashpot(beta, meff, kbn_t[p]) if beta > 0.0 else 0.0
+        cbs[k] = dashpot(beta, meff, kbs_t[p]) if beta > 0.0 else 0.0
 
 
 @njit(**INLINE)
-def gather(i, start, rev_start, rev_k, fx, fy, ti, tj):
-    """Sum of the per-contact forces on particle i (fixed order). Returns (Fx, Fy, T)."""
+def gather(i, start, rev_start, rev_k, f):
+    """Sum of the per-contact forces f (P, 4) on particle i (fixed order). Returns (Fx, Fy, T)."""
     sx = 0.0
     sy = 0.0
     st = 0.0
     for k in range(start[i], start[i + 1]):
-        sx += fx[k]
-        sy += fy[k]
-        st += ti[k]
+        sx += f[k, 0]
+        sy += f[k, 1]
+        st += f[k, 2]
     for q in range(rev_start[i], rev_start[i + 1]):
         k = rev_k[q]
-        sx -= fx[k]
-        sy -= fy[k]
-        st += tj[k]
+        sx -= f[k, 0]
+        sy -= f[k, 1]
+        st += f[k, 3]
     return sx, sy, st
 
 

@@ -25,17 +25,15 @@ from fem_strain.errors import InputError
 
 from .config import DT_LIMIT_FACTOR, DT_SAFETY, INLINE, NUMBA_OPTS, NUMBA_PAR_OPTS
 from .forces import (
-    bond_forces,
-    bond_forces_serial,
+    contact_forces,
+    contact_forces_rolling,
+    contact_forces_rolling_serial,
+    contact_forces_rolling_soft,
+    contact_forces_rolling_soft_serial,
+    contact_forces_serial,
+    contact_forces_soft,
+    contact_forces_soft_serial,
     gather,
-    pair_forces,
-    pair_forces_rolling,
-    pair_forces_rolling_serial,
-    pair_forces_rolling_soft,
-    pair_forces_rolling_soft_serial,
-    pair_forces_serial,
-    pair_forces_soft,
-    pair_forces_soft_serial,
     wall_contacts,
 )
 
@@ -80,17 +78,17 @@ def local_damping(f, v, alpha):
 
 @njit(**NUMBA_OPTS)
 def _update_chunk(c, pos, vel, omega, radius, mass, inv_mass, inv_inertia, material, nmat,
-                  start, rev_start, rev_k, fx, fy, ti, tj,
-                  has_bonds, bstart, brev_start, brev_k, bfx, bfy, bti, btj,
+                  start, rev_start, rev_k, f,
+                  has_bonds, bstart, brev_start, brev_k, bf,
                   has_walls, near, wp0, wp1, wvel, wkn_t, wks_t, wmu_t, wbeta_t, wmur_t,
                   xi_w, theta_w, rolling, gx, gy, alpha, dt, pos_ref, vlim2, chunk, maxd2, bad):
     n = pos.shape[0]
     md = 0.0
     b = -1
     for i in range(c * chunk, min(n, (c + 1) * chunk)):
-        sx, sy, st = gather(i, start, rev_start, rev_k, fx, fy, ti, tj)
+        sx, sy, st = gather(i, start, rev_start, rev_k, f)
         if has_bonds:
-            bx, by, bt = gather(i, bstart, brev_start, brev_k, bfx, bfy, bti, btj)
+            bx, by, bt = gather(i, bstart, brev_start, brev_k, bf)
             sx += bx
             sy += by
             st += bt
@@ -149,8 +147,8 @@ def _reduce(maxd2, bad):
 
 @njit(**NUMBA_PAR_OPTS)
 def update(pos, vel, omega, radius, mass, inv_mass, inv_inertia, material, nmat,
-           start, rev_start, rev_k, fx, fy, ti, tj,
-           has_bonds, bstart, brev_start, brev_k, bfx, bfy, bti, btj,
+           start, rev_start, rev_k, f,
+           has_bonds, bstart, brev_start, brev_k, bf,
            has_walls, near, wp0, wp1, wvel, wkn_t, wks_t, wmu_t, wbeta_t, wmur_t,
            xi_w, theta_w, rolling, gx, gy, alpha, dt, pos_ref, vlim2, chunk, maxd2, bad):
     """Gather forces (pairs, bonds, walls, gravity), damp, and advance one step.
@@ -162,8 +160,8 @@ def update(pos, vel, omega, radius, mass, inv_mass, inv_inertia, material, nmat,
     """
     for c in prange(maxd2.shape[0]):
         _update_chunk(c, pos, vel, omega, radius, mass, inv_mass, inv_inertia, material, nmat,
-                      start, rev_start, rev_k, fx, fy, ti, tj,
-                      has_bonds, bstart, brev_start, brev_k, bfx, bfy, bti, btj,
+                      start, rev_start, rev_k, f,
+                      has_bonds, bstart, brev_start, brev_k, bf,
                       has_walls, near, wp0, wp1, wvel, wkn_t, wks_t, wmu_t, wbeta_t, wmur_t,
                       xi_w, theta_w, rolling, gx, gy, alpha, dt, pos_ref, vlim2, chunk, maxd2, bad)
     return _reduce(maxd2, bad)
@@ -171,15 +169,15 @@ def update(pos, vel, omega, radius, mass, inv_mass, inv_inertia, material, nmat,
 
 @njit(**NUMBA_OPTS)
 def update_serial(pos, vel, omega, radius, mass, inv_mass, inv_inertia, material, nmat,
-                  start, rev_start, rev_k, fx, fy, ti, tj,
-                  has_bonds, bstart, brev_start, brev_k, bfx, bfy, bti, btj,
+                  start, rev_start, rev_k, f,
+                  has_bonds, bstart, brev_start, brev_k, bf,
                   has_walls, near, wp0, wp1, wvel, wkn_t, wks_t, wmu_t, wbeta_t, wmur_t,
                   xi_w, theta_w, rolling, gx, gy, alpha, dt, pos_ref, vlim2, chunk, maxd2, bad):
     """Serial twin of ``update`` (identical results)."""
     for c in range(maxd2.shape[0]):
         _update_chunk(c, pos, vel, omega, radius, mass, inv_mass, inv_inertia, material, nmat,
-                      start, rev_start, rev_k, fx, fy, ti, tj,
-                      has_bonds, bstart, brev_start, brev_k, bfx, bfy, bti, btj,
+                      start, rev_start, rev_k, f,
+                      has_bonds, bstart, brev_start, brev_k, bf,
                       has_walls, near, wp0, wp1, wvel, wkn_t, wks_t, wmu_t, wbeta_t, wmur_t,
                       xi_w, theta_w, rolling, gx, gy, alpha, dt, pos_ref, vlim2, chunk, maxd2, bad)
     return _reduce(maxd2, bad)
@@ -201,13 +199,14 @@ def advance(n_steps, step0, time, wall_travel, particles, contacts, tables, bond
     from which the caller records the breaks of the call in order (stopping
     at every break made the early shortening, with a break every step or two,
     return to Python at nearly every step: about a third of the step time at
-    full size).  The
-    specialised kernels are chosen by the flags once per step (``softening``,
-    ``rolling``, ``has_bonds``, ``parallel``): the bond kernel is not called without bonds
-    and the plain pair kernel contains no rolling code.
+    full size).  A step is two parallel regions: the contact forces (pairs and
+    bonds in one loop, ``forces.contact_forces*``, the variant chosen by the flags
+    ``softening``, ``rolling``, ``parallel``; bond rows skipped without
+    ``has_bonds``) and the update (gather, walls, integration); the plain kernel
+    contains no rolling or softening code.
 
     Returns (steps done, time, wall_travel, bad row or -1, rebuild needed,
-    number of bond-kernel calls); the caller
+    number of steps that computed bond forces); the caller
     refreshes the near-wall flags when wall_travel > half_skin.
     """
     p, c, t, b, w, s = particles, contacts, tables, bonds, walls, params
@@ -219,61 +218,72 @@ def advance(n_steps, step0, time, wall_travel, particles, contacts, tables, bond
     bond_calls = 0
     softening, slip_c = s.softening, s.slip_c
     for k in range(n_steps):
+        step = step0 + k + 1
+        # one kernel per variant, chosen here (compile-time flags inside each): pairs and bonds
         if softening:
             if rolling:
                 if parallel:
-                    pair_forces_rolling_soft(pos, vel, omega, radius, mass, material, nmat, c.start, c.pj,
-                                             t.kn, t.ks, t.mu, c.cn, c.cs, c.reff, t.mur, t.mu_res, slip_c, dt, c.xi,
-                                             c.theta, c.slip, c.fx, c.fy, c.ti, c.tj)
+                    contact_forces_rolling_soft(
+                        pos, vel, omega, radius, material, nmat, c.start, c.pj, t.kn, t.ks, t.mu, c.cn, c.cs, c.reff,
+                        t.mur, t.mu_res, slip_c, dt, c.xi, c.theta, c.slip, c.f, has_bonds, b.start, b.bj, b.d0,
+                        b.xi, b.intact, b.kn, b.ks, b.sn, b.ss, b.cn, b.cs, step, b.f, b.break_step,
+                        b.break_mode, b.break_x, b.break_y)
                 else:
-                    pair_forces_rolling_soft_serial(pos, vel, omega, radius, mass, material, nmat, c.start,
-                                                    c.pj, t.kn, t.ks, t.mu, c.cn, c.cs, c.reff, t.mur, t.mu_res, slip_c,
-                                                    dt, c.xi, c.theta, c.slip, c.fx, c.fy, c.ti, c.tj)
+                    contact_forces_rolling_soft_serial(
+                        pos, vel, omega, radius, material, nmat, c.start, c.pj, t.kn, t.ks, t.mu, c.cn, c.cs, c.reff,
+                        t.mur, t.mu_res, slip_c, dt, c.xi, c.theta, c.slip, c.f, has_bonds, b.start, b.bj, b.d0,
+                        b.xi, b.intact, b.kn, b.ks, b.sn, b.ss, b.cn, b.cs, step, b.f, b.break_step,
+                        b.break_mode, b.break_x, b.break_y)
             elif parallel:
-                pair_forces_soft(pos, vel, omega, radius, mass, material, nmat, c.start, c.pj,
-                                 t.kn, t.ks, t.mu, c.cn, c.cs, t.mu_res, slip_c, dt, c.xi, c.slip,
-                                 c.fx, c.fy, c.ti, c.tj)
+                contact_forces_soft(
+                    pos, vel, omega, radius, material, nmat, c.start, c.pj, t.kn, t.ks, t.mu, c.cn, c.cs, c.reff,
+                    t.mur, t.mu_res, slip_c, dt, c.xi, c.theta, c.slip, c.f, has_bonds, b.start, b.bj, b.d0,
+                    b.xi, b.intact, b.kn, b.ks, b.sn, b.ss, b.cn, b.cs, step, b.f, b.break_step,
+                    b.break_mode, b.break_x, b.break_y)
             else:
-                pair_forces_soft_serial(pos, vel, omega, radius, mass, material, nmat, c.start, c.pj,
-                                        t.kn, t.ks, t.mu, c.cn, c.cs, t.mu_res, slip_c, dt, c.xi, c.slip,
-                                        c.fx, c.fy, c.ti, c.tj)
+                contact_forces_soft_serial(
+                    pos, vel, omega, radius, material, nmat, c.start, c.pj, t.kn, t.ks, t.mu, c.cn, c.cs, c.reff,
+                    t.mur, t.mu_res, slip_c, dt, c.xi, c.theta, c.slip, c.f, has_bonds, b.start, b.bj, b.d0,
+                    b.xi, b.intact, b.kn, b.ks, b.sn, b.ss, b.cn, b.cs, step, b.f, b.break_step,
+                    b.break_mode, b.break_x, b.break_y)
         elif rolling:
             if parallel:
-                pair_forces_rolling(pos, vel, omega, radius, mass, material, nmat, c.start, c.pj,
-                                    t.kn, t.ks, t.mu, c.cn, c.cs, c.reff, t.mur, dt, c.xi, c.theta, c.fx, c.fy, c.ti, c.tj)
+                contact_forces_rolling(
+                    pos, vel, omega, radius, material, nmat, c.start, c.pj, t.kn, t.ks, t.mu, c.cn, c.cs, c.reff,
+                    t.mur, t.mu_res, slip_c, dt, c.xi, c.theta, c.slip, c.f, has_bonds, b.start, b.bj, b.d0,
+                    b.xi, b.intact, b.kn, b.ks, b.sn, b.ss, b.cn, b.cs, step, b.f, b.break_step,
+                    b.break_mode, b.break_x, b.break_y)
             else:
-                pair_forces_rolling_serial(pos, vel, omega, radius, mass, material, nmat, c.start, c.pj,
-                                           t.kn, t.ks, t.mu, c.cn, c.cs, c.reff, t.mur, dt, c.xi, c.theta,
-                                           c.fx, c.fy, c.ti, c.tj)
+                contact_forces_rolling_serial(
+                    pos, vel, omega, radius, material, nmat, c.start, c.pj, t.kn, t.ks, t.mu, c.cn, c.cs, c.reff,
+                    t.mur, t.mu_res, slip_c, dt, c.xi, c.theta, c.slip, c.f, has_bonds, b.start, b.bj, b.d0,
+                    b.xi, b.intact, b.kn, b.ks, b.sn, b.ss, b.cn, b.cs, step, b.f, b.break_step,
+                    b.break_mode, b.break_x, b.break_y)
+        elif parallel:
+            contact_forces(
+                pos, vel, omega, radius, material, nmat, c.start, c.pj, t.kn, t.ks, t.mu, c.cn, c.cs, c.reff,
+                t.mur, t.mu_res, slip_c, dt, c.xi, c.theta, c.slip, c.f, has_bonds, b.start, b.bj, b.d0,
+                b.xi, b.intact, b.kn, b.ks, b.sn, b.ss, b.cn, b.cs, step, b.f, b.break_step,
+                b.break_mode, b.break_x, b.break_y)
         else:
-            if parallel:
-                pair_forces(pos, vel, omega, radius, mass, material, nmat, c.start, c.pj,
-                            t.kn, t.ks, t.mu, c.cn, c.cs, dt, c.xi, c.fx, c.fy, c.ti, c.tj)
-            else:
-                pair_forces_serial(pos, vel, omega, radius, mass, material, nmat, c.start, c.pj,
-                                   t.kn, t.ks, t.mu, c.cn, c.cs, dt, c.xi, c.fx, c.fy, c.ti, c.tj)
+            contact_forces_serial(
+                pos, vel, omega, radius, material, nmat, c.start, c.pj, t.kn, t.ks, t.mu, c.cn, c.cs, c.reff,
+                t.mur, t.mu_res, slip_c, dt, c.xi, c.theta, c.slip, c.f, has_bonds, b.start, b.bj, b.d0,
+                b.xi, b.intact, b.kn, b.ks, b.sn, b.ss, b.cn, b.cs, step, b.f, b.break_step,
+                b.break_mode, b.break_x, b.break_y)
         if has_bonds:
             bond_calls += 1
-            if parallel:
-                bond_forces(pos, vel, omega, radius, mass, material, nmat, b.start, b.bj,
-                            b.d0, b.xi, b.intact, b.kn, b.ks, b.sn, b.ss, t.beta, dt, step0 + k + 1,
-                            b.fx, b.fy, b.ti, b.tj, b.break_step, b.break_mode, b.break_x, b.break_y)
-            else:
-                bond_forces_serial(pos, vel, omega, radius, mass, material, nmat, b.start, b.bj,
-                                   b.d0, b.xi, b.intact, b.kn, b.ks, b.sn, b.ss, t.beta, dt,
-                                   step0 + k + 1, b.fx, b.fy, b.ti, b.tj, b.break_step,
-                                   b.break_mode, b.break_x, b.break_y)
         if parallel:
             md2, bad = update(pos, vel, omega, radius, mass, p.inv_mass, p.inv_inertia, material, nmat,
-                              c.start, c.rev_start, c.rev_k, c.fx, c.fy, c.ti, c.tj,
-                              has_bonds, b.start, b.rev_start, b.rev_k, b.fx, b.fy, b.ti, b.tj,
+                              c.start, c.rev_start, c.rev_k, c.f,
+                              has_bonds, b.start, b.rev_start, b.rev_k, b.f,
                               s.has_walls, c.near, w.p0, w.p1, w.vel, w.kn, w.ks, w.mu, w.beta, w.mur,
                               w.xi, w.theta, rolling, s.gx, s.gy, s.alpha, dt, c.pos_ref, s.vlim2, s.chunk,
                               c.maxd2, c.bad)
         else:
             md2, bad = update_serial(pos, vel, omega, radius, mass, p.inv_mass, p.inv_inertia, material, nmat,
-                                     c.start, c.rev_start, c.rev_k, c.fx, c.fy, c.ti, c.tj,
-                                     has_bonds, b.start, b.rev_start, b.rev_k, b.fx, b.fy, b.ti, b.tj,
+                                     c.start, c.rev_start, c.rev_k, c.f,
+                                     has_bonds, b.start, b.rev_start, b.rev_k, b.f,
                                      s.has_walls, c.near, w.p0, w.p1, w.vel, w.kn, w.ks, w.mu, w.beta, w.mur,
                                      w.xi, w.theta, rolling, s.gx, s.gy, s.alpha, dt, c.pos_ref, s.vlim2,
                                      s.chunk, c.maxd2, c.bad)

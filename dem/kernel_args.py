@@ -13,7 +13,7 @@ read by name, free at run time):
 ``BondArrays``      contact bonds (CSR by their first particle over the first
                     ``start[N]`` bonds, the only ones the kernels see), their
                     tables and break records; without bonds: empty arrays of the same
-                    types and consistent shapes (the bond kernel is not called)
+                    types and consistent shapes (the bond rows are skipped)
 ``WallArrays``      wall segments, their (W*M,) tables and the (N, W) history
 ``StepParams``      scalars of the step: flags, gravity, damping, dt, limits
 
@@ -57,10 +57,7 @@ class ContactArrays(NamedTuple):
     cn: np.ndarray           # (P,) float64 normal / tangential dashpots of each pair (kg/s)
     cs: np.ndarray
     reff: np.ndarray         # (P,) float64 effective radius of each pair (m), (0,) without rolling
-    fx: np.ndarray           # (P,) float64 per-contact force on i, torques on i, j
-    fy: np.ndarray
-    ti: np.ndarray
-    tj: np.ndarray
+    f: np.ndarray            # (P, 4) float64 per-contact force on i (x, y), torques on i, j
     pos_ref: np.ndarray      # (N, 2) float64 positions at the last rebuild
     near: np.ndarray         # (N,) bool near a wall
     maxd2: np.ndarray        # (C,) float64 reduction scratch, C = ceil(N / chunk)
@@ -89,10 +86,9 @@ class BondArrays(NamedTuple):
     ks: np.ndarray
     sn: np.ndarray
     ss: np.ndarray
-    fx: np.ndarray           # (B,) float64 per-bond forces / torques
-    fy: np.ndarray
-    ti: np.ndarray
-    tj: np.ndarray
+    cn: np.ndarray           # (B_active,) float64 normal / shear dashpots of each bond the kernels see (kg/s)
+    cs: np.ndarray
+    f: np.ndarray            # (B, 4) float64 per-bond force on i (x, y), torques on i, j
     break_step: np.ndarray   # (B,) int64
     break_mode: np.ndarray   # (B,) int8
     break_x: np.ndarray      # (B,) float64
@@ -147,7 +143,7 @@ _SPEC = {
     ContactArrays: {"start": (_I, ("N+1",)), "pj": (_I, ("P",)), "rev_start": (_I, ("N+1",)),
                     "rev_k": (_I, ("P",)), "xi": (_F, ("P",)), "theta": (_F, ("P_rolling",)),
                     "slip": (_F, ("P_soft",)), "cn": (_F, ("P",)), "cs": (_F, ("P",)),
-                    "reff": (_F, ("P_rolling",)), "fx": (_F, ("P",)), "fy": (_F, ("P",)), "ti": (_F, ("P",)), "tj": (_F, ("P",)),
+                    "reff": (_F, ("P_rolling",)), "f": (_F, ("P", 4)),
                     "pos_ref": (_F, ("N", 2)), "near": (_B, ("N",)), "maxd2": (_F, ("C",)),
                     "bad": (_I, ("C",))},
     PairTables: {"kn": (_F, ("M*M",)), "ks": (_F, ("M*M",)), "mu": (_F, ("M*M",)),
@@ -155,7 +151,7 @@ _SPEC = {
     BondArrays: {"start": (_I, ("N+1",)), "bj": (_I, ("B",)), "rev_start": (_I, ("N+1",)),
                  "rev_k": (_I, ("B_active",)), "d0": (_F, ("B",)), "xi": (_F, ("B",)), "intact": (_B, ("B",)),
                  "kn": (_F, ("M*M",)), "ks": (_F, ("M*M",)), "sn": (_F, ("M*M",)), "ss": (_F, ("M*M",)),
-                 "fx": (_F, ("B",)), "fy": (_F, ("B",)), "ti": (_F, ("B",)), "tj": (_F, ("B",)),
+                 "cn": (_F, ("B_active",)), "cs": (_F, ("B_active",)), "f": (_F, ("B", 4)),
                  "break_step": (_I, ("B",)), "break_mode": (_I8, ("B",)), "break_x": (_F, ("B",)),
                  "break_y": (_F, ("B",))},
     WallArrays: {"p0": (_F, ("W", 2)), "p1": (_F, ("W", 2)), "vel": (_F, ("W", 2)),

@@ -5,8 +5,8 @@ Step (``_step``):
 
 1. rebuild the neighbour list if flagged (sorts the particles by cell, remaps
    contact history by pair identity, refreshes the near-wall flags);
-2. pair kernel (plain, or the rolling-resistance variant when rolling is on);
-3. bond kernel, only if bonds exist;
+2.-3. contact-force kernel: pairs (plain, or the rolling / softening variants) and,
+   only if bonds exist, bonds, in one loop (one parallel region);
 4. update kernel: gather forces + walls + gravity, local damping, leapfrog, and
    deterministic reductions of the maximum displacement and of the first
    particle with a non-finite or runaway velocity;
@@ -45,7 +45,7 @@ from .config import (
     RUNAWAY_FRACTION,
     SKIN_FRACTION,
 )
-from .forces import overlap_count, pair_constants
+from .forces import bond_constants, overlap_count, pair_constants
 from .integrate import advance, check_time_step, default_time_step
 from .materials import MaterialTable
 from .state import ParticleState
@@ -135,13 +135,13 @@ class Bonds:
 
 def _empty_bonds(n, materials):
     """Bond group of a run without bonds: empty arrays of the kernel's types
-    (the bond kernel is not called; the update kernel does not read them)."""
+    (the bond rows are skipped; the update kernel does not read them)."""
     z = np.zeros(0)
     zi = np.zeros(0, np.int64)
     off = np.zeros(n + 1, np.int64)
     m = materials
     return ka.BondArrays(off, zi, off, zi, z, z, np.zeros(0, np.bool_), m.bond_kn_flat, m.bond_ks_flat,
-                         m.bond_sn_flat, m.bond_ss_flat, z, z, z, z, zi, np.zeros(0, np.int8), z, z)
+                         m.bond_sn_flat, m.bond_ss_flat, z, z, np.zeros((0, 4)), zi, np.zeros(0, np.int8), z, z)
 
 
 class Simulation:
@@ -326,13 +326,13 @@ class Simulation:
     def _alloc_scratch(self):
         if self._nl is not None:
             p = self._nl["pj"].shape[0]
-            self._f = [np.empty(p) for _ in range(4)]
+            self._f = np.empty((p, 4))
         nch = max(1, -(-self.state.n // REDUCE_CHUNK))
         self._maxd2 = np.empty(nch)
         self._bad = np.empty(nch, np.int64)
         if self.bonds is not None:
             b = len(self.bonds)
-            self._bf = [np.zeros(b) for _ in range(4)]
+            self._bf = np.zeros((b, 4))
 
     def _reindex_bonds(self, new_of_old):
         """Bond rows after a particle reordering (new_of_old maps old -> new rows)."""
@@ -358,6 +358,11 @@ class Simulation:
         self._bstart = np.zeros(n + 1, np.int64)
         np.cumsum(np.bincount(bi, minlength=n), out=self._bstart[1:])
         self._brev_start, self._brev_k = nbl.reverse_index(bj, n)
+        # the bonds' dashpots, fixed while this index holds (forces.bond_constants)
+        m = self.materials
+        self._bcn, self._bcs = np.empty(active), np.empty(active)
+        bond_constants(bi, bj, self.state.mass, self.state.material, len(m), m.bond_kn_flat, m.bond_ks_flat,
+                       m.beta_flat, self._bcn, self._bcs)
 
     # ----------------------------------------------------------------- steps
     def _use_parallel(self) -> bool:
@@ -373,11 +378,10 @@ class Simulation:
         checked whenever they differ from the last checked ones."""
         st, m, nl, w = self.state, self.materials, self._nl, self.walls
         n = st.n
-        fx, fy, ti, tj = self._f
         particles = ka.ParticleArrays(st.pos, st.vel, st.omega, st.radius, st.mass, self._inv_mass,
                                       self._inv_inertia, st.material)
         contacts = ka.ContactArrays(nl["start"], nl["pj"], nl["rev_start"], nl["rev_k"], nl["xi"],
-                                    nl["theta"], nl["slip"], nl["cn"], nl["cs"], nl["reff"], fx, fy, ti, tj,
+                                    nl["theta"], nl["slip"], nl["cn"], nl["cs"], nl["reff"], self._f,
                                     nl["pos_ref"], nl["near"],
                                     self._maxd2, self._bad)
         tables = ka.PairTables(len(m), m.kn_flat, m.ks_flat, m.mu_flat, m.beta_flat, m.mur_flat,
@@ -386,7 +390,7 @@ class Simulation:
             b = self.bonds
             bonds = ka.BondArrays(self._bstart, b.bj, self._brev_start, self._brev_k, b.d0, b.xi, b.intact,
                                   m.bond_kn_flat, m.bond_ks_flat, m.bond_sn_flat, m.bond_ss_flat,
-                                  *self._bf, b.break_step, b.break_mode, b.break_x, b.break_y)
+                                  self._bcn, self._bcs, self._bf, b.break_step, b.break_mode, b.break_x, b.break_y)
         else:
             bonds = self._no_bonds
             if bonds is None or bonds.start.shape[0] != n + 1 or bonds.kn.shape[0] != len(m) ** 2:

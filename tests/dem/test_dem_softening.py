@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from dem.contact import softened_friction
-from dem.forces import pair_forces_soft_serial
+from dem.forces import contact_forces_soft_serial
 from dem.materials import Material, MaterialTable
 from dem.simulation import Simulation
 from dem.state import ParticleState
@@ -28,19 +28,24 @@ def test_sliding_contact_follows_the_law_until_the_residual():
     vel = np.array([[0.0, 0.0], [0.0, vt]])      # j moves along t = (-ny, nx) = (0, 1)
     omega = np.zeros(2)
     radius = np.full(2, r)
-    mass = np.ones(2)
     material = np.zeros(2, np.int32)
     start, pj = np.array([0, 1, 1]), np.array([1])
     kn, ks, mu, mu_res, s_c, dt = 1e5, 5e4, 0.6, 0.4, 2e-6, 1e-5
     t = lambda v: np.array([v])
     xi, slip = np.zeros(1), np.zeros(1)
-    f = [np.zeros(1) for _ in range(4)]
+    f = np.zeros((1, 4))
+    z, zi = np.zeros(0), np.zeros(0, np.int64)
+
+    def pair_step():   # the softening kernel on the one pair, no bonds
+        contact_forces_soft_serial(pos, vel, omega, radius, material, 1, start, pj, t(kn), t(ks), t(mu),
+                                   t(0.0), t(0.0), z, t(0.0), t(mu_res), s_c, dt, xi, z, slip, f,
+                                   False, np.zeros(3, np.int64), zi, z, z, np.zeros(0, np.bool_), t(0.0), t(0.0),
+                                   t(0.0), t(0.0), z, z, 0, np.zeros((0, 4)), zi, np.zeros(0, np.int8), z, z)
     fn = kn * delta
     got, want = [], []
     for step in range(1, 801):
-        pair_forces_soft_serial(pos, vel, omega, radius, mass, material, 1, start, pj, t(kn), t(ks), t(mu),
-                                t(0.0), t(0.0), t(mu_res), s_c, dt, xi, slip, *f)
-        ft = f[1][0]                      # force on i along y = t: ft
+        pair_step()
+        ft = f[0, 1]                      # force on i along y = t: ft
         u = step * vt * dt
         # closed form of s + mu(s) fn / ks = u on the softening branch, then the residual
         s = (u - mu * fn / ks) / (1 - (mu - mu_res) * fn / (ks * s_c))
@@ -57,8 +62,7 @@ def test_sliding_contact_follows_the_law_until_the_residual():
     assert slip[0] == pytest.approx(800 * vt * dt - mu_res * fn / ks, rel=1e-9)
     # the contact opens: the slip is forgotten (a new contact starts at the peak)
     pos[1, 0] = 2 * r + 1e-6
-    pair_forces_soft_serial(pos, vel, omega, radius, mass, material, 1, start, pj, t(kn), t(ks), t(mu),
-                            t(0.0), t(0.0), t(mu_res), s_c, dt, xi, slip, *f)
+    pair_step()
     assert slip[0] == 0.0 and xi[0] == 0.0
 
 

@@ -1,0 +1,227 @@
+"""The rate test of issue 11: does halving the wall speed change the sandbox by less than the seeds do?
+
+    python benchmarks/rate_test.py [--scale 1.0] [--seeds 1 2 3] [--factors 1 0.5] [--runs DIR] [--out DIR]
+                                   [--threads 1] [--jobs 1] [--config FILE] [--only-existing]
+
+The standard criterion for a quasi-static DEM rate: halving the loading rate must change the results
+by less than their scatter between realisations.  For every seed and every speed factor ``f`` (1 =
+the defaults' wall speed, chosen for the inertial number ``shortening.target_inertial_number``, 1e-3;
+0.5 = half of it, i.e. ``target_inertial_number`` x 0.5, the same packing), ``dem run sandbox`` is
+run into ``RUNS/s<scale>_v<f>_seed<N>`` -- or resumed there if interrupted, or reused if complete
+(``--only-existing``: never started, just reported).  Runs go ``--jobs`` at a time, each in its own
+process with ``--threads`` numba threads (``NUMBA_NUM_THREADS`` set to it).  ``--config FILE``
+overrides the defaults for every run (e.g. the contact stiffness), as ``dem run --config``.
+
+For the stages 2, 6 and 10 cm (full-size equivalent) it compares, from each run's ``metrics.json``
+(procedures in ``dem/scenes/run.py``): the surface slope, the number of persistent forward thrusts
+and the wall force.  Per quantity and stage: the mean over the seeds at each speed, the seed-to-seed
+spread (max - min) at the reference speed (factor 1), the change of the mean, and the change of each
+seed (same packing, only the speed differs).  The test **passes** for a quantity when the change of the
+mean is smaller than the spread (or zero).  With two or three seeds a spread is a crude scale: say so
+when reporting.  Writes ``OUT/rate_test.json`` and ``OUT/rate_test.md`` (atomically).
+
+A full-size rate test at the defaults is about 400,000 + 800,000 shortening steps per seed (plus
+settling, twice: the two speeds share nothing on disk); on a quiet two-core machine two runs at one
+thread each go side by side (``--jobs 2 --threads 1``).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from fem_strain import atomic_path  # noqa: E402
+
+STAGES_CM = (2, 6, 10)
+#: (key of paper_reproduction.stage_record, label, format)
+QUANTITIES = (("slope_deg", "surface slope (deg)", "{:.2f}"),
+              ("forward_thrusts", "persistent forward thrusts", "{:.0f}"),
+              ("wall_force_N_per_m", "wall force (N/m)", "{:.2f}"))
+
+
+def run_name(scale: float, factor: float, seed: int) -> str:
+    return f"s{scale:g}_v{factor:g}_seed{seed}"
+
+
+def complete(folder: Path) -> bool:
+    met = folder / "metrics.json"
+    if not met.is_file():
+        return False
+    m = json.loads(met.read_text())
+    return len(m["snapshots"]) - 1 >= len(m["run"]["snapshot_steps"])
+
+
+def speed_config(runs: Path, factor: float, base: Path | None) -> Path:
+    """A --config file: the user's overrides (if any) with target_inertial_number x factor."""
+    import tomllib
+
+    from dem.scenes.config import load_config
+    cfg = load_config(base) if base is not None else load_config()
+    user = tomllib.loads(base.read_text()) if base is not None else {}
+    target = float(cfg["shortening"]["target_inertial_number"]) * factor
+    if cfg["shortening"]["wall_speed"] != "auto":
+        raise SystemExit("rate_test: shortening.wall_speed must be 'auto' (the factor scales the target "
+                         "inertial number)")
+    if "shortening" in user:
+        raise SystemExit(f"rate_test: --config {base} has a [shortening] table; the rate test sets the speed "
+                         "itself (target_inertial_number x factor): leave [shortening] out")
+    lines = ([] if base is None else [base.read_text().rstrip(), ""]) + [
+        "[shortening]", f"target_inertial_number = {target!r}"]
+    path = runs / f"speed_v{factor:g}.toml"
+    with atomic_path(path) as tmp:
+        Path(tmp).write_text("\n".join(lines) + "\n")
+    return path
+
+
+def command(folder: Path, scale: float, seed: int, cfg_file: Path, threads: int) -> list:
+    dem = [sys.executable, "-m", "dem.cli", "run"]
+    if (folder / "config.toml").is_file():
+        return dem + ["--resume", str(folder), "--threads", str(threads), "--no-progress"]
+    return dem + ["sandbox", "--scale", str(scale), "--seed", str(seed), "--config", str(cfg_file),
+                  "--out", str(folder), "--threads", str(threads), "--no-progress"]
+
+
+def run_all(jobs: list, n_parallel: int, threads: int) -> None:
+    """jobs: [(folder, argv)]; at most n_parallel at once; a failed run stops the test."""
+    env = dict(os.environ, NUMBA_NUM_THREADS=str(threads),
+               PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
+    pending, live = list(jobs), []
+    while pending or live:
+        while pending and len(live) < n_parallel:
+            folder, argv = pending.pop(0)
+            folder.parent.mkdir(parents=True, exist_ok=True)
+            log = open(folder.parent / f"{folder.name}.log", "a")
+            print(f"  start {folder.name} ({time.strftime('%H:%M:%S', time.gmtime())} UTC)", flush=True)
+            live.append((folder, subprocess.Popen(argv, env=env, stdout=log, stderr=subprocess.STDOUT), log,
+                         time.perf_counter()))
+        time.sleep(2.0)
+        for item in list(live):
+            folder, proc, log, t0 = item
+            if proc.poll() is None:
+                continue
+            live.remove(item)
+            log.close()
+            if proc.returncode:
+                for _, p, _, _ in live:
+                    p.terminate()
+                raise SystemExit(f"{folder.name} failed (exit {proc.returncode}): see {folder.parent}/{folder.name}.log")
+            print(f"  done {folder.name}: {time.perf_counter() - t0:.0f} s", flush=True)
+
+
+def compare(records: dict, seeds: list, factors: list) -> dict:
+    """records[(factor, seed)][cm] -> the stage records; the comparison of module docstring."""
+    ref, out = factors[0], {}
+    for cm in STAGES_CM:
+        for key, _, _ in QUANTITIES:
+            vals = {f: {s: (records.get((f, s)) or {}).get(cm, {}) or {} for s in seeds} for f in factors}
+            vals = {f: {s: r.get(key) for s, r in v.items() if r.get(key) is not None} for f, v in vals.items()}
+            row = {"per_seed": {str(f): {str(s): x for s, x in v.items()} for f, v in vals.items()}}
+            for f, v in vals.items():
+                row[f"mean_v{f:g}"] = statistics.fmean(v.values()) if v else None
+                row[f"spread_v{f:g}"] = max(v.values()) - min(v.values()) if len(v) > 1 else None
+            for f in factors[1:]:
+                paired = {s: vals[f][s] - vals[ref][s] for s in seeds if s in vals[f] and s in vals[ref]}
+                row[f"paired_change_v{f:g}"] = {str(s): d for s, d in paired.items()}
+                m0, m1, spread = row[f"mean_v{ref:g}"], row[f"mean_v{f:g}"], row[f"spread_v{ref:g}"]
+                change = None if m0 is None or m1 is None else m1 - m0
+                row[f"change_of_mean_v{f:g}"] = change
+                row[f"passes_v{f:g}"] = (None if change is None or spread is None or
+                                         len(paired) < len(seeds) else bool(abs(change) < spread or change == 0))
+            out[f"{cm}cm/{key}"] = row
+    return out
+
+
+def markdown(cmp: dict, meta: dict, factors: list) -> str:
+    ref = factors[0]
+    lines = [f"# Rate test: wall speed x {' / '.join(f'{f:g}' for f in factors)}, scale {meta['scale']:g}, "
+             f"seeds {', '.join(map(str, meta['seeds']))}", "",
+             "Criterion (issue 11): halving the wall speed changes slope, thrust count and wall force by less "
+             "than the seed-to-seed spread (max - min over the seeds at the reference speed).", ""]
+    for f in factors[1:]:
+        lines += [f"| stage | quantity | per seed at x{ref:g} | per seed at x{f:g} | change per seed | "
+                  f"change of the mean | spread (x{ref:g}) | passes |", "|---|---|---|---|---|---|---|---|"]
+        for cm in STAGES_CM:
+            for key, label, fmt in QUANTITIES:
+                r = cmp[f"{cm}cm/{key}"]
+
+                def fm(v, fmt=fmt):
+                    return "-" if v is None else fmt.format(v)
+                a = " / ".join(fm(v) for v in r["per_seed"][str(ref)].values()) or "-"
+                b = " / ".join(fm(v) for v in r["per_seed"][str(f)].values()) or "-"
+                d = " / ".join(f"{v:+.2f}" for v in r[f"paired_change_v{f:g}"].values()) or "-"
+                ch = r[f"change_of_mean_v{f:g}"]
+                p = r[f"passes_v{f:g}"]
+                lines.append(f"| {cm} cm | {label} | {a} | {b} | {d} | {'-' if ch is None else f'{ch:+.2f}'} | "
+                             f"{fm(r[f'spread_v{ref:g}'])} | {'-' if p is None else ('yes' if p else 'no')} |")
+        lines.append("")
+    lines += ["Runs (wall speed, shortening steps, shortening wall time):", ""]
+    for name, r in meta["runs"].items():
+        lines.append(f"- `{name}`: {r.get('wall_speed_m_per_s', float('nan')):.4g} m/s, "
+                     f"{r.get('shortening_steps', 0):,} steps, {r.get('shorten_wall_seconds', float('nan')):.0f} s, "
+                     f"{r.get('particles', 0):,} disks")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scale", type=float, default=1.0, help="dem run --scale (default 1: full size)")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
+    ap.add_argument("--factors", type=float, nargs="+", default=[1.0, 0.5],
+                    help="wall-speed factors, the first the reference (default 1 0.5)")
+    ap.add_argument("--runs", type=Path, default=ROOT / "benchmarks" / "results" / "rate_runs")
+    ap.add_argument("--out", type=Path, default=None, help="report folder (default: RUNS)")
+    ap.add_argument("--threads", type=int, default=1, help="numba threads per run")
+    ap.add_argument("--jobs", type=int, default=1, help="runs at once")
+    ap.add_argument("--config", type=Path, default=None, help="TOML overrides for every run")
+    ap.add_argument("--only-existing", action="store_true", help="report what the run folders hold; run nothing")
+    a = ap.parse_args(argv)
+    if not (a.scale > 0 and a.threads >= 1 and a.jobs >= 1 and len(a.seeds) >= 2 and len(a.factors) >= 2
+            and all(f > 0 for f in a.factors)):
+        raise SystemExit("need --scale > 0, --threads/--jobs >= 1, at least two seeds and two factors > 0")
+    if a.config is not None and not a.config.is_file():
+        raise SystemExit(f"--config {a.config}: no such file")
+    from paper_reproduction import stage_record
+    a.runs.mkdir(parents=True, exist_ok=True)
+    out = a.out or a.runs
+    folders = {(f, s): a.runs / run_name(a.scale, f, s) for f in a.factors for s in a.seeds}
+    if not a.only_existing:
+        cfgs = {f: speed_config(a.runs, f, a.config) for f in a.factors}
+        jobs = [(d, command(d, a.scale, s, cfgs[f], a.threads)) for (f, s), d in folders.items() if not complete(d)]
+        print(f"{len(jobs)} run(s) to do, {a.jobs} at a time, {a.threads} thread(s) each; load "
+              f"{os.getloadavg()[0]:.2f}", flush=True)
+        run_all(jobs, a.jobs, a.threads)
+    records, runs = {}, {}
+    for (f, s), d in folders.items():
+        if not (d / "metrics.json").is_file():
+            continue
+        m = json.loads((d / "metrics.json").read_text())
+        records[(f, s)] = {cm: stage_record(m, cm, d) for cm in STAGES_CM}
+        run = m["run"]
+        runs[d.name] = {"complete": complete(d), "wall_speed_m_per_s": run.get("wall_speed_m_per_s"),
+                        "shortening_steps": (run.get("snapshot_steps") or [0])[-1],
+                        "shorten_wall_seconds": run.get("shorten_wall_seconds"),
+                        "particles": run.get("particles")}
+    cmp = compare(records, a.seeds, a.factors)
+    meta = {"scale": a.scale, "seeds": a.seeds, "factors": a.factors, "runs": runs,
+            "utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "load_average": os.getloadavg()}
+    out.mkdir(parents=True, exist_ok=True)
+    with atomic_path(out / "rate_test.json") as tmp:
+        Path(tmp).write_text(json.dumps({"meta": meta, "comparison": cmp}, indent=2))
+    md = markdown(cmp, meta, a.factors)
+    with atomic_path(out / "rate_test.md") as tmp:
+        Path(tmp).write_text(md)
+    print(md)
+    return cmp
+
+
+if __name__ == "__main__":
+    main()
