@@ -163,11 +163,12 @@ def markdown(cmp: dict, meta: dict, factors: list) -> str:
                 lines.append(f"| {cm} cm | {label} | {a} | {b} | {d} | {'-' if ch is None else f'{ch:+.2f}'} | "
                              f"{fm(r[f'spread_v{ref:g}'])} | {'-' if p is None else ('yes' if p else 'no')} |")
         lines.append("")
-    lines += ["Runs (wall speed, shortening steps, shortening wall time):", ""]
+    lines += ["Runs (wall speed, planned shortening steps, shortening reached (full-size cm) and its wall time):", ""]
     for name, r in meta["runs"].items():
-        lines.append(f"- `{name}`: {r.get('wall_speed_m_per_s', float('nan')):.4g} m/s, "
-                     f"{r.get('shortening_steps', 0):,} steps, {r.get('shorten_wall_seconds', float('nan')):.0f} s, "
-                     f"{r.get('particles', 0):,} disks")
+        lines.append(f"- `{name}`: {r.get('wall_speed_m_per_s') or float('nan'):.4g} m/s, "
+                     f"{r.get('shortening_steps') or 0:,} steps, reached {r.get('reached_cm') or 0:.0f} cm"
+                     f"{'' if r.get('complete') else ' (incomplete)'} in "
+                     f"{r.get('shorten_wall_seconds') or float('nan'):.0f} s, {r.get('particles') or 0:,} disks")
     return "\n".join(lines) + "\n"
 
 
@@ -209,7 +210,8 @@ def main(argv=None):
         runs[d.name] = {"complete": complete(d), "wall_speed_m_per_s": run.get("wall_speed_m_per_s"),
                         "shortening_steps": (run.get("snapshot_steps") or [0])[-1],
                         "shorten_wall_seconds": run.get("shorten_wall_seconds"),
-                        "particles": run.get("particles")}
+                        "particles": run.get("particles"),
+                        "reached_cm": 100 * max((s.get("shortening_m", 0.0) for s in m["snapshots"]), default=0.0)}
     cmp = compare(records, a.seeds, a.factors)
     meta = {"scale": a.scale, "seeds": a.seeds, "factors": a.factors, "runs": runs,
             "utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "load_average": os.getloadavg()}

@@ -23,7 +23,7 @@ configuration: materials, walls, bonds, wall speed, damping, neighbour lists), t
 
 Every repeat starts again from the same state, at each thread count.  Reported: median seconds per step
 and particle-steps per second (wall clock; process CPU time for one thread), the 2-thread speed-up, the
-shortening steps to 10 cm at that stiffness (``plan[-1] x dt_run / dt``) and their **extrapolated** wall
+shortening steps to 10 cm at that stiffness (the run's plan scaled to 10 cm, x dt_run / dt) and their **extrapolated** wall
 time, i.e. steps x median seconds per step: the cost per step changes little along a run (the contact
 count is nearly constant) but it is an extrapolation from one point of it, not a measured full run.
 Settling is not timed here (it is about 85,000 steps at kn 2e5, more at the stiffer contacts).
@@ -202,11 +202,18 @@ def profile_segment(state: dict, threads: int, warmup: int, steps: int, calls: i
     return out
 
 
+def steps_to_10cm(run: dict) -> float:
+    """Shortening steps of the run's plan scaled to 10 cm (full-size equivalent): a run may stop
+    earlier (``--shortening``)."""
+    total = float(run.get("summary", {}).get("shortening_total_m") or 0.10)
+    return run["plan"][-1] * 0.10 / total
+
+
 def prepared_states(state: dict, run: dict, kns: list, relax: int, threads: int, rebond: bool) -> list:
     """[(kn, state dict, steps to 10 cm, bonds restored)]: the checkpoint itself at its own stiffness,
     and for every other kn the stiffened pack relaxed (and re-bonded) as the module docstring says."""
     kn0 = sand_kn(state)
-    plan = run["plan"]
+    steps_10cm = steps_to_10cm(run)
     out = []
     for kn in [kn0] + [k for k in kns if k != kn0]:
         st, restored = state, 0
@@ -219,7 +226,7 @@ def prepared_states(state: dict, run: dict, kns: list, relax: int, threads: int,
                 if rebond:
                     restored = rebonded(sim, intact_bond_pairs(state))
                 st = sim.state_dict()
-        out.append((kn, st, plan[-1] * float(state["dt"]) / float(st["dt"]), restored))
+        out.append((kn, st, steps_10cm * float(state["dt"]) / float(st["dt"]), restored))
     return out
 
 
@@ -292,12 +299,11 @@ def main(argv=None):
         raise SystemExit(f"--baseline-tree {a.baseline_tree}: no dem/simulation.py there")
     state, run = load_checkpoint(a.checkpoint)
     kn0 = sand_kn(state)
-    plan = run["plan"]
     done = int(state["step"]) - int(run["step0"])
     extra = a.kn if a.kn is not None else [float(run["summary"]["kn_for_overlap_criterion"])]
     n = int(state["state/pos"].shape[0])
     load0 = os.getloadavg()
-    print(f"{a.checkpoint}: {n} disks, shortening step {done} of {plan[-1]} (10 cm at kn {kn0:.3g}), "
+    print(f"{a.checkpoint}: {n} disks, shortening step {done} ({steps_to_10cm(run):,.0f} to 10 cm at kn {kn0:.3g}), "
           f"load average {load0[0]:.2f}, {time.strftime('%H:%M:%S', time.gmtime())} UTC", flush=True)
     states = prepared_states(state, run, extra, a.relax, max(a.threads), not a.no_rebond)
     if a.only_kn:
@@ -371,7 +377,7 @@ def main(argv=None):
     a.json.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(a.json) as tmp:
         Path(tmp).write_text(json.dumps({"checkpoint": str(a.checkpoint), "particles": n, "shortening_step": done,
-                                         "plan_steps_10cm_run_kn": plan[-1], "kn_run": kn0,
+                                         "plan_steps_10cm_run_kn": steps_to_10cm(run), "kn_run": kn0,
                                          "baseline_tree": str(a.baseline_tree) if a.baseline_tree else None,
                                          "utc_end": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                                          "load_average_start": load0, "load_average_end": os.getloadavg(),

@@ -1,0 +1,74 @@
+"""The DEM benchmark scripts' own logic: the rate test's comparison (known answers on synthetic
+records) and the segment benchmark's re-bonding after stiffening (restored bonds exert no force)."""
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+
+import rate_test
+import sandbox_segment_speed as seg
+from test_dem_engine import make_sim
+
+
+def _records(values):
+    """values[(factor, seed)] = (slope, thrusts, force) at every stage."""
+    return {k: {cm: {"slope_deg": s, "forward_thrusts": t, "wall_force_N_per_m": f} for cm in rate_test.STAGES_CM}
+            for k, (s, t, f) in values.items()}
+
+
+def test_rate_comparison_means_spreads_and_verdicts():
+    rec = _records({(1.0, 1): (10.0, 2, 50.0), (1.0, 2): (12.0, 2, 60.0),
+                    (0.5, 1): (10.5, 3, 70.0), (0.5, 2): (12.5, 2, 60.0)})
+    c = rate_test.compare(rec, [1, 2], [1.0, 0.5])
+    slope = c["2cm/slope_deg"]
+    assert slope["mean_v1"] == 11.0 and slope["mean_v0.5"] == 11.5 and slope["spread_v1"] == 2.0
+    assert slope["change_of_mean_v0.5"] == pytest.approx(0.5) and slope["passes_v0.5"] is True
+    assert slope["paired_change_v0.5"] == {"1": pytest.approx(0.5), "2": pytest.approx(0.5)}
+    # equal thrust counts at the reference speed: spread 0, and a change of 0.5 fails
+    thr = c["6cm/forward_thrusts"]
+    assert thr["spread_v1"] == 0 and thr["change_of_mean_v0.5"] == 0.5 and thr["passes_v0.5"] is False
+    # change 10 N/m against a spread of 10 N/m: not less than the spread
+    assert c["10cm/wall_force_N_per_m"]["passes_v0.5"] is False
+
+
+def test_rate_comparison_no_verdict_while_a_run_is_missing_a_stage():
+    rec = _records({(1.0, 1): (10.0, 2, 50.0), (1.0, 2): (12.0, 2, 60.0), (0.5, 1): (10.0, 2, 50.0)})
+    c = rate_test.compare(rec, [1, 2], [1.0, 0.5])
+    assert c["2cm/slope_deg"]["passes_v0.5"] is None
+    assert c["2cm/slope_deg"]["paired_change_v0.5"] == {"1": 0.0}
+
+
+def test_no_change_passes_even_with_zero_spread():
+    rec = _records({(1.0, 1): (10.0, 2, 50.0), (1.0, 2): (12.0, 2, 60.0),
+                    (0.5, 1): (10.0, 2, 50.0), (0.5, 2): (12.0, 2, 60.0)})
+    assert rate_test.compare(rec, [1, 2], [1.0, 0.5])["2cm/forward_thrusts"]["passes_v0.5"] is True
+
+
+def test_rebonding_restores_the_checkpoints_bonds_at_zero_force():
+    sim = make_sim(n=60, seed=3, bonds=True, gravity=(0.0, 0.0), vel_scale=0.0)
+    before = sim.state_dict()
+    pairs = seg.intact_bond_pairs(before)
+    assert len(pairs) == len(sim.bonds) > 20
+    b = sim.bonds
+    ids = sim.state.ids
+    key = lambda k: (int(ids[b.bi[k]]), int(ids[b.bj[k]]))
+    broken = np.arange(len(b)) % 3 == 0   # break a third of them, and move the particles a little
+    d0_kept = {key(k): b.d0[k] for k in range(len(b)) if not broken[k]}
+    b.intact[broken] = False
+    b.break_step[broken] = 7
+    b.break_mode[broken] = 1
+    sim._sort_bonds()
+    sim.state.pos[:] += np.random.default_rng(0).normal(0.0, 1e-6, sim.state.pos.shape)
+    assert seg.rebonded(sim, pairs) == int(broken.sum())
+    b = sim.bonds
+    assert b.intact.all() and sim._bond_active == len(b) and (b.break_step == -1).all()
+    assert {key(k) for k in range(len(b))} == pairs
+    # a restored bond's rest length is its current length (no force at restoration); the others keep theirs
+    d = np.hypot(*(sim.state.pos[b.bj] - sim.state.pos[b.bi]).T)
+    for k in range(len(b)):
+        assert b.d0[k] == (d0_kept[key(k)] if key(k) in d0_kept else d[k])
+        assert key(k) in d0_kept or b.xi[k] == 0.0
+    assert seg.rebonded(sim, pairs) == 0
