@@ -76,10 +76,14 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def library_times(ref: bytes, cur: bytes, fmt: str, fields: str, output: str, repeats: int):
+def library_times(ref: bytes, cur: bytes, fmt: str, fields: str, output: str, repeats: int, element_fields=None):
     """Median seconds of (read + compute + write output) and of compute_strain alone, in-process;
-    ``library_times.cpu``: CPU seconds of the last repeat (this process, all threads)."""
+    ``library_times.cpu``: CPU seconds of the last repeat (this process, all threads).
+    ``element_fields``: the per-triangle values written, as the service's form field (default none)."""
     from service.encode import result_json
+    from service.schemas import element_choice
+
+    element = element_choice(element_fields)
 
     total, compute, stages = [], [], []
     for _ in range(repeats):
@@ -91,9 +95,9 @@ def library_times(ref: bytes, cur: bytes, fmt: str, fields: str, output: str, re
         res = fem_strain.compute_strain(a, b, fields=fields, warn=False)
         t2 = time.perf_counter()
         if output == "json":
-            result_json(res, elapsed_s_fn=lambda: 0.0)
+            result_json(res, elapsed_s_fn=lambda: 0.0, element=element)
         else:
-            res.to_bytes(output)
+            res.to_bytes(output, element=element)
         t3 = time.perf_counter()
         library_times.cpu = time.process_time() - c0
         total.append(t3 - t0)
@@ -103,7 +107,7 @@ def library_times(ref: bytes, cur: bytes, fmt: str, fields: str, output: str, re
     return statistics.median(total), statistics.median(compute)
 
 
-async def fire(url, ref, cur, fmt, fields, output, n_requests, concurrency):
+async def fire(url, ref, cur, fmt, fields, output, n_requests, concurrency, element_fields=None):
     """n_requests POSTs with at most `concurrency` in flight. Returns (wall s, latencies of 200s, statuses)."""
     sem = asyncio.Semaphore(concurrency)
     lat, statuses, server_s, stages = [], [], [], []
@@ -116,7 +120,8 @@ async def fire(url, ref, cur, fmt, fields, output, n_requests, concurrency):
                 try:
                     r = await client.post(url + "/v1/strain", files={"reference": ("ref" + suffix, ref),
                                                                     "current": ("cur" + suffix, cur)},
-                                          data={"fields": fields, "output": output})
+                                          data={"fields": fields, "output": output,
+                                                **({"element_fields": element_fields} if element_fields else {})})
                     await r.aread()
                     status = r.status_code
                     if status == 503:
@@ -138,12 +143,13 @@ async def fire(url, ref, cur, fmt, fields, output, n_requests, concurrency):
     return wall, lat, statuses
 
 
-def post_stdlib(url, ref, cur, fmt, fields, output, conn=None):
+def post_stdlib(url, ref, cur, fmt, fields, output, conn=None, element_fields=None):
     """One POST with http.client (a persistent connection ``conn`` when given); like ``fire(..., 1, 1)``."""
     suffix = SUFFIX[fmt]
     b = uuid.uuid4().hex
+    text = (("fields", fields), ("output", output)) + ((("element_fields", element_fields),) if element_fields else ())
     parts = [f'--{b}\r\nContent-Disposition: form-data; name="{k}"\r\n\r\n{v}\r\n'.encode()
-             for k, v in (("fields", fields), ("output", output))]
+             for k, v in text]
     for name, data in (("reference", ref), ("current", cur)):
         parts += [f'--{b}\r\nContent-Disposition: form-data; name="{name}"; filename="{name}{suffix}"\r\n'
                   f"Content-Type: application/octet-stream\r\n\r\n".encode(), data, b"\r\n"]
@@ -248,6 +254,10 @@ def main(argv=None) -> int:
     p.add_argument("--format", default="lammps-dump", choices=list(SUFFIX), help="input file format")
     p.add_argument("--fields", default="E12,J,distortion", help="fields requested")
     p.add_argument("--outputs", default="npz,json", help="outputs for the overhead measurement")
+    p.add_argument("--element-fields", default=None, metavar="NAMES",
+                   help="per-triangle values asked of the overhead measurement's npz/vtu/json replies, as the "
+                        "service's element_fields (true/all or a comma list; default none, the service's default; "
+                        "csv always without)")
     p.add_argument("--max-jobs", type=int, default=2)
     p.add_argument("--requests", type=int, default=0, help="requests per load phase (default by size)")
     p.add_argument("--repeats", type=int, default=7)
@@ -267,8 +277,8 @@ def main(argv=None) -> int:
     sizes = [10_000] if args.quick else [int(float(s)) for s in args.sizes.split(",")]
     repeats = 3 if args.quick else args.repeats
     outputs = args.outputs.split(",")
-    report = {"format": args.format, "fields": args.fields, "max_jobs": args.max_jobs, "client": args.client,
-              "sizes": []}
+    report = {"format": args.format, "fields": args.fields, "element_fields": args.element_fields,
+              "max_jobs": args.max_jobs, "client": args.client, "sizes": []}
 
     env = {"FEM_STRAIN_MAX_JOBS": str(args.max_jobs), "FEM_STRAIN_MAX_UPLOAD_MB": "1024",
            "FEM_STRAIN_RETRY_AFTER_S": "1"}
@@ -294,18 +304,20 @@ def main(argv=None) -> int:
                 lib, comp, lat, server, stage_runs, cpu_lib, cpu_srv = [], [], [], [], [], [], []
                 lib_stages = []
                 for _ in range(repeats):
-                    a, b = library_times(ref, cur, args.format, args.fields, out, 1)
+                    element = None if out == "csv" else args.element_fields
+                    a, b = library_times(ref, cur, args.format, args.fields, out, 1, element)
                     lib_stages += library_times.stages
                     lib.append(a)
                     comp.append(b)
                     cpu_lib.append(library_times.cpu)
                     c0 = cpu_seconds(srv.process.pid)
                     if args.client == "httpx":
-                        _, one, st = asyncio.run(fire(srv.url, ref, cur, args.format, args.fields, out, 1, 1))
+                        _, one, st = asyncio.run(fire(srv.url, ref, cur, args.format, args.fields, out, 1, 1,
+                                                      element))
                         assert all(s == 200 for s in st), st
                         lat += one
                     else:
-                        lat.append(post_stdlib(srv.url, ref, cur, args.format, args.fields, out, conn))
+                        lat.append(post_stdlib(srv.url, ref, cur, args.format, args.fields, out, conn, element))
                     cpu_srv.append(cpu_seconds(srv.process.pid) - c0)
                     server += fire.server_s
                     stage_runs += fire.stages
@@ -350,7 +362,8 @@ def main(argv=None) -> int:
             report["sizes"].append(row)
         report["server_peak_rss_mb"] = peak_rss_mb(srv.process.pid)
 
-    print(f"fem-strain service load benchmark: {args.format} input, fields {args.fields}, "
+    print(f"fem-strain service load benchmark: {args.format} input, fields {args.fields}, element_fields "
+          f"{args.element_fields or 'none'}, "
           f"MAX_JOBS={args.max_jobs}, loopback, {args.client} client, mesh cache "
           f"{'off (cold meshes)' if args.cold_mesh else 'on (both sides)'}; medians of {repeats} interleaved repeats; "
           f"{_load()} at the end")

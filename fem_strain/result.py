@@ -182,10 +182,19 @@ class LazyFields(Mapping):
         return len(tuple(iter(self)))
 
 
-def check_element_fields(element):
+def check_element_fields(element, output: str | None = None):
     """The writers' ``element=`` normalised: ``True`` (the per-particle fields), ``()`` (none:
     ``False``/``None``/empty) or a tuple of names of fields of ``H`` (``"E12,J"`` or a
-    sequence; also ``area``). InputError for anything else."""
+    sequence; also ``area``). InputError for anything else, and for any element fields asked of
+    ``output="csv"`` (one row per particle: it has no per-element data)."""
+    element = _element_fields(element)
+    if element != () and output == "csv":
+        raise InputError("element_fields: a csv output holds one row per particle and no per-element data; "
+                         "use npz or vtu")
+    return element
+
+
+def _element_fields(element):
     if element is True:
         return True
     if element is None or element is False:
@@ -524,11 +533,14 @@ class StrainResult(Mapping):
             return self.to_npz(path, element=element)
         return self.to_csv(path)
 
-    def to_bytes(self, fmt: str) -> bytes:
-        """The bytes of :meth:`to_npz` / :meth:`to_vtu` / :meth:`to_csv` (for HTTP responses)."""
+    def to_bytes(self, fmt: str, *, element=True) -> bytes:
+        """The bytes of :meth:`to_npz` / :meth:`to_vtu` / :meth:`to_csv` (for HTTP responses);
+        ``element`` as theirs (:meth:`element_names`; field names asked of ``"csv"`` are an
+        InputError, the default ``True`` means nothing there)."""
+        element = check_element_fields(element, fmt) if element is not True else True
         if fmt == "npz":
             buf = io.BytesIO()
-            self.to_npz(buf)
+            self.to_npz(buf, element=element)
             return buf.getvalue()
         if fmt == "csv":
             buf = io.StringIO()
@@ -536,7 +548,7 @@ class StrainResult(Mapping):
             return buf.getvalue().encode()
         if fmt == "vtu":
             buf = io.StringIO()
-            self.to_vtu(buf)
+            self.to_vtu(buf, element=element)
             return buf.getvalue().encode("ascii")
         raise InputError(f"unknown output format {fmt!r}; valid: {', '.join(RESULT_FORMATS)}")
 

@@ -660,10 +660,7 @@ def analyze_series(frames, reference="first", method: str = DEFAULT_METHOD, fiel
     reference = _check_reference(reference, accumulate)
     fields = resolve_fields(fields, method)
     options = validate_options(method, options)
-    element_fields = check_element_fields(element_fields)
-    if element_fields != () and format == "csv":
-        raise InputError("element_fields: a csv output holds one row per particle and no per-element data; "
-                         "use format='npz' or 'vtu'")
+    element_fields = check_element_fields(element_fields, format)
     if rate:
         from .rate import _resolve
 

@@ -1,70 +1,94 @@
-"""Fast JSON encoding of a StrainResult for HTTP (the only JSON writer of results).
+"""JSON encoding of the service's responses: the one JSON path of results and plots (orjson).
 
-Arrays are encoded with the C ``json`` encoder on ``ndarray.tolist()`` (about
-10x faster than a pydantic model over 1e5-particle lists), then NaN/Infinity
-tokens are turned into ``null``: JSON has no NaN, so a particle without a
-value (flagged) comes back as ``null``.
+orjson (Apache-2.0 / MIT) encodes numpy arrays natively from their buffers
+(``OPT_SERIALIZE_NUMPY``: no ``tolist()``, no Python float per value): at 1e5
+particles a float64 array takes about 4 ms against 70 ms for the standard
+library's encoder on ``tolist()``, and its floats are the shortest text that
+reads back to the same float64 (``tests/service/test_json_encoding.py`` checks
+the bits). JSON has no NaN: orjson writes every non-finite float as ``null``,
+so a particle without a value (flagged) comes back as ``null``, as documented.
 
 Layout: scalars ``(N,)`` -> ``[v0, v1, ...]``; tensors ``(N, 2, 2)`` -> one
 ``[T11, T12, T21, T22]`` list per particle (row-major); flags and ``valid`` ->
-lists of booleans, all in the order of ``ids``.
+lists of booleans, all in the order of ``ids``. Per-triangle values only when
+asked (``element=``): ``"elements": {"triangles": [[i, j, k], ...], "fields":
+{name: [...]}, "flags": {name: [bool]}}``, the triangles' vertices as indices
+into ``ids``, the values in the order of the triangles.
 """
 from __future__ import annotations
 
-import json
-
 import numpy as np
+import orjson
 
-__all__ = ["json_array", "result_json", "finite_or_null"]
+from .stream import BodyPieces
 
+__all__ = ["dumps", "array_for_json", "result_json"]
 
-def finite_or_null(obj):
-    """A copy of nested dicts/lists with non-finite floats replaced by None (strict JSON)."""
-    if isinstance(obj, dict):
-        return {k: finite_or_null(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [finite_or_null(v) for v in obj]
-    if isinstance(obj, float) and not np.isfinite(obj):
-        return None
-    return obj
+_OPTIONS = orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS
 
 
-def json_array(a: np.ndarray) -> str:
-    """JSON text of a (N,) or (N, 2, 2) array; non-finite floats become ``null``."""
+def _default(obj):
+    # what orjson does not take natively: arrays it refuses (non-contiguous, other dtypes) are
+    # made plain; anything else (paths, option objects) is its text, as for the options before
+    if isinstance(obj, np.ndarray):
+        return array_for_json(obj)
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return str(obj)
+
+
+def dumps(obj) -> bytes:
+    """JSON bytes of ``obj`` (dicts, lists, numbers, numpy arrays and scalars); non-finite floats as
+    ``null``; objects JSON has no type for as their ``str``."""
+    return orjson.dumps(obj, default=_default, option=_OPTIONS)
+
+
+def array_for_json(a: np.ndarray) -> np.ndarray:
+    """A (N,) or (N, 2, 2) array as orjson encodes it in this API's layout: C-contiguous, tensors as
+    (N, 4) rows, integers as int64, other numbers as float64 (a float32's own shortest text would
+    not read back as the float64 it stands for), booleans as they are."""
     a = np.asarray(a)
     if a.ndim == 3:
         a = a.reshape(a.shape[0], -1)
     if a.dtype.kind == "b":
-        return json.dumps(a.tolist())
+        return np.ascontiguousarray(a)
     if a.dtype.kind in "iu":
-        return json.dumps(a.astype(np.int64).tolist())
-    a = a.astype(np.float64, copy=False)
-    text = json.dumps(a.tolist())
-    if not np.isfinite(a).all():
-        # the C encoder writes NaN / Infinity / -Infinity for non-finite floats; only numbers are in `text`
-        text = text.replace("-Infinity", "null").replace("Infinity", "null").replace("NaN", "null")
-    return text
+        return np.ascontiguousarray(a, dtype=np.int64)
+    return np.ascontiguousarray(a, dtype=np.float64)
 
 
-def _obj(mapping: dict) -> str:
-    return "{" + ",".join(f"{json.dumps(k)}:{v}" for k, v in mapping.items()) + "}"
+def _elements(result, element) -> dict:
+    names = result.element_names(element)
+    return {"triangles": array_for_json(result.mesh.triangles),
+            "fields": {name: array_for_json(result.element[name]) for name in names},
+            "flags": {name: array_for_json(f) for name, f in result.element_flags.items()}}
 
 
-def result_json(result, *, elapsed_s_fn, extra: dict | None = None) -> bytes:
-    """The JSON document of ``result`` (see the module docstring); ``elapsed_s_fn()`` is read last."""
-    parts = {
-        "n_particles": json.dumps(result.n_particles),
-        "method": json.dumps(result.method),
-        "options": json.dumps(result.options, default=str),
-        "fields": _obj({name: json_array(result[name]) for name in result.fields}),
-        "ids": json_array(result.ids),
-        "flags": _obj({name: json_array(f) for name, f in result.flags.items()}),
-        "valid": json_array(result.valid),
-        "summary": json.dumps(finite_or_null(result.summary()), allow_nan=False),
-        "warnings": json.dumps(list(result.warnings)),
-        "timings": json.dumps({k: round(float(v), 6) for k, v in result.timings.items()}),
+def result_json(result, *, elapsed_s_fn, extra: dict | None = None, element=()) -> BodyPieces:
+    """The JSON document of ``result`` (see the module docstring) as the pieces of one body (the
+    document and its last member, ``elapsed_s``, read from ``elapsed_s_fn()`` once the rest is
+    encoded, joined without copying the document). ``element``: the per-triangle values to include
+    (the writers' ``element=``, :meth:`~fem_strain.StrainResult.element_names`; none by default)."""
+    doc = {
+        "n_particles": result.n_particles,
+        "method": result.method,
+        "options": result.options,
+        "fields": {name: array_for_json(result[name]) for name in result.fields},
+        "ids": array_for_json(result.ids),
+        "flags": {name: array_for_json(f) for name, f in result.flags.items()},
+        "valid": array_for_json(result.valid),
     }
-    for k, v in (extra or {}).items():
-        parts[k] = json.dumps(v, default=str)
-    parts["elapsed_s"] = json.dumps(round(float(elapsed_s_fn()), 6))
-    return _obj(parts).encode()
+    if result.element_names(element):
+        doc["elements"] = _elements(result, element)
+    doc.update({
+        "summary": result.summary(),
+        "warnings": list(result.warnings),
+        "timings": {k: round(float(v), 6) for k, v in result.timings.items()},
+    })
+    doc.update(extra or {})
+    head = dumps(doc)  # ends with the closing brace: the last member goes in before it
+    body = BodyPieces()
+    body.write(memoryview(head)[:-1])
+    body.write(b',"elapsed_s":' + dumps(round(float(elapsed_s_fn()), 6)) + b"}")
+    body.finish()
+    return body

@@ -31,7 +31,7 @@ from fem_strain.methods.budget import check_job
 from fem_strain.measures import field_info
 
 from .config import Settings
-from .encode import finite_or_null, result_json
+from .encode import dumps, result_json
 from .multipart import UploadFile
 from .stream import BodyPieces, npz_size, write_npz
 
@@ -77,6 +77,9 @@ class StrainJob:
     started: float  # time.perf_counter() when the request arrived
     #: (stage, seconds) of receiving and splitting the upload, for the ``Server-Timing`` header
     upload_timings: list = dataclass_field(default_factory=list)
+    #: per-triangle fields of the response (the writers' ``element=``, normalised by
+    #: :func:`fem_strain.result.check_element_fields`): none unless the request asks
+    element: object = ()
     #: where a streamed output (:data:`STREAMED_OUTPUTS`) is written while it is sent; None: in one piece
     stream: object = None
 
@@ -219,21 +222,24 @@ STREAMED_OUTPUTS = frozenset({"npz"})
 
 
 def run_strain(job: StrainJob, settings: Settings, control: JobControl | None = None) -> tuple[bytes, str, str, int]:
-    """-> (body, media type, download file name, n_particles); ``body`` is ``bytes`` or, for NPZ, a
-    :class:`service.stream.BodyPieces`.
+    """-> (body, media type, download file name, n_particles); ``body`` is ``bytes`` or, for NPZ and
+    JSON, a :class:`service.stream.BodyPieces`.
 
     With ``job.stream`` (a :class:`service.stream.BodyStream`) and a streamed output, the body is
     written into the stream instead (``body`` is then None): :meth:`~service.stream.BodyStream.begin`
     is called with ``(media type, file name, n_particles, the stages so far, the body's length or
     None)`` once the strain is computed, and the stream is finished (or failed) before this returns."""
     result = _compute(job, settings, job.fields, control)
+    if job.element != () and result.element is None:
+        raise InputError(f"element_fields: method {result.method!r} gives no per-triangle values (the fem "
+                         "method's triangles have them); leave element_fields out")
     if control is not None:
         control.check("encoding the response")
     media, suffix = OUTPUT_TYPES[job.output]
     fname = f"strain{suffix}"
     stream = job.stream if job.output in STREAMED_OUTPUTS else None
     if stream is not None:
-        arrays = result.npz_arrays()  # what to_npz writes; its length is known before a byte is written
+        arrays = result.npz_arrays(job.element)  # what to_npz writes; its length is known before a byte is written
         size = npz_size(arrays)
         stream.begin((media, fname, result.n_particles, list(control.timings) if control is not None else [], size))
         try:
@@ -245,13 +251,13 @@ def run_strain(job: StrainJob, settings: Settings, control: JobControl | None = 
         return None, media, fname, result.n_particles
     try:
         if job.output == "json":
-            body = result_json(result, elapsed_s_fn=lambda: time.perf_counter() - job.started)
+            body = result_json(result, elapsed_s_fn=lambda: time.perf_counter() - job.started, element=job.element)
         elif job.output == "npz":  # as pieces: the NPZ is never copied into one growing buffer
             body = BodyPieces()
-            write_npz(body, result.npz_arrays())  # = result.to_npz(body), without copying the arrays
+            write_npz(body, result.npz_arrays(job.element))  # = result.to_npz(body, element=...), no array copies
             body.finish()
         else:
-            body = result.to_bytes(job.output)
+            body = result.to_bytes(job.output, element=job.element)
     except MemoryError as e:
         raise JobFailed(e) from None
     return body, media, fname, result.n_particles
@@ -287,12 +293,10 @@ def run_plot(job: StrainJob, settings: Settings, field: str, configuration: str,
         "field": field,
         "configuration": configuration,
         "image_png_base64": base64.b64encode(png).decode("ascii"),
-        "summary": finite_or_null(result.summary()),
+        "summary": result.summary(),
         "n_invalid": int((~result.valid).sum()),
         "flags": {k: int(v.sum()) for k, v in result.flags.items()},
         "warnings": list(result.warnings),
         "elapsed_s": round(time.perf_counter() - job.started, 6),
     }
-    import json
-
-    return json.dumps(doc).encode(), "application/json", f"{field}.json", result.n_particles
+    return dumps(doc), "application/json", f"{field}.json", result.n_particles

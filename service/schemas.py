@@ -12,6 +12,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 import fem_strain
 from fem_strain import CONFIGURATIONS, DEFAULT_FIELDS, RESULT_FORMATS, InputError, Snapshot
+from fem_strain.result import check_element_fields
 from fem_strain.methods import DEFAULT_METHOD, method_names
 from fem_strain.plot import check_scale_options
 
@@ -28,8 +29,24 @@ def _blank_to_none(v):
     return None if text.lower() in NONE_VALUES else text
 
 
-class StrainForm(BaseModel):
-    """The text fields of ``POST /v1/strain`` (multipart), validated once the upload is complete.
+def element_choice(text):
+    """The ``element_fields`` form value as the library's writers' ``element=``: ``True`` (``true``,
+    ``all``...: every requested field that has element values), ``()`` (not given, ``false``, ``none``)
+    or the names of a comma list, checked by the library (:func:`fem_strain.result.check_element_fields`:
+    fields of ``H`` or ``area``; InputError otherwise)."""
+    if text is None:
+        return ()
+    low = str(text).strip().lower()
+    if low in _TRUE or low == "all":
+        return True
+    if low in _FALSE or low in NONE_VALUES:
+        return ()
+    return check_element_fields(str(text))
+
+
+class AnalysisForm(BaseModel):
+    """The text fields shared by ``POST /v1/strain`` and ``POST /v1/strain/plot`` (multipart),
+    validated once the upload is complete.
 
     The files ``reference`` and ``current`` are not part of it (they are read by the
     library's readers); every field not named here is a method option, kept as text in
@@ -109,6 +126,11 @@ class StrainForm(BaseModel):
         return ("json",) + tuple(RESULT_FORMATS)
 
     @property
+    def element(self):
+        """The writers' ``element=`` (per-triangle values): none here; see :attr:`StrainForm.element`."""
+        return ()
+
+    @property
     def column_roles(self) -> dict | None:
         """``columns`` as ``read_snapshot``'s ``columns=`` dict (None: the default names)."""
         return None if self.columns is None else fem_strain.io.parse_columns(self.columns)
@@ -119,7 +141,28 @@ class StrainForm(BaseModel):
         return {k: _blank_to_none(v) for k, v in (self.model_extra or {}).items()}
 
 
-class PlotForm(StrainForm):
+class StrainForm(AnalysisForm):
+    """The text fields of ``POST /v1/strain``: the shared ones plus the per-triangle values' choice."""
+
+    element_fields: str | None = Field(
+        None, description="per-triangle (FEM element) values in an npz/vtu/json response: true or all (those of "
+        "every requested field that has them), or a comma list of fields of H, e.g. E12,J (or area); default "
+        "none (the triangles are still sent; csv has no per-element data)")
+
+    @field_validator("element_fields", mode="before")
+    @classmethod
+    def _element_fields(cls, v):
+        v = _blank_to_none(v)
+        element_choice(v)  # the library's InputError (a ValueError): this form's 422
+        return v
+
+    @property
+    def element(self):
+        """``element_fields`` as the writers' ``element=`` (see :func:`element_choice`)."""
+        return element_choice(self.element_fields)
+
+
+class PlotForm(AnalysisForm):
     """The text fields of ``POST /v1/strain/plot``: those of the strain request plus the plot's."""
 
     output: Literal["png", "json"] | None = Field(None, description="png, or json (the PNG in base64 and "
@@ -174,6 +217,15 @@ class ErrorResponse(BaseModel):
     error: ErrorInfo
 
 
+class ElementValues(BaseModel):
+    """Per-triangle values of a JSON strain response (only with ``element_fields``)."""
+
+    triangles: list[list[int]] = Field(description="each triangle's three vertices, as indices into ids (CCW)")
+    fields: dict[str, list] = Field(description="field name -> per-triangle values, in the order of triangles "
+                                    "(tensors as [T11, T12, T21, T22]; NaN as null)")
+    flags: dict[str, list[bool]] = Field(description="per-triangle flags (inverted: J <= 0)")
+
+
 class StrainResponse(BaseModel):
     """JSON result of POST /v1/strain. Per-particle lists are in the order of ``ids``;
     NaN (a flagged particle without a value) is sent as ``null``; tensors are one
@@ -186,6 +238,8 @@ class StrainResponse(BaseModel):
     ids: list[int]
     flags: dict[str, list[bool]] = Field(description="problem flags per particle (no_element, inverted, ...)")
     valid: list[bool]
+    elements: ElementValues | None = Field(None, description="per-triangle (FEM element) values: present only "
+                                           "when the request has element_fields")
     summary: dict[str, dict[str, Any]] = Field(description="per scalar field: count, min, max, mean, median, std")
     warnings: list[str]
     timings: dict[str, float] = Field(description="library time per stage, seconds")

@@ -29,12 +29,13 @@ from pydantic import ValidationError
 from starlette.requests import ClientDisconnect
 
 import fem_strain
+from fem_strain.result import check_element_fields
 
 from ..errors import ServiceError, from_validation, job_timeout, unsupported_format
 from ..jobs import OUTPUT_TYPES, PLOT_TYPES, STREAMED_OUTPUTS, JobControl, JobStopped, StrainJob, Upload, run_plot, run_strain
 from ..multipart import FilePart, MultipartError, boundary_of, parse_multipart, receive_body
 from ..stream import BodyPieces, BodyStream
-from ..schemas import ErrorResponse, PlotForm, PlotResponse, StrainForm, StrainResponse
+from ..schemas import AnalysisForm, ErrorResponse, PlotForm, PlotResponse, StrainForm, StrainResponse
 
 __all__ = ["build_router"]
 
@@ -111,7 +112,7 @@ async def _read_parts(request: Request, timings: list) -> list[tuple[str, str | 
         raise ServiceError(400, "bad_request", f"malformed multipart body: {e}") from None
 
 
-async def _parse(request: Request, model: type[StrainForm], output_choices: dict, default_output: str):
+async def _parse(request: Request, model: type[AnalysisForm], output_choices: dict, default_output: str):
     started = time.perf_counter()
     timeout = request.app.state.settings.upload_timeout_s
     upload_timings = []
@@ -143,12 +144,16 @@ async def _parse(request: Request, model: type[StrainForm], output_choices: dict
     except ValidationError as e:
         raise from_validation(e) from None
     output = _negotiate(request, form.output, output_choices, default_output)
+    try:
+        element = check_element_fields(form.element, output)
+    except fem_strain.InputError as e:  # element values asked of a csv response: refused before any work
+        raise ServiceError(422, "invalid_input", f"{e} (or json)", {"field": "element_fields"}) from None
     reference = _upload(files, "reference", form.reference_format or form.format, form.reference_frame)
     current = _upload(files, "current", form.current_format or form.format, form.current_frame)
     for up in (reference, current):
         up.columns, up.plane = form.column_roles, form.plane
     job = StrainJob(reference, current, form.method, form.fields, form.options, form.common_only, output, started,
-                    upload_timings)
+                    upload_timings, element)
     return job, form
 
 
@@ -339,7 +344,7 @@ def _response(body: bytes | _Streaming, media: str, filename: str, n: int, start
     return _ChunkedBody(body, media, headers)
 
 
-def _form_schema(model: type[StrainForm]) -> dict:
+def _form_schema(model: type[AnalysisForm]) -> dict:
     """OpenAPI multipart schema: the two files, the model's fields, and the method options (from the library)."""
     props = {
         "reference": {"type": "string", "format": "binary", "description": "reference (undeformed) particle file"},
@@ -378,8 +383,10 @@ def build_router() -> APIRouter:
 
         Response by the `output` field or the Accept header: JSON (default;
         NaN as null, tensors as [T11, T12, T21, T22] per particle), NPZ, VTU
-        or CSV (the library's writers). Every other form field is a method
-        option (see GET /v1/methods)."""
+        or CSV (the library's writers). Per-triangle (FEM element) values
+        only with `element_fields` (NPZ, VTU, JSON `elements`; the triangles
+        themselves are always in NPZ and VTU). Every other form field is a
+        method option (see GET /v1/methods)."""
         state = request.app.state
         try:
             with state.uploads.slot():
