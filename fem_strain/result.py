@@ -507,14 +507,16 @@ class StrainResult(Mapping):
 
     def to_csv(self, path):
         """Write one row per particle: id, X, Y, x, y, displacement_x, displacement_y, radius,
-        attributes, fields (tensor components), flags, valid."""
+        attributes, fields (tensor components), flags, valid. ``path``: a file name (written
+        atomically) or an open text or binary stream. Floats are the shortest text that reads
+        back to the same float64, integers exact."""
         arrays = self.point_arrays()
-        names = list(arrays)
+        text = _csv_bytes(list(arrays), arrays)
         if hasattr(path, "write"):
-            _write_csv(path, names, arrays)
+            path.write(text.decode("ascii") if isinstance(path, io.TextIOBase) else text)
             return path
-        with atomic_open(path, "w", newline="") as fh:
-            _write_csv(fh, names, arrays)
+        with atomic_open(path, "wb") as fh:
+            fh.write(text)
         return path
 
     def write(self, path, *, configuration: str = "current", element=True):
@@ -543,9 +545,9 @@ class StrainResult(Mapping):
             self.to_npz(buf, element=element)
             return buf.getvalue()
         if fmt == "csv":
-            buf = io.StringIO()
+            buf = io.BytesIO()
             self.to_csv(buf)
-            return buf.getvalue().encode()
+            return buf.getvalue()
         if fmt == "vtu":
             buf = io.StringIO()
             self.to_vtu(buf, element=element)
@@ -560,20 +562,10 @@ def _as_3x3(t: np.ndarray) -> np.ndarray:
     return out.reshape(-1, 9)
 
 
-def _write_csv(fh, names, arrays):
-    fh.write(",".join(names) + "\n")
-    cols = []
-    fmts = []
-    for n in names:
-        a = arrays[n]
-        if np.issubdtype(a.dtype, np.integer):
-            cols.append(a.astype(np.int64))
-            fmts.append("%d")
-        else:
-            cols.append(a.astype(np.float64))
-            fmts.append("%.17g")
-    if not cols or cols[0].shape[0] == 0:
-        return
-    # np.savetxt with per-column formats handles mixed int/float (ids < 2**53 are exact)
-    stacked = np.column_stack([c.astype(np.float64) for c in cols])
-    np.savetxt(fh, stacked, fmt=fmts, delimiter=",")
+def _csv_bytes(names, arrays) -> bytes:
+    """The CSV text: a header, then one row per particle, integers as integers (int64 exactly)
+    and floats as the shortest text that reads back to the same float64 (the snapshot
+    writers' :func:`fem_strain.io._text.format_rows`)."""
+    from .io._text import format_rows
+
+    return (",".join(names) + "\n").encode("ascii") + format_rows([np.asarray(arrays[n]) for n in names], ",")

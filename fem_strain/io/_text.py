@@ -606,12 +606,44 @@ def format_column(values: np.ndarray) -> list[str]:
     return list(map(repr, values.astype(np.float64).tolist()))
 
 
+def _format_block(columns: list[np.ndarray], integer: bool) -> bytes:
+    """Neighbouring columns of one kind as rows joined by ``\\n``, values by ``,``.
+
+    orjson writes a 2D array from its buffer as ``[[a,b],[c,d]]``, integers as integers and
+    float64 as the shortest text that reads back to the same bits (what ``repr`` gives, with
+    a shorter exponent: ``1e-7`` for ``1e-07``), 4-5x faster than ``repr`` per value or
+    ``numpy.savetxt``; its ``null`` for NaN is written ``nan``, as ``repr`` does. A block
+    with an infinity (orjson writes ``null`` for it too) goes through ``repr``."""
+    import orjson
+
+    block = np.column_stack([c.astype(np.int64 if integer else np.float64) for c in columns])
+    if not integer and np.isinf(block).any():
+        return "\n".join(map(",".join, zip(*(format_column(c) for c in columns)))).encode("ascii")
+    text = orjson.dumps(block, option=orjson.OPT_SERIALIZE_NUMPY)[2:-2].replace(b"],[", b"\n")
+    return text if integer else text.replace(b"null", b"nan")
+
+
 def format_rows(columns: list[np.ndarray], sep: str) -> bytes:
-    """Rows of text, one per particle, columns joined by ``sep``, each line ending in a newline."""
+    """Rows of text, one per particle, columns joined by ``sep``, each line ending in a newline:
+    integers (and booleans) as integers, floats as the shortest text that round-trips exactly
+    (``nan``, ``inf``, ``-inf`` as ``repr`` writes them)."""
     if not columns or len(columns[0]) == 0:
         return b""
-    cols = [format_column(c) for c in columns]
-    return ("\n".join(map(sep.join, zip(*cols))) + "\n").encode("ascii")
+    runs = []  # (integer?, columns) of neighbouring columns of one kind: one orjson call each
+    for c in columns:
+        integer = c.dtype.kind in "biu"
+        if runs and runs[-1][0] == integer:
+            runs[-1][1].append(c)
+        else:
+            runs.append((integer, [c]))
+    blocks = [_format_block(cols, integer) for integer, cols in runs]
+    if len(blocks) == 1:
+        text = blocks[0]
+    else:  # one row at a time only where kinds alternate
+        text = b"\n".join(map(b",".join, zip(*(b.split(b"\n") for b in blocks))))
+    if sep != ",":
+        text = text.replace(b",", sep.encode("ascii"))
+    return text + b"\n"
 
 
 def read_table_body(lr: LineReader, ncols: int, delimiter: str | None, what: str,

@@ -104,6 +104,58 @@ def test_csv_displacement_and_attributes(tmp_path, translated):
     _check_attrs(lambda k: c[k], truth)
 
 
+def test_csv_reads_back_to_the_bit(tmp_path, translated):
+    """Every column of the CSV reads back to the same float64 / int64 (the shortest round-trip
+    text of each float; integers exact, also past 2**53), in all three ways of writing it."""
+    import io
+
+    r, _ = translated
+    arrays = r.point_arrays()
+    path_text = r.to_csv(tmp_path / "r.csv").read_bytes()
+    text = io.StringIO()
+    r.to_csv(text)
+    assert path_text == r.to_bytes("csv") == text.getvalue().encode("ascii")
+    header, *rows = path_text.decode("ascii").splitlines()
+    assert header.split(",") == list(arrays) and len(rows) == r.n_particles
+    table = [row.split(",") for row in rows]
+    for k, (name, a) in enumerate(arrays.items()):
+        col = [row[k] for row in table]
+        if a.dtype.kind in "biu":
+            assert [int(v) for v in col] == a.astype(np.int64).tolist(), name
+        else:
+            back = np.array([float(v) for v in col])
+            assert np.array_equal(back.view(np.int64), a.astype(np.float64).view(np.int64)), name
+
+
+def test_text_rows_round_trip_every_float_and_integer():
+    from fem_strain.io._text import format_rows
+
+    rng = np.random.default_rng(7)
+    bits = rng.integers(0, 2**63, 5000, dtype=np.uint64) | (rng.integers(0, 2, 5000, dtype=np.uint64) << 63)
+    f = bits.view(np.float64).copy()
+    f[:12] = [0.0, -0.0, 5e-324, 1.7976931348623157e308, -2.2250738585072014e-308, 1e-7, 1e16, 0.1,
+              np.nan, np.inf, -np.inf, 1 / 3]  # the non-finite ones as repr writes them: nan, inf, -inf
+    ids = rng.integers(-2**63, 2**63 - 1, 5000, dtype=np.int64)
+    g = rng.random(5000)
+    flags = rng.random(5000) > 0.5
+    for cols in ([ids, f, flags.astype(np.int8), g], [f], [ids], [g, ids, flags]):
+        for sep in (",", " "):
+            lines = format_rows(cols, sep).decode("ascii").split("\n")
+            assert lines[-1] == "" and len(lines) == 5001
+            table = [line.split(sep) for line in lines[:-1]]
+            for k, c in enumerate(cols):
+                col = [row[k] for row in table]
+                if c.dtype.kind in "biu":
+                    assert [int(v) for v in col] == c.astype(np.int64).tolist()
+                else:
+                    back = np.array([float(v) for v in col])
+                    same = back.view(np.int64) == c.view(np.int64)
+                    assert (same | (np.isnan(back) & np.isnan(c))).all()
+                    assert {col[8], col[9], col[10]} == {"nan", "inf", "-inf"} or c is not f
+    assert format_rows([np.zeros(0), np.zeros(0, np.int64)], ",") == b""
+    assert format_rows([np.array([2.5]), np.array([3])], " ") == b"2.5 3\n"
+
+
 def test_reference_only_changed_and_clashing_attributes():
     L = make_layout("jittered", 200, seed=1)
     n = L.positions.shape[0]
