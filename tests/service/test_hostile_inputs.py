@@ -382,7 +382,11 @@ def test_every_option_with_extreme_values_is_refused_cleanly(client):
     for method, name in _OPTIONS:
         for value in ("99999999999999999999", "-99999999999999999999", "1e308", "-1", "nan", "abc"):
             r = _post(client, method=method, **{name: value})
-            assert r.status_code in (200, 413, 422), (method, name, value, r.text)
+            # 503 busy with Retry-After, as in test_no_option_value_gives_a_500: on a loaded machine a job
+            # stopped by its time limit can still hold the one slot when the next value arrives
+            assert r.status_code in (200, 413, 422, 503), (method, name, value, r.text)
+            if r.status_code == 503:
+                assert r.json()["error"]["code"] == "busy" and r.headers.get("retry-after"), r.text
 
 
 # ------------------------------------------------------------------ 3. slow clients, disconnects, wall clock

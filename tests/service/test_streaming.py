@@ -53,7 +53,9 @@ def test_the_streamed_npz_holds_the_library_arrays():
     assert sorted(got.files) == sorted(fixed.files)
     a = fem_strain.read_snapshot(io.BytesIO(ref), format="csv")
     b = fem_strain.read_snapshot(io.BytesIO(cur), format="csv")
-    want = np.load(io.BytesIO(fem_strain.compute_strain(a, b, fields="E12,J", warn=False).to_bytes("npz")),
+    # the service's default: no per-triangle values (tests/service/test_element_fields.py: the other choices)
+    want = np.load(io.BytesIO(fem_strain.compute_strain(a, b, fields="E12,J", warn=False).to_bytes("npz",
+                                                                                                  element=False)),
                    allow_pickle=False)
     assert sorted(got.files) == sorted(want.files)
     for name in want.files:
