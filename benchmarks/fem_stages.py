@@ -48,7 +48,8 @@ def child(n, mode, repeats):
         ref, cur = fem_strain.Snapshot(X, ids=ids), fem_strain.Snapshot(x, ids=ids)
     rows, growth = [], []
     for _ in range(repeats):
-        fmesh._CACHE.clear()
+        # the public call; trees before the byte-budgeted cache (--compare) only have the dict
+        (fmesh.clear_mesh_cache if hasattr(fmesh, "clear_mesh_cache") else fmesh._CACHE.clear)()
         try:
             with open("/proc/self/clear_refs", "w") as fh:
                 fh.write("5")  # VmHWM := VmRSS
