@@ -24,16 +24,11 @@ def compiled_kernels():
     service module runs first in a process (under pytest-xdist, any of them) would see its
     job time out or find the single job slot still taken by the compiling job.
     """
-    import numpy as np
+    from service_harness import warm_up_files
 
-    g = np.stack(np.meshgrid(np.arange(12.0), np.arange(10.0)), -1).reshape(-1, 2)
-    g += np.random.default_rng(0).uniform(-0.2, 0.2, g.shape)
-    ref = ("id,x,y\n" + "".join(f"{i},{x!r},{y!r}\n" for i, (x, y) in enumerate(g.tolist()))).encode()
-    cur = ("id,x,y\n" + "".join(f"{i},{x + 0.1 * y!r},{y!r}\n" for i, (x, y) in enumerate(g.tolist()))).encode()
     with _client(create_app(Settings(max_jobs=1, max_job_s=3600.0))) as c:
         for method in ("fem", "fd", "lsq"):
-            r = c.post("/v1/strain", files={"reference": ("r.csv", ref), "current": ("c.csv", cur)},
-                       data={"method": method})
+            r = c.post("/v1/strain", files=warm_up_files(), data={"method": method})
             assert r.status_code == 200, r.text
 
 

@@ -19,7 +19,7 @@ import sys
 import time
 from dataclasses import dataclass
 
-__all__ = ["free_port", "running_server", "Server", "warm_up"]
+__all__ = ["free_port", "running_server", "Server", "warm_up", "warm_up_files"]
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -76,17 +76,23 @@ def running_server(*, env: dict | None = None, args=(), host: str = "127.0.0.1",
             log.close()
 
 
-def warm_up(url: str, methods=("fem",), plot: bool = True, timeout: float = 900.0) -> None:
-    """One small request per method (and a plot) so that numba's first compilation, which can take a
-    minute on a cold cache (a fresh clone), happens here and not inside a test's own timeout."""
-    import httpx
+def warm_up_files() -> dict:
+    """The two small CSV uploads of a warm-up request: 120 jittered grid points, simple shear 0.1."""
     import numpy as np
 
     g = np.stack(np.meshgrid(np.arange(12.0), np.arange(10.0)), -1).reshape(-1, 2)
     g += np.random.default_rng(0).uniform(-0.2, 0.2, g.shape)
     text = ("id,x,y\n" + "".join(f"{i},{x!r},{y!r}\n" for i, (x, y) in enumerate(g.tolist()))).encode()
     sheared = ("id,x,y\n" + "".join(f"{i},{x + 0.1 * y!r},{y!r}\n" for i, (x, y) in enumerate(g.tolist()))).encode()
-    files = {"reference": ("r.csv", text), "current": ("c.csv", sheared)}
+    return {"reference": ("r.csv", text), "current": ("c.csv", sheared)}
+
+
+def warm_up(url: str, methods=("fem",), plot: bool = True, timeout: float = 900.0) -> None:
+    """One small request per method (and a plot) so that numba's first compilation, which can take a
+    minute on a cold cache (a fresh clone), happens here and not inside a test's own timeout."""
+    import httpx
+
+    files = warm_up_files()
     for m in methods:
         r = httpx.post(url + "/v1/strain", files=files, data={"method": m, "fields": "J"}, timeout=timeout)
         r.raise_for_status()
