@@ -6,8 +6,9 @@ deformation, LAMMPS text dumps by default):
 
 1. **overhead**: median latency of sequential requests against the library doing
    the same work in this process on the same bytes (read both files from memory,
-   ``compute_strain``, write the same output with the library's writer:
-   ``to_bytes``, or the service's JSON encoder), and against ``compute_strain``
+   ``compute_strain``, write the same output with the library's writer: ``to_bytes``
+   for NPZ, ``to_vtu`` / ``to_csv`` into the list of pieces the service sends, or the
+   service's JSON encoder), and against ``compute_strain``
    alone. Both sides are warmed up first, so both reuse the cached FEM mesh of the
    reference on every repeat (``--cold-mesh`` turns the cache off on both sides);
    the upload body is built before the clock starts, as the library's input bytes
@@ -82,6 +83,7 @@ def library_times(ref: bytes, cur: bytes, fmt: str, fields: str, output: str, re
     ``element_fields``: the per-triangle values written, as the service's form field (default none)."""
     from service.encode import result_json
     from service.schemas import element_choice
+    from service.stream import BodyPieces
 
     element = element_choice(element_fields)
 
@@ -96,8 +98,11 @@ def library_times(ref: bytes, cur: bytes, fmt: str, fields: str, output: str, re
         t2 = time.perf_counter()
         if output == "json":
             result_json(res, elapsed_s_fn=lambda: 0.0, element=element)
-        else:
+        elif output == "npz":
             res.to_bytes(output, element=element)
+        else:  # the writer into a list of pieces, as the service sends them (to_bytes would join them)
+            body = BodyPieces()
+            res.to_csv(body) if output == "csv" else res.to_vtu(body, element=element)
         t3 = time.perf_counter()
         library_times.cpu = time.process_time() - c0
         total.append(t3 - t0)

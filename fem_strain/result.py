@@ -430,7 +430,7 @@ class StrainResult(Mapping):
         which ParaView recognises as tensors, plus their components.
         ``element``: the per-triangle cell data (:meth:`element_names`; ``False``
         writes the triangles without cell data and evaluates no element field).
-        ``path``: a file name (written atomically) or an open text stream. Binary,
+        ``path``: a file name (written atomically) or an open text or binary stream. Binary,
         zlib-compressed arrays (:mod:`fem_strain.io._vtu_writer`).
         """
         from .io._vtu_writer import write_unstructured_grid
@@ -462,7 +462,7 @@ class StrainResult(Mapping):
         if hasattr(path, "write"):
             write_unstructured_grid(path, points, cell_type, cells, point_data, cell_data)
             return path
-        with atomic_open(path, "w", encoding="ascii") as fh:
+        with atomic_open(path, "wb") as fh:
             write_unstructured_grid(fh, points, cell_type, cells, point_data, cell_data)
         return path
 
@@ -508,15 +508,18 @@ class StrainResult(Mapping):
     def to_csv(self, path):
         """Write one row per particle: id, X, Y, x, y, displacement_x, displacement_y, radius,
         attributes, fields (tensor components), flags, valid. ``path``: a file name (written
-        atomically) or an open text or binary stream. Floats are the shortest text that reads
-        back to the same float64, integers exact."""
+        atomically) or an open text or binary stream (written in pieces of a few thousand
+        rows). Floats are the shortest text that reads back to the same float64, integers exact."""
         arrays = self.point_arrays()
-        text = _csv_bytes(list(arrays), arrays)
+        pieces = _csv_pieces(list(arrays), arrays)
         if hasattr(path, "write"):
-            path.write(text.decode("ascii") if isinstance(path, io.TextIOBase) else text)
+            text = isinstance(path, io.TextIOBase)
+            for piece in pieces:
+                path.write(piece.decode("ascii") if text else piece)
             return path
         with atomic_open(path, "wb") as fh:
-            fh.write(text)
+            for piece in pieces:
+                fh.write(piece)
         return path
 
     def write(self, path, *, configuration: str = "current", element=True):
@@ -545,13 +548,9 @@ class StrainResult(Mapping):
             self.to_npz(buf, element=element)
             return buf.getvalue()
         if fmt == "csv":
-            buf = io.BytesIO()
-            self.to_csv(buf)
-            return buf.getvalue()
+            return b"".join(self.to_csv(_PieceList()).pieces)
         if fmt == "vtu":
-            buf = io.StringIO()
-            self.to_vtu(buf, element=element)
-            return buf.getvalue().encode("ascii")
+            return b"".join(self.to_vtu(_PieceList(), element=element).pieces)
         raise InputError(f"unknown output format {fmt!r}; valid: {', '.join(RESULT_FORMATS)}")
 
 
@@ -562,10 +561,22 @@ def _as_3x3(t: np.ndarray) -> np.ndarray:
     return out.reshape(-1, 9)
 
 
-def _csv_bytes(names, arrays) -> bytes:
-    """The CSV text: a header, then one row per particle, integers as integers (int64 exactly)
-    and floats as the shortest text that reads back to the same float64 (the snapshot
-    writers' :func:`fem_strain.io._text.format_rows`)."""
-    from .io._text import format_rows
+def _csv_pieces(names, arrays) -> list[bytes]:
+    """The CSV text as pieces: a header, then one row per particle, integers as integers (int64
+    exactly) and floats as the shortest text that reads back to the same float64 (the snapshot
+    writers' :func:`fem_strain.io._text.format_row_pieces`)."""
+    from .io._text import format_row_pieces
 
-    return (",".join(names) + "\n").encode("ascii") + format_rows([np.asarray(arrays[n]) for n in names], ",")
+    return [(",".join(names) + "\n").encode("ascii")] + format_row_pieces([np.asarray(arrays[n]) for n in names],
+                                                                         ",")
+
+
+class _PieceList:
+    """A binary stream that keeps what is written as a list of pieces (joined once by ``to_bytes``)."""
+
+    def __init__(self):
+        self.pieces = []
+
+    def write(self, data) -> int:
+        self.pieces.append(data)
+        return len(data)

@@ -5,7 +5,7 @@ library's readers (under ``ReadLimits`` built from the settings for this request
 check the job's memory budget from the particle count and the options
 (``fem_strain.methods.budget``) before anything big is allocated,
 ``compute_strain``, and encode the response with the library's writers
-(``StrainResult.to_bytes``, ``plot.png_bytes``) or :mod:`service.encode` for JSON.
+(``StrainResult.to_vtu`` / ``to_csv`` / ``npz_arrays`` into the response's pieces, ``plot.png_bytes``) or :mod:`service.encode` for JSON.
 Between these stages, and between the library's own steps inside ``compute_strain``
 (its ``on_stage`` hook: pairing, mesh, gradient, recovery, measures for FEM), the job
 looks at its :class:`JobControl`: a client that went away or a job past
@@ -214,8 +214,8 @@ STREAMED_OUTPUTS = frozenset({"npz"})
 
 
 def run_strain(job: StrainJob, settings: Settings, control: JobControl | None = None) -> tuple[bytes, str, str, int]:
-    """-> (body, media type, download file name, n_particles); ``body`` is ``bytes`` or, for NPZ and
-    JSON, a :class:`service.stream.BodyPieces`.
+    """-> (body, media type, download file name, n_particles); ``body`` is a
+    :class:`service.stream.BodyPieces` (the bytes of ``result.to_bytes(output)``, unjoined).
 
     With ``job.stream`` (a :class:`service.stream.BodyStream`) and a streamed output, the body is
     written into the stream instead (``body`` is then None): :meth:`~service.stream.BodyStream.begin`
@@ -244,12 +244,15 @@ def run_strain(job: StrainJob, settings: Settings, control: JobControl | None = 
     try:
         if job.output == "json":
             body = result_json(result, elapsed_s_fn=lambda: time.perf_counter() - job.started, element=job.element)
-        elif job.output == "npz":  # as pieces: the NPZ is never copied into one growing buffer
+        else:  # as pieces: the body is never copied into one growing buffer
             body = BodyPieces()
-            write_npz(body, result.npz_arrays(job.element))  # = result.to_npz(body, element=...), no array copies
+            if job.output == "npz":
+                write_npz(body, result.npz_arrays(job.element))  # = result.to_npz(body, element=...), no array copies
+            elif job.output == "vtu":
+                result.to_vtu(body, element=job.element)  # each array's base64 text one piece
+            else:
+                result.to_csv(body)  # pieces of a few thousand rows
             body.finish()
-        else:
-            body = result.to_bytes(job.output, element=job.element)
     except MemoryError as e:
         raise JobFailed(e) from None
     return body, media, fname, result.n_particles

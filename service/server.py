@@ -23,7 +23,7 @@ import sys
 
 from .config import ENV, Settings
 
-__all__ = ["serve_main", "build_parser", "one_malloc_arena"]
+__all__ = ["serve_main", "build_parser", "one_malloc_arena", "keep_freed_memory"]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -65,6 +65,7 @@ def serve_main(argv: list[str] | None = None) -> int:
         parser.error(str(e))
     assert set(overrides) <= set(ENV)
     one_malloc_arena()
+    keep_freed_memory()
     # the event loop waits for the GIL while a job thread computes or encodes: at CPython's default
     # 5 ms it could answer a streamed body's next piece, or a thread's result, only that often
     sys.setswitchinterval(SWITCH_INTERVAL_S)
@@ -102,6 +103,38 @@ def one_malloc_arena() -> bool:
         return False
     m_arena_max = -8  # glibc's M_ARENA_MAX
     return bool(mallopt(m_arena_max, 1))
+
+
+#: glibc's mallopt parameters and the environment variables that set them at start-up
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_MALLOC_ENV = {"MALLOC_TRIM_THRESHOLD_": (_M_TRIM_THRESHOLD, 256 << 20),
+               "MALLOC_MMAP_THRESHOLD_": (_M_MMAP_THRESHOLD, 32 << 20)}
+
+
+def keep_freed_memory() -> bool:
+    """Keep up to 256 MiB of freed heap in the process for the next request instead of returning
+    it to the kernel at once (glibc's trim threshold), and serve blocks up to 32 MiB (glibc's
+    largest mmap threshold) from the heap, unless ``MALLOC_TRIM_THRESHOLD_`` or
+    ``MALLOC_MMAP_THRESHOLD_`` is already set. Returns whether it was applied here.
+
+    Why: every response frees 10-20 MB at 1e5 particles; glibc then trims the heap, and the next
+    request's buffers (its upload, the arrays read from it, the strain arrays) come back as fresh
+    pages, each a page fault (about 4 us on this VM). Measured in the server at 1e5 particles
+    after a CSV reply: reading the reference took 2,122 faults and 17.7 ms of CPU (0 faults and
+    11-12 ms in a process that had not trimmed), ``compute_strain`` 1,344 faults; with these
+    settings 0 and 0, and the CSV encoding 37,000 -> 14,000 faults. The process's peak memory is
+    unchanged; what it holds between requests is at most this much more."""
+    if any(var in os.environ for var in _MALLOC_ENV):
+        return False  # the operator's choice (glibc read it at start-up)
+    for var, (_, value) in _MALLOC_ENV.items():
+        os.environ[var] = str(value)  # read at start-up by worker processes (--workers > 1)
+    import ctypes
+
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):  # not glibc
+        return False
+    return all([bool(mallopt(param, value)) for param, value in _MALLOC_ENV.values()])
 
 
 def _log_config(level: str) -> dict:

@@ -623,12 +623,34 @@ def _format_block(columns: list[np.ndarray], integer: bool) -> bytes:
     return text if integer else text.replace(b"null", b"nan")
 
 
+#: rows formatted per orjson call (see :func:`format_row_pieces`)
+ROWS_PER_PIECE = 4096
+
+
 def format_rows(columns: list[np.ndarray], sep: str) -> bytes:
     """Rows of text, one per particle, columns joined by ``sep``, each line ending in a newline:
     integers (and booleans) as integers, floats as the shortest text that round-trips exactly
-    (``nan``, ``inf``, ``-inf`` as ``repr`` writes them)."""
-    if not columns or len(columns[0]) == 0:
-        return b""
+    (``nan``, ``inf``, ``-inf`` as ``repr`` writes them). The pieces of
+    :func:`format_row_pieces` joined."""
+    return b"".join(format_row_pieces(columns, sep))
+
+
+def format_row_pieces(columns: list[np.ndarray], sep: str, rows: int = ROWS_PER_PIECE) -> list[bytes]:
+    """The text of :func:`format_rows` as pieces of ``rows`` rows each (write them in order).
+
+    Formatted a few thousand rows at a time: each piece's temporaries (orjson's text,
+    its replaced and split copies, about 1 MB) are freed before the next piece reuses
+    their memory. Formatting 1e5 rows of 14 columns in one go touched about 120 MB of
+    fresh pages per call (25,000 page faults at about 4 us each on this machine's VM);
+    in pieces of 4096 rows the same text took 1,000 faults and 40 % less time (a 1e5-particle
+    result's CSV: 245 -> 149 ms, one process, alternating; 16384-row pieces: 196 ms)."""
+    n = len(columns[0]) if columns else 0
+    if n == 0:
+        return []
+    return [_format_piece([c[start:start + rows] for c in columns], sep) for start in range(0, n, rows)]
+
+
+def _format_piece(columns: list[np.ndarray], sep: str) -> bytes:
     runs = []  # (integer?, columns) of neighbouring columns of one kind: one orjson call each
     for c in columns:
         integer = c.dtype.kind in "biu"

@@ -15,7 +15,9 @@ compressed blocks; ParaView, VTK and meshio read it. Field data (``step``, ``tim
 """
 from __future__ import annotations
 
-import base64
+import binascii
+import collections
+import io
 import zlib
 from concurrent.futures import ThreadPoolExecutor
 from xml.sax.saxutils import quoteattr
@@ -41,27 +43,45 @@ def _threads() -> int:
         return 1
 
 
-def _compressed_blocks(data: memoryview, pool) -> list[bytes]:
-    chunks = [data[i:i + BLOCK] for i in range(0, len(data), BLOCK)]
-    if pool is None or len(chunks) < 8:
-        return [zlib.compress(c, LEVEL) for c in chunks]
-    # contiguous runs of blocks per task: one task per ~1 MiB keeps the overhead of futures small
-    per = 32
-    runs = pool.map(lambda k: [zlib.compress(c, LEVEL) for c in chunks[k:k + per]], range(0, len(chunks), per))
-    return [b for run in runs for b in run]
+def _compressed_blocks(data: memoryview) -> list[bytes]:
+    return [zlib.compress(data[i:i + BLOCK], LEVEL) for i in range(0, len(data), BLOCK)]
 
 
-def _encode(arr: np.ndarray, pool) -> str:
-    """base64(header) + base64(zlib blocks) of ``arr`` as little-endian bytes, the VTK compressed layout."""
-    data = memoryview(np.ascontiguousarray(arr, dtype=arr.dtype.newbyteorder("<"))).cast("B")
-    n = len(data)
-    blocks = _compressed_blocks(data, pool)
+def _little_endian_bytes(arr: np.ndarray) -> memoryview:
+    return memoryview(np.ascontiguousarray(arr, dtype=arr.dtype.newbyteorder("<"))).cast("B")
+
+
+def _compress(arr: np.ndarray, pool) -> list:
+    """Futures (or, without a pool, lists) of the zlib blocks of ``arr``, in runs of 32 blocks
+    (one task per ~1 MiB keeps the overhead of futures small)."""
+    data = _little_endian_bytes(arr)
+    per = 32 * BLOCK
+    runs = [data[i:i + per] for i in range(0, len(data), per)]
+    if pool is None or len(runs) < 2:
+        return [_Done(_compressed_blocks(r)) for r in runs]
+    return [pool.submit(_compressed_blocks, r) for r in runs]
+
+
+class _Done:
+    def __init__(self, value):
+        self._value = value
+
+    def result(self):
+        return self._value
+
+
+def _encoded(n: int, runs: list) -> list[bytes]:
+    """base64(header) and base64(zlib blocks) of ``n`` bytes whose blocks ``runs`` (futures) hold:
+    the VTK compressed layout, as pieces (the blocks' base64 in one piece, its input joined once)."""
+    blocks = [b for run in runs for b in run.result()]
     last = n - (len(blocks) - 1) * BLOCK if blocks else 0
     header = np.array([len(blocks), BLOCK, last] + [len(b) for b in blocks], dtype="<u4")
-    return base64.b64encode(header.tobytes()).decode() + base64.b64encode(b"".join(blocks)).decode()
+    return [binascii.b2a_base64(header.tobytes(), newline=False),
+            binascii.b2a_base64(b"".join(blocks), newline=False)]
 
 
-def _array_xml(name: str, arr: np.ndarray, pool, extra: str = "") -> str:
+def _array_xml(name: str, arr: np.ndarray, extra: str = "") -> tuple[np.ndarray, bytes]:
+    """(the array as written, its opening tag)."""
     if arr.dtype == np.bool_:
         arr = arr.astype(np.uint8)  # VTK has no bool arrays
     vtk_type = _VTK_TYPES.get(np.dtype(arr.dtype).newbyteorder("="))
@@ -70,13 +90,14 @@ def _array_xml(name: str, arr: np.ndarray, pool, extra: str = "") -> str:
     if arr.ndim not in (1, 2):
         raise ValueError(f"array {name!r}: expected 1 or 2 dimensions, got shape {arr.shape}")
     comps = f' NumberOfComponents="{arr.shape[1]}"' if arr.ndim == 2 else ""
-    return (f'<DataArray type="{vtk_type}" Name={quoteattr(name)}{comps}{extra} format="binary">'
-            f"{_encode(arr, pool)}</DataArray>\n")
+    return arr, (f'<DataArray type="{vtk_type}" Name={quoteattr(name)}{comps}{extra} format="binary">'
+                 ).encode("ascii")
 
 
 def write_unstructured_grid(fh, points, cell_type: str, connectivity, point_data=None, cell_data=None,
                             field_data=None) -> None:
-    """Write one piece to the text stream ``fh``.
+    """Write one piece to ``fh``, a binary stream (``write(bytes)``: each array's base64 text
+    is handed over as one piece, never gathered into one buffer) or a text stream.
 
     points (N, 3) float; connectivity (M, k) int for ``cell_type`` (``"vertex"``
     or ``"triangle"``); point_data {name: (N,) or (N, c)}; cell_data {name: (M,) or
@@ -93,33 +114,63 @@ def write_unstructured_grid(fh, points, cell_type: str, connectivity, point_data
         for name, arr in data.items():
             if np.shape(arr)[:1] != (count,):
                 raise ValueError(f"{what} data {name!r}: {np.shape(arr)[0]} rows for {count} {what}s")
+    # what goes out, in order: bytes, or (array, opening tag) for a DataArray; every array's blocks
+    # are queued for compression at once, so the pool compresses the next arrays while this thread
+    # base64-encodes and writes the previous ones
+    items = [b'<?xml version="1.0"?>\n<VTKFile type="UnstructuredGrid" version="1.0" '
+             b'byte_order="LittleEndian" header_type="UInt32" compressor="vtkZLibDataCompressor">\n'
+             b"<UnstructuredGrid>\n"]
+    if field_data:
+        items.append(b"<FieldData>\n")
+        for name, value in field_data.items():
+            v = np.asarray([value])
+            items.append(_array_xml(name, v.astype(np.float64 if v.dtype.kind == "f" else np.int64),
+                                    ' NumberOfTuples="1"'))
+        items.append(b"</FieldData>\n")
+    items += [f'<Piece NumberOfPoints="{n}" NumberOfCells="{m}">\n<Points>\n'.encode(),
+              _array_xml("Points", points), b"</Points>\n<Cells>\n",
+              _array_xml("connectivity", conn.astype(np.int64, copy=False).reshape(-1)),
+              _array_xml("offsets", np.arange(k, k * m + 1, k, dtype=np.int64)),
+              _array_xml("types", np.full(m, CELL_TYPES[cell_type], dtype=np.uint8)), b"</Cells>\n"]
+    for tag, data in (("PointData", point_data), ("CellData", cell_data)):
+        if data:
+            items.append(f"<{tag}>\n".encode())
+            items += [_array_xml(name, np.asarray(arr)) for name, arr in data.items()]
+            items.append(f"</{tag}>\n".encode())
+    items.append(b"</Piece>\n</UnstructuredGrid>\n</VTKFile>\n")
+    text = isinstance(fh, io.TextIOBase)
+    write = (lambda b: fh.write(b.decode("ascii"))) if text else fh.write
     threads = _threads()
     pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="fem-strain-vtu") if threads > 1 else None
     try:
-        fh.write('<?xml version="1.0"?>\n<VTKFile type="UnstructuredGrid" version="1.0" '
-                 'byte_order="LittleEndian" header_type="UInt32" compressor="vtkZLibDataCompressor">\n'
-                 "<UnstructuredGrid>\n")
-        if field_data:
-            fh.write("<FieldData>\n")
-            for name, value in field_data.items():
-                v = np.asarray([value])
-                v = v.astype(np.float64 if v.dtype.kind == "f" else np.int64)
-                fh.write(_array_xml(name, v, pool, ' NumberOfTuples="1"'))
-            fh.write("</FieldData>\n")
-        fh.write(f'<Piece NumberOfPoints="{n}" NumberOfCells="{m}">\n<Points>\n')
-        fh.write(_array_xml("Points", points, pool))
-        fh.write("</Points>\n<Cells>\n")
-        fh.write(_array_xml("connectivity", conn.astype(np.int64, copy=False).reshape(-1), pool))
-        fh.write(_array_xml("offsets", np.arange(k, k * m + 1, k, dtype=np.int64), pool))
-        fh.write(_array_xml("types", np.full(m, CELL_TYPES[cell_type], dtype=np.uint8), pool))
-        fh.write("</Cells>\n")
-        for tag, data in (("PointData", point_data), ("CellData", cell_data)):
-            if data:
-                fh.write(f"<{tag}>\n")
-                for name, arr in data.items():
-                    fh.write(_array_xml(name, np.asarray(arr), pool))
-                fh.write(f"</{tag}>\n")
-        fh.write("</Piece>\n</UnstructuredGrid>\n</VTKFile>\n")
+        queued = collections.deque()  # (item, its compression runs or None), in output order
+        ahead = 0  # bytes of the queued arrays not written yet (bounds the memory held by the lookahead)
+        for k, item in enumerate(items):
+            if isinstance(item, tuple):
+                queued.append((item, _compress(item[0], pool)))
+                ahead += item[0].nbytes
+            else:
+                queued.append((item, None))
+            while queued and (ahead > _LOOKAHEAD or k == len(items) - 1):
+                ahead -= _write_item(write, *queued.popleft())
     finally:
         if pool is not None:
-            pool.shutdown()
+            pool.shutdown(cancel_futures=True)
+
+
+#: raw bytes of the arrays whose compression may be queued ahead of the one being written
+_LOOKAHEAD = 32 << 20
+
+
+def _write_item(write, item, runs) -> int:
+    """Write one queued item; returns the raw bytes of its array (0 for plain text)."""
+    if runs is None:
+        write(item)
+        return 0
+    arr, tag = item
+    head, data = _encoded(arr.nbytes, runs)
+    write(tag)
+    write(head)
+    write(data)
+    write(b"</DataArray>\n")
+    return arr.nbytes

@@ -286,5 +286,5 @@ def write(snapshot: Snapshot, path) -> None:
     from ._vtu_writer import write_unstructured_grid
 
     field_data = {k: v for k, v in (("step", snapshot.step), ("time", snapshot.time)) if v is not None}
-    with open(path, "w", encoding="ascii") as fh:
+    with open(path, "wb") as fh:
         write_unstructured_grid(fh, points, "vertex", vertices, point_data, field_data=field_data)

@@ -11,6 +11,7 @@ import os
 import platform
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -232,3 +233,40 @@ def test_the_server_process_uses_one_malloc_arena_unless_the_operator_chose(monk
     applied = one_malloc_arena()
     assert os.environ["MALLOC_ARENA_MAX"] == "1"  # for uvicorn's worker processes
     assert applied is (platform.libc_ver()[0] == "glibc")
+
+
+_FAULTS_AFTER_FREE = """
+import resource, sys
+sys.path.insert(0, sys.argv[1])
+if sys.argv[2] == "1":
+    from service.server import keep_freed_memory
+    assert keep_freed_memory()
+def faults():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+block = b"x" * (24 << 20)  # a response-sized body, every page written
+del block
+f0 = faults()
+block = b"y" * (24 << 20)  # the next request's
+print(faults() - f0)
+"""
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc's mallopt")
+def test_the_server_reuses_freed_memory_without_page_faults(monkeypatch):
+    # a body freed and allocated again: by default glibc returns it to the kernel and the new one
+    # page-faults on every 4 KiB page; keep_freed_memory() keeps it (what made reads in the
+    # server slower than in a fresh process)
+    import subprocess
+    import sys
+
+    for var in ("MALLOC_TRIM_THRESHOLD_", "MALLOC_MMAP_THRESHOLD_"):
+        monkeypatch.delenv(var, raising=False)
+    root = str(Path(__file__).resolve().parents[2])
+    default, kept = (int(subprocess.run([sys.executable, "-c", _FAULTS_AFTER_FREE, root, flag], check=True,
+                                        capture_output=True, text=True).stdout) for flag in ("0", "1"))
+    pages = (24 << 20) // 4096
+    assert default > pages // 2 and kept < pages // 20, (default, kept)
+    monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", "1000")
+    from service.server import keep_freed_memory
+
+    assert keep_freed_memory() is False and os.environ["MALLOC_TRIM_THRESHOLD_"] == "1000"  # left as set
