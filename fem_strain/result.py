@@ -182,16 +182,31 @@ class LazyFields(Mapping):
         return len(tuple(iter(self)))
 
 
-def check_element_fields(element, output: str | None = None):
+#: methods whose results carry triangles, hence per-element values (``StrainResult.element``)
+ELEMENT_METHODS = ("fem",)
+
+
+def check_element_fields(element, output: str | None = None, method: str | None = None):
     """The writers' ``element=`` normalised: ``True`` (the per-particle fields), ``()`` (none:
     ``False``/``None``/empty) or a tuple of names of fields of ``H`` (``"E12,J"`` or a
-    sequence; also ``area``). InputError for anything else, and for any element fields asked of
-    ``output="csv"`` (one row per particle: it has no per-element data)."""
+    sequence; also ``area``). InputError for anything else, for any element fields asked of
+    ``output="csv"`` (one row per particle: it has no per-element data), and of a ``method``
+    without triangles (not in :data:`ELEMENT_METHODS`): checkable before anything is read (an
+    unknown ``method`` is left to the method registry's own error)."""
     element = _element_fields(element)
     if element != () and output == "csv":
         raise InputError("element_fields: a csv output holds one row per particle and no per-element data; "
                          "use npz or vtu")
+    if element != () and method not in (None, *ELEMENT_METHODS) and method in _method_names():
+        raise InputError(f"element_fields: method {method!r} gives no per-triangle values (the "
+                         f"{' and '.join(ELEMENT_METHODS)} method's triangles have them); leave element_fields out")
     return element
+
+
+def _method_names():
+    from .methods import method_names
+
+    return method_names()
 
 
 def _element_fields(element):

@@ -1,6 +1,7 @@
 """One JSON error shape for every error the service returns.
 
-``{"error": {"code": str, "message": str, "detail": object | null}}``
+``{"error": {"code": str, "message": str, "detail": object | null}}``, encoded by the
+service's one JSON encoder (orjson, :func:`service.encode.dumps`), as its results are.
 
 ``code`` is a stable machine-readable word (``payload_too_large``,
 ``too_many_particles``, ``job_too_large``, ``unsupported_format``, ``unreadable_file``,
@@ -24,7 +25,6 @@ message (the traceback goes to the log, never to the client).
 """
 from __future__ import annotations
 
-import json
 import logging
 from http import HTTPStatus
 
@@ -39,9 +39,10 @@ from fem_strain import InputError, ReadError
 from fem_strain.io import ReadLimitError
 from fem_strain.methods.budget import JobTooLarge
 
+from .encode import dumps
 from .jobs import NUMERIC_FAILURES, JobFailed
 
-__all__ = ["ServiceError", "error_body", "error_response", "from_library", "from_validation", "job_timeout",
+__all__ = ["ServiceError", "ErrorResponse", "error_body", "error_response", "from_library", "from_validation", "job_timeout",
            "unsupported_format", "install_error_handlers", "send_error"]
 
 log = logging.getLogger(__name__)
@@ -76,8 +77,16 @@ def error_body(code: str, message: str, detail=None) -> dict:
     return {"error": {"code": code, "message": message, "detail": detail}}
 
 
-def error_response(status: int, code: str, message: str, detail=None, headers=None) -> JSONResponse:
-    return JSONResponse(error_body(code, message, detail), status_code=status, headers=headers)
+class ErrorResponse(JSONResponse):
+    """A JSON error response encoded by the service's one JSON encoder (:func:`service.encode.dumps`:
+    UTF-8, numpy values and non-finite floats in ``detail`` as numbers and ``null``)."""
+
+    def render(self, content) -> bytes:
+        return dumps(content)
+
+
+def error_response(status: int, code: str, message: str, detail=None, headers=None) -> ErrorResponse:
+    return ErrorResponse(error_body(code, message, detail), status_code=status, headers=headers)
 
 
 #: ReadLimits field -> (error code, the settings that set it on this server)
@@ -160,7 +169,7 @@ def job_timeout(max_job_s: float, stage: str) -> ServiceError:
 
 async def send_error(send, status: int, code: str, message: str, detail=None, headers=None) -> None:
     """Send a complete error response on a raw ASGI ``send`` (for middleware, before routing)."""
-    body = json.dumps(error_body(code, message, detail)).encode()
+    body = dumps(error_body(code, message, detail))
     raw = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
            (b"connection", b"close")]
     raw += [(k.lower().encode(), str(v).encode()) for k, v in (headers or {}).items()]

@@ -221,10 +221,7 @@ def run_strain(job: StrainJob, settings: Settings, control: JobControl | None = 
     written into the stream instead (``body`` is then None): :meth:`~service.stream.BodyStream.begin`
     is called with ``(media type, file name, n_particles, the stages so far, the body's length or
     None)`` once the strain is computed, and the stream is finished (or failed) before this returns."""
-    result = _compute(job, settings, job.fields, control)
-    if job.element != () and result.element is None:
-        raise InputError(f"element_fields: method {result.method!r} gives no per-triangle values (the fem "
-                         "method's triangles have them); leave element_fields out")
+    result = _compute(job, settings, job.fields, control)  # job.element suits job.method (checked by the form)
     if control is not None:
         control.check("encoding the response")
     media, suffix = OUTPUT_TYPES[job.output]

@@ -145,9 +145,10 @@ async def _parse(request: Request, model: type[AnalysisForm], output_choices: di
         raise from_validation(e) from None
     output = _negotiate(request, form.output, output_choices, default_output)
     try:
-        element = check_element_fields(form.element, output)
-    except fem_strain.InputError as e:  # element values asked of a csv response: refused before any work
-        raise ServiceError(422, "invalid_input", f"{e} (or json)", {"field": "element_fields"}) from None
+        element = check_element_fields(form.element, output, form.method)
+    except fem_strain.InputError as e:  # of a csv response, or of fd/lsq (no triangles): before any work
+        hint = " (or json)" if output == "csv" else ""
+        raise ServiceError(422, "invalid_input", f"{e}{hint}", {"field": "element_fields"}) from None
     reference = _upload(files, "reference", form.reference_format or form.format, form.reference_frame)
     current = _upload(files, "current", form.current_format or form.format, form.current_frame)
     for up in (reference, current):

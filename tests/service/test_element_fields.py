@@ -143,3 +143,21 @@ def test_the_openapi_schema_lists_the_option(client):
     plot = spec["paths"]["/v1/strain/plot"]["post"]["requestBody"]["content"]["multipart/form-data"]["schema"]
     assert "element_fields" not in plot["properties"]
     assert "elements" in spec["components"]["schemas"]["StrainResponse"]["properties"]
+
+
+@pytest.mark.parametrize("method", ["fd", "lsq"])
+def test_element_values_of_a_method_without_triangles_are_refused_before_any_work(pair, client, monkeypatch,
+                                                                                   method):
+    # nothing is read, budgeted or computed: the worker's stages are replaced by ones that record a call
+    import service.jobs as jobs
+
+    calls = []
+    for name in ("_read", "_check_budget", "_compute"):
+        monkeypatch.setattr(jobs, name, lambda *a, _name=name, **k: calls.append(_name))
+    monkeypatch.setattr(fem_strain, "compute_strain", lambda *a, **k: calls.append("compute_strain"))
+    for output in ("npz", "vtu", "json"):
+        _err(_post(client, pair, output=output, method=method, element_fields="J"), 422, "invalid_input",
+             ("element_fields", method, "no per-triangle values"))
+    assert calls == []
+    monkeypatch.undo()  # the same request without element_fields is computed
+    assert _post(client, pair, output="npz", method=method).status_code == 200

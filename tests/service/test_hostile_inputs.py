@@ -450,21 +450,42 @@ async def _trickle(body, every_s):
 
 
 def test_slow_uploads_do_not_hold_the_job_slot():
-    app = create_app(Settings(max_jobs=1, upload_idle_s=30, upload_min_bytes_per_s=1))
+    # Two clients trickle their uploads (one byte per 0.5 s: they never finish here) while a third sends
+    # its whole request; with one job slot, the third must be answered 200 while both slow ones are still
+    # receiving. No fixed short timeout (a loaded CI machine runs everything slower): the waits are bounded
+    # by 50x the time the same request takes alone in this process just before, and at least 120 s, and the
+    # slow uploads are given an hour, so whichever finishes first says which way it went.
+    app = create_app(Settings(max_jobs=1, upload_idle_s=3600, upload_min_bytes_per_s=1, upload_timeout_s=3600))
     body = _multipart()
 
-    async def run():
+    async def alone() -> float:
+        conn = _Conn(_whole(body))
+        t0 = time.monotonic()
+        await app(_scope(), conn.receive, conn.send)
+        assert conn.status == 200, conn.sent[:1]
+        return time.monotonic() - t0
+
+    async def run(limit: float):
         slow = [_Conn(_trickle(body, 0.5)) for _ in range(2)]  # two trickling clients, one job slot
         tasks = [asyncio.ensure_future(app(_scope(), c.receive, c.send)) for c in slow]
-        await asyncio.sleep(0.3)
+        t0 = time.monotonic()
+        while app.state.uploads.running < 2:  # both are receiving (progress, not a fixed sleep)
+            assert time.monotonic() - t0 < limit and not any(t.done() for t in tasks), "slow uploads never started"
+            await asyncio.sleep(0.01)
         good = _Conn(_whole(body))
-        await asyncio.wait_for(app(_scope(), good.receive, good.send), 60)
+        answer = asyncio.ensure_future(app(_scope(), good.receive, good.send))
+        done, _ = await asyncio.wait([answer, *tasks], timeout=limit, return_when=asyncio.FIRST_COMPLETED)
+        receiving = app.state.uploads.running  # when the good request was answered
         for t in tasks:
             t.cancel()
-        return good
+        return good, answer in done, [t in done for t in tasks], receiving
 
-    good = asyncio.run(run())
+    limit = max(120.0, 50 * asyncio.run(alone()))
+    good, answered, slow_done, receiving = asyncio.run(run(limit))
+    assert answered, f"the whole request was not answered within {limit:.0f} s while two uploads trickled"
+    assert not any(slow_done), "a slow upload ended before the whole request was answered"
     assert good.status == 200, good.sent[:1]
+    assert receiving == 2  # both slow uploads still in progress, holding upload slots, not the job slot
     assert app.state.slots.running == 0 and app.state.uploads.running == 0
 
 

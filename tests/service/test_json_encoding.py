@@ -157,3 +157,26 @@ def test_non_finite_values_are_null_and_other_types_are_plain():
     doc = _strict(dumps({"i": np.int32([1, 2])[::-1], "n": float("nan"), "k": np.int64(7), 3: "x"}))
     assert doc == {"i": [2, 1], "n": None, "k": 7, "3": "x"}
     assert isinstance(_strict(dumps({"o": object()}))["o"], str)
+
+
+def test_error_bodies_use_the_one_json_encoder():
+    # numpy values, a NaN and non-ASCII text in an error's detail: the stdlib encoder behind starlette's
+    # JSONResponse raised on the first two (a 500 instead of the error); both error paths give one body
+    import asyncio
+
+    from service.encode import dumps
+    from service.errors import error_response, send_error
+
+    detail = {"n": np.int64(3), "limit": np.float64("nan"), "file": "référence.csv", "shape": np.array([2, 3])}
+    expected = {"error": {"code": "invalid_input", "message": "bad é", "detail":
+                          {"n": 3, "limit": None, "file": "référence.csv", "shape": [2, 3]}}}
+    body = error_response(422, "invalid_input", "bad é", detail).body
+    assert json.loads(body) == expected and body == dumps(expected)
+    sent = []
+
+    async def send(message):
+        sent.append(message)
+
+    asyncio.run(send_error(send, 422, "invalid_input", "bad é", detail))
+    assert sent[1]["body"] == body
+    assert dict(sent[0]["headers"])[b"content-length"] == str(len(body)).encode()
