@@ -135,11 +135,10 @@ def time_segment(state: dict, threads: int, warmup: int, steps: int) -> tuple[fl
 
 def profile_segment(state: dict, threads: int, warmup: int, steps: int, calls: int) -> dict:
     """Where a step's time goes: a real segment with the rebuilds (and near-wall refreshes) timed,
-    then each compiled kernel of the step called ``calls`` times on its own (same arrays, same
-    kernel variant as the run uses).  Seconds per call; a Python-level call adds a few microseconds
-    of dispatch, measured on the cheapest kernel-sized call (``dispatch_s``)."""
+    then each phase of the step (contact forces; update: gather, walls, integration) alone for
+    ``calls`` steps of the run's own step-loop variant in one compiled call, and ``calls // 10``
+    rebuilds.  Seconds per step (per call for the rebuild)."""
     from dem import integrate
-    from dem.forces import CONTACT_FORCES
     numba.set_num_threads(threads)
     sim = Simulation.from_state_dict(state)
     sim.run(warmup)
@@ -161,40 +160,26 @@ def profile_segment(state: dict, threads: int, warmup: int, steps: int, calls: i
     sim.run(steps)
     total = time.perf_counter() - t0
     rebuilds = sim.kernel_calls["rebuild"] - r0
-    p, c, t, b, w, s = sim._kernel_groups()
+    groups = sim._kernel_groups()
+    s = groups[-1]
     par = s.parallel
-    if s.softening:
-        raise SystemExit("--profile: slip softening is not profiled")
-
-    def forces_():
-        # the step's contact-force kernel (pairs and bonds in one region), the variant the run uses
-        k = CONTACT_FORCES[(bool(s.rolling), False, bool(par))]
-        k(p.pos, p.vel, p.omega, p.radius, p.material, t.nmat, c.start, c.pj, t.kn, t.ks, t.mu, c.cn, c.cs,
-          c.reff, t.mur, t.mu_res, s.slip_c, s.dt, c.xi, c.theta, c.slip, c.f, s.has_bonds, b.start, b.bj, b.d0,
-          b.xi, b.intact, b.kn, b.ks, b.sn, b.ss, b.cn, b.cs, sim.step, b.f, b.break_step, b.break_mode,
-          b.break_x, b.break_y)
-
-    def update():
-        k = integrate.update if par else integrate.update_serial
-        k(p.pos, p.vel, p.omega, p.radius, p.mass, p.inv_mass, p.inv_inertia, p.material, t.nmat,
-          c.start, c.rev_start, c.rev_k, c.f,
-          s.has_bonds, b.start, b.rev_start, b.rev_k, b.f,
-          s.has_walls, c.near, w.p0, w.p1, w.vel, w.kn, w.ks, w.mu, w.beta, w.mur,
-          w.xi, w.theta, s.rolling, s.gx, s.gy, s.alpha, s.dt, c.pos_ref, s.vlim2, s.chunk, c.maxd2, c.bad)
-
-    kernels = {"forces": forces_, "update": update}
-    out = {"threads": threads, "parallel": bool(par), "rolling": bool(s.rolling), "bonds": len(sim.bonds or ()),
-           "bonds_intact": sim.bonds.n_intact if sim.bonds is not None else 0, "pairs_listed": int(c.pj.shape[0]),
+    out = {"threads": threads, "parallel": bool(par), "rolling": bool(s.rolling), "softening": bool(s.softening),
+           "bonds": len(sim.bonds or ()), "bonds_intact": sim.bonds.n_intact if sim.bonds is not None else 0,
+           "pairs_listed": int(groups[1].pj.shape[0]),
            "segment_steps": steps, "segment_s": total, "segment_s_per_step": total / steps,
            "rebuilds": rebuilds, "rebuild_s": spent["rebuild"], "near_walls_s": spent["near_walls"],
            "compiled_loop_entries": entries[0],
            "steps_per_rebuild": steps / max(rebuilds, 1)}
-    for name, fn in kernels.items():
-        fn()
+    # each phase of the step alone: the run's own step loop (integrate.step_loop, the variant the run
+    # uses) with the other phase switched off, ``calls`` steps in one compiled call (no Python
+    # dispatch between them); the update phase alone moves the particles under frozen forces and
+    # may stop early (a particle past half the skin): seconds per step actually done
+    for name, phase in (("forces", dict(update=False)), ("update", dict(forces=False))):
+        loop = integrate.step_loop(s.rolling, s.softening, par, **phase)
+        loop(1, sim.step, sim.time, 0.0, *groups)
         t1 = time.perf_counter()
-        for _ in range(calls):
-            fn()
-        out[f"{name}_s"] = (time.perf_counter() - t1) / calls
+        done = loop(calls, sim.step, sim.time, 0.0, *groups)[0]
+        out[f"{name}_s"] = (time.perf_counter() - t1) / done
     t1 = time.perf_counter()
     for _ in range(max(1, calls // 10)):
         sim._rebuild()

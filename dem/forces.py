@@ -12,15 +12,31 @@ per-thread buffers, and the result does not depend on the number of threads
 one extra pass over the per-contact arrays, cheaper than computing every
 contact twice with a full list.
 
-One kernel computes the pairs and the bonds of each row (one parallel region
-per step for all contact forces, not one per kind).  Rolling resistance and
-slip-softening friction are compile-time constants of the inline row body, so
-the plain kernel (``contact_forces``) contains no rolling or softening code;
-the variants are ``contact_forces_rolling``, ``_soft``, ``_rolling_soft`` and
-their serial twins (table ``CONTACT_FORCES``).  Without bonds the bond rows are
-skipped (``has_bonds``).  What does not change while a list (or bond index) is
-valid -- dashpots, effective radii -- is computed once then
-(``pair_constants``, ``bond_constants``), with the same arithmetic.
+The contact forces of one row i are ``pair_row`` (its listed pairs) and
+``bond_row`` (its bonds): inline functions, called by the ONE step loop
+(``integrate.step_loop``, one loop over the rows for pairs and bonds: one
+parallel region per step for all contact forces).  Their arguments, the same
+for every variant (two of them, reff/mur and mures/slip_c, unused without
+rolling or softening: pass any arrays of the right type, e.g. (0,)):
+pos, vel (N, 2); omega, radius (N,); material (N,) int32; nmat M; start (N+1,),
+pj (P,) the half list; kn_t, ks_t, mu_t, mur_t, mures_t flattened (M*M,) pair
+tables (mures_t the residual friction of slip softening, slip_c its slip scale,
+m); cn, cs, reff (P,) the pairs' dashpots and effective radii
+(``pair_constants``); dt; xi, theta, slip (P,) tangential / rolling /
+plastic-slip history, updated in place; f (P, 4) out: per contact force on i
+(x, y, N) and torques on i and j (N m); the bonds (CSR by their i particle over
+the first bstart[N] bonds, the ones that may still be intact): bstart (N+1,),
+bj, d0 (rest distance), xi_b (shear displacement), intact (bool), cbn, cbs
+(dashpots, ``bond_constants``) (B,); kbn_t, kbs_t, sn_t, ss_t (M*M,) bond
+tables; step (the step number recorded at a break); bf (B, 4) out like f;
+break_step, break_mode (1 tension, 2 shear), break_x, break_y (B,): a bond that
+breaks gets intact False and these (nothing is counted here, so the step loop
+need not stop at a break).  Rolling resistance and slip-softening friction are
+compile-time flags of ``pair_row`` (constants of the step loop's variant), so
+the plain variant contains no rolling or softening code.  What does not change
+while a list (or bond index) is valid -- dashpots, effective radii -- is
+computed once then (``pair_constants``, ``bond_constants``), with the same
+arithmetic.
 """
 from __future__ import annotations
 
@@ -34,7 +50,7 @@ from .contact import bond_force, contact_law, contact_law_damped, dashpot, dashp
 
 
 @njit(**INLINE)
-def _pair_row(i, pos, vel, omega, radius, material, nmat, start, pj,
+def pair_row(i, pos, vel, omega, radius, material, nmat, start, pj,
               kn_t, ks_t, mu_t, cn_a, cs_a, reff_a, mur_t, dt, xi, theta, f, rolling,
               softening, mures_t, slip_c, slip):
     xi_ = pos[i, 0]
@@ -103,7 +119,7 @@ def _pair_row(i, pos, vel, omega, radius, material, nmat, start, pj,
 
 
 @njit(**INLINE)
-def _bond_row(i, pos, vel, omega, radius, material, nmat, bstart, bj,
+def bond_row(i, pos, vel, omega, radius, material, nmat, bstart, bj,
               d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, cbn_a, cbs_a, dt, step,
               bf, break_step, break_mode, break_x, break_y):
     for k in range(bstart[i], bstart[i + 1]):
@@ -145,148 +161,6 @@ def _bond_row(i, pos, vel, omega, radius, material, nmat, bstart, bj,
         bf[k, 1] = -fn * ny + ft * nx
         bf[k, 2] = li * ft
         bf[k, 3] = lj * ft
-
-
-# The force kernels: pairs and (when has_bonds) bonds of each row i in ONE loop, so a step
-# launches one parallel region for all contact forces instead of one per kind (a region
-# costs ~15 us at two threads with the house's passive OpenMP wait).  Arguments, the same
-# for all eight (two of them, reff/mur and mures/slip_c, unused by the variants without
-# rolling or softening: pass any arrays of the right type, e.g. (0,)):
-#   pos, vel (N, 2); omega, radius (N,); material (N,) int32; nmat M; start (N+1,), pj (P,)
-#   the half list; kn_t, ks_t, mu_t, mur_t, mures_t flattened (M*M,) pair tables (mures_t
-#   the residual friction of slip softening, slip_c its slip scale, m); cn, cs, reff (P,)
-#   the pairs' dashpots and effective radii (``pair_constants``); dt; xi, theta, slip (P,)
-#   tangential / rolling / plastic-slip history, updated in place; f (P, 4) out: per
-#   contact force on i (x, y, N) and torques on i and j (N m), interleaved so that the
-#   gather's indirect reads of a contact touch one cache line, not four;
-#   has_bonds; the bonds (CSR by their i particle over the first bstart[N] bonds, the ones
-#   that may still be intact): bstart (N+1,), bj, d0 (rest distance), xi_b (shear
-#   displacement), intact (bool), cbn, cbs (dashpots, ``bond_constants``) (B,); kbn_t,
-#   kbs_t, sn_t, ss_t (M*M,) bond tables; step (the step number recorded at a break); bf
-#   (B, 4) out like f; break_step, break_mode (1 tension, 2 shear), break_x, break_y (B,):
-#   a bond that breaks gets intact False and these (nothing is counted here, so the step
-#   loop need not stop at a break).
-
-
-@njit(**NUMBA_PAR_OPTS)
-def contact_forces(pos, vel, omega, radius, material, nmat, start, pj, kn_t, ks_t, mu_t, cn, cs, reff, mur_t,
-                   mures_t, slip_c, dt, xi, theta, slip, f,
-                   has_bonds, bstart, bj, d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, cbn, cbs, step,
-                   bf, break_step, break_mode, break_x, break_y):
-    """Contact (and bond) forces, plain contact law, parallel (arguments: above)."""
-    for i in prange(start.shape[0] - 1):
-        _pair_row(i, pos, vel, omega, radius, material, nmat, start, pj, kn_t, ks_t, mu_t, cn, cs, reff, mur_t,
-                  dt, xi, theta, f, False, False, mures_t, slip_c, slip)
-        if has_bonds:
-            _bond_row(i, pos, vel, omega, radius, material, nmat, bstart, bj, d0, xi_b, intact,
-                      kbn_t, kbs_t, sn_t, ss_t, cbn, cbs, dt, step, bf, break_step, break_mode, break_x, break_y)
-
-
-@njit(**NUMBA_OPTS)
-def contact_forces_serial(pos, vel, omega, radius, material, nmat, start, pj, kn_t, ks_t, mu_t, cn, cs, reff,
-                          mur_t, mures_t, slip_c, dt, xi, theta, slip, f,
-                          has_bonds, bstart, bj, d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, cbn, cbs, step,
-                          bf, break_step, break_mode, break_x, break_y):
-    """Serial twin of ``contact_forces`` (small systems: no thread launch cost)."""
-    for i in range(start.shape[0] - 1):
-        _pair_row(i, pos, vel, omega, radius, material, nmat, start, pj, kn_t, ks_t, mu_t, cn, cs, reff, mur_t,
-                  dt, xi, theta, f, False, False, mures_t, slip_c, slip)
-        if has_bonds:
-            _bond_row(i, pos, vel, omega, radius, material, nmat, bstart, bj, d0, xi_b, intact,
-                      kbn_t, kbs_t, sn_t, ss_t, cbn, cbs, dt, step, bf, break_step, break_mode, break_x, break_y)
-
-
-@njit(**NUMBA_PAR_OPTS)
-def contact_forces_rolling(pos, vel, omega, radius, material, nmat, start, pj, kn_t, ks_t, mu_t, cn, cs, reff,
-                           mur_t, mures_t, slip_c, dt, xi, theta, slip, f,
-                           has_bonds, bstart, bj, d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, cbn, cbs, step,
-                           bf, break_step, break_mode, break_x, break_y):
-    """As ``contact_forces`` plus rolling resistance (theta, reff (P,), mur_t used)."""
-    for i in prange(start.shape[0] - 1):
-        _pair_row(i, pos, vel, omega, radius, material, nmat, start, pj, kn_t, ks_t, mu_t, cn, cs, reff, mur_t,
-                  dt, xi, theta, f, True, False, mures_t, slip_c, slip)
-        if has_bonds:
-            _bond_row(i, pos, vel, omega, radius, material, nmat, bstart, bj, d0, xi_b, intact,
-                      kbn_t, kbs_t, sn_t, ss_t, cbn, cbs, dt, step, bf, break_step, break_mode, break_x, break_y)
-
-
-@njit(**NUMBA_OPTS)
-def contact_forces_rolling_serial(pos, vel, omega, radius, material, nmat, start, pj, kn_t, ks_t, mu_t, cn, cs,
-                                  reff, mur_t, mures_t, slip_c, dt, xi, theta, slip, f,
-                                  has_bonds, bstart, bj, d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, cbn, cbs,
-                                  step, bf, break_step, break_mode, break_x, break_y):
-    """Serial twin of ``contact_forces_rolling``."""
-    for i in range(start.shape[0] - 1):
-        _pair_row(i, pos, vel, omega, radius, material, nmat, start, pj, kn_t, ks_t, mu_t, cn, cs, reff, mur_t,
-                  dt, xi, theta, f, True, False, mures_t, slip_c, slip)
-        if has_bonds:
-            _bond_row(i, pos, vel, omega, radius, material, nmat, bstart, bj, d0, xi_b, intact,
-                      kbn_t, kbs_t, sn_t, ss_t, cbn, cbs, dt, step, bf, break_step, break_mode, break_x, break_y)
-
-
-@njit(**NUMBA_PAR_OPTS)
-def contact_forces_soft(pos, vel, omega, radius, material, nmat, start, pj, kn_t, ks_t, mu_t, cn, cs, reff,
-                        mur_t, mures_t, slip_c, dt, xi, theta, slip, f,
-                        has_bonds, bstart, bj, d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, cbn, cbs, step,
-                        bf, break_step, break_mode, break_x, break_y):
-    """As ``contact_forces`` with slip-softening friction (slip (P,), mures_t, slip_c used; contact.py)."""
-    for i in prange(start.shape[0] - 1):
-        _pair_row(i, pos, vel, omega, radius, material, nmat, start, pj, kn_t, ks_t, mu_t, cn, cs, reff, mur_t,
-                  dt, xi, theta, f, False, True, mures_t, slip_c, slip)
-        if has_bonds:
-            _bond_row(i, pos, vel, omega, radius, material, nmat, bstart, bj, d0, xi_b, intact,
-                      kbn_t, kbs_t, sn_t, ss_t, cbn, cbs, dt, step, bf, break_step, break_mode, break_x, break_y)
-
-
-@njit(**NUMBA_OPTS)
-def contact_forces_soft_serial(pos, vel, omega, radius, material, nmat, start, pj, kn_t, ks_t, mu_t, cn, cs,
-                               reff, mur_t, mures_t, slip_c, dt, xi, theta, slip, f,
-                               has_bonds, bstart, bj, d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, cbn, cbs,
-                               step, bf, break_step, break_mode, break_x, break_y):
-    """Serial twin of ``contact_forces_soft``."""
-    for i in range(start.shape[0] - 1):
-        _pair_row(i, pos, vel, omega, radius, material, nmat, start, pj, kn_t, ks_t, mu_t, cn, cs, reff, mur_t,
-                  dt, xi, theta, f, False, True, mures_t, slip_c, slip)
-        if has_bonds:
-            _bond_row(i, pos, vel, omega, radius, material, nmat, bstart, bj, d0, xi_b, intact,
-                      kbn_t, kbs_t, sn_t, ss_t, cbn, cbs, dt, step, bf, break_step, break_mode, break_x, break_y)
-
-
-@njit(**NUMBA_PAR_OPTS)
-def contact_forces_rolling_soft(pos, vel, omega, radius, material, nmat, start, pj, kn_t, ks_t, mu_t, cn, cs,
-                                reff, mur_t, mures_t, slip_c, dt, xi, theta, slip, f,
-                                has_bonds, bstart, bj, d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, cbn, cbs,
-                                step, bf, break_step, break_mode, break_x, break_y):
-    """Rolling resistance and slip-softening friction."""
-    for i in prange(start.shape[0] - 1):
-        _pair_row(i, pos, vel, omega, radius, material, nmat, start, pj, kn_t, ks_t, mu_t, cn, cs, reff, mur_t,
-                  dt, xi, theta, f, True, True, mures_t, slip_c, slip)
-        if has_bonds:
-            _bond_row(i, pos, vel, omega, radius, material, nmat, bstart, bj, d0, xi_b, intact,
-                      kbn_t, kbs_t, sn_t, ss_t, cbn, cbs, dt, step, bf, break_step, break_mode, break_x, break_y)
-
-
-@njit(**NUMBA_OPTS)
-def contact_forces_rolling_soft_serial(pos, vel, omega, radius, material, nmat, start, pj, kn_t, ks_t, mu_t, cn,
-                                       cs, reff, mur_t, mures_t, slip_c, dt, xi, theta, slip, f,
-                                       has_bonds, bstart, bj, d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, cbn,
-                                       cbs, step, bf, break_step, break_mode, break_x, break_y):
-    """Serial twin of ``contact_forces_rolling_soft``."""
-    for i in range(start.shape[0] - 1):
-        _pair_row(i, pos, vel, omega, radius, material, nmat, start, pj, kn_t, ks_t, mu_t, cn, cs, reff, mur_t,
-                  dt, xi, theta, f, True, True, mures_t, slip_c, slip)
-        if has_bonds:
-            _bond_row(i, pos, vel, omega, radius, material, nmat, bstart, bj, d0, xi_b, intact,
-                      kbn_t, kbs_t, sn_t, ss_t, cbn, cbs, dt, step, bf, break_step, break_mode, break_x, break_y)
-
-
-#: the force kernel of each (rolling, softening, parallel): one place that knows the variants
-#: (the step loop dispatches inline for speed; tests and benchmarks use this table)
-CONTACT_FORCES = {(False, False, True): contact_forces, (False, False, False): contact_forces_serial,
-                  (True, False, True): contact_forces_rolling, (True, False, False): contact_forces_rolling_serial,
-                  (False, True, True): contact_forces_soft, (False, True, False): contact_forces_soft_serial,
-                  (True, True, True): contact_forces_rolling_soft,
-                  (True, True, False): contact_forces_rolling_soft_serial}
 
 
 @njit(**NUMBA_OPTS)

@@ -23,19 +23,8 @@ from numba import njit, prange
 
 from fem_strain.errors import InputError
 
-from .config import DT_LIMIT_FACTOR, DT_SAFETY, INLINE, NUMBA_OPTS, NUMBA_PAR_OPTS
-from .forces import (
-    contact_forces,
-    contact_forces_rolling,
-    contact_forces_rolling_serial,
-    contact_forces_rolling_soft,
-    contact_forces_rolling_soft_serial,
-    contact_forces_serial,
-    contact_forces_soft,
-    contact_forces_soft_serial,
-    gather,
-    wall_contacts,
-)
+from .config import DT_LIMIT_FACTOR, DT_SAFETY, INLINE, NUMBA_OPTS, NUMBA_PAR_OPTS, PARALLEL
+from .forces import bond_row, gather, pair_row, wall_contacts
 
 
 def critical_time_step(mass, kn) -> float:
@@ -145,156 +134,173 @@ def _reduce(maxd2, bad):
     return md, first
 
 
-@njit(**NUMBA_PAR_OPTS)
-def update(pos, vel, omega, radius, mass, inv_mass, inv_inertia, material, nmat,
-           start, rev_start, rev_k, f,
-           has_bonds, bstart, brev_start, brev_k, bf,
-           has_walls, near, wp0, wp1, wvel, wkn_t, wks_t, wmu_t, wbeta_t, wmur_t,
-           xi_w, theta_w, rolling, gx, gy, alpha, dt, pos_ref, vlim2, chunk, maxd2, bad):
-    """Gather forces (pairs, bonds, walls, gravity), damp, and advance one step.
+#: the step loops compiled in this process, by variant (``step_loop``)
+_STEP_LOOPS: dict = {}
 
-    In place: pos, vel, omega, wall history.  Deterministic chunked reductions
-    (fixed ``chunk``, independent of the thread count): returns
-    (max squared displacement since ``pos_ref`` (m^2), first row whose speed is
-    not finite or above sqrt(vlim2), or -1).  maxd2, bad: (nchunks,) scratch.
+
+def step_loop(rolling: bool, softening: bool, parallel: bool, forces: bool = True, update: bool = True):
+    """The compiled step loop of one variant: ``advance(n_steps, step0, time, wall_travel, particles,
+    contacts, tables, bonds, walls, params)``.
+
+    ONE implementation for every variant.  The flags are constants of the compiled code: rolling
+    resistance and slip-softening friction are compile-time branches of the inline row body
+    (``forces.pair_row``), so the plain loop contains no rolling or softening code ("physics a
+    scene does not enable costs nothing"), and ``parallel`` chooses ``prange`` or ``range`` over the
+    rows (the serial variant has no thread launches; both give the same bits, see ``forces``).
+    ``forces`` / ``update`` switch the two phases of a step (both on for a run; one of them alone
+    times a phase: ``benchmarks/sandbox_segment_speed.py --profile``, and a test drives the contact
+    forces alone).  Without ``update`` nothing moves: no integration, no wall motion.
+
+    Caching: the loop is a closure of this factory whose cells hold only plain values (the flags
+    and ``range`` / ``prange``), never a jitted function.  numba's cache index key is the signature
+    plus hashes of the bytecode and of the pickled closure cells (numba PR #6097), so each variant
+    has its own entry in one cache file and a new process loads it without compiling; a closure
+    over a dispatcher would pickle the dispatcher's per-process uuid and recompile in every process
+    (numba issue #6264).  The row functions are module globals, resolved at compile time.  The
+    parallel option itself is not in numba's key, so the serial and parallel variants must differ in
+    a cell: ``rows`` is ``range`` or ``prange``.
+
+    The groups are the named structures of ``dem.kernel_args`` (check them with ``check_groups``
+    first: a wrong type would compile a new specialisation); particle arrays, contact/bond/wall
+    history and the walls' positions are updated in place.
+
+    The loop stops early after a step that (a) produced a bad particle or (b) invalidated the
+    neighbour list (a particle moved more than half the skin) or the near-wall flags (the walls
+    moved more than half the skin).  Bond breaks do not stop it: each broken bond carries its step
+    (``break_step``), from which the caller records the breaks of the call in order (stopping at
+    every break made the early shortening, with a break every step or two, return to Python at
+    nearly every step: about a third of the step time at full size).  A step is two loops over the
+    rows, parallel regions in the parallel variant: the contact forces (pairs and, with
+    ``has_bonds``, bonds in one loop, ``forces.pair_row`` / ``bond_row``) and the update (gather,
+    walls, integration, ``_update_chunk``), then the deterministic reductions (``_reduce``).
+
+    Returns (steps done, time, wall_travel, bad row or -1, rebuild needed, number of steps that
+    computed bond forces); the caller refreshes the near-wall flags when wall_travel > half_skin.
     """
-    for c in prange(maxd2.shape[0]):
-        _update_chunk(c, pos, vel, omega, radius, mass, inv_mass, inv_inertia, material, nmat,
-                      start, rev_start, rev_k, f,
-                      has_bonds, bstart, brev_start, brev_k, bf,
-                      has_walls, near, wp0, wp1, wvel, wkn_t, wks_t, wmu_t, wbeta_t, wmur_t,
-                      xi_w, theta_w, rolling, gx, gy, alpha, dt, pos_ref, vlim2, chunk, maxd2, bad)
-    return _reduce(maxd2, bad)
+    key = (bool(rolling), bool(softening), bool(parallel) and PARALLEL, bool(forces), bool(update))
+    loop = _STEP_LOOPS.get(key)
+    if loop is None:
+        loop = _STEP_LOOPS[key] = _make_step_loop(*key)
+    return loop
 
 
-@njit(**NUMBA_OPTS)
-def update_serial(pos, vel, omega, radius, mass, inv_mass, inv_inertia, material, nmat,
-                  start, rev_start, rev_k, f,
-                  has_bonds, bstart, brev_start, brev_k, bf,
-                  has_walls, near, wp0, wp1, wvel, wkn_t, wks_t, wmu_t, wbeta_t, wmur_t,
-                  xi_w, theta_w, rolling, gx, gy, alpha, dt, pos_ref, vlim2, chunk, maxd2, bad):
-    """Serial twin of ``update`` (identical results)."""
-    for c in range(maxd2.shape[0]):
-        _update_chunk(c, pos, vel, omega, radius, mass, inv_mass, inv_inertia, material, nmat,
-                      start, rev_start, rev_k, f,
-                      has_bonds, bstart, brev_start, brev_k, bf,
-                      has_walls, near, wp0, wp1, wvel, wkn_t, wks_t, wmu_t, wbeta_t, wmur_t,
-                      xi_w, theta_w, rolling, gx, gy, alpha, dt, pos_ref, vlim2, chunk, maxd2, bad)
-    return _reduce(maxd2, bad)
+def compiled_step_loops() -> int:
+    """Number of compiled specialisations of all step loops made so far (tests: no check may compile)."""
+    return sum(len(loop.signatures) for loop in _STEP_LOOPS.values())
 
 
-@njit(**NUMBA_OPTS)
-def advance(n_steps, step0, time, wall_travel, particles, contacts, tables, bonds, walls, params):
-    """Run up to ``n_steps`` steps without returning to Python.
+def _make_step_loop(rolling, softening, parallel, do_forces, do_update):
+    rows = prange if parallel else range
 
-    The groups are the named structures of ``dem.kernel_args`` (check them with
-    ``check_groups`` first: a wrong type would compile a new specialisation);
-    particle arrays, contact/bond/wall history and the walls' positions are
-    updated in place.
+    def advance(n_steps, step0, time, wall_travel, particles, contacts, tables, bonds, walls, params):
+        # every field in a local, one assignment each (the parallel loops' bodies then take plain
+        # arrays, not the groups; and no alias of the groups: numba 0.68's array analysis then takes the
+        # fields of one group for another's, e.g. the (N, W) wall history for the (P,) pair one)
+        pos = particles.pos
+        vel = particles.vel
+        omega = particles.omega
+        radius = particles.radius
+        mass = particles.mass
+        material = particles.material
+        inv_mass = particles.inv_mass
+        inv_inertia = particles.inv_inertia
+        start = contacts.start
+        pj = contacts.pj
+        rev_start = contacts.rev_start
+        rev_k = contacts.rev_k
+        f = contacts.f
+        xi = contacts.xi
+        theta = contacts.theta
+        slip = contacts.slip
+        cn = contacts.cn
+        cs = contacts.cs
+        reff = contacts.reff
+        pos_ref = contacts.pos_ref
+        near = contacts.near
+        maxd2 = contacts.maxd2
+        badc = contacts.bad
+        nmat = tables.nmat
+        kn_t = tables.kn
+        ks_t = tables.ks
+        mu_t = tables.mu
+        mur_t = tables.mur
+        mures_t = tables.mu_res
+        bstart = bonds.start
+        bj = bonds.bj
+        brev_start = bonds.rev_start
+        brev_k = bonds.rev_k
+        bf = bonds.f
+        d0 = bonds.d0
+        xi_b = bonds.xi
+        intact = bonds.intact
+        cbn = bonds.cn
+        cbs = bonds.cs
+        kbn_t = bonds.kn
+        kbs_t = bonds.ks
+        sn_t = bonds.sn
+        ss_t = bonds.ss
+        break_step = bonds.break_step
+        break_mode = bonds.break_mode
+        break_x = bonds.break_x
+        break_y = bonds.break_y
+        wp0 = walls.p0
+        wp1 = walls.p1
+        wvel = walls.vel
+        wkn_t = walls.kn
+        wks_t = walls.ks
+        wmu_t = walls.mu
+        wbeta_t = walls.beta
+        wmur_t = walls.mur
+        xi_w = walls.xi
+        theta_w = walls.theta
+        has_bonds = params.has_bonds
+        has_walls = params.has_walls
+        slip_c = params.slip_c
+        dt = params.dt
+        gx = params.gx
+        gy = params.gy
+        alpha = params.alpha
+        vlim2 = params.vlim2
+        chunk = params.chunk
+        wall_speed = params.wall_speed
+        half_skin = params.half_skin
+        half2 = half_skin * half_skin
+        n = start.shape[0] - 1
+        nch = maxd2.shape[0]
+        nw = wp0.shape[0]
+        bond_calls = 0
+        for k in range(n_steps):
+            step = step0 + k + 1
+            if do_forces:   # pairs and bonds of each row in one loop: one parallel region
+                for i in rows(n):
+                    pair_row(i, pos, vel, omega, radius, material, nmat, start, pj, kn_t, ks_t, mu_t, cn, cs,
+                              reff, mur_t, dt, xi, theta, f, rolling, softening, mures_t, slip_c, slip)
+                    if has_bonds:
+                        bond_row(i, pos, vel, omega, radius, material, nmat, bstart, bj, d0, xi_b, intact,
+                                  kbn_t, kbs_t, sn_t, ss_t, cbn, cbs, dt, step, bf, break_step, break_mode,
+                                  break_x, break_y)
+                if has_bonds:
+                    bond_calls += 1
+            md2 = 0.0
+            bad = -1
+            if do_update:
+                for ch in rows(nch):
+                    _update_chunk(ch, pos, vel, omega, radius, mass, inv_mass, inv_inertia, material, nmat,
+                                  start, rev_start, rev_k, f,
+                                  has_bonds, bstart, brev_start, brev_k, bf,
+                                  has_walls, near, wp0, wp1, wvel, wkn_t, wks_t, wmu_t, wbeta_t, wmur_t,
+                                  xi_w, theta_w, rolling, gx, gy, alpha, dt, pos_ref, vlim2, chunk, maxd2, badc)
+                md2, bad = _reduce(maxd2, badc)
+                if wall_speed > 0.0:
+                    for q in range(nw):
+                        for e in range(2):
+                            dx = wvel[q, e] * dt
+                            wp0[q, e] += dx
+                            wp1[q, e] += dx
+                    wall_travel += wall_speed * dt
+            time += dt
+            if bad >= 0 or md2 > half2 or wall_travel > half_skin:
+                return k + 1, time, wall_travel, bad, md2 > half2, bond_calls
+        return n_steps, time, wall_travel, -1, False, bond_calls
 
-    The loop stops early after a step that (a) produced a bad particle or (b)
-    invalidated the neighbour list (a particle moved more than half the skin)
-    or the near-wall flags (the walls moved more than half the skin).  Bond
-    breaks do not stop it: each broken bond carries its step (``break_step``),
-    from which the caller records the breaks of the call in order (stopping
-    at every break made the early shortening, with a break every step or two,
-    return to Python at nearly every step: about a third of the step time at
-    full size).  A step is two parallel regions: the contact forces (pairs and
-    bonds in one loop, ``forces.contact_forces*``, the variant chosen by the flags
-    ``softening``, ``rolling``, ``parallel``; bond rows skipped without
-    ``has_bonds``) and the update (gather, walls, integration); the plain kernel
-    contains no rolling or softening code.
-
-    Returns (steps done, time, wall_travel, bad row or -1, rebuild needed,
-    number of steps that computed bond forces); the caller
-    refreshes the near-wall flags when wall_travel > half_skin.
-    """
-    p, c, t, b, w, s = particles, contacts, tables, bonds, walls, params
-    pos, vel, omega, radius, mass, material = p.pos, p.vel, p.omega, p.radius, p.mass, p.material
-    nmat, dt, rolling, parallel, has_bonds = t.nmat, s.dt, s.rolling, s.parallel, s.has_bonds
-    half_skin = s.half_skin
-    half2 = half_skin * half_skin
-    nw = w.p0.shape[0]
-    bond_calls = 0
-    softening, slip_c = s.softening, s.slip_c
-    for k in range(n_steps):
-        step = step0 + k + 1
-        # one kernel per variant, chosen here (compile-time flags inside each): pairs and bonds
-        if softening:
-            if rolling:
-                if parallel:
-                    contact_forces_rolling_soft(
-                        pos, vel, omega, radius, material, nmat, c.start, c.pj, t.kn, t.ks, t.mu, c.cn, c.cs, c.reff,
-                        t.mur, t.mu_res, slip_c, dt, c.xi, c.theta, c.slip, c.f, has_bonds, b.start, b.bj, b.d0,
-                        b.xi, b.intact, b.kn, b.ks, b.sn, b.ss, b.cn, b.cs, step, b.f, b.break_step,
-                        b.break_mode, b.break_x, b.break_y)
-                else:
-                    contact_forces_rolling_soft_serial(
-                        pos, vel, omega, radius, material, nmat, c.start, c.pj, t.kn, t.ks, t.mu, c.cn, c.cs, c.reff,
-                        t.mur, t.mu_res, slip_c, dt, c.xi, c.theta, c.slip, c.f, has_bonds, b.start, b.bj, b.d0,
-                        b.xi, b.intact, b.kn, b.ks, b.sn, b.ss, b.cn, b.cs, step, b.f, b.break_step,
-                        b.break_mode, b.break_x, b.break_y)
-            elif parallel:
-                contact_forces_soft(
-                    pos, vel, omega, radius, material, nmat, c.start, c.pj, t.kn, t.ks, t.mu, c.cn, c.cs, c.reff,
-                    t.mur, t.mu_res, slip_c, dt, c.xi, c.theta, c.slip, c.f, has_bonds, b.start, b.bj, b.d0,
-                    b.xi, b.intact, b.kn, b.ks, b.sn, b.ss, b.cn, b.cs, step, b.f, b.break_step,
-                    b.break_mode, b.break_x, b.break_y)
-            else:
-                contact_forces_soft_serial(
-                    pos, vel, omega, radius, material, nmat, c.start, c.pj, t.kn, t.ks, t.mu, c.cn, c.cs, c.reff,
-                    t.mur, t.mu_res, slip_c, dt, c.xi, c.theta, c.slip, c.f, has_bonds, b.start, b.bj, b.d0,
-                    b.xi, b.intact, b.kn, b.ks, b.sn, b.ss, b.cn, b.cs, step, b.f, b.break_step,
-                    b.break_mode, b.break_x, b.break_y)
-        elif rolling:
-            if parallel:
-                contact_forces_rolling(
-                    pos, vel, omega, radius, material, nmat, c.start, c.pj, t.kn, t.ks, t.mu, c.cn, c.cs, c.reff,
-                    t.mur, t.mu_res, slip_c, dt, c.xi, c.theta, c.slip, c.f, has_bonds, b.start, b.bj, b.d0,
-                    b.xi, b.intact, b.kn, b.ks, b.sn, b.ss, b.cn, b.cs, step, b.f, b.break_step,
-                    b.break_mode, b.break_x, b.break_y)
-            else:
-                contact_forces_rolling_serial(
-                    pos, vel, omega, radius, material, nmat, c.start, c.pj, t.kn, t.ks, t.mu, c.cn, c.cs, c.reff,
-                    t.mur, t.mu_res, slip_c, dt, c.xi, c.theta, c.slip, c.f, has_bonds, b.start, b.bj, b.d0,
-                    b.xi, b.intact, b.kn, b.ks, b.sn, b.ss, b.cn, b.cs, step, b.f, b.break_step,
-                    b.break_mode, b.break_x, b.break_y)
-        elif parallel:
-            contact_forces(
-                pos, vel, omega, radius, material, nmat, c.start, c.pj, t.kn, t.ks, t.mu, c.cn, c.cs, c.reff,
-                t.mur, t.mu_res, slip_c, dt, c.xi, c.theta, c.slip, c.f, has_bonds, b.start, b.bj, b.d0,
-                b.xi, b.intact, b.kn, b.ks, b.sn, b.ss, b.cn, b.cs, step, b.f, b.break_step,
-                b.break_mode, b.break_x, b.break_y)
-        else:
-            contact_forces_serial(
-                pos, vel, omega, radius, material, nmat, c.start, c.pj, t.kn, t.ks, t.mu, c.cn, c.cs, c.reff,
-                t.mur, t.mu_res, slip_c, dt, c.xi, c.theta, c.slip, c.f, has_bonds, b.start, b.bj, b.d0,
-                b.xi, b.intact, b.kn, b.ks, b.sn, b.ss, b.cn, b.cs, step, b.f, b.break_step,
-                b.break_mode, b.break_x, b.break_y)
-        if has_bonds:
-            bond_calls += 1
-        if parallel:
-            md2, bad = update(pos, vel, omega, radius, mass, p.inv_mass, p.inv_inertia, material, nmat,
-                              c.start, c.rev_start, c.rev_k, c.f,
-                              has_bonds, b.start, b.rev_start, b.rev_k, b.f,
-                              s.has_walls, c.near, w.p0, w.p1, w.vel, w.kn, w.ks, w.mu, w.beta, w.mur,
-                              w.xi, w.theta, rolling, s.gx, s.gy, s.alpha, dt, c.pos_ref, s.vlim2, s.chunk,
-                              c.maxd2, c.bad)
-        else:
-            md2, bad = update_serial(pos, vel, omega, radius, mass, p.inv_mass, p.inv_inertia, material, nmat,
-                                     c.start, c.rev_start, c.rev_k, c.f,
-                                     has_bonds, b.start, b.rev_start, b.rev_k, b.f,
-                                     s.has_walls, c.near, w.p0, w.p1, w.vel, w.kn, w.ks, w.mu, w.beta, w.mur,
-                                     w.xi, w.theta, rolling, s.gx, s.gy, s.alpha, dt, c.pos_ref, s.vlim2,
-                                     s.chunk, c.maxd2, c.bad)
-        if s.wall_speed > 0.0:
-            for q in range(nw):
-                for e in range(2):
-                    dx = w.vel[q, e] * dt
-                    w.p0[q, e] += dx
-                    w.p1[q, e] += dx
-            wall_travel += s.wall_speed * dt
-        time += dt
-        if bad >= 0 or md2 > half2 or wall_travel > half_skin:
-            return k + 1, time, wall_travel, bad, md2 > half2, bond_calls
-    return n_steps, time, wall_travel, -1, False, bond_calls
+    return njit(**(NUMBA_PAR_OPTS if parallel else NUMBA_OPTS))(advance)

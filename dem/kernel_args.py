@@ -1,4 +1,4 @@
-"""The argument groups of the compiled step loop (``integrate.advance``).
+"""The argument groups of the compiled step loop (``integrate.step_loop``).
 
 ``advance`` used to take ~70 positional arguments assembled by position; one
 mis-ordered array compiled and ran silently wrong.  It now takes six named

@@ -15,7 +15,7 @@ Step (``_step``):
    moved more than skin / 2 since the last one, and refresh only the near-wall
    flags (cheap) when the walls have moved more than skin / 2.
 
-Steps 2-5 run inside one compiled loop (``integrate.advance``), which returns
+Steps 2-5 run inside one compiled loop (``integrate.step_loop``, the variant of the run's flags), which returns
 to Python only for rebuilds, wall-flag refreshes, bond breaks, callbacks and
 errors.
 
@@ -46,7 +46,7 @@ from .config import (
     SKIN_FRACTION,
 )
 from .forces import bond_constants, overlap_count, pair_constants
-from .integrate import advance, check_time_step, default_time_step
+from .integrate import check_time_step, default_time_step, step_loop
 from .materials import MaterialTable
 from .state import ParticleState
 from .walls import WallSet
@@ -372,7 +372,7 @@ class Simulation:
                 and numba.get_num_threads() > 1)
 
     def _kernel_groups(self):
-        """The argument groups of ``advance`` (dem/kernel_args.py), built here and
+        """The argument groups of the step loop (dem/kernel_args.py), built here and
         only here, from the current arrays and settings at every entry into the
         compiled loop (nothing to reset when a setting or an array changes), and
         checked whenever they differ from the last checked ones."""
@@ -415,8 +415,11 @@ class Simulation:
         if self._need_rebuild:
             self._rebuild()
         step0 = self.step
+        groups = self._kernel_groups()
+        s = groups[-1]
+        advance = step_loop(s.rolling, s.softening, s.parallel)   # the variant of the flags
         done, self.time, self._wall_travel, bad, rebuild, bond_calls = advance(
-            n, self.step, self.time, self._wall_travel, *self._kernel_groups())
+            n, self.step, self.time, self._wall_travel, *groups)
         self.step += done
         self.kernel_calls["pair"] += done
         self.kernel_calls["update"] += done

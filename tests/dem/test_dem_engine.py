@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import math
 
+import numba
 import numpy as np
 import pytest
 
@@ -210,13 +211,14 @@ def random_packing(n, seed, spacing=1.0e-3, rmin=3e-4, rmax=6e-4):
 
 
 def make_sim(n=60, seed=1, walls=True, bonds=False, rolling=False, gravity=(0.0, -9.81),
-             alpha=0.0, skin=None, vel_scale=0.02, parallel=None, e=0.6):
+             alpha=0.0, skin=None, vel_scale=0.02, parallel=None, e=0.6, softening_slip=0.0):
     pos, r, rng = random_packing(n, seed)
+    soft = softening_slip > 0
     mats = [Material("a", 2500.0, kn=1e6, ks_ratio=0.7, friction=0.4, restitution=e,
-                     rolling_friction=0.1 if rolling else 0.0,
+                     rolling_friction=0.1 if rolling else 0.0, residual_friction=0.25 if soft else None,
                      bond_normal_strength=0.5 if bonds else 0.0, bond_shear_strength=0.4 if bonds else 0.0),
             Material("b", 1500.0, kn=5e5, ks_ratio=1.0, friction=0.2, restitution=0.8,
-                     rolling_friction=0.05 if rolling else 0.0,
+                     rolling_friction=0.05 if rolling else 0.0, residual_friction=0.1 if soft else None,
                      bond_normal_strength=0.3 if bonds else 0.0, bond_shear_strength=0.3 if bonds else 0.0),
             Material("wall", 0.0, kn=np.inf, friction=0.3, restitution=0.5,
                      rolling_friction=0.1 if rolling else 0.0)]
@@ -233,7 +235,8 @@ def make_sim(n=60, seed=1, walls=True, bonds=False, rolling=False, gravity=(0.0,
         ws = WallSet([Wall((lo[0] - 1e-4, lo[1] + 0.3e-3), (hi[0], lo[1] + 0.3e-3), 2, name="base"),
                       Wall((lo[0] + 0.2e-3, lo[1]), (lo[0] + 0.2e-3, hi[1]), 2, name="left"),
                       Wall((hi[0] - 0.2e-3, lo[1]), (hi[0] - 0.2e-3, hi[1]), 2, (-0.01, 0.0), name="right")])
-    sim = Simulation(st, table, ws, gravity=gravity, local_damping=alpha, skin=skin, parallel=parallel)
+    sim = Simulation(st, table, ws, gravity=gravity, local_damping=alpha, skin=skin, parallel=parallel,
+                     softening_slip=softening_slip)
     if bonds:
         sim.make_bonds(tolerance=0.05)
     return sim
@@ -356,6 +359,67 @@ def test_same_config_same_result_and_threads_do_not_matter():
         for k, v in runs[0].state.arrays().items():
             assert np.array_equal(v, s.state.arrays()[k]), k
         assert np.array_equal(runs[0].bonds.intact, s.bonds.intact)
+
+
+@pytest.mark.parametrize("rolling,softening", [(False, False), (True, False), (False, True), (True, True)])
+def test_every_step_loop_variant_gives_the_same_bits_serial_and_parallel(rolling, softening):
+    """Each variant of the one step loop (integrate.step_loop: rolling x softening) gives the
+    same state to the last bit as its serial build, on one and on two threads, with bonds,
+    walls and damping, across rebuilds; and the run used the variant of its flags."""
+    from dem import integrate
+    threads0 = numba.get_num_threads()
+    runs = []
+    try:
+        for par, threads in ((False, 1), (True, 1), (True, min(2, numba.config.NUMBA_NUM_THREADS))):
+            numba.set_num_threads(threads)
+            sim = make_sim(n=200, seed=5, bonds=True, rolling=rolling, alpha=0.7, parallel=par, skin=2e-5,
+                           softening_slip=2e-6 if softening else 0.0)
+            sim.run(120)
+            assert sim.kernel_calls["rebuild"] > 2 and sim.softening is softening and sim.rolling is rolling
+            assert (rolling, softening, par, True, True) in integrate._STEP_LOOPS
+            runs.append(sim)
+    finally:
+        numba.set_num_threads(threads0)
+    for s in runs[1:]:
+        for k, v in runs[0].state.arrays().items():
+            assert np.array_equal(v, s.state.arrays()[k]), k
+        assert runs[0].broken_bonds == s.broken_bonds
+        if softening:
+            assert np.array_equal(runs[0]._nl["slip"], s._nl["slip"]) and runs[0]._nl["slip"].any()
+
+
+_SECOND_START = """
+import json, sys
+import numba
+sys.path.insert(0, sys.argv[1])
+from tests.dem.test_dem_engine import make_sim
+from dem import integrate
+numba.set_num_threads(min(2, numba.config.NUMBA_NUM_THREADS))
+for par in (False, True):
+    for rolling in (False, True):
+        make_sim(n=60, seed=2, bonds=True, rolling=rolling, alpha=0.7, parallel=par).run(20)
+loops = integrate._STEP_LOOPS.values()
+print(json.dumps({"variants": len(loops), "hits": sum(sum(v.stats.cache_hits.values()) for v in loops),
+                  "misses": sum(sum(v.stats.cache_misses.values()) for v in loops)}))
+"""
+
+
+def test_a_second_process_start_compiles_no_step_loop():
+    """The factory-made step loops are cached on disk like module-level kernels (their closure
+    cells are plain values, not jitted functions): after one process has used four variants,
+    the next one loads each from the cache and compiles none (numba counts a miss per compile)."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[2]
+    out = []
+    for _ in range(2):
+        p = subprocess.run([sys.executable, "-c", _SECOND_START, str(root)], capture_output=True, text=True,
+                           timeout=900, env={**__import__("os").environ, "PYTHONPATH": str(root)})
+        assert p.returncode == 0, p.stderr
+        out.append(json.loads(p.stdout.strip().splitlines()[-1]))
+    assert out[1] == {"variants": 4, "hits": 4, "misses": 0}, out
 
 
 @pytest.mark.parametrize("rolling,bonds", [(True, True), (False, False)])

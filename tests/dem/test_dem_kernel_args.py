@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from dem import kernel_args as ka
-from dem.integrate import advance
+from dem.integrate import compiled_step_loops
 from dem.materials import Material, MaterialTable
 from dem.simulation import Simulation
 from dem.state import ParticleState
@@ -32,10 +32,10 @@ def _sim(bonds=False, rolling=True):
 
 
 def _expect_refused(groups, match):
-    n_sigs = len(advance.signatures)
+    n_sigs = compiled_step_loops()
     with pytest.raises(InputError, match=match):
         ka.check_groups(*groups)
-    assert len(advance.signatures) == n_sigs
+    assert compiled_step_loops() == n_sigs
 
 
 @pytest.mark.parametrize("bonds,rolling", [(False, True), (True, False)])
@@ -100,7 +100,7 @@ def test_simulation_refuses_a_corrupted_array_before_compiling():
     sim.run(1)
     assert sim._kernel_groups()[5].gy == -1.0
     sim.state.omega = sim.state.omega.astype(np.float32)
-    n_sigs = len(advance.signatures)
+    n_sigs = compiled_step_loops()
     with pytest.raises(InputError, match=r"ParticleArrays\.omega"):
         sim.run(1)
-    assert len(advance.signatures) == n_sigs
+    assert compiled_step_loops() == n_sigs

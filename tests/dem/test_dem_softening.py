@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from dem.contact import softened_friction
-from dem.forces import contact_forces_soft_serial
+from dem.integrate import step_loop
 from dem.materials import Material, MaterialTable
 from dem.simulation import Simulation
 from dem.state import ParticleState
@@ -23,24 +23,24 @@ def test_sliding_contact_follows_the_law_until_the_residual():
     tangential force is capped at mu(s) Fn with s the plastic slip, which is
     the tangential travel minus the elastic spring (s + mu(s) Fn / ks = u)."""
     r, delta = 5e-4, 1e-6
-    pos = np.array([[0.0, 0.0], [2 * r - delta, 0.0]])
     vt = 1e-3
-    vel = np.array([[0.0, 0.0], [0.0, vt]])      # j moves along t = (-ny, nx) = (0, 1)
-    omega = np.zeros(2)
-    radius = np.full(2, r)
-    material = np.zeros(2, np.int32)
-    start, pj = np.array([0, 1, 1]), np.array([1])
     kn, ks, mu, mu_res, s_c, dt = 1e5, 5e4, 0.6, 0.4, 2e-6, 1e-5
-    t = lambda v: np.array([v])
-    xi, slip = np.zeros(1), np.zeros(1)
-    f = np.zeros((1, 4))
-    z, zi = np.zeros(0), np.zeros(0, np.int64)
+    # restitution 1: no dashpots; j moves along t = (-ny, nx) = (0, 1) and nothing integrates;
+    # a pair's springs are the two disks' in series (materials.py): each disk 2 kn, 2 ks
+    mats = MaterialTable([Material("sand", 1560.0, kn=2 * kn, ks_ratio=ks / kn, friction=mu, restitution=1.0,
+                                   residual_friction=mu_res)])
+    st = ParticleState.create(np.array([[0.0, 0.0], [2 * r - delta, 0.0]]), r, mats.densities,
+                              vel=np.array([[0.0, 0.0], [0.0, vt]]))
+    sim = Simulation(st, mats, dt=dt, softening_slip=s_c, parallel=False)
+    sim._rebuild()
+    assert list(sim.state.ids) == [0, 1]
+    groups = sim._kernel_groups()
+    pos, (xi, slip, f) = sim.state.pos, (groups[1].xi, groups[1].slip, groups[1].f)
+    assert xi.shape == slip.shape == (1,) and groups[2].kn[0] == kn and groups[2].ks[0] == ks
+    forces_only = step_loop(False, True, False, update=False)   # the run's own loop, contact forces alone
 
-    def pair_step():   # the softening kernel on the one pair, no bonds
-        contact_forces_soft_serial(pos, vel, omega, radius, material, 1, start, pj, t(kn), t(ks), t(mu),
-                                   t(0.0), t(0.0), z, t(0.0), t(mu_res), s_c, dt, xi, z, slip, f,
-                                   False, np.zeros(3, np.int64), zi, z, z, np.zeros(0, np.bool_), t(0.0), t(0.0),
-                                   t(0.0), t(0.0), z, z, 0, np.zeros((0, 4)), zi, np.zeros(0, np.int8), z, z)
+    def pair_step():
+        forces_only(1, 0, 0.0, 0.0, *groups)
     fn = kn * delta
     got, want = [], []
     for step in range(1, 801):
