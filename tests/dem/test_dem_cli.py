@@ -199,7 +199,8 @@ def test_killed_run_resumes_bit_for_bit(tmp_path, cfg_file, full_run):
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     killed = False
     try:
-        deadline = time.monotonic() + 120
+        # Generous: the point is when the kill lands (mid-interval), not how fast a loaded machine gets there.
+        deadline = time.monotonic() + 900
         while time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.05)
             try:
@@ -211,7 +212,11 @@ def test_killed_run_resumes_bit_for_bit(tmp_path, cfg_file, full_run):
                 killed = True
                 break
     finally:
+        still_running = proc.poll() is None and not killed
+        if still_running:
+            proc.kill()  # never leave a run behind, whatever went wrong above
         proc.wait(timeout=60)
+    assert not still_running, "the run reached no mid-interval checkpoint in 900 s"
     if not killed:
         pytest.skip("the run finished before it could be killed")
     for dump in out.glob("*.dump"):
