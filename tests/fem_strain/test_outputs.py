@@ -414,3 +414,38 @@ def test_every_method_flags_inverted_particles_and_keeps_their_values(method):
     assert any("inverted" in w for w in r.warnings)
     clean = compute_strain(X, X * 1.1, method=method, fields=("J",), warn=False)
     assert not clean.flags["inverted"].any() and not clean.warnings
+
+
+def test_vtu_and_csv_writers_give_the_same_bytes_to_every_kind_of_destination(tmp_path):
+    # a path, a text stream, a binary stream (written in pieces) and to_bytes: one document, readable by
+    # meshio with the values to the bit; 9,000 particles span three CSV pieces of 4096 rows
+    import io
+
+    from fem_strain.io._text import ROWS_PER_PIECE
+
+    L = make_layout("jittered", 9000, seed=3)
+    res = compute_strain(Snapshot(L.positions), Snapshot(L.positions @ np.array([[1.1, 0.2], [0.0, 0.95]]).T),
+                         fields="E12,J", warn=False)
+    assert res.n_particles > 2 * ROWS_PER_PIECE
+
+    class Pieces(io.RawIOBase):
+        def __init__(self):
+            self.pieces = []
+
+        def writable(self):
+            return True
+
+        def write(self, b):
+            self.pieces.append(bytes(b))
+            return len(b)
+
+    for fmt, write in (("vtu", lambda dest: res.to_vtu(dest, element=True)), ("csv", res.to_csv)):
+        whole = res.to_bytes(fmt)
+        write(tmp_path / f"r.{fmt}")
+        text, binary = io.StringIO(), Pieces()
+        write(text)
+        write(binary)
+        assert (tmp_path / f"r.{fmt}").read_bytes() == whole == text.getvalue().encode("ascii") == b"".join(binary.pieces)
+        assert len(binary.pieces) > 3  # handed over in pieces, not as one joined buffer
+    m = meshio.read(tmp_path / "r.vtu")
+    assert np.array_equal(m.point_data["J"], res["J"]) and np.array_equal(m.cells_dict["triangle"], res.mesh.triangles)
