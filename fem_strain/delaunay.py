@@ -6,11 +6,15 @@ vertex indices into the input.
 Algorithm (sweep-hull, Sinclair 2010, as implemented by delaunator): a seed triangle is
 grown from the point nearest the bounding-box centre; the other points are inserted in
 order of distance from the seed circumcentre, so every new point lies outside the
-current convex hull. Each point is joined to the hull edges it sees (found through a
-hash of the hull keyed by pseudo-angle around the seed circumcentre) and the new
-triangles are made Delaunay by edge flips (``_legalize``, an explicit edge stack
-instead of recursion). The mesh is kept as half-edge arrays: ``tri[e]`` is the start
-vertex of half-edge ``e``, ``half[e]`` the opposite half-edge or -1 on the hull.
+region triangulated so far. Each point is joined to the front (found through a hash
+keyed by pseudo-angle around the seed circumcentre) and the new triangles are made
+Delaunay by edge flips (``_legalize``, an explicit edge stack instead of recursion).
+Delaunator keeps the front convex (the point is joined to every hull edge it sees); once
+the region holds the circumcentre this port keeps it only star-shaped, joining a point to
+the front edge in its angular sector and filling in acute front angles (a circle sweep,
+Biniaz & Dastghaibyfard 2012), which makes a fraction of the flips; see ``_sweep``. The mesh
+is kept as half-edge arrays: ``tri[e]`` is the start vertex of half-edge ``e``, ``half[e]``
+the opposite half-edge or -1 on the hull.
 
 Credit and licence of the algorithm's reference implementation (this is a port of its
 structure to numba, not a copy of its code):
@@ -29,7 +33,7 @@ structure to numba, not a copy of its code):
     TORTIOUS ACTION, ARISING OUT OF OR IN CONNECTION WITH THE USE OR PERFORMANCE OF
     THIS SOFTWARE.
 
-Differences from delaunator, all for robustness:
+Other differences from delaunator, all for robustness:
 
 * coordinates are scaled by a power of two so that the bounding-box extent is in
   [0.5, 1). That is exact, so every predicate has exactly the sign it has on the input
@@ -683,14 +687,98 @@ def _legalize(a, tri, half, x, y, hull_tri, hull_prev, hull_start, stack):
 
 
 @njit(**NUMBA_OPTS)
+def _push(stack, top, e):
+    if top == stack.shape[0]:
+        grown = np.empty(2 * stack.shape[0], np.int32)
+        grown[:top] = stack[:top]
+        stack = grown
+    stack[top] = e
+    return stack, top + 1
+
+
+@njit(**NUMBA_OPTS)
+def _lawson(stack, top, tri, half, x, y, hull_tri):
+    """Lawson flips from the half-edges stack[:top], any edges: each is flipped if the far
+    vertex of its partner lies strictly inside its triangle's circumcircle (exact incircle),
+    and the four outer edges of every flipped quadrilateral are pushed, so when the stack is
+    empty every edge that was pushed, or changed, is locally Delaunay. Keeps hull_tri right
+    (tri[hull_tri[v]] == v for every hull vertex v): a flip moves a hull edge from bl to a or
+    from ar to b. Returns the stack (grown if it had to be)."""
+    while top > 0:
+        top -= 1
+        a = stack[top]
+        b = half[a]
+        if b == -1:
+            continue
+        a0 = a - a % 3
+        b0 = b - b % 3
+        al = a0 + (a + 1) % 3
+        ar = a0 + (a + 2) % 3
+        bl = b0 + (b + 2) % 3
+        br = b0 + (b + 1) % 3
+        p0 = tri[ar]
+        pr = tri[a]
+        pl = tri[al]
+        p1 = tri[bl]
+        if _incircle(x[p0], y[p0], x[pr], y[pr], x[pl], y[pl], x[p1], y[p1]) < 0.0:
+            tri[a] = p1
+            tri[b] = p0
+            hbl = half[bl]
+            har = half[ar]
+            if hbl == -1:
+                hull_tri[p1] = a
+            if har == -1:
+                hull_tri[p0] = b
+            _link(half, a, hbl)
+            _link(half, b, har)
+            _link(half, ar, bl)
+            stack, top = _push(stack, top, a)
+            stack, top = _push(stack, top, al)
+            stack, top = _push(stack, top, b)
+            stack, top = _push(stack, top, br)
+    return stack
+
+
+@njit(**NUMBA_OPTS)
+def _centre_inside(hull_next, start, x, y, cx, cy):
+    """True if (cx, cy) lies strictly inside the clockwise hull ring from start (exact)."""
+    e = start
+    while True:
+        q = hull_next[e]
+        if not (_orient2d(x[e], y[e], x[q], y[q], cx, cy) < 0.0):
+            return False
+        e = q
+        if e == start:
+            return True
+
+
+@njit(**NUMBA_OPTS)
 def _sweep(x, y, s0, s1, s2, ccx, ccy, dup_tol, tri, half):
-    """Sweep-hull triangulation of x, y (already in insertion order; s0, s1, s2 the seed,
+    """Sweep triangulation of x, y (already in insertion order; s0, s1, s2 the seed,
     clockwise) into tri, half (int32, room for 3 max(2 N - 5, 1) half-edges: the caller
     provides them, so the two-core path sweeps straight into its joined arrays). Returns
     (tri, half, hull, status): views of tri/half of length 3 T (clockwise triangles), hull
-    int32 vertex ring, status int8 per point (0 inserted, 1 skipped as a near-duplicate of
-    the previous point, 2 skipped because it saw no hull edge, i.e. it lies inside/on the
-    hull: only near-duplicates do)."""
+    int32 vertex ring (convex), status int8 per point (0 inserted, 1 skipped as a
+    near-duplicate of the previous point, 2 skipped because it lies inside or on the
+    triangulated region already: only near-duplicates do).
+
+    Two phases. Until the triangulated region contains the insertion centre (ccx, ccy), the
+    front is the convex hull, as in delaunator: each point is joined to every hull edge it
+    sees. From then on (after a few dozen points) the front is a star-shaped polygon
+    around the centre, not the convex hull (the circle sweep of Biniaz & Dastghaibyfard,
+    "A faster circle-sweep Delaunay triangulation algorithm", Adv. Eng. Softw. 43 (2012)):
+    each point, no closer to the centre than any earlier one, is joined to the front edge
+    whose sector (between the rays from the centre through its ends) holds it, and a
+    neighbouring front vertex is filled in only while the angle there is below pi/2.
+    Joining a point to every visible hull edge makes long sliver triangles (the hull of a
+    disk of points has edges of ~(12 r)^(1/3) spacings at radius r) that later points flip
+    away: on 5e5-point halves of the benchmark clouds 5.5 flips and 13 incircle tests per
+    point, against 0.14-0.31 flips and 3.3-3.7 tests here (sweep 0.75x-0.55x the time). Edges of the first
+    triangle of a point are made Delaunay by delaunator's flips from the point; the two
+    inner edges of a filled-in triangle by general Lawson flips (:func:`_lawson`); at the
+    end the front is closed to the convex hull the same way. The result is the Delaunay
+    triangulation (every edge locally Delaunay, exact incircle) as before: the same
+    triangles in general position."""
     n = x.shape[0]
     hull_prev = np.empty(n, np.int32)
     hull_next = np.empty(n, np.int32)
@@ -698,6 +786,7 @@ def _sweep(x, y, s0, s1, s2, ccx, ccy, dup_tol, tri, half):
     hash_size = max(int(math.ceil(math.sqrt(n))), 1)
     hull_hash = np.full(hash_size, -1, np.int32)
     stack = np.empty(n + 16, np.int32)
+    gstack = np.empty(64, np.int32)
     status = np.zeros(n, np.int8)
 
     hull_start = s0
@@ -717,6 +806,8 @@ def _sweep(x, y, s0, s1, s2, ccx, ccy, dup_tol, tri, half):
 
     _add_triangle(tri, half, 0, s0, s1, s2, -1, -1, -1)
     nt = 3
+    radial = False  # the second phase (see above)
+    n_inserted = 0
 
     xp = x[s0]
     yp = y[s0]
@@ -732,8 +823,13 @@ def _sweep(x, y, s0, s1, s2, ccx, ccy, dup_tol, tri, half):
         if abs(px - xp) <= dup_tol and abs(py - yp) <= dup_tol:
             status[k] = 1
             continue
+        # the radial phase needs the centre strictly inside the region (an O(hull) test,
+        # every 16 points while the hull is small)
+        if not radial and n_inserted > 0 and (n_inserted & 15) == 0:
+            radial = _centre_inside(hull_next, hull_start, x, y, ccx, ccy)
+        n_inserted += 1
 
-        # a visible hull edge, starting from the hash bucket of the point's angle
+        # a front vertex near the point's angle, from its hash bucket
         key = _hash_key(px, py, ccx, ccy, hash_size)
         start = 0
         for j in range(hash_size):
@@ -743,17 +839,43 @@ def _sweep(x, y, s0, s1, s2, ccx, ccy, dup_tol, tri, half):
             start = hull_hash[kk]
             if start != -1 and start != hull_next[start]:
                 break
-        start = hull_prev[start]
-        e = start
-        while True:
-            q = hull_next[e]
-            # visible <=> the point is left of e -> q (the hull is clockwise)
-            if _orient2d(px, py, x[e], y[e], x[q], y[q]) > 0.0:
-                break
-            e = q
-            if e == start:
-                e = -1
-                break
+        if radial:
+            # the front edge e -> q (clockwise) whose sector holds the point: not clockwise of
+            # the ray through e, strictly counter-clockwise of the ray through q
+            e = start
+            steps = 0
+            while True:
+                q = hull_next[e]
+                if not (_orient2d(ccx, ccy, x[q], y[q], px, py) > 0.0):
+                    e = q
+                elif _orient2d(ccx, ccy, x[e], y[e], px, py) > 0.0:
+                    e = hull_prev[e]
+                else:
+                    break
+                steps += 1
+                if steps > hull_size + 2:
+                    e = -1
+                    break
+            # no closer to the centre than e and q, the point lies beyond the edge unless it
+            # (nearly) coincides with one of them
+            if e != -1:
+                q = hull_next[e]
+                if not (_orient2d(px, py, x[e], y[e], x[q], y[q]) > 0.0):
+                    e = -1
+            start = e
+        else:
+            # a visible hull edge
+            start = hull_prev[start]
+            e = start
+            while True:
+                q = hull_next[e]
+                # visible <=> the point is left of e -> q (the hull is clockwise)
+                if _orient2d(px, py, x[e], y[e], x[q], y[q]) > 0.0:
+                    break
+                e = q
+                if e == start:
+                    e = -1
+                    break
         if e == -1:
             status[k] = 2
             continue
@@ -766,31 +888,58 @@ def _sweep(x, y, s0, s1, s2, ccx, ccy, dup_tol, tri, half):
         hull_tri[e] = t
         hull_size += 1
 
-        # walk forward through the hull
+        # walk forward through the front: fill in each vertex the point sees (the convex
+        # phase), or while the angle there is acute (the radial phase)
         nn = hull_next[e]
         while True:
             q = hull_next[nn]
             if not (_orient2d(px, py, x[nn], y[nn], x[q], y[q]) > 0.0):
                 break
             t = nt
-            _add_triangle(tri, half, t, nn, k, q, hull_tri[k], -1, hull_tri[nn])
+            if radial:
+                if (px - x[nn]) * (x[q] - x[nn]) + (py - y[nn]) * (y[q] - y[nn]) <= 0.0:
+                    break
+                # the new edge k -> q must stay clockwise around the centre (star shape)
+                if not (_orient2d(ccx, ccy, px, py, x[q], y[q]) < 0.0):
+                    break
+                _add_triangle(tri, half, t, nn, k, q, hull_tri[k], -1, hull_tri[nn])
+                # on a front that is not convex, the edge k - nn is not Delaunay by
+                # construction: both inner edges go to general flips
+                hull_tri[k] = t + 1
+                gstack[0] = t + 2
+                gstack[1] = t
+                gstack = _lawson(gstack, 2, tri, half, x, y, hull_tri)
+            else:
+                _add_triangle(tri, half, t, nn, k, q, hull_tri[k], -1, hull_tri[nn])
+                hull_tri[k] = _legalize(t + 2, tri, half, x, y, hull_tri, hull_prev, hull_start, stack)
             nt += 3
-            hull_tri[k] = _legalize(t + 2, tri, half, x, y, hull_tri, hull_prev, hull_start, stack)
             hull_next[nn] = nn  # mark as removed
             hull_size -= 1
             nn = q
 
-        # walk backward from the other side
-        if e == start:
+        # walk backward from the other side (the convex phase: only if the visible edge was
+        # the first one tried)
+        if radial or e == start:
             while True:
                 q = hull_prev[e]
                 if not (_orient2d(px, py, x[q], y[q], x[e], y[e]) > 0.0):
                     break
                 t = nt
-                _add_triangle(tri, half, t, q, k, e, -1, hull_tri[e], hull_tri[q])
+                if radial:
+                    if (px - x[e]) * (x[q] - x[e]) + (py - y[e]) * (y[q] - y[e]) <= 0.0:
+                        break
+                    if not (_orient2d(ccx, ccy, x[q], y[q], px, py) < 0.0):
+                        break
+                    _add_triangle(tri, half, t, q, k, e, -1, hull_tri[e], hull_tri[q])
+                    hull_tri[q] = t
+                    gstack[0] = t + 2
+                    gstack[1] = t + 1
+                    gstack = _lawson(gstack, 2, tri, half, x, y, hull_tri)
+                else:
+                    _add_triangle(tri, half, t, q, k, e, -1, hull_tri[e], hull_tri[q])
+                    _legalize(t + 2, tri, half, x, y, hull_tri, hull_prev, hull_start, stack)
+                    hull_tri[q] = t
                 nt += 3
-                _legalize(t + 2, tri, half, x, y, hull_tri, hull_prev, hull_start, stack)
-                hull_tri[q] = t
                 hull_next[e] = e
                 hull_size -= 1
                 e = q
@@ -804,6 +953,35 @@ def _sweep(x, y, s0, s1, s2, ccx, ccy, dup_tol, tri, half):
         hull_next[k] = nn
         hull_hash[_hash_key(px, py, ccx, ccy, hash_size)] = k
         hull_hash[_hash_key(x[e], y[e], ccx, ccy, hash_size)] = e
+
+    if radial:
+        # close the front to the convex hull: fill in every reflex vertex v (u -> v -> w with
+        # u seeing v -> w), stepping back after each fill, until a whole turn fills nothing
+        u = hull_start
+        run = 0
+        while run <= hull_size and hull_size > 3:
+            v = hull_next[u]
+            w = hull_next[v]
+            if (_orient2d(x[u], y[u], x[v], y[v], x[w], y[w]) > 0.0
+                    and _orient2d(ccx, ccy, x[u], y[u], x[w], y[w]) < 0.0):
+                t = nt
+                _add_triangle(tri, half, t, v, u, w, hull_tri[u], -1, hull_tri[v])
+                nt += 3
+                hull_tri[u] = t + 1
+                gstack[0] = t + 2
+                gstack[1] = t
+                gstack = _lawson(gstack, 2, tri, half, x, y, hull_tri)
+                hull_next[u] = w
+                hull_prev[w] = u
+                hull_next[v] = v
+                hull_size -= 1
+                if v == hull_start:
+                    hull_start = u
+                u = hull_prev[u]  # u's own turn changed
+                run = 0
+            else:
+                u = v
+                run += 1
 
     hull = np.empty(hull_size, np.int32)
     e = hull_start
@@ -1076,16 +1254,6 @@ def _offset_part(tri, half, v_off, e_off):
         h = half[e]
         if h >= 0:
             half[e] = h + e_off
-
-
-@njit(**NUMBA_OPTS)
-def _push(stack, top, e):
-    if top == stack.shape[0]:
-        grown = np.empty(2 * stack.shape[0], np.int32)
-        grown[:top] = stack[:top]
-        stack = grown
-    stack[top] = e
-    return stack, top + 1
 
 
 @njit(**NUMBA_OPTS)

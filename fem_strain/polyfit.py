@@ -349,21 +349,19 @@ def cubic_moments_lane(px, py, n_pad, n_patch, G, b):
     The 55 entries are the 28 distinct monomial moments of degree <= 6 (m_kl = sum x^k y^l).
     """
     m00 = float(n_patch)
+    # two passes over the points, the moments of degree <= 4 then those of degree 5 and 6: with all 27
+    # sums in one loop the vectorised body ran out of registers (spills) and the remainder ran scalar;
+    # split, each loop's accumulators stay in registers (session 6: 65-86 ns per call against 85-240)
     m10 = m01 = m20 = m11 = m02 = m30 = m21 = m12 = m03 = m40 = m31 = m22 = m13 = m04 = 0.0
-    m50 = m41 = m32 = m23 = m14 = m05 = m60 = m51 = m42 = m33 = m24 = m15 = m06 = 0.0
     for q in range(n_pad):
         x1 = px[q]
         y1 = py[q]
         x2 = x1 * x1
         x3 = x2 * x1
         x4 = x3 * x1
-        x5 = x4 * x1
-        x6 = x5 * x1
         y2 = y1 * y1
         y3 = y2 * y1
         y4 = y3 * y1
-        y5 = y4 * y1
-        y6 = y5 * y1
         m10 += x1
         m01 += y1
         m20 += x2
@@ -378,6 +376,20 @@ def cubic_moments_lane(px, py, n_pad, n_patch, G, b):
         m22 += x2 * y2
         m13 += x1 * y3
         m04 += y4
+    m50 = m41 = m32 = m23 = m14 = m05 = m60 = m51 = m42 = m33 = m24 = m15 = m06 = 0.0
+    for q in range(n_pad):
+        x1 = px[q]
+        y1 = py[q]
+        x2 = x1 * x1
+        x3 = x2 * x1
+        x4 = x3 * x1
+        x5 = x4 * x1
+        x6 = x5 * x1
+        y2 = y1 * y1
+        y3 = y2 * y1
+        y4 = y3 * y1
+        y5 = y4 * y1
+        y6 = y5 * y1
         m50 += x5
         m41 += x4 * y1
         m32 += x3 * y2

@@ -233,6 +233,37 @@ def test_random_points_equal_scipy(n, seed):
     assert np.all(signed_area2(p, tri) > 0)
 
 
+def _sweep_clouds(rng):
+    """Clouds for the sweep's two phases (convex hull front, then the star-shaped circle-sweep front closed
+    to the hull at the end): (name, points, in general position?)."""
+    for i in range(60):
+        n = int(rng.integers(20, 1500))
+        yield "uniform", rng.random((n, 2)), True
+        yield "density", rng.random((n, 2)) ** 4, True  # steep density gradient: a ragged front
+        centres = rng.random((6, 2))
+        yield "clusters", centres[rng.integers(0, 6, n)] + rng.normal(size=(n, 2)) * 1e-3, True
+        yield "thin", rng.normal(size=(n, 2)) * [1.0, 1e-3], True
+        m = int(rng.integers(3, 25))
+        yield "grid", np.mgrid[0:m, 0:int(rng.integers(3, 25))].reshape(2, -1).T + rng.random(2), False
+        yield "rounded", np.round(rng.random((n, 2)) * int(rng.integers(3, 30))), False  # duplicates, cocircular
+        a = rng.random(n) * 2 * np.pi
+        yield "circle", np.r_[np.c_[np.cos(a), np.sin(a)], rng.random((n // 10, 2)) - 0.5], False
+
+
+def test_sweep_front_delaunay_on_many_clouds():
+    """The serial sweep on clouds that make the circle-sweep front ragged, degenerate or all hull: every
+    result valid and locally Delaunay in exact arithmetic, the same triangles as qhull in general position."""
+    rng = np.random.default_rng(41)
+    for name, p, general in _sweep_clouds(rng):
+        p = p[rng.permutation(len(p))]
+        tri = delaunay(p, backend="numba", parallel=False)
+        q = np.unique(p, axis=0)
+        assert_valid_triangulation(p, tri, distinct=len(q) == len(p))
+        assert len(np.unique(tri)) == len(q), name  # every distinct point in a triangle
+        if general:
+            assert np.array_equal(canon(tri), canon(QhullDelaunay(p).simplices)), name
+
+
 def test_clustered_and_anisotropic_equal_scipy():
     rng = np.random.default_rng(3)
     centres = rng.random((8, 2)) * 100
