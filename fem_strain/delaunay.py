@@ -764,7 +764,7 @@ def _sweep(x, y, s0, s1, s2, ccx, ccy, dup_tol, tri, half):
 
     Two phases. Until the triangulated region contains the insertion centre (ccx, ccy), the
     front is the convex hull, as in delaunator: each point is joined to every hull edge it
-    sees. From then on (after a few dozen points) the front is a star-shaped polygon
+    sees. From then on (usually after 16-64 points) the front is a star-shaped polygon
     around the centre, not the convex hull (the circle sweep of Biniaz & Dastghaibyfard,
     "A faster circle-sweep Delaunay triangulation algorithm", Adv. Eng. Softw. 43 (2012)):
     each point, no closer to the centre than any earlier one, is joined to the front edge
@@ -773,7 +773,7 @@ def _sweep(x, y, s0, s1, s2, ccx, ccy, dup_tol, tri, half):
     Joining a point to every visible hull edge makes long sliver triangles (the hull of a
     disk of points has edges of ~(12 r)^(1/3) spacings at radius r) that later points flip
     away: on 5e5-point halves of the benchmark clouds 5.5 flips and 13 incircle tests per
-    point, against 0.14-0.31 flips and 3.3-3.7 tests here (sweep 0.75x-0.55x the time). Edges of the first
+    point, against 0.14-0.31 flips and 3.3-3.7 tests here (the sweep 0.54-0.83x the time). Edges of the first
     triangle of a point are made Delaunay by delaunator's flips from the point; the two
     inner edges of a filled-in triangle by general Lawson flips (:func:`_lawson`); at the
     end the front is closed to the convex hull the same way. The result is the Delaunay
@@ -823,9 +823,11 @@ def _sweep(x, y, s0, s1, s2, ccx, ccy, dup_tol, tri, half):
         if abs(px - xp) <= dup_tol and abs(py - yp) <= dup_tol:
             status[k] = 1
             continue
-        # the radial phase needs the centre strictly inside the region (an O(hull) test,
-        # every 16 points while the hull is small)
-        if not radial and n_inserted > 0 and (n_inserted & 15) == 0:
+        # the radial phase needs the centre strictly inside the region: an O(hull) test, at
+        # 16, 32, 64, ... points (usually passed at 16-64). Not every 16 points: where the centre
+        # never gets inside (all points on an arc through the seed's circle) that would be
+        # quadratic; doubling keeps it O(hull log N)
+        if not radial and n_inserted >= 16 and (n_inserted & (n_inserted - 1)) == 0:
             radial = _centre_inside(hull_next, hull_start, x, y, ccx, ccy)
         n_inserted += 1
 

@@ -248,10 +248,12 @@ def _sweep_clouds(rng):
         yield "rounded", np.round(rng.random((n, 2)) * int(rng.integers(3, 30))), False  # duplicates, cocircular
         a = rng.random(n) * 2 * np.pi
         yield "circle", np.r_[np.c_[np.cos(a), np.sin(a)], rng.random((n // 10, 2)) - 0.5], False
+        # all hull, the seed's circumcentre on the hull: the front never leaves the convex phase
+        yield "arc", np.c_[np.cos(a / 2), np.sin(a / 2)], False
 
 
 def test_sweep_front_delaunay_on_many_clouds():
-    """The serial sweep on clouds that make the circle-sweep front ragged, degenerate or all hull: every
+    """The serial sweep on clouds that make the circle-sweep front ragged, degenerate or all hull (480): every
     result valid and locally Delaunay in exact arithmetic, the same triangles as qhull in general position."""
     rng = np.random.default_rng(41)
     for name, p, general in _sweep_clouds(rng):
