@@ -10,6 +10,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
 
 import rate_test
 import sandbox_segment_speed as seg
+import settle_profile
 from test_dem_engine import make_sim
 
 
@@ -72,3 +73,21 @@ def test_rebonding_restores_the_checkpoints_bonds_at_zero_force():
         assert b.d0[k] == (d0_kept[key(k)] if key(k) in d0_kept else d[k])
         assert key(k) in d0_kept or b.xi[k] == 0.0
     assert seg.rebonded(sim, pairs) == 0
+
+
+def test_settle_profile_records_every_check_of_both_stages():
+    """The settling profile is the settling of build_reference itself (the same steps), with one row
+    per check of each stage and the packing measures at the stage-2 steps asked for."""
+    from dem.scenes.config import load_config
+    cfg = load_config(None)
+    cfg["scene"]["scale"] = 0.1
+    rows, info = settle_profile.profile(cfg, 1000)
+    every = cfg["settle"]["check_every_steps"]
+    for stage, key in ((1, "settle_steps_1"), (2, "settle_steps_2")):
+        steps = [r["steps"] for r in rows if r["stage"] == stage]
+        assert steps == list(range(every, info[key] + 1, every)), stage
+    measured = [r["steps"] for r in rows if "overlap_mean_over_radius_under_wedge" in r]
+    assert measured and all(r % 1000 == 0 and r <= info["settle_steps_2"] for r in measured)
+    assert all(r["stage"] == 2 for r in rows if "solid_fraction" in r)
+    last = [r for r in rows if r["stage"] == 2][-1]
+    assert last["ke_ratio"] < cfg["settle"]["ke_tol"] and last["vmax_ratio"] < cfg["settle"]["vmax_tol"]
