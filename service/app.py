@@ -38,6 +38,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.slots = JobSlots(settings.max_jobs, settings.retry_after_s)
     app.state.uploads = JobSlots(settings.max_uploads, settings.retry_after_s, "uploads in progress", "max_uploads")
     app.state.limiter = anyio.CapacityLimiter(settings.max_jobs)
+    # reads of an upload's first file while the rest arrives (service.jobs.ReadAhead); 0: none
+    app.state.read_ahead = JobSlots(settings.max_read_ahead, settings.retry_after_s, "reads ahead", "max_read_ahead")
+    app.state.read_ahead_limiter = anyio.CapacityLimiter(max(settings.max_read_ahead, 1))
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes, idle_s=settings.upload_idle_s,
                        min_bytes_per_s=settings.upload_min_bytes_per_s)
     install_error_handlers(app)

@@ -24,12 +24,18 @@
 * ``FEM_STRAIN_RETRY_AFTER_S`` (5): the ``Retry-After`` header of a ``503``.
 * ``FEM_STRAIN_UPLOAD_TIMEOUT_S`` (300): seconds to receive a whole upload; slower
   gets ``408``.
+* ``FEM_STRAIN_MAX_READ_AHEAD`` (MAX_JOBS): uploads whose first file is read (in a thread of
+  its own) while the rest of the request still arrives, at once; ``0`` turns it off. Only with a
+  free job slot at that moment; the job slot itself is still taken only once the upload is
+  complete. Each read is under the request's own read limits, like the job's reads.
 * ``FEM_STRAIN_STREAM_RESPONSES`` (1): send an NPZ response while it is encoded (chunked,
   no ``Content-Length``; :mod:`service.stream`); ``0`` encodes it whole first and sends it
   with a ``Content-Length`` (for clients or proxies that need one).
 
 Memory bound: peak server memory stays under about ``MAX_JOBS x MAX_JOB_MB`` plus the
-uploads being received (``MAX_UPLOADS x MAX_UPLOAD_MB``) plus the process itself
+uploads being received (``MAX_UPLOADS x MAX_UPLOAD_MB``) plus ``MAX_READ_AHEAD`` reads of one
+file (each under the read limits: decompressed bytes at most ``min(4 x MAX_UPLOAD_MB, MAX_JOB_MB)``,
+``MAX_PARTICLES``) plus the process itself
 (~240 MB after one small job: numba kernels, LLVM, matplotlib); ``benchmarks/hostile_load.py``
 measures it. Lower ``MAX_JOBS`` or ``MAX_JOB_MB`` on a small server rather than letting it swap.
 """
@@ -56,6 +62,7 @@ ENV = {
     "FEM_STRAIN_UPLOAD_IDLE_S": ("upload_idle_s", float),
     "FEM_STRAIN_UPLOAD_MIN_KBS": ("upload_min_bytes_per_s", lambda s: int(float(s) * 1024)),
     "FEM_STRAIN_STREAM_RESPONSES": ("stream_responses", lambda s: _parse_switch(s)),
+    "FEM_STRAIN_MAX_READ_AHEAD": ("max_read_ahead", int),
 }
 
 
@@ -72,6 +79,8 @@ DECOMPRESSION_FACTOR = 4
 #: on one core under load; half of that, so that a job near the bound still ends within the limit)
 PAIRS_PER_SECOND = 20_000_000
 _FLOAT_SETTINGS = ("upload_timeout_s", "max_job_s", "upload_idle_s")
+#: settings that may be 0 (the feature off)
+_MAY_BE_ZERO = ("max_read_ahead",)
 _SWITCHES = ("stream_responses",)
 
 
@@ -106,12 +115,16 @@ class Settings:
     upload_min_bytes_per_s: int = 32 * 1024
     #: NPZ responses sent while they are encoded (chunked); False: encoded whole, with a Content-Length
     stream_responses: bool = True
+    #: uploads whose first file is read while the rest of the request arrives, at once (None: max_jobs; 0: none)
+    max_read_ahead: int | None = None
 
     def __post_init__(self):
         if self.max_job_bytes is None and isinstance(self.max_jobs, int) and self.max_jobs > 0:
             object.__setattr__(self, "max_job_bytes", machine_memory_bytes() // 2 // self.max_jobs)
         if self.max_uploads is None and isinstance(self.max_jobs, int):
             object.__setattr__(self, "max_uploads", 2 * self.max_jobs + 2)
+        if self.max_read_ahead is None:
+            object.__setattr__(self, "max_read_ahead", self.max_jobs)
         if not isinstance(self.stream_responses, bool):
             raise ValueError(f"setting stream_responses must be True or False, got {self.stream_responses!r}")
         for f in fields(self):
@@ -119,6 +132,8 @@ class Settings:
                 continue
             v = getattr(self, f.name)
             kinds = (int, float) if f.name in _FLOAT_SETTINGS else (int,)
+            if f.name in _MAY_BE_ZERO and isinstance(v, int) and not isinstance(v, bool) and v == 0:
+                continue
             if isinstance(v, bool) or not isinstance(v, kinds) or not v > 0:
                 raise ValueError(f"setting {f.name} must be a positive number, got {v!r}")
 
@@ -148,6 +163,8 @@ class Settings:
             except ValueError:
                 what = "0 or 1" if attr in _SWITCHES else "a number"
                 raise ValueError(f"environment variable {var}={raw!r} is not {what}") from None
+            if attr in _MAY_BE_ZERO and kwargs[attr] == 0:
+                continue
             if attr not in _SWITCHES and not kwargs[attr] > 0:
                 raise ValueError(f"environment variable {var}={raw!r} must be positive")
         return cls(**kwargs)

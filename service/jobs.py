@@ -19,6 +19,7 @@ import base64
 import logging
 import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from dataclasses import field as dataclass_field
 
@@ -32,11 +33,11 @@ from fem_strain.measures import field_info
 
 from .config import Settings
 from .encode import dumps, result_json
-from .multipart import UploadFile
+from .multipart import UploadFile, UploadStopped
 from .stream import BodyPieces, npz_size, write_npz
 
-__all__ = ["Upload", "StrainJob", "JobControl", "JobStopped", "JobFailed", "run_strain", "run_plot", "OUTPUT_TYPES",
-           "STREAMED_OUTPUTS", "NUMERIC_FAILURES"]
+__all__ = ["Upload", "StrainJob", "JobControl", "JobStopped", "JobFailed", "ReadAhead", "run_strain", "run_plot",
+           "OUTPUT_TYPES", "STREAMED_OUTPUTS", "NUMERIC_FAILURES"]
 
 #: output name -> (media type, file suffix)
 OUTPUT_TYPES = {"json": ("application/json", ".json"),
@@ -59,10 +60,17 @@ class Upload:
     frame: int = 0
     columns: dict | None = None  # column roles (``columns=`` of read_snapshot)
     plane: str | None = None  # projection of 3D data (``plane=`` of read_snapshot)
+    offset: int = -1  # where ``data`` starts in the request body (-1: not known)
 
     @property
     def source(self) -> str:
         return f"{self.field} file {self.filename!r}" if self.filename else f"{self.field} upload"
+
+    def read_as(self) -> tuple:
+        """What a read of this upload depends on: equal tuples, the same snapshot (or the same error).
+        (Both uploads of a request are views of its one body: ``offset`` and length say which bytes.)"""
+        return (self.field, self.filename, self.format, self.frame, self.columns, self.plane, self.offset,
+                len(self.data))
 
 
 @dataclass
@@ -82,6 +90,9 @@ class StrainJob:
     element: object = ()
     #: where a streamed output (:data:`STREAMED_OUTPUTS`) is written while it is sent; None: in one piece
     stream: object = None
+    #: the :class:`ReadAhead` of one of the two uploads (started while the request still arrived, and
+    #: read exactly as this job would read it), or None
+    read_ahead: object = None
 
 
 #: arithmetic or array sizes blown up by extreme input values or options (``fd grid_spacing=1e308`` ->
@@ -160,12 +171,131 @@ class JobControl:
             raise JobStopped(self._reason, where)
 
 
-def _read(up: Upload, settings: Settings):
+def _read(up: Upload, settings: Settings, stop: threading.Event | None = None):
     try:
-        return fem_strain.read_snapshot(UploadFile(up.data, up.source), format=up.format, frame=up.frame,
+        return fem_strain.read_snapshot(UploadFile(up.data, up.source, stop), format=up.format, frame=up.frame,
                                         columns=up.columns, plane=up.plane, limits=settings.read_limits())
     except InputError as e:  # ReadError, ReadLimitError, or a reader option refused
         raise JobFailed(e, upload=up) from None
+
+
+class ReadAhead:
+    """The read of one upload started while the rest of its request still arrives.
+
+    The route starts it (:meth:`run`, in a thread of the read-ahead pool: ``FEM_STRAIN_MAX_READ_AHEAD``
+    at once, never a job slot, which is taken only once the whole upload is in) as soon as the
+    upload's part of the body is complete, and the job takes its result (:meth:`take`) instead of
+    reading the file itself, when the whole form reads that upload the same way
+    (:meth:`Upload.read_as`). The read is the job's own ``_read``: the same ``ReadLimits``
+    (decompressed bytes, particles, line length, NPZ members) built from the settings for this
+    request. Its error is kept and raised by :meth:`take`, where the job would have read the file,
+    so a request gets the same answer as without it. :meth:`stop` (a request that fails, goes
+    away or does not use it) ends the read at its next read of the upload (``UploadStopped``),
+    and the snapshot is dropped."""
+
+    def __init__(self, upload: Upload, settings: Settings, on_release=None):
+        self.upload = upload
+        self._settings = settings
+        self._stop = threading.Event()
+        self._done = threading.Event()
+        self._snapshot = None
+        self._error = None
+        #: seconds the read took (None until it ends), for the ``Server-Timing`` header
+        self.seconds = None
+        # called once (from any thread) when its result is handed to the job or dropped: until then the
+        # snapshot is held, so the read-ahead slot is too (the route frees it after both this and the read)
+        self._on_release = on_release
+        self._released = threading.Lock()
+
+    def _release(self) -> None:
+        if self._on_release is not None and self._released.acquire(blocking=False):
+            self._on_release()
+
+    def run(self) -> None:
+        """Read the upload (in a worker thread, on one core: the event loop still receives the rest of
+        the request on the other); never raises."""
+        t0 = time.perf_counter()
+        try:
+            with _one_thread():
+                self._snapshot = _read(self.upload, self._settings, self._stop)
+        except UploadStopped:
+            pass
+        except BaseException as e:  # noqa: BLE001 - the job raises it where it reads this file
+            self._error = e
+        finally:
+            self.seconds = time.perf_counter() - t0
+            self._done.set()
+            if self._stop.is_set():
+                self._snapshot = self._error = None  # nobody will take it
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._done.is_set():
+            self._snapshot = self._error = None
+        self._release()
+
+    @property
+    def finished(self) -> bool:
+        return self._done.is_set()
+
+    def take(self, control: JobControl):
+        """The snapshot (or the read's error), once the read ends; a job stopped meanwhile stops here.
+        The snapshot is the job's from then on (this object lets go of it)."""
+        while not self._done.wait(0.02):
+            control.step_done("read-ahead")
+        snapshot, error = self._snapshot, self._error
+        self._snapshot = self._error = None
+        self._release()
+        if error is not None:
+            raise error
+        if snapshot is None:  # stopped before it ended (not by this job): read it here
+            return _read(self.upload, self._settings)
+        return snapshot
+
+
+@contextmanager
+def _one_thread():
+    """numba's parallel kernels (the text parsers) on one thread in the calling thread (numba's thread
+    count is per calling thread): for a read that runs beside another one, or beside the receipt."""
+    import numba
+
+    before = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        yield
+    finally:
+        numba.set_num_threads(before)
+
+
+def _read_both(job: StrainJob, settings: Settings, control: JobControl):
+    """The two snapshots; the reference's error is raised before the current's, as when read in turn.
+    With a read-ahead still running, the other file is read meanwhile (its error held until then)."""
+    ahead = job.read_ahead
+    early = {}
+    try:
+        if ahead is not None and not ahead.finished:
+            other = job.current if ahead.upload.field == "reference" else job.reference
+            control.check(f"reading the {other.field} file")
+            try:
+                with _one_thread():  # beside the read ahead, which has the other core
+                    early[other.field] = _read(other, settings)
+            except JobFailed as e:
+                early[other.field] = e
+        out = []
+        for up in (job.reference, job.current):
+            if up.field in early:
+                got = early.pop(up.field)
+                if isinstance(got, JobFailed):
+                    raise got
+                out.append(got)
+                continue
+            control.check(f"reading the {up.field} file")
+            out.append(ahead.take(control) if ahead is not None and ahead.upload.field == up.field
+                       else _read(up, settings))
+        return out
+    finally:
+        if ahead is not None:
+            ahead.stop()  # (a no-op once taken) a job that stopped or failed first does not leave it running
 
 
 def _check_budget(job: StrainJob, settings: Settings, ref) -> None:
@@ -183,10 +313,7 @@ def _check_budget(job: StrainJob, settings: Settings, ref) -> None:
 
 def _compute(job: StrainJob, settings: Settings, fields, control: JobControl | None = None):
     control = control or JobControl(float("inf"))
-    control.check("reading the reference file")
-    ref = _read(job.reference, settings)
-    control.check("reading the current file")
-    cur = _read(job.current, settings)
+    ref, cur = _read_both(job, settings, control)
     control.check("checking the job budget")
     _check_budget(job, settings, ref)
     control.check("computing strain")

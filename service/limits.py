@@ -140,6 +140,13 @@ class JobSlots:
             )
         self.running += 1
 
+    def try_acquire(self) -> bool:
+        """Take a slot if one is free (no 503: for work that is only worth doing when there is room)."""
+        if self.running >= self.n:
+            return False
+        self.running += 1
+        return True
+
     def release(self) -> None:
         self.running -= 1
 

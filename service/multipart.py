@@ -23,7 +23,8 @@ from dataclasses import dataclass
 
 from python_multipart.multipart import parse_options_header
 
-__all__ = ["FilePart", "MultipartError", "UploadFile", "boundary_of", "parse_multipart", "receive_body"]
+__all__ = ["FilePart", "FirstFilePart", "MultipartError", "UploadFile", "UploadStopped", "boundary_of",
+           "parse_multipart", "receive_body"]
 
 #: largest header block of one part (Content-Disposition with a long file name, Content-Type...)
 MAX_PART_HEADERS = 16 * 1024
@@ -36,11 +37,19 @@ class MultipartError(ValueError):
 @dataclass(frozen=True)
 class FilePart:
     """One uploaded file: the client's file name ("" when sent without one), its Content-Type, and its
-    bytes as a read-only view of the request body (not a copy; it keeps the body alive)."""
+    bytes as a read-only view of the request body (not a copy; it keeps the body alive) starting at
+    ``offset`` in the body (-1: not known)."""
 
     filename: str
     content_type: str | None
     data: memoryview
+    offset: int = -1
+
+
+class UploadStopped(BaseException):
+    """Raised by an :class:`UploadFile`'s reads once its ``stop`` event is set (the read of an upload
+    whose request has gone away or failed). A ``BaseException``, so that a reader's ``except
+    Exception`` (which turns parser errors into a ReadError) lets it through."""
 
 
 class UploadFile(io.BufferedIOBase):
@@ -49,12 +58,15 @@ class UploadFile(io.BufferedIOBase):
     ``io.BytesIO(view)`` would copy a whole upload first; here only what the
     reader asks for is copied: ``read(n)`` returns a new ``bytes`` of the next
     ``n`` bytes, as ``BytesIO.read(n)`` does. ``name`` is what the library's
-    error messages call the file."""
+    error messages call the file. With ``stop`` (a ``threading.Event``), every read raises
+    :class:`UploadStopped` once it is set: a reader running in another thread stops at its
+    next read (the readers read in chunks of at most a few MiB)."""
 
-    def __init__(self, data, name: str | None = None):
+    def __init__(self, data, name: str | None = None, stop=None):
         super().__init__()
         self._view = memoryview(data).cast("B")
         self._pos = 0
+        self._stop = stop
         if name is not None:
             self.name = name
 
@@ -66,6 +78,8 @@ class UploadFile(io.BufferedIOBase):
 
     def _end(self, size) -> int:
         self._checkClosed()
+        if self._stop is not None and self._stop.is_set():
+            raise UploadStopped(getattr(self, "name", "upload"))
         n = len(self._view)
         if size is None or size < 0:
             return n
@@ -129,8 +143,13 @@ def boundary_of(content_type: str) -> bytes:
     return boundary
 
 
-async def receive_body(chunks: AsyncIterator[bytes], content_length: int | None) -> bytearray | memoryview:
-    """The whole body from ``chunks``; with a declared length, one buffer of that size filled in place."""
+async def receive_body(chunks: AsyncIterator[bytes], content_length: int | None,
+                       on_chunk=None) -> bytearray | memoryview:
+    """The whole body from ``chunks``; with a declared length, one buffer of that size filled in place.
+
+    ``on_chunk(body, n)`` (declared length only) is called after each chunk is in place, with the
+    buffer and the number of bytes received so far: it may look at (and hand out read-only views of)
+    ``body[:n]``, which is never written again; the buffer is never resized."""
     if content_length is None:
         body = bytearray()
         async for chunk in chunks:
@@ -147,10 +166,61 @@ async def receive_body(chunks: AsyncIterator[bytes], content_length: int | None)
             extra += chunk
         else:
             view[n:end] = chunk
+            if on_chunk is not None and chunk:
+                on_chunk(body, end)
         n = end
     if n != content_length:
         raise MultipartError(f"the body has {n} bytes, not its declared Content-Length of {content_length}")
     return body
+
+
+class FirstFilePart:
+    """Spots the first file part of a multipart body while the body is still arriving.
+
+    ``feed(body, n)`` after each chunk (``body[:n]`` received; always the same buffer) returns, once, the parts up to and
+    including the first file part as soon as that part is complete (its closing delimiter has
+    arrived), else None. Only the new bytes are searched (for a CR, then for the whole
+    delimiter there: a one-byte ``memchr`` is several times faster than finding the delimiter
+    itself in numeric text), and the parts are split by :func:`parse_multipart` itself on the
+    prefix that ends at that delimiter, so they are exactly what the whole body's parse gives
+    (``service.routes.strain`` also checks that the file part's offset and length agree).
+    Anything unusual (a preamble, a malformed prefix) ends the watch: the whole body's parse
+    then decides as without it."""
+
+    #: CRs in one chunk that are not delimiters before the search switches to the whole delimiter
+    #: (text with CRLF line ends: one CR per line)
+    _CR_CANDIDATES = 16
+
+    def __init__(self, boundary: bytes, **limits):
+        self._delimiter = b"\r\n--" + boundary
+        self._limits = limits
+        self._from = 0  # no delimiter starts before this offset
+        self.done = False
+
+    def feed(self, body, n: int):
+        if self.done:
+            return None
+        d = self._delimiter
+        while True:
+            pos, tries = self._from, 0
+            while True:
+                hit = body.find(b"\r", pos, n) if tries < self._CR_CANDIDATES else body.find(d, pos, n)
+                if hit < 0 or hit + len(d) > n:  # none yet, or a CR too close to the end to tell
+                    self._from = n if hit < 0 else hit
+                    return None
+                if body.startswith(d, hit):
+                    break
+                pos, tries = hit + 1, tries + 1
+            self._from = hit + 1
+            try:
+                parts = parse_multipart(body, d[4:], end=hit, **self._limits)
+            except MultipartError:
+                self.done = True
+                return None
+            if parts and isinstance(parts[-1][1], FilePart):
+                self.done = True
+                return parts
+            # the part that ended here was a text field: look for the end of the next one
 
 
 def _decode(raw: bytes) -> str:
@@ -170,25 +240,27 @@ def _part_headers(block: bytes) -> dict[str, str]:
     return headers
 
 
-def _find_delimiter(body, delimiter: bytes, start: int) -> int:
-    """``body.find(delimiter, start)``, fast when the content has no CR (most particle files).
+def _find_delimiter(body, delimiter: bytes, start: int, end: int) -> int:
+    """``body.find(delimiter, start, end)``, fast when the content has no CR (most particle files).
 
     A one-byte find is a ``memchr`` (several GB/s); a long needle whose bytes (hex digits,
     dashes) are common in numeric text makes ``find`` step about one byte at a time."""
-    cr = body.find(b"\r", start)
-    if cr < 0 or body.startswith(delimiter, cr):
+    cr = body.find(b"\r", start, end)
+    if cr < 0 or body.startswith(delimiter, cr, end):
         return cr
-    return body.find(delimiter, cr)
+    return body.find(delimiter, cr, end)
 
 
 def parse_multipart(body: bytes | bytearray, boundary: bytes, *, max_files: int, max_fields: int,
-                    max_field_size: int) -> list[tuple[str, str | FilePart]]:
-    """The parts of ``body`` in order, as (name, text) or (name, FilePart)."""
+                    max_field_size: int, end: int | None = None) -> list[tuple[str, str | FilePart]]:
+    """The parts of ``body`` in order, as (name, text) or (name, FilePart); with ``end``, of the body
+    ``body[:end]`` (nothing at or after ``end`` is looked at)."""
+    size = len(body) if end is None else end
     delimiter = b"--" + boundary
-    if body.startswith(delimiter):
+    if body.startswith(delimiter, 0, size):
         pos = 0
     else:  # a preamble before the first delimiter
-        pos = body.find(b"\r\n" + delimiter)
+        pos = body.find(b"\r\n" + delimiter, 0, size)
         if pos < 0:
             raise MultipartError("no multipart boundary found in the body")
         pos += 2
@@ -198,24 +270,24 @@ def parse_multipart(body: bytes | bytearray, boundary: bytes, *, max_files: int,
     n_files = n_fields = 0
     while True:
         pos += len(delimiter)
-        if body[pos:pos + 2] == b"--":  # the closing delimiter; an epilogue after it is ignored
+        if body[pos:min(pos + 2, size)] == b"--":  # the closing delimiter; an epilogue after it is ignored
             return parts
-        while body[pos:pos + 1] in (b" ", b"\t"):  # transport padding
+        while body[pos:min(pos + 1, size)] in (b" ", b"\t"):  # transport padding
             pos += 1
-        if body[pos:pos + 2] != b"\r\n":
+        if body[pos:min(pos + 2, size)] != b"\r\n":
             raise MultipartError("malformed multipart body: expected CRLF after the boundary")
         pos += 2
-        head_end = body.find(b"\r\n\r\n", pos, pos + MAX_PART_HEADERS + 4)
+        head_end = body.find(b"\r\n\r\n", pos, min(pos + MAX_PART_HEADERS + 4, size))
         if head_end < 0:
-            if body.find(b"\r\n\r\n", pos) < 0:
+            if body.find(b"\r\n\r\n", pos, size) < 0:
                 raise MultipartError("the multipart body ends inside a part's headers")
             raise MultipartError(f"a part's headers are longer than {MAX_PART_HEADERS} bytes")
         headers = _part_headers(bytes(view[pos:head_end])) if head_end > pos else {}
         start = head_end + 4
-        end = _find_delimiter(body, next_delimiter, start)
-        last = end < 0
+        stop = _find_delimiter(body, next_delimiter, start, size)
+        last = stop < 0
         if last:  # no closing boundary: the part runs to the end of the body (as python-multipart reads it)
-            end = len(body)
+            stop = size
         disposition = headers.get("content-disposition")
         if disposition is None:
             raise MultipartError("a part has no Content-Disposition header")
@@ -229,14 +301,14 @@ def parse_multipart(body: bytes | bytearray, boundary: bytes, *, max_files: int,
             if n_files > max_files:
                 raise MultipartError(f"too many files: at most {max_files} per request")
             parts.append((name, FilePart(_decode(options[b"filename"]), headers.get("content-type"),
-                                         view[start:end].toreadonly())))
+                                         view[start:stop].toreadonly(), start)))
         else:
             n_fields += 1
             if n_fields > max_fields:
                 raise MultipartError(f"too many fields: at most {max_fields} per request")
-            if end - start > max_field_size:
+            if stop - start > max_field_size:
                 raise MultipartError(f"form field {name!r} is longer than {max_field_size // 1024} KiB")
-            parts.append((name, _decode(bytes(view[start:end]))))
+            parts.append((name, _decode(bytes(view[start:stop]))))
         if last:
             return parts
-        pos = end + 2
+        pos = stop + 2

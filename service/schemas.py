@@ -313,7 +313,15 @@ class JobsInfo(BaseModel):
     rejected: int
 
 
+class SlotsInfo(BaseModel):
+    running: int
+    max: int
+
+
 class HealthResponse(BaseModel):
     status: str
     version: str
     jobs: JobsInfo
+    #: uploads being received, and reads of an upload's first file while the rest arrives
+    uploads: SlotsInfo | None = None
+    read_ahead: SlotsInfo | None = None

@@ -13,9 +13,12 @@ router = APIRouter()
 @router.get("/healthz", response_model=HealthResponse, tags=["meta"])
 async def healthz(request: Request):
     """Liveness: answers on the event loop even while strain jobs run in worker threads."""
-    slots = request.app.state.slots
+    state = request.app.state
+    slots = state.slots
     return {"status": "ok", "version": fem_strain.__version__,
-            "jobs": {"running": slots.running, "max": slots.n, "rejected": slots.rejected}}
+            "jobs": {"running": slots.running, "max": slots.n, "rejected": slots.rejected},
+            **{name: {"running": pool.running, "max": pool.n}
+               for name, pool in (("uploads", state.uploads), ("read_ahead", state.read_ahead))}}
 
 
 @router.get("/v1/formats", response_model=FormatsResponse, tags=["meta"])

@@ -32,8 +32,9 @@ import fem_strain
 from fem_strain.result import check_element_fields
 
 from ..errors import ServiceError, from_validation, job_timeout, unsupported_format
-from ..jobs import OUTPUT_TYPES, PLOT_TYPES, STREAMED_OUTPUTS, JobControl, JobStopped, StrainJob, Upload, run_plot, run_strain
-from ..multipart import FilePart, MultipartError, boundary_of, parse_multipart, receive_body
+from ..jobs import (OUTPUT_TYPES, PLOT_TYPES, STREAMED_OUTPUTS, JobControl, JobStopped, ReadAhead, StrainJob, Upload,
+                    run_plot, run_strain)
+from ..multipart import FilePart, FirstFilePart, MultipartError, boundary_of, parse_multipart, receive_body
 from ..stream import BodyPieces, BodyStream
 from ..schemas import AnalysisForm, ErrorResponse, PlotForm, PlotResponse, StrainForm, StrainResponse
 
@@ -77,23 +78,95 @@ def _negotiate(request: Request, output, choices: dict, default: str) -> str:
                        + ", ".join(m for m, _ in choices.values()) + " (or use the output form field)")
 
 
-def _upload(files: dict, name: str, explicit_format, frame: int) -> Upload:
+def _upload(files: dict, name: str, form: AnalysisForm) -> Upload:
+    """The upload ``name`` as the form reads it (format, frame, columns, plane)."""
     part = files.get(name)
     if part is None:
         raise ServiceError(422, "missing_field",
                            f"missing file {name!r}: POST multipart/form-data with files 'reference' and 'current'",
                            {"file": name})
     filename = part.filename or None
+    reference = name == "reference"
     try:
-        fmt = fem_strain.format_for(filename, explicit_format)
+        fmt = fem_strain.format_for(filename, (form.reference_format if reference else form.current_format)
+                                    or form.format)
     except fem_strain.InputError as e:
         raise unsupported_format(e, name, filename) from None
-    return Upload(field=name, filename=filename, data=part.data, format=fmt, frame=frame)
+    return Upload(field=name, filename=filename, data=part.data, format=fmt,
+                  frame=form.reference_frame if reference else form.current_frame, columns=form.column_roles,
+                  plane=form.plane, offset=part.offset)
 
 
-async def _read_parts(request: Request, timings: list) -> list[tuple[str, str | FilePart]]:
+_PART_LIMITS = dict(max_files=len(FILE_FIELDS), max_fields=_MAX_FORM_FIELDS, max_field_size=_MAX_TEXT_FIELD)
+
+
+class _ReadAheadStarter:
+    """``receive_body``'s ``on_chunk``: once the first file part of the body is complete while the rest
+    still arrives, start reading it (:class:`service.jobs.ReadAhead`) in a thread of the read-ahead pool.
+
+    Only with a free read-ahead slot (``FEM_STRAIN_MAX_READ_AHEAD``) and a free job slot (with every
+    job slot taken the request would most likely be answered 503: no work is spent on it ahead), and
+    with the form fields that came before the file (a field sent after it that reads the file
+    differently makes the job read it again: :meth:`service.jobs.Upload.read_as`)."""
+
+    def __init__(self, request: Request, model: type[AnalysisForm], boundary: bytes, length: int):
+        self._state = request.app.state
+        self._model = model
+        self._length = length
+        self._watch = FirstFilePart(boundary, **_PART_LIMITS)
+        self.ahead: ReadAhead | None = None
+
+    def __call__(self, body, n: int) -> None:
+        if self._watch.done:
+            return
+        parts = self._watch.feed(body, n)
+        if parts is None or n >= self._length:
+            return
+        state = self._state
+        upload = self._upload(parts)
+        if upload is None or state.slots.running >= state.slots.n or not state.read_ahead.try_acquire():
+            return
+        loop, released = asyncio.get_running_loop(), asyncio.Event()
+        self.ahead = ReadAhead(upload, state.settings, lambda: loop.call_soon_threadsafe(released.set))
+        task = asyncio.ensure_future(_read_ahead(state, self.ahead, released))
+        task.add_done_callback(_retrieve)
+        self.ahead.task = task  # (a strong reference: the task runs until the read ends)
+
+    def _upload(self, parts) -> Upload | None:
+        name, _ = parts[-1]
+        text = {}
+        for k, v in parts[:-1]:
+            if isinstance(v, FilePart) or k in text:
+                return None  # malformed for the form: the whole body's parse reports it
+            text[k] = v
+        if name not in FILE_FIELDS or name in text:
+            return None
+        try:
+            return _upload({name: parts[-1][1]}, name, self._model.model_validate(text))
+        except (ValidationError, ServiceError):
+            return None
+
+    def stop(self) -> None:
+        if self.ahead is not None:
+            self.ahead.stop()
+
+
+async def _read_ahead(state, ahead: ReadAhead, released: asyncio.Event) -> None:
+    """Run the read; hold its slot until the thread has returned *and* its snapshot has been taken by
+    the job or dropped (the request ended, failed or read the file otherwise): so at most
+    ``FEM_STRAIN_MAX_READ_AHEAD`` snapshots read ahead are in memory at once, however slowly their
+    requests' remaining bytes arrive."""
+    try:
+        await anyio.to_thread.run_sync(ahead.run, limiter=state.read_ahead_limiter)
+        await released.wait()
+    finally:
+        state.read_ahead.release()
+
+
+async def _read_parts(request: Request, timings: list, starter_for=None) -> list[tuple[str, str | FilePart]]:
     """The form's parts in order: the whole body in memory (bounded by the upload limit), then split.
-    Appends the seconds of both steps to ``timings`` (for the ``Server-Timing`` header)."""
+    Appends the seconds of both steps to ``timings`` (for the ``Server-Timing`` header).
+    ``starter_for(boundary, length)``: the ``on_chunk`` of a body of declared length (or None)."""
     ctype = request.headers.get("content-type", "")
     if not ctype.lower().startswith("multipart/form-data"):
         form = await request.form(max_files=0, max_fields=_MAX_FORM_FIELDS, max_part_size=_MAX_TEXT_FIELD)
@@ -101,11 +174,12 @@ async def _read_parts(request: Request, timings: list) -> list[tuple[str, str | 
     length = request.headers.get("content-length")
     try:
         boundary = boundary_of(ctype)
+        length = int(length) if length is not None else None
+        on_chunk = starter_for(boundary, length) if starter_for is not None and length else None
         t0 = time.perf_counter()
-        body = await receive_body(request.stream(), int(length) if length is not None else None)
+        body = await receive_body(request.stream(), length, on_chunk)
         t1 = time.perf_counter()
-        parts = parse_multipart(body, boundary, max_files=len(FILE_FIELDS), max_fields=_MAX_FORM_FIELDS,
-                                max_field_size=_MAX_TEXT_FIELD)
+        parts = parse_multipart(body, boundary, **_PART_LIMITS)
         timings += [("receiving the upload", t1 - t0), ("parsing the form", time.perf_counter() - t1)]
         return parts
     except MultipartError as e:
@@ -113,12 +187,38 @@ async def _read_parts(request: Request, timings: list) -> list[tuple[str, str | 
 
 
 async def _parse(request: Request, model: type[AnalysisForm], output_choices: dict, default_output: str):
+    starter = None
+
+    def starter_for(boundary: bytes, length: int):
+        nonlocal starter
+        if request.app.state.read_ahead.n > 0:
+            starter = _ReadAheadStarter(request, model, boundary, length)
+        return starter
+
+    try:
+        job, form = await _parse_form(request, model, output_choices, default_output, starter_for)
+    except BaseException:
+        if starter is not None:
+            starter.stop()  # the request failed or went away: its read-ahead stops at its next read
+        raise
+    ahead = starter.ahead if starter is not None else None
+    if ahead is not None:
+        target = job.reference if ahead.upload.field == "reference" else job.current
+        if ahead.upload.read_as() == target.read_as():
+            job.read_ahead = ahead
+        else:  # a form field after the file reads it otherwise: the job reads it again
+            ahead.stop()
+    return job, form
+
+
+async def _parse_form(request: Request, model: type[AnalysisForm], output_choices: dict, default_output: str,
+                      starter_for=None):
     started = time.perf_counter()
     timeout = request.app.state.settings.upload_timeout_s
     upload_timings = []
     try:
         with anyio.fail_after(timeout):
-            parts = await _read_parts(request, upload_timings)
+            parts = await _read_parts(request, upload_timings, starter_for)
     except ClientDisconnect:
         raise _ClientGone("during the upload") from None
     except TimeoutError:
@@ -149,10 +249,8 @@ async def _parse(request: Request, model: type[AnalysisForm], output_choices: di
     except fem_strain.InputError as e:  # of a csv response, or of fd/lsq (no triangles): before any work
         hint = " (or json)" if output == "csv" else ""
         raise ServiceError(422, "invalid_input", f"{e}{hint}", {"field": "element_fields"}) from None
-    reference = _upload(files, "reference", form.reference_format or form.format, form.reference_frame)
-    current = _upload(files, "current", form.current_format or form.format, form.current_frame)
-    for up in (reference, current):
-        up.columns, up.plane = form.column_roles, form.plane
+    reference = _upload(files, "reference", form)
+    current = _upload(files, "current", form)
     job = StrainJob(reference, current, form.method, form.fields, form.options, form.common_only, output, started,
                     upload_timings, element)
     return job, form
@@ -321,7 +419,20 @@ class _StreamedBody(StreamingResponse):
             job.watcher.cancel()
 
 
-_TIMING_NAMES = {"receiving the upload": "receive", "parsing the form": "parse",
+def _stop_read_ahead(job: StrainJob) -> None:
+    """A job that ended (or never ran: 503, a failure) leaves no read-ahead running (a no-op once taken)."""
+    if job.read_ahead is not None:
+        job.read_ahead.stop()
+
+
+def _job_timings(job: StrainJob, timings: list) -> list:
+    """The stages of the upload, the read-ahead (it overlapped the receipt) and the job."""
+    ahead = job.read_ahead
+    extra = [("reading ahead", ahead.seconds)] if ahead is not None and ahead.seconds is not None else []
+    return job.upload_timings + extra + timings
+
+
+_TIMING_NAMES = {"receiving the upload": "receive", "parsing the form": "parse", "reading ahead": "read-ahead",
                  "reading the reference file": "read-reference", "reading the current file": "read-current",
                  "checking the job budget": "budget", "computing strain": "compute",
                  "encoding the response": "encode", "drawing the plot": "plot"}
@@ -394,15 +505,18 @@ def build_router() -> APIRouter:
                 job, _ = await _parse(request, StrainForm, OUTPUT_TYPES, "json")
         except _ClientGone as e:
             return _client_gone(request, e.when)
-        out = await _run_job(request, run_strain, job, state.settings,
-                             streamed=state.settings.stream_responses and job.output in STREAMED_OUTPUTS)
+        try:
+            out = await _run_job(request, run_strain, job, state.settings,
+                                 streamed=state.settings.stream_responses and job.output in STREAMED_OUTPUTS)
+        finally:
+            _stop_read_ahead(job)
         if isinstance(out, Response):
             return out
         if isinstance(out, _Streaming):
             media, fname, n, timings, size = out.stream.head
-            return _response(out, media, fname, n, job.started, job.upload_timings + timings, request, size)
+            return _response(out, media, fname, n, job.started, _job_timings(job, timings), request, size)
         body, media, fname, n, timings = out
-        return _response(body, media, fname, n, job.started, job.upload_timings + timings)
+        return _response(body, media, fname, n, job.started, _job_timings(job, timings))
 
     @router.post(
         "/v1/strain/plot",
@@ -421,10 +535,13 @@ def build_router() -> APIRouter:
             return _client_gone(request, e.when)
         field, configuration = form.field.strip(), form.configuration
         scale = {"vmin": form.vmin, "vmax": form.vmax, "cmap": form.cmap}
-        out = await _run_job(request, run_plot, job, state.settings, field, configuration, scale)
+        try:
+            out = await _run_job(request, run_plot, job, state.settings, field, configuration, scale)
+        finally:
+            _stop_read_ahead(job)
         if isinstance(out, Response):
             return out
         body, media, fname, n, timings = out
-        return _response(body, media, fname, n, job.started, job.upload_timings + timings)
+        return _response(body, media, fname, n, job.started, _job_timings(job, timings))
 
     return router
