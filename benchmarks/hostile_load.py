@@ -16,7 +16,12 @@ the limits below and runs, each with bounded loops that stop by themselves:
    socket at once; the job slots must be free again within seconds, and the log
    must hold one info line per disconnect and no traceback;
 4. **crowd**: 20 concurrent 1e5-particle uploads: statuses (200, or 503 with
-   Retry-After), no 500, no hang.
+   Retry-After), no 500, no hang;
+5. **read ahead, then stall**: four clients send a whole reference (two a valid
+   1e5-particle CSV, two a gzip of 50 M rows) and stall inside the current file's
+   part: each reference is read ahead (``FEM_STRAIN_MAX_READ_AHEAD``) under the
+   request's read limits, each client is cut off with 408 by the idle timeout, and
+   every slot (jobs, uploads, reads ahead) is free afterwards; the peak RSS covers it.
 
 Goal (printed as PASS/FAIL): server peak RSS under ``MAX_JOBS x MAX_JOB_MB +
 baseline`` for every input; the well-behaved requests keep getting answers (200
@@ -129,10 +134,10 @@ def post(url, ref, cur, names=("r.csv", "c.csv"), timeout=300, **data):
     return status, code, time.perf_counter() - t0
 
 
-def multipart(ref: bytes, cur: bytes, boundary="hostileload"):
+def multipart(ref: bytes, cur: bytes, boundary="hostileload", names=("reference.csv", "current.csv")):
     parts = [f'--{boundary}\r\nContent-Disposition: form-data; name="fields"\r\n\r\nJ\r\n'.encode()]
-    for name, data in (("reference", ref), ("current", cur)):
-        parts.append(f'--{boundary}\r\nContent-Disposition: form-data; name="{name}"; filename="{name}.csv"\r\n'
+    for name, fname, data in (("reference", names[0], ref), ("current", names[1], cur)):
+        parts.append(f'--{boundary}\r\nContent-Disposition: form-data; name="{name}"; filename="{fname}"\r\n'
                      "Content-Type: text/csv\r\n\r\n".encode() + data + b"\r\n")
     body = b"".join(parts) + f"--{boundary}--\r\n".encode()
     head = (f"POST /v1/strain HTTP/1.1\r\nHost: {HOST}\r\nContent-Type: multipart/form-data; boundary={boundary}"
@@ -295,6 +300,39 @@ def main(argv=None) -> int:
                            "p99_s": float(np.percentile(lat, 99)) if lat else None}
         print(f"  crowd: {crowd} x {big_n} particles at once -> {statuses} in {wall:.1f} s", flush=True)
 
+        # ---------------------------------------------------------------- 5. read ahead, then stall
+        # the first file of an upload is read while the rest arrives (FEM_STRAIN_MAX_READ_AHEAD, default
+        # MAX_JOBS): clients that send a whole reference (a valid 1e5-particle one, or a bomb) and then stall
+        # inside the current file's part hold a read ahead each until the idle timeout cuts them off
+        bomb = gzip.compress(b"id,x,y\n" + b"0,0,0\n" * 50_000_000, 1)
+        stalled = []
+        for ref, names in ((big_ref, ("r.csv", "c.csv")), (bomb, ("r.csv.gz", "c.csv")),
+                           (big_ref, ("r.csv", "c.csv")), (bomb, ("r.csv.gz", "c.csv"))):
+            h, b = multipart(ref, big_cur, names=names)
+            s = socket.create_connection((HOST, srv.port))
+            s.settimeout(3 * args.idle_s + 30)
+            s.sendall(h + b[:b.index(b'name="current"') + 200])  # the reference whole, the current just begun
+            stalled.append(s)
+            time.sleep(0.3)
+        ahead_seen = max(httpx.get(srv.url + "/healthz", timeout=10).json()["read_ahead"]["running"]
+                         for _ in range(3))
+        answers = []
+        for s in stalled:
+            try:
+                data = s.recv(65536)
+                answers.append(data.split(b" ", 2)[1].decode() if data.startswith(b"HTTP/") else "closed")
+            except OSError as e:
+                answers.append(type(e).__name__)
+            s.close()
+        health = httpx.get(srv.url + "/healthz", timeout=10).json()
+        report["read_ahead_stall"] = {"clients": len(stalled), "answers": answers,
+                                      "read_ahead_running_seen": ahead_seen,
+                                      "after": {k: health[k]["running"] for k in ("jobs", "uploads", "read_ahead")},
+                                      "peak_rss_mb": round(rss_mb(pid))}
+        print(f"  read ahead then stall: {len(stalled)} clients (2 x 1e5 CSV, 2 x gzip 50 M rows) -> {answers}; "
+              f"read-ahead slots seen in use {ahead_seen}, afterwards {report['read_ahead_stall']['after']}; "
+              f"peak RSS {report['read_ahead_stall']['peak_rss_mb']} MB", flush=True)
+
         report["peak_rss_mb"] = rss_mb(pid)
         time.sleep(0.5)
         log_text = (Path(tmp) / "server.log").read_text(errors="replace")
@@ -313,6 +351,9 @@ def main(argv=None) -> int:
         "no traceback in the server log": report["log"]["tracebacks"] == 0,
         "job slots freed after disconnects": freed_after is not None,
         "one info line per disconnect": report["log"]["disconnect_lines"] >= report["disconnects"]["clients"],
+        "stalled uploads after a read ahead cut off with 408, every slot free afterwards":
+            all(a == "408" for a in report["read_ahead_stall"]["answers"])
+            and not any(report["read_ahead_stall"]["after"].values()),
     }
     report["checks"] = checks
     print(f"\nlog: {report['log']}")

@@ -6,10 +6,14 @@ deformation, LAMMPS text dumps by default):
 
 1. **overhead**: median latency of sequential requests against the library doing
    the same work in this process on the same bytes (read both files from memory,
-   ``compute_strain``, write the same output with the library's writer: ``to_bytes``
-   for NPZ, ``to_vtu`` / ``to_csv`` into the list of pieces the service sends, or the
-   service's JSON encoder), and against ``compute_strain``
-   alone. Both sides are warmed up first, so both reuse the cached FEM mesh of the
+   ``compute_strain``, write the same output with the writer the service uses:
+   ``service.stream.write_npz`` of ``npz_arrays`` for NPZ (the bytes of ``to_npz``,
+   without numpy.savez's copies), ``to_vtu`` / ``to_csv`` into the list of pieces
+   the service sends, or the service's JSON encoder), and against ``compute_strain``
+   alone. This process allocates as the server does (one malloc arena, freed memory
+   kept: ``service.server.one_malloc_arena`` / ``keep_freed_memory``, applied at start
+   and inherited by the servers started here), so neither side pays page faults the
+   other does not; the minor page faults of each library stage are recorded. Both sides are warmed up first, so both reuse the cached FEM mesh of the
    reference on every repeat (``--cold-mesh`` turns the cache off on both sides);
    the upload body is built before the clock starts, as the library's input bytes
    are. ``--floor`` also times the same upload and a reply of the same size
@@ -36,6 +40,7 @@ import asyncio
 import http.client
 import io
 import json
+import os
 import statistics
 import sys
 import tempfile
@@ -81,34 +86,47 @@ def library_times(ref: bytes, cur: bytes, fmt: str, fields: str, output: str, re
     """Median seconds of (read + compute + write output) and of compute_strain alone, in-process;
     ``library_times.cpu``: CPU seconds of the last repeat (this process, all threads).
     ``element_fields``: the per-triangle values written, as the service's form field (default none)."""
+    import resource
+
     from service.encode import result_json
     from service.schemas import element_choice
-    from service.stream import BodyPieces
+    from service.stream import BodyPieces, write_npz
 
     element = element_choice(element_fields)
 
-    total, compute, stages = [], [], []
+    def faults():
+        return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+
+    total, compute, stages, stage_faults = [], [], [], []
     for _ in range(repeats):
         c0 = time.process_time()
+        f0 = faults()
         t0 = time.perf_counter()
         a = fem_strain.read_snapshot(io.BytesIO(ref), format=fmt)
         b = fem_strain.read_snapshot(io.BytesIO(cur), format=fmt)
         t1 = time.perf_counter()
+        f1 = faults()
         res = fem_strain.compute_strain(a, b, fields=fields, warn=False)
         t2 = time.perf_counter()
+        f2 = faults()
         if output == "json":
             result_json(res, elapsed_s_fn=lambda: 0.0, element=element)
-        elif output == "npz":
-            res.to_bytes(output, element=element)
-        else:  # the writer into a list of pieces, as the service sends them (to_bytes would join them)
+        else:  # the service's writer into a list of pieces, as the service sends them (to_bytes would join them)
             body = BodyPieces()
-            res.to_csv(body) if output == "csv" else res.to_vtu(body, element=element)
+            if output == "npz":  # = to_npz's bytes (numpy.savez), the service's writer (streamed or not)
+                write_npz(body, res.npz_arrays(element))
+            elif output == "csv":
+                res.to_csv(body)
+            else:
+                res.to_vtu(body, element=element)
         t3 = time.perf_counter()
         library_times.cpu = time.process_time() - c0
         total.append(t3 - t0)
         compute.append(t2 - t1)
         stages.append({"read": t1 - t0, "compute": t2 - t1, "encode": t3 - t2})
+        stage_faults.append({"read": f1 - f0, "compute": f2 - f1, "encode": faults() - f2})
     library_times.stages = stages  # per repeat: read (both files), compute, encode (seconds)
+    library_times.faults = stage_faults  # per repeat: minor page faults of the same stages
     return statistics.median(total), statistics.median(compute)
 
 
@@ -279,11 +297,20 @@ def main(argv=None) -> int:
                         "that does no work (the transport floor of this server stack)")
     p.add_argument("--json", dest="json_path")
     args = p.parse_args(argv)
+    # the server's allocator settings here too (and, through the environment, in the servers started
+    # here: the service and the transport floor's bare app), so that both sides are the same work
+    from service.server import keep_freed_memory, one_malloc_arena
+
+    one_malloc_arena()
+    keep_freed_memory()
     sizes = [10_000] if args.quick else [int(float(s)) for s in args.sizes.split(",")]
     repeats = 3 if args.quick else args.repeats
     outputs = args.outputs.split(",")
     report = {"format": args.format, "fields": args.fields, "element_fields": args.element_fields,
-              "max_jobs": args.max_jobs, "client": args.client, "sizes": []}
+              "max_jobs": args.max_jobs, "client": args.client, "sizes": [],
+              "malloc_env": {k: os.environ.get(k) for k in ("MALLOC_ARENA_MAX", "MALLOC_TRIM_THRESHOLD_",
+                                                             "MALLOC_MMAP_THRESHOLD_")},
+              "max_read_ahead": os.environ.get("FEM_STRAIN_MAX_READ_AHEAD", "default (MAX_JOBS)")}
 
     env = {"FEM_STRAIN_MAX_JOBS": str(args.max_jobs), "FEM_STRAIN_MAX_UPLOAD_MB": "1024",
            "FEM_STRAIN_RETRY_AFTER_S": "1"}
@@ -307,11 +334,12 @@ def main(argv=None) -> int:
                 # interleaved (library, service, library, ...): a shared machine's load drifts, and the
                 # ratio must compare runs made under the same load
                 lib, comp, lat, server, stage_runs, cpu_lib, cpu_srv = [], [], [], [], [], [], []
-                lib_stages = []
+                lib_stages, lib_faults = [], []
                 for _ in range(repeats):
                     element = None if out == "csv" else args.element_fields
                     a, b = library_times(ref, cur, args.format, args.fields, out, 1, element)
                     lib_stages += library_times.stages
+                    lib_faults += library_times.faults
                     lib.append(a)
                     comp.append(b)
                     cpu_lib.append(library_times.cpu)
@@ -335,6 +363,8 @@ def main(argv=None) -> int:
                                                             for k in (stage_runs[0] if stage_runs else {})},
                                         "library_stages_s": {k: statistics.median(r[k] for r in lib_stages)
                                                              for k in lib_stages[0]},
+                                        "library_stage_faults": {k: statistics.median(r[k] for r in lib_faults)
+                                                                 for k in lib_faults[0]},
                                         "overhead_vs_library": svc / lib_total - 1.0,
                                         # median of the paired (interleaved) ratios: robust to the load drifting
                                         "overhead_paired": statistics.median(b / a - 1.0 for a, b in zip(lib, lat)),
@@ -367,7 +397,8 @@ def main(argv=None) -> int:
             report["sizes"].append(row)
         report["server_peak_rss_mb"] = peak_rss_mb(srv.process.pid)
 
-    print(f"fem-strain service load benchmark: {args.format} input, fields {args.fields}, element_fields "
+    print(f"fem-strain service load benchmark (FEM_STRAIN_MAX_READ_AHEAD {report['max_read_ahead']}): "
+          f"{args.format} input, fields {args.fields}, element_fields "
           f"{args.element_fields or 'none'}, "
           f"MAX_JOBS={args.max_jobs}, loopback, {args.client} client, mesh cache "
           f"{'off (cold meshes)' if args.cold_mesh else 'on (both sides)'}; medians of {repeats} interleaved repeats; "
@@ -390,12 +421,14 @@ def main(argv=None) -> int:
             print(f"{n:>10} {out:>6}  {o['response_bytes'] / 1e6:6.1f} MB reply  floor {1000 * o['transport_floor_s']:6.1f} ms"
                   f" = {100 * o['floor_over_library']:5.1f} % of the library's time; service - library "
                   f"{1000 * (o['service_s'] - o['library_s']):6.1f} ms")
-    print("\nserver-side stages (Server-Timing, medians, ms) | the library's in this process:")
+    print("\nserver-side stages (Server-Timing, medians, ms; read-ahead overlaps receive) | the library's in this "
+          "process (and their minor page faults):")
     for row in report["sizes"]:
         for out, o in row["overhead"].items():
             st = ", ".join(f"{k} {1000 * v:.1f}" for k, v in o.get("server_stages_s", {}).items())
             ls = ", ".join(f"{k} {1000 * v:.1f}" for k, v in o.get("library_stages_s", {}).items())
-            print(f"{row['n_particles']:>10} {out:>6}  {st} | {ls}")
+            lf = "/".join(f"{v:.0f}" for v in o.get("library_stage_faults", {}).values())
+            print(f"{row['n_particles']:>10} {out:>6}  {st} | {ls} (page faults {lf})")
     print(f"\n{'particles':>10} {'upload MB':>9} {'req':>4} {'conc':>4} {'req/s':>7} {'p50 s':>7} {'p99 s':>7}   "
           f"overload: {'req':>3} {'conc':>4} {'200':>4} {'503':>4} {'other':>5} healthy")
     for row in report["sizes"]:
