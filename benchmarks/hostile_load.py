@@ -19,7 +19,8 @@ the limits below and runs, each with bounded loops that stop by themselves:
    Retry-After), no 500, no hang;
 5. **read ahead, then stall**: four clients send a whole reference (two a valid
    1e5-particle CSV, two a gzip of 50 M rows) and stall inside the current file's
-   part: each reference is read ahead (``FEM_STRAIN_MAX_READ_AHEAD``) under the
+   part: each reference is read ahead (``FEM_STRAIN_MAX_READ_AHEAD``, set to MAX_JOBS
+   here: off by default) under the
    request's read limits, each client is cut off with 408 by the idle timeout, and
    every slot (jobs, uploads, reads ahead) is free afterwards; the peak RSS covers it.
 
@@ -188,7 +189,9 @@ def main(argv=None) -> int:
     crowd = 6 if args.quick else args.crowd
     env = {"FEM_STRAIN_MAX_JOBS": str(args.max_jobs), "FEM_STRAIN_MAX_JOB_MB": str(args.job_mb),
            "FEM_STRAIN_MAX_UPLOAD_MB": "64", "FEM_STRAIN_UPLOAD_IDLE_S": str(args.idle_s),
-           "FEM_STRAIN_MAX_JOB_S": "120", "FEM_STRAIN_RETRY_AFTER_S": "1"}
+           "FEM_STRAIN_MAX_JOB_S": "120", "FEM_STRAIN_RETRY_AFTER_S": "1",
+           # (off by default) on here, so that every case also runs through the read ahead
+           "FEM_STRAIN_MAX_READ_AHEAD": str(args.max_jobs)}
     report = {"settings": env, "bombs": [], "host": HOST}
     small_ref, small_cur = csv_pair(10_000)
     big_ref, big_cur = csv_pair(big_n)
@@ -301,8 +304,8 @@ def main(argv=None) -> int:
         print(f"  crowd: {crowd} x {big_n} particles at once -> {statuses} in {wall:.1f} s", flush=True)
 
         # ---------------------------------------------------------------- 5. read ahead, then stall
-        # the first file of an upload is read while the rest arrives (FEM_STRAIN_MAX_READ_AHEAD, default
-        # MAX_JOBS): clients that send a whole reference (a valid 1e5-particle one, or a bomb) and then stall
+        # the first file of an upload is read while the rest arrives (FEM_STRAIN_MAX_READ_AHEAD, on here):
+        # clients that send a whole reference (a valid 1e5-particle one, or a bomb) and then stall
         # inside the current file's part hold a read ahead each until the idle timeout cuts them off
         bomb = gzip.compress(b"id,x,y\n" + b"0,0,0\n" * 50_000_000, 1)
         stalled = []

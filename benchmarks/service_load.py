@@ -310,7 +310,7 @@ def main(argv=None) -> int:
               "max_jobs": args.max_jobs, "client": args.client, "sizes": [],
               "malloc_env": {k: os.environ.get(k) for k in ("MALLOC_ARENA_MAX", "MALLOC_TRIM_THRESHOLD_",
                                                              "MALLOC_MMAP_THRESHOLD_")},
-              "max_read_ahead": os.environ.get("FEM_STRAIN_MAX_READ_AHEAD", "default (MAX_JOBS)")}
+              "max_read_ahead": os.environ.get("FEM_STRAIN_MAX_READ_AHEAD", "0 (default: off)")}
 
     env = {"FEM_STRAIN_MAX_JOBS": str(args.max_jobs), "FEM_STRAIN_MAX_UPLOAD_MB": "1024",
            "FEM_STRAIN_RETRY_AFTER_S": "1"}

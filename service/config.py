@@ -24,10 +24,12 @@
 * ``FEM_STRAIN_RETRY_AFTER_S`` (5): the ``Retry-After`` header of a ``503``.
 * ``FEM_STRAIN_UPLOAD_TIMEOUT_S`` (300): seconds to receive a whole upload; slower
   gets ``408``.
-* ``FEM_STRAIN_MAX_READ_AHEAD`` (MAX_JOBS): uploads whose first file is read (in a thread of
-  its own) while the rest of the request still arrives, at once; ``0`` turns it off. Only with a
-  free job slot at that moment; the job slot itself is still taken only once the upload is
-  complete. Each read is under the request's own read limits, like the job's reads.
+* ``FEM_STRAIN_MAX_READ_AHEAD`` (0: off): uploads whose first file is read (in a thread of
+  its own) while the rest of the request still arrives, at once (e.g. ``2``). Only with a free
+  job slot at that moment; the job slot itself is still taken only once the upload is complete.
+  Each read is under the request's own read limits, like the job's reads, and its slot is held
+  until the job takes the snapshot or it is dropped. Off by default: on this project's 2-core
+  machine, with the client on the same machine, it did not pay (README, "Service overhead").
 * ``FEM_STRAIN_STREAM_RESPONSES`` (1): send an NPZ response while it is encoded (chunked,
   no ``Content-Length``; :mod:`service.stream`); ``0`` encodes it whole first and sends it
   with a ``Content-Length`` (for clients or proxies that need one).
@@ -115,16 +117,14 @@ class Settings:
     upload_min_bytes_per_s: int = 32 * 1024
     #: NPZ responses sent while they are encoded (chunked); False: encoded whole, with a Content-Length
     stream_responses: bool = True
-    #: uploads whose first file is read while the rest of the request arrives, at once (None: max_jobs; 0: none)
-    max_read_ahead: int | None = None
+    #: uploads whose first file is read while the rest of the request arrives, at once (0: none)
+    max_read_ahead: int = 0
 
     def __post_init__(self):
         if self.max_job_bytes is None and isinstance(self.max_jobs, int) and self.max_jobs > 0:
             object.__setattr__(self, "max_job_bytes", machine_memory_bytes() // 2 // self.max_jobs)
         if self.max_uploads is None and isinstance(self.max_jobs, int):
             object.__setattr__(self, "max_uploads", 2 * self.max_jobs + 2)
-        if self.max_read_ahead is None:
-            object.__setattr__(self, "max_read_ahead", self.max_jobs)
         if not isinstance(self.stream_responses, bool):
             raise ValueError(f"setting stream_responses must be True or False, got {self.stream_responses!r}")
         for f in fields(self):

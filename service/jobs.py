@@ -183,7 +183,7 @@ class ReadAhead:
     """The read of one upload started while the rest of its request still arrives.
 
     The route starts it (:meth:`run`, in a thread of the read-ahead pool: ``FEM_STRAIN_MAX_READ_AHEAD``
-    at once, never a job slot, which is taken only once the whole upload is in) as soon as the
+    at once, default 0: off; never a job slot, which is taken only once the whole upload is in) as soon as the
     upload's part of the body is complete, and the job takes its result (:meth:`take`) instead of
     reading the file itself, when the whole form reads that upload the same way
     (:meth:`Upload.read_as`). The read is the job's own ``_read``: the same ``ReadLimits``

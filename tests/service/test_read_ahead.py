@@ -17,7 +17,6 @@ import threading
 import time
 import weakref
 
-import httpx
 import numpy as np
 import pytest
 from hypothesis import given, settings as hsettings, strategies as st
@@ -97,7 +96,7 @@ def _headers(conn) -> dict:
 
 
 def _sequential(body, settings_kw, path="/v1/strain"):
-    app = create_app(Settings(max_read_ahead=0, **settings_kw))
+    app = create_app(Settings(max_read_ahead=0, **settings_kw))  # (0 is the default)
 
     async def whole():
         yield {"type": "http.request", "body": body, "more_body": False}
@@ -111,7 +110,7 @@ def _sequential(body, settings_kw, path="/v1/strain"):
 
 def _with_read_ahead(body, settings_kw, wait_for="ended", rest="send", path="/v1/strain"):
     """The request with the reference read ahead: the rest is sent once its read has started or ended."""
-    app = create_app(Settings(**settings_kw))
+    app = create_app(Settings(**{"max_read_ahead": 2, **settings_kw}))
     state = app.state
     seen, ended = [], threading.Event()
     real_run = jobs.ReadAhead.run
@@ -277,7 +276,7 @@ def test_a_request_that_fails_or_goes_away_during_the_second_part_stops_the_read
     kw = {"upload_idle_s": 0.3} if rest == "too_slow" else {}
     if rest == "too_large":  # an honest Content-Length under the limit, then more bytes than declared
         kw["max_upload_bytes"] = len(body) + 10
-    app = create_app(Settings(max_jobs=1, **kw))
+    app = create_app(Settings(max_jobs=1, max_read_ahead=1, **kw))
     state = app.state
 
     async def between():
@@ -322,7 +321,7 @@ def test_a_busy_server_neither_reads_ahead_nor_holds_the_read(monkeypatch):
     real = fem_strain.compute_strain
     monkeypatch.setattr(fem_strain, "compute_strain", lambda *a, **k: gate.wait(30) and real(*a, **k))
     made = _tracked(monkeypatch)
-    app = create_app(Settings(max_jobs=1))
+    app = create_app(Settings(max_jobs=1, max_read_ahead=1))
     state = app.state
     small = _body()
 
@@ -352,7 +351,7 @@ def test_a_job_that_waits_for_the_read_ahead_stops_it_when_the_client_goes_away(
     # and the read ahead stops at its next read
     gate, entered, ended = _gated_reads(monkeypatch)
     made = _tracked(monkeypatch)
-    app = create_app(Settings(max_jobs=1))
+    app = create_app(Settings(max_jobs=1, max_read_ahead=1))
     state = app.state
     body = _body(BIG_REF, BIG_CUR)
     waiting = []
@@ -447,7 +446,8 @@ def test_an_upload_file_stops_at_its_next_read_once_told():
 
 
 def test_the_read_ahead_setting():
-    assert Settings(max_jobs=3).max_read_ahead == 3 and Settings(max_read_ahead=0).max_read_ahead == 0
+    assert Settings().max_read_ahead == 0 and Settings(max_read_ahead=3).max_read_ahead == 3  # off by default
+    assert Settings.from_env({"FEM_STRAIN_MAX_READ_AHEAD": "2"}).max_read_ahead == 2
     assert Settings.from_env({"FEM_STRAIN_MAX_READ_AHEAD": "0"}).max_read_ahead == 0
     for bad in ("-1", "x"):
         with pytest.raises(ValueError, match="FEM_STRAIN_MAX_READ_AHEAD"):
