@@ -30,9 +30,9 @@
   Each read is under the request's own read limits, like the job's reads, and its slot is held
   until the job takes the snapshot or it is dropped. Off by default: on this project's 2-core
   machine, with the client on the same machine, it did not pay (README, "Service overhead").
-* ``FEM_STRAIN_STREAM_RESPONSES`` (1): send an NPZ response while it is encoded (chunked,
-  no ``Content-Length``; :mod:`service.stream`); ``0`` encodes it whole first and sends it
-  with a ``Content-Length`` (for clients or proxies that need one).
+* ``FEM_STRAIN_STREAM_RESPONSES`` (1): send an NPZ response while it is encoded, with its
+  ``Content-Length`` known before the first byte (:mod:`service.stream`); ``0`` encodes it
+  whole first.
 
 Memory bound: peak server memory stays under about ``MAX_JOBS x MAX_JOB_MB`` plus the
 uploads being received (``MAX_UPLOADS x MAX_UPLOAD_MB``) plus ``MAX_READ_AHEAD`` reads of one
