@@ -386,11 +386,13 @@ def test_a_job_that_waits_for_the_read_ahead_stops_it_when_the_client_goes_away(
 
 
 # ------------------------------------------------------------------ the splitter of the arriving body
+_FIELDS = st.dictionaries(_name, st.text(max_size=40), max_size=4)
+_FILES = st.dictionaries(st.sampled_from(["reference", "current"]), st.tuples(_name, _content), min_size=1,
+                         max_size=2)
+
+
 @hsettings(max_examples=150, deadline=None)
-@given(fields=st.dictionaries(_name, st.text(max_size=40), max_size=4),
-       files=st.dictionaries(st.sampled_from(["reference", "current"]), st.tuples(_name, _content), min_size=1,
-                             max_size=2),
-       chunk=st.integers(1, 97))
+@given(fields=_FIELDS, files=_FILES, chunk=st.integers(1, 97))
 def test_the_first_file_part_found_while_arriving_is_the_whole_bodys(fields, files, chunk):
     body, ctype = _encode(fields, files)
     boundary = boundary_of(ctype)
@@ -403,8 +405,9 @@ def test_the_first_file_part_found_while_arriving_is_the_whole_bodys(fields, fil
         if got is not None:
             found = (got, n)
             break
-    if found is None:
-        return  # (e.g. the first file is the last part: it ends with the body)
+    if found is None:  # only when the first file is the last part: it ends with the body
+        assert len(files) == 1
+        return
     parts, n = found
     k = len(parts) - 1
     name, part = parts[k]
@@ -416,10 +419,7 @@ def test_the_first_file_part_found_while_arriving_is_the_whole_bodys(fields, fil
 
 
 @hsettings(max_examples=100, deadline=None)
-@given(fields=st.dictionaries(_name, st.text(max_size=20), max_size=3),
-       files=st.dictionaries(st.sampled_from(["reference", "current"]), st.tuples(_name, _content), min_size=1,
-                             max_size=2),
-       cut=st.floats(0, 1))
+@given(fields=_FIELDS, files=_FILES, cut=st.floats(0, 1))
 def test_parsing_up_to_end_is_parsing_the_cut_body(fields, files, cut):
     body, ctype = _encode(fields, files)
     end = int(cut * len(body))
