@@ -108,10 +108,14 @@ def tangential_force(xi, vt, dt, ks, cs, fmax):
     """
     xi = xi + vt * dt
     ft = ks * xi + cs * vt
-    if abs(ft) > fmax:
-        ft = math.copysign(fmax, ft)
-        xi = ft / ks if ks > 0.0 else 0.0
-    return ft, xi
+    # the cap as selects, not a branch: whether a contact slides is unpredictable in a sheared
+    # pack (a mispredicted branch per contact); the same bits as ``if abs(ft) > fmax: ft =
+    # copysign(fmax, ft); xi = ft / ks`` for every ft including NaN (fmax = mu max(Fn, 0) >= +0)
+    hi = ft > fmax
+    lo = ft < -fmax
+    fc = fmax if hi else (-fmax if lo else ft)
+    xc = fc / ks if ks > 0.0 else 0.0
+    return fc, (xc if (hi or lo) else xi)
 
 
 @njit(**INLINE)
@@ -129,10 +133,12 @@ def rolling_torque(theta, wrel, dt, kr, mmax):
     """Rolling resistance: returns (M, theta_new); torque -M on i, +M on j."""
     theta = theta + wrel * dt
     m = kr * theta
-    if abs(m) > mmax:
-        m = math.copysign(mmax, m)
-        theta = m / kr if kr > 0.0 else 0.0
-    return m, theta
+    # selects, as in tangential_force (same bits as the branch with copysign; mmax >= +0)
+    hi = m > mmax
+    lo = m < -mmax
+    mc = mmax if hi else (-mmax if lo else m)
+    tc = mc / kr if kr > 0.0 else 0.0
+    return mc, (tc if (hi or lo) else theta)
 
 
 @njit(**INLINE)

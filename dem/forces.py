@@ -4,9 +4,13 @@ Thread safety and determinism: every parallel loop writes only to its own
 slots.  The force kernels run over the half list (each contact once) and store
 the contact force and the two torques per contact (``f[k] = fx, fy, ti, tj``,
 an (P, 4) array: interleaved, so that the gather's indirect reads of a contact
-touch one cache line instead of four); ``gather`` then sums, for each particle,
-the contacts where it is the i side (contiguous in the CSR list) and those
-where it is the j side (``rev_k``), always in the same order.  No atomics, no
+touch one cache line instead of four).  The sum of the contacts where a particle
+is the i side (contiguous in the CSR list) is made by the force kernel of its
+own row as it goes (``fs[i]``, (N, 6): pairs, then bonds), and ``gather`` then
+takes, in the update, the contacts where it is the j side (``rev_k``), always
+in the same order (the same sums, to the bit, as summing both sides in the
+update: it saves the update a second pass over f and two short loops per
+particle, whose unpredictable exits cost more than the adds).  No atomics, no
 per-thread buffers, and the result does not depend on the number of threads
 (bit for bit), which the checkpoint/resume guarantee relies on.  The cost is
 one extra pass over the per-contact arrays, cheaper than computing every
@@ -31,7 +35,9 @@ bj, d0 (rest distance), xi_b (shear displacement), intact (bool), cbn, cbs
 tables; step (the step number recorded at a break); bf (B, 4) out like f;
 break_step, break_mode (1 tension, 2 shear), break_x, break_y (B,): a bond that
 breaks gets intact False and these (nothing is counted here, so the step loop
-need not stop at a break).  Rolling resistance and slip-softening friction are
+need not stop at a break); fs (N, 6) out: row i's sums of f[k, :3] over its
+pairs (columns 0-2, ``pair_row``) and of bf[k, :3] over its bonds (3-5,
+``bond_row``).  Rolling resistance and slip-softening friction are
 compile-time flags of ``pair_row`` (constants of the step loop's variant), so
 the plain variant contains no rolling or softening code.  What does not change
 while a list (or bond index) is valid -- dashpots, effective radii -- is
@@ -52,12 +58,17 @@ from .contact import bond_force, contact_law, contact_law_damped, dashpot, dashp
 @njit(**INLINE)
 def pair_row(i, pos, vel, omega, radius, material, nmat, start, pj,
               kn_t, ks_t, mu_t, cn_a, cs_a, reff_a, mur_t, dt, xi, theta, f, rolling,
-              softening, mures_t, slip_c, slip):
+              softening, mures_t, slip_c, slip, fs):
     xi_ = pos[i, 0]
     yi_ = pos[i, 1]
     ri = radius[i]
     wi = omega[i]
     mat_i = material[i] * nmat
+    # the i side's sums of this row's contact forces, in list order (what the update's gather
+    # summed first; a pair out of contact adds +0.0, which changes no sum: left out)
+    sx = 0.0
+    sy = 0.0
+    st = 0.0
     for k in range(start[i], start[i + 1]):
         j = pj[k]
         dx = pos[j, 0] - xi_
@@ -103,8 +114,10 @@ def pair_row(i, pos, vel, omega, radius, material, nmat, start, pj,
         if softening:   # plastic slip: what the Coulomb cap took off the trial spring
             slip[k] += abs(xi[k] + vt * dt - xk)
         xi[k] = xk
-        f[k, 0] = -fn * nx - ft * ny
-        f[k, 1] = -fn * ny + ft * nx
+        fx = -fn * nx - ft * ny
+        fy = -fn * ny + ft * nx
+        f[k, 0] = fx
+        f[k, 1] = fy
         tqi = li * ft
         tqj = lj * ft
         if rolling:
@@ -116,12 +129,21 @@ def pair_row(i, pos, vel, omega, radius, material, nmat, start, pj,
             tqj += m
         f[k, 2] = tqi
         f[k, 3] = tqj
+        sx += fx
+        sy += fy
+        st += tqi
+    fs[i, 0] = sx
+    fs[i, 1] = sy
+    fs[i, 2] = st
 
 
 @njit(**INLINE)
 def bond_row(i, pos, vel, omega, radius, material, nmat, bstart, bj,
               d0, xi_b, intact, kbn_t, kbs_t, sn_t, ss_t, cbn_a, cbs_a, dt, step,
-              bf, break_step, break_mode, break_x, break_y):
+              bf, break_step, break_mode, break_x, break_y, fs):
+    sx = 0.0   # the i side's sums of this row's bond forces (as pair_row; into fs[i, 3:6])
+    sy = 0.0
+    st = 0.0
     for k in range(bstart[i], bstart[i + 1]):
         if not intact[k]:
             bf[k, 0] = 0.0
@@ -157,10 +179,19 @@ def bond_row(i, pos, vel, omega, radius, material, nmat, bstart, bj,
             break_mode[k] = mode
             break_x[k] = pos[i, 0] + li * nx
             break_y[k] = pos[i, 1] + li * ny
-        bf[k, 0] = -fn * nx - ft * ny
-        bf[k, 1] = -fn * ny + ft * nx
-        bf[k, 2] = li * ft
+        fx = -fn * nx - ft * ny
+        fy = -fn * ny + ft * nx
+        tqi = li * ft
+        bf[k, 0] = fx
+        bf[k, 1] = fy
+        bf[k, 2] = tqi
         bf[k, 3] = lj * ft
+        sx += fx
+        sy += fy
+        st += tqi
+    fs[i, 3] = sx
+    fs[i, 4] = sy
+    fs[i, 5] = st
 
 
 @njit(**NUMBA_OPTS)
@@ -202,15 +233,10 @@ def bond_constants(bi, bj, mass, material, nmat, kbn_t, kbs_t, beta_t, cbn, cbs)
 
 
 @njit(**INLINE)
-def gather(i, start, rev_start, rev_k, f):
-    """Sum of the per-contact forces f (P, 4) on particle i (fixed order). Returns (Fx, Fy, T)."""
-    sx = 0.0
-    sy = 0.0
-    st = 0.0
-    for k in range(start[i], start[i + 1]):
-        sx += f[k, 0]
-        sy += f[k, 1]
-        st += f[k, 2]
+def gather(sx, sy, st, i, rev_start, rev_k, f):
+    """The per-contact forces f (P, 4) on particle i where it is the j side, subtracted (torques
+    added) in fixed order from its i-side sums (sx, sy, st), which the force kernels summed for its
+    own row (``pair_row`` / ``bond_row``: ``fs``).  Returns (Fx, Fy, T)."""
     for q in range(rev_start[i], rev_start[i + 1]):
         k = rev_k[q]
         sx -= f[k, 0]

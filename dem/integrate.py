@@ -67,17 +67,18 @@ def local_damping(f, v, alpha):
 
 @njit(**NUMBA_OPTS)
 def _update_chunk(c, pos, vel, omega, radius, mass, inv_mass, inv_inertia, material, nmat,
-                  start, rev_start, rev_k, f,
-                  has_bonds, bstart, brev_start, brev_k, bf,
+                  fs, rev_start, rev_k, f,
+                  has_bonds, brev_start, brev_k, bf,
                   has_walls, near, wp0, wp1, wvel, wkn_t, wks_t, wmu_t, wbeta_t, wmur_t,
                   xi_w, theta_w, rolling, gx, gy, alpha, dt, pos_ref, vlim2, chunk, maxd2, bad):
     n = pos.shape[0]
     md = 0.0
     b = -1
     for i in range(c * chunk, min(n, (c + 1) * chunk)):
-        sx, sy, st = gather(i, start, rev_start, rev_k, f)
+        # the i-side sums come from the force loop (fs), the j sides are gathered here
+        sx, sy, st = gather(fs[i, 0], fs[i, 1], fs[i, 2], i, rev_start, rev_k, f)
         if has_bonds:
-            bx, by, bt = gather(i, bstart, brev_start, brev_k, bf)
+            bx, by, bt = gather(fs[i, 3], fs[i, 4], fs[i, 5], i, brev_start, brev_k, bf)
             sx += bx
             sy += by
             st += bt
@@ -209,6 +210,7 @@ def _make_step_loop(rolling, softening, parallel, do_forces, do_update):
         rev_start = contacts.rev_start
         rev_k = contacts.rev_k
         f = contacts.f
+        fs = contacts.fs
         xi = contacts.xi
         theta = contacts.theta
         slip = contacts.slip
@@ -274,11 +276,11 @@ def _make_step_loop(rolling, softening, parallel, do_forces, do_update):
             if do_forces:   # pairs and bonds of each row in one loop: one parallel region
                 for i in rows(n):
                     pair_row(i, pos, vel, omega, radius, material, nmat, start, pj, kn_t, ks_t, mu_t, cn, cs,
-                              reff, mur_t, dt, xi, theta, f, rolling, softening, mures_t, slip_c, slip)
+                              reff, mur_t, dt, xi, theta, f, rolling, softening, mures_t, slip_c, slip, fs)
                     if has_bonds:
                         bond_row(i, pos, vel, omega, radius, material, nmat, bstart, bj, d0, xi_b, intact,
                                   kbn_t, kbs_t, sn_t, ss_t, cbn, cbs, dt, step, bf, break_step, break_mode,
-                                  break_x, break_y)
+                                  break_x, break_y, fs)
                 if has_bonds:
                     bond_calls += 1
             md2 = 0.0
@@ -286,8 +288,8 @@ def _make_step_loop(rolling, softening, parallel, do_forces, do_update):
             if do_update:
                 for ch in rows(nch):
                     _update_chunk(ch, pos, vel, omega, radius, mass, inv_mass, inv_inertia, material, nmat,
-                                  start, rev_start, rev_k, f,
-                                  has_bonds, bstart, brev_start, brev_k, bf,
+                                  fs, rev_start, rev_k, f,
+                                  has_bonds, brev_start, brev_k, bf,
                                   has_walls, near, wp0, wp1, wvel, wkn_t, wks_t, wmu_t, wbeta_t, wmur_t,
                                   xi_w, theta_w, rolling, gx, gy, alpha, dt, pos_ref, vlim2, chunk, maxd2, badc)
                 md2, bad = _reduce(maxd2, badc)

@@ -58,6 +58,7 @@ class ContactArrays(NamedTuple):
     cs: np.ndarray
     reff: np.ndarray         # (P,) float64 effective radius of each pair (m), (0,) without rolling
     f: np.ndarray            # (P, 4) float64 per-contact force on i (x, y), torques on i, j
+    fs: np.ndarray           # (N, 6) float64 per row: its i-side sums of f[:, :3] (pairs), then of the bonds'
     pos_ref: np.ndarray      # (N, 2) float64 positions at the last rebuild
     near: np.ndarray         # (N,) bool near a wall
     maxd2: np.ndarray        # (C,) float64 reduction scratch, C = ceil(N / chunk)
@@ -143,7 +144,7 @@ _SPEC = {
     ContactArrays: {"start": (_I, ("N+1",)), "pj": (_I, ("P",)), "rev_start": (_I, ("N+1",)),
                     "rev_k": (_I, ("P",)), "xi": (_F, ("P",)), "theta": (_F, ("P_rolling",)),
                     "slip": (_F, ("P_soft",)), "cn": (_F, ("P",)), "cs": (_F, ("P",)),
-                    "reff": (_F, ("P_rolling",)), "f": (_F, ("P", 4)),
+                    "reff": (_F, ("P_rolling",)), "f": (_F, ("P", 4)), "fs": (_F, ("N", 6)),
                     "pos_ref": (_F, ("N", 2)), "near": (_B, ("N",)), "maxd2": (_F, ("C",)),
                     "bad": (_I, ("C",))},
     PairTables: {"kn": (_F, ("M*M",)), "ks": (_F, ("M*M",)), "mu": (_F, ("M*M",)),

@@ -6,7 +6,7 @@ Build, at each rebuild (policy in ``simulation.py``):
    and counting-sorted by cell (row-major); the simulation reorders all particle
    arrays by that order, so that neighbours are close in memory and the cell
    list is just ``cell_start``.  The row <-> id mapping is the state's ``ids``.
-2. ``build_half_list``: for each particle i, neighbours j > i with
+2. ``half_list_kernel``: for each particle i, neighbours j > i with
    ``|x_i - x_j| < r_i + r_j + skin`` from its own cell (j > i) and the four
    "forward" cells (E, NW, N, NE).  Because particles are sorted by cell and
    those cells have larger indices, every pair appears exactly once, as (i, j)
@@ -16,22 +16,23 @@ Build, at each rebuild (policy in ``simulation.py``):
 3. ``compact``: CSR ``start`` (N+1,), ``pj`` (P,) -- pair k = (i, pj[k]) for
    start[i] <= k < start[i+1];  ``reverse_index``: the pairs in which each
    particle is the j side (``rev_start``, ``rev_k``) for the force gather.
-4. ``remap_history``: tangential (and rolling) history carried over from the
+4. ``remap_kernel``: tangential (and rolling) history carried over from the
    old list by pair identity, so contacts survive rebuilds and reorderings.
 
 The list is valid while no particle has moved more than skin / 2.
 
 A rebuild happens every few tens of steps and costs about as much as two or
-three force steps: serial kernels for small systems, parallel twins of the two
-costly ones (half list, history remap) for large ones (``parallel=True`` in
-``build``), so that the rebuild is not the serial part that caps the speed-up.
+three force steps: serial kernels for small systems, the parallel variants of the
+two costly ones (half list, history remap: one implementation each, a serial or a
+parallel loop over the rows, ``parallel=True`` in ``build``) for large ones, so
+that the rebuild is not the serial part that caps the speed-up.
 """
 from __future__ import annotations
 
 import numpy as np
 from numba import njit, prange
 
-from .config import INLINE, NUMBA_OPTS, NUMBA_PAR_OPTS
+from .config import INLINE, NUMBA_OPTS, NUMBA_PAR_OPTS, PARALLEL
 
 
 @njit(**NUMBA_OPTS)
@@ -105,31 +106,42 @@ def _half_row(i, pos, radius, cell, cell_start, ncx, ncy, skin, cap, nbr, count)
     count[i] = cnt
 
 
-@njit(**NUMBA_OPTS)
-def build_half_list(pos, radius, cell, cell_start, ncx, ncy, skin, cap):
-    """Half Verlet list of cell-sorted particles.
-
-    pos (N, 2), radius (N,), cell (N,) cell of each (sorted) particle,
-    cell_start (ncell+1,).  Returns nbr (N, cap) int64 and count (N,) int64
-    (count may exceed cap: overflow).
-    """
-    n = pos.shape[0]
-    nbr = np.empty((n, cap), np.int64)
-    count = np.zeros(n, np.int64)
-    for i in range(n):
-        _half_row(i, pos, radius, cell, cell_start, ncx, ncy, skin, cap, nbr, count)
-    return nbr, count
+#: the neighbour kernels compiled in this process, by (kind, parallel) (``half_list_kernel``, ``remap_kernel``)
+_KERNELS: dict = {}
 
 
-@njit(**NUMBA_PAR_OPTS)
-def build_half_list_parallel(pos, radius, cell, cell_start, ncx, ncy, skin, cap):
-    """Parallel twin of ``build_half_list`` (each particle writes its own row)."""
-    n = pos.shape[0]
-    nbr = np.empty((n, cap), np.int64)
-    count = np.zeros(n, np.int64)
-    for i in prange(n):
-        _half_row(i, pos, radius, cell, cell_start, ncx, ncy, skin, cap, nbr, count)
-    return nbr, count
+def _variant(kind: str, parallel: bool, make):
+    key = (kind, bool(parallel) and PARALLEL)
+    fn = _KERNELS.get(key)
+    if fn is None:
+        fn = _KERNELS[key] = make(key[1])
+    return fn
+
+
+def half_list_kernel(parallel: bool):
+    """The compiled half-list builder ``(pos, radius, cell, cell_start, ncx, ncy, skin, cap) -> (nbr,
+    count)``: serial or parallel over the rows (each row writes its own slots, so both give the same
+    list).  pos (N, 2), radius (N,), cell (N,) cell of each (sorted) particle, cell_start (ncell+1,);
+    nbr (N, cap) int64 and count (N,) int64 (count may exceed cap: overflow).
+
+    ONE implementation for both, made and cached like ``integrate.step_loop``: the closure's only
+    cell is ``range`` or ``prange`` (a plain value, which also makes the two variants' numba cache
+    keys differ), the row function a module global; a new process loads both from the disk cache."""
+    return _variant("half_list", parallel, _make_half_list)
+
+
+def _make_half_list(parallel):
+    rows = prange if parallel else range
+
+    def build_half_list(pos, radius, cell, cell_start, ncx, ncy, skin, cap):
+        n = pos.shape[0]
+        nbr = np.empty((n, cap), np.int64)
+        count = np.zeros(n, np.int64)
+        for i in rows(n):
+            _half_row(i, pos, radius, cell, cell_start, ncx, ncy, skin, cap, nbr, count)
+        return nbr, count
+
+    return njit(**(NUMBA_PAR_OPTS if parallel else NUMBA_OPTS))(build_half_list)
 
 
 @njit(**NUMBA_OPTS)
@@ -180,33 +192,30 @@ def _remap_row(i, start, pj, old_of_new, old_start, old_pj, old_xi, old_theta, w
                 break
 
 
-@njit(**NUMBA_OPTS)
-def remap_history(start, pj, old_of_new, old_start, old_pj, old_xi, old_theta, with_theta):
-    """History of the new pairs from the old list, matched by pair identity.
+def remap_kernel(parallel: bool):
+    """The compiled history remap ``(start, pj, old_of_new, old_start, old_pj, old_xi, old_theta,
+    with_theta) -> (xi, theta)``, serial or parallel over the new rows (made and cached as
+    ``half_list_kernel``): the history of the new pairs from the old list, matched by pair identity.
 
-    old_of_new (N,): old row of each new row (identity without reordering).
-    old_start/old_pj: the previous list in old rows, whose pairs are (a, b),
-    a < b.  The tangential displacement ``xi`` is invariant under swapping i and
-    j (both the tangent and the relative velocity flip); the rolling rotation
-    ``theta`` flips sign.  Pairs not found start from zero.
-    """
-    n = start.shape[0] - 1
-    xi = np.zeros(pj.shape[0])
-    theta = np.zeros(pj.shape[0] if with_theta else 0)
-    for i in range(n):
-        _remap_row(i, start, pj, old_of_new, old_start, old_pj, old_xi, old_theta, with_theta, xi, theta)
-    return xi, theta
+    old_of_new (N,): old row of each new row (identity without reordering).  old_start/old_pj: the
+    previous list in old rows, whose pairs are (a, b), a < b.  The tangential displacement ``xi`` is
+    invariant under swapping i and j (both the tangent and the relative velocity flip); the rolling
+    rotation ``theta`` flips sign.  Pairs not found start from zero."""
+    return _variant("remap", parallel, _make_remap)
 
 
-@njit(**NUMBA_PAR_OPTS)
-def remap_history_parallel(start, pj, old_of_new, old_start, old_pj, old_xi, old_theta, with_theta):
-    """Parallel twin of ``remap_history`` (each particle writes its own rows)."""
-    n = start.shape[0] - 1
-    xi = np.zeros(pj.shape[0])
-    theta = np.zeros(pj.shape[0] if with_theta else 0)
-    for i in prange(n):
-        _remap_row(i, start, pj, old_of_new, old_start, old_pj, old_xi, old_theta, with_theta, xi, theta)
-    return xi, theta
+def _make_remap(parallel):
+    rows = prange if parallel else range
+
+    def remap_history(start, pj, old_of_new, old_start, old_pj, old_xi, old_theta, with_theta):
+        n = start.shape[0] - 1
+        xi = np.zeros(pj.shape[0])
+        theta = np.zeros(pj.shape[0] if with_theta else 0)
+        for i in rows(n):
+            _remap_row(i, start, pj, old_of_new, old_start, old_pj, old_xi, old_theta, with_theta, xi, theta)
+        return xi, theta
+
+    return njit(**(NUMBA_PAR_OPTS if parallel else NUMBA_OPTS))(remap_history)
 
 
 @njit(**NUMBA_OPTS)
@@ -253,7 +262,7 @@ def build(pos, radius, skin, cap, parallel=False):
     spos = np.ascontiguousarray(pos[order])
     srad = np.ascontiguousarray(radius[order])
     while True:
-        kernel = build_half_list_parallel if parallel else build_half_list
+        kernel = half_list_kernel(parallel)
         nbr, count = kernel(spos, srad, cell, cell_start, ncx, ncy, skin, cap)
         mx = int(count.max())
         if mx <= cap:

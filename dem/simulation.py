@@ -282,7 +282,7 @@ class Simulation:
             self._theta_w = np.ascontiguousarray(self._theta_w[order])
         if old is not None:
             old_of_new = order if self._list_row_of is None else self._list_row_of[order]
-            remap = nbl.remap_history_parallel if par else nbl.remap_history
+            remap = nbl.remap_kernel(par)
             xi, theta = remap(nl["start"], nl["pj"], old_of_new, old["start"], old["pj"],
                               old["xi"], old["theta"], self.rolling)
             if self.softening:   # slip is invariant under swapping i and j, as xi
@@ -327,6 +327,7 @@ class Simulation:
         if self._nl is not None:
             p = self._nl["pj"].shape[0]
             self._f = np.empty((p, 4))
+        self._fs = np.zeros((self.state.n, 6))
         nch = max(1, -(-self.state.n // REDUCE_CHUNK))
         self._maxd2 = np.empty(nch)
         self._bad = np.empty(nch, np.int64)
@@ -381,7 +382,7 @@ class Simulation:
         particles = ka.ParticleArrays(st.pos, st.vel, st.omega, st.radius, st.mass, self._inv_mass,
                                       self._inv_inertia, st.material)
         contacts = ka.ContactArrays(nl["start"], nl["pj"], nl["rev_start"], nl["rev_k"], nl["xi"],
-                                    nl["theta"], nl["slip"], nl["cn"], nl["cs"], nl["reff"], self._f,
+                                    nl["theta"], nl["slip"], nl["cn"], nl["cs"], nl["reff"], self._f, self._fs,
                                     nl["pos_ref"], nl["near"],
                                     self._maxd2, self._bad)
         tables = ka.PairTables(len(m), m.kn_flat, m.ks_flat, m.mu_flat, m.beta_flat, m.mur_flat,

@@ -394,20 +394,26 @@ import numba
 sys.path.insert(0, sys.argv[1])
 from tests.dem.test_dem_engine import make_sim
 from dem import integrate
+from dem import neighbors
 numba.set_num_threads(min(2, numba.config.NUMBA_NUM_THREADS))
 for par in (False, True):
     for rolling in (False, True):
-        make_sim(n=60, seed=2, bonds=True, rolling=rolling, alpha=0.7, parallel=par).run(20)
-loops = integrate._STEP_LOOPS.values()
-print(json.dumps({"variants": len(loops), "hits": sum(sum(v.stats.cache_hits.values()) for v in loops),
-                  "misses": sum(sum(v.stats.cache_misses.values()) for v in loops)}))
+        sim = make_sim(n=60, seed=2, bonds=True, rolling=rolling, alpha=0.7, parallel=par)
+        sim.run(20)
+        sim._rebuild()   # a rebuild over an existing list: the history remap too
+out = {}
+for name, fns in (("step_loops", integrate._STEP_LOOPS.values()), ("neighbors", neighbors._KERNELS.values())):
+    out[name] = {"variants": len(fns), "hits": sum(sum(v.stats.cache_hits.values()) for v in fns),
+                 "misses": sum(sum(v.stats.cache_misses.values()) for v in fns)}
+print(json.dumps(out))
 """
 
 
 def test_a_second_process_start_compiles_no_step_loop():
-    """The factory-made step loops are cached on disk like module-level kernels (their closure
-    cells are plain values, not jitted functions): after one process has used four variants,
-    the next one loads each from the cache and compiles none (numba counts a miss per compile)."""
+    """The factory-made step loops and neighbour kernels are cached on disk like module-level kernels
+    (their closure cells are plain values, not jitted functions): after one process has used four
+    variants of each, the next one loads each from the cache and compiles none (numba counts a miss
+    per compile)."""
     import json
     import subprocess
     import sys
@@ -419,7 +425,9 @@ def test_a_second_process_start_compiles_no_step_loop():
                            timeout=900, env={**__import__("os").environ, "PYTHONPATH": str(root)})
         assert p.returncode == 0, p.stderr
         out.append(json.loads(p.stdout.strip().splitlines()[-1]))
-    assert out[1] == {"variants": 4, "hits": 4, "misses": 0}, out
+    assert out[1]["step_loops"] == {"variants": 4, "hits": 4, "misses": 0}, out
+    # the neighbour kernels' serial and parallel variants (half list, history remap) likewise
+    assert out[1]["neighbors"] == {"variants": 4, "hits": 4, "misses": 0}, out
 
 
 @pytest.mark.parametrize("rolling,bonds", [(True, True), (False, False)])
