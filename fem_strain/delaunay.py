@@ -697,13 +697,45 @@ def _push(stack, top, e):
 
 
 @njit(**NUMBA_OPTS)
-def _lawson(stack, top, tri, half, x, y, hull_tri):
+def _link_recorded(half, a, b, touched, n_touched):
+    """_link(half, a, b), first recording the triangles of a, b and of their partners before
+    the link (the stitch initialises a new triangle's half-edges to -1 before linking): so a
+    half-edge whose partner changed, or that still points at a half-edge that was relinked,
+    always lies in a recorded triangle."""
+    touched, n_touched = _push(touched, n_touched, a // 3)
+    old = half[a]
+    if old >= 0:
+        touched, n_touched = _push(touched, n_touched, old // 3)
+    if b >= 0:
+        touched, n_touched = _push(touched, n_touched, b // 3)
+        old = half[b]
+        if old >= 0:
+            touched, n_touched = _push(touched, n_touched, old // 3)
+    _link(half, a, b)
+    return touched, n_touched
+
+
+@njit(**NUMBA_OPTS)
+def _lawson(stack, top, tri, half, x, y, hull_tri, max_flips, touched, n_touched):
     """Lawson flips from the half-edges stack[:top], any edges: each is flipped if the far
     vertex of its partner lies strictly inside its triangle's circumcircle (exact incircle),
     and the four outer edges of every flipped quadrilateral are pushed, so when the stack is
-    empty every edge that was pushed, or changed, is locally Delaunay. Keeps hull_tri right
-    (tri[hull_tri[v]] == v for every hull vertex v): a flip moves a hull edge from bl to a or
-    from ar to b. Returns the stack (grown if it had to be)."""
+    empty every edge that was pushed, or changed, is locally Delaunay. The one flip loop of
+    both the sweep (its filled-in triangles) and the two-core stitch:
+
+    * hull_tri: if not empty (the sweep's), kept right (tri[hull_tri[v]] == v for every
+      hull vertex v): a flip moves a hull edge from bl to a or from ar to b; the stitch
+      passes an empty array (it builds the union's hull from the parts' rings);
+    * max_flips: at most this many flips (negative: no budget); past it the loop stops
+      and the flip count is returned as -1 (the stitch then falls back to the serial sweep);
+    * touched: if not empty, every link a flip writes goes through :func:`_link_recorded`,
+      which records the triangles it changes in touched[:n_touched] (grown as needed): what
+      the seam check reads. The sweep passes an empty array and links directly.
+
+    Returns (stack, touched, n_touched, flips): the stack and touched grown if they had to be."""
+    keep_hull = hull_tri.shape[0] > 0
+    record = touched.shape[0] > 0
+    flips = 0
     while top > 0:
         top -= 1
         a = stack[top]
@@ -720,23 +752,33 @@ def _lawson(stack, top, tri, half, x, y, hull_tri):
         pr = tri[a]
         pl = tri[al]
         p1 = tri[bl]
+        # triangles are clockwise: p1 strictly inside circle(p0, pr, pl) <=> < 0
         if _incircle(x[p0], y[p0], x[pr], y[pr], x[pl], y[pl], x[p1], y[p1]) < 0.0:
+            flips += 1
+            if max_flips >= 0 and flips > max_flips:
+                return stack, touched, n_touched, -1
             tri[a] = p1
             tri[b] = p0
             hbl = half[bl]
             har = half[ar]
-            if hbl == -1:
-                hull_tri[p1] = a
-            if har == -1:
-                hull_tri[p0] = b
-            _link(half, a, hbl)
-            _link(half, b, har)
-            _link(half, ar, bl)
+            if keep_hull:
+                if hbl == -1:
+                    hull_tri[p1] = a
+                if har == -1:
+                    hull_tri[p0] = b
+            if record:
+                touched, n_touched = _link_recorded(half, a, hbl, touched, n_touched)
+                touched, n_touched = _link_recorded(half, b, har, touched, n_touched)
+                touched, n_touched = _link_recorded(half, ar, bl, touched, n_touched)
+            else:
+                _link(half, a, hbl)
+                _link(half, b, har)
+                _link(half, ar, bl)
             stack, top = _push(stack, top, a)
             stack, top = _push(stack, top, al)
             stack, top = _push(stack, top, b)
             stack, top = _push(stack, top, br)
-    return stack
+    return stack, touched, n_touched, flips
 
 
 @njit(**NUMBA_OPTS)
@@ -787,6 +829,7 @@ def _sweep(x, y, s0, s1, s2, ccx, ccy, dup_tol, tri, half):
     hull_hash = np.full(hash_size, -1, np.int32)
     stack = np.empty(n + 16, np.int32)
     gstack = np.empty(64, np.int32)
+    no_record = np.empty(0, np.int32)  # _lawson: the sweep records no touched triangles
     status = np.zeros(n, np.int8)
 
     hull_start = s0
@@ -910,7 +953,7 @@ def _sweep(x, y, s0, s1, s2, ccx, ccy, dup_tol, tri, half):
                 hull_tri[k] = t + 1
                 gstack[0] = t + 2
                 gstack[1] = t
-                gstack = _lawson(gstack, 2, tri, half, x, y, hull_tri)
+                gstack, _, _, _ = _lawson(gstack, 2, tri, half, x, y, hull_tri, -1, no_record, 0)
             else:
                 _add_triangle(tri, half, t, nn, k, q, hull_tri[k], -1, hull_tri[nn])
                 hull_tri[k] = _legalize(t + 2, tri, half, x, y, hull_tri, hull_prev, hull_start, stack)
@@ -936,7 +979,7 @@ def _sweep(x, y, s0, s1, s2, ccx, ccy, dup_tol, tri, half):
                     hull_tri[q] = t
                     gstack[0] = t + 2
                     gstack[1] = t + 1
-                    gstack = _lawson(gstack, 2, tri, half, x, y, hull_tri)
+                    gstack, _, _, _ = _lawson(gstack, 2, tri, half, x, y, hull_tri, -1, no_record, 0)
                 else:
                     _add_triangle(tri, half, t, q, k, e, -1, hull_tri[e], hull_tri[q])
                     _legalize(t + 2, tri, half, x, y, hull_tri, hull_prev, hull_start, stack)
@@ -972,7 +1015,7 @@ def _sweep(x, y, s0, s1, s2, ccx, ccy, dup_tol, tri, half):
                 hull_tri[u] = t + 1
                 gstack[0] = t + 2
                 gstack[1] = t
-                gstack = _lawson(gstack, 2, tri, half, x, y, hull_tri)
+                gstack, _, _, _ = _lawson(gstack, 2, tri, half, x, y, hull_tri, -1, no_record, 0)
                 hull_next[u] = w
                 hull_prev[w] = u
                 hull_next[v] = v
@@ -1078,12 +1121,30 @@ def _triangulate(pts):
     return ids, _OK, tri, half, hull, st, x, y
 
 
+@njit(**INLINE_OPTS)
+def _not_locally_delaunay(tri, x, y, e, h):
+    """1 if the edge of half-edges e, h (paired) is not locally Delaunay, else 0: the far vertex
+    of h strictly inside the circumcircle of e's clockwise triangle (exact incircle), the test
+    the flips make (:func:`_lawson`); cocircular (0) passes. The checks' one edge test."""
+    p0 = tri[e - e % 3 + (e + 2) % 3]
+    pr = tri[e]
+    pl = tri[e - e % 3 + (e + 1) % 3]
+    p1 = tri[h - h % 3 + (h + 2) % 3]
+    return 1 if _incircle(x[p0], y[p0], x[pr], y[pr], x[pl], y[pl], x[p1], y[p1]) < 0.0 else 0
+
+
 def _check_body(tri, half, hull, x, y, n_inserted):
     """Sanity check of a sweep result (internal arrays). Returns 0 if valid, else a code
     naming the first failed test (in the order below). Valid means: every triangle clockwise with an exact
     non-zero orientation; half-edges paired consistently; the unpaired half-edges are the
     hull ring, which is convex; every inserted point is a vertex; Euler's count
-    T = 2 V - 2 - h holds; the triangle areas add up to the hull area."""
+    T = 2 V - 2 - h holds; the triangle areas add up to the hull area (so far: a
+    triangulation of the inserted points); and every interior edge is locally Delaunay
+    (code 10: the far vertex of one of its triangles strictly inside the other's
+    circumcircle, exact incircle, tested once per edge in the pairing pass). A
+    triangulation whose every edge is locally Delaunay is the Delaunay triangulation
+    (Delaunay's lemma), so a sweep that left a bad flip behind fails here and the caller
+    falls back (the serial sweep, then qhull) instead of returning it."""
     m = tri.shape[0]
     nt = m // 3
     if nt == 0:
@@ -1107,6 +1168,7 @@ def _check_body(tri, half, hull, x, y, n_inserted):
     n_boundary = 0
     n_unpaired = 0
     n_mismatched = 0
+    n_not_delaunay = 0
     for e in prange(m):
         h = half[e]
         if h == -1:
@@ -1118,6 +1180,8 @@ def _check_body(tri, half, hull, x, y, n_inserted):
             hn = h - h % 3 + (h + 1) % 3
             if tri[e] != tri[hn] or tri[en] != tri[h]:
                 n_mismatched += 1
+            elif e < h:
+                n_not_delaunay += _not_locally_delaunay(tri, x, y, e, h)
     if n_unpaired > 0:
         return 3
     if n_mismatched > 0:
@@ -1145,6 +1209,8 @@ def _check_body(tri, half, hull, x, y, n_inserted):
         return 8
     if abs(area - hull_area) > 1e-9 * abs(hull_area):
         return 9
+    if n_not_delaunay > 0:
+        return 10
     return 0
 
 
@@ -1161,6 +1227,10 @@ _SPLIT_FAILED = 10  # no useful split (a part too small, or all points in one pa
 _PART_FAILED = 11  # a part did not triangulate (collinear, near-collinear, too few)
 _STITCH_FAILED = 12  # the tangent walk or the gap zipper met a degenerate configuration
 _FLIPS_EXCEEDED = 13  # Lawson flipping did not finish within its flip budget
+# The stitch's flip budget: a stitch needs a few flips per seam point; this bounds a runaway
+# (a bug, or a cloud where the seam's flips would travel far) before the serial sweep takes over.
+_STITCH_FLIPS_PER_POINT = 10
+_STITCH_FLIPS_MIN = 1000
 
 
 @njit(**NUMBA_OPTS)
@@ -1256,25 +1326,6 @@ def _offset_part(tri, half, v_off, e_off):
         h = half[e]
         if h >= 0:
             half[e] = h + e_off
-
-
-@njit(**NUMBA_OPTS)
-def _link_recorded(half, a, b, touched, n_touched):
-    """_link(half, a, b), first recording the triangles of a, b and of their partners before
-    the link (the stitch initialises a new triangle's half-edges to -1 before linking): so a
-    half-edge whose partner changed, or that still points at a half-edge that was relinked,
-    always lies in a recorded triangle."""
-    touched, n_touched = _push(touched, n_touched, a // 3)
-    old = half[a]
-    if old >= 0:
-        touched, n_touched = _push(touched, n_touched, old // 3)
-    if b >= 0:
-        touched, n_touched = _push(touched, n_touched, b // 3)
-        old = half[b]
-        if old >= 0:
-            touched, n_touched = _push(touched, n_touched, old // 3)
-    _link(half, a, b)
-    return touched, n_touched
 
 
 @njit(**NUMBA_OPTS)
@@ -1437,38 +1488,10 @@ def _stitch(x, y, tri, half, m, ring_a, edge_a, ring_b, edge_b, max_flips):
         for k in range(3):
             stack, top = _push(stack, top, t + k)
 
-    # Lawson flips (triangles are clockwise: inside the circle <=> incircle < 0)
-    flips = 0
-    while top > 0:
-        top -= 1
-        a = stack[top]
-        b = half[a]
-        if b == -1:
-            continue
-        a0 = a - a % 3
-        b0 = b - b % 3
-        al = a0 + (a + 1) % 3
-        ar = a0 + (a + 2) % 3
-        bl = b0 + (b + 2) % 3
-        br = b0 + (b + 1) % 3
-        p0 = tri[ar]
-        pr = tri[a]
-        pl = tri[al]
-        p1 = tri[bl]
-        if _incircle(x[p0], y[p0], x[pr], y[pr], x[pl], y[pl], x[p1], y[p1]) < 0.0:
-            flips += 1
-            if flips > max_flips:
-                return m, e32, _FLIPS_EXCEEDED, e32
-            tri[a] = p1
-            tri[b] = p0
-            hbl = half[bl]
-            touched, n_touched = _link_recorded(half, a, hbl, touched, n_touched)
-            touched, n_touched = _link_recorded(half, b, half[ar], touched, n_touched)
-            touched, n_touched = _link_recorded(half, ar, bl, touched, n_touched)
-            stack, top = _push(stack, top, a)
-            stack, top = _push(stack, top, al)
-            stack, top = _push(stack, top, b)
-            stack, top = _push(stack, top, br)
+    # Lawson flips from the gap's edges, recording what they change, within the budget
+    stack, touched, n_touched, flips = _lawson(stack, top, tri, half, x, y, e32, max_flips, touched, n_touched)
+    if flips < 0:
+        return m, e32, _FLIPS_EXCEEDED, e32
 
     # hull of the union, clockwise: a's ring from lo_a to hi_a, the upper tangent, b's
     # ring from hi_b to lo_b, the lower tangent
@@ -1557,7 +1580,7 @@ _output_by_first_vertex_serial = njit(**NUMBA_OPTS)(_output_by_first_vertex_body
 def _check_seam_body(tri, half, hull, x, y, touched, n_inserted, hole_lo, hole_hi):
     """Sanity check of the stitched union whose two parts each passed :func:`_check`.
     Returns 0 if valid, else the code of the first failed test (as _check's; 10: an edge
-    of a stitched triangle is not locally Delaunay).
+    of a stitched triangle is not locally Delaunay, the part's own edges were tested by _check).
 
     Every triangle and link outside ``touched`` is a part's, unchanged (see
     :func:`_link_recorded`), so it is still clockwise with a non-zero exact orientation,
@@ -1607,13 +1630,7 @@ def _check_seam_body(tri, half, hull, x, y, touched, n_inserted, hole_lo, hole_h
             if tri[e] != tri[hn] or tri[en] != tri[h]:
                 n_mismatched += 1
                 continue
-            # as the flips test it: the far vertex of h strictly inside the circle of t
-            p0 = tri[3 * t + (k + 2) % 3]
-            pr = tri[e]
-            pl = tri[en]
-            p1 = tri[h - h % 3 + (h + 2) % 3]
-            if _incircle(x[p0], y[p0], x[pr], y[pr], x[pl], y[pl], x[p1], y[p1]) < 0.0:
-                n_not_delaunay += 1
+            n_not_delaunay += _not_locally_delaunay(tri, x, y, e, h)
     if n_unpaired > 0:
         return 3
     if n_mismatched > 0:
@@ -1815,7 +1832,8 @@ def _two_parts_mesh(pts: np.ndarray, check: bool, timings: dict | None = None):
     del part_a, part_b, res_a, res_b, tri_a, tri_b  # views of the joined arrays
     m, hull, code, touched = _stitch(
         X, Y, TRI, HALF, off_b + mb, hull_a, edge_a,
-        (hull_b + na).astype(np.int32), (edge_b + off_b).astype(np.int32), 10 * n + 1000,
+        (hull_b + na).astype(np.int32), (edge_b + off_b).astype(np.int32),
+        _STITCH_FLIPS_PER_POINT * n + _STITCH_FLIPS_MIN,
     )
     if code != _OK:
         log.warning("delaunay: two-part stitch failed (code %d); using the serial sweep", code)

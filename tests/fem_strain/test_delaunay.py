@@ -317,6 +317,96 @@ def test_sanity_check_detects_corruption():
     assert D._check(tri, half, hull, x, y, n_ins + 1) != 0
 
 
+def _flip_interior_edge(tri, half, x, y, skip=0, cocircular=False):
+    """Flip (in place) an interior edge of a clockwise half-edge mesh whose quadrilateral is
+    strictly convex and whose four outer edges are interior too (so no hull bookkeeping
+    changes): the result is still a valid triangulation. cocircular False: only quads whose
+    four points are not cocircular, so the new edge is not locally Delaunay; True: only
+    cocircular ones, so it still is. Returns the flipped half-edge."""
+    def cross(i, j, k):
+        return (x[j] - x[i]) * (y[k] - y[i]) - (y[j] - y[i]) * (x[k] - x[i])
+
+    found = 0
+    for e in range(len(tri)):
+        b = int(half[e])
+        if b < e:
+            continue
+        a0, b0 = e - e % 3, b - b % 3
+        al, ar, bl, br = a0 + (e + 1) % 3, a0 + (e + 2) % 3, b0 + (b + 2) % 3, b0 + (b + 1) % 3
+        if min(half[al], half[ar], half[bl], half[br]) < 0:
+            continue
+        q0, qr, ql, q1 = tri[ar], tri[e], tri[al], tri[bl]
+        if not (cross(q0, qr, q1) < 0 and cross(q0, q1, ql) < 0):
+            continue
+        on_circle = D._incircle(x[q0], y[q0], x[qr], y[qr], x[ql], y[ql], x[q1], y[q1]) == 0.0
+        if on_circle != cocircular:
+            continue
+        if found < skip:
+            found += 1
+            continue
+        hbl, har = int(half[bl]), int(half[ar])
+        tri[e], tri[b] = q1, q0
+        for u, v in ((e, hbl), (b, har), (ar, bl)):
+            half[u] = v
+            half[v] = u
+        return e
+    raise AssertionError("no flippable interior edge")
+
+
+def test_sanity_check_catches_a_non_delaunay_triangulation():
+    """A valid triangulation with one edge flipped the wrong way passes every structural test
+    but is not Delaunay: the full check says 10. On a square lattice the other diagonal of a
+    cell is just as Delaunay (cocircular, incircle exactly 0): accepted."""
+    p = np.random.default_rng(61).random((2000, 2))
+    ids, code, tri, half, hull, st, x, y = D._triangulate(p)
+    n_ins = int(np.sum(st == 0))
+    assert code == D._OK and D._check(tri, half, hull, x, y, n_ins) == 0
+    for skip in (0, 7, 500):
+        bt, bh = tri.copy(), half.copy()
+        _flip_interior_edge(bt, bh, x, y, skip)
+        assert D._check(bt, bh, hull, x, y, n_ins) == 10
+    g = square_lattice(30, 20)
+    ids, code, tri, half, hull, st, x, y = D._triangulate(g)
+    n_ins = int(np.sum(st == 0))
+    bt, bh = tri.copy(), half.copy()
+    _flip_interior_edge(bt, bh, x, y, 11, cocircular=True)
+    assert not np.array_equal(bt, tri) and D._check(bt, bh, hull, x, y, n_ins) == 0
+
+
+def test_lawson_restores_delaunay_records_touched_and_keeps_its_budget():
+    """The one flip kernel (sweep and stitch): from a triangulation with edges flipped the wrong
+    way, Lawson flips from every edge give the Delaunay triangulation back (unique in general
+    position); recording touched triangles changes no bit and covers every changed triangle;
+    a flip budget stops it and says so (-1)."""
+    p = np.random.default_rng(62).random((3000, 2))
+    ids, code, tri, half, hull, st, x, y = D._triangulate(p)
+    n_ins = int(np.sum(st == 0))
+    bt, bh = tri.copy(), half.copy()
+    for skip in (3, 300, 900, 1500, 2500):
+        _flip_interior_edge(bt, bh, x, y, skip)
+    assert D._check(bt, bh, hull, x, y, n_ins) == 10
+    e32 = np.empty(0, np.int32)
+    hull_tri = np.full(len(x), -1, np.int32)
+    for e in np.flatnonzero(bh == -1):
+        hull_tri[bt[e]] = e
+    runs = {}
+    for name, touched, ht in (("plain", e32, hull_tri.copy()), ("recorded", np.empty(4, np.int32), e32)):
+        t, h = bt.copy(), bh.copy()
+        stack = np.arange(len(t), dtype=np.int32)
+        _, touched, n_touched, flips = D._lawson(stack, len(stack), t, h, x, y, ht, -1, touched, 0)
+        assert flips >= 3 and D._check(t, h, hull, x, y, n_ins) == 0
+        runs[name] = (t, h, touched[:n_touched], flips, ht)
+    (t, h, _, flips, ht), (t2, h2, touched, flips2, _) = runs["plain"], runs["recorded"]
+    assert np.array_equal(t, t2) and np.array_equal(h, h2) and flips == flips2
+    assert np.array_equal(canon(t.reshape(-1, 3)), canon(tri.reshape(-1, 3)))
+    changed = np.flatnonzero((t != bt).reshape(-1, 3).any(axis=1) | (h != bh).reshape(-1, 3).any(axis=1))
+    assert changed.size > 0 and np.isin(changed, touched).all()
+    hv = np.flatnonzero(ht >= 0)
+    assert np.array_equal(t[ht[hv]], hv)  # hull_tri kept right: tri[hull_tri[v]] == v
+    stack = np.arange(len(bt), dtype=np.int32)
+    assert D._lawson(stack, len(stack), bt.copy(), bh.copy(), x, y, e32, 2, e32, 0)[3] == -1
+
+
 def _reference_pairing_code(tri, half):
     """The pairing verdict tested from both ends of every pair (the check's former loop)."""
     m = len(half)
@@ -667,6 +757,61 @@ def test_two_parts_serial_fallback_where_it_should(monkeypatch, caplog):
         delaunay(p, parallel="yes")
 
 
+def test_a_non_delaunay_sweep_is_caught_and_falls_back(monkeypatch, caplog):
+    """A sweep that returns a valid but non-Delaunay triangulation (one edge flipped the wrong
+    way): the two-core path's part check catches it and the serial sweep runs instead; a
+    serial sweep that does so falls back to qhull under "auto". The numba backend does not
+    check, so it returns the broken result: the corruption is real."""
+    monkeypatch.setattr(D.numba, "get_num_threads", lambda: 2)
+    p = np.random.default_rng(63).random((20000, 2))
+    ref = canon(delaunay(p, parallel=False))
+    assert np.array_equal(canon(QhullDelaunay(p).simplices), ref)
+    real_part, real_serial = D._triangulate_part, D._triangulate
+
+    def broken_part(*args):
+        res = real_part(*args)
+        code, gmap, tri, half, hull, hull_edge, status_k, xk, yk = res
+        if code == D._OK:
+            _flip_interior_edge(tri, half, xk, yk, 100)  # in both parts' interiors
+        return res
+
+    monkeypatch.setattr(D, "_triangulate_part", broken_part)
+    with caplog.at_level("WARNING", logger="fem_strain.delaunay"):
+        out = delaunay(p, parallel=True)
+    assert "failed sanity check 10 / 10" in caplog.text and "using the serial sweep" in caplog.text
+    assert np.array_equal(canon(out), ref)
+    caplog.clear()
+    monkeypatch.setattr(D, "_triangulate_part", real_part)
+
+    def broken_serial(pts):
+        res = real_serial(pts)
+        ids, code, tri, half, hull, status, x, y = res
+        _flip_interior_edge(tri, half, x, y, 100)
+        return res
+
+    monkeypatch.setattr(D, "_triangulate", broken_serial)
+    with caplog.at_level("WARNING", logger="fem_strain.delaunay"):
+        out = delaunay(p, parallel=False)
+    assert "failed sanity check 10" in caplog.text and "falling back to scipy" in caplog.text
+    assert np.array_equal(canon(out), ref)
+    broken = canon(delaunay(p, backend="numba", parallel=False))
+    assert not np.array_equal(broken, ref) and len(broken) == len(ref)
+
+
+def test_stitch_flip_budget_exceeded_falls_back(monkeypatch, caplog):
+    """The stitch's flip budget (_lawson's max_flips): exhausted, the stitch reports it and the
+    serial sweep runs instead, with the same result."""
+    p = np.random.default_rng(64).random((5000, 2))
+    ref = canon(delaunay(p, parallel=False))
+    monkeypatch.setattr(D, "_STITCH_FLIPS_PER_POINT", 0)
+    monkeypatch.setattr(D, "_STITCH_FLIPS_MIN", 0)
+    with caplog.at_level("WARNING", logger="fem_strain.delaunay"):
+        assert D._two_parts_mesh(D._validate(p), True) is None
+        out = delaunay(p, parallel=True)
+    assert f"stitch failed (code {D._FLIPS_EXCEEDED})" in caplog.text
+    assert np.array_equal(canon(out), ref)
+
+
 def two_parts_internals(p):
     res = D._two_parts_mesh(D._validate(p), True)
     assert res is not None and res[6]
@@ -737,7 +882,9 @@ def test_seam_check_passes_and_catches_a_bad_seam(name):
     link(undone_h, b, har)
     link(undone_h, ar, bl)
     flipped = (undone_t, undone_h, hull, X, Y, touched, n_ins, lo, hi)
-    assert D._check(*without_hole(undone_t, undone_h, lo, hi), hull, X, Y, n_ins) == 0  # still a valid triangulation
+    # still a triangulation (every structural test passes), but not Delaunay: the full check's
+    # local Delaunay test (code 10) catches it too
+    assert D._check(*without_hole(undone_t, undone_h, lo, hi), hull, X, Y, n_ins) == 10
     assert D._check_seam(*flipped) == D._check_seam_serial(*flipped) == 10  # but not Delaunay
 
     reversed_t = tri.copy()
