@@ -378,6 +378,11 @@ def _fmt(v, spec, scale=1.0):
     return format(v * scale, spec)
 
 
+def _met(flag) -> str:
+    """': met' / ': NOT met' for a recorded criterion flag, '' for a run that predates it."""
+    return "" if flag is None else (": met" if flag else ": NOT met")
+
+
 def info_text(folder: Path) -> str:
     """The text ``dem info DIR`` prints."""
     folder = Path(folder)
@@ -418,9 +423,10 @@ def info_text(folder: Path) -> str:
               f"{_fmt(run.get('contacts_per_particle'), '.2f')} contacts/particle in the bulk "
               f"({_fmt(run.get('contacts_per_particle_all'), '.2f')} over all particles; settled "
               f"{'frictionless first' if run.get('frictionless_first') else 'with friction'})",
-              f"stiffness    mean overlap / radius under the wedge "
-              f"{_fmt((snaps[0] if snaps else {}).get('overlap_mean_over_radius_under_wedge'), '.1e')} "
-              f"(criterion <= 1e-3: sand kn {_fmt(run.get('kn_for_overlap_criterion'), '.2e')} N/m)",
+              f"stiffness    sand kn {_fmt(run.get('kn_sand_n_per_m'), '.3g')} N/m: mean overlap / radius under "
+              f"the wedge {_fmt((snaps[0] if snaps else {}).get('overlap_mean_over_radius_under_wedge'), '.2e')} "
+              f"(criterion <= 1e-3{_met(run.get('overlap_criterion_met'))}; it needs sand kn >= "
+              f"{_fmt(run.get('kn_for_overlap_criterion'), '.3g')} N/m)",
               f"time step    {_fmt(run.get('dt_s'), '.3e')} s, wall speed "
               f"{_fmt(run.get('wall_speed_m_per_s'), '.3e')} m/s ({_fmt(run.get('wall_step_m'), '.3e')} m/step)",
               f"wall time    settling {_fmt(run.get('settle_wall_seconds'), '.1f')} s, shortening "

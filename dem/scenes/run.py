@@ -433,6 +433,9 @@ def run_sandbox(out, cfg: dict | None = None, *, resume: bool = False, progress:
         reference = _snapshot(sim, run["time0"])
         rec = measure(sim, cfg, run, reference)
         rec["file"] = "reference.dump"
+        # the stiffness criterion (issue 11): mean overlap under the wedge <= 1e-3 radius on the reference
+        summary["kn_sand_n_per_m"] = float(cfg["materials"]["sand"]["kn"])
+        summary["overlap_criterion_met"] = bool(rec["overlap_mean_over_radius_under_wedge"] <= 1e-3)
         summary["kn_for_overlap_criterion"] = (cfg["materials"]["sand"]["kn"]
                                                * rec["overlap_mean_over_radius_under_wedge"] / 1e-3)
         run["metrics"].append(rec)

@@ -81,6 +81,8 @@ def test_settle_profile_records_every_check_of_both_stages():
     from dem.scenes.config import load_config
     cfg = load_config(None)
     cfg["scene"]["scale"] = 0.1
+    for m in ("sand", "microbeads"):   # softer than the default: fewer steps, the same bookkeeping
+        cfg["materials"][m]["kn"] = 2e5
     rows, info = settle_profile.profile(cfg, 1000)
     every = cfg["settle"]["check_every_steps"]
     for stage, key in ((1, "settle_steps_1"), (2, "settle_steps_2")):

@@ -8,21 +8,24 @@ import numpy as np
 import pytest
 
 from dem.cli import main
+from dem.output import dumps_toml
 from dem.scenes import biaxial as B
 from dem.scenes import calibrate as C
 from dem.scenes.config import load_config
 from fem_strain.errors import InputError
 
-# a tiny sample (~80 disks), fast shear (I 5e-3), short test: behaviour, not calibration
+# a tiny sample (~80 disks), fast shear (I 5e-3), short test: behaviour, not calibration; its own
+# contact stiffness (the former default 2e5 N/m, not the sandbox's overlap criterion): the compaction's
+# steps grow with kn, and these tests check the procedure, not the stiffness
 TINY = {"biaxial": {"width": 0.006, "height": 0.012, "axial_strain": 0.03, "residual_from_strain": 0.02,
                     "target_inertial_number": 5e-3, "record_every_strain": 0.0005, "smooth_strain": 0.004,
-                    "hold_steps": 200}}
+                    "hold_steps": 200},
+        "materials": {"sand": {"kn": 2e5}, "microbeads": {"kn": 2e5}}}
 
 
 def _tiny(**materials):
-    ov = {k: dict(v) for k, v in TINY.items()}
-    if materials:
-        ov["materials"] = {"sand": materials}
+    ov = {k: {q: dict(v) if isinstance(v, dict) else v for q, v in g.items()} for k, g in TINY.items()}
+    ov["materials"]["sand"].update(materials)
     return load_config(overrides=ov)
 
 
@@ -109,7 +112,7 @@ def test_frictionless_disks_are_much_weaker_than_frictional_ones(frictional):
 
 def test_cli_run_biaxial_writes_table_curves_and_plot(tmp_path, capsys):
     cfg_file = tmp_path / "tiny.toml"
-    cfg_file.write_text("[biaxial]\n" + "\n".join(f"{k} = {v!r}" for k, v in TINY["biaxial"].items()) + "\n")
+    cfg_file.write_text(dumps_toml(TINY))
     out = tmp_path / "bx"
     assert main(["run", "biaxial", "--out", str(out), "--config", str(cfg_file), "--confining", "150",
                  "--no-progress"]) == 0
