@@ -15,8 +15,8 @@ from dem.scenes.config import load_config
 from fem_strain.errors import InputError
 
 # a tiny sample (~80 disks), fast shear (I 5e-3), short test: behaviour, not calibration; its own
-# contact stiffness (the former default 2e5 N/m, not the sandbox's overlap criterion): the compaction's
-# steps grow with kn, and these tests check the procedure, not the stiffness
+# contact stiffness (2e5 N/m, whatever the defaults say): the compaction's steps grow with kn, and
+# these tests check the procedure, not the stiffness
 TINY = {"biaxial": {"width": 0.006, "height": 0.012, "axial_strain": 0.03, "residual_from_strain": 0.02,
                     "target_inertial_number": 5e-3, "record_every_strain": 0.0005, "smooth_strain": 0.004,
                     "hold_steps": 200},

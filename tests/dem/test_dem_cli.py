@@ -15,9 +15,12 @@ from dem.cli import main
 from dem.output import dumps_toml
 from dem.scenes.config import load_config
 
+# the settling of this I/O scene is pinned (stage-1 rest criterion and fill estimate), so that its pack,
+# and with it the OVITO comparison's edge particles, does not move with the sandbox defaults (with 0.5 /
+# 0.57 one of its 450 particles had fewer than 3 neighbours in our cutoff and OVITO called it valid)
 TINY = {"scene": {"scale": 0.25, "box_length": 0.14, "wedge_length": 0.08},
         "materials": {"sand": {"kn": 2e4}, "microbeads": {"kn": 2e4}},
-        "settle": {"ke_tol": 1e-5, "vmax_tol": 1e-2},
+        "settle": {"ke_tol": 1e-5, "vmax_tol": 1e-2, "frictionless_vmax_tol": 0.1, "compaction": 0.62},
         "shortening": {"chunk_steps": 50}}
 # 0.004 m full-size equivalent = 1 mm of wall travel at scale 0.25, in two snapshots;
 # a fast wall (the default "auto" would take ~10x more steps) keeps the test short
@@ -135,6 +138,12 @@ def test_info_prints_summary_and_table(full_run, capsys):
     assert "scale 0.25" in text
     # the décollement column shows the recorded rise, in cm
     met = json.loads((full_run / "metrics.json").read_text())
+    # the stiffness used and the overlap criterion's verdict on the reference, as recorded
+    run = met["run"]
+    assert run["kn_sand_n_per_m"] == 2e4
+    assert run["overlap_criterion_met"] == (met["snapshots"][0]["overlap_mean_over_radius_under_wedge"] <= 1e-3)
+    line = next(ln for ln in text.splitlines() if ln.startswith("stiffness"))
+    assert "sand kn 2e+04 N/m" in line and (": met;" if run["overlap_criterion_met"] else ": NOT met;") in line
     row = next(line for line in text.splitlines() if line.startswith("snapshot_0002.dump"))
     cols = text.splitlines()[[i for i, ln in enumerate(text.splitlines()) if ln.startswith("file ")][0]].split()
     up = met["snapshots"][2]["decollement_uplift_outside_pop_ups_m"]
