@@ -157,6 +157,7 @@ def stage_record(m: dict, cm: int, folder: Path | None = None) -> dict | None:
             100 * (m["run"]["box_length_m"] - s["wall_displacement_m"] - s["decollement_uplift_outside_x_m"])
             / m["run"]["scale"],
             "wall_force_N_per_m": s.get("wall_force_x_N_per_m"),
+            "wall_force_mean_N_per_m": s.get("wall_force_x_mean_N_per_m"),
             "wall_force_friction_deg": wall_force_friction_deg(
                 s.get("wall_force_x_N_per_m"), s.get("wedge_height_m"), m["run"]["solid_fraction"],
                 _sand_density(folder)),

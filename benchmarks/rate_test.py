@@ -14,7 +14,8 @@ overrides the defaults for every run (e.g. the contact stiffness), as ``dem run 
 
 For the stages 2, 6 and 10 cm (full-size equivalent) it compares, from each run's ``metrics.json``
 (procedures in ``dem/scenes/run.py``): the surface slope, the number of persistent forward thrusts
-and the wall force.  Per quantity and stage: the mean over the seeds at each speed, the seed-to-seed
+and the wall force (the snapshot's own value and, for runs that record it, its mean over the last
+``shortening.wall_force_window`` of shortening before the snapshot).  Per quantity and stage: the mean over the seeds at each speed, the seed-to-seed
 spread (max - min) at the reference speed (factor 1), the change of the mean, and the change of each
 seed (same packing, only the speed differs).  The test **passes** for a quantity when the change of the
 mean is smaller than the spread (or zero).  With two or three seeds a spread is a crude scale: say so
@@ -45,7 +46,10 @@ STAGES_CM = (2, 6, 10)
 #: (key of paper_reproduction.stage_record, label, format)
 QUANTITIES = (("slope_deg", "surface slope (deg)", "{:.2f}"),
               ("forward_thrusts", "persistent forward thrusts", "{:.0f}"),
-              ("wall_force_N_per_m", "wall force (N/m)", "{:.2f}"))
+              ("wall_force_N_per_m", "wall force (N/m)", "{:.2f}"),
+              # metrics.json's wall_force_x_mean_N_per_m (shortening.wall_force_window before the snapshot):
+              # one snapshot's force jumps by several N/m as contacts at the wall slip
+              ("wall_force_mean_N_per_m", "wall force, window mean (N/m)", "{:.2f}"))
 
 
 def run_name(scale: float, factor: float, seed: int) -> str:

@@ -433,7 +433,8 @@ def info_text(folder: Path) -> str:
               f"{_fmt(run.get('shorten_wall_seconds', 0.0), '.1f')} s",
               f"status       {state}", ""]
     head = (f"{'file':<20} {'short cm':>8} {'step':>9} {'slope deg':>9} {'wedge cm':>8} {'thrusts':>7} "
-            f"{'spacing cm':>10} {'back':>4} {'pop-ups':>7} {'mb up cm':>8} {'wall N/m':>8} {'broken':>7} "
+            f"{'spacing cm':>10} {'back':>4} {'pop-ups':>7} {'mb up cm':>8} {'wall N/m':>8} {'mean N/m':>8} "
+            f"{'broken':>7} "
             f"{'KE J':>9} {'I':>9}")
     lines += [head, "-" * len(head)]
     for r in snaps:
@@ -444,11 +445,13 @@ def info_text(folder: Path) -> str:
                      f"{r.get('n_back_thrusts', 0):>4d} {r.get('n_pop_ups', 0):>7d} "
                      f"{_fmt(r.get('decollement_uplift_outside_pop_ups_m'), '8.2f', 100)} "
                      f"{_fmt(r.get('wall_force_x_N_per_m'), '8.2f')} "
+                     f"{_fmt(r.get('wall_force_x_mean_N_per_m'), '8.2f')} "
                      f"{r.get('n_broken_bonds', 0):>7d} {_fmt(r.get('kinetic_energy_J'), '9.2e')} "
                      f"{_fmt(r.get('inertial_number'), '9.1e')}")
     lines.append("thrusts, back: persistent (in this and the previous snapshot); mb up cm: the microbead "
                  "decollement's rise above its reference height outside the pop-ups (maximum over x); wall N/m: "
-                 "horizontal force of the grains on the mobile wall")
+                 "horizontal force of the grains on the mobile wall; mean N/m: its mean over the last "
+                 "shortening.wall_force_window before the snapshot")
     return "\n".join(lines) + "\n"
 
 

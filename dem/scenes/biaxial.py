@@ -15,7 +15,15 @@ Procedure (every number in ``[biaxial]`` of ``dem/defaults.toml``):
    sample gravity would add ~500 Pa, as much as the confinement).
 2. **Isotropic compression** at the confining stress ``sigma3`` with friction
    and rolling resistance switched off (frictionless disks slide into a dense
-   pack, as the sandbox is settled), the four walls servo-controlled; then the
+   pack, as the sandbox is settled), the four walls servo-controlled, at the
+   contact stiffness ``prep_kn`` when the material is stiffer (:func:`compaction_kn`);
+   that jammed pack is then given the material's own stiffness and the servo
+   lets the walls back out to ``sigma3`` (an elastic unloading of the same
+   contacts).  Why: the loose pack's wall stress during the compaction is
+   mostly collisional and grows with kn at a given wall speed while the
+   servo's gain falls as 1 / kn, so compacting at the material's stiffness
+   creeps in steps ~ kn (155,480 steps at 100 Pa and kn 2e5, 807,940 at
+   1.25e6); the unloading takes a few thousand steps at any kn.  Then the
    material's real friction and rolling resistance are switched on in the pack
    at rest, it is brought to ``sigma3`` again and bonded (``bonds = true``:
    the sandbox's bonds, strength ``scene.cohesion x d_mean``, break stretch
@@ -200,6 +208,13 @@ def _d_mean(cfg):
     return cfg["scene"]["radius_min"] + cfg["scene"]["radius_max"]
 
 
+def compaction_kn(cfg: dict, kn: float) -> float:
+    """Contact stiffness (N/m) of the frictionless compaction of a material of stiffness ``kn``:
+    ``biaxial.prep_kn`` when it is softer (module docstring, step 2), else ``kn`` itself."""
+    prep = float(cfg["biaxial"]["prep_kn"])
+    return kn if prep <= 0 or prep >= kn else prep
+
+
 def _tables(cfg, material: str):
     """(frictionless table, real table): index 0 the sample material, 1 the platens."""
     table, index = build_materials(cfg)
@@ -214,6 +229,13 @@ def _tables(cfg, material: str):
     real = MaterialTable([m, platen])
     smooth = MaterialTable([dataclasses.replace(m, friction=0.0, rolling_friction=0.0, residual_friction=None), platen])
     return smooth, real
+
+
+def _soft(smooth: MaterialTable, kn: float) -> MaterialTable:
+    """The frictionless table with the sample material's contact stiffness set to ``kn``."""
+    if kn == smooth.materials[0].kn:
+        return smooth
+    return MaterialTable([dataclasses.replace(smooth.materials[0], kn=kn), smooth.materials[1]])
 
 
 def _walls(x0, x1, y0, y1, reach):
@@ -329,7 +351,8 @@ def _equilibrate(sim, cfg, sigma3, servo, label, vmax, coupled):
 def _compacted_key(cfg, sigma3, m: Material):
     """What the frictionless compaction depends on (not friction, rolling or bonds)."""
     b = cfg["biaxial"]
-    return (float(sigma3), m.density, m.kn, m.ks_ratio, m.restitution, b["width"], b["height"], b["seed"],
+    return (float(sigma3), m.density, m.kn, compaction_kn(cfg, m.kn), m.ks_ratio, m.restitution, b["width"],
+            b["height"], b["seed"],
             cfg["scene"]["radius_min"], cfg["scene"]["radius_max"], cfg["engine"]["dt_safety"],
             cfg["engine"]["local_damping"], b["servo_gain"], b["servo_every_steps"], b["stress_tolerance"],
             b["prep_ke_tol"], b["hold_steps"], b["prep_max_wall_speed"])
@@ -351,7 +374,7 @@ def prepare_sample(cfg: dict, sigma3: float, material: str | None = None, progre
     t0 = _time.perf_counter()
     key = _compacted_key(cfg, sigma3, real.materials[0])
     if cache is not None and key in cache:
-        state, walls, steps1 = cache[key]
+        state, walls, counts = cache[key]
         state, walls = state.copy(), WallSet.from_dict(walls.to_dict())
     else:
         r0, r1 = cfg["scene"]["radius_min"], cfg["scene"]["radius_max"]
@@ -363,13 +386,27 @@ def prepare_sample(cfg: dict, sigma3: float, material: str | None = None, progre
         pos, radius = lattice_packing((0.0, w0), (0.0, h0), r0, r1, rng)
         state = ParticleState.create(pos, radius, smooth.densities, material=0)
         walls = _walls(0.0, w0, 0.0, h0, reach=0.5 * max(w0, h0))
-        sim = _sim(state, smooth, walls, cfg, rolling=False)
+        kn_c = compaction_kn(cfg, smooth.materials[0].kn)
+        sim = _sim(state, _soft(smooth, kn_c), walls, cfg, rolling=False)
         servo = _Servo(sim, cfg, int(b["servo_every_steps"]))
-        steps1 = _equilibrate(sim, cfg, sigma3, servo, "isotropic compression (frictionless)",
-                              b["prep_max_wall_speed"], coupled=True)
+        counts = {"compaction_kn": kn_c,
+                  "compaction_steps": _equilibrate(sim, cfg, sigma3, servo, "isotropic compression (frictionless)",
+                                                   b["prep_max_wall_speed"], coupled=True),
+                  "stiffening_steps": 0}
+        if kn_c != smooth.materials[0].kn:
+            # the jammed soft pack at the real stiffness: the same contacts carry
+            # kn / kn_c times the stress; the servo lets the walls back out to sigma3
+            # (elastic unloading, few steps at any kn)
+            sim.state.vel[:] = 0.0
+            sim.state.omega[:] = 0.0
+            sim = _sim(sim.state, smooth, sim.walls, cfg, rolling=False)
+            servo = _Servo(sim, cfg, int(b["servo_every_steps"]))
+            counts["stiffening_steps"] = _equilibrate(sim, cfg, sigma3, servo, "stiffening (frictionless)",
+                                                      b["prep_max_wall_speed"], coupled=True)
         state, walls = sim.state, sim.walls
         if cache is not None:
-            cache[key] = (state.copy(), WallSet.from_dict(walls.to_dict()), steps1)
+            cache[key] = (state.copy(), WallSet.from_dict(walls.to_dict()), counts)
+    steps1 = counts["compaction_steps"] + counts["stiffening_steps"]
     if progress:
         progress("compacted", steps1)
     state.vel[:] = 0.0
@@ -383,7 +420,7 @@ def prepare_sample(cfg: dict, sigma3: float, material: str | None = None, progre
     x0, x1, y0, y1 = _box(sim2)
     solid = float(np.sum(np.pi * sim2.state.radius ** 2) / ((x1 - x0) * (y1 - y0)))
     return sim2, {"particles": int(sim2.state.n), "prepare_steps": steps1 + steps2,
-                  "prepare_steps_friction_on": steps2, "bonds": bonds,
+                  "prepare_steps_friction_on": steps2, **counts, "bonds": bonds,
                   "solid_fraction": solid, "contacts_per_particle": sim2.contacts_per_particle(),
                   "width_m": x1 - x0, "height_m": y1 - y0, "dt_s": float(sim2.dt),
                   "prepare_seconds": _time.perf_counter() - t0, "material": material}

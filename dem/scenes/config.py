@@ -149,6 +149,7 @@ def validate_config(cfg: dict) -> dict:
     _pos(cfg, "shortening", "snapshot_every")
     _pos(cfg, "shortening", "target_inertial_number")
     _pos(cfg, "shortening", "checkpoint_every_s")
+    _pos(cfg, "shortening", "wall_force_window", allow_zero=True)
     if not isinstance(sh["chunk_steps"], int) or sh["chunk_steps"] < 1:
         raise InputError("shortening.chunk_steps: must be an integer >= 1")
     ws = sh["wall_speed"]
@@ -167,6 +168,7 @@ def _validate_biaxial(cfg: dict) -> None:
               "stress_tolerance", "prep_ke_tol", "prep_max_wall_speed"):
         _pos(cfg, "biaxial", k)
     _pos(cfg, "biaxial", "servo_integral", allow_zero=True)
+    _pos(cfg, "biaxial", "prep_kn", allow_zero=True)
     for k in ("servo_every_steps", "hold_steps", "prep_max_steps", "seed"):
         v = bx[k]
         if not isinstance(v, int) or isinstance(v, bool) or v < (0 if k == "seed" else 1):

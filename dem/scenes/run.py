@@ -64,6 +64,13 @@ Metrics of each snapshot (lengths in m):
   its base lies inside that span); None when the scene has no microbeads;
 * ``wall_force_x_N_per_m``, ``wall_force_y_N_per_m``: the force of the grains
   on the mobile wall (N per metre of thickness; :meth:`Simulation.wall_force`);
+  ``wall_force_x_mean_N_per_m`` (and ``..._std_...``, ``wall_force_mean_samples``,
+  ``wall_force_mean_window_m``): its mean over the last ``shortening.wall_force_window``
+  (full-size-equivalent m) of shortening before the snapshot, sampled at the end of
+  every chunk of ``chunk_steps`` in that window, the snapshot's own step included
+  (the window is cut at the previous snapshot; absent on the reference and when the
+  window is 0).  One snapshot's force jumps by several N/m as contacts at the wall
+  slip; the mean is the quasi-static measure a rate test needs;
 * ``n_broken_bonds``, ``n_bonds``; ``kinetic_energy_J`` (per metre of
   thickness); ``contacts_per_particle``;
 * ``inertial_number``: ``I = (v / h) d_mean sqrt(rho / P)`` with ``h`` the
@@ -315,6 +322,39 @@ def overlap_stats(sim: Simulation, geo, wall_x: float) -> dict:
             "overlap_mean_over_radius_wedge_base": float(rel[base].mean()) if base.any() else float("nan")}
 
 
+def wall_force_window_steps(cfg: dict, step_disp: float) -> int:
+    """Shortening steps of ``shortening.wall_force_window`` (0: no window)."""
+    w = cfg["shortening"].get("wall_force_window", 0.0) * cfg["scene"]["scale"]
+    return int(round(w / step_disp)) if w > 0 and step_disp > 0 else 0
+
+
+def sample_wall_force(run: dict, sim: Simulation) -> None:
+    """Add the mobile wall's horizontal force now to the window's sums (kept in ``run``, so a
+    checkpoint carries them and a resumed run sums the same samples in the same order)."""
+    f = float(sim.wall_force("mobile")[0])
+    acc = run.setdefault("wall_force_window", {"sum": 0.0, "sum2": 0.0, "n": 0, "first_step": None})
+    acc["sum"] += f
+    acc["sum2"] += f * f
+    acc["n"] += 1
+    if acc["first_step"] is None:
+        acc["first_step"] = int(sim.step)
+
+
+def wall_force_window_record(run: dict, sim: Simulation, step_disp: float, scale: float) -> dict:
+    """The window's mean, std and extent for the snapshot now; empties the sums."""
+    acc = run.pop("wall_force_window", None)
+    if not acc or not acc["n"]:
+        return {"wall_force_x_mean_N_per_m": None, "wall_force_x_std_N_per_m": None,
+                "wall_force_mean_samples": 0, "wall_force_mean_window_m": None}
+    n = acc["n"]
+    mean = acc["sum"] / n
+    var = max(acc["sum2"] / n - mean * mean, 0.0)
+    return {"wall_force_x_mean_N_per_m": mean, "wall_force_x_std_N_per_m": math.sqrt(var),
+            "wall_force_mean_samples": n,
+            # full-size-equivalent shortening from the first sample to the snapshot
+            "wall_force_mean_window_m": (int(sim.step) - acc["first_step"]) * step_disp / scale}
+
+
 def _write_state(out: Path, name: str, sim: Simulation, cfg: dict, time0: float) -> None:
     st = sim.state
     # the walled box as it is now (the mobile wall has moved in); written with 'ff' boundaries
@@ -452,6 +492,7 @@ def run_sandbox(out, cfg: dict | None = None, *, resume: bool = False, progress:
     plan = run["plan"]
     chunk = cfg["shortening"]["chunk_steps"]
     step_disp = run["wall_speed"] * run["dt"]
+    window = wall_force_window_steps(cfg, step_disp)
     total_cm = (plan[-1] * step_disp / scale * 100) if plan else 0.0
     done_steps = sim.step - run["step0"]
     bar = tqdm(total=round(total_cm, 4), unit="cm", desc="shortening (full-size cm)", file=sys.stderr,
@@ -480,8 +521,12 @@ def run_sandbox(out, cfg: dict | None = None, *, resume: bool = False, progress:
                     # by rounding and tqdm then warns "clamping frac" at the end
                     done_cm = min(bar.total, done_steps * step_disp / scale * 100)
                     bar.update(max(0.0, done_cm - bar.n))  # tqdm redraws at most every 0.1 s
+            if window and n > 0 and done_steps > target - window:
+                sample_wall_force(run, sim)
             if done_steps >= target:
                 rec = measure(sim, cfg, run, reference)
+                if window:
+                    rec.update(wall_force_window_record(run, sim, step_disp, scale))
                 name = snapshot_name(k)
                 rec["file"] = name
                 _write_state(out, name, sim, cfg, run["time0"])

@@ -48,6 +48,30 @@ def test_no_change_passes_even_with_zero_spread():
     assert rate_test.compare(rec, [1, 2], [1.0, 0.5])["2cm/forward_thrusts"]["passes_v0.5"] is True
 
 
+def test_rate_report_compares_the_window_mean_of_the_wall_force():
+    """Runs that record the window mean are compared on it as on the single value; runs before it
+    (no such field) leave its row without a verdict instead of failing."""
+    rec = _records({(1.0, 1): (10.0, 2, 50.0), (1.0, 2): (12.0, 2, 60.0),
+                    (0.5, 1): (10.0, 2, 40.0), (0.5, 2): (12.0, 2, 70.0)})
+    # the means sit between the snapshots' jumps: seeds 4 N/m apart, half speed 1 N/m lower
+    means = {(1.0, 1): 55.0, (1.0, 2): 59.0, (0.5, 1): 54.0, (0.5, 2): 58.0}
+    for k, m in means.items():
+        for cm in rate_test.STAGES_CM:
+            rec[k][cm]["wall_force_mean_N_per_m"] = m
+    c = rate_test.compare(rec, [1, 2], [1.0, 0.5])
+    single, mean = c["2cm/wall_force_N_per_m"], c["2cm/wall_force_mean_N_per_m"]
+    assert single["change_of_mean_v0.5"] == 0.0 and single["passes_v0.5"] is True
+    assert mean["mean_v1"] == 57.0 and mean["spread_v1"] == 4.0
+    assert mean["change_of_mean_v0.5"] == -1.0 and mean["passes_v0.5"] is True
+    assert mean["paired_change_v0.5"] == {"1": -1.0, "2": -1.0}
+    md = rate_test.markdown(c, {"scale": 1.0, "seeds": [1, 2], "runs": {}}, [1.0, 0.5])
+    assert "| 2 cm | wall force, window mean (N/m) | 55.00 / 59.00 | 54.00 / 58.00 | -1.00 / -1.00 | -1.00 | 4.00 | yes |" in md
+    old = _records({(1.0, 1): (10.0, 2, 50.0), (1.0, 2): (12.0, 2, 60.0),
+                    (0.5, 1): (10.0, 2, 40.0), (0.5, 2): (12.0, 2, 70.0)})
+    c = rate_test.compare(old, [1, 2], [1.0, 0.5])
+    assert c["2cm/wall_force_mean_N_per_m"]["passes_v0.5"] is None
+
+
 def test_rebonding_restores_the_checkpoints_bonds_at_zero_force():
     sim = make_sim(n=60, seed=3, bonds=True, gravity=(0.0, 0.0), vel_scale=0.0)
     before = sim.state_dict()

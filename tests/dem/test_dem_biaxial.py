@@ -15,7 +15,7 @@ from dem.scenes.config import load_config
 from fem_strain.errors import InputError
 
 # a tiny sample (~80 disks), fast shear (I 5e-3), short test: behaviour, not calibration; its own
-# contact stiffness (2e5 N/m, whatever the defaults say): the compaction's steps grow with kn, and
+# contact stiffness (2e5 N/m, whatever the defaults say): the shear's steps grow with sqrt(kn), and
 # these tests check the procedure, not the stiffness
 TINY = {"biaxial": {"width": 0.006, "height": 0.012, "axial_strain": 0.03, "residual_from_strain": 0.02,
                     "target_inertial_number": 5e-3, "record_every_strain": 0.0005, "smooth_strain": 0.004,
@@ -99,6 +99,49 @@ def test_servo_holds_the_confining_stress(frictional):
     assert np.median(np.abs(st - sb) / st) < 0.05
 
 
+def _at_sigma3(sim, sigma3, tol):
+    st, sb, sl, sr = B._stresses(sim)
+    return all(abs(s - sigma3) <= tol * sigma3 + 1e-9 for s in (st, sl, sr))
+
+
+def test_soft_compaction_gives_the_stiff_servos_sample_in_fewer_steps():
+    """The frictionless compaction at biaxial.prep_kn, then stiffened, against the servo compacting at the
+    material's own stiffness (prep_kn 0): the same sigma3, the same density and contacts within the
+    seed-to-seed noise, and far fewer steps (the servo's creep costs steps ~ kn).  216 disks: at ~70 the
+    walls' layers dominate and the soft compaction packs them ~0.01 denser.  Seeds 1-4 (2026-12-24): solid
+    fraction 0.8082-0.8133 (old) / 0.8083-0.8147 (new), contacts 3.28-3.39 / 3.08-3.32, steps 130-145k /
+    45-51k; seed 1's differences +0.0025 and -0.11."""
+    out = {}
+    for prep in (0.0, 2e5):
+        cfg = _tiny(kn=8e5)
+        cfg["biaxial"].update(prep_kn=prep, width=0.01, height=0.02)
+        sim, info = B.prepare_sample(cfg, 200.0)
+        assert _at_sigma3(sim, 200.0, cfg["biaxial"]["stress_tolerance"])
+        out[prep] = info
+    old, new = out[0.0], out[2e5]
+    assert old["compaction_kn"] == 8e5 and old["stiffening_steps"] == 0
+    assert new["compaction_kn"] == 2e5 and new["stiffening_steps"] > 0
+    assert new["dt_s"] == old["dt_s"]                   # the sample at the material's stiffness
+    assert sim.materials.kn[0, 0] == pytest.approx(0.5 * 8e5)   # springs in series
+    assert abs(new["solid_fraction"] - old["solid_fraction"]) < 0.006
+    assert abs(new["contacts_per_particle"] - old["contacts_per_particle"]) < 0.25
+    assert new["prepare_steps"] < 0.5 * old["prepare_steps"]
+
+
+def test_compaction_at_the_materials_own_stiffness_is_the_plain_servo():
+    """prep_kn at or above the material's kn (or 0) changes nothing: one servo, the same sample."""
+    infos, pos = [], []
+    for prep in (0.0, 2e5, 1e6):
+        cfg = _tiny()
+        cfg["biaxial"]["prep_kn"] = prep
+        sim, info = B.prepare_sample(cfg, 200.0)
+        infos.append(info)
+        pos.append(sim.state.pos.copy())
+    for info, p in zip(infos[1:], pos[1:]):
+        assert info["stiffening_steps"] == 0 and info["prepare_steps"] == infos[0]["prepare_steps"]
+        np.testing.assert_array_equal(p, pos[0])
+
+
 def test_frictionless_disks_are_much_weaker_than_frictional_ones(frictional):
     _, res = frictional
     smooth = B.biaxial_test(_tiny(friction=0.0, rolling_friction=0.0, bond_normal_strength=0.0,
@@ -138,6 +181,7 @@ def test_cli_run_biaxial_writes_table_curves_and_plot(tmp_path, capsys):
     ({"biaxial": {"residual_from_strain": 0.2}}, "residual_from_strain"),
     ({"biaxial": {"width": 0.001}}, "width"),
     ({"biaxial": {"servo_every_steps": 0}}, "servo_every_steps"),
+    ({"biaxial": {"prep_kn": -1.0}}, "prep_kn"),
 ])
 def test_bad_biaxial_configuration_is_refused(override, words):
     with pytest.raises(InputError, match=words):

@@ -236,6 +236,45 @@ def test_killed_run_resumes_bit_for_bit(tmp_path, cfg_file, full_run):
         assert (out / name).read_bytes() == (full_run / name).read_bytes(), name
 
 
+def test_wall_force_window_mean_on_a_synthetic_history(tmp_path, monkeypatch):
+    """The window mean of metrics.json against a known wall-force history: the mobile wall's force is
+    replaced by F(step) = 3 + 0.01 step + 2 (-1)^(step / 50), and the mean must be that of F over the
+    chunk ends (every 50 steps from the previous snapshot, and the snapshot's step) inside the last
+    wall_force_window of shortening, as the run loop documents."""
+    from dem.simulation import Simulation
+
+    plain = Simulation.wall_force
+
+    def F(step):
+        return 3.0 + 0.01 * step + 2.0 * (-1.0) ** (step // 50)
+
+    def synthetic(self, key):
+        return np.array([F(self.step), 0.0]) if key == "mobile" else plain(self, key)
+
+    monkeypatch.setattr(Simulation, "wall_force", synthetic)
+    cfg = tmp_path / "w.toml"
+    cfg.write_text(dumps_toml({**TINY, "shortening": {"chunk_steps": 50, "wall_force_window": 0.0012}}))
+    out = tmp_path / "w"
+    assert main(["run", "sandbox", "--out", str(out), "--config", str(cfg), *RUN]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    step_disp = m["run"]["wall_step_m"]
+    window = round(0.0012 * 0.25 / step_disp)
+    ref, snaps = m["snapshots"][0], m["snapshots"][1:]
+    assert ref["wall_force_x_N_per_m"] == F(ref["step"]) and "wall_force_x_mean_N_per_m" not in ref
+    prev = ref["step"]
+    for s in snaps:
+        ends = np.append(np.arange(prev + 50, s["step"], 50), s["step"])
+        inside = ends[ends > s["step"] - window]
+        f = np.array([F(e) for e in inside])
+        assert 3 <= inside.size < ends.size                  # a window, not the whole interval
+        assert s["wall_force_mean_samples"] == inside.size
+        assert s["wall_force_x_mean_N_per_m"] == pytest.approx(f.mean(), rel=1e-12)
+        assert s["wall_force_x_std_N_per_m"] == pytest.approx(f.std(), rel=1e-9)
+        assert s["wall_force_mean_window_m"] == pytest.approx((s["step"] - inside[0]) * step_disp / 0.25)
+        assert s["wall_force_x_N_per_m"] == F(s["step"])     # the single value stays the snapshot's
+        prev = s["step"]
+
+
 def test_dumps_declare_the_walled_box(full_run):
     """'ff' (fixed, walled) x and y, z periodic as LAMMPS's 2D convention; x ends at the mobile wall."""
     for name, xhi in (("reference.dump", 0.035), ("snapshot_0002.dump", 0.035 - 1e-3)):
