@@ -31,10 +31,12 @@ result is checked to say ``info["mesh_cached"] == False``), so the
 triangulation is always counted; a cached repeat on the same positions looks
 up to 3x faster and is never reported.
 
-Each (cloud, size) runs in a fresh subprocess, after a small warm-up call (the
-numba kernels load from their cache). Peak RSS growth is measured on the first
-call: ``VmHWM`` reset (``/proc/self/clear_refs``) just before the call, minus
-``VmRSS`` at that moment, so the inputs (both Snapshots) are excluded and the
+Each (cloud, size) runs in a fresh subprocess, after an untimed warm-up call on
+every k-th particle (about 60,000, spread over the whole domain in either order,
+so the numba kernels of the two-core triangulation and the parallel recovery
+load from their cache; its mesh is not the measured one, and the cache is
+cleared). Peak RSS growth is measured on the first call: ``VmHWM`` reset
+(``/proc/self/clear_refs``) just before the call, minus ``VmRSS`` at that moment, so the inputs (both Snapshots) are excluded and the
 result and the cached mesh are included. Later repeats only give times (freed
 heap may stay mapped in the process and hide growth).
 
@@ -125,6 +127,28 @@ def apply_order(X, R, spacing, order):
     return np.ascontiguousarray(X[perm]), None if R is None else R[perm]
 
 
+#: particles of the warm-up call: above the two-core triangulation's threshold (50,000), so it takes the paths the
+#: measured calls take
+WARM_UP_POINTS = 60_000
+
+
+def warm_up(X, x, R, fields, recovery="adaptive"):
+    """One untimed call on every k-th particle (k >= 2, about WARM_UP_POINTS of them), then the mesh cache cleared.
+
+    The numba kernels of every path the measured calls take load from their cache here, the two-core
+    triangulation and the parallel recovery included: a stride spans the whole domain in any input order,
+    where the first rows of spatially ordered input are a thin strip (and 5,000 of them took the serial
+    sweep). Radii, if any, are scaled by sqrt(k) to the subset's spacing, so the radius filter keeps its
+    triangles. The subset's positions are not the measured cloud's: its mesh is never the one measured."""
+    import fem_strain
+
+    k = max(2, len(X) // WARM_UP_POINTS)  # never the measured positions themselves
+    ref = fem_strain.Snapshot(X[::k], radius=None if R is None else R[::k] * np.sqrt(k))
+    cur = fem_strain.Snapshot(x[::k], radius=ref.radius)
+    fem_strain.compute_strain(ref, cur, fields=fields, recovery=recovery, warn=False)
+    _clear_mesh_cache()
+
+
 def _clear_mesh_cache():
     import fem_strain.mesh as fmesh
 
@@ -198,9 +222,8 @@ def run_one(cloud, n, repeats, ovito_repeats, ovito, recovery, mem_profile, orde
     x = d(X)
     ref = fem_strain.Snapshot(X, radius=R)
     cur = fem_strain.Snapshot(x, radius=R)
-    # warm-up: the numba kernels load from their cache (and any lazy import happens here)
-    fem_strain.compute_strain(X[:5000], x[:5000], fields=FIELDS, recovery=recovery, warn=False)
-    _clear_mesh_cache()
+    # warm-up: the numba kernels of the measured paths load from their cache (and any lazy import happens here)
+    warm_up(X, x, R, FIELDS, recovery)
     gc.collect()
 
     rows, rss_growth = [], None

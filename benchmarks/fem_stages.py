@@ -21,6 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from fem_speed import warm_up  # one warm-up for both benchmarks (the script folder is on the path)
+
 STAGES = ("pairing", "sort", "triangulation", "filter", "gradient", "recovery", "unsort", "measures", "total")
 FIELDS = ("E11", "E22", "E12", "J")
 
@@ -40,7 +43,7 @@ def child(n, mode, repeats):
     L = make_layout("jittered", n, seed=1)
     X = L.positions[np.random.default_rng(0).permutation(len(L.positions))]
     x = get_deformation("nonlinear")(X)
-    fem_strain.compute_strain(X[:3000], x[:3000], warn=False, fields=FIELDS)  # kernels from the cache
+    warm_up(X, x, None, FIELDS)  # the measured paths' kernels from the cache (fem_speed.py)
     if mode == "arrays":
         ref, cur = X, x
     else:
