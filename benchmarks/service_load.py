@@ -13,7 +13,8 @@ deformation, LAMMPS text dumps by default):
    alone. This process allocates as the server does (one malloc arena, freed memory
    kept: ``service.server.one_malloc_arena`` / ``keep_freed_memory``, applied at start
    and inherited by the servers started here), so neither side pays page faults the
-   other does not; the minor page faults of each library stage are recorded. Both sides are warmed up first, so both reuse the cached FEM mesh of the
+   other does not, and with the server's memcpy setting (``service.server.exec_with_fast_copies``:
+   this process re-executes itself with it); the minor page faults of each library stage are recorded. Both sides are warmed up first, so both reuse the cached FEM mesh of the
    reference on every repeat (``--cold-mesh`` turns the cache off on both sides);
    the upload body is built before the clock starts, as the library's input bytes
    are. ``--floor`` also times the same upload and a reply of the same size
@@ -190,11 +191,14 @@ def post_stdlib(url, ref, cur, fmt, fields, output, conn=None, element_fields=No
     return dt
 
 
-#: a bare ASGI app on the same server stack (uvicorn + httptools): reads the whole body, answers
-#: ``?n=BYTES`` ready-made bytes with a Content-Length in 1 MiB slices, as the service sends its bodies
+#: a bare ASGI app on the same server stack (uvicorn + httptools, the service's protocol class
+#: ``service.protocol.ServiceHttpProtocol``, or uvicorn's own with ``plain``): reads the whole body,
+#: answers ``?n=BYTES`` ready-made bytes with a Content-Length in 1 MiB slices, as the service sends its bodies
 _FLOOR_APP = """
 import sys, uvicorn
+sys.path.insert(0, sys.argv[2])
 from urllib.parse import parse_qs
+from service.protocol import ServiceHttpProtocol
 _replies = {}
 async def app(scope, receive, send):
     if scope["type"] != "http":
@@ -207,19 +211,22 @@ async def app(scope, receive, send):
                 "headers": [(b"content-length", str(n).encode())]})
     for k in range(0, max(n, 1), 1 << 20):
         await send({"type": "http.response.body", "body": body[k:k + (1 << 20)], "more_body": k + (1 << 20) < n})
-uvicorn.run(app, host="127.0.0.1", port=int(sys.argv[1]), http="httptools", log_level="warning", lifespan="off")
+uvicorn.run(app, host="127.0.0.1", port=int(sys.argv[1]), log_level="warning", lifespan="off",
+            http="httptools" if sys.argv[3] == "plain" else ServiceHttpProtocol)
 """
 
 
-def transport_floor(body: bytes, ctype: str, reply_bytes: int, repeats: int) -> float:
+def transport_floor(body: bytes, ctype: str, reply_bytes: int, repeats: int, protocol: str = "service") -> float:
     """Median seconds for ``body`` up and ``reply_bytes`` down through a bare uvicorn app (no work):
-    what any service on this server stack pays to move the same bytes over loopback."""
+    what any service on this server stack pays to move the same bytes over loopback. ``protocol``:
+    ``service`` (the service's HTTP protocol class, as the service runs) or ``plain`` (uvicorn's)."""
     import subprocess
 
     from service_harness import free_port
 
     port = free_port()
-    proc = subprocess.Popen([sys.executable, "-c", _FLOOR_APP, str(port)])
+    root = str(Path(__file__).resolve().parent.parent)
+    proc = subprocess.Popen([sys.executable, "-c", _FLOOR_APP, str(port), root, protocol])
     try:
         conn = None
         for _ in range(100):
@@ -294,13 +301,17 @@ def main(argv=None) -> int:
                         "reference does)")
     p.add_argument("--floor", action="store_true",
                    help="also time the same upload and a reply of the same size through a bare uvicorn app "
+                        "(with the service's HTTP protocol class, and again with uvicorn's own) "
                         "that does no work (the transport floor of this server stack)")
     p.add_argument("--json", dest="json_path")
     args = p.parse_args(argv)
     # the server's allocator settings here too (and, through the environment, in the servers started
-    # here: the service and the transport floor's bare app), so that both sides are the same work
-    from service.server import keep_freed_memory, one_malloc_arena
+    # here: the service and the transport floor's bare app), so that both sides are the same work;
+    # first the server's memcpy setting (a glibc tunable read at start-up: this process runs again with it)
+    from service.server import exec_with_fast_copies, keep_freed_memory, one_malloc_arena
 
+    if argv is None:
+        exec_with_fast_copies()
     one_malloc_arena()
     keep_freed_memory()
     sizes = [10_000] if args.quick else [int(float(s)) for s in args.sizes.split(",")]
@@ -310,7 +321,8 @@ def main(argv=None) -> int:
               "max_jobs": args.max_jobs, "client": args.client, "sizes": [],
               "malloc_env": {k: os.environ.get(k) for k in ("MALLOC_ARENA_MAX", "MALLOC_TRIM_THRESHOLD_",
                                                              "MALLOC_MMAP_THRESHOLD_")},
-              "max_read_ahead": os.environ.get("FEM_STRAIN_MAX_READ_AHEAD", "0 (default: off)")}
+              "max_read_ahead": os.environ.get("FEM_STRAIN_MAX_READ_AHEAD", "0 (default: off)"),
+              "glibc_tunables": os.environ.get("GLIBC_TUNABLES", "")}
 
     env = {"FEM_STRAIN_MAX_JOBS": str(args.max_jobs), "FEM_STRAIN_MAX_UPLOAD_MB": "1024",
            "FEM_STRAIN_RETRY_AFTER_S": "1"}
@@ -377,8 +389,10 @@ def main(argv=None) -> int:
                 if args.floor and args.client == "http.client":
                     up, ctype, down = post_stdlib.last
                     floor = transport_floor(up, ctype, down, repeats)
+                    plain = transport_floor(up, ctype, down, repeats, protocol="plain")
                     row["overhead"][out].update(response_bytes=down, transport_floor_s=floor,
-                                                floor_over_library=floor / lib_total)
+                                                floor_over_library=floor / lib_total,
+                                                transport_floor_plain_uvicorn_s=plain)
             if args.overhead_only:
                 report["sizes"].append(row)
                 continue
@@ -402,7 +416,7 @@ def main(argv=None) -> int:
           f"{args.element_fields or 'none'}, "
           f"MAX_JOBS={args.max_jobs}, loopback, {args.client} client, mesh cache "
           f"{'off (cold meshes)' if args.cold_mesh else 'on (both sides)'}; medians of {repeats} interleaved repeats; "
-          f"{_load()} at the end")
+          f"{_load()} at the end; GLIBC_TUNABLES {report['glibc_tunables'] or '(none)'}")
     print(f"{'particles':>10} {'output':>6} {'library s':>10} {'compute s':>10} {'service s':>10} "
           f"{'(server)':>9} {'overhead':>9} {'paired':>7} {'svc/compute':>11} {'CPU lib s':>9} {'CPU srv s':>9} "
           f"{'CPU ovh':>7}")
@@ -416,9 +430,11 @@ def main(argv=None) -> int:
     floors = [(row["n_particles"], out, o) for row in report["sizes"] for out, o in row["overhead"].items()
               if "transport_floor_s" in o]
     if floors:
-        print("\ntransport floor (same upload, reply of the same size, bare uvicorn app, no work):")
+        print("\ntransport floor (same upload, reply of the same size, bare uvicorn app with the service's protocol, "
+              "no work; in brackets with uvicorn's own protocol):")
         for n, out, o in floors:
             print(f"{n:>10} {out:>6}  {o['response_bytes'] / 1e6:6.1f} MB reply  floor {1000 * o['transport_floor_s']:6.1f} ms"
+                  f" ({1000 * o['transport_floor_plain_uvicorn_s']:.1f})"
                   f" = {100 * o['floor_over_library']:5.1f} % of the library's time; service - library "
                   f"{1000 * (o['service_s'] - o['library_s']):6.1f} ms")
     print("\nserver-side stages (Server-Timing, medians, ms; read-ahead overlaps receive) | the library's in this "

@@ -23,7 +23,8 @@ import sys
 
 from .config import ENV, Settings
 
-__all__ = ["serve_main", "build_parser", "one_malloc_arena", "keep_freed_memory"]
+__all__ = ["serve_main", "build_parser", "one_malloc_arena", "keep_freed_memory", "fast_copies_env",
+           "exec_with_fast_copies"]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -64,6 +65,11 @@ def serve_main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         parser.error(str(e))
     assert set(overrides) <= set(ENV)
+    if argv is None or (len(argv) <= len(sys.argv) and list(argv) == sys.argv[len(sys.argv) - len(argv):]):
+        # this process's own command line (the CLI): run it again with copies that do not hit the CPU's
+        # slow case; returns only when nothing is to change (or the exec failed). A caller passing other
+        # arguments keeps its process as it is.
+        exec_with_fast_copies()
     one_malloc_arena()
     keep_freed_memory()
     # the event loop waits for the GIL while a job thread computes or encodes: at CPython's default
@@ -72,15 +78,17 @@ def serve_main(argv: list[str] | None = None) -> int:
 
     import uvicorn
 
+    from .protocol import ServiceHttpProtocol
+
     log_config = _log_config(args.log_level)
     if args.workers > 1:
         uvicorn.run("service.app:app", host=args.host, port=args.port, workers=args.workers,
-                    log_level=args.log_level, log_config=log_config)
+                    log_level=args.log_level, log_config=log_config, http=ServiceHttpProtocol)
     else:
         from .app import create_app
 
         uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level,
-                    log_config=log_config)
+                    log_config=log_config, http=ServiceHttpProtocol)
     return 0
 
 
@@ -135,6 +143,74 @@ def keep_freed_memory() -> bool:
     except (OSError, AttributeError):  # not glibc
         return False
     return all([bool(mallopt(param, value)) for param, value in _MALLOC_ENV.values()])
+
+
+#: glibc's tunable for the size above which memcpy/memmove use ``rep movsb``, and the value set: above
+#: glibc's non-temporal threshold (where ``rep movsb`` stops anyway), so that it is never used
+_MOVSB_TUNABLE = "glibc.cpu.x86_rep_movsb_threshold"
+_MOVSB_OFF = 1 << 40
+
+
+def _cpu_vendor() -> str:
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            for line in f:
+                if line.startswith("vendor_id"):
+                    return line.partition(":")[2].strip()
+    except OSError:
+        pass
+    return ""
+
+
+def fast_copies_env(environ=None, *, vendor: str | None = None, machine: str | None = None,
+                    libc: str | None = None) -> dict | None:
+    """The environment to re-execute this process in so that glibc's memcpy never uses ``rep movsb``
+    (``GLIBC_TUNABLES=glibc.cpu.x86_rep_movsb_threshold=2**40``, added to what ``GLIBC_TUNABLES``
+    already holds), or None when nothing is to change: not glibc on an x86-64 AMD CPU, or the operator
+    already chose that tunable.
+
+    Why: on this project's AMD EPYC VM (glibc 2.36) a ``rep movsb`` copy of 256 KiB takes 185-195 us
+    instead of 10-12 us when the destination sits 8-16 bytes past the source's alignment within a
+    64-byte line (``(dst - src) % 64`` in 8..16), which is where glibc's heap and Python's object
+    headers put a fresh ``bytes`` or ``bytearray`` copied from another; glibc's vector loop copies
+    the same in 10-12 us whatever the alignment. Every upload and reply is copied several times on
+    its way (the socket's chunks, the HTTP server's body buffer, the body assembled in one buffer),
+    and so is much of the library's work. The tunable is read only when a process starts (no
+    runtime switch), hence the re-execution. Measured (2026-12-24, 01:43 UTC): a bare uvicorn app
+    moving this service's 9.7 MB upload and 11.5 MB reply took 24.1 / 23.9 ms by default against
+    16.5 / 16.1 ms with the tunable (raw sockets 10.5-10.8 ms either way); details in
+    ``docs/measurements/service.md``. Not measured on Intel CPUs, hence AMD only."""
+    import platform
+
+    environ = os.environ if environ is None else environ
+    machine = platform.machine() if machine is None else machine
+    libc = platform.libc_ver()[0] if libc is None else libc
+    vendor = _cpu_vendor() if vendor is None else vendor
+    if machine.lower() not in ("x86_64", "amd64") or libc != "glibc" or vendor != "AuthenticAMD":
+        return None
+    tunables = environ.get("GLIBC_TUNABLES", "")
+    if any(item.partition("=")[0] == _MOVSB_TUNABLE for item in tunables.split(":")):
+        return None  # the operator's choice, or this process was already re-executed
+    env = dict(environ)
+    env["GLIBC_TUNABLES"] = ":".join(filter(None, (tunables, f"{_MOVSB_TUNABLE}={_MOVSB_OFF}")))
+    return env
+
+
+def exec_with_fast_copies(argv: list[str] | None = None) -> None:
+    """Re-execute this process (``sys.orig_argv``: the same interpreter, options and arguments) in
+    :func:`fast_copies_env`'s environment when it has one; returns only when there is nothing to change
+    or the exec failed (then the process goes on as it is). Call it before starting threads or
+    opening sockets: nothing of this process survives the exec but its pid and open files."""
+    env = fast_copies_env()
+    if env is None:
+        return
+    argv = list(sys.orig_argv if argv is None else argv)
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os.execve(sys.executable, argv, env)
+    except OSError:  # e.g. a sandbox forbidding exec: go on, only slower
+        return
 
 
 def _log_config(level: str) -> dict:

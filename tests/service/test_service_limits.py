@@ -235,6 +235,29 @@ def test_the_server_process_uses_one_malloc_arena_unless_the_operator_chose(monk
     assert applied is (platform.libc_ver()[0] == "glibc")
 
 
+def test_the_server_copies_without_rep_movsb_on_amd_unless_the_operator_chose():
+    # glibc's tunable is read at start-up only: fem-strain serve re-executes itself in this environment
+    from service.server import fast_copies_env
+
+    amd = dict(vendor="AuthenticAMD", machine="x86_64", libc="glibc")
+    off = "glibc.cpu.x86_rep_movsb_threshold=1099511627776"  # 2**40: above any copy
+    assert fast_copies_env({"PATH": "/bin"}, **amd) == {"PATH": "/bin", "GLIBC_TUNABLES": off}
+    assert fast_copies_env({"GLIBC_TUNABLES": "glibc.malloc.check=0"}, **amd)["GLIBC_TUNABLES"] == \
+        "glibc.malloc.check=0:" + off  # the operator's other tunables kept
+    assert fast_copies_env({"GLIBC_TUNABLES": "glibc.malloc.check=0:glibc.cpu.x86_rep_movsb_threshold=2112"},
+                           **amd) is None  # the operator's choice (and no second re-execution)
+    assert fast_copies_env({}, vendor="GenuineIntel", machine="x86_64", libc="glibc") is None  # not measured there
+    assert fast_copies_env({}, vendor="AuthenticAMD", machine="aarch64", libc="glibc") is None
+    assert fast_copies_env({}, vendor="AuthenticAMD", machine="x86_64", libc="") is None  # musl: no such tunable
+    ld_so = Path("/lib64/ld-linux-x86-64.so.2")
+    if ld_so.exists() and platform.libc_ver()[0] == "glibc":  # glibc itself reads the value as meant
+        import subprocess
+
+        out = subprocess.run([str(ld_so), "--list-tunables"], env={"GLIBC_TUNABLES": off}, capture_output=True,
+                             text=True).stdout
+        assert "glibc.cpu.x86_rep_movsb_threshold: 0x10000000000 " in out, out
+
+
 _FAULTS_AFTER_FREE = """
 import resource, sys
 sys.path.insert(0, sys.argv[1])

@@ -75,6 +75,20 @@ def test_real_server_computes_strain(server, dumps):
     assert httpx.get(server.url + "/docs").status_code == 200
 
 
+def test_real_server_runs_in_the_fast_copies_environment(server):
+    # fem-strain serve re-executed itself (same pid) with glibc's memcpy tunable where it applies
+    import os
+    from pathlib import Path
+
+    from service.server import fast_copies_env
+
+    raw = Path(f"/proc/{server.process.pid}/environ").read_bytes().split(b"\0")
+    environ = dict(item.decode().split("=", 1) for item in raw if b"=" in item)
+    expected = fast_copies_env(dict(os.environ))  # (None: not an AMD x86-64 glibc, or already chosen here)
+    wanted = os.environ.get("GLIBC_TUNABLES") if expected is None else expected["GLIBC_TUNABLES"]
+    assert environ.get("GLIBC_TUNABLES") == wanted
+
+
 def test_real_server_refuses_a_huge_declared_body_without_reading_it(server):
     # headers only: a server waiting for the body would never answer
     with socket.create_connection((server.host, server.port), timeout=10) as s:
