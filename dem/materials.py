@@ -7,7 +7,11 @@ Pair rule (documented contract; PFC2D linear contact model conventions):
   material with ``kn = inf`` gives the particle's own stiffness);
 * friction coefficient: ``mu = min(mu1, mu2)``; rolling coefficient likewise;
   the residual friction of slip softening (``residual_friction``, default the
-  friction itself: no softening) likewise, ``mu_res = min(res1, res2)``;
+  friction itself: no softening) likewise, ``mu_res = min(res1, res2)``; except
+  that a rigid material (``kn = inf``: a wall) gives every pair with a particle
+  its own friction, rolling and residual coefficients: a wall's friction is that
+  of the interface, as an experiment specifies its base and wall friction (19 deg
+  for sand and microbeads alike), whatever the grains' own friction;
 * restitution: ``e = min(e1, e2)`` -> damping ratio
   ``beta = -ln e / sqrt(pi^2 + ln^2 e)`` and dashpots ``c_n = 2 beta sqrt(m_eff kn)``,
   ``c_s = 2 beta sqrt(m_eff ks)`` with ``m_eff = m_i m_j / (m_i + m_j)``
@@ -113,11 +117,16 @@ class MaterialTable:
         a, b = np.meshgrid(np.arange(len(mats)), np.arange(len(mats)), indexing="ij")
         self.kn = series(kn[a], kn[b])
         self.ks = series(ks[a], ks[b])
-        self.mu = np.minimum(get("friction")[a], get("friction")[b])
+        rigid = ~np.isfinite(kn)
+
+        def pair(v):
+            # min of the two; a wall's own value against a particle (module docstring)
+            return np.where(rigid[a] & ~rigid[b], v[a], np.where(rigid[b] & ~rigid[a], v[b], np.minimum(v[a], v[b])))
+        self.mu = pair(get("friction"))
         res = np.array([m.friction if m.residual_friction is None else m.residual_friction for m in mats])
-        self.mu_res = np.minimum(res[a], res[b])
+        self.mu_res = pair(res)
         self.beta = damping_ratio(np.minimum(get("restitution")[a], get("restitution")[b]))
-        self.mur = np.minimum(get("rolling_friction")[a], get("rolling_friction")[b])
+        self.mur = pair(get("rolling_friction"))
         sn, ss = get("bond_normal_strength"), get("bond_shear_strength")
         self.bond_sn = np.minimum(sn[a], sn[b])
         self.bond_ss = np.minimum(ss[a], ss[b])

@@ -13,10 +13,11 @@ from dem.scenes.packing import lattice_packing
 from fem_strain.errors import InputError
 
 # a small, soft version of the scene: same layering, 3.5 cm box, a 3 cm wedge;
-# kn 10x softer only to allow a 3x larger time step in the tests
+# kn 10x softer only to allow a 3x larger time step in the tests; the stage-1 rest tolerance pinned at
+# the value these tests were written with (the defaults' 0.5 came with kn 1.25e6)
 TINY = {"scene": {"scale": 0.25, "box_length": 0.14, "wedge_length": 0.12},
         "materials": {"sand": {"kn": 2e4}, "microbeads": {"kn": 2e4}},
-        "settle": {"ke_tol": 1e-5, "vmax_tol": 1e-2}}
+        "settle": {"ke_tol": 1e-5, "vmax_tol": 1e-2, "frictionless_vmax_tol": 0.1}}
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +66,26 @@ def test_cohesion_maps_to_bond_strength():
     s, b, w = index["sand"], index["microbeads"], index["wall"]
     assert table.bond_sn[s, s] == pytest.approx(10.0 * d_mean)
     assert table.cohesive[s, b] and not table.cohesive[s, w]
-    assert table.mu[s, w] == pytest.approx(math.tan(math.radians(19)), abs=1e-3)
+    # base and wall friction 19 deg for every grain, whatever its own friction (the wall's, not the min)
+    for grain in (s, b):
+        assert table.mu[grain, w] == table.mu[w, grain] == pytest.approx(math.tan(math.radians(19)), abs=1e-3)
+        assert table.mu[grain, w] > cfg["materials"]["microbeads"]["friction"]
+    assert table.mu[s, b] == min(cfg["materials"]["sand"]["friction"], cfg["materials"]["microbeads"]["friction"])
+
+
+def test_a_wall_gives_its_own_friction_to_every_grain():
+    """The pair rule: min of the two grains' coefficients, a wall's own against any grain (even a grain
+    rougher or smoother than it), a frictionless platen frictionless for all."""
+    from dem.materials import Material, MaterialTable
+    t = MaterialTable([Material("smooth", 1500.0, kn=1e6, friction=0.1, rolling_friction=0.05, restitution=0.5),
+                       Material("rough", 1500.0, kn=1e6, friction=0.6, rolling_friction=0.4, restitution=0.5,
+                                residual_friction=0.3),
+                       Material("wall", 0.0, kn=math.inf, friction=0.35, rolling_friction=0.15, restitution=0.5),
+                       Material("platen", 0.0, kn=math.inf, friction=0.0, restitution=0.5)])
+    np.testing.assert_array_equal(t.mu, [[0.1, 0.1, 0.35, 0.0], [0.1, 0.6, 0.35, 0.0],
+                                         [0.35, 0.35, 0.35, 0.0], [0.0, 0.0, 0.0, 0.0]])
+    np.testing.assert_array_equal(t.mur[:2, 2:], [[0.15, 0.0], [0.15, 0.0]])
+    assert t.mu_res[1, 1] == 0.3 and t.mu_res[1, 2] == 0.35 and t.mu_res[0, 1] == 0.1
 
 
 def test_generation_is_reproducible(tiny):
@@ -174,7 +194,7 @@ def test_frictionless_first_gives_a_dense_pack(tiny):
 def test_bond_break_stretch_makes_bonds_break_at_that_displacement():
     """scene.bond_break_stretch = 0.02: a bonded pair of sand grains pulled apart
     breaks when the stretch reaches 2 % of the mean diameter (the strength is
-    unchanged), not at 1e-4 d as with the contacts' stiffness."""
+    unchanged), not at strength / kn as with the contacts' stiffness (1.6e-5 d at kn 1.25e6)."""
     from dem.simulation import Simulation
     from dem.state import ParticleState
     cfg = load_config(overrides={"scene": {"bond_break_stretch": 0.02}})
@@ -199,6 +219,7 @@ def test_bond_break_stretch_makes_bonds_break_at_that_displacement():
     assert not sim.bonds.intact[0] and sim.broken_bonds[0].mode == "tension"
     stretch = np.hypot(*(sim.state.pos[1] - sim.state.pos[0])) - d0
     assert stretch == pytest.approx(0.02 * d_mean, rel=0.05)
-    # the default: the contacts' stiffness, a brittle bond
+    # the default: the contacts' stiffness, a brittle bond (breaks at 1.6e-5 d at kn 1.25e6)
     table0, _ = sandbox.build_materials(load_config())
-    assert strength / table0.bond_kn[s, s] == pytest.approx(1e-4 * d_mean)
+    assert table0.bond_kn[s, s] == table0.kn[s, s]
+    assert strength / table0.bond_kn[s, s] < 1e-4 * d_mean
