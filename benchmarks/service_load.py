@@ -216,17 +216,56 @@ uvicorn.run(app, host="127.0.0.1", port=int(sys.argv[1]), log_level="warning", l
 """
 
 
+#: no HTTP stack at all: one blocking socket, the body read with ``recv_into`` into one buffer, the reply
+#: sent with ``sendall`` (the least any Python server can do to move the same bytes over loopback)
+_RAW_FLOOR = """
+import socket, sys
+s = socket.socket()
+s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+s.bind(("127.0.0.1", int(sys.argv[1])))
+s.listen(8)
+replies = {}
+while True:
+    c, _ = s.accept()
+    c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    f = c.makefile("rb")
+    while True:
+        line = f.readline()
+        if not line:
+            break
+        n = int(line.split()[1].decode().split("n=")[1])
+        length = 0
+        while True:
+            h = f.readline()
+            if h in (b"\\r\\n", b""):
+                break
+            k, _, v = h.partition(b":")
+            if k.strip().lower() == b"content-length":
+                length = int(v)
+        view, got = memoryview(bytearray(length)), 0
+        while got < length:
+            got += f.readinto(view[got:])
+        c.sendall(b"HTTP/1.1 200 OK\\r\\ncontent-length: %d\\r\\n\\r\\n" % n)
+        reply = memoryview(replies.setdefault(n, bytes(n)))
+        for k in range(0, n, 1 << 20):  # in 1 MiB slices, as the others send
+            c.sendall(reply[k:k + (1 << 20)])
+    c.close()
+"""
+
+
 def transport_floor(body: bytes, ctype: str, reply_bytes: int, repeats: int, protocol: str = "service") -> float:
     """Median seconds for ``body`` up and ``reply_bytes`` down through a bare uvicorn app (no work):
     what any service on this server stack pays to move the same bytes over loopback. ``protocol``:
-    ``service`` (the service's HTTP protocol class, as the service runs) or ``plain`` (uvicorn's)."""
+    ``service`` (the service's HTTP protocol class, as the service runs), ``plain`` (uvicorn's), or
+    ``raw`` (no HTTP server: a blocking socket, :data:`_RAW_FLOOR`)."""
     import subprocess
 
     from service_harness import free_port
 
     port = free_port()
     root = str(Path(__file__).resolve().parent.parent)
-    proc = subprocess.Popen([sys.executable, "-c", _FLOOR_APP, str(port), root, protocol])
+    code = _RAW_FLOOR if protocol == "raw" else _FLOOR_APP
+    proc = subprocess.Popen([sys.executable, "-c", code, str(port), root, protocol])
     try:
         conn = None
         for _ in range(100):
@@ -390,9 +429,11 @@ def main(argv=None) -> int:
                     up, ctype, down = post_stdlib.last
                     floor = transport_floor(up, ctype, down, repeats)
                     plain = transport_floor(up, ctype, down, repeats, protocol="plain")
+                    raw = transport_floor(up, ctype, down, repeats, protocol="raw")
                     row["overhead"][out].update(response_bytes=down, transport_floor_s=floor,
                                                 floor_over_library=floor / lib_total,
-                                                transport_floor_plain_uvicorn_s=plain)
+                                                transport_floor_plain_uvicorn_s=plain, transport_floor_raw_s=raw,
+                                                raw_floor_over_library=raw / lib_total)
             if args.overhead_only:
                 report["sizes"].append(row)
                 continue
@@ -430,13 +471,14 @@ def main(argv=None) -> int:
     floors = [(row["n_particles"], out, o) for row in report["sizes"] for out, o in row["overhead"].items()
               if "transport_floor_s" in o]
     if floors:
-        print("\ntransport floor (same upload, reply of the same size, bare uvicorn app with the service's protocol, "
-              "no work; in brackets with uvicorn's own protocol):")
+        print("\ntransport floor (same upload, reply of the same size, no work): a bare uvicorn app with the service's "
+              "protocol, in brackets with uvicorn's own; raw = one blocking socket, no HTTP server:")
         for n, out, o in floors:
             print(f"{n:>10} {out:>6}  {o['response_bytes'] / 1e6:6.1f} MB reply  floor {1000 * o['transport_floor_s']:6.1f} ms"
                   f" ({1000 * o['transport_floor_plain_uvicorn_s']:.1f})"
-                  f" = {100 * o['floor_over_library']:5.1f} % of the library's time; service - library "
-                  f"{1000 * (o['service_s'] - o['library_s']):6.1f} ms")
+                  f" = {100 * o['floor_over_library']:5.1f} % of the library's time, raw "
+                  f"{1000 * o['transport_floor_raw_s']:5.1f} ms = {100 * o['raw_floor_over_library']:5.1f} %; "
+                  f"service - library {1000 * (o['service_s'] - o['library_s']):6.1f} ms")
     print("\nserver-side stages (Server-Timing, medians, ms; read-ahead overlaps receive) | the library's in this "
           "process (and their minor page faults):")
     for row in report["sizes"]:
