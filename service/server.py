@@ -65,10 +65,9 @@ def serve_main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         parser.error(str(e))
     assert set(overrides) <= set(ENV)
-    if argv is None or (len(argv) <= len(sys.argv) and list(argv) == sys.argv[len(sys.argv) - len(argv):]):
-        # this process's own command line (the CLI): run it again with copies that do not hit the CPU's
-        # slow case; returns only when nothing is to change (or the exec failed). A caller passing other
-        # arguments keeps its process as it is.
+    if _own_command_line(argv):
+        # run this command line again with copies that do not hit the CPU's slow case; returns only when
+        # nothing is to change (or the exec failed). A program calling serve_main itself keeps its process.
         exec_with_fast_copies()
     one_malloc_arena()
     keep_freed_memory()
@@ -194,6 +193,16 @@ def fast_copies_env(environ=None, *, vendor: str | None = None, machine: str | N
     env = dict(environ)
     env["GLIBC_TUNABLES"] = ":".join(filter(None, (tunables, f"{_MOVSB_TUNABLE}={_MOVSB_OFF}")))
     return env
+
+
+def _own_command_line(argv: list[str] | None) -> bool:
+    """Whether ``serve_main(argv)`` serves this process's own command line: ``python -m service.server ...``
+    (``argv`` None) or ``fem-strain serve ARGV`` (``argv`` the arguments after ``serve``), so that running the
+    command line again runs the same server."""
+    if argv is None:
+        return True
+    k = len(sys.argv) - len(argv)
+    return k >= 1 and list(argv) == sys.argv[k:] and sys.argv[k - 1] == "serve"
 
 
 def exec_with_fast_copies(argv: list[str] | None = None) -> None:

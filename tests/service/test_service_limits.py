@@ -235,7 +235,7 @@ def test_the_server_process_uses_one_malloc_arena_unless_the_operator_chose(monk
     assert applied is (platform.libc_ver()[0] == "glibc")
 
 
-def test_the_server_copies_without_rep_movsb_on_amd_unless_the_operator_chose():
+def test_the_server_copies_without_rep_movsb_on_amd_unless_the_operator_chose(monkeypatch):
     # glibc's tunable is read at start-up only: fem-strain serve re-executes itself in this environment
     from service.server import fast_copies_env
 
@@ -249,6 +249,18 @@ def test_the_server_copies_without_rep_movsb_on_amd_unless_the_operator_chose():
     assert fast_copies_env({}, vendor="GenuineIntel", machine="x86_64", libc="glibc") is None  # not measured there
     assert fast_copies_env({}, vendor="AuthenticAMD", machine="aarch64", libc="glibc") is None
     assert fast_copies_env({}, vendor="AuthenticAMD", machine="x86_64", libc="") is None  # musl: no such tunable
+    # only the server's own command line is run again (a program calling serve_main itself is left alone)
+    import sys
+
+    from service.server import _own_command_line
+
+    monkeypatch.setattr(sys, "argv", ["/venv/bin/fem-strain", "serve", "--port", "9000"])
+    assert _own_command_line(["--port", "9000"]) and _own_command_line(None)
+    assert not _own_command_line(["--port", "9001"])
+    monkeypatch.setattr(sys, "argv", ["/venv/bin/fem-strain", "serve"])
+    assert _own_command_line([])
+    monkeypatch.setattr(sys, "argv", ["my_script.py"])
+    assert not _own_command_line([]) and not _own_command_line(["--port", "1"])
     ld_so = Path("/lib64/ld-linux-x86-64.so.2")
     if ld_so.exists() and platform.libc_ver()[0] == "glibc":  # glibc itself reads the value as meant
         import subprocess
