@@ -21,8 +21,8 @@ seed (same packing, only the speed differs).  The test **passes** for a quantity
 mean is smaller than the spread (or zero).  With two or three seeds a spread is a crude scale: say so
 when reporting.  Writes ``OUT/rate_test.json`` and ``OUT/rate_test.md`` (atomically).
 
-A full-size rate test at the defaults is about 400,000 + 800,000 shortening steps per seed (plus
-settling, twice: the two speeds share nothing on disk); on a quiet two-core machine two runs at one
+A full-size rate test at the defaults (kn 1.25e6) is about 997,000 + 1,995,000 shortening steps per seed
+(plus settling, twice: the two speeds share nothing on disk); on a quiet two-core machine two runs at one
 thread each go side by side (``--jobs 2 --threads 1``).
 """
 from __future__ import annotations
