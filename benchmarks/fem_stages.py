@@ -7,8 +7,9 @@ Cloud: jittered square lattice, no radii, positions in random order, deformed by
 fields E11 E22 E12 J, default (adaptive) recovery. ``--input``: bare (N, 2) arrays, Snapshots with ids in
 order, or Snapshots with shuffled ids (the pairing stage differs). Each size runs in a fresh process per
 round; with ``--compare DIR`` the other source tree (e.g. ``git archive <commit> | tar -x -C DIR``) runs
-alternately with this one, so a before/after is measured in the same run (report ratios on a shared
-machine). Peak RSS growth: VmHWM during the call minus VmRSS just before it (inputs excluded).
+alternately with this one (the order reversed every other round: use an even --rounds), so a before/after is
+measured in the same run (report ratios on a shared machine). Peak RSS growth: VmHWM during the call minus
+VmRSS just before it (inputs excluded).
 """
 from __future__ import annotations
 
@@ -84,8 +85,10 @@ def main(argv=None):
     out = []
     print(f"{'tree':8s} {'N':>8s} " + " ".join(f"{s:>13s}" for s in STAGES) + "  B/particle  load")
     for n in (int(float(s)) for s in a.sizes.split(",")):
-        for _ in range(a.rounds):
-            for name, tree in trees:
+        for r in range(a.rounds):
+            # the tree run first in a round was faster in all 8 pairs of session 8 (the host drifts within the
+            # minute): reverse the order every other round
+            for name, tree in (trees if r % 2 == 0 else trees[::-1]):
                 env = dict(os.environ, PYTHONPATH=str(tree))
                 cmd = [sys.executable, str(Path(__file__).resolve()), "--_child", str(n), a.input,
                        "--repeats", str(a.repeats)]
