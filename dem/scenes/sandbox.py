@@ -59,16 +59,15 @@ shear zone, which is what makes the broken-bond map outline the faults.
 
 Micro-parameters and calibration
 --------------------------------
-Normal stiffness ``kn = 2e5 N/m`` per material (pair: springs in series,
-1e5 N/m between two grains; a rigid wall gives the grain's 2e5), ``ks = 0.5
-kn``: the overlap under the 5 cm wedge is ``~ rho g h d / k ~ 7e-6 m``, 0.8 %
-of a diameter, and the time step is ``0.2 sqrt(m_min / k_max) ~ 9.2e-6 s``.
-Measured on the full-size dense reference (seed 1): mean overlap / radius
-5.5e-3 over all contacts, 5.7e-3 under the wedge, 9.2e-3 in its bottom 1 cm;
-the stated criterion (mean under the wedge <= 1e-3 of a radius) needs
-``kn ~ 1.1e6 N/m`` (overlap scales as 1 / kn; ``run.kn_for_overlap_criterion``
-records it for every run), i.e. 2.4x more steps (dt ~ 1 / sqrt(kn)) -- not
-the default yet: see README, "Reproducing An & So (2021)".
+Normal stiffness ``kn = 1.25e6 N/m`` per material since 2026-12-24 (pair:
+springs in series, 6.25e5 N/m between two grains; a rigid wall gives the
+grain's 1.25e6), ``ks = 0.5 kn``; the time step is ``0.2 sqrt(m_min / k_max)
+~ 3.66e-6 s``.  The stated criterion (mean overlap under the wedge <= 1e-3 of
+a radius on the full-size dense reference; ``run.kn_for_overlap_criterion``
+records the stiffness that would meet it, overlap ~ 1 / kn) is met: 0.908e-3
+to 0.943e-3 for seeds 1-3 (the former default 2e5 gave 5.7e-3 under the
+wedge, 5.5e-3 over all contacts).  Friction and rolling resistance are
+calibrated at this stiffness on the biaxial test (README, "Calibration").
 Disks without rolling resistance cannot reach a 36 deg friction angle (2D
 disks roll); the rolling resistance stands for the angularity of sand grains.
 Walls and base: friction tan 19 deg = 0.344 and rolling resistance 0.15
