@@ -179,6 +179,8 @@ def build_parser() -> argparse.ArgumentParser:
             "Writes DIR/calibration.json (targets, every evaluation, the best one,\n"
             "converged or not), calibration.csv, calibration.png, calibrated.toml (a\n"
             "--config file with the best mu, mu_r) and biaxial_best.{json,csv,png}.\n"
+            "calibration.csv (one row per evaluation) is rewritten after every\n"
+            "evaluation, so a stopped or failed search keeps what it measured.\n"
             "Exit code 0 also when the targets were not reached: read 'converged'."))
     c.add_argument("material", metavar="NAME", help="material of [materials] to calibrate (sand, microbeads)")
     c.add_argument("--out", metavar="DIR", required=True, help="output folder (created)")
@@ -323,16 +325,27 @@ def biaxial_text(summary: dict, out: Path) -> str:
 
 
 def _cmd_calibrate(args) -> int:
-    from .scenes.calibrate import calibrate, write_calibration_outputs
+    from .scenes.calibrate import calibrate, write_calibration_history, write_calibration_outputs
     from .scenes.config import load_config
 
     cfg = load_config(args.config)
     out = Path(args.out)
     if (out / "calibration.json").exists():
         raise InputError(f"{out} already holds a calibration; use another --out")
+    out.mkdir(parents=True, exist_ok=True)
     _set_threads(args.threads)
     bar = None
-    cb = None
+    show = None
+    history: list[dict] = []
+
+    def cb(event, data):
+        if event == "evaluation":
+            # each evaluation costs minutes: a stopped search keeps every finished one on disk
+            history.append(data)
+            write_calibration_history(out / "calibration.csv", history)
+        if show is not None:
+            show(event, data)
+
     if not args.no_progress:
         from tqdm import tqdm
         n3 = len(args.confining or cfg["biaxial"]["confining_stresses"])
@@ -340,7 +353,7 @@ def _cmd_calibrate(args) -> int:
                    file=sys.stderr)
         seen = {"key": None}
 
-        def cb(event, data):
+        def show(event, data):
             if event == "test":
                 key = data[:2]
                 if key != seen["key"]:
@@ -476,7 +489,11 @@ def main(argv=None) -> int:
         print(f"dem: simulation failed: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print("dem: interrupted; continue with 'dem run --resume DIR'", file=sys.stderr)
+        if args.command == "calibrate":
+            print(f"dem: interrupted; the finished evaluations are in {Path(args.out) / 'calibration.csv'}",
+                  file=sys.stderr)
+        else:
+            print("dem: interrupted; continue with 'dem run --resume DIR'", file=sys.stderr)
         return 130
 
 

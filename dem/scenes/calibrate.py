@@ -46,7 +46,7 @@ from .biaxial import biaxial_series, write_biaxial_outputs
 
 log = logging.getLogger(__name__)
 
-__all__ = ["calibrate", "write_calibration_outputs", "MU_RANGE", "MUR_RANGE"]
+__all__ = ["calibrate", "write_calibration_outputs", "write_calibration_history", "MU_RANGE", "MUR_RANGE"]
 
 MU_RANGE = (0.02, 2.0)
 MUR_RANGE = (0.0, 1.0)
@@ -195,22 +195,33 @@ CALIBRATED_HEADER = ("Contact parameters found by dem calibrate (see calibration
                      "  dem run sandbox --config calibrated.toml --out DIR")
 
 
+#: columns of calibration.csv, one row per evaluation
+HISTORY_COLUMNS = ("evaluation", "friction", "rolling_friction", "peak_phi_deg", "peak_cohesion_pa", "residual_phi_deg",
+                   "residual_phi_deg_free_cohesion", "residual_cohesion_pa", "peak_phi_deg_no_cohesion",
+                   "residual_phi_deg_no_cohesion", "dilatancy_deg", "peak_error_deg", "residual_error_deg",
+                   "inertial_number_max", "sigma3_max_rel_error", "seconds")
+
+
+def write_calibration_history(path, history) -> None:
+    """calibration.csv: one row per evaluation of ``history`` (the report's, or the search's so far), atomic.
+    ``dem calibrate`` rewrites it after every evaluation, so a search that is stopped keeps what it measured."""
+    from fem_strain import atomic_open
+    with atomic_open(path, "w", encoding="utf-8") as fh:
+        fh.write(",".join(HISTORY_COLUMNS) + "\n")
+        for h in history:
+            fh.write(",".join(f"{h[c]:.6g}" if isinstance(h[c], float) else str(h[c]) for c in HISTORY_COLUMNS)
+                     + "\n")
+
+
 def write_calibration_outputs(out, report) -> None:
     """calibration.json, calibration.csv, calibration.png, calibrated.toml and the
     best evaluation's biaxial_best.{json,csv,png} into folder ``out`` (atomic)."""
-    from fem_strain import atomic_open
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     results, summary = report["_best_results"]
     plain = {k: v for k, v in report.items() if not k.startswith("_")}
     write_json(out / "calibration.json", plain)
-    cols = ("evaluation", "friction", "rolling_friction", "peak_phi_deg", "peak_cohesion_pa", "residual_phi_deg",
-            "residual_phi_deg_free_cohesion", "residual_cohesion_pa", "peak_phi_deg_no_cohesion", "residual_phi_deg_no_cohesion", "dilatancy_deg",
-            "peak_error_deg", "residual_error_deg", "inertial_number_max", "sigma3_max_rel_error", "seconds")
-    with atomic_open(out / "calibration.csv", "w", encoding="utf-8") as fh:
-        fh.write(",".join(cols) + "\n")
-        for h in report["history"]:
-            fh.write(",".join(f"{h[c]:.6g}" if isinstance(h[c], float) else str(h[c]) for c in cols) + "\n")
+    write_calibration_history(out / "calibration.csv", report["history"])
     m = report["material"]
     best = report["best"]
     write_toml(out / "calibrated.toml", {"materials": {m: {"friction": best["friction"],

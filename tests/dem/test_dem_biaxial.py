@@ -232,3 +232,41 @@ def test_calibration_reports_a_target_out_of_reach(monkeypatch):
         C.calibrate(clay, "clay")
     with pytest.raises(InputError, match="max_evaluations"):
         C.calibrate(cfg, "sand", max_evaluations=0)
+
+
+def test_a_stopped_calibration_keeps_its_finished_evaluations(monkeypatch, tmp_path, capsys):
+    # each evaluation is a biaxial series of minutes: dem calibrate writes calibration.csv after every one,
+    # so a search killed (here: the third series raises) leaves the first two on disk, and no report
+    import csv
+
+    from dem import cli
+
+    calls = []
+    _synthetic_material(monkeypatch, calls)
+    fake = C.biaxial_series
+
+    def failing_series(cfg, material, sigma3_list, progress=None, cache=None):
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return fake(cfg, material, sigma3_list, progress, cache)
+
+    monkeypatch.setattr(C, "biaxial_series", failing_series)
+    out = tmp_path / "cal"
+    assert cli.main(["calibrate", "sand", "--out", str(out), "--no-progress", "--tolerance-deg", "0.2"]) == 130
+    assert "finished evaluations are in" in capsys.readouterr().err
+    rows = list(csv.DictReader((out / "calibration.csv").open()))
+    assert [(float(r["friction"]), float(r["rolling_friction"])) for r in rows] == \
+        [pytest.approx(c, rel=1e-5) for c in calls]
+    assert len(rows) == 2 and [int(r["evaluation"]) for r in rows] == [0, 1]
+    for r, (mu, mur) in zip(rows, calls):   # the synthetic plane's angles, as the report would have them
+        assert float(r["peak_phi_deg"]) == pytest.approx(20.0 + 20.0 * mu + 12.0 * mur, rel=1e-5)
+    assert not (out / "calibration.json").exists()
+    # a finished search writes the same file whole (the history of the report); the synthetic series has no
+    # curves to plot
+    monkeypatch.setattr(C, "biaxial_series", fake)
+    monkeypatch.setattr(C, "write_biaxial_outputs", lambda *a, **k: None)
+    calls.clear()
+    out2 = tmp_path / "cal2"
+    assert cli.main(["calibrate", "sand", "--out", str(out2), "--no-progress", "--tolerance-deg", "0.2"]) == 0
+    rows2 = list(csv.DictReader((out2 / "calibration.csv").open()))
+    assert len(rows2) == len(calls) and (out2 / "calibration.json").exists()
