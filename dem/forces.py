@@ -301,6 +301,44 @@ def wall_contacts(i, pos, vel, omega, radius, mass, mat_i, nmat, wp0, wp1, wvel,
     return sx, sy, st
 
 
+@njit(**NUMBA_OPTS)
+def elastic_wall_forces(pos, radius, material, nmat, wp0, wp1, wkn_t, wks_t, xi_w):
+    """Force (Fx, Fy) of the particles on each wall, (W, 2): the elastic parts of :func:`wall_contacts`
+    (``kn * overlap`` along the normal, ``ks * xi`` from the stored history; no dashpots), same geometry
+    and tables (``w * nmat + material``), all walls in one pass over the particles."""
+    nw = wp0.shape[0]
+    out = np.zeros((nw, 2))
+    for i in range(pos.shape[0]):
+        px = pos[i, 0]
+        py = pos[i, 1]
+        ri = radius[i]
+        for w in range(nw):
+            ex = wp1[w, 0] - wp0[w, 0]
+            ey = wp1[w, 1] - wp0[w, 1]
+            s = ((px - wp0[w, 0]) * ex + (py - wp0[w, 1]) * ey) / (ex * ex + ey * ey)
+            s = min(max(s, 0.0), 1.0)
+            dx = wp0[w, 0] + s * ex - px
+            dy = wp0[w, 1] + s * ey - py
+            d2 = dx * dx + dy * dy
+            if d2 >= ri * ri:
+                continue
+            d = math.sqrt(d2)
+            if d > 0.0:
+                nx = dx / d
+                ny = dy / d
+            else:  # as the contact kernel: centre on the wall, the segment's left normal
+                el = math.sqrt(ex * ex + ey * ey)
+                nx = ey / el
+                ny = -ex / el
+            p = w * nmat + material[i]
+            fn = wkn_t[p] * (ri - d)
+            ft = wks_t[p] * xi_w[i, w]
+            # on the particle: -fn n + ft (-ny, nx); on the wall the opposite
+            out[w, 0] += fn * nx + ft * ny
+            out[w, 1] += fn * ny - ft * nx
+    return out
+
+
 @njit(**NUMBA_PAR_OPTS)
 def overlap_count(pos, radius, start, pj):
     """Number of listed pairs in contact (overlap > 0) per particle (N,) int64 (both sides)."""

@@ -45,7 +45,7 @@ from .config import (
     RUNAWAY_FRACTION,
     SKIN_FRACTION,
 )
-from .forces import bond_constants, overlap_count, pair_constants
+from .forces import bond_constants, elastic_wall_forces, overlap_count, pair_constants
 from .integrate import check_time_step, default_time_step, step_loop
 from .materials import MaterialTable
 from .state import ParticleState
@@ -528,35 +528,26 @@ class Simulation:
         """Mean number of particle-particle contacts per particle (walls excluded)."""
         return float(self.contact_counts().mean()) if self.state.n else 0.0
 
-    def wall_force(self, key) -> np.ndarray:
-        """Force (Fx, Fy) the particles exert on a wall (N per metre of thickness).
+    def wall_forces(self) -> np.ndarray:
+        """Force (Fx, Fy) the particles exert on each wall, (W, 2) in the order of ``walls`` (N per metre
+        of thickness).
 
         Elastic parts of the contact law of ``forces.wall_contacts`` at the
         current positions: normal ``kn * overlap`` along the wall normal plus
         tangential ``ks * xi`` from the stored history (dashpots excluded: the
-        quasi-static force, not the damping of the current velocities)."""
-        w = self.walls.index(key)
+        quasi-static force, not the damping of the current velocities). One
+        compiled pass for all walls (a servo asks for four walls every few steps)."""
         st, m = self.state, self.materials
-        p0, p1 = self.walls.p0[w], self.walls.p1[w]
-        e = p1 - p0
-        s = np.clip(((st.pos - p0) @ e) / float(e @ e), 0.0, 1.0)
-        d_vec = p0 + s[:, None] * e - st.pos          # particle centre -> closest wall point
-        d = np.hypot(d_vec[:, 0], d_vec[:, 1])
-        touch = d < st.radius
-        if not touch.any():
-            return np.zeros(2)
-        d_vec, d = d_vec[touch], d[touch]
-        safe = np.where(d > 0, d, 1.0)
-        n = np.where((d > 0)[:, None], d_vec / safe[:, None],
-                     np.array([e[1], -e[0]]) / math.hypot(*e))   # as the kernel, centre on the wall
-        mat = st.material[touch]
-        wm = self.walls.material[w]
-        fn = m.kn[wm, mat] * (st.radius[touch] - d)
-        ft = m.ks[wm, mat] * self._xi_w[touch, w]
-        # force on the particle: -fn n + ft (-ny, nx); on the wall the opposite
-        fx = fn * n[:, 0] + ft * n[:, 1]
-        fy = fn * n[:, 1] - ft * n[:, 0]
-        return np.array([fx.sum(), fy.sum()])
+        if not len(self.walls):
+            return np.zeros((0, 2))
+        wm = self.walls.material
+        return elastic_wall_forces(st.pos, st.radius, st.material, len(m), self.walls.p0, self.walls.p1,
+                                   np.ascontiguousarray(m.kn[wm].ravel()), np.ascontiguousarray(m.ks[wm].ravel()),
+                                   self._xi_w)
+
+    def wall_force(self, key) -> np.ndarray:
+        """Force (Fx, Fy) the particles exert on one wall (``walls.index(key)``); see :meth:`wall_forces`."""
+        return self.wall_forces()[self.walls.index(key)]
 
     # ---------------------------------------------------------------- control
     def set_wall_velocity(self, key, velocity) -> None:

@@ -258,8 +258,10 @@ def _stresses(sim):
     """(sigma_top, sigma_base, sigma_left, sigma_right) Pa, compression positive."""
     x0, x1, y0, y1 = _box(sim)
     width, height = x1 - x0, y1 - y0
-    top, base = sim.wall_force("top")[1], -sim.wall_force("base")[1]
-    left, right = -sim.wall_force("left")[0], sim.wall_force("right")[0]
+    f = sim.wall_forces()
+    w = {n: sim.walls.index(n) for n in _WALLS}
+    top, base = f[w["top"], 1], -f[w["base"], 1]
+    left, right = -f[w["left"], 0], f[w["right"], 0]
     return top / width, base / width, left / height, right / height
 
 

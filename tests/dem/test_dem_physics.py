@@ -305,6 +305,9 @@ def test_wall_forces_of_a_pile_at_rest_balance_its_weight():
     sim.run(int(round(0.3 / sim.dt)))
     weight = float(sim.state.mass.sum()) * G
     f = {k: sim.wall_force(k) for k in ("base", "left", "right")}
+    every = sim.wall_forces()   # all walls in one pass, rows in the walls' order
+    assert every.shape == (len(sim.walls), 2)
+    np.testing.assert_array_equal(every[[sim.walls.index(k) for k in f]], np.array(list(f.values())))
     total = sum(f.values())
     assert total[1] == pytest.approx(-weight, rel=1e-3)
     assert abs(total[0]) < 1e-3 * weight
