@@ -150,7 +150,8 @@ def test_frictionless_disks_are_much_weaker_than_frictional_ones(frictional):
     assert smooth.analysis["peak_phi_deg"] < 12.0
     assert res.analysis["peak_phi_deg"] > 20.0
     assert res.analysis["peak_phi_deg"] > smooth.analysis["peak_phi_deg"] + 10.0
-    assert res.analysis["dilatancy_deg"] > smooth.analysis["dilatancy_deg"]
+    # no dilatancy comparison: at ~80 disks and 3 % strain the steepest dilation rate is noise (seeds
+    # 1-5, 2026-12-24: frictional 1-25 deg, frictionless 6-19 deg, either one the larger)
 
 
 def test_cli_run_biaxial_writes_table_curves_and_plot(tmp_path, capsys):
