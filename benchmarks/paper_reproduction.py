@@ -63,6 +63,7 @@ ROWS = [  # (key in the per-stage record, label, format)
     ("decollement_uplift_outside_from_wall_cm", "... where (cm from the mobile wall)", "{:.1f}"),
     ("decollement_uplift_max_cm", "microbeads carried up, anywhere (cm)", "{:.1f}"),
     ("wall_force_N_per_m", "wall force (N/m)", "{:.2f}"),
+    ("wall_force_mean_N_per_m", "wall force, window mean (N/m)", "{:.2f}"),
     ("wall_force_friction_deg", "friction angle from the wall force (deg)", "{:.1f}"),
     ("inertial_p99", "inertial number, 99th percentile", "{:.1e}"),
     ("inertial_band", "inertial number, shear-band median", "{:.1e}"),
@@ -218,7 +219,8 @@ def snapshot_table(runs: dict, folders: dict) -> str:
     n = max(len(m["snapshots"]) for m in runs.values())
     lines = [f"Seeds {' / '.join(map(str, seeds))}; thrusts persistent, single-snapshot count in brackets.", "",
              "| shortening | slope | wedge length | forward thrusts (raw) | back thrusts | pop-ups, from the wall | "
-             "microbeads up, outside pop-ups | wall force | φ from the wall force | broken bonds | I band median |",
+             "microbeads up, outside pop-ups | wall force, snapshot (window mean) | φ from the wall force | broken bonds | "
+             "I band median |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for k in range(n):
         recs = {sd: m["snapshots"][k] for sd, m in runs.items() if k < len(m["snapshots"])}
@@ -235,11 +237,15 @@ def snapshot_table(runs: dict, folders: dict) -> str:
         up = [None if r.get("decollement_uplift_outside_pop_ups_fullsize_m") is None
               else 100 * r["decollement_uplift_outside_pop_ups_fullsize_m"] for r in rs]
         broken = [100 * r["n_broken_bonds"] / r["n_bonds"] if r.get("n_bonds") else None for r in rs]
+        force = " / ".join(
+            ("-" if not _finite(r.get("wall_force_x_N_per_m")) else f"{r['wall_force_x_N_per_m']:.0f}")
+            + ("" if not _finite(r.get("wall_force_x_mean_N_per_m")) else f" ({r['wall_force_x_mean_N_per_m']:.0f})")
+            for r in rs)
         lines.append(
             f"| {cm:.0f} cm | {cell([r['surface_slope_deg'] for r in rs], '{:.1f}', '°')} | "
             f"{cell([100 * r['wedge_length_m'] / runs[sd]['run']['scale'] if k and 'wedge_length_m' in r else None for sd, r in full.items()], '{:.1f}')} cm | "
             f"{thr} | {' / '.join(str(r.get('n_back_thrusts', '-')) for r in rs)} | {pops} cm | "
-            f"{cell(up, '{:.1f}')} cm | {cell([r.get('wall_force_x_N_per_m') for r in rs], '{:.0f}')} N/m | "
+            f"{cell(up, '{:.1f}')} cm | {force} N/m | "
             f"{cell(phi, '{:.1f}', '°')} | {cell(broken, '{:.0f}')} % | "
             f"{cell([r.get('inertial_number_band_median') for r in rs], '{:.1e}')} |")
     return "\n".join(lines) + "\n"
@@ -298,8 +304,14 @@ def strain_figures(ref_path: Path, snap_paths: dict, out: Path) -> dict:
             hi = max(abs(lo), abs(hi))
             lo = -hi
         scales[f] = (float(lo), float(hi))
+    # panels sized to the section's own aspect (a long, low wedge): a fixed figure size left
+    # two-thirds of the page blank around equal-aspect axes
+    xy_all = np.concatenate([v[0] for v in res.values()])
+    aspect = float(np.ptp(xy_all[:, 1]) / max(np.ptp(xy_all[:, 0]), 1e-300))
+    panel_w = 6.2
     for cm in snap_paths:
-        fig, axes = plt.subplots(3, 2, figsize=(14, 4.2), dpi=100, sharex=True, sharey=True, layout="constrained")
+        fig, axes = plt.subplots(3, 2, figsize=(2 * panel_w + 1.4, 3 * (panel_w * aspect + 0.55)), dpi=80,
+                                 sharex=True, sharey=True, layout="constrained")
         for a, f in enumerate(fields):
             for b, method in enumerate(("fem", "fd")):
                 xy, vals = res[cm, method]
@@ -309,6 +321,8 @@ def strain_figures(ref_path: Path, snap_paths: dict, out: Path) -> dict:
                 ax.set_aspect("equal")
                 ax.set_title(f"{f}, {method.upper()}, {cm} cm", fontsize=8)
             fig.colorbar(sc, ax=axes[a, :], shrink=0.9, aspect=10)
+        fig.supxlabel("x (m)", fontsize=9)
+        fig.supylabel("z (m)", fontsize=9)
         fig.savefig(out / f"strain_{cm}cm.png")
         plt.close(fig)
     return scales
