@@ -25,7 +25,7 @@ thickness); strengths N/m.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
@@ -158,6 +158,11 @@ class MaterialTable:
     def pair(self, a: int, b: int) -> dict:
         """Pair parameters of materials a and b (for inspection and tests)."""
         return {f: float(getattr(self, f)[a, b]) for f in self.FIELDS}
+
+    def with_restitution(self, restitution: float) -> MaterialTable:
+        """The same table with every material's restitution set to ``restitution`` (1: no contact
+        dashpots at all, particle pairs, walls and bonds)."""
+        return MaterialTable([replace(m, restitution=float(restitution)) for m in self.materials])
 
     def to_list(self) -> list:
         return [asdict(m) for m in self.materials]

@@ -561,6 +561,36 @@ class Simulation:
     def set_gravity(self, gravity) -> None:
         self.gravity = np.array(gravity, dtype=np.float64).reshape(2)
 
+    def set_materials(self, materials: MaterialTable) -> None:
+        """Replace the material table in a running simulation (e.g. the contact dashpots switched
+        off when loading starts: ``materials.with_restitution``).  The stiffnesses and densities
+        must stay (they fix the masses and the time step); friction, rolling, restitution and bond
+        strengths may change.  The per-pair and per-bond dashpots are recomputed, and the change is
+        part of the state (checkpoints carry the table)."""
+        if not isinstance(materials, MaterialTable):
+            raise InputError("materials must be a MaterialTable")
+        old = self.materials
+        if len(materials) != len(old):
+            raise InputError(f"set_materials: {len(materials)} materials, the simulation has {len(old)}")
+        for f in ("kn", "ks", "bond_kn", "bond_ks"):
+            if not np.array_equal(getattr(materials, f), getattr(old, f)):
+                raise InputError(f"set_materials: the pair stiffness {f!r} differs (it fixes the time step)")
+        if not np.array_equal(materials.densities, old.densities):
+            raise InputError("set_materials: the densities differ (they fix the masses)")
+        self.materials = materials
+        self.softening = self.softening_slip > 0 and materials.softens
+        if self._nl is not None and self.softening and self._nl["slip"].shape[0] != self._nl["pj"].shape[0]:
+            self._nl["slip"] = np.zeros(self._nl["pj"].shape[0])
+        self._wall_tables()
+        if self._nl is not None:
+            if self._list_row_of is None:
+                self._pair_constants()
+            else:   # the list is in other rows than the state: the next step rebuilds it
+                self._need_rebuild = True
+        if self.bonds is not None:
+            self._bond_index(self._bond_active)
+        self._checked_groups = None
+
     def set_local_damping(self, alpha) -> None:
         if not 0.0 <= alpha < 1.0:
             raise InputError(f"local_damping must be in [0, 1), got {alpha}")

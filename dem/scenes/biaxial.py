@@ -449,6 +449,7 @@ def shear_sample(sim: Simulation, cfg: dict, sigma3: float, material: str, progr
     rho = cfg["materials"][material]["density"]
     d = _d_mean(cfg)
     sim.set_wall_velocity("top", (0.0, -v_top))
+    sim.set_local_damping(cfg["engine"]["loading_local_damping"])
     rows = {c: [] for c in CURVE_COLUMNS}
     next_rec = 0.0
     # the same servo law as during preparation, lateral walls only; the

@@ -132,8 +132,9 @@ def validate_config(cfg: dict) -> dict:
     _pos(cfg, "engine", "dt_safety")
     if en["dt_safety"] > 2:
         raise InputError(f"engine.dt_safety: must be <= 2 (the stability limit), got {en['dt_safety']}")
-    if not 0 <= en["local_damping"] < 1:
-        raise InputError(f"engine.local_damping: must be in [0, 1), got {en['local_damping']!r}")
+    for k in ("local_damping", "loading_local_damping"):
+        if not 0 <= en[k] < 1:
+            raise InputError(f"engine.{k}: must be in [0, 1), got {en[k]!r}")
     _pos(cfg, "engine", "gravity", allow_zero=True)
     _pos(cfg, "engine", "friction_softening_slip", allow_zero=True)
     for k in ("ke_tol", "vmax_tol", "max_time", "compaction", "frictionless_ke_tol", "frictionless_vmax_tol"):

@@ -445,6 +445,7 @@ def run_sandbox(out, cfg: dict | None = None, *, resume: bool = False, progress:
         total = cfg["shortening"]["shortening"] * scale
         plan = snapshot_steps(total, cfg["shortening"]["snapshot_every"] * scale, v * sim.dt)
         sim.set_wall_velocity("mobile", (-v, 0.0))
+        sim.set_local_damping(cfg["engine"]["loading_local_damping"])
         summary = {"scene": "sandbox", "scale": scale, "seed": cfg["scene"]["seed"],
                    "particles": info["particles"], "bonds_made": info["bonds"],
                    "solid_fraction": info["solid_fraction"],

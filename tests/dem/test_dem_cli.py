@@ -316,3 +316,23 @@ def test_ovito_reads_our_dem_dumps_with_matching_strain(full_run):
     np.testing.assert_array_equal(invalid, ~res.valid)
     assert res.valid.mean() > 0.99
     np.testing.assert_allclose(res["F"][res.valid], F_ov[res.valid], rtol=0, atol=1e-10)
+
+
+def test_loading_local_damping_acts_from_the_first_shortening_step_only(tmp_path, full_run):
+    """engine.loading_local_damping: the settled reference is the defaults' (settling uses
+    engine.local_damping), the shortening runs with the loading value, and the checkpoint carries it."""
+    from dem.checkpoint import load_checkpoint
+    from dem.scenes.run import run_sandbox
+
+    cfg = load_config(overrides={**TINY, "engine": {"loading_local_damping": 0.2}, "shortening": {
+        **TINY["shortening"], "shortening": 0.004, "snapshot_every": 0.002, "wall_speed": 0.01}})
+    out = tmp_path / "ld"
+    run_sandbox(out, cfg, progress=False, stop_after_snapshot=1)
+    assert (out / "reference.dump").read_bytes() == (full_run / "reference.dump").read_bytes()
+    assert (out / "snapshot_0001.dump").read_bytes() != (full_run / "snapshot_0001.dump").read_bytes()
+    sim, _ = load_checkpoint(out / "checkpoint.npz")
+    assert float(sim["local_damping"]) == 0.2
+    sim0, _ = load_checkpoint(full_run / "checkpoint.npz")
+    assert float(sim0["local_damping"]) == cfg["engine"]["local_damping"] == 0.7
+    with pytest.raises(ValueError, match="loading_local_damping"):
+        load_config(overrides={"engine": {"loading_local_damping": 1.0}})

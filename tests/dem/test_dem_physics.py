@@ -57,6 +57,46 @@ def test_head_on_collision_restitution(e):
     assert abs(vel.sum(axis=0)).max() < 1e-15        # momentum
 
 
+@pytest.mark.parametrize("during", [False, True])
+def test_dashpots_switched_off_in_a_running_simulation_give_elastic_rebound(during):
+    """set_materials(with_restitution(1)) removes the dashpots: the head-on collision of the test
+    above rebounds with e = 1 instead of 0.3 (switched before the contact, or half-way through it:
+    then the pair's dashpot acted in the compression only, so 0.3 < e < 1), and the table is part of
+    the state (a checkpoint carries it)."""
+    mats = table(e=0.3)
+    v = 0.1
+    st = ParticleState.create([[0, 0], [2 * R + 1e-5, 0]], R, mats.densities, vel=[[v, 0], [-v, 0]])
+    probe = Simulation(st.copy(), mats, local_damping=0.0)
+    sim = Simulation(st, mats, local_damping=0.0, dt=0.1 * probe.dt)
+    tc = math.pi * math.sqrt((M / 2) / mats.kn[0, 0])
+    reach = int(1e-5 / (2 * v) / sim.dt)
+    sim.run(reach + (int(0.4 * tc / sim.dt) if during else 0))
+    sim.set_materials(mats.with_restitution(1.0))
+    assert sim.materials.beta.max() == 0.0
+    sim = Simulation.from_state_dict(sim.state_dict())          # the switch survives a checkpoint
+    sim.run(int(3 * tc / sim.dt))
+    o = np.argsort(sim.state.ids)
+    vel = sim.state.vel[o]
+    assert sim.contacts_per_particle() == 0
+    e_meas = (vel[1, 0] - vel[0, 0]) / (2 * v)
+    if during:
+        assert 0.35 < e_meas < 0.95, e_meas
+    else:
+        assert abs(e_meas - 1.0) < 0.01, e_meas
+
+
+def test_set_materials_refuses_another_stiffness_or_density():
+    mats = table(e=0.3)
+    st = ParticleState.create([[0, 0], [3 * R, 0]], R, mats.densities)
+    sim = Simulation(st, mats, base())
+    with pytest.raises(ValueError, match="kn"):
+        sim.set_materials(MaterialTable([Material("p", RHO, kn=2 * KN), Material("wall", 0.0, kn=np.inf)]))
+    with pytest.raises(ValueError, match="densities"):
+        sim.set_materials(MaterialTable([Material("p", 2 * RHO, kn=KN), Material("wall", 0.0, kn=np.inf)]))
+    with pytest.raises(ValueError, match="materials"):
+        sim.set_materials(MaterialTable([Material("p", RHO, kn=KN)]))
+
+
 def test_elastic_stack_has_no_energy_drift():
     """Undamped (e = 1) stack of three disks on the base oscillating about
     equilibrium, always in contact, 1e5 steps.  The leapfrog energy
