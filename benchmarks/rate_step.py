@@ -1,8 +1,9 @@
 """Same-state rate test: continue one sandbox checkpoint at several wall speeds (and with or without
 the contact dashpots) and compare the wall force over the same shortening.
 
-    python benchmarks/rate_step.py CHECKPOINT --factor 0.5 [--no-dashpots] [--distance 0.01]
-                                   [--window 0.005] [--threads 1] --json OUT.json
+    python benchmarks/rate_step.py CHECKPOINT --factor 0.5 [--no-dashpots] [--local-damping A]
+                                   [--distance 0.01] [--window 0.005] [--threads 1] --json OUT.json
+    python benchmarks/rate_step.py --report OUT1.json OUT2.json ...      # the table of several
 
 Why: between seeds, or between runs from the same seed at two speeds, the thrust sequences diverge, and
 a systematic rate effect of 10 % in the wall force must be told from that scatter.  Continuing the *same*
@@ -35,11 +36,27 @@ sys.path.insert(0, str(ROOT))
 CHUNK = 200
 
 
+def report(paths) -> int:
+    """Markdown table of rate_step records: one row per continuation."""
+    print("| continuation | speed factor | dashpots | local damping | steps | wall force, last window "
+          "(N/m) | std | whole continuation | slope at the end (deg) |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for p in paths:
+        d = json.loads(Path(p).read_text())
+        print(f"| {Path(p).stem} | {d['factor']:g} | {'no' if d['no_dashpots'] else 'yes'} | "
+              f"{d.get('local_damping', 0.7):g} | {d['steps']:,} | {d['wall_force_final_window_mean_N_per_m']:.2f} | "
+              f"{d['wall_force_final_window_std_N_per_m']:.2f} | {d['wall_force_mean_N_per_m']:.2f} | "
+              f"{d['surface_slope_deg_end']:.2f} |")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("checkpoint", type=Path)
-    ap.add_argument("--factor", type=float, required=True, help="wall speed / the run's (0: hold the wall)")
+    ap.add_argument("inputs", type=Path, nargs="+", metavar="CHECKPOINT",
+                    help="one checkpoint.npz; with --report: the JSON files of earlier invocations")
+    ap.add_argument("--report", action="store_true", help="print the table of the JSON files given")
+    ap.add_argument("--factor", type=float, help="wall speed / the run's (0: hold the wall)")
     ap.add_argument("--hold-factor", type=float, default=0.5,
                     help="--factor 0 runs the steps this speed factor needs for --distance (default 0.5)")
     ap.add_argument("--no-dashpots", action="store_true", help="restitution 1 for every material")
@@ -49,8 +66,13 @@ def main(argv=None) -> int:
     ap.add_argument("--window", type=float, default=0.005, help="full-size m of the final mean (default 5 mm)")
     ap.add_argument("--sample-every", type=int, default=CHUNK, help=f"steps between samples ({CHUNK})")
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--json", type=Path, required=True)
+    ap.add_argument("--json", type=Path, help="write the record here (atomically)")
     a = ap.parse_args(argv)
+    if a.report:
+        return report(a.inputs)
+    if len(a.inputs) != 1 or a.factor is None or a.json is None:
+        ap.error("one CHECKPOINT, --factor and --json (or --report JSON...)")
+    a.checkpoint = a.inputs[0]
     if a.factor < 0 or a.hold_factor <= 0 or a.distance <= 0 or a.window <= 0:
         ap.error("--factor >= 0, --hold-factor, --distance and --window > 0")
     os.environ.setdefault("NUMBA_NUM_THREADS", str(a.threads))

@@ -1,5 +1,6 @@
 """The DEM benchmark scripts' own logic: the rate test's comparison (known answers on synthetic
-records) and the segment benchmark's re-bonding after stiffening (restored bonds exert no force)."""
+records), the segment benchmark's re-bonding after stiffening (restored bonds exert no force) and the
+dashpot split of a contact's force against the contact law's closed form."""
 import sys
 from pathlib import Path
 
@@ -8,6 +9,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
 
+import dashpot_share
 import rate_test
 import sandbox_segment_speed as seg
 import settle_profile
@@ -117,3 +119,30 @@ def test_settle_profile_records_every_check_of_both_stages():
     assert all(r["stage"] == 2 for r in rows if "solid_fraction" in r)
     last = [r for r in rows if r["stage"] == 2][-1]
     assert last["ke_ratio"] < cfg["settle"]["ke_tol"] and last["vmax_ratio"] < cfg["settle"]["vmax_tol"]
+
+
+def test_dashpot_split_of_one_contact_is_the_contact_law():
+    """Two disks overlapping by delta, approaching at 2 v and shearing at 2 u: the spring and dashpot
+    parts are kn delta, cn 2 v (cn = 2 beta sqrt(m_eff kn)), and cs 2 u below the Coulomb cap."""
+    import math
+
+    from dem.materials import Material, MaterialTable, damping_ratio
+    from dem.simulation import Simulation
+    from dem.state import ParticleState
+
+    r, kn, rho, e, delta, v, u = 5e-4, 1e6, 2500.0, 0.3, 1e-6, 1e-3, 2e-4
+    mats = MaterialTable([Material("p", rho, kn=kn, ks_ratio=0.5, friction=10.0, restitution=e)])
+    st = ParticleState.create([[0.0, 0.0], [2 * r - delta, 0.0]], r, mats.densities,
+                              vel=[[v, -u], [-v, u]])
+    sim = Simulation(st, mats)
+    parts = dashpot_share.contact_parts(sim)
+    assert parts["i"].size == 1
+    m_eff = rho * math.pi * r * r / 2
+    kp, ksp = mats.kn[0, 0], mats.ks[0, 0]
+    beta = float(damping_ratio(e))
+    i_is_left = sim.state.pos[parts["i"][0], 0] < sim.state.pos[parts["j"][0], 0]
+    sign = 1.0 if i_is_left else -1.0        # t = (-n_y, n_x) flips with n
+    assert parts["fn_spring"][0] == pytest.approx(kp * delta, rel=1e-6)
+    assert parts["fn_dash"][0] == pytest.approx(2 * beta * math.sqrt(m_eff * kp) * 2 * v, rel=1e-9)
+    assert not parts["sliding"][0] and parts["ft_spring"][0] == 0.0   # no tangential history yet
+    assert parts["ft_dash"][0] == pytest.approx(sign * 2 * beta * math.sqrt(m_eff * ksp) * 2 * u, rel=1e-9)
