@@ -349,6 +349,8 @@ def _real_warning(message: str, flags: dict) -> str | None:
 def _rows(value, m, keep):
     if isinstance(value, np.ndarray) and value.ndim >= 1 and value.shape[0] == m:
         return value[keep]
+    if callable(value):  # an array evaluated on first use (fem's element gradients): its rows when it is
+        return lambda: _rows(value(), m, keep)
     if isinstance(value, dict):
         return {k: _rows(v, m, keep) for k, v in value.items()}
     return value

@@ -307,22 +307,25 @@ assert LANES == 8, "factor_lanes, solve_lanes and coefficients_lanes are written
 
 
 @numba.njit(**NUMBA_OPTS)
-def gather_patch(i, X, U, patch, start, n_patch, px, py, pu, pv):
-    """Offsets of patch[start:start + n_patch] from point i into px, py (positions) and pu, pv (U); returns the
-    largest distance."""
+def gather_patch(i, X, x, patch, start, n_patch, px, py, pu, pv):
+    """Offsets of patch[start:start + n_patch] from point i into px, py (reference positions X) and pu, pv
+    (displacements x - X, formed here: the same bits as differences of a stored x - X, without that array);
+    returns the largest distance. x = X gives zero displacements (the factor-only pass)."""
     xi = X[i, 0]
     yi = X[i, 1]
-    ui = U[i, 0]
-    vi = U[i, 1]
+    ui = x[i, 0] - xi
+    vi = x[i, 1] - yi
     h2 = 0.0
     for q in range(n_patch):
         j = patch[start + q]
-        dx = X[j, 0] - xi
-        dy = X[j, 1] - yi
+        Xj = X[j, 0]
+        Yj = X[j, 1]
+        dx = Xj - xi
+        dy = Yj - yi
         px[q] = dx
         py[q] = dy
-        pu[q] = U[j, 0] - ui
-        pv[q] = U[j, 1] - vi
+        pu[q] = (x[j, 0] - Xj) - ui
+        pv[q] = (x[j, 1] - Yj) - vi
         h2 = max(h2, dx * dx + dy * dy)
     return np.sqrt(h2)
 

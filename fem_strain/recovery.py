@@ -87,7 +87,7 @@ from .polyfit import (LANES, N_TERMS, PACKED_TERMS, PAD, accumulate, clear, coef
                       scale_and_pad, solve_lanes, unpack_lane, wendland_c2, weighted_cubic_moments)
 from .numba_config import INLINE_OPTS, NUMBA_OPTS, PARALLEL_OPTS
 
-__all__ = ["RECOVERIES", "recover", "scatter_rows", "area_average", "l2_projection", "patch_recovery", "adaptive_recovery",
+__all__ = ["RECOVERIES", "ELEMENT_RECOVERIES", "recover", "p1_gradient", "scatter_rows", "area_average", "l2_projection", "patch_recovery", "adaptive_recovery",
            "gauge_recovery", "AdaptiveFactor", "adaptive_factor", "FACTOR_REUSE"]
 
 #: the recoveries of ``fem``'s ``recovery=`` option: name -> description (the first is the default)
@@ -348,18 +348,44 @@ def _grow_patch(i, nb_ptr, nb_idx, min_rings, max_rings, min_patch, cap, stamp, 
 
 
 @numba.njit(**INLINE_OPTS)
-def _node_average(i, indptr, node_tris, He, area, out):
-    """Area average of the element gradients around node i, written to out[i]."""
+def p1_gradient(X, x, a, b, c):
+    """P1 displacement gradient (h00, h01, h10, h11) of the CCW triangle (a, b, c) from reference / current
+    positions X, x (N, 2): H = dU D^-1, D the reference edge vectors as columns. Edge differences of
+    neighbouring positions keep all digits for large offsets. The one P1 formula of the package
+    (``methods.fem.p1_gradients`` and the fits' fallback)."""
+    X1 = X[b, 0] - X[a, 0]
+    Y1 = X[b, 1] - X[a, 1]
+    X2 = X[c, 0] - X[a, 0]
+    Y2 = X[c, 1] - X[a, 1]
+    u1 = (x[b, 0] - x[a, 0]) - X1
+    v1 = (x[b, 1] - x[a, 1]) - Y1
+    u2 = (x[c, 0] - x[a, 0]) - X2
+    v2 = (x[c, 1] - x[a, 1]) - Y2
+    det = X1 * Y2 - X2 * Y1
+    inv = 1.0 / det
+    # D^-1 = [[Y2, -X2], [-Y1, X1]] / det
+    return ((u1 * Y2 - u2 * Y1) * inv, (-u1 * X2 + u2 * X1) * inv,
+            (v1 * Y2 - v2 * Y1) * inv, (-v1 * X2 + v2 * X1) * inv)
+
+
+@numba.njit(**INLINE_OPTS)
+def _node_average(i, X, x, tri, indptr, node_tris, area, out):
+    """Area average of the P1 gradients of the triangles around node i, written to out[i].
+
+    The fits' fallback. Each triangle's gradient is evaluated here (:func:`p1_gradient`, the bits of
+    ``p1_gradients``), so the fits need no (M, 2, 2) array of element gradients: a fallback node is a few
+    % of the nodes on a resolved field."""
     w = 0.0
     h00 = h01 = h10 = h11 = 0.0
     for p in range(indptr[i], indptr[i + 1]):
         t = node_tris[p]
+        g00, g01, g10, g11 = p1_gradient(X, x, tri[t, 0], tri[t, 1], tri[t, 2])
         a = area[t]
         w += a
-        h00 += a * He[t, 0, 0]
-        h01 += a * He[t, 0, 1]
-        h10 += a * He[t, 1, 0]
-        h11 += a * He[t, 1, 1]
+        h00 += a * g00
+        h01 += a * g01
+        h10 += a * g10
+        h11 += a * g11
     out[i, 0, 0] = h00 / w
     out[i, 0, 1] = h01 / w
     out[i, 1, 0] = h10 / w
@@ -367,8 +393,9 @@ def _node_average(i, indptr, node_tris, He, area, out):
 
 
 @numba.njit(**NUMBA_OPTS)
-def _fit_node(i, X, U, nb_ptr, nb_idx, min_patch, stamp, patch, G, r, r6, L, y):
-    """Quadratic (else linear) LS fit of U over node i's patch; returns (h00, h01, h10, h11, level)."""
+def _fit_node(i, X, x, nb_ptr, nb_idx, min_patch, stamp, patch, G, r, r6, L, y):
+    """Quadratic (else linear) LS fit of the displacements x - X over node i's patch; returns (h00, h01, h10, h11,
+    level)."""
     # stamp[j] == i marks j as already in node i's patch (no clearing between nodes)
     n_patch = 1
     patch[0] = i
@@ -409,15 +436,15 @@ def _fit_node(i, X, U, nb_ptr, nb_idx, min_patch, stamp, patch, G, r, r6, L, y):
     b0 = b1 = b2 = b3 = b4 = b5 = 0.0
     xi = X[i, 0]
     yi = X[i, 1]
-    ui = U[i, 0]
-    vi = U[i, 1]
+    ui = x[i, 0] - xi
+    vi = x[i, 1] - yi
     inv_h = 1.0 / h
     for q in range(n_patch):
         j = patch[q]
         dx = (X[j, 0] - xi) * inv_h
         dy = (X[j, 1] - yi) * inv_h
-        u0 = U[j, 0] - ui
-        u1 = U[j, 1] - vi
+        u0 = (x[j, 0] - X[j, 0]) - ui
+        u1 = (x[j, 1] - X[j, 1]) - vi
         xx = dx * dx
         xy = dx * dy
         yy = dy * dy
@@ -481,7 +508,7 @@ def _fit_node(i, X, U, nb_ptr, nb_idx, min_patch, stamp, patch, G, r, r6, L, y):
 
 
 @numba.njit(**PARALLEL_OPTS)
-def _ppr(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, min_patch, n_chunks):
+def _ppr(X, x, nb_ptr, nb_idx, indptr, node_tris, tri, area, min_patch, n_chunks):
     n = X.shape[0]
     out = np.full((n, 2, 2), np.nan)
     level = np.zeros(n, dtype=np.int8)
@@ -500,24 +527,12 @@ def _ppr(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, min_patch, n_chunks)
         for i in range(lo, hi):
             if indptr[i + 1] == indptr[i]:
                 continue
-            h00, h01, h10, h11, lev = _fit_node(i, X, U, nb_ptr, nb_idx, min_patch, stamp, patch, G, r, r6, L, y)
+            h00, h01, h10, h11, lev = _fit_node(i, X, x, nb_ptr, nb_idx, min_patch, stamp, patch, G, r, r6, L, y)
             level[i] = lev
             if lev == 2:
                 # degenerate patch: fall back to the area average of the element gradients
-                w = 0.0
-                h00 = h01 = h10 = h11 = 0.0
-                for p in range(indptr[i], indptr[i + 1]):
-                    t = node_tris[p]
-                    a = area[t]
-                    w += a
-                    h00 += a * He[t, 0, 0]
-                    h01 += a * He[t, 0, 1]
-                    h10 += a * He[t, 1, 0]
-                    h11 += a * He[t, 1, 1]
-                h00 /= w
-                h01 /= w
-                h10 /= w
-                h11 /= w
+                _node_average(i, X, x, tri, indptr, node_tris, area, out)
+                continue
             out[i, 0, 0] = h00
             out[i, 0, 1] = h01
             out[i, 1, 0] = h10
@@ -535,8 +550,9 @@ def mesh_neighbours(mesh):
     return nb
 
 
-def patch_recovery(mesh, U, He, *, min_patch: int = 9):
-    """(N, 2, 2) PPR gradient at the nodes from sorted displacements U (N, 2).
+def patch_recovery(mesh, x, *, min_patch: int = 9):
+    """(N, 2, 2) PPR gradient at the nodes from the sorted current positions x (N, 2) (``x[k]`` of
+    ``mesh.points[k]``).
 
     The patch is the node and its mesh neighbours, grown by the neighbours'
     neighbours while it has fewer than ``min_patch`` nodes (so, in practice,
@@ -545,7 +561,8 @@ def patch_recovery(mesh, U, He, *, min_patch: int = 9):
     """
     nb_ptr, nb_idx = mesh_neighbours(mesh)
     n_chunks = max(1, min(numba.get_num_threads(), mesh.n_points))
-    return _ppr(mesh.points, U, nb_ptr, nb_idx, mesh.node_indptr, mesh.node_tris, He, mesh.area, min_patch, n_chunks)
+    return _ppr(mesh.points, x, nb_ptr, nb_idx, mesh.node_indptr, mesh.node_tris, mesh.triangles, mesh.area,
+                min_patch, n_chunks)
 
 
 #: adaptive recovery: patch of at least 2 rings, grown to 3 while it has fewer than this many nodes
@@ -564,7 +581,7 @@ _FIT_TOL = 1e-10
 
 @numba.njit(**NUMBA_OPTS)
 def _finish_lanes(node, n_lanes, okf, res, su, inv_h, threshold, L, y, kdf, coef, dinv,
-                  indptr, node_tris, He, area, out, level, indicator):
+                  X, x, tri, indptr, node_tris, area, out, level, indicator):
     """The adaptive decision and output of a batch of fitted nodes (factored and solved lanes)."""
     for b in range(n_lanes):
         i = node[b]
@@ -572,7 +589,7 @@ def _finish_lanes(node, n_lanes, okf, res, su, inv_h, threshold, L, y, kdf, coef
         deg = 3 if ok >= 10 else (2 if ok >= 6 else (1 if ok >= 3 else 0))
         kdf[b] = 0.0
         if deg == 0:
-            _node_average(i, indptr, node_tris, He, area, out)
+            _node_average(i, X, x, tri, indptr, node_tris, area, out)
             level[i] = 3
             continue
         # smoothness indicator: RMS residual of the highest fit relative to the linear fit's;
@@ -583,7 +600,7 @@ def _finish_lanes(node, n_lanes, okf, res, su, inv_h, threshold, L, y, kdf, coef
             rho = np.sqrt(res[deg, b] / res[1, b])
         indicator[i] = rho
         if rho > threshold:
-            _node_average(i, indptr, node_tris, He, area, out)
+            _node_average(i, X, x, tri, indptr, node_tris, area, out)
             level[i] = 4
             continue
         kdf[b] = N_TERMS[deg]
@@ -635,7 +652,7 @@ def _fit_terms(n_patch):
 
 
 @numba.njit(**PARALLEL_OPTS)
-def _adaptive(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, min_patch, threshold, stamps):
+def _adaptive(X, x, nb_ptr, nb_idx, indptr, node_tris, tri, area, min_patch, threshold, stamps):
     """The adaptive recovery over contiguous chunks of nodes, one per row of ``stamps`` (n_chunks, N), -1 filled.
 
     Nodes go through in batches of LANES: each node's patch is grown and gathered and its
@@ -661,7 +678,7 @@ def _adaptive(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, min_patch, thre
                     i += 1
                     continue
                 n_patch = _grow_patch(i, nb_ptr, nb_idx, 2, 3, min_patch, _MAX_ADAPTIVE_PATCH, stamp, patch)
-                hmax = gather_patch(i, X, U, patch, 0, n_patch, px, py, pu, pv)
+                hmax = gather_patch(i, X, x, patch, 0, n_patch, px, py, pu, pv)
                 node[nl] = i
                 kf[nl] = _fit_terms(n_patch)
                 inv_h[nl] = 0.0
@@ -680,7 +697,7 @@ def _adaptive(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, min_patch, thre
             factor_lanes(G, kf, L, okf, _FIT_TOL, nl, scale, live)
             solve_lanes(L, r, su, okf, nl, y, res, dinv)
             _finish_lanes(node, nl, okf, res, su, inv_h, threshold, L, y, kdf, coef, dinv,
-                          indptr, node_tris, He, area, out, level, indicator)
+                          X, x, tri, indptr, node_tris, area, out, level, indicator)
     return out, level, indicator
 
 
@@ -743,7 +760,7 @@ def _adaptive_factor(X, nb_ptr, nb_idx, indptr, min_patch, stamps, patch_ptr, pa
 
 
 @numba.njit(**PARALLEL_OPTS)
-def _adaptive_reuse(X, U, patch_ptr, patch_idx, packed, fit_ok, fit_inv_h, indptr, node_tris, He, area, threshold,
+def _adaptive_reuse(X, x, patch_ptr, patch_idx, packed, fit_ok, fit_inv_h, indptr, node_tris, tri, area, threshold,
                     n_chunks):
     """:func:`_adaptive` from a kept factor (:func:`_adaptive_factor`): only the right-hand sides are summed,
     then the same solve and decision; identical results."""
@@ -764,7 +781,7 @@ def _adaptive_reuse(X, U, patch_ptr, patch_idx, packed, fit_ok, fit_inv_h, indpt
                     continue
                 start = patch_ptr[i]
                 n_patch = patch_ptr[i + 1] - start
-                gather_patch(i, X, U, patch_idx, start, n_patch, px, py, pu, pv)
+                gather_patch(i, X, x, patch_idx, start, n_patch, px, py, pu, pv)
                 node[nl] = i
                 okf[nl] = fit_ok[i]
                 inv_h[nl] = fit_inv_h[i]
@@ -778,7 +795,7 @@ def _adaptive_reuse(X, U, patch_ptr, patch_idx, packed, fit_ok, fit_inv_h, indpt
                 break
             solve_lanes(L, r, su, okf, nl, y, res, dinv)
             _finish_lanes(node, nl, okf, res, su, inv_h, threshold, L, y, kdf, coef, dinv,
-                          indptr, node_tris, He, area, out, level, indicator)
+                          X, x, tri, indptr, node_tris, area, out, level, indicator)
     return out, level, indicator
 
 
@@ -843,9 +860,11 @@ def adaptive_factor(mesh, *, min_patch: int = ADAPTIVE_MIN_PATCH, keep: bool = T
     return factor
 
 
-def adaptive_recovery(mesh, U, He, *, threshold: float = ADAPTIVE_THRESHOLD, min_patch: int = ADAPTIVE_MIN_PATCH,
+def adaptive_recovery(mesh, x, *, threshold: float = ADAPTIVE_THRESHOLD, min_patch: int = ADAPTIVE_MIN_PATCH,
                       factor=None):
-    """(N, 2, 2) adaptive recovery at the nodes from sorted displacements U (N, 2); see the module docstring.
+    """(N, 2, 2) adaptive recovery at the nodes from the sorted current positions x (N, 2) (``x[k]`` of
+    ``mesh.points[k]``; the displacements ``x - X`` are formed in the kernel, no (N, 2) array of them); see the
+    module docstring.
 
     Returns (H, level, indicator): level (N,) int8 0 cubic, 1 quadratic,
     2 linear fit, 3 area average (degenerate patch), 4 area average (indicator
@@ -858,16 +877,16 @@ def adaptive_recovery(mesh, U, He, *, threshold: float = ADAPTIVE_THRESHOLD, min
     if factor is not None:
         if factor.min_patch != min_patch or factor.patch_ptr.shape[0] != mesh.n_points + 1:
             raise ValueError("the AdaptiveFactor was built for another mesh or min_patch")
-        return _adaptive_reuse(mesh.points, U, factor.patch_ptr, factor.patch_idx, factor.packed, factor.fit_ok,
-                               factor.inv_h, mesh.node_indptr, mesh.node_tris, He, mesh.area, float(threshold),
-                               n_chunks)
+        return _adaptive_reuse(mesh.points, x, factor.patch_ptr, factor.patch_idx, factor.packed, factor.fit_ok,
+                               factor.inv_h, mesh.node_indptr, mesh.node_tris, mesh.triangles, mesh.area,
+                               float(threshold), n_chunks)
     nb_ptr, nb_idx = mesh_neighbours(mesh)
-    return _adaptive(mesh.points, U, nb_ptr, nb_idx, mesh.node_indptr, mesh.node_tris, He, mesh.area,
+    return _adaptive(mesh.points, x, nb_ptr, nb_idx, mesh.node_indptr, mesh.node_tris, mesh.triangles, mesh.area,
                      min_patch, float(threshold), _stamps(n_chunks, mesh.n_points))
 
 
 @numba.njit(**PARALLEL_OPTS)
-def _gauge(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, length, degree, n_chunks):
+def _gauge(X, x, U, nb_ptr, nb_idx, indptr, node_tris, tri, area, length, degree, n_chunks):
     n = X.shape[0]
     out = np.full((n, 2, 2), np.nan)
     level = np.zeros(n, dtype=np.int8)
@@ -931,7 +950,7 @@ def _gauge(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, length, degree, n_
             while d >= 1 and ok < N_TERMS[d]:
                 d -= 1
             if d == 0:
-                _node_average(i, indptr, node_tris, He, area, out)
+                _node_average(i, X, x, tri, indptr, node_tris, area, out)
                 level[i] = 3
                 continue
             coefficients(L, y, N_TERMS[d], coef)
@@ -943,7 +962,7 @@ def _gauge(X, U, nb_ptr, nb_idx, indptr, node_tris, He, area, length, degree, n_
     return out, level, count
 
 
-def gauge_recovery(mesh, U, He, length: float, degree: int = GAUGE_DEGREE):
+def gauge_recovery(mesh, x, length: float, degree: int = GAUGE_DEGREE):
     """(N, 2, 2) gradient over the gauge ``length`` (m): Wendland-weighted quadratic LS fit over mesh-connected particles.
 
     Returns (H, level, count): level 1 quadratic, 2 linear, 3 area average
@@ -951,7 +970,8 @@ def gauge_recovery(mesh, U, He, length: float, degree: int = GAUGE_DEGREE):
     """
     nb_ptr, nb_idx = mesh_neighbours(mesh)
     n_chunks = max(1, min(numba.get_num_threads(), mesh.n_points))
-    return _gauge(mesh.points, U, nb_ptr, nb_idx, mesh.node_indptr, mesh.node_tris, He, mesh.area,
+    U = x - mesh.points  # the weighted moments take displacements (fem_strain.polyfit, shared with fd)
+    return _gauge(mesh.points, x, U, nb_ptr, nb_idx, mesh.node_indptr, mesh.node_tris, mesh.triangles, mesh.area,
                   float(length), int(degree), n_chunks)
 
 
@@ -963,10 +983,12 @@ def _level_counts(level, names):
 FACTOR_REUSE = ("auto", "always", "off")
 
 
-def recover(name: str, mesh, U, He, *, smoothing_length=None, threshold=ADAPTIVE_THRESHOLD, gauge_degree=GAUGE_DEGREE,
+def recover(name: str, mesh, x, He, *, smoothing_length=None, threshold=ADAPTIVE_THRESHOLD, gauge_degree=GAUGE_DEGREE,
             factor_reuse="off", mesh_reused=False):
-    """Dispatch; returns (H_nodes (N, 2, 2) in the mesh's sorted order, info dict). ``smoothing_length`` (m)
-    replaces the recovery by the gauge fit. :func:`scatter_rows` puts H back in the caller's order.
+    """Dispatch; returns (H_nodes (N, 2, 2) in the mesh's sorted order, info dict). x (N, 2): the sorted current
+    positions; He (M, 2, 2): the element gradients, read only by the recoveries in :data:`ELEMENT_RECOVERIES`
+    (None will do for the others). ``smoothing_length`` (m) replaces the recovery by the gauge fit.
+    :func:`scatter_rows` puts H back in the caller's order.
 
     ``factor_reuse`` (adaptive recovery): ``"auto"`` uses the :class:`AdaptiveFactor` kept on the mesh and
     builds one when the mesh is used again (``mesh_reused``: it came from the mesh cache), so a single call
@@ -976,7 +998,7 @@ def recover(name: str, mesh, U, He, *, smoothing_length=None, threshold=ADAPTIVE
     if factor_reuse not in FACTOR_REUSE:
         raise ValueError(f"unknown factor_reuse {factor_reuse!r}; valid: {', '.join(FACTOR_REUSE)}")
     if smoothing_length is not None:
-        H, level, count = gauge_recovery(mesh, U, He, smoothing_length, gauge_degree)
+        H, level, count = gauge_recovery(mesh, x, smoothing_length, gauge_degree)
         used = count[mesh.has_element]
         info = {"recovery": "gauge", "smoothing_length": float(smoothing_length),
                 "gauge_fits": _level_counts(level, {0: "cubic", 1: "quadratic", 2: "linear", 3: "average"}),
@@ -984,13 +1006,13 @@ def recover(name: str, mesh, U, He, *, smoothing_length=None, threshold=ADAPTIVE
     elif name not in _RECOVERY_FUNCTIONS:
         raise ValueError(f"unknown recovery {name!r}; valid: {', '.join(RECOVERIES)}")
     elif name == "adaptive":
-        H, info = _recover_adaptive(mesh, U, He, threshold, factor_reuse, mesh_reused)
+        H, info = _recover_adaptive(mesh, x, threshold, factor_reuse, mesh_reused)
     else:
-        H, info = _RECOVERY_FUNCTIONS[name](mesh, U, He, threshold)
+        H, info = _RECOVERY_FUNCTIONS[name](mesh, x, He, threshold)
     return H, info
 
 
-def _recover_adaptive(mesh, U, He, threshold, factor_reuse="off", mesh_reused=False):
+def _recover_adaptive(mesh, x, threshold, factor_reuse="off", mesh_reused=False):
     factor, how = None, "off"
     if factor_reuse != "off":
         factor = getattr(mesh, FACTOR_ATTRIBUTE, None)
@@ -1000,22 +1022,25 @@ def _recover_adaptive(mesh, U, He, threshold, factor_reuse="off", mesh_reused=Fa
             how = "built" if factor is not None else "no room in the mesh cache"
         elif factor is None:
             how = "not built (first use of the mesh)"
-    H, level, _ = adaptive_recovery(mesh, U, He, threshold=threshold, factor=factor)
+    H, level, _ = adaptive_recovery(mesh, x, threshold=threshold, factor=factor)
     return H, {"recovery_levels": _level_counts(level, {0: "cubic", 1: "quadratic", 2: "linear", 3: "average",
                                                         4: "average_indicator"}),
                "fit_factor": how}
 
 
-def _recover_ppr(mesh, U, He, threshold):
-    H, fb = patch_recovery(mesh, U, He)
+def _recover_ppr(mesh, x, He, threshold):
+    H, fb = patch_recovery(mesh, x)
     return H, {"recovery_fallbacks": {"linear": int((fb == 1).sum()), "average": int((fb == 2).sum())}}
 
 
-#: name -> f(mesh, U, He, threshold) -> (H_nodes, info); the names are RECOVERIES
+#: name -> f(mesh, x, He, threshold) -> (H_nodes, info); the names are RECOVERIES
 _RECOVERY_FUNCTIONS = {
     "adaptive": _recover_adaptive,
     "ppr": _recover_ppr,
-    "average": lambda mesh, U, He, threshold: (area_average(mesh, He), {}),
-    "l2": lambda mesh, U, He, threshold: (l2_projection(mesh, He), {}),
+    "average": lambda mesh, x, He, threshold: (area_average(mesh, He), {}),
+    "l2": lambda mesh, x, He, threshold: (l2_projection(mesh, He), {}),
 }
+#: the recoveries that read the element gradients (the others fit the displacements and evaluate the few
+#: element gradients their fallbacks need themselves)
+ELEMENT_RECOVERIES = ("average", "l2")
 assert tuple(_RECOVERY_FUNCTIONS) == RECOVERIES

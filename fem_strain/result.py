@@ -150,8 +150,8 @@ class LazyFields(Mapping):
     they read them (or write a VTU with cell data).
     """
 
-    def __init__(self, H: np.ndarray, names: tuple[str, ...], extra: dict | None = None, invalid=None):
-        self._H = H
+    def __init__(self, H, names: tuple[str, ...], extra: dict | None = None, invalid=None):
+        self._H = H  # (M, 2, 2), or a callable returning it (evaluated on first use: fem's element gradients)
         self._names = tuple(names)
         self._extra = dict(extra or {})
         self._cache: dict[str, np.ndarray] = {}
@@ -162,6 +162,8 @@ class LazyFields(Mapping):
             if name in self._extra:
                 self._cache[name] = self._extra[name]
             elif is_h_field(name):
+                if callable(self._H):
+                    self._H = self._H()
                 val = evaluate(self._H, (name,))[name]
                 if self._invalid is not None and self._invalid.any():
                     val = val.copy()

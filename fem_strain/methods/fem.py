@@ -3,7 +3,9 @@
 The displacement field is interpolated with linear (P1) shape functions on
 each triangle, so ``H = du/dX`` is constant per element (the paper's section
 2.3). Element gradients are then recovered at the particles
-(:mod:`fem_strain.recovery`).
+(:mod:`fem_strain.recovery`). The patch-fit recoveries (the default ``adaptive``, ``ppr``, the gauge) read the
+displacements, not the element gradients, so on those paths the (M, 2, 2) gradients are evaluated only when an
+element field is read (``result.element``); ``J_e`` (the inverted-element flags) is always evaluated.
 
 scikit-fem is the FEM framework: ``gradient="skfem"`` evaluates the element
 gradients with ``skfem.CellBasis(MeshTri, ElementTriP1())`` and
@@ -21,7 +23,8 @@ import numba
 import numpy as np
 
 from ..mesh import cached_mesh
-from ..recovery import FACTOR_REUSE, RECOVERIES, RECOVERY_DESCRIPTIONS, recover, scatter_rows
+from ..recovery import (ELEMENT_RECOVERIES, FACTOR_REUSE, RECOVERIES, RECOVERY_DESCRIPTIONS, p1_gradient, recover,
+                        scatter_rows)
 from . import MethodOutput, Option, no_stage, positive
 from ..polyfit import gauge_length
 from ..numba_config import PARALLEL_OPTS
@@ -59,30 +62,28 @@ def p1_gradients(X, x, tri):
     H = np.empty((m, 2, 2))
     Je = np.empty(m)
     for t in numba.prange(m):
-        a, b, c = tri[t, 0], tri[t, 1], tri[t, 2]
-        # edge vectors in the reference (columns of D) and their displacements;
-        # differences of neighbouring positions keep all digits for large offsets
-        X1 = X[b, 0] - X[a, 0]
-        Y1 = X[b, 1] - X[a, 1]
-        X2 = X[c, 0] - X[a, 0]
-        Y2 = X[c, 1] - X[a, 1]
-        u1 = (x[b, 0] - x[a, 0]) - X1
-        v1 = (x[b, 1] - x[a, 1]) - Y1
-        u2 = (x[c, 0] - x[a, 0]) - X2
-        v2 = (x[c, 1] - x[a, 1]) - Y2
-        det = X1 * Y2 - X2 * Y1
-        inv = 1.0 / det
-        # D^-1 = [[Y2, -X2], [-Y1, X1]] / det;  H = dU D^-1
-        h00 = (u1 * Y2 - u2 * Y1) * inv
-        h01 = (-u1 * X2 + u2 * X1) * inv
-        h10 = (v1 * Y2 - v2 * Y1) * inv
-        h11 = (-v1 * X2 + v2 * X1) * inv
+        h00, h01, h10, h11 = p1_gradient(X, x, tri[t, 0], tri[t, 1], tri[t, 2])
         H[t, 0, 0] = h00
         H[t, 0, 1] = h01
         H[t, 1, 0] = h10
         H[t, 1, 1] = h11
         Je[t] = 1.0 + h00 + h11 + h00 * h11 - h01 * h10
     return H, Je
+
+
+@numba.njit(**PARALLEL_OPTS)
+def p1_jacobians(X, x, tri):
+    """J_e (M,) of :func:`p1_gradients`, bit for bit, without storing the (M, 2, 2) gradients.
+
+    What the default path needs of the elements up front (the inverted flags): the adaptive recovery's
+    fallback averages the element gradients of its few nodes itself, so the 64 MB of gradients of a 1e6 call
+    (their first touch alone about 0.06 s of CPU on this VM) are evaluated only if someone asks for them."""
+    m = tri.shape[0]
+    Je = np.empty(m)
+    for t in numba.prange(m):
+        h00, h01, h10, h11 = p1_gradient(X, x, tri[t, 0], tri[t, 1], tri[t, 2])
+        Je[t] = 1.0 + h00 + h11 + h00 * h11 - h01 * h10
+    return Je
 
 
 def skfem_gradients(mesh, U):
@@ -99,6 +100,17 @@ def skfem_gradients(mesh, U):
         H[:, i, 1] = g[1, :, 0]
     Je = 1.0 + H[:, 0, 0] + H[:, 1, 1] + H[:, 0, 0] * H[:, 1, 1] - H[:, 0, 1] * H[:, 1, 0]
     return H, Je
+
+
+class _DeferredGradients:
+    """The element gradients (M, 2, 2) of :func:`p1_gradients`, evaluated when called (``MethodOutput.element``
+    may hold this instead of the array; :class:`fem_strain.result.LazyFields` calls it on first use)."""
+
+    def __init__(self, X, x, triangles):
+        self._args = (np.ascontiguousarray(X, dtype=np.float64), np.ascontiguousarray(x, dtype=np.float64), triangles)
+
+    def __call__(self):
+        return p1_gradients(*self._args)[0]
 
 
 @numba.njit(**PARALLEL_OPTS)
@@ -131,19 +143,23 @@ def compute(X, x, *, radius=None, fields=(), recovery=RECOVERIES[0], smoothness_
 
     t0 = time.perf_counter()
     xs = take_rows(x, mesh.order)
-    if gradient == "kernel":
+    if gradient == "skfem":
+        He, Je = skfem_gradients(mesh, xs - mesh.points)
+    elif gauge is None and recovery in ELEMENT_RECOVERIES:
         He, Je = p1_gradients(mesh.points, xs, mesh.triangles)
     else:
-        He, Je = skfem_gradients(mesh, xs - mesh.points)
+        # the patch fits and their fallbacks need no element gradients: only J_e now (the inverted
+        # flags); the gradients on first use of an element field (below)
+        Je = p1_jacobians(mesh.points, xs, mesh.triangles)
+        He = None
     timings["gradient"] = time.perf_counter() - t0
     on_stage("gradient")
 
     t0 = time.perf_counter()
-    U = xs - mesh.points
-    del xs  # one (N, 2) array alive through the recovery, not two
-    Hs, info = recover(recovery, mesh, U, He, smoothing_length=gauge, threshold=smoothness_threshold,
+    # the recoveries take the sorted current positions and form the displacements x - X in their kernels
+    Hs, info = recover(recovery, mesh, xs, He, smoothing_length=gauge, threshold=smoothness_threshold,
                        factor_reuse=factor_reuse, mesh_reused=cached)
-    del U
+    del xs
     timings["recovery"] = time.perf_counter() - t0
     on_stage("recovery")
 
@@ -176,12 +192,16 @@ def compute(X, x, *, radius=None, fields=(), recovery=RECOVERIES[0], smoothness_
             "mesh_cached": bool(cached),
         }
     )
+    triangles = mesh.triangles_original()
+    if He is None:
+        # from the caller-order arrays the result keeps anyway: the same triangles in the same order, the same bits
+        He = _DeferredGradients(X, x, triangles)
     return MethodOutput(
         H=H,
         flags={"no_element": no_element, "inverted": inverted},
         invalid_flags=("no_element",),
         element={"H": He, "J": Je, "area": mesh.area, "flags": {"inverted": inverted_e}},
-        triangles=mesh.triangles_original(),
+        triangles=triangles,
         timings=timings,
         warnings=warnings,
         info=info,

@@ -123,7 +123,7 @@ def _band_ratios(half_width, layout="packing", n=8000, seed=5):
     H = d.H(mesh.points)
     He, _ = p1_gradients(mesh.points, x, mesh.triangles)
     avg = area_average(mesh, He)
-    ada, level, _ = adaptive_recovery(mesh, x - mesh.points, He)
+    ada, level, _ = adaptive_recovery(mesh, x)
     bnd = L.boundary_distance(mesh.points) < 2.0 * L.spacing
 
     def rms(G, m):
@@ -359,7 +359,7 @@ def test_p1_kernel_equals_the_per_triangle_solve():
 def test_ppr_twin():
     """Quadratic LS fit over the 2-ring, with numpy lstsq in a plain loop."""
     mesh, U, He = _small_mesh()
-    got, level = patch_recovery(mesh, U, He)
+    got, level = patch_recovery(mesh, get_deformation("nonlinear")(mesh.points))
     tri = mesh.triangles
     nbrs = [set(tri[(tri == i).any(axis=1)].ravel()) - {i} for i in range(mesh.n_points)]
     for i in range(mesh.n_points):

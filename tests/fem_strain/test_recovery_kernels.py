@@ -24,7 +24,7 @@ def scene():
     from fem_strain.methods.fem import p1_gradients
 
     He, _ = p1_gradients(mesh.points, xs, mesh.triangles)
-    return mesh, xs - mesh.points, He
+    return mesh, xs, He
 
 
 def test_node_neighbours_match_serial_twin_and_sets(scene):
@@ -73,9 +73,9 @@ def test_node_neighbours_of_pinched_and_open_fans():
 
 @pytest.mark.parametrize("name", ["adaptive", "ppr", "average"])
 def test_recoveries_independent_of_chunks_and_scatter(scene, name):
-    mesh, U, He = scene
+    mesh, xs, He = scene
     nb_ptr, nb_idx = rc.mesh_neighbours(mesh)
-    args = (mesh.points, U, nb_ptr, nb_idx, mesh.node_indptr, mesh.node_tris, He, mesh.area)
+    args = (mesh.points, xs, nb_ptr, nb_idx, mesh.node_indptr, mesh.node_tris, mesh.triangles, mesh.area)
     if name == "adaptive":
         runs = [rc._adaptive(*args, 16, 0.15, rc._stamps(c, mesh.n_points)) for c in (1, 2, 5)]
     elif name == "ppr":
@@ -85,7 +85,7 @@ def test_recoveries_independent_of_chunks_and_scatter(scene, name):
     for other in runs[1:]:
         for a, b in zip(runs[0], other):
             np.testing.assert_array_equal(a, b)
-    H_sorted, _ = rc.recover(name, mesh, U, He)
+    H_sorted, _ = rc.recover(name, mesh, xs, He)
     np.testing.assert_array_equal(H_sorted, runs[0][0])
     assert np.isfinite(H_sorted).all()
     H = rc.scatter_rows(H_sorted, mesh.order)
@@ -158,9 +158,9 @@ def _adaptive_twin(mesh, U, He, threshold=0.15, min_patch=16, tol=1e-10):
 def test_adaptive_matches_plain_twin(scene):
     """The lane-batched kernel (gathered patches, vectorised moment sums, eight Cholesky factorisations at once)
     gives the plain least-squares fit's gradient, fit degree and fallback decision at every node."""
-    mesh, U, He = scene
-    H, level, indicator = rc.adaptive_recovery(mesh, U, He)
-    H_t, level_t, ind_t = _adaptive_twin(mesh, U, He)
+    mesh, xs, He = scene
+    H, level, indicator = rc.adaptive_recovery(mesh, xs)
+    H_t, level_t, ind_t = _adaptive_twin(mesh, xs - mesh.points, He)
     counts = np.bincount(level, minlength=5)
     assert counts[0] > 0.5 * mesh.n_points and counts[4] > 0, counts  # cubic fits and indicator fallbacks both occur
     np.testing.assert_array_equal(level, level_t)
@@ -215,17 +215,61 @@ def test_grow_patch_branch_free_matches_capped_loop():
 def test_kept_factor_gives_identical_recovery(scene):
     """The factor kept for a fixed reference (patches, Cholesky factors, 1 / h) reproduces the cold kernel bit for
     bit, for any displacement field on that mesh and any chunk count."""
-    mesh, U, He = scene
+    mesh, xs, He = scene
     factor = rc.adaptive_factor(mesh, keep=False)
     assert factor.packed.shape == (mesh.n_points, 55) and factor.patch_ptr[-1] == factor.patch_idx.size
     rng = np.random.default_rng(3)
-    for V in (U, U * 3.0 + 0.01 * rng.standard_normal(U.shape)):
-        cold = rc.adaptive_recovery(mesh, V, He)
+    U = xs - mesh.points
+    for V in (xs, mesh.points + U * 3.0 + 0.01 * rng.standard_normal(U.shape)):
+        cold = rc.adaptive_recovery(mesh, V)
         for c in (1, 3):
             warm = rc._adaptive_reuse(mesh.points, V, factor.patch_ptr, factor.patch_idx, factor.packed, factor.fit_ok,
-                                      factor.inv_h, mesh.node_indptr, mesh.node_tris, He, mesh.area, 0.15, c)
+                                      factor.inv_h, mesh.node_indptr, mesh.node_tris, mesh.triangles, mesh.area, 0.15,
+                                      c)
             for a, b in zip(cold, warm):
                 np.testing.assert_array_equal(a, b)
-    assert np.bincount(rc.adaptive_recovery(mesh, V, He, factor=factor)[1], minlength=5)[4] > 0  # noise: fallbacks
+    assert np.bincount(rc.adaptive_recovery(mesh, V, factor=factor)[1], minlength=5)[4] > 0  # noise: fallbacks
     with pytest.raises(ValueError):
-        rc.adaptive_recovery(mesh, U, He, factor=factor, min_patch=9)
+        rc.adaptive_recovery(mesh, xs, factor=factor, min_patch=9)
+
+
+def test_fallbacks_average_the_element_gradients_bit_for_bit(scene):
+    """The fits' fallback evaluates the P1 gradients of a node's triangles itself (no (M, 2, 2) array on the default
+    path): at every fallback node of the adaptive recovery, and of the gauge at every node, it is the area average
+    of ``p1_gradients``' element gradients to the last bit (the same formula, the same order)."""
+    mesh, xs, He = scene
+    avg = rc.area_average(mesh, He)
+    rng = np.random.default_rng(8)
+    noisy = xs + 0.05 * rng.standard_normal(xs.shape)  # grain-scale noise: the indicator falls back nearly everywhere
+    for x in (xs, noisy):
+        H, level, _ = rc.adaptive_recovery(mesh, x)
+        from fem_strain.methods.fem import p1_gradients
+
+        want = rc.area_average(mesh, p1_gradients(mesh.points, x, mesh.triangles)[0])
+        fb = level >= 3
+        assert fb.sum() > (0.5 * mesh.n_points if x is noisy else 0)
+        np.testing.assert_array_equal(H[fb], want[fb])
+    # the gauge's fallback (a length too short for any neighbour: every node falls back)
+    Hg, level_g, _ = rc.gauge_recovery(mesh, xs, 1e-3)
+    assert (level_g[mesh.has_element] == 3).all()
+    np.testing.assert_array_equal(Hg, avg)
+
+
+def test_p1_jacobians_and_deferred_element_gradients_are_the_eager_bits(scene):
+    """The default path evaluates J_e alone (p1_jacobians) and the element gradients only when an element field is
+    read: both are p1_gradients' arrays bit for bit, and a result's element fields equal the eager path's."""
+    from fem_strain import compute_strain
+    from fem_strain.methods.fem import p1_gradients, p1_jacobians
+
+    mesh, xs, He = scene
+    H, Je = p1_gradients(mesh.points, xs, mesh.triangles)
+    np.testing.assert_array_equal(p1_jacobians(mesh.points, xs, mesh.triangles), Je)
+    X = mesh.points[np.argsort(mesh.order)]
+    x = xs[np.argsort(mesh.order)]
+    lazy = compute_strain(X, x, fields=("E12", "J"), warn=False)
+    assert callable(lazy.element._H)  # nothing evaluated yet
+    eager = compute_strain(X, x, fields=("E12", "J"), recovery="average", warn=False)  # reads He up front
+    np.testing.assert_array_equal(lazy.mesh.triangles, eager.mesh.triangles)
+    for name in ("E12", "J", "F"):
+        np.testing.assert_array_equal(lazy.element[name], eager.element[name])
+    np.testing.assert_array_equal(lazy.element_flags["inverted"], Je <= 0)
