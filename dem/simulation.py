@@ -45,7 +45,7 @@ from .config import (
     RUNAWAY_FRACTION,
     SKIN_FRACTION,
 )
-from .forces import bond_constants, overlap_count, pair_constants
+from .forces import bond_constants, elastic_wall_forces, overlap_count, pair_constants
 from .integrate import check_time_step, default_time_step, step_loop
 from .materials import MaterialTable
 from .state import ParticleState
@@ -528,35 +528,26 @@ class Simulation:
         """Mean number of particle-particle contacts per particle (walls excluded)."""
         return float(self.contact_counts().mean()) if self.state.n else 0.0
 
-    def wall_force(self, key) -> np.ndarray:
-        """Force (Fx, Fy) the particles exert on a wall (N per metre of thickness).
+    def wall_forces(self) -> np.ndarray:
+        """Force (Fx, Fy) the particles exert on each wall, (W, 2) in the order of ``walls`` (N per metre
+        of thickness).
 
         Elastic parts of the contact law of ``forces.wall_contacts`` at the
         current positions: normal ``kn * overlap`` along the wall normal plus
         tangential ``ks * xi`` from the stored history (dashpots excluded: the
-        quasi-static force, not the damping of the current velocities)."""
-        w = self.walls.index(key)
+        quasi-static force, not the damping of the current velocities). One
+        compiled pass for all walls (a servo asks for four walls every few steps)."""
         st, m = self.state, self.materials
-        p0, p1 = self.walls.p0[w], self.walls.p1[w]
-        e = p1 - p0
-        s = np.clip(((st.pos - p0) @ e) / float(e @ e), 0.0, 1.0)
-        d_vec = p0 + s[:, None] * e - st.pos          # particle centre -> closest wall point
-        d = np.hypot(d_vec[:, 0], d_vec[:, 1])
-        touch = d < st.radius
-        if not touch.any():
-            return np.zeros(2)
-        d_vec, d = d_vec[touch], d[touch]
-        safe = np.where(d > 0, d, 1.0)
-        n = np.where((d > 0)[:, None], d_vec / safe[:, None],
-                     np.array([e[1], -e[0]]) / math.hypot(*e))   # as the kernel, centre on the wall
-        mat = st.material[touch]
-        wm = self.walls.material[w]
-        fn = m.kn[wm, mat] * (st.radius[touch] - d)
-        ft = m.ks[wm, mat] * self._xi_w[touch, w]
-        # force on the particle: -fn n + ft (-ny, nx); on the wall the opposite
-        fx = fn * n[:, 0] + ft * n[:, 1]
-        fy = fn * n[:, 1] - ft * n[:, 0]
-        return np.array([fx.sum(), fy.sum()])
+        if not len(self.walls):
+            return np.zeros((0, 2))
+        wm = self.walls.material
+        return elastic_wall_forces(st.pos, st.radius, st.material, len(m), self.walls.p0, self.walls.p1,
+                                   np.ascontiguousarray(m.kn[wm].ravel()), np.ascontiguousarray(m.ks[wm].ravel()),
+                                   self._xi_w)
+
+    def wall_force(self, key) -> np.ndarray:
+        """Force (Fx, Fy) the particles exert on one wall (``walls.index(key)``); see :meth:`wall_forces`."""
+        return self.wall_forces()[self.walls.index(key)]
 
     # ---------------------------------------------------------------- control
     def set_wall_velocity(self, key, velocity) -> None:
@@ -569,6 +560,36 @@ class Simulation:
 
     def set_gravity(self, gravity) -> None:
         self.gravity = np.array(gravity, dtype=np.float64).reshape(2)
+
+    def set_materials(self, materials: MaterialTable) -> None:
+        """Replace the material table in a running simulation (e.g. the contact dashpots switched
+        off when loading starts: ``materials.with_restitution``).  The stiffnesses and densities
+        must stay (they fix the masses and the time step); friction, rolling, restitution and bond
+        strengths may change.  The per-pair and per-bond dashpots are recomputed, and the change is
+        part of the state (checkpoints carry the table)."""
+        if not isinstance(materials, MaterialTable):
+            raise InputError("materials must be a MaterialTable")
+        old = self.materials
+        if len(materials) != len(old):
+            raise InputError(f"set_materials: {len(materials)} materials, the simulation has {len(old)}")
+        for f in ("kn", "ks", "bond_kn", "bond_ks"):
+            if not np.array_equal(getattr(materials, f), getattr(old, f)):
+                raise InputError(f"set_materials: the pair stiffness {f!r} differs (it fixes the time step)")
+        if not np.array_equal(materials.densities, old.densities):
+            raise InputError("set_materials: the densities differ (they fix the masses)")
+        self.materials = materials
+        self.softening = self.softening_slip > 0 and materials.softens
+        if self._nl is not None and self.softening and self._nl["slip"].shape[0] != self._nl["pj"].shape[0]:
+            self._nl["slip"] = np.zeros(self._nl["pj"].shape[0])
+        self._wall_tables()
+        if self._nl is not None:
+            if self._list_row_of is None:
+                self._pair_constants()
+            else:   # the list is in other rows than the state: the next step rebuilds it
+                self._need_rebuild = True
+        if self.bonds is not None:
+            self._bond_index(self._bond_active)
+        self._checked_groups = None
 
     def set_local_damping(self, alpha) -> None:
         if not 0.0 <= alpha < 1.0:
