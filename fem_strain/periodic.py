@@ -346,11 +346,22 @@ def _real_warning(message: str, flags: dict) -> str | None:
     return fixed if k else message + " (counts include the ghost copies across the periodic seams)"
 
 
+class _DeferredRows:
+    """The rows ``keep`` of an (m, ...) array evaluated on first use (a callable), themselves evaluated on first use;
+    a class, not a closure, so results stay picklable (Dask ships them between processes)."""
+
+    def __init__(self, value, m, keep):
+        self._value, self._m, self._keep = value, m, keep
+
+    def __call__(self):
+        return _rows(self._value(), self._m, self._keep)
+
+
 def _rows(value, m, keep):
     if isinstance(value, np.ndarray) and value.ndim >= 1 and value.shape[0] == m:
         return value[keep]
     if callable(value):  # an array evaluated on first use (fem's element gradients): its rows when it is
-        return lambda: _rows(value(), m, keep)
+        return _DeferredRows(value, m, keep)
     if isinstance(value, dict):
         return {k: _rows(v, m, keep) for k, v in value.items()}
     return value

@@ -107,10 +107,12 @@ class _DeferredGradients:
     may hold this instead of the array; :class:`fem_strain.result.LazyFields` calls it on first use)."""
 
     def __init__(self, X, x, triangles):
-        self._args = (np.ascontiguousarray(X, dtype=np.float64), np.ascontiguousarray(x, dtype=np.float64), triangles)
+        self._args = (X, x, triangles)  # references only: a call that never reads an element field copies nothing
 
     def __call__(self):
-        return p1_gradients(*self._args)[0]
+        X, x, triangles = self._args
+        return p1_gradients(np.ascontiguousarray(X, dtype=np.float64), np.ascontiguousarray(x, dtype=np.float64),
+                            triangles)[0]
 
 
 @numba.njit(**PARALLEL_OPTS)

@@ -282,3 +282,19 @@ def test_flipped_tilt_of_a_sheared_cell(tmp_path):
         r = compute_strain(ref, cur, method=method, fields=("E",), warn=False)
         assert r.valid.all()
         np.testing.assert_allclose(r["E"], np.broadcast_to(green_lagrange(F), r["E"].shape), rtol=0, atol=1e-10)
+
+
+def test_periodic_fem_element_fields_evaluated_on_first_read_survive_pickling(tmp_path):
+    """The default FEM path evaluates the element gradients on first read, also after the ghosts' triangles are
+    dropped; the result pickles (Dask ships results) and its element fields are the real triangles' exact values."""
+    import pickle
+
+    ref, cur, _, _ = _pair(tmp_path, 0.3, "wrapped+flags")
+    r = compute_strain(ref, cur, fields=("E12",), warn=False)
+    assert callable(r.element._H)  # not evaluated yet
+    back = pickle.loads(pickle.dumps(r))
+    for res in (back, r):
+        E = res.element["E"]
+        assert E.shape == (res.mesh.triangles.shape[0], 2, 2)
+        np.testing.assert_allclose(E, np.broadcast_to(green_lagrange(F_TRUE), E.shape), rtol=0, atol=1e-10)
+    np.testing.assert_array_equal(back.element["E12"], r.element["E12"])
