@@ -246,6 +246,28 @@ def gather(sx, sy, st, i, rev_start, rev_k, f):
 
 
 @njit(**INLINE)
+def wall_gap(px, py, ri, wp0, wp1, w):
+    """Particle (centre px, py, radius ri) against wall segment w: (d2, d, nx, ny), d2 the squared
+    distance to the segment's closest point; when d2 < ri**2 also d = sqrt(d2) and the unit normal n
+    towards the wall (a centre exactly on the wall gets the segment's left normal).  The one geometry
+    of the contact kernel and of the elastic wall-force readout."""
+    ex = wp1[w, 0] - wp0[w, 0]
+    ey = wp1[w, 1] - wp0[w, 1]
+    s = ((px - wp0[w, 0]) * ex + (py - wp0[w, 1]) * ey) / (ex * ex + ey * ey)
+    s = min(max(s, 0.0), 1.0)
+    dx = wp0[w, 0] + s * ex - px
+    dy = wp0[w, 1] + s * ey - py
+    d2 = dx * dx + dy * dy
+    if d2 >= ri * ri:
+        return d2, 0.0, 0.0, 0.0
+    d = math.sqrt(d2)
+    if d > 0.0:
+        return d2, d, dx / d, dy / d
+    el = math.sqrt(ex * ex + ey * ey)
+    return d2, d, ey / el, -ex / el
+
+
+@njit(**INLINE)
 def wall_contacts(i, pos, vel, omega, radius, mass, mat_i, nmat, wp0, wp1, wvel,
                   wkn_t, wks_t, wmu_t, wbeta_t, wmur_t, dt, xi_w, theta_w, rolling):
     """Forces of all walls on particle i; history xi_w/theta_w (N, W) row i updated.
@@ -260,26 +282,12 @@ def wall_contacts(i, pos, vel, omega, radius, mass, mat_i, nmat, wp0, wp1, wvel,
     py = pos[i, 1]
     ri = radius[i]
     for w in range(wp0.shape[0]):
-        ex = wp1[w, 0] - wp0[w, 0]
-        ey = wp1[w, 1] - wp0[w, 1]
-        s = ((px - wp0[w, 0]) * ex + (py - wp0[w, 1]) * ey) / (ex * ex + ey * ey)
-        s = min(max(s, 0.0), 1.0)
-        dx = wp0[w, 0] + s * ex - px
-        dy = wp0[w, 1] + s * ey - py
-        d2 = dx * dx + dy * dy
+        d2, d, nx, ny = wall_gap(px, py, ri, wp0, wp1, w)
         if d2 >= ri * ri:
             xi_w[i, w] = 0.0
             if rolling:
                 theta_w[i, w] = 0.0
             continue
-        d = math.sqrt(d2)
-        if d > 0.0:
-            nx = dx / d
-            ny = dy / d
-        else:  # centre exactly on the wall: push along the segment's left normal
-            el = math.sqrt(ex * ex + ey * ey)
-            nx = ey / el
-            ny = -ex / el
         delta = ri - d
         dvx = wvel[w, 0] - vel[i, 0]
         dvy = wvel[w, 1] - vel[i, 1]
@@ -313,23 +321,9 @@ def elastic_wall_forces(pos, radius, material, nmat, wp0, wp1, wkn_t, wks_t, xi_
         py = pos[i, 1]
         ri = radius[i]
         for w in range(nw):
-            ex = wp1[w, 0] - wp0[w, 0]
-            ey = wp1[w, 1] - wp0[w, 1]
-            s = ((px - wp0[w, 0]) * ex + (py - wp0[w, 1]) * ey) / (ex * ex + ey * ey)
-            s = min(max(s, 0.0), 1.0)
-            dx = wp0[w, 0] + s * ex - px
-            dy = wp0[w, 1] + s * ey - py
-            d2 = dx * dx + dy * dy
+            d2, d, nx, ny = wall_gap(px, py, ri, wp0, wp1, w)
             if d2 >= ri * ri:
                 continue
-            d = math.sqrt(d2)
-            if d > 0.0:
-                nx = dx / d
-                ny = dy / d
-            else:  # as the contact kernel: centre on the wall, the segment's left normal
-                el = math.sqrt(ex * ex + ey * ey)
-                nx = ey / el
-                ny = -ex / el
             p = w * nmat + material[i]
             fn = wkn_t[p] * (ri - d)
             ft = wks_t[p] * xi_w[i, w]
