@@ -132,7 +132,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", metavar="DIR", help="output folder (created; must not hold a run)")
     r.add_argument("--scale", type=_positive_float, metavar="S",
                    help="geometric scale of the box, layers and wedge; particle sizes unchanged "
-                        "(default 1.0: 35 cm box, ~16,000 particles; 0.25: 8.75 cm, ~1,000)")
+                        "(default 1.0: 35 cm box, ~16,000 particles; 0.25: 8.75 cm, ~1,000; at least "
+                        "0.172 with the automatic wall speed, which measures the pack's solid fraction)")
     r.add_argument("--shortening", type=_nonneg_float, metavar="M",
                    help="total shortening in full-size-equivalent metres (default 0.10)")
     r.add_argument("--snapshot-every", type=_positive_float, metavar="M",

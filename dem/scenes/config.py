@@ -26,6 +26,11 @@ _MATERIAL_KEYS = {"density", "kn", "ks_ratio", "friction", "rolling_friction", "
                   "bond_normal_strength", "bond_shear_strength", "bond_kn", "bond_ks_ratio",
                   "residual_friction"}
 
+# The sandbox's packing window (dem.scenes.sandbox.packing_window, where the settled solid fraction is
+# measured) keeps this many of the largest radii from the walls, the base and the stack top: two diameters,
+# so the wall and free-surface layering stays out.  Here because validate_config needs it too.
+PACKING_MARGIN_RADII = 4.0
+
 
 def default_config() -> dict:
     """The embedded defaults (a fresh deep copy)."""
@@ -124,6 +129,19 @@ def validate_config(cfg: dict) -> dict:
     if stack < 4 * sc["radius_max"]:
         raise InputError(f"scene.scale={sc['scale']}: the layer stack ({stack * 100:.3g} cm) is "
                          f"thinner than two of the largest particles; use a larger scale")
+    margin = 2 * PACKING_MARGIN_RADII * sc["radius_max"]
+    if cfg["shortening"]["wall_speed"] == "auto" and stack < margin + 2 * sc["radius_max"]:
+        # the automatic wall speed needs the settled pack's solid fraction, measured in the stack minus the
+        # margins at its base and top: an empty window made it NaN and the run crash after settling, and a
+        # window thinner than a grain holds too few centres (0.58-0.87 at scale 0.14, 0.81 at 0.16)
+        smallest = (margin + 2 * sc["radius_max"]) / (len(bands) * sc["layer_thickness"])
+        raise InputError(f"scene.scale={sc['scale']}: the automatic wall speed needs the settled solid "
+                         f"fraction, measured in the layer stack ({stack * 100:.3g} cm) minus "
+                         f"{margin / 2 * 100:.3g} cm at its base and at its top, which leaves less than one "
+                         f"of the largest diameters ({2 * sc['radius_max'] * 100:.3g} cm) to measure in; "
+                         f"use a scale of at least {math.ceil(smallest * 1000) / 1000:g} (0.25 is the test "
+                         f"and demo size), or give the wall speed in m/s (--wall-speed, "
+                         f"shortening.wall_speed)")
     for name, m in cfg["materials"].items():
         for k, v in m.items():
             if not _is_number(v) or math.isnan(v):

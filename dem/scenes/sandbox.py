@@ -140,7 +140,7 @@ from ..materials import Material, MaterialTable
 from ..simulation import Simulation
 from ..state import ParticleState
 from ..walls import Wall, WallSet
-from .config import load_config
+from .config import PACKING_MARGIN_RADII, load_config
 from .packing import columns_packing
 
 log = logging.getLogger(__name__)
@@ -301,8 +301,10 @@ def frictionless(table: MaterialTable) -> MaterialTable:
 def packing_window(geo: Geometry) -> tuple[tuple[float, float], tuple[float, float]]:
     """Bulk window of the flat layer stack where the packing is measured: the whole
     box length and stack height, minus two largest diameters from the walls,
-    the base and the stack top (so wall and free-surface layering is excluded)."""
-    m = 4.0 * geo.r_max
+    the base and the stack top (so wall and free-surface layering is excluded).  It is empty below
+    scale 0.137 at the default sizes and thinner than a grain below 0.172, where validate_config refuses
+    the automatic wall speed (which needs the solid fraction)."""
+    m = PACKING_MARGIN_RADII * geo.r_max
     return (m, geo.length - m), (m, geo.stack - m)
 
 

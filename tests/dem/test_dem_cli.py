@@ -336,3 +336,41 @@ def test_loading_local_damping_acts_from_the_first_shortening_step_only(tmp_path
     assert float(sim0["local_damping"]) == cfg["engine"]["local_damping"] == 0.7
     with pytest.raises(ValueError, match="loading_local_damping"):
         load_config(overrides={"engine": {"loading_local_damping": 1.0}})
+
+
+def test_too_small_a_scale_for_the_automatic_wall_speed_is_refused_before_anything_runs(tmp_path, capsys):
+    """At scale 0.1 the layer stack (3.5 mm) is thinner than the packing window's margins (2.4 mm at its
+    base and at its top): the settled solid fraction, and with it the automatic wall speed, came out NaN
+    and the run crashed after settling.  Now refused up front, with the bound (a window at least one of
+    the largest diameters tall); an explicit wall speed runs."""
+    import math
+
+    from dem.scenes import sandbox
+    from dem.scenes.config import PACKING_MARGIN_RADII
+    out = tmp_path / "o"
+    assert main(["run", "sandbox", "--scale", "0.1", "--shortening", "0.01", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "scene.scale=0.1" in err and "at least 0.172" in err and "--wall-speed" in err
+    assert "Traceback" not in err and not out.exists()   # nothing written
+    # the bound is the window's: thinner than 1.2 mm at 0.171, not at 0.172 (default radii, 7 x 5 mm bands)
+    for scale, refused in ((0.171, True), (0.172, False)):
+        cfg = load_config(overrides={"scene": {"scale": scale}, "shortening": {"wall_speed": 0.01}})
+        (_, _), (y0, y1) = sandbox.packing_window(sandbox.geometry(cfg))
+        assert y1 - y0 == pytest.approx(0.035 * scale - 2 * PACKING_MARGIN_RADII * 6e-4)
+        assert (y1 - y0 < 1.2e-3) == refused, scale
+        if refused:
+            with pytest.raises(ValueError, match="at least 0.172"):
+                load_config(overrides={"scene": {"scale": scale}})
+    # at the bound the automatic speed is within 5 % of the one from the nominal solid fraction (the
+    # disks' area under the target surface: an independent measure of the same pack)
+    cfg = load_config(overrides={"scene": {"scale": 0.172}})
+    _, info = sandbox.build_reference(cfg)
+    v = sandbox.auto_wall_speed(cfg, info["solid_fraction"])
+    assert math.isfinite(v) and v == pytest.approx(sandbox.auto_wall_speed(cfg, info["solid_fraction_nominal"]),
+                                                   rel=0.05)
+    # below it, with the wall speed given, the run completes (no solid fraction to report)
+    assert main(["run", "sandbox", "--scale", "0.1", "--shortening", "0.001", "--wall-speed", "0.01",
+                 "--out", str(out), "--threads", "1", "--no-progress"]) == 0
+    met = json.loads((out / "metrics.json").read_text())
+    assert met["run"]["solid_fraction"] is None and met["run"]["wall_speed_m_per_s"] == 0.01
+    assert (out / "snapshot_0001.dump").is_file()
