@@ -3,7 +3,7 @@
     dem run sandbox --out DIR [--scale S] [--shortening M] [--snapshot-every M]
                     [--seed N] [--config FILE] [--threads T] [--checkpoint-every-s S]
                     [--wall-speed V] [--no-progress] [-v]
-    dem run --resume DIR [--threads T]
+    dem run --resume DIR [--threads T] [--shortening M]
     dem run biaxial --out DIR [--material NAME] [--confining P1,P2,...] [--config FILE]
     dem calibrate NAME --out DIR [--confining P1,P2,...] [--max-evaluations N]
                   [--tolerance-deg D] [--config FILE]
@@ -153,7 +153,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default 300)")
     r.add_argument("--resume", nargs="?", const=True, default=None, metavar="DIR",
                    help="continue the killed run in DIR (or --out) from checkpoint.npz, with "
-                        "its config.toml; only --threads and --checkpoint-every-s may be given")
+                        "its config.toml; only --threads, --checkpoint-every-s and --shortening may "
+                        "be given; --shortening M extends the run (finished or not) to M, as if it "
+                        "had been started with it")
     r.add_argument("--material", metavar="NAME",
                    help="biaxial: the material to test (default biaxial.material, sand)")
     r.add_argument("--confining", type=_stress_list, metavar="P1,P2,...",
@@ -248,7 +250,7 @@ def _cmd_run(args) -> int:
         if args.out is not None and args.resume is not True and Path(args.out) != Path(args.resume):
             raise InputError("--resume DIR and --out DIR name different folders")
         given = [f"--{d.replace('_', '-')}" for d in list(_FLAG_TO_KEY) + ["config"]
-                 if getattr(args, d) is not None and d != "checkpoint_every_s"]
+                 if getattr(args, d) is not None and d not in ("checkpoint_every_s", "shortening")]
         if given:
             raise InputError(f"--resume takes its configuration from {out}/config.toml; "
                              f"drop {', '.join(given)}")
@@ -257,7 +259,7 @@ def _cmd_run(args) -> int:
         _set_threads(args.threads)
         run_sandbox(out, resume=True, progress=not args.no_progress,
                     stop_after_snapshot=args.stop_after_snapshot,
-                    checkpoint_every_s=args.checkpoint_every_s)
+                    checkpoint_every_s=args.checkpoint_every_s, shortening=args.shortening)
         print(_outputs_text(out), end="")
         return 0
     if args.scene is None:

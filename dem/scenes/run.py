@@ -13,7 +13,10 @@ Output folder (every file written atomically; see :mod:`dem.output`):
 Snapshots fall on exact steps: snapshot k is written after
 ``round(min(k * interval, total) / (v dt))`` shortening steps, and the loop
 advances in chunks that never cross a snapshot, so an interrupted run resumed
-from its checkpoint takes exactly the same steps as an uninterrupted one.
+from its checkpoint takes exactly the same steps as an uninterrupted one.  For the same reason a
+finished run can be extended (``dem run --resume DIR --shortening M``): the snapshot steps of the
+longer total begin with those of the shorter one when that lies on the snapshot grid, so the
+extended run is the run that had been started with the longer total.
 
 Metrics of each snapshot (lengths in m):
 
@@ -94,7 +97,7 @@ from .. import analysis
 from ..checkpoint import load_checkpoint, save_checkpoint
 from ..output import snapshot_name, state_snapshot, write_broken_bonds, write_json, write_snapshot_file, write_toml
 from ..simulation import Simulation
-from .config import load_config
+from .config import load_config, validate_config
 from .sandbox import auto_wall_speed, build_reference, geometry
 
 log = logging.getLogger(__name__)
@@ -119,6 +122,31 @@ def snapshot_steps(total: float, interval: float, step_disp: float) -> list[int]
         s = max(s, (out[-1] + 1) if out else 1)
         out.append(s)
     return out
+
+
+def _reconcile_plan(out, cfg: dict, run: dict) -> None:
+    """Make a resumed run's snapshot plan that of config.toml's total shortening (an extension).
+
+    The plan of the longer total is :func:`snapshot_steps` of the same interval and wall step, so
+    its first entries are the shorter plan's when the shorter total lies on the snapshot grid;
+    otherwise a snapshot already written would not be one of the longer run's: refused.
+    """
+    scale = cfg["scene"]["scale"]
+    step_disp = run["wall_speed"] * run["dt"]
+    plan = snapshot_steps(cfg["shortening"]["shortening"] * scale,
+                          cfg["shortening"]["snapshot_every"] * scale, step_disp)
+    if plan == run["plan"]:
+        return
+    done = run["next_index"] - 1
+    if len(plan) < done or plan[:done] != run["plan"][:done]:
+        raise InputError(f"{out}: the snapshots written (steps {run['plan'][:done]}) are not the first of "
+                         f"the plan for {cfg['shortening']['shortening']:g} m ({plan[:done + 1]}...): the "
+                         f"run's total was not a multiple of shortening.snapshot_every; start a new run")
+    log.info("%s: extended to %g m, %d snapshots (%d written)", out, cfg["shortening"]["shortening"],
+             len(plan), done)
+    run["plan"] = plan
+    run["summary"]["snapshot_steps"] = plan
+    run["summary"]["shortening_total_m"] = cfg["shortening"]["shortening"]
 
 
 def _mobile_x(sim: Simulation) -> float:
@@ -390,12 +418,17 @@ def _bars(progress: bool):
 
 
 def run_sandbox(out, cfg: dict | None = None, *, resume: bool = False, progress: bool = True,
-                stop_after_snapshot: int | None = None, checkpoint_every_s: float | None = None) -> dict:
+                stop_after_snapshot: int | None = None, checkpoint_every_s: float | None = None,
+                shortening: float | None = None) -> dict:
     """Run (or resume) the sandbox experiment into folder ``out``; returns metrics.json's content.
 
     cfg: a validated configuration (``load_config``); ignored on resume, where
     ``out/config.toml`` is the configuration.  ``stop_after_snapshot=k`` stops
     right after snapshot k and its checkpoint (simulates a killed run; tests).
+    ``shortening`` (resume only; full-size-equivalent m): extend the run, finished or not,
+    to this total; config.toml records it and the run continues from its last checkpoint
+    with the snapshot plan of that total, as if it had been started with it (the steps of
+    the snapshots already written must be that plan's first ones: :func:`_reconcile_plan`).
     """
     out = Path(out)
     tqdm = _bars(progress)
@@ -405,13 +438,25 @@ def run_sandbox(out, cfg: dict | None = None, *, resume: bool = False, progress:
         if not (out / "config.toml").is_file():
             raise InputError(f"{out}: nothing to resume (no config.toml)")
         cfg = load_config(out / "config.toml")
+        if shortening is not None and shortening != cfg["shortening"]["shortening"]:
+            if shortening < cfg["shortening"]["shortening"]:
+                raise InputError(f"{out}: --shortening {shortening:g} is below the run's "
+                                 f"{cfg['shortening']['shortening']:g} m: a run can be extended, not cut")
+            cfg["shortening"]["shortening"] = shortening
+            validate_config(cfg)
+            # first the configuration, then (at the next snapshot) the checkpoint: a run killed in
+            # between is reconciled from config.toml when resumed again
+            write_toml(out / "config.toml", cfg, CONFIG_HEADER)
         if ckpt.is_file():
             sim_state, run = load_checkpoint(ckpt)
             sim = Simulation.from_state_dict(sim_state)
+            _reconcile_plan(out, cfg, run)
             log.info("resumed %s at step %d (snapshot %d done)", out, sim.step, run["next_index"] - 1)
         else:
             log.warning("%s: no checkpoint yet; starting the run again from its config", out)
     else:
+        if shortening is not None:
+            raise InputError("shortening= extends a resumed run; for a new run set shortening.shortening")
         if cfg is None:
             cfg = load_config()
         if ckpt.exists() or (out / "metrics.json").exists():

@@ -374,3 +374,43 @@ def test_too_small_a_scale_for_the_automatic_wall_speed_is_refused_before_anythi
     met = json.loads((out / "metrics.json").read_text())
     assert met["run"]["solid_fraction"] is None and met["run"]["wall_speed_m_per_s"] == 0.01
     assert (out / "snapshot_0001.dump").is_file()
+
+
+def test_a_finished_run_extended_is_the_longer_run(tmp_path, cfg_file, full_run, capsys):
+    """`dem run --resume DIR --shortening M` on a finished run: the run to 0.002 (one snapshot) extended
+    to 0.004 writes the same bytes (dumps, bonds, config.toml) and the same snapshot metrics as the run
+    started with 0.004 (full_run); a shorter total is refused."""
+    out = tmp_path / "short"
+    short = [a if a != "0.004" else "0.002" for a in RUN]
+    assert main(["run", "sandbox", "--out", str(out), "--config", str(cfg_file), *short]) == 0
+    assert not (out / "snapshot_0002.dump").exists()
+    assert main(["run", "--resume", str(out), "--shortening", "0.001", "--no-progress"]) == 2
+    assert "extended, not cut" in capsys.readouterr().err
+    assert main(["run", "--resume", str(out), "--shortening", "0.004", "--no-progress"]) == 0
+    for name in ("reference.dump", "snapshot_0001.dump", "snapshot_0002.dump", "broken_bonds.csv",
+                 "config.toml"):
+        assert (out / name).read_bytes() == (full_run / name).read_bytes(), name
+    a, b = (json.loads((d / "metrics.json").read_text()) for d in (out, full_run))
+    assert a["snapshots"] == b["snapshots"]
+    wall = {"settle_wall_seconds", "shorten_wall_seconds"}
+    assert {k: v for k, v in a["run"].items() if k not in wall} == \
+        {k: v for k, v in b["run"].items() if k not in wall}
+    assert main(["info", str(out)]) == 0 and "complete" in capsys.readouterr().out
+
+
+def test_an_extension_off_the_snapshot_grid_is_refused():
+    """Snapshots at 2 and 3 mm (a total of 3 mm, every 2 mm) are not the first of the plan for 4 mm
+    (2, 4 mm): extending would leave a snapshot that the longer run does not have."""
+    from dem.scenes.run import _reconcile_plan, snapshot_steps
+    from fem_strain.errors import InputError
+    cfg = load_config(overrides={"shortening": {"shortening": 0.004, "snapshot_every": 0.002}})
+    step = 1e-7
+    run = {"plan": snapshot_steps(0.003, 0.002, step), "next_index": 3, "wall_speed": 0.1, "dt": 1e-6,
+           "summary": {}}
+    assert run["plan"] == [20000, 30000]
+    with pytest.raises(InputError, match="not a multiple of shortening.snapshot_every"):
+        _reconcile_plan("X", cfg, run)
+    on_grid = {**run, "plan": snapshot_steps(0.002, 0.002, step), "next_index": 2}
+    _reconcile_plan("X", cfg, on_grid)
+    assert on_grid["plan"] == [20000, 40000] == on_grid["summary"]["snapshot_steps"]
+    assert on_grid["summary"]["shortening_total_m"] == 0.004
