@@ -159,6 +159,7 @@ def stage_record(m: dict, cm: int, folder: Path | None = None) -> dict | None:
             / m["run"]["scale"],
             "wall_force_N_per_m": s.get("wall_force_x_N_per_m"),
             "wall_force_mean_N_per_m": s.get("wall_force_x_mean_N_per_m"),
+            "wall_force_std_N_per_m": s.get("wall_force_x_std_N_per_m"),
             "wall_force_friction_deg": wall_force_friction_deg(
                 s.get("wall_force_x_N_per_m"), s.get("wedge_height_m"), m["run"]["solid_fraction"],
                 _sand_density(folder)),

@@ -1,7 +1,7 @@
 """The rate test of issue 11: does halving the wall speed change the sandbox by less than the seeds do?
 
     python benchmarks/rate_test.py [--scale 1.0] [--seeds 1 2 3] [--factors 1 0.5] [--runs DIR] [--out DIR]
-                                   [--threads 1] [--jobs 1] [--config FILE] [--only-existing]
+                                   [--threads 1] [--jobs 1] [--config FILE] [--only-existing] [--stages 2 6 10]
 
 The standard criterion for a quasi-static DEM rate: halving the loading rate must change the results
 by less than their scatter between realisations.  For every seed and every speed factor ``f`` (1 =
@@ -12,12 +12,13 @@ run into ``RUNS/s<scale>_v<f>_seed<N>`` -- or resumed there if interrupted, or r
 process with ``--threads`` numba threads (``NUMBA_NUM_THREADS`` set to it).  ``--config FILE``
 overrides the defaults for every run (e.g. the contact stiffness), as ``dem run --config``.
 
-For the stages 2, 6 and 10 cm (full-size equivalent) it compares, from each run's ``metrics.json``
+For the stages 2, 6 and 10 cm (full-size equivalent; ``--stages``) it compares, from each run's ``metrics.json``
 (procedures in ``dem/scenes/run.py``): the surface slope, the number of persistent forward thrusts
 and the wall force (the snapshot's own value and, for runs that record it, its mean over the last
 ``shortening.wall_force_window`` of shortening before the snapshot).  Per quantity and stage: the mean over the seeds at each speed, the seed-to-seed
 spread (max - min) at the reference speed (factor 1), the change of the mean, and the change of each
-seed (same packing, only the speed differs).  The test **passes** for a quantity when the change of the
+seed (same packing, only the speed differs); beside them, without a verdict, the wall force's std inside its
+window and the thrusts the persistent count leaves out (``CONTEXT``).  The test **passes** for a quantity when the change of the
 mean is smaller than the spread (or zero).  With two or three seeds a spread is a crude scale: say so
 when reporting.  Writes ``OUT/rate_test.json`` and ``OUT/rate_test.md`` (atomically).
 
@@ -50,6 +51,12 @@ QUANTITIES = (("slope_deg", "surface slope (deg)", "{:.2f}"),
               # metrics.json's wall_force_x_mean_N_per_m (shortening.wall_force_window before the snapshot):
               # one snapshot's force jumps by several N/m as contacts at the wall slip
               ("wall_force_mean_N_per_m", "wall force, window mean (N/m)", "{:.2f}"))
+#: shown beside them without a verdict: what a change has to be read against (the wall force's own scatter
+#: inside the window, ``wall_force_x_std_N_per_m``) and the thrusts that the persistent count leaves out
+CONTEXT = (("wall_force_std_N_per_m", "wall force, window std (N/m)", "{:.2f}"),
+           ("forward_thrusts_raw", "forward thrusts in this snapshot alone", "{:.0f}"),
+           ("back_thrusts", "persistent back thrusts", "{:.0f}"),
+           ("pop_ups", "pop-ups", "{:.0f}"))
 
 
 def run_name(scale: float, factor: float, seed: int) -> str:
@@ -121,11 +128,13 @@ def run_all(jobs: list, n_parallel: int, threads: int) -> None:
             print(f"  done {folder.name}: {time.perf_counter() - t0:.0f} s", flush=True)
 
 
-def compare(records: dict, seeds: list, factors: list) -> dict:
-    """records[(factor, seed)][cm] -> the stage records; the comparison of module docstring."""
+def compare(records: dict, seeds: list, factors: list, stages=STAGES_CM) -> dict:
+    """records[(factor, seed)][cm] -> the stage records; the comparison of module docstring (the
+    CONTEXT rows get the same numbers, never a verdict)."""
     ref, out = factors[0], {}
-    for cm in STAGES_CM:
-        for key, _, _ in QUANTITIES:
+    judged = {key for key, _, _ in QUANTITIES}
+    for cm in stages:
+        for key, _, _ in QUANTITIES + CONTEXT:
             vals = {f: {s: (records.get((f, s)) or {}).get(cm, {}) or {} for s in seeds} for f in factors}
             vals = {f: {s: r.get(key) for s, r in v.items() if r.get(key) is not None} for f, v in vals.items()}
             row = {"per_seed": {str(f): {str(s): x for s, x in v.items()} for f, v in vals.items()}}
@@ -138,14 +147,14 @@ def compare(records: dict, seeds: list, factors: list) -> dict:
                 m0, m1, spread = row[f"mean_v{ref:g}"], row[f"mean_v{f:g}"], row[f"spread_v{ref:g}"]
                 change = None if m0 is None or m1 is None else m1 - m0
                 row[f"change_of_mean_v{f:g}"] = change
-                row[f"passes_v{f:g}"] = (None if change is None or spread is None or
+                row[f"passes_v{f:g}"] = (None if key not in judged or change is None or spread is None or
                                          len(paired) < len(seeds) else bool(abs(change) < spread or change == 0))
             out[f"{cm}cm/{key}"] = row
     return out
 
 
 def markdown(cmp: dict, meta: dict, factors: list) -> str:
-    ref = factors[0]
+    ref, judged = factors[0], {key for key, _, _ in QUANTITIES}
     lines = [f"# Rate test: wall speed x {' / '.join(f'{f:g}' for f in factors)}, scale {meta['scale']:g}, "
              f"seeds {', '.join(map(str, meta['seeds']))}", "",
              "Criterion (issue 11): halving the wall speed changes slope, thrust count and wall force by less "
@@ -153,9 +162,11 @@ def markdown(cmp: dict, meta: dict, factors: list) -> str:
     for f in factors[1:]:
         lines += [f"| stage | quantity | per seed at x{ref:g} | per seed at x{f:g} | change per seed | "
                   f"change of the mean | spread (x{ref:g}) | passes |", "|---|---|---|---|---|---|---|---|"]
-        for cm in STAGES_CM:
-            for key, label, fmt in QUANTITIES:
-                r = cmp[f"{cm}cm/{key}"]
+        for cm in meta.get("stages", STAGES_CM):
+            for key, label, fmt in QUANTITIES + CONTEXT:
+                r = cmp.get(f"{cm}cm/{key}")
+                if r is None:  # a comparison made before the row existed
+                    continue
 
                 def fm(v, fmt=fmt):
                     return "-" if v is None else fmt.format(v)
@@ -164,8 +175,10 @@ def markdown(cmp: dict, meta: dict, factors: list) -> str:
                 d = " / ".join(f"{v:+.2f}" for v in r[f"paired_change_v{f:g}"].values()) or "-"
                 ch = r[f"change_of_mean_v{f:g}"]
                 p = r[f"passes_v{f:g}"]
+                verdict = ("(context)" if key not in judged
+                           else "-" if p is None else "yes" if p else "no")
                 lines.append(f"| {cm} cm | {label} | {a} | {b} | {d} | {'-' if ch is None else f'{ch:+.2f}'} | "
-                             f"{fm(r[f'spread_v{ref:g}'])} | {'-' if p is None else ('yes' if p else 'no')} |")
+                             f"{fm(r[f'spread_v{ref:g}'])} | {verdict} |")
         lines.append("")
     lines += ["Runs (wall speed, planned shortening steps, shortening reached (full-size cm) and its wall time):", ""]
     for name, r in meta["runs"].items():
@@ -188,6 +201,8 @@ def main(argv=None):
     ap.add_argument("--jobs", type=int, default=1, help="runs at once")
     ap.add_argument("--config", type=Path, default=None, help="TOML overrides for every run")
     ap.add_argument("--only-existing", action="store_true", help="report what the run folders hold; run nothing")
+    ap.add_argument("--stages", type=int, nargs="+", default=list(STAGES_CM),
+                    help="full-size cm of shortening to compare at (default 2 6 10); snapshots fall every cm")
     a = ap.parse_args(argv)
     if not (a.scale > 0 and a.threads >= 1 and a.jobs >= 1 and len(a.seeds) >= 2 and len(a.factors) >= 2
             and all(f > 0 for f in a.factors)):
@@ -209,15 +224,15 @@ def main(argv=None):
         if not (d / "metrics.json").is_file():
             continue
         m = json.loads((d / "metrics.json").read_text())
-        records[(f, s)] = {cm: stage_record(m, cm, d) for cm in STAGES_CM}
+        records[(f, s)] = {cm: stage_record(m, cm, d) for cm in a.stages}
         run = m["run"]
         runs[d.name] = {"complete": complete(d), "wall_speed_m_per_s": run.get("wall_speed_m_per_s"),
                         "shortening_steps": (run.get("snapshot_steps") or [0])[-1],
                         "shorten_wall_seconds": run.get("shorten_wall_seconds"),
                         "particles": run.get("particles"),
                         "reached_cm": 100 * max((s.get("shortening_m", 0.0) for s in m["snapshots"]), default=0.0)}
-    cmp = compare(records, a.seeds, a.factors)
-    meta = {"scale": a.scale, "seeds": a.seeds, "factors": a.factors, "runs": runs,
+    cmp = compare(records, a.seeds, a.factors, a.stages)
+    meta = {"scale": a.scale, "seeds": a.seeds, "factors": a.factors, "stages": a.stages, "runs": runs,
             "utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "load_average": os.getloadavg()}
     out.mkdir(parents=True, exist_ok=True)
     with atomic_path(out / "rate_test.json") as tmp:

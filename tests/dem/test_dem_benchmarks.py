@@ -146,3 +146,21 @@ def test_dashpot_split_of_one_contact_is_the_contact_law():
     assert parts["fn_dash"][0] == pytest.approx(2 * beta * math.sqrt(m_eff * kp) * 2 * v, rel=1e-9)
     assert not parts["sliding"][0] and parts["ft_spring"][0] == 0.0   # no tangential history yet
     assert parts["ft_dash"][0] == pytest.approx(sign * 2 * beta * math.sqrt(m_eff * ksp) * 2 * u, rel=1e-9)
+
+
+def test_rate_report_context_rows_and_chosen_stages():
+    """The wall force's window std and the thrusts outside the persistent count are shown with the same
+    numbers (means, changes) but never judged; --stages picks the stages compared."""
+    rec = {k: {4: {"slope_deg": 9.0, "forward_thrusts": 1, "wall_force_N_per_m": 60.0,
+                   "wall_force_std_N_per_m": sd, "forward_thrusts_raw": raw}}
+           for k, (sd, raw) in {(1.0, 1): (3.0, 2), (1.0, 2): (5.0, 1), (0.5, 1): (4.0, 2),
+                                (0.5, 2): (9.0, 3)}.items()}
+    c = rate_test.compare(rec, [1, 2], [1.0, 0.5], stages=(4,))
+    assert set(c) == {f"4cm/{k}" for k, _, _ in rate_test.QUANTITIES + rate_test.CONTEXT}
+    sd = c["4cm/wall_force_std_N_per_m"]
+    assert sd["mean_v1"] == 4.0 and sd["change_of_mean_v0.5"] == 2.5 and sd["passes_v0.5"] is None
+    assert c["4cm/forward_thrusts_raw"]["paired_change_v0.5"] == {"1": 0, "2": 2}
+    assert c["4cm/slope_deg"]["passes_v0.5"] is True   # no change at all
+    md = rate_test.markdown(c, {"scale": 1.0, "seeds": [1, 2], "stages": [4], "runs": {}}, [1.0, 0.5])
+    assert "| 4 cm | wall force, window std (N/m) | 3.00 / 5.00 | 4.00 / 9.00 | +1.00 / +4.00 | +2.50 | 2.00 | (context) |" in md
+    assert "| 2 cm |" not in md
