@@ -286,18 +286,13 @@ def _orient2d(ax, ay, bx, by, cx, cy):
     detleft = (ax - cx) * (by - cy)
     detright = (ay - cy) * (bx - cx)
     det = detleft - detright
-    if detleft > 0.0:
-        if detright <= 0.0:
-            return det
-        detsum = detleft + detright
-    elif detleft < 0.0:
-        if detright >= 0.0:
-            return det
-        detsum = -detleft - detright
-    else:
-        return det
-    errbound = _CCW_ERRBOUND_A * detsum
-    if det >= errbound or -det >= errbound:
+    # One comparison instead of Shewchuk's branches on the signs of detleft and detright,
+    # which are random in the sweep and mispredicted: the same value in every case (where
+    # their signs differ or detleft is 0, |det| is exactly |detleft| + |detright|, so the
+    # bound always passes, as Shewchuk returns det there unfiltered). Measured with the same
+    # change in _incircle: the sweep of a 5e5-point half 0.87x, its check 0.88-0.89x, the
+    # triangles bit-identical (session 11, docs/measurements/fem_speed.md).
+    if abs(det) >= _CCW_ERRBOUND_A * (abs(detleft) + abs(detright)):
         return det
     # The exact path allocates its own scratch: with no array argument in the call, the
     # hot callers stay lean (measured: passing a scratch array made the sweep ~25 % slower)
@@ -375,8 +370,9 @@ def _incircle(ax, ay, bx, by, cx, cy, dx, dy):
         + (abs(cdxady) + abs(adxcdy)) * blift
         + (abs(adxbdy) + abs(bdxady)) * clift
     )
-    errbound = _ICC_ERRBOUND_A * permanent
-    if det > errbound or -det > errbound:
+    # |det| > bound, not "det > bound or -det > bound": the short-circuit "or" is a branch on
+    # the sign of det, random in the flips and the checks (see _orient2d)
+    if abs(det) > _ICC_ERRBOUND_A * permanent:
         return det
     return _incircle_exact_alloc(ax, ay, bx, by, cx, cy, dx, dy)
 

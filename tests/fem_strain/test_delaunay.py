@@ -221,6 +221,72 @@ def test_incircle_exact_sign_near_cocircular():
     assert n_wrong_naive > 0
 
 
+def _orient_shewchuk(ax, ay, bx, by, cx, cy):
+    """Shewchuk's orient2d filter as written in his predicates (branches on the signs), the
+    exact fallback the package's: the twin of the one-comparison filter in D._orient2d."""
+    detleft = (ax - cx) * (by - cy)
+    detright = (ay - cy) * (bx - cx)
+    det = detleft - detright
+    if detleft > 0.0:
+        if detright <= 0.0:
+            return det
+        detsum = detleft + detright
+    elif detleft < 0.0:
+        if detright >= 0.0:
+            return det
+        detsum = -detleft - detright
+    else:
+        return det
+    errbound = D._CCW_ERRBOUND_A * detsum
+    if det >= errbound or -det >= errbound:
+        return det
+    return D._orient2d_exact_alloc(ax, ay, bx, by, cx, cy)
+
+
+def _incircle_shewchuk(ax, ay, bx, by, cx, cy, dx, dy):
+    adx, bdx, cdx, ady, bdy, cdy = ax - dx, bx - dx, cx - dx, ay - dy, by - dy, cy - dy
+    bdxcdy, cdxbdy, cdxady, adxcdy, adxbdy, bdxady = bdx * cdy, cdx * bdy, cdx * ady, adx * cdy, adx * bdy, bdx * ady
+    alift, blift, clift = adx * adx + ady * ady, bdx * bdx + bdy * bdy, cdx * cdx + cdy * cdy
+    det = alift * (bdxcdy - cdxbdy) + blift * (cdxady - adxcdy) + clift * (adxbdy - bdxady)
+    permanent = ((abs(bdxcdy) + abs(cdxbdy)) * alift + (abs(cdxady) + abs(adxcdy)) * blift
+                 + (abs(adxbdy) + abs(bdxady)) * clift)
+    errbound = D._ICC_ERRBOUND_A * permanent
+    if det > errbound or -det > errbound:
+        return det
+    return D._incircle_exact_alloc(ax, ay, bx, by, cx, cy, dx, dy)
+
+
+def _same_double(a, b):
+    return np.float64(a).tobytes() == np.float64(b).tobytes()  # bit for bit, the sign of a zero included
+
+
+def test_one_comparison_filters_return_shewchuks_values_bit_for_bit():
+    # the predicates' filters are one comparison of |det| with the bound; Shewchuk's branch on the signs.
+    # Same value (not just sign) on every kind of input: random, every sign pattern of detleft/detright
+    # (axis-aligned points give zero products), exact zeros and near-degenerate ulp grids (the exact path)
+    rng = np.random.default_rng(11)
+    pts = [tuple(r) for r in rng.random((400, 6))]
+    pts += [tuple(r) for r in rng.integers(-2, 3, (400, 6)).astype(float)]  # zeros, ties, collinear
+    pts += [(0.5 + i * 2.0**-53, 0.5 + j * 2.0**-53, 12.0, 12.0, 24.0, 24.0) for i in range(16) for j in range(16)]
+    pts += [(-0.0, 0.0, 0.0, -0.0, 1.0, 1.0), (0.0, 0.0, 0.0, 0.0, 0.0, 0.0), (1.0, 1.0, 1.0, 1.0, 1.0, 1.0)]
+    n_exact = 0
+    for q in pts:
+        got = D._orient2d(*q)
+        assert _same_double(got, _orient_shewchuk(*q)), q
+        n_exact += got != 0.0 and abs((q[0] - q[4]) * (q[3] - q[5]) - (q[1] - q[5]) * (q[2] - q[4])) < 1e-15
+    assert n_exact > 0  # the ulp grid does reach the exact path
+    quads = [tuple(r) for r in rng.random((400, 8))]
+    quads += [tuple(r) for r in rng.integers(-2, 3, (400, 8)).astype(float)]
+    for _ in range(200):  # near-cocircular: four points of a circle nudged by ulps
+        ang = rng.random(4) * 2 * np.pi
+        c = np.column_stack([np.cos(ang), np.sin(ang)]) * 3.0 + 0.1
+        c[3] += rng.integers(-4, 5, 2) * 2.0**-52
+        quads.append(tuple(c.ravel()))
+    quads.append((0.0, 0.0, 2.0, 0.0, 2.0, 2.0, 0.0, 2.0))
+    for q in quads:
+        assert _same_double(D._incircle(*q), _incircle_shewchuk(*q)), q
+
+
 # ---------------------------------------------------------------- against scipy/qhull
 
 
