@@ -438,22 +438,25 @@ def run_sandbox(out, cfg: dict | None = None, *, resume: bool = False, progress:
         if not (out / "config.toml").is_file():
             raise InputError(f"{out}: nothing to resume (no config.toml)")
         cfg = load_config(out / "config.toml")
-        if shortening is not None and shortening != cfg["shortening"]["shortening"]:
+        extend = shortening is not None and shortening != cfg["shortening"]["shortening"]
+        if extend:
             if shortening < cfg["shortening"]["shortening"]:
                 raise InputError(f"{out}: --shortening {shortening:g} is below the run's "
                                  f"{cfg['shortening']['shortening']:g} m: a run can be extended, not cut")
             cfg["shortening"]["shortening"] = shortening
             validate_config(cfg)
-            # first the configuration, then (at the next snapshot) the checkpoint: a run killed in
-            # between is reconciled from config.toml when resumed again
-            write_toml(out / "config.toml", cfg, CONFIG_HEADER)
         if ckpt.is_file():
             sim_state, run = load_checkpoint(ckpt)
             sim = Simulation.from_state_dict(sim_state)
+            # before config.toml records a longer total: a refused extension leaves the run as it was
             _reconcile_plan(out, cfg, run)
             log.info("resumed %s at step %d (snapshot %d done)", out, sim.step, run["next_index"] - 1)
         else:
             log.warning("%s: no checkpoint yet; starting the run again from its config", out)
+        if extend:
+            # first the configuration, then (at the next snapshot) the checkpoint: a run killed in
+            # between is reconciled from config.toml when resumed again
+            write_toml(out / "config.toml", cfg, CONFIG_HEADER)
     else:
         if shortening is not None:
             raise InputError("shortening= extends a resumed run; for a new run set shortening.shortening")

@@ -398,6 +398,22 @@ def test_a_finished_run_extended_is_the_longer_run(tmp_path, cfg_file, full_run,
     assert main(["info", str(out)]) == 0 and "complete" in capsys.readouterr().out
 
 
+def test_a_refused_extension_leaves_the_run_as_it_was(tmp_path, full_run, capsys):
+    """A finished run whose snapshots (every 2 mm) are not the first of the longer total's plan (here the
+    interval edited to 1.5 mm, so the plan would be 1.5, 3, 4.5 mm): the extension is refused and
+    config.toml, which records the total, keeps its bytes (it was rewritten before the check)."""
+    import shutil
+    out = tmp_path / "edited"
+    shutil.copytree(full_run, out)
+    cfg = tomllib.loads((out / "config.toml").read_text())
+    cfg["shortening"]["snapshot_every"] = 0.0015
+    (out / "config.toml").write_text(dumps_toml(cfg))
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert main(["run", "--resume", str(out), "--shortening", "0.006", "--no-progress"]) == 2
+    assert "not a multiple of shortening.snapshot_every" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+
+
 def test_an_extension_off_the_snapshot_grid_is_refused():
     """Snapshots at 2 and 3 mm (a total of 3 mm, every 2 mm) are not the first of the plan for 4 mm
     (2, 4 mm): extending would leave a snapshot that the longer run does not have."""
