@@ -2,13 +2,17 @@
 
     python benchmarks/rate_test.py [--scale 1.0] [--seeds 1 2 3] [--factors 1 0.5] [--runs DIR] [--out DIR]
                                    [--threads 1] [--jobs 1] [--config FILE] [--only-existing] [--stages 2 6 10]
+                                   [--shortening M]
 
 The standard criterion for a quasi-static DEM rate: halving the loading rate must change the results
 by less than their scatter between realisations.  For every seed and every speed factor ``f`` (1 =
 the defaults' wall speed, chosen for the inertial number ``shortening.target_inertial_number``, 1e-3;
 0.5 = half of it, i.e. ``target_inertial_number`` x 0.5, the same packing), ``dem run sandbox`` is
 run into ``RUNS/s<scale>_v<f>_seed<N>`` -- or resumed there if interrupted, or reused if complete
-(``--only-existing``: never started, just reported).  Runs go ``--jobs`` at a time, each in its own
+(``--only-existing``: never started, just reported).  ``--shortening M`` (full-size m; default the
+configuration's total, 0.10) sets each run's total; a run in RUNS that ended at a shorter total is extended
+to it (``dem run --resume DIR --shortening M``, bit-for-bit the run started with M), so a test to 2 cm
+can be taken on to 6 or 10 cm.  Runs go ``--jobs`` at a time, each in its own
 process with ``--threads`` numba threads (``NUMBA_NUM_THREADS`` set to it).  ``--config FILE``
 overrides the defaults for every run (e.g. the contact stiffness), as ``dem run --config``.
 
@@ -63,11 +67,23 @@ def run_name(scale: float, factor: float, seed: int) -> str:
     return f"s{scale:g}_v{factor:g}_seed{seed}"
 
 
-def complete(folder: Path) -> bool:
+def run_total(folder: Path) -> float | None:
+    """The total shortening (full-size m) the run in folder was planned for (config.toml), or None."""
+    import tomllib
+    cfg = folder / "config.toml"
+    if not cfg.is_file():
+        return None
+    return float(tomllib.loads(cfg.read_text())["shortening"]["shortening"])
+
+
+def complete(folder: Path, shortening: float | None = None) -> bool:
+    """All the run's snapshots are written (and, with ``shortening``, its total is at least that)."""
     met = folder / "metrics.json"
     if not met.is_file():
         return False
     m = json.loads(met.read_text())
+    if shortening is not None and (run_total(folder) or 0.0) < shortening * (1 - 1e-12):
+        return False
     return len(m["snapshots"]) - 1 >= len(m["run"]["snapshot_steps"])
 
 
@@ -93,12 +109,18 @@ def speed_config(runs: Path, factor: float, base: Path | None) -> Path:
     return path
 
 
-def command(folder: Path, scale: float, seed: int, cfg_file: Path, threads: int) -> list:
+def command(folder: Path, scale: float, seed: int, cfg_file: Path, threads: int,
+            shortening: float | None = None) -> list:
+    """The ``dem run`` argv that starts, resumes or (to a longer ``shortening``) extends the run in folder."""
     dem = [sys.executable, "-m", "dem.cli", "run"]
-    if (folder / "config.toml").is_file():
-        return dem + ["--resume", str(folder), "--threads", str(threads), "--no-progress"]
+    total = ["--shortening", repr(shortening)] if shortening is not None else []
+    planned = run_total(folder)
+    if planned is not None:
+        # a longer total extends the run; a shorter or equal one just resumes it (runs are not cut)
+        extend = total if shortening is not None and shortening > planned else []
+        return dem + ["--resume", str(folder), "--threads", str(threads), "--no-progress"] + extend
     return dem + ["sandbox", "--scale", str(scale), "--seed", str(seed), "--config", str(cfg_file),
-                  "--out", str(folder), "--threads", str(threads), "--no-progress"]
+                  "--out", str(folder), "--threads", str(threads), "--no-progress"] + total
 
 
 def run_all(jobs: list, n_parallel: int, threads: int) -> None:
@@ -201,12 +223,16 @@ def main(argv=None):
     ap.add_argument("--jobs", type=int, default=1, help="runs at once")
     ap.add_argument("--config", type=Path, default=None, help="TOML overrides for every run")
     ap.add_argument("--only-existing", action="store_true", help="report what the run folders hold; run nothing")
+    ap.add_argument("--shortening", type=float, default=None, metavar="M",
+                    help="total full-size shortening of each run in m (default: the configuration's, 0.10); "
+                         "a finished shorter run in RUNS is extended to it")
     ap.add_argument("--stages", type=int, nargs="+", default=list(STAGES_CM),
                     help="full-size cm of shortening to compare at (default 2 6 10); snapshots fall every cm")
     a = ap.parse_args(argv)
     if not (a.scale > 0 and a.threads >= 1 and a.jobs >= 1 and len(a.seeds) >= 2 and len(a.factors) >= 2
-            and all(f > 0 for f in a.factors)):
-        raise SystemExit("need --scale > 0, --threads/--jobs >= 1, at least two seeds and two factors > 0")
+            and all(f > 0 for f in a.factors) and (a.shortening is None or a.shortening > 0)):
+        raise SystemExit("need --scale > 0, --threads/--jobs >= 1, at least two seeds, two factors > 0 "
+                         "and --shortening > 0")
     if a.config is not None and not a.config.is_file():
         raise SystemExit(f"--config {a.config}: no such file")
     from paper_reproduction import stage_record
@@ -215,7 +241,8 @@ def main(argv=None):
     folders = {(f, s): a.runs / run_name(a.scale, f, s) for f in a.factors for s in a.seeds}
     if not a.only_existing:
         cfgs = {f: speed_config(a.runs, f, a.config) for f in a.factors}
-        jobs = [(d, command(d, a.scale, s, cfgs[f], a.threads)) for (f, s), d in folders.items() if not complete(d)]
+        jobs = [(d, command(d, a.scale, s, cfgs[f], a.threads, a.shortening)) for (f, s), d in folders.items()
+                if not complete(d, a.shortening)]
         print(f"{len(jobs)} run(s) to do, {a.jobs} at a time, {a.threads} thread(s) each; load "
               f"{os.getloadavg()[0]:.2f}", flush=True)
         run_all(jobs, a.jobs, a.threads)
@@ -226,7 +253,7 @@ def main(argv=None):
         m = json.loads((d / "metrics.json").read_text())
         records[(f, s)] = {cm: stage_record(m, cm, d) for cm in a.stages}
         run = m["run"]
-        runs[d.name] = {"complete": complete(d), "wall_speed_m_per_s": run.get("wall_speed_m_per_s"),
+        runs[d.name] = {"complete": complete(d, a.shortening), "wall_speed_m_per_s": run.get("wall_speed_m_per_s"),
                         "shortening_steps": (run.get("snapshot_steps") or [0])[-1],
                         "shorten_wall_seconds": run.get("shorten_wall_seconds"),
                         "particles": run.get("particles"),

@@ -164,3 +164,30 @@ def test_rate_report_context_rows_and_chosen_stages():
     md = rate_test.markdown(c, {"scale": 1.0, "seeds": [1, 2], "stages": [4], "runs": {}}, [1.0, 0.5])
     assert "| 4 cm | wall force, window std (N/m) | 3.00 / 5.00 | 4.00 / 9.00 | +1.00 / +4.00 | +2.50 | 2.00 | (context) |" in md
     assert "| 2 cm |" not in md
+
+
+def test_rate_test_extends_a_shorter_finished_run(tmp_path):
+    """--shortening M: a finished run planned for less is not complete for M and is extended with
+    `dem run --resume DIR --shortening M`; one planned for M or more is reused or only resumed (runs are
+    not cut); a new folder is started with M.  Folders written as `dem run` writes them (config.toml's
+    total, metrics.json's snapshots and plan)."""
+    import json
+
+    from dem.output import dumps_toml
+    from dem.scenes.config import load_config
+    short = tmp_path / "s1_v1_seed1"
+    short.mkdir()
+    cfg = load_config(overrides={"shortening": {"shortening": 0.02, "snapshot_every": 0.01}})
+    (short / "config.toml").write_text(dumps_toml(cfg))
+    (short / "metrics.json").write_text(json.dumps({"run": {"snapshot_steps": [100, 200]},
+                                                    "snapshots": [{}, {}, {}]}))
+    assert rate_test.run_total(short) == 0.02
+    assert rate_test.complete(short) and rate_test.complete(short, 0.02)
+    assert not rate_test.complete(short, 0.06)
+    argv = rate_test.command(short, 1.0, 1, tmp_path / "speed.toml", 1, 0.06)
+    assert argv[3:5] == ["run", "--resume"] and argv[-2:] == ["--shortening", "0.06"]
+    assert "--shortening" not in rate_test.command(short, 1.0, 1, tmp_path / "speed.toml", 1, 0.01)
+    assert "--shortening" not in rate_test.command(short, 1.0, 1, tmp_path / "speed.toml", 1)
+    new = rate_test.command(tmp_path / "s1_v1_seed2", 1.0, 2, tmp_path / "speed.toml", 1, 0.06)
+    assert new[4] == "sandbox" and new[-2:] == ["--shortening", "0.06"]
+    assert rate_test.run_total(tmp_path / "s1_v1_seed2") is None
