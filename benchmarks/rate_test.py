@@ -26,6 +26,15 @@ window and the thrusts the persistent count leaves out (``CONTEXT``).  The test 
 mean is smaller than the spread (or zero).  With two or three seeds a spread is a crude scale: say so
 when reporting.  Writes ``OUT/rate_test.json`` and ``OUT/rate_test.md`` (atomically).
 
+The spread criterion is crude with few seeds in both directions: with no rate effect at all a cell fails by
+chance (``chance_failure_fraction``: with three seeds, normal scatter and the slower run an independent
+realisation, 14 % of a continuous quantity's cells; with two, exactly (2/pi) atan(1/sqrt 2) = 39 %), while a
+small shift of one sign in every seed passes it.  So beside the verdict (which this does not change) the report
+gives per quantity the **direction** over all compared stages (``direction``): how many seed-stage pairs are
+lower / higher / equal at the slower speed, each seed's mean change over the stages, and the exact sign-flip
+p-value of those per-seed means (the seeds are the independent replicates; a seed's stages are not, each wedge
+grows from the one before; with three seeds the smallest two-sided p is 2/8 = 0.25).
+
 A full-size rate test at the defaults (kn 1.25e6) is about 997,000 + 1,995,000 shortening steps per seed
 (plus settling, twice: the two speeds share nothing on disk); on a quiet two-core machine two runs at one
 thread each go side by side (``--jobs 2 --threads 1``).
@@ -175,6 +184,59 @@ def compare(records: dict, seeds: list, factors: list, stages=STAGES_CM) -> dict
     return out
 
 
+def direction(records: dict, seeds: list, factors: list, stages=STAGES_CM) -> dict:
+    """Per judged quantity and slower factor, over all ``stages``: the paired changes (slower minus reference,
+    same seed and stage) counted lower / higher / equal, each seed's mean change over its stages, their mean,
+    and the exact two-sided sign-flip p-value of the per-seed means (module docstring).  The verdict of
+    :func:`compare` is untouched; this is what a systematic shift too small for the spread shows up in."""
+    import itertools
+
+    ref, out = factors[0], {}
+    for key, _, _ in QUANTITIES:
+        for f in factors[1:]:
+            per_seed, pairs = {}, []
+            for s in seeds:
+                d = []
+                for cm in stages:
+                    a = ((records.get((ref, s)) or {}).get(cm) or {}).get(key)
+                    b = ((records.get((f, s)) or {}).get(cm) or {}).get(key)
+                    if a is not None and b is not None:
+                        d.append(b - a)
+                pairs += d
+                if d:
+                    per_seed[str(s)] = {"mean_change": statistics.fmean(d), "stages": len(d)}
+            means = [v["mean_change"] for v in per_seed.values()]
+            p = None
+            if means and any(means):
+                obs = abs(statistics.fmean(means))
+                flips = list(itertools.product((1, -1), repeat=len(means)))
+                p = sum(abs(statistics.fmean([g * m for g, m in zip(sg, means)])) >= obs * (1 - 1e-12)
+                        for sg in flips) / len(flips)
+            out[f"{key}/v{f:g}"] = {
+                "lower": sum(d < 0 for d in pairs), "higher": sum(d > 0 for d in pairs),
+                "equal": sum(d == 0 for d in pairs), "pairs": len(pairs), "per_seed": per_seed,
+                "mean_of_seed_means": statistics.fmean(means) if means else None,
+                "sign_flip_p": 1.0 if means and not any(means) else p}
+    return out
+
+
+def chance_failure_fraction(n_seeds: int, rho: float = 0.0, trials: int = 200_000, seed: int = 0) -> float:
+    """The fraction of cells that fail the spread criterion when there is no rate effect at all: the
+    reference runs' values are ``n_seeds`` independent normal draws, the slower runs' values the same seeds'
+    with correlation ``rho`` (0: an independent realisation; > 0: the shared packing still shows) and the same
+    scatter; a cell fails when ``|mean change| >= spread``.  Monte Carlo with a fixed generator (a continuous
+    quantity: ties, as in thrust counts, pass and are not modelled)."""
+    import numpy as np
+
+    if n_seeds < 2 or not 0.0 <= rho < 1.0 or trials < 1:
+        raise ValueError(f"chance_failure_fraction: need n_seeds >= 2, 0 <= rho < 1, trials >= 1; got "
+                         f"{n_seeds}, {rho}, {trials}")
+    rng = np.random.default_rng(seed)
+    a = rng.standard_normal((trials, n_seeds))
+    b = rho * a + (1.0 - rho * rho) ** 0.5 * rng.standard_normal((trials, n_seeds))
+    return float(np.mean(np.abs(b.mean(axis=1) - a.mean(axis=1)) >= np.ptp(a, axis=1)))
+
+
 def markdown(cmp: dict, meta: dict, factors: list) -> str:
     ref, judged = factors[0], {key for key, _, _ in QUANTITIES}
     lines = [f"# Rate test: wall speed x {' / '.join(f'{f:g}' for f in factors)}, scale {meta['scale']:g}, "
@@ -202,6 +264,7 @@ def markdown(cmp: dict, meta: dict, factors: list) -> str:
                 lines.append(f"| {cm} cm | {label} | {a} | {b} | {d} | {'-' if ch is None else f'{ch:+.2f}'} | "
                              f"{fm(r[f'spread_v{ref:g}'])} | {verdict} |")
         lines.append("")
+        lines += _direction_lines(cmp, meta, ref, f)
     lines += ["Runs (wall speed, planned shortening steps, shortening reached (full-size cm) and its wall time):", ""]
     for name, r in meta["runs"].items():
         lines.append(f"- `{name}`: {r.get('wall_speed_m_per_s') or float('nan'):.4g} m/s, "
@@ -209,6 +272,38 @@ def markdown(cmp: dict, meta: dict, factors: list) -> str:
                      f"{'' if r.get('complete') else ' (incomplete)'} in "
                      f"{r.get('shorten_wall_seconds') or float('nan'):.0f} s, {r.get('particles') or 0:,} disks")
     return "\n".join(lines) + "\n"
+
+
+def _direction_lines(cmp: dict, meta: dict, ref: float, f: float) -> list:
+    """The verdict count, its chance level, and the direction table (``meta["direction"]``) for factor f."""
+    stages, judged = meta.get("stages", STAGES_CM), [key for key, _, _ in QUANTITIES]
+    verdicts = [(key, cmp.get(f"{cm}cm/{key}", {}).get(f"passes_v{f:g}")) for cm in stages for key in judged]
+    failed = [k for k, v in verdicts if v is False]
+    lines = [f"Cells judged: {sum(v is not None for _, v in verdicts)}, failed: {len(failed)}"
+             + (" (" + ", ".join(f"{label} {failed.count(key)}" for key, label, _ in QUANTITIES
+                                 if failed.count(key)) + ")" if failed else "") + "."]
+    chance = meta.get("chance_failure")
+    if chance:
+        lines[-1] += (f" With {chance['n_seeds']} seeds and no rate effect at all, a continuous quantity's cell "
+                      f"fails by chance in {100 * chance['rho_0']:.1f} % of cells (the slower run an independent "
+                      f"realisation) or {100 * chance['rho_0.5']:.1f} % (correlated 0.5 with the same seed's "
+                      f"reference run); Monte Carlo of normal scatter, {chance['trials']:,} trials "
+                      "(`chance_failure_fraction`); thrust counts tie and pass more often.")
+    rows = [(key, label, (meta.get("direction") or {}).get(f"{key}/v{f:g}")) for key, label, _ in QUANTITIES]
+    rows = [r for r in rows if r[2] and r[2]["pairs"]]
+    if rows:
+        lines += ["", f"Direction over the stages {', '.join(map(str, stages))} cm (no verdict; a systematic shift "
+                  "smaller than the spread shows here): seed-stage pairs lower / higher / equal at "
+                  f"x{f:g} than at x{ref:g}, each seed's mean change over its stages, and the exact sign-flip "
+                  "p-value of those per-seed means (two-sided; the seeds are the replicates).", "",
+                  f"| quantity | lower / higher / equal at x{f:g} | mean change per seed (stages) | "
+                  "mean of the seeds' means | sign-flip p |", "|---|---|---|---|---|"]
+        for key, label, d in rows:
+            per = " / ".join(f"{s}: {v['mean_change']:+.2f} ({v['stages']})" for s, v in d["per_seed"].items())
+            m, p = d["mean_of_seed_means"], d["sign_flip_p"]
+            lines.append(f"| {label} | {d['lower']} / {d['higher']} / {d['equal']} of {d['pairs']} | {per} | "
+                         f"{'-' if m is None else f'{m:+.2f}'} | {'-' if p is None else f'{p:.2f}'} |")
+    return lines + [""]
 
 
 def main(argv=None):
@@ -259,8 +354,13 @@ def main(argv=None):
                         "particles": run.get("particles"),
                         "reached_cm": 100 * max((s.get("shortening_m", 0.0) for s in m["snapshots"]), default=0.0)}
     cmp = compare(records, a.seeds, a.factors, a.stages)
+    trials = 200_000
     meta = {"scale": a.scale, "seeds": a.seeds, "factors": a.factors, "stages": a.stages, "runs": runs,
-            "utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "load_average": os.getloadavg()}
+            "utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "load_average": os.getloadavg(),
+            "direction": direction(records, a.seeds, a.factors, a.stages),
+            "chance_failure": {"n_seeds": len(a.seeds), "trials": trials,
+                               "rho_0": chance_failure_fraction(len(a.seeds), 0.0, trials),
+                               "rho_0.5": chance_failure_fraction(len(a.seeds), 0.5, trials)}}
     out.mkdir(parents=True, exist_ok=True)
     with atomic_path(out / "rate_test.json") as tmp:
         Path(tmp).write_text(json.dumps({"meta": meta, "comparison": cmp}, indent=2))

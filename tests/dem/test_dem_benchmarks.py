@@ -191,3 +191,87 @@ def test_rate_test_extends_a_shorter_finished_run(tmp_path):
     new = rate_test.command(tmp_path / "s1_v1_seed2", 1.0, 2, tmp_path / "speed.toml", 1, 0.06)
     assert new[4] == "sandbox" and new[-2:] == ["--shortening", "0.06"]
     assert rate_test.run_total(tmp_path / "s1_v1_seed2") is None
+
+
+def test_direction_counts_pairs_and_tests_the_seeds_means_by_sign_flips():
+    """A shift of one sign in every seed, smaller than the spread: every verdict passes, the direction row shows
+    it (all pairs lower, each seed's mean change, the smallest sign-flip p three seeds allow, 2/8).  The verdicts
+    are compare's, unchanged."""
+    stages = (1, 2, 3)
+    base = {1: 10.0, 2: 12.0, 3: 11.0}                  # spread 2 deg at every stage
+    shift = {1: -0.5, 2: -0.3, 3: -0.1}                 # lower at half speed, by less than the spread
+    rec = {}
+    for s, v in base.items():
+        rec[(1.0, s)] = {cm: {"slope_deg": v + 0.1 * cm, "forward_thrusts": 1, "wall_force_N_per_m": 50.0 + s}
+                         for cm in stages}
+        rec[(0.5, s)] = {cm: {"slope_deg": v + 0.1 * cm + shift[s] * cm, "forward_thrusts": 1,
+                              "wall_force_N_per_m": 50.0 + s + (1.0 if s == 1 else -1.0)} for cm in stages}
+    c = rate_test.compare(rec, [1, 2, 3], [1.0, 0.5], stages)
+    assert all(c[f"{cm}cm/slope_deg"]["passes_v0.5"] for cm in stages)
+    d = rate_test.direction(rec, [1, 2, 3], [1.0, 0.5], stages)
+    sl = d["slope_deg/v0.5"]
+    assert (sl["lower"], sl["higher"], sl["equal"], sl["pairs"]) == (9, 0, 0, 9)
+    assert {s: v["mean_change"] for s, v in sl["per_seed"].items()} == \
+        {"1": pytest.approx(-1.0), "2": pytest.approx(-0.6), "3": pytest.approx(-0.2)}
+    assert sl["mean_of_seed_means"] == pytest.approx(-0.6) and sl["sign_flip_p"] == pytest.approx(0.25)
+    th = d["forward_thrusts/v0.5"]
+    assert (th["lower"], th["higher"], th["equal"]) == (0, 0, 9) and th["sign_flip_p"] == 1.0
+    wf = d["wall_force_N_per_m/v0.5"]                   # +1, -1, -1 per seed: no direction
+    assert (wf["lower"], wf["higher"]) == (6, 3) and wf["sign_flip_p"] == pytest.approx(1.0)
+    # by hand: means +1, -1, -1 -> |mean| 1/3; the sign patterns give |sum| 1 or 3, all >= 1
+    assert "wall_force_mean_N_per_m/v0.5" in d and d["wall_force_mean_N_per_m/v0.5"]["pairs"] == 0
+    # a missing stage in one run drops that pair only
+    del rec[(0.5, 3)][2]
+    sl = rate_test.direction(rec, [1, 2, 3], [1.0, 0.5], stages)["slope_deg/v0.5"]
+    assert sl["pairs"] == 8 and sl["per_seed"]["3"]["stages"] == 2
+    assert sl["per_seed"]["3"]["mean_change"] == pytest.approx(-0.2)   # (-0.1 - 0.3) / 2
+
+
+def test_chance_failure_fraction_matches_the_two_seed_closed_form():
+    """Two seeds, no effect, independent realisations: the change of the mean is N(0, 1) and the spread
+    |A1 - A2| ~ |N(0, 2)| independent of it, so P(fail) = P(|Z1| >= sqrt 2 |Z2|) = (2/pi) atan(1/sqrt 2)."""
+    import math
+    exact = 2 / math.pi * math.atan(1 / math.sqrt(2))
+    assert rate_test.chance_failure_fraction(2, 0.0, 200_000) == pytest.approx(exact, abs=0.005)
+    three = [rate_test.chance_failure_fraction(3, r, 100_000) for r in (0.0, 0.5, 0.9)]
+    assert 0.12 < three[0] < 0.17 and three[0] > three[1] > three[2]   # pairing makes chance failures rarer
+    assert rate_test.chance_failure_fraction(5, 0.0, 100_000) < three[0]
+    with pytest.raises(ValueError, match="n_seeds"):
+        rate_test.chance_failure_fraction(1)
+    with pytest.raises(ValueError, match="rho"):
+        rate_test.chance_failure_fraction(3, 1.0)
+
+
+def test_rate_report_on_run_folders_has_the_direction_table(tmp_path):
+    """rate_test.py --only-existing on folders holding what `dem run` writes (config.toml, metrics.json with
+    the snapshot records the comparison reads): the verdict table as before, the failed-cell count, the chance
+    level and the direction rows, in rate_test.md and rate_test.json."""
+    import json
+
+    from dem.output import dumps_toml
+    from dem.scenes.config import load_config
+    cfg = dumps_toml(load_config(overrides={"shortening": {"shortening": 0.02, "snapshot_every": 0.01}}))
+    slope = {(1.0, 1): 9.0, (1.0, 2): 10.0, (1.0, 3): 11.0, (0.5, 1): 8.5, (0.5, 2): 9.8, (0.5, 3): 10.9}
+    for (f, s), v in slope.items():
+        d = tmp_path / rate_test.run_name(1.0, f, s)
+        d.mkdir()
+        (d / "config.toml").write_text(cfg)
+        snaps = [{"file": "reference.dump", "shortening_m": 0.0}] + [
+            {"file": f"snapshot_000{cm}.dump", "shortening_m": cm / 100, "surface_slope_deg": v - 0.1 * cm,
+             "n_forward_thrusts": 0, "wall_force_x_N_per_m": 60.0 + s, "wall_force_x_mean_N_per_m": 58.0 + s,
+             "decollement_uplift_max_fullsize_m": 0.002} for cm in (1, 2)]
+        (d / "metrics.json").write_text(json.dumps({"run": {"snapshot_steps": [100, 200], "scale": 1.0,
+                                                            "box_length_m": 0.35, "solid_fraction": 0.84},
+                                                    "snapshots": snaps}))
+    rate_test.main(["--seeds", "1", "2", "3", "--runs", str(tmp_path), "--only-existing", "--stages", "1", "2",
+                    "--out", str(tmp_path / "report")])
+    md = (tmp_path / "report" / "rate_test.md").read_text()
+    assert "| 2 cm | surface slope (deg) | 8.80 / 9.80 / 10.80 | 8.30 / 9.60 / 10.70 | -0.50 / -0.20 / -0.10 | " \
+           "-0.27 | 2.00 | yes |" in md
+    assert "Cells judged: 8, failed: 0." in md and "fails by chance in 14." in md
+    assert "| surface slope (deg) | 6 / 0 / 0 of 6 | 1: -0.50 (2) / 2: -0.20 (2) / 3: -0.10 (2) | -0.27 | 0.25 |" \
+        in md
+    assert "| persistent forward thrusts | 0 / 0 / 6 of 6 |" in md
+    meta = json.loads((tmp_path / "report" / "rate_test.json").read_text())["meta"]
+    assert meta["direction"]["slope_deg/v0.5"]["lower"] == 6
+    assert meta["chance_failure"]["n_seeds"] == 3 and 0.12 < meta["chance_failure"]["rho_0"] < 0.17

@@ -142,6 +142,32 @@ def test_compaction_at_the_materials_own_stiffness_is_the_plain_servo():
         np.testing.assert_array_equal(p, pos[0])
 
 
+def test_the_defaults_shear_without_local_damping_and_stay_quasi_static(monkeypatch):
+    """Since session 12 the defaults switch Cundall's local damping off while the platen moves
+    (engine.loading_local_damping 0; the compaction keeps engine.local_damping 0.7), with the materials
+    calibrated so.  The tiny sample at the defaults' sand: the shear runs undamped but for the dashpots, and
+    stays quasi-static all the same (sigma3 held, base and platen carry the same force, I at its target)."""
+    from dem.simulation import Simulation
+
+    seen = []
+    real = Simulation.set_local_damping
+    monkeypatch.setattr(Simulation, "set_local_damping", lambda self, a: (seen.append(a), real(self, a))[1])
+    cfg = _tiny()
+    assert cfg["engine"]["loading_local_damping"] == 0.0 and cfg["engine"]["local_damping"] == 0.7
+    assert (cfg["materials"]["sand"]["friction"], cfg["materials"]["sand"]["rolling_friction"]) == (0.286, 0.804)
+    res = B.biaxial_test(cfg, 200.0)
+    assert seen[-1] == 0.0 and seen.count(0.0) == 1       # set once, for the shear
+    s3 = res.curve["sigma3_pa"]
+    assert np.mean(np.abs(s3[1:] - 200.0)) < 0.03 * 200.0
+    assert np.max(np.abs(s3[1:] - 200.0)) < 0.10 * 200.0
+    st, sb = res.curve["sigma1_pa"][5:], res.curve["sigma1_base_pa"][5:]
+    assert np.median(np.abs(st - sb) / st) < 0.05
+    assert res.info["inertial_number_median"] < 2 * cfg["biaxial"]["target_inertial_number"]
+    # stronger than frictionless disks can be (< 12 deg, the next test); 70 disks sheared to 3 % are no
+    # calibration (17.9 deg here, 19.7 with the damping on; the full sample gives 36.3, README "Calibration")
+    assert res.analysis["peak_phi_deg"] > 12.0
+
+
 def test_frictionless_disks_are_much_weaker_than_frictional_ones(frictional):
     _, res = frictional
     smooth = B.biaxial_test(_tiny(friction=0.0, rolling_friction=0.0, bond_normal_strength=0.0,

@@ -332,10 +332,39 @@ def test_loading_local_damping_acts_from_the_first_shortening_step_only(tmp_path
     assert (out / "snapshot_0001.dump").read_bytes() != (full_run / "snapshot_0001.dump").read_bytes()
     sim, _ = load_checkpoint(out / "checkpoint.npz")
     assert float(sim["local_damping"]) == 0.2
+    # the defaults' run: settled with engine.local_damping (0.7; the reference above is its, byte for byte, so
+    # the loading value did not act while settling) and shortened with the default loading value, 0 since
+    # session 12 (the assertion read 0.7 before: the settling and loading values were the same then)
     sim0, _ = load_checkpoint(full_run / "checkpoint.npz")
-    assert float(sim0["local_damping"]) == cfg["engine"]["local_damping"] == 0.7
+    assert cfg["engine"]["local_damping"] == 0.7
+    assert float(sim0["local_damping"]) == load_config()["engine"]["loading_local_damping"] == 0.0
     with pytest.raises(ValueError, match="loading_local_damping"):
         load_config(overrides={"engine": {"loading_local_damping": 1.0}})
+
+
+def test_the_calibration_files_name_the_defaults_and_the_former_defaults():
+    """docs/calibration/loading_damping0.toml (the rate-test candidate of sessions 10-11) is the defaults since
+    session 12, so a --config with it changes nothing; former_defaults_alpha0.7.toml brings back exactly the five
+    values it replaced (the loading damping and the materials calibrated with it), nothing else."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2] / "docs" / "calibration"
+    base = load_config()
+    assert load_config(root / "loading_damping0.toml") == base
+    old = load_config(root / "former_defaults_alpha0.7.toml")
+
+    def leaves(cfg, prefix=()):
+        for k, v in cfg.items():
+            yield from leaves(v, prefix + (k,)) if isinstance(v, dict) else [(prefix + (k,), v)]
+
+    now, before = dict(leaves(base)), dict(leaves(old))
+    assert now.keys() == before.keys()
+    assert {k: (before[k], now[k]) for k in now if before[k] != now[k]} == {
+        ("engine", "loading_local_damping"): (0.7, 0.0),
+        ("materials", "sand", "friction"): (0.267, 0.286),
+        ("materials", "sand", "rolling_friction"): (0.592, 0.804),
+        ("materials", "microbeads", "friction"): (0.120, 0.128),
+        ("materials", "microbeads", "rolling_friction"): (0.438, 0.816)}
 
 
 def test_too_small_a_scale_for_the_automatic_wall_speed_is_refused_before_anything_runs(tmp_path, capsys):
