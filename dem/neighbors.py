@@ -33,6 +33,7 @@ import numpy as np
 from numba import njit, prange
 
 from .config import INLINE, NUMBA_OPTS, NUMBA_PAR_OPTS, PARALLEL
+from .state import take_rows
 
 
 @njit(**NUMBA_OPTS)
@@ -251,16 +252,16 @@ def build(pos, radius, skin, cap, parallel=False):
         e = np.zeros(0, np.int64)
         return dict(order=e, start=z, pj=e, rev_start=z.copy(), rev_k=e, cap=cap)
     cs = 2.0 * float(radius.max()) + skin
-    xmin, ymin = pos.min(axis=0)
-    xmax, ymax = pos.max(axis=0)
+    # per column: numpy's pos.min(axis=0) of an (N, 2) array is ~30x slower (0.66 ms at 16,797 rows)
+    xmin, xmax, ymin, ymax = pos[:, 0].min(), pos[:, 0].max(), pos[:, 1].min(), pos[:, 1].max()
     # a runaway cloud must not allocate an absurd grid: at most ~4 cells per particle
     while ((xmax - xmin) / cs + 1) * ((ymax - ymin) / cs + 1) > 4 * n + 64:
         cs *= 2.0
     ncx = int((xmax - xmin) / cs) + 1
     ncy = int((ymax - ymin) / cs) + 1
     order, cell_start, cell = cell_sort(pos, xmin, ymin, 1.0 / cs, ncx, ncy)
-    spos = np.ascontiguousarray(pos[order])
-    srad = np.ascontiguousarray(radius[order])
+    spos = take_rows(pos, order)
+    srad = take_rows(radius, order)
     while True:
         kernel = half_list_kernel(parallel)
         nbr, count = kernel(spos, srad, cell, cell_start, ncx, ncy, skin, cap)

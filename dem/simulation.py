@@ -48,7 +48,7 @@ from .config import (
 from .forces import bond_constants, elastic_wall_forces, overlap_count, pair_constants
 from .integrate import check_time_step, default_time_step, step_loop
 from .materials import MaterialTable
-from .state import ParticleState
+from .state import ParticleState, take_rows
 from .walls import WallSet
 
 log = logging.getLogger(__name__)
@@ -120,7 +120,7 @@ class Bonds:
 
     def take(self, idx) -> None:
         for f in self.FIELDS:
-            setattr(self, f, np.ascontiguousarray(getattr(self, f)[idx]))
+            setattr(self, f, take_rows(getattr(self, f), idx))
 
     def to_dict(self) -> dict:
         return {f: getattr(self, f).copy() for f in self.FIELDS}
@@ -277,9 +277,9 @@ class Simulation:
         order = nl["order"]
         old = self._nl
         st.permute(order)
-        self._xi_w = np.ascontiguousarray(self._xi_w[order])
+        self._xi_w = take_rows(self._xi_w, order)
         if self.rolling:
-            self._theta_w = np.ascontiguousarray(self._theta_w[order])
+            self._theta_w = take_rows(self._theta_w, order)
         if old is not None:
             old_of_new = order if self._list_row_of is None else self._list_row_of[order]
             remap = nbl.remap_kernel(par)
@@ -347,7 +347,11 @@ class Simulation:
     def _sort_bonds(self):
         """Intact bonds first, by (bi, bj), then the broken ones (class Bonds), and the index."""
         b = self.bonds
-        b.take(np.lexsort((b.bj, b.bi, ~b.intact)))
+        # the order of np.lexsort((bj, bi, ~intact)) from one int64 key per bond (rows < 2^31): a stable
+        # sort of one key is the same permutation, and the bonds arrive nearly sorted (a rebuild moves few
+        # rows), which a stable sort of one array exploits and lexsort's three passes do not
+        key = (~b.intact).astype(np.int64) << 62 | b.bi << 31 | b.bj
+        b.take(np.argsort(key, kind="stable"))
         self._bond_index(b.n_intact)
 
     def _bond_index(self, active):

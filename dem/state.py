@@ -19,6 +19,15 @@ from fem_strain.errors import InputError
 ARRAY_FIELDS = ("ids", "pos", "vel", "omega", "radius", "mass", "inertia", "material")
 
 
+def take_rows(a: np.ndarray, order: np.ndarray) -> np.ndarray:
+    """``a[order]`` along the first axis, as a new C-contiguous array (the same values).
+
+    ``np.take``, not fancy indexing: numpy's ``a[order]`` of an (N, 2) array copies row by row through
+    its general index machinery, ~20x slower (0.57 against 0.024 ms at 16,797 rows; 1-D arrays are
+    the same either way), and the neighbour-list rebuild reorders every (N, k) array each time."""
+    return np.ascontiguousarray(np.take(a, order, axis=0))
+
+
 @dataclass
 class ParticleState:
     """Arrays of N disks.
@@ -101,8 +110,8 @@ class ParticleState:
     def permute(self, order: np.ndarray) -> None:
         """Reorder all rows in place: new row ``k`` is old row ``order[k]``."""
         for k in ARRAY_FIELDS:
-            setattr(self, k, np.ascontiguousarray(getattr(self, k)[order]))
-        self.attrs = {k: np.ascontiguousarray(v[order]) for k, v in self.attrs.items()}
+            setattr(self, k, take_rows(getattr(self, k), order))
+        self.attrs = {k: take_rows(v, order) for k, v in self.attrs.items()}
 
     def copy(self) -> ParticleState:
         return ParticleState(**{k: getattr(self, k).copy() for k in ARRAY_FIELDS},

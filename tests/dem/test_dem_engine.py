@@ -544,3 +544,28 @@ def test_remove_particles_keeps_ids_attrs_and_bonds_consistent():
     assert len(sim.bonds) < nb and sim.bonds.bj.max() < sim.state.n
     sim.run(20)
     assert np.all(np.isfinite(sim.state.pos))
+
+
+def test_bond_sort_and_row_reordering_are_the_plain_numpy_twins():
+    """The rebuild's faster forms (session 12) give the arrays of the plain ones, bit for bit: the bonds'
+    single-key stable sort is np.lexsort((bj, bi, ~intact)), take_rows is fancy indexing, also for (N, k)."""
+    from dem.state import take_rows
+    rng = np.random.default_rng(4)
+    for _ in range(5):
+        sim = make_sim(n=200, seed=int(rng.integers(1, 50)), bonds=True)
+        b = sim.bonds
+        b.intact[rng.random(len(b)) < 0.7] = False
+        perm = rng.permutation(sim.state.n)          # a reordering of the rows, as a rebuild's
+        new_of_old = np.empty_like(perm)
+        new_of_old[perm] = np.arange(perm.shape[0])
+        bi, bj = new_of_old[b.bi], new_of_old[b.bj]
+        b.bi, b.bj = np.minimum(bi, bj), np.maximum(bi, bj)
+        plain = {f: getattr(b, f)[np.lexsort((b.bj, b.bi, ~b.intact))] for f in b.FIELDS}
+        sim._sort_bonds()
+        for f in b.FIELDS:
+            assert getattr(b, f).tobytes() == plain[f].tobytes(), f
+        assert b.intact[:b.n_intact].all() and not b.intact[b.n_intact:].any()
+    a2, a1, order = rng.normal(size=(300, 2)), rng.integers(0, 9, 300), rng.permutation(300)
+    for a in (a2, a1, rng.normal(size=(300, 3))):
+        t = take_rows(a, order)
+        assert t.flags.c_contiguous and t.dtype == a.dtype and t.tobytes() == a[order].tobytes()
