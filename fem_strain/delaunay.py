@@ -1541,20 +1541,33 @@ def _output_by_first_vertex_body(tri, gmap_a, gmap_b, na, hole_lo, hole_hi, n_no
     histogram; a chunk's rows of one key go after the earlier chunks' rows of that key, so
     every chunk count gives the same array."""
     nt = out.shape[0]
-    counts = np.zeros((n_chunks, n_nodes), dtype=np.int64)
+    # slots < nt: the output's own dtype holds them (int32 while the mesh is int32: half the bytes)
+    counts = np.empty((n_chunks, n_nodes), dtype=out.dtype)
     for c in prange(n_chunks):
+        counts[c, :] = 0  # first touched by the thread that counts into it, not in one thread before
         for i in range(c * nt // n_chunks, (c + 1) * nt // n_chunks):
             t = _live(i, hole_lo, hole_hi)
             k = min(_out_vertex(tri, 3 * t, gmap_a, gmap_b, na),
                     min(_out_vertex(tri, 3 * t + 1, gmap_a, gmap_b, na), _out_vertex(tri, 3 * t + 2, gmap_a, gmap_b, na)))
             counts[c, k] += 1
-    # slots: key-major, chunk-minor
-    total = 0
-    for k in range(n_nodes):
-        for c in range(n_chunks):
-            v = counts[c, k]
-            counts[c, k] = total
-            total += v
+    # slots: key-major, chunk-minor. The prefix sum in parallel too: each chunk sums a range of keys,
+    # then turns its range into slots from the sum of the ranges before it
+    block = np.zeros(n_chunks + 1, dtype=np.int64)
+    for b in prange(n_chunks):
+        s = 0
+        for k in range(b * n_nodes // n_chunks, (b + 1) * n_nodes // n_chunks):
+            for c in range(n_chunks):
+                s += counts[c, k]
+        block[b + 1] = s
+    for b in range(n_chunks):
+        block[b + 1] += block[b]
+    for b in prange(n_chunks):
+        total = block[b]
+        for k in range(b * n_nodes // n_chunks, (b + 1) * n_nodes // n_chunks):
+            for c in range(n_chunks):
+                v = counts[c, k]
+                counts[c, k] = total
+                total += v
     for c in prange(n_chunks):
         for i in range(c * nt // n_chunks, (c + 1) * nt // n_chunks):
             t = _live(i, hole_lo, hole_hi)

@@ -187,12 +187,18 @@ def _push_edge(X, best, i, j, lo, hi):
 
 def _edge_spacing_chunks_body(X, tri, n_chunks):
     n = X.shape[0]
-    best = np.full((n, 3), np.inf)
+    best = np.empty((n, 3))
     h = np.empty(n)
     for c in numba.prange(n_chunks):
         # each chunk owns the nodes [lo, hi): it reads every triangle, writes only its own nodes
         lo = c * n // n_chunks
         hi = (c + 1) * n // n_chunks
+        # its rows first touched here, by the thread that uses them: np.full would fill all (24 B per
+        # node, fresh pages at 3 us each on this VM) in one thread before the parallel loop
+        for i in range(lo, hi):
+            best[i, 0] = np.inf
+            best[i, 1] = np.inf
+            best[i, 2] = np.inf
         for t in range(tri.shape[0]):
             a = tri[t, 0]
             b = tri[t, 1]
@@ -286,8 +292,40 @@ filter_triangles_serial = numba.njit(**NUMBA_OPTS)(_filter_compact_body)
 
 def _node_triangles_chunks_body(tri, n_nodes, n_chunks):
     """CSR of the triangles around each node (indptr (N+1,) int64, indices (3M,) of tri's dtype), each
-    node's triangles in ascending order; chunks own node ranges (same arrays for any chunk count)."""
-    counts = np.zeros(n_nodes + 1, dtype=np.int64)
+    node's triangles in ascending order; chunks own node ranges (same arrays for any chunk count).
+
+    Every pass runs on the chunks, none on one thread: the counts go to ptr[v + 2] and are summed
+    within each chunk, the chunks' offsets are added in a second pass, and the fill uses ptr[v + 1]
+    (the start of v) as v's cursor, which leaves it at the end of v, i.e. the start of v + 1: after
+    the fill ptr[:N + 1] is the CSR's indptr, with no cursor copy and no serial prefix sum over the
+    nodes. A chunk's cursors ptr[lo + 1 .. hi] are its own: ptr[lo + 1] got its final value from the
+    chunk before in the offset pass, which ended before the fill began."""
+    ptr = np.empty(n_nodes + 2, dtype=np.int64)
+    ptr[0] = 0
+    ptr[1] = 0
+    totals = np.zeros(n_chunks + 1, dtype=np.int64)
+    for c in numba.prange(n_chunks):
+        lo = c * n_nodes // n_chunks
+        hi = (c + 1) * n_nodes // n_chunks
+        for i in range(lo, hi):
+            ptr[i + 2] = 0
+        for t in range(tri.shape[0]):
+            for k in range(3):
+                v = tri[t, k]
+                if lo <= v < hi:
+                    ptr[v + 2] += 1
+        s = 0
+        for i in range(lo, hi):
+            s += ptr[i + 2]
+            ptr[i + 2] = s
+        totals[c + 1] = s
+    for c in range(n_chunks):
+        totals[c + 1] += totals[c]
+    for c in numba.prange(n_chunks):
+        off = totals[c]
+        for i in range(c * n_nodes // n_chunks, (c + 1) * n_nodes // n_chunks):
+            ptr[i + 2] += off
+    idx = np.empty(totals[n_chunks], dtype=tri.dtype)
     for c in numba.prange(n_chunks):
         lo = c * n_nodes // n_chunks
         hi = (c + 1) * n_nodes // n_chunks
@@ -295,21 +333,10 @@ def _node_triangles_chunks_body(tri, n_nodes, n_chunks):
             for k in range(3):
                 v = tri[t, k]
                 if lo <= v < hi:
-                    counts[v + 1] += 1
-    for i in range(n_nodes):
-        counts[i + 1] += counts[i]
-    idx = np.empty(counts[n_nodes], dtype=tri.dtype)
-    for c in numba.prange(n_chunks):
-        lo = c * n_nodes // n_chunks
-        hi = (c + 1) * n_nodes // n_chunks
-        fill = counts[lo:hi].copy()
-        for t in range(tri.shape[0]):
-            for k in range(3):
-                v = tri[t, k]
-                if lo <= v < hi:
-                    idx[fill[v - lo]] = t
-                    fill[v - lo] += 1
-    return counts, idx
+                    q = ptr[v + 1]
+                    idx[q] = t
+                    ptr[v + 1] = q + 1
+    return ptr[:n_nodes + 1], idx
 
 
 node_triangles = numba.njit(**PARALLEL_OPTS)(_node_triangles_chunks_body)

@@ -263,33 +263,45 @@ def _node_neighbours_body(tri, indptr, node_tris, n_chunks):
     a counting pass, then a filling pass.
     """
     n = indptr.shape[0] - 1
-    max_fan = 0
-    for i in range(n):
-        max_fan = max(max_fan, indptr[i + 1] - indptr[i])
     ptr = np.empty(n + 1, dtype=np.int64)
     ptr[0] = 0
+    totals = np.zeros(n_chunks + 1, dtype=np.int64)
     for c in numba.prange(n_chunks):
+        lo_i = c * n // n_chunks
+        hi_i = (c + 1) * n // n_chunks
+        max_fan = 0
+        for i in range(lo_i, hi_i):
+            max_fan = max(max_fan, indptr[i + 1] - indptr[i])
         nxt = np.empty(max_fan, dtype=tri.dtype)
         prv = np.empty(max_fan, dtype=tri.dtype)
-        for i in range(c * n // n_chunks, (c + 1) * n // n_chunks):
+        s = 0
+        for i in range(lo_i, hi_i):
             lo = indptr[i]
             m = indptr[i + 1] - lo
             _fan(i, lo, lo + m, tri, node_tris, nxt, prv)
             k = m
             for p in range(m):
                 k += not _is_next(prv[p], m, nxt)
-            ptr[i + 1] = k
-    for i in range(n):
-        ptr[i + 1] += ptr[i]
-    idx = np.empty(ptr[n], dtype=tri.dtype)
+            s += k
+            ptr[i + 1] = s  # the chunk's own running sum; its offset is added in the filling pass
+        totals[c + 1] = s
+    for c in range(n_chunks):
+        totals[c + 1] += totals[c]
+    idx = np.empty(totals[n_chunks], dtype=tri.dtype)
     for c in numba.prange(n_chunks):
+        lo_i = c * n // n_chunks
+        hi_i = (c + 1) * n // n_chunks
+        max_fan = 0
+        for i in range(lo_i, hi_i):
+            max_fan = max(max_fan, indptr[i + 1] - indptr[i])
         nxt = np.empty(max_fan, dtype=tri.dtype)
         prv = np.empty(max_fan, dtype=tri.dtype)
-        for i in range(c * n // n_chunks, (c + 1) * n // n_chunks):
+        # a node's list starts where the one before it ended: the chunk's first at the earlier chunks' total
+        k = totals[c]
+        for i in range(lo_i, hi_i):
             lo = indptr[i]
             m = indptr[i + 1] - lo
             _fan(i, lo, lo + m, tri, node_tris, nxt, prv)
-            k = ptr[i]
             for p in range(m):
                 idx[k + p] = nxt[p]
             k += m
@@ -298,6 +310,7 @@ def _node_neighbours_body(tri, indptr, node_tris, n_chunks):
                 if not _is_next(v, m, nxt):  # rare (boundary fans): a well-predicted branch
                     idx[k] = v
                     k += 1
+            ptr[i + 1] += totals[c]  # the chunk's own entries: no other chunk reads them
     return ptr, idx
 
 
@@ -661,11 +674,21 @@ def _adaptive(X, x, nb_ptr, nb_idx, indptr, node_tris, tri, area, min_patch, thr
     """
     n = X.shape[0]
     n_chunks = stamps.shape[0]
-    out = np.full((n, 2, 2), np.nan)
-    level = np.zeros(n, dtype=np.int8)
-    indicator = np.full(n, np.nan)
+    out = np.empty((n, 2, 2))
+    level = np.empty(n, dtype=np.int8)
+    indicator = np.empty(n)
     for c in numba.prange(n_chunks):
         stamp = stamps[c]
+        stamp[:] = -1
+        # the chunk's rows and its stamp row first touched by its own thread (np.full would write all
+        # of them, 41 B per node and fresh pages, in one thread before the loop)
+        for j in range(c * n // n_chunks, (c + 1) * n // n_chunks):
+            out[j, 0, 0] = np.nan
+            out[j, 0, 1] = np.nan
+            out[j, 1, 0] = np.nan
+            out[j, 1, 1] = np.nan
+            level[j] = 0
+            indicator[j] = np.nan
         patch = _patch_buffer(nb_ptr)
         px, py, pu, pv = _offset_work()
         G, r, su, L, y, res, coef, kf, okf, kdf, inv_h, node, scale, live, dinv = _lane_work()
@@ -709,6 +732,7 @@ def _adaptive_patch_sizes(nb_ptr, nb_idx, indptr, min_patch, stamps):
     sizes = np.zeros(n, dtype=np.int64)
     for c in numba.prange(n_chunks):
         stamp = stamps[c]
+        stamp[:] = -1
         patch = _patch_buffer(nb_ptr)
         for i in range(c * n // n_chunks, (c + 1) * n // n_chunks):
             if indptr[i + 1] > indptr[i]:
@@ -724,6 +748,7 @@ def _adaptive_factor(X, nb_ptr, nb_idx, indptr, min_patch, stamps, patch_ptr, pa
     n_chunks = stamps.shape[0]
     for c in numba.prange(n_chunks):
         stamp = stamps[c]
+        stamp[:] = -1
         patch = _patch_buffer(nb_ptr)
         px, py, pu, pv = _offset_work()
         G, r, su, L, y, res, coef, kf, okf, kdf, inv_h, node, scale, live, dinv = _lane_work()
@@ -800,8 +825,10 @@ def _adaptive_reuse(X, x, patch_ptr, patch_idx, packed, fit_ok, fit_inv_h, indpt
 
 
 def _stamps(n_chunks: int, n: int) -> np.ndarray:
-    """Per-chunk patch stamps (n_chunks, n), -1 filled; int32 while node indices fit."""
-    return np.full((n_chunks, n), -1, dtype=np.int32 if n < 2**31 - 1 else np.int64)
+    """Per-chunk patch stamps (n_chunks, n), int32 while node indices fit, not initialised: each kernel
+    that takes them (``_adaptive``, ``_adaptive_patch_sizes``, ``_adaptive_factor``) fills its chunk's row
+    with -1 in that chunk's thread, so the fresh pages are touched by both threads, not by numpy in one."""
+    return np.empty((n_chunks, n), dtype=np.int32 if n < 2**31 - 1 else np.int64)
 
 
 class AdaptiveFactor(NamedTuple):

@@ -78,8 +78,13 @@ def test_chunked_filter_kernels_match_serial_twins_and_references(chunks):
             ip_s, it_s = fm.node_triangles_serial(kept, n, 1)
             np.testing.assert_array_equal(ip, ip_s)
             np.testing.assert_array_equal(it, it_s)
+            np.testing.assert_array_equal(ip, np.r_[0, np.cumsum(np.bincount(kept.ravel(), minlength=n))])
             for i in range(0, n, 37):
                 np.testing.assert_array_equal(it[ip[i]:ip[i + 1]], np.flatnonzero((kept == i).any(axis=1)))
+            for more in (n, n + 5):  # a chunk per node, and empty chunks
+                ip_m, it_m = fm.node_triangles(kept, n, more)
+                np.testing.assert_array_equal(ip_m, ip)
+                np.testing.assert_array_equal(it_m, it)
         if name == "notch":
             assert (~keep).sum() > 10  # the slivers across the notch are dropped
 

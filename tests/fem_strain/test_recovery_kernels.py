@@ -27,13 +27,30 @@ def scene():
     return mesh, xs, He
 
 
-def test_node_neighbours_match_serial_twin_and_sets(scene):
-    mesh = scene[0]
+def _lattice_with_duplicates_mesh():
+    """Co-circular points (an exact lattice: the Delaunay choice among ties is arbitrary) with exact
+    duplicates (nodes in no triangle) and a hole (boundary fans inside the cloud)."""
+    g = np.stack(np.meshgrid(np.arange(30), np.arange(24)), -1).reshape(-1, 2).astype(float)
+    g = g[~((abs(g[:, 0] - 15) < 4) & (abs(g[:, 1] - 12) < 3))]
+    X = np.vstack([g, g[::7]])
+    return build_mesh(X[np.random.default_rng(5).permutation(len(X))])
+
+
+@pytest.mark.parametrize("which", ["notch", "lattice"])
+def test_node_neighbours_match_serial_twin_and_sets(scene, which):
+    mesh = scene[0] if which == "notch" else _lattice_with_duplicates_mesh()
+    if which == "lattice":
+        assert (~mesh.has_element).sum() >= len(np.arange(0, 30 * 24, 7)) - 20  # the duplicates' second copies
     ptr, idx = rc.node_neighbours(mesh.triangles, mesh.node_indptr, mesh.node_tris, 2)
     for chunks in (1, 3):
         ptr_s, idx_s = rc.node_neighbours_serial(mesh.triangles, mesh.node_indptr, mesh.node_tris, chunks)
         np.testing.assert_array_equal(ptr, ptr_s)
         np.testing.assert_array_equal(idx, idx_s)
+    for chunks in (1, 5, 64):  # chunk ranges of one node, empty ones past a few nodes' worth
+        ptr_p, idx_p = rc.node_neighbours(mesh.triangles, mesh.node_indptr, mesh.node_tris, chunks)
+        np.testing.assert_array_equal(ptr, ptr_p)
+        np.testing.assert_array_equal(idx, idx_p)
+    assert ptr[0] == 0 and ptr[-1] == idx.shape[0] and (np.diff(ptr) >= 0).all()
     assert idx.dtype == mesh.triangles.dtype
     nbrs = [set() for _ in range(mesh.n_points)]
     for a, b, c in mesh.triangles.tolist():
@@ -78,6 +95,10 @@ def test_recoveries_independent_of_chunks_and_scatter(scene, name):
     args = (mesh.points, xs, nb_ptr, nb_idx, mesh.node_indptr, mesh.node_tris, mesh.triangles, mesh.area)
     if name == "adaptive":
         runs = [rc._adaptive(*args, 16, 0.15, rc._stamps(c, mesh.n_points)) for c in (1, 2, 5)]
+        # the kernel fills its stamps and outputs itself: stamp rows full of node numbers (every patch
+        # would look grown already if they were kept) give the same bits
+        junk = np.tile(np.arange(mesh.n_points, dtype=np.int32), (2, 1))
+        runs.append(rc._adaptive(*args, 16, 0.15, junk))
     elif name == "ppr":
         runs = [rc._ppr(*args, 9, c) for c in (1, 2, 5)]
     else:
