@@ -298,18 +298,24 @@ def _node_neighbours_body(tri, indptr, node_tris, n_chunks):
         prv = np.empty(max_fan, dtype=tri.dtype)
         # a node's list starts where the one before it ended: the chunk's first at the earlier chunks' total
         k = totals[c]
+        before = 0  # the chunk's running sum up to the node before
         for i in range(lo_i, hi_i):
             lo = indptr[i]
             m = indptr[i + 1] - lo
+            count = ptr[i + 1] - before  # the counting pass's distinct neighbours of i
+            before = ptr[i + 1]
             _fan(i, lo, lo + m, tri, node_tris, nxt, prv)
             for p in range(m):
                 idx[k + p] = nxt[p]
             k += m
-            for p in range(m):
-                v = prv[p]
-                if not _is_next(v, m, nxt):  # rare (boundary fans): a well-predicted branch
-                    idx[k] = v
-                    k += 1
+            if count > m:
+                # a boundary fan (rare: a well-predicted branch): its previous vertices that are no next
+                # vertex; an interior fan has none, and its m * m membership tests are not run again
+                for p in range(m):
+                    v = prv[p]
+                    if not _is_next(v, m, nxt):
+                        idx[k] = v
+                        k += 1
             ptr[i + 1] += totals[c]  # the chunk's own entries: no other chunk reads them
     return ptr, idx
 
