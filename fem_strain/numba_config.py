@@ -36,9 +36,16 @@ log = logging.getLogger(__name__)
 
 # numba's OpenMP workers spin while idle by default; on a shared 2-core machine
 # that made a 1e3-particle FD call 100x slower (124 ms vs 1.4 ms) and 2 DEM
-# threads up to 7x slower than 1. Must be set before any parallel kernel starts
-# the thread pool; a user's own setting wins.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+# threads up to 7x slower than 1. Passive alone puts both workers to sleep after
+# every parallel region (a DEM step has two or three), so they first spin a
+# bounded 20,000 rounds (libgomp honours GOMP_SPINCOUNT under the passive
+# policy): the two-thread sandbox step 1.12-1.14x faster, loaded and quiet, a
+# 1e3-particle FD call not slower (2026-12-24, README "Run time"). Must be set
+# before any parallel kernel starts the thread pool; a user's own wait policy
+# (or spin count) wins, and with their policy we set neither.
+if "OMP_WAIT_POLICY" not in os.environ:
+    os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
+    os.environ.setdefault("GOMP_SPINCOUNT", "20000")
 
 #: serial kernels
 NUMBA_OPTS = dict(cache=True, nogil=True)

@@ -51,3 +51,23 @@ def test_an_edit_to_an_inlined_helper_recompiles_its_unchanged_caller(tmp_path):
     _make_package(tmp_path, 100.0)  # caller.py is byte-for-byte the same
     edited = _run(tmp_path)
     assert edited["value"] == 201.0 and edited["misses"] == 1
+
+
+WAIT = "import os, fem_strain; print(os.environ.get('OMP_WAIT_POLICY'), os.environ.get('GOMP_SPINCOUNT'))"
+
+
+def _wait_settings(**env) -> list[str]:
+    base = {k: v for k, v in __import__("os").environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")}
+    proc = subprocess.run([sys.executable, "-c", WAIT], capture_output=True, text=True, timeout=120,
+                          env={**base, "PYTHONPATH": str(ROOT), **env})
+    assert proc.returncode == 0, proc.stderr
+    return proc.stdout.split()
+
+
+def test_the_house_wait_policy_is_passive_with_a_bounded_spin_and_a_users_own_policy_wins():
+    # nothing set: passive workers that spin 20,000 rounds before they sleep (numba_config.py says why)
+    assert _wait_settings() == ["PASSIVE", "20000"]
+    # the user's spin count is kept
+    assert _wait_settings(GOMP_SPINCOUNT="0") == ["PASSIVE", "0"]
+    # the user's own policy: neither is touched (an ACTIVE policy's unbounded spin is not capped behind their back)
+    assert _wait_settings(OMP_WAIT_POLICY="ACTIVE") == ["ACTIVE", "None"]
