@@ -266,12 +266,14 @@ def _node_neighbours_body(tri, indptr, node_tris, n_chunks):
     ptr = np.empty(n + 1, dtype=np.int64)
     ptr[0] = 0
     totals = np.zeros(n_chunks + 1, dtype=np.int64)
+    fans = np.empty(n_chunks, dtype=np.int64)  # each chunk's largest fan, for both passes' buffers
     for c in numba.prange(n_chunks):
         lo_i = c * n // n_chunks
         hi_i = (c + 1) * n // n_chunks
         max_fan = 0
         for i in range(lo_i, hi_i):
             max_fan = max(max_fan, indptr[i + 1] - indptr[i])
+        fans[c] = max_fan
         nxt = np.empty(max_fan, dtype=tri.dtype)
         prv = np.empty(max_fan, dtype=tri.dtype)
         s = 0
@@ -291,11 +293,8 @@ def _node_neighbours_body(tri, indptr, node_tris, n_chunks):
     for c in numba.prange(n_chunks):
         lo_i = c * n // n_chunks
         hi_i = (c + 1) * n // n_chunks
-        max_fan = 0
-        for i in range(lo_i, hi_i):
-            max_fan = max(max_fan, indptr[i + 1] - indptr[i])
-        nxt = np.empty(max_fan, dtype=tri.dtype)
-        prv = np.empty(max_fan, dtype=tri.dtype)
+        nxt = np.empty(fans[c], dtype=tri.dtype)
+        prv = np.empty(fans[c], dtype=tri.dtype)
         # a node's list starts where the one before it ended: the chunk's first at the earlier chunks' total
         k = totals[c]
         before = 0  # the chunk's running sum up to the node before
@@ -672,7 +671,8 @@ def _fit_terms(n_patch):
 
 @numba.njit(**PARALLEL_OPTS)
 def _adaptive(X, x, nb_ptr, nb_idx, indptr, node_tris, tri, area, min_patch, threshold, stamps):
-    """The adaptive recovery over contiguous chunks of nodes, one per row of ``stamps`` (n_chunks, N), -1 filled.
+    """The adaptive recovery over contiguous chunks of nodes, one per row of ``stamps`` (n_chunks, N), any contents
+    (each chunk fills its own row with -1, see :func:`_stamps`).
 
     Nodes go through in batches of LANES: each node's patch is grown and gathered and its
     moments summed into its lane, then the batch is factored and solved together
