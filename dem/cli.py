@@ -6,7 +6,7 @@
     dem run --resume DIR [--threads T] [--shortening M]
     dem run biaxial --out DIR [--material NAME] [--confining P1,P2,...] [--config FILE]
     dem calibrate NAME --out DIR [--confining P1,P2,...] [--max-evaluations N]
-                  [--tolerance-deg D] [--config FILE]
+                  [--tolerance-deg D] [--sample-seeds S1,S2,...] [--config FILE]
     dem info DIR
 
 Exit codes: 0 success; 2 bad flags, configuration or input (a one-line
@@ -86,6 +86,16 @@ def _pos_int(text: str) -> int:
 
 def _wall_speed(text: str):
     return "auto" if text == "auto" else _positive_float(text)
+
+
+def _seed_list(text: str) -> list:
+    try:
+        vals = [int(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integer seeds, got {text!r}") from None
+    if not vals or any(v < 0 for v in vals) or len(set(vals)) != len(vals):
+        raise argparse.ArgumentTypeError(f"seeds must be distinct integers >= 0, got {text!r}")
+    return vals
 
 
 def _stress_list(text: str) -> list:
@@ -173,7 +183,9 @@ def build_parser() -> argparse.ArgumentParser:
             "angles of [calibration.NAME] in the defaults (sand 36/31 deg, microbeads\n"
             "22/21 deg; Mohr-Coulomb envelopes over the confining stresses: the peak's\n"
             "with free cohesion, the residual's through the origin). One evaluation = one\n"
-            "biaxial series (about 4-5 min on one loaded core).\n\n"
+            "biaxial series (about 4-5 min on one loaded core) per sample; with\n"
+            "--sample-seeds S1,S2 each evaluation tests one sample per seed and scores\n"
+            "the mean of their angles (one sample's move by ~0.5-1 deg with its seed).\n\n"
             "Search, in this order: secant on mu at fixed mu_r until the peak angle is\n"
             "within --tolerance-deg, then secant on mu_r at that mu for the residual angle,\n"
             "then both again while the budget (--max-evaluations) lasts. The stiffness,\n"
@@ -189,6 +201,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--out", metavar="DIR", required=True, help="output folder (created)")
     c.add_argument("--confining", type=_stress_list, metavar="P1,P2,...",
                    help="confining stresses in Pa (default biaxial.confining_stresses: 100,300,600)")
+    c.add_argument("--sample-seeds", type=_seed_list, metavar="S1,S2,...",
+                   help="packing seeds of the biaxial samples; each evaluation scores the mean of their angles "
+                        "(default: biaxial.seed, one sample; one sample's angles move by ~0.5-1 deg with its seed)")
     c.add_argument("--max-evaluations", type=_pos_int, default=8, metavar="N",
                    help="budget of biaxial series (default 8)")
     c.add_argument("--tolerance-deg", type=_positive_float, default=1.0, metavar="D",
@@ -351,7 +366,7 @@ def _cmd_calibrate(args) -> int:
 
     if not args.no_progress:
         from tqdm import tqdm
-        n3 = len(args.confining or cfg["biaxial"]["confining_stresses"])
+        n3 = len(args.confining or cfg["biaxial"]["confining_stresses"]) * len(args.sample_seeds or [0])
         bar = tqdm(total=args.max_evaluations * n3, unit="test", desc=f"calibrate {args.material}",
                    file=sys.stderr)
         seen = {"key": None}
@@ -365,12 +380,15 @@ def _cmd_calibrate(args) -> int:
                     seen["key"] = key
                 bar.set_postfix_str(f"#{data[0]} sigma3 {data[2]:g} Pa eps {100 * data[3]:.0f}%", refresh=False)
             else:
+                each = ("" if len(data["per_seed"]) < 2 else " (seeds " + ", ".join(
+                    f"{p['seed']}: {p['peak_phi_deg']:.2f} / {p['residual_phi_deg']:.2f}" for p in data["per_seed"])
+                    + ")")
                 bar.write(f"#{data['evaluation']}: mu {data['friction']:.3f} mu_r {data['rolling_friction']:.3f}"
                           f" -> peak {data['peak_phi_deg']:.2f} deg, residual {data['residual_phi_deg']:.2f} deg"
-                          f" ({data['seconds']:.0f} s)")
+                          f"{each} ({data['seconds']:.0f} s)")
     try:
         report = calibrate(cfg, args.material, sigma3_list=args.confining, max_evaluations=args.max_evaluations,
-                           tolerance_deg=args.tolerance_deg, progress=cb)
+                           tolerance_deg=args.tolerance_deg, sample_seeds=args.sample_seeds, progress=cb)
     finally:
         if bar is not None:
             bar.close()

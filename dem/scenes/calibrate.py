@@ -24,6 +24,12 @@ Search (coordinate secant, in this order; every evaluation is recorded):
 3. stages 1 and 2 again while the evaluation budget (``max_evaluations``) lasts
    and either angle is off.
 
+Several samples (``sample_seeds``): one sample's angles move by 0.5-1 deg
+with its packing seed (``biaxial.seed``), about the tolerance, so an
+evaluation may run the series on each of several samples and score the
+**mean** of their envelope angles (every sample's angles are recorded:
+``per_seed``); each sample is compacted once per confining stress.
+
 The result is the evaluation with the smallest ``|peak error| + |residual
 error|``; it is a fit only if both errors are within the tolerance
 (``converged``), otherwise the closest parameters found and the evidence.  The
@@ -59,6 +65,26 @@ class _Budget(Exception):
     pass
 
 
+#: the angles (and what comes with them) an evaluation takes as the mean over its samples
+_MEANED = ("peak_phi_deg", "peak_cohesion_pa", "residual_phi_deg", "residual_phi_deg_free_cohesion",
+           "residual_cohesion_pa", "peak_phi_deg_no_cohesion", "residual_phi_deg_no_cohesion", "dilatancy_deg")
+
+
+def _scores(summary, seed) -> dict:
+    """One sample's angles from its biaxial series summary (the peak envelope with free cohesion, the
+    residual's through the origin: see the module docstring)."""
+    return {"seed": int(seed), "peak_phi_deg": summary["peak"]["phi_deg"],
+            "peak_cohesion_pa": summary["peak"]["cohesion_pa"],
+            "residual_phi_deg": summary["residual_cohesionless"]["phi_deg"],
+            "residual_phi_deg_free_cohesion": summary["residual"]["phi_deg"],
+            "residual_cohesion_pa": summary["residual"]["cohesion_pa"],
+            "peak_phi_deg_no_cohesion": summary["peak_phi_deg_mean_no_cohesion"],
+            "residual_phi_deg_no_cohesion": summary["residual_phi_deg_mean_no_cohesion"],
+            "dilatancy_deg": summary["dilatancy_deg_mean"],
+            "inertial_number_max": max(t["inertial_number_max"] for t in summary["tests"]),
+            "sigma3_max_rel_error": max(t["sigma3_max_rel_error"] for t in summary["tests"])}
+
+
 def _targets(cfg, material):
     try:
         t = cfg["calibration"][material]
@@ -71,9 +97,11 @@ def _targets(cfg, material):
 
 
 def calibrate(cfg: dict, material: str, *, sigma3_list=None, max_evaluations: int = 8,
-              tolerance_deg: float = 1.0, progress=None) -> dict:
+              tolerance_deg: float = 1.0, sample_seeds=None, progress=None) -> dict:
     """Run the search of the module docstring; returns the report (dict).
 
+    sample_seeds: packing seeds of the biaxial samples whose angles are
+    averaged per evaluation (default: ``[biaxial.seed]``, one sample).
     progress: optional ``progress(event, data)``; events ``"test"`` (data:
     evaluation index, test index, sigma3, axial strain) and ``"evaluation"``
     (data: the evaluation's record).
@@ -85,6 +113,9 @@ def calibrate(cfg: dict, material: str, *, sigma3_list=None, max_evaluations: in
     if not tolerance_deg > 0:
         raise InputError(f"calibrate: tolerance_deg must be > 0, got {tolerance_deg}")
     targets = _targets(cfg, material)
+    seeds = [int(cfg["biaxial"]["seed"])] if sample_seeds is None else [int(v) for v in sample_seeds]
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise InputError(f"calibrate: sample_seeds must be distinct and at least one, got {sample_seeds!r}")
     sigma3_list = list(cfg["biaxial"]["confining_stresses"] if sigma3_list is None else sigma3_list)
     cache: dict = {}
     history: list[dict] = []
@@ -103,24 +134,28 @@ def calibrate(cfg: dict, material: str, *, sigma3_list=None, max_evaluations: in
         c["materials"][material]["rolling_friction"] = float(mur)
         c["biaxial"]["material"] = material
         k = len(history)
-        cb = (lambda i, s3, a: progress("test", (k, i, s3, a))) if progress else None
         t0 = _time.perf_counter()
-        results, summary = biaxial_series(c, material, sigma3_list, cb, cache)
-        rec = {"evaluation": k, "friction": float(mu), "rolling_friction": float(mur),
-               "peak_phi_deg": summary["peak"]["phi_deg"], "peak_cohesion_pa": summary["peak"]["cohesion_pa"],
-               "residual_phi_deg": summary["residual_cohesionless"]["phi_deg"],
-               "residual_phi_deg_free_cohesion": summary["residual"]["phi_deg"],
-               "residual_cohesion_pa": summary["residual"]["cohesion_pa"],
-               "peak_phi_deg_no_cohesion": summary["peak_phi_deg_mean_no_cohesion"],
-               "residual_phi_deg_no_cohesion": summary["residual_phi_deg_mean_no_cohesion"],
-               "dilatancy_deg": summary["dilatancy_deg_mean"],
-               "inertial_number_max": max(t["inertial_number_max"] for t in summary["tests"]),
-               "sigma3_max_rel_error": max(t["sigma3_max_rel_error"] for t in summary["tests"]),
-               "seconds": _time.perf_counter() - t0}
+        runs, per_seed = [], []
+        for j, seed in enumerate(seeds):
+            c["biaxial"]["seed"] = seed
+            # progress's test index runs over every sample's tests of this evaluation
+            cb = ((lambda i, s3, a, j=j: progress("test", (k, j * len(sigma3_list) + i, s3, a)))
+                  if progress else None)
+            results, summary = biaxial_series(c, material, sigma3_list, cb, cache)
+            runs.append((seed, results, summary))
+            per_seed.append(_scores(summary, seed))
+        rec = {"evaluation": k, "friction": float(mu), "rolling_friction": float(mur)}
+        for name in _MEANED:
+            rec[name] = float(np.mean([p[name] for p in per_seed]))
+        rec["inertial_number_max"] = max(p["inertial_number_max"] for p in per_seed)
+        rec["sigma3_max_rel_error"] = max(p["sigma3_max_rel_error"] for p in per_seed)
+        rec["seconds"] = _time.perf_counter() - t0
+        rec["sample_seeds"] = list(seeds)
+        rec["per_seed"] = per_seed
         rec["peak_error_deg"] = rec["peak_phi_deg"] - targets["peak_friction_deg"]
         rec["residual_error_deg"] = rec["residual_phi_deg"] - targets["residual_friction_deg"]
         history.append(rec)
-        results_of[k] = (results, summary)
+        results_of[k] = runs
         log.info("calibrate %s #%d: mu %.3f mu_r %.3f -> peak %.2f, residual %.2f deg", material, k, mu, mur,
                  rec["peak_phi_deg"], rec["residual_phi_deg"])
         if progress:
@@ -179,9 +214,9 @@ def calibrate(cfg: dict, material: str, *, sigma3_list=None, max_evaluations: in
     converged = abs(best["peak_error_deg"]) <= tolerance_deg and abs(best["residual_error_deg"]) <= tolerance_deg
     report = {"material": material, "date": _time.strftime("%Y-%m-%d", _time.gmtime()),
               "targets": targets, "tolerance_deg": tolerance_deg, "confining_stresses_pa": sigma3_list,
-              "max_evaluations": max_evaluations, "stopped_by": stopped, "converged": bool(converged),
+              "max_evaluations": max_evaluations, "sample_seeds": list(seeds), "stopped_by": stopped, "converged": bool(converged),
               "best": best, "history": history, "seconds": _time.perf_counter() - t_start,
-              "biaxial": {k: cfg["biaxial"][k] for k in ("width", "height", "seed", "axial_strain",
+              "biaxial": {k: cfg["biaxial"][k] for k in ("width", "height", "axial_strain",
                                                          "target_inertial_number", "residual_from_strain",
                                                          "bonds")},
               "fixed": {k: cfg["materials"][material].get(k) for k in ("kn", "ks_ratio", "density",
@@ -196,7 +231,8 @@ CALIBRATED_HEADER = ("Contact parameters found by dem calibrate (see calibration
 
 
 #: columns of calibration.csv, one row per evaluation
-HISTORY_COLUMNS = ("evaluation", "friction", "rolling_friction", "peak_phi_deg", "peak_cohesion_pa", "residual_phi_deg",
+HISTORY_COLUMNS = ("evaluation", "friction", "rolling_friction", "sample_seeds", "peak_phi_deg_per_seed",
+                   "residual_phi_deg_per_seed", "peak_phi_deg", "peak_cohesion_pa", "residual_phi_deg",
                    "residual_phi_deg_free_cohesion", "residual_cohesion_pa", "peak_phi_deg_no_cohesion",
                    "residual_phi_deg_no_cohesion", "dilatancy_deg", "peak_error_deg", "residual_error_deg",
                    "inertial_number_max", "sigma3_max_rel_error", "seconds")
@@ -206,19 +242,27 @@ def write_calibration_history(path, history) -> None:
     """calibration.csv: one row per evaluation of ``history`` (the report's, or the search's so far), atomic.
     ``dem calibrate`` rewrites it after every evaluation, so a search that is stopped keeps what it measured."""
     from fem_strain import atomic_open
+    def cell(h, c):
+        if c == "sample_seeds":   # several values in one cell: ';'-separated (the file is comma-separated)
+            return ";".join(str(v) for v in h["sample_seeds"])
+        if c.endswith("_per_seed"):
+            return ";".join(f"{p[c[:-len('_per_seed')]]:.6g}" for p in h["per_seed"])
+        return f"{h[c]:.6g}" if isinstance(h[c], float) else str(h[c])
+
     with atomic_open(path, "w", encoding="utf-8") as fh:
         fh.write(",".join(HISTORY_COLUMNS) + "\n")
         for h in history:
-            fh.write(",".join(f"{h[c]:.6g}" if isinstance(h[c], float) else str(h[c]) for c in HISTORY_COLUMNS)
-                     + "\n")
+            fh.write(",".join(cell(h, c) for c in HISTORY_COLUMNS) + "\n")
 
 
 def write_calibration_outputs(out, report) -> None:
     """calibration.json, calibration.csv, calibration.png, calibrated.toml and the
-    best evaluation's biaxial_best.{json,csv,png} into folder ``out`` (atomic)."""
+    best evaluation's biaxial_best.{json,csv,png} into folder ``out`` (atomic); with
+    several sample seeds the first sample's are biaxial_best.* and every sample's
+    biaxial_best_seedN.*."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    results, summary = report["_best_results"]
+    runs = report["_best_results"]
     plain = {k: v for k, v in report.items() if not k.startswith("_")}
     write_json(out / "calibration.json", plain)
     write_calibration_history(out / "calibration.csv", report["history"])
@@ -227,7 +271,11 @@ def write_calibration_outputs(out, report) -> None:
     write_toml(out / "calibrated.toml", {"materials": {m: {"friction": best["friction"],
                                                            "rolling_friction": best["rolling_friction"]}}},
                CALIBRATED_HEADER)
-    write_biaxial_outputs(out, results, summary, prefix="biaxial_best")
+    for j, (seed, results, summary) in enumerate(runs):
+        if j == 0:
+            write_biaxial_outputs(out, results, summary, prefix="biaxial_best")
+        if len(runs) > 1:
+            write_biaxial_outputs(out, results, summary, prefix=f"biaxial_best_seed{seed}")
     _plot_history(out / "calibration.png", report)
 
 

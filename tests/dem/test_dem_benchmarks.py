@@ -13,6 +13,7 @@ import dashpot_share
 import rate_test
 import sandbox_segment_speed as seg
 import settle_profile
+import wall_friction_insitu as wfi
 from test_dem_engine import make_sim
 
 
@@ -275,3 +276,73 @@ def test_rate_report_on_run_folders_has_the_direction_table(tmp_path):
     meta = json.loads((tmp_path / "report" / "rate_test.json").read_text())["meta"]
     assert meta["direction"]["slope_deg/v0.5"]["lower"] == 6
     assert meta["chance_failure"]["n_seeds"] == 3 and 0.12 < meta["chance_failure"]["rho_0"] < 0.17
+
+
+# ------------------------------------------------------------- the wall friction a run mobilises
+def test_insitu_wall_contacts_sum_to_the_engines_wall_forces():
+    # serial twin: the script's per-contact readout of a state dict, summed, is Simulation.wall_forces
+    sim = make_sim(60, seed=3)
+    sim.run(20000)
+    sd = sim.state_dict()
+    total = sim.wall_forces()
+    touching = 0
+    for k, name in enumerate(sim.walls.names):
+        c = wfi.wall_contacts(sd, name)
+        touching += c["i"].size > 0
+        assert [c["fx"].sum(), c["fy"].sum()] == pytest.approx(list(total[k]), rel=1e-9, abs=1e-12)
+        assert np.all(np.abs(c["ft"]) <= c["mu"] * c["fn"] * (1 + 1e-9) + 1e-12)
+    assert touching >= 2 and wfi.wall_contacts(sd, "base")["i"].size > 3
+
+
+def test_insitu_base_friction_of_blocks_dragged_over_the_base_is_the_contact_friction():
+    # a dragged plane: non-rotating disks (blocks) on a base moving at +v, held by a frictionless stop
+    # ahead of them; every base contact slides, so sum Fx / sum Fn on the base is the wall's friction
+    # (Coulomb), the contacts sit at the cap and the grains stay (vx << v)
+    from dem.materials import Material, MaterialTable
+    from dem.simulation import Simulation
+    from dem.state import ParticleState
+    from dem.walls import Wall, WallSet
+    mu, r = 0.344, 5e-4
+    mats = MaterialTable([Material("sand", 1560.0, kn=1e6, friction=0.5, restitution=0.5),
+                          Material("wall", 0.0, kn=np.inf, friction=mu, restitution=0.5),
+                          Material("stop", 0.0, kn=np.inf, friction=0.0, restitution=0.5)])
+    n = 6
+    pos = np.column_stack([np.arange(n) * 2.02 * r, np.full(n, r * 0.999)])
+    st = ParticleState.create(pos, r, mats.densities)
+    st.inertia[:] = np.inf
+    x_stop = pos[-1, 0] + r * 1.001
+    walls = WallSet([Wall((-1.0, 0.0), (1.0, 0.0), 1, velocity=(0.01, 0.0), name="base"),
+                     Wall((x_stop, 0.0), (x_stop, 0.01), 2, name="mobile")])
+    sim = Simulation(st, mats, walls, gravity=(0.0, -9.81), local_damping=0.0)
+    sim.run(int(0.05 / sim.dt))
+    c = wfi.wall_contacts(sim.state_dict(), "base")
+    assert c["i"].size == n
+    # the base drags the grains toward +x, so they pull it back toward -x
+    assert c["fx"].sum() / c["fn"].sum() == pytest.approx(-mu, rel=1e-3)
+    assert np.all(np.abs(c["ft"]) >= 0.99 * mu * c["fn"])
+    assert np.all(np.abs(c["vx"]) < 1e-3 * 0.01)
+
+
+def test_band_displacements_read_each_bands_motion_per_unit_of_wall_displacement(tmp_path):
+    # two synthetic dumps: band L moves by (L + 1) / 4 of the wall's displacement everywhere
+    from fem_strain import Snapshot, write_snapshot
+    rng = np.random.default_rng(0)
+    n = 4000
+    x = rng.uniform(0.05, 0.25, n)
+    layer = rng.integers(0, 4, n)
+    y = layer * 0.005 + rng.uniform(0.0003, 0.0047, n)
+    ids = rng.permutation(n) + 10
+    du = -0.01
+    a = Snapshot(np.column_stack([x, y]), ids=ids, attrs={"layer": layer})
+    moved = np.column_stack([x + du * (layer + 1) / 4.0, y])
+    order = rng.permutation(n)       # the second dump in another particle order
+    b = Snapshot(moved[order], ids=ids[order], attrs={"layer": layer[order]})
+    write_snapshot(a, tmp_path / "a.dump")
+    write_snapshot(b, tmp_path / "b.dump")
+    rows = wfi.band_displacements(tmp_path, "a.dump", "b.dump", 0.25, 0.25 + du, 0.02)
+    full = [row for row in rows if row["band0"] is not None]
+    assert len(full) >= 8
+    for row in full:
+        for L in range(4):
+            assert row[f"band{L}"] == pytest.approx((L + 1) / 4.0, rel=1e-9)
+        assert row["base_row"] == pytest.approx(0.25, rel=1e-9)

@@ -297,3 +297,65 @@ def test_a_stopped_calibration_keeps_its_finished_evaluations(monkeypatch, tmp_p
     assert cli.main(["calibrate", "sand", "--out", str(out2), "--no-progress", "--tolerance-deg", "0.2"]) == 0
     rows2 = list(csv.DictReader((out2 / "calibration.csv").open()))
     assert len(rows2) == len(calls) and (out2 / "calibration.json").exists()
+
+
+def test_calibration_on_several_samples_scores_the_mean_of_their_angles(monkeypatch, tmp_path):
+    # one sample's angles move with its packing seed by about the tolerance: the synthetic plane of
+    # _synthetic_material plus a per-seed offset (+1.5 / -0.5 deg peak, -1.0 / +2.0 deg residual), so the
+    # mean of seeds 1 and 2 is the plane + (0.5, 0.5) deg, and the search must converge on the parameters
+    # of that mean (a single seed would converge elsewhere)
+    calls = []
+    offset = {1: (1.5, -1.0), 2: (-0.5, 2.0)}
+
+    def fake_series(cfg, material, sigma3_list, progress=None, cache=None):
+        mu = cfg["materials"][material]["friction"]
+        mur = cfg["materials"][material]["rolling_friction"]
+        seed = cfg["biaxial"]["seed"]
+        calls.append((mu, mur, seed))
+        peak = 20.0 + 20.0 * mu + 12.0 * mur + offset[seed][0]
+        res = 14.0 + 4.0 * mu + 35.0 * mur + offset[seed][1]
+        summary = {"peak": {"phi_deg": peak, "cohesion_pa": float(seed)},
+                   "residual": {"phi_deg": res, "cohesion_pa": 0.0},
+                   "residual_cohesionless": {"phi_deg": res, "cohesion_pa": 0.0},
+                   "peak_phi_deg_mean_no_cohesion": peak, "residual_phi_deg_mean_no_cohesion": res,
+                   "dilatancy_deg_mean": 10.0,
+                   "tests": [{"inertial_number_max": 1e-4 * seed, "sigma3_max_rel_error": 0.01 * seed}]}
+        return [], summary
+
+    monkeypatch.setattr(C, "biaxial_series", fake_series)
+    cfg = load_config()
+    rep = C.calibrate(cfg, "sand", max_evaluations=20, tolerance_deg=0.2, sample_seeds=[1, 2])
+    mu, mur = np.linalg.solve([[20.0, 12.0], [4.0, 35.0]], [16.0 - 0.5, 17.0 - 0.5])
+    b = rep["best"]
+    assert rep["converged"] and rep["sample_seeds"] == [1, 2]
+    assert b["friction"] == pytest.approx(mu, abs=0.02) and b["rolling_friction"] == pytest.approx(mur, abs=0.01)
+    # every evaluation ran both samples, each with its own seed, at the same parameters
+    assert len(calls) == 2 * len(rep["history"])
+    assert [c[2] for c in calls] == [1, 2] * len(rep["history"])
+    for h in rep["history"]:
+        p1, p2 = h["per_seed"]
+        assert (p1["seed"], p2["seed"]) == (1, 2)
+        assert p1["peak_phi_deg"] - p2["peak_phi_deg"] == pytest.approx(2.0)
+        assert h["peak_phi_deg"] == pytest.approx((p1["peak_phi_deg"] + p2["peak_phi_deg"]) / 2)
+        assert h["residual_phi_deg"] == pytest.approx((p1["residual_phi_deg"] + p2["residual_phi_deg"]) / 2)
+        assert h["peak_cohesion_pa"] == pytest.approx(1.5)
+        # the worst sample's servo error and inertial number, not their mean
+        assert h["sigma3_max_rel_error"] == pytest.approx(0.02) and h["inertial_number_max"] == pytest.approx(2e-4)
+    # the csv names each sample's angles
+    C.write_calibration_history(tmp_path / "c.csv", rep["history"])
+    import csv
+    row = list(csv.DictReader((tmp_path / "c.csv").open()))[-1]
+    assert row["sample_seeds"] == "1;2"
+    assert [float(v) for v in row["peak_phi_deg_per_seed"].split(";")] == \
+        [pytest.approx(p["peak_phi_deg"], rel=1e-5) for p in rep["history"][-1]["per_seed"]]
+    with pytest.raises(InputError, match="sample_seeds"):
+        C.calibrate(cfg, "sand", sample_seeds=[1, 1])
+    # the CLI passes --sample-seeds through
+    from dem import cli
+    monkeypatch.setattr(C, "write_biaxial_outputs", lambda *a, **k: None)
+    calls.clear()
+    out = tmp_path / "cal"
+    assert cli.main(["calibrate", "sand", "--out", str(out), "--no-progress", "--tolerance-deg", "0.2",
+                     "--sample-seeds", "2,1"]) == 0
+    assert json.loads((out / "calibration.json").read_text())["sample_seeds"] == [2, 1]
+    assert [c[2] for c in calls[:2]] == [2, 1]
