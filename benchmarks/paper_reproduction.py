@@ -39,6 +39,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from fem_strain import atomic_path  # noqa: E402
+
 STAGES_CM = (2, 6, 10)
 #: the paper (PFC2D, 35 cm box) and Buiter et al. (2006) at each stage (DESIGN.md section 7)
 TARGETS = {
@@ -276,7 +278,8 @@ def layer_figure(snap_path: Path, png: Path, title: str) -> None:
     ax.set_title(title)
     ax.set_xlabel("x (m)")
     fig.tight_layout()
-    fig.savefig(png)
+    with atomic_path(png) as tmp:
+        fig.savefig(tmp)
     plt.close(fig)
 
 
@@ -324,7 +327,8 @@ def strain_figures(ref_path: Path, snap_paths: dict, out: Path) -> dict:
             fig.colorbar(sc, ax=axes[a, :], shrink=0.9, aspect=10)
         fig.supxlabel("x (m)", fontsize=9)
         fig.supylabel("z (m)", fontsize=9)
-        fig.savefig(out / f"strain_{cm}cm.png")
+        with atomic_path(out / f"strain_{cm}cm.png") as tmp:
+            fig.savefig(tmp)
         plt.close(fig)
     return scales
 
@@ -364,14 +368,18 @@ def main(argv=None):
         scales = {}
     md = markdown(summary, runs, seeds_done)
     if runs:
-        (a.out / "snapshots.md").write_text(snapshot_table(runs, {sd: a.runs / f"seed{sd}" for sd in runs}))
-    (a.out / "reproduction.md").write_text(md)
-    (a.out / "reproduction.json").write_text(json.dumps(
+        with atomic_path(a.out / "snapshots.md") as tmp:
+            tmp.write_text(snapshot_table(runs, {sd: a.runs / f"seed{sd}" for sd in runs}))
+    with atomic_path(a.out / "reproduction.md") as tmp:
+        tmp.write_text(md)
+    payload = json.dumps(
         {"seeds": seeds_done, "stages_cm": STAGES_CM, "summary": summary, "per_seed": per_seed,
          "colour_scales": scales, "targets": TARGETS, "load_average": os.getloadavg(),
          "run_seconds": {s: {"settle": m["run"]["settle_wall_seconds"],
                              "shorten": m["run"].get("shorten_wall_seconds")} for s, m in runs.items()}},
-        indent=2, default=str))
+        indent=2, default=str)
+    with atomic_path(a.out / "reproduction.json") as tmp:
+        tmp.write_text(payload)
     print(md)
     return summary
 
