@@ -153,6 +153,23 @@ def band_displacements(run: Path, a: str, b: str, x_wall_a: float, x_wall_b: flo
     return out
 
 
+def detachment(bands, moving=0.05) -> dict:
+    """Where the material detaches: over the x-bins where band 2 (the sand above the microbeads) moves by
+    more than ``moving`` of the wall's displacement, the share of band 2's displacement (weighted by it)
+    taken up by slip on the base (the base row's own motion), by shear inside band 0, inside the
+    microbeads (band 1 - band 0) and between bands 1 and 2."""
+    rows = [b for b in bands if all(b[k] is not None for k in ("base_row", "band0", "band1", "band2"))
+            and b["band2"] > moving]
+    w = sum(b["band2"] for b in rows)
+    if not rows or w <= 0:
+        return {"bins": 0}
+    return {"bins": len(rows),
+            "basal_slip": sum(b["base_row"] for b in rows) / w,
+            "shear_in_band0": sum(b["band0"] - b["base_row"] for b in rows) / w,
+            "shear_in_microbeads": sum(b["band1"] - b["band0"] for b in rows) / w,
+            "shear_band1_to_band2": sum(b["band2"] - b["band1"] for b in rows) / w}
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("runs", nargs="+", type=Path, metavar="RUN")
@@ -171,7 +188,9 @@ def main(argv=None):
         x0 = 0.35 - metrics[dumps[0]]["wall_displacement_m"]
         x1 = 0.35 - metrics[dumps[1]]["wall_displacement_m"]
         bands = band_displacements(run, dumps[0], dumps[1], x0, x1, args.bin)
-        report.append({"run": str(run), "base": base, "mobile_wall": mob, "dumps": dumps, "bands": bands})
+        det = detachment(bands)
+        report.append({"run": str(run), "base": base, "mobile_wall": mob, "dumps": dumps, "bands": bands,
+                       "detachment": det})
         print(f"\n## {run} (checkpoint step {base['step']}, mobile wall at x = {base['x_wall_m']:.4f} m, "
               f"wall friction {base['mu_wall']:.3f} = {math.degrees(math.atan(base['mu_wall'])):.1f} deg)")
         print("base, by distance from the mobile wall: contacts, normal stress, sum Fx / sum Fn (Fx on the "
@@ -198,6 +217,11 @@ def main(argv=None):
             cells = " | ".join("-" if r[k] is None else f"{r[k]:.3f}"
                                for k in ("base_row", "band0", "band1", "band2", "band3"))
             print(f"| {100 * a:.0f}-{100 * b:.0f} | {cells} |")
+        if det["bins"]:
+            print(f"detachment over the {det['bins']} bins where band 2 moves > 5 % of the wall (share of band 2's "
+                  f"displacement): slip on the base {det['basal_slip']:.2f}, shear in band 0 "
+                  f"{det['shear_in_band0']:.2f}, in the microbeads {det['shear_in_microbeads']:.2f}, band 1 -> 2 "
+                  f"{det['shear_band1_to_band2']:.2f}")
     if args.json:
         from dem.output import write_json
         write_json(args.json, report)

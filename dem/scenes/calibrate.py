@@ -97,11 +97,14 @@ def _targets(cfg, material):
 
 
 def calibrate(cfg: dict, material: str, *, sigma3_list=None, max_evaluations: int = 8,
-              tolerance_deg: float = 1.0, sample_seeds=None, progress=None) -> dict:
+              tolerance_deg: float = 1.0, sample_seeds=None, progress=None, cache: dict | None = None) -> dict:
     """Run the search of the module docstring; returns the report (dict).
 
     sample_seeds: packing seeds of the biaxial samples whose angles are
     averaged per evaluation (default: ``[biaxial.seed]``, one sample).
+    cache: optional dict kept by the caller, so that several calls (e.g. one
+    evaluation each at chosen points, ``benchmarks/calibration_points.py``)
+    compact each sample once (:func:`dem.scenes.biaxial.prepare_sample`).
     progress: optional ``progress(event, data)``; events ``"test"`` (data:
     evaluation index, test index, sigma3, axial strain) and ``"evaluation"``
     (data: the evaluation's record).
@@ -117,7 +120,7 @@ def calibrate(cfg: dict, material: str, *, sigma3_list=None, max_evaluations: in
     if not seeds or len(set(seeds)) != len(seeds):
         raise InputError(f"calibrate: sample_seeds must be distinct and at least one, got {sample_seeds!r}")
     sigma3_list = list(cfg["biaxial"]["confining_stresses"] if sigma3_list is None else sigma3_list)
-    cache: dict = {}
+    cache = {} if cache is None else cache
     history: list[dict] = []
     results_of: dict = {}
     t_start = _time.perf_counter()

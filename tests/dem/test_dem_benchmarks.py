@@ -346,3 +346,44 @@ def test_band_displacements_read_each_bands_motion_per_unit_of_wall_displacement
         for L in range(4):
             assert row[f"band{L}"] == pytest.approx((L + 1) / 4.0, rel=1e-9)
         assert row["base_row"] == pytest.approx(0.25, rel=1e-9)
+    # band 2 moves 0.75 of the wall: a third slip on the base, none inside band 0, a third in the microbeads
+    det = wfi.detachment(rows)
+    assert det["bins"] == len(full)
+    assert [det["basal_slip"], det["shear_in_band0"], det["shear_in_microbeads"], det["shear_band1_to_band2"]] == \
+        pytest.approx([1 / 3, 0.0, 1 / 3, 1 / 3], abs=1e-9)
+
+
+def test_calibration_points_scores_each_point_as_calibrate_and_compacts_once():
+    # the synthetic plane of test_dem_biaxial (peak 20 + 20 mu + 12 mur, residual 14 + 4 mu + 35 mur) plus a
+    # per-seed offset: every point's record is the mean over the samples, and every series of every point
+    # gets the same compaction cache (one compaction per sample and stress for all points)
+    import calibration_points as cp
+    from dem.scenes import calibrate as C
+    from dem.scenes.config import load_config
+    seen = []
+
+    def fake_series(cfg, material, sigma3_list, progress=None, cache=None):
+        mu = cfg["materials"][material]["friction"]
+        mur = cfg["materials"][material]["rolling_friction"]
+        off = {1: 1.0, 2: -3.0}[cfg["biaxial"]["seed"]]
+        seen.append((mu, mur, cfg["biaxial"]["seed"], id(cache)))
+        peak, res = 20.0 + 20.0 * mu + 12.0 * mur + off, 14.0 + 4.0 * mu + 35.0 * mur - off
+        summary = {"peak": {"phi_deg": peak, "cohesion_pa": 0.0}, "residual": {"phi_deg": res, "cohesion_pa": 0.0},
+                   "residual_cohesionless": {"phi_deg": res, "cohesion_pa": 0.0},
+                   "peak_phi_deg_mean_no_cohesion": peak, "residual_phi_deg_mean_no_cohesion": res,
+                   "dilatancy_deg_mean": 10.0, "tests": [{"inertial_number_max": 1e-4, "sigma3_max_rel_error": 0.0}]}
+        return [], summary
+
+    mp = pytest.MonkeyPatch()
+    mp.setattr(C, "biaxial_series", fake_series)
+    try:
+        rows = cp.evaluate_points(load_config(), "sand", [(0.3, 0.5), (0.2, 0.1)], [1, 2], log=lambda m: None)
+    finally:
+        mp.undo()
+    assert [(s[0], s[1], s[2]) for s in seen] == [(0.3, 0.5, 1), (0.3, 0.5, 2), (0.2, 0.1, 1), (0.2, 0.1, 2)]
+    assert len({s[3] for s in seen}) == 1
+    for row, (mu, mur) in zip(rows, [(0.3, 0.5), (0.2, 0.1)]):
+        assert row["peak_phi_deg"] == pytest.approx(20.0 + 20.0 * mu + 12.0 * mur - 1.0)
+        assert row["residual_phi_deg"] == pytest.approx(14.0 + 4.0 * mu + 35.0 * mur + 1.0)
+        assert row["peak_error_deg"] == pytest.approx(row["peak_phi_deg"] - 36.0)
+    assert [r["evaluation"] for r in rows] == [0, 1]

@@ -365,6 +365,15 @@ def test_the_calibration_files_name_the_defaults_and_the_former_defaults():
         ("materials", "sand", "rolling_friction"): (0.592, 0.804),
         ("materials", "microbeads", "friction"): (0.120, 0.128),
         ("materials", "microbeads", "rolling_friction"): (0.438, 0.816)}
+    # the session-13 candidate changes the microbeads' friction and rolling resistance and nothing else (its
+    # wall material is measured at 19 deg and left alone); the start file of its search only those two too
+    cand = dict(leaves(load_config(root / "candidate_session13.toml")))
+    assert {k: (now[k], cand[k]) for k in now if cand[k] != now[k]} == {
+        ("materials", "microbeads", "friction"): (0.128, 0.150),
+        ("materials", "microbeads", "rolling_friction"): (0.816, 0.30)}
+    start = dict(leaves(load_config(root / "start_microbeads_session13.toml")))
+    assert {k for k in now if start[k] != now[k]} == {("materials", "microbeads", "friction"),
+                                                      ("materials", "microbeads", "rolling_friction")}
 
 
 def test_too_small_a_scale_for_the_automatic_wall_speed_is_refused_before_anything_runs(tmp_path, capsys):
