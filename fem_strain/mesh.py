@@ -85,8 +85,8 @@ def _morton_keys(P, x0, y0, scale):
 
 
 def _sort_high_words_body(keys, n_chunks):
-    """The low 32 bits (int64) of ``keys`` (uint64, overwritten) after a stable sort on their high 32
-    bits: LSD radix sort, three passes of 11 bits, a pass whose digit is the same everywhere skipped.
+    """The low 32 bits (int64) of ``keys`` (uint64, overwritten; the result is a view of it or of the
+    scratch array) after a stable sort on their high 32 bits: LSD radix sort, three passes of 11 bits, a pass whose digit is the same everywhere skipped.
 
     Each pass: every chunk (a contiguous range of the current order) counts its digits, then scatters
     its words to the slots after the earlier chunks' words of the same digit, so the sort is stable
@@ -128,7 +128,9 @@ def _sort_high_words_body(keys, n_chunks):
                 counts[c, d] = q + 1
                 tmp[q] = k
         keys, tmp = tmp, keys
-    order = np.empty(n, dtype=np.int64)
+    # the permutation in place of the sorted words (each element read, then overwritten by its low half):
+    # no third (N,) array of fresh pages (8 B per point, about 3 us per 4 KiB page on this VM)
+    order = keys.view(np.int64)
     for i in numba.prange(n):
         order[i] = np.int64(keys[i] & np.uint64(0xFFFFFFFF))
     return order
@@ -252,40 +254,46 @@ def _triangle_test(X, tri, t, h_node, alpha, max_edge):
 
 def _filter_compact_body(X, tri, h_node, alpha, max_edge, n_chunks):
     m = tri.shape[0]
-    keep = np.empty(m, dtype=np.bool_)
+    area = np.empty(m)
     starts = np.zeros(n_chunks + 1, dtype=np.int64)
     for c in numba.prange(n_chunks):
+        # each chunk compacts its own range in place (row q <= row t: a row is read before it can be
+        # overwritten), the areas into the same rows of ``area``
         lo = c * m // n_chunks
         hi = (c + 1) * m // n_chunks
-        k = 0
+        q = lo
         for t in range(lo, hi):
             ok, _ = _triangle_test(X, tri, t, h_node, alpha, max_edge)
-            keep[t] = ok
-            k += ok
-        starts[c + 1] = k
-    for c in range(n_chunks):
-        starts[c + 1] += starts[c]
-    out = np.empty((starts[n_chunks], 3), dtype=tri.dtype)
-    area = np.empty(starts[n_chunks])
-    for c in numba.prange(n_chunks):
-        lo = c * m // n_chunks
-        hi = (c + 1) * m // n_chunks
-        q = starts[c]
-        for t in range(lo, hi):
-            if keep[t]:
+            if ok:
                 a, b, e = tri[t, 0], tri[t, 1], tri[t, 2]
-                out[q, 0] = a
-                out[q, 1] = b
-                out[q, 2] = e
+                tri[q, 0] = a
+                tri[q, 1] = b
+                tri[q, 2] = e
                 # the same expression as the test's: the same bits
                 area[q] = 0.5 * ((X[b, 0] - X[a, 0]) * (X[e, 1] - X[a, 1]) - (X[b, 1] - X[a, 1]) * (X[e, 0] - X[a, 0]))
                 q += 1
-    return out, area
+        starts[c + 1] = q - lo
+    for c in range(n_chunks):
+        starts[c + 1] += starts[c]
+    # then the chunks' blocks moved down behind each other, in chunk order: a block's new place starts at or
+    # before its old one (the earlier chunks kept at most their own rows), so a forward copy is safe, and
+    # block c's new place may overlap block c - 1's old one, hence one after the other
+    for c in range(1, n_chunks):
+        lo = c * m // n_chunks
+        dst = starts[c]
+        for j in range(starts[c + 1] - dst):
+            tri[dst + j, 0] = tri[lo + j, 0]
+            tri[dst + j, 1] = tri[lo + j, 1]
+            tri[dst + j, 2] = tri[lo + j, 2]
+            area[dst + j] = area[lo + j]
+    k = starts[n_chunks]
+    return tri[:k], area[:k]
 
 
-#: the filter test of every triangle and the compaction of the kept ones, (kept (K, 3), signed area (K,)),
-#: in triangle order; chunks own contiguous triangle ranges (each writes its kept rows after the earlier
-#: chunks'), so any chunk count gives the same arrays; the circumradius and edges are never stored
+#: the filter test of every triangle and the compaction of the kept ones **in place** (``tri`` is overwritten):
+#: (kept (K, 3), signed area (K,)), views of the front of ``tri`` and of an (M,) array, in triangle order;
+#: chunks own contiguous triangle ranges, so any chunk count gives the same arrays; the circumradius and edges
+#: are never stored
 filter_triangles = numba.njit(**PARALLEL_OPTS)(_filter_compact_body)
 filter_triangles_serial = numba.njit(**NUMBA_OPTS)(_filter_compact_body)
 
@@ -438,13 +446,16 @@ def build_mesh(
 
     t0 = time.perf_counter()
     if radius is not None:
-        h_node = 2.0 * np.asarray(radius, dtype=np.float64)[order]
+        h_node = np.take(np.asarray(radius, dtype=np.float64), order)
+        h_node *= 2.0  # the same bits as 2.0 * r[order], without a second (N,) temporary
     else:
         h_node = edge_spacing_chunks(P, tri, chunks)
+    # compacted in place: the kept rows, still in first-vertex order, are the front of the triangulation's
+    # own array (no second (M, 3) array of fresh pages)
     kept, area = filter_triangles(P, tri, h_node, alpha, np.inf if max_edge is None else max_edge, chunks)
-    del tri  # the kept triangles stay in first-vertex order
+    del tri
     indptr, node_tris = node_triangles(kept, n, chunks)
-    has_element = np.diff(indptr) > 0
+    has_element = indptr[1:] != indptr[:-1]  # np.diff would make an (N,) int64 temporary first
     timings["filter"] = time.perf_counter() - t0
     if kept.shape[0] == 0:
         raise InputError(

@@ -616,7 +616,8 @@ def _finish_lanes(node, n_lanes, okf, res, su, inv_h, threshold, L, y, kdf, coef
         rho = 0.0
         if deg > 1 and res[1, b] > 1e-12 * (su[0, b] + su[1, b]):
             rho = np.sqrt(res[deg, b] / res[1, b])
-        indicator[i] = rho
+        if indicator.shape[0] > 0:  # an empty array: not asked for (the default path reads only H and level)
+            indicator[i] = rho
         if rho > threshold:
             _node_average(i, X, x, tri, indptr, node_tris, area, out)
             level[i] = 4
@@ -670,9 +671,10 @@ def _fit_terms(n_patch):
 
 
 @numba.njit(**PARALLEL_OPTS)
-def _adaptive(X, x, nb_ptr, nb_idx, indptr, node_tris, tri, area, min_patch, threshold, stamps):
+def _adaptive(X, x, nb_ptr, nb_idx, indptr, node_tris, tri, area, min_patch, threshold, stamps, want_indicator):
     """The adaptive recovery over contiguous chunks of nodes, one per row of ``stamps`` (n_chunks, N), any contents
-    (each chunk fills its own row with -1, see :func:`_stamps`).
+    (each chunk fills its own row with -1, see :func:`_stamps`). Returns (H, level, indicator); the indicator
+    is an empty array unless ``want_indicator`` (8 B per node of fresh pages nobody reads otherwise).
 
     Nodes go through in batches of LANES: each node's patch is grown and gathered and its
     moments summed into its lane, then the batch is factored and solved together
@@ -682,7 +684,7 @@ def _adaptive(X, x, nb_ptr, nb_idx, indptr, node_tris, tri, area, min_patch, thr
     n_chunks = stamps.shape[0]
     out = np.empty((n, 2, 2))
     level = np.empty(n, dtype=np.int8)
-    indicator = np.empty(n)
+    indicator = np.empty(n if want_indicator else 0)
     for c in numba.prange(n_chunks):
         stamp = stamps[c]
         stamp[:] = -1
@@ -694,7 +696,8 @@ def _adaptive(X, x, nb_ptr, nb_idx, indptr, node_tris, tri, area, min_patch, thr
             out[j, 1, 0] = np.nan
             out[j, 1, 1] = np.nan
             level[j] = 0
-            indicator[j] = np.nan
+            if want_indicator:
+                indicator[j] = np.nan
         patch = _patch_buffer(nb_ptr)
         px, py, pu, pv = _offset_work()
         G, r, su, L, y, res, coef, kf, okf, kdf, inv_h, node, scale, live, dinv = _lane_work()
@@ -792,13 +795,13 @@ def _adaptive_factor(X, nb_ptr, nb_idx, indptr, min_patch, stamps, patch_ptr, pa
 
 @numba.njit(**PARALLEL_OPTS)
 def _adaptive_reuse(X, x, patch_ptr, patch_idx, packed, fit_ok, fit_inv_h, indptr, node_tris, tri, area, threshold,
-                    n_chunks):
+                    n_chunks, want_indicator):
     """:func:`_adaptive` from a kept factor (:func:`_adaptive_factor`): only the right-hand sides are summed,
     then the same solve and decision; identical results."""
     n = X.shape[0]
     out = np.full((n, 2, 2), np.nan)
     level = np.zeros(n, dtype=np.int8)
-    indicator = np.full(n, np.nan)
+    indicator = np.full(n if want_indicator else 0, np.nan)
     for c in numba.prange(n_chunks):
         px, py, pu, pv = _offset_work()
         G, r, su, L, y, res, coef, kf, okf, kdf, inv_h, node, scale, live, dinv = _lane_work()
@@ -894,7 +897,7 @@ def adaptive_factor(mesh, *, min_patch: int = ADAPTIVE_MIN_PATCH, keep: bool = T
 
 
 def adaptive_recovery(mesh, x, *, threshold: float = ADAPTIVE_THRESHOLD, min_patch: int = ADAPTIVE_MIN_PATCH,
-                      factor=None):
+                      factor=None, indicator: bool = True):
     """(N, 2, 2) adaptive recovery at the nodes from the sorted current positions x (N, 2) (``x[k]`` of
     ``mesh.points[k]``; the displacements ``x - X`` are formed in the kernel, no (N, 2) array of them); see the
     module docstring.
@@ -902,7 +905,7 @@ def adaptive_recovery(mesh, x, *, threshold: float = ADAPTIVE_THRESHOLD, min_pat
     Returns (H, level, indicator): level (N,) int8 0 cubic, 1 quadratic,
     2 linear fit, 3 area average (degenerate patch), 4 area average (indicator
     above ``threshold``); indicator (N,) the smoothness indicator (NaN where
-    no fit was made). ``factor``: an :class:`AdaptiveFactor` of this mesh and
+    no fit was made; None if ``indicator=False``, which spares its array). ``factor``: an :class:`AdaptiveFactor` of this mesh and
     ``min_patch`` (:func:`adaptive_factor`): the same results, only the
     right-hand sides are summed.
     """
@@ -910,12 +913,15 @@ def adaptive_recovery(mesh, x, *, threshold: float = ADAPTIVE_THRESHOLD, min_pat
     if factor is not None:
         if factor.min_patch != min_patch or factor.patch_ptr.shape[0] != mesh.n_points + 1:
             raise ValueError("the AdaptiveFactor was built for another mesh or min_patch")
-        return _adaptive_reuse(mesh.points, x, factor.patch_ptr, factor.patch_idx, factor.packed, factor.fit_ok,
-                               factor.inv_h, mesh.node_indptr, mesh.node_tris, mesh.triangles, mesh.area,
-                               float(threshold), n_chunks)
-    nb_ptr, nb_idx = mesh_neighbours(mesh)
-    return _adaptive(mesh.points, x, nb_ptr, nb_idx, mesh.node_indptr, mesh.node_tris, mesh.triangles, mesh.area,
-                     min_patch, float(threshold), _stamps(n_chunks, mesh.n_points))
+        H, level, ind = _adaptive_reuse(mesh.points, x, factor.patch_ptr, factor.patch_idx, factor.packed,
+                                        factor.fit_ok, factor.inv_h, mesh.node_indptr, mesh.node_tris, mesh.triangles,
+                                        mesh.area, float(threshold), n_chunks, bool(indicator))
+    else:
+        nb_ptr, nb_idx = mesh_neighbours(mesh)
+        H, level, ind = _adaptive(mesh.points, x, nb_ptr, nb_idx, mesh.node_indptr, mesh.node_tris, mesh.triangles,
+                                  mesh.area, min_patch, float(threshold), _stamps(n_chunks, mesh.n_points),
+                                  bool(indicator))
+    return H, level, (ind if indicator else None)
 
 
 @numba.njit(**PARALLEL_OPTS)
@@ -1055,7 +1061,7 @@ def _recover_adaptive(mesh, x, threshold, factor_reuse="off", mesh_reused=False)
             how = "built" if factor is not None else "no room in the mesh cache"
         elif factor is None:
             how = "not built (first use of the mesh)"
-    H, level, _ = adaptive_recovery(mesh, x, threshold=threshold, factor=factor)
+    H, level, _ = adaptive_recovery(mesh, x, threshold=threshold, factor=factor, indicator=False)
     return H, {"recovery_levels": _level_counts(level, {0: "cubic", 1: "quadratic", 2: "linear", 3: "average",
                                                         4: "average_indicator"}),
                "fit_factor": how}

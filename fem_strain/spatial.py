@@ -1,5 +1,5 @@
 """Spatial helpers shared by the strain methods (FD, LSQ) and the benchmarks: the bounding box, the mean
-particle spacing, a counting sort of points into square cells, and a parallel row gather."""
+particle spacing, a counting sort of points into square cells, a parallel row gather and copy."""
 from __future__ import annotations
 
 import numba
@@ -8,7 +8,7 @@ import numpy as np
 from .errors import InputError
 from .numba_config import NUMBA_OPTS, PARALLEL_OPTS
 
-__all__ = ["bounds", "bounds_pass", "mean_spacing", "cell_sort", "take_rows"]
+__all__ = ["bounds", "bounds_pass", "mean_spacing", "cell_sort", "take_rows", "copy_rows"]
 
 
 def bounds(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -46,6 +46,17 @@ def take_rows(A, order):
         q = order[p]
         out[p, 0] = A[q, 0]
         out[p, 1] = A[q, 1]
+    return out
+
+
+@numba.njit(**PARALLEL_OPTS)
+def copy_rows(A):
+    """A copy of A (N, 2) float64, its fresh pages first touched by both threads (numpy's copy touches them
+    all in one: about 3 us per 4 KiB page of fresh memory on this VM)."""
+    out = np.empty((A.shape[0], 2))
+    for p in numba.prange(A.shape[0]):
+        out[p, 0] = A[p, 0]
+        out[p, 1] = A[p, 1]
     return out
 
 

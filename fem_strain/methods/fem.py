@@ -27,7 +27,7 @@ from ..recovery import (ELEMENT_RECOVERIES, FACTOR_REUSE, RECOVERIES, RECOVERY_D
                         scatter_rows)
 from . import MethodOutput, Option, no_stage, positive
 from ..polyfit import gauge_length
-from ..numba_config import PARALLEL_OPTS
+from ..numba_config import INLINE_OPTS, PARALLEL_OPTS
 from ..spatial import take_rows
 
 NAME = "fem"
@@ -71,19 +71,36 @@ def p1_gradients(X, x, tri):
     return H, Je
 
 
+@numba.njit(**INLINE_OPTS)
+def _p1_jacobian(X, x, a, b, c):
+    """J_e of one triangle: the expression of :func:`p1_gradients`, so the same bits."""
+    h00, h01, h10, h11 = p1_gradient(X, x, a, b, c)
+    return 1.0 + h00 + h11 + h00 * h11 - h01 * h10
+
+
 @numba.njit(**PARALLEL_OPTS)
 def p1_jacobians(X, x, tri):
     """J_e (M,) of :func:`p1_gradients`, bit for bit, without storing the (M, 2, 2) gradients.
 
-    What the default path needs of the elements up front (the inverted flags): the adaptive recovery's
-    fallback averages the element gradients of its few nodes itself, so the 64 MB of gradients of a 1e6 call
-    (their first touch alone about 0.06 s of CPU on this VM) are evaluated only if someone asks for them."""
+    The adaptive recovery's fallback averages the element gradients of its few nodes itself, so the 64 MB
+    of gradients of a 1e6 call (their first touch alone about 0.06 s of CPU on this VM) are evaluated only
+    if someone asks for them."""
     m = tri.shape[0]
     Je = np.empty(m)
     for t in numba.prange(m):
-        h00, h01, h10, h11 = p1_gradient(X, x, tri[t, 0], tri[t, 1], tri[t, 2])
-        Je[t] = 1.0 + h00 + h11 + h00 * h11 - h01 * h10
+        Je[t] = _p1_jacobian(X, x, tri[t, 0], tri[t, 1], tri[t, 2])
     return Je
+
+
+@numba.njit(**PARALLEL_OPTS)
+def p1_inverted(X, x, tri):
+    """``p1_jacobians(X, x, tri) <= 0`` (M,) bool, without the (M,) float64 J_e: what the default path needs of
+    the elements up front (the inverted flags; 1 B per triangle of fresh pages instead of 9)."""
+    m = tri.shape[0]
+    out = np.empty(m, dtype=np.bool_)
+    for t in numba.prange(m):
+        out[t] = _p1_jacobian(X, x, tri[t, 0], tri[t, 1], tri[t, 2]) <= 0.0
+    return out
 
 
 def skfem_gradients(mesh, U):
@@ -103,16 +120,21 @@ def skfem_gradients(mesh, U):
 
 
 class _DeferredGradients:
-    """The element gradients (M, 2, 2) of :func:`p1_gradients`, evaluated when called (``MethodOutput.element``
-    may hold this instead of the array; :class:`fem_strain.result.LazyFields` calls it on first use)."""
+    """The element gradients (M, 2, 2) of :func:`p1_gradients` (``part=0``) or its J_e (M,) (``part=1``),
+    evaluated when called (``MethodOutput.element`` may hold this instead of the array;
+    :class:`fem_strain.result.LazyFields` calls it on first use)."""
 
-    def __init__(self, X, x, triangles):
+    def __init__(self, X, x, triangles, part=0):
         self._args = (X, x, triangles)  # references only: a call that never reads an element field copies nothing
+        self._part = part
 
     def __call__(self):
         X, x, triangles = self._args
-        return p1_gradients(np.ascontiguousarray(X, dtype=np.float64), np.ascontiguousarray(x, dtype=np.float64),
-                            triangles)[0]
+        X = np.ascontiguousarray(X, dtype=np.float64)
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        if self._part == 1:
+            return p1_jacobians(X, x, triangles)
+        return p1_gradients(X, x, triangles)[0]
 
 
 @numba.njit(**PARALLEL_OPTS)
@@ -150,9 +172,10 @@ def compute(X, x, *, radius=None, fields=(), recovery=RECOVERIES[0], smoothness_
     elif gauge is None and recovery in ELEMENT_RECOVERIES:
         He, Je = p1_gradients(mesh.points, xs, mesh.triangles)
     else:
-        # the patch fits and their fallbacks need no element gradients: only J_e now (the inverted
-        # flags); the gradients on first use of an element field (below)
-        Je = p1_jacobians(mesh.points, xs, mesh.triangles)
+        # the patch fits and their fallbacks need no element gradients, and of J_e only its sign now (the
+        # inverted flags); J_e and the gradients on first use (below)
+        Je = None
+        inverted_e = p1_inverted(mesh.points, xs, mesh.triangles)
         He = None
     timings["gradient"] = time.perf_counter() - t0
     on_stage("gradient")
@@ -168,7 +191,8 @@ def compute(X, x, *, radius=None, fields=(), recovery=RECOVERIES[0], smoothness_
     t0 = time.perf_counter()
     H = scatter_rows(Hs, mesh.order)  # the sorted nodes back to the caller's order
     del Hs
-    inverted_e = Je <= 0.0
+    if Je is not None:
+        inverted_e = Je <= 0.0
     n = X.shape[0]
     no_element = np.empty(n, dtype=bool)
     no_element[mesh.order] = ~mesh.has_element
@@ -198,6 +222,8 @@ def compute(X, x, *, radius=None, fields=(), recovery=RECOVERIES[0], smoothness_
     if He is None:
         # from the caller-order arrays the result keeps anyway: the same triangles in the same order, the same bits
         He = _DeferredGradients(X, x, triangles)
+    if Je is None:
+        Je = _DeferredGradients(X, x, triangles, part=1)
     return MethodOutput(
         H=H,
         flags={"no_element": no_element, "inverted": inverted},

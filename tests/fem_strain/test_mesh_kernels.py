@@ -66,8 +66,11 @@ def test_chunked_filter_kernels_match_serial_twins_and_references(chunks):
         np.testing.assert_array_equal(srt, tri[np.argsort(tri.min(axis=1), kind="stable")])
         np.testing.assert_array_equal(fm.edge_spacing_chunks(P, srt, chunks), h)  # any triangle order
         for alpha, max_edge in ((1.5, np.inf), (0.8, 1.2)):
-            kept, area = fm.filter_triangles(P, srt, h, alpha, max_edge, chunks)
-            kept_s, area_s = fm.filter_triangles_serial(P, srt, h, alpha, max_edge, 1)
+            # the kernels compact their input in place: each gets its own copy
+            work = srt.copy()
+            kept, area = fm.filter_triangles(P, work, h, alpha, max_edge, chunks)
+            assert np.shares_memory(kept, work) and kept.shape[0] <= work.shape[0]
+            kept_s, area_s = fm.filter_triangles_serial(P, srt.copy(), h, alpha, max_edge, 1)
             np.testing.assert_array_equal(kept, kept_s)
             np.testing.assert_array_equal(area, area_s)
             keep, area_twin = _keep_twin(P, srt, h, alpha, max_edge)
@@ -123,3 +126,18 @@ def test_morton_order_radix_sort_matches_a_stable_numpy_sort(chunks):
             np.testing.assert_array_equal(fm._sort_high_words_serial(keys.copy(), 1), ref)
     with pytest.raises(ValueError, match="bits"):
         fm.morton_order(clouds[0], bits=17)
+
+
+def test_copy_rows_and_the_result_never_holds_the_callers_snapshot_arrays():
+    from fem_strain import Snapshot, compute_strain
+    from fem_strain.spatial import copy_rows
+
+    P = np.random.default_rng(5).random((1001, 2))
+    C = copy_rows(P)
+    np.testing.assert_array_equal(C, P)
+    assert not np.shares_memory(C, P) and C.flags.c_contiguous and C.dtype == np.float64
+    ref, cur = Snapshot(P), Snapshot(P * 1.01)
+    res = compute_strain(ref, cur, fields=("J",), warn=False)
+    assert not np.shares_memory(res.reference_positions, ref.positions)
+    assert not np.shares_memory(res.current_positions, cur.positions)
+    np.testing.assert_array_equal(res.reference_positions, ref.positions)

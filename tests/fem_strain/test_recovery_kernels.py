@@ -94,11 +94,18 @@ def test_recoveries_independent_of_chunks_and_scatter(scene, name):
     nb_ptr, nb_idx = rc.mesh_neighbours(mesh)
     args = (mesh.points, xs, nb_ptr, nb_idx, mesh.node_indptr, mesh.node_tris, mesh.triangles, mesh.area)
     if name == "adaptive":
-        runs = [rc._adaptive(*args, 16, 0.15, rc._stamps(c, mesh.n_points)) for c in (1, 2, 5)]
+        runs = [rc._adaptive(*args, 16, 0.15, rc._stamps(c, mesh.n_points), True) for c in (1, 2, 5)]
         # the kernel fills its stamps and outputs itself: stamp rows full of node numbers (every patch
         # would look grown already if they were kept) give the same bits
         junk = np.tile(np.arange(mesh.n_points, dtype=np.int32), (2, 1))
-        runs.append(rc._adaptive(*args, 16, 0.15, junk))
+        runs.append(rc._adaptive(*args, 16, 0.15, junk, True))
+        # without the indicator (the default path): the same H and levels, and no indicator array
+        for c in (1, 2):
+            H, level, ind = rc._adaptive(*args, 16, 0.15, rc._stamps(c, mesh.n_points), False)
+            np.testing.assert_array_equal(H, runs[0][0])
+            np.testing.assert_array_equal(level, runs[0][1])
+            assert ind.shape == (0,)
+        assert rc.adaptive_recovery(mesh, xs, indicator=False)[2] is None
     elif name == "ppr":
         runs = [rc._ppr(*args, 9, c) for c in (1, 2, 5)]
     else:
@@ -246,9 +253,13 @@ def test_kept_factor_gives_identical_recovery(scene):
         for c in (1, 3):
             warm = rc._adaptive_reuse(mesh.points, V, factor.patch_ptr, factor.patch_idx, factor.packed, factor.fit_ok,
                                       factor.inv_h, mesh.node_indptr, mesh.node_tris, mesh.triangles, mesh.area, 0.15,
-                                      c)
+                                      c, True)
             for a, b in zip(cold, warm):
                 np.testing.assert_array_equal(a, b)
+            lean = rc.adaptive_recovery(mesh, V, factor=factor, indicator=False)
+            np.testing.assert_array_equal(lean[0], cold[0])
+            np.testing.assert_array_equal(lean[1], cold[1])
+            assert lean[2] is None
     assert np.bincount(rc.adaptive_recovery(mesh, V, factor=factor)[1], minlength=5)[4] > 0  # noise: fallbacks
     with pytest.raises(ValueError):
         rc.adaptive_recovery(mesh, xs, factor=factor, min_patch=9)
@@ -294,3 +305,17 @@ def test_p1_jacobians_and_deferred_element_gradients_are_the_eager_bits(scene):
     for name in ("E12", "J", "F"):
         np.testing.assert_array_equal(lazy.element[name], eager.element[name])
     np.testing.assert_array_equal(lazy.element_flags["inverted"], Je <= 0)
+    # the default path's inverted flags without J_e: the same test on the same bits, folded elements included
+    from fem_strain.methods import fem
+    from fem_strain.methods.fem import p1_inverted
+
+    fold = xs.copy()
+    fold[::5] = fold[::5][::-1]  # scrambles a fifth of the current positions: many triangles turn over
+    Je_fold = p1_jacobians(mesh.points, fold, mesh.triangles)
+    inv = p1_inverted(mesh.points, fold, mesh.triangles)
+    assert inv.dtype == np.bool_ and 0 < inv.sum() < inv.size
+    np.testing.assert_array_equal(inv, Je_fold <= 0)
+    out = fem.compute(X, fold[np.argsort(mesh.order)], fields=("J",))
+    np.testing.assert_array_equal(out.element["flags"]["inverted"], inv)
+    assert callable(out.element["J"])  # J_e itself on first use, the eager bits
+    np.testing.assert_array_equal(out.element["J"](), Je_fold)
