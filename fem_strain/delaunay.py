@@ -65,6 +65,7 @@ from numba import njit, prange
 
 from .errors import InputError
 from .numba_config import INLINE_OPTS, NUMBA_OPTS, PARALLEL_OPTS
+from .spatial import empty
 
 log = logging.getLogger(__name__)
 
@@ -390,6 +391,13 @@ def _normalise(pts):
     whatever the unit. Returns (x, y, cx, cy, tol): scaled coordinates, the scaled bbox
     centre, and the near-duplicate tolerance (0.0 if all points coincide)."""
     n = pts.shape[0]
+    return _normalise_into(pts, np.empty(n, np.float64), np.empty(n, np.float64))
+
+
+@njit(**NUMBA_OPTS)
+def _normalise_into(pts, x, y):
+    """:func:`_normalise` into the (N,) arrays x, y (the two-core path's, from :func:`fem_strain.spatial.empty`)."""
+    n = pts.shape[0]
     minx = np.inf
     miny = np.inf
     maxx = -np.inf
@@ -405,8 +413,6 @@ def _normalise(pts):
             miny = py
         if py > maxy:
             maxy = py
-    x = np.empty(n, np.float64)
-    y = np.empty(n, np.float64)
     if n == 0:
         return x, y, 0.0, 0.0, 0.0
     # halves first: neither the centre nor the extent can overflow
@@ -1533,16 +1539,15 @@ def _parts_output(tri, gmap_a, gmap_b, na, hole_lo, hole_hi, out):
         out[i, 2] = _out_vertex(tri, 3 * t + 1, gmap_a, gmap_b, na)
 
 
-def _output_by_first_vertex_body(tri, gmap_a, gmap_b, na, hole_lo, hole_hi, n_nodes, n_chunks, out):
+def _output_by_first_vertex_body(tri, gmap_a, gmap_b, na, hole_lo, hole_hi, n_nodes, n_chunks, out, counts):
     """The rows of :func:`_parts_output`, ordered by their smallest vertex, ties by triangle
     index (a stable counting sort), written straight into out: no unsorted copy. The
     mesh's later passes (spacing, filter, CSR, recovery) then read neighbouring vertices
     for neighbouring triangles. Chunks own contiguous triangle ranges, each with its own
     histogram; a chunk's rows of one key go after the earlier chunks' rows of that key, so
-    every chunk count gives the same array."""
+    every chunk count gives the same array. counts: (n_chunks, n_nodes) scratch of out's dtype, any contents
+    (slots < nt: the output's own dtype holds them, int32 while the mesh is int32: half the bytes)."""
     nt = out.shape[0]
-    # slots < nt: the output's own dtype holds them (int32 while the mesh is int32: half the bytes)
-    counts = np.empty((n_chunks, n_nodes), dtype=out.dtype)
     for c in prange(n_chunks):
         counts[c, :] = 0  # first touched by the thread that counts into it, not in one thread before
         for i in range(c * nt // n_chunks, (c + 1) * nt // n_chunks):
@@ -1795,7 +1800,7 @@ def _two_parts_mesh(pts: np.ndarray, check: bool, timings: dict | None = None):
     n = pts.shape[0]
     if n > _MAX_POINTS_NUMBA:
         return None
-    x, y, bcx, bcy, tol = _normalise(pts)
+    x, y, bcx, bcy, tol = _normalise_into(pts, empty(n), empty(n))
     if not tol > 0.0:
         return None
     if np.ptp(y) > np.ptp(x):
@@ -1967,7 +1972,8 @@ def _emit(tri, gmap_a, gmap_b, na, hole_lo, hole_hi, n, sort_chunks):
         return out
     big = max(3 * nt, n + 1) >= np.iinfo(np.int32).max
     out = np.empty((nt, 3), np.int64 if big else np.int32)
-    _output_by_first_vertex(tri, gmap_a, gmap_b, na, hole_lo, hole_hi, n, min(sort_chunks, max(n, 1)), out)
+    chunks = min(sort_chunks, max(n, 1))
+    _output_by_first_vertex(tri, gmap_a, gmap_b, na, hole_lo, hole_hi, n, chunks, out, empty((chunks, n), out.dtype))
     return out
 
 

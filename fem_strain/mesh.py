@@ -40,7 +40,7 @@ import numpy as np
 
 from .errors import InputError
 from .numba_config import INLINE_OPTS, NUMBA_OPTS, PARALLEL_OPTS
-from .spatial import bounds_pass, take_rows
+from .spatial import bounds_pass, empty, take_rows
 
 __all__ = ["ReferenceMesh", "build_mesh", "morton_order", "cached_mesh", "set_mesh_cache_bytes", "mesh_cache_bytes",
            "mesh_cache_info", "clear_mesh_cache"]
@@ -60,15 +60,18 @@ def morton_order(points: np.ndarray, bits: int = 16, n_chunks: int | None = None
         raise InputError(f"morton_order: at most 2**32 - 1 points, got {n}")
     x0, x1, y0, y1, _ = bounds_pass(points)
     span = max(x1 - x0, y1 - y0) or 1.0
-    keys = _morton_keys(points, x0, y0, ((1 << bits) - 1) / span)
-    return _sort_high_words(keys, filter_chunks(n) if n_chunks is None else max(1, min(int(n_chunks), n)))
+    # the (N,) arrays from spatial.empty (how they are allocated makes a cold call's page faults)
+    keys = empty(n, np.uint64)
+    _morton_keys(points, x0, y0, ((1 << bits) - 1) / span, keys)
+    return _sort_high_words(keys, empty(n, np.uint64),
+                            filter_chunks(n) if n_chunks is None else max(1, min(int(n_chunks), n)))
 
 
 @numba.njit(**PARALLEL_OPTS)
-def _morton_keys(P, x0, y0, scale):
-    """Per point, its 32-bit Z-order code in the high half of a uint64 and its index in the low half:
-    sorting these words sorts by code with ties in index order, and carries the permutation along."""
-    out = np.empty(P.shape[0], dtype=np.uint64)
+def _morton_keys(P, x0, y0, scale, out):
+    """Per point, its 32-bit Z-order code in the high half of a uint64 and its index in the low half (into
+    out (N,) uint64): sorting these words sorts by code with ties in index order, and carries the permutation
+    along."""
     for i in numba.prange(P.shape[0]):
         x = np.uint64((P[i, 0] - x0) * scale)
         y = np.uint64((P[i, 1] - y0) * scale)
@@ -81,12 +84,11 @@ def _morton_keys(P, x0, y0, scale):
         y = (y | (y << np.uint64(2))) & np.uint64(0x33333333)
         y = (y | (y << np.uint64(1))) & np.uint64(0x55555555)
         out[i] = ((x | (y << np.uint64(1))) << np.uint64(32)) | np.uint64(i)
-    return out
 
 
-def _sort_high_words_body(keys, n_chunks):
-    """The low 32 bits (int64) of ``keys`` (uint64, overwritten; the result is a view of it or of the
-    scratch array) after a stable sort on their high 32 bits: LSD radix sort, three passes of 11 bits, a pass whose digit is the same everywhere skipped.
+def _sort_high_words_body(keys, tmp, n_chunks):
+    """The low 32 bits (int64) of ``keys`` (uint64, overwritten, as is the scratch ``tmp`` of the same shape;
+    the result is a view of one of them) after a stable sort on their high 32 bits: LSD radix sort, three passes of 11 bits, a pass whose digit is the same everywhere skipped.
 
     Each pass: every chunk (a contiguous range of the current order) counts its digits, then scatters
     its words to the slots after the earlier chunks' words of the same digit, so the sort is stable
@@ -94,7 +96,6 @@ def _sort_high_words_body(keys, n_chunks):
     array and an index array (the sweep's ``delaunay._argsort_nonneg`` sorts full 64-bit float keys,
     so it cannot pack them): measured 3-4x faster than that sort on float codes at 1e6-4e6 points."""
     n = keys.shape[0]
-    tmp = np.empty_like(keys)
     counts = np.zeros((n_chunks, 2048), dtype=np.int64)
     for p in range(3):
         shift = np.uint64(32 + 11 * p)
@@ -140,14 +141,19 @@ _sort_high_words = numba.njit(**PARALLEL_OPTS)(_sort_high_words_body)
 _sort_high_words_serial = numba.njit(**NUMBA_OPTS)(_sort_high_words_body)
 
 
-@numba.njit(**PARALLEL_OPTS)
 def _gather_rows(order, tri):
-    """order[tri] in tri's dtype (the mesh's index dtype: the values are particle indices < N)."""
-    out = np.empty(tri.shape, dtype=tri.dtype)
+    """order[tri] in tri's dtype (the mesh's index dtype: the values are particle indices < N), into
+    :func:`fem_strain.spatial.empty`."""
+    out = empty(tri.shape, tri.dtype)
+    _gather_rows_into(order, tri, out)
+    return out
+
+
+@numba.njit(**PARALLEL_OPTS)
+def _gather_rows_into(order, tri, out):
     for t in numba.prange(tri.shape[0]):
         for k in range(3):
             out[t, k] = order[tri[t, k]]
-    return out
 
 
 def filter_chunks(n: int) -> int:
@@ -187,10 +193,8 @@ def _push_edge(X, best, i, j, lo, hi):
             _push_distinct(best, j, d)
 
 
-def _edge_spacing_chunks_body(X, tri, n_chunks):
+def _edge_spacing_chunks_body(X, tri, n_chunks, best, h):
     n = X.shape[0]
-    best = np.empty((n, 3))
-    h = np.empty(n)
     for c in numba.prange(n_chunks):
         # each chunk owns the nodes [lo, hi): it reads every triangle, writes only its own nodes
         lo = c * n // n_chunks
@@ -220,13 +224,25 @@ def _edge_spacing_chunks_body(X, tri, n_chunks):
                 h[i] = 0.5 * (b0 + b1)
             else:
                 h[i] = (b0 + b1 + b2) / 3.0
+
+
+_edge_spacing_kernel = numba.njit(**PARALLEL_OPTS)(_edge_spacing_chunks_body)
+_edge_spacing_kernel_serial = numba.njit(**NUMBA_OPTS)(_edge_spacing_chunks_body)
+
+
+def edge_spacing_chunks(X, tri, n_chunks, *, kernel=_edge_spacing_kernel):
+    """(N,) per node, the mean of its three shortest distinct Delaunay edges, in one pass over the triangles
+    (no node -> triangle CSR); chunks own node ranges, so any chunk count gives the same bits. The table of
+    three lengths and the result from :func:`fem_strain.spatial.empty`."""
+    n = X.shape[0]
+    h = empty(n)
+    kernel(X, tri, n_chunks, empty((n, 3)), h)
     return h
 
 
-#: per node, the mean of its three shortest distinct Delaunay edges, in one pass over the triangles
-#: (no node -> triangle CSR); chunks own node ranges, so any chunk count gives the same bits
-edge_spacing_chunks = numba.njit(**PARALLEL_OPTS)(_edge_spacing_chunks_body)
-edge_spacing_chunks_serial = numba.njit(**NUMBA_OPTS)(_edge_spacing_chunks_body)
+def edge_spacing_chunks_serial(X, tri, n_chunks):
+    """:func:`edge_spacing_chunks` on one thread (its serial twin in the tests)."""
+    return edge_spacing_chunks(X, tri, n_chunks, kernel=_edge_spacing_kernel_serial)
 
 
 @numba.njit(**INLINE_OPTS)
@@ -252,9 +268,8 @@ def _triangle_test(X, tri, t, h_node, alpha, max_edge):
     return ok, area
 
 
-def _filter_compact_body(X, tri, h_node, alpha, max_edge, n_chunks):
+def _filter_compact_body(X, tri, h_node, alpha, max_edge, n_chunks, area):
     m = tri.shape[0]
-    area = np.empty(m)
     starts = np.zeros(n_chunks + 1, dtype=np.int64)
     for c in numba.prange(n_chunks):
         # each chunk compacts its own range in place (row q <= row t: a row is read before it can be
@@ -286,21 +301,32 @@ def _filter_compact_body(X, tri, h_node, alpha, max_edge, n_chunks):
             tri[dst + j, 1] = tri[lo + j, 1]
             tri[dst + j, 2] = tri[lo + j, 2]
             area[dst + j] = area[lo + j]
-    k = starts[n_chunks]
+    return starts[n_chunks]
+
+
+_filter_kernel = numba.njit(**PARALLEL_OPTS)(_filter_compact_body)
+_filter_kernel_serial = numba.njit(**NUMBA_OPTS)(_filter_compact_body)
+
+
+def filter_triangles(X, tri, h_node, alpha, max_edge, n_chunks, *, kernel=_filter_kernel):
+    """The filter test of every triangle and the compaction of the kept ones **in place** (``tri`` (M, 3) is
+    overwritten): (kept (K, 3), signed area (K,)), views of the front of ``tri`` and of an (M,) array (from
+    :func:`fem_strain.spatial.empty`), in triangle order; chunks own contiguous triangle ranges, so any chunk count gives the same
+    arrays; the circumradius and edges are never stored."""
+    area = empty(tri.shape[0])
+    k = kernel(X, tri, h_node, alpha, max_edge, n_chunks, area)
     return tri[:k], area[:k]
 
 
-#: the filter test of every triangle and the compaction of the kept ones **in place** (``tri`` is overwritten):
-#: (kept (K, 3), signed area (K,)), views of the front of ``tri`` and of an (M,) array, in triangle order;
-#: chunks own contiguous triangle ranges, so any chunk count gives the same arrays; the circumradius and edges
-#: are never stored
-filter_triangles = numba.njit(**PARALLEL_OPTS)(_filter_compact_body)
-filter_triangles_serial = numba.njit(**NUMBA_OPTS)(_filter_compact_body)
+def filter_triangles_serial(X, tri, h_node, alpha, max_edge, n_chunks):
+    """:func:`filter_triangles` on one thread (its serial twin in the tests)."""
+    return filter_triangles(X, tri, h_node, alpha, max_edge, n_chunks, kernel=_filter_kernel_serial)
 
 
-def _node_triangles_chunks_body(tri, n_nodes, n_chunks):
-    """CSR of the triangles around each node (indptr (N+1,) int64, indices (3M,) of tri's dtype), each
-    node's triangles in ascending order; chunks own node ranges (same arrays for any chunk count).
+def _node_triangles_chunks_body(tri, n_nodes, n_chunks, ptr, idx):
+    """CSR of the triangles around each node into ptr (N+2,) int64 (its first N + 1 the indptr) and idx (3M,)
+    of tri's dtype, each node's triangles in ascending order; chunks own node ranges (same arrays for any
+    chunk count).
 
     Every pass runs on the chunks, none on one thread: the counts go to ptr[v + 2] and are summed
     within each chunk, the chunks' offsets are added in a second pass, and the fill uses ptr[v + 1]
@@ -308,7 +334,6 @@ def _node_triangles_chunks_body(tri, n_nodes, n_chunks):
     the fill ptr[:N + 1] is the CSR's indptr, with no cursor copy and no serial prefix sum over the
     nodes. A chunk's cursors ptr[lo + 1 .. hi] are its own: ptr[lo + 1] got its final value from the
     chunk before in the offset pass, which ended before the fill began."""
-    ptr = np.empty(n_nodes + 2, dtype=np.int64)
     ptr[0] = 0
     ptr[1] = 0
     totals = np.zeros(n_chunks + 1, dtype=np.int64)
@@ -333,7 +358,6 @@ def _node_triangles_chunks_body(tri, n_nodes, n_chunks):
         off = totals[c]
         for i in range(c * n_nodes // n_chunks, (c + 1) * n_nodes // n_chunks):
             ptr[i + 2] += off
-    idx = np.empty(totals[n_chunks], dtype=tri.dtype)
     for c in numba.prange(n_chunks):
         lo = c * n_nodes // n_chunks
         hi = (c + 1) * n_nodes // n_chunks
@@ -344,11 +368,25 @@ def _node_triangles_chunks_body(tri, n_nodes, n_chunks):
                     q = ptr[v + 1]
                     idx[q] = t
                     ptr[v + 1] = q + 1
+
+
+_node_triangles_kernel = numba.njit(**PARALLEL_OPTS)(_node_triangles_chunks_body)
+_node_triangles_kernel_serial = numba.njit(**NUMBA_OPTS)(_node_triangles_chunks_body)
+
+
+def node_triangles(tri, n_nodes, n_chunks, *, kernel=_node_triangles_kernel):
+    """CSR of the triangles around each node (indptr (N+1,) int64, indices (3M,) of tri's dtype, each node's
+    triangles in ascending order; any chunk count gives the same arrays), from :func:`fem_strain.spatial.empty`:
+    every vertex of every triangle is one entry, so the sizes are known up front."""
+    ptr = empty(n_nodes + 2, np.int64)
+    idx = empty(3 * tri.shape[0], tri.dtype)
+    kernel(tri, n_nodes, n_chunks, ptr, idx)
     return ptr[:n_nodes + 1], idx
 
 
-node_triangles = numba.njit(**PARALLEL_OPTS)(_node_triangles_chunks_body)
-node_triangles_serial = numba.njit(**NUMBA_OPTS)(_node_triangles_chunks_body)
+def node_triangles_serial(tri, n_nodes, n_chunks):
+    """:func:`node_triangles` on one thread (its serial twin in the tests)."""
+    return node_triangles(tri, n_nodes, n_chunks, kernel=_node_triangles_kernel_serial)
 
 
 @dataclass

@@ -86,6 +86,7 @@ from .polyfit import (LANES, N_TERMS, PACKED_TERMS, PAD, accumulate, clear, coef
                       cubic_moments_lane, cubic_rhs_lane, factor_lanes, factor_nested, gather_patch, pack_lane,
                       scale_and_pad, solve_lanes, unpack_lane, wendland_c2, weighted_cubic_moments)
 from .numba_config import INLINE_OPTS, NUMBA_OPTS, PARALLEL_OPTS
+from .spatial import empty
 
 __all__ = ["RECOVERIES", "ELEMENT_RECOVERIES", "recover", "p1_gradient", "scatter_rows", "area_average", "l2_projection", "patch_recovery", "adaptive_recovery",
            "gauge_recovery", "AdaptiveFactor", "adaptive_factor", "FACTOR_REUSE"]
@@ -129,20 +130,25 @@ def _area_average(He, area, indptr, node_tris):
     return out
 
 
-@numba.njit(**PARALLEL_OPTS)
 def scatter_rows(Hs, order):
-    """out[order[k]] = Hs[k] for (N, 2, 2) Hs: the sorted nodes back to the caller's order, in parallel.
+    """out[order[k]] = Hs[k] for (N, 2, 2) Hs: the sorted nodes back to the caller's order, in parallel (into
+    :func:`fem_strain.spatial.empty`).
 
     A separate pass on purpose: writing through ``order`` inside the recovery kernels
     (random rows from both threads) made the adaptive recovery 0.65 s slower at 1e6."""
-    out = np.empty_like(Hs)
+    out = empty(Hs.shape)
+    _scatter_rows(Hs, order, out)
+    return out
+
+
+@numba.njit(**PARALLEL_OPTS)
+def _scatter_rows(Hs, order, out):
     for k in numba.prange(Hs.shape[0]):
         o = order[k]
         out[o, 0, 0] = Hs[k, 0, 0]
         out[o, 0, 1] = Hs[k, 0, 1]
         out[o, 1, 0] = Hs[k, 1, 0]
         out[o, 1, 1] = Hs[k, 1, 1]
-    return out
 
 
 def area_average(mesh, He):
@@ -250,23 +256,13 @@ def _is_next(v, m, nxt):
     return found
 
 
-def _node_neighbours_body(tri, indptr, node_tris, n_chunks):
-    """CSR of the distinct mesh neighbours of each node: (nb_ptr (N+1,), nb_idx), over n_chunks contiguous chunks.
-
-    In a planar triangulation with consistently oriented (CCW) triangles each
-    directed edge i -> j belongs to at most one triangle, so the "next"
-    vertices of i's triangles are already distinct; a "previous" vertex adds a
-    neighbour only on the boundary of the fan. Each node's list: the next vertices
-    in the order of its triangles, then those previous vertices in the same order.
-    Each node's fan is read into a small per-thread buffer (no per-triangle-corner
-    temporaries: they were 48 MB at 1e6 nodes and half of this kernel's time), no set;
-    a counting pass, then a filling pass.
-    """
+def _node_neighbours_count_body(tri, indptr, node_tris, n_chunks, ptr, totals, fans):
+    """The counting pass of :func:`node_neighbours`: each chunk's running sums of its nodes' distinct
+    neighbours into ptr[i + 1], its total into totals[c + 1] (then summed: each chunk's start), its largest
+    fan into fans[c]."""
     n = indptr.shape[0] - 1
-    ptr = np.empty(n + 1, dtype=np.int64)
     ptr[0] = 0
-    totals = np.zeros(n_chunks + 1, dtype=np.int64)
-    fans = np.empty(n_chunks, dtype=np.int64)  # each chunk's largest fan, for both passes' buffers
+    totals[0] = 0
     for c in numba.prange(n_chunks):
         lo_i = c * n // n_chunks
         hi_i = (c + 1) * n // n_chunks
@@ -289,7 +285,11 @@ def _node_neighbours_body(tri, indptr, node_tris, n_chunks):
         totals[c + 1] = s
     for c in range(n_chunks):
         totals[c + 1] += totals[c]
-    idx = np.empty(totals[n_chunks], dtype=tri.dtype)
+
+
+def _node_neighbours_fill_body(tri, indptr, node_tris, n_chunks, ptr, totals, fans, idx):
+    """The filling pass of :func:`node_neighbours` (after the counting pass, idx of its total size)."""
+    n = indptr.shape[0] - 1
     for c in numba.prange(n_chunks):
         lo_i = c * n // n_chunks
         hi_i = (c + 1) * n // n_chunks
@@ -316,11 +316,41 @@ def _node_neighbours_body(tri, indptr, node_tris, n_chunks):
                         idx[k] = v
                         k += 1
             ptr[i + 1] += totals[c]  # the chunk's own entries: no other chunk reads them
+
+
+_nb_count = numba.njit(**PARALLEL_OPTS)(_node_neighbours_count_body)
+_nb_fill = numba.njit(**PARALLEL_OPTS)(_node_neighbours_fill_body)
+_nb_count_serial = numba.njit(**NUMBA_OPTS)(_node_neighbours_count_body)
+_nb_fill_serial = numba.njit(**NUMBA_OPTS)(_node_neighbours_fill_body)
+
+
+def node_neighbours(tri, indptr, node_tris, n_chunks, *, serial=False):
+    """CSR of the distinct mesh neighbours of each node: (nb_ptr (N+1,) int64, nb_idx of tri's dtype), over
+    n_chunks contiguous chunks (the same arrays for any count; ``serial``: one thread, the tests' twin).
+
+    In a planar triangulation with consistently oriented (CCW) triangles each
+    directed edge i -> j belongs to at most one triangle, so the "next"
+    vertices of i's triangles are already distinct; a "previous" vertex adds a
+    neighbour only on the boundary of the fan. Each node's list: the next vertices
+    in the order of its triangles, then those previous vertices in the same order.
+    Each node's fan is read into a small per-thread buffer (no per-triangle-corner
+    temporaries: they were 48 MB at 1e6 nodes and half of this kernel's time), no set;
+    a counting pass, then a filling pass. Both arrays from :func:`fem_strain.spatial.empty` (nb_idx between
+    the passes).
+    """
+    n = indptr.shape[0] - 1
+    ptr = empty(n + 1, np.int64)
+    totals = np.zeros(n_chunks + 1, dtype=np.int64)
+    fans = np.empty(n_chunks, dtype=np.int64)  # each chunk's largest fan, for both passes' buffers
+    (_nb_count_serial if serial else _nb_count)(tri, indptr, node_tris, n_chunks, ptr, totals, fans)
+    idx = empty(int(totals[n_chunks]), tri.dtype)
+    (_nb_fill_serial if serial else _nb_fill)(tri, indptr, node_tris, n_chunks, ptr, totals, fans, idx)
     return ptr, idx
 
 
-node_neighbours = numba.njit(**PARALLEL_OPTS)(_node_neighbours_body)
-node_neighbours_serial = numba.njit(**NUMBA_OPTS)(_node_neighbours_body)
+def node_neighbours_serial(tri, indptr, node_tris, n_chunks):
+    """:func:`node_neighbours` on one thread."""
+    return node_neighbours(tri, indptr, node_tris, n_chunks, serial=True)
 
 
 @numba.njit(**NUMBA_OPTS)
@@ -671,10 +701,12 @@ def _fit_terms(n_patch):
 
 
 @numba.njit(**PARALLEL_OPTS)
-def _adaptive(X, x, nb_ptr, nb_idx, indptr, node_tris, tri, area, min_patch, threshold, stamps, want_indicator):
+def _adaptive(X, x, nb_ptr, nb_idx, indptr, node_tris, tri, area, min_patch, threshold, stamps, want_indicator, out):
     """The adaptive recovery over contiguous chunks of nodes, one per row of ``stamps`` (n_chunks, N), any contents
-    (each chunk fills its own row with -1, see :func:`_stamps`). Returns (H, level, indicator); the indicator
-    is an empty array unless ``want_indicator`` (8 B per node of fresh pages nobody reads otherwise).
+    (each chunk fills its own row with -1, see :func:`_stamps`). H goes into ``out`` (N, 2, 2), any contents
+    (each chunk sets its rows; :func:`fem_strain.spatial.empty` makes it). Returns
+    (out, level, indicator); the indicator is an empty array unless ``want_indicator`` (8 B per node of fresh
+    pages nobody reads otherwise).
 
     Nodes go through in batches of LANES: each node's patch is grown and gathered and its
     moments summed into its lane, then the batch is factored and solved together
@@ -682,7 +714,6 @@ def _adaptive(X, x, nb_ptr, nb_idx, indptr, node_tris, tri, area, min_patch, thr
     """
     n = X.shape[0]
     n_chunks = stamps.shape[0]
-    out = np.empty((n, 2, 2))
     level = np.empty(n, dtype=np.int8)
     indicator = np.empty(n if want_indicator else 0)
     for c in numba.prange(n_chunks):
@@ -795,11 +826,11 @@ def _adaptive_factor(X, nb_ptr, nb_idx, indptr, min_patch, stamps, patch_ptr, pa
 
 @numba.njit(**PARALLEL_OPTS)
 def _adaptive_reuse(X, x, patch_ptr, patch_idx, packed, fit_ok, fit_inv_h, indptr, node_tris, tri, area, threshold,
-                    n_chunks, want_indicator):
+                    n_chunks, want_indicator, out):
     """:func:`_adaptive` from a kept factor (:func:`_adaptive_factor`): only the right-hand sides are summed,
-    then the same solve and decision; identical results."""
+    then the same solve and decision; identical results. ``out`` (N, 2, 2) NaN on entry (the nodes in no
+    triangle keep it)."""
     n = X.shape[0]
-    out = np.full((n, 2, 2), np.nan)
     level = np.zeros(n, dtype=np.int8)
     indicator = np.full(n if want_indicator else 0, np.nan)
     for c in numba.prange(n_chunks):
@@ -915,12 +946,13 @@ def adaptive_recovery(mesh, x, *, threshold: float = ADAPTIVE_THRESHOLD, min_pat
             raise ValueError("the AdaptiveFactor was built for another mesh or min_patch")
         H, level, ind = _adaptive_reuse(mesh.points, x, factor.patch_ptr, factor.patch_idx, factor.packed,
                                         factor.fit_ok, factor.inv_h, mesh.node_indptr, mesh.node_tris, mesh.triangles,
-                                        mesh.area, float(threshold), n_chunks, bool(indicator))
+                                        mesh.area, float(threshold), n_chunks, bool(indicator),
+                                        np.full((mesh.n_points, 2, 2), np.nan))
     else:
         nb_ptr, nb_idx = mesh_neighbours(mesh)
         H, level, ind = _adaptive(mesh.points, x, nb_ptr, nb_idx, mesh.node_indptr, mesh.node_tris, mesh.triangles,
                                   mesh.area, min_patch, float(threshold), _stamps(n_chunks, mesh.n_points),
-                                  bool(indicator))
+                                  bool(indicator), empty((mesh.n_points, 2, 2)))
     return H, level, (ind if indicator else None)
 
 

@@ -1,5 +1,5 @@
 """Spatial helpers shared by the strain methods (FD, LSQ) and the benchmarks: the bounding box, the mean
-particle spacing, a counting sort of points into square cells, a parallel row gather and copy."""
+particle spacing, a counting sort of points into square cells, and a parallel row gather."""
 from __future__ import annotations
 
 import numba
@@ -8,7 +8,7 @@ import numpy as np
 from .errors import InputError
 from .numba_config import NUMBA_OPTS, PARALLEL_OPTS
 
-__all__ = ["bounds", "bounds_pass", "mean_spacing", "cell_sort", "take_rows", "copy_rows"]
+__all__ = ["bounds", "bounds_pass", "mean_spacing", "cell_sort", "take_rows", "empty"]
 
 
 def bounds(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -38,26 +38,46 @@ def mean_spacing(X: np.ndarray, lo=None, hi=None) -> float:
     return float(np.sqrt(lmax * lmin / n))
 
 
-@numba.njit(**PARALLEL_OPTS)
+#: glibc's largest mmap threshold: larger blocks are mapped fresh by every allocation and unmapped when freed
+_HEAP_BLOCK_MAX = 32 << 20
+
+
+def empty(shape, dtype=np.float64) -> np.ndarray:
+    """An uninitialised array for a kernel's output or scratch, allocated the way that touches fastest on this
+    VM (issue 14, session 13, where fresh memory costs about 3 us per 4 KiB page):
+
+    * up to 32 MiB (glibc's largest mmap threshold) by numpy, which asks for transparent huge pages from 4 MB
+      up. Such blocks come from the heap and are reused by the next call; in a kernel's own allocation the
+      same arrays were faulted again call after call (a cold 1e6 call made 50k page faults and 0.13-0.14 s
+      of system time; with the mesh's and the recovery's arrays allocated here 17k and 0.07-0.08 s);
+    * above it inside numba (plain pages): such blocks are mapped fresh by every call either way, and huge
+      pages there measured slower (a 4e6 call 1.04x, its system time no lower).
+    """
+    shape = (shape,) if isinstance(shape, (int, np.integer)) else tuple(shape)
+    dtype = np.dtype(dtype)
+    if int(np.prod(shape, dtype=np.int64)) * dtype.itemsize <= _HEAP_BLOCK_MAX:
+        return np.empty(shape, dtype)
+    return _numba_empty(tuple(int(d) for d in shape), dtype.type)
+
+
+@numba.njit(**NUMBA_OPTS)
+def _numba_empty(shape, dtype):
+    return np.empty(shape, dtype)
+
+
 def take_rows(A, order):
-    """A[order] for A (N, 2) float64, as a parallel gather."""
-    out = np.empty((order.shape[0], 2))
+    """A[order] for A (N, 2) float64, as a parallel gather (into :func:`empty`)."""
+    out = empty((order.shape[0], 2))
+    _take_rows(A, order, out)
+    return out
+
+
+@numba.njit(**PARALLEL_OPTS)
+def _take_rows(A, order, out):
     for p in numba.prange(order.shape[0]):
         q = order[p]
         out[p, 0] = A[q, 0]
         out[p, 1] = A[q, 1]
-    return out
-
-
-@numba.njit(**PARALLEL_OPTS)
-def copy_rows(A):
-    """A copy of A (N, 2) float64, its fresh pages first touched by both threads (numpy's copy touches them
-    all in one: about 3 us per 4 KiB page of fresh memory on this VM)."""
-    out = np.empty((A.shape[0], 2))
-    for p in numba.prange(A.shape[0]):
-        out[p, 0] = A[p, 0]
-        out[p, 1] = A[p, 1]
-    return out
 
 
 @numba.njit(**NUMBA_OPTS)

@@ -24,7 +24,7 @@ from .errors import InputError
 from .measures import evaluate, resolve_fields
 from .methods import DEFAULT_METHOD, get_method, no_stage, validate_options
 from .result import LazyFields, StrainResult, TriMesh, paired_attributes
-from .spatial import bounds_pass, copy_rows, take_rows
+from .spatial import bounds_pass, take_rows
 
 __all__ = ["compute_strain", "StrainWarning"]
 
@@ -73,11 +73,11 @@ def _paired_rows(P, index, *, owned):
     """(M, 2) C-contiguous rows of P in pairing order, never the caller's own array.
 
     The identity (``index`` None) costs nothing when P belongs to a Snapshot made here from
-    the caller's array (``owned``) and one parallel copy otherwise (its fresh pages touched by
-    both threads); other orders a parallel gather (numpy's fancy indexing of (N, 2) rows took
-    4x longer)."""
+    the caller's array (``owned``) and one copy otherwise (numpy's: its allocation asks for huge
+    pages, which a copy inside a numba kernel does not, and was measured twice as slow cold);
+    other orders a parallel gather (numpy's fancy indexing of (N, 2) rows took 4x longer)."""
     if index is None:
-        return P if owned else copy_rows(P)
+        return P if owned else P.copy()
     return take_rows(P, index)
 
 

@@ -991,7 +991,7 @@ def test_output_by_first_vertex_matches_serial_twin_and_numpy(chunks):
     for kernel, c in ((D._output_by_first_vertex, chunks), (D._output_by_first_vertex_serial, 1)):
         for dtype in (np.int32, np.int64):
             out = np.full(plain.shape, -1, dtype)
-            kernel(tri, gmap_a, gmap_b, na, lo, hi, len(p), c, out)
+            kernel(tri, gmap_a, gmap_b, na, lo, hi, len(p), c, out, np.full((c, len(p)), 7, dtype))  # any scratch
             np.testing.assert_array_equal(out, ref)
     for backend in ("auto", "numba", "scipy"):
         for parallel in (False, True):

@@ -122,22 +122,40 @@ def test_morton_order_radix_sort_matches_a_stable_numpy_sort(chunks):
             order = fm.morton_order(P, bits=bits, n_chunks=chunks)
             assert order.dtype == np.int64
             np.testing.assert_array_equal(order, ref)
-            keys = fm._morton_keys(P, lo[0], lo[1], scale)
-            np.testing.assert_array_equal(fm._sort_high_words_serial(keys.copy(), 1), ref)
+            keys = np.empty(len(P), np.uint64)
+            fm._morton_keys(P, lo[0], lo[1], scale, keys)
+            np.testing.assert_array_equal(fm._sort_high_words_serial(keys.copy(), np.ones_like(keys), 1), ref)
     with pytest.raises(ValueError, match="bits"):
         fm.morton_order(clouds[0], bits=17)
 
 
-def test_copy_rows_and_the_result_never_holds_the_callers_snapshot_arrays():
+def test_take_rows_and_the_result_never_holds_the_callers_snapshot_arrays():
     from fem_strain import Snapshot, compute_strain
-    from fem_strain.spatial import copy_rows
+    from fem_strain.spatial import take_rows
 
     P = np.random.default_rng(5).random((1001, 2))
-    C = copy_rows(P)
-    np.testing.assert_array_equal(C, P)
-    assert not np.shares_memory(C, P) and C.flags.c_contiguous and C.dtype == np.float64
+    order = np.random.default_rng(6).permutation(1001)
+    np.testing.assert_array_equal(take_rows(P, order), P[order])
     ref, cur = Snapshot(P), Snapshot(P * 1.01)
     res = compute_strain(ref, cur, fields=("J",), warn=False)
     assert not np.shares_memory(res.reference_positions, ref.positions)
     assert not np.shares_memory(res.current_positions, cur.positions)
     np.testing.assert_array_equal(res.reference_positions, ref.positions)
+
+
+def test_empty_allocates_either_way_and_the_mesh_does_not_depend_on_it(monkeypatch):
+    from fem_strain import spatial
+
+    for shape, dtype in (((7, 3), np.int32), (5, np.uint64), ((4, 2, 2), np.float64), (0, np.int64)):
+        for limit in (spatial._HEAP_BLOCK_MAX, 0):  # numpy's allocation, then numba's
+            monkeypatch.setattr(spatial, "_HEAP_BLOCK_MAX", limit)
+            a = spatial.empty(shape, dtype)
+            assert a.shape == ((shape,) if isinstance(shape, int) else shape) and a.dtype == dtype
+            assert a.flags.c_contiguous and a.flags.writeable
+    monkeypatch.setattr(spatial, "_HEAP_BLOCK_MAX", 32 << 20)
+    P = np.random.default_rng(8).random((3000, 2))
+    want = fm.build_mesh(P)
+    monkeypatch.setattr(spatial, "_HEAP_BLOCK_MAX", 0)  # every array of the mesh from numba's allocator
+    got = fm.build_mesh(P)
+    for name in ("points", "order", "triangles", "area", "spacing", "node_indptr", "node_tris", "has_element"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)

@@ -94,14 +94,17 @@ def test_recoveries_independent_of_chunks_and_scatter(scene, name):
     nb_ptr, nb_idx = rc.mesh_neighbours(mesh)
     args = (mesh.points, xs, nb_ptr, nb_idx, mesh.node_indptr, mesh.node_tris, mesh.triangles, mesh.area)
     if name == "adaptive":
-        runs = [rc._adaptive(*args, 16, 0.15, rc._stamps(c, mesh.n_points), True) for c in (1, 2, 5)]
+        def out():
+            return np.empty((mesh.n_points, 2, 2))
+
+        runs = [rc._adaptive(*args, 16, 0.15, rc._stamps(c, mesh.n_points), True, out()) for c in (1, 2, 5)]
         # the kernel fills its stamps and outputs itself: stamp rows full of node numbers (every patch
-        # would look grown already if they were kept) give the same bits
+        # would look grown already if they were kept) and an output full of numbers give the same bits
         junk = np.tile(np.arange(mesh.n_points, dtype=np.int32), (2, 1))
-        runs.append(rc._adaptive(*args, 16, 0.15, junk, True))
+        runs.append(rc._adaptive(*args, 16, 0.15, junk, True, np.ones((mesh.n_points, 2, 2))))
         # without the indicator (the default path): the same H and levels, and no indicator array
         for c in (1, 2):
-            H, level, ind = rc._adaptive(*args, 16, 0.15, rc._stamps(c, mesh.n_points), False)
+            H, level, ind = rc._adaptive(*args, 16, 0.15, rc._stamps(c, mesh.n_points), False, out())
             np.testing.assert_array_equal(H, runs[0][0])
             np.testing.assert_array_equal(level, runs[0][1])
             assert ind.shape == (0,)
@@ -253,7 +256,7 @@ def test_kept_factor_gives_identical_recovery(scene):
         for c in (1, 3):
             warm = rc._adaptive_reuse(mesh.points, V, factor.patch_ptr, factor.patch_idx, factor.packed, factor.fit_ok,
                                       factor.inv_h, mesh.node_indptr, mesh.node_tris, mesh.triangles, mesh.area, 0.15,
-                                      c, True)
+                                      c, True, np.full((mesh.n_points, 2, 2), np.nan))
             for a, b in zip(cold, warm):
                 np.testing.assert_array_equal(a, b)
             lean = rc.adaptive_recovery(mesh, V, factor=factor, indicator=False)
