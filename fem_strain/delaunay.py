@@ -1961,17 +1961,24 @@ def delaunay_by_first_vertex(points, *, backend="auto", parallel=None, n_chunks=
     return _delaunay_any(points, backend, parallel, max(1, int(n_chunks)))
 
 
-def _emit(tri, gmap_a, gmap_b, na, hole_lo, hole_hi, n, sort_chunks):
+def _emit(tri, gmap_a, gmap_b, na, hole_lo, hole_hi, n, sort_chunks, room=None):
     """The output (M, 3) of the clockwise half-edge vertex array tri (see _parts_output):
     int64 in triangle order (sort_chunks None), else sorted by smallest vertex with the
-    index dtype of the mesh (int32 while 3 M and N + 1 fit)."""
+    index dtype of the mesh (int32 while 3 M and N + 1 fit). room: an array the output pass may
+    write the sorted rows into (the two-core path's half-edge links, dead by then: pages the
+    sweeps have touched already, where a new array would be fresh ones), used if its dtype and
+    size fit; it must not be tri."""
     nt = (tri.shape[0] - (hole_hi - hole_lo)) // 3
     if sort_chunks is None:
         out = np.empty((nt, 3), np.int64)
         _parts_output(tri, gmap_a, gmap_b, na, hole_lo, hole_hi, out)
         return out
     big = max(3 * nt, n + 1) >= np.iinfo(np.int32).max
-    out = np.empty((nt, 3), np.int64 if big else np.int32)
+    dtype = np.int64 if big else np.int32
+    if room is not None and room.dtype == dtype and room.size >= 3 * nt and room.flags.c_contiguous:
+        out = room[:3 * nt].reshape(nt, 3)
+    else:
+        out = np.empty((nt, 3), dtype)
     chunks = min(sort_chunks, max(n, 1))
     _output_by_first_vertex(tri, gmap_a, gmap_b, na, hole_lo, hole_hi, n, chunks, out, empty((chunks, n), out.dtype))
     return out
@@ -1989,9 +1996,10 @@ def _delaunay_any(points, backend, parallel, sort_chunks):
         if _use_two_parts(n, parallel):
             res = _two_parts_mesh(pts, check)
             if res is not None:
-                tri, gmap_a, gmap_b, na, hole_lo, hole_hi, ok, _ = res
+                tri, gmap_a, gmap_b, na, hole_lo, hole_hi, ok, seam = res
                 if ok:
-                    return _emit(tri, gmap_a, gmap_b, na, hole_lo, hole_hi, n, sort_chunks)
+                    # the rows into the half-edge links (seam[2]): nothing reads them after the checks
+                    return _emit(tri, gmap_a, gmap_b, na, hole_lo, hole_hi, n, sort_chunks, room=seam[2])
                 log.warning("delaunay: two-part result failed the sanity check; using the serial sweep for %d points",
                             n)
         tri, ids, ok = _delaunay_numba(pts, check=check)

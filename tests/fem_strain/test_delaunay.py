@@ -999,6 +999,9 @@ def test_output_by_first_vertex_matches_serial_twin_and_numpy(chunks):
             srt = delaunay_by_first_vertex(p, backend=backend, parallel=parallel, n_chunks=chunks)
             assert srt.dtype == np.int32
             np.testing.assert_array_equal(srt, rows[np.argsort(rows.min(axis=1), kind="stable")])
+            if parallel and backend != "scipy":
+                # the two-core path writes its rows into the dead half-edge links (a larger buffer)
+                assert srt.base is not None and srt.base.size > srt.size
     # no triangle: the same empty answer
     line = np.column_stack([np.arange(10.0), np.arange(10.0)])
     assert delaunay_by_first_vertex(line).shape == (0, 3)
