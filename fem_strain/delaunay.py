@@ -65,6 +65,7 @@ from numba import njit, prange
 
 from .errors import InputError
 from .numba_config import INLINE_OPTS, NUMBA_OPTS, PARALLEL_OPTS
+from .spatial import empty
 
 log = logging.getLogger(__name__)
 
@@ -390,6 +391,13 @@ def _normalise(pts):
     whatever the unit. Returns (x, y, cx, cy, tol): scaled coordinates, the scaled bbox
     centre, and the near-duplicate tolerance (0.0 if all points coincide)."""
     n = pts.shape[0]
+    return _normalise_into(pts, np.empty(n, np.float64), np.empty(n, np.float64))
+
+
+@njit(**NUMBA_OPTS)
+def _normalise_into(pts, x, y):
+    """:func:`_normalise` into the (N,) arrays x, y (the two-core path's, from :func:`fem_strain.spatial.empty`)."""
+    n = pts.shape[0]
     minx = np.inf
     miny = np.inf
     maxx = -np.inf
@@ -405,8 +413,6 @@ def _normalise(pts):
             miny = py
         if py > maxy:
             maxy = py
-    x = np.empty(n, np.float64)
-    y = np.empty(n, np.float64)
     if n == 0:
         return x, y, 0.0, 0.0, 0.0
     # halves first: neither the centre nor the extent can overflow
@@ -1533,16 +1539,15 @@ def _parts_output(tri, gmap_a, gmap_b, na, hole_lo, hole_hi, out):
         out[i, 2] = _out_vertex(tri, 3 * t + 1, gmap_a, gmap_b, na)
 
 
-def _output_by_first_vertex_body(tri, gmap_a, gmap_b, na, hole_lo, hole_hi, n_nodes, n_chunks, out):
+def _output_by_first_vertex_body(tri, gmap_a, gmap_b, na, hole_lo, hole_hi, n_nodes, n_chunks, out, counts):
     """The rows of :func:`_parts_output`, ordered by their smallest vertex, ties by triangle
     index (a stable counting sort), written straight into out: no unsorted copy. The
     mesh's later passes (spacing, filter, CSR, recovery) then read neighbouring vertices
     for neighbouring triangles. Chunks own contiguous triangle ranges, each with its own
     histogram; a chunk's rows of one key go after the earlier chunks' rows of that key, so
-    every chunk count gives the same array."""
+    every chunk count gives the same array. counts: (n_chunks, n_nodes) scratch of out's dtype, any contents
+    (slots < nt: the output's own dtype holds them, int32 while the mesh is int32: half the bytes)."""
     nt = out.shape[0]
-    # slots < nt: the output's own dtype holds them (int32 while the mesh is int32: half the bytes)
-    counts = np.empty((n_chunks, n_nodes), dtype=out.dtype)
     for c in prange(n_chunks):
         counts[c, :] = 0  # first touched by the thread that counts into it, not in one thread before
         for i in range(c * nt // n_chunks, (c + 1) * nt // n_chunks):
@@ -1795,7 +1800,7 @@ def _two_parts_mesh(pts: np.ndarray, check: bool, timings: dict | None = None):
     n = pts.shape[0]
     if n > _MAX_POINTS_NUMBA:
         return None
-    x, y, bcx, bcy, tol = _normalise(pts)
+    x, y, bcx, bcy, tol = _normalise_into(pts, empty(n), empty(n))
     if not tol > 0.0:
         return None
     if np.ptp(y) > np.ptp(x):
@@ -1956,18 +1961,26 @@ def delaunay_by_first_vertex(points, *, backend="auto", parallel=None, n_chunks=
     return _delaunay_any(points, backend, parallel, max(1, int(n_chunks)))
 
 
-def _emit(tri, gmap_a, gmap_b, na, hole_lo, hole_hi, n, sort_chunks):
+def _emit(tri, gmap_a, gmap_b, na, hole_lo, hole_hi, n, sort_chunks, room=None):
     """The output (M, 3) of the clockwise half-edge vertex array tri (see _parts_output):
     int64 in triangle order (sort_chunks None), else sorted by smallest vertex with the
-    index dtype of the mesh (int32 while 3 M and N + 1 fit)."""
+    index dtype of the mesh (int32 while 3 M and N + 1 fit). room: an array the output pass may
+    write the sorted rows into (the two-core path's half-edge links, dead by then: pages the
+    sweeps have touched already, where a new array would be fresh ones), used if its dtype and
+    size fit; it must not be tri."""
     nt = (tri.shape[0] - (hole_hi - hole_lo)) // 3
     if sort_chunks is None:
         out = np.empty((nt, 3), np.int64)
         _parts_output(tri, gmap_a, gmap_b, na, hole_lo, hole_hi, out)
         return out
     big = max(3 * nt, n + 1) >= np.iinfo(np.int32).max
-    out = np.empty((nt, 3), np.int64 if big else np.int32)
-    _output_by_first_vertex(tri, gmap_a, gmap_b, na, hole_lo, hole_hi, n, min(sort_chunks, max(n, 1)), out)
+    dtype = np.int64 if big else np.int32
+    if room is not None and room.dtype == dtype and room.size >= 3 * nt and room.flags.c_contiguous:
+        out = room[:3 * nt].reshape(nt, 3)
+    else:
+        out = np.empty((nt, 3), dtype)
+    chunks = min(sort_chunks, max(n, 1))
+    _output_by_first_vertex(tri, gmap_a, gmap_b, na, hole_lo, hole_hi, n, chunks, out, empty((chunks, n), out.dtype))
     return out
 
 
@@ -1983,9 +1996,10 @@ def _delaunay_any(points, backend, parallel, sort_chunks):
         if _use_two_parts(n, parallel):
             res = _two_parts_mesh(pts, check)
             if res is not None:
-                tri, gmap_a, gmap_b, na, hole_lo, hole_hi, ok, _ = res
+                tri, gmap_a, gmap_b, na, hole_lo, hole_hi, ok, seam = res
                 if ok:
-                    return _emit(tri, gmap_a, gmap_b, na, hole_lo, hole_hi, n, sort_chunks)
+                    # the rows into the half-edge links (seam[2]): nothing reads them after the checks
+                    return _emit(tri, gmap_a, gmap_b, na, hole_lo, hole_hi, n, sort_chunks, room=seam[2])
                 log.warning("delaunay: two-part result failed the sanity check; using the serial sweep for %d points",
                             n)
         tri, ids, ok = _delaunay_numba(pts, check=check)

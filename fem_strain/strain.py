@@ -73,8 +73,9 @@ def _paired_rows(P, index, *, owned):
     """(M, 2) C-contiguous rows of P in pairing order, never the caller's own array.
 
     The identity (``index`` None) costs nothing when P belongs to a Snapshot made here from
-    the caller's array (``owned``) and one copy otherwise; other orders a parallel gather
-    (numpy's fancy indexing of (N, 2) rows took 4x longer)."""
+    the caller's array (``owned``) and one copy otherwise (numpy's: its allocation asks for huge
+    pages, which a copy inside a numba kernel does not, and was measured twice as slow cold);
+    other orders a parallel gather (numpy's fancy indexing of (N, 2) rows took 4x longer)."""
     if index is None:
         return P if owned else P.copy()
     return take_rows(P, index)

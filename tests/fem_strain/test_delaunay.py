@@ -991,7 +991,7 @@ def test_output_by_first_vertex_matches_serial_twin_and_numpy(chunks):
     for kernel, c in ((D._output_by_first_vertex, chunks), (D._output_by_first_vertex_serial, 1)):
         for dtype in (np.int32, np.int64):
             out = np.full(plain.shape, -1, dtype)
-            kernel(tri, gmap_a, gmap_b, na, lo, hi, len(p), c, out)
+            kernel(tri, gmap_a, gmap_b, na, lo, hi, len(p), c, out, np.full((c, len(p)), 7, dtype))  # any scratch
             np.testing.assert_array_equal(out, ref)
     for backend in ("auto", "numba", "scipy"):
         for parallel in (False, True):
@@ -999,6 +999,9 @@ def test_output_by_first_vertex_matches_serial_twin_and_numpy(chunks):
             srt = delaunay_by_first_vertex(p, backend=backend, parallel=parallel, n_chunks=chunks)
             assert srt.dtype == np.int32
             np.testing.assert_array_equal(srt, rows[np.argsort(rows.min(axis=1), kind="stable")])
+            if parallel and backend != "scipy":
+                # the two-core path writes its rows into the dead half-edge links (a larger buffer)
+                assert srt.base is not None and srt.base.size > srt.size
     # no triangle: the same empty answer
     line = np.column_stack([np.arange(10.0), np.arange(10.0)])
     assert delaunay_by_first_vertex(line).shape == (0, 3)
