@@ -185,7 +185,8 @@ def build_parser() -> argparse.ArgumentParser:
             "with free cohesion, the residual's through the origin). One evaluation = one\n"
             "biaxial series (about 4-5 min on one loaded core) per sample; with\n"
             "--sample-seeds S1,S2 each evaluation tests one sample per seed and scores\n"
-            "the mean of their angles (one sample's move by ~0.5-1 deg with its seed).\n\n"
+            "the mean of their angles (one sample's peak moves by up to ~2.5 deg with\n"
+            "its seed at low rolling resistance, ~0.4 deg at the defaults).\n\n"
             "Search, in this order: secant on mu at fixed mu_r until the peak angle is\n"
             "within --tolerance-deg, then secant on mu_r at that mu for the residual angle,\n"
             "then both again while the budget (--max-evaluations) lasts. The stiffness,\n"
@@ -203,7 +204,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="confining stresses in Pa (default biaxial.confining_stresses: 100,300,600)")
     c.add_argument("--sample-seeds", type=_seed_list, metavar="S1,S2,...",
                    help="packing seeds of the biaxial samples; each evaluation scores the mean of their angles "
-                        "(default: biaxial.seed, one sample; one sample's angles move by ~0.5-1 deg with its seed)")
+                        "(default: biaxial.seed, one sample; one sample's peak moves by up to ~2.5 deg with its seed)")
     c.add_argument("--max-evaluations", type=_pos_int, default=8, metavar="N",
                    help="budget of biaxial series (default 8)")
     c.add_argument("--tolerance-deg", type=_positive_float, default=1.0, metavar="D",

@@ -24,8 +24,9 @@ Search (coordinate secant, in this order; every evaluation is recorded):
 3. stages 1 and 2 again while the evaluation budget (``max_evaluations``) lasts
    and either angle is off.
 
-Several samples (``sample_seeds``): one sample's angles move by 0.5-1 deg
-with its packing seed (``biaxial.seed``), about the tolerance, so an
+Several samples (``sample_seeds``): one sample's peak moves with its packing
+seed (``biaxial.seed``) by up to 2.5 deg at low rolling resistance (0.4 deg at
+the microbeads' defaults; session 13), as much as the tolerance or more, so an
 evaluation may run the series on each of several samples and score the
 **mean** of their envelope angles (every sample's angles are recorded:
 ``per_seed``); each sample is compacted once per confining stress.
