@@ -7,7 +7,8 @@ frictional stage every ``--measure-every`` steps the dense-packing measures and 
 It runs ``dem.scenes.sandbox.build_reference`` (the settling ``dem run sandbox`` does, with the same
 configuration: defaults, then ``--config``) with its ``settle`` wrapped to record, at every check
 (``settle.check_every_steps``), the kinetic energy per particle / (m g d) and the fastest disk /
-sqrt(g d) against the stage's tolerances, and in stage 2 (the trimmed pack with friction) the solid
+sqrt(g d) against the stage's tolerances (stage "1b": the stiffening after a softer frictionless stage,
+``settle.frictionless_kn``), and in stage 2 (the trimmed pack with friction) the solid
 fraction and contacts per particle (``sandbox.measure_packing``) and the mean contact overlap under the
 wedge (``run.overlap_stats``).  Printed: per stage the steps taken, the first check at which the KE
 criterion alone was met, and the stage-2 measures over the steps; the JSON holds every check.  The
@@ -38,7 +39,8 @@ def profile(cfg: dict, measure_every: int) -> tuple[list, dict]:
     plain = sandbox.settle
 
     def recorded(sim, cfg_, label="settling", progress=None, ke_tol=None, vmax_tol=None):
-        stage = 2 if "trimmed" in label else 1
+        # 1: the frictionless fill, "1b": its stiffening (settle.frictionless_kn), 2: the trimmed pack
+        stage = 2 if "trimmed" in label else "1b" if "stiffening" in label else 1
 
         def cb(done, ke, vmax):
             rec = {"stage": stage, "steps": done, "ke_ratio": ke, "vmax_ratio": vmax, "particles": sim.state.n,
@@ -74,7 +76,7 @@ def main(argv=None):
     cfg["scene"]["scale"] = a.scale
     rows, info = profile(cfg, a.measure_every)
     st = cfg["settle"]
-    for stage, tol in ((1, st["frictionless_ke_tol"]), (2, st["ke_tol"])):
+    for stage, tol in ((1, st["frictionless_ke_tol"]), ("1b", st["frictionless_ke_tol"]), (2, st["ke_tol"])):
         mine = [r for r in rows if r["stage"] == stage]
         if not mine:
             continue

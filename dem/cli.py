@@ -406,6 +406,18 @@ def _cmd_calibrate(args) -> int:
     return 0
 
 
+def _settled_how(run: dict) -> str:
+    """How the reference was settled, and in how many steps per stage (when recorded)."""
+    if not run.get("frictionless_first"):
+        return "settled with friction"
+    kn = run.get("settle_kn_frictionless_n_per_m")
+    how = "settled frictionless first" + (f" at kn {kn:.3g} N/m, then stiffened" if kn else "")
+    stages = run.get("settle_steps_stages")
+    if stages:
+        how += f"; {' + '.join(f'{s:,}' for s in stages)} steps"
+    return how
+
+
 def _fmt(v, spec, scale=1.0):
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         width = spec.split(".")[0]
@@ -457,7 +469,7 @@ def info_text(folder: Path) -> str:
               f"packing      solid fraction {_fmt(run.get('solid_fraction'), '.3f')} and "
               f"{_fmt(run.get('contacts_per_particle'), '.2f')} contacts/particle in the bulk "
               f"({_fmt(run.get('contacts_per_particle_all'), '.2f')} over all particles; settled "
-              f"{'frictionless first' if run.get('frictionless_first') else 'with friction'})",
+              f"{_settled_how(run)})",
               f"stiffness    sand kn {_fmt(run.get('kn_sand_n_per_m'), '.3g')} N/m: mean overlap / radius under "
               f"the wedge {_fmt((snaps[0] if snaps else {}).get('overlap_mean_over_radius_under_wedge'), '.2e')} "
               f"(criterion <= 1e-3{_met(run.get('overlap_criterion_met'))}; it needs sand kn >= "

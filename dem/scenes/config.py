@@ -158,6 +158,7 @@ def validate_config(cfg: dict) -> dict:
     for k in ("ke_tol", "vmax_tol", "max_time", "compaction", "frictionless_ke_tol", "frictionless_vmax_tol"):
         _pos(cfg, "settle", k)
     _pos(cfg, "settle", "margin_diameters", allow_zero=True)
+    _pos(cfg, "settle", "frictionless_kn", allow_zero=True)
     if not isinstance(cfg["settle"]["frictionless_first"], bool):
         raise InputError(f"settle.frictionless_first: must be true or false, got "
                          f"{cfg['settle']['frictionless_first']!r}")

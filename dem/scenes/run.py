@@ -505,7 +505,13 @@ def run_sandbox(out, cfg: dict | None = None, *, resume: bool = False, progress:
                    "wall_speed_m_per_s": v, "wall_step_m": v * sim.dt,
                    "box_length_m": geo.length, "stack_height_m": geo.stack,
                    "band_m": geo.band, "wedge_height_m": geo.wedge_height,
-                   "settle_steps": info["settle_steps_1"] + info["settle_steps_2"],
+                   "settle_steps": (info["settle_steps_1"] + info.get("settle_steps_stiffening", 0)
+                                    + info["settle_steps_2"]),
+                   # the fill frictionless (at settle_kn_frictionless_n_per_m when softer), its
+                   # stiffening, the trimmed pack with friction
+                   "settle_steps_stages": [info["settle_steps_1"], info.get("settle_steps_stiffening", 0),
+                                           info["settle_steps_2"]],
+                   "settle_kn_frictionless_n_per_m": info.get("settle_kn_frictionless"),
                    "settle_wall_seconds": info["settle_seconds"],
                    "shortening_total_m": cfg["shortening"]["shortening"],
                    "snapshot_steps": plan}

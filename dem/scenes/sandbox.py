@@ -298,6 +298,20 @@ def frictionless(table: MaterialTable) -> MaterialTable:
     return MaterialTable([dataclasses.replace(m, friction=0.0, rolling_friction=0.0, residual_friction=None) for m in table.materials])
 
 
+def settle_kn(cfg: dict, table: MaterialTable) -> float | None:
+    """Contact stiffness (N/m) of the frictionless settling stage: ``settle.frictionless_kn`` when it
+    is softer than every particle material, else None (the materials' own stiffness)."""
+    kn = float(cfg["settle"].get("frictionless_kn", 0.0))
+    stiff = [m.kn for m in table.materials if m.name != "wall"]
+    return kn if kn > 0 and stiff and kn < min(stiff) else None
+
+
+def softened(table: MaterialTable, kn: float) -> MaterialTable:
+    """The same materials with every particle material's normal stiffness set to ``kn`` (walls, whose
+    contacts take the particle's stiffness, unchanged; bonds are made later, at the real stiffness)."""
+    return MaterialTable([m if m.name == "wall" else dataclasses.replace(m, kn=kn) for m in table.materials])
+
+
 def packing_window(geo: Geometry) -> tuple[tuple[float, float], tuple[float, float]]:
     """Bulk window of the flat layer stack where the packing is measured: the whole
     box length and stack height, minus two largest diameters from the walls,
@@ -362,11 +376,13 @@ def build_reference(cfg: dict, progress=None) -> tuple[Simulation, dict]:
                                   compaction=cfg["settle"]["compaction"], margin=margin)
     wall_h = float(pos[:, 1].max() + 4 * geo.r_max)
     stage1 = frictionless(table) if dense else table
+    kn_soft = settle_kn(cfg, stage1) if dense else None
     state = ParticleState.create(pos, radius, stage1.densities, material=index["sand"],
                                  attrs={"layer": np.zeros(len(pos), np.int64)})
     info = {"particles_loose": int(len(pos)), "frictionless_first": dense}
     t0 = _time.perf_counter()
-    sim = _sim(state, stage1, _walls(geo, wall_h, index["wall"]), cfg, rolling=False if dense else None)
+    sim = _sim(state, softened(stage1, kn_soft) if kn_soft else stage1, _walls(geo, wall_h, index["wall"]), cfg,
+               rolling=False if dense else None)
     cb = (lambda s, k, v: progress("settling", s, k, v)) if progress else None
     if dense:
         # frictionless disks creep for a long time in small avalanches after the
@@ -375,6 +391,20 @@ def build_reference(cfg: dict, progress=None) -> tuple[Simulation, dict]:
         info["settle_steps_1"] = settle(sim, cfg, "settling (loose packing, frictionless)", cb,
                                         ke_tol=cfg["settle"]["frictionless_ke_tol"],
                                         vmax_tol=cfg["settle"]["frictionless_vmax_tol"])
+        info["settle_kn_frictionless"] = kn_soft
+        info["settle_steps_stiffening"] = 0
+        if kn_soft:
+            # the soft pack at the real stiffness: the same overlaps carry kn / kn_soft
+            # times the force, so it unloads elastically (the fill rises by the overlaps
+            # it gives back) and rests again; still frictionless, so nothing locks in
+            # the soft pack's deeper overlaps
+            sim.state.vel[:] = 0.0
+            sim.state.omega[:] = 0.0
+            sim = _sim(sim.state, stage1, sim.walls, cfg, rolling=False)
+            cb = (lambda s, k, v: progress("settling (stiffening)", s, k, v)) if progress else None
+            info["settle_steps_stiffening"] = settle(sim, cfg, "settling (stiffening, frictionless)", cb,
+                                                     ke_tol=cfg["settle"]["frictionless_ke_tol"],
+                                                     vmax_tol=cfg["settle"]["frictionless_vmax_tol"])
     else:
         info["settle_steps_1"] = settle(sim, cfg, "settling (loose packing)", cb)
 

@@ -223,3 +223,40 @@ def test_bond_break_stretch_makes_bonds_break_at_that_displacement():
     table0, _ = sandbox.build_materials(load_config())
     assert table0.bond_kn[s, s] == table0.kn[s, s]
     assert strength / table0.bond_kn[s, s] < 1e-4 * d_mean
+
+
+def test_softer_frictionless_stage_is_stiffened_before_the_real_materials():
+    """settle.frictionless_kn: the frictionless fill settles at a 10x softer contact stiffness (a
+    sqrt(10)x longer time step, so fewer steps for the same fall), is stiffened back (stage "1b"), and
+    the reference has the materials' own stiffness and time step, a pack as dense as the one settled
+    stiff all the way, and contact overlaps of the real stiffness: overlap under a given weight goes as
+    1 / kn, so an unstiffened soft pack would show ~10x the stiff pack's overlap."""
+    from dem.scenes import run as runmod
+    # the stage-1 rest criterion and fill estimate these numbers were measured with (the former defaults)
+    pinned = {**TINY["settle"], "frictionless_ke_tol": 1e-4, "compaction": 0.62, "frictionless_kn": 0.0}
+    stiff = {**TINY, "materials": {"sand": {"kn": 2e5}, "microbeads": {"kn": 2e5}}, "settle": pinned}
+    soft = {**stiff, "settle": {**pinned, "frictionless_kn": 2e4}}
+    sim0, info0 = sandbox.build_reference(load_config(overrides=stiff))
+    sim1, info1 = sandbox.build_reference(load_config(overrides=soft))
+    assert info0["settle_kn_frictionless"] is None and info0["settle_steps_stiffening"] == 0
+    assert info1["settle_kn_frictionless"] == 2e4 and info1["settle_steps_stiffening"] > 0
+    assert info1["settle_steps_1"] < info0["settle_steps_1"]
+    assert sim1.dt == sim0.dt and np.all(sim1.materials.kn == sim0.materials.kn)
+    for info in (info0, info1):
+        assert info["solid_fraction"] >= 0.83 and info["contacts_per_particle"] >= 3.6
+    # this tiny scene's packing window holds ~300 disks: its solid fraction moves by 0.035 from seed to
+    # seed (seeds 1-5, either stiffness: 0.826-0.861)
+    assert info1["solid_fraction"] == pytest.approx(info0["solid_fraction"], abs=0.03)
+    geo = sandbox.geometry(load_config(overrides=stiff))
+    ov0, ov1 = (runmod.overlap_stats(s, geo, geo.length)["overlap_mean_over_radius_under_wedge"]
+                for s in (sim0, sim1))
+    assert 0.67 < ov1 / ov0 < 1.5       # seeds 1-5: 0.96-1.27
+    # a stiffness at or above the materials' is no soft stage at all
+    same = load_config(overrides={**stiff, "settle": {**pinned, "frictionless_kn": 2e5}})
+    assert sandbox.settle_kn(same, sandbox.build_materials(same)[0]) is None
+
+
+def test_frictionless_kn_must_be_a_stiffness():
+    for bad in (-1.0, float("nan"), "soft"):
+        with pytest.raises(InputError, match="settle.frictionless_kn"):
+            load_config(overrides={"settle": {"frictionless_kn": bad}})
