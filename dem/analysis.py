@@ -13,6 +13,8 @@ can redo it by hand on a picture of the snapshot:
   wedge (the inset of the paper's Fig. 8a).
 * :func:`decollement_uplift` - how far a layer (the microbead décollement) is
   carried up above its reference height, inside and outside the pop-ups.
+* :func:`critical_taper` - Dahlen's (1984) minimum stable surface slope of a dry,
+  cohesionless wedge on a flat base: what a slope should be compared with.
 * :func:`forward_thrusts` - forward (foreland-vergent) thrusts reaching the
   surface, their count and mean spacing (Buiter et al. 2006 count forward
   thrusts only), from layer offsets (always available), from the map of
@@ -33,6 +35,7 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 __all__ = [
+    "critical_taper",
     "surface_profile",
     "SlopeFit",
     "fit_surface_slope",
@@ -762,3 +765,42 @@ def local_inertial_numbers(positions, velocities, radius, rho: float, solid_frac
     depth = np.maximum(local_top - p[:, 1], min_depth)
     pressure = solid_fraction * rho * g * depth
     return rate * d * np.sqrt(rho / pressure)
+
+
+def critical_taper(phi_deg: float, phi_base_deg: float, base_dip_deg: float = 0.0) -> float:
+    """Minimum stable surface slope (deg) of a dry, cohesionless critical wedge.
+
+    Dahlen's (1984) exact solution of the critical Coulomb wedge without pore
+    fluid: internal friction ``phi_deg``, basal friction ``phi_base_deg`` (the
+    décollement's, or the base's where the wedge slides on it), base dipping
+    ``base_dip_deg`` toward the backstop.  The slope ``alpha`` solves
+    ``alpha + beta = psi_b - psi_0(alpha)`` with ``psi_b = (asin(sin phi_b /
+    sin phi) - phi_b) / 2`` and ``psi_0 = (asin(sin alpha / sin phi) - alpha) / 2``
+    (the compressive, lower branch).  A growing wedge sits at this slope:
+    weaker inside or stronger at the base makes it steeper.  Small angles give
+    the linear theory's ``(beta + mu_b) / (1 + K)``, ``K = 2 sin phi / (1 - sin phi)``
+    (Davis et al. 1983).  ``ValueError`` unless ``0 <= phi_base < phi < 90``.
+    """
+    phi, phib, beta = (np.radians(float(v)) for v in (phi_deg, phi_base_deg, base_dip_deg))
+    if not (0.0 <= phib < phi < np.pi / 2) or not np.isfinite(beta):
+        raise ValueError(f"critical_taper: needs 0 <= phi_base < phi < 90 deg, got phi {phi_deg!r}, "
+                         f"phi_base {phi_base_deg!r}, base dip {base_dip_deg!r}")
+    psi_b = 0.5 * (np.arcsin(np.sin(phib) / np.sin(phi)) - phib)
+
+    def excess(alpha):
+        return alpha + beta - psi_b + 0.5 * (np.arcsin(np.sin(alpha) / np.sin(phi)) - alpha)
+
+    # excess rises monotonically in alpha on [0, phi] (d/d alpha > 1/2): bisection
+    lo, hi = -beta if beta > 0 else 0.0, phi
+    if excess(lo) > 0 or excess(hi) < 0:
+        raise ValueError(f"critical_taper: no critical slope in [0, phi] for phi {phi_deg!r}, "
+                         f"phi_base {phi_base_deg!r}, base dip {base_dip_deg!r}")
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if excess(mid) > 0:
+            hi = mid
+        else:
+            lo = mid
+        if hi - lo < 1e-13:
+            break
+    return float(np.degrees(0.5 * (lo + hi)))

@@ -1,4 +1,6 @@
 """Geometry measures of dem.analysis on synthetic particle geometry with known answers."""
+import math
+
 import numpy as np
 import pytest
 
@@ -278,3 +280,29 @@ def test_decollement_uplift_refuses_bad_input():
         A.decollement_uplift(p, np.ones(len(p), bool), float("nan"), (0.0, 0.3), T)
     with pytest.raises(ValueError, match="bin width"):
         A.decollement_uplift(p, np.ones(len(p), bool), h0, (0.0, 0.3), 0.0)
+
+
+@pytest.mark.parametrize("phi", [25.0, 30.0, 36.0])
+@pytest.mark.parametrize("beta", [0.0, 0.5])
+def test_critical_taper_small_angles_are_the_linear_theory(phi, beta):
+    """Dahlen's exact critical taper tends to the linear theory of Davis, Suppe & Dahlen (1983),
+    alpha + beta = (beta + mu_b) / (1 + K), K = 2 sin phi / (1 - sin phi), as the angles go to zero."""
+    phib = 0.5
+    s = math.sin(math.radians(phi))
+    linear = math.degrees((math.radians(beta) + math.tan(math.radians(phib))) / (1 + 2 * s / (1 - s))) - beta
+    assert A.critical_taper(phi, phib, beta) == pytest.approx(linear, rel=0.01, abs=1e-3)
+
+
+def test_critical_taper_values_and_trends():
+    """The exact solution at the sandbox's angles (hand iteration of alpha = psi_b - psi_0(alpha): 7.2 deg
+    at 30 / 19), steeper on a stronger base and on a weaker wedge, zero on a frictionless base; bad angles
+    are a ValueError."""
+    assert A.critical_taper(30.0, 19.0) == pytest.approx(7.17, abs=0.01)
+    assert A.critical_taper(30.0, 0.0) == pytest.approx(0.0, abs=1e-9)
+    base = [A.critical_taper(31.0, pb) for pb in (10, 19, 25, 30)]
+    assert all(np.diff(base) > 0)
+    inner = [A.critical_taper(p, 19.0) for p in (22, 26, 31, 36)]
+    assert all(np.diff(inner) < 0)
+    for bad in ((30, 30), (30, 35), (95, 19), (30, -1)):
+        with pytest.raises(ValueError, match="critical_taper"):
+            A.critical_taper(*bad)
