@@ -409,9 +409,9 @@ def _cmd_calibrate(args) -> int:
 def _settled_how(run: dict) -> str:
     """How the reference was settled, and in how many steps per stage (when recorded)."""
     if not run.get("frictionless_first"):
-        return "settled with friction"
+        return "with friction"
     kn = run.get("settle_kn_frictionless_n_per_m")
-    how = "settled frictionless first" + (f" at kn {kn:.3g} N/m, then stiffened" if kn else "")
+    how = "frictionless first" + (f" at kn {kn:.3g} N/m, then stiffened" if kn else "")
     stages = run.get("settle_steps_stages")
     if stages:
         how += f"; {' + '.join(f'{s:,}' for s in stages)} steps"
