@@ -38,6 +38,10 @@ grows from the one before; with three seeds the smallest two-sided p is 2/8 = 0.
 A full-size rate test at the defaults (kn 1.25e6) is about 997,000 + 1,995,000 shortening steps per seed
 (plus settling, twice: the two speeds share nothing on disk); on a quiet two-core machine two runs at one
 thread each go side by side (``--jobs 2 --threads 1``).
+
+``--compare REF OTHER [--labels A B]`` applies the same comparison to two existing sets of runs at one speed
+(folders holding ``seedN/`` run folders, e.g. two settlings or two engines) and writes ``OUT/comparison.md`` /
+``comparison.json`` (OUT default OTHER); it runs nothing.
 """
 from __future__ import annotations
 
@@ -237,15 +241,23 @@ def chance_failure_fraction(n_seeds: int, rho: float = 0.0, trials: int = 200_00
     return float(np.mean(np.abs(b.mean(axis=1) - a.mean(axis=1)) >= np.ptp(a, axis=1)))
 
 
-def markdown(cmp: dict, meta: dict, factors: list) -> str:
+def markdown(cmp: dict, meta: dict, factors: list, labels: dict | None = None) -> str:
+    """The report; ``labels`` names the run sets (default ``x<factor>``: wall-speed factors)."""
     ref, judged = factors[0], {key for key, _, _ in QUANTITIES}
-    lines = [f"# Rate test: wall speed x {' / '.join(f'{f:g}' for f in factors)}, scale {meta['scale']:g}, "
-             f"seeds {', '.join(map(str, meta['seeds']))}", "",
-             "Criterion (issue 11): halving the wall speed changes slope, thrust count and wall force by less "
-             "than the seed-to-seed spread (max - min over the seeds at the reference speed).", ""]
+    lab = {f: (labels or {}).get(f, f"x{f:g}") for f in factors}
+    if labels:
+        lines = [f"# Two run sets: {' against '.join(lab[f] for f in factors[::-1])}, scale {meta['scale']:g}, "
+                 f"seeds {', '.join(map(str, meta['seeds']))}", "",
+                 "The rate test's criterion applied to two sets of runs at the same wall speed: a change passes "
+                 f"when it moves the mean by less than the seed-to-seed spread of '{lab[ref]}'.", ""]
+    else:
+        lines = [f"# Rate test: wall speed x {' / '.join(f'{f:g}' for f in factors)}, scale {meta['scale']:g}, "
+                 f"seeds {', '.join(map(str, meta['seeds']))}", "",
+                 "Criterion (issue 11): halving the wall speed changes slope, thrust count and wall force by less "
+                 "than the seed-to-seed spread (max - min over the seeds at the reference speed).", ""]
     for f in factors[1:]:
-        lines += [f"| stage | quantity | per seed at x{ref:g} | per seed at x{f:g} | change per seed | "
-                  f"change of the mean | spread (x{ref:g}) | passes |", "|---|---|---|---|---|---|---|---|"]
+        lines += [f"| stage | quantity | per seed, {lab[ref]} | per seed, {lab[f]} | change per seed | "
+                  f"change of the mean | spread ({lab[ref]}) | passes |", "|---|---|---|---|---|---|---|---|"]
         for cm in meta.get("stages", STAGES_CM):
             for key, label, fmt in QUANTITIES + CONTEXT:
                 r = cmp.get(f"{cm}cm/{key}")
@@ -264,7 +276,7 @@ def markdown(cmp: dict, meta: dict, factors: list) -> str:
                 lines.append(f"| {cm} cm | {label} | {a} | {b} | {d} | {'-' if ch is None else f'{ch:+.2f}'} | "
                              f"{fm(r[f'spread_v{ref:g}'])} | {verdict} |")
         lines.append("")
-        lines += _direction_lines(cmp, meta, ref, f)
+        lines += _direction_lines(cmp, meta, ref, f, lab)
     lines += ["Runs (wall speed, planned shortening steps, shortening reached (full-size cm) and its wall time):", ""]
     for name, r in meta["runs"].items():
         lines.append(f"- `{name}`: {r.get('wall_speed_m_per_s') or float('nan'):.4g} m/s, "
@@ -274,9 +286,10 @@ def markdown(cmp: dict, meta: dict, factors: list) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _direction_lines(cmp: dict, meta: dict, ref: float, f: float) -> list:
+def _direction_lines(cmp: dict, meta: dict, ref: float, f: float, lab: dict | None = None) -> list:
     """The verdict count, its chance level, and the direction table (``meta["direction"]``) for factor f."""
     stages, judged = meta.get("stages", STAGES_CM), [key for key, _, _ in QUANTITIES]
+    lab = lab or {ref: f"x{ref:g}", f: f"x{f:g}"}
     verdicts = [(key, cmp.get(f"{cm}cm/{key}", {}).get(f"passes_v{f:g}")) for cm in stages for key in judged]
     failed = [k for k, v in verdicts if v is False]
     lines = [f"Cells judged: {sum(v is not None for _, v in verdicts)}, failed: {len(failed)}"
@@ -285,7 +298,7 @@ def _direction_lines(cmp: dict, meta: dict, ref: float, f: float) -> list:
     chance = meta.get("chance_failure")
     if chance:
         lines[-1] += (f" With {chance['n_seeds']} seeds and no rate effect at all, a continuous quantity's cell "
-                      f"fails by chance in {100 * chance['rho_0']:.1f} % of cells (the slower run an independent "
+                      f"fails by chance in {100 * chance['rho_0']:.1f} % of cells (the compared run an independent "
                       f"realisation) or {100 * chance['rho_0.5']:.1f} % (correlated 0.5 with the same seed's "
                       f"reference run); Monte Carlo of normal scatter, {chance['trials']:,} trials "
                       "(`chance_failure_fraction`); thrust counts tie and pass more often.")
@@ -293,10 +306,10 @@ def _direction_lines(cmp: dict, meta: dict, ref: float, f: float) -> list:
     rows = [r for r in rows if r[2] and r[2]["pairs"]]
     if rows:
         lines += ["", f"Direction over the stages {', '.join(map(str, stages))} cm (no verdict; a systematic shift "
-                  "smaller than the spread shows here): seed-stage pairs lower / higher / equal at "
-                  f"x{f:g} than at x{ref:g}, each seed's mean change over its stages, and the exact sign-flip "
+                  "smaller than the spread shows here): seed-stage pairs lower / higher / equal in "
+                  f"{lab[f]} than in {lab[ref]}, each seed's mean change over its stages, and the exact sign-flip "
                   "p-value of those per-seed means (two-sided; the seeds are the replicates).", "",
-                  f"| quantity | lower / higher / equal at x{f:g} | mean change per seed (stages) | "
+                  f"| quantity | lower / higher / equal, {lab[f]} | mean change per seed (stages) | "
                   "mean of the seeds' means | sign-flip p |", "|---|---|---|---|---|"]
         for key, label, d in rows:
             per = " / ".join(f"{s}: {v['mean_change']:+.2f} ({v['stages']})" for s, v in d["per_seed"].items())
@@ -304,6 +317,43 @@ def _direction_lines(cmp: dict, meta: dict, ref: float, f: float) -> list:
             lines.append(f"| {label} | {d['lower']} / {d['higher']} / {d['equal']} of {d['pairs']} | {per} | "
                          f"{'-' if m is None else f'{m:+.2f}'} | {'-' if p is None else f'{p:.2f}'} |")
     return lines + [""]
+
+
+def compare_sets(a) -> dict:
+    """``--compare REF OTHER``: the report of :func:`main` for two run sets at one speed (their seedN/ folders)."""
+    from paper_reproduction import stage_record
+    labels = dict(zip((1.0, 2.0), a.labels or [d.name for d in a.compare]))
+    records, runs = {}, {}
+    for f, base in zip((1.0, 2.0), a.compare):
+        for s in a.seeds:
+            d = base / f"seed{s}"
+            if not (d / "metrics.json").is_file():
+                raise SystemExit(f"--compare: {d} holds no metrics.json")
+            m = json.loads((d / "metrics.json").read_text())
+            records[(f, s)] = {cm: stage_record(m, cm, d) for cm in a.stages}
+            run = m["run"]
+            runs[f"{labels[f]}: seed{s}"] = {
+                "complete": complete(d), "wall_speed_m_per_s": run.get("wall_speed_m_per_s"),
+                "shortening_steps": (run.get("snapshot_steps") or [0])[-1],
+                "shorten_wall_seconds": run.get("shorten_wall_seconds"), "particles": run.get("particles"),
+                "reached_cm": 100 * max((x.get("shortening_m", 0.0) for x in m["snapshots"]), default=0.0)}
+    factors, trials = [1.0, 2.0], 200_000
+    cmp = compare(records, a.seeds, factors, a.stages)
+    meta = {"scale": a.scale, "seeds": a.seeds, "sets": {labels[f]: str(b) for f, b in zip(factors, a.compare)},
+            "stages": a.stages, "runs": runs, "utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "direction": direction(records, a.seeds, factors, a.stages),
+            "chance_failure": {"n_seeds": len(a.seeds), "trials": trials,
+                               "rho_0": chance_failure_fraction(len(a.seeds), 0.0, trials),
+                               "rho_0.5": chance_failure_fraction(len(a.seeds), 0.5, trials)}}
+    out = a.out or a.compare[1]
+    out.mkdir(parents=True, exist_ok=True)
+    md = markdown(cmp, meta, factors, labels)
+    with atomic_path(out / "comparison.json") as tmp:
+        Path(tmp).write_text(json.dumps({"meta": meta, "comparison": cmp}, indent=2))
+    with atomic_path(out / "comparison.md") as tmp:
+        Path(tmp).write_text(md)
+    print(md)
+    return cmp
 
 
 def main(argv=None):
@@ -323,7 +373,14 @@ def main(argv=None):
                          "a finished shorter run in RUNS is extended to it")
     ap.add_argument("--stages", type=int, nargs="+", default=list(STAGES_CM),
                     help="full-size cm of shortening to compare at (default 2 6 10); snapshots fall every cm")
+    ap.add_argument("--compare", nargs=2, metavar=("REF", "OTHER"), type=Path, default=None,
+                    help="instead of a rate test: compare two existing run sets at the same speed (e.g. two "
+                         "settlings), folders holding seedN/ run folders; runs nothing; --labels names them")
+    ap.add_argument("--labels", nargs=2, metavar=("REF", "OTHER"), default=None,
+                    help="names of the two --compare sets in the report (default: their folder names)")
     a = ap.parse_args(argv)
+    if a.compare is not None:
+        return compare_sets(a)
     if not (a.scale > 0 and a.threads >= 1 and a.jobs >= 1 and len(a.seeds) >= 2 and len(a.factors) >= 2
             and all(f > 0 for f in a.factors) and (a.shortening is None or a.shortening > 0)):
         raise SystemExit("need --scale > 0, --threads/--jobs >= 1, at least two seeds, two factors > 0 "

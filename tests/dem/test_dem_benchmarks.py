@@ -1,6 +1,7 @@
 """The DEM benchmark scripts' own logic: the rate test's comparison (known answers on synthetic
 records), the segment benchmark's re-bonding after stiffening (restored bonds exert no force) and the
 dashpot split of a contact's force against the contact law's closed form."""
+import json
 import sys
 from pathlib import Path
 
@@ -387,3 +388,34 @@ def test_calibration_points_scores_each_point_as_calibrate_and_compacts_once():
         assert row["residual_phi_deg"] == pytest.approx(14.0 + 4.0 * mu + 35.0 * mur + 1.0)
         assert row["peak_error_deg"] == pytest.approx(row["peak_phi_deg"] - 36.0)
     assert [r["evaluation"] for r in rows] == [0, 1]
+
+
+def test_compare_two_run_sets_reads_each_seed_folder(tmp_path):
+    """rate_test --compare REF OTHER: two sets of seedN/ run folders at one speed, judged by the rate test's
+    criterion (a change of the mean under REF's seed spread passes), labelled in the report; nothing runs."""
+    def write_set(name, slopes):
+        for seed, slope in slopes.items():
+            d = tmp_path / name / f"seed{seed}"
+            d.mkdir(parents=True)
+            snaps = [{"shortening_m": cm / 100, "file": f"snapshot_{cm:04d}.dump", "surface_slope_deg": slope + cm,
+                      "wedge_length_m": 0.2, "n_forward_thrusts": 1, "wall_force_x_N_per_m": 80.0,
+                      "wedge_height_m": 0.06, "decollement_uplift_max_fullsize_m": 0.005,
+                      "wall_displacement_m": cm / 100} for cm in (0, 2, 6, 10)]
+            (d / "config.toml").write_text("")      # the defaults (the sand's density)
+            (d / "metrics.json").write_text(json.dumps(
+                {"run": {"scale": 1.0, "solid_fraction": 0.84, "box_length_m": 0.35, "snapshot_steps": [1, 2, 3],
+                         "particles": 16800}, "snapshots": snaps}))
+    write_set("former", {1: 6.0, 2: 8.0, 3: 7.0})     # spread 2.0 at every stage
+    write_set("new", {1: 6.5, 2: 7.5, 3: 9.0})        # mean +0.67: passes
+    out = tmp_path / "report"
+    cmp = rate_test.main(["--compare", str(tmp_path / "former"), str(tmp_path / "new"), "--labels",
+                          "former settling", "new settling", "--out", str(out)])
+    row = cmp["6cm/slope_deg"]
+    assert row["per_seed"]["2.0"] == {"1": 12.5, "2": 13.5, "3": 15.0}
+    assert row["spread_v1"] == pytest.approx(2.0) and row["change_of_mean_v2"] == pytest.approx(2 / 3)
+    assert row["passes_v2"] is True
+    md = (out / "comparison.md").read_text()
+    assert "former settling" in md and "new settling" in md and "x0.5" not in md
+    assert json.loads((out / "comparison.json").read_text())["meta"]["sets"]["new settling"].endswith("new")
+    with pytest.raises(SystemExit, match="holds no metrics.json"):
+        rate_test.main(["--compare", str(tmp_path / "former"), str(tmp_path / "missing")])
