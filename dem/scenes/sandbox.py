@@ -417,8 +417,10 @@ def build_reference(cfg: dict, progress=None) -> tuple[Simulation, dict]:
     xs = np.arange(len(settled_top)) * 4 * geo.r_max + 2 * geo.r_max
     deficit = geo.surface(xs) - settled_top
     if np.nanmax(deficit) > 2 * geo.r_max:
-        log.warning("settled packing is up to %.3g mm below the target surface; "
-                    "lower settle.compaction", 1e3 * float(np.nanmax(deficit)))
+        log.warning("settled packing is up to %.3g mm below the target surface (settle.compaction %g); "
+                    "a lower settle.compaction fills it (0.59 at full size: "
+                    "docs/calibration/settle_fill059_only.toml, settle_session14.toml)",
+                    1e3 * float(np.nanmax(deficit)), cfg["settle"]["compaction"])
     pos = st.pos[keep]
     order = np.lexsort((pos[:, 1], pos[:, 0]))  # ids by x then y: deterministic and readable
     sel = np.flatnonzero(keep)[order]
