@@ -245,6 +245,7 @@ def markdown(cmp: dict, meta: dict, factors: list, labels: dict | None = None) -
     """The report; ``labels`` names the run sets (default ``x<factor>``: wall-speed factors)."""
     ref, judged = factors[0], {key for key, _, _ in QUANTITIES}
     lab = {f: (labels or {}).get(f, f"x{f:g}") for f in factors}
+    at = {f: f"in {lab[f]}" if labels else f"at {lab[f]}" for f in factors}
     if labels:
         lines = [f"# Two run sets: {' against '.join(lab[f] for f in factors[::-1])}, scale {meta['scale']:g}, "
                  f"seeds {', '.join(map(str, meta['seeds']))}", "",
@@ -256,7 +257,7 @@ def markdown(cmp: dict, meta: dict, factors: list, labels: dict | None = None) -
                  "Criterion (issue 11): halving the wall speed changes slope, thrust count and wall force by less "
                  "than the seed-to-seed spread (max - min over the seeds at the reference speed).", ""]
     for f in factors[1:]:
-        lines += [f"| stage | quantity | per seed, {lab[ref]} | per seed, {lab[f]} | change per seed | "
+        lines += [f"| stage | quantity | per seed {at[ref]} | per seed {at[f]} | change per seed | "
                   f"change of the mean | spread ({lab[ref]}) | passes |", "|---|---|---|---|---|---|---|---|"]
         for cm in meta.get("stages", STAGES_CM):
             for key, label, fmt in QUANTITIES + CONTEXT:
@@ -276,7 +277,7 @@ def markdown(cmp: dict, meta: dict, factors: list, labels: dict | None = None) -
                 lines.append(f"| {cm} cm | {label} | {a} | {b} | {d} | {'-' if ch is None else f'{ch:+.2f}'} | "
                              f"{fm(r[f'spread_v{ref:g}'])} | {verdict} |")
         lines.append("")
-        lines += _direction_lines(cmp, meta, ref, f, lab)
+        lines += _direction_lines(cmp, meta, ref, f, at if labels else None)
     lines += ["Runs (wall speed, planned shortening steps, shortening reached (full-size cm) and its wall time):", ""]
     for name, r in meta["runs"].items():
         lines.append(f"- `{name}`: {r.get('wall_speed_m_per_s') or float('nan'):.4g} m/s, "
@@ -286,10 +287,11 @@ def markdown(cmp: dict, meta: dict, factors: list, labels: dict | None = None) -
     return "\n".join(lines) + "\n"
 
 
-def _direction_lines(cmp: dict, meta: dict, ref: float, f: float, lab: dict | None = None) -> list:
+def _direction_lines(cmp: dict, meta: dict, ref: float, f: float, at: dict | None = None) -> list:
     """The verdict count, its chance level, and the direction table (``meta["direction"]``) for factor f."""
     stages, judged = meta.get("stages", STAGES_CM), [key for key, _, _ in QUANTITIES]
-    lab = lab or {ref: f"x{ref:g}", f: f"x{f:g}"}
+    other = "the slower run" if at is None else "the compared run"   # None: a rate test (speed factors)
+    at = at or {ref: f"at x{ref:g}", f: f"at x{f:g}"}
     verdicts = [(key, cmp.get(f"{cm}cm/{key}", {}).get(f"passes_v{f:g}")) for cm in stages for key in judged]
     failed = [k for k, v in verdicts if v is False]
     lines = [f"Cells judged: {sum(v is not None for _, v in verdicts)}, failed: {len(failed)}"
@@ -298,7 +300,7 @@ def _direction_lines(cmp: dict, meta: dict, ref: float, f: float, lab: dict | No
     chance = meta.get("chance_failure")
     if chance:
         lines[-1] += (f" With {chance['n_seeds']} seeds and no rate effect at all, a continuous quantity's cell "
-                      f"fails by chance in {100 * chance['rho_0']:.1f} % of cells (the compared run an independent "
+                      f"fails by chance in {100 * chance['rho_0']:.1f} % of cells ({other} an independent "
                       f"realisation) or {100 * chance['rho_0.5']:.1f} % (correlated 0.5 with the same seed's "
                       f"reference run); Monte Carlo of normal scatter, {chance['trials']:,} trials "
                       "(`chance_failure_fraction`); thrust counts tie and pass more often.")
@@ -306,10 +308,10 @@ def _direction_lines(cmp: dict, meta: dict, ref: float, f: float, lab: dict | No
     rows = [r for r in rows if r[2] and r[2]["pairs"]]
     if rows:
         lines += ["", f"Direction over the stages {', '.join(map(str, stages))} cm (no verdict; a systematic shift "
-                  "smaller than the spread shows here): seed-stage pairs lower / higher / equal in "
-                  f"{lab[f]} than in {lab[ref]}, each seed's mean change over its stages, and the exact sign-flip "
+                  "smaller than the spread shows here): seed-stage pairs lower / higher / equal "
+                  f"{at[f]} than {at[ref]}, each seed's mean change over its stages, and the exact sign-flip "
                   "p-value of those per-seed means (two-sided; the seeds are the replicates).", "",
-                  f"| quantity | lower / higher / equal, {lab[f]} | mean change per seed (stages) | "
+                  f"| quantity | lower / higher / equal {at[f]} | mean change per seed (stages) | "
                   "mean of the seeds' means | sign-flip p |", "|---|---|---|---|---|"]
         for key, label, d in rows:
             per = " / ".join(f"{s}: {v['mean_change']:+.2f} ({v['stages']})" for s, v in d["per_seed"].items())
@@ -317,6 +319,31 @@ def _direction_lines(cmp: dict, meta: dict, ref: float, f: float, lab: dict | No
             lines.append(f"| {label} | {d['lower']} / {d['higher']} / {d['equal']} of {d['pairs']} | {per} | "
                          f"{'-' if m is None else f'{m:+.2f}'} | {'-' if p is None else f'{p:.2f}'} |")
     return lines + [""]
+
+
+def run_summary(folder: Path, m: dict, shortening: float | None = None) -> dict:
+    """The report's line about one run: its speed, planned steps, how far it got and in what wall time."""
+    run = m["run"]
+    return {"complete": complete(folder, shortening), "wall_speed_m_per_s": run.get("wall_speed_m_per_s"),
+            "shortening_steps": (run.get("snapshot_steps") or [0])[-1],
+            "shorten_wall_seconds": run.get("shorten_wall_seconds"), "particles": run.get("particles"),
+            "reached_cm": 100 * max((x.get("shortening_m", 0.0) for x in m["snapshots"]), default=0.0)}
+
+
+def chance_meta(n_seeds: int, trials: int = 200_000) -> dict:
+    """``meta["chance_failure"]``: the chance failure fractions the report quotes."""
+    return {"n_seeds": n_seeds, "trials": trials, "rho_0": chance_failure_fraction(n_seeds, 0.0, trials),
+            "rho_0.5": chance_failure_fraction(n_seeds, 0.5, trials)}
+
+
+def write_report(out: Path, stem: str, cmp: dict, meta: dict, md: str) -> None:
+    """OUT/<stem>.json and OUT/<stem>.md, atomically; the markdown is printed too."""
+    out.mkdir(parents=True, exist_ok=True)
+    with atomic_path(out / f"{stem}.json") as tmp:
+        Path(tmp).write_text(json.dumps({"meta": meta, "comparison": cmp}, indent=2))
+    with atomic_path(out / f"{stem}.md") as tmp:
+        Path(tmp).write_text(md)
+    print(md)
 
 
 def compare_sets(a) -> dict:
@@ -331,28 +358,13 @@ def compare_sets(a) -> dict:
                 raise SystemExit(f"--compare: {d} holds no metrics.json")
             m = json.loads((d / "metrics.json").read_text())
             records[(f, s)] = {cm: stage_record(m, cm, d) for cm in a.stages}
-            run = m["run"]
-            runs[f"{labels[f]}: seed{s}"] = {
-                "complete": complete(d), "wall_speed_m_per_s": run.get("wall_speed_m_per_s"),
-                "shortening_steps": (run.get("snapshot_steps") or [0])[-1],
-                "shorten_wall_seconds": run.get("shorten_wall_seconds"), "particles": run.get("particles"),
-                "reached_cm": 100 * max((x.get("shortening_m", 0.0) for x in m["snapshots"]), default=0.0)}
-    factors, trials = [1.0, 2.0], 200_000
+            runs[f"{labels[f]}: seed{s}"] = run_summary(d, m)
+    factors = [1.0, 2.0]
     cmp = compare(records, a.seeds, factors, a.stages)
     meta = {"scale": a.scale, "seeds": a.seeds, "sets": {labels[f]: str(b) for f, b in zip(factors, a.compare)},
             "stages": a.stages, "runs": runs, "utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "direction": direction(records, a.seeds, factors, a.stages),
-            "chance_failure": {"n_seeds": len(a.seeds), "trials": trials,
-                               "rho_0": chance_failure_fraction(len(a.seeds), 0.0, trials),
-                               "rho_0.5": chance_failure_fraction(len(a.seeds), 0.5, trials)}}
-    out = a.out or a.compare[1]
-    out.mkdir(parents=True, exist_ok=True)
-    md = markdown(cmp, meta, factors, labels)
-    with atomic_path(out / "comparison.json") as tmp:
-        Path(tmp).write_text(json.dumps({"meta": meta, "comparison": cmp}, indent=2))
-    with atomic_path(out / "comparison.md") as tmp:
-        Path(tmp).write_text(md)
-    print(md)
+            "direction": direction(records, a.seeds, factors, a.stages), "chance_failure": chance_meta(len(a.seeds))}
+    write_report(a.out or a.compare[1], "comparison", cmp, meta, markdown(cmp, meta, factors, labels))
     return cmp
 
 
@@ -404,27 +416,12 @@ def main(argv=None):
             continue
         m = json.loads((d / "metrics.json").read_text())
         records[(f, s)] = {cm: stage_record(m, cm, d) for cm in a.stages}
-        run = m["run"]
-        runs[d.name] = {"complete": complete(d, a.shortening), "wall_speed_m_per_s": run.get("wall_speed_m_per_s"),
-                        "shortening_steps": (run.get("snapshot_steps") or [0])[-1],
-                        "shorten_wall_seconds": run.get("shorten_wall_seconds"),
-                        "particles": run.get("particles"),
-                        "reached_cm": 100 * max((s.get("shortening_m", 0.0) for s in m["snapshots"]), default=0.0)}
+        runs[d.name] = run_summary(d, m, a.shortening)
     cmp = compare(records, a.seeds, a.factors, a.stages)
-    trials = 200_000
     meta = {"scale": a.scale, "seeds": a.seeds, "factors": a.factors, "stages": a.stages, "runs": runs,
             "utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "load_average": os.getloadavg(),
-            "direction": direction(records, a.seeds, a.factors, a.stages),
-            "chance_failure": {"n_seeds": len(a.seeds), "trials": trials,
-                               "rho_0": chance_failure_fraction(len(a.seeds), 0.0, trials),
-                               "rho_0.5": chance_failure_fraction(len(a.seeds), 0.5, trials)}}
-    out.mkdir(parents=True, exist_ok=True)
-    with atomic_path(out / "rate_test.json") as tmp:
-        Path(tmp).write_text(json.dumps({"meta": meta, "comparison": cmp}, indent=2))
-    md = markdown(cmp, meta, a.factors)
-    with atomic_path(out / "rate_test.md") as tmp:
-        Path(tmp).write_text(md)
-    print(md)
+            "direction": direction(records, a.seeds, a.factors, a.stages), "chance_failure": chance_meta(len(a.seeds))}
+    write_report(out, "rate_test", cmp, meta, markdown(cmp, meta, a.factors))
     return cmp
 
 

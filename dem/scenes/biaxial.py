@@ -81,7 +81,7 @@ from ..simulation import Simulation
 from ..state import ParticleState
 from ..walls import Wall, WallSet
 from .packing import lattice_packing
-from .sandbox import SettleError, build_materials, softening_slip
+from .sandbox import SettleError, build_materials, softened, softening_slip
 
 log = logging.getLogger(__name__)
 
@@ -233,9 +233,7 @@ def _tables(cfg, material: str):
 
 def _soft(smooth: MaterialTable, kn: float) -> MaterialTable:
     """The frictionless table with the sample material's contact stiffness set to ``kn``."""
-    if kn == smooth.materials[0].kn:
-        return smooth
-    return MaterialTable([dataclasses.replace(smooth.materials[0], kn=kn), smooth.materials[1]])
+    return smooth if kn == smooth.materials[0].kn else softened(smooth, kn)
 
 
 def _walls(x0, x1, y0, y1, reach):

@@ -302,14 +302,15 @@ def settle_kn(cfg: dict, table: MaterialTable) -> float | None:
     """Contact stiffness (N/m) of the frictionless settling stage: ``settle.frictionless_kn`` when it
     is softer than every particle material, else None (the materials' own stiffness)."""
     kn = float(cfg["settle"].get("frictionless_kn", 0.0))
-    stiff = [m.kn for m in table.materials if m.name != "wall"]
+    stiff = [m.kn for m in table.materials if math.isfinite(m.kn)]
     return kn if kn > 0 and stiff and kn < min(stiff) else None
 
 
 def softened(table: MaterialTable, kn: float) -> MaterialTable:
-    """The same materials with every particle material's normal stiffness set to ``kn`` (walls, whose
-    contacts take the particle's stiffness, unchanged; bonds are made later, at the real stiffness)."""
-    return MaterialTable([m if m.name == "wall" else dataclasses.replace(m, kn=kn) for m in table.materials])
+    """The same materials with every particle material's normal stiffness set to ``kn``; rigid ones
+    (kn = inf: walls and platens, whose contacts take the particle's stiffness) unchanged.  Bonds
+    take their stiffness when they are made, so make them at the real stiffness."""
+    return MaterialTable([m if math.isinf(m.kn) else dataclasses.replace(m, kn=kn) for m in table.materials])
 
 
 def packing_window(geo: Geometry) -> tuple[tuple[float, float], tuple[float, float]]:
