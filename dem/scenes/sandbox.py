@@ -37,7 +37,11 @@ Generation (seeded, reproducible; :func:`build_reference`)
    ``/ (m_mean g d_mean) < settle.ke_tol`` (1e-6) **and** max speed
    ``/ sqrt(g d_mean) < settle.vmax_tol`` (1e-3), checked every
    ``settle.check_every_steps``; not reached within ``settle.max_time``
-   simulated seconds -> :class:`SettleError`.
+   simulated seconds -> :class:`SettleError`.  With ``settle.frictionless_first``
+   (the default) this stage is a flat fill without friction or rolling
+   resistance, resting by ``settle.frictionless_ke_tol`` / ``frictionless_vmax_tol``,
+   at the softer stiffness ``settle.frictionless_kn`` when set (then stiffened
+   to the materials' own and rested again: stage "1b"); :func:`build_reference`.
 3. Trimming: particles whose centre lies above the target surface (flat
    3.5 cm top plus the 10 deg wedge) are removed.
 4. Layering: ``layer = floor(y / band)``, material from
@@ -419,8 +423,8 @@ def build_reference(cfg: dict, progress=None) -> tuple[Simulation, dict]:
     deficit = geo.surface(xs) - settled_top
     if np.nanmax(deficit) > 2 * geo.r_max:
         log.warning("settled packing is up to %.3g mm below the target surface (settle.compaction %g); "
-                    "a lower settle.compaction fills it (0.59 at full size: "
-                    "docs/calibration/settle_fill059_only.toml, settle_session14.toml)",
+                    "a lower settle.compaction fills it (the frictionless fill settles to 0.600-0.606 "
+                    "at full size, hence the default 0.59)",
                     1e3 * float(np.nanmax(deficit)), cfg["settle"]["compaction"])
     pos = st.pos[keep]
     order = np.lexsort((pos[:, 1], pos[:, 0]))  # ids by x then y: deterministic and readable

@@ -376,6 +376,23 @@ def test_the_calibration_files_name_the_defaults_and_the_former_defaults():
                                                       ("materials", "microbeads", "rolling_friction")}
 
 
+def test_the_settling_files_name_the_defaults_and_the_former_settling():
+    """The faster settling of session 14 (settle_session14.toml) is the defaults' since session 15, so it
+    changes nothing; settle_former_defaults.toml brings back exactly the three settling values every run
+    before session 15 had, and the session-14 record of the fill alone is explicit about all three."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2] / "docs" / "calibration"
+    base = load_config()
+    assert load_config(root / "settle_session14.toml") == base
+    old = load_config(root / "settle_former_defaults.toml")
+    assert {k: (old["settle"][k], v) for k, v in base["settle"].items() if old["settle"][k] != v} == {
+        "frictionless_kn": (0.0, 2e5), "frictionless_ke_tol": (1e-4, 1e-3), "compaction": (0.62, 0.59)}
+    assert {k: v for k, v in old.items() if k != "settle"} == {k: v for k, v in base.items() if k != "settle"}
+    fill = load_config(root / "settle_fill059_only.toml")["settle"]
+    assert (fill["frictionless_kn"], fill["frictionless_ke_tol"], fill["compaction"]) == (0.0, 1e-4, 0.59)
+
+
 def test_too_small_a_scale_for_the_automatic_wall_speed_is_refused_before_anything_runs(tmp_path, capsys):
     """At scale 0.1 the layer stack (3.5 mm) is thinner than the packing window's margins (2.4 mm at its
     base and at its top): the settled solid fraction, and with it the automatic wall speed, came out NaN
