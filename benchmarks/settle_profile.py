@@ -38,7 +38,7 @@ def profile(cfg: dict, measure_every: int) -> tuple[list, dict]:
     t0 = time.perf_counter()
     plain = sandbox.settle
 
-    def recorded(sim, cfg_, label="settling", progress=None, ke_tol=None, vmax_tol=None):
+    def recorded(sim, cfg_, label="settling", progress=None, ke_tol=None, vmax_tol=None, min_steps=0):
         # 1: the frictionless fill, "1b": its stiffening (settle.frictionless_kn), 2: the trimmed pack
         stage = 2 if "trimmed" in label else "1b" if "stiffening" in label else 1
 
@@ -49,7 +49,7 @@ def profile(cfg: dict, measure_every: int) -> tuple[list, dict]:
                 rec.update(sandbox.measure_packing(sim, geo))
                 rec.update(runmod.overlap_stats(sim, geo, geo.length))
             rows.append(rec)
-        return plain(sim, cfg_, label, cb, ke_tol, vmax_tol)
+        return plain(sim, cfg_, label, cb, ke_tol, vmax_tol, min_steps)
 
     sandbox.settle = recorded
     try:

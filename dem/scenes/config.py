@@ -159,6 +159,7 @@ def validate_config(cfg: dict) -> dict:
         _pos(cfg, "settle", k)
     _pos(cfg, "settle", "margin_diameters", allow_zero=True)
     _pos(cfg, "settle", "frictionless_kn", allow_zero=True)
+    _pos(cfg, "settle", "stiffening_min_time", allow_zero=True)
     if not isinstance(cfg["settle"]["frictionless_first"], bool):
         raise InputError(f"settle.frictionless_first: must be true or false, got "
                          f"{cfg['settle']['frictionless_first']!r}")

@@ -248,11 +248,12 @@ def _sim(state, table, walls, cfg, rolling=None) -> Simulation:
 
 
 def settle(sim: Simulation, cfg: dict, label: str = "settling", progress=None,
-           ke_tol: float | None = None, vmax_tol: float | None = None) -> int:
+           ke_tol: float | None = None, vmax_tol: float | None = None, min_steps: int = 0) -> int:
     """Run until at rest (criterion in the module docstring); returns the steps taken.
 
     progress: optional callable ``progress(steps_done, ke_ratio, vmax_ratio)``;
-    ke_tol, vmax_tol: override ``settle.ke_tol`` / ``settle.vmax_tol``.
+    ke_tol, vmax_tol: override ``settle.ke_tol`` / ``settle.vmax_tol``;
+    min_steps: the criterion counts only from this many steps on.
     """
     st = dict(cfg["settle"])
     if ke_tol is not None:
@@ -274,7 +275,7 @@ def settle(sim: Simulation, cfg: dict, label: str = "settling", progress=None,
         vmax = float(np.sqrt(np.max(np.einsum("ij,ij->i", sim.state.vel, sim.state.vel)))) / v_scale
         if progress is not None:
             progress(done, ke, vmax)
-        if ke < st["ke_tol"] and vmax < st["vmax_tol"]:
+        if ke < st["ke_tol"] and vmax < st["vmax_tol"] and done >= min_steps:
             log.info("%s: at rest after %d steps (KE ratio %.2e, vmax ratio %.2e)", label, done, ke, vmax)
             return done
         if done >= max_steps:
@@ -407,9 +408,13 @@ def build_reference(cfg: dict, progress=None) -> tuple[Simulation, dict]:
             sim.state.omega[:] = 0.0
             sim = _sim(sim.state, stage1, sim.walls, cfg, rolling=False)
             cb = (lambda s, k, v: progress("settling (stiffening)", s, k, v)) if progress else None
-            info["settle_steps_stiffening"] = settle(sim, cfg, "settling (stiffening, frictionless)", cb,
-                                                     ke_tol=cfg["settle"]["frictionless_ke_tol"],
-                                                     vmax_tol=cfg["settle"]["frictionless_vmax_tol"])
+            # the loose rest criterion is met right after the jump of the contact forces has been
+            # damped, while a shallow pack still floats apart (quarter scale: 1.9 contacts per
+            # particle at 1,000 steps); it counts only once the pack has had time to close again
+            info["settle_steps_stiffening"] = settle(
+                sim, cfg, "settling (stiffening, frictionless)", cb,
+                ke_tol=cfg["settle"]["frictionless_ke_tol"], vmax_tol=cfg["settle"]["frictionless_vmax_tol"],
+                min_steps=math.ceil(cfg["settle"]["stiffening_min_time"] / sim.dt))
     else:
         info["settle_steps_1"] = settle(sim, cfg, "settling (loose packing)", cb)
 

@@ -256,7 +256,40 @@ def test_softer_frictionless_stage_is_stiffened_before_the_real_materials():
     assert sandbox.settle_kn(same, sandbox.build_materials(same)[0]) is None
 
 
+def test_settle_criterion_counts_only_from_min_steps():
+    """settle(min_steps=N): a pack already at rest is 'settled' at the first check, unless the criterion may
+    only count from N steps on; then at the first check at or after N."""
+    from dem.simulation import Simulation
+    from dem.state import ParticleState
+    cfg = load_config()
+    table, index = sandbox.build_materials(cfg)
+    st = ParticleState.create([[0.0, 0.0], [0.01, 0.0]], 4.5e-4, table.densities, material=index["sand"])
+    sim = Simulation(st, table, dt=1e-6, local_damping=0.0)
+    every = cfg["settle"]["check_every_steps"]
+    assert sandbox.settle(sim, cfg) == every
+    assert sandbox.settle(sim, cfg, min_steps=2 * every + 1) == 3 * every
+    assert sandbox.settle(sim, cfg, min_steps=2 * every) == 2 * every
+
+
+def test_stiffened_quarter_scale_pack_closes_before_it_counts_as_at_rest():
+    """The defaults' quarter-scale settling (seed 1): right after the stiffening's force jump is damped the
+    loose rest criterion is met while the shallow pack still floats apart, and the frictional stage froze
+    it at 3.41 contacts per particle; with settle.stiffening_min_time (0.02 s) it closes first and the
+    reference has >= 3.6 contacts (the dense-packing target), as dense as before."""
+    quarter = load_config(overrides={"scene": {"scale": 0.25}})
+    assert quarter["settle"]["stiffening_min_time"] == 0.02
+    sim, info = sandbox.build_reference(quarter)
+    assert info["settle_steps_stiffening"] >= math.ceil(0.02 / sim.dt)
+    sudden = load_config(overrides={"scene": {"scale": 0.25}, "settle": {"stiffening_min_time": 0.0}})
+    _, info0 = sandbox.build_reference(sudden)
+    assert info0["settle_steps_stiffening"] < info["settle_steps_stiffening"]
+    assert info0["contacts_per_particle"] < 3.5 <= 3.6 <= info["contacts_per_particle"]
+    assert info["solid_fraction"] == pytest.approx(info0["solid_fraction"], abs=0.01)
+
+
 def test_frictionless_kn_must_be_a_stiffness():
     for bad in (-1.0, float("nan"), "soft"):
         with pytest.raises(InputError, match="settle.frictionless_kn"):
             load_config(overrides={"settle": {"frictionless_kn": bad}})
+        with pytest.raises(InputError, match="settle.stiffening_min_time"):
+            load_config(overrides={"settle": {"stiffening_min_time": bad}})
