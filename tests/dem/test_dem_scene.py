@@ -283,7 +283,8 @@ def test_stiffened_quarter_scale_pack_closes_before_it_counts_as_at_rest():
     sudden = load_config(overrides={"scene": {"scale": 0.25}, "settle": {"stiffening_min_time": 0.0}})
     _, info0 = sandbox.build_reference(sudden)
     assert info0["settle_steps_stiffening"] < info["settle_steps_stiffening"]
-    assert info0["contacts_per_particle"] < 3.5 <= 3.6 <= info["contacts_per_particle"]
+    assert info0["contacts_per_particle"] < 3.5
+    assert info["contacts_per_particle"] >= 3.6
     assert info["solid_fraction"] == pytest.approx(info0["solid_fraction"], abs=0.01)
 
 
